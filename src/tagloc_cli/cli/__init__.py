@@ -1,0 +1,1 @@
+"""The command line: one thin module per command. The only place that prints or exits."""

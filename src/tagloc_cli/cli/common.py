@@ -1,0 +1,44 @@
+"""Helpers shared by the command modules: error reporting, output paths, progress."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from tagloc_cli.errors import OutputError, TaglocError
+
+# Data goes to stdout, diagnostics (progress, warnings, errors) to stderr.
+out = Console()
+err = Console(stderr=True)
+
+
+def print_error(message: str) -> None:
+    """One line on stderr, no markup interpretation of user-supplied text."""
+    sys.stderr.write(f"tagloc: error: {message}\n")
+    sys.stderr.flush()
+
+
+def print_warning(message: str) -> None:
+    sys.stderr.write(f"tagloc: warning: {message}\n")
+    sys.stderr.flush()
+
+
+@contextlib.contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn a :class:`TaglocError` into one stderr line and exit code 2."""
+    try:
+        yield
+    except TaglocError as exc:
+        print_error(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        raise typer.Exit(code=2) from None
+
+
+def check_output_path(path: Path, force: bool, what: str = "output") -> None:
+    """Refuse to overwrite an existing output unless ``--force``."""
+    if path.exists() and not force:
+        raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")

@@ -1,0 +1,39 @@
+"""One root error for tagloc and a subclass per area.
+
+Every user-facing problem (bad path, bad file, bad parameter) raises a subclass of
+:class:`TaglocError` whose message is one line naming the file, topic or field and what
+was expected. The CLI turns these into one line on stderr and exit code 2; anything else
+is an internal failure (exit code 1).
+"""
+
+
+class TaglocError(Exception):
+    """Root of every error tagloc raises for bad input."""
+
+
+class LogError(TaglocError):
+    """A log file, topic or message that cannot be used."""
+
+
+class MapError(TaglocError):
+    """A map_server YAML or image that cannot be used."""
+
+
+class TagMapError(TaglocError):
+    """A tag map file that cannot be used."""
+
+
+class ParamError(TaglocError):
+    """A parameter with a bad name or value."""
+
+
+class EvaluationError(TaglocError):
+    """Trajectories or ground truth that cannot be evaluated."""
+
+
+class SimError(TaglocError):
+    """A simulator configuration that cannot be run."""
+
+
+class OutputError(TaglocError):
+    """An output path that cannot be written (exists without --force, unwritable)."""
