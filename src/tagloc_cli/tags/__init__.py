@@ -1,0 +1,1 @@
+"""AprilTag detection, pose from corners with covariance, and tag survey."""
