@@ -37,3 +37,7 @@ class SimError(TaglocError):
 
 class OutputError(TaglocError):
     """An output path that cannot be written (exists without --force, unwritable)."""
+
+
+class CameraError(TaglocError):
+    """Camera intrinsics (calibration YAML, CameraInfo) or an image that cannot be used."""

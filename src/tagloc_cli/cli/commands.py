@@ -7,7 +7,10 @@ import importlib
 import typer
 
 # Add a command: write ``cli/<name>.py`` with ``register(app)`` and list it here.
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = [
+    "evaluate_cmd",
+    "detect_cmd",
+]
 
 
 def register_all(app: typer.Typer) -> None:

@@ -1,0 +1,116 @@
+"""``tagloc evaluate``: compare replay runs with ground truth and write a report folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich import box
+from rich.table import Table
+from rich.text import Text
+
+from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
+
+# Paragraphs are single lines: rich rewraps them to the terminal.
+HELP = "\n\n".join([
+    "Compare replay runs with ground truth; write metrics, tables and figures.",
+    "Each estimate is matched to the ground truth interpolated at its stamp (linear in x, y; "
+    "shorter arc in yaw). An estimate outside the ground truth's time range, or between two "
+    "ground-truth samples more than --max-gap apart, is not matched.",
+    "Ground truth (--ground-truth): by default the ground-truth topic of the log named in each "
+    "run's run.json; or LOG:/topic; or a TUM file.",
+    "Alignment (--align): none (default; a localizer in a known map is judged in the map "
+    "frame), origin (the first matched estimate moved onto the ground truth there), or se2 "
+    "(least-squares rotation and translation on x, y without scale, yaw rotated alike; equals "
+    "evo's -a on planar trajectories).",
+    "REPORT_DIR (--out) gets metrics.json, errors.csv, report.md, report.html and PNG figures.",
+])
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate", help=HELP)(evaluate)
+
+
+def evaluate(
+    run_dirs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Run folders written by 'tagloc replay --out' (or TUM estimate files).",
+            show_default=False,
+            metavar="RUN_DIR",
+        ),
+    ],
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Report folder to create.", show_default=False)
+    ],
+    ground_truth: Annotated[
+        str | None,
+        typer.Option(
+            "--ground-truth", "-g",
+            help="Ground truth: LOG:/topic, LOG, or a TUM file (default: each run's log).",
+        ),
+    ] = None,
+    align: Annotated[
+        str, typer.Option("--align", help="Alignment before measuring: none, origin or se2.")
+    ] = "none",
+    max_gap_s: Annotated[
+        float,
+        typer.Option(
+            "--max-gap",
+            help="Largest ground-truth gap (s) an estimate may be interpolated across.",
+        ),
+    ] = 0.1,
+    delta_m: Annotated[
+        float, typer.Option("--delta", help="Travelled distance (m) of the relative pose error.")
+    ] = 1.0,
+    converge_threshold_m: Annotated[
+        float,
+        typer.Option("--converge-threshold", help="Position error (m) counted as converged."),
+    ] = 0.3,
+    converge_hold_s: Annotated[
+        float,
+        typer.Option("--converge-hold", help="Seconds the error must stay below the threshold."),
+    ] = 2.0,
+    lost_threshold_m: Annotated[
+        float, typer.Option("--lost-threshold", help="Position error (m) counted as lost.")
+    ] = 1.0,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace REPORT_DIR if it exists.")
+    ] = False,
+) -> None:
+    with user_errors():
+        # Refuse before the work, not after it.
+        check_output_path(out_dir, force, "report folder")
+        from tagloc_cli.evaluation.api import evaluate_runs
+        from tagloc_cli.evaluation.report import comparison_table, write_report
+
+        with err.status("evaluating...") as status:
+
+            def progress(stage: str, done: int, total: int) -> None:
+                status.update(f"{stage} {done}/{total}")
+
+            result = evaluate_runs(
+                run_dirs, ground_truth=ground_truth, align=align, max_gap_s=max_gap_s,
+                delta_m=delta_m, converge_threshold_m=converge_threshold_m,
+                converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
+                progress=progress,
+            )
+            write_report(result, out_dir, force=force, progress=progress)
+        for w in result.warnings:
+            print_warning(w)
+        # Compact for an 80-column terminal: units in the title, two-line number headers.
+        _, rows = comparison_table(result)
+        table = Table(title="Evaluation (position m, yaw rad)", box=box.SIMPLE_HEAD,
+                      collapse_padding=True, pad_edge=False)
+        longest = max((len(r[0]) for r in rows), default=3)
+        table.add_column("run", overflow="fold", min_width=min(longest, 18))
+        table.add_column("technique", no_wrap=True)
+        table.add_column("laser", no_wrap=True)
+        for h in ("pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"):
+            table.add_column(h, justify="right", no_wrap=True)
+        for r in rows:
+            r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]
+            table.add_row(*(Text(c) for c in r))
+        out.print(table)
+        err.print(f"report written to {out_dir}", markup=False, highlight=False)

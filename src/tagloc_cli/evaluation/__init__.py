@@ -1,0 +1,30 @@
+"""Trajectory evaluation: association, alignment, metrics (pure math), reports and figures.
+
+Entry points: :func:`evaluate_runs` / :func:`evaluate_trajectory` (``api``) and
+:func:`write_report` (``report``, imported lazily because it pulls in matplotlib).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tagloc_cli.evaluation.api import (
+    EvaluationResult,
+    RunEvaluation,
+    TrajectoryEvaluation,
+    evaluate_runs,
+    evaluate_trajectory,
+)
+
+
+def write_report(*args: Any, **kwargs: Any) -> Any:
+    """See :func:`tagloc_cli.evaluation.report.write_report`."""
+    from tagloc_cli.evaluation.report import write_report as _write_report
+
+    return _write_report(*args, **kwargs)
+
+
+__all__ = [
+    "EvaluationResult", "RunEvaluation", "TrajectoryEvaluation", "evaluate_runs",
+    "evaluate_trajectory", "write_report",
+]

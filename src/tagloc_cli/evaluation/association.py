@@ -1,0 +1,145 @@
+"""Associate estimates with ground truth in time by interpolation.
+
+Each estimate stamp ``t`` is bracketed by the ground-truth samples ``g[i] <= t < g[i+1]``
+(``np.searchsorted``, no Python loop). The ground truth at ``t`` is interpolated linearly in
+x, y (and z), the yaw along the shorter arc (wrapped), and the 3D orientation by slerp
+(:func:`tagloc_cli.geometry.quat_slerp`).
+
+An estimate is **matched** when its stamp equals a ground-truth stamp, or when both bracketing
+samples exist and are at most ``max_gap_ns`` apart. Estimates before the first or after the last
+ground-truth sample, or inside a longer ground-truth gap, are not matched (a gap means the truth
+is unknown there; interpolating across it would invent it).
+
+DEPARTURE: evo associates by nearest timestamp (``max_diff`` 0.01 s) and does not interpolate.
+When estimate stamps are a subset of ground-truth stamps both give the same pairs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli import geometry
+from tagloc_cli.errors import EvaluationError
+from tagloc_cli.trajectory import NS_PER_S, Trajectory
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Association:
+    """Estimates matched to interpolated ground truth.
+
+    ``est_index`` (M,) indexes the matched estimates in the estimate trajectory (increasing);
+    ``gt_poses`` (M, 3), ``gt_positions`` (M, 3) and ``gt_quats`` (M, 4) are the ground truth
+    at their stamps."""
+
+    est_index: I64
+    stamps_ns: I64
+    gt_poses: F64
+    gt_positions: F64
+    gt_quats: F64
+    n_estimates: int
+    n_before: int
+    n_after: int
+    n_in_gaps: int
+
+    @property
+    def n_matched(self) -> int:
+        return int(self.est_index.shape[0])
+
+    @property
+    def n_unmatched(self) -> int:
+        return self.n_estimates - self.n_matched
+
+
+def _fmt_range(traj: Trajectory) -> str:
+    a, b = traj.time_range_s()
+    return f"{a:.3f}..{b:.3f} s"
+
+
+def associate(
+    ground_truth: Trajectory, estimate: Trajectory, *, max_gap_ns: int,
+    require_match: bool = True,
+) -> Association:
+    """Match each estimate to the ground truth interpolated at its stamp.
+
+    With ``require_match`` an empty result raises :class:`EvaluationError` naming both time
+    ranges and the largest-gap setting (``--max-gap``)."""
+    if max_gap_ns < 0:
+        raise EvaluationError(f"max gap {max_gap_ns / NS_PER_S} s is negative; expected >= 0")
+    g = ground_truth.stamps_ns
+    t = estimate.stamps_ns
+    n_est = int(t.shape[0])
+    if g.shape[0] == 0:
+        raise EvaluationError(f"ground truth {ground_truth.source!r} has no samples")
+    # i: last ground-truth sample at or before t (-1 when t is before all of them).
+    i = np.searchsorted(g, t, side="right") - 1
+    before = i < 0
+    ic = np.clip(i, 0, g.shape[0] - 1)
+    exact = ~before & (g[ic] == t)
+    j = np.minimum(ic + 1, g.shape[0] - 1)
+    after = ~before & ~exact & (ic == g.shape[0] - 1)
+    inside = ~before & ~exact & ~after
+    gap = g[j] - g[ic]
+    bracketed = inside & (gap <= max_gap_ns)
+    matched = exact | bracketed
+    idx = np.flatnonzero(matched).astype(np.int64)
+
+    if idx.size == 0 and require_match:
+        gaps = np.diff(g)
+        largest = float(gaps.max()) / NS_PER_S if gaps.size else 0.0
+        raise EvaluationError(
+            f"no estimate of {estimate.source!r} could be matched to ground truth "
+            f"{ground_truth.source!r}: estimate covers {_fmt_range(estimate)} ({n_est} poses), "
+            f"ground truth covers {_fmt_range(ground_truth)} ({g.shape[0]} samples, largest gap "
+            f"{largest:.3f} s); estimates must lie inside the ground truth's time range with "
+            f"ground-truth samples at most --max-gap {max_gap_ns / NS_PER_S:g} s apart around them "
+            "(raise --max-gap, or check that both use the same clock)"
+        )
+
+    i0 = ic[idx]
+    i1 = j[idx]
+    # Exact matches use fraction 0 (no neighbour needed even at the last sample).
+    denom = (g[i1] - g[i0]).astype(np.float64)
+    num = (t[idx] - g[i0]).astype(np.float64)
+    frac = np.where(denom > 0, num / np.where(denom > 0, denom, 1.0), 0.0)
+    frac = np.where(exact[idx], 0.0, frac)
+
+    p0 = ground_truth.poses[i0]
+    p1 = ground_truth.poses[i1]
+    xy = p0[:, :2] + frac[:, None] * (p1[:, :2] - p0[:, :2])
+    yaw = geometry.wrap_angle(p0[:, 2] + frac * geometry.wrap_angle(p1[:, 2] - p0[:, 2]))
+    gt_poses = np.column_stack([xy, yaw])
+
+    pos = ground_truth.full_positions()
+    gt_positions = pos[i0] + frac[:, None] * (pos[i1] - pos[i0])
+    q = ground_truth.full_quats()
+    gt_quats = (
+        geometry.quat_slerp(q[i0], q[i1], frac) if idx.size else np.zeros((0, 4))
+    )
+    return Association(
+        est_index=idx,
+        stamps_ns=t[idx],
+        gt_poses=gt_poses,
+        gt_positions=gt_positions,
+        gt_quats=gt_quats,
+        n_estimates=n_est,
+        n_before=int(before.sum()),
+        n_after=int(after.sum()),
+        n_in_gaps=int((inside & ~bracketed).sum()),
+    )
+
+
+def interpolate_poses(
+    ground_truth: Trajectory, stamps_ns: I64, *, max_gap_ns: int
+) -> tuple[I64, F64]:
+    """Ground-truth poses (planar) at ``stamps_ns``; returns (matched index, poses)."""
+    est = Trajectory(
+        np.asarray(stamps_ns, dtype=np.int64), np.zeros((len(stamps_ns), 3)), source="stamps"
+    )
+    a = associate(ground_truth, est, max_gap_ns=max_gap_ns, require_match=False)
+    return a.est_index, a.gt_poses

@@ -1,0 +1,347 @@
+"""Typed events the log reader yields, and their construction from rosbags messages.
+
+Every event has ``stamp_ns`` (the header stamp, int ns), ``topic`` and ``frame_id`` (leading
+``/`` removed, as tf2 does). Arrays are float64 numpy arrays; events are frozen.
+
+LaserScan ranges follow REP-117: NaN, -inf and values below ``range_min`` become NaN
+(invalid reading); +inf and values above ``range_max`` become +inf (no return within range).
+Drivers that report "no return" as exactly ``range_max`` keep that value: it cannot be told
+apart from a real reading at the maximum range, so consumers treat ``>= range_max_m`` as
+max-range (as nav2's AMCL does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli import geometry
+from tagloc_cli.errors import LogError
+from tagloc_cli.logs import images
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+__all__ = [
+    "CameraInfoEvent",
+    "Event",
+    "GroundTruthEvent",
+    "ImageEvent",
+    "OdomEvent",
+    "ScanEvent",
+    "TfEvent",
+]
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, slots=True)
+class ScanEvent:
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    angles_rad: F64
+    ranges_m: F64
+    range_min_m: float
+    range_max_m: float
+    angle_min_rad: float
+    angle_increment_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class OdomEvent:
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    child_frame_id: str
+    pose: F64  # (3,) [x, y, yaw] of child in frame_id
+    pose_se3: F64  # (4, 4)
+    twist: F64  # (3,) [vx, vy, wz] in child frame
+    pose_cov: F64  # (6, 6)
+
+
+@dataclass(frozen=True, slots=True)
+class GroundTruthEvent:
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    child_frame_id: str  # "" when the message type has none (PoseStamped)
+    pose: F64
+    pose_se3: F64
+
+
+@dataclass(frozen=True, slots=True)
+class ImageEvent:
+    """An image kept encoded; ``gray()`` / ``bgr()`` decode on every call (nothing cached)."""
+
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    encoding: str  # raw: "mono8", "bgr8", ...; compressed: "jpeg" or "png"
+    width: int  # 0 for a compressed image (unknown until decoded)
+    height: int
+    compressed: bool
+    data: U8 = field(repr=False)
+    step: int = 0
+    is_bigendian: bool = False
+
+    def _where(self) -> str:
+        return f"image on {self.topic!r} at stamp {self.stamp_ns} ns"
+
+    def gray(self) -> U8:
+        """uint8 (H, W)."""
+        if self.compressed:
+            return images.decode_compressed(self.data, False, self._where())
+        return images.raw_gray(
+            self.data,
+            self.encoding,
+            self.width,
+            self.height,
+            self.step,
+            self.is_bigendian,
+            self._where(),
+        )
+
+    def bgr(self) -> U8:
+        """uint8 (H, W, 3)."""
+        if self.compressed:
+            return images.decode_compressed(self.data, True, self._where())
+        return images.raw_bgr(
+            self.data,
+            self.encoding,
+            self.width,
+            self.height,
+            self.step,
+            self.is_bigendian,
+            self._where(),
+        )
+
+    def raw(self) -> NDArray[np.generic]:
+        """Raw images only: pixels in their own dtype (uint16 for mono16), padding removed."""
+        if self.compressed:
+            raise LogError(f"{self._where()}: raw() needs a raw Image, this one is {self.encoding}")
+        return images.raw_array(
+            self.data,
+            self.encoding,
+            self.width,
+            self.height,
+            self.step,
+            self.is_bigendian,
+            self._where(),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class CameraInfoEvent:
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    width: int
+    height: int
+    K: F64  # (3, 3)
+    D: F64  # (k,)
+    distortion_model: str
+    P: F64  # (3, 4)
+
+
+@dataclass(frozen=True, slots=True)
+class TfEvent:
+    stamp_ns: int  # the latest stamp among the transforms
+    topic: str
+    frame_id: str  # parent of the first transform
+    static: bool
+    transforms: list[tuple[int, str, str, F64]]  # (stamp_ns, parent, child, T_parent_child)
+
+
+Event = ScanEvent | OdomEvent | GroundTruthEvent | ImageEvent | CameraInfoEvent | TfEvent
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+def frame(fid: str) -> str:
+    return fid[1:] if fid.startswith("/") else fid
+
+
+def stamp_of(header: Any) -> int:
+    st = header.stamp
+    return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+
+
+class AngleCache:
+    """Beam angles ``angle_min + i * increment`` shared (read-only) between scans."""
+
+    def __init__(self) -> None:
+        self._cache: dict[tuple[float, float, int], F64] = {}
+
+    def get(self, angle_min: float, increment: float, n: int) -> F64:
+        key = (angle_min, increment, n)
+        a = self._cache.get(key)
+        if a is None:
+            if len(self._cache) > 64:  # scans whose angles change every message
+                self._cache.clear()
+            a = _ro(angle_min + increment * np.arange(n, dtype=np.float64))
+            self._cache[key] = a
+        return a
+
+
+def scan_event(msg: Any, topic: str, stamp_ns: int, angles: AngleCache) -> ScanEvent:
+    return scan_event_from_fields(
+        topic,
+        stamp_ns,
+        msg.header.frame_id,
+        float(msg.angle_min),
+        float(msg.angle_increment),
+        float(msg.range_min),
+        float(msg.range_max),
+        np.asarray(msg.ranges),
+        angles,
+    )
+
+
+def scan_event_from_fields(
+    topic: str,
+    stamp_ns: int,
+    frame_id: str,
+    angle_min: float,
+    increment: float,
+    rmin: float,
+    rmax: float,
+    ranges: np.ndarray,
+    angles: AngleCache,
+) -> ScanEvent:
+    r = ranges.astype(np.float64)
+    # REP-117. NaN < x is False, so NaN stays NaN without its own test.
+    r[r < rmin] = np.nan
+    r[r > rmax] = np.inf
+    return ScanEvent(
+        stamp_ns,
+        topic,
+        frame(frame_id),
+        angles.get(angle_min, increment, r.shape[0]),
+        r,
+        rmin,
+        rmax,
+        angle_min,
+        increment,
+    )
+
+
+def _pose_arrays(p: Any) -> tuple[F64, F64]:
+    pos, o = p.position, p.orientation
+    t = np.array([pos.x, pos.y, pos.z], dtype=np.float64)
+    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
+    if not np.any(q):  # an all-zero quaternion (unset orientation) means identity
+        q[3] = 1.0
+    m = geometry.se3_from_tq(t, q)
+    pose = np.array([t[0], t[1], float(geometry.yaw_from_matrix(m[:3, :3]))])
+    return pose, m
+
+
+def odom_event(msg: Any, topic: str, stamp_ns: int) -> OdomEvent:
+    pose, m = _pose_arrays(msg.pose.pose)
+    tw = msg.twist.twist
+    return OdomEvent(
+        stamp_ns,
+        topic,
+        frame(msg.header.frame_id),
+        frame(msg.child_frame_id),
+        pose,
+        m,
+        np.array([tw.linear.x, tw.linear.y, tw.angular.z], dtype=np.float64),
+        np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6).copy(),
+    )
+
+
+def ground_truth_event(msg: Any, topic: str, stamp_ns: int) -> GroundTruthEvent:
+    child = ""
+    if hasattr(msg, "child_frame_id"):  # nav_msgs/Odometry
+        child = frame(msg.child_frame_id)
+        p = msg.pose.pose
+    elif hasattr(msg.pose, "covariance"):  # PoseWithCovarianceStamped
+        p = msg.pose.pose
+    else:  # PoseStamped
+        p = msg.pose
+    pose, m = _pose_arrays(p)
+    return GroundTruthEvent(stamp_ns, topic, frame(msg.header.frame_id), child, pose, m)
+
+
+def image_event(msg: Any, topic: str, stamp_ns: int) -> ImageEvent:
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if hasattr(msg, "encoding"):  # sensor_msgs/Image
+        return ImageEvent(
+            stamp_ns,
+            topic,
+            frame(msg.header.frame_id),
+            str(msg.encoding),
+            int(msg.width),
+            int(msg.height),
+            False,
+            data,
+            int(msg.step),
+            bool(msg.is_bigendian),
+        )
+    return ImageEvent(
+        stamp_ns,
+        topic,
+        frame(msg.header.frame_id),
+        images.compressed_encoding(data, str(msg.format)),
+        0,
+        0,
+        True,
+        data,
+    )
+
+
+def _field(msg: Any, name: str) -> Any:
+    # ROS1 CameraInfo spells its matrices D, K, R, P; ROS2 d, k, r, p.
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.lower())
+
+
+def camera_info_event(msg: Any, topic: str, stamp_ns: int) -> CameraInfoEvent:
+    where = f"camera_info on {topic!r} at stamp {stamp_ns} ns"
+    k = np.asarray(_field(msg, "K"), dtype=np.float64)
+    p = np.asarray(_field(msg, "P"), dtype=np.float64)
+    if k.size != 9 or p.size != 12:
+        raise LogError(f"{where}: K has {k.size} values (expected 9), P has {p.size} (expected 12)")
+    return CameraInfoEvent(
+        stamp_ns,
+        topic,
+        frame(msg.header.frame_id),
+        int(msg.width),
+        int(msg.height),
+        k.reshape(3, 3).copy(),
+        np.asarray(_field(msg, "D"), dtype=np.float64).copy(),
+        str(msg.distortion_model),
+        p.reshape(3, 4).copy(),
+    )
+
+
+def tf_transforms(msg: Any) -> list[tuple[int, str, str, F64]]:
+    out = []
+    for ts in msg.transforms:
+        tr = ts.transform
+        t = (tr.translation.x, tr.translation.y, tr.translation.z)
+        q = (tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w)
+        if not any(q):
+            q = (0.0, 0.0, 0.0, 1.0)
+        out.append(
+            (
+                stamp_of(ts.header),
+                frame(ts.header.frame_id),
+                frame(ts.child_frame_id),
+                geometry.se3_from_tq(t, q),
+            )
+        )
+    return out
+
+
+def tf_event(transforms: list[tuple[int, str, str, F64]], topic: str, stamp_ns: int, static: bool) -> TfEvent:
+    parent = transforms[0][1] if transforms else ""
+    return TfEvent(stamp_ns, topic, parent, static, transforms)

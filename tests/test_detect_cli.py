@@ -1,0 +1,148 @@
+"""``tagloc detect``: images and logs in, text / JSON / annotated images out, one-line errors."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.cli.app import app
+from tagloc_cli.tags.camera import CameraModel
+from tagloc_cli.tags.detect import detect_inputs, make_detector
+from tagrender import TagSpec, default_K, look_at_tag, render
+
+K = default_K(640, 480)
+T7 = look_at_tag(1.5, yaw_rad=0.6, offset_xy_m=(-0.3, 0.0))
+T2 = look_at_tag(1.2, yaw_rad=-0.7, pitch_rad=0.3, offset_xy_m=(0.35, 0.05))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    img, truth = render(640, 480, K, [TagSpec(7, 0.16, T7), TagSpec(2, 0.16, T2)])
+    return img, truth
+
+
+@pytest.fixture
+def files(tmp_path, scene):
+    img, _ = scene
+    png = tmp_path / "frame.png"
+    cv2.imwrite(str(png), img)
+    cam = tmp_path / "cam.yaml"
+    cam.write_text(yaml.safe_dump(CameraModel(K, np.zeros(5), "plumb_bob", 640, 480).to_dict()))
+    return png, cam
+
+
+def _run(args):
+    res = CliRunner().invoke(app, ["detect", *map(str, args)])
+    return res.exit_code, res.stdout, res.stderr
+
+
+def test_text_output_lists_ids_corners_and_poses(files):
+    png, cam = files
+    code, out, err = _run([png, "--camera-info", cam, "--tag-size", "0.16"])
+    assert code == 0, err
+    assert f"{png}: 2 tag(s)" in out
+    assert "id 2:" in out and "id 7:" in out
+    assert out.count("pose t [") == 2
+    # Without size no pose, still the detections.
+    code, out, _ = _run([png])
+    assert code == 0 and "id 7:" in out and "pose" not in out
+
+
+def test_json_output_has_official_corners_and_pose(files, scene):
+    _, truth = scene
+    png, cam = files
+    code, out, err = _run([png, "--json", "--camera-info", cam, "--tag-size", "0.16"])
+    assert code == 0, err
+    data = json.loads(out)
+    assert len(data) == 1 and data[0]["image"] == str(png)
+    dets = {d["id"]: d for d in data[0]["detections"]}
+    assert sorted(dets) == [2, 7]
+    for tid, T in ((7, T7), (2, T2)):
+        d = dets[tid]
+        np.testing.assert_allclose(d["corners"], truth[tid], atol=0.6)
+        np.testing.assert_allclose(d["pose"]["t"], T[:3, 3], atol=0.03)
+        q_true = geo.matrix_to_quat(T[:3, :3])
+        assert abs(float(np.dot(d["pose"]["q"], q_true))) > np.cos(np.radians(2.5) / 2)
+        assert np.asarray(d["cov"]).shape == (6, 6)
+        assert d["decision_margin"] is None and d["hamming"] is None  # OpenCV gives neither
+
+
+def test_annotate_writes_images(files, tmp_path):
+    png, _ = files
+    out_dir = tmp_path / "ann"
+    code, _, err = _run([png, png, "--annotate", out_dir])
+    assert code == 0, err
+    names = sorted(p.name for p in out_dir.iterdir())
+    assert names == ["frame_tags.png", "frame_tags_2.png"]
+    img = cv2.imread(str(out_dir / "frame_tags.png"))
+    assert img.shape == (480, 640, 3)
+    # The outline is drawn in green: some pixels are now coloured.
+    assert np.count_nonzero((img[:, :, 1] > 200) & (img[:, :, 0] < 100)) > 50
+
+
+@pytest.mark.parametrize(
+    ("make_args", "pattern"),
+    [
+        (lambda t, png, cam: [t / "missing.png"], "does not exist"),
+        (lambda t, png, cam: [t / "junk.png"], "cannot be decoded"),
+        (lambda t, png, cam: [png, "--camera-info", t / "bad.yaml"], "camera_matrix"),
+        (lambda t, png, cam: [png, "--camera-info", t / "nope.yaml"], "does not exist"),
+        (lambda t, png, cam: [png, "--tag-size", "-0.1"], "--tag-size"),
+        (lambda t, png, cam: [png, "--sigma-px", "0"], "--sigma-px"),
+        (lambda t, png, cam: [png, "--family", "tag99"], "--family"),
+        (lambda t, png, cam: [png, "--detector", "magic"], "--detector"),
+        (lambda t, png, cam: [t / "notalog.bag"], "notalog.bag"),
+        (lambda t, png, cam: [t / "small.png", "--camera-info", cam], "calibration is for 640x480"),
+    ],
+)
+def test_bad_input_is_one_stderr_line_and_exit_2(tmp_path, files, make_args, pattern):
+    png, cam = files
+    (tmp_path / "junk.png").write_bytes(b"not an image at all")
+    (tmp_path / "bad.yaml").write_text("image_width: 640\nimage_height: 480\ncamera_matrix: 3\n")
+    (tmp_path / "notalog.bag").write_bytes(b"definitely not a bag")
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((60, 80), 128, np.uint8))
+    code, out, err = _run(make_args(tmp_path, png, cam))
+    assert code == 2
+    assert pattern in err
+    assert err.count("\n") == 1 and err.startswith("tagloc: error:")
+    assert "Traceback" not in err and out == ""
+
+
+def _write_log(path, scene_img):
+    from tagloc_cli.logs import build
+    from tagloc_cli.logs.writer import LogWriter
+
+    with LogWriter(path, "mcap") as w:
+        w.add_topic("/cam/image_raw/compressed", "sensor_msgs/msg/CompressedImage")
+        w.add_topic("/cam/camera_info", "sensor_msgs/msg/CameraInfo")
+        for i in range(2):
+            stamp = 1_000_000_000 + i * 100_000_000
+            w.write("/cam/camera_info", stamp, build.camera_info(
+                w.store, stamp, "cam_optical", 640, 480, K, np.zeros(5)))
+            data = build.encode_image(scene_img, "png")
+            w.write("/cam/image_raw/compressed", stamp + 1,
+                    build.compressed_image(w.store, stamp + 1, "cam_optical", data, "png"))
+
+
+def test_log_input_uses_its_camera_info(tmp_path, scene):
+    img, _ = scene
+    log = tmp_path / "run.mcap"
+    _write_log(log, img)
+    frames = list(detect_inputs([log], make_detector(), tag_size_m=0.16))
+    assert [f.stamp_ns for f in frames] == [1_000_000_001, 1_100_000_001]
+    for f in frames:
+        assert f.topic == "/cam/image_raw/compressed" and f.frame_id == "cam_optical"
+        assert [d.id for d in f.detections] == [2, 7]
+        assert all(p is not None for p in f.poses)
+        np.testing.assert_allclose(f.poses[1].T_cam_tag[:3, 3], T7[:3, 3], atol=0.03)
+    code, out, err = _run([log, "--json", "--tag-size", "0.16"])
+    assert code == 0, err
+    data = json.loads(out)
+    assert [r["stamp_ns"] for r in data] == [1_000_000_001, 1_100_000_001]
+    assert all("pose" in d for r in data for d in r["detections"])
+    code, _, err = _run([log, "--image-topic", "/nope"])
+    assert code == 2 and "/nope" in err

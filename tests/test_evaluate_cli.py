@@ -1,0 +1,128 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from tagloc_cli.cli.app import app
+from test_evaluation_support import BASE_NS, make_ground_truth, make_run, tum_line
+
+
+def run_cli(*args):
+    return CliRunner().invoke(app, ["evaluate", *map(str, args)])
+
+
+def assert_user_error(res, *fragments):
+    assert res.exit_code == 2, (res.exit_code, res.stdout, res.stderr)
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("tagloc: error: ")
+    assert "Traceback" not in res.stderr and "Traceback" not in res.stdout
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+
+
+@pytest.fixture
+def setup(tmp_path):
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    a = make_run(tmp_path / "amcl", mode="amcl", laser_range_m=5.0, seed=1)
+    b = make_run(tmp_path / "fused", mode="fused", laser_range_m=20.0, offset_m=0.05, seed=2)
+    return tmp_path, gt, a, b
+
+
+def test_two_runs_table_and_report(setup):
+    root, gt, a, b = setup
+    res = run_cli(a, b, "--ground-truth", gt, "--out", root / "rep", "--align", "none")
+    assert res.exit_code == 0, res.stderr
+    assert "AMCL" in res.stdout and "Proposed" in res.stdout
+    assert "Low 5 m" in res.stdout and "High 20 m" in res.stdout
+    assert "report written to" in res.stderr
+    doc = json.loads((root / "rep" / "metrics.json").read_text())
+    assert [r["technique"] for r in doc["comparison"]] == ["AMCL", "Proposed"]
+    assert doc["settings"]["max_gap_s"] == 0.1
+
+
+def test_options_reach_the_library(setup):
+    root, gt, a, _ = setup
+    res = run_cli(a, "-g", gt, "-o", root / "rep", "--align", "se2", "--max-gap", "0.5",
+                  "--delta", "2", "--converge-threshold", "0.5", "--converge-hold", "1",
+                  "--lost-threshold", "0.2")
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads((root / "rep" / "metrics.json").read_text())
+    s = doc["settings"]
+    assert (s["align"], s["max_gap_s"], s["delta_m"]) == ("se2", 0.5, 2.0)
+    m = doc["runs"][0]["metrics"]
+    assert (m["converge_threshold_m"], m["converge_hold_s"], m["lost_threshold_m"]) == (0.5, 1.0,
+                                                                                        0.2)
+    assert m["rpe"]["delta_m"] == 2.0
+
+
+def test_run_folder_without_trajectory(setup):
+    root, gt, _, _ = setup
+    (root / "empty").mkdir()
+    assert_user_error(run_cli(root / "empty", "-g", gt, "-o", root / "rep"),
+                      "empty", "no trajectory.csv or trajectory.tum")
+    assert not (root / "rep").exists()
+
+
+def test_tum_file_with_bad_row(setup):
+    root, _, a, _ = setup
+    bad = root / "bad_gt.tum"
+    bad.write_text("# ground truth\n" + tum_line(BASE_NS, 0, 0, 0) + "\n"
+                   + "1700000000.1 1.0 2.0 0 0 0\n")
+    assert_user_error(run_cli(a, "-g", bad, "-o", root / "rep"),
+                      "bad_gt.tum", "line 3", "8 numbers")
+
+
+def test_no_overlap_in_time(setup):
+    root, _, a, _ = setup
+    late = root / "late.tum"
+    late.write_text(tum_line(BASE_NS + 100 * 10**9, 0, 0, 0) + "\n"
+                    + tum_line(BASE_NS + 101 * 10**9, 1, 0, 0) + "\n")
+    res = run_cli(a, "-g", late, "-o", root / "rep")
+    assert_user_error(res, "1700000000.000..1700000020.000 s",
+                      "1700000100.000..1700000101.000 s", "--max-gap")
+
+
+def test_nan_in_poses(setup):
+    root, gt, a, b = setup
+    csv_path = a / "trajectory.csv"
+    lines = csv_path.read_text().splitlines()
+    f = lines[5].split(",")
+    f[1] = "nan"
+    lines[5] = ",".join(f)
+    csv_path.write_text("\n".join(lines) + "\n")
+    assert_user_error(run_cli(a, "-g", gt, "-o", root / "rep"),
+                      "trajectory.csv", "line 6", "x_m is nan")
+    nan_tum = root / "nan.tum"
+    nan_tum.write_text(tum_line(BASE_NS, 0, 0, 0) + "\n1700000000.5 0 nan 0 0 0 0 1\n")
+    assert_user_error(run_cli(b, "-g", nan_tum, "-o", root / "rep"),
+                      "nan.tum", "line 2", "y is nan")
+
+
+def test_missing_run_folder(setup):
+    root, gt, _, _ = setup
+    assert_user_error(run_cli(root / "nope", "-g", gt, "-o", root / "rep"),
+                      "run folder", "nope", "does not exist")
+
+
+def test_report_dir_exists_without_force(setup):
+    root, gt, a, _ = setup
+    (root / "rep").mkdir()
+    assert_user_error(run_cli(a, "-g", gt, "-o", root / "rep"), "rep", "--force")
+    assert list((root / "rep").iterdir()) == []
+    res = run_cli(a, "-g", gt, "-o", root / "rep", "--force")
+    assert res.exit_code == 0, res.stderr
+    assert (root / "rep" / "report.html").exists()
+
+
+def test_bad_align_and_no_ground_truth_for_bare_tum(setup):
+    root, gt, a, _ = setup
+    assert_user_error(run_cli(a, "-g", gt, "-o", root / "rep", "--align", "sim3"),
+                      "--align 'sim3'", "none")
+    assert_user_error(run_cli(a / "trajectory.tum", "-o", root / "rep"),
+                      "bare TUM file", "--ground-truth")
+    # run.json names a log that is not there: say so, and how to give ground truth instead.
+    assert_user_error(run_cli(a, "-o", root / "rep"), "run.bag", "does not exist",
+                      "--ground-truth")
