@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
 from tagloc_cli.logs import LogWriter, build, typestore_for
 
@@ -139,3 +141,35 @@ def write_log(path: Path, fmt: str, *, image: str = "raw", **kw: object) -> Path
                     "/camera/camera_info", t, build.camera_info(s, t, "camera_optical_frame", 64, 48, K, D)
                 )
     return path
+
+
+def _strip_definitions(bag: Path) -> None:
+    db = next(bag.glob("*.db3"))
+    con = sqlite3.connect(db)
+    con.execute("DELETE FROM message_definitions")
+    con.execute("UPDATE topics SET type_description_hash = ''")
+    con.commit()
+    con.close()
+    meta = bag / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text())
+    for t in info["rosbag2_bagfile_information"]["topics_with_message_count"]:
+        t["topic_metadata"].pop("type_description_hash", None)
+    meta.write_text(yaml.safe_dump(info))
+
+
+def _custom_type_log(path: Path) -> None:
+    """A db3 with a LaserScan and a custom type, definitions stripped."""
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Bag2Writer
+    from rosbags.typesys import get_types_from_msg
+
+    store = typestore_for("ros2-sqlite3")
+    scan = build.laser_scan(store, T0, "laser", 0.0, 0.1, [1.0, 2.0], 0.1, 5.0)
+    custom_def = "float64 value"
+    with Bag2Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        c1 = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=store)
+        c2 = w.add_connection("/custom", "tagloc_test/msg/Reading", msgdef=custom_def, rihs01="x")
+        w.write(c1, T0, store.serialize_cdr(scan, "sensor_msgs/msg/LaserScan"))
+        w.write(c2, T0, b"\x00\x01\x00\x00" + np.float64(1.5).tobytes())
+    assert get_types_from_msg(custom_def, "tagloc_test/msg/Reading")
+    _strip_definitions(path)

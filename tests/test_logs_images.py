@@ -107,7 +107,7 @@ def test_compressed_png_jpeg_and_corrupt(tmp_path: Path, fmt: str, name: str) ->
     # libpng's own grey conversion rounds differently from cvtColor by at most 1
     assert np.abs(png.gray().astype(int) - cv2.cvtColor(BGR, cv2.COLOR_BGR2GRAY)).max() <= 1
     # lossy: the event decodes to exactly what OpenCV makes of the stored bytes
-    ok, jpg_bytes = cv2.imencode(".jpg", BGR, [cv2.IMWRITE_JPEG_QUALITY, 100])
+    _ok, jpg_bytes = cv2.imencode(".jpg", BGR, [cv2.IMWRITE_JPEG_QUALITY, 100])
     np.testing.assert_array_equal(jpg.bgr(), cv2.imdecode(jpg_bytes, cv2.IMREAD_COLOR))
     np.testing.assert_array_equal(jpg.gray(), cv2.imdecode(jpg_bytes, cv2.IMREAD_GRAYSCALE))
     assert jpg.gray().shape == (5, 7)

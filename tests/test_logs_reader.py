@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from logbuild import (
     ALL_FORMATS,
@@ -19,6 +18,8 @@ from logbuild import (
     SCAN_INC,
     T0,
     K,
+    _custom_type_log,
+    _strip_definitions,
     gray_image,
     odom_pose,
     scan_ranges,
@@ -38,7 +39,6 @@ from tagloc_cli.logs import (
     open_log,
     typestore_for,
 )
-from tagloc_cli.logs import reader as reader_mod
 from tagloc_cli.logs.events import AngleCache, scan_event
 
 EXPECTED_ROLES = {
@@ -168,20 +168,6 @@ def test_time_range_and_role_subset(tmp_path: Path) -> None:
     assert sorted({e.stamp_ns for e in evs}) == [T0 + 2 * DT, T0 + 3 * DT]
 
 
-def _strip_definitions(bag: Path) -> None:
-    db = next(bag.glob("*.db3"))
-    con = sqlite3.connect(db)
-    con.execute("DELETE FROM message_definitions")
-    con.execute("UPDATE topics SET type_description_hash = ''")
-    con.commit()
-    con.close()
-    meta = bag / "metadata.yaml"
-    info = yaml.safe_load(meta.read_text())
-    for t in info["rosbag2_bagfile_information"]["topics_with_message_count"]:
-        t["topic_metadata"].pop("type_description_hash", None)
-    meta.write_text(yaml.safe_dump(info))
-
-
 def test_log_without_definitions_reads_through_default_typestore(
     tmp_path: Path, reference: list[tuple]
 ) -> None:
@@ -194,24 +180,6 @@ def test_log_without_definitions_reads_through_default_typestore(
     with open_log(path) as r:
         assert r.roles == EXPECTED_ROLES
         assert _summary(list(r.events())) == reference
-
-
-def _custom_type_log(path: Path) -> None:
-    """A db3 with a LaserScan and a custom type, definitions stripped."""
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Bag2Writer
-    from rosbags.typesys import get_types_from_msg
-
-    store = typestore_for("ros2-sqlite3")
-    scan = build.laser_scan(store, T0, "laser", 0.0, 0.1, [1.0, 2.0], 0.1, 5.0)
-    custom_def = "float64 value"
-    with Bag2Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
-        c1 = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=store)
-        c2 = w.add_connection("/custom", "tagloc_test/msg/Reading", msgdef=custom_def, rihs01="x")
-        w.write(c1, T0, store.serialize_cdr(scan, "sensor_msgs/msg/LaserScan"))
-        w.write(c2, T0, b"\x00\x01\x00\x00" + np.float64(1.5).tobytes())
-    assert get_types_from_msg(custom_def, "tagloc_test/msg/Reading")
-    _strip_definitions(path)
 
 
 def test_type_without_definition(tmp_path: Path) -> None:
@@ -420,13 +388,29 @@ def test_truncated_log_fails_with_one_line(tmp_path: Path, fmt: str, name: str) 
     assert "truncated or corrupted" in msg or "malformed" in msg
 
 
-def test_corrupt_message_is_log_error(tmp_path: Path) -> None:
-    s = typestore_for("mcap")
-    path = tmp_path / "bad.mcap"
-    with LogWriter(path, "mcap") as w:
+@pytest.mark.parametrize("topic", ["/odom", "/scan"])
+def test_corrupt_message_is_log_error(tmp_path: Path, topic: str) -> None:
+    path = write_log(tmp_path / "log", "ros2-sqlite3")
+    con = sqlite3.connect(next(path.glob("*.db3")))
+    con.execute(
+        "UPDATE messages SET data = substr(data, 1, 30) WHERE id = (SELECT MIN(m.id) FROM "
+        "messages m JOIN topics t ON m.topic_id = t.id WHERE t.name = ?)",
+        (topic,),
+    )
+    con.commit()
+    con.close()
+    with open_log(path) as r, pytest.raises(LogError, match=f"topic '{topic}': corrupt message"):
+        list(r.events())
+
+
+def test_zero_header_stamp_takes_record_time(tmp_path: Path) -> None:
+    s = typestore_for("ros1")
+    path = tmp_path / "zero.bag"
+    with LogWriter(path, "ros1") as w:
         w.add_topic("/odom", "nav_msgs/msg/Odometry")
-        w.write("/odom", T0, build.odometry(s, T0, "odom", "base_link", (0, 0, 0)))
-    # cut the odometry message short inside the file: rewrite through the storage layer
-    monkey = reader_mod._make_decoder(s, "nav_msgs/msg/Odometry", "cdr", "x topic '/odom'")
-    with pytest.raises(LogError, match="corrupt message"):
-        monkey(b"\x00\x01\x00\x00" + b"\x01" * 10)
+        for i in range(3):
+            w.write("/odom", T0 + i * DT, build.odometry(s, 0, "odom", "base_link", (i, 0, 0)))
+    with open_log(path) as r:
+        evs = list(r.events({"odom"}))
+        assert [e.stamp_ns for e in evs] == [T0, T0 + DT, T0 + 2 * DT]
+        assert r.stats.zero_stamp == {"/odom": 3} and len(r.stats.warnings) == 1

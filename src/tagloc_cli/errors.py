@@ -41,3 +41,7 @@ class OutputError(TaglocError):
 
 class CameraError(TaglocError):
     """Camera intrinsics (calibration YAML, CameraInfo) or an image that cannot be used."""
+
+
+class BatchError(TaglocError):
+    """A batch manifest, a tuning space or a compute engine (Ray address) that cannot be used."""

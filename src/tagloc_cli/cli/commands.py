@@ -8,8 +8,13 @@ import typer
 
 # Add a command: write ``cli/<name>.py`` with ``register(app)`` and list it here.
 COMMAND_MODULES: list[str] = [
+    "experiment_cmd",
+    "replay_cmd",
     "evaluate_cmd",
     "detect_cmd",
+    "simulate_cmd",
+    "inspect_cmd",
+    "survey_cmd",
 ]
 
 

@@ -179,15 +179,20 @@ class AngleCache:
 
     def __init__(self) -> None:
         self._cache: dict[tuple[float, float, int], F64] = {}
+        self._last_key: tuple[float, float, int] = (np.nan, np.nan, -1)
+        self._last: F64 = np.zeros(0)
 
     def get(self, angle_min: float, increment: float, n: int) -> F64:
         key = (angle_min, increment, n)
+        if key == self._last_key:  # the usual case: one laser, fixed geometry
+            return self._last
         a = self._cache.get(key)
         if a is None:
             if len(self._cache) > 64:  # scans whose angles change every message
                 self._cache.clear()
             a = _ro(angle_min + increment * np.arange(n, dtype=np.float64))
             self._cache[key] = a
+        self._last_key, self._last = key, a
         return a
 
 
@@ -220,10 +225,10 @@ def scan_event_from_fields(
     # REP-117. NaN < x is False, so NaN stays NaN without its own test.
     r[r < rmin] = np.nan
     r[r > rmax] = np.inf
-    return ScanEvent(
+    return _new_scan(
         stamp_ns,
         topic,
-        frame(frame_id),
+        frame_id[1:] if frame_id.startswith("/") else frame_id,
         angles.get(angle_min, increment, r.shape[0]),
         r,
         rmin,
@@ -231,6 +236,38 @@ def scan_event_from_fields(
         angle_min,
         increment,
     )
+
+
+# PERF: a frozen dataclass's __init__ goes through object.__setattr__ once per field (about
+# 1 us for ScanEvent, an eighth of a scan's whole read cost). Setting the slot descriptors
+# directly builds the same object (equal, still frozen) in half the time.
+(_s_stamp, _s_topic, _s_frame, _s_angles, _s_ranges, _s_rmin, _s_rmax, _s_amin, _s_inc) = (
+    getattr(ScanEvent, name).__set__ for name in ScanEvent.__dataclass_fields__
+)
+
+
+def _new_scan(
+    stamp_ns: int,
+    topic: str,
+    frame_id: str,
+    angles_rad: F64,
+    ranges_m: F64,
+    range_min_m: float,
+    range_max_m: float,
+    angle_min_rad: float,
+    angle_increment_rad: float,
+) -> ScanEvent:
+    o = object.__new__(ScanEvent)
+    _s_stamp(o, stamp_ns)
+    _s_topic(o, topic)
+    _s_frame(o, frame_id)
+    _s_angles(o, angles_rad)
+    _s_ranges(o, ranges_m)
+    _s_rmin(o, range_min_m)
+    _s_rmax(o, range_max_m)
+    _s_amin(o, angle_min_rad)
+    _s_inc(o, angle_increment_rad)
+    return o
 
 
 def _pose_arrays(p: Any) -> tuple[F64, F64]:

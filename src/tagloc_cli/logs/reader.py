@@ -31,6 +31,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from rosbags.interfaces import Connection, MessageDefinitionFormat, Nodetype
 from rosbags.rosbag1 import Reader as Bag1Reader
 from rosbags.rosbag2 import Reader as Bag2Reader
+from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -166,7 +167,7 @@ def _make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> 
     except Exception as exc:  # a definition naming a type that is defined nowhere
         raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({_why(exc)})") from None
     cls = msgdef.cls
-    errors = (struct.error, UnicodeDecodeError, ValueError, IndexError)
+    errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
     if encoding == "ros1":
         func = msgdef.deserialize_ros1
 
@@ -219,7 +220,7 @@ def _peek_header(raw: bytes | memoryview, encoding: str) -> tuple[int, str]:
 
 _U32 = struct.Struct("<I")
 _ROS1_STAMP = struct.Struct("<III")
-_SCAN_FLOATS = {"<": struct.Struct("<7f"), ">": struct.Struct(">7f")}
+_SCAN_FLOATS = {"<": struct.Struct("<7fI"), ">": struct.Struct(">7fI")}  # 7 floats, ranges count
 _CDR_STAMP = {"<": struct.Struct("<iII"), ">": struct.Struct(">iII")}
 _CDR_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 
@@ -239,8 +240,7 @@ def _parse_scan_ros1(raw: bytes | memoryview) -> ScanFields | None:
         sec, nsec, n = _ROS1_STAMP.unpack_from(raw, 4)
         p = 16 + n
         fid = bytes(raw[16:p]).decode()
-        amin, _amax, inc, _ti, _st, rmin, rmax = _SCAN_FLOATS["<"].unpack_from(raw, p)
-        (count,) = _U32.unpack_from(raw, p + 28)
+        amin, _amax, inc, _ti, _st, rmin, rmax, count = _SCAN_FLOATS["<"].unpack_from(raw, p)
         ranges = np.frombuffer(raw, "<f4", count, p + 32)
         p += 32 + 4 * count
         (icount,) = _U32.unpack_from(raw, p)
@@ -258,8 +258,7 @@ def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
         sec, nsec, n = _CDR_STAMP[e].unpack_from(raw, 4)
         fid = bytes(raw[16 : 16 + n - 1]).decode() if n else ""
         p = 4 + ((12 + n + 3) & ~3)  # CDR aligns the floats to 4 bytes from the payload start
-        amin, _amax, inc, _ti, _st, rmin, rmax = _SCAN_FLOATS[e].unpack_from(raw, p)
-        (count,) = _CDR_U32[e].unpack_from(raw, p + 28)
+        amin, _amax, inc, _ti, _st, rmin, rmax, count = _SCAN_FLOATS[e].unpack_from(raw, p)
         ranges = np.frombuffer(raw, e + "f4", count, p + 32)
         p += 32 + 4 * count
         (icount,) = _CDR_U32[e].unpack_from(raw, p)
@@ -271,6 +270,78 @@ def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
     return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges
 
 
+ScanParser = Callable[[bytes | memoryview], ScanFields | None]
+
+
+def _scan_parser(encoding: str) -> ScanParser:
+    """A per-topic LaserScan parser that learns the topic's frame_id layout.
+
+    PERF: a topic's frame_id rarely changes, so once its length is known the stamp, frame_id
+    and the seven floats plus the ranges count are read by one precompiled struct; any other
+    layout goes through the general parser.
+    """
+    general = _parse_scan_ros1 if encoding == "ros1" else _parse_scan_cdr
+    names: dict[bytes, str] = {}
+    last: list[Any] = [None]  # (key, struct, offset of the ranges, byte order)
+
+    def learn(raw: bytes | memoryview) -> ScanFields | None:
+        out = general(raw)
+        if out is None:
+            return None
+        if encoding == "ros1":
+            (n,) = _U32.unpack_from(raw, 12)
+            e, fmt, p = "<", f"<4xIII{n}s7fI", 16 + n
+        else:
+            e = "<" if raw[1] == 1 else ">"
+            (n,) = _CDR_U32[e].unpack_from(raw, 12)
+            pad = ((12 + n + 3) & ~3) - (12 + n)
+            fmt, p = f"{e}4xiII{n}s{pad}x7fI", 4 + ((12 + n + 3) & ~3)
+        st = struct.Struct(fmt)
+        last[0] = (n, st, p + 32, e + "f4", e)
+        return out
+
+    def parse(raw: bytes | memoryview) -> ScanFields | None:
+        lay = last[0]
+        if lay is None:
+            return learn(raw)
+        n, st, off, dt, e = lay
+        if encoding == "ros1":
+            try:
+                sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
+            except struct.error:
+                return general(raw)
+        else:
+            if (raw[1] == 1) != (e == "<"):
+                return learn(raw)
+            try:
+                sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
+            except struct.error:
+                return general(raw)
+        if nn != n:
+            return learn(raw)
+        fid = names.get(fidb)
+        if fid is None:
+            try:
+                fid = (fidb[:-1] if encoding != "ros1" and fidb.endswith(b"\0") else fidb).decode()
+            except UnicodeDecodeError:
+                return None
+            names[fidb] = fid
+        end = off + 4 * count
+        if end + 4 > len(raw):
+            return None
+        ranges = np.frombuffer(raw, dt, count, off)
+        (icount,) = (_U32 if e == "<" else _CDR_U32[">"]).unpack_from(raw, end)
+        end += 4 + 4 * icount
+        if encoding == "ros1":
+            if end != len(raw):
+                return None
+        elif not end <= len(raw) <= end + 3:
+            return None
+        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges
+
+    return parse
+
+
 # --------------------------------------------------------------------------- sources
 
 
@@ -279,10 +350,17 @@ class _Source:
     store: Typestore
     topics: dict[str, TopicInfo]
 
+    def raw_conn(
+        self, topics: Collection[str], start: int | None, stop: int | None
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
+        """``(conn, record_ns, data)``; ``conn.topic`` is the topic (no per-message tuple)."""
+        raise NotImplementedError
+
     def raw(
         self, topics: Collection[str], start: int | None, stop: int | None
     ) -> Iterator[tuple[str, int, bytes | memoryview]]:
-        raise NotImplementedError
+        for conn, t_ns, data in self.raw_conn(topics, start, stop):
+            yield conn.topic, t_ns, data
 
     def close(self) -> None:
         raise NotImplementedError
@@ -335,14 +413,13 @@ class _RosbagsSource(_Source):
                     info.last_record_ns = max(i[-1].time for i in idx)
             self.topics[topic] = info
 
-    def raw(
+    def raw_conn(
         self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[str, int, bytes | memoryview]]:
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
         conns = [c for t in topics for c in self.conns.get(t, [])]
         if not conns:  # rosbags yields everything for an empty list
-            return
-        for conn, t_ns, data in self.reader.messages(connections=conns, start=start, stop=stop):
-            yield conn.topic, t_ns, data
+            return iter(())
+        return self.reader.messages(connections=conns, start=start, stop=stop)
 
     def close(self) -> None:
         self.reader.close()
@@ -414,15 +491,21 @@ class _McapSource(_Source):
                 enc,
             )
 
-    def raw(
+    def iter_native(
         self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[str, int, bytes | memoryview]]:
+    ) -> Iterator[tuple[Any, Any, Any]]:
+        """The mcap library's own ``(schema, channel, message)`` stream."""
         if not topics:
-            return
-        for _schema, channel, message in self.reader.iter_messages(
+            return iter(())
+        return self.reader.iter_messages(
             topics=list(topics), starting_at=start, ending_before=stop, log_time_order=True
-        ):
-            yield channel.topic, message.log_time, message.data
+        )
+
+    def raw_conn(
+        self, topics: Collection[str], start: int | None, stop: int | None
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
+        for _schema, channel, message in self.iter_native(topics, start, stop):
+            yield channel, message.log_time, message.data
 
     def close(self) -> None:
         self.file.close()
@@ -497,10 +580,7 @@ def open_log(
         fmt = "ros1"
     source: _Source
     try:
-        if kind == "mcap" and fmt == "mcap-ros1":
-            source = _McapSource(path, detail)
-        else:
-            source = _RosbagsSource(path, fmt)
+        source = _McapSource(path, detail) if kind == "mcap" and fmt == "mcap-ros1" else _RosbagsSource(path, fmt)
     except LogError:
         raise
     except Exception as exc:
@@ -597,7 +677,7 @@ class LogReader:
             return self.roles[role]
         if role not in ROLES:
             raise LogError(f"unknown role {role!r}; expected one of {list(ROLES)}")
-        option = ROLE_OPTIONS.get(role, "topics=")
+        option = ROLE_OPTIONS.get(role, f"topics={{{role!r}: ...}}")
         if role in self.ambiguous:
             raise LogError(
                 f"role {role!r} is ambiguous in {str(self.path)!r}: candidates "
@@ -698,11 +778,11 @@ class LogReader:
         decs = {t: self.decoder(t) for t in by_topic}
         # PERF: scans skip rosbags' generic deserializer when the layout is the standard one
         # (tests check both paths give identical events).
-        fast: dict[str, Callable[[bytes | memoryview], ScanFields | None]] = {}
+        fast: dict[str, ScanParser] = {}
         for topic, rs in by_topic.items():
             enc = self.topics[topic].encoding
             if rs == ["scan"] and _standard_scan(self._src.store, enc):
-                fast[topic] = _parse_scan_ros1 if enc == "ros1" else _parse_scan_cdr
+                fast[topic] = _scan_parser(enc)
         stats = self.stats
         mismatch = self.mismatch_threshold_ns
         window = int(reorder_window_ns)
@@ -712,10 +792,21 @@ class LogReader:
         prev: dict[str, int] = {}
         angles = self._angles
         push, pop = heapq.heappush, heapq.heappop
-        it = self._src.raw(list(by_topic), rec_start, rec_stop)
+        # PERF: the mcap library's (schema, channel, message) tuples are unpacked here rather
+        # than through one more generator layer.
+        mcap_items = isinstance(self._src, _McapSource)
+        it = (
+            self._src.iter_native(list(by_topic), rec_start, rec_stop)
+            if isinstance(self._src, _McapSource)
+            else self._src.raw_conn(list(by_topic), rec_start, rec_stop)
+        )
         while True:
             try:
-                topic, t_rec, raw = next(it)
+                a, b, c = next(it)
+                if mcap_items:
+                    topic, t_rec, raw = b.topic, c.log_time, c.data
+                else:
+                    topic, t_rec, raw = a.topic, b, c
             except StopIteration:
                 break
             except LogError:

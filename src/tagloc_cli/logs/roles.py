@@ -51,8 +51,6 @@ ROLE_OPTIONS = {
     "image": "--image-topic",
     "camera_info": "--camera-info-topic",
     "ground_truth": "--ground-truth-topic",
-    "tf": "--tf-topic",
-    "tf_static": "--tf-static-topic",
 }
 
 _GT_EXACT = ("/ground_truth", "/base_pose_ground_truth", "/gt")

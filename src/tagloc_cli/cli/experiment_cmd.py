@@ -1,0 +1,63 @@
+"""``tagloc experiment``: the paper's four cases on the shipped corridor logs, as Table 1."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from tagloc_cli.cli.common import check_output_path, err, out, user_errors
+
+
+def experiment(
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for runs, experiment.json, table1.md "
+                                          "and the report.")] = Path("experiment"),
+    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per case (0..N-1).")] = 10,
+    jobs: Annotated[int, typer.Option("--jobs", help="Cases run in parallel processes.")] = (
+        os.cpu_count() or 1),
+    sample_dir: Annotated[Path, typer.Option("--sample-logs", help="Folder of the sample logs.")] = Path(
+        "sample_logs"),
+    maps_dir: Annotated[Path, typer.Option("--maps", help="Folder of the maps and tag maps.")] = Path("maps"),
+    params_file: Annotated[Path | None, typer.Option("--params", help="Parameters YAML applied to every "
+                                                     "case (plain or nav2 file).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --out folder.")] = False,
+) -> None:
+    """Run {amcl, fused} x {low-, high-range laser} x seeds and print the paper's Table 1."""
+    from tagloc_cli.experiment import run_experiment, table_markdown
+    from tagloc_cli.params import load_params_file
+
+    with user_errors():
+        check_output_path(out_dir, force, "experiment folder")
+        params = load_params_file(params_file) if params_file else {}
+        if quiet:
+            res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params)
+        else:
+            prog = Progress(TextColumn("[bold]experiment"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("cases"), TimeElapsedColumn(), console=err, transient=True)
+            with prog:
+                task = prog.add_task("cases", total=4 * seeds)
+                res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
+                                     progress=lambda done, total: prog.update(task, completed=done))
+    table = Table(title=f"Table 1: corridor, mean ± std over {seeds} seeds (paper's numbers beside)")
+    for col in ("Technique", "Laser range", "Pos. error (m)", "Yaw error (rad)", "RMSE (m)", "max (m)",
+                "paper pos.", "paper yaw"):
+        table.add_column(col, justify="left" if col in ("Technique", "Laser range") else "right")
+    for r in res.table():
+        table.add_row(r["technique"], r["laser_range"], f"{r['pos_mean_m']:.3f} ± {r['pos_std_m']:.3f}",
+                      f"{r['yaw_mean_rad']:.3f} ± {r['yaw_std_rad']:.3f}", f"{r['rmse_m']:.3f}",
+                      f"{r['max_m']:.3f}", f"{r['paper_pos_m']:.2f}", f"{r['paper_yaw_rad']:.3f}")
+    out.print(table)
+    for line in table_markdown(res).splitlines():
+        if line.startswith("- gain"):
+            out.print(line[2:], highlight=False)
+    err.print(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {jobs} job(s); written to {out_dir}",
+              highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("experiment")(experiment)

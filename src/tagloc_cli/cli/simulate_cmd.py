@@ -1,0 +1,210 @@
+"""``tagloc simulate``: write a simulated ROS log (and the world's maps) for a world."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import yaml
+
+from tagloc_cli.cli.common import check_output_path, err, user_errors
+from tagloc_cli.errors import ParamError, SimError
+from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
+from tagloc_cli.sim.run import SimResult, infer_format, simulate, write_world_maps
+from tagloc_cli.sim.samples import SAMPLES, get_sample
+from tagloc_cli.sim.worlds import WORLDS, get_world
+
+
+def _positive(option: str, value: float | None, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok or value != value:
+        want = ">= 0" if allow_zero else "> 0"
+        raise ParamError(f"{option} must be {want}, got {value:g}")
+
+
+def _parse_distortion(text: str) -> tuple[float, float, float, float, float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ParamError(f"--distortion must be 5 numbers k1,k2,p1,p2,k3, got {text!r}") from None
+    if len(vals) != 5:
+        raise ParamError(f"--distortion must be 5 numbers k1,k2,p1,p2,k3, got {text!r}")
+    return (vals[0], vals[1], vals[2], vals[3], vals[4])
+
+
+def _summary(res: SimResult) -> None:
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items()))
+    typer.echo(f"{res.out_path}: {res.format}, world {res.world}, {res.duration_s:.1f} s of log, "
+              f"{res.bytes / 1e6:.2f} MB, {res.wall_s:.1f} s wall ({res.realtime_factor:.1f}x "
+              "real time)")
+    typer.echo(f"  messages: {counts}")
+    for name, st in res.stages.items():
+        share = st.frames_with_tag / st.frames if st.frames else 0.0
+        typer.echo(f"  stage {name}: {st.frames} frames, {st.frames_with_tag} with a tag in view "
+                  f"({share:.0%})")
+
+
+def _run(cfg: SimConfig, path: Path, force: bool) -> SimResult:
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    with Progress(TextColumn("simulate"), BarColumn(), TextColumn("{task.completed:.0f}/"
+                  "{task.total:.0f} s"), console=err, transient=True) as bar:
+        task = bar.add_task("sim", total=1.0)
+
+        def report(done_s: float, total_s: float) -> None:
+            bar.update(task, completed=done_s, total=total_s)
+
+        return simulate(cfg, path, report, force=force)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("simulate")
+    def simulate_cmd(
+        world: Annotated[str | None, typer.Argument(
+            help=f"World to simulate: {', '.join(sorted(WORLDS))}.", show_default=False)] = None,
+        out_path: Annotated[Path | None, typer.Option(
+            "--out", "-o", help="Output log: .bag (ROS1), .mcap (standalone MCAP) or a folder "
+            "(rosbag2). With --sample all: the folder for all sample files.")] = None,
+        fmt: Annotated[str | None, typer.Option(
+            "--format", help="ros1, ros2-mcap, ros2-sqlite3, mcap or mcap-ros1 (default: from "
+            "the --out suffix).")] = None,
+        seed: Annotated[int | None, typer.Option(help="Random seed (default 0).")] = None,
+        duration: Annotated[float | None, typer.Option(
+            help="Seconds of log (default: the scripted path's length).")] = None,
+        speed: Annotated[float | None, typer.Option(help="Cruise speed, m/s (default 0.5).")] = None,
+        camera_rate: Annotated[float | None, typer.Option(
+            help="Camera frames per second; 0 turns the camera off (default 5).")] = None,
+        laser_range: Annotated[float | None, typer.Option(
+            help="Laser range_max, m (the paper: 5 low-range, 20 high-range; default 20).")] = None,
+        laser_fov: Annotated[float | None, typer.Option(help="Laser field of view, deg (270).")] = None,
+        laser_step: Annotated[float | None, typer.Option(help="Laser beam step, deg (0.5).")] = None,
+        laser_rate: Annotated[float | None, typer.Option(help="Scans per second (10).")] = None,
+        laser_noise: Annotated[float | None, typer.Option(
+            help="Gaussian range noise sigma, m (0.01).")] = None,
+        no_return: Annotated[str | None, typer.Option(
+            help="How beams without a return are written: inf or max (inf).")] = None,
+        odom_rate: Annotated[float | None, typer.Option(help="Odometry rate, Hz (30).")] = None,
+        gt_rate: Annotated[float | None, typer.Option(help="Ground-truth rate, Hz (50).")] = None,
+        image_format: Annotated[str | None, typer.Option(
+            help="jpeg or png (CompressedImage) or raw (Image, mono8) (jpeg).")] = None,
+        jpeg_quality: Annotated[int | None, typer.Option(help="JPEG quality 1-100 (80).")] = None,
+        distortion: Annotated[str | None, typer.Option(
+            help="plumb_bob k1,k2,p1,p2,k3 applied to the images (default none).")] = None,
+        kidnap: Annotated[float | None, typer.Option(
+            help="Kidnap the robot at this time, s (ground truth jumps, odometry does not).")
+        ] = None,
+        config_file: Annotated[Path | None, typer.Option(
+            "--config", help="YAML file of settings (nested as in --set keys).")] = None,
+        settings: Annotated[list[str] | None, typer.Option(
+            "--set", help="Any setting as key=value, e.g. odom.alpha3_m2_per_m=0.001 or "
+            "camera.mount_yaw_deg=0 (repeatable; applied last).")] = None,
+        write_maps: Annotated[Path | None, typer.Option(
+            help="Also write the world's map (YAML + PGM) and tag map into this folder.")] = None,
+        sample: Annotated[str | None, typer.Option(
+            help=f"Regenerate a shipped sample ({', '.join(SAMPLES)}, or all) with its exact "
+            "settings.")] = None,
+        list_all: Annotated[bool, typer.Option(
+            "--list", help="List the worlds and samples and exit.")] = False,
+        force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
+    ) -> None:
+        """Simulate a robot run (laser, odometry, camera with AprilTags, ground truth) to a log."""
+        with user_errors():
+            if list_all:
+                for name in sorted(WORLDS):
+                    typer.echo(f"world {name}: {get_world(name).description}")
+                for s in SAMPLES.values():
+                    typer.echo(f"sample {s.name} -> {s.file_name}: {s.description}")
+                return
+            if sample is not None:
+                if world is not None:
+                    raise ParamError(f"give either a WORLD ({world!r}) or --sample, not both")
+                names = list(SAMPLES) if sample == "all" else [get_sample(sample).name]
+            else:
+                names = []
+                if world is None:
+                    raise ParamError(f"missing WORLD; known worlds: {sorted(WORLDS)} "
+                                     "(or use --sample)")
+                get_world(world)
+            if out_path is None and write_maps is None:
+                raise ParamError("missing --out PATH (the log to write)")
+            _positive("--duration", duration)
+            _positive("--speed", speed)
+            _positive("--camera-rate", camera_rate, allow_zero=True)
+            _positive("--laser-range", laser_range)
+            _positive("--laser-fov", laser_fov)
+            _positive("--laser-step", laser_step)
+            _positive("--laser-rate", laser_rate)
+            _positive("--laser-noise", laser_noise, allow_zero=True)
+            _positive("--odom-rate", odom_rate)
+            _positive("--gt-rate", gt_rate)
+            _positive("--kidnap", kidnap)
+            if write_maps is not None and not write_maps.is_dir():
+                raise ParamError(f"--write-maps folder {str(write_maps)!r} does not exist")
+
+            def configure(base: SimConfig) -> SimConfig:
+                cfg = base
+                if config_file is not None:
+                    if not config_file.is_file():
+                        raise ParamError(f"--config file {str(config_file)!r} does not exist")
+                    try:
+                        data = yaml.safe_load(config_file.read_text(encoding="utf-8"))
+                    except (yaml.YAMLError, UnicodeDecodeError):
+                        raise ParamError(f"--config {str(config_file)!r} is not valid YAML") from None
+                    cfg = config_from_dict(data or {}, str(config_file), base=cfg)
+                direct = {
+                    "seed": seed, "duration_s": duration, "speed_mps": speed, "kidnap_s": kidnap,
+                    "camera.rate_hz": camera_rate, "laser.range_max_m": laser_range,
+                    "laser.fov_deg": laser_fov, "laser.step_deg": laser_step,
+                    "laser.rate_hz": laser_rate, "laser.noise_std_m": laser_noise,
+                    "laser.no_return": no_return, "odom.rate_hz": odom_rate,
+                    "ground_truth.rate_hz": gt_rate, "camera.image_format": image_format,
+                    "camera.jpeg_quality": jpeg_quality,
+                }
+                items = [f"{k}={v}" for k, v in direct.items() if v is not None]
+                if distortion is not None:
+                    items.append("camera.distortion=" + ",".join(
+                        repr(v) for v in _parse_distortion(distortion)))
+                apply_overrides(cfg, items + list(settings or []))
+                return cfg
+
+            jobs: list[tuple[SimConfig, Path]] = []
+            if names:
+                if out_path is None:
+                    raise ParamError("--sample needs --out (a folder with --sample all)")
+                if sample == "all":
+                    if not out_path.is_dir():
+                        raise ParamError(f"--sample all: --out {str(out_path)!r} must be an "
+                                         "existing folder")
+                    targets = [out_path / SAMPLES[n].file_name for n in names]
+                else:
+                    targets = [out_path]
+                for n, target in zip(names, targets, strict=True):
+                    cfg = configure(SAMPLES[n].config())
+                    if fmt is not None:
+                        cfg.format = fmt
+                    jobs.append((cfg, target))
+            else:
+                assert world is not None
+                cfg = configure(SimConfig(world=world))
+                if out_path is not None:
+                    cfg.format = fmt if fmt is not None else infer_format(out_path)
+                    jobs.append((cfg, out_path))
+            for cfg, target in jobs:
+                cfg.validate()
+                check_output_path(target, force)
+            map_worlds = sorted({c.world for c, _ in jobs} if jobs else {world or ""})
+            if write_maps is not None:
+                for name in map_worlds:
+                    for f in (f"{name}.yaml", f"{name}.pgm", f"{name}_tags.yaml"):
+                        check_output_path(write_maps / f, force, "map file")
+            for cfg, target in jobs:
+                _summary(_run(cfg, target, force))
+            if write_maps is not None:
+                for name in map_worlds:
+                    if name not in WORLDS:
+                        raise SimError(f"unknown world {name!r}; known worlds: {sorted(WORLDS)}")
+                    paths = write_world_maps(name, write_maps)
+                    typer.echo("maps: " + ", ".join(str(p) for p in paths))

@@ -1,0 +1,204 @@
+"""The paper's Table 1 as one command: {amcl, fused} x {low, high range} x seeds.
+
+Each case is a replay of a shipped corridor log (``corridor_low``: 5 m laser, ``corridor_high``:
+20 m laser, same trajectory) from the first ground-truth pose, evaluated against the log's
+ground truth without alignment. Cases run in worker processes (``jobs``); the same seeds give
+the same numbers whatever the number of jobs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.errors import ParamError, TaglocError
+from tagloc_cli.io_utils import atomic_path
+
+# The paper's Table 1 (Costa et al., 2023), for the side-by-side in the output.
+PAPER_TABLE1 = {
+    ("amcl", "low"): (0.31, 0.053),
+    ("amcl", "high"): (0.28, 0.054),
+    ("fused", "low"): (0.25, 0.055),
+    ("fused", "high"): (0.24, 0.053),
+}
+LOGS = {"low": "corridor_low.bag", "high": "corridor_high.bag"}
+
+
+@dataclass(frozen=True)
+class Case:
+    mode: str
+    laser: str  # "low" | "high"
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.mode}_{self.laser}_s{self.seed}"
+
+
+@dataclass
+class CaseResult:
+    case: Case
+    pos_mean_m: float
+    yaw_mean_rad: float
+    pos_rmse_m: float
+    pos_max_m: float
+    wall_s: float
+    realtime_factor: float
+
+
+@dataclass
+class ExperimentResult:
+    cases: list[CaseResult]
+    wall_s: float
+    jobs: int
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def table(self) -> list[dict[str, Any]]:
+        rows = []
+        for laser in ("low", "high"):
+            for mode in ("amcl", "fused"):
+                sel = [c for c in self.cases if c.case.mode == mode and c.case.laser == laser]
+                if not sel:
+                    continue
+                pos = np.array([c.pos_mean_m for c in sel])
+                yaw = np.array([c.yaw_mean_rad for c in sel])
+                paper = PAPER_TABLE1[(mode, laser)]
+                rows.append({
+                    "technique": "AMCL" if mode == "amcl" else "Proposed",
+                    "laser_range": "Low (5 m)" if laser == "low" else "High (20 m)",
+                    "mode": mode, "laser": laser, "seeds": len(sel),
+                    "pos_mean_m": float(pos.mean()), "pos_std_m": float(pos.std(ddof=1)) if len(sel) > 1 else 0.0,
+                    "yaw_mean_rad": float(yaw.mean()),
+                    "yaw_std_rad": float(yaw.std(ddof=1)) if len(sel) > 1 else 0.0,
+                    "rmse_m": float(np.mean([c.pos_rmse_m for c in sel])),
+                    "max_m": float(np.max([c.pos_max_m for c in sel])),
+                    "paper_pos_m": paper[0], "paper_yaw_rad": paper[1],
+                })
+        return rows
+
+    def gains(self) -> dict[str, float]:
+        """Relative gain of fused over amcl in mean position error, per laser range."""
+        out = {}
+        rows = {(r["mode"], r["laser"]): r for r in self.table()}
+        for laser in ("low", "high"):
+            a, f = rows.get(("amcl", laser)), rows.get(("fused", laser))
+            if a and f and a["pos_mean_m"] > 0:
+                out[laser] = 1.0 - f["pos_mean_m"] / a["pos_mean_m"]
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "settings": self.settings, "wall_s": round(self.wall_s, 2), "jobs": self.jobs,
+            "table": self.table(), "gain_fused_over_amcl": self.gains(),
+            "paper_gain": {"low": 1 - 0.25 / 0.31, "high": 1 - 0.24 / 0.28},
+            "cases": [{"case": c.case.name, "mode": c.case.mode, "laser": c.case.laser,
+                       "seed": c.case.seed, "pos_mean_m": c.pos_mean_m, "yaw_mean_rad": c.yaw_mean_rad,
+                       "pos_rmse_m": c.pos_rmse_m, "pos_max_m": c.pos_max_m, "wall_s": c.wall_s,
+                       "realtime_factor": c.realtime_factor} for c in self.cases],
+        }
+
+
+def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: dict[str, Any]) -> CaseResult:
+    from tagloc_cli.evaluation import evaluate_runs
+    from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.params import split_overrides
+    from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay, write_run
+
+    filt, fus = split_overrides(dict(extra))
+    cfg = ReplayConfig(
+        log_path=Path(sample_dir) / LOGS[case.laser], map_path=Path(maps_dir) / "corridor.yaml",
+        mode=case.mode, params=filt, fusion=fus,
+        tags_path=Path(maps_dir) / "corridor_tags.yaml" if case.mode == "fused" else None,
+        seed=case.seed, initial=InitialPose.parse("gt"))
+    result = run_replay(cfg)
+    out = Path(runs_dir) / case.name
+    write_run(result, out, AmclParams.from_mapping(filt).to_dict())
+    ev = evaluate_runs([out]).runs[0].metrics
+    return CaseResult(case, float(ev.position_m.mean), float(ev.yaw_rad.mean), float(ev.position_m.rmse),
+                      float(ev.position_m.max), result.wall_s, result.realtime_factor)
+
+
+def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: int = 10, jobs: int = 1,
+                   params: dict[str, Any] | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> ExperimentResult:
+    """Run every case into ``out_dir/runs`` and return the results (``out_dir`` is written whole)."""
+    if seeds < 1:
+        raise ParamError(f"--seeds: expected at least 1, got {seeds}")
+    if jobs < 1:
+        raise ParamError(f"--jobs: expected at least 1, got {jobs}")
+    for name in LOGS.values():
+        if not (sample_dir / name).exists():
+            raise ParamError(f"sample log {str(sample_dir / name)!r} does not exist (regenerate it with "
+                             f"'tagloc simulate --sample {name.split('.')[0]} --out {sample_dir}')")
+    for name in ("corridor.yaml", "corridor_tags.yaml"):
+        if not (maps_dir / name).exists():
+            raise ParamError(f"map {str(maps_dir / name)!r} does not exist")
+    extra = dict(params or {})
+    # validate once here so that a bad name fails before any worker starts
+    from tagloc_cli.params import split_overrides
+
+    split_overrides(extra)
+    cases = [Case(m, laser, s) for laser in ("low", "high") for m in ("amcl", "fused") for s in range(seeds)]
+    t0 = time.perf_counter()
+    results: list[CaseResult] = []
+    with atomic_path(out_dir, directory=True) as tmp:
+        runs = tmp / "runs"
+        runs.mkdir(parents=True)
+        if jobs == 1:
+            for i, c in enumerate(cases):
+                results.append(_run_case(c, str(sample_dir), str(maps_dir), str(runs), extra))
+                if progress:
+                    progress(i + 1, len(cases))
+        else:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futs = [pool.submit(_run_case, c, str(sample_dir), str(maps_dir), str(runs), extra)
+                        for c in cases]
+                for i, fut in enumerate(as_completed(futs)):
+                    try:
+                        results.append(fut.result())
+                    except TaglocError:
+                        raise
+                    if progress:
+                        progress(i + 1, len(cases))
+        order = {c.name: i for i, c in enumerate(cases)}
+        results.sort(key=lambda r: order[r.case.name])
+        exp = ExperimentResult(results, time.perf_counter() - t0, jobs,
+                               {"seeds": seeds, "params": extra, "sample_dir": str(sample_dir),
+                                "maps_dir": str(maps_dir)})
+        (tmp / "experiment.json").write_text(json.dumps(exp.to_dict(), indent=2) + "\n")
+        (tmp / "table1.md").write_text(table_markdown(exp))
+        _write_seed0_report(exp, runs, tmp / "report")
+    return exp
+
+
+def _write_seed0_report(exp: ExperimentResult, runs: Path, out: Path) -> None:
+    from tagloc_cli.evaluation import evaluate_runs, write_report
+
+    dirs = sorted(runs / c.case.name for c in exp.cases if c.case.seed == 0)
+    write_report(evaluate_runs(dirs), out)
+
+
+def _fmt(mean: float, std: float, digits: int = 3) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if math.isfinite(std) else f"{mean:.{digits}f}"
+
+
+def table_markdown(exp: ExperimentResult) -> str:
+    lines = [f"Table 1 reproduced: mean over {exp.settings.get('seeds')} seeds (± std over seeds)", "",
+             "| Technique | Laser range | Pos. error (m) | Yaw error (rad) | paper pos. (m) | paper yaw (rad) |",
+             "|---|---|---|---|---|---|"]
+    for r in exp.table():
+        lines.append(f"| {r['technique']} | {r['laser_range']} | {_fmt(r['pos_mean_m'], r['pos_std_m'])} | "
+                     f"{_fmt(r['yaw_mean_rad'], r['yaw_std_rad'])} | {r['paper_pos_m']} | {r['paper_yaw_rad']} |")
+    lines.append("")
+    for laser, g in exp.gains().items():
+        paper = 1 - PAPER_TABLE1[("fused", laser)][0] / PAPER_TABLE1[("amcl", laser)][0]
+        lines.append(f"- gain of fused over AMCL, {laser} range: {100 * g:.1f} % (paper: {100 * paper:.1f} %)")
+    return "\n".join(lines) + "\n"

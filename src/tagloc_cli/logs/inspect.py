@@ -1,0 +1,297 @@
+"""What a log holds for localization: topics, roles, TF tree, camera, laser, and a verdict.
+
+``inspect_log(path, topics)`` makes one pass over the log's headers (``scan_topics``), one
+over its TF, and decodes the first scan, camera_info and image only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.errors import LogError
+from tagloc_cli.logs import events as ev
+from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
+from tagloc_cli.logs.roles import ROLE_OPTIONS
+
+__all__ = ["InspectResult", "inspect_log"]
+
+
+@dataclass
+class TopicRow:
+    name: str
+    msgtype: str
+    count: int
+    rate_hz: float | None
+    first_stamp_ns: int | None
+    last_stamp_ns: int | None
+    frame_ids: list[str]
+    has_definition: bool
+    role: str | None
+
+
+@dataclass
+class InspectResult:
+    path: str
+    format: str
+    start_ns: int | None
+    end_ns: int | None
+    duration_s: float
+    message_count: int
+    topics: list[TopicRow]
+    roles: dict[str, str]
+    ambiguous: dict[str, list[str]]
+    tf_edges: list[dict[str, Any]]
+    scan: dict[str, Any] | None
+    camera: dict[str, Any] | None
+    camera_info: dict[str, Any] | None
+    replay_problems: list[str] = field(default_factory=list)
+    fusion_problems: list[str] = field(default_factory=list)
+    evaluation_problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def replay_ok(self) -> bool:
+        return not self.replay_problems
+
+    @property
+    def fusion_ok(self) -> bool:
+        return not self.replay_problems and not self.fusion_problems
+
+    @property
+    def evaluation_ok(self) -> bool:
+        return not self.evaluation_problems
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (non-finite numbers become None)."""
+        d = _finite(asdict(self))
+        d["verdict"] = {
+            "replay": self.replay_ok,
+            "tag_fusion": self.fusion_ok,
+            "evaluation": self.evaluation_ok,
+        }
+        return d
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def _rate(info: TopicInfo) -> float | None:
+    if info.count is None or info.count < 2:
+        return None
+    first, last = info.first_stamp_ns, info.last_stamp_ns
+    if first is None or last is None or last <= first:
+        return None
+    return (info.count - 1) / ((last - first) / 1e9)
+
+
+def _first(reader: LogReader, topic: str) -> Any | None:
+    for _t, _rec, msg in reader.messages([topic]):
+        return msg
+    return None
+
+
+def _scan_summary(reader: LogReader, topic: str) -> dict[str, Any] | None:
+    msg = _first(reader, topic)
+    if msg is None:
+        return None
+    e = ev.scan_event(msg, topic, ev.stamp_of(msg.header), ev.AngleCache())
+    n = int(e.ranges_m.shape[0])
+    fov = abs(e.angle_increment_rad) * (n - 1) if n > 1 else 0.0
+    finite = np.isfinite(e.ranges_m)
+    return {
+        "topic": topic,
+        "frame_id": e.frame_id,
+        "beams": n,
+        "fov_deg": math.degrees(fov),
+        "angle_min_deg": math.degrees(e.angle_min_rad),
+        "angle_max_deg": math.degrees(e.angle_min_rad + e.angle_increment_rad * (n - 1)),
+        "angle_increment_deg": math.degrees(e.angle_increment_rad),
+        "range_min_m": e.range_min_m,
+        "range_max_m": e.range_max_m,
+        "valid_beams_first_scan": int(finite.sum()),
+    }
+
+
+def _camera_summary(reader: LogReader, topic: str) -> dict[str, Any] | None:
+    msg = _first(reader, topic)
+    if msg is None:
+        return None
+    e = ev.image_event(msg, topic, ev.stamp_of(msg.header))
+    out: dict[str, Any] = {"topic": topic, "frame_id": e.frame_id, "encoding": e.encoding}
+    try:
+        gray = e.gray()
+        out.update(width=int(gray.shape[1]), height=int(gray.shape[0]), decodes=True)
+    except LogError as exc:
+        out.update(width=e.width, height=e.height, decodes=False, error=str(exc))
+    return out
+
+
+def _info_summary(reader: LogReader, topic: str) -> dict[str, Any] | None:
+    msg = _first(reader, topic)
+    if msg is None:
+        return None
+    e = ev.camera_info_event(msg, topic, ev.stamp_of(msg.header))
+    return {
+        "topic": topic,
+        "frame_id": e.frame_id,
+        "width": e.width,
+        "height": e.height,
+        "distortion_model": e.distortion_model,
+        "fx": float(e.K[0, 0]),
+        "fy": float(e.K[1, 1]),
+        "cx": float(e.K[0, 2]),
+        "cy": float(e.K[1, 2]),
+        "D": [float(v) for v in e.D],
+    }
+
+
+def inspect_log(path: Path | str, topics: dict[str, str] | None = None) -> InspectResult:
+    """Summarize ``path`` for localization (see the module docstring)."""
+    with open_log(path, topics=topics) as reader:
+        return _inspect(reader)
+
+
+def _inspect(reader: LogReader) -> InspectResult:
+    infos = reader.scan_topics()
+    role_of = {t: r for r, t in reader.roles.items()}
+    rows = []
+    for name, info in sorted(reader.topics.items()):
+        rows.append(
+            TopicRow(
+                name,
+                info.msgtype,
+                int(info.count or 0),
+                _rate(info),
+                info.first_stamp_ns,
+                info.last_stamp_ns,
+                list(info.frame_ids),
+                info.has_definition,
+                role_of.get(name),
+            )
+        )
+    starts = [i.first_record_ns for i in infos.values() if i.first_record_ns is not None]
+    ends = [i.last_record_ns for i in infos.values() if i.last_record_ns is not None]
+    start = min(starts) if starts else None
+    end = max(ends) if ends else None
+    tf = reader.tf_buffer()
+    edges = []
+    for parent, child, static in tf.edges():
+        rng = tf.time_range(parent, child)
+        edges.append(
+            {
+                "parent": parent,
+                "child": child,
+                "static": static,
+                "samples": tf.samples(parent, child),
+                "first_stamp_ns": None if rng is None else rng[0],
+                "last_stamp_ns": None if rng is None else rng[1],
+            }
+        )
+    roles = dict(reader.roles)
+    scan = _scan_summary(reader, roles["scan"]) if "scan" in roles else None
+    camera = _camera_summary(reader, roles["image"]) if "image" in roles else None
+    cinfo = _info_summary(reader, roles["camera_info"]) if "camera_info" in roles else None
+
+    res = InspectResult(
+        path=str(reader.path),
+        format=reader.format,
+        start_ns=start,
+        end_ns=end,
+        duration_s=0.0 if start is None or end is None else (end - start) / 1e9,
+        message_count=sum(r.count for r in rows),
+        topics=rows,
+        roles=roles,
+        ambiguous=dict(reader.ambiguous),
+        tf_edges=edges,
+        scan=scan,
+        camera=camera,
+        camera_info=cinfo,
+    )
+    _verdict(res, reader)
+    res.warnings = list(reader.stats.warnings)
+    for kind, what in (
+        (
+            reader.stats.stamp_mismatch,
+            f"header stamps differ from record time by more than {reader.mismatch_threshold_ns / 1e9:g} s",
+        ),
+        (reader.stats.backwards, "header stamps go backwards"),
+    ):
+        for topic, n in sorted(kind.items()):
+            res.warnings.append(f"topic {topic!r}: {n} message(s) whose {what}")
+    for name, info in sorted(reader.topics.items()):
+        if not info.has_definition:
+            res.warnings.append(
+                f"topic {name!r}: type {info.msgtype or '(none)'!r} has no definition; not read"
+            )
+    return res
+
+
+def _verdict(res: InspectResult, reader: LogReader) -> None:
+    roles = res.roles
+    for role, cands in sorted(res.ambiguous.items()):
+        option = ROLE_OPTIONS.get(role, "an explicit topic choice")
+        line = f"role {role} is ambiguous between {cands}: choose one with {option}"
+        (
+            res.evaluation_problems
+            if role == "ground_truth"
+            else res.fusion_problems
+            if role in ("image", "camera_info")
+            else res.replay_problems
+        ).append(line)
+    counts = {r.name: r.count for r in res.topics}
+    if "scan" not in roles and "scan" not in res.ambiguous:
+        res.replay_problems.append("no laser scan (sensor_msgs/LaserScan): replay impossible")
+    if "odom" not in roles and "odom" not in res.ambiguous:
+        res.replay_problems.append("no odometry (nav_msgs/Odometry): replay impossible")
+    for role in ("scan", "odom"):
+        if role in roles and counts.get(roles[role], 0) == 0:
+            res.replay_problems.append(f"{role} topic {roles[role]!r} has no messages")
+    tf = reader.tf_buffer()
+    odom_child = _odom_child(reader)
+    if res.scan is not None and odom_child:
+        laser = res.scan["frame_id"]
+        if not tf.can_transform(odom_child, laser):
+            res.replay_problems.append(
+                f"no TF between {odom_child!r} and the laser frame {laser!r}: laser mount unknown"
+            )
+    if "image" not in roles and "image" not in res.ambiguous:
+        res.fusion_problems.append("no camera images: tag fusion unavailable")
+    if "camera_info" not in roles and "camera_info" not in res.ambiguous:
+        res.fusion_problems.append("no camera_info: tag fusion unavailable")
+    if res.camera is not None:
+        if not res.camera.get("decodes", False):
+            res.fusion_problems.append(f"first image cannot be decoded: {res.camera.get('error')}")
+        cam_frame = res.camera["frame_id"]
+        if odom_child and not tf.can_transform(odom_child, cam_frame):
+            res.fusion_problems.append(
+                f"no TF between {odom_child!r} and the camera frame {cam_frame!r}: camera mount unknown"
+            )
+        if res.camera_info is not None and res.camera.get("decodes"):
+            size = (res.camera["width"], res.camera["height"])
+            if size != (res.camera_info["width"], res.camera_info["height"]):
+                res.fusion_problems.append(
+                    f"camera_info is {res.camera_info['width']}x{res.camera_info['height']} but "
+                    f"images are {size[0]}x{size[1]}"
+                )
+    if "ground_truth" not in roles and "ground_truth" not in res.ambiguous:
+        res.evaluation_problems.append("no ground truth: evaluation needs a TUM file or topic")
+
+
+def _odom_child(reader: LogReader) -> str:
+    topic = reader.roles.get("odom")
+    if topic is None:
+        return ""
+    msg = _first(reader, topic)
+    return "" if msg is None else ev.frame(msg.child_frame_id)

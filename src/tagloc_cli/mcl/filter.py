@@ -1,0 +1,274 @@
+"""The particle filter core (nav2's pf.c behaviour): it knows nothing about robots, maps or logs.
+
+State: ``poses (N, 3)`` and normalized ``log_weights (N,)`` (logsumexp == 0). Stochastic steps use
+the one ``numpy.random.Generator`` given at construction, so a seed reproduces a run bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tagloc_cli.errors import ParamError
+from tagloc_cli.geometry import wrap_angle
+from tagloc_cli.mcl.cluster import cluster_labels
+from tagloc_cli.mcl.kld import bin_keys, kld_cut
+from tagloc_cli.mcl.laser import set_converged
+from tagloc_cli.mcl.motion import MotionModel
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.resample import systematic_resample
+
+F64 = NDArray[np.float64]
+FreeSpaceSampler = Callable[[int, np.random.Generator], F64]
+
+
+@dataclass
+class Estimate:
+    """What nav2 publishes on ``amcl_pose``, plus filter diagnostics.
+
+    ``pose``: weighted mean of the heaviest cluster (circular mean for yaw), as nav2.
+    ``cov``: the covariance nav2 publishes: of the *whole* set (amcl_node.cpp publishAmclPose:
+    "Report the overall filter covariance, rather than the covariance for the highest-weight
+    cluster"): x/y block from weighted moments, yaw variance ``-2 ln R`` (R the mean resultant
+    length), cross terms 0 as nav2. ``cluster_cov``: the same for the heaviest cluster alone.
+    """
+
+    pose: F64
+    cov: F64
+    cluster_cov: F64
+    cluster_weight: float
+    n_particles: int
+    n_eff: float
+    n_clusters: int
+
+
+def _log_normalize(log_w: F64) -> tuple[F64, float]:
+    m = float(np.max(log_w))
+    if not math.isfinite(m):
+        return log_w, m
+    total = m + math.log(float(np.sum(np.exp(log_w - m))))
+    return log_w - total, total
+
+
+def _moments(poses: F64, w: F64) -> tuple[F64, F64]:
+    """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale)."""
+    total = float(w.sum())
+    wn = w / total
+    mx = float(wn @ poses[:, 0])
+    my = float(wn @ poses[:, 1])
+    c = float(wn @ np.cos(poses[:, 2]))
+    s = float(wn @ np.sin(poses[:, 2]))
+    cov = np.zeros((3, 3))
+    dx = poses[:, 0] - mx
+    dy = poses[:, 1] - my
+    cov[0, 0] = float(wn @ (dx * dx))
+    cov[1, 1] = float(wn @ (dy * dy))
+    cov[0, 1] = cov[1, 0] = float(wn @ (dx * dy))
+    r = math.hypot(c, s)
+    # pf.c: -2 log(R) "correct formula for circular statistics". DEPARTURE: pf.c forgets to
+    # normalize a cluster's sums by the cluster weight first; we normalize (exact for the set).
+    cov[2, 2] = -2.0 * math.log(r) if r > 0.0 else math.inf
+    return np.array([mx, my, math.atan2(s, c)]), cov
+
+
+class ParticleFilter:
+    """KLD-adaptive MCL particle set with nav2's recovery (w_slow / w_fast) logic."""
+
+    def __init__(self, params: AmclParams, rng: np.random.Generator,
+                 free_space_sampler: FreeSpaceSampler | None = None) -> None:
+        self.params = params
+        self.rng = rng
+        self.free_space_sampler = free_space_sampler
+        self.poses: F64 = np.zeros((0, 3))
+        self.log_weights: F64 = np.zeros(0)
+        # nav2 keeps w_slow / w_fast; 0 means "not set yet". We keep their logs (-inf = unset)
+        # because a likelihood_field_prob average can underflow a double.
+        self.log_w_slow = -math.inf
+        self.log_w_fast = -math.inf
+        self.converged = False
+        self.last_w_diff = 0.0
+        self.last_n_random = 0
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def n(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def weights(self) -> F64:
+        return np.exp(self.log_weights)
+
+    @property
+    def n_eff(self) -> float:
+        if self.n == 0:
+            return 0.0
+        return float(1.0 / np.sum(np.exp(2.0 * self.log_weights)))
+
+    def set_particles(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> None:
+        p = np.array(poses, dtype=np.float64).reshape(-1, 3)
+        p[:, 2] = wrap_angle(p[:, 2])
+        self.poses = p
+        if log_weights is None:
+            self.log_weights = np.full(p.shape[0], -math.log(max(p.shape[0], 1)))
+        else:
+            lw = np.asarray(log_weights, dtype=np.float64).reshape(-1)
+            if lw.size != p.shape[0]:
+                raise ValueError(f"{lw.size} log-weights for {p.shape[0]} particles")
+            self.log_weights, _ = _log_normalize(lw.copy())
+
+    # ------------------------------------------------------------------ initialisation
+
+    def init_gaussian(self, mean: ArrayLike, cov: ArrayLike) -> None:
+        """max_particles poses from N(mean, cov) (pf_init), equal weights, recovery reset."""
+        mu = np.asarray(mean, dtype=np.float64).reshape(3)
+        c = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+        c = 0.5 * (c + c.T)
+        evals, evecs = np.linalg.eigh(c)
+        if np.any(evals < -1e-12 * max(1.0, float(np.abs(evals).max()))):
+            raise ParamError(f"initial covariance {c.tolist()} is not positive semi-definite")
+        z = self.rng.standard_normal((self.params.max_particles, 3))
+        self.set_particles(mu + (z * np.sqrt(np.clip(evals, 0.0, None))) @ evecs.T)
+        self.reset_recovery()
+        self.converged = False
+
+    def init_uniform(self) -> None:
+        """max_particles poses uniform over free space (pf_init_model with the map sampler)."""
+        if self.free_space_sampler is None:
+            raise ParamError("global initialisation needs a free-space sampler (a map with free cells)")
+        self.set_particles(self.free_space_sampler(self.params.max_particles, self.rng))
+        self.reset_recovery()
+        self.converged = False
+
+    # ------------------------------------------------------------------ filter steps
+
+    def predict(self, motion_model: MotionModel, odom_prev: ArrayLike, odom_now: ArrayLike) -> None:
+        self.poses = motion_model.sample(self.poses, odom_prev, odom_now, self.rng)
+
+    def update(self, log_likelihoods: ArrayLike) -> bool:
+        """Multiply the weights by the likelihoods (add in log space) and normalize.
+
+        Updates w_slow / w_fast from the average *non-normalized* weight, as pf_update_sensor:
+        ``w_avg = sum(w_i * p_i) / N`` with the previous weights normalized; in logs
+        ``log w_avg = logsumexp(log_w + log_p) - log N``. Returns False (weights reset to uniform,
+        averages untouched, as nav2 does for a zero total) when no particle has a finite
+        likelihood.
+        """
+        ll = np.asarray(log_likelihoods, dtype=np.float64).reshape(-1)
+        if ll.size != self.n:
+            raise ValueError(f"{ll.size} log-likelihoods for {self.n} particles")
+        new, log_total = _log_normalize(self.log_weights + ll)
+        if not math.isfinite(log_total):
+            self.log_weights = np.full(self.n, -math.log(self.n))
+            return False
+        self.log_weights = new
+        log_w_avg = log_total - math.log(self.n)
+        p = self.params
+        self.log_w_slow = self._running(self.log_w_slow, log_w_avg, p.recovery_alpha_slow)
+        self.log_w_fast = self._running(self.log_w_fast, log_w_avg, p.recovery_alpha_fast)
+        return True
+
+    @staticmethod
+    def _running(log_w: float, log_avg: float, alpha: float) -> float:
+        # nav2: w = w_avg if w == 0 else w + alpha (w_avg - w) == (1 - alpha) w + alpha w_avg
+        if log_w == -math.inf:
+            return log_avg
+        terms = []
+        if alpha < 1.0:
+            terms.append(math.log1p(-alpha) + log_w)
+        if alpha > 0.0:
+            terms.append(math.log(alpha) + log_avg)
+        return float(np.logaddexp.reduce(terms))
+
+    @property
+    def w_diff(self) -> float:
+        """Probability that a resampled particle is a random one: max(0, 1 - w_fast / w_slow)."""
+        if self.log_w_slow == -math.inf:
+            return 0.0  # nav2 divides 0 by 0 here: NaN, which never injects
+        return max(0.0, 1.0 - math.exp(self.log_w_fast - self.log_w_slow))
+
+    def reset_recovery(self) -> None:
+        """w_slow = w_fast = 0 (the tag fusion calls this after injecting poses)."""
+        self.log_w_slow = -math.inf
+        self.log_w_fast = -math.inf
+
+    def resample(self, force: bool = False) -> bool:
+        """KLD-adaptive systematic resampling with random free-space recovery particles.
+
+        DEPARTURE from pf_update_resample (same distribution, O(N) instead of O(N^2)): we draw
+        max_particles candidates at once by systematic resampling, shuffle them (a prefix of a
+        shuffled systematic sample is an unbiased sample of any length), replace each by a
+        free-space pose with probability w_diff, then keep the prefix nav2's one-by-one loop would
+        keep (``kld_cut``). Returns False when skipped by selective resampling (n_eff > N / 2).
+        """
+        p = self.params
+        if self.n == 0:
+            return False
+        if p.selective_resampling and not force and self.n_eff > 0.5 * self.n:
+            return False
+        m = p.max_particles
+        idx = systematic_resample(self.weights, m, self.rng)
+        cand = self.poses[idx[self.rng.permutation(m)]]
+        w_diff = self.w_diff
+        self.last_w_diff = w_diff
+        self.last_n_random = 0
+        if w_diff > 0.0 and self.free_space_sampler is not None:
+            rand = self.rng.random(m) < w_diff
+            n_rand = int(np.count_nonzero(rand))
+            if n_rand:
+                cand[rand] = self.free_space_sampler(n_rand, self.rng)
+            self.last_n_random = n_rand
+        if w_diff > 0.0:
+            # nav2: "Reset averages, to avoid spiraling off into complete randomness."
+            self.reset_recovery()
+        keys = bin_keys(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        n_keep = kld_cut(keys, p.pf_err, p.pf_z, p.min_particles, p.max_particles)
+        self.set_particles(cand[:n_keep])
+        self.converged = set_converged(self.poses, p.converged_dist_m)
+        return True
+
+    def inject(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> NDArray[np.int64]:
+        """Replace the lowest-weight particles by ``poses (M, 3)``; returns the replaced indices.
+
+        Each new particle gets the mean weight 1/N unless ``log_weights`` (M,) (relative to the
+        mean: 0 == mean weight) is given; the set is renormalized. Ties in weight (as right after
+        resampling) are broken at random, so no part of the set is favoured. The recovery
+        averages are left alone: call :meth:`reset_recovery` if the injection should not count
+        as "the filter was lost".
+        """
+        new = np.array(poses, dtype=np.float64).reshape(-1, 3)
+        m = new.shape[0]
+        if m > self.n:
+            raise ValueError(f"cannot inject {m} poses into {self.n} particles")
+        if m == 0:
+            return np.zeros(0, dtype=np.int64)
+        order = np.lexsort((self.rng.random(self.n), self.log_weights))
+        slots = np.sort(order[:m])
+        new[:, 2] = wrap_angle(new[:, 2])
+        self.poses = self.poses.copy()
+        self.poses[slots] = new
+        lw = self.log_weights.copy()
+        mean_lw = -math.log(self.n)
+        extra = 0.0 if log_weights is None else np.asarray(log_weights, dtype=np.float64).reshape(m)
+        lw[slots] = mean_lw + extra
+        self.log_weights, _ = _log_normalize(lw)
+        return slots
+
+    # ------------------------------------------------------------------ output
+
+    def estimate(self) -> Estimate:
+        p = self.params
+        w = self.weights
+        labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        cw = np.bincount(labels, weights=w, minlength=n_clusters)
+        best = int(np.argmax(cw))
+        sel = labels == best
+        pose, cluster_cov = _moments(self.poses[sel], w[sel])
+        _, cov = _moments(self.poses, w)
+        return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
+                        cluster_weight=float(cw[best]), n_particles=self.n,
+                        n_eff=self.n_eff, n_clusters=n_clusters)

@@ -1,0 +1,85 @@
+"""KLD-sampling: the sample count bound of Fox (2003), as nav2's ``pf_resample_limit`` (pf.c),
+and the histogram bins it counts (pf_kdtree.c: 0.5 m x 0.5 m x 10 degrees by default)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tagloc_cli.geometry import wrap_angle
+
+_OFF = 1 << 20  # bin offsets so negative x/y bins pack into one non-negative int64 key
+
+
+def kld_limit(k: ArrayLike, pf_err: float, pf_z: float, min_particles: int,
+              max_particles: int) -> NDArray[np.int64]:
+    """Particles needed with ``k`` occupied bins, clamped to [min, max]; vectorized over ``k``.
+
+    nav2: n = ceil((k - 1) / (2 err) * (1 - 2 / (9 (k - 1)) + sqrt(2 / (9 (k - 1))) z)^3), and
+    max_particles when k <= 1. nav2 passes its ``pf_z`` parameter (0.99 by default) as ``z``
+    itself, not as a probability; we do the same so that nav2 values behave alike.
+    """
+    kk = np.asarray(k, dtype=np.float64)
+    km1 = np.maximum(kk - 1.0, 1.0)
+    b = 2.0 / (9.0 * km1)
+    x = 1.0 - b + np.sqrt(b) * pf_z
+    n = np.ceil(km1 / (2.0 * pf_err) * x * x * x)
+    n = np.clip(n, min_particles, max_particles)
+    n = np.where(kk <= 1.0, max_particles, n)
+    return n.astype(np.int64)
+
+
+def n_yaw_bins(bin_yaw_rad: float) -> int:
+    return max(1, math.ceil(2.0 * math.pi / bin_yaw_rad - 1e-9))
+
+
+def bin_indices(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
+                ) -> NDArray[np.int64]:
+    """``(N, 3)`` integer bins: floor(x / bin), floor(y / bin), yaw bin in [0, n_yaw).
+
+    nav2 bins yaw as floor(yaw / size) of unwrapped angles; our yaws are wrapped, and the yaw bin
+    counts from -pi so that bins tile the circle (with 10 degrees the boundaries are nav2's).
+    """
+    p = np.asarray(poses, dtype=np.float64)
+    nyaw = n_yaw_bins(bin_yaw_rad)
+    ix = np.floor(p[:, 0] / bin_xy_m).astype(np.int64)
+    iy = np.floor(p[:, 1] / bin_xy_m).astype(np.int64)
+    ia = np.floor((wrap_angle(p[:, 2]) + math.pi) / bin_yaw_rad).astype(np.int64)
+    np.clip(ia, 0, nyaw - 1, out=ia)
+    return np.stack([ix, iy, ia], axis=-1)
+
+
+def pack_bins(bins: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 key per bin triple (x, y within +-2^20 bins; yaw < 2^20)."""
+    ix = np.clip(bins[..., 0] + _OFF, 0, 2 * _OFF - 1)
+    iy = np.clip(bins[..., 1] + _OFF, 0, 2 * _OFF - 1)
+    return (ix << 42) | (iy << 21) | bins[..., 2]
+
+
+def bin_keys(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float) -> NDArray[np.int64]:
+    return pack_bins(bin_indices(poses, bin_xy_m, bin_yaw_rad))
+
+
+def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
+            min_particles: int, max_particles: int) -> int:
+    """How many of the drawn candidates nav2's loop would keep.
+
+    nav2 inserts draws one by one and stops after draw ``n`` as soon as ``n > limit(k_n)``, with
+    ``k_n`` the number of distinct bins among the first ``n`` draws. Vectorized: the first
+    occurrence of each key marks where ``k`` grows; a cumulative sum gives every ``k_n``.
+    """
+    m = keys_in_draw_order.size
+    if m == 0:
+        return 0
+    if min_particles >= max_particles:
+        return min(m, max_particles)
+    _, first = np.unique(keys_in_draw_order, return_index=True)
+    grows = np.zeros(m, dtype=np.int64)
+    grows[first] = 1
+    k_n = np.cumsum(grows)
+    limits = kld_limit(k_n, pf_err, pf_z, min_particles, max_particles)
+    n = np.arange(1, m + 1)
+    stop = np.flatnonzero(n > limits)
+    return int(stop[0] + 1) if stop.size else m

@@ -1,0 +1,335 @@
+"""Laser models with nav2_amcl's formulas (``sensors/laser/*.cpp``), vectorized over particles and beams.
+
+Each model returns per-particle *log*-likelihoods ``(N,)``; adding them to the log-weights and
+normalizing gives exactly nav2's normalized weights (nav2 multiplies ``weight *= p`` and divides by
+the total; we add ``log p`` and subtract the logsumexp). What ``p`` is:
+
+* ``likelihood_field`` (LikelihoodFieldModel::sensorFunction): ``p = 1 + sum_beams pz^3`` with
+  ``pz = z_hit exp(-d^2 / (2 sigma_hit^2)) + z_rand / range_max``, ``d`` the distance from the beam
+  end's cell to the nearest occupied cell (``laser_likelihood_max_dist`` when off the map or
+  farther). Max-range (``>= range_max``) and NaN beams are skipped. (nav2's "ad-hoc" sum of cubes,
+  not a product; note the leading 1.)
+* ``beam`` (BeamModel::sensorFunction): ``p = 1 + sum pz^3`` with ``pz = z_hit exp(-(r - r*)^2 /
+  (2 sigma_hit^2)) + [r < r*] z_short lambda_short exp(-lambda_short r) + [r == range_max] z_max
+  + [r < range_max] z_rand / range_max``, ``r*`` from :mod:`tagloc_cli.mcl.raycast`.
+* ``likelihood_field_prob`` (LikelihoodFieldModelProb::sensorFunction): ``log p = sum log pz``
+  (the likelihood-field ``pz``), optionally with beam skipping.
+
+Scan preparation is nav2's (amcl_node.cpp ``updateFilter``): ``range_max`` becomes
+``min(scan range_max, laser_max_range)`` if ``laser_max_range > 0``; ``range_min`` becomes
+``max(scan range_min, laser_min_range)`` if ``laser_min_range > 0``; readings ``<= range_min`` are
+set to ``range_max``. Beams are subsampled like each nav2 model (see ``_beam_indices``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tagloc_cli.errors import ParamError
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.raycast import RangeCaster
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class LaserObservation:
+    """One scan, as the laser model needs it.
+
+    ``angles_rad`` are in the laser frame (any spacing); ``laser_pose_in_base`` is the laser's
+    planar pose ``[x, y, yaw]`` in the robot base frame (from TF). ``ranges_m`` may hold NaN
+    (invalid) and +inf (no return). An upside-down laser is given as negated angles and yaw.
+    """
+
+    ranges_m: F64
+    angles_rad: F64
+    laser_pose_in_base: F64 = field(default_factory=lambda: np.zeros(3))
+    range_min_m: float = 0.0
+    range_max_m: float = math.inf
+
+    def __post_init__(self) -> None:
+        self.ranges_m = np.asarray(self.ranges_m, dtype=np.float64).reshape(-1)
+        self.angles_rad = np.asarray(self.angles_rad, dtype=np.float64).reshape(-1)
+        self.laser_pose_in_base = np.asarray(self.laser_pose_in_base, dtype=np.float64).reshape(3)
+        if self.ranges_m.shape != self.angles_rad.shape:
+            raise ValueError(f"scan has {self.ranges_m.size} ranges but {self.angles_rad.size} angles")
+
+    @classmethod
+    def from_scan(cls, ranges_m: ArrayLike, angle_min_rad: float, angle_increment_rad: float,
+                  range_min_m: float, range_max_m: float,
+                  laser_pose_in_base: ArrayLike = (0.0, 0.0, 0.0)) -> LaserObservation:
+        """From sensor_msgs/LaserScan fields (bearing i = angle_min + i * increment, as nav2)."""
+        r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+        angles = angle_min_rad + np.arange(r.size, dtype=np.float64) * angle_increment_rad
+        return cls(r, angles, np.asarray(laser_pose_in_base, dtype=np.float64),
+                   float(range_min_m), float(range_max_m))
+
+
+@dataclass
+class PreparedScan:
+    """Subsampled beams after nav2's range rules; bearings in the base frame."""
+
+    ranges_m: F64  # (B,) after min/max rules; NaN kept
+    bearings_rad: F64  # (B,) in the base frame
+    offset_xy: F64  # laser position in the base frame
+    range_max_m: float
+
+
+class LaserModel(Protocol):
+    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+        """``(N,)`` log-likelihoods, or None when the scan has no usable beam (skip the update)."""
+        ...
+
+
+def _beam_indices(count: int, max_beams: int, rule: str) -> NDArray[np.int64]:
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
+    # likelihood_field_prob.cpp: step = ceil(range_count / max_beams);
+    # likelihood_field_model.cpp / beam_model.cpp: step = (range_count - 1) / (max_beams - 1).
+    # DEPARTURE: beam_model.cpp does not clamp the step to >= 1 (a scan with fewer beams than
+    # max_beams would loop forever there); we clamp as the likelihood field does.
+    step = (max(1, math.ceil(count / max_beams)) if rule == "ceil"
+            else max(1, (count - 1) // (max_beams - 1)))
+    return np.arange(0, count, step, dtype=np.int64)
+
+
+def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor") -> PreparedScan:
+    """nav2's range_min/range_max rules and beam subsampling."""
+    range_max = float(scan.range_max_m)
+    if params.laser_max_range > 0.0:
+        range_max = min(range_max, float(params.laser_max_range))
+    range_min = float(scan.range_min_m)
+    if params.laser_min_range > 0.0:
+        range_min = max(range_min, float(params.laser_min_range))
+    idx = _beam_indices(scan.ranges_m.size, params.max_beams, rule)
+    r = scan.ranges_m[idx].copy()
+    with np.errstate(invalid="ignore"):
+        short = r <= range_min  # NaN compares False, as in nav2
+    r[short] = range_max
+    bearings = scan.angles_rad[idx] + scan.laser_pose_in_base[2]
+    return PreparedScan(r, bearings, scan.laser_pose_in_base[:2].copy(), range_max)
+
+
+def laser_origins(poses: F64, offset_xy: F64) -> F64:
+    """World positions ``(N, 2)`` of the laser for each particle."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    x = poses[:, 0] + c * offset_xy[0] - s * offset_xy[1]
+    y = poses[:, 1] + s * offset_xy[0] + c * offset_xy[1]
+    return np.stack([x, y], axis=-1)
+
+
+class _FieldLookup:
+    """Beam end points -> values of a per-cell field padded with one ring holding the off-map value."""
+
+    def __init__(self, occ_map: OccupancyMap) -> None:
+        self.map = occ_map
+        self.rows, self.cols = occ_map.rows, occ_map.cols
+
+    def pad(self, values: NDArray[Any], off_map: float | bool) -> NDArray[Any]:
+        out = np.full((self.rows + 2, self.cols + 2), off_map, dtype=values.dtype)
+        out[1:-1, 1:-1] = values
+        return out.ravel()
+
+    def flat_indices(self, poses: F64, prep: PreparedScan, beams: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Padded flat cell index of every (particle, beam) end point, ``(N, len(beams))``."""
+        m = self.map
+        g = m.world_to_grid(laser_origins(poses, prep.offset_xy))  # (N, 2) in cells
+        gyaw = poses[:, 2] - m.origin[2]
+        r_cells = prep.ranges_m[beams] / m.resolution_m
+        b = prep.bearings_rad[beams]
+        ca = r_cells * np.cos(b)
+        sa = r_cells * np.sin(b)
+        cy = np.cos(gyaw)[:, None]
+        sy = np.sin(gyaw)[:, None]
+        # +1: the padding ring; clipping to [0, size+1] sends every off-map end to the ring
+        gx = (g[:, 0:1] + 1.0) + (cy * ca - sy * sa)
+        gy = (g[:, 1:2] + 1.0) + (sy * ca + cy * sa)
+        np.clip(gx, 0.0, self.cols + 1.0, out=gx)
+        np.clip(gy, 0.0, self.rows + 1.0, out=gy)
+        ix = gx.astype(np.int64)  # truncation == floor on non-negative values
+        iy = gy.astype(np.int64)
+        iy *= self.cols + 2
+        iy += ix
+        return iy
+
+
+class LikelihoodFieldModel:
+    """nav2's ``likelihood_field``: p = 1 + sum pz^3 over the non-max, non-NaN beams."""
+
+    rule = "floor"
+
+    def __init__(self, params: AmclParams, occ_map: OccupancyMap) -> None:
+        self.params = params
+        self.map = occ_map
+        self.max_dist_m = float(params.laser_likelihood_max_dist)
+        self._dist = occ_map.distance_field_m(self.max_dist_m)  # float32, cached by the map
+        self._lookup = _FieldLookup(occ_map)
+        self._cache: dict[float, NDArray[Any]] = {}
+
+    def _pz(self, d: NDArray[np.floating], range_max: float) -> NDArray[np.float64]:
+        p = self.params
+        d64 = np.asarray(d, dtype=np.float64)
+        return p.z_hit * np.exp(-(d64 * d64) / (2.0 * p.sigma_hit * p.sigma_hit)) + p.z_rand / range_max
+
+    def _cube_field(self, range_max: float) -> NDArray[Any]:
+        # pz depends on the cell only (and on range_max through z_rand / range_max), so pz^3 is
+        # computed once per cell: a beam then costs one gather. Float32 like nav2's occ_dist.
+        f = self._cache.get(range_max)
+        if f is None:
+            pz_off = float(self._pz(np.array(self.max_dist_m), range_max))
+            f = self._lookup.pad((self._pz(self._dist, range_max) ** 3).astype(np.float32),
+                                 pz_off**3)
+            self._cache[range_max] = f
+        return f
+
+    def usable_beams(self, prep: PreparedScan) -> NDArray[np.int64]:
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(prep.ranges_m) & (prep.ranges_m < prep.range_max_m)
+        return np.flatnonzero(ok)
+
+    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+        prep = prepare_scan(scan, self.params, self.rule)
+        beams = self.usable_beams(prep)
+        if beams.size == 0 or not prep.range_max_m > 0:
+            return None  # (an infinite range_max is fine here: z_rand / range_max = 0, as nav2)
+        idx = self._lookup.flat_indices(np.asarray(poses, dtype=np.float64), prep, beams)
+        total = self._cube_field(prep.range_max_m).take(idx).sum(axis=1, dtype=np.float64)
+        return np.log1p(total)
+
+
+class LikelihoodFieldProbModel(LikelihoodFieldModel):
+    """nav2's ``likelihood_field_prob``: log p = sum log pz, with optional beam skipping.
+
+    Beam skipping (only when ``do_beamskip`` and the particle set has converged, as nav2): a beam
+    is used only if more than ``beam_skip_threshold`` of the particles see its end point within
+    ``beam_skip_distance`` of an obstacle; if ``beam_skip_error_threshold`` or more of the beams
+    would be skipped, all are used.
+    DEPARTURE: nav2 counts skipped beams over ``max_beams`` slots, including max-range / NaN beams
+    (and then integrates stale values for them when it falls back to all beams); we count and
+    integrate only the usable beams.
+    """
+
+    rule = "ceil"
+
+    def __init__(self, params: AmclParams, occ_map: OccupancyMap) -> None:
+        super().__init__(params, occ_map)
+        self._log_cache: dict[float, NDArray[Any]] = {}
+        near = self._dist < params.beam_skip_distance
+        # off the map never counts as "near" (nav2 only counts cells on the map)
+        self._near = self._lookup.pad(near, False)
+        self.last_beam_mask: NDArray[np.bool_] = np.zeros(0, dtype=bool)
+
+    def _log_field(self, range_max: float) -> NDArray[Any]:
+        f = self._log_cache.get(range_max)
+        if f is None:
+            pz_off = float(self._pz(np.array(self.max_dist_m), range_max))
+            f = self._lookup.pad(np.log(self._pz(self._dist, range_max)), math.log(pz_off))
+            self._log_cache[range_max] = f
+        return f
+
+    def log_likelihood(self, poses: F64, scan: LaserObservation,
+                       converged: bool | None = None) -> F64 | None:
+        """``converged``: the filter's flag (nav2 uses the set's); None computes it from poses."""
+        prep = prepare_scan(scan, self.params, self.rule)
+        beams = self.usable_beams(prep)
+        if beams.size == 0 or not prep.range_max_m > 0:
+            return None
+        poses = np.asarray(poses, dtype=np.float64)
+        idx = self._lookup.flat_indices(poses, prep, beams)
+        logpz = self._log_field(prep.range_max_m).take(idx)
+        if self.params.do_beamskip:
+            if converged is None:
+                converged = set_converged(poses, self.params.converged_dist_m)
+            if converged:
+                self.last_beam_mask = beam_skip_mask(self._near.take(idx), self.params)
+                return logpz[:, self.last_beam_mask].sum(axis=1)
+        self.last_beam_mask = np.ones(beams.size, dtype=bool)
+        return logpz.sum(axis=1)
+
+
+def beam_skip_mask(near: NDArray[Any], params: AmclParams) -> NDArray[np.bool_]:
+    """Which beams to integrate, from the ``(N, B)`` "end point near an obstacle" table."""
+    n = near.shape[0]
+    frac = near.sum(axis=0) / float(n)
+    use = frac > params.beam_skip_threshold
+    skipped = int(np.count_nonzero(~use))
+    if skipped >= use.size * params.beam_skip_error_threshold:
+        # nav2: probably converged to a wrong pose; integrate every beam
+        return np.ones_like(use)
+    return use
+
+
+def set_converged(poses: F64, dist_m: float) -> bool:
+    """pf.c ``pf_update_converged``: every particle within dist of the plain mean in x and y."""
+    if poses.shape[0] == 0:
+        return False
+    mean = poses[:, :2].mean(axis=0)
+    return bool(np.all(np.abs(poses[:, :2] - mean) <= dist_m))
+
+
+class BeamModel:
+    """nav2's ``beam`` model: p = 1 + sum pz^3, expected ranges by exact vectorized ray casting."""
+
+    rule = "floor"
+
+    def __init__(self, params: AmclParams, occ_map: OccupancyMap,
+                 caster: RangeCaster | None = None) -> None:
+        self.params = params
+        self.map = occ_map
+        self.caster = caster if caster is not None else RangeCaster(occ_map)
+
+    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+        p = self.params
+        prep = prepare_scan(scan, p, self.rule)
+        rmax = prep.range_max_m
+        if not math.isfinite(rmax):
+            raise ParamError("the beam model casts rays to range_max, but the scan's range_max is "
+                             f"{scan.range_max_m!r} and laser_max_range is "
+                             f"{p.laser_max_range!r}; set laser_max_range > 0")
+        if rmax <= 0:
+            return None
+        # DEPARTURE: nav2 lets a NaN reading turn every weight into NaN; we drop NaN beams. A +inf
+        # reading gives pz = 0 in nav2 (it adds nothing), so dropping it is the same.
+        beams = np.flatnonzero(np.isfinite(prep.ranges_m))
+        if beams.size == 0:
+            return None
+        poses = np.asarray(poses, dtype=np.float64)
+        obs = prep.ranges_m[beams]
+        # Stop casting once the expected range exceeds the reading by the cutoff: beyond it the
+        # Gaussian term is below exp(-cutoff^2 / 2) and the other terms do not depend on the
+        # exact expected range, so reporting range_max there changes pz by < z_hit * 1e-14.
+        limit = obs + p.beam_cutoff_sigmas * p.sigma_hit
+        expected = self.caster.cast(laser_origins(poses, prep.offset_xy), poses[:, 2],
+                                    prep.bearings_rad[beams], rmax, limit)
+        total = np.empty(poses.shape[0])
+        step = max(1, 16384 // obs.size)  # chunks: temporaries stay small and in cache
+        for lo in range(0, poses.shape[0], step):
+            total[lo:lo + step] = self.pz_cubed(obs, expected[lo:lo + step], rmax).sum(axis=1)
+        return np.log1p(total)
+
+    def pz_cubed(self, obs: F64, expected: F64, rmax: float) -> F64:
+        p = self.params
+        z = obs[None, :] - expected
+        pz = p.z_hit * np.exp(z * z * (-1.0 / (2.0 * p.sigma_hit * p.sigma_hit)))
+        short = p.z_short * p.lambda_short * np.exp(-p.lambda_short * obs)
+        pz += (z < 0.0) * short[None, :]  # arithmetic, not np.where: several times faster
+        const = (obs == rmax) * p.z_max + (obs < rmax) * (p.z_rand / rmax)
+        pz += const[None, :]
+        return pz * pz * pz
+
+
+def make_laser_model(params: AmclParams, occ_map: OccupancyMap,
+                     caster: RangeCaster | None = None
+                     ) -> LikelihoodFieldModel | LikelihoodFieldProbModel | BeamModel:
+    """The model named by ``params.laser_model_type``."""
+    if params.laser_model_type == "beam":
+        return BeamModel(params, occ_map, caster)
+    if params.laser_model_type == "likelihood_field_prob":
+        return LikelihoodFieldProbModel(params, occ_map)
+    return LikelihoodFieldModel(params, occ_map)

@@ -1,0 +1,137 @@
+"""Odometry motion models with nav2_amcl's noise (``motion_model/*_motion_model.cpp``).
+
+Both take the odometry pose at the previous filter update and the current one (odom frame), and
+move every particle by the same relative motion plus noise. Noise parameters are nav2's
+"corrected" form: each alpha multiplies a *squared* motion term and the standard deviation is
+the square root of the sum (the old ROS 1 ``diff`` model used ``alpha * |x|`` as a variance).
+Vectorized over particles; one ``rng.standard_normal((N, 3))`` draw per call.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tagloc_cli.geometry import wrap_angle
+
+F64 = NDArray[np.float64]
+
+
+def angle_diff(a: float, b: float) -> float:
+    """nav2's ``angleutils::angle_diff``: a - b wrapped into [-pi, pi]."""
+    d = float(np.arctan2(np.sin(a - b), np.cos(a - b)))
+    return d
+
+
+class MotionModel(Protocol):
+    def sample(self, poses: F64, odom_prev: ArrayLike, odom_now: ArrayLike,
+               rng: np.random.Generator) -> F64:
+        """Return new ``(N, 3)`` poses; ``poses`` is not modified."""
+        ...
+
+
+def _odom_delta(odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[F64, F64]:
+    prev = np.asarray(odom_prev, dtype=np.float64).reshape(3)
+    now = np.asarray(odom_now, dtype=np.float64).reshape(3)
+    # nav2 (amcl_node.cpp shouldUpdateFilter): dx, dy in the odom frame, dyaw wrapped.
+    delta = np.array([now[0] - prev[0], now[1] - prev[1], angle_diff(now[2], prev[2])])
+    return prev, delta
+
+
+class DifferentialMotionModel:
+    """nav2's DifferentialMotionModel (Probabilistic Robotics' sample_motion_model_odometry)."""
+
+    def __init__(self, alpha1: float, alpha2: float, alpha3: float, alpha4: float,
+                 alpha5: float = 0.0) -> None:
+        self.alpha1, self.alpha2, self.alpha3, self.alpha4 = alpha1, alpha2, alpha3, alpha4
+        self.alpha5 = alpha5  # unused by the differential model, as in nav2
+
+    def decompose(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
+        """(rot1, trans, rot2) of the odometry increment, as nav2 computes them."""
+        prev, delta = _odom_delta(odom_prev, odom_now)
+        trans = float(np.hypot(delta[0], delta[1]))
+        # nav2: no bearing from two nearly identical positions (in-place rotation).
+        rot1 = 0.0 if trans < 0.01 else angle_diff(float(np.arctan2(delta[1], delta[0])), prev[2])
+        rot2 = angle_diff(float(delta[2]), rot1)
+        return rot1, trans, rot2
+
+    def stddevs(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
+        """Noise standard deviations of (rot1, trans, rot2), nav2's formulas."""
+        rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
+        # Backward motion is treated like forward motion: the noise uses the smaller of the
+        # angle to 0 and to pi.
+        r1 = min(abs(angle_diff(rot1, 0.0)), abs(angle_diff(rot1, np.pi)))
+        r2 = min(abs(angle_diff(rot2, 0.0)), abs(angle_diff(rot2, np.pi)))
+        s_rot1 = np.sqrt(self.alpha1 * r1 * r1 + self.alpha2 * trans * trans)
+        s_trans = np.sqrt(self.alpha3 * trans * trans + self.alpha4 * r1 * r1 + self.alpha4 * r2 * r2)
+        s_rot2 = np.sqrt(self.alpha1 * r2 * r2 + self.alpha2 * trans * trans)
+        return float(s_rot1), float(s_trans), float(s_rot2)
+
+    def sample(self, poses: F64, odom_prev: ArrayLike, odom_now: ArrayLike,
+               rng: np.random.Generator) -> F64:
+        p = np.asarray(poses, dtype=np.float64)
+        rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
+        s1, st, s2 = self.stddevs(odom_prev, odom_now)
+        z = rng.standard_normal((p.shape[0], 3))
+        # nav2: rot1_hat = angle_diff(rot1, n1), trans_hat = trans - n2, rot2_hat = angle_diff(rot2, n3)
+        rot1_hat = wrap_angle(rot1 - s1 * z[:, 0])
+        trans_hat = trans - st * z[:, 1]
+        rot2_hat = wrap_angle(rot2 - s2 * z[:, 2])
+        heading = p[:, 2] + rot1_hat
+        out = np.empty_like(p)
+        out[:, 0] = p[:, 0] + trans_hat * np.cos(heading)
+        out[:, 1] = p[:, 1] + trans_hat * np.sin(heading)
+        # DEPARTURE: nav2 leaves particle yaw unwrapped; we wrap into (-pi, pi] (the KLD bins and
+        # cluster means assume wrapped angles; no other effect).
+        out[:, 2] = wrap_angle(heading + rot2_hat)
+        return out
+
+
+class OmniMotionModel:
+    """nav2's OmniMotionModel: translation along the odometry bearing, strafe and rotation."""
+
+    def __init__(self, alpha1: float, alpha2: float, alpha3: float, alpha4: float,
+                 alpha5: float) -> None:
+        self.alpha1, self.alpha2, self.alpha3 = alpha1, alpha2, alpha3
+        self.alpha4, self.alpha5 = alpha4, alpha5
+
+    def stddevs(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
+        """Noise standard deviations of (trans, rot, strafe), nav2's formulas."""
+        _, delta = _odom_delta(odom_prev, odom_now)
+        trans = float(np.hypot(delta[0], delta[1]))
+        rot = float(delta[2])
+        s_trans = np.sqrt(self.alpha3 * trans * trans + self.alpha4 * rot * rot)
+        s_rot = np.sqrt(self.alpha1 * rot * rot + self.alpha2 * trans * trans)
+        s_strafe = np.sqrt(self.alpha4 * rot * rot + self.alpha5 * trans * trans)
+        return float(s_trans), float(s_rot), float(s_strafe)
+
+    def sample(self, poses: F64, odom_prev: ArrayLike, odom_now: ArrayLike,
+               rng: np.random.Generator) -> F64:
+        p = np.asarray(poses, dtype=np.float64)
+        prev, delta = _odom_delta(odom_prev, odom_now)
+        trans = float(np.hypot(delta[0], delta[1]))
+        rot = float(delta[2])
+        s_trans, s_rot, s_strafe = self.stddevs(odom_prev, odom_now)
+        z = rng.standard_normal((p.shape[0], 3))
+        bearing = angle_diff(float(np.arctan2(delta[1], delta[0])), prev[2]) + p[:, 2]
+        cb, sb = np.cos(bearing), np.sin(bearing)
+        trans_hat = trans + s_trans * z[:, 0]
+        rot_hat = rot + s_rot * z[:, 1]
+        strafe_hat = s_strafe * z[:, 2]
+        out = np.empty_like(p)
+        out[:, 0] = p[:, 0] + trans_hat * cb + strafe_hat * sb
+        out[:, 1] = p[:, 1] + trans_hat * sb - strafe_hat * cb
+        out[:, 2] = wrap_angle(p[:, 2] + rot_hat)  # DEPARTURE: wrapped, see the differential model
+        return out
+
+
+def make_motion_model(kind: str, alpha1: float, alpha2: float, alpha3: float, alpha4: float,
+                      alpha5: float) -> DifferentialMotionModel | OmniMotionModel:
+    """'differential' or 'omnidirectional' (see ``AmclParams.motion_model``)."""
+    if kind == "omnidirectional":
+        return OmniMotionModel(alpha1, alpha2, alpha3, alpha4, alpha5)
+    if kind == "differential":
+        return DifferentialMotionModel(alpha1, alpha2, alpha3, alpha4, alpha5)
+    raise ValueError(f"motion model {kind!r}; expected 'differential' or 'omnidirectional'")

@@ -1,0 +1,178 @@
+"""``tagloc inspect`` and ``logs.inspect.inspect_log``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from logbuild import ALL_FORMATS, FORMAT_IDS, N_SCANS, T0, write_log
+from tagloc_cli.cli.app import app
+from tagloc_cli.logs import LogWriter, build, typestore_for
+from tagloc_cli.logs.inspect import inspect_log
+
+
+def _run(*args: object) -> tuple[int, str, str]:
+    res = CliRunner().invoke(app, ["inspect", *map(str, args)])
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.mark.parametrize(("fmt", "kw", "name"), ALL_FORMATS, ids=FORMAT_IDS)
+def test_inspect_json_roles_for_every_format(tmp_path: Path, fmt: str, kw: dict, name: str) -> None:
+    path = write_log(tmp_path / name, fmt, **kw)
+    code, out, err = _run(path, "--json")
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["format"] == fmt
+    assert d["roles"] == {
+        "scan": "/scan",
+        "odom": "/odom",
+        "image": "/camera/image_raw",
+        "camera_info": "/camera/camera_info",
+        "tf": "/tf",
+        "tf_static": "/tf_static",
+        "ground_truth": "/ground_truth",
+    }
+    topics = {t["name"]: t for t in d["topics"]}
+    assert topics["/scan"]["count"] == N_SCANS
+    assert topics["/scan"]["rate_hz"] == pytest.approx(10.0)
+    assert topics["/scan"]["frame_ids"] == ["laser"]
+    assert topics["/camera/image_raw"]["frame_ids"] == ["camera_optical_frame"]
+    assert d["scan"]["beams"] == 180 and d["scan"]["fov_deg"] == pytest.approx(180.0, abs=1e-4)
+    assert d["scan"]["range_max_m"] == pytest.approx(10.0)
+    assert (d["camera"]["width"], d["camera"]["height"], d["camera"]["encoding"]) == (64, 48, "mono8")
+    assert d["camera_info"]["fx"] == 60.0
+    edges = {(e["parent"], e["child"]): e["static"] for e in d["tf_edges"]}
+    assert edges == {
+        ("base_link", "laser"): True,
+        ("base_link", "camera_link"): True,
+        ("camera_link", "camera_optical_frame"): True,
+        ("odom", "base_link"): False,
+    }
+    assert d["verdict"] == {"replay": True, "tag_fusion": True, "evaluation": True}
+    assert d["start_ns"] == T0 and err == ""
+
+
+def test_inspect_table_output(tmp_path: Path) -> None:
+    path = write_log(tmp_path / "log.mcap", "mcap", image="compressed")
+    code, out, err = _run(path)
+    assert code == 0, err
+    assert "/camera/image_raw/compressed" in out and "sensor_msgs/msg/CompressedImage" in out
+    assert "camera /camera/image_raw/compressed (camera_optical_frame): 64x48, png" in out
+    assert "180 beams, field of view 180.0 deg" in out
+    assert "replay: ok" in out and "tag fusion: ok" in out and "evaluation: ok" in out
+    assert "camera_link" in out and "static" in out and "dynamic" in out
+
+
+def _poor_log(path: Path) -> None:
+    """Scans and TF only: no odometry, no camera, no ground truth."""
+    s = typestore_for("ros1")
+    with LogWriter(path, "ros1") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/front/image_raw", "sensor_msgs/msg/Image")
+        w.add_topic("/rear/image_raw", "sensor_msgs/msg/Image")
+        for i in range(3):
+            t = T0 + i * 50_000_000
+            w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 0.1, np.ones(10), 0.1, 5.0))
+            for cam in ("/front/image_raw", "/rear/image_raw"):
+                w.write(cam, t, build.image(s, t, "cam", np.zeros((4, 4), np.uint8), "mono8"))
+
+
+def test_inspect_verdict_lists_what_is_missing(tmp_path: Path) -> None:
+    path = tmp_path / "poor.bag"
+    _poor_log(path)
+    res = inspect_log(path)
+    assert not res.replay_ok and not res.fusion_ok and not res.evaluation_ok
+    assert "no odometry (nav_msgs/Odometry): replay impossible" in res.replay_problems
+    assert "no camera_info: tag fusion unavailable" in res.fusion_problems
+    assert any(
+        "ambiguous between ['/front/image_raw', '/rear/image_raw']" in p and "--image-topic" in p
+        for p in res.fusion_problems
+    )
+    assert res.evaluation_problems == ["no ground truth: evaluation needs a TUM file or topic"]
+    code, out, _err = _run(path, "--image-topic", "/rear/image_raw")
+    assert code == 0
+    assert "replay: NOT possible" in out and "no odometry" in out
+    assert "camera /rear/image_raw (cam): 4x4, mono8" in out
+    d = inspect_log(path, {"image": "/front/image_raw"}).to_dict()
+    assert d["roles"]["image"] == "/front/image_raw" and d["scan"]["beams"] == 10
+
+
+def test_inspect_warns_on_stderr(tmp_path: Path) -> None:
+    s = typestore_for("mcap")
+    path = tmp_path / "late.mcap"
+    with LogWriter(path, "mcap") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        for i in range(3):
+            t = T0 + i * 100_000_000
+            w.write("/scan", t, build.laser_scan(s, t - 2_000_000_000, "l", 0.0, 0.1, [1.0], 0.1, 5.0))
+    code, out, err = _run(path, "--json")
+    assert code == 0
+    json.loads(out)  # stdout stays pure JSON
+    assert "tagloc: warning: topic '/scan': 3 message(s) whose header stamps differ" in err
+
+
+def _not_a_log(tmp_path: Path) -> Path:
+    p = tmp_path / "notes.bag"
+    p.write_text("not a bag at all")
+    return p
+
+
+def _truncated(tmp_path: Path) -> Path:
+    p = write_log(tmp_path / "cut.bag", "ros1")
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    return p
+
+
+def _no_definition(tmp_path: Path) -> Path:
+    from logbuild import _custom_type_log
+
+    p = tmp_path / "custom"
+    _custom_type_log(p)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("make", "extra", "pattern"),
+    [
+        (lambda tmp: tmp / "missing.bag", [], "does not exist"),
+        (_not_a_log, [], "is not a ROS log"),
+        (_truncated, [], "truncated or corrupted"),
+        (_no_definition, ["--scan-topic", "/custom"], "has no definition"),
+        (
+            lambda tmp: write_log(tmp / "log", "ros2-mcap"),
+            ["--odom-topic", "/wheel_odom"],
+            r"topic '/wheel_odom' \(odom\) not in .*available: \['/camera/camera_info'",
+        ),
+        (lambda tmp: write_log(tmp / "log", "ros2-mcap"), ["--scan-topic", "/odom"], "role 'scan' needs"),
+    ],
+    ids=["missing", "not-a-log", "truncated", "no-definition", "absent-topic", "wrong-type"],
+)
+def test_bad_input_exit_2_one_line(tmp_path: Path, make, extra, pattern) -> None:  # type: ignore[no-untyped-def]
+    import re
+
+    path = make(tmp_path)
+    code, out, err = _run(path, *extra)
+    assert code == 2, (out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tagloc: error: "), err
+    assert re.search(pattern, lines[0]), lines[0]
+    assert "Traceback" not in err and out == ""
+
+
+def test_console_script_bad_log_no_traceback(tmp_path: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "tagloc_cli", "inspect", str(_truncated(tmp_path))],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
+    assert "cut.bag" in res.stderr and "rosbag reindex" in res.stderr

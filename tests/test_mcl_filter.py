@@ -1,0 +1,161 @@
+"""Filter core: systematic resampling, KLD count, recovery, clusters, injection, determinism."""
+
+import ast
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+from tagloc_cli.mcl import kld, resample
+from tagloc_cli.mcl.cluster import cluster_labels
+from tagloc_cli.mcl.filter import ParticleFilter
+from tagloc_cli.mcl.kld import bin_keys, kld_cut, kld_limit
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.resample import systematic_counts
+
+
+def _sampler(n, rng):
+    return np.column_stack([rng.uniform(-10, 10, n), rng.uniform(-10, 10, n),
+                            rng.uniform(-np.pi, np.pi, n)])
+
+
+def test_systematic_resampling_is_unbiased_and_low_variance():
+    rng = np.random.default_rng(0)
+    w = rng.random(50) ** 3
+    w /= w.sum()
+    n = 1000
+    counts = np.array([systematic_counts(w, n, rng) for _ in range(400)])
+    assert np.all(counts.sum(axis=1) == n)
+    np.testing.assert_allclose(counts.mean(axis=0), n * w, atol=0.1)
+    # systematic: every particle gets floor or ceil of its expected count
+    assert np.all(counts >= np.floor(n * w) - 1e-9) and np.all(counts <= np.ceil(n * w) + 1e-9)
+
+
+def test_resampling_code_has_no_python_loop():
+    for fn in (resample.systematic_counts, resample.systematic_resample, kld.kld_cut, kld.kld_limit):
+        tree = ast.parse(inspect.getsource(fn))
+        assert not any(isinstance(node, (ast.For, ast.While)) for node in ast.walk(tree)), fn
+
+
+def nav2_resample_limit(k, err, z, nmin, nmax):
+    if k <= 1:
+        return nmax
+    b = 2 / (9 * (k - 1))
+    x = 1 - b + math.sqrt(b) * z
+    n = math.ceil((k - 1) / (2 * err) * x**3)
+    return min(max(n, nmin), nmax)
+
+
+def test_kld_limit_and_cut_match_nav2_loop():
+    for k in (0, 1, 2, 5, 30, 400, 5000):
+        assert kld_limit(k, 0.05, 0.99, 500, 2000) == nav2_resample_limit(k, 0.05, 0.99, 500, 2000)
+    rng = np.random.default_rng(1)
+    for spread in (0.2, 2.0, 8.0):
+        poses = rng.normal(0, spread, (3000, 3))
+        keys = bin_keys(poses, 0.5, math.radians(10))
+        seen, n_loop = set(), len(keys)
+        for i, key in enumerate(keys):  # pf_update_resample's stopping rule, one draw at a time
+            seen.add(int(key))
+            if i + 1 > nav2_resample_limit(len(seen), 0.05, 0.99, 100, 3000):
+                n_loop = i + 1
+                break
+        assert kld_cut(keys, 0.05, 0.99, 100, 3000) == n_loop
+
+
+def test_kld_count_in_bounds_and_grows_with_spread():
+    params = AmclParams.from_mapping({"min_particles": 200, "max_particles": 5000})
+    counts = []
+    for spread in (0.05, 0.5, 3.0):
+        f = ParticleFilter(params, np.random.default_rng(2), _sampler)
+        f.init_gaussian([0, 0, 0], np.diag([spread**2, spread**2, (spread / 3) ** 2]))
+        f.resample()
+        assert params.min_particles <= f.n <= params.max_particles
+        counts.append(f.n)
+    # nav2's loop stops once the count *exceeds* the bound: min_particles + 1
+    assert counts[0] == params.min_particles + 1
+    assert counts[0] < counts[1] < counts[2]
+
+
+def test_recovery_averages_and_random_injection():
+    params = AmclParams.from_mapping({"recovery_alpha_slow": 0.1, "recovery_alpha_fast": 0.5,
+                                      "min_particles": 1000, "max_particles": 1000})
+    f = ParticleFilter(params, np.random.default_rng(3), _sampler)
+    f.init_gaussian([0, 0, 0], np.eye(3) * 0.01)
+    assert f.w_diff == 0.0
+    f.update(np.full(f.n, math.log(0.8)))  # first update sets both to w_avg = sum(w p) / N
+    w_avg1 = 0.8 / f.n
+    assert math.exp(f.log_w_slow) == pytest.approx(w_avg1)
+    assert math.exp(f.log_w_fast) == pytest.approx(w_avg1)
+    f.update(np.full(f.n, math.log(0.2)))
+    w_avg2 = 0.2 / f.n
+    slow = w_avg1 + 0.1 * (w_avg2 - w_avg1)
+    fast = w_avg1 + 0.5 * (w_avg2 - w_avg1)
+    assert math.exp(f.log_w_slow) == pytest.approx(slow)
+    assert math.exp(f.log_w_fast) == pytest.approx(fast)
+    assert f.w_diff == pytest.approx(1 - fast / slow)
+    f.resample()
+    expected = (1 - fast / slow) * 1000
+    assert abs(f.last_n_random - expected) < 5 * math.sqrt(expected)
+    assert f.log_w_slow == -math.inf and f.log_w_fast == -math.inf  # nav2 resets after injecting
+
+
+def test_update_with_no_finite_likelihood_resets_to_uniform():
+    f = ParticleFilter(AmclParams(), np.random.default_rng(0))
+    f.init_gaussian([0, 0, 0], np.eye(3))
+    assert not f.update(np.full(f.n, -np.inf))
+    np.testing.assert_allclose(f.weights, 1.0 / f.n)
+
+
+def test_estimate_picks_the_heavier_cluster_and_wraps_yaw():
+    rng = np.random.default_rng(4)
+    params = AmclParams()
+    f = ParticleFilter(params, rng)
+    a = np.column_stack([rng.normal(2, 0.05, 300), rng.normal(1, 0.05, 300),
+                         np.pi + rng.normal(0, 0.05, 300)])  # yaw straddles +-pi
+    b = np.column_stack([rng.normal(-3, 0.05, 300), rng.normal(4, 0.05, 300), rng.normal(0, 0.05, 300)])
+    lw = np.concatenate([np.full(300, math.log(2.0)), np.zeros(300)])
+    f.set_particles(np.vstack([a, b]), lw)
+    est = f.estimate()
+    assert est.n_clusters == 2
+    assert est.cluster_weight == pytest.approx(2 / 3)
+    assert est.pose[:2] == pytest.approx([2, 1], abs=0.02)
+    assert abs(math.remainder(est.pose[2] - math.pi, 2 * math.pi)) < 0.02
+    assert est.cluster_cov[2, 2] == pytest.approx(0.05**2, rel=0.3)
+    assert est.cov[0, 0] > 1.0  # the whole set (nav2's published covariance) spans both clouds
+    labels, n = cluster_labels(a, 0.5, math.radians(10))
+    assert n == 1 and np.all(labels == 0)
+
+
+def test_inject_replaces_the_lowest_weights():
+    f = ParticleFilter(AmclParams(), np.random.default_rng(5))
+    f.set_particles(np.zeros((10, 3)), np.arange(10.0))
+    slots = f.inject(np.ones((3, 3)))
+    assert sorted(slots.tolist()) == [0, 1, 2]
+    assert np.allclose(f.poses[:3], 1.0)
+    assert f.weights.sum() == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        f.inject(np.zeros((11, 3)))
+
+
+def test_same_seed_same_particles():
+    def run(seed):
+        params = AmclParams.from_mapping({"recovery_alpha_slow": 0.01, "recovery_alpha_fast": 0.3})
+        f = ParticleFilter(params, np.random.default_rng(seed), _sampler)
+        f.init_gaussian([1, 2, 0.5], np.diag([0.5, 0.5, 0.2]))
+        for i in range(3):
+            f.update(-((f.poses[:, 0] - 1) ** 2) * (i + 1))
+            f.resample()
+        return f.poses.copy(), f.log_weights.copy()
+    a, b, c = run(11), run(11), run(12)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_selective_resampling_skips_when_neff_is_high():
+    params = AmclParams.from_mapping({"selective_resampling": True})
+    f = ParticleFilter(params, np.random.default_rng(6))
+    f.init_gaussian([0, 0, 0], np.eye(3) * 0.1)
+    assert not f.resample()  # uniform weights: n_eff == N
+    f.update(np.where(np.arange(f.n) < 10, 0.0, -50.0))
+    assert f.n_eff < f.n / 2 and f.resample()

@@ -1,0 +1,269 @@
+"""Laser models against loop-based references of nav2's formulas; the ray caster against a
+cell-by-cell Bresenham walk written from map_range.c's description."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tagloc_cli.errors import ParamError
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.laser import (
+    BeamModel,
+    LaserObservation,
+    LikelihoodFieldModel,
+    LikelihoodFieldProbModel,
+    prepare_scan,
+)
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.raycast import RangeCaster
+
+RES = 0.1
+
+
+def room(with_unknown=True):
+    """4 m x 3 m room (walls 100), a pillar, an unknown patch, an opening to unknown outside."""
+    g = np.full((34, 44), -1, dtype=np.int8)
+    g[2:32, 2:42] = 100
+    g[3:31, 3:41] = 0
+    g[12:16, 20:23] = 100  # pillar
+    if with_unknown:
+        g[25:28, 8:12] = -1  # unknown patch inside
+        g[31, 30:34] = 0  # a hole in the top wall: rays escape to the unknown ring / edge
+        g[32:34, 30:34] = 0
+    return OccupancyMap(grid=g, resolution_m=RES, origin=np.array([-0.3, -0.2, 0.0]))
+
+
+def ref_range(m, x, y, angle, max_range):
+    """Bresenham from the origin cell to the cell at max_range, one cell past it, as map_range.c."""
+    res = m.resolution_m
+    g = m.world_to_grid(np.array([x, y]))
+    x0, y0 = math.floor(g[0]), math.floor(g[1])
+    e = m.world_to_grid(np.array([x + max_range * math.cos(angle), y + max_range * math.sin(angle)]))
+    x1, y1 = math.floor(e[0]), math.floor(e[1])
+    steep = abs(y1 - y0) > abs(x1 - x0)
+    if steep:
+        x0, y0, x1, y1 = y0, x0, y1, x1
+    dx, dy = abs(x1 - x0), abs(y1 - y0)
+    xs = 1 if x0 < x1 else -1
+    ys = 1 if y0 < y1 else -1
+
+    def blocked(a, b):
+        cx, cy = (b, a) if steep else (a, b)
+        return not (0 <= cx < m.cols and 0 <= cy < m.rows) or m.grid[cy, cx] != 0
+
+    xx, yy, err = x0, y0, 0
+    if blocked(xx, yy):
+        return 0.0
+    while xx != x1 + xs:
+        xx += xs
+        err += dy
+        if 2 * err >= dx:
+            yy += ys
+            err -= dx
+        if blocked(xx, yy):
+            return math.hypot(xx - x0, yy - y0) * res
+    return max_range
+
+
+def test_raycaster_equals_bresenham_walk():
+    m = room()
+    rc = RangeCaster(m)
+    rng = np.random.default_rng(0)
+    n = 1500
+    xy = np.column_stack([rng.uniform(-0.6, 4.5, n), rng.uniform(-0.5, 3.5, n)])
+    free = m.free_cells_world()
+    xy[: n // 2] = free[rng.integers(0, len(free), n // 2)] + rng.uniform(-0.05, 0.05, (n // 2, 2))
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    yaw[:200] = rng.integers(0, 8, 200) * np.pi / 4  # axis-aligned and diagonal rays
+    for max_range in (0.35, 1.7, 8.0):
+        got = rc.cast(xy, yaw, np.array([0.0, 1.3]), max_range)
+        for i in range(n):
+            for j, b in enumerate((0.0, 1.3)):
+                assert got[i, j] == pytest.approx(ref_range(m, xy[i, 0], xy[i, 1], yaw[i] + b,
+                                                            max_range), abs=1e-9), (i, j)
+
+
+def test_raycaster_on_a_rotated_map():
+    base = room()
+    m = OccupancyMap(grid=base.grid, resolution_m=RES, origin=np.array([1.0, -2.0, 0.7]))
+    rc = RangeCaster(m)
+    rng = np.random.default_rng(5)
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), 300)]
+    yaw = rng.uniform(-np.pi, np.pi, 300)
+    got = rc.cast(xy, yaw, np.array([0.0]), 6.0)[:, 0]
+    want = [ref_range(m, *xy[i], yaw[i], 6.0) for i in range(300)]
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def _scan(ranges, angles, **kw):
+    return LaserObservation(np.asarray(ranges, float), np.asarray(angles, float), **kw)
+
+
+def ref_lf(m, params, poses, scan, prob=False):
+    """nav2 likelihood_field / likelihood_field_prob sensorFunction, one particle at a time."""
+    prep = prepare_scan(scan, params, "ceil" if prob else "floor")
+    dist = m.distance_field_m(params.laser_likelihood_max_dist)
+    denom = 2 * params.sigma_hit**2
+    out = []
+    for x, y, yaw in poses:
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx = x + c * prep.offset_xy[0] - s * prep.offset_xy[1]
+        ly = y + s * prep.offset_xy[0] + c * prep.offset_xy[1]
+        p, logp = 1.0, 0.0
+        for r, b in zip(prep.ranges_m, prep.bearings_rad, strict=True):
+            if r >= prep.range_max_m or r != r:
+                continue
+            hx, hy = lx + r * math.cos(yaw + b), ly + r * math.sin(yaw + b)
+            col, row = m.world_to_cell(np.array([hx, hy]))
+            z = (dist[row, col] if 0 <= col < m.cols and 0 <= row < m.rows
+                 else params.laser_likelihood_max_dist)
+            pz = params.z_hit * math.exp(-z * z / denom) + params.z_rand / prep.range_max_m
+            p += pz**3
+            logp += math.log(pz)
+        out.append(logp if prob else math.log(p))
+    return np.array(out)
+
+
+def ref_beam(m, params, poses, scan):
+    prep = prepare_scan(scan, params, "floor")
+    out = []
+    for x, y, yaw in poses:
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx = x + c * prep.offset_xy[0] - s * prep.offset_xy[1]
+        ly = y + s * prep.offset_xy[0] + c * prep.offset_xy[1]
+        p = 1.0
+        for r, b in zip(prep.ranges_m, prep.bearings_rad, strict=True):
+            if r != r:
+                continue
+            mr = ref_range(m, lx, ly, yaw + b, prep.range_max_m)
+            z = r - mr
+            pz = params.z_hit * math.exp(-z * z / (2 * params.sigma_hit**2))
+            if z < 0:
+                pz += params.z_short * params.lambda_short * math.exp(-params.lambda_short * r)
+            if r == prep.range_max_m:
+                pz += params.z_max
+            if r < prep.range_max_m:
+                pz += params.z_rand / prep.range_max_m
+            p += pz**3
+        out.append(math.log(p))
+    return np.array(out)
+
+
+def _setup(n=40, seed=1):
+    m = room()
+    rng = np.random.default_rng(seed)
+    truth = np.array([1.1, 0.9, 0.4])
+    poses = truth + rng.normal(0, [0.3, 0.3, 0.3], (n, 3))
+    poses[0] = truth
+    angles = np.linspace(-2.5, 2.5, 181)
+    laser = np.array([0.1, 0.05, 0.2])
+    origin = truth[:2] + np.array([math.cos(truth[2]) * 0.1 - math.sin(truth[2]) * 0.05,
+                                   math.sin(truth[2]) * 0.1 + math.cos(truth[2]) * 0.05])
+    rc = RangeCaster(m)
+    ranges = rc.cast(origin[None], np.array([truth[2] + laser[2]]), angles, 3.5)[0]
+    ranges = ranges + rng.normal(0, 0.01, ranges.size)
+    ranges[5] = np.nan
+    ranges[17] = np.inf
+    ranges[29] = 0.01  # below range_min: becomes range_max (nav2)
+    scan = _scan(ranges, angles, laser_pose_in_base=laser, range_min_m=0.05, range_max_m=3.5)
+    return m, poses, scan
+
+
+def _normalized(ll):
+    w = np.exp(ll - ll.max())
+    return w / w.sum()
+
+
+@pytest.mark.parametrize("kind", ["likelihood_field", "likelihood_field_prob", "beam"])
+def test_models_match_reference_and_prefer_the_true_pose(kind):
+    m, poses, scan = _setup()
+    params = AmclParams.from_mapping({"laser_model_type": kind, "max_beams": 30})
+    if kind == "beam":
+        got = BeamModel(params, m).log_likelihood(poses, scan)
+        want = ref_beam(m, params, poses, scan)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    else:
+        prob = kind == "likelihood_field_prob"
+        model = LikelihoodFieldProbModel(params, m) if prob else LikelihoodFieldModel(params, m)
+        got = model.log_likelihood(poses, scan)
+        want = ref_lf(m, params, poses, scan, prob=prob)
+        # the field is float32 as nav2's occ_dist; sums in float64
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(_normalized(got), _normalized(want), rtol=1e-4, atol=1e-9)
+    assert np.argmax(got) == 0  # the true pose wins
+    shifted = poses[0] + np.array([[0.3, 0, 0], [0, -0.3, 0], [0, 0, 0.3]])
+    if kind == "beam":
+        sh = BeamModel(params, m).log_likelihood(shifted, scan)
+    else:
+        sh = model.log_likelihood(shifted, scan)
+    assert np.all(got[0] > sh)
+
+
+def test_range_rules_and_subsampling():
+    params = AmclParams.from_mapping({"laser_max_range": 2.0, "laser_min_range": 0.3, "max_beams": 5})
+    scan = _scan([0.1, 0.2, 0.5, 3.0, np.nan, 1.0, 1.5, 0.25, 1.9], np.arange(9) * 0.1,
+                 range_min_m=0.05, range_max_m=10.0)
+    prep = prepare_scan(scan, params, "floor")  # step (9 - 1) / (5 - 1) = 2: beams 0 2 4 6 8
+    assert prep.range_max_m == 2.0
+    np.testing.assert_allclose(prep.bearings_rad, [0.0, 0.2, 0.4, 0.6, 0.8])
+    np.testing.assert_array_equal(prep.ranges_m[[0, 1, 3, 4]], [2.0, 0.5, 1.5, 1.9])
+    assert np.isnan(prep.ranges_m[2])
+    prep = prepare_scan(scan, params, "ceil")  # step ceil(9 / 5) = 2 too; with 11 beams: 3
+    assert prep.ranges_m.size == 5
+    assert prepare_scan(_scan(np.ones(11), np.arange(11.0)), params, "ceil").ranges_m.size == 4
+
+
+def test_unusable_scans_return_none():
+    m = room()
+    poses = np.array([[1.0, 1.0, 0.0]])
+    nan_scan = _scan(np.full(10, np.nan), np.linspace(-1, 1, 10), range_max_m=4.0)
+    inf_scan = _scan(np.full(10, np.inf), np.linspace(-1, 1, 10), range_max_m=4.0)
+    for kind in ("likelihood_field", "likelihood_field_prob", "beam"):
+        params = AmclParams.from_mapping({"laser_model_type": kind})
+        model = (BeamModel(params, m) if kind == "beam" else
+                 LikelihoodFieldProbModel(params, m) if kind == "likelihood_field_prob"
+                 else LikelihoodFieldModel(params, m))
+        assert model.log_likelihood(poses, nan_scan) is None
+        if kind != "beam":  # all beyond range_max: the likelihood field skips them all
+            assert model.log_likelihood(poses, inf_scan) is None
+
+
+def test_beam_skipping_drops_beams_most_particles_disagree_with():
+    m = room(with_unknown=False)
+    rng = np.random.default_rng(4)
+    truth = np.array([1.0, 2.0, 0.0])
+    poses = truth + rng.normal(0, [0.02, 0.02, 0.01], (200, 3))
+    angles = np.linspace(-1.5, 1.5, 40)
+    ranges = RangeCaster(m).cast(truth[None, :2], np.array([0.0]), angles, 5.0)[0]
+    person = slice(17, 23)
+    ranges[person] = 0.5  # a person in front of the laser: short readings, far from any wall
+    scan = _scan(ranges, angles, range_max_m=5.0)
+    params = AmclParams.from_mapping({"laser_model_type": "likelihood_field_prob",
+                                      "do_beamskip": True, "max_beams": 40})
+    model = LikelihoodFieldProbModel(params, m)
+    skipped = model.log_likelihood(poses, scan, converged=True)
+    mask = model.last_beam_mask
+    assert not mask[person].any() and mask[:17].all() and mask[23:].all()
+    full = model.log_likelihood(poses, scan, converged=False)
+    assert model.last_beam_mask.all()
+    assert np.all(skipped > full)  # the disagreeing beams no longer penalize
+    # too many disagreeing beams: nav2 falls back to integrating all of them
+    bad = ranges.copy()
+    bad[:38] = 0.5
+    model.log_likelihood(poses, _scan(bad, angles, range_max_m=5.0), converged=True)
+    assert model.last_beam_mask.all()
+
+
+def test_infinite_range_max():
+    m = room()
+    poses = np.array([[1.0, 1.0, 0.0], [1.5, 1.2, 0.3]])
+    scan = _scan(np.full(10, 1.0), np.linspace(-1, 1, 10), range_max_m=np.inf)
+    params = AmclParams.from_mapping({"laser_max_range": -1.0})
+    ll = LikelihoodFieldModel(params, m).log_likelihood(poses, scan)
+    assert ll is not None and np.all(np.isfinite(ll))
+    with pytest.raises(ParamError, match="laser_max_range"):
+        BeamModel(params, m).log_likelihood(poses, scan)
+    # the default laser_max_range (100 m) caps it, as nav2
+    assert np.all(np.isfinite(BeamModel(AmclParams(), m).log_likelihood(poses, scan)))

@@ -1,0 +1,237 @@
+"""tagloc replay: end to end on short simulated logs, determinism, bad input, messy data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tagloc_cli.cli.app import app
+from tagloc_cli.logs import LogWriter, build
+from tagloc_cli.maps import OccupancyMap, save_map
+from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
+from tagloc_cli.replay_support import OdomHistory
+from tagloc_cli.sim.config import SimConfig
+from tagloc_cli.sim.run import simulate, write_world_maps
+from tagloc_cli.trajectory import read_tum
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    """35 s of the corridor world (camera at 5 Hz), its map and its tag map."""
+    d = tmp_path_factory.mktemp("corridor")
+    cfg = SimConfig(world="corridor", seed=7, format="ros2-mcap", speed_mps=0.6, duration_s=35.0)
+    cfg.laser.range_max_m = 5.0
+    cfg.camera.rate_hz = 5.0
+    simulate(cfg, d / "log")
+    write_world_maps("corridor", d)
+    return d
+
+
+def _gt_error(run_dir: Path, log: Path) -> float:
+    from tagloc_cli.evaluation import evaluate_runs
+
+    res = evaluate_runs([run_dir])
+    return float(res.runs[0].metrics.position_m.mean)
+
+
+def _replay(args, expect=0):
+    res = runner.invoke(app, ["replay", *args, "--quiet"])
+    assert res.exit_code == expect, (res.exit_code, res.output)
+    return res
+
+
+def test_replay_amcl_writes_the_run_folder(corridor, tmp_path):
+    out = tmp_path / "run"
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out", str(out)])
+    for name in ("trajectory.tum", "trajectory.csv", "odometry.tum", "run.json"):
+        assert (out / name).is_file(), name
+    traj = read_tum(out / "trajectory.tum")
+    info = json.loads((out / "run.json").read_text())
+    assert info["mode"] == "amcl" and info["seed"] == 0
+    assert info["counts"]["updates"] == len(traj.stamps_ns) > 10
+    assert info["counts"]["scans"] >= 300
+    assert info["topics"]["scan"] == "/scan" and info["laser_range_m"] == 5.0
+    assert info["params"]["max_particles"] == 2000  # nav2 default recorded
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert rows[0].startswith("stamp_ns,x_m,y_m,yaw_rad,cov_xx")
+    assert len(rows) == len(traj.stamps_ns) + 1
+    assert np.all(np.diff(traj.stamps_ns) > 0)
+    # tracking from the first ground-truth pose keeps the error bounded on this short run
+    assert _gt_error(out, corridor / "log") < 1.0
+
+
+def test_same_seed_same_trajectory_bit_for_bit(corridor):
+    def run(seed):
+        cfg = ReplayConfig(corridor / "log", corridor / "corridor.yaml", seed=seed,
+                           initial=InitialPose.parse("gt"))
+        r = run_replay(cfg)
+        return r.poses(), np.array([x.n_particles for x in r.records])
+
+    a, na = run(3)
+    b, nb = run(3)
+    c, _ = run(4)
+    assert a.tobytes() == b.tobytes() and np.array_equal(na, nb)
+    assert a.shape != c.shape or a.tobytes() != c.tobytes()
+
+
+def test_fused_beats_amcl_in_the_corridor(corridor, tmp_path):
+    log = str(corridor / "log")
+    m = str(corridor / "corridor.yaml")
+    _replay([log, "--map", m, "--out", str(tmp_path / "a"), "--seed", "1"])
+    _replay([log, "--map", m, "--out", str(tmp_path / "f"), "--seed", "1", "--mode", "fused",
+             "--tags", str(corridor / "corridor_tags.yaml"), "--mcap-out"])
+    info = json.loads((tmp_path / "f" / "run.json").read_text())
+    assert info["fusion_stats"]["fixes_accepted"] > 0
+    csv = (tmp_path / "f" / "trajectory.csv").read_text().splitlines()[1:]
+    assert any(r.split(",")[11] != "0" for r in csv)  # n_tags column used
+    assert (tmp_path / "f" / "run.mcap").stat().st_size > 0
+    e_amcl = _gt_error(tmp_path / "a", corridor / "log")
+    e_fused = _gt_error(tmp_path / "f", corridor / "log")
+    assert e_fused < e_amcl
+
+
+@pytest.mark.parametrize("update", ["weight", "hybrid"])
+def test_gated_tag_updates_run(corridor, tmp_path, update):
+    out = tmp_path / update
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out", str(out),
+             "--mode", "fused", "--tags", str(corridor / "corridor_tags.yaml"), "--tag-update", update])
+    info = json.loads((out / "run.json").read_text())
+    assert info["fusion"]["tag_update"] == update
+    assert info["counts"].get("fixes_weighted", 0) > 0
+
+
+def test_nav2_params_file_read_unchanged(corridor, tmp_path):
+    p = tmp_path / "nav2.yaml"
+    p.write_text("amcl:\n  ros__parameters:\n    use_sim_time: true\n    base_frame_id: base_link\n"
+                 "    max_particles: 900\n    min_particles: 300\n    alpha1: 0.1\n")
+    out = tmp_path / "run"
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out", str(out),
+             "--params", str(p), "--alpha2", "0.05"])
+    params = json.loads((out / "run.json").read_text())["params"]
+    assert params["max_particles"] == 900 and params["alpha1"] == 0.1 and params["alpha2"] == 0.05
+
+
+def _one_line_error(res, *needles):
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in res.output, res.output
+    for n in needles:
+        assert n in err[0], err[0]
+
+
+def test_bad_input(corridor, tmp_path):
+    log, m = str(corridor / "log"), str(corridor / "corridor.yaml")
+    r = runner.invoke(app, ["replay", str(tmp_path / "nope.bag"), "--map", m, "--out", str(tmp_path / "o")])
+    _one_line_error(r, "nope.bag", "does not exist")
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "o"), "--mode", "fused"])
+    _one_line_error(r, "--tags")
+    bad = tmp_path / "tags.yaml"
+    bad.write_text("tags: [\n")
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "o"), "--mode", "fused",
+                            "--tags", str(bad)])
+    _one_line_error(r, "tags.yaml", "YAML")
+    p = tmp_path / "p.yaml"
+    p.write_text("alpha_1: 0.3\n")
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "o"), "--params", str(p)])
+    _one_line_error(r, "alpha_1", "alpha1")
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "o"), "--initial-pose", "1,2"])
+    _one_line_error(r, "--initial-pose")
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "o"), "--scan-topic", "/nope"])
+    _one_line_error(r, "/nope")
+    (tmp_path / "exists").mkdir()
+    r = runner.invoke(app, ["replay", log, "--map", m, "--out", str(tmp_path / "exists")])
+    _one_line_error(r, "exists", "--force")
+    assert not (tmp_path / "o").exists()
+
+
+def _room_map(tmp_path):
+    g = np.zeros((80, 80), np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    save_map(OccupancyMap(g, 0.05, np.array([0.0, 0.0, 0.0])), tmp_path / "room.yaml")
+    return tmp_path / "room.yaml"
+
+
+def _messy_log(path, *, with_odom=True, with_tf=True):
+    """A robot in a 4 m room: scans with NaN/inf beams, an all-NaN scan, an odometry jump,
+    a burst of scans with equal stamps, odometry starting after the first scans."""
+    t0 = 1_700_000_000_000_000_000
+    with LogWriter(path, "ros1") as w:
+        s = w.store
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        if with_odom:
+            w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        if with_tf:
+            w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+            w.write("/tf_static", t0, build.tf_message(s, [(t0, "base_link", "laser", (0.1, 0, 0.2),
+                                                             (0, 0, 0, 1))]))
+        angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
+        for i in range(120):
+            t = t0 + i * 50_000_000
+            x = 1.0 + 0.01 * i
+            if with_odom and i >= 4:
+                ox = x + (5.0 if i >= 80 else 0.0)  # a 5 m odometry jump at i = 80
+                w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (ox, 2.0, 0.0)))
+            if i % 2 == 0:
+                lx = x + 0.1
+                # distance to the walls of the square room along each beam
+                c, sn = np.cos(angles), np.sin(angles)
+                with np.errstate(divide="ignore"):
+                    tx = np.where(c > 0, (3.95 - lx) / c, np.where(c < 0, (0.05 - lx) / c, np.inf))
+                    ty = np.where(sn > 0, (3.95 - 2.0) / sn, np.where(sn < 0, (0.05 - 2.0) / sn, np.inf))
+                r = np.minimum(tx, ty)
+                r[::7] = np.nan
+                r[::11] = np.inf
+                if i == 40:
+                    r[:] = np.nan
+                stamp = t if i != 62 else t - 100_000_000  # equal to the previous scan's stamp
+                w.write("/scan", t, build.laser_scan(s, stamp, "laser", -np.pi, 2 * np.pi / 180, r, 0.05, 8.0))
+
+
+def test_messy_log_is_handled_not_crashed(tmp_path):
+    m = _room_map(tmp_path)
+    _messy_log(tmp_path / "messy.bag")
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["replay", str(tmp_path / "messy.bag"), "--map", str(m), "--out", str(out),
+                              "--initial-pose", "1.0,2.0,0.0", "--update-min-d", "0.02", "--quiet"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((out / "run.json").read_text())
+    counts = info["counts"]
+    assert counts["scan_all_invalid"] == 1
+    assert counts["odom_jump"] == 1
+    assert counts["scan_backwards"] >= 1
+    assert counts["updates"] > 5
+    assert any("jumped" in w for w in info["warnings"])
+    est = read_tum(out / "trajectory.tum")
+    # the jump was a reset, not motion: the estimate stays in the room
+    assert np.all(est.poses[:, 0] < 4.0)
+
+
+def test_missing_odometry_or_tf_is_a_clear_error(tmp_path):
+    m = _room_map(tmp_path)
+    _messy_log(tmp_path / "no_odom.bag", with_odom=False)
+    r = runner.invoke(app, ["replay", str(tmp_path / "no_odom.bag"), "--map", str(m), "--out",
+                            str(tmp_path / "o"), "--initial-pose", "1,2,0"])
+    _one_line_error(r, "odom")
+    _messy_log(tmp_path / "no_tf.bag", with_tf=False)
+    r = runner.invoke(app, ["replay", str(tmp_path / "no_tf.bag"), "--map", str(m), "--out",
+                            str(tmp_path / "o"), "--initial-pose", "1,2,0"])
+    _one_line_error(r, "laser")
+
+
+def test_odom_history_interpolates_and_refuses_gaps():
+    h = OdomHistory()
+    h.push(0, np.array([0.0, 0.0, 3.0]))
+    h.push(100, np.array([1.0, 2.0, -3.0]))
+    h.push(100, np.array([1.0, 2.0, -3.0]))  # burst with an equal stamp: kept once
+    mid = h.at(50, 1000)
+    assert mid is not None
+    np.testing.assert_allclose(mid[:2], [0.5, 1.0])
+    assert abs(abs(mid[2]) - np.pi) < 1e-9  # shortest arc across ±pi
+    assert h.at(150, 1000) is None
+    assert h.at(50, 10) is None  # a gap longer than allowed
