@@ -181,7 +181,8 @@ def test_models_match_reference_and_prefer_the_true_pose(kind):
     m, poses, scan = _setup()
     params = AmclParams.from_mapping({"laser_model_type": kind, "max_beams": 30})
     if kind == "beam":
-        got = BeamModel(params, m).log_likelihood(poses, scan)
+        model = BeamModel(params, m)
+        got = model.log_likelihood(poses, scan)
         want = ref_beam(m, params, poses, scan)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     else:
@@ -194,10 +195,7 @@ def test_models_match_reference_and_prefer_the_true_pose(kind):
     np.testing.assert_allclose(_normalized(got), _normalized(want), rtol=1e-4, atol=1e-9)
     assert np.argmax(got) == 0  # the true pose wins
     shifted = poses[0] + np.array([[0.3, 0, 0], [0, -0.3, 0], [0, 0, 0.3]])
-    if kind == "beam":
-        sh = BeamModel(params, m).log_likelihood(shifted, scan)
-    else:
-        sh = model.log_likelihood(shifted, scan)
+    sh = model.log_likelihood(shifted, scan)
     assert np.all(got[0] > sh)
 
 
@@ -267,3 +265,25 @@ def test_infinite_range_max():
         BeamModel(params, m).log_likelihood(poses, scan)
     # the default laser_max_range (100 m) caps it, as nav2
     assert np.all(np.isfinite(BeamModel(AmclParams(), m).log_likelihood(poses, scan)))
+
+
+def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):
+    from tagloc_cli.mcl import raycast
+
+    m = room()
+    rng = np.random.default_rng(9)
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), 400)]
+    yaw = rng.uniform(-np.pi, np.pi, 400)
+    bearings = np.linspace(-2, 2, 7)
+    limit = rng.uniform(0.2, 3.0, 7)
+    want = RangeCaster(m).cast(xy, yaw, bearings, 4.0, limit)
+    monkeypatch.setattr(raycast, "_BLOCK_RAYS", 50)
+    monkeypatch.setattr(raycast, "_SETUP_CHUNK", 20)
+    got = RangeCaster(m).cast(xy, yaw, bearings, 4.0, limit)
+    np.testing.assert_array_equal(got, want)
+    # truncated rays report max_range only beyond their limit; shorter hits are exact
+    full = RangeCaster(m).cast(xy, yaw, bearings, 4.0)
+    short = full <= limit[None, :]
+    np.testing.assert_array_equal(got[short], full[short])
+    assert np.all(got[~short] >= np.minimum(full[~short], 4.0))

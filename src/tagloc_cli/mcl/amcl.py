@@ -99,6 +99,11 @@ class Amcl:
         self.filter.init_gaussian(mean, cov)
         self._restart()
 
+    def initialize_from_params(self) -> None:
+        """nav2 at start-up: a Gaussian at ``initial_pose`` (0, 0, 0 unless set) with the
+        initial covariance (initParticleFilter / set_initial_pose)."""
+        self.initialize_gaussian(np.asarray(self.params.initial_pose, dtype=np.float64))
+
     def initialize_global(self) -> None:
         """nav2's global localisation service: uniform over free space."""
         self.filter.init_uniform()

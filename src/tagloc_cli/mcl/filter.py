@@ -54,14 +54,14 @@ def _log_normalize(log_w: F64) -> tuple[F64, float]:
     return log_w - total, total
 
 
-def _moments(poses: F64, w: F64) -> tuple[F64, F64]:
+def _moments(poses: F64, w: F64, cos_yaw: F64, sin_yaw: F64) -> tuple[F64, F64]:
     """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale)."""
     total = float(w.sum())
     wn = w / total
     mx = float(wn @ poses[:, 0])
     my = float(wn @ poses[:, 1])
-    c = float(wn @ np.cos(poses[:, 2]))
-    s = float(wn @ np.sin(poses[:, 2]))
+    c = float(wn @ cos_yaw)
+    s = float(wn @ sin_yaw)
     cov = np.zeros((3, 3))
     dx = poses[:, 0] - mx
     dy = poses[:, 1] - my
@@ -266,9 +266,14 @@ class ParticleFilter:
         labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
         cw = np.bincount(labels, weights=w, minlength=n_clusters)
         best = int(np.argmax(cw))
-        sel = labels == best
-        pose, cluster_cov = _moments(self.poses[sel], w[sel])
-        _, cov = _moments(self.poses, w)
+        cy, sy = np.cos(self.poses[:, 2]), np.sin(self.poses[:, 2])
+        if n_clusters == 1:
+            pose, cov = _moments(self.poses, w, cy, sy)
+            cluster_cov = cov.copy()
+        else:
+            sel = labels == best
+            pose, cluster_cov = _moments(self.poses[sel], w[sel], cy[sel], sy[sel])
+            _, cov = _moments(self.poses, w, cy, sy)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=float(cw[best]), n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)

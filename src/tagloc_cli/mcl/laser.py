@@ -19,6 +19,10 @@ Scan preparation is nav2's (amcl_node.cpp ``updateFilter``): ``range_max`` becom
 ``min(scan range_max, laser_max_range)`` if ``laser_max_range > 0``; ``range_min`` becomes
 ``max(scan range_min, laser_min_range)`` if ``laser_min_range > 0``; readings ``<= range_min`` are
 set to ``range_max``. Beams are subsampled like each nav2 model (see ``_beam_indices``).
+
+DEPARTURE (all models): a point is in cell ``floor((x - origin) / resolution)`` (map_server's rule,
+tagloc's everywhere); nav2_amcl's ``MAP_GXWX`` rounds instead, i.e. its grid is shifted by half a
+cell. Weights therefore equal nav2's on the same cells, not always on the same points.
 """
 
 from __future__ import annotations
@@ -198,8 +202,12 @@ class LikelihoodFieldModel:
         beams = self.usable_beams(prep)
         if beams.size == 0 or not prep.range_max_m > 0:
             return None  # (an infinite range_max is fine here: z_rand / range_max = 0, as nav2)
-        idx = self._lookup.flat_indices(np.asarray(poses, dtype=np.float64), prep, beams)
-        total = self._cube_field(prep.range_max_m).take(idx).sum(axis=1, dtype=np.float64)
+        poses = np.asarray(poses, dtype=np.float64)
+        field_ = self._cube_field(prep.range_max_m)
+        total = np.empty(poses.shape[0])
+        for lo, hi in _chunks(poses.shape[0], beams.size):
+            idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
+            total[lo:hi] = field_.take(idx).sum(axis=1, dtype=np.float64)
         return np.log1p(total)
 
 
@@ -241,22 +249,40 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         if beams.size == 0 or not prep.range_max_m > 0:
             return None
         poses = np.asarray(poses, dtype=np.float64)
-        idx = self._lookup.flat_indices(poses, prep, beams)
-        logpz = self._log_field(prep.range_max_m).take(idx)
+        n = poses.shape[0]
+        use = np.ones(beams.size, dtype=bool)
         if self.params.do_beamskip:
             if converged is None:
                 converged = set_converged(poses, self.params.converged_dist_m)
             if converged:
-                self.last_beam_mask = beam_skip_mask(self._near.take(idx), self.params)
-                return logpz[:, self.last_beam_mask].sum(axis=1)
-        self.last_beam_mask = np.ones(beams.size, dtype=bool)
-        return logpz.sum(axis=1)
+                # first pass: how many particles see each beam end near an obstacle
+                near_count = np.zeros(beams.size, dtype=np.int64)
+                for lo, hi in _chunks(n, beams.size):
+                    idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
+                    near_count += self._near.take(idx).sum(axis=0)
+                use = beam_skip_mask(near_count, n, self.params)
+        self.last_beam_mask = use
+        field_ = self._log_field(prep.range_max_m)
+        kept = beams[use]
+        total = np.zeros(n)
+        if kept.size:
+            for lo, hi in _chunks(n, kept.size):
+                idx = self._lookup.flat_indices(poses[lo:hi], prep, kept)
+                total[lo:hi] = field_.take(idx).sum(axis=1)
+        return total
 
 
-def beam_skip_mask(near: NDArray[Any], params: AmclParams) -> NDArray[np.bool_]:
-    """Which beams to integrate, from the ``(N, B)`` "end point near an obstacle" table."""
-    n = near.shape[0]
-    frac = near.sum(axis=0) / float(n)
+def _chunks(n_particles: int, n_beams: int, rays: int = 16384) -> list[tuple[int, int]]:
+    """Particle ranges of about ``rays`` rays: the (N, B) temporaries stay small and in cache
+    (whole-set temporaries of 10^5 x 60 doubles made the update 5x slower per particle)."""
+    step = max(1, rays // max(1, n_beams))
+    return [(lo, min(n_particles, lo + step)) for lo in range(0, n_particles, step)]
+
+
+def beam_skip_mask(near_count: NDArray[Any], n_particles: int, params: AmclParams
+                   ) -> NDArray[np.bool_]:
+    """Which beams to integrate, from how many of ``n_particles`` see each end near an obstacle."""
+    frac = np.asarray(near_count, dtype=np.float64) / float(n_particles)
     use = frac > params.beam_skip_threshold
     skipped = int(np.count_nonzero(~use))
     if skipped >= use.size * params.beam_skip_error_threshold:
@@ -308,9 +334,8 @@ class BeamModel:
         expected = self.caster.cast(laser_origins(poses, prep.offset_xy), poses[:, 2],
                                     prep.bearings_rad[beams], rmax, limit)
         total = np.empty(poses.shape[0])
-        step = max(1, 16384 // obs.size)  # chunks: temporaries stay small and in cache
-        for lo in range(0, poses.shape[0], step):
-            total[lo:lo + step] = self.pz_cubed(obs, expected[lo:lo + step], rmax).sum(axis=1)
+        for lo, hi in _chunks(poses.shape[0], obs.size):
+            total[lo:hi] = self.pz_cubed(obs, expected[lo:hi], rmax).sum(axis=1)
         return np.log1p(total)
 
     def pz_cubed(self, obs: F64, expected: F64, rmax: float) -> F64:

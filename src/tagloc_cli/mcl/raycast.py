@@ -38,8 +38,10 @@ from tagloc_cli.maps import OccupancyMap
 CONE_QS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 # Fewer cones when the table would be too large (8 orientations x cells x one byte per cone).
 COARSE_QS = ((1, 2, 4, 8, 16, 64, 256), (1, 4, 16, 64, 256), (1, 4, 16), (1,))
-TABLE_BUDGET_BYTES = 256 * 2**20
+TABLE_BUDGET_BYTES = 128 * 2**20
 _SETUP_CHUNK = 16384
+_BLOCK_RAYS = 131072
+_COMPACT = 0.5  # compact the active rays once this fraction has finished
 _RAY_ARRAYS = ("base", "sn", "slope", "c", "kmax", "act", "k")
 _CAP = 255  # skips are stored as uint8; a capped skip is still a valid (shorter) skip
 
@@ -77,7 +79,10 @@ def _cone(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) -> NDArray
 
 
 class RangeCaster:
-    """Vectorized ``map_calc_range`` for one map. Build once per map (about 0.1 s per 10^5 cells)."""
+    """Vectorized ``map_calc_range`` for one map; build once per map (see the benchmark notes).
+
+    The table holds 8 bytes per cell and cone (at most TABLE_BUDGET_BYTES, fewer cones beyond).
+    """
 
     def __init__(self, occ_map: OccupancyMap) -> None:
         self.resolution_m = float(occ_map.resolution_m)
@@ -105,9 +110,13 @@ class RangeCaster:
         self.cone_qs = qs
         # floor(log2(1 / slope)) (0..64) -> column of the narrowest usable cone
         lg2 = np.log2(np.array(qs, dtype=np.float64))
-        self._cone_of_lg = np.array([int(np.flatnonzero(lg2 <= j)[-1]) for j in range(65)],
-                                    dtype=np.int64)
-        self._nc = len(qs)  # per cell: one cone skip per q
+        cone_of_lg = np.array([int(np.flatnonzero(lg2 <= j)[-1]) for j in range(65)],
+                              dtype=np.int64)
+        # layout: [orientation][cone][row][col], one byte per cell: a ray reads consecutive
+        # bytes along its row, and its cone is a fixed offset (cone index * plane)
+        self._plane = hp * wp
+        self._cone_offset_of_lg = cone_of_lg * self._plane
+        self._nc = len(qs)
         tables = []
         self._offsets = np.zeros(8, dtype=np.int64)
         self._row_stride = np.zeros(8, dtype=np.int64)  # flat step of one minor unit
@@ -123,12 +132,12 @@ class RangeCaster:
                 v = v.T
             v = np.ascontiguousarray(v)
             run = _row_run(v)
-            t = np.empty((*v.shape, self._nc), dtype=np.uint8)
+            t = np.empty((self._nc, *v.shape), dtype=np.uint8)
             for i, q in enumerate(qs):
-                t[..., i] = _cone(v, run, q)
+                t[i] = _cone(v, run, q)
             tables.append(t.ravel())
             self._offsets[code] = offset
-            self._row_stride[code] = v.shape[1] * self._nc
+            self._row_stride[code] = v.shape[1]
             offset += t.size
         self._table = np.concatenate(tables)
         # numpy's take converts indices to intp anyway
@@ -182,6 +191,21 @@ class RangeCaster:
         if limit_m is not None:
             klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 1.0,
                               2.0**30).astype(np.int32)
+        # Blocks of ~128k rays: bounded memory, and the passes' arrays stay in cache.
+        block = max(1, _BLOCK_RAYS // b)
+        for lo in range(0, ni, block):
+            hi = min(ni, lo + block)
+            out[pin[lo:hi]] = self._cast_block(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi],
+                                               rcb, rsb, klim, float(max_range_m))
+        return out
+
+    def _cast_block(self, g: NDArray[np.float64], x0: NDArray[np.float64],
+                    y0: NDArray[np.float64], gyaw: NDArray[np.float64], rcb: NDArray[np.float64],
+                    rsb: NDArray[np.float64], klim: NDArray[np.int32] | None, maxr: float
+                    ) -> NDArray[np.float64]:
+        """Ranges ``(ni, b)`` for particles whose start cells are free."""
+        ni, b = g.shape[0], rcb.shape[0]
+        res = self.resolution_m
         nb = ni * b
         ws = self._workspace(nb)
         # ray parameters, double-buffered for the compaction: start index (+ cone column), flat
@@ -190,14 +214,25 @@ class RangeCaster:
         alt = [ws[f"{name}1"] for name in _RAY_ARRAYS]
         base, sn, slope, c, kmax = (a[:nb].reshape(ni, b) for a in cur[:5])
         # in chunks of ~16k rays: the ~40 elementwise passes of the setup then run in cache
+        x0i = x0.astype(np.int64)
+        y0i = y0.astype(np.int64)
+        # flat start index of each particle in each of the 8 orientations
+        starts = np.empty((ni, 8), dtype=np.int64)
+        for oc in range(8):
+            steep, xneg, yneg = oc >> 2, (oc >> 1) & 1, oc & 1
+            u = (self._wp - 1 - x0i) if xneg else x0i
+            v = (self._hp - 1 - y0i) if yneg else y0i
+            if steep:
+                u, v = v, u
+            starts[:, oc] = self._offsets[oc] + v * self._row_stride[oc] + u
         step = max(1, _SETUP_CHUNK // b)
         for lo in range(0, ni, step):
             hi = min(ni, lo + step)
             self._setup_rays(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi], rcb, rsb, klim,
-                             base[lo:hi], sn[lo:hi], slope[lo:hi], c[lo:hi], kmax[lo:hi])
+                             starts[lo:hi], base[lo:hi], sn[lo:hi], slope[lo:hi], c[lo:hi],
+                             kmax[lo:hi])
         table = self._table
-        nc = self._nc
-        fbuf, nnbuf, idxbuf, idx2buf = ws["f"], ws["nn"], ws["idx"], ws["idx2"]
+        fbuf, nnbuf, idxbuf = ws["f"], ws["nn"], ws["idx"]
         skipbuf, knbuf, donebuf, d2buf = ws["skip"], ws["kn"], ws["done"], ws["d2"]
         cur[5][:nb] = ws["arange"][:nb]  # ray id
         m = nb
@@ -206,20 +241,18 @@ class RangeCaster:
         np.take(table, cur[0][:m], out=skipbuf[:m])
         np.minimum(skipbuf[:m], cur[4][:m], out=cur[6][:m])
         ranges = ws["ranges"][:nb]
-        maxr = float(max_range_m)
         # Every pass works in preallocated buffers: allocating ~1 MB temporaries per pass makes
         # the allocator map fresh pages each time, which cost as much as the arithmetic.
         while m:
             bs, sn_, sl, cc, km, act, k = (a[:m] for a in cur)
-            f, nn, idx, idx2 = fbuf[:m], nnbuf[:m], idxbuf[:m], idx2buf[:m]
+            f, nn, idx = fbuf[:m], nnbuf[:m], idxbuf[:m]
             skip, k_next, done, d2 = skipbuf[:m], knbuf[:m], donebuf[:m], d2buf[:m]
             np.multiply(k, sl, out=f)
             f += cc
             np.copyto(nn, f, casting="unsafe")  # truncation == floor: f > 0
-            np.multiply(k, nc, out=idx)
+            np.multiply(nn, sn_, out=idx)
             idx += bs
-            np.multiply(nn, sn_, out=idx2)
-            idx += idx2
+            idx += k
             np.take(table, idx, out=skip)
             # on a non-free cell skip == 0 and k stays at the hit
             np.add(k, skip, out=k_next)
@@ -231,7 +264,7 @@ class RangeCaster:
             # its result is recorded. (np.minimum, not np.where: several times faster.)
             np.minimum(k_next, km, out=k)
             n_done = int(np.count_nonzero(done))
-            if n_done * 4 > m or n_done == m:
+            if n_done > _COMPACT * m or n_done == m:
                 sel = np.flatnonzero(done)
                 kf = k.take(sel).astype(np.float64)
                 nf = nn.take(sel).astype(np.float64)
@@ -243,13 +276,13 @@ class RangeCaster:
                 if n_done == m:
                     break
                 np.logical_not(done, out=d2)
-                m2 = m - n_done
+                keep = np.flatnonzero(d2)
+                m2 = keep.size
                 for src, dst in zip(cur, alt, strict=True):
-                    np.compress(d2, src[:m], out=dst[:m2])
+                    np.take(src[:m], keep, out=dst[:m2])
                 cur, alt = alt, cur
                 m = m2
-        out[pin] = ranges.reshape(ni, b)
-        return out
+        return ranges.reshape(ni, b).copy()
 
     def _workspace(self, nb: int) -> dict[str, NDArray[Any]]:
         """Buffers for ``nb`` rays, kept between calls (grown when needed)."""
@@ -270,7 +303,6 @@ class RangeCaster:
             ws["f"] = np.empty(cap)
             ws["nn"] = np.empty(cap, dtype=np.int64)
             ws["idx"] = np.empty(cap, dtype=np.int64)
-            ws["idx2"] = np.empty(cap, dtype=np.int64)
             ws["skip"] = np.empty(cap, dtype=np.uint8)
             ws["kn"] = np.empty(cap, dtype=np.int32)
             ws["done"] = np.empty(cap, dtype=bool)
@@ -281,21 +313,11 @@ class RangeCaster:
     def _setup_rays(self, g: NDArray[np.float64], x0: NDArray[np.float64],
                     y0: NDArray[np.float64], gyaw: NDArray[np.float64], rcb: NDArray[np.float64],
                     rsb: NDArray[np.float64], klim: NDArray[np.int32] | None,
-                    base: NDArray[np.int64], sn: NDArray[np.int64], slope_out: NDArray[np.float64],
-                    c: NDArray[np.float64], kmax: NDArray[np.int32]) -> None:
+                    starts: NDArray[np.int64], base: NDArray[np.int64], sn: NDArray[np.int64],
+                    slope_out: NDArray[np.float64], c: NDArray[np.float64],
+                    kmax: NDArray[np.int32]) -> None:
         """Per-ray Bresenham parameters for a chunk of particles, written into the out arrays."""
         ni = g.shape[0]
-        x0i = x0.astype(np.int64)
-        y0i = y0.astype(np.int64)
-        # flat start index of each particle in each of the 8 orientations
-        starts = np.empty((ni, 8), dtype=np.int64)
-        for oc in range(8):
-            steep, xneg, yneg = oc >> 2, (oc >> 1) & 1, oc & 1
-            u = (self._wp - 1 - x0i) if xneg else x0i
-            v = (self._hp - 1 - y0i) if yneg else y0i
-            if steep:
-                u, v = v, u
-            starts[:, oc] = self._offsets[oc] + v * self._row_stride[oc] + u * self._nc
         # end cell offsets (nav2: the cell of origin + max_range * (cos, sin)), from the
         # fractional position in the start cell: floor(g + d) - floor(g) == floor(frac(g) + d)
         cy = np.cos(gyaw)[:, None]
@@ -328,7 +350,7 @@ class RangeCaster:
         np.clip(lg, 0, 64, out=lg)
         flat_code = np.add((np.arange(ni, dtype=np.int64) * 8)[:, None], code, dtype=np.int64)
         np.take(starts.ravel(), flat_code, out=base)
-        base += self._cone_of_lg.take(lg)
+        base += self._cone_offset_of_lg.take(lg)
         np.take(self._row_stride, code, out=sn)
         # k limit (inclusive): nav2 checks major steps 0 .. dmaj + 1
         np.add(dmaj, 1, out=kmax)

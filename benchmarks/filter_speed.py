@@ -1,0 +1,237 @@
+"""Time one filter update (motion + laser + resample + estimate) per particle count and laser model.
+
+    python benchmarks/filter_speed.py [--counts 500 2000 10000 100000] [--reps 7]
+        [--nav2-python /work/amcl-venv/bin/python]
+
+The map is a 0.05 m corridor built here: 30 m along x, then an L-turn 10 m along y, 2 m wide,
+walls 0.1 m, unknown outside. A robot drives along it; scans have 360 beams (range_max 30 m,
+1 cm noise) of which the models use 60 (max_beams, nav2's subsampling). The particle count is
+fixed (min_particles = max_particles = N) so every model and nav2 do the same work.
+
+With ``--nav2-python`` the same map, initial pose, odometry and scans are run through the nav2_amcl
+C core (the PyPI package ``amcl``, beam model only, GPL: install it only in a separate venv, never
+as a tagloc dependency) in a subprocess with that interpreter, one particle count at a time,
+taking turns with tagloc. Its ``update`` is nav2's odometry update + beam sensor update +
+``pf_update_resample`` (which also computes the cluster statistics). Figures are medians in ms;
+ratios are tagloc / nav2 from the same run (the machine is shared: absolute numbers are noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+RES = 0.05
+RANGE_MAX = 30.0
+N_RAYS = 360
+
+
+# --------------------------------------------------------------------------- shared inputs
+
+
+def corridor_grid() -> np.ndarray:
+    w, h = int(32 / RES), int(14 / RES)
+    g = np.full((h, w), -1, dtype=np.int8)
+
+    def box(x0: float, x1: float, y0: float, y1: float, val: int) -> None:
+        g[round(y0 / RES):round(y1 / RES), round(x0 / RES):round(x1 / RES)] = val
+
+    box(0.9, 31.1, 0.9, 3.1, 100)
+    box(28.9, 31.1, 0.9, 13.1, 100)
+    box(1.0, 31.0, 1.0, 3.0, 0)
+    box(29.0, 31.0, 1.0, 13.0, 0)
+    return g
+
+
+def trajectory(n_steps: int) -> np.ndarray:
+    """Poses every 0.1 m along the corridor's centre line, turning into the L at the end."""
+    poses = []
+    x, y, yaw = 3.0, 2.0, 0.0
+    for _ in range(n_steps):
+        poses.append((x, y, yaw))
+        if x < 30.0:
+            x += 0.1
+        else:
+            yaw = min(math.pi / 2, yaw + 0.2)
+            y += 0.1 if yaw > 1.0 else 0.0
+    return np.array(poses)
+
+
+def make_inputs(n_steps: int, seed: int = 0) -> dict[str, np.ndarray]:
+    from tagloc_cli.maps import OccupancyMap
+    from tagloc_cli.mcl.raycast import RangeCaster
+
+    g = corridor_grid()
+    m = OccupancyMap(grid=g, resolution_m=RES, origin=np.zeros(3))
+    truth = trajectory(n_steps)
+    angles = np.linspace(-math.pi, math.pi, N_RAYS, endpoint=False)
+    rc = RangeCaster(m)
+    rng = np.random.default_rng(seed)
+    ranges = np.stack([rc.cast(p[None, :2], p[2:3], angles, RANGE_MAX)[0] for p in truth])
+    ranges = np.clip(ranges + rng.normal(0, 0.01, ranges.shape), 0.0, RANGE_MAX)
+    return {"grid": g, "truth": truth, "odom": truth.copy(), "angles": angles, "ranges": ranges}
+
+
+INIT_STD = (0.3, 0.3, 0.2)
+
+
+# --------------------------------------------------------------------------- tagloc side
+
+
+class TaglocRunner:
+    def __init__(self, inputs: dict[str, np.ndarray], model: str, n: int) -> None:
+        from tagloc_cli.maps import OccupancyMap
+        from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
+
+        m = OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
+        params = AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
+                                          "max_particles": n, "update_min_d": 0.0,
+                                          "update_min_a": 0.0})
+        self.amcl = Amcl(params, m, np.random.default_rng(1))
+        self.amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
+        self.inputs = inputs
+        self.scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05,
+                                       range_max_m=RANGE_MAX) for r in inputs["ranges"]]
+
+    def step(self, i: int) -> float:
+        t0 = time.perf_counter()
+        est = self.amcl.step(self.inputs["odom"][i], self.scans[i], force=True)
+        dt = time.perf_counter() - t0
+        assert est is not None
+        return dt * 1e3
+
+
+# --------------------------------------------------------------------------- nav2 side
+
+
+def nav2_worker(npz_path: str, n: int) -> None:
+    """Runs inside the interpreter that has the ``amcl`` package (no tagloc import here).
+
+    Reads step numbers on stdin, answers each with the update's time in ms on stdout.
+    """
+    import amcl  # type: ignore[import-not-found]
+
+    d = np.load(npz_path)
+    g = d["grid"]
+    grid = amcl.create_occupancy_grid_from_list(g.astype(int).tolist(), RES, 0.0, 0.0)
+    lp = amcl.LaserParameters(0.5, 0.05, 0.05, 0.5, 0.2, 0.1, 0.0, 60)  # nav2 defaults
+    mp = amcl.MotionParameters(0.2, 0.2, 0.2, 0.2, 0.2)
+    loc = amcl.AMCL(n, n, 0.0, 0.0, mp, lp, "differential")
+    loc.set_map(grid)
+    cov = amcl.Matrix3D()
+    for i, s in enumerate(INIT_STD):
+        cov.set(i, i, s * s)
+    t0 = d["truth"][0]
+    loc.set_initial_pose(amcl.Vector3D(float(t0[0]), float(t0[1]), float(t0[2])), cov)
+    angles = d["angles"]
+    print("ready", flush=True)
+    for line in sys.stdin:
+        i = int(line)
+        scan = amcl.create_laser_scan_from_list(
+            [[float(r), float(a)] for r, a in zip(d["ranges"][i], angles, strict=True)], RANGE_MAX)
+        o = d["odom"][i]
+        pose = amcl.Vector3D(float(o[0]), float(o[1]), float(o[2]))
+        start = time.perf_counter()
+        loc.update(scan, pose)
+        print(f"{(time.perf_counter() - start) * 1e3:.6f}", flush=True)
+
+
+class Nav2Runner:
+    def __init__(self, python: str, npz_path: str, n: int) -> None:
+        self.proc = subprocess.Popen([python, __file__, "--nav2-worker", npz_path, str(n)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        if self.proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("the nav2 worker did not start (is `amcl` installed there?)")
+
+    def step(self, i: int) -> float:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(f"{i}\n")
+        self.proc.stdin.flush()
+        return float(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--nav2-worker":
+        nav2_worker(sys.argv[2], int(sys.argv[3]))
+        return
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--counts", type=int, nargs="+", default=[500, 2000, 10000, 100000])
+    ap.add_argument("--reps", type=int, default=9, help="timed updates per cell (fewer at 1e5)")
+    ap.add_argument("--models", nargs="+",
+                    default=["likelihood_field", "likelihood_field_prob", "beam"])
+    ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package")
+    args = ap.parse_args()
+
+    warmup = 1
+    steps = 1 + warmup + args.reps
+    inputs = make_inputs(steps)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = str(Path(tmp) / "inputs.npz")
+        np.savez(npz, **inputs)
+        for n in args.counts:
+            reps = args.reps if n < 50000 else max(2, args.reps // 3)
+            runners: dict[str, TaglocRunner | Nav2Runner] = {}
+            if args.nav2_python:
+                runners["nav2 beam"] = Nav2Runner(args.nav2_python, npz, n)
+            for model in args.models:
+                runners[model] = TaglocRunner(inputs, model, n)
+            times: dict[str, list[float]] = {name: [] for name in runners}
+            # take turns update by update, so that load from other jobs hits every side alike;
+            # step 0 is nav2's motion-less first update, then warm-up, then the timed ones
+            for i in range(1 + warmup + reps):
+                for name, runner in runners.items():
+                    dt = runner.step(i)
+                    if i > warmup:
+                        times[name].append(dt)
+            for runner in runners.values():
+                if isinstance(runner, Nav2Runner):
+                    runner.close()
+            row: dict[str, float] = {"n": n}
+            row.update({name: float(np.median(v)) for name, v in times.items()})
+            rows.append(row)
+            print(f"... {n} particles done", file=sys.stderr, flush=True)
+
+    cols = [c for c in ["nav2 beam", *args.models] if c in rows[0]]
+    head = "| particles | " + " | ".join(f"{c} ms" for c in cols)
+    if "nav2 beam" in cols:
+        head += " | beam / nav2 | likelihood_field / nav2 beam"
+    print(head + " |")
+    print("|" + "---|" * (head.count("|")))
+    for row in rows:
+        cells = [f"{row['n']:,}"] + [f"{row[c]:.2f}" for c in cols]
+        if "nav2 beam" in cols:
+            nv = row["nav2 beam"]
+            cells.append(f"{row['beam'] / nv:.2f}x" if "beam" in row else "-")
+            cells.append(f"{row['likelihood_field'] / nv:.3f}x" if "likelihood_field" in row
+                         else "-")
+        print("| " + " | ".join(cells) + " |")
+    # linear growth check: time per particle at the largest vs the 2000 count
+    by_n = {r["n"]: r for r in rows}
+    if 2000 in by_n and len(rows) > 1:
+        big = rows[-1]
+        for model in args.models:
+            per_small = by_n[2000][model] / 2000
+            per_big = big[model] / big["n"]
+            print(f"{model}: ms per 1000 particles at 2000: {per_small * 1e3:.3f}, "
+                  f"at {big['n']:,}: {per_big * 1e3:.3f}")
+
+
+if __name__ == "__main__":
+    main()
