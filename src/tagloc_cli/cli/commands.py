@@ -15,6 +15,8 @@ COMMAND_MODULES: list[str] = [
     "simulate_cmd",
     "inspect_cmd",
     "survey_cmd",
+    "batch_cmd",
+    "tune_cmd",
 ]
 
 
