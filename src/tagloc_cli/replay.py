@@ -31,6 +31,7 @@ from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.io_utils import atomic_path
 from tagloc_cli.maps import OccupancyMap, load_map
 from tagloc_cli.replay_support import Counters, OdomHistory
+from tagloc_cli.trajectory import format_tum
 
 # Odometry holes longer than this are not interpolated across (the scan is skipped).
 MAX_ODOM_GAP_NS = 500_000_000
@@ -391,15 +392,6 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
 # ---------------------------------------------------------------------- outputs
 
 
-def _tum_rows(stamps_ns: np.ndarray, poses: np.ndarray) -> str:
-    q = geo.quat_from_yaw(poses[:, 2]) if len(poses) else np.zeros((0, 4))
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    for t, p, qq in zip(stamps_ns, poses, q, strict=True):
-        lines.append(f"{int(t) // 1_000_000_000}.{int(t) % 1_000_000_000:09d} {p[0]:.6f} {p[1]:.6f} 0.000000 "
-                     f"{qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}")
-    return "\n".join(lines) + "\n"
-
-
 def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any]:
     cfg = result.config
     log_path = Path(cfg.log_path)
@@ -435,8 +427,8 @@ def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) 
     odom = np.array([r.odom_pose for r in result.records]).reshape(-1, 3)
     with atomic_path(out_dir, directory=True) as tmp:
         tmp.mkdir()
-        (tmp / "trajectory.tum").write_text(_tum_rows(stamps, poses))
-        (tmp / "odometry.tum").write_text(_tum_rows(stamps, odom))
+        (tmp / "trajectory.tum").write_text(format_tum(stamps, poses, header="timestamp tx ty tz qx qy qz qw"))
+        (tmp / "odometry.tum").write_text(format_tum(stamps, odom, header="odometry (odom frame) at each update"))
         rows = ["stamp_ns,x_m,y_m,yaw_rad,cov_xx,cov_xy,cov_yy,cov_yawyaw,n_particles,n_eff,reason,"
                 "n_tags,tag_ids,segment"]
         for r in result.records:
