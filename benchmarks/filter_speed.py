@@ -1,6 +1,6 @@
 """Time one filter update (motion + laser + resample + estimate) per particle count and laser model.
 
-    python benchmarks/filter_speed.py [--counts 500 2000 10000 100000] [--reps 7]
+    python benchmarks/filter_speed.py [--counts 500 2000 10000 100000] [--reps 7] [--rounds 5]
         [--nav2-python /work/amcl-venv/bin/python]
 
 The map is a 0.05 m corridor built here: 30 m along x, then an L-turn 10 m along y, 2 m wide,
@@ -14,12 +14,16 @@ as a tagloc dependency) in a subprocess with that interpreter, one particle coun
 taking turns with tagloc. Its ``update`` is nav2's odometry update + beam sensor update +
 ``pf_update_resample`` (which also computes the cluster statistics). Figures are medians in ms;
 ratios are tagloc / nav2 from the same run (the machine is shared: absolute numbers are noisy).
+Each side's CPU time (``time.thread_time``) is measured too: it leaves out the time a process
+waits for a core while other jobs run, so its ratio moves less with the machine's load. With
+``--rounds R`` the alternation runs R times in one process and every round's ratio is printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -100,12 +104,13 @@ class TaglocRunner:
         self.scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05,
                                        range_max_m=RANGE_MAX) for r in inputs["ranges"]]
 
-    def step(self, i: int) -> float:
-        t0 = time.perf_counter()
+    def step(self, i: int) -> tuple[float, float]:
+        """One update; (wall ms, CPU ms of this thread)."""
+        t0, c0 = time.perf_counter(), time.thread_time()
         est = self.amcl.step(self.inputs["odom"][i], self.scans[i], force=True)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
         assert est is not None
-        return dt * 1e3
+        return dt * 1e3, dc * 1e3
 
 
 # --------------------------------------------------------------------------- nav2 side
@@ -114,7 +119,7 @@ class TaglocRunner:
 def nav2_worker(npz_path: str, n: int) -> None:
     """Runs inside the interpreter that has the ``amcl`` package (no tagloc import here).
 
-    Reads step numbers on stdin, answers each with the update's time in ms on stdout.
+    Reads step numbers on stdin, answers each with the update's wall and CPU time in ms.
     """
     import amcl  # type: ignore[import-not-found]
 
@@ -138,9 +143,10 @@ def nav2_worker(npz_path: str, n: int) -> None:
             [[float(r), float(a)] for r, a in zip(d["ranges"][i], angles, strict=True)], RANGE_MAX)
         o = d["odom"][i]
         pose = amcl.Vector3D(float(o[0]), float(o[1]), float(o[2]))
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         loc.update(scan, pose)
-        print(f"{(time.perf_counter() - start) * 1e3:.6f}", flush=True)
+        print(f"{(time.perf_counter() - start) * 1e3:.6f} {(time.thread_time() - cpu) * 1e3:.6f}",
+              flush=True)
 
 
 class Nav2Runner:
@@ -151,11 +157,12 @@ class Nav2Runner:
         if self.proc.stdout.readline().strip() != "ready":
             raise RuntimeError("the nav2 worker did not start (is `amcl` installed there?)")
 
-    def step(self, i: int) -> float:
+    def step(self, i: int) -> tuple[float, float]:
         assert self.proc.stdin is not None and self.proc.stdout is not None
         self.proc.stdin.write(f"{i}\n")
         self.proc.stdin.flush()
-        return float(self.proc.stdout.readline())
+        wall, cpu = self.proc.stdout.readline().split()
+        return float(wall), float(cpu)
 
     def close(self) -> None:
         assert self.proc.stdin is not None
@@ -172,53 +179,77 @@ def main() -> None:
         return
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--counts", type=int, nargs="+", default=[500, 2000, 10000, 100000])
-    ap.add_argument("--reps", type=int, default=9, help="timed updates per cell (fewer at 1e5)")
+    ap.add_argument("--reps", type=int, default=9, help="timed updates per round (fewer at 1e5)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="rounds of --reps alternating updates in this process; each round's "
+                         "medians and ratios are printed, the table uses all rounds")
     ap.add_argument("--models", nargs="+",
                     default=["likelihood_field", "likelihood_field_prob", "beam"])
     ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package")
     args = ap.parse_args()
 
     warmup = 1
-    steps = 1 + warmup + args.reps
-    inputs = make_inputs(steps)
+    max_steps = 360  # the scripted path (corridor, then the L) is this long
     rows = []
+    print(f"load average at start: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:
         npz = str(Path(tmp) / "inputs.npz")
+        inputs = make_inputs(max_steps)
         np.savez(npz, **inputs)
         for n in args.counts:
             reps = args.reps if n < 50000 else max(2, args.reps // 3)
+            steps = 1 + warmup + reps * args.rounds
+            if steps > max_steps:
+                raise SystemExit(f"--reps x --rounds + 2 must be <= {max_steps}, got {steps}")
             runners: dict[str, TaglocRunner | Nav2Runner] = {}
             if args.nav2_python:
                 runners["nav2 beam"] = Nav2Runner(args.nav2_python, npz, n)
             for model in args.models:
                 runners[model] = TaglocRunner(inputs, model, n)
-            times: dict[str, list[float]] = {name: [] for name in runners}
+            wall: dict[str, list[float]] = {name: [] for name in runners}
+            cpu: dict[str, list[float]] = {name: [] for name in runners}
             # take turns update by update, so that load from other jobs hits every side alike;
             # step 0 is nav2's motion-less first update, then warm-up, then the timed ones
-            for i in range(1 + warmup + reps):
+            for i in range(steps):
                 for name, runner in runners.items():
-                    dt = runner.step(i)
+                    dt, dc = runner.step(i)
                     if i > warmup:
-                        times[name].append(dt)
+                        wall[name].append(dt)
+                        cpu[name].append(dc)
             for runner in runners.values():
                 if isinstance(runner, Nav2Runner):
                     runner.close()
+            if "nav2 beam" in runners and "beam" in runners and args.rounds > 1:
+                ratios = []
+                for r in range(args.rounds):
+                    sl = slice(r * reps, (r + 1) * reps)
+                    nv, bm = np.median(wall["nav2 beam"][sl]), np.median(wall["beam"][sl])
+                    cr = np.median(cpu["beam"][sl]) / np.median(cpu["nav2 beam"][sl])
+                    ratios.append(bm / nv)
+                    print(f"{n} particles, round {r + 1}: nav2 {nv:.2f} ms, beam {bm:.2f} ms, "
+                          f"beam / nav2 {bm / nv:.2f}x (CPU time {cr:.2f}x)")
+                print(f"{n} particles: median of the {args.rounds} rounds' beam / nav2: "
+                      f"{np.median(ratios):.2f}x")
             row: dict[str, float] = {"n": n}
-            row.update({name: float(np.median(v)) for name, v in times.items()})
+            row.update({name: float(np.median(v)) for name, v in wall.items()})
+            row.update({f"cpu {name}": float(np.median(v)) for name, v in cpu.items()})
             rows.append(row)
             print(f"... {n} particles done", file=sys.stderr, flush=True)
+    print(f"load average at end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
     cols = [c for c in ["nav2 beam", *args.models] if c in rows[0]]
     head = "| particles | " + " | ".join(f"{c} ms" for c in cols)
     if "nav2 beam" in cols:
-        head += " | beam / nav2 | likelihood_field / nav2 beam"
+        head += " | beam / nav2 | beam / nav2 (CPU time) | likelihood_field / nav2 beam"
     print(head + " |")
-    print("|" + "---|" * (head.count("|")))
+    print("|" + "---|" * head.count("|"))
     for row in rows:
         cells = [f"{row['n']:,}"] + [f"{row[c]:.2f}" for c in cols]
         if "nav2 beam" in cols:
             nv = row["nav2 beam"]
             cells.append(f"{row['beam'] / nv:.2f}x" if "beam" in row else "-")
+            cells.append(f"{row['cpu beam'] / row['cpu nav2 beam']:.2f}x" if "beam" in row
+                         else "-")
             cells.append(f"{row['likelihood_field'] / nv:.3f}x" if "likelihood_field" in row
                          else "-")
         print("| " + " | ".join(cells) + " |")

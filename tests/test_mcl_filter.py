@@ -159,3 +159,43 @@ def test_selective_resampling_skips_when_neff_is_high():
     assert not f.resample()  # uniform weights: n_eff == N
     f.update(np.where(np.arange(f.n) < 10, 0.0, -50.0))
     assert f.n_eff < f.n / 2 and f.resample()
+
+
+def _flood_fill_clusters(poses, bin_xy, bin_yaw):
+    """pf_kdtree_cluster written plainly: occupied bins touching in x, y and (wrapped) yaw."""
+    bins = kld.bin_indices(poses, bin_xy, bin_yaw)
+    nyaw = kld.n_yaw_bins(bin_yaw)
+    occupied = {tuple(b) for b in bins.tolist()}
+    label: dict[tuple, int] = {}
+    for start in sorted(occupied):
+        if start in label:
+            continue
+        label[start] = len(set(label.values()))
+        stack = [start]
+        while stack:
+            x, y, a = stack.pop()
+            for dx in (-1, 0, 1):
+                for dy in (-1, 0, 1):
+                    for da in (-1, 0, 1):
+                        nb = (x + dx, y + dy, (a + da) % nyaw)
+                        if nb in occupied and nb not in label:
+                            label[nb] = label[start]
+                            stack.append(nb)
+    return [label[tuple(b)] for b in bins.tolist()]
+
+
+def test_cluster_labels_match_a_plain_flood_fill():
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        n = int(rng.integers(1, 400))
+        centres = rng.uniform(-5, 5, (int(rng.integers(1, 5)), 3))
+        poses = centres[rng.integers(0, len(centres), n)] + rng.normal(0, rng.choice([0.1, 0.6, 2.0]),
+                                                                       (n, 3))
+        poses[:, 2] = np.mod(poses[:, 2] + math.pi, 2 * math.pi) - math.pi
+        bin_xy, bin_yaw = float(rng.choice([0.5, 1.0])), float(rng.choice([math.radians(10), 1.0]))
+        labels, n_clusters = cluster_labels(poses, bin_xy, bin_yaw)
+        want = _flood_fill_clusters(poses, bin_xy, bin_yaw)
+        assert n_clusters == len(set(want)), trial
+        # the same partition (labels may be numbered differently)
+        pairs = set(zip(labels.tolist(), want, strict=True))
+        assert len(pairs) == n_clusters, trial

@@ -287,3 +287,91 @@ def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):
     short = full <= limit[None, :]
     np.testing.assert_array_equal(got[short], full[short])
     assert np.all(got[~short] >= np.minimum(full[~short], 4.0))
+
+
+def test_cast_reduce_equals_reduce_of_cast_and_chunks_smaller_than_a_scan(monkeypatch):
+    from tagloc_cli.mcl import raycast
+
+    m = room()
+    rng = np.random.default_rng(12)
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), 300)]
+    xy[:5] = [[-5.0, -5.0], [1.95, 1.35], [2.05, 1.45], [0.85, 2.35], [100.0, 0.0]]  # off / in walls
+    yaw = rng.uniform(-np.pi, np.pi, 300)
+    bearings = np.linspace(-3.0, 3.0, 11)
+    limit = rng.uniform(0.2, 3.0, 11)
+    rc = RangeCaster(m)
+    want = rc.cast(xy, yaw, bearings, 4.0, limit)
+    assert np.all(want[0] == 0.0) and np.all(want[4] == 0.0)  # a laser off the map reads 0
+
+    def reduce(r):
+        return (r * np.arange(1.0, 12.0)).sum(axis=1)
+
+    np.testing.assert_array_equal(rc.cast_reduce(xy, yaw, bearings, 4.0, reduce, limit),
+                                  reduce(want))
+    # chunks of fewer rays than one particle has, and blocks of a few particles
+    monkeypatch.setattr(raycast, "_SETUP_CHUNK", 4)
+    monkeypatch.setattr(raycast, "_BLOCK_RAYS", 30)
+    np.testing.assert_array_equal(RangeCaster(m).cast(xy, yaw, bearings, 4.0, limit), want)
+    np.testing.assert_array_equal(RangeCaster(m).cast_reduce(xy, yaw, bearings, 4.0, reduce, limit),
+                                  reduce(want))
+
+
+def test_raycaster_refuses_rays_longer_than_its_step_counter():
+    m = OccupancyMap(grid=np.zeros((20, 20), dtype=np.int8), resolution_m=1e-4)
+    with pytest.raises(ParamError, match="laser_max_range"):
+        RangeCaster(m).cast(np.array([[1e-3, 1e-3]]), np.zeros(1), np.zeros(1), 200.0)
+
+
+def test_beam_model_sums_match_the_plain_formula_bit_for_bit():
+    m, _, scan = _setup(n=300, seed=3)
+    params = AmclParams.from_mapping({"laser_model_type": "beam", "max_beams": 60})
+    model = BeamModel(params, m)
+    prep = prepare_scan(scan, params, "floor")
+    obs = prep.ranges_m[np.isfinite(prep.ranges_m)]
+    rng = np.random.default_rng(0)
+    expected = obs[None, :] + rng.normal(0, 0.3, (300, obs.size))
+    expected[:, :4] = obs[:4]  # exact matches: z == 0 is neither short nor long
+    expected[:, 4] = prep.range_max_m
+    sums = model._pz_cubed_sums(obs, prep.range_max_m)
+    np.testing.assert_array_equal(sums(expected[:7]), model.pz_cubed(obs, expected[:7],
+                                                                     prep.range_max_m).sum(axis=1))
+    np.testing.assert_array_equal(sums(expected), model.pz_cubed(obs, expected,
+                                                                 prep.range_max_m).sum(axis=1))
+
+
+@pytest.mark.parametrize("kind", ["likelihood_field", "likelihood_field_prob", "beam"])
+def test_rotated_laser_mount_scans_from_the_simulator_peak_at_the_true_pose(kind):
+    """The simulator's own ray casting (exact faces, not cells) and mount convention: a laser
+    turned 30 degrees and offset sideways must weigh the true yaw highest, not yaw +- 2 mounts."""
+    from tagloc_cli.sim.config import LaserConfig
+    from tagloc_cli.sim.laser import LaserSim
+    from tagloc_cli.sim.raycast import GridRaycaster
+
+    coarse = room(with_unknown=False)
+    # the same room on 2.5 cm cells: the likelihoods are cell-quantized, and this keeps that
+    # quantization (a cell over a few metres) well below the tolerance
+    m = OccupancyMap(grid=np.kron(coarse.grid, np.ones((4, 4), dtype=np.int8)),
+                     resolution_m=RES / 4, origin=coarse.origin)
+    cfg = LaserConfig(fov_deg=270.0, step_deg=1.0, range_max_m=6.0, noise_std_m=0.0,
+                      dropout_prob=0.0, mount_x_m=0.15, mount_y_m=0.1, mount_yaw_deg=30.0)
+    sim = LaserSim(cfg, GridRaycaster(m))
+    truth = np.array([1.2, 0.8, 0.7])
+    ranges = sim.scan(truth, np.random.default_rng(0)).astype(np.float64)
+    mount = sim.mount
+    scan = LaserObservation.from_scan(ranges, sim.angle_min, sim.angle_inc, cfg.range_min_m,
+                                      cfg.range_max_m, mount)
+    params = AmclParams.from_mapping({"laser_model_type": kind, "max_beams": 90,
+                                      "sigma_hit": 0.05})
+    model = (BeamModel(params, m) if kind == "beam" else
+             LikelihoodFieldProbModel(params, m) if kind == "likelihood_field_prob"
+             else LikelihoodFieldModel(params, m))
+    dyaw = np.linspace(-1.2, 1.2, 481)  # covers +-2 mounts
+    poses = np.tile(truth, (dyaw.size, 1))
+    poses[:, 2] += dyaw
+    ll = model.log_likelihood(poses, scan)
+    assert abs(dyaw[np.argmax(ll)]) <= 0.03
+    # and the mount's sign matters: mirrored, the scan no longer fits
+    wrong = LaserObservation.from_scan(ranges, sim.angle_min, sim.angle_inc, cfg.range_min_m,
+                                       cfg.range_max_m, mount * np.array([1.0, -1.0, -1.0]))
+    assert model.log_likelihood(truth[None], wrong)[0] < ll.max()

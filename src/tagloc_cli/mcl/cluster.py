@@ -14,6 +14,10 @@ from numpy.typing import NDArray
 
 from tagloc_cli.mcl.kld import bin_indices, n_yaw_bins, pack_bins
 
+# the 26 neighbour offsets (dx, dy, dyaw) of a bin
+_NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                        if (a, b, c) != (0, 0, 0)], dtype=np.int64)
+
 
 def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
                    ) -> tuple[NDArray[np.int64], int]:
@@ -26,24 +30,17 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     k = uniq.size
     ub = bins[first]  # bin triple of each unique key
+    if k == 1:
+        return np.zeros(n, dtype=np.int64), 1
     nyaw = n_yaw_bins(bin_yaw_rad)
-    src_list = []
-    dst_list = []
-    for ddx in (-1, 0, 1):
-        for ddy in (-1, 0, 1):
-            for dda in (-1, 0, 1):
-                if ddx == 0 and ddy == 0 and dda == 0:
-                    continue
-                nb = ub + np.array([ddx, ddy, 0])
-                nb[:, 2] = (ub[:, 2] + dda) % nyaw
-                nk = pack_bins(nb)
-                pos = np.searchsorted(uniq, nk)
-                pos = np.minimum(pos, k - 1)
-                found = uniq[pos] == nk
-                src_list.append(np.flatnonzero(found))
-                dst_list.append(pos[found])
-    src = np.concatenate(src_list)
-    dst = np.concatenate(dst_list)
+    # all 26 neighbours of every occupied bin at once: (k, 26, 3)
+    nb = ub[:, None, :] + _NEIGHBOURS[None, :, :]
+    nb[..., 2] %= nyaw
+    nk = pack_bins(nb).ravel()
+    pos = np.minimum(np.searchsorted(uniq, nk), k - 1)
+    found = np.flatnonzero(uniq[pos] == nk)
+    src = found // _NEIGHBOURS.shape[0]
+    dst = pos[found]
     labels = np.arange(k, dtype=np.int64)
     while src.size:
         new = labels.copy()

@@ -28,6 +28,7 @@ cell. Weights therefore equal nav2's on the same cells, not always on the same p
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -331,22 +332,63 @@ class BeamModel:
         # Gaussian term is below exp(-cutoff^2 / 2) and the other terms do not depend on the
         # exact expected range, so reporting range_max there changes pz by < z_hit * 1e-14.
         limit = obs + p.beam_cutoff_sigmas * p.sigma_hit
-        expected = self.caster.cast(laser_origins(poses, prep.offset_xy), poses[:, 2],
-                                    prep.bearings_rad[beams], rmax, limit)
-        total = np.empty(poses.shape[0])
-        for lo, hi in _chunks(poses.shape[0], obs.size):
-            total[lo:hi] = self.pz_cubed(obs, expected[lo:hi], rmax).sum(axis=1)
+        # the ray caster hands over the expected ranges chunk by chunk (still in cache)
+        total = self.caster.cast_reduce(
+            laser_origins(poses, prep.offset_xy), poses[:, 2], prep.bearings_rad[beams], rmax,
+            self._pz_cubed_sums(obs, rmax), limit)
         return np.log1p(total)
 
+    def _beam_terms(self, obs: F64, rmax: float) -> tuple[F64, F64]:
+        """Per beam: the short-reading term (used where expected > measured) and the constant
+        max-range / random term."""
+        p = self.params
+        short = p.z_short * p.lambda_short * np.exp(-p.lambda_short * obs)
+        const = (obs == rmax) * p.z_max + (obs < rmax) * (p.z_rand / rmax)
+        return short, const
+
     def pz_cubed(self, obs: F64, expected: F64, rmax: float) -> F64:
+        """pz^3 ``(N, B)`` for measured ``obs (B,)`` and expected ranges ``(N, B)``."""
         p = self.params
         z = obs[None, :] - expected
         pz = p.z_hit * np.exp(z * z * (-1.0 / (2.0 * p.sigma_hit * p.sigma_hit)))
-        short = p.z_short * p.lambda_short * np.exp(-p.lambda_short * obs)
+        short, const = self._beam_terms(obs, rmax)
         pz += (z < 0.0) * short[None, :]  # arithmetic, not np.where: several times faster
-        const = (obs == rmax) * p.z_max + (obs < rmax) * (p.z_rand / rmax)
         pz += const[None, :]
         return pz * pz * pz
+
+    def _pz_cubed_sums(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
+        """``expected (rows, B) -> pz_cubed(obs, expected, rmax).sum(axis=1)``, bit for bit, with
+        the per-beam terms tiled once and every pass in place on flat buffers (broadcasting
+        against (B,) rows costs several times a plain elementwise pass)."""
+        p = self.params
+        b = obs.size
+        short, const = self._beam_terms(obs, rmax)
+        tiles: dict[str, F64] = {}
+        bufs: dict[str, NDArray[Any]] = {}
+        scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
+
+        def sums(expected: F64) -> F64:
+            rows = expected.shape[0]
+            n = rows * b
+            if tiles.get("obs", np.zeros(0)).size < n:
+                tiles.update(obs=np.tile(obs, rows), short=np.tile(short, rows),
+                             const=np.tile(const, rows))
+                bufs.update(z=np.empty(n), q=np.empty(n), neg=np.empty(n, dtype=bool))
+            z, q, neg = bufs["z"][:n], bufs["q"][:n], bufs["neg"][:n]
+            np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
+            np.multiply(z, z, out=q)
+            q *= scale
+            np.exp(q, out=q)
+            q *= p.z_hit
+            np.less(z, 0.0, out=neg)
+            np.multiply(neg, tiles["short"][:n], out=z)
+            q += z
+            q += tiles["const"][:n]
+            np.multiply(q, q, out=z)
+            z *= q
+            return z.reshape(rows, b).sum(axis=1)
+
+        return sums
 
 
 def make_laser_model(params: AmclParams, occ_map: OccupancyMap,

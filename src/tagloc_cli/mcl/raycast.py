@@ -20,6 +20,15 @@ so a ray costs a few numpy passes instead of one per cell:
 * A ray of slope ``m`` uses the narrowest cone with ``m <= 1/q``: per numpy pass it reads one
   byte and jumps; most rays finish in 2-4 passes. (A row-run skip that follows the ray within its
   current row was tried: 10 % fewer passes, each 50 % dearer.)
+* Per pass a ray costs 11 elementwise operations on int32 / float64 buffers that are reused
+  between calls. A ray is finished when its step ``k`` stops changing (it sits on a non-free cell,
+  or it parked one step past its last step to check). Rays are set up and make their first
+  passes (where ~75 % of them finish) in chunks of ~16k that stay in cache; the rest go on
+  together, dropped from the buffers (compaction) as they finish. Only each ray's final ``k`` is
+  kept: the ranges are computed at the end from ``k`` and the ray's slope, chunk by chunk, and
+  :meth:`RangeCaster.cast_reduce` hands each chunk to the beam model while it is in cache.
+  (``benchmarks/filter_speed.py``: the beam update at 2 000 particles took 0.69x of nav2's
+  before this layout of the passes, 0.45x after, with bit-identical ranges.)
 
 DEPARTURE (none in the result): the cell sequence and ranges equal nav2's; only the cell
 convention differs, as everywhere in tagloc: a world point is in cell ``floor((x - origin) / res)``
@@ -28,11 +37,13 @@ convention differs, as everywhere in tagloc: a world point is in cell ``floor((x
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tagloc_cli.errors import MapError, ParamError
 from tagloc_cli.maps import OccupancyMap
 
 CONE_QS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
@@ -42,7 +53,11 @@ TABLE_BUDGET_BYTES = 128 * 2**20
 _SETUP_CHUNK = 16384
 _BLOCK_RAYS = 131072
 _COMPACT = 0.5  # compact the active rays once this fraction has finished
-_RAY_ARRAYS = ("base", "sn", "slope", "c", "kmax", "act", "k")
+_CHUNK_PASSES = 3  # passes each chunk of rays makes before the rays left go on together
+_RAY_ARRAYS = ("base", "sn", "slope", "kp", "act", "k")
+# n(k) = floor(k slope + _TIE); see _setup_rays
+_TIE = 0.5 + 2.0**-30
+_MAX_STEPS = 2**20
 _CAP = 255  # skips are stored as uint8; a capped skip is still a valid (shorter) skip
 
 
@@ -108,18 +123,22 @@ class RangeCaster:
             if 8 * hp * wp * len(cand) <= TABLE_BUDGET_BYTES:
                 break
         self.cone_qs = qs
-        # floor(log2(1 / slope)) (0..64) -> column of the narrowest usable cone
-        lg2 = np.log2(np.array(qs, dtype=np.float64))
-        cone_of_lg = np.array([int(np.flatnonzero(lg2 <= j)[-1]) for j in range(65)],
-                              dtype=np.int64)
+        if 8 * hp * wp * len(qs) >= 2**31:
+            # the rays' flat indices into the table are int32
+            raise MapError(f"map of {occ_map.rows} x {occ_map.cols} cells is too large for the beam "
+                           "model's ray caster (its table would exceed 2^31 bytes)")
+        # ceil(256 slope) (0..256) -> the narrowest usable cone: the largest q with q <= 1 / slope
+        q_arr = np.array(qs, dtype=np.int64)
+        cone_of_u = np.array([int(np.flatnonzero(q_arr * u <= 256)[-1]) if u else len(qs) - 1
+                              for u in range(257)], dtype=np.int64)
         # layout: [orientation][cone][row][col], one byte per cell: a ray reads consecutive
         # bytes along its row, and its cone is a fixed offset (cone index * plane)
         self._plane = hp * wp
-        self._cone_offset_of_lg = cone_of_lg * self._plane
+        self._cone_offset_of_u = (cone_of_u * self._plane).astype(np.int32)
         self._nc = len(qs)
         tables = []
         self._offsets = np.zeros(8, dtype=np.int64)
-        self._row_stride = np.zeros(8, dtype=np.int64)  # flat step of one minor unit
+        self._row_stride = np.zeros(8, dtype=np.int32)  # flat step of one minor unit
         offset = 0
         for code in range(8):
             steep, xneg, yneg = code >> 2, (code >> 1) & 1, code & 1
@@ -140,8 +159,6 @@ class RangeCaster:
             self._row_stride[code] = v.shape[1]
             offset += t.size
         self._table = np.concatenate(tables)
-        # numpy's take converts indices to intp anyway
-        self._itype = np.int64
 
     @property
     def nbytes(self) -> int:
@@ -162,10 +179,30 @@ class RangeCaster:
         ``limit_m`` (B,), optional: stop a ray once it is longer than this without a hit and report
         ``max_range_m`` (the beam model only needs ranges up to measured + cutoff).
         """
+        return self._run(origins_xy, yaws, bearings, max_range_m, limit_m, None)
+
+    def cast_reduce(self, origins_xy: NDArray[np.float64], yaws: NDArray[np.float64],
+                    bearings: NDArray[np.float64], max_range_m: float,
+                    reduce: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                    limit_m: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """``reduce(ranges)`` per particle, ``(N,)``: the same as ``reduce(self.cast(...))``.
+
+        ``reduce`` maps ranges ``(rows, B)`` to ``(rows,)`` and is called on chunks of particles as
+        their ranges are ready (while they are in cache), so no ``(N, B)`` array is built.
+        """
+        return self._run(origins_xy, yaws, bearings, max_range_m, limit_m, reduce)
+
+    def _run(self, origins_xy: NDArray[np.float64], yaws: NDArray[np.float64],
+             bearings: NDArray[np.float64], max_range_m: float,
+             limit_m: NDArray[np.float64] | None,
+             reduce: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None
+             ) -> NDArray[np.float64]:
         origins_xy = np.asarray(origins_xy, dtype=np.float64)
         n = origins_xy.shape[0]
         b = np.asarray(bearings, dtype=np.float64).shape[0]
-        out = np.full((n, b), float(max_range_m))
+        if reduce is not None and b == 0:
+            return reduce(np.zeros((n, 0)))
+        out = np.full((n, b), float(max_range_m)) if reduce is None else np.empty(n)
         if n == 0 or b == 0:
             return out
         res = self.resolution_m
@@ -176,7 +213,10 @@ class RangeCaster:
         cell0 = np.where(inside, y0 * self._wp + x0, 0).astype(np.int64)
         inside &= ~self._nonfree_flat.take(cell0)
         # nav2: a laser in a non-free (or off-map) cell reads 0
-        out[~inside] = 0.0
+        if reduce is None:
+            out[~inside] = 0.0
+        elif not inside.all():
+            out[~inside] = reduce(np.zeros((1, b)))[0]
         pin = np.flatnonzero(inside)
         if pin.size == 0:
             return out
@@ -185,39 +225,52 @@ class RangeCaster:
         gyaw = np.asarray(yaws, dtype=np.float64)[pin] - self._map.origin[2]
         ni = pin.size
         reach = max_range_m / res
-        rcb = reach * np.cos(bearings)
-        rsb = reach * np.sin(bearings)
-        klim = None
+        if not reach + 2.0 < _MAX_STEPS:
+            raise ParamError(f"the beam model casts rays of {max_range_m} m on a {res} m grid, "
+                             f"{reach:.0f} cells; expected at most {_MAX_STEPS - 2} (lower "
+                             "laser_max_range)")
+        # Per-beam terms tiled over one chunk of particles (row-major (particle, beam) order):
+        # elementwise products of equal-shape arrays are faster than broadcasts.
+        per_chunk = max(1, _SETUP_CHUNK // b)
+        tiles = {"rcb": np.tile(reach * np.cos(bearings), per_chunk),
+                 "rsb": np.tile(reach * np.sin(bearings), per_chunk),
+                 "p8": np.repeat(np.arange(per_chunk, dtype=np.intp) * 8, b)}
         if limit_m is not None:
-            klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 1.0,
+            # a ray may stop once past its limit (in major steps: a step is >= one cell long)
+            klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 2.0,
                               2.0**30).astype(np.int32)
+            tiles["kp"] = np.tile(klim, per_chunk)
         # Blocks of ~128k rays: bounded memory, and the passes' arrays stay in cache.
         block = max(1, _BLOCK_RAYS // b)
         for lo in range(0, ni, block):
             hi = min(ni, lo + block)
             out[pin[lo:hi]] = self._cast_block(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi],
-                                               rcb, rsb, klim, float(max_range_m))
+                                               b, tiles, float(max_range_m), reduce)
         return out
 
     def _cast_block(self, g: NDArray[np.float64], x0: NDArray[np.float64],
-                    y0: NDArray[np.float64], gyaw: NDArray[np.float64], rcb: NDArray[np.float64],
-                    rsb: NDArray[np.float64], klim: NDArray[np.int32] | None, maxr: float
+                    y0: NDArray[np.float64], gyaw: NDArray[np.float64], b: int,
+                    tiles: dict[str, NDArray[Any]], maxr: float,
+                    reduce: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None
                     ) -> NDArray[np.float64]:
-        """Ranges ``(ni, b)`` for particles whose start cells are free."""
-        ni, b = g.shape[0], rcb.shape[0]
-        res = self.resolution_m
+        """Ranges ``(ni, b)`` (or their ``reduce``, ``(ni,)``) for particles whose start cells are
+        free."""
+        ni = g.shape[0]
         nb = ni * b
-        ws = self._workspace(nb)
-        # ray parameters, double-buffered for the compaction: start index (+ cone column), flat
-        # step of one minor unit, slope, rounding offset, last major step to check
+        per_chunk = max(1, _SETUP_CHUNK // b)
+        ws = self._workspace(nb, per_chunk * b)
+        # In ray order: slope, kp (one past the last major step to check), final step k.
+        slope_full = ws["slope_full"][:nb]
+        kp_full = ws["kp_full"][:nb]
+        kfin = ws["kfin"][:nb]
+        # Rays still running after the first passes, double-buffered for the compaction: start
+        # index (+ cone plane), flat step of one minor unit, slope, kp, ray id, current step k.
         cur = [ws[f"{name}0"] for name in _RAY_ARRAYS]
         alt = [ws[f"{name}1"] for name in _RAY_ARRAYS]
-        base, sn, slope, c, kmax = (a[:nb].reshape(ni, b) for a in cur[:5])
-        # in chunks of ~16k rays: the ~40 elementwise passes of the setup then run in cache
         x0i = x0.astype(np.int64)
         y0i = y0.astype(np.int64)
         # flat start index of each particle in each of the 8 orientations
-        starts = np.empty((ni, 8), dtype=np.int64)
+        starts = np.empty((ni, 8), dtype=np.int32)
         for oc in range(8):
             steep, xneg, yneg = oc >> 2, (oc >> 1) & 1, oc & 1
             u = (self._wp - 1 - x0i) if xneg else x0i
@@ -225,139 +278,196 @@ class RangeCaster:
             if steep:
                 u, v = v, u
             starts[:, oc] = self._offsets[oc] + v * self._row_stride[oc] + u
-        step = max(1, _SETUP_CHUNK // b)
-        for lo in range(0, ni, step):
-            hi = min(ni, lo + step)
-            self._setup_rays(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi], rcb, rsb, klim,
-                             starts[lo:hi], base[lo:hi], sn[lo:hi], slope[lo:hi], c[lo:hi],
-                             kmax[lo:hi])
-        table = self._table
-        fbuf, nnbuf, idxbuf = ws["f"], ws["nn"], ws["idx"]
-        skipbuf, knbuf, donebuf, d2buf = ws["skip"], ws["kn"], ws["done"], ws["d2"]
-        cur[5][:nb] = ws["arange"][:nb]  # ray id
-        m = nb
-        # first pass: every start cell is free (checked above), k = 0 and n = 0
-        # (a ray that jumped past its end parks on km, which the jump proved free)
-        np.take(table, cur[0][:m], out=skipbuf[:m])
-        np.minimum(skipbuf[:m], cur[4][:m], out=cur[6][:m])
-        ranges = ws["ranges"][:nb]
-        # Every pass works in preallocated buffers: allocating ~1 MB temporaries per pass makes
-        # the allocator map fresh pages each time, which cost as much as the arithmetic.
+        # Chunks of ~16k rays: the setup and the first passes (where most rays finish) work on
+        # arrays that stay in cache; the rays left then go on together.
+        m = 0
+        for lo in range(0, ni, per_chunk):
+            hi = min(ni, lo + per_chunk)
+            r0, r1 = lo * b, hi * b
+            mc = r1 - r0
+            bs, sn = ws["c_base"][:mc], ws["c_sn"][:mc]
+            sl, kp = slope_full[r0:r1], kp_full[r0:r1]
+            self._setup_rays(ws, tiles, b, g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi],
+                             starts[lo:hi], bs, sn, sl, kp)
+            k, k_next, done = ws["c_k0"][:mc], ws["c_k1"][:mc], ws["done"][:mc]
+            # first pass: every start cell is free (checked above), k = 0 and n = 0
+            ibuf, skip = ws["idx64"][:mc], ws["skip"][:mc]
+            np.copyto(ibuf, bs)
+            np.take(self._table, ibuf, out=skip)
+            np.minimum(skip, kp, out=k)
+            for _ in range(_CHUNK_PASSES):
+                self._pass(ws, bs, sn, sl, kp, k, k_next, done)
+                k, k_next = k_next, k
+            kfin[r0:r1] = k
+            keep = np.flatnonzero(np.logical_not(done, out=done))
+            m2 = m + keep.size
+            for i, src in ((0, bs), (1, sn), (2, sl), (3, kp), (5, k)):
+                np.take(src, keep, out=cur[i][m:m2])
+            np.add(keep, r0, out=cur[4][m:m2], casting="unsafe")  # ray id
+            m = m2
+        knbuf = ws["kn"]
         while m:
-            bs, sn_, sl, cc, km, act, k = (a[:m] for a in cur)
-            f, nn, idx = fbuf[:m], nnbuf[:m], idxbuf[:m]
-            skip, k_next, done, d2 = skipbuf[:m], knbuf[:m], donebuf[:m], d2buf[:m]
-            np.multiply(k, sl, out=f)
-            f += cc
-            np.copyto(nn, f, casting="unsafe")  # truncation == floor: f > 0
-            np.multiply(nn, sn_, out=idx)
-            idx += bs
-            idx += k
-            np.take(table, idx, out=skip)
-            # on a non-free cell skip == 0 and k stays at the hit
-            np.add(k, skip, out=k_next)
-            np.equal(skip, 0, out=done)
-            np.greater(k_next, km, out=d2)
-            done |= d2
-            # A finished ray parks on a cell it has already cleared (its hit, or km which the
-            # last jump proved free) and re-reads it harmlessly until the next compaction, where
-            # its result is recorded. (np.minimum, not np.where: several times faster.)
-            np.minimum(k_next, km, out=k)
+            bs, sn, sl, kp, act, k = (a[:m] for a in cur)
+            k_next, done = knbuf[:m], ws["done"][:m]
+            self._pass(ws, bs, sn, sl, kp, k, k_next, done)
+            # the new k is k_next: swap the buffers instead of copying
+            knbuf, cur[5] = cur[5], knbuf
             n_done = int(np.count_nonzero(done))
             if n_done > _COMPACT * m or n_done == m:
-                sel = np.flatnonzero(done)
-                kf = k.take(sel).astype(np.float64)
-                nf = nn.take(sel).astype(np.float64)
-                r = np.sqrt(kf * kf + nf * nf)
-                r *= res
-                # no hit within the (possibly truncated) ray: nav2 returns max_range
-                r[skip.take(sel) != 0] = maxr
-                ranges[act.take(sel)] = r
+                # record every ray's k; the unfinished ones are overwritten later
+                kfin.put(act, k_next)
                 if n_done == m:
                     break
-                np.logical_not(done, out=d2)
-                keep = np.flatnonzero(d2)
+                keep = np.flatnonzero(np.logical_not(done, out=done))
                 m2 = keep.size
                 for src, dst in zip(cur, alt, strict=True):
                     np.take(src[:m], keep, out=dst[:m2])
                 cur, alt = alt, cur
                 m = m2
-        return ranges.reshape(ni, b).copy()
+        # ranges from the final steps: n = n(k) as in the passes, range = |(k, n)| cells; a ray
+        # parked on kp met nothing up to its last step (nav2: max_range). In chunks (cache).
+        out = np.empty((ni, b) if reduce is None else ni)
+        rbuf = ws["s_dx"]
+        for lo in range(0, ni, per_chunk):
+            hi = min(ni, lo + per_chunk)
+            r0, r1 = lo * b, hi * b
+            kf = ws["s_dy"][:r1 - r0]
+            np.copyto(kf, kfin[r0:r1])
+            n = np.multiply(kf, slope_full[r0:r1], out=ws["s_t"][:r1 - r0])
+            n += _TIE
+            np.floor(n, out=n)
+            n *= n
+            r = np.multiply(kf, kf, out=out.reshape(-1)[r0:r1] if reduce is None
+                            else rbuf[:r1 - r0])
+            r += n
+            np.sqrt(r, out=r)
+            r *= self.resolution_m
+            r[kfin[r0:r1] >= kp_full[r0:r1]] = maxr
+            if reduce is not None:
+                out[lo:hi] = reduce(r.reshape(hi - lo, b))
+        return out
 
-    def _workspace(self, nb: int) -> dict[str, NDArray[Any]]:
-        """Buffers for ``nb`` rays, kept between calls (grown when needed)."""
+    def _pass(self, ws: dict[str, Any], bs: NDArray[np.int32], sn: NDArray[np.int32],
+              sl: NDArray[np.float64], kp: NDArray[np.int32], k: NDArray[np.int32],
+              k_next: NDArray[np.int32], done: NDArray[np.bool_]) -> None:
+        """One jump of every ray: ``k_next`` from ``k``; ``done`` where k stopped changing."""
+        m = k.shape[0]
+        f, nn, idx = ws["f"][:m], ws["nn"][:m], ws["idx"][:m]
+        ibuf, skip = ws["idx64"][:m], ws["skip"][:m]
+        np.multiply(k, sl, out=f)
+        f += _TIE
+        np.copyto(nn, f, casting="unsafe")  # truncation == floor: f > 0
+        np.multiply(nn, sn, out=idx)
+        idx += bs
+        idx += k
+        # take() wants intp indices: converting once here beats int64 arithmetic
+        np.copyto(ibuf, idx)
+        np.take(self._table, ibuf, out=skip)
+        # On a non-free cell skip == 0: k stays at the hit. A ray whose jump passes its last
+        # step km = kp - 1 parks on kp: the jump proved km free, so kp is at most the landing
+        # cell, inside the padded grid. Either way k stops changing: done.
+        np.add(k, skip, out=k_next)
+        np.minimum(k_next, kp, out=k_next)
+        np.equal(k_next, k, out=done)
+
+    def _workspace(self, nb: int, chunk: int) -> dict[str, NDArray[Any]]:
+        """Buffers for ``nb`` rays in chunks of ``chunk``, kept between calls (grown as needed)."""
         ws = self._ws
-        if ws.get("cap", 0) < nb:
-            cap = int(nb * 1.25) + 16
+        if ws.get("cap", 0) < nb or ws.get("chunk", 0) < chunk:
+            cap = max(int(nb * 1.25) + 16, chunk)
             ws.clear()
             ws["cap"] = cap
+            ws["chunk"] = chunk
             for suffix in ("0", "1"):
-                ws["base" + suffix] = np.empty(cap, dtype=np.int64)
-                ws["sn" + suffix] = np.empty(cap, dtype=np.int64)
+                ws["base" + suffix] = np.empty(cap, dtype=np.int32)
+                ws["sn" + suffix] = np.empty(cap, dtype=np.int32)
                 ws["slope" + suffix] = np.empty(cap)
-                ws["c" + suffix] = np.empty(cap)
-                ws["kmax" + suffix] = np.empty(cap, dtype=np.int32)
-                ws["act" + suffix] = np.empty(cap, dtype=np.int64)
+                ws["kp" + suffix] = np.empty(cap, dtype=np.int32)
+                ws["act" + suffix] = np.empty(cap, dtype=np.int32)
                 ws["k" + suffix] = np.empty(cap, dtype=np.int32)
-            ws["arange"] = np.arange(cap, dtype=np.int64)
+            ws["slope_full"] = np.empty(cap)
+            ws["kp_full"] = np.empty(cap, dtype=np.int32)
+            ws["kfin"] = np.empty(cap, dtype=np.int32)
             ws["f"] = np.empty(cap)
-            ws["nn"] = np.empty(cap, dtype=np.int64)
-            ws["idx"] = np.empty(cap, dtype=np.int64)
+            ws["nn"] = np.empty(cap, dtype=np.int32)
+            ws["idx"] = np.empty(cap, dtype=np.int32)
+            ws["idx64"] = np.empty(cap, dtype=np.intp)
             ws["skip"] = np.empty(cap, dtype=np.uint8)
             ws["kn"] = np.empty(cap, dtype=np.int32)
             ws["done"] = np.empty(cap, dtype=bool)
-            ws["d2"] = np.empty(cap, dtype=bool)
-            ws["ranges"] = np.empty(cap)
+            c = chunk  # scratch for one chunk
+            for name in ("c_base", "c_sn", "c_k0", "c_k1"):
+                ws[name] = np.empty(c, dtype=np.int32)
+            for name in ("s_dx", "s_dy", "s_t", "s_c", "s_s"):
+                ws[name] = np.empty(c)
+            ws["s_code"] = np.empty(c, dtype=np.uint8)
+            ws["s_flag"] = np.empty(c, dtype=bool)
+            ws["s_i1"] = np.empty(c, dtype=np.intp)
+            ws["s_i2"] = np.empty(c, dtype=np.intp)
+            ws["s_i32"] = np.empty(c, dtype=np.int32)
         return ws
 
-    def _setup_rays(self, g: NDArray[np.float64], x0: NDArray[np.float64],
-                    y0: NDArray[np.float64], gyaw: NDArray[np.float64], rcb: NDArray[np.float64],
-                    rsb: NDArray[np.float64], klim: NDArray[np.int32] | None,
-                    starts: NDArray[np.int64], base: NDArray[np.int64], sn: NDArray[np.int64],
-                    slope_out: NDArray[np.float64], c: NDArray[np.float64],
-                    kmax: NDArray[np.int32]) -> None:
-        """Per-ray Bresenham parameters for a chunk of particles, written into the out arrays."""
+    def _setup_rays(self, ws: dict[str, NDArray[Any]], tiles: dict[str, NDArray[Any]], b: int,
+                    g: NDArray[np.float64], x0: NDArray[np.float64], y0: NDArray[np.float64],
+                    gyaw: NDArray[np.float64], starts: NDArray[np.int32], base: NDArray[np.int32],
+                    sn: NDArray[np.int32], slope: NDArray[np.float64], kp: NDArray[np.int32]
+                    ) -> None:
+        """Per-ray Bresenham parameters for a chunk of particles, into the flat out arrays."""
         ni = g.shape[0]
+        mc = ni * b
+        dx, dy, t, c, s = (ws[name][:mc] for name in ("s_dx", "s_dy", "s_t", "s_c", "s_s"))
+        code, flag = ws["s_code"][:mc], ws["s_flag"][:mc]
+        i1, i2, i32 = ws["s_i1"][:mc], ws["s_i2"][:mc], ws["s_i32"][:mc]
+        rcb, rsb = tiles["rcb"][:mc], tiles["rsb"][:mc]
+        np.copyto(c.reshape(ni, b), np.cos(gyaw)[:, None])
+        np.copyto(s.reshape(ni, b), np.sin(gyaw)[:, None])
         # end cell offsets (nav2: the cell of origin + max_range * (cos, sin)), from the
         # fractional position in the start cell: floor(g + d) - floor(g) == floor(frac(g) + d)
-        cy = np.cos(gyaw)[:, None]
-        sy = np.sin(gyaw)[:, None]
-        t = cy * rcb
-        t -= sy * rsb
-        t += (g[:, 0] - x0)[:, None]
-        dx = np.floor(t, out=t).astype(np.int32)
-        t = sy * rcb
-        t += cy * rsb
-        t += (g[:, 1] - y0)[:, None]
-        dy = np.floor(t, out=t).astype(np.int32)
-        del t
-        adx = np.abs(dx)
-        ady = np.abs(dy)
-        dmaj = np.maximum(adx, ady)
-        dmin = np.minimum(adx, ady)
-        code = (ady > adx).view(np.uint8) << 2
-        code |= (dx <= 0).view(np.uint8) << 1
-        code |= (dy <= 0).view(np.uint8)
-        del adx, ady, dx, dy
-        inv_maj = 1.0 / np.maximum(dmaj, 1)
-        slope = dmin * inv_maj
-        # the narrowest cone: largest q (a power of 2) with slope <= 1 / q, i.e. q <= 2^lg with
-        # lg = floor(log2(1 / slope)); frexp gives it exactly (1 / q is a power of 2, so the
-        # rounded slope compares like the exact ratio)
-        mant, expo = np.frexp(slope)
-        lg = (mant == 0.5).view(np.uint8) - expo
-        lg += (mant == 0.0).view(np.uint8) * np.int32(64)  # slope 0: any cone
-        np.clip(lg, 0, 64, out=lg)
-        flat_code = np.add((np.arange(ni, dtype=np.int64) * 8)[:, None], code, dtype=np.int64)
-        np.take(starts.ravel(), flat_code, out=base)
-        base += self._cone_offset_of_lg.take(lg)
-        np.take(self._row_stride, code, out=sn)
-        # k limit (inclusive): nav2 checks major steps 0 .. dmaj + 1
-        np.add(dmaj, 1, out=kmax)
-        if klim is not None:
-            np.minimum(kmax, klim[None, :], out=kmax)
-        slope_out[...] = slope
-        # n(k) = floor((2 k dmin + dmaj) / (2 dmaj)) = floor(k slope + 1/2 + 1/(4 dmaj)), exact
-        # in float64 (the +1/(4 dmaj) moves exact ties off the integer without crossing one)
-        np.multiply(inv_maj, 0.25, out=c)
-        c += 0.5
+        np.multiply(c, rcb, out=dx)
+        np.multiply(s, rsb, out=t)
+        dx -= t
+        np.copyto(t.reshape(ni, b), (g[:, 0] - x0)[:, None])
+        dx += t
+        np.floor(dx, out=dx)
+        np.multiply(s, rcb, out=dy)
+        np.multiply(c, rsb, out=t)
+        dy += t
+        np.copyto(t.reshape(ni, b), (g[:, 1] - y0)[:, None])
+        dy += t
+        np.floor(dy, out=dy)
+        # orientation code: 4 * steep + 2 * (dx <= 0) + (dy <= 0)
+        u8 = flag.view(np.uint8)
+        np.less_equal(dx, 0.0, out=flag)
+        np.left_shift(u8, 1, out=code)
+        np.less_equal(dy, 0.0, out=flag)
+        code |= u8
+        adx = np.abs(dx, out=dx)
+        ady = np.abs(dy, out=dy)
+        np.greater(ady, adx, out=flag)
+        # flat step of one minor unit: the row length of the orientation's table
+        np.multiply(u8, self._row_stride[4] - self._row_stride[0], out=sn)
+        sn += self._row_stride[0]
+        np.left_shift(u8, 2, out=u8)
+        code |= u8
+        dmaj = np.maximum(adx, ady, out=t)
+        dmin = np.minimum(adx, ady, out=adx)
+        # nav2 checks major steps 0 .. dmaj + 1; kp is one past the last step to check
+        np.add(dmaj, 2.0, out=kp, casting="unsafe")
+        if "kp" in tiles:
+            np.minimum(kp, tiles["kp"][:mc], out=kp)
+        np.maximum(dmaj, 1.0, out=dmaj)
+        np.divide(dmin, dmaj, out=slope)
+        # the narrowest cone: the largest q (a power of 2) with slope <= 1 / q. 1 / q is a
+        # multiple of 1 / 256, so ceil(256 slope) decides it exactly (the rounded slope
+        # compares like the exact ratio dmin / dmaj against a power of 2)
+        u = np.multiply(slope, 256.0, out=ady)
+        np.ceil(u, out=u)
+        np.copyto(i2, u, casting="unsafe")
+        np.add(tiles["p8"][:mc], code, out=i1)
+        np.take(starts.ravel(), i1, out=base)
+        np.take(self._cone_offset_of_u, i2, out=i32)
+        base += i32
+        # n(k) = floor((2 k dmin + dmaj) / (2 dmaj)) = floor(k dmin / dmaj + 1/2): exact with
+        # floor(k slope + _TIE) as long as dmaj < 2^20. Exact ties (an integer) must stay, any
+        # other value is at least 1 / (2 dmaj) > 2^-21 below the next integer; the rounding
+        # error of k slope + 1/2 is below 2^-32, so the 2^-30 nudge keeps ties and crosses none.
