@@ -20,13 +20,14 @@ def test_experiment_one_seed(tmp_path):
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "exp" / "experiment.json").read_text())
     rows = {(r["mode"], r["laser"]): r for r in data["table"]}
-    assert set(rows) == {("amcl", "low"), ("fused", "low"), ("amcl", "high"), ("fused", "high")}
+    assert set(rows) == {(m, la) for m in ("amcl", "fused", "hybrid") for la in ("low", "high")}
     for laser in ("low", "high"):
         # the tags must make the along-corridor error smaller than laser-only AMCL's
-        assert rows[("fused", laser)]["pos_mean_m"] < 0.8 * rows[("amcl", laser)]["pos_mean_m"]
+        for mode in ("fused", "hybrid"):
+            assert rows[(mode, laser)]["pos_mean_m"] < 0.8 * rows[("amcl", laser)]["pos_mean_m"]
     assert (tmp_path / "exp" / "table1.md").read_text().count("|") > 20
     assert (tmp_path / "exp" / "report" / "report.html").is_file()
-    assert len(list((tmp_path / "exp" / "runs").iterdir())) == 4
+    assert len(list((tmp_path / "exp" / "runs").iterdir())) == 6
     assert "Table 1" in res.stdout
     # the same seeds give the same numbers whatever the number of jobs
     again = run_experiment(root / "sample_logs", root / "maps", tmp_path / "again", seeds=1, jobs=1)

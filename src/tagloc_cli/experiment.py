@@ -2,8 +2,10 @@
 
 Each case is a replay of a shipped corridor log (``corridor_low``: 5 m laser, ``corridor_high``:
 20 m laser, same trajectory) from the first ground-truth pose, evaluated against the log's
-ground truth without alignment. Cases run in worker processes (``jobs``); the same seeds give
-the same numbers whatever the number of jobs.
+ground truth without alignment. "fused" is the paper's method (``--tag-update resample``); a
+third technique, "hybrid" (tagloc's gated weighting with injection only when lost), shows what
+goes beyond the paper. Cases run in worker processes (``jobs``); the same seeds give the same
+numbers whatever the number of jobs.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ PAPER_TABLE1 = {
     ("fused", "low"): (0.25, 0.055),
     ("fused", "high"): (0.24, 0.053),
 }
+MODES = ("amcl", "fused", "hybrid")
+TECHNIQUES = {"amcl": "AMCL", "fused": "Proposed (paper)", "hybrid": "tagloc hybrid"}
 LOGS = {"low": "corridor_low.bag", "high": "corridor_high.bag"}
 
 
@@ -64,15 +68,15 @@ class ExperimentResult:
     def table(self) -> list[dict[str, Any]]:
         rows = []
         for laser in ("low", "high"):
-            for mode in ("amcl", "fused"):
+            for mode in MODES:
                 sel = [c for c in self.cases if c.case.mode == mode and c.case.laser == laser]
                 if not sel:
                     continue
                 pos = np.array([c.pos_mean_m for c in sel])
                 yaw = np.array([c.yaw_mean_rad for c in sel])
-                paper = PAPER_TABLE1[(mode, laser)]
+                paper = PAPER_TABLE1.get((mode, laser), (math.nan, math.nan))
                 rows.append({
-                    "technique": "AMCL" if mode == "amcl" else "Proposed",
+                    "technique": TECHNIQUES[mode],
                     "laser_range": "Low (5 m)" if laser == "low" else "High (20 m)",
                     "mode": mode, "laser": laser, "seeds": len(sel),
                     "pos_mean_m": float(pos.mean()), "pos_std_m": float(pos.std(ddof=1)) if len(sel) > 1 else 0.0,
@@ -89,9 +93,10 @@ class ExperimentResult:
         out = {}
         rows = {(r["mode"], r["laser"]): r for r in self.table()}
         for laser in ("low", "high"):
-            a, f = rows.get(("amcl", laser)), rows.get(("fused", laser))
-            if a and f and a["pos_mean_m"] > 0:
-                out[laser] = 1.0 - f["pos_mean_m"] / a["pos_mean_m"]
+            for mode in MODES[1:]:
+                a, f = rows.get(("amcl", laser)), rows.get((mode, laser))
+                if a and f and a["pos_mean_m"] > 0:
+                    out[f"{mode}_{laser}"] = 1.0 - f["pos_mean_m"] / a["pos_mean_m"]
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -113,10 +118,14 @@ def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: 
     from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay, write_run
 
     filt, fus = split_overrides(dict(extra))
+    if case.mode == "hybrid":
+        fus = {**fus, "tag_update": "hybrid"}
+    elif case.mode == "fused":
+        fus = {**fus, "tag_update": "resample"}
     cfg = ReplayConfig(
         log_path=Path(sample_dir) / LOGS[case.laser], map_path=Path(maps_dir) / "corridor.yaml",
-        mode=case.mode, params=filt, fusion=fus,
-        tags_path=Path(maps_dir) / "corridor_tags.yaml" if case.mode == "fused" else None,
+        mode="amcl" if case.mode == "amcl" else "fused", params=filt, fusion=fus,
+        tags_path=Path(maps_dir) / "corridor_tags.yaml" if case.mode != "amcl" else None,
         seed=case.seed, initial=InitialPose.parse("gt"))
     result = run_replay(cfg)
     out = Path(runs_dir) / case.name
@@ -146,7 +155,7 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
     from tagloc_cli.params import split_overrides
 
     split_overrides(extra)
-    cases = [Case(m, laser, s) for laser in ("low", "high") for m in ("amcl", "fused") for s in range(seeds)]
+    cases = [Case(m, laser, s) for laser in ("low", "high") for m in MODES for s in range(seeds)]
     t0 = time.perf_counter()
     results: list[CaseResult] = []
     with atomic_path(out_dir, directory=True) as tmp:
@@ -195,10 +204,14 @@ def table_markdown(exp: ExperimentResult) -> str:
              "| Technique | Laser range | Pos. error (m) | Yaw error (rad) | paper pos. (m) | paper yaw (rad) |",
              "|---|---|---|---|---|---|"]
     for r in exp.table():
+        pp = "-" if math.isnan(r["paper_pos_m"]) else r["paper_pos_m"]
+        py = "-" if math.isnan(r["paper_yaw_rad"]) else r["paper_yaw_rad"]
         lines.append(f"| {r['technique']} | {r['laser_range']} | {_fmt(r['pos_mean_m'], r['pos_std_m'])} | "
-                     f"{_fmt(r['yaw_mean_rad'], r['yaw_std_rad'])} | {r['paper_pos_m']} | {r['paper_yaw_rad']} |")
+                     f"{_fmt(r['yaw_mean_rad'], r['yaw_std_rad'])} | {pp} | {py} |")
     lines.append("")
-    for laser, g in exp.gains().items():
+    for key, g in exp.gains().items():
+        mode, laser = key.split("_")
         paper = 1 - PAPER_TABLE1[("fused", laser)][0] / PAPER_TABLE1[("amcl", laser)][0]
-        lines.append(f"- gain of fused over AMCL, {laser} range: {100 * g:.1f} % (paper: {100 * paper:.1f} %)")
+        extra = f" (paper: {100 * paper:.1f} %)" if mode == "fused" else ""
+        lines.append(f"- gain of {TECHNIQUES[mode]} over AMCL, {laser} range: {100 * g:.1f} %{extra}")
     return "\n".join(lines) + "\n"

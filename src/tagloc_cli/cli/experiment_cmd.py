@@ -27,7 +27,7 @@ def experiment(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --out folder.")] = False,
 ) -> None:
-    """Run {amcl, fused} x {low-, high-range laser} x seeds and print the paper's Table 1."""
+    """Run {amcl, fused (paper), hybrid} x {low-, high-range laser} x seeds and print Table 1."""
     from tagloc_cli.experiment import run_experiment, table_markdown
     from tagloc_cli.params import load_params_file
 
@@ -40,7 +40,7 @@ def experiment(
             prog = Progress(TextColumn("[bold]experiment"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("cases"), TimeElapsedColumn(), console=err, transient=True)
             with prog:
-                task = prog.add_task("cases", total=4 * seeds)
+                task = prog.add_task("cases", total=6 * seeds)
                 res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
                                      progress=lambda done, total: prog.update(task, completed=done))
     table = Table(title=f"Table 1: corridor, mean ± std over {seeds} seeds (paper's numbers beside)")
@@ -50,13 +50,17 @@ def experiment(
     for r in res.table():
         table.add_row(r["technique"], r["laser_range"], f"{r['pos_mean_m']:.3f} ± {r['pos_std_m']:.3f}",
                       f"{r['yaw_mean_rad']:.3f} ± {r['yaw_std_rad']:.3f}", f"{r['rmse_m']:.3f}",
-                      f"{r['max_m']:.3f}", f"{r['paper_pos_m']:.2f}", f"{r['paper_yaw_rad']:.3f}")
+                      f"{r['max_m']:.3f}", _paper(r["paper_pos_m"], 2), _paper(r["paper_yaw_rad"], 3))
     out.print(table)
     for line in table_markdown(res).splitlines():
         if line.startswith("- gain"):
             out.print(line[2:], highlight=False)
     err.print(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {jobs} job(s); written to {out_dir}",
               highlight=False)
+
+
+def _paper(v: float, digits: int) -> str:
+    return "-" if v != v else f"{v:.{digits}f}"  # NaN: the paper has no such row
 
 
 def register(app: typer.Typer) -> None:

@@ -168,12 +168,14 @@ def _num(v: float | None) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def technique_label(mode: str | None) -> str:
-    """run.json ``mode`` to the paper's Table 1 wording."""
+def technique_label(mode: str | None, tag_update: str | None = None) -> str:
+    """run.json ``mode`` (and the fusion's ``tag_update``) to the paper's Table 1 wording."""
     if mode == "amcl":
         return "AMCL"
     if mode == "fused":
-        return "Proposed"
+        if tag_update in (None, "resample"):
+            return "Proposed"
+        return f"Fused ({tag_update})"
     return mode or "unknown"
 
 
@@ -562,7 +564,7 @@ def _run_evaluation(
         name=name,
         path=str(run.path),
         mode=mode,
-        technique=technique_label(mode),
+        technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
         laser_range_m=laser_range,
         ground_truth=gt_desc,
         evaluation=ev,
