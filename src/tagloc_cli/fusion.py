@@ -97,7 +97,10 @@ _NIS_MIN_SCALE = 1e-3  # only against degenerate data; real scales here are 0.01
 class FusionParams:
     """Tag-fusion parameters (tagloc names; nav2 has none of these)."""
 
-    tag_update: str = "resample"  # resample (paper) | weight | hybrid
+    # DEPARTURE from the paper: hybrid is the default. It beats the paper's plain resampling on
+    # every measured case (benchmarks/fusion_accuracy.py) and resists wrong or moved tags;
+    # --tag-update resample gives the paper's Algorithm 1 unchanged.
+    tag_update: str = "hybrid"  # hybrid | weight | resample (the paper)
     tag_resample_fraction: float = 0.1  # share of particles drawn around a fix
     tag_single_inflation: float = 4.0  # covariance scale for single-tag frames (paper contrib. 2)
     tag_max_distance_m: float = 6.0  # farther detections are ignored
