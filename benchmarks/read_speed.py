@@ -19,6 +19,7 @@ disturbed by other jobs on a shared machine).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -90,6 +91,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=9)
     args = ap.parse_args()
     print(f"{args.scans} scans x 360 ranges, {args.repeats} alternating pairs of runs")
+    print(f"load average before: {_load()}")
     print(
         f"{'format':<14}{'tagloc scans/s':>16}{'rosbags scans/s':>17}{'best/best':>11}"
         f"{'median pair':>13}"
@@ -118,6 +120,12 @@ def main() -> None:
                 f"{fmt:<14}{max(ours):>16,.0f}{max(theirs):>17,.0f}"
                 f"{max(ours) / max(theirs):>11.2f}{statistics.median(ratios):>13.2f}"
             )
+    print(f"load average after: {_load()}")
+
+
+def _load() -> str:
+    # The machine is shared: the figures mean little without the load they ran under.
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 if __name__ == "__main__":

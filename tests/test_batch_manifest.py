@@ -82,7 +82,7 @@ def test_parameter_precedence(tmp_path: Path) -> None:
     assert tuned.filter_params["alpha2"] == 0.4  # the set's inline over its file
     assert tuned.fusion_params["tag_update"] == "weight"
     assert tuned.fusion_params["tag_max_distance_m"] == 4.0
-    assert plain.fusion_params["tag_update"] == "resample"  # the fusion default
+    assert plain.fusion_params["tag_update"] == "hybrid"  # the fusion default
     assert laser.filter_params["max_particles"] == 900 and laser.fusion_params == {}
 
 

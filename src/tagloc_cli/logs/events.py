@@ -183,9 +183,11 @@ class AngleCache:
         self._last: F64 = np.zeros(0)
 
     def get(self, angle_min: float, increment: float, n: int) -> F64:
-        key = (angle_min, increment, n)
-        if key == self._last_key:  # the usual case: one laser, fixed geometry
+        last = self._last_key
+        # The usual case: one laser, fixed geometry. PERF: compared field by field, no tuple built.
+        if n == last[2] and angle_min == last[0] and increment == last[1]:
             return self._last
+        key = (angle_min, increment, n)
         a = self._cache.get(key)
         if a is None:
             if len(self._cache) > 64:  # scans whose angles change every message
@@ -221,21 +223,28 @@ def scan_event_from_fields(
     ranges: np.ndarray,
     angles: AngleCache,
 ) -> ScanEvent:
-    r = ranges.astype(np.float64)
+    r = ranges.astype(_F64)
     # REP-117. NaN < x is False, so NaN stays NaN without its own test.
-    r[r < rmin] = np.nan
-    r[r > rmax] = np.inf
-    return _new_scan(
-        stamp_ns,
-        topic,
-        frame_id[1:] if frame_id.startswith("/") else frame_id,
-        angles.get(angle_min, increment, r.shape[0]),
-        r,
-        rmin,
-        rmax,
-        angle_min,
-        increment,
-    )
+    r[r < rmin] = _NAN
+    r[r > rmax] = _INF
+    # PERF: built through the slot descriptors (see _s_stamp below), not __init__.
+    o = _object_new(ScanEvent)
+    _s_stamp(o, stamp_ns)
+    _s_topic(o, topic)
+    _s_frame(o, frame_id[1:] if frame_id[:1] == "/" else frame_id)
+    _s_angles(o, angles.get(angle_min, increment, len(r)))
+    _s_ranges(o, r)
+    _s_rmin(o, rmin)
+    _s_rmax(o, rmax)
+    _s_amin(o, angle_min)
+    _s_inc(o, increment)
+    return o
+
+
+_F64 = np.float64
+_NAN = np.nan
+_INF = np.inf
+_object_new = object.__new__
 
 
 # PERF: a frozen dataclass's __init__ goes through object.__setattr__ once per field (about
@@ -244,30 +253,6 @@ def scan_event_from_fields(
 (_s_stamp, _s_topic, _s_frame, _s_angles, _s_ranges, _s_rmin, _s_rmax, _s_amin, _s_inc) = (
     getattr(ScanEvent, name).__set__ for name in ScanEvent.__dataclass_fields__
 )
-
-
-def _new_scan(
-    stamp_ns: int,
-    topic: str,
-    frame_id: str,
-    angles_rad: F64,
-    ranges_m: F64,
-    range_min_m: float,
-    range_max_m: float,
-    angle_min_rad: float,
-    angle_increment_rad: float,
-) -> ScanEvent:
-    o = object.__new__(ScanEvent)
-    _s_stamp(o, stamp_ns)
-    _s_topic(o, topic)
-    _s_frame(o, frame_id)
-    _s_angles(o, angles_rad)
-    _s_ranges(o, ranges_m)
-    _s_rmin(o, range_min_m)
-    _s_rmax(o, range_max_m)
-    _s_amin(o, angle_min_rad)
-    _s_inc(o, angle_increment_rad)
-    return o
 
 
 def _pose_arrays(p: Any) -> tuple[F64, F64]:

@@ -300,46 +300,71 @@ def _scan_parser(encoding: str) -> ScanParser:
         last[0] = (n, st, p + 32, e + "f4", e)
         return out
 
-    def parse(raw: bytes | memoryview) -> ScanFields | None:
+    frombuffer = np.frombuffer
+
+    def frame_of(fidb: bytes) -> str | None:
+        try:
+            fid = (fidb[:-1] if encoding != "ros1" and fidb.endswith(b"\0") else fidb).decode()
+        except UnicodeDecodeError:
+            return None
+        names[fidb] = fid
+        return fid
+
+    # PERF: one closure per encoding, so the hot path tests no encoding string.
+    def parse_ros1(raw: bytes | memoryview) -> ScanFields | None:
         lay = last[0]
         if lay is None:
             return learn(raw)
-        n, st, off, dt, e = lay
-        if encoding == "ros1":
-            try:
-                sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
-            except struct.error:
-                return general(raw)
-        else:
-            if (raw[1] == 1) != (e == "<"):
-                return learn(raw)
-            try:
-                sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
-            except struct.error:
-                return general(raw)
+        n, st, off, dt, _e = lay
+        try:
+            sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
+        except struct.error:
+            return general(raw)
         if nn != n:
             return learn(raw)
         fid = names.get(fidb)
         if fid is None:
-            try:
-                fid = (fidb[:-1] if encoding != "ros1" and fidb.endswith(b"\0") else fidb).decode()
-            except UnicodeDecodeError:
+            fid = frame_of(fidb)
+            if fid is None:
                 return None
-            names[fidb] = fid
         end = off + 4 * count
-        if end + 4 > len(raw):
+        size = len(raw)
+        if end + 4 > size:
             return None
-        ranges = np.frombuffer(raw, dt, count, off)
-        (icount,) = (_U32 if e == "<" else _CDR_U32[">"]).unpack_from(raw, end)
-        end += 4 + 4 * icount
-        if encoding == "ros1":
-            if end != len(raw):
-                return None
-        elif not end <= len(raw) <= end + 3:
+        (icount,) = _U32.unpack_from(raw, end)
+        if end + 4 + 4 * icount != size:
             return None
-        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges
+        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off)
 
-    return parse
+    def parse_cdr(raw: bytes | memoryview) -> ScanFields | None:
+        lay = last[0]
+        if lay is None:
+            return learn(raw)
+        n, st, off, dt, e = lay
+        if (raw[1] == 1) != (e == "<"):
+            return learn(raw)
+        try:
+            sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
+        except struct.error:
+            return general(raw)
+        if nn != n:
+            return learn(raw)
+        fid = names.get(fidb)
+        if fid is None:
+            fid = frame_of(fidb)
+            if fid is None:
+                return None
+        end = off + 4 * count
+        size = len(raw)
+        if end + 4 > size:
+            return None
+        (icount,) = _CDR_U32[e].unpack_from(raw, end)
+        end += 4 + 4 * icount
+        if not end <= size <= end + 3:
+            return None
+        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off)
+
+    return parse_ros1 if encoding == "ros1" else parse_cdr
 
 
 # --------------------------------------------------------------------------- sources
@@ -751,6 +776,41 @@ class LogReader:
             return dict(self.roles)
         return {role: self.topic_for(role) for role in roles}
 
+    # Rare anomalies, out of the hot loop: counted in ``stats``, warned about once per topic.
+
+    def _note_zero(self, topic: str) -> None:
+        stats = self.stats
+        stats.count(stats.zero_stamp, topic)
+        stats.warn_once("zero", topic, f"topic {topic!r}: header stamp 0, record time used")
+
+    def _warn_mismatch(self, topic: str, stamp: int, t_rec: int) -> None:
+        stats, mismatch = self.stats, self.mismatch_threshold_ns
+        stats.count(stats.stamp_mismatch, topic)
+        stats.warn_once(
+            "mismatch",
+            topic,
+            f"topic {topic!r}: header stamp and record time differ by "
+            f"{(stamp - t_rec) / 1e9:+.3f} s (more than {mismatch / 1e9:g} s)",
+        )
+
+    def _warn_backwards(self, topic: str, p: int, stamp: int) -> None:
+        stats = self.stats
+        stats.count(stats.backwards, topic)
+        stats.warn_once("backwards", topic, f"topic {topic!r}: header stamps go backwards ({p} -> {stamp} ns)")
+
+    def _drop_late(self, topic: str, stamp: int, t_rec: int, window: int, max_window: int) -> int:
+        """Counts a late event (dropped); returns the reorder window, widened to fit it."""
+        stats = self.stats
+        stats.count(stats.late_dropped, topic)
+        stats.warn_once(
+            "late",
+            topic,
+            f"topic {topic!r}: message stamped {(t_rec - stamp) / 1e9:.3f} s "
+            f"before its record time came after later events were yielded; "
+            f"dropped (reorder window {window / 1e9:g} s)",
+        )
+        return max(window, min(max_window, t_rec - stamp + 50_000_000))
+
     def events(
         self,
         roles: Iterable[str] | None = None,
@@ -775,15 +835,18 @@ class LogReader:
         rec_stop = None if end_ns is None else end_ns + _RANGE_MARGIN_NS
         lo = -(2**63) if start_ns is None else int(start_ns)
         hi = 2**63 if end_ns is None else int(end_ns)
-        decs = {t: self.decoder(t) for t in by_topic}
         # PERF: scans skip rosbags' generic deserializer when the layout is the standard one
         # (tests check both paths give identical events).
         fast: dict[str, ScanParser] = {}
         for topic, rs in by_topic.items():
             enc = self.topics[topic].encoding
             if rs == ["scan"] and _standard_scan(self._src.store, enc):
+                self._require_definition(topic)
                 fast[topic] = _scan_parser(enc)
-        stats = self.stats
+        # PERF: a fast-parsed topic gets its decoder only if one of its messages needs it
+        # (compiling rosbags' deserializer costs milliseconds per log); the standard layout
+        # it has was checked above, so building it later cannot fail.
+        decs = {t: self.decoder(t) for t in by_topic if t not in fast}
         mismatch = self.mismatch_threshold_ns
         window = int(reorder_window_ns)
         heap: list[tuple[int, int, int, ev.Event]] = []
@@ -792,6 +855,13 @@ class LogReader:
         prev: dict[str, int] = {}
         angles = self._angles
         push, pop = heapq.heappush, heapq.heappop
+        scan_from_fields = ev.scan_event_from_fields
+        scan_tie = _TIE_ORDER["scan"]
+        # PERF: per topic, its roles with what the loop needs of each, worked out once.
+        plan = {
+            t: tuple((role, _TIE_ORDER[role], role in ("tf", "tf_static"), role == "tf_static") for role in rs)
+            for t, rs in by_topic.items()
+        }
         # PERF: the mcap library's (schema, channel, message) tuples are unpacked here rather
         # than through one more generator layer.
         mcap_items = isinstance(self._src, _McapSource)
@@ -815,65 +885,63 @@ class LogReader:
                 raise self._read_error(exc) from None
             parse = fast.get(topic)
             fields = parse(raw) if parse is not None else None
-            msg = decs[topic](raw) if fields is None else None
-            for role in by_topic[topic]:
-                tf = role == "tf" or role == "tf_static"
-                static = role == "tf_static"
-                if fields is not None:
-                    stamp = fields[0]
-                elif tf:
+            if fields is not None:
+                # PERF: a fast-parsed scan (its topic has the one role "scan"), without the
+                # per-role loop below; the same checks in the same order.
+                stamp, fid, amin, inc, rmin, rmax, ranges = fields
+                if stamp == 0:  # DEPARTURE: as below, record time instead of 0
+                    self._note_zero(topic)
+                    stamp = t_rec
+                if stamp - t_rec > mismatch or t_rec - stamp > mismatch:
+                    self._warn_mismatch(topic, stamp, t_rec)
+                p = prev.get(topic)
+                if p is not None and stamp < p:
+                    self._warn_backwards(topic, p, stamp)
+                prev[topic] = stamp
+                if stamp < last_out:
+                    window = self._drop_late(topic, stamp, t_rec, window, max_reorder_window_ns)
+                elif lo <= stamp < hi:
+                    scan = scan_from_fields(topic, stamp, fid, amin, inc, rmin, rmax, ranges, angles)
+                    push(heap, (stamp, scan_tie, seq, scan))
+                    seq += 1
+                bound = t_rec - window
+                while heap and heap[0][0] < bound:
+                    item = pop(heap)
+                    last_out = item[0]
+                    yield item[3]
+                continue
+            dec = decs.get(topic)
+            if dec is None:
+                dec = decs[topic] = self.decoder(topic)
+            msg = dec(raw)
+            for role, tie, tf, static in plan[topic]:
+                if tf:
                     tfs = ev.tf_transforms(msg)
                     if not tfs:
                         continue
                     stamp = max(s for s, _, _, _ in tfs)
                 else:
-                    assert msg is not None
                     stamp = ev.stamp_of(msg.header)
                 if stamp == 0:
                     # DEPARTURE: an unstamped message takes its record time instead of 0.
-                    stats.count(stats.zero_stamp, topic)
-                    stats.warn_once("zero", topic, f"topic {topic!r}: header stamp 0, record time used")
+                    self._note_zero(topic)
                     stamp = t_rec
                     if tf:
                         tfs = [(s or t_rec, p, c, m) for s, p, c, m in tfs]
                 if not static:
                     if stamp - t_rec > mismatch or t_rec - stamp > mismatch:
-                        stats.count(stats.stamp_mismatch, topic)
-                        stats.warn_once(
-                            "mismatch",
-                            topic,
-                            f"topic {topic!r}: header stamp and record time differ by "
-                            f"{(stamp - t_rec) / 1e9:+.3f} s (more than {mismatch / 1e9:g} s)",
-                        )
+                        self._warn_mismatch(topic, stamp, t_rec)
                     p = prev.get(topic)
                     if p is not None and stamp < p:
-                        stats.count(stats.backwards, topic)
-                        stats.warn_once(
-                            "backwards",
-                            topic,
-                            f"topic {topic!r}: header stamps go backwards ({p} -> {stamp} ns)",
-                        )
+                        self._warn_backwards(topic, p, stamp)
                     prev[topic] = stamp
                     if stamp < last_out:
-                        stats.count(stats.late_dropped, topic)
-                        stats.warn_once(
-                            "late",
-                            topic,
-                            f"topic {topic!r}: message stamped {(t_rec - stamp) / 1e9:.3f} s "
-                            f"before its record time came after later events were yielded; "
-                            f"dropped (reorder window {window / 1e9:g} s)",
-                        )
-                        window = max(window, min(max_reorder_window_ns, t_rec - stamp + 50_000_000))
+                        window = self._drop_late(topic, stamp, t_rec, window, max_reorder_window_ns)
                         continue
                     if stamp < lo or stamp >= hi:
                         continue
                 event: ev.Event
-                if fields is not None:
-                    _s, fid, amin, inc, rmin, rmax, ranges = fields
-                    event = ev.scan_event_from_fields(
-                        topic, stamp, fid, amin, inc, rmin, rmax, ranges, angles
-                    )
-                elif role == "scan":
+                if role == "scan":
                     event = ev.scan_event(msg, topic, stamp, angles)
                 elif tf:
                     event = ev.tf_event(tfs, topic, stamp, static)
@@ -882,7 +950,7 @@ class LogReader:
                         continue
                 else:
                     event = _CONVERT[role](msg, topic, stamp)
-                push(heap, (stamp, _TIE_ORDER[role], seq, event))
+                push(heap, (stamp, tie, seq, event))
                 seq += 1
             bound = t_rec - window
             while heap and heap[0][0] < bound:
