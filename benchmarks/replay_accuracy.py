@@ -22,7 +22,11 @@ interpolated at each scan's stamp) are also fed, with the same odometry, initial
 covariance, to the nav2_amcl C core (PyPI ``amcl``, in a separate venv: it is GPL and never a
 tagloc dependency). That binding has the beam model only and seeds its own generator, so it is
 one deterministic run; it is printed as a reference for the beam model (``--set
-laser_model_type=beam``).
+laser_model_type=beam``). Caution: the binding never sets pf_err / pf_z, so pf_alloc's
+hard-coded 0.01 / 3 apply (nav2's amcl_node overrides them with the parameters, 0.05 / 0.99 by
+default) and it keeps far more particles than nav2 or tagloc with the same parameters. Compare
+like for like with ``--set pf_err=0.01 --set pf_z=3`` on the tagloc side, or at a fixed count
+(``--set min_particles=N --set max_particles=N``).
 """
 
 from __future__ import annotations
