@@ -131,3 +131,16 @@ def test_slerp_endpoints_and_midpoint():
 
 def test_rotation_angle():
     assert np.isclose(g.rotation_angle(g.quat_to_matrix(g.quat_from_yaw(0.3))), 0.3)
+
+
+def test_se2_interpolate_linear_xy_shortest_arc_yaw():
+    p0 = np.array([0.0, 0.0, 3.0])
+    p1 = np.array([2.0, -4.0, -3.0])
+    np.testing.assert_allclose(g.se2_interpolate(p0, p1, 0.0), p0)
+    np.testing.assert_allclose(g.se2_interpolate(p0, p1, 1.0)[:2], p1[:2])
+    mid = g.se2_interpolate(p0, p1, 0.5)
+    np.testing.assert_allclose(mid[:2], [1.0, -2.0])
+    assert _yaw_close(mid[2], np.pi, 1e-9)  # across ±π, not through 0
+    many = g.se2_interpolate(np.stack([p0, p0]), np.stack([p1, p1]), np.array([0.25, 0.75]))
+    assert many.shape == (2, 3)
+    np.testing.assert_allclose(many[0, :2], [0.5, -1.0])

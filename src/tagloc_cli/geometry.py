@@ -71,6 +71,17 @@ def se2_between(a: ArrayLike, b: ArrayLike) -> F64:
     return se2_compose(se2_inverse(a), b)
 
 
+def se2_interpolate(p0: ArrayLike, p1: ArrayLike, fraction: ArrayLike) -> F64:
+    """Poses ``[..., 3]`` between ``p0`` (fraction 0) and ``p1`` (fraction 1): x, y linear,
+    yaw on the shortest arc (wrapped)."""
+    a = np.asarray(p0, dtype=np.float64)
+    b = np.asarray(p1, dtype=np.float64)
+    f = np.asarray(fraction, dtype=np.float64)
+    xy = a[..., :2] + f[..., None] * (b[..., :2] - a[..., :2])
+    yaw = wrap_angle(a[..., 2] + f * wrap_angle(b[..., 2] - a[..., 2]))
+    return np.concatenate([xy, yaw[..., None]], axis=-1)
+
+
 def se2_transform_points(pose: ArrayLike, points: ArrayLike) -> F64:
     """Map points ``[..., 2]`` given in ``pose``'s frame into its parent frame."""
     pose = np.asarray(pose, dtype=np.float64)

@@ -158,9 +158,7 @@ def _first_ground_truth(reader: Any, at_ns: int | None) -> np.ndarray:
             if prev is None or at_ns is None:
                 return np.asarray(ev.pose, dtype=np.float64)
             f = (at_ns - prev.stamp_ns) / max(1, ev.stamp_ns - prev.stamp_ns)
-            yaw = prev.pose[2] + f * geo.wrap_angle(ev.pose[2] - prev.pose[2])
-            xy = prev.pose[:2] + f * (ev.pose[:2] - prev.pose[:2])
-            return np.array([xy[0], xy[1], float(geo.wrap_angle(yaw))])
+            return geo.se2_interpolate(prev.pose, ev.pose, f)
         prev = ev
     if prev is not None:
         return np.asarray(prev.pose, dtype=np.float64)

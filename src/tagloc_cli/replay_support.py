@@ -67,10 +67,7 @@ class OdomHistory:
         if t1 - t0 > max_gap_ns:
             return None
         f = (stamp_ns - t0) / (t1 - t0)
-        p0, p1 = self._poses[i - 1], self._poses[i]
-        xy = p0[:2] + f * (p1[:2] - p0[:2])
-        yaw = geo.wrap_angle(p0[2] + f * geo.wrap_angle(p1[2] - p0[2]))
-        return np.array([xy[0], xy[1], float(yaw)])
+        return geo.se2_interpolate(self._poses[i - 1], self._poses[i], f)
 
 
 @dataclass

@@ -109,11 +109,7 @@ def associate(
     frac = np.where(denom > 0, num / np.where(denom > 0, denom, 1.0), 0.0)
     frac = np.where(exact[idx], 0.0, frac)
 
-    p0 = ground_truth.poses[i0]
-    p1 = ground_truth.poses[i1]
-    xy = p0[:, :2] + frac[:, None] * (p1[:, :2] - p0[:, :2])
-    yaw = geometry.wrap_angle(p0[:, 2] + frac * geometry.wrap_angle(p1[:, 2] - p0[:, 2]))
-    gt_poses = np.column_stack([xy, yaw])
+    gt_poses = geometry.se2_interpolate(ground_truth.poses[i0], ground_truth.poses[i1], frac)
 
     pos = ground_truth.full_positions()
     gt_positions = pos[i0] + frac[:, None] * (pos[i1] - pos[i0])

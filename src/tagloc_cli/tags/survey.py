@@ -135,10 +135,7 @@ def interpolate_planar(
     gap = g[j] - g[ic]
     ok = exact | (inside & (gap <= max_gap_ns))
     frac = np.where(exact | ~ok, 0.0, (t - g[ic]) / np.where(gap > 0, gap, 1).astype(np.float64))
-    p0, p1 = poses[ic], poses[j]
-    xy = p0[:, :2] + frac[:, None] * (p1[:, :2] - p0[:, :2])
-    yaw = geo.wrap_angle(p0[:, 2] + frac * geo.wrap_angle(p1[:, 2] - p0[:, 2]))
-    out[ok] = np.column_stack([xy, yaw])[ok]
+    out[ok] = geo.se2_interpolate(poses[ic], poses[j], frac)[ok]
     return ok, out
 
 
