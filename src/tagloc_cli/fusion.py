@@ -744,9 +744,6 @@ class TagFusion:
                 self._last_tag_ns = stamp_ns
         return sorted(set(used))
 
-    def after_laser(self, amcl: Any, stamp_ns: int) -> None:
-        return None
-
     # ------------------------------------------------------------------ actions
 
     def _proposal(self, amcl: Any, pose: F64, cov: F64) -> tuple[F64, F64]:

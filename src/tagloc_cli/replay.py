@@ -350,9 +350,9 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
     laser_pose = _laser_pose(scan, tf, base_frame, laser_cache, counters)
     if laser_pose is None:
         return None
-    valid = np.isfinite(scan.ranges_m) | np.isposinf(scan.ranges_m)
-    if not np.any(valid) or (not np.any(np.isfinite(scan.ranges_m) & (scan.ranges_m < scan.range_max_m)) \
-            and not np.any(np.isposinf(scan.ranges_m))):
+    r = scan.ranges_m
+    # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
+    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < scan.range_max_m))):
         counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
                            "skipped")
         return None

@@ -17,14 +17,11 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
 
-# Options of the command itself; the filter's and the fusion's are added from their dataclasses.
-_FIXED_HELP = __doc__
 
-
-def _progress_display(quiet: bool) -> tuple[Progress | None, Any]:
+def _progress_display(quiet: bool) -> Progress | None:
     if quiet:
-        return None, None
-    prog = Progress(
+        return None
+    return Progress(
         TextColumn("[bold]replay"),
         BarColumn(),
         TextColumn("{task.fields[logt]:.1f}/{task.total:.1f} s log"),
@@ -34,7 +31,6 @@ def _progress_display(quiet: bool) -> tuple[Progress | None, Any]:
         console=err,
         transient=True,
     )
-    return prog, None
 
 
 def replay_command(
@@ -91,7 +87,7 @@ def replay_command(
             log_path=log, map_path=map_path, mode=mode, params=filter_params, fusion=fusion_params,
             tags_path=tags, seed=seed, initial=init, topics=topics, camera_info_path=camera_info,
             camera_frame=camera_frame, mcap_out=mcap_out)
-        prog, _ = _progress_display(quiet)
+        prog = _progress_display(quiet)
         if prog is None:
             result = run_replay(config)
         else:
