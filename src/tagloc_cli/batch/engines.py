@@ -201,7 +201,46 @@ class Engine:
             self.on_event(EngineEvent(what, key, outcome))
 
 
-class LocalEngine(Engine):
+class _SlotEngine(Engine):
+    """What both engines share: submitted tasks wait in a FIFO queue and start, in order,
+    whenever fewer than ``slots`` run; :meth:`poll` waits no longer than the earliest running
+    task's ``timeout_s`` deadline. Subclasses keep their running tasks and say how to start one."""
+
+    timeout_s: float | None = None
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._queue: deque[Task] = deque()
+
+    def _n_running(self) -> int:
+        raise NotImplementedError
+
+    def _launch(self, task: Task) -> None:
+        """Start ``task`` now and record it as running."""
+        raise NotImplementedError
+
+    @property
+    def busy(self) -> bool:
+        return bool(self._queue) or self._n_running() > 0
+
+    def submit(self, task: Task) -> None:
+        self._queue.append(task)
+
+    def _start_queued(self) -> None:
+        while self._queue and self._n_running() < self.slots:
+            task = self._queue.popleft()
+            self._launch(task)
+            self._emit("start", task.key)
+
+    def _wait_s(self, timeout_s: float | None, first_start: float, now: float) -> float | None:
+        """How long :meth:`poll` may block: ``timeout_s``, cut at the first task deadline."""
+        if self.timeout_s is None:
+            return timeout_s
+        left = max(0.0, first_start + self.timeout_s - now)
+        return left if timeout_s is None else min(timeout_s, left)
+
+
+class LocalEngine(_SlotEngine):
     """At most ``jobs`` worker processes, one per task, on this machine."""
 
     name = "local"
@@ -218,7 +257,6 @@ class LocalEngine(Engine):
         self._ctx: Any = multiprocessing.get_context(method)
         if method == "forkserver":
             self._ctx.set_forkserver_preload(PRELOAD)
-        self._queue: deque[Task] = deque()
         self._running: list[_Running] = []
         t0 = time.perf_counter()
         with _single_thread_env():
@@ -230,35 +268,23 @@ class LocalEngine(Engine):
                 forkserver.ensure_running()
         self.startup_s = time.perf_counter() - t0
 
-    @property
-    def busy(self) -> bool:
-        return bool(self._queue or self._running)
+    def _n_running(self) -> int:
+        return len(self._running)
 
-    def submit(self, task: Task) -> None:
-        self._queue.append(task)
-
-    def _start_queued(self) -> None:
-        while self._queue and len(self._running) < self.slots:
-            task = self._queue.popleft()
-            reader, writer = self._ctx.Pipe(duplex=False)
-            proc = self._ctx.Process(target=_child_main, args=(writer, task.fn, task.arg),
-                                     name=f"tagloc-{task.key}", daemon=True)
-            with _single_thread_env():
-                proc.start()
-            writer.close()  # the child holds its own copy; EOF reaches us when it dies
-            self._running.append(_Running(task, proc, reader, time.perf_counter()))
-            self._emit("start", task.key)
+    def _launch(self, task: Task) -> None:
+        reader, writer = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(target=_child_main, args=(writer, task.fn, task.arg),
+                                 name=f"tagloc-{task.key}", daemon=True)
+        with _single_thread_env():
+            proc.start()
+        writer.close()  # the child holds its own copy; EOF reaches us when it dies
+        self._running.append(_Running(task, proc, reader, time.perf_counter()))
 
     def poll(self, timeout_s: float | None = None) -> list[Outcome]:
         self._start_queued()
         if not self._running:
             return []
-        now = time.perf_counter()
-        wait_s = timeout_s
-        if self.timeout_s is not None:
-            first_deadline = min(r.start + self.timeout_s for r in self._running)
-            left = max(0.0, first_deadline - now)
-            wait_s = left if wait_s is None else min(wait_s, left)
+        wait_s = self._wait_s(timeout_s, min(r.start for r in self._running), time.perf_counter())
         handles: list[Any] = []
         for r in self._running:
             handles.append(r.proc.sentinel)
@@ -372,7 +398,7 @@ def check_address(address: str, timeout_s: float = ADDRESS_CHECK_TIMEOUT_S) -> N
                          "start it with 'ray start --head' or check the address") from None
 
 
-class RayEngine(Engine):
+class RayEngine(_SlotEngine):
     """The same tasks as Ray tasks, on a local Ray instance or an existing cluster.
 
     When Ray is already initialised in this process (``ray.is_initialized()``), that instance is
@@ -419,33 +445,22 @@ class RayEngine(Engine):
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.slots = jobs if jobs is not None else max(1, cpus)
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
-        self._queue: deque[Task] = deque()
         self._running: dict[Any, tuple[Task, float]] = {}
 
-    @property
-    def busy(self) -> bool:
-        return bool(self._queue or self._running)
+    def _n_running(self) -> int:
+        return len(self._running)
 
-    def submit(self, task: Task) -> None:
-        self._queue.append(task)
-
-    def _start_queued(self) -> None:
-        while self._queue and len(self._running) < self.slots:
-            task = self._queue.popleft()
-            ref = self._remote.remote(task.fn, task.arg)
-            self._running[ref] = (task, time.perf_counter())
-            self._emit("start", task.key)
+    def _launch(self, task: Task) -> None:
+        ref = self._remote.remote(task.fn, task.arg)
+        self._running[ref] = (task, time.perf_counter())
 
     def poll(self, timeout_s: float | None = None) -> list[Outcome]:
         ray = self._ray
         self._start_queued()
         if not self._running:
             return []
-        now = time.perf_counter()
-        wait_s = timeout_s
-        if self.timeout_s is not None:
-            left = max(0.0, min(s for _, s in self._running.values()) + self.timeout_s - now)
-            wait_s = left if wait_s is None else min(wait_s, left)
+        first_start = min(s for _, s in self._running.values())
+        wait_s = self._wait_s(timeout_s, first_start, time.perf_counter())
         refs = list(self._running)
         ready, _ = ray.wait(refs, num_returns=1, timeout=wait_s)
         if ready:

@@ -8,7 +8,8 @@ x, y (and z), the yaw along the shorter arc (wrapped), and the 3D orientation by
 An estimate is **matched** when its stamp equals a ground-truth stamp, or when both bracketing
 samples exist and are at most ``max_gap_ns`` apart. Estimates before the first or after the last
 ground-truth sample, or inside a longer ground-truth gap, are not matched (a gap means the truth
-is unknown there; interpolating across it would invent it).
+is unknown there; interpolating across it would invent it). The rule is
+:func:`tagloc_cli.trajectory.bracket_stamps`, which the tag survey's robot poses share.
 
 DEPARTURE: evo associates by nearest timestamp (``max_diff`` 0.01 s) and does not interpolate.
 When estimate stamps are a subset of ground-truth stamps both give the same pairs.
@@ -23,7 +24,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError
-from tagloc_cli.trajectory import NS_PER_S, Trajectory
+from tagloc_cli.trajectory import NS_PER_S, Trajectory, bracket_stamps
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -76,18 +77,8 @@ def associate(
     n_est = int(t.shape[0])
     if g.shape[0] == 0:
         raise EvaluationError(f"ground truth {ground_truth.source!r} has no samples")
-    # i: last ground-truth sample at or before t (-1 when t is before all of them).
-    i = np.searchsorted(g, t, side="right") - 1
-    before = i < 0
-    ic = np.clip(i, 0, g.shape[0] - 1)
-    exact = ~before & (g[ic] == t)
-    j = np.minimum(ic + 1, g.shape[0] - 1)
-    after = ~before & ~exact & (ic == g.shape[0] - 1)
-    inside = ~before & ~exact & ~after
-    gap = g[j] - g[ic]
-    bracketed = inside & (gap <= max_gap_ns)
-    matched = exact | bracketed
-    idx = np.flatnonzero(matched).astype(np.int64)
+    b = bracket_stamps(g, t, max_gap_ns)
+    idx = np.flatnonzero(b.valid).astype(np.int64)
 
     if idx.size == 0 and require_match:
         gaps = np.diff(g)
@@ -101,13 +92,9 @@ def associate(
             "(raise --max-gap, or check that both use the same clock)"
         )
 
-    i0 = ic[idx]
-    i1 = j[idx]
-    # Exact matches use fraction 0 (no neighbour needed even at the last sample).
-    denom = (g[i1] - g[i0]).astype(np.float64)
-    num = (t[idx] - g[i0]).astype(np.float64)
-    frac = np.where(denom > 0, num / np.where(denom > 0, denom, 1.0), 0.0)
-    frac = np.where(exact[idx], 0.0, frac)
+    i0 = b.lo[idx]
+    i1 = b.hi[idx]
+    frac = b.frac[idx]  # 0 for exact matches (no neighbour needed even at the last sample)
 
     gt_poses = geometry.se2_interpolate(ground_truth.poses[i0], ground_truth.poses[i1], frac)
 
@@ -124,9 +111,9 @@ def associate(
         gt_positions=gt_positions,
         gt_quats=gt_quats,
         n_estimates=n_est,
-        n_before=int(before.sum()),
-        n_after=int(after.sum()),
-        n_in_gaps=int((inside & ~bracketed).sum()),
+        n_before=int(b.before.sum()),
+        n_after=int(b.after.sum()),
+        n_in_gaps=int(b.in_gap.sum()),
     )
 
 

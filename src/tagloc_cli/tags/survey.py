@@ -55,6 +55,7 @@ from tagloc_cli.tags.pose import (
     so3_exp,
     tag_object_points,
 )
+from tagloc_cli.trajectory import interpolate_planar  # also importable from here
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -114,29 +115,6 @@ class RobotPoses:
         ok_o, odom = interpolate_planar(self.odom_stamps_ns, self.odom_poses, st,
                                         self.odom_max_gap_ns)
         return ok & ok_o, geo.se2_compose(p, odom)
-
-
-def interpolate_planar(
-    stamps_ns: I64, poses: F64, query_ns: I64, max_gap_ns: int
-) -> tuple[NDArray[np.bool_], F64]:
-    """Planar poses at ``query_ns``: linear x, y, shortest-arc yaw between the bracketing
-    samples; a query is valid when it equals a sample or its two neighbours are at most
-    ``max_gap_ns`` apart (as ``evaluation.association`` matches estimates to ground truth)."""
-    g = np.asarray(stamps_ns, dtype=np.int64)
-    t = np.asarray(query_ns, dtype=np.int64)
-    out = np.full((t.size, 3), np.nan)
-    if g.size == 0 or t.size == 0:
-        return np.zeros(t.size, dtype=bool), out
-    i = np.searchsorted(g, t, side="right") - 1
-    ic = np.clip(i, 0, g.size - 1)
-    exact = (i >= 0) & (g[ic] == t)
-    j = np.minimum(ic + 1, g.size - 1)
-    inside = (i >= 0) & (j > ic) & ~exact
-    gap = g[j] - g[ic]
-    ok = exact | (inside & (gap <= max_gap_ns))
-    frac = np.where(exact | ~ok, 0.0, (t - g[ic]) / np.where(gap > 0, gap, 1).astype(np.float64))
-    out[ok] = geo.se2_interpolate(poses[ic], poses[j], frac)[ok]
-    return ok, out
 
 
 def _read_log_odometry(log_path: Path, topic: str | None) -> tuple[I64, F64, str]:
