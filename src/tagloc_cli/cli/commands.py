@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "survey_cmd",
     "batch_cmd",
     "tune_cmd",
+    "calibrate_cmd",
 ]
 
 

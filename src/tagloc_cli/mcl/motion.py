@@ -25,6 +25,30 @@ def angle_diff(a: float, b: float) -> float:
     return d
 
 
+# nav2's differential model takes no bearing (rot1 = 0) from a translation shorter than this.
+IN_PLACE_TRANS_M = 0.01
+
+
+def differential_increments(prev: ArrayLike, now: ArrayLike) -> tuple[F64, F64, F64]:
+    """(rot1, trans, rot2) arrays of the increments from ``prev`` to ``now`` (both (M, 3) planar
+    poses, each pair in its own frame), decomposed as :meth:`DifferentialMotionModel.decompose`
+    does one increment; vectorized for calibration (``mcl.motion_fit``)."""
+    a = np.asarray(prev, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(now, dtype=np.float64).reshape(-1, 3)
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    trans = np.hypot(dx, dy)
+    rot1 = np.where(trans < IN_PLACE_TRANS_M, 0.0, wrap_angle(np.arctan2(dy, dx) - a[:, 2]))
+    rot2 = wrap_angle(wrap_angle(b[:, 2] - a[:, 2]) - rot1)
+    return rot1, trans, rot2
+
+
+def noise_magnitude(rot: F64) -> F64:
+    """nav2's rotation magnitude for the noise terms: the smaller of the angle to 0 and to pi,
+    so that driving backwards is not taken for a half turn."""
+    r = np.asarray(rot, dtype=np.float64)
+    return np.minimum(np.abs(wrap_angle(r)), np.abs(wrap_angle(r - np.pi)))
+
+
 class MotionModel(Protocol):
     def sample(self, poses: F64, odom_prev: ArrayLike, odom_now: ArrayLike,
                rng: np.random.Generator) -> F64:
@@ -53,7 +77,8 @@ class DifferentialMotionModel:
         prev, delta = _odom_delta(odom_prev, odom_now)
         trans = float(np.hypot(delta[0], delta[1]))
         # nav2: no bearing from two nearly identical positions (in-place rotation).
-        rot1 = 0.0 if trans < 0.01 else angle_diff(float(np.arctan2(delta[1], delta[0])), prev[2])
+        rot1 = 0.0 if trans < IN_PLACE_TRANS_M else angle_diff(float(np.arctan2(delta[1], delta[0])),
+                                                               prev[2])
         rot2 = angle_diff(float(delta[2]), rot1)
         return rot1, trans, rot2
 

@@ -1,0 +1,259 @@
+"""Calibrate the motion model's alphas from a log's odometry and ground truth.
+
+nav2's alphas (0.2 by default) are placeholders: they are the variance of the odometry's error per
+unit of motion, a property of the robot (wheels, floor, encoder resolution), and AMCL's accuracy
+depends on them (on tagloc's simulated office, nav2's defaults give 0.031 rad of mean yaw error,
+alphas calibrated on another log of the same robot 0.008 rad; see benchmarks/replay_accuracy.py).
+:func:`calibrate_odometry` measures them on a log that has ground truth (motion capture, a
+simulator, a survey-grade localizer):
+
+1. odometry and ground truth are read in one pass (``odom`` and ``ground_truth`` roles);
+2. the odometry is cut into the increments the filter would see: a new increment starts when
+   nav2's gate opens (|dx| or |dy| > update_min_d, or |dyaw| > update_min_a, odom frame). The
+   replay gates at scan stamps, this at odometry stamps: an increment may end up to one
+   odometry period earlier than the replay's;
+3. the ground truth is interpolated at both ends of each increment; an increment with an
+   odometry jump inside (the replay's reset rule) or an end outside the ground truth (a gap
+   longer than ``max_gap_s``) is left out and counted;
+4. ``mcl.motion_fit`` fits the alphas by maximum likelihood.
+
+Because nav2's noise is proportional to the motion while real errors are not exactly, the alphas
+hold for the gate they were fitted with: calibrate with the update_min_d / update_min_a you
+replay with.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli import __version__
+from tagloc_cli import geometry as geo
+from tagloc_cli.errors import LogError, ParamError
+from tagloc_cli.mcl.amcl import UpdateGate
+from tagloc_cli.mcl.motion_fit import COMPONENTS, AlphaFit, fit_alphas, increment_errors
+from tagloc_cli.mcl.params import MOTION_MODELS, AmclParams
+from tagloc_cli.replay import ODOM_JUMP_M, ODOM_JUMP_RAD  # the replay's reset rule, the same here
+from tagloc_cli.trajectory import NS_PER_S, interpolate_planar
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+# Fewer increments than this cannot pin down four variances.
+MIN_INCREMENTS = 10
+
+ProgressFn = Callable[[float, float], None]  # (log seconds read, log seconds in total)
+
+
+@dataclass(frozen=True)
+class OdometryCalibration:
+    """What :func:`calibrate_odometry` measured; :meth:`params` is what a replay would use."""
+
+    log: str
+    odom_topic: str
+    ground_truth_topic: str
+    model: str  # 'differential' or 'omnidirectional'
+    robot_model_type: str  # the nav2 plugin name written to the file
+    update_min_d: float
+    update_min_a: float
+    inflate: float
+    fit: AlphaFit
+    n_odometry: int
+    n_ground_truth: int
+    n_left_out_gaps: int  # increments with an end outside the ground truth
+    n_left_out_jumps: int  # increments with an odometry jump inside
+    distance_m: float  # odometry path length over the fitted increments
+    rotation_rad: float  # odometry |yaw| change over the fitted increments
+    warnings: list[str] = field(default_factory=list)
+
+    def params(self) -> dict[str, Any]:
+        """AMCL parameters (nav2 names): the fitted alphas times ``inflate``, the motion model and
+        the gate they hold for. Alphas the log did not excite are left out."""
+        out: dict[str, Any] = {"robot_model_type": self.robot_model_type}
+        for k, value in enumerate(self.fit.alphas, start=1):
+            if self.fit.observed[k - 1]:
+                out[f"alpha{k}"] = float(f"{value * self.inflate:.6g}")
+        out["update_min_d"] = self.update_min_d
+        out["update_min_a"] = self.update_min_a
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        f = self.fit
+        names = COMPONENTS[self.model]
+        return {
+            "tagloc_version": __version__,
+            "log": self.log,
+            "odom_topic": self.odom_topic,
+            "ground_truth_topic": self.ground_truth_topic,
+            "motion_model": self.model,
+            "params": self.params(),
+            "alphas_fitted": {f"alpha{k}": (float(a) if f.observed[k - 1] else None)
+                              for k, a in enumerate(f.alphas, start=1)},
+            "inflate": self.inflate,
+            "increments": f.n_increments,
+            "outliers": f.n_outliers,
+            "left_out_ground_truth_gaps": self.n_left_out_gaps,
+            "left_out_odometry_jumps": self.n_left_out_jumps,
+            "odometry_messages": self.n_odometry,
+            "ground_truth_messages": self.n_ground_truth,
+            "distance_m": self.distance_m,
+            "rotation_rad": self.rotation_rad,
+            "mean_error": {n: float(v) for n, v in zip(names, f.mean_error, strict=True)},
+            "rms_error": {n: float(v) for n, v in zip(names, f.rms_error, strict=True)},
+            "within_2sigma": f.within_2sigma,
+            "log_likelihood": f.log_likelihood,
+            "warnings": list(self.warnings),
+        }
+
+    def to_yaml(self) -> str:
+        """A nav2 parameters file (``amcl: ros__parameters:``) that ``tagloc replay --params``
+        and nav2 itself read."""
+        import yaml
+
+        head = [
+            f"# AMCL motion noise calibrated by tagloc {__version__} (tagloc calibrate-odometry)",
+            f"# log: {self.log}",
+            f"# odometry {self.odom_topic!r} vs ground truth {self.ground_truth_topic!r}: "
+            f"{self.fit.n_increments} increments, {self.distance_m:.1f} m, "
+            f"{math.degrees(self.rotation_rad):.0f} deg; {self.fit.n_outliers} outliers left out",
+        ]
+        if self.inflate != 1.0:
+            head.append(f"# alphas are the fitted values x {self.inflate:g}")
+        body = yaml.safe_dump({"amcl": {"ros__parameters": self.params()}}, sort_keys=False)
+        return "\n".join(head) + "\n" + body
+
+
+def calibrate_odometry(
+    log: Path | str,
+    *,
+    robot_model_type: str = "nav2_amcl::DifferentialMotionModel",
+    update_min_d: float = 0.25,
+    update_min_a: float = 0.2,
+    odom_topic: str | None = None,
+    ground_truth_topic: str | None = None,
+    max_gap_s: float = 0.2,
+    inflate: float = 1.0,
+    outlier_sigmas: float = 6.0,
+    progress: ProgressFn | None = None,
+) -> OdometryCalibration:
+    """Fit the alphas of ``robot_model_type`` to ``log`` (see the module docstring)."""
+    if robot_model_type not in MOTION_MODELS:
+        raise ParamError(f"robot_model_type {robot_model_type!r}; expected one of {sorted(MOTION_MODELS)}")
+    # The gate's ranges are AMCL's; one validation for both.
+    AmclParams(update_min_d=update_min_d, update_min_a=update_min_a).validate()
+    if not (update_min_d > 0.0 or update_min_a > 0.0):
+        raise ParamError("update_min_d and update_min_a are both 0: every odometry message would be "
+                         "an increment; expected the gate the replay uses (nav2: 0.25 m, 0.2 rad)")
+    for name, value, ok in (("max_gap_s", max_gap_s, max_gap_s > 0), ("inflate", inflate, inflate > 0),
+                            ("outlier_sigmas", outlier_sigmas, outlier_sigmas >= 3)):
+        if not (ok and math.isfinite(value)):
+            raise ParamError(f"{name} = {value!r}; expected a number > 0"
+                             + (" and >= 3" if name == "outlier_sigmas" else ""))
+    model = MOTION_MODELS[robot_model_type]
+    path = Path(log)
+    o_st, o_ps, g_st, g_ps, o_name, g_name = _read(path, odom_topic, ground_truth_topic, progress)
+
+    # Increments as the gate cuts them; a reset (jump) ends one and starts the next after it.
+    gate = UpdateGate(update_min_d, update_min_a)
+    step = np.diff(o_ps, axis=0)
+    jump = (np.hypot(step[:, 0], step[:, 1]) > ODOM_JUMP_M) | (np.abs(geo.wrap_angle(step[:, 2])) > ODOM_JUMP_RAD)
+    starts: list[int] = []
+    ends: list[int] = []
+    start = 0
+    for i in range(1, o_st.size):
+        if jump[i - 1]:
+            start = i
+            continue
+        if gate.should_update(o_ps[start], o_ps[i]):
+            starts.append(start)
+            ends.append(i)
+            start = i
+    n_jumps = int(jump.sum())
+    s_idx = np.asarray(starts, dtype=np.int64)
+    e_idx = np.asarray(ends, dtype=np.int64)
+    max_gap_ns = round(max_gap_s * NS_PER_S)
+    ok0, g0 = interpolate_planar(g_st, g_ps, o_st[s_idx], max_gap_ns)
+    ok1, g1 = interpolate_planar(g_st, g_ps, o_st[e_idx], max_gap_ns)
+    covered = ok0 & ok1
+    n_gaps = int((~covered).sum())
+    s_idx, e_idx, g0, g1 = s_idx[covered], e_idx[covered], g0[covered], g1[covered]
+    if s_idx.size < MIN_INCREMENTS:
+        raise LogError(
+            f"{str(path)!r}: {s_idx.size} odometry increments with ground truth at both ends "
+            f"(gate {update_min_d:g} m / {update_min_a:g} rad; {n_gaps} outside the ground truth of "
+            f"{g_name!r}, {n_jumps} odometry jumps); expected at least {MIN_INCREMENTS}: a longer "
+            "log, or one where the robot moves")
+    inc = increment_errors(model, o_ps[s_idx], o_ps[e_idx], g0, g1)
+    fit = fit_alphas(inc, outlier_sigmas=outlier_sigmas)
+    warnings = [f"alpha{k} is not excited by this log (no such motion); left out of the parameters"
+                for k in range(1, 6) if not fit.observed[k - 1] and k <= (5 if model == "omnidirectional" else 4)]
+    if fit.n_outliers > 0.05 * (fit.n_increments + fit.n_outliers):
+        warnings.append(f"{fit.n_outliers} of {fit.n_increments + fit.n_outliers} increments are beyond "
+                        f"{outlier_sigmas:g} sigma of the fit (ground-truth glitches, slips or a "
+                        "kidnap?); they were left out")
+    return OdometryCalibration(
+        log=str(path), odom_topic=o_name, ground_truth_topic=g_name, model=model,
+        robot_model_type=robot_model_type, update_min_d=float(update_min_d),
+        update_min_a=float(update_min_a), inflate=float(inflate), fit=fit,
+        n_odometry=int(o_st.size), n_ground_truth=int(g_st.size), n_left_out_gaps=n_gaps,
+        n_left_out_jumps=n_jumps,
+        distance_m=float(inc.trans_m.sum()), rotation_rad=float(inc.rot_rad.sum()),
+        warnings=warnings,
+    )
+
+
+def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: ProgressFn | None
+          ) -> tuple[I64, F64, I64, F64, str, str]:
+    from tagloc_cli.logs import GroundTruthEvent, OdomEvent, open_log
+
+    topics = {k: v for k, v in (("odom", odom_topic), ("ground_truth", gt_topic)) if v}
+    o_st: list[int] = []
+    o_ps: list[F64] = []
+    g_st: list[int] = []
+    g_ps: list[F64] = []
+    with open_log(path, topics=topics) as reader:
+        o_name = reader.topic_for("odom")
+        try:
+            g_name = reader.topic_for("ground_truth")
+        except LogError as exc:
+            raise LogError(f"{exc}; calibration needs ground truth (--ground-truth-topic)") from None
+        firsts = [v for t in (o_name, g_name) if (v := reader.topics[t].first_record_ns) is not None]
+        lasts = [v for t in (o_name, g_name) if (v := reader.topics[t].last_record_ns) is not None]
+        first = min(firsts) if firsts else None
+        total_s = (max(lasts) - min(firsts)) / NS_PER_S if firsts and lasts else 0.0
+        for i, ev in enumerate(reader.events(roles={"odom", "ground_truth"})):
+            if isinstance(ev, OdomEvent):
+                o_st.append(int(ev.stamp_ns))
+                o_ps.append(np.asarray(ev.pose, dtype=np.float64))
+            elif isinstance(ev, GroundTruthEvent):
+                g_st.append(int(ev.stamp_ns))
+                g_ps.append(np.asarray(ev.pose, dtype=np.float64))
+            if progress is not None and first is not None and i % 500 == 0:
+                progress((int(ev.stamp_ns) - first) / NS_PER_S, total_s)
+        if progress is not None:
+            progress(total_s, total_s)
+    for name, st in ((o_name, o_st), (g_name, g_st)):
+        if len(st) < 2:
+            raise LogError(f"topic {name!r} in {str(path)!r} has {len(st)} messages; expected at least 2")
+    o = _sorted(np.asarray(o_st, dtype=np.int64), np.stack(o_ps))
+    g = _sorted(np.asarray(g_st, dtype=np.int64), np.stack(g_ps))
+    for name, (_, p) in ((o_name, o), (g_name, g)):
+        bad = ~np.all(np.isfinite(p), axis=1)
+        if bad.any():
+            raise LogError(f"topic {name!r} in {str(path)!r}: {int(bad.sum())} poses are not finite "
+                           "(NaN/inf); expected finite poses")
+    return o[0], o[1], g[0], g[1], o_name, g_name
+
+
+def _sorted(st: I64, ps: F64) -> tuple[I64, F64]:
+    """Stamp order, the first of equal stamps kept (a burst of equal stamps is one sample)."""
+    order = np.argsort(st, kind="stable")
+    st, ps = st[order], ps[order]
+    keep = np.concatenate([[True], np.diff(st) > 0])
+    return st[keep], ps[keep]

@@ -1,0 +1,146 @@
+"""``tagloc calibrate-odometry`` and ``calibrate.calibrate_odometry`` on tiny logs built here."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from tagloc_cli.calibrate import calibrate_odometry
+from tagloc_cli.cli.app import app
+from tagloc_cli.errors import LogError, ParamError
+from tagloc_cli.logs import LogWriter, build
+from tagloc_cli.mcl.motion import DifferentialMotionModel
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.params import load_params_file, split_overrides
+
+runner = CliRunner()
+T0 = 1_700_000_000_000_000_000
+ALPHAS = (0.02, 0.002, 0.01, 0.005)
+
+
+def _drive(n: int, rng: np.random.Generator, *, jump_at: int | None = None):
+    """Odometry (nominal motion: 0.3 m with a turn, every 4th step an in-place turn) and the true
+    path, whose every step is the motion model's sample of the odometry step."""
+    model = DifferentialMotionModel(*ALPHAS)
+    odom = np.zeros((n, 3))
+    truth = np.zeros((n, 3))
+    truth[0] = [2.0, 1.0, 0.3]
+    for i in range(1, n):
+        d = 0.0 if i % 4 == 0 else 0.3
+        turn = 0.5 * np.sin(0.37 * i)
+        odom[i] = odom[i - 1] + [d * np.cos(odom[i - 1, 2]), d * np.sin(odom[i - 1, 2]), turn]
+        truth[i] = model.sample(truth[i - 1:i], odom[i - 1], odom[i], rng)[0]
+    if jump_at is not None:
+        odom[jump_at:, 0] += 5.0  # an odometry reset: 5 m in one message
+    return odom, truth
+
+
+def _write(path, odom, truth, *, with_gt=True, burst=False):
+    with LogWriter(path, "ros1") as w:
+        s = w.store
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        if with_gt:
+            w.add_topic("/ground_truth", "nav_msgs/msg/Odometry")
+        for i in range(odom.shape[0]):
+            t = T0 + i * 100_000_000
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
+            if burst and i == 20:  # a repeated message with the same stamp
+                w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
+            if with_gt:
+                w.write("/ground_truth", t, build.odometry(s, t, "map", "base_link", tuple(truth[i])))
+    return path
+
+
+def test_calibration_recovers_the_noise_of_the_log(tmp_path):
+    odom, truth = _drive(1200, np.random.default_rng(4), jump_at=600)
+    log = _write(tmp_path / "drive.bag", odom, truth, burst=True)
+    cal = calibrate_odometry(log)
+    assert cal.odom_topic == "/odom" and cal.ground_truth_topic == "/ground_truth"
+    assert cal.n_left_out_jumps == 1
+    assert cal.fit.n_increments >= 1000
+    np.testing.assert_allclose(cal.fit.alphas[:4], ALPHAS, rtol=0.25)
+    p = cal.params()
+    assert p["robot_model_type"] == "nav2_amcl::DifferentialMotionModel"
+    assert (p["update_min_d"], p["update_min_a"]) == (0.25, 0.2)
+    assert "alpha5" not in p
+    with pytest.raises(ParamError, match="inflate"):
+        calibrate_odometry(log, inflate=0.0)
+
+
+def test_cli_writes_a_params_file_replay_reads(tmp_path):
+    odom, truth = _drive(300, np.random.default_rng(1))
+    log = _write(tmp_path / "drive.bag", odom, truth)
+    out = tmp_path / "alphas.yaml"
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--out", str(out), "--inflate", "2", "--quiet"])
+    assert res.exit_code == 0, res.output
+    data = yaml.safe_load(out.read_text())
+    fitted = data["amcl"]["ros__parameters"]
+    filt, fusion = split_overrides(load_params_file(out))
+    params = AmclParams.from_mapping(filt)
+    assert fusion == {}
+    assert params.alpha1 == fitted["alpha1"] and params.alpha3 == fitted["alpha3"]
+    # --inflate doubles the fitted variances
+    plain = calibrate_odometry(log)
+    assert params.alpha2 == pytest.approx(2 * plain.fit.alphas[1], rel=1e-5)
+    # an existing output is refused, nothing changed
+    before = out.read_bytes()
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--out", str(out), "--quiet"])
+    assert res.exit_code == 2
+    assert "exists" in res.output and "--force" in res.output
+    assert out.read_bytes() == before
+    # without --out: the parameters file on stdout; --json: the whole result
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--quiet"])
+    assert res.exit_code == 0
+    assert yaml.safe_load(res.stdout)["amcl"]["ros__parameters"]["alpha1"] == pytest.approx(
+        plain.fit.alphas[0], rel=1e-5)
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--json", "--quiet"])
+    info = json.loads(res.stdout)
+    assert info["increments"] == plain.fit.n_increments
+    assert set(info["mean_error"]) == {"rot1_rad", "trans_m", "rot2_rad"}
+
+
+def test_gate_and_model_come_from_a_nav2_params_file(tmp_path):
+    odom, truth = _drive(300, np.random.default_rng(2))
+    log = _write(tmp_path / "drive.bag", odom, truth)
+    nav2 = tmp_path / "nav2.yaml"
+    nav2.write_text(yaml.safe_dump({"amcl": {"ros__parameters": {
+        "robot_model_type": "nav2_amcl::OmniMotionModel", "update_min_d": 0.5, "update_min_a": 0.6,
+        "base_frame_id": "base_link"}}}))
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--params", str(nav2), "--json", "--quiet"])
+    assert res.exit_code == 0, res.output
+    p = json.loads(res.stdout)["params"]
+    assert p["robot_model_type"] == "nav2_amcl::OmniMotionModel"
+    assert (p["update_min_d"], p["update_min_a"]) == (0.5, 0.6)
+    assert "alpha5" in p
+    # an option overrides the file
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--params", str(nav2), "--update-min-d", "0.3",
+                              "--json", "--quiet"])
+    assert json.loads(res.stdout)["params"]["update_min_d"] == 0.3
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    odom, truth = _drive(300, np.random.default_rng(3))
+    no_gt = _write(tmp_path / "no_gt.bag", odom, truth, with_gt=False)
+    res = runner.invoke(app, ["calibrate-odometry", str(no_gt), "--quiet"])
+    assert res.exit_code == 2
+    assert "ground truth" in res.output and "no_gt.bag" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    short = _write(tmp_path / "short.bag", odom[:6], truth[:6])
+    res = runner.invoke(app, ["calibrate-odometry", str(short), "--quiet"])
+    assert res.exit_code == 2 and "expected at least 10" in res.output
+    log = _write(tmp_path / "ok.bag", odom, truth)
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--robot-model-type", "ackermann", "--quiet"])
+    assert res.exit_code == 2 and "robot_model_type" in res.output
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--update-min-d", "-1", "--quiet"])
+    assert res.exit_code == 2 and "update_min_d" in res.output
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--odom-topic", "/nope", "--quiet"])
+    assert res.exit_code == 2 and "/nope" in res.output
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--out", str(tmp_path / "missing" / "a.yaml"),
+                              "--quiet"])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    with pytest.raises(LogError):
+        calibrate_odometry(tmp_path / "nothing.bag")
