@@ -2,7 +2,7 @@
 
     python benchmarks/replay_accuracy.py [--log sample_logs/office] [--map maps/office.yaml]
         [--seeds 5] [--params FILE] [--set sigma_hit=0.1 --set laser_model_type=beam ...]
-        [--diagnose] [--nav2-python /work/amcl-venv/bin/python]
+        [--diagnose] [--nav2-python /work/amcl-venv/bin/python] [--calibrate-from LOG]
 
 Each seed is one replay (mode ``amcl``, no tags, started at the first ground-truth pose with the
 parameters' initial covariance, as ``tagloc replay`` does by default), written to a temporary run
@@ -10,6 +10,12 @@ folder and evaluated by ``tagloc_cli.evaluation.evaluate_runs`` with its default
 so the figures are those of ``tagloc replay`` + ``tagloc evaluate``. Per seed it prints the mean
 position error, the mean |yaw error| and the signed mean yaw error (estimate - truth: a
 systematic bias shows there), then mean +- std (sample std) over the seeds.
+
+With ``--calibrate-from LOG`` the alphas are first fitted to LOG's odometry and ground truth by
+``tagloc_cli.calibrate.calibrate_odometry`` (what ``tagloc calibrate-odometry`` does) with the
+run's gate and motion model, and the replays use them. Pass a different log of the same robot
+(e.g. ``sample_logs/corridor_low.bag`` for the office) so that nothing is fitted to the log that
+is measured.
 
 With ``--diagnose`` it also prints, for the first seed: the particle cloud's median standard
 deviations (the published covariance: x, y, yaw), and for every 5th scan of the log, the laser
@@ -237,11 +243,24 @@ def main() -> None:
     ap.add_argument("--diagnose", action="store_true",
                     help="also print the cloud's spread and the laser model's yaw profile")
     ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package (beam model)")
+    ap.add_argument("--calibrate-from", type=Path, metavar="LOG",
+                    help="first fit the alphas to LOG's odometry and ground truth (as tagloc "
+                         "calibrate-odometry) and replay with them; --set wins over them")
     args = ap.parse_args()
 
     from tagloc_cli.params import load_params_file, split_overrides
 
     raw = load_params_file(args.params) if args.params else {}
+    if args.calibrate_from is not None:
+        from tagloc_cli.calibrate import calibrate_odometry
+        from tagloc_cli.mcl import AmclParams
+
+        gate = AmclParams.from_mapping(split_overrides({**raw, **parse_sets(args.set)})[0])
+        cal = calibrate_odometry(args.calibrate_from, robot_model_type=gate.robot_model_type,
+                                 update_min_d=gate.update_min_d, update_min_a=gate.update_min_a)
+        print(f"alphas fitted to {args.calibrate_from} ({cal.fit.n_increments} increments, "
+              f"{cal.fit.n_outliers} outliers left out)")
+        raw = {**raw, **cal.params()}
     params, fusion = split_overrides({**raw, **parse_sets(args.set)})
     if fusion:
         raise SystemExit(f"laser-only benchmark: fusion parameters {sorted(fusion)} do not apply")
