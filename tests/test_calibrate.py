@@ -50,6 +50,10 @@ def _write(path, odom, truth, *, with_gt=True, burst=False):
             w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
             if burst and i == 20:  # a repeated message with the same stamp
                 w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
+            if burst and i in (40, 41):  # a NaN pose from a driver, and a motion-capture dropout
+                bad = (np.nan, 0.0, 0.0)
+                topic = "/odom" if i == 40 else "/ground_truth"
+                w.write(topic, t + 1, build.odometry(s, t + 1, "odom" if i == 40 else "map", "base_link", bad))
             if with_gt:
                 w.write("/ground_truth", t, build.odometry(s, t, "map", "base_link", tuple(truth[i])))
     return path
@@ -61,6 +65,8 @@ def test_calibration_recovers_the_noise_of_the_log(tmp_path):
     cal = calibrate_odometry(log)
     assert cal.odom_topic == "/odom" and cal.ground_truth_topic == "/ground_truth"
     assert cal.n_left_out_jumps == 1
+    assert any("'/odom': 1 poses with NaN/inf" in w for w in cal.warnings)
+    assert any("'/ground_truth': 1 poses with NaN/inf" in w for w in cal.warnings)
     assert cal.fit.n_increments >= 1000
     np.testing.assert_allclose(cal.fit.alphas[:4], ALPHAS, rtol=0.25)
     p = cal.params()

@@ -158,8 +158,8 @@ def _room_map(tmp_path):
 
 
 def _messy_log(path, *, with_odom=True, with_tf=True):
-    """A robot in a 4 m room: scans with NaN/inf beams, an all-NaN scan, an odometry jump,
-    a burst of scans with equal stamps, odometry starting after the first scans."""
+    """A robot in a 4 m room: scans with NaN/inf beams, an all-NaN scan, an odometry jump, a NaN
+    odometry pose, a burst of scans with equal stamps, odometry starting after the first scans."""
     t0 = 1_700_000_000_000_000_000
     with LogWriter(path, "ros1") as w:
         s = w.store
@@ -177,6 +177,8 @@ def _messy_log(path, *, with_odom=True, with_tf=True):
             if with_odom and i >= 4:
                 ox = x + (5.0 if i >= 80 else 0.0)  # a 5 m odometry jump at i = 80
                 w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (ox, 2.0, 0.0)))
+                if i == 30:  # a driver's NaN pose between two good ones
+                    w.write("/odom", t + 1, build.odometry(s, t + 1, "odom", "base_link", (np.nan, 2.0, 0.0)))
             if i % 2 == 0:
                 lx = x + 0.1
                 # distance to the walls of the square room along each beam
@@ -204,6 +206,7 @@ def test_messy_log_is_handled_not_crashed(tmp_path):
     counts = info["counts"]
     assert counts["scan_all_invalid"] == 1
     assert counts["odom_jump"] == 1
+    assert counts["odom_not_finite"] == 1
     assert counts["scan_backwards"] >= 1
     assert counts["updates"] > 5
     assert any("jumped" in w for w in info["warnings"])

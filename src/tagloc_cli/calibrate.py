@@ -157,7 +157,8 @@ def calibrate_odometry(
                              + (" and >= 3" if name == "outlier_sigmas" else ""))
     model = MOTION_MODELS[robot_model_type]
     path = Path(log)
-    o_st, o_ps, g_st, g_ps, o_name, g_name = _read(path, odom_topic, ground_truth_topic, progress)
+    warnings: list[str] = []
+    o_st, o_ps, g_st, g_ps, o_name, g_name = _read(path, odom_topic, ground_truth_topic, progress, warnings)
 
     # Increments as the gate cuts them; a reset (jump) ends one and starts the next after it.
     gate = UpdateGate(update_min_d, update_min_a)
@@ -191,7 +192,7 @@ def calibrate_odometry(
             "log, or one where the robot moves")
     inc = increment_errors(model, o_ps[s_idx], o_ps[e_idx], g0, g1)
     fit = fit_alphas(inc, outlier_sigmas=outlier_sigmas)
-    warnings = [f"alpha{k} is not excited by this log (no such motion); left out of the parameters"
+    warnings += [f"alpha{k} is not excited by this log (no such motion); left out of the parameters"
                 for k in range(1, 6) if not fit.observed[k - 1] and k <= (5 if model == "omnidirectional" else 4)]
     if fit.n_outliers > 0.05 * (fit.n_increments + fit.n_outliers):
         warnings.append(f"{fit.n_outliers} of {fit.n_increments + fit.n_outliers} increments are beyond "
@@ -208,8 +209,8 @@ def calibrate_odometry(
     )
 
 
-def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: ProgressFn | None
-          ) -> tuple[I64, F64, I64, F64, str, str]:
+def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: ProgressFn | None,
+          warnings: list[str]) -> tuple[I64, F64, I64, F64, str, str]:
     from tagloc_cli.logs import GroundTruthEvent, OdomEvent, open_log
 
     topics = {k: v for k, v in (("odom", odom_topic), ("ground_truth", gt_topic)) if v}
@@ -241,14 +242,21 @@ def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: Pr
     for name, st in ((o_name, o_st), (g_name, g_st)):
         if len(st) < 2:
             raise LogError(f"topic {name!r} in {str(path)!r} has {len(st)} messages; expected at least 2")
-    o = _sorted(np.asarray(o_st, dtype=np.int64), np.stack(o_ps))
-    g = _sorted(np.asarray(g_st, dtype=np.int64), np.stack(g_ps))
-    for name, (_, p) in ((o_name, o), (g_name, g)):
-        bad = ~np.all(np.isfinite(p), axis=1)
-        if bad.any():
-            raise LogError(f"topic {name!r} in {str(path)!r}: {int(bad.sum())} poses are not finite "
-                           "(NaN/inf); expected finite poses")
-    return o[0], o[1], g[0], g[1], o_name, g_name
+    series = []
+    for name, st, ps in ((o_name, o_st, o_ps), (g_name, g_st, g_ps)):
+        s_arr, p_arr = _sorted(np.asarray(st, dtype=np.int64), np.stack(ps))
+        finite = np.all(np.isfinite(p_arr), axis=1)
+        if not finite.all():
+            # Dropped like missing messages: increments ending there fall in a gap (max_gap_s)
+            # or, for odometry, span the neighbours.
+            warnings.append(f"topic {name!r}: {int((~finite).sum())} poses with NaN/inf were left out")
+            s_arr, p_arr = s_arr[finite], p_arr[finite]
+        if s_arr.size < 2:
+            raise LogError(f"topic {name!r} in {str(path)!r} has {s_arr.size} finite poses; expected at "
+                           "least 2")
+        series.append((s_arr, p_arr))
+    (os_, op), (gs, gp) = series
+    return os_, op, gs, gp, o_name, g_name
 
 
 def _sorted(st: I64, ps: F64) -> tuple[I64, F64]:

@@ -237,6 +237,11 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                 if base_frame is None:
                     base_frame = ev.child_frame_id or "base_link"
                 pose = np.asarray(ev.pose, dtype=np.float64)
+                if not np.all(np.isfinite(pose)):
+                    # A driver's NaN (e.g. an uninitialised quaternion) would poison every particle.
+                    counters.warn_once("odom_not_finite", f"odometry on {ev.topic!r} with NaN/inf poses "
+                                       "was skipped")
+                    continue
                 if last_odom_pose is not None:
                     if odom.last_stamp_ns is not None and stamp < odom.last_stamp_ns:
                         counters.warn_once("odom_backwards", f"odometry on {ev.topic!r} went back in "
