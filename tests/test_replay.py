@@ -238,3 +238,63 @@ def test_odom_history_interpolates_and_refuses_gaps():
     assert abs(abs(mid[2]) - np.pi) < 1e-9  # shortest arc across ±pi
     assert h.at(150, 1000) is None
     assert h.at(50, 10) is None  # a gap longer than allowed
+
+
+def _rect_ranges(x: float, y: float, yaw: float, angles: np.ndarray) -> np.ndarray:
+    """Ranges from (x, y) with heading yaw to the inner walls of the 4 m x 3 m room below."""
+    a = yaw + angles
+    c, sn = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
+        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
+    return np.minimum(tx, ty)
+
+
+def _mount_log(path, *, upside_down: bool, clockwise: bool = False):
+    """A robot driving along y = 1 m in an off-centre line of a 4 m x 3 m room; the laser is level
+    or rolled by pi (mounted upside down), and scans counter-clockwise or clockwise (a negative
+    angle_increment, as some drivers publish). The ranges are what each mounting measures."""
+    t0 = 1_700_000_000_000_000_000
+    laser_xy = np.array([0.1, 0.0])
+    q = (1.0, 0.0, 0.0, 0.0) if upside_down else (0.0, 0.0, 0.0, 1.0)  # xyzw: roll pi / identity
+    step = 2 * np.pi / 240
+    angle_min, inc = (np.pi - step, -step) if clockwise else (-np.pi, step)
+    angles = angle_min + inc * np.arange(240)
+    with LogWriter(path, "ros1") as w:
+        s = w.store
+        for topic, kind in (("/scan", "sensor_msgs/msg/LaserScan"), ("/odom", "nav_msgs/msg/Odometry")):
+            w.add_topic(topic, kind)
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", t0, build.tf_message(s, [(t0, "base_link", "laser", (0.1, 0, 0.2), q)]))
+        for i in range(60):
+            t = t0 + i * 100_000_000
+            x, y, yaw = 1.0 + 0.025 * i, 1.0, 0.1 * np.sin(0.2 * i)
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x, y, yaw)))
+            lx = x + np.cos(yaw) * laser_xy[0]
+            ly = y + np.sin(yaw) * laser_xy[0]
+            # upside down, the beam at laser angle a looks along base angle -a
+            r = _rect_ranges(lx, ly, yaw, -angles if upside_down else angles)
+            w.write("/scan", t, build.laser_scan(s, t, "laser", angle_min, inc, r, 0.05, 8.0))
+
+
+def test_upside_down_or_clockwise_laser_is_placed_by_its_tf(tmp_path):
+    g = np.zeros((60, 80), np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    save_map(OccupancyMap(g, 0.05, np.array([0.0, 0.0, 0.0])), tmp_path / "rect.yaml")
+    finals = []
+    for flipped, clockwise in ((False, False), (True, False), (False, True), (True, True)):
+        log = tmp_path / f"mount_{flipped}_{clockwise}.bag"
+        _mount_log(log, upside_down=flipped, clockwise=clockwise)
+        out = tmp_path / f"run_{flipped}_{clockwise}"
+        # started 0.3 m off in y: the laser has to pull the estimate back to y = 1 m (a mirrored
+        # scan would pull it towards y = 2 m)
+        res = runner.invoke(app, ["replay", str(log), "--map", str(tmp_path / "rect.yaml"), "--out", str(out),
+                                  "--initial-pose", "1.0,1.3,0.0", "--update-min-d", "0.05", "--quiet",
+                                  "--seed", "1"])
+        assert res.exit_code == 0, res.output
+        est = read_tum(out / "trajectory.tum")
+        i = (est.stamps_ns - 1_700_000_000_000_000_000) / 100_000_000
+        truth = np.column_stack([1.0 + 0.025 * i, np.ones_like(i), 0.1 * np.sin(0.2 * i)])
+        finals.append(np.abs(est.poses - truth)[len(i) // 2:].mean(axis=0))
+    for err_x, err_y, err_yaw in finals:
+        assert err_x < 0.05 and err_y < 0.05 and err_yaw < 0.05

@@ -217,7 +217,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         odom = OdomHistory()
         pending_scans: list[Any] = []
         base_frame = config.base_frame
-        laser_pose_cache: dict[str, np.ndarray] = {}
+        laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_odom_pose: np.ndarray | None = None
         last_scan_ns = -1
         laser_range_m: float | None = None
@@ -323,8 +323,11 @@ def _duration_hint(reader: Any) -> float:
     return 0.0
 
 
-def _laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, np.ndarray],
-                counters: Counters) -> np.ndarray | None:
+def _laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
+                counters: Counters) -> tuple[np.ndarray, bool] | None:
+    """The laser's planar pose in base_link and whether it is mounted upside down (its z axis
+    points down: beam angles then turn the other way in base_link, as nav2 finds by turning
+    angle_min and angle_increment through the TF)."""
     if scan.frame_id in cache:
         return cache[scan.frame_id]
     from tagloc_cli.logs.tf import TfError
@@ -338,23 +341,24 @@ def _laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, np.ndarray
         counters.warn_once("scan_no_tf", f"no TF from {base_frame!r} to the laser frame "
                            f"{scan.frame_id!r} at some scans ({exc}); those scans were skipped")
         return None
-    pose = geo.se3_to_se2(T)
+    found = (geo.se3_to_se2(T), bool(T[2, 2] < 0.0))
     if tf.is_static_chain(base_frame, scan.frame_id):
-        cache[scan.frame_id] = pose
-    return pose
+        cache[scan.frame_id] = found
+    return found
 
 
 def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: str | None,
-                  laser_cache: dict[str, np.ndarray], counters: Counters, fusion: Any,
+                  laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
                   laser_obs_cls: Any, config: ReplayConfig) -> UpdateRecord | None:
     odom_pose = odom.at(int(scan.stamp_ns), MAX_ODOM_GAP_NS)
     if odom_pose is None:
         counters.warn_once("scan_odom_gap", "scans falling in a gap of the odometry were skipped")
         return None
     assert base_frame is not None
-    laser_pose = _laser_pose(scan, tf, base_frame, laser_cache, counters)
-    if laser_pose is None:
+    found = _laser_pose(scan, tf, base_frame, laser_cache, counters)
+    if found is None:
         return None
+    laser_pose, upside_down = found
     r = scan.ranges_m
     # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
     if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < scan.range_max_m))):
@@ -364,7 +368,10 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    obs = laser_obs_cls(ranges_m=scan.ranges_m, angles_rad=scan.angles_rad, laser_pose_in_base=laser_pose,
+    # Upside down, the laser frame's x axis still gives the yaw (se3_to_se2) and a beam at angle a
+    # points at yaw - a in base_link.
+    angles = -scan.angles_rad if upside_down else scan.angles_rad
+    obs = laser_obs_cls(ranges_m=scan.ranges_m, angles_rad=angles, laser_pose_in_base=laser_pose,
                         range_min_m=scan.range_min_m, range_max_m=scan.range_max_m)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)
