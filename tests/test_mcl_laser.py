@@ -375,3 +375,12 @@ def test_rotated_laser_mount_scans_from_the_simulator_peak_at_the_true_pose(kind
     wrong = LaserObservation.from_scan(ranges, sim.angle_min, sim.angle_inc, cfg.range_min_m,
                                        cfg.range_max_m, mount * np.array([1.0, -1.0, -1.0]))
     assert model.log_likelihood(truth[None], wrong)[0] < ll.max()
+
+
+def test_range_limits_follow_nav2_and_survive_a_zero_range_max():
+    from tagloc_cli.mcl.laser import range_limits
+
+    assert range_limits(0.05, 12.0, AmclParams()) == (0.05, 12.0)  # laser_max_range 100 > 12
+    assert range_limits(0.05, 12.0, AmclParams(laser_max_range=8.0, laser_min_range=0.2)) == (0.2, 8.0)
+    assert range_limits(0.05, 0.0, AmclParams()) == (0.05, 100.0)  # driver bug: no maximum
+    assert range_limits(0.05, float("nan"), AmclParams(laser_max_range=-1.0)) == (0.05, float("inf"))

@@ -250,7 +250,7 @@ def _rect_ranges(x: float, y: float, yaw: float, angles: np.ndarray) -> np.ndarr
     return np.minimum(tx, ty)
 
 
-def _mount_log(path, *, upside_down: bool, clockwise: bool = False):
+def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m: float = 8.0):
     """A robot driving along y = 1 m in an off-centre line of a 4 m x 3 m room; the laser is level
     or rolled by pi (mounted upside down), and scans counter-clockwise or clockwise (a negative
     angle_increment, as some drivers publish). The ranges are what each mounting measures."""
@@ -274,13 +274,18 @@ def _mount_log(path, *, upside_down: bool, clockwise: bool = False):
             ly = y + np.sin(yaw) * laser_xy[0]
             # upside down, the beam at laser angle a looks along base angle -a
             r = _rect_ranges(lx, ly, yaw, -angles if upside_down else angles)
-            w.write("/scan", t, build.laser_scan(s, t, "laser", angle_min, inc, r, 0.05, 8.0))
+            w.write("/scan", t, build.laser_scan(s, t, "laser", angle_min, inc, r, 0.05, range_max_m))
 
 
-def test_upside_down_or_clockwise_laser_is_placed_by_its_tf(tmp_path):
+def _rect_map(tmp_path):
     g = np.zeros((60, 80), np.int8)
     g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
     save_map(OccupancyMap(g, 0.05, np.array([0.0, 0.0, 0.0])), tmp_path / "rect.yaml")
+    return tmp_path / "rect.yaml"
+
+
+def test_upside_down_or_clockwise_laser_is_placed_by_its_tf(tmp_path):
+    _rect_map(tmp_path)
     finals = []
     for flipped, clockwise in ((False, False), (True, False), (False, True), (True, True)):
         log = tmp_path / f"mount_{flipped}_{clockwise}.bag"
@@ -298,3 +303,21 @@ def test_upside_down_or_clockwise_laser_is_placed_by_its_tf(tmp_path):
         finals.append(np.abs(est.poses - truth)[len(i) // 2:].mean(axis=0))
     for err_x, err_y, err_yaw in finals:
         assert err_x < 0.05 and err_y < 0.05 and err_yaw < 0.05
+
+
+def test_a_scan_range_max_of_zero_is_warned_about_and_worked_around(tmp_path):
+    """A driver publishing range_max 0: the readings are kept, laser_max_range (nav2's 100 m by
+    default) is taken as the maximum, the run says so once, and the laser still localizes."""
+    m = _rect_map(tmp_path)
+    log = tmp_path / "rmax0.bag"
+    _mount_log(log, upside_down=False, range_max_m=0.0)
+    res = runner.invoke(app, ["replay", str(log), "--map", str(m), "--initial-pose", "1.0,1.3,0.0",
+                              "--update-min-d", "0.05", "--quiet", "--out", str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["counts"]["scan_bad_range_max"] == info["counts"]["scans"] - info["counts"].get(
+        "scans_after_last_odom", 0)
+    assert "scans_unweighted" not in info["counts"]
+    assert any("range_max 0.0 m" in w and "laser_max_range (100 m)" in w for w in info["warnings"])
+    est = read_tum(tmp_path / "run" / "trajectory.tum")
+    assert abs(est.poses[-1, 1] - 1.0) < 0.05  # the laser pulled the 0.3 m initial offset back

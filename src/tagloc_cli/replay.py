@@ -30,6 +30,7 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.io_utils import atomic_path
 from tagloc_cli.maps import OccupancyMap, load_map
+from tagloc_cli.mcl.laser import range_limits
 from tagloc_cli.replay_support import Counters, OdomHistory
 from tagloc_cli.trajectory import format_tum
 
@@ -359,9 +360,15 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
     if found is None:
         return None
     laser_pose, upside_down = found
+    if not scan.range_max_m > scan.range_min_m:
+        counters.warn_once("scan_bad_range_max", f"scans on {scan.topic!r} give range_max "
+                           f"{scan.range_max_m!r} m, not above range_min {scan.range_min_m!r} m: "
+                           f"the readings were kept and laser_max_range "
+                           f"({amcl.params.laser_max_range:g} m) taken as the maximum")
+    _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, amcl.params)
     r = scan.ranges_m
     # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
-    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < scan.range_max_m))):
+    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < range_max_m))):
         counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
                            "skipped")
         return None

@@ -4,7 +4,9 @@ Every event has ``stamp_ns`` (the header stamp, int ns), ``topic`` and ``frame_i
 ``/`` removed, as tf2 does). Arrays are float64 numpy arrays; events are frozen.
 
 LaserScan ranges follow REP-117: NaN, -inf and values below ``range_min`` become NaN
-(invalid reading); +inf and values above ``range_max`` become +inf (no return within range).
+(invalid reading); +inf and values above ``range_max`` become +inf (no return within range),
+unless ``range_max`` is not above ``range_min`` (0 or NaN from a faulty driver): then no reading
+is taken for a no-return.
 Drivers that report "no return" as exactly ``range_max`` keep that value: it cannot be told
 apart from a real reading at the maximum range, so consumers treat ``>= range_max_m`` as
 max-range (as nav2's AMCL does).
@@ -226,7 +228,10 @@ def scan_event_from_fields(
     r = ranges.astype(_F64)
     # REP-117. NaN < x is False, so NaN stays NaN without its own test.
     r[r < rmin] = _NAN
-    r[r > rmax] = _INF
+    if rmax > rmin:
+        r[r > rmax] = _INF
+    # else: range_max 0 or NaN (a driver bug) gives no maximum to compare with; the readings are
+    # kept as they are (mcl.laser.range_limits then takes laser_max_range).
     # PERF: built through the slot descriptors (see _s_stamp below), not __init__.
     o = _object_new(ScanEvent)
     _s_stamp(o, stamp_ns)

@@ -104,14 +104,28 @@ def _beam_indices(count: int, max_beams: int, rule: str) -> NDArray[np.int64]:
     return np.arange(0, count, step, dtype=np.int64)
 
 
-def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor") -> PreparedScan:
-    """nav2's range_min/range_max rules and beam subsampling."""
-    range_max = float(scan.range_max_m)
+def range_limits(range_min_m: float, range_max_m: float, params: AmclParams) -> tuple[float, float]:
+    """(range_min, range_max) the laser models use: nav2's rule (laser_min_range /
+    laser_max_range, when > 0, narrow the scan's own limits).
+
+    DEPARTURE: a scan whose range_max is not above its range_min (a driver publishing 0 or NaN)
+    has no maximum; it counts as +inf (then laser_max_range, nav2's default 100 m, applies)
+    instead of making every reading a max-range one. The log reader keeps such scans' readings
+    for the same reason."""
+    range_max = float(range_max_m)
+    if not range_max > float(range_min_m):
+        range_max = math.inf
     if params.laser_max_range > 0.0:
         range_max = min(range_max, float(params.laser_max_range))
-    range_min = float(scan.range_min_m)
+    range_min = float(range_min_m)
     if params.laser_min_range > 0.0:
         range_min = max(range_min, float(params.laser_min_range))
+    return range_min, range_max
+
+
+def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor") -> PreparedScan:
+    """nav2's range_min/range_max rules (:func:`range_limits`) and beam subsampling."""
+    range_min, range_max = range_limits(scan.range_min_m, scan.range_max_m, params)
     idx = _beam_indices(scan.ranges_m.size, params.max_beams, rule)
     r = scan.ranges_m[idx].copy()
     with np.errstate(invalid="ignore"):
