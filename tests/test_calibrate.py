@@ -75,6 +75,10 @@ def test_calibration_recovers_the_noise_of_the_log(tmp_path):
     assert "alpha5" not in p
     with pytest.raises(ParamError, match="inflate"):
         calibrate_odometry(log, inflate=0.0)
+    # inflate="auto" (the default): the written alphas are the fitted ones x the drift check's factor
+    assert cal.drift is not None and cal.inflate == cal.drift.covering_factor >= 1.0
+    assert p["alpha1"] == pytest.approx(cal.fit.alphas[0] * cal.inflate, rel=1e-5)
+    assert calibrate_odometry(log, inflate=1.0).params()["alpha1"] == pytest.approx(cal.fit.alphas[0], rel=1e-5)
 
 
 def test_cli_writes_a_params_file_replay_reads(tmp_path):
@@ -102,7 +106,7 @@ def test_cli_writes_a_params_file_replay_reads(tmp_path):
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--quiet"])
     assert res.exit_code == 0
     assert yaml.safe_load(res.stdout)["amcl"]["ros__parameters"]["alpha1"] == pytest.approx(
-        plain.fit.alphas[0], rel=1e-5)
+        plain.fit.alphas[0] * plain.inflate, rel=1e-5)
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--json", "--quiet"])
     info = json.loads(res.stdout)
     assert info["increments"] == plain.fit.n_increments
@@ -138,9 +142,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     short = _write(tmp_path / "short.bag", odom[:6], truth[:6])
     res = runner.invoke(app, ["calibrate-odometry", str(short), "--quiet"])
     assert res.exit_code == 2 and "expected at least 10" in res.output
+    # long enough to fit, too short for the drift check: written as fitted, with a warning
+    few = calibrate_odometry(_write(tmp_path / "few.bag", odom[:30], truth[:30]))
+    assert few.drift is None and few.inflate == 1.0
+    assert any("drift check" in w for w in few.warnings)
     log = _write(tmp_path / "ok.bag", odom, truth)
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--robot-model-type", "ackermann", "--quiet"])
     assert res.exit_code == 2 and "robot_model_type" in res.output
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--inflate", "lots", "--quiet"])
+    assert res.exit_code == 2 and "--inflate 'lots'" in res.output
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--update-min-d", "-1", "--quiet"])
     assert res.exit_code == 2 and "update_min_d" in res.output
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--odom-topic", "/nope", "--quiet"])

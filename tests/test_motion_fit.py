@@ -124,3 +124,44 @@ def test_a_systematic_scale_error_shows_in_the_mean_and_counts_as_noise():
 def test_unknown_model_is_refused():
     with pytest.raises(ValueError, match="motion model"):
         increment_errors("ackermann", np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+def _chain(model, n, rng, *, scale: float = 1.0):
+    """n consecutive increments of one drive: odometry steps of 0.3 m with turns; the truth steps
+    are the model's samples of the odometry steps, shortened by ``scale`` (a wheel-radius error)."""
+    odom = np.zeros((n + 1, 3))
+    for i in range(1, n + 1):
+        odom[i] = odom[i - 1] + [0.3 * np.cos(odom[i - 1, 2]), 0.3 * np.sin(odom[i - 1, 2]), 0.3 * np.sin(0.3 * i)]
+    truth = np.zeros_like(odom)
+    for i in range(1, n + 1):
+        step = odom[i] - odom[i - 1]
+        short = odom[i - 1] + np.array([scale * step[0], scale * step[1], step[2]])
+        truth[i] = model.sample(truth[i - 1:i], odom[i - 1], short, rng)[0]
+    return odom[:-1], odom[1:], truth[:-1], truth[1:]
+
+
+def test_drift_check_is_one_for_independent_errors_and_shows_a_bias():
+    from tagloc_cli.mcl.motion_fit import drift_check
+
+    model = DifferentialMotionModel(0.02, 0.002, 0.01, 0.005)
+    rng = np.random.default_rng(8)
+    o0, o1, g0, g1 = _chain(model, 2000, rng)
+    inc = increment_errors("differential", o0, o1, g0, g1)
+    fit = fit_alphas(inc)
+    d = drift_check(inc, fit, np.ones(len(o0) - 1, bool), window=10)
+    assert d is not None and d.n_windows == 200
+    assert 0.75 < d.yaw_ratio < 1.33 and 0.75 < d.distance_ratio < 1.33
+    # odometry reading 3 % long, its noise as large as that bias (9 mm per step): the bias adds up
+    # over a window (10 x 9 mm), the independent noise only as its square root
+    o0, o1, g0, g1 = _chain(DifferentialMotionModel(0.02, 0.002, 0.001, 0.005), 2000, rng, scale=0.97)
+    inc = increment_errors("differential", o0, o1, g0, g1)
+    fit = fit_alphas(inc)
+    d = drift_check(inc, fit, np.ones(len(o0) - 1, bool), window=10)
+    assert d.distance_ratio > 2.0
+    assert d.covering_factor == pytest.approx(max(1.0, d.yaw_ratio, d.distance_ratio))
+    # a window never spans a break; too few windows: no check
+    breaks = np.ones(len(o0) - 1, bool)
+    breaks[::5] = False
+    assert drift_check(inc, fit, breaks, window=10) is None
+    with pytest.raises(ValueError, match="chained"):
+        drift_check(inc, fit, np.ones(3, bool))

@@ -37,7 +37,7 @@ from tagloc_cli import __version__
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.mcl.amcl import UpdateGate
-from tagloc_cli.mcl.motion_fit import COMPONENTS, AlphaFit, fit_alphas, increment_errors
+from tagloc_cli.mcl.motion_fit import COMPONENTS, AlphaFit, DriftCheck, drift_check, fit_alphas, increment_errors
 from tagloc_cli.mcl.params import MOTION_MODELS, AmclParams
 from tagloc_cli.replay import ODOM_JUMP_M, ODOM_JUMP_RAD  # the replay's reset rule, the same here
 from tagloc_cli.trajectory import NS_PER_S, interpolate_planar
@@ -47,6 +47,9 @@ I64 = NDArray[np.int64]
 
 # Fewer increments than this cannot pin down four variances.
 MIN_INCREMENTS = 10
+# The drift check's window: consecutive increments (2.5 m at nav2's gate), about the stretch a
+# laser may see nothing new along a corridor.
+DRIFT_WINDOW = 10
 
 ProgressFn = Callable[[float, float], None]  # (log seconds read, log seconds in total)
 
@@ -70,7 +73,13 @@ class OdometryCalibration:
     n_left_out_jumps: int  # increments with an odometry jump inside
     distance_m: float  # odometry path length over the fitted increments
     rotation_rad: float  # odometry |yaw| change over the fitted increments
+    drift: DriftCheck | None = None  # drift over DRIFT_WINDOW increments vs the fit's prediction
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def suggested_inflate(self) -> float | None:
+        """The drift check's factor (what ``inflate="auto"`` uses), or None without a check."""
+        return None if self.drift is None else self.drift.covering_factor
 
     def params(self) -> dict[str, Any]:
         """AMCL parameters (nav2 names): the fitted alphas times ``inflate``, the motion model and
@@ -107,6 +116,10 @@ class OdometryCalibration:
             "mean_error": {n: float(v) for n, v in zip(names, f.mean_error, strict=True)},
             "rms_error": {n: float(v) for n, v in zip(names, f.rms_error, strict=True)},
             "within_2sigma": f.within_2sigma,
+            "drift_check": None if self.drift is None else {
+                "window_increments": self.drift.window, "windows": self.drift.n_windows,
+                "yaw_ratio": self.drift.yaw_ratio, "distance_ratio": self.drift.distance_ratio,
+                "suggested_inflate": self.suggested_inflate},
             "log_likelihood": f.log_likelihood,
             "warnings": list(self.warnings),
         }
@@ -124,7 +137,11 @@ class OdometryCalibration:
             f"{math.degrees(self.rotation_rad):.0f} deg; {self.fit.n_outliers} outliers left out",
         ]
         if self.inflate != 1.0:
-            head.append(f"# alphas are the fitted values x {self.inflate:g}")
+            why = ""
+            if self.drift is not None and self.inflate == self.drift.covering_factor:
+                why = (f" (drift check over {self.drift.window} increments in a row, observed / predicted "
+                       f"variance: yaw {self.drift.yaw_ratio:.2f}, distance {self.drift.distance_ratio:.2f})")
+            head.append(f"# alphas are the fitted values x {self.inflate:.3g}{why}")
         body = yaml.safe_dump({"amcl": {"ros__parameters": self.params()}}, sort_keys=False)
         return "\n".join(head) + "\n" + body
 
@@ -138,11 +155,16 @@ def calibrate_odometry(
     odom_topic: str | None = None,
     ground_truth_topic: str | None = None,
     max_gap_s: float = 0.2,
-    inflate: float = 1.0,
+    inflate: float | str = "auto",
     outlier_sigmas: float = 6.0,
     progress: ProgressFn | None = None,
 ) -> OdometryCalibration:
-    """Fit the alphas of ``robot_model_type`` to ``log`` (see the module docstring)."""
+    """Fit the alphas of ``robot_model_type`` to ``log`` (see the module docstring).
+
+    ``inflate``: the factor the written alphas are the fitted ones times; ``"auto"`` (default)
+    takes the drift check's: the fitted, independent-increment noise scaled until it covers the
+    drift observed over ``DRIFT_WINDOW`` increments in a row (1 when the log is too short to
+    check, with a warning)."""
     if robot_model_type not in MOTION_MODELS:
         raise ParamError(f"robot_model_type {robot_model_type!r}; expected one of {sorted(MOTION_MODELS)}")
     # The gate's ranges are AMCL's; one validation for both.
@@ -150,7 +172,11 @@ def calibrate_odometry(
     if not (update_min_d > 0.0 or update_min_a > 0.0):
         raise ParamError("update_min_d and update_min_a are both 0: every odometry message would be "
                          "an increment; expected the gate the replay uses (nav2: 0.25 m, 0.2 rad)")
-    for name, value, ok in (("max_gap_s", max_gap_s, max_gap_s > 0), ("inflate", inflate, inflate > 0),
+    auto = inflate == "auto"
+    if not auto and not isinstance(inflate, (int, float)):
+        raise ParamError(f"inflate = {inflate!r}; expected a number > 0 or 'auto'")
+    factor = 1.0 if auto else float(inflate)
+    for name, value, ok in (("max_gap_s", max_gap_s, max_gap_s > 0), ("inflate", factor, factor > 0),
                             ("outlier_sigmas", outlier_sigmas, outlier_sigmas >= 3)):
         if not (ok and math.isfinite(value)):
             raise ParamError(f"{name} = {value!r}; expected a number > 0"
@@ -192,8 +218,15 @@ def calibrate_odometry(
             "log, or one where the robot moves")
     inc = increment_errors(model, o_ps[s_idx], o_ps[e_idx], g0, g1)
     fit = fit_alphas(inc, outlier_sigmas=outlier_sigmas)
+    drift = drift_check(inc, fit, s_idx[1:] == e_idx[:-1], window=DRIFT_WINDOW)
     warnings += [f"alpha{k} is not excited by this log (no such motion); left out of the parameters"
                 for k in range(1, 6) if not fit.observed[k - 1] and k <= (5 if model == "omnidirectional" else 4)]
+    if auto:
+        if drift is None:
+            warnings.append(f"too few runs of {DRIFT_WINDOW} consecutive increments for the drift check; "
+                            "the alphas are written as fitted (--inflate 1)")
+        else:
+            factor = drift.covering_factor
     if fit.n_outliers > 0.05 * (fit.n_increments + fit.n_outliers):
         warnings.append(f"{fit.n_outliers} of {fit.n_increments + fit.n_outliers} increments are beyond "
                         f"{outlier_sigmas:g} sigma of the fit (ground-truth glitches, slips or a "
@@ -201,11 +234,11 @@ def calibrate_odometry(
     return OdometryCalibration(
         log=str(path), odom_topic=o_name, ground_truth_topic=g_name, model=model,
         robot_model_type=robot_model_type, update_min_d=float(update_min_d),
-        update_min_a=float(update_min_a), inflate=float(inflate), fit=fit,
+        update_min_a=float(update_min_a), inflate=factor, fit=fit,
         n_odometry=int(o_st.size), n_ground_truth=int(g_st.size), n_left_out_gaps=n_gaps,
         n_left_out_jumps=n_jumps,
         distance_m=float(inc.trans_m.sum()), rotation_rad=float(inc.rot_rad.sum()),
-        warnings=warnings,
+        drift=drift, warnings=warnings,
     )
 
 

@@ -65,13 +65,21 @@ def _error_lines(cal: OdometryCalibration) -> list[str]:
     for name, mean, rms in zip(COMPONENTS[cal.model], f.mean_error, f.rms_error, strict=True):
         parts.append(f"{name} mean {mean:+.4f} rms {rms:.4f}")
     within = "-" if not math.isfinite(f.within_2sigma) else f"{100 * f.within_2sigma:.1f} %"
-    return [
+    lines = [
         f"{f.n_increments} increments ({cal.distance_m:.1f} m, {math.degrees(cal.rotation_rad):.0f} deg of "
         f"odometry); left out: {f.n_outliers} outliers, {cal.n_left_out_gaps} outside the ground truth, "
         f"{cal.n_left_out_jumps} odometry jumps",
         "increment errors (truth - odometry): " + "; ".join(parts),
         f"errors within 2 sigma of the fit: {within} (95.4 % for Gaussian errors)",
     ]
+    d = cal.drift
+    if d is None:
+        lines.append("drift check: too few runs of consecutive increments")
+    else:
+        lines.append(f"drift check over {d.window} increments in a row ({d.n_windows} windows): observed / "
+                     f"predicted yaw {d.yaw_ratio:.2f}, distance {d.distance_ratio:.2f}; written alphas = "
+                     f"fitted x {cal.inflate:.3g}")
+    return lines
 
 
 def calibrate(
@@ -93,8 +101,9 @@ def calibrate(
         "--ground-truth-topic", help="Ground-truth topic (default: detected).")] = None,
     max_gap_s: Annotated[float, typer.Option(
         "--max-gap", help="Largest ground-truth gap (s) an increment end may be interpolated across.")] = 0.2,
-    inflate: Annotated[float, typer.Option(
-        "--inflate", help="Multiply the fitted alphas by this (headroom for errors the log did not show).")] = 1.0,
+    inflate: Annotated[str, typer.Option(
+        "--inflate", help="Multiply the fitted alphas by this number; 'auto': by the drift check's factor "
+                          "(the noise then covers the drift seen over 10 increments in a row).")] = "auto",
     outlier_sigmas: Annotated[float, typer.Option(
         "--outlier-sigmas", help="Leave out increments with an error beyond this many sigma of the first fit.")] = 6.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the whole result as JSON on stdout.")] = False,
@@ -115,8 +124,14 @@ def calibrate(
             check_output_path(out_path, force, "output parameters file")
             if out_path.is_dir():
                 raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
-        if not (math.isfinite(inflate) and inflate > 0):
-            raise ParamError(f"--inflate {inflate!r}: expected a number > 0")
+        factor: float | str = "auto"
+        if inflate != "auto":
+            try:
+                factor = float(inflate)
+            except ValueError:
+                raise ParamError(f"--inflate {inflate!r}: expected a number > 0 or 'auto'") from None
+            if not (math.isfinite(factor) and factor > 0):
+                raise ParamError(f"--inflate {inflate!r}: expected a number > 0 or 'auto'")
         with Progress(TextColumn("reading odometry and ground truth"), BarColumn(),
                       TextColumn("{task.description}"), TimeElapsedColumn(),
                       console=err, transient=True, disable=quiet) as bar:
@@ -128,7 +143,7 @@ def calibrate(
 
             cal = calibrate_odometry(
                 log, robot_model_type=model, update_min_d=d, update_min_a=a, odom_topic=odom_topic,
-                ground_truth_topic=ground_truth_topic, max_gap_s=max_gap_s, inflate=inflate,
+                ground_truth_topic=ground_truth_topic, max_gap_s=max_gap_s, inflate=factor,
                 outlier_sigmas=outlier_sigmas, progress=progress)
         for w in cal.warnings:
             print_warning(w)

@@ -26,6 +26,7 @@ dominate every alpha.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,6 +134,7 @@ class AlphaFit:
     within_2sigma: float  # fraction of fitted error components within 2 sigma of the fit
     log_likelihood: float
     iterations: int
+    kept: NDArray[np.bool_]  # (M,) the increments the final fit used (outliers are False)
 
 
 # A column of the design whose largest entry is below this (rad^2 or m^2) carries no information
@@ -174,7 +176,7 @@ def fit_alphas(inc: IncrementErrors, *, outlier_sigmas: float = 6.0, max_iterati
         n_increments=int(keep.sum()), n_outliers=n_out,
         mean_error=e.mean(axis=0) if e.size else np.full(3, np.nan),
         rms_error=np.sqrt(np.mean(e * e, axis=0)) if e.size else np.full(3, np.nan),
-        within_2sigma=within, log_likelihood=ll, iterations=its,
+        within_2sigma=within, log_likelihood=ll, iterations=its, kept=keep,
     )
 
 
@@ -202,3 +204,69 @@ def _fit(errors: F64, design: F64, active: NDArray[np.bool_], max_iterations: in
         if change < tolerance:
             break
     return alphas, its
+
+
+@dataclass(frozen=True)
+class DriftCheck:
+    """How the fitted noise predicts the drift over several increments in a row.
+
+    nav2's model takes the increments' errors as independent, so over k increments the yaw and
+    distance variances add up. A systematic error (a wheel radius or the track width off) adds
+    up linearly instead, and then the observed drift over k increments exceeds the prediction:
+    the ratios are observed / predicted mean squared drift, about 1 for independent errors.
+    Between laser corrections that matter (a long corridor) the filter needs the noise to cover
+    that drift, which is what ``--inflate`` is for."""
+
+    window: int  # increments per window
+    n_windows: int
+    yaw_ratio: float
+    distance_ratio: float
+
+    @property
+    def covering_factor(self) -> float:
+        """The smallest factor (>= 1) on every alpha whose predicted window drift covers both
+        observed ones."""
+        return max([1.0] + [r for r in (self.yaw_ratio, self.distance_ratio) if math.isfinite(r)])
+
+
+def drift_check(inc: IncrementErrors, fit: AlphaFit, chained: ArrayLike, *, window: int = 10,
+                min_windows: int = 5) -> DriftCheck | None:
+    """The drift ratios over non-overlapping windows of ``window`` consecutive increments.
+
+    ``chained[j]`` says increment ``j + 1`` starts where increment ``j`` ended (no gap, jump or
+    outlier between them); a window never spans a break. None with fewer than ``min_windows``
+    windows."""
+    if window < 2:
+        raise ValueError(f"window {window!r}; expected >= 2 increments")
+    link = np.asarray(chained, dtype=bool).reshape(-1)
+    m = inc.errors.shape[0]
+    if link.size != max(m - 1, 0):
+        raise ValueError(f"chained has {link.size} entries for {m} increments; expected {max(m - 1, 0)}")
+    alphas = np.where(np.isnan(fit.alphas), 0.0, fit.alphas)
+    var = inc.design @ alphas
+    if inc.model == "differential":
+        yaw_e, yaw_v = inc.errors[:, 0] + inc.errors[:, 2], var[:, 0] + var[:, 2]
+        dist_e, dist_v = inc.errors[:, 1], var[:, 1]
+    else:
+        yaw_e, yaw_v = inc.errors[:, 1], var[:, 1]
+        dist_e, dist_v = inc.errors[:, 0], var[:, 0]
+    # Runs of usable, chained increments, cut into windows.
+    usable = fit.kept
+    sums = []
+    run: list[int] = []
+    for j in range(m):
+        if not usable[j]:
+            run = []
+            continue
+        if run and not link[j - 1]:
+            run = []
+        run.append(j)
+        if len(run) == window:
+            sums.append((yaw_e[run].sum(), yaw_v[run].sum(), dist_e[run].sum(), dist_v[run].sum()))
+            run = []
+    if len(sums) < min_windows:
+        return None
+    a = np.asarray(sums)
+    ratio = [float(np.sum(a[:, e] ** 2) / np.sum(a[:, v])) if np.sum(a[:, v]) > 0 else float("nan")
+             for e, v in ((0, 1), (2, 3))]
+    return DriftCheck(window=window, n_windows=len(sums), yaw_ratio=ratio[0], distance_ratio=ratio[1])
