@@ -39,16 +39,25 @@ def _drive(n: int, rng: np.random.Generator, *, jump_at: int | None = None):
     return odom, truth
 
 
-def _write(path, odom, truth, *, with_gt=True, burst=False):
+def _write(path, odom, truth, *, with_gt=True, burst=False, odom_on_tf=False):
     with LogWriter(path, "ros1") as w:
         s = w.store
-        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        if odom_on_tf:
+            w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        else:
+            w.add_topic("/odom", "nav_msgs/msg/Odometry")
         if with_gt:
             w.add_topic("/ground_truth", "nav_msgs/msg/Odometry")
         for i in range(odom.shape[0]):
             t = T0 + i * 100_000_000
-            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
-            if burst and i == 20:  # a repeated message with the same stamp
+            if odom_on_tf:
+                q = (0.0, 0.0, float(np.sin(odom[i, 2] / 2)), float(np.cos(odom[i, 2] / 2)))
+                w.write("/tf", t, build.tf_message(s, [(t, "odom", "base_link", (odom[i, 0], odom[i, 1], 0.0), q)]))
+                odom_topic_written = False
+            else:
+                w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
+                odom_topic_written = True
+            if burst and odom_topic_written and i == 20:  # a repeated message with the same stamp
                 w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(odom[i])))
             if burst and i in (40, 41):  # a NaN pose from a driver, and a motion-capture dropout
                 bad = (np.nan, 0.0, 0.0)
@@ -160,3 +169,12 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert res.exit_code == 2 and "does not exist" in res.output
     with pytest.raises(LogError):
         calibrate_odometry(tmp_path / "nothing.bag")
+
+
+def test_odometry_from_tf_when_the_log_has_no_odom_topic(tmp_path):
+    odom, truth = _drive(300, np.random.default_rng(6))
+    topic = calibrate_odometry(_write(tmp_path / "topic.bag", odom, truth))
+    tf = calibrate_odometry(_write(tmp_path / "tf.bag", odom, truth, odom_on_tf=True))
+    assert tf.odom_topic == "TF odom -> base_link"
+    assert tf.fit.n_increments == topic.fit.n_increments
+    np.testing.assert_allclose(tf.fit.alphas[:4], topic.fit.alphas[:4], rtol=1e-6)

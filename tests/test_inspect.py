@@ -88,7 +88,8 @@ def test_inspect_verdict_lists_what_is_missing(tmp_path: Path) -> None:
     _poor_log(path)
     res = inspect_log(path)
     assert not res.replay_ok and not res.fusion_ok and not res.evaluation_ok
-    assert "no odometry (nav_msgs/Odometry): replay impossible" in res.replay_problems
+    assert ("no odometry (nav_msgs/Odometry, nor a dynamic TF from 'odom' to one base frame): replay impossible"
+            in res.replay_problems)
     assert "no camera_info: tag fusion unavailable" in res.fusion_problems
     assert any(
         "ambiguous between ['/front/image_raw', '/rear/image_raw']" in p and "--image-topic" in p
@@ -176,3 +177,23 @@ def test_console_script_bad_log_no_traceback(tmp_path: Path) -> None:
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
     assert "cut.bag" in res.stderr and "rosbag reindex" in res.stderr
+
+
+def test_inspect_finds_odometry_on_tf(tmp_path: Path) -> None:
+    """No Odometry topic, but odom -> base_link on /tf (what nav2's AMCL reads): replay is ok."""
+    s = typestore_for("ros1")
+    path = tmp_path / "tf_odom.bag"
+    with LogWriter(path, "ros1") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_link", "laser", (0.1, 0, 0.2), (0, 0, 0, 1))]))
+        for i in range(3):
+            t = T0 + i * 50_000_000
+            w.write("/tf", t, build.tf_message(s, [(t, "odom", "base_link", (0.01 * i, 0, 0), (0, 0, 0, 1))]))
+            w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 0.1, np.ones(10), 0.1, 5.0))
+    res = inspect_log(path)
+    assert res.replay_ok, res.replay_problems
+    assert res.odometry_from_tf == "TF odom -> base_link"
+    code, out, _err = _run(path)
+    assert code == 0 and "odometry from TF odom -> base_link" in out

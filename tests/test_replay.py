@@ -250,10 +250,13 @@ def _rect_ranges(x: float, y: float, yaw: float, angles: np.ndarray) -> np.ndarr
     return np.minimum(tx, ty)
 
 
-def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m: float = 8.0):
+def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m: float = 8.0,
+               odom: str = "topic"):
     """A robot driving along y = 1 m in an off-centre line of a 4 m x 3 m room; the laser is level
     or rolled by pi (mounted upside down), and scans counter-clockwise or clockwise (a negative
-    angle_increment, as some drivers publish). The ranges are what each mounting measures."""
+    angle_increment, as some drivers publish). The ranges are what each mounting measures.
+    ``odom``: "topic" (/odom), "tf" (odom -> base_link on /tf only) or "tf_footprint" (odom ->
+    base_footprint on /tf, base_footprint -> base_link static)."""
     t0 = 1_700_000_000_000_000_000
     laser_xy = np.array([0.1, 0.0])
     q = (1.0, 0.0, 0.0, 0.0) if upside_down else (0.0, 0.0, 0.0, 1.0)  # xyzw: roll pi / identity
@@ -262,14 +265,26 @@ def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m:
     angles = angle_min + inc * np.arange(240)
     with LogWriter(path, "ros1") as w:
         s = w.store
-        for topic, kind in (("/scan", "sensor_msgs/msg/LaserScan"), ("/odom", "nav_msgs/msg/Odometry")):
-            w.add_topic(topic, kind)
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        if odom == "topic":
+            w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        else:
+            w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
-        w.write("/tf_static", t0, build.tf_message(s, [(t0, "base_link", "laser", (0.1, 0, 0.2), q)]))
+        static = [(t0, "base_link", "laser", (0.1, 0, 0.2), q)]
+        if odom == "tf_footprint":
+            static.append((t0, "base_footprint", "base_link", (0.0, 0.0, 0.05), (0, 0, 0, 1)))
+        w.write("/tf_static", t0, build.tf_message(s, static))
         for i in range(60):
             t = t0 + i * 100_000_000
             x, y, yaw = 1.0 + 0.025 * i, 1.0, 0.1 * np.sin(0.2 * i)
-            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x, y, yaw)))
+            if odom == "topic":
+                w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x, y, yaw)))
+            else:
+                child = "base_link" if odom == "tf" else "base_footprint"
+                qz = (0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2)))
+                z = 0.0 if odom == "tf" else -0.05
+                w.write("/tf", t, build.tf_message(s, [(t, "odom", child, (x, y, z), qz)]))
             lx = x + np.cos(yaw) * laser_xy[0]
             ly = y + np.sin(yaw) * laser_xy[0]
             # upside down, the beam at laser angle a looks along base angle -a
@@ -321,3 +336,33 @@ def test_a_scan_range_max_of_zero_is_warned_about_and_worked_around(tmp_path):
     assert any("range_max 0.0 m" in w and "laser_max_range (100 m)" in w for w in info["warnings"])
     est = read_tum(tmp_path / "run" / "trajectory.tum")
     assert abs(est.poses[-1, 1] - 1.0) < 0.05  # the laser pulled the 0.3 m initial offset back
+
+
+def test_odometry_comes_from_tf_when_the_log_has_no_odom_topic(tmp_path):
+    """As nav2's AMCL: odom -> base on /tf is the odometry (directly, or through a static
+    base_footprint -> base_link); the run equals the one from an Odometry topic."""
+    m = _rect_map(tmp_path)
+    base = ["--map", str(m), "--initial-pose", "1.0,1.3,0.0", "--update-min-d", "0.05", "--quiet", "--seed", "3"]
+    runs = {}
+    for kind in ("topic", "tf", "tf_footprint"):
+        log = tmp_path / f"{kind}.bag"
+        _mount_log(log, upside_down=False, odom=kind)
+        out = tmp_path / f"run_{kind}"
+        extra = ["--base-frame", "base_link"] if kind == "tf_footprint" else []
+        res = runner.invoke(app, ["replay", str(log), *base, *extra, "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        runs[kind] = (read_tum(out / "trajectory.tum"), json.loads((out / "run.json").read_text()))
+    ref, _ = runs["topic"]
+    for kind in ("tf", "tf_footprint"):
+        est, info = runs[kind]
+        np.testing.assert_array_equal(est.stamps_ns, ref.stamps_ns)
+        np.testing.assert_allclose(est.poses, ref.poses, atol=1e-9)
+        assert info["topics"]["odom"] == "/tf" and info["topics"]["odom_from_tf"].startswith("TF odom -> ")
+    # odom -> base_footprint, and the scans' base_link hangs below it: found without --base-frame
+    res = runner.invoke(app, ["replay", str(tmp_path / "tf_footprint.bag"), *base, "--out", str(tmp_path / "fp")])
+    assert res.exit_code == 0, res.output
+    # a wrong odom frame: one line naming what was looked for and what the log has
+    res = runner.invoke(app, ["replay", str(tmp_path / "tf.bag"), *base, "--odom-frame", "world",
+                              "--out", str(tmp_path / "bad")])
+    _one_line_error(res, "no dynamic TF from 'world'")
+    assert not (tmp_path / "bad").exists()

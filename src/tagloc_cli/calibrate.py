@@ -245,6 +245,7 @@ def calibrate_odometry(
 def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: ProgressFn | None,
           warnings: list[str]) -> tuple[I64, F64, I64, F64, str, str]:
     from tagloc_cli.logs import GroundTruthEvent, OdomEvent, open_log
+    from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
 
     topics = {k: v for k, v in (("odom", odom_topic), ("ground_truth", gt_topic)) if v}
     o_st: list[int] = []
@@ -252,16 +253,21 @@ def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: Pr
     g_st: list[int] = []
     g_ps: list[F64] = []
     with open_log(path, topics=topics) as reader:
-        o_name = reader.topic_for("odom")
+        if odom_topic:
+            reader.topic_for("odom")  # an explicit topic must exist: its error names the choices
         try:
             g_name = reader.topic_for("ground_truth")
         except LogError as exc:
             raise LogError(f"{exc}; calibration needs ground truth (--ground-truth-topic)") from None
-        firsts = [v for t in (o_name, g_name) if (v := reader.topics[t].first_record_ns) is not None]
-        lasts = [v for t in (o_name, g_name) if (v := reader.topics[t].last_record_ns) is not None]
+        # No odom topic: odometry from TF odom -> base, as the replay (and nav2) would use.
+        tf_odom = resolve_odometry(reader)
+        o_name = reader.roles["odom"] if tf_odom is None else tf_odom.describe()
+        read_topics = [t for t in (reader.roles.get("odom"), reader.roles.get("tf"), g_name) if t]
+        firsts = [v for t in read_topics if (v := reader.topics[t].first_record_ns) is not None]
+        lasts = [v for t in read_topics if (v := reader.topics[t].last_record_ns) is not None]
         first = min(firsts) if firsts else None
         total_s = (max(lasts) - min(firsts)) / NS_PER_S if firsts and lasts else 0.0
-        for i, ev in enumerate(reader.events(roles={"odom", "ground_truth"})):
+        for i, ev in enumerate(odometry_events(reader, {"odom", "ground_truth"}, tf_odom)):
             if isinstance(ev, OdomEvent):
                 o_st.append(int(ev.stamp_ns))
                 o_ps.append(np.asarray(ev.pose, dtype=np.float64))

@@ -100,7 +100,8 @@ class ReplayConfig:
     topics: dict[str, str] = field(default_factory=dict)
     camera_info_path: Path | None = None
     camera_frame: str | None = None
-    base_frame: str | None = None
+    base_frame: str | None = None  # default: the odometry's child frame
+    odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
     mcap_out: bool = False
 
 
@@ -176,6 +177,7 @@ def _first_stamp(reader: Any, role: str) -> int | None:
 def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> ReplayResult:
     """Replay ``config.log_path`` through the filter and return every update's estimate."""
     from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
+    from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
 
     t_wall0 = time.perf_counter()
@@ -189,11 +191,15 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
     reader = open_log(config.log_path, topics=config.topics or None)
     try:
         roles = dict(reader.roles)
-        for role, what in (("scan", "sensor_msgs/LaserScan"), ("odom", "nav_msgs/Odometry")):
-            if role not in roles:
-                raise LogError(f"log {str(config.log_path)!r} has no {role} topic ({what}); "
-                               f"topics: {sorted(reader.topics)}; choose one with --{role}-topic")
+        if "scan" not in roles:
+            raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
+                           f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
         tf = reader.tf_buffer()
+        # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
+        tf_odom = resolve_odometry(reader, config.odom_frame, config.base_frame)
+        if tf_odom is not None:
+            roles["odom"] = roles.get("tf", "/tf")
+            roles["odom_from_tf"] = tf_odom.describe()
 
         fusion = None
         if config.mode == "fused":
@@ -229,7 +235,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         last_progress = 0.0
 
         want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
-        for ev in reader.events(roles=want):
+        for ev in odometry_events(reader, want, tf_odom):
             stamp = int(ev.stamp_ns)
             if log_start_ns is None:
                 log_start_ns = stamp

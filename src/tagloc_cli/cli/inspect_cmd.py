@@ -145,5 +145,7 @@ def inspect(
             con.print(f"  - {p}", highlight=False, markup=False)
 
     verdict("replay", res.replay_ok, res.replay_problems)
+    if res.odometry_from_tf:
+        con.print(f"  - no odom topic: odometry from {res.odometry_from_tf}", highlight=False, markup=False)
     verdict("tag fusion", res.fusion_ok, res.fusion_problems)
     verdict("evaluation", res.evaluation_ok, res.evaluation_problems)

@@ -51,6 +51,8 @@ def replay_command(
     ground_truth_topic: str | None,
     camera_info: Path | None,
     camera_frame: str | None,
+    odom_frame: str,
+    base_frame: str | None,
     mcap_out: bool,
     quiet: bool,
     force: bool,
@@ -86,7 +88,7 @@ def replay_command(
         config = ReplayConfig(
             log_path=log, map_path=map_path, mode=mode, params=filter_params, fusion=fusion_params,
             tags_path=tags, seed=seed, initial=init, topics=topics, camera_info_path=camera_info,
-            camera_frame=camera_frame, mcap_out=mcap_out)
+            camera_frame=camera_frame, odom_frame=odom_frame, base_frame=base_frame, mcap_out=mcap_out)
         prog = _progress_display(quiet)
         if prog is None:
             result = run_replay(config)
@@ -173,6 +175,12 @@ def _build_signature() -> tuple[inspect.Signature, list[str]]:
             "--camera-info", help="ROS camera calibration YAML, instead of the log's CameraInfo.")]),
         P("camera_frame", P.KEYWORD_ONLY, default=None, annotation=Annotated[str | None, typer.Option(
             "--camera-frame", help="Camera optical frame id, instead of the images' frame_id.")]),
+        P("odom_frame", P.KEYWORD_ONLY, default="odom", annotation=Annotated[str, typer.Option(
+            "--odom-frame", help="Without an odom topic, odometry is the TF from this frame to the base "
+                                 "(nav2's odom_frame_id).")]),
+        P("base_frame", P.KEYWORD_ONLY, default=None, annotation=Annotated[str | None, typer.Option(
+            "--base-frame", help="Robot base frame (nav2's base_frame_id; default: the odometry's child "
+                                 "frame).")]),
         P("mcap_out", P.KEYWORD_ONLY, default=False, annotation=Annotated[bool, typer.Option(
             "--mcap-out", help="Also write run.mcap (pose, particles, map->odom) for Foxglove.")]),
         P("quiet", P.KEYWORD_ONLY, default=False, annotation=Annotated[bool, typer.Option(
@@ -205,7 +213,8 @@ def register(app: typer.Typer) -> None:
             fixed["params_file"], fixed["seed"], fixed["initial_pose"], fixed["global_init"],
             fixed["initial_cov"], fixed["scan_topic"], fixed["odom_topic"], fixed["image_topic"],
             fixed["camera_info_topic"], fixed["ground_truth_topic"], fixed["camera_info"],
-            fixed["camera_frame"], fixed["mcap_out"], fixed["quiet"], fixed["force"], overrides)
+            fixed["camera_frame"], fixed["odom_frame"], fixed["base_frame"], fixed["mcap_out"], fixed["quiet"],
+            fixed["force"], overrides)
 
     replay.__signature__ = sig  # type: ignore[attr-defined]
     replay.__doc__ = "Replay a log through AMCL (or AMCL + AprilTag fusion) and write a run folder."

@@ -17,6 +17,7 @@ from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLE_OPTIONS
+from tagloc_cli.logs.tf_odometry import find_tf_odometry
 
 __all__ = ["InspectResult", "inspect_log"]
 
@@ -53,6 +54,7 @@ class InspectResult:
     fusion_problems: list[str] = field(default_factory=list)
     evaluation_problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    odometry_from_tf: str = ""  # set when there is no odom topic and replay would read TF instead
 
     @property
     def replay_ok(self) -> bool:
@@ -253,13 +255,19 @@ def _verdict(res: InspectResult, reader: LogReader) -> None:
     counts = {r.name: r.count for r in res.topics}
     if "scan" not in roles and "scan" not in res.ambiguous:
         res.replay_problems.append("no laser scan (sensor_msgs/LaserScan): replay impossible")
+    tf = reader.tf_buffer()
+    odom_child = _odom_child(reader)
     if "odom" not in roles and "odom" not in res.ambiguous:
-        res.replay_problems.append("no odometry (nav_msgs/Odometry): replay impossible")
+        tf_odom = find_tf_odometry(tf)  # what replay falls back to, as nav2's AMCL reads TF
+        if tf_odom is None:
+            res.replay_problems.append("no odometry (nav_msgs/Odometry, nor a dynamic TF from 'odom' to one "
+                                       "base frame): replay impossible")
+        else:
+            res.odometry_from_tf = tf_odom.describe()
+            odom_child = tf_odom.base_frame
     for role in ("scan", "odom"):
         if role in roles and counts.get(roles[role], 0) == 0:
             res.replay_problems.append(f"{role} topic {roles[role]!r} has no messages")
-    tf = reader.tf_buffer()
-    odom_child = _odom_child(reader)
     if res.scan is not None and odom_child:
         laser = res.scan["frame_id"]
         if not tf.can_transform(odom_child, laser):

@@ -119,13 +119,15 @@ class RobotPoses:
 
 def _read_log_odometry(log_path: Path, topic: str | None) -> tuple[I64, F64, str]:
     from tagloc_cli.logs import OdomEvent, open_log
+    from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
 
     topics = {"odom": topic} if topic else None
     stamps: list[int] = []
     poses: list[F64] = []
     with open_log(log_path, topics=topics) as reader:
-        name = reader.topic_for("odom")
-        for ev in reader.events(roles={"odom"}):
+        tf_odom = resolve_odometry(reader)  # no odom topic: TF odom -> base, as the replay reads it
+        name = reader.roles["odom"] if tf_odom is None else tf_odom.describe()
+        for ev in odometry_events(reader, {"odom"}, tf_odom):
             if isinstance(ev, OdomEvent):
                 stamps.append(int(ev.stamp_ns))
                 poses.append(np.asarray(ev.pose, dtype=np.float64))
@@ -202,6 +204,8 @@ def run_poses(run_dir: Path | str, log_path: Path | str, *, max_gap_ns: int = NS
             odom_run = None
         topics = info.get("topics") if isinstance(info.get("topics"), dict) else {}
         odom_topic = topics.get("odom") if isinstance(topics, dict) else None
+        if isinstance(topics, dict) and topics.get("odom_from_tf"):
+            odom_topic = None  # the run read odometry from TF; so does _read_log_odometry
         if odom_run is not None and np.array_equal(odom_run.stamps_ns, est.stamps_ns):
             try:
                 o_st, o_ps, o_name = _read_log_odometry(Path(log_path), odom_topic or None)
