@@ -126,3 +126,27 @@ def test_bad_align_and_no_ground_truth_for_bare_tum(setup):
     # run.json names a log that is not there: say so, and how to give ground truth instead.
     assert_user_error(run_cli(a, "-o", root / "rep"), "run.bag", "does not exist",
                       "--ground-truth")
+
+
+def test_time_offset_shifts_the_ground_truth(tmp_path):
+    """A ground truth on a clock 0.5 s ahead: the moving robot's error is large until the offset
+    is given back, then it is the run's own (offset 0.05 m in y, small noise)."""
+    from tagloc_cli.trajectory import read_tum, write_tum
+
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    g = read_tum(gt)
+    ahead = tmp_path / "gt_ahead.tum"
+    write_tum(ahead, g.stamps_ns + 500_000_000, g.poses)
+    run = make_run(tmp_path / "run", offset_m=0.05, noise_m=0.001, yaw_noise_rad=0.0005, t0_s=1.0,
+                   duration_s=15.0)
+    means = {}
+    for name, args in (("plain", []), ("shifted", ["--time-offset", "-0.5"])):
+        res = run_cli(run, "-g", ahead, "-o", tmp_path / name, *args)
+        assert res.exit_code == 0, res.stderr
+        doc = json.loads((tmp_path / name / "metrics.json").read_text())
+        means[name] = doc["runs"][0]["metrics"]["position_m"]["mean"]
+        assert doc["settings"]["time_offset_s"] == (-0.5 if args else 0.0)
+    assert means["shifted"] == pytest.approx(0.05, abs=0.005)
+    assert means["plain"] > 2 * means["shifted"]
+    res = run_cli(run, "-g", ahead, "-o", tmp_path / "bad", "--time-offset", "nan")
+    assert_user_error(res, "--time-offset")

@@ -75,6 +75,11 @@ def evaluate(
     lost_threshold_m: Annotated[
         float, typer.Option("--lost-threshold", help="Position error (m) counted as lost.")
     ] = 1.0,
+    time_offset_s: Annotated[
+        float,
+        typer.Option("--time-offset", help="Seconds added to the ground truth's stamps before matching "
+                                           "(a ground truth on another clock)."),
+    ] = 0.0,
     force: Annotated[
         bool, typer.Option("--force", help="Replace REPORT_DIR if it exists.")
     ] = False,
@@ -94,7 +99,7 @@ def evaluate(
                 run_dirs, ground_truth=ground_truth, align=align, max_gap_s=max_gap_s,
                 delta_m=delta_m, converge_threshold_m=converge_threshold_m,
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
-                progress=progress,
+                time_offset_s=time_offset_s, progress=progress,
             )
             write_report(result, out_dir, force=force, progress=progress)
         for w in result.warnings:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -451,13 +451,21 @@ def evaluate_runs(
     converge_threshold_m: float = 0.3,
     converge_hold_s: float = 2.0,
     lost_threshold_m: float = 1.0,
+    time_offset_s: float = 0.0,
     progress: ProgressFn | None = None,
 ) -> EvaluationResult:
-    """Evaluate each run against its ground truth. See the module docstring."""
+    """Evaluate each run against its ground truth. See the module docstring.
+
+    ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
+    recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
+    log's by 0.2 s needs -0.2."""
     if not run_dirs:
         raise EvaluationError("no run folders given")
     _check_settings(align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
                     lost_threshold_m)
+    if not math.isfinite(time_offset_s):
+        raise EvaluationError(f"--time-offset {time_offset_s!r} is not a finite number of seconds")
+    offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
     cache: dict[tuple[str, str | None], Trajectory] = {}
 
@@ -492,6 +500,9 @@ def evaluate_runs(
             progress("evaluate", k, total)
         run = load_run(rd)
         gt, gt_desc = gt_for(run)
+        if offset_ns:
+            gt = replace(gt, stamps_ns=gt.stamps_ns + offset_ns)
+            gt_desc = f"{gt_desc} shifted by {time_offset_s:+g} s"
         segments = run.table.segment if run.table is not None else None
         try:
             ev = evaluate_trajectory(
@@ -514,6 +525,7 @@ def evaluate_runs(
         "ground_truth": source.describe(), "align": align, "max_gap_s": max_gap_s,
         "delta_m": delta_m, "converge_threshold_m": converge_threshold_m,
         "converge_hold_s": converge_hold_s, "lost_threshold_m": lost_threshold_m,
+        "time_offset_s": time_offset_s,
     }
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
