@@ -27,7 +27,11 @@ HELP = "\n\n".join([
     "truth's increment over the same time, and the alphas are the maximum-likelihood variances "
     "of nav2's noise formulas. Systematic errors (wheel radius, track width) count as noise; "
     "their means are shown. Increments far beyond the fit (ground-truth glitches, a kidnap) "
-    "are left out and counted.",
+    "are left out and counted. A log without an odometry topic is read from TF odom -> base, "
+    "as the replay reads it.",
+    "Drift check: systematic errors add up over consecutive increments faster than nav2's "
+    "independent noise predicts; --inflate auto (the default) scales the alphas until the "
+    "predicted yaw and distance drift over 10 increments in a row covers the observed one.",
     "The gate, motion model and topics may come from --params (a tagloc or nav2 parameters "
     "file); options override it. Without --out the parameters file goes to stdout.",
 ])
