@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from tagloc_cli.batch import EngineSpec, load_manifest
 from tagloc_cli.batch.tune import case_objective, load_space, match_holdout, run_tune
 from tagloc_cli.cli.app import app
-from tagloc_cli.errors import BatchError
+from tagloc_cli.errors import BatchError, OutputError
 from test_batch_support import scripted_case, simulated_corridor, write_map, write_script
 
 pytest.importorskip("optuna")
@@ -208,3 +208,57 @@ def test_tune_cli_bad_space_exit_2(tmp_path: Path) -> None:
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "unknown parameter 'max_particle'; did you mean 'max_particles'?" in lines[0]
     assert not (tmp_path / "o").exists()
+
+
+class _StopError(Exception):
+    """Stands for Ctrl-C in the driver."""
+
+
+def test_an_interrupted_search_resumes_to_the_same_trials(tmp_path: Path) -> None:
+    man = load_manifest(_manifest(tmp_path, ("a", "b")))
+    dims = load_space(_space(tmp_path, "alpha1: {low: 0.0, high: 1.0}\n"
+                             "laser_model_type: {choices: [likelihood_field, beam]}\n"))
+    opts = dict(trials=9, engine=EngineSpec(jobs=2), seed=5, parallel_trials=2, case_fn=scripted_case)
+    whole = run_tune(man, dims, tmp_path / "whole", **opts)
+    assert not (tmp_path / "whole.journal.jsonl").exists()  # removed once the folder is written
+
+    def stop_after_four(p) -> None:
+        if p.trials_done >= 4:
+            raise _StopError
+
+    out = tmp_path / "cut"
+    with pytest.raises(_StopError):
+        run_tune(man, dims, out, progress=stop_after_four, **opts)
+    journal = tmp_path / "cut.journal.jsonl"
+    assert journal.is_file() and not out.exists()
+    lines = [json.loads(x) for x in journal.read_text().splitlines()]
+    assert [x["kind"] for x in lines] == ["header", "baseline"] + ["trial"] * 4
+    # starting over by accident is refused; a different search cannot resume this journal
+    with pytest.raises(OutputError, match="--resume"):
+        run_tune(man, dims, out, **opts)
+    with pytest.raises(BatchError, match="seed was 5, now 6"):
+        run_tune(man, dims, out, resume=True, **{**opts, "seed": 6})
+    calls = tmp_path / "calls.txt"
+    for name in ("a", "b"):
+        script = json.loads((tmp_path / f"{name}.bag").read_text())
+        (tmp_path / f"{name}.bag").write_text(json.dumps({**script, "calls": str(calls)}))
+    res = run_tune(man, dims, out, resume=True, **opts)
+    # the same 9 trials as the uninterrupted search, and only the 5 missing ones were run
+    assert [t.params for t in res.trials] == [t.params for t in whole.trials]
+    assert [t.evaluation.value for t in res.trials] == [t.evaluation.value for t in whole.trials]
+    assert res.baseline.value == whole.baseline.value
+    ran = calls.read_text().split()
+    assert len(ran) == 5 * 2 * 2 and not any(r.startswith("baseline") for r in ran)
+    assert not journal.exists() and (out / "best_params.yaml").is_file()
+    with pytest.raises(BatchError, match="nothing to resume"):
+        run_tune(man, dims, tmp_path / "never", resume=True, **opts)
+
+
+def test_tune_cli_resume_without_a_journal_is_exit_2(tmp_path: Path) -> None:
+    m = _manifest(tmp_path, ("a",))
+    space = _space(tmp_path, "alpha1: {low: 0.0, high: 1.0}\n")
+    r = CliRunner().invoke(app, ["tune", str(m), "--space", str(space), "--trials", "2", "--resume",
+                                 "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nothing to resume" in lines[0] and "o.journal.jsonl" in lines[0]

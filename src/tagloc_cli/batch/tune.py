@@ -234,6 +234,14 @@ class Evaluation:
                 "pos_mean": self.pos_mean, "pos_rmse": self.pos_rmse, "yaw_mean": self.yaw_mean,
                 "wall_s": round(self.wall_s, 3), "error": self.error, "cases": self.per_case}
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Evaluation:
+        """What :meth:`to_dict` wrote (the journal of an interrupted search)."""
+        return cls(value=d["value"], n_cases=int(d["n_cases"]), n_failed=int(d["n_failed"]),
+                   pos_mean=d["pos_mean"], pos_rmse=d["pos_rmse"], yaw_mean=d["yaw_mean"],
+                   wall_s=float(d["wall_s"]), error=str(d.get("error", "")),
+                   per_case=list(d.get("cases", [])))
+
 
 def _evaluation(cases: list[CaseSpec], outcomes: dict[str, Outcome], objective: str,
                 yaw_weight: float) -> Evaluation:
@@ -341,6 +349,55 @@ def _nav2_params(filter_params: dict[str, Any], fusion_params: dict[str, Any]) -
     return doc
 
 
+# --------------------------------------------------------------------------- the journal
+
+JOURNAL_VERSION = 1
+
+
+def journal_path(out_dir: Path | str) -> Path:
+    """Where a search keeps its finished rounds while it runs: beside the output folder (which
+    is written only at the end); removed once the folder is written."""
+    out = Path(out_dir)
+    return out.with_name(out.name + ".journal.jsonl")
+
+
+def _read_journal(path: Path, header: dict[str, Any]) -> tuple[Evaluation | None, list[list[dict[str, Any]]], int]:
+    """(baseline, rounds of trial entries, parallel_trials) of an interrupted search; its header
+    must match this search's (``parallel_trials`` aside: the journal's is used)."""
+    import json
+
+    if not path.is_file():
+        raise BatchError(f"nothing to resume: {str(path)!r} does not exist (it is written while a search "
+                         "runs and removed when it finishes)")
+    lines = path.read_text(encoding="utf-8").splitlines()
+    entries = []
+    for i, line in enumerate(lines, start=1):
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines):  # the last line of an interrupted write: that round is redone
+                break
+            raise BatchError(f"{str(path)!r} line {i} is not JSON; the journal is damaged") from None
+    if not entries or entries[0].get("kind") != "header" or entries[0].get("version") != JOURNAL_VERSION:
+        raise BatchError(f"{str(path)!r} is not a tagloc tune journal (version {JOURNAL_VERSION})")
+    old = entries[0]
+    for key, value in header.items():
+        if key != "parallel_trials" and old.get(key) != value:
+            raise BatchError(f"{str(path)!r} is the journal of another search: {key} was {old.get(key)!r}, "
+                             f"now {value!r}; use the same options, or --force to start over")
+    baseline = None
+    rounds: dict[int, list[dict[str, Any]]] = {}
+    for e in entries[1:]:
+        if e.get("kind") == "baseline":
+            baseline = Evaluation.from_dict(e["evaluation"])
+        elif e.get("kind") == "trial":
+            rounds.setdefault(int(e["round"]), []).append(e)
+    ordered = [rounds[r] for r in sorted(rounds)]
+    if baseline is None and ordered:
+        raise BatchError(f"{str(path)!r} has trials but no baseline; the journal is damaged")
+    return baseline, ordered, int(old["parallel_trials"])
+
+
 def run_tune(
     manifest: Manifest,
     space: list[Dimension],
@@ -357,15 +414,25 @@ def run_tune(
     progress: Callable[[TuneProgress], None] | None = None,
     case_fn: Callable[[CaseSpec], dict[str, Any]] = run_case,
     force: bool = False,
+    resume: bool = False,
 ) -> TuneResult:
     """Search ``space`` over the manifest's logs and seeds; write the results into ``out_dir``.
 
-    ``out_dir`` is written at the end, all at once; it must not exist unless ``force``.
+    ``out_dir`` is written at the end, all at once; it must not exist unless ``force``. While the
+    search runs, every finished round of trials (and the baseline) is appended to
+    :func:`journal_path`. ``resume`` continues an interrupted search from it: its trials are
+    asked again from a fresh sampler with the same seed (which proposes the same parameters,
+    checked) and told their journaled values instead of being run, so a resumed search ends
+    with the same trials as an uninterrupted one.
     """
     from tagloc_cli.errors import OutputError
 
     if Path(out_dir).exists() and not force:
         raise OutputError(f"tune folder {str(out_dir)!r} exists; pass --force to overwrite it")
+    jpath = journal_path(out_dir)
+    if jpath.exists() and not resume and not force:
+        raise OutputError(f"{str(jpath)!r} holds an interrupted search: pass --resume to continue it, or "
+                          "--force to start over")
     if not Path(out_dir).parent.exists() and str(Path(out_dir).parent):
         raise OutputError(f"output folder {str(Path(out_dir).parent)!r} does not exist")
     try:
@@ -429,6 +496,15 @@ def run_tune(
                 report()
         return out
 
+    header = {"kind": "header", "version": JOURNAL_VERSION, "tagloc_version": __version__,
+              "manifest": str(manifest.path.resolve()), "objective": objective, "yaw_weight": yaw_weight,
+              "seed": seed, "set": set_name, "space": [d.describe() for d in space],
+              "tuning_logs": [e.label for e in tune_logs], "holdout_logs": [e.label for e in held],
+              "seeds": list(seeds)}
+    journaled: tuple[Evaluation | None, list[list[dict[str, Any]]], int] | None = None
+    if resume:
+        journaled = _read_journal(jpath, header)
+
     prev_verbosity = optuna.logging.get_verbosity()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
@@ -447,6 +523,26 @@ def run_tune(
             k = parallel_trials or max(1, math.ceil(eng.slots / per_trial))
             base_cases = cases_for("baseline", tune_logs, base.filter_params, base.fusion_params)
             first = True
+            n_round = 0
+            if journaled is not None:
+                baseline_j, rounds_j, k = journaled
+                if rounds_j and len(rounds_j[-1]) < k and sum(map(len, rounds_j)) < trials:
+                    rounds_j = rounds_j[:-1]  # a round cut short while being written: run it again
+                if baseline_j is not None:
+                    baseline = baseline_j
+                    baseline_value[0] = baseline.value
+                    first = False
+                    state["stage"] = "trials"
+                for entries in rounds_j:
+                    if len(records) + len(entries) > trials:
+                        raise BatchError(f"{str(jpath)!r} already holds {len(records) + len(entries)} trials; "
+                                         f"--trials {trials} is fewer")
+                    _replay_round(study, dims, entries, records, jpath)
+                    n_round += 1
+                done = [r.evaluation.value for r in records if r.evaluation.value is not None]
+                best_value[0] = min(done) if done else None
+                report()
+            journal = _Journal(jpath, header={**header, "parallel_trials": k}, append=journaled is not None)
             while len(records) < trials:
                 n = min(k, trials - len(records))
                 asked = []
@@ -467,6 +563,7 @@ def run_tune(
                     baseline_value[0] = baseline.value
                     first = False
                     state["stage"] = "trials"
+                    journal.add({"kind": "baseline", "evaluation": baseline.to_dict()})
                 for trial, cs, err in asked:
                     if err:
                         ev = Evaluation(None, 0, 0, None, None, None, 0.0, error=err)
@@ -480,6 +577,8 @@ def run_tune(
                         records.append(TrialRecord(trial.number, "complete", dict(trial.params), ev))
                         if best_value[0] is None or ev.value < best_value[0]:
                             best_value[0] = ev.value
+                journal.add_round(n_round, records[-len(asked):])
+                n_round += 1
                 report()
             complete = [r for r in records if r.state == "complete"]
             if not complete:
@@ -506,7 +605,51 @@ def run_tune(
         parallel_trials=k)
     write_tune(result, space, manifest, seed, yaw_weight, [e.label for e in tune_logs],
                [e.label for e in held])
+    jpath.unlink(missing_ok=True)  # the folder now holds everything the journal did
     return result
+
+
+class _Journal:
+    """Append-only JSON lines, flushed per round (see :func:`journal_path`)."""
+
+    def __init__(self, path: Path, header: dict[str, Any], append: bool) -> None:
+        import json
+
+        self._json = json
+        self.path = path
+        if not append:
+            path.write_text(json.dumps(header) + "\n", encoding="utf-8")
+
+    def add(self, entry: dict[str, Any]) -> None:
+        with self.path.open("a", encoding="utf-8") as fh:
+            fh.write(self._json.dumps(entry, default=str) + "\n")
+
+    def add_round(self, n_round: int, records: list[TrialRecord]) -> None:
+        with self.path.open("a", encoding="utf-8") as fh:
+            for r in records:
+                fh.write(self._json.dumps({"kind": "trial", "round": n_round, "number": r.number,
+                                           "state": r.state, "params": r.params,
+                                           "evaluation": r.evaluation.to_dict()}, default=str) + "\n")
+
+
+def _replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]],
+                  records: list[TrialRecord], jpath: Path) -> None:
+    """Ask a journaled round again and tell it the journaled results (no cases run)."""
+    import optuna
+
+    asked = [study.ask(fixed_distributions=dims) for _ in entries]
+    for trial, e in zip(asked, entries, strict=True):
+        if trial.number != int(e["number"]) or dict(trial.params) != e["params"]:
+            raise BatchError(f"{str(jpath)!r}: trial {e['number']} was {e['params']}, the sampler now proposes "
+                             f"{dict(trial.params)}; the journal belongs to another search (--force starts over)")
+    for trial, e in zip(asked, entries, strict=True):
+        ev = Evaluation.from_dict(e["evaluation"])
+        if e["state"] == "complete" and ev.value is not None:
+            study.tell(trial, ev.value)
+            records.append(TrialRecord(trial.number, "complete", dict(trial.params), ev))
+        else:
+            study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            records.append(TrialRecord(trial.number, "failed", dict(trial.params), ev))
 
 
 def _importance(study: Any, seed: int) -> tuple[dict[str, float], str]:

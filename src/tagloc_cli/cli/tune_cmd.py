@@ -26,11 +26,10 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
                  objective: str, yaw_weight: float, holdout: list[str], engine: str,
                  jobs: int | None, address: str | None, case_timeout: float | None, seed: int,
                  set_name: str | None, parallel_trials: int | None, force: bool,
-                 quiet: bool) -> None:
+                 quiet: bool, resume: bool = False) -> None:
     from tagloc_cli.batch.engines import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
-    from tagloc_cli.batch.tune import TuneProgress, load_space, run_tune
-    from tagloc_cli.cli.batch_cmd import progress_display
+    from tagloc_cli.batch.tune import journal_path, load_space
     from tagloc_cli.cli.common import check_output_path
     from tagloc_cli.errors import BatchError
 
@@ -47,42 +46,59 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
         space = load_space(space_path, base.mapping, base.mode)
         kwargs: dict[str, Any] = dict(trials=trials, objective=objective, yaw_weight=yaw_weight,
                       holdout=holdout, engine=spec, seed=seed, set_name=name,
-                      parallel_trials=parallel_trials, force=force)
-        if quiet:
-            result = run_tune(manifest, space, out_dir, **kwargs)
-        else:
-            prog = progress_display("tune")
-            with prog:
-                task = prog.add_task("tune", total=trials, failed=0, running=0, note="")
+                      parallel_trials=parallel_trials, force=force, resume=resume)
+        try:
+            result = _run(manifest, space, out_dir, kwargs, quiet, trials)
+        except KeyboardInterrupt:
+            j = journal_path(out_dir)
+            if j.exists():
+                print_warning(f"interrupted; the finished trials are in {str(j)!r}: the same command with "
+                              "--resume continues the search")
+            raise typer.Exit(code=130) from None
+        _print_result(result, objective, out_dir, quiet)
 
-                def on_progress(p: TuneProgress) -> None:
-                    note = f"best {_v(p.best_value)} (baseline {_v(p.baseline_value)})"
-                    if p.stage == "holdout":
-                        note += ", holdout"
-                    prog.update(task, completed=p.trials_done, failed=p.trials_failed,
-                                running=p.cases_running, note=note)
 
-                result = run_tune(manifest, space, out_dir, progress=on_progress, **kwargs)
-        if not quiet:
-            t = Table(title=f"tagloc tune: {len(result.trials)} trials ({objective}), "
-                      f"set {result.base_set!r}, {result.wall_s:.0f} s", title_justify="left")
-            for col in ("", "objective", "pos mean (m)", "pos RMSE (m)", "yaw mean (rad)"):
-                t.add_column(col, justify="left" if not col else "right")
-            rows = [("baseline", result.baseline), (f"best (trial {result.best.number})",
-                                                    result.best.evaluation)]
-            if result.holdout_baseline is not None and result.holdout_best is not None:
-                rows += [("holdout, baseline", result.holdout_baseline),
-                         ("holdout, best", result.holdout_best)]
-            for label, e in rows:
-                t.add_row(label, _v(e.value), _v(e.pos_mean), _v(e.pos_rmse), _v(e.yaw_mean))
-            out.print(t)
-            for label, e in rows:
-                if e.error:
-                    print_warning(f"{label}: {e.error}")
-            if result.importance:
-                top = ", ".join(f"{k} {v:.2f}" for k, v in list(result.importance.items())[:5])
-                err.print(f"importance: {top}", highlight=False)
-        out.print(str(out_dir / "best_params.yaml"), highlight=False, soft_wrap=True)
+def _run(manifest: Any, space: Any, out_dir: Path, kwargs: dict[str, Any], quiet: bool, trials: int) -> Any:
+    from tagloc_cli.batch.tune import TuneProgress, run_tune
+    from tagloc_cli.cli.batch_cmd import progress_display
+
+    if quiet:
+        return run_tune(manifest, space, out_dir, **kwargs)
+    prog = progress_display("tune")
+    with prog:
+        task = prog.add_task("tune", total=trials, failed=0, running=0, note="")
+
+        def on_progress(p: TuneProgress) -> None:
+            note = f"best {_v(p.best_value)} (baseline {_v(p.baseline_value)})"
+            if p.stage == "holdout":
+                note += ", holdout"
+            prog.update(task, completed=p.trials_done, failed=p.trials_failed,
+                        running=p.cases_running, note=note)
+
+        return run_tune(manifest, space, out_dir, progress=on_progress, **kwargs)
+
+
+def _print_result(result: Any, objective: str, out_dir: Path, quiet: bool) -> None:
+    if not quiet:
+        t = Table(title=f"tagloc tune: {len(result.trials)} trials ({objective}), "
+                  f"set {result.base_set!r}, {result.wall_s:.0f} s", title_justify="left")
+        for col in ("", "objective", "pos mean (m)", "pos RMSE (m)", "yaw mean (rad)"):
+            t.add_column(col, justify="left" if not col else "right")
+        rows = [("baseline", result.baseline), (f"best (trial {result.best.number})",
+                                                result.best.evaluation)]
+        if result.holdout_baseline is not None and result.holdout_best is not None:
+            rows += [("holdout, baseline", result.holdout_baseline),
+                     ("holdout, best", result.holdout_best)]
+        for label, e in rows:
+            t.add_row(label, _v(e.value), _v(e.pos_mean), _v(e.pos_rmse), _v(e.yaw_mean))
+        out.print(t)
+        for label, e in rows:
+            if e.error:
+                print_warning(f"{label}: {e.error}")
+        if result.importance:
+            top = ", ".join(f"{k} {v:.2f}" for k, v in list(result.importance.items())[:5])
+            err.print(f"importance: {top}", highlight=False)
+    out.print(str(out_dir / "best_params.yaml"), highlight=False, soft_wrap=True)
 
 
 def register(app: typer.Typer) -> None:
@@ -115,10 +131,14 @@ def register(app: typer.Typer) -> None:
         parallel_trials: Annotated[int | None, typer.Option(
             "--parallel-trials", help="Trials asked at once (default: enough to fill the "
             "workers). Same seed and value: same trials.")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Overwrite the --out folder.")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force", help="Overwrite the --out folder (and drop an interrupted search's journal).")] = False,
+        resume: Annotated[bool, typer.Option(
+            "--resume", help="Continue an interrupted search from OUT.journal.jsonl (same options); its "
+            "trials are not run again.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no table.")] = False,
     ) -> None:
         """Tune AMCL / tag-fusion parameters over a manifest's logs with Optuna (TPE)."""
         tune_command(manifest, space, trials, out_dir, objective, yaw_weight, holdout or [],
                      engine, jobs, address, case_timeout, seed, set_name, parallel_trials, force,
-                     quiet)
+                     quiet, resume)
