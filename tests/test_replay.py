@@ -255,8 +255,9 @@ def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m:
     """A robot driving along y = 1 m in an off-centre line of a 4 m x 3 m room; the laser is level
     or rolled by pi (mounted upside down), and scans counter-clockwise or clockwise (a negative
     angle_increment, as some drivers publish). The ranges are what each mounting measures.
-    ``odom``: "topic" (/odom), "tf" (odom -> base_link on /tf only) or "tf_footprint" (odom ->
-    base_footprint on /tf, base_footprint -> base_link static)."""
+    ``odom``: "topic" (/odom), "tf" (odom -> base_link on /tf only), "tf_late" (the same, recorded
+    in bursts 2 s after its stamps) or "tf_footprint" (odom -> base_footprint on /tf,
+    base_footprint -> base_link static)."""
     t0 = 1_700_000_000_000_000_000
     laser_xy = np.array([0.1, 0.0])
     q = (1.0, 0.0, 0.0, 0.0) if upside_down else (0.0, 0.0, 0.0, 1.0)  # xyzw: roll pi / identity
@@ -281,10 +282,12 @@ def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m:
             if odom == "topic":
                 w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x, y, yaw)))
             else:
-                child = "base_link" if odom == "tf" else "base_footprint"
+                child = "base_footprint" if odom == "tf_footprint" else "base_link"
                 qz = (0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2)))
-                z = 0.0 if odom == "tf" else -0.05
-                w.write("/tf", t, build.tf_message(s, [(t, "odom", child, (x, y, z), qz)]))
+                z = -0.05 if odom == "tf_footprint" else 0.0
+                # "tf_late": recorded in bursts, each 2 s after its stamps (as real logs have it)
+                rec = t0 + (i // 20 + 1) * 2_000_000_000 if odom == "tf_late" else t
+                w.write("/tf", rec, build.tf_message(s, [(t, "odom", child, (x, y, z), qz)]))
             lx = x + np.cos(yaw) * laser_xy[0]
             ly = y + np.sin(yaw) * laser_xy[0]
             # upside down, the beam at laser angle a looks along base angle -a
@@ -344,7 +347,7 @@ def test_odometry_comes_from_tf_when_the_log_has_no_odom_topic(tmp_path):
     m = _rect_map(tmp_path)
     base = ["--map", str(m), "--initial-pose", "1.0,1.3,0.0", "--update-min-d", "0.05", "--quiet", "--seed", "3"]
     runs = {}
-    for kind in ("topic", "tf", "tf_footprint"):
+    for kind in ("topic", "tf", "tf_footprint", "tf_late"):
         log = tmp_path / f"{kind}.bag"
         _mount_log(log, upside_down=False, odom=kind)
         out = tmp_path / f"run_{kind}"
@@ -353,7 +356,7 @@ def test_odometry_comes_from_tf_when_the_log_has_no_odom_topic(tmp_path):
         assert res.exit_code == 0, res.output
         runs[kind] = (read_tum(out / "trajectory.tum"), json.loads((out / "run.json").read_text()))
     ref, _ = runs["topic"]
-    for kind in ("tf", "tf_footprint"):
+    for kind in ("tf", "tf_footprint", "tf_late"):
         est, info = runs[kind]
         np.testing.assert_array_equal(est.stamps_ns, ref.stamps_ns)
         np.testing.assert_allclose(est.poses, ref.poses, atol=1e-9)

@@ -134,6 +134,15 @@ class TfBuffer:
         edge = self._edges.get(child)
         return len(edge.stamps) if edge is not None and edge.parent == parent else 0
 
+    def edge_samples(self, parent: str, child: str) -> tuple[NDArray[np.int64], F64]:
+        """Stamps (sorted) and ``T_parent_child`` ``(N, 4, 4)`` of a dynamic edge; empty arrays
+        when it is static or absent."""
+        edge = self._edges.get(child)
+        if edge is None or edge.parent != parent or edge.static or not edge.stamps:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))
+        st, _, _ = edge._arrays()
+        return st, np.asarray(edge.mats, dtype=np.float64)
+
     def time_range(self, parent: str, child: str) -> tuple[int, int] | None:
         """First and last stamp of a dynamic edge (None for static or absent)."""
         edge = self._edges.get(child)

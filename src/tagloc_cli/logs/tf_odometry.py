@@ -2,12 +2,14 @@
 
 nav2's AMCL itself reads odometry from TF (odom_frame_id -> base_frame_id), so a log recorded for
 it needs no ``nav_msgs/Odometry`` topic. :func:`find_tf_odometry` picks the dynamic edge from the
-odom frame to the robot's base, and :func:`odometry_from_tf` turns a stream's TF events into
-:class:`OdomEvent` s of that edge, so that every consumer of the ``odom`` role works unchanged.
+odom frame to the robot's base, and :func:`odometry_events` merges that edge's samples, as
+:class:`OdomEvent` s, into a reader's event stream, so that every consumer of the ``odom`` role
+works unchanged.
 """
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -17,7 +19,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import LogError
-from tagloc_cli.logs.events import Event, OdomEvent, TfEvent
+from tagloc_cli.logs.events import Event, OdomEvent
 from tagloc_cli.logs.tf import TfBuffer
 
 F64 = NDArray[np.float64]
@@ -65,24 +67,19 @@ def dynamic_children(tf: TfBuffer, odom_frame: str) -> list[str]:
     return sorted(c for p, c, static in tf.edges() if p == odom_frame and not static)
 
 
-def odometry_from_tf(events: Iterable[Event], source: TfOdometry, *, keep_tf: bool = False) -> Iterator[Event]:
-    """``events`` with each transform of the odometry edge also yielded as an :class:`OdomEvent`
-    (before its TF event; TF events themselves only with ``keep_tf``). Twist and covariance are
-    zero: TF has neither."""
-    parent, child, T_cb = source.odom_frame, source.edge_child, source.T_child_base
-    for ev in events:
-        if isinstance(ev, TfEvent):
-            if not ev.static:
-                for stamp, p, c, T in ev.transforms:
-                    if p == parent and c == child:
-                        T_ob = T if T_cb is None else T @ T_cb
-                        yield OdomEvent(stamp_ns=int(stamp), topic=ev.topic, frame_id=parent,
-                                        child_frame_id=source.base_frame, pose=geometry.se3_to_se2(T_ob),
-                                        pose_se3=T_ob, twist=_ZERO_TWIST, pose_cov=_ZERO_COV)
-            if keep_tf:
-                yield ev
-        else:
-            yield ev
+def tf_odometry_events(tf: TfBuffer, source: TfOdometry, topic: str) -> Iterator[OdomEvent]:
+    """The odometry edge's samples as :class:`OdomEvent` s in stamp order. Taken from the TF
+    buffer, which holds every transform of the log, rather than from the event stream, so that TF
+    arriving in late bursts (as it does in real logs) is not lost to the reader's reorder window.
+    Twist and covariance are zero: TF has neither."""
+    stamps, mats = tf.edge_samples(source.odom_frame, source.edge_child)
+    if source.T_child_base is not None:
+        mats = mats @ source.T_child_base
+    poses = geometry.se3_to_se2(mats)
+    for k in range(stamps.size):
+        yield OdomEvent(stamp_ns=int(stamps[k]), topic=topic, frame_id=source.odom_frame,
+                        child_frame_id=source.base_frame, pose=poses[k], pose_se3=mats[k],
+                        twist=_ZERO_TWIST, pose_cov=_ZERO_COV)
 
 
 def resolve_odometry(reader: Any, odom_frame: str = "odom", base_frame: str | None = None) -> TfOdometry | None:
@@ -102,10 +99,13 @@ def resolve_odometry(reader: Any, odom_frame: str = "odom", base_frame: str | No
     return found
 
 
-def odometry_events(reader: Any, roles: Iterable[str], source: TfOdometry | None, **kwargs: Any) -> Iterator[Event]:
-    """``reader.events(roles)``, with the ``odom`` role made from TF when ``source`` says so."""
+def odometry_events(reader: Any, roles: Iterable[str], source: TfOdometry | None) -> Iterator[Event]:
+    """``reader.events(roles)``, with the ``odom`` role made from TF when ``source`` says so (merged
+    in stamp order; at equal stamps odometry first, as the reader orders them)."""
     wanted = set(roles)
     if source is None or "odom" not in wanted:
-        return reader.events(roles=wanted, **kwargs)
-    stream = reader.events(roles=(wanted - {"odom"}) | {"tf"}, **kwargs)
-    return odometry_from_tf(stream, source, keep_tf="tf" in wanted)
+        return reader.events(roles=wanted)
+    rest = wanted - {"odom"}
+    stream: Iterator[Event] = reader.events(roles=rest) if rest else iter(())
+    odo = tf_odometry_events(reader.tf_buffer(), source, reader.roles.get("tf", "/tf"))
+    return heapq.merge(odo, stream, key=lambda e: e.stamp_ns)
