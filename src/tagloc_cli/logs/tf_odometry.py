@@ -51,7 +51,7 @@ def find_tf_odometry(tf: TfBuffer, odom_frame: str = "odom", base_frame: str | N
     Without ``base_frame``: the only dynamic child of ``odom_frame``. With it: the dynamic edge
     ``odom_frame -> base_frame``, else the dynamic child of ``odom_frame`` from which a static
     chain leads to ``base_frame`` (``odom -> base_footprint -> base_link``)."""
-    children = [c for p, c, static in tf.edges() if p == odom_frame and not static]
+    children = dynamic_children(tf, odom_frame)
     if base_frame is None:
         return TfOdometry(odom_frame, children[0], children[0]) if len(children) == 1 else None
     if base_frame in children:
