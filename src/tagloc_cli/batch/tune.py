@@ -357,7 +357,7 @@ JOURNAL_VERSION = 1
 def journal_path(out_dir: Path | str) -> Path:
     """Where a search keeps its finished rounds while it runs: beside the output folder (which
     is written only at the end); removed once the folder is written."""
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()  # "." or "runs/" have no usable name of their own
     return out.with_name(out.name + ".journal.jsonl")
 
 
