@@ -166,11 +166,22 @@ class _FieldLookup:
         sa = r_cells * np.sin(b)
         cy = np.cos(gyaw)[:, None]
         sy = np.sin(gyaw)[:, None]
-        # +1: the padding ring; clipping to [0, size+1] sends every off-map end to the ring
-        gx = (g[:, 0:1] + 1.0) + (cy * ca - sy * sa)
-        gy = (g[:, 1:2] + 1.0) + (sy * ca + cy * sa)
-        np.clip(gx, 0.0, self.cols + 1.0, out=gx)
-        np.clip(gy, 0.0, self.rows + 1.0, out=gy)
+        # +1: the padding ring; clipping to [0, size+1] sends every off-map end to the ring.
+        # PERF: in place, two (N, B) temporaries instead of eight, and maximum/minimum instead of
+        # np.clip's Python wrapper; the same operations on the same operands (a + b == b + a in
+        # IEEE arithmetic), so the same bits as (g + 1) + (cy * ca - sy * sa) clipped.
+        gx = np.multiply(cy, ca)
+        tmp = np.multiply(sy, sa)
+        gx -= tmp
+        gx += g[:, 0:1] + 1.0
+        gy = np.multiply(sy, ca)
+        np.multiply(cy, sa, out=tmp)
+        gy += tmp
+        gy += g[:, 1:2] + 1.0
+        np.maximum(gx, 0.0, out=gx)
+        np.minimum(gx, self.cols + 1.0, out=gx)
+        np.maximum(gy, 0.0, out=gy)
+        np.minimum(gy, self.rows + 1.0, out=gy)
         ix = gx.astype(np.int64)  # truncation == floor on non-negative values
         iy = gy.astype(np.int64)
         iy *= self.cols + 2
