@@ -27,7 +27,8 @@ from test_batch_support import (
 def test_local_engine_survives_raise_exit_and_timeout() -> None:
     tasks = [Task("ok", square, 7), Task("raise", failing, 3), Task("exit", hard_exit, 5),
              Task("hang", sleeper, 60.0), Task("after", square, 9), Task("big", big, 3_000_000)]
-    with LocalEngine(jobs=2, timeout_s=1.5) as eng:
+    # Timeouts well above a process start on a loaded 2-core machine: only the hang may hit them.
+    with LocalEngine(jobs=2, timeout_s=3.0) as eng:
         out = run_tasks(eng, tasks)
     assert out["ok"].ok and out["ok"].value == 49
     assert not out["raise"].ok and out["raise"].kind == "error"
@@ -35,7 +36,7 @@ def test_local_engine_survives_raise_exit_and_timeout() -> None:
     assert "Traceback" in out["raise"].detail
     assert not out["exit"].ok and out["exit"].kind == "crash" and "code 5" in out["exit"].error
     assert not out["hang"].ok and out["hang"].kind == "timeout"
-    assert 1.5 <= out["hang"].wall_s < 30
+    assert 3.0 <= out["hang"].wall_s < 30
     assert out["after"].ok and out["after"].value == 81
     assert out["big"].ok and len(out["big"].value) == 3_000_000
 
@@ -89,14 +90,14 @@ def test_batch_records_failures_and_goes_on(tmp_path: Path) -> None:
                              "dies.bag": {"behaviour": "exit"}, "hangs.bag": {"behaviour": "hang"}},
                   sets="  base: {mode: amcl}\n", seeds="[0]")
     out = tmp_path / "out"
-    res = run_batch(load_manifest(m), out, EngineSpec(jobs=2, timeout_s=1.0), case_fn=scripted_case)
+    res = run_batch(load_manifest(m), out, EngineSpec(jobs=2, timeout_s=2.0), case_fn=scripted_case)
     rows = {r["log"]: r for r in _rows(out)}
     assert [r["case"] for r in _rows(out)] == ["good__base__s0", "bad__base__s0", "dies__base__s0",
                                                "hangs__base__s0"]
     assert rows["good"]["status"] == "ok" and float(rows["good"]["pos_mean"]) == pytest.approx(0.11)
     assert rows["bad"]["status"] == "failed" and "scripted failure in bad" in rows["bad"]["error"]
     assert rows["dies"]["status"] == "failed" and "code 7" in rows["dies"]["error"]
-    assert rows["hangs"]["status"] == "failed" and "timed out after 1 s" in rows["hangs"]["error"]
+    assert rows["hangs"]["status"] == "failed" and "timed out after 2 s" in rows["hangs"]["error"]
     assert rows["bad"]["pos_mean"] == ""
     assert {r["case"] for r in res.failed} == {"bad__base__s0", "dies__base__s0", "hangs__base__s0"}
     rec = json.loads((out / "bad__base__s0" / "metrics.json").read_text())

@@ -36,6 +36,10 @@ def ray_local() -> Iterator[None]:
     ray.cloudpickle.register_pickle_by_value(test_batch_support)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
              object_store_memory=100 * 1024 * 1024)
+    # Start both workers now: a cold worker start on a loaded 2-core machine can take seconds, and
+    # would count against the first timed task's timeout below.
+    warm = ray.remote(num_cpus=1)(square)
+    assert ray.get([warm.remote(2), warm.remote(3)]) == [4, 9]
     yield
     ray.shutdown()
 
@@ -49,13 +53,13 @@ def _closed_port() -> int:
 def test_ray_engine_survives_raise_exit_and_timeout(ray_local: None) -> None:
     tasks = [Task("ok", square, 6), Task("raise", failing, 2), Task("exit", hard_exit, 3),
              Task("hang", sleeper, 60.0), Task("after", square, 4)]
-    with RayEngine(jobs=2, timeout_s=2.0) as eng:
+    with RayEngine(jobs=2, timeout_s=4.0) as eng:
         assert eng.slots == 2
         out = run_tasks(eng, tasks)
     assert out["ok"].ok and out["ok"].value == 36
     assert out["raise"].kind == "error" and out["raise"].error == "RuntimeError: no good: 2"
     assert out["exit"].kind == "crash" and not out["exit"].ok
-    assert out["hang"].kind == "timeout" and "timed out after 2 s" in out["hang"].error
+    assert out["hang"].kind == "timeout" and "timed out after 4 s" in out["hang"].error
     assert out["after"].ok and out["after"].value == 16
     assert ray.is_initialized()  # an instance it did not start is left running
 
