@@ -40,7 +40,7 @@ from tagloc_cli.mcl.amcl import UpdateGate
 from tagloc_cli.mcl.motion_fit import COMPONENTS, AlphaFit, DriftCheck, drift_check, fit_alphas, increment_errors
 from tagloc_cli.mcl.params import MOTION_MODELS, AmclParams
 from tagloc_cli.replay import ODOM_JUMP_M, ODOM_JUMP_RAD  # the replay's reset rule, the same here
-from tagloc_cli.trajectory import NS_PER_S, interpolate_planar
+from tagloc_cli.trajectory import NS_PER_S, interpolate_planar, sort_by_stamp
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -283,7 +283,7 @@ def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: Pr
             raise LogError(f"topic {name!r} in {str(path)!r} has {len(st)} messages; expected at least 2")
     series = []
     for name, st, ps in ((o_name, o_st, o_ps), (g_name, g_st, g_ps)):
-        s_arr, p_arr = _sorted(np.asarray(st, dtype=np.int64), np.stack(ps))
+        s_arr, p_arr = sort_by_stamp(st, np.stack(ps))
         finite = np.all(np.isfinite(p_arr), axis=1)
         if not finite.all():
             # Dropped like missing messages: increments ending there fall in a gap (max_gap_s)
@@ -297,10 +297,3 @@ def _read(path: Path, odom_topic: str | None, gt_topic: str | None, progress: Pr
     (os_, op), (gs, gp) = series
     return os_, op, gs, gp, o_name, g_name
 
-
-def _sorted(st: I64, ps: F64) -> tuple[I64, F64]:
-    """Stamp order, the first of equal stamps kept (a burst of equal stamps is one sample)."""
-    order = np.argsort(st, kind="stable")
-    st, ps = st[order], ps[order]
-    keep = np.concatenate([[True], np.diff(st) > 0])
-    return st[keep], ps[keep]

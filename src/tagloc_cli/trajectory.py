@@ -533,6 +533,16 @@ def bracket_stamps(sample_ns: ArrayLike, query_ns: ArrayLike, max_gap_ns: int) -
     return StampBracket(lo, hi, frac, exact, valid, before, after, inside & ~bridged)
 
 
+def sort_by_stamp(stamps_ns: ArrayLike, values: NDArray[np.float64]) -> tuple[I64, NDArray[np.float64]]:
+    """Samples in stamp order, the first of equal stamps kept: messages may be recorded out of
+    header-stamp order, and a burst of equal stamps is one sample (``values`` rows follow)."""
+    st = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    order = np.argsort(st, kind="stable")
+    st, vals = st[order], values[order]
+    keep = np.concatenate([[True], np.diff(st) > 0])
+    return st[keep], vals[keep]
+
+
 def interpolate_planar(
     stamps_ns: I64, poses: F64, query_ns: I64, max_gap_ns: int
 ) -> tuple[NDArray[np.bool_], F64]:

@@ -45,7 +45,7 @@ from tagloc_cli.evaluation.metrics import (
     travelled_distance,
     yaw_errors,
 )
-from tagloc_cli.trajectory import NS_PER_S, RunTable, Trajectory, read_run_csv, read_tum
+from tagloc_cli.trajectory import NS_PER_S, RunTable, Trajectory, read_run_csv, read_tum, sort_by_stamp
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -329,13 +329,7 @@ def read_log_ground_truth(path: str | Path, topic: str | None = None) -> Traject
     name = f"{path}:{gt_topic}"
     if not stamps:
         raise EvaluationError(f"ground-truth topic {gt_topic!r} in {str(path)!r} has no messages")
-    st = np.asarray(stamps, dtype=np.int64)
-    m = np.stack(mats)
-    # Messages may be recorded out of header-stamp order; sort, and keep the first of equal stamps.
-    order = np.argsort(st, kind="stable")
-    st, m = st[order], m[order]
-    keep = np.concatenate([[True], np.diff(st) > 0])
-    st, m = st[keep], m[keep]
+    st, m = sort_by_stamp(stamps, np.stack(mats))
     positions, quats = geometry.se3_to_tq(m)
     poses = geometry.se3_to_se2(m)
     if not np.all(np.isfinite(poses)):

@@ -55,7 +55,7 @@ from tagloc_cli.tags.pose import (
     so3_exp,
     tag_object_points,
 )
-from tagloc_cli.trajectory import interpolate_planar  # also importable from here
+from tagloc_cli.trajectory import interpolate_planar, sort_by_stamp  # interpolate_planar: also importable from here
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -133,12 +133,8 @@ def _read_log_odometry(log_path: Path, topic: str | None) -> tuple[I64, F64, str
                 poses.append(np.asarray(ev.pose, dtype=np.float64))
     if not stamps:
         raise LogError(f"odometry topic {name!r} in {str(log_path)!r} has no messages")
-    st = np.asarray(stamps, dtype=np.int64)
-    ps = np.stack(poses)
-    order = np.argsort(st, kind="stable")
-    st, ps = st[order], ps[order]
-    keep = np.concatenate([[True], np.diff(st) > 0])
-    return st[keep], ps[keep], name
+    st, ps = sort_by_stamp(stamps, np.stack(poses))
+    return st, ps, name
 
 
 def ground_truth_poses(log_path: Path | str, topic: str | None = None,
