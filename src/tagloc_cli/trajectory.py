@@ -248,15 +248,20 @@ def _tum_row_error(path: Path | str, lineno: int, line: str) -> EvaluationError 
     return None
 
 
-def read_tum(path: Path | str) -> Trajectory:
-    """Read a TUM trajectory file. Raises EvaluationError naming the file and line on bad input."""
+def _read_text(path: Path | str) -> str:
+    """A trajectory file's text; a missing or unreadable file is an EvaluationError naming it."""
     p = Path(path)
     if not p.is_file():
         raise EvaluationError(f"trajectory file {str(path)!r} does not exist")
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise EvaluationError(f"cannot read trajectory file {str(path)!r}: {exc}") from None
+
+
+def read_tum(path: Path | str) -> Trajectory:
+    """Read a TUM trajectory file. Raises EvaluationError naming the file and line on bad input."""
+    text = _read_text(path)
     # Fast path: numpy parses the numbers in C and the stamps as text (exact ns); any failure
     # falls back to the row-by-row check, which finds the offending line for the message.
     body = text.replace(",", " ") if "," in text else text
@@ -331,13 +336,7 @@ def write_tum(
 
 def read_run_csv(path: Path | str) -> RunTable:
     """Read a run folder's trajectory.csv (header row, then one row per filter update)."""
-    p = Path(path)
-    if not p.is_file():
-        raise EvaluationError(f"trajectory file {str(path)!r} does not exist")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise EvaluationError(f"cannot read trajectory file {str(path)!r}: {exc}") from None
+    text = _read_text(path)
     reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
