@@ -98,31 +98,18 @@ class ImageEvent:
 
     def gray(self) -> U8:
         """uint8 (H, W)."""
-        if self.compressed:
-            return images.decode_compressed(self.data, False, self._where())
-        return images.raw_gray(
-            self.data,
-            self.encoding,
-            self.width,
-            self.height,
-            self.step,
-            self.is_bigendian,
-            self._where(),
-        )
+        return self._decode(color=False)
 
     def bgr(self) -> U8:
         """uint8 (H, W, 3)."""
+        return self._decode(color=True)
+
+    def _decode(self, color: bool) -> U8:
         if self.compressed:
-            return images.decode_compressed(self.data, True, self._where())
-        return images.raw_bgr(
-            self.data,
-            self.encoding,
-            self.width,
-            self.height,
-            self.step,
-            self.is_bigendian,
-            self._where(),
-        )
+            return images.decode_compressed(self.data, color, self._where())
+        raw = images.raw_bgr if color else images.raw_gray
+        return raw(self.data, self.encoding, self.width, self.height, self.step, self.is_bigendian,
+                   self._where())
 
     def raw(self) -> NDArray[np.generic]:
         """Raw images only: pixels in their own dtype (uint16 for mono16), padding removed."""
