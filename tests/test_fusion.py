@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.fusion import (
     FusionParams,
@@ -30,7 +31,6 @@ from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.amcl import Amcl
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
-from tagloc_cli.replay_support import Counters
 from tagloc_cli.sim.camera import T_base_optical, intrinsics
 from tagloc_cli.sim.config import CameraConfig, SimConfig
 from tagloc_cli.sim.run import simulate, write_world_maps

@@ -77,8 +77,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError, TaglocError
-from tagloc_cli.replay_support import Counters
 
 F64 = NDArray[np.float64]
 

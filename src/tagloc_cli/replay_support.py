@@ -1,4 +1,4 @@
-"""Small pieces replay needs between the log and the filter: odometry interpolation, counters.
+"""Small pieces replay needs between the log and the filter: odometry interpolation.
 
 Kept apart from :mod:`tagloc_cli.replay` so each can be tested on its own.
 """
@@ -6,11 +6,13 @@ Kept apart from :mod:`tagloc_cli.replay` so each can be tested on its own.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
+
+__all__ = ["Counters", "OdomHistory"]
 
 
 class OdomHistory:
@@ -68,21 +70,3 @@ class OdomHistory:
             return None
         f = (stamp_ns - t0) / (t1 - t0)
         return geo.se2_interpolate(self._poses[i - 1], self._poses[i], f)
-
-
-@dataclass
-class Counters:
-    """Counts of what replay met, and each kind of warning said once."""
-
-    counts: dict[str, int] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    _warned: set[str] = field(default_factory=set)
-
-    def add(self, key: str, n: int = 1) -> None:
-        self.counts[key] = self.counts.get(key, 0) + n
-
-    def warn_once(self, key: str, message: str) -> None:
-        self.add(key)
-        if key not in self._warned:
-            self._warned.add(key)
-            self.warnings.append(message)
