@@ -37,7 +37,9 @@ LOGS = {
 # JSON keys whose values are timings or machine-dependent; removed (at any depth) before hashing.
 VOLATILE_KEYS = {"wall_s", "wall_time_s", "elapsed_s", "realtime_factor", "updates_per_s", "seconds",
                  "duration_wall_s", "started", "finished", "created", "timestamp", "timings", "time_s",
-                 "cases_per_min", "host", "python", "version"}
+                 "cases_per_min", "host", "python", "version", "engine_startup_s"}
+# Caches of the inputs' paths and modification times, not outputs.
+SKIP_FILES = {"manifest.json", ".digests.json"}
 BATCH_MANIFEST = """\
 logs:
   - log: {root}/sample_logs/corridor_low.bag
@@ -86,7 +88,8 @@ def snapshot(out: Path, quick: bool) -> None:
         manifest = out / "batch.yaml"
         manifest.write_text(BATCH_MANIFEST.format(root=ROOT))
         _tagloc("batch", str(manifest), "--out", str(out / "batch"), "--jobs", "2", "-q")
-    hashes = {str(p.relative_to(out)): _digest(p, out) for p in sorted(out.rglob("*")) if p.is_file()}
+    hashes = {str(p.relative_to(out)): _digest(p, out) for p in sorted(out.rglob("*"))
+              if p.is_file() and p.name not in SKIP_FILES}
     (out / "manifest.json").write_text(json.dumps(hashes, indent=1, sort_keys=True) + "\n")
     print(f"{len(hashes)} files hashed into {out / 'manifest.json'}", file=sys.stderr)
 
@@ -141,7 +144,7 @@ def compare(a: Path, b: Path) -> int:
     # The manifest itself is not an output; figures (PNG) embed matplotlib metadata but are compared too.
     bad = 0
     for key in sorted(set(ha) | set(hb)):
-        if key == "manifest.json":
+        if Path(key).name in SKIP_FILES:
             continue
         if ha.get(key) != hb.get(key):
             bad += 1
