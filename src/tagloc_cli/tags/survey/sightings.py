@@ -8,15 +8,25 @@ solutions, the PnP variances, the undistorted corners and the camera matrix).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tagloc_cli import geometry as geo
+from tagloc_cli.errors import EvaluationError, LogError
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, CameraModel
-from tagloc_cli.tags.pose import TagPoseEstimate
+from tagloc_cli.tags.detect import TagDetector, detect_inputs
+from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
+from tagloc_cli.tags.survey.poses import NS_PER_S, RobotPoses
 
 F64 = NDArray[np.float64]
+
+#: Progress callback: (frames read so far, frames in the log or None when unknown).
+Progress = Callable[[int, int | None], None]
 
 
 @dataclass
@@ -52,3 +62,145 @@ def make_sighting(est: TagPoseEstimate, corners_px: F64, camera: CameraModel, T_
         var_position_m2=float(np.trace(est.cov_cam_tag[:3, :3]) / est.sigma_px**2),
         var_rotation_rad2=float(np.trace(est.cov_cam_tag[3:, 3:]) / est.sigma_px**2),
     )
+
+
+@dataclass
+class _Frame:
+    stamp_ns: int
+    frame_id: str
+    camera: CameraModel | None
+    detections: list[Any]
+
+
+@dataclass
+class LogSightings:
+    """What :func:`gather_sightings` found in a log: the sightings by tag id, and the counts
+    and warnings of what it skipped (the survey copies them into its result)."""
+
+    by_tag: dict[int, list[Sighting]]
+    image_topic: str
+    n_frames: int = 0
+    n_frames_with_detections: int = 0
+    n_frames_no_pose: int = 0  # frames with detections outside the poses' time range
+    n_frames_no_camera: int = 0  # frames with detections but no intrinsics
+    n_frames_no_tf: int = 0  # frames whose camera mount TF could not be looked up
+    n_detections: int = 0
+    n_sightings: int = 0
+    n_degenerate: int = 0  # detections PnP could not solve
+    warnings: list[str] = field(default_factory=list)
+
+
+def gather_sightings(
+    log: Path,
+    robot: RobotPoses,
+    det: TagDetector,
+    *,
+    camera: CameraModel | None,
+    image_topic: str | None,
+    base_frame: str,
+    tag_size_m: float,
+    tag_sizes_m: Mapping[int, float],
+    sigma_px: float,
+    max_gap_s: float,
+    progress: Progress | None,
+) -> LogSightings:
+    """Detect the tags in every image of ``log`` and place each detection in the map.
+
+    The robot pose at the image stamp (``robot``), the camera mount from the log's TF
+    (``base_frame`` -> the image's frame_id) and PnP on the corners (``tag_sizes_m`` per id,
+    else ``tag_size_m``) give one :class:`Sighting` per detection. Frames outside the poses,
+    without CameraInfo or without the mount TF at their stamp are skipped and counted; a
+    LogError / EvaluationError when nothing at all can be placed.
+    """
+    from tagloc_cli.logs import TfError, open_log
+
+    warnings: list[str] = []
+    with open_log(log, topics={"image": image_topic} if image_topic else None) as reader:
+        topic = reader.topic_for("image")
+        total = reader.topics[topic].count
+        tf = reader.tf_buffer()
+        frames: list[_Frame] = []
+        n_frames = 0
+
+        def on_frame(_source: str) -> None:
+            nonlocal n_frames
+            n_frames += 1
+            if progress is not None:
+                progress(n_frames, total)
+
+        for fd in detect_inputs([log], det, camera=camera, image_topic=topic,
+                                sigma_px=sigma_px, progress=on_frame):
+            if fd.detections:
+                frames.append(_Frame(int(fd.stamp_ns or 0), str(fd.frame_id or ""), fd.camera,
+                                     fd.detections))
+        result = LogSightings({}, topic, n_frames=n_frames, n_frames_with_detections=len(frames))
+        if not frames:
+            raise LogError(
+                f"no {det.family} tags detected in {n_frames} frames of image topic {topic!r} "
+                f"in {str(log)!r}; wrong --family, or tags too small (under ~15 px) or "
+                "blurred?")
+        stamps = np.array([f.stamp_ns for f in frames], dtype=np.int64)
+        valid, base_poses = robot.at(stamps)
+        result.n_frames_no_pose = int((~valid).sum())
+        if not valid.any():
+            raise EvaluationError(
+                f"poses from {robot.source} cover {robot.describe_range()} but none of the "
+                f"{len(frames)} frames with detections ({stamps.min() / NS_PER_S:.3f}.."
+                f"{stamps.max() / NS_PER_S:.3f} s) fall inside (or within --max-gap "
+                f"{max_gap_s:g} s of pose samples); same log and clock?")
+        if result.n_frames_no_pose:
+            warnings.append(
+                f"{result.n_frames_no_pose} of {len(frames)} frames with detections are outside "
+                f"the poses' time range ({robot.describe_range()}) or in a gap longer than "
+                f"{max_gap_s:g} s; skipped")
+        T_map_base = geo.se3_from_se2(base_poses)
+        checked: set[str] = set()
+        by_tag = result.by_tag
+        for k, fr in enumerate(frames):
+            result.n_detections += len(fr.detections)
+            if not valid[k]:
+                continue
+            if fr.camera is None:
+                result.n_frames_no_camera += 1
+                continue
+            if fr.frame_id not in checked:
+                if not fr.frame_id:
+                    raise LogError(f"images on {topic!r} in {str(log)!r} have an empty "
+                                   "frame_id; the camera mount cannot be looked up in TF")
+                if not tf.can_transform(base_frame, fr.frame_id):
+                    raise LogError(
+                        f"no TF from {base_frame!r} to the camera frame {fr.frame_id!r} in "
+                        f"{str(log)!r}; frames: {tf.frames()} (choose the robot frame with "
+                        "--base-frame)")
+                checked.add(fr.frame_id)
+            try:
+                T_base_cam = tf.lookup(base_frame, fr.frame_id, fr.stamp_ns)
+            except TfError:
+                result.n_frames_no_tf += 1
+                continue
+            T_map_cam = T_map_base[k] @ T_base_cam
+            for d in fr.detections:
+                size = tag_sizes_m.get(int(d.id), tag_size_m)
+                try:
+                    pnp = estimate_tag_pose(d, fr.camera, size, sigma_px=sigma_px)
+                except DegenerateTagError:
+                    result.n_degenerate += 1
+                    continue
+                by_tag.setdefault(int(d.id), []).append(
+                    make_sighting(pnp, d.corners_px, fr.camera, T_map_cam, fr.stamp_ns))
+                result.n_sightings += 1
+        if not by_tag:
+            if result.n_frames_no_camera:
+                raise LogError(f"no CameraInfo for image topic {topic!r} in {str(log)!r}; "
+                               "pass --camera-info CALIBRATION.yaml")
+            raise LogError(f"no tag pose could be computed from the {result.n_detections} "
+                           f"detections on {topic!r} in {str(log)!r} (TF or PnP failures)")
+        if result.n_frames_no_camera:
+            warnings.append(f"{result.n_frames_no_camera} frames with detections had no "
+                            "CameraInfo yet; skipped")
+        if result.n_frames_no_tf:
+            warnings.append(f"{result.n_frames_no_tf} frames: camera mount TF not available "
+                            "at their stamp; skipped")
+        warnings.extend(reader.stats.warnings)
+    result.warnings = warnings
+    return result
