@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from tagloc_cli.tagmap import load_tagmap
-from tagloc_cli.tags.survey import GROUND_TRUTH, facing_yaw, survey_tags
+from tagloc_cli.tags.survey.aggregate import facing_yaw
+from tagloc_cli.tags.survey.api import survey_tags
+from tagloc_cli.tags.survey.poses import GROUND_TRUTH
 
 
 def main() -> None:

@@ -14,7 +14,9 @@ from tagloc_cli.errors import EvaluationError, LogError
 from tagloc_cli.logs import LogWriter, build
 from tagloc_cli.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap, save_map
 from tagloc_cli.tagmap import TagMap, TagPose, load_tagmap, wall_tag_orientation
-from tagloc_cli.tags.survey import GROUND_TRUTH, SurveyResult, pose_errors, survey_tags
+from tagloc_cli.tags.survey.api import survey_tags
+from tagloc_cli.tags.survey.poses import GROUND_TRUTH
+from tagloc_cli.tags.survey.result import SurveyResult, pose_errors
 from tagloc_cli.trajectory import format_tum
 from tagrender import TagSpec, project_official, render
 

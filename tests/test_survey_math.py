@@ -14,17 +14,12 @@ from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from tagloc_cli.tagmap import wall_tag_orientation
 from tagloc_cli.tags.pose import so3_exp, tag_object_points
-from tagloc_cli.tags.survey import (
-    RobotPoses,
-    Sighting,
-    aggregate_sightings,
-    chordal_mean_rotation,
-    facing_yaw,
-    interpolate_planar,
-    parse_tag_sizes,
-    refine_tag_pose,
-    snap_to_wall,
-)
+from tagloc_cli.tags.survey.aggregate import aggregate_sightings, chordal_mean_rotation, facing_yaw
+from tagloc_cli.tags.survey.api import parse_tag_sizes
+from tagloc_cli.tags.survey.poses import RobotPoses, interpolate_planar
+from tagloc_cli.tags.survey.refine import refine_tag_pose
+from tagloc_cli.tags.survey.sightings import Sighting
+from tagloc_cli.tags.survey.snap import snap_to_wall
 
 K = np.array([[400.0, 0.0, 319.5], [0.0, 400.0, 239.5], [0.0, 0.0, 1.0]])
 SIZE = 0.2

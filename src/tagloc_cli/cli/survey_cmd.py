@@ -18,7 +18,9 @@ from tagloc_cli.tagmap import save_tagmap
 from tagloc_cli.tags.camera import load_camera_yaml
 from tagloc_cli.tags.detect import BACKENDS
 from tagloc_cli.tags.families import FAMILIES
-from tagloc_cli.tags.survey import GROUND_TRUTH, SurveyResult, parse_tag_sizes, survey_tags
+from tagloc_cli.tags.survey.api import parse_tag_sizes, survey_tags
+from tagloc_cli.tags.survey.poses import GROUND_TRUTH
+from tagloc_cli.tags.survey.result import SurveyResult
 
 HELP = "\n\n".join([
     "Survey the AprilTags of a log into a tag map (the file 'replay --tags' reads).",
@@ -166,7 +168,7 @@ def tag_survey(
         if not parent.is_dir():
             raise OutputError(f"output folder {str(parent)!r} does not exist")
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
-        from tagloc_cli.tags.survey import AggregateOptions
+        from tagloc_cli.tags.survey.aggregate import AggregateOptions
 
         with Progress(TextColumn("surveying"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True) as bar:
