@@ -36,7 +36,7 @@ from tagloc_cli.sim.config import CameraConfig, SimConfig
 from tagloc_cli.sim.run import simulate, write_world_maps
 from tagloc_cli.tagmap import TagMap, load_tagmap, save_tagmap, wall_tag_orientation
 from tagloc_cli.tags.camera import CameraModel
-from tagloc_cli.tags.detect import Detection, quad_center
+from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.pose import estimate_tag_pose, tag_object_points
 
 # --------------------------------------------------------------------------- parameters

@@ -7,7 +7,8 @@ import pytest
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.tags import detect as detect_mod
-from tagloc_cli.tags.detect import Detection, as_gray, make_detector, quad_center
+from tagloc_cli.tags.detect import as_gray, make_detector
+from tagloc_cli.tags.detection import Detection, quad_center
 from tagrender import TagSpec, default_K, look_at_tag, render
 
 K = default_K(640, 480)

@@ -7,7 +7,7 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.errors import ParamError
 from tagloc_cli.tagmap import wall_tag_orientation
 from tagloc_cli.tags.camera import CameraModel
-from tagloc_cli.tags.detect import Detection, quad_center
+from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.fix import TagFix, combine_fixes, fixes_for_frame, robot_pose_from_tag
 from tagloc_cli.tags.pose import estimate_tag_pose, tag_object_points
 from tagrender import default_K

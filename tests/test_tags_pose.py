@@ -5,7 +5,8 @@ import pytest
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.tags.camera import CameraModel
-from tagloc_cli.tags.detect import Detection, make_detector, quad_center
+from tagloc_cli.tags.detect import make_detector
+from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.pose import (
     DegenerateTagError,
     estimate_tag_pose,

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli.errors import CameraError, LogError, ParamError
 from tagloc_cli.tags.camera import CameraModel
+from tagloc_cli.tags.detection import Detection, quad_center  # also imported from here by callers
 from tagloc_cli.tags.families import FAMILIES, dictionary
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
 
@@ -53,35 +54,6 @@ _REFINEMENTS = {
 
 # Families the official library (as packaged by pupil-apriltags) knows.
 _APRILTAG_LIB_FAMILIES = ("tag36h11", "tag25h9", "tag16h5")
-
-
-@dataclass
-class Detection:
-    """One detected tag, corners in the official order and pixel convention (module doc)."""
-
-    id: int
-    corners_px: F64  # (4, 2)
-    center_px: F64  # (2,)
-    decision_margin: float = math.nan
-    hamming: int = -1
-    family: str = "tag36h11"
-
-
-def quad_center(corners_px: F64) -> F64:
-    """Intersection of the diagonals p0-p2 and p1-p3: the image of the tag centre (0, 0).
-
-    The official library computes the centre as H·(0, 0) from the corner homography, which is
-    the same point.
-    """
-    p0, p1, p2, p3 = np.asarray(corners_px, dtype=np.float64)
-    d1 = p2 - p0
-    d2 = p3 - p1
-    denom = d1[0] * d2[1] - d1[1] * d2[0]
-    if abs(denom) < 1e-12:
-        return np.asarray(corners_px, dtype=np.float64).mean(axis=0)
-    b = p1 - p0
-    s = (b[0] * d2[1] - b[1] * d2[0]) / denom
-    return p0 + s * d1
 
 
 def is_convex_ccw(corners_px: F64) -> bool:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
@@ -34,9 +34,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, CameraModel
-
-if TYPE_CHECKING:
-    from tagloc_cli.tags.detect import Detection
+from tagloc_cli.tags.detection import Detection
 
 F64 = NDArray[np.float64]
 
