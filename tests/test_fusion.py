@@ -15,17 +15,16 @@ import pytest
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
-from tagloc_cli.fusion import (
-    FusionParams,
-    TagFusion,
+from tagloc_cli.fusion.fusion import TagFusion
+from tagloc_cli.fusion.gaussian import (
     chi2_3_cdf,
     chi2_3_quantile,
     fix_log_likelihood,
     fuse_yaw_prior,
-    level_tag_fixes,
     mahalanobis2,
     sample_around,
 )
+from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.logs import LogWriter, open_log
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.amcl import Amcl
@@ -37,6 +36,7 @@ from tagloc_cli.sim.run import simulate, write_world_maps
 from tagloc_cli.tagmap import TagMap, load_tagmap, save_tagmap, wall_tag_orientation
 from tagloc_cli.tags.camera import CameraModel
 from tagloc_cli.tags.detection import Detection, quad_center
+from tagloc_cli.tags.level import level_tag_fixes
 from tagloc_cli.tags.pose import estimate_tag_pose, tag_object_points
 
 # --------------------------------------------------------------------------- parameters

@@ -1,0 +1,192 @@
+"""Frames -> robot-pose fixes with covariance at the scan's stamp (steps 1-3 of the package doc).
+
+:class:`FrameFixes` keeps the frames of a :class:`~tagloc_cli.fusion.source.DetectionSource` seen
+since the last filter update and, at the update, makes one fix per frame it needs
+(``tag_frames``): places the camera on the robot (the log's TF, base_link -> camera optical
+frame), refines each sighting with the level-base prior and turns it into fix candidates by eq. 1
+(:func:`tagloc_cli.tags.level.level_tag_fixes`), resolves ambiguous tags against the filter's
+estimate, fuses the tags of the frame (information-weighted), inflates a single-tag frame's
+covariance, floors it, and carries the fix from the frame's stamp to the scan's by odometry.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import LogError
+from tagloc_cli.fusion.gaussian import mahalanobis2
+from tagloc_cli.fusion.params import FusionParams
+from tagloc_cli.fusion.source import DetectionSource
+from tagloc_cli.tags.level import TagObservation, level_tag_fixes
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class _Frame:
+    event: Any
+    detected: list[TagObservation] | None = None  # once detected (tag_frames == "all")
+
+
+class FrameFixes:
+    """The frames since the last update, and the fixes they give at the update."""
+
+    def __init__(self, params: FusionParams, tagmap: Any, camera: Any | None, tf: Any,
+                 camera_frame: str | None, counters: Counters, source: DetectionSource) -> None:
+        self.p = params
+        self.camera = camera
+        self.tf = tf
+        self.camera_frame = camera_frame
+        self.counters = counters
+        self.source = source
+        self.tag_poses = {tid: t.T_map_tag for tid, t in tagmap.tags.items()}
+        self.frames: deque[_Frame] = deque(maxlen=64)
+        # the replay's odometry history (``at(stamp_ns, max_gap_ns)``); typed loosely so that
+        # fusion does not import the replay
+        self.odom: Any = None
+        self.base_frame = "base_link"
+        self._T_base_cam: dict[str, np.ndarray] = {}
+
+    def roles(self) -> set[str]:
+        return {self.source.role}
+
+    def bind(self, odom_history: Any, base_frame: str) -> None:
+        self.odom = odom_history
+        self.base_frame = base_frame
+
+    # ------------------------------------------------------------------ events
+
+    def on_event(self, ev: Any) -> None:
+        if not self.source.is_frame(ev):
+            return
+        self.counters.add(self.source.frame_counter)
+        frame = _Frame(ev)
+        if self.p.tag_frames == "all":
+            frame.detected = self._observe(ev)
+        self.frames.append(frame)
+
+    def _camera_T(self, ev: Any) -> np.ndarray | None:
+        from tagloc_cli.logs.tf import TfError
+
+        cam_frame = self.camera_frame or ev.frame_id
+        if cam_frame in self._T_base_cam:
+            return self._T_base_cam[cam_frame]
+        try:
+            T = self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns))
+        except TfError as exc:
+            if not self._T_base_cam and self.counters.counts.get("image_no_tf", 0) > 20:
+                raise LogError(f"--mode fused: no TF from {self.base_frame!r} to the camera frame "
+                               f"{cam_frame!r} ({exc}); give --camera-frame") from None
+            self.counters.warn_once("image_no_tf", f"no TF from {self.base_frame!r} to camera frame "
+                                    f"{cam_frame!r} for some images; skipped")
+            return None
+        if self.tf.is_static_chain(self.base_frame, cam_frame):
+            self._T_base_cam[cam_frame] = T
+        return np.asarray(T)
+
+    def _observe(self, ev: Any) -> list[TagObservation]:
+        """One frame's usable tag observations (fix candidates at the frame's stamp)."""
+        sightings = self.source.read(ev)
+        if sightings is None:
+            return []
+        T_base_cam = self._camera_T(ev)
+        if T_base_cam is None:
+            return []
+        out: list[TagObservation] = []
+        p = self.p
+        for s in sightings:
+            det, est = s.det, s.est
+            obs = level_tag_fixes(est, det, self.camera, self.tag_poses[det.id], T_base_cam,
+                                  p.tag_sigma_px, p.tag_level_sigma_rad, p.tag_ambiguity_chi2,
+                                  int(ev.stamp_ns))
+            if obs.ambiguous:
+                self.counters.add("detections_ambiguous")
+            out.append(obs)
+        return out
+
+    # ------------------------------------------------------------------ per update
+
+    def _frame_fix(self, observations: list[TagObservation], estimate: Any) -> tuple[Any, F64] | None:
+        """One fix and its covariance from a frame's tags; ambiguous tags resolved or dropped.
+
+        The covariance of a single-tag frame is inflated by ``tag_single_inflation`` (the
+        paper's contribution 2) for every use: injection spread, gate and weighting. For the
+        weighting it is also a tempering: the fix is far narrower than nav2's particle cloud
+        (yaw 0.03 rad against 0.2 rad with the default alphas), and a likelihood that narrow
+        leaves few particles (measured on corridor_low, weight mode, 6 seeds: no inflation
+        0.030 m / 0.0093 rad, inflated 0.027 m / 0.0081 rad).
+        """
+        from tagloc_cli.tags.fix import combine_fixes
+
+        p = self.p
+        chosen = []
+        for obs in observations:
+            if not obs.ambiguous:
+                chosen.append(obs.candidates[0])
+                continue
+            if not p.tag_skip_ambiguous:
+                chosen.append(obs.candidates[0])
+                continue
+            # For fusion the natural tie-break is the filter: take the solution that agrees
+            # with the estimate when exactly one does.
+            est = estimate()
+            agree = [f for f in obs.candidates
+                     if mahalanobis2(f.pose, est.pose, np.asarray(est.cluster_cov) + self._floored(f.cov))
+                     <= p.tag_gate_chi2]
+            if len(agree) == 1:
+                self.counters.add("detections_ambiguous_resolved")
+                chosen.append(agree[0])
+            else:
+                self.counters.add("detections_ambiguous_dropped")
+        if not chosen:
+            return None
+        fix = combine_fixes(chosen)
+        cov = np.array(fix.cov, dtype=np.float64)
+        if len(chosen) == 1:
+            cov = cov * p.tag_single_inflation
+        return fix, self._floored(cov)
+
+    def _floored(self, cov: F64) -> F64:
+        # floors: the tag map and the camera mount are not exact, whatever the pixels say
+        p = self.p
+        c = np.array(cov, dtype=np.float64)
+        c[0, 0] = max(c[0, 0], p.tag_min_sigma_xy_m ** 2)
+        c[1, 1] = max(c[1, 1], p.tag_min_sigma_xy_m ** 2)
+        c[2, 2] = max(c[2, 2], p.tag_min_sigma_yaw_rad ** 2)
+        return c
+
+    def for_update(self, stamp_ns: int, odom_now: np.ndarray,
+                   estimate: Callable[[], Any]) -> list[tuple[Any, F64, F64]]:
+        """Fixes from the frames since the last update, carried to ``stamp_ns``."""
+        max_age_ns = int(self.p.tag_max_age_s * 1e9)
+        frames = [f for f in self.frames if 0 <= stamp_ns - int(f.event.stamp_ns) <= max_age_ns]
+        later = [f for f in self.frames if int(f.event.stamp_ns) > stamp_ns]
+        self.counters.add("images_too_old", len(self.frames) - len(frames) - len(later))
+        self.frames = deque(later, maxlen=64)
+        if self.p.tag_frames == "latest" and frames:
+            frames = frames[-1:]
+        out = []
+        for f in frames:
+            observations = f.detected if f.detected is not None else self._observe(f.event)
+            if not observations:
+                continue
+            res = self._frame_fix(observations, estimate)
+            if res is None:
+                continue
+            fix, cov = res
+            odom_then = self.odom.at(int(f.event.stamp_ns), 500_000_000) if self.odom is not None else None
+            if odom_then is None:
+                self.counters.add("fixes_no_odom")
+                continue
+            delta = geo.se2_between(odom_then, odom_now)
+            pose_now = geo.se2_compose(fix.pose, delta)
+            out.append((fix, pose_now, cov))
+        return out

@@ -1,0 +1,90 @@
+"""The lost test: is the filter lost, so that a fix the gate rejected should relocalise it?
+
+Lost by recovery (nav2's w_fast / w_slow below ``tag_lost_ratio``) or by consistent tags (rejected
+fixes that agree with each other for ``tag_lost_s`` and ``tag_lost_fixes`` frames, from two tag
+ids, or from one id against a filter no tag confirmed for ``tag_confirm_s``; the package doc has
+the whole rule). :class:`LostTest` keeps what the rule needs: the rejected fixes since the last
+accepted one, and the stamp of that confirmation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.fusion.gaussian import mahalanobis2
+from tagloc_cli.fusion.params import FusionParams
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class _Rejected:
+    stamp_ns: int
+    tag_ids: frozenset[int]
+    pose: F64  # the fix, at stamp_ns
+    cov: F64
+    odom: F64  # odometry pose at stamp_ns
+
+
+class LostTest:
+    """The rejected fixes and the last confirmation; the two ways of being lost."""
+
+    def __init__(self, params: FusionParams, global_start: bool = False) -> None:
+        self.p = params
+        self._rejected: list[_Rejected] = []
+        # stamp of the last accepted fix (a given initial pose counts as one; a global start not)
+        self.confirmed_ns: int | None = None
+        self._global_start = bool(global_start)
+        self._started = False
+
+    def start(self, stamp_ns: int) -> None:
+        """At every update; the first one confirms a given initial pose."""
+        if not self._started:
+            self._started = True
+            if not self._global_start:
+                self.confirmed_ns = int(stamp_ns)  # a given initial pose vouches for the start
+
+    def confirm(self, stamp_ns: int) -> None:
+        """A fix was accepted at ``stamp_ns``: the rejected ones before it are forgotten."""
+        self.confirmed_ns = int(stamp_ns)
+        self._rejected.clear()
+
+    def by_recovery(self, amcl: Any) -> bool:
+        # nav2's w_diff = max(0, 1 - w_fast / w_slow); it stays 0 unless recovery_alpha_* are set
+        return bool(amcl.filter.w_diff > 1.0 - self.p.tag_lost_ratio)
+
+    def by_tags(self, stamp_ns: int, ids: frozenset[int], pose: F64, cov: F64,
+                odom_now: F64) -> bool:
+        """Records the rejected fix; True when it and earlier ones make the filter lost."""
+        p = self.p
+        agree: list[_Rejected] = []
+        contradict = False
+        for r in self._rejected:
+            carried = geo.se2_compose(r.pose, geo.se2_between(r.odom, odom_now))
+            if mahalanobis2(pose, carried, cov + r.cov) <= p.tag_gate_chi2:
+                agree.append(r)
+            elif not (r.tag_ids & ids):
+                contradict = True  # another tag disagrees with both the filter and this one
+        self._rejected.append(_Rejected(int(stamp_ns), ids, np.asarray(pose, dtype=np.float64).copy(),
+                                        np.asarray(cov, dtype=np.float64).copy(), odom_now.copy()))
+        if len(self._rejected) > 256:
+            self._rejected = self._rejected[-256:]
+        first_ns = min([r.stamp_ns for r in agree], default=int(stamp_ns))
+        span_s = (stamp_ns - first_ns) / 1e9
+        if len(agree) + 1 < p.tag_lost_fixes or span_s < p.tag_lost_s:
+            return False
+        all_ids = set(ids)
+        for r in agree:
+            all_ids |= r.tag_ids
+        if len(all_ids) >= 2:
+            return True
+        if contradict:
+            return False
+        age_s = math.inf if self.confirmed_ns is None else (stamp_ns - self.confirmed_ns) / 1e9
+        return age_s >= p.tag_confirm_s

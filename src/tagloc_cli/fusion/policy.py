@@ -1,0 +1,194 @@
+"""What a fix does to the filter (step 4 of the package doc): ``tag_update`` resample / weight /
+hybrid, the gate with its adaptive scale, injection (with the yaw prior) and re-initialisation.
+
+:class:`UpdatePolicy` applies the fixes of one update in order; the gate's "lost" verdict comes
+from :class:`~tagloc_cli.fusion.lost.LostTest`. It also keeps the fix log and the time of the last
+used tag that the run outputs report.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.fusion.gaussian import (
+    chi2_3_quantile,
+    fix_log_likelihood,
+    fuse_yaw_prior,
+    mahalanobis2,
+    sample_around,
+)
+from tagloc_cli.fusion.lost import LostTest
+from tagloc_cli.fusion.params import FusionParams
+
+F64 = NDArray[np.float64]
+
+# Adaptive gate: innovations of this many recent accepted fixes, once at least _NIS_MIN of them.
+_NIS_WINDOW = 32
+_NIS_MIN = 8
+_NIS_MIN_SCALE = 1e-3  # only against degenerate data; real scales here are 0.01-1
+
+
+class LazyEstimate:
+    """``amcl.estimate()``, computed at most once until :meth:`clear`.
+
+    The clustering costs; only frames with tags need it (an ambiguous tag's tie-break, the gate).
+    """
+
+    def __init__(self, amcl: Any) -> None:
+        self.amcl = amcl
+        self._cache: list[Any] = []
+
+    def __call__(self) -> Any:
+        if not self._cache:
+            self._cache.append(self.amcl.estimate())
+        return self._cache[0]
+
+    def clear(self) -> None:
+        self._cache.clear()
+
+
+class UpdatePolicy:
+    """Applies fixes to the filter by ``tag_update``; gates them (weight / hybrid)."""
+
+    def __init__(self, params: FusionParams, counters: Counters, global_start: bool = False) -> None:
+        self.p = params
+        self.counters = counters
+        self.lost = LostTest(params, global_start)
+        self._nis: deque[float] = deque(maxlen=_NIS_WINDOW)
+        self._last_tag_ns: int | None = None
+        self.fixes_log: list[dict[str, Any]] = []
+        self.n_lost = 0
+
+    def apply(self, amcl: Any, stamp_ns: int, odom_now: np.ndarray, fixes: list[tuple[Any, F64, F64]],
+              estimate: LazyEstimate) -> list[int]:
+        """Apply the fixes ``(fix, pose, cov)`` of this update in order; returns the tag ids used."""
+        used: list[int] = []
+        mode = self.p.tag_update
+        odom_now = np.asarray(odom_now, dtype=np.float64)
+        for fix, pose, cov in fixes:
+            ids = frozenset(int(t) for t in fix.tag_ids)
+            action = "inject"
+            if mode == "resample":
+                self.inject(amcl, pose, cov)
+                accepted = True
+            else:
+                action = self.decide(amcl, stamp_ns, ids, pose, cov, odom_now, estimate())
+                accepted = action != "reject"
+                if action == "lost":
+                    self.n_lost += 1
+                    if mode == "hybrid":
+                        self.inject(amcl, pose, cov)
+                    else:
+                        self.reinit(amcl, pose, cov)
+                if accepted:
+                    amcl.correct(fix_log_likelihood(amcl.filter.poses, pose, cov))
+                    self.counters.add("fixes_weighted")
+                    estimate.clear()  # the next fix of this update gates against the new estimate
+            self.fixes_log.append({"stamp_ns": int(stamp_ns), "tags": sorted(ids),
+                                   "pose": [round(float(v), 4) for v in pose],
+                                   "accepted": bool(accepted), "action": action})
+            if accepted:
+                used.extend(ids)
+                self._last_tag_ns = stamp_ns
+        return sorted(set(used))
+
+    # ------------------------------------------------------------------ actions
+
+    def _proposal(self, amcl: Any, pose: F64, cov: F64) -> tuple[F64, F64]:
+        """Where injected particles are drawn: the fix, fused with the filter's yaw (package doc)."""
+        if not self.p.tag_yaw_prior or amcl.filter.n == 0:
+            return pose, cov
+        est = amcl.estimate()
+        out, c, used = fuse_yaw_prior(pose, cov, float(est.pose[2]), float(est.cov[2, 2]))
+        if used:
+            self.counters.add("fixes_yaw_prior")
+        return out, c
+
+    def inject(self, amcl: Any, pose: F64, cov: F64) -> None:
+        """The paper's partial resampling: ``tag_resample_fraction`` of the particles drawn
+        around the fix (with the filter's yaw when they agree), w_slow / w_fast reset."""
+        n = max(1, round(self.p.tag_resample_fraction * amcl.filter.n))
+        mean, c = self._proposal(amcl, pose, cov)
+        amcl.filter.inject(sample_around(mean, c, n, amcl.rng))
+        amcl.filter.reset_recovery()
+        self.counters.add("fixes_injected")
+
+    def reinit(self, amcl: Any, pose: F64, cov: F64) -> None:
+        """Start the filter again at the fix, as a new initial pose would (weight mode, lost).
+
+        The fix alone: when the filter is lost its yaw is no prior worth having."""
+        amcl.filter.init_gaussian(pose, cov)
+        self.counters.add("fixes_reinit")
+
+    # ------------------------------------------------------------------ gating
+
+    def gate_scale(self) -> float:
+        """Scale of the innovation covariance the gate uses (1 until enough fixes were seen).
+
+        nav2's default motion noise (alpha1..4 = 0.2) and a pessimistic corner noise make the
+        predicted innovation covariance Σ_est + Σ_fix much larger than the innovations really
+        are (normalized innovation² of accepted fixes on corridor_low: mean 0.12, 99th
+        percentile 0.7, against 3 and 11.3 for a calibrated filter), so a 1 m survey error
+        (normalized innovation² about 20) would pass the 99.9 % gate. If the innovations are
+        c·χ²(3), the largest of the last n is about c·F⁻¹(n / (n + 1)) (its order statistic);
+        that estimates c (innovation-based adaptive estimation). The largest, not the mean,
+        because the real innovations are heavier-tailed than χ²: the gate then sits at least
+        16.27 / 8.9 = 1.8 times above every recent accepted innovation. It only ever tightens
+        the gate (scale <= 1).
+        """
+        n = len(self._nis)
+        if not self.p.tag_gate_adaptive or n < _NIS_MIN:
+            return 1.0
+        ref = chi2_3_quantile(n / (n + 1.0))
+        return float(min(1.0, max(_NIS_MIN_SCALE, max(self._nis) / ref)))
+
+    def decide(self, amcl: Any, stamp_ns: int, tag_ids: frozenset[int], pose: F64, cov: F64,
+               odom_now: F64, est: Any | None = None) -> str:
+        """Gate one fix (weight / hybrid): 'accept', 'lost' (accept and relocalise) or 'reject'.
+
+        ``pose`` / ``cov``: the fix at ``stamp_ns``; ``odom_now``: the odometry pose then (to
+        carry earlier rejected fixes to this time); ``est``: ``amcl.estimate()`` if at hand.
+        Only the bookkeeping changes (rejected fixes, innovations); the filter is untouched.
+        """
+        ids = frozenset(int(t) for t in tag_ids)
+        pose = np.asarray(pose, dtype=np.float64)
+        cov = np.asarray(cov, dtype=np.float64)
+        odom_now = np.asarray(odom_now, dtype=np.float64)
+        if est is None:
+            est = amcl.estimate()
+        action = self._decide(amcl, est, int(stamp_ns), ids, pose, cov, odom_now)
+        if action != "reject":
+            self.lost.confirm(int(stamp_ns))
+        return action
+
+    def _decide(self, amcl: Any, est: Any, stamp_ns: int, ids: frozenset[int], pose: F64,
+                cov: F64, odom_now: F64) -> str:
+        p = self.p
+        if self.lost.confirmed_ns is None:
+            # a global start (or nothing accepted since): no estimate to gate against
+            self.counters.add("lost_unconfirmed")
+            return "lost"
+        d2 = mahalanobis2(pose, est.pose, np.asarray(est.cluster_cov) + cov)
+        if d2 <= p.tag_gate_chi2 * self.gate_scale():
+            self._nis.append(d2)
+            return "accept"
+        if self.lost.by_recovery(amcl):
+            self.counters.add("lost_by_recovery")
+            return "lost"
+        if self.lost.by_tags(stamp_ns, ids, pose, cov, odom_now):
+            self.counters.add("lost_by_tags")
+            return "lost"
+        self.counters.add("fixes_rejected")
+        return "reject"
+
+    # ------------------------------------------------------------------ outputs
+
+    def segment(self, stamp_ns: int) -> str:
+        if self._last_tag_ns is not None and stamp_ns - self._last_tag_ns <= 3_000_000_000:
+            return "tags"
+        return "no_tags"

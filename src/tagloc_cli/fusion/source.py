@@ -1,0 +1,171 @@
+"""Where a frame's tag sightings come from: the :class:`DetectionSource` seam, and the images.
+
+A source turns one log event (a *frame*) into the tags seen in it, each as its detection (the
+corners) and its pose in the camera optical frame (:class:`Sighting`); :mod:`.fixes` makes robot
+fixes of them (camera TF, level-base refinement, eq. 1) and never asks how they were found.
+Today's only source is :class:`ImageSource` (decode, detect, IPPE pose); a source of recorded
+detection messages plugs in here as a second implementation of the same protocol.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
+
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import LogError, TaglocError
+from tagloc_cli.fusion.params import FusionParams
+from tagloc_cli.tags.detection import Detection
+
+if TYPE_CHECKING:  # tags.pose loads OpenCV: imported when a frame is detected
+    from tagloc_cli.tags.pose import TagPoseEstimate
+
+
+@dataclass
+class Sighting:
+    """One tag of a frame: its detection (corners, id, margin) and its pose in the camera frame."""
+
+    det: Detection
+    est: TagPoseEstimate
+
+
+class DetectionSource(Protocol):
+    """The frames of one log role and the tag sightings in each."""
+
+    role: str  # the log role whose events are the frames (the replay reads that role for it)
+    topic: str  # that role's topic, for messages
+    frame_counter: str  # the Counters key that counts the frames seen
+    n_frames: int  # frames read (the fusion stats' ``frames_detected``)
+    unknown_ids: dict[int, int]  # times each id missing from the tag map was seen
+
+    def is_frame(self, ev: Any) -> bool:
+        """True when ``ev`` is one of this source's frames."""
+        ...
+
+    def read(self, ev: Any) -> Iterable[Sighting] | None:
+        """The sightings of the frame ``ev``; None when the frame is unusable (said by the source).
+
+        The caller goes through the iterable once, after it has placed the camera (TF) at the
+        frame; a source may leave its costly work (detection) to the iteration, so that a frame
+        the TF cannot place costs no more.
+        """
+        ...
+
+
+class ImageSource:
+    """Image frames: decode, detect (``tag_detector``), each known tag's pose by IPPE.
+
+    Detections are dropped (and counted) for an id the tag map lacks, a decision margin below
+    ``tag_min_decision_margin``, no pose, a tag farther than ``tag_max_distance_m`` or a
+    reprojection error above ``tag_max_reprojection_px``.
+    """
+
+    role = "image"
+    frame_counter = "images"
+
+    def __init__(self, params: FusionParams, tagmap: Any, camera: Any | None, counters: Counters,
+                 image_topic: str) -> None:
+        from tagloc_cli.tags.detect import make_detector
+
+        self.p = params
+        self.tagmap = tagmap
+        self.camera = camera
+        self.counters = counters
+        self.topic = image_topic
+        family = params.tag_family or tagmap.family
+        self.detector = make_detector(family, params.tag_detector)
+        self.known_ids = frozenset(tagmap.tags)
+        self.n_frames = 0
+        self.unknown_ids: dict[int, int] = {}
+
+    def is_frame(self, ev: Any) -> bool:
+        return type(ev).__name__ == "ImageEvent"
+
+    def read(self, ev: Any) -> Iterable[Sighting] | None:
+        """Decode now (None for a corrupt frame); detect when the result is iterated."""
+        try:
+            gray = ev.gray()
+        except TaglocError:
+            self.counters.warn_once("images_corrupt", f"corrupt frames on {self.topic!r} were "
+                                    "skipped")
+            return None
+        self.n_frames += 1
+        assert self.camera is not None  # from_config refuses fused mode without intrinsics
+        return self._sightings(gray, self.camera)
+
+    def _sightings(self, gray: Any, camera: Any) -> Iterator[Sighting]:
+        from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
+
+        dets = self.detector.detect(gray)
+        self.counters.add("detections", len(dets))
+        p = self.p
+        for det in dets:
+            if det.id not in self.known_ids:
+                self.unknown_ids[det.id] = self.unknown_ids.get(det.id, 0) + 1
+                self.counters.add("detections_unknown_id")
+                continue
+            if not math.isnan(det.decision_margin) and det.decision_margin < p.tag_min_decision_margin:
+                self.counters.add("detections_low_margin")
+                continue
+            try:
+                est = estimate_tag_pose(det, camera, self.tagmap.size_of(det.id), sigma_px=p.tag_sigma_px)
+            except DegenerateTagError:
+                self.counters.add("detections_degenerate")
+                continue
+            if est.distance_m > p.tag_max_distance_m:
+                self.counters.add("detections_too_far")
+                continue
+            if est.reprojection_error_px > p.tag_max_reprojection_px:
+                self.counters.add("detections_bad_reprojection")
+                continue
+            yield Sighting(det, est)
+
+
+# ---------------------------------------------------------------------- checks before a fused replay
+
+
+def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
+    """The camera model of the log's images; refuses fused mode up front when there are no images,
+    no intrinsics, or no TF that places the camera on the robot."""
+    from tagloc_cli.tags.camera import CameraModel, load_camera_yaml
+
+    if "image" not in reader.roles:
+        raise LogError(f"--mode fused: log {log!r} has no image topic "
+                       f"(sensor_msgs/Image or CompressedImage); topics: {sorted(reader.topics)}")
+    camera = None
+    if config.camera_info_path is not None:
+        camera = load_camera_yaml(config.camera_info_path)
+    elif "camera_info" in reader.roles:
+        for ev in reader.events(roles={"camera_info"}):
+            camera = CameraModel.from_camera_info_event(ev, f"{reader.roles['camera_info']}")
+            break
+    if camera is None:
+        raise LogError(f"--mode fused: log {log!r} has no CameraInfo for the images on "
+                       f"{reader.roles['image']!r}; give --camera-info FILE (a ROS camera "
+                       "calibration YAML)")
+    _check_camera_tf(config, reader, tf, log)
+    return camera
+
+
+def _check_camera_tf(config: Any, reader: Any, tf: Any, log: str) -> None:
+    """Refuse fused mode up front when the camera frame cannot be placed on the robot."""
+    cam_frame = config.camera_frame
+    if cam_frame is None:
+        for ev in reader.events(roles={"image"}):
+            cam_frame = ev.frame_id
+            break
+    if not cam_frame:
+        raise LogError(f"--mode fused: the images on {reader.roles['image']!r} in {log!r} have no "
+                       "frame_id; give --camera-frame (the camera's optical frame in TF)")
+    base = config.base_frame
+    if base is None and "odom" in reader.roles:
+        for ev in reader.events(roles={"odom"}):
+            base = ev.child_frame_id or "base_link"
+            break
+    base = base or "base_link"
+    if not tf.can_transform(base, cam_frame):
+        frames = tf.frames()
+        raise LogError(f"--mode fused: no TF from {base!r} to the camera frame {cam_frame!r} in "
+                       f"{log!r}; TF frames: {frames}; give --camera-frame FRAME")
