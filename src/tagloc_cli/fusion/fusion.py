@@ -1,0 +1,111 @@
+""":class:`TagFusion`, the one object the replay loop drives: the fusion pieces composed.
+
+Built by :meth:`TagFusion.from_config` from the replay's configuration and log; the loop hands it
+every event of :meth:`TagFusion.roles` (:meth:`on_event`), binds the odometry history
+(:meth:`bind`), calls :meth:`before_laser` at each filter update (before the laser's
+correction) and reads :meth:`segment` and :meth:`stats` for the outputs. The work is done by the
+source of sightings (:mod:`.source`), the fixes (:mod:`.fixes`) and the update policy
+(:mod:`.policy`, with :mod:`.lost`); the package doc describes the whole.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import ParamError
+from tagloc_cli.fusion.fixes import FrameFixes
+from tagloc_cli.fusion.params import FusionParams
+from tagloc_cli.fusion.policy import LazyEstimate, UpdatePolicy
+from tagloc_cli.fusion.source import ImageSource, image_camera
+
+F64 = NDArray[np.float64]
+
+
+class TagFusion:
+    """Turns image events into tag fixes and applies them to the filter at each update."""
+
+    def __init__(self, params: FusionParams, tagmap: Any, camera: Any | None, tf: Any,
+                 camera_frame: str | None, counters: Counters, image_topic: str,
+                 global_start: bool = False) -> None:
+        self.p = params
+        self.counters = counters
+        self.source = ImageSource(params, tagmap, camera, counters, image_topic)
+        self.fixes = FrameFixes(params, tagmap, camera, tf, camera_frame, counters, self.source)
+        self.policy = UpdatePolicy(params, counters, global_start)
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_config(cls, config: Any, reader: Any, tf: Any, occ_map: Any, counters: Counters) -> TagFusion:
+        from tagloc_cli.tagmap import load_tagmap
+
+        params = FusionParams.from_mapping(config.fusion)
+        if config.tags_path is None:
+            raise ParamError("--mode fused needs --tags TAGMAP.yaml")
+        tagmap = load_tagmap(config.tags_path)
+        log = str(config.log_path)
+        camera = image_camera(config, reader, tf, log)
+        initial = getattr(config, "initial", None)
+        return cls(params, tagmap, camera, tf, config.camera_frame, counters, reader.roles["image"],
+                   global_start=getattr(initial, "kind", "") == "global")
+
+    def roles(self) -> set[str]:
+        return self.fixes.roles()
+
+    def bind(self, odom_history: Any, base_frame: str) -> None:
+        self.fixes.bind(odom_history, base_frame)
+
+    # ------------------------------------------------------------------ events
+
+    def on_event(self, ev: Any) -> None:
+        self.fixes.on_event(ev)
+
+    # ------------------------------------------------------------------ per update
+
+    def before_laser(self, amcl: Any, stamp_ns: int, odom_now: np.ndarray) -> list[int]:
+        """Apply the fixes of this update; returns the tag ids used."""
+        self.policy.lost.start(stamp_ns)
+        if not self.fixes.frames:
+            return []
+        estimate = LazyEstimate(amcl)
+        fixes = self.fixes.for_update(stamp_ns, odom_now, estimate)
+        if not fixes:
+            return []
+        return self.policy.apply(amcl, stamp_ns, odom_now, fixes, estimate)
+
+    def inject(self, amcl: Any, pose: F64, cov: F64) -> None:
+        """:meth:`UpdatePolicy.inject <tagloc_cli.fusion.policy.UpdatePolicy.inject>`."""
+        self.policy.inject(amcl, pose, cov)
+
+    def reinit(self, amcl: Any, pose: F64, cov: F64) -> None:
+        """:meth:`UpdatePolicy.reinit <tagloc_cli.fusion.policy.UpdatePolicy.reinit>`."""
+        self.policy.reinit(amcl, pose, cov)
+
+    def gate_scale(self) -> float:
+        """:meth:`UpdatePolicy.gate_scale <tagloc_cli.fusion.policy.UpdatePolicy.gate_scale>`."""
+        return self.policy.gate_scale()
+
+    def decide(self, amcl: Any, stamp_ns: int, tag_ids: frozenset[int], pose: F64, cov: F64,
+               odom_now: F64, est: Any | None = None) -> str:
+        """:meth:`UpdatePolicy.decide <tagloc_cli.fusion.policy.UpdatePolicy.decide>`."""
+        return self.policy.decide(amcl, stamp_ns, tag_ids, pose, cov, odom_now, est)
+
+    # ------------------------------------------------------------------ outputs
+
+    def segment(self, stamp_ns: int) -> str:
+        return self.policy.segment(stamp_ns)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "params": self.p.to_dict(),
+            "frames_detected": self.source.n_frames,
+            "unknown_tag_ids": {str(k): v for k, v in sorted(self.source.unknown_ids.items())},
+            "fixes": len(self.policy.fixes_log),
+            "fixes_accepted": sum(1 for f in self.policy.fixes_log if f["accepted"]),
+            "lost": self.policy.n_lost,
+            "fix_log": self.policy.fixes_log,
+        }
