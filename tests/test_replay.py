@@ -13,7 +13,7 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.logs import LogWriter, build
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
-from tagloc_cli.replay_support import OdomHistory
+from tagloc_cli.replay.odometry import OdomHistory
 from tagloc_cli.sim.config import SimConfig
 from tagloc_cli.sim.run import simulate, write_world_maps
 from tagloc_cli.trajectory import read_tum

@@ -1,7 +1,4 @@
-"""Small pieces replay needs between the log and the filter: odometry interpolation.
-
-Kept apart from :mod:`tagloc_cli.replay` so each can be tested on its own.
-"""
+"""Odometry between the log and the filter: the history of poses, interpolated at scan stamps."""
 
 from __future__ import annotations
 
@@ -10,9 +7,6 @@ from collections import deque
 import numpy as np
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.diagnostics import Counters
-
-__all__ = ["Counters", "OdomHistory"]
 
 
 class OdomHistory:

@@ -27,11 +27,12 @@ import numpy as np
 
 from tagloc_cli import __version__
 from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.io_utils import atomic_path
 from tagloc_cli.maps import OccupancyMap, load_map
 from tagloc_cli.mcl.laser import range_limits
-from tagloc_cli.replay_support import Counters, OdomHistory
+from tagloc_cli.replay.odometry import OdomHistory
 from tagloc_cli.trajectory import format_tum
 
 # Odometry holes longer than this are not interpolated across (the scan is skipped).
@@ -462,6 +463,6 @@ def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) 
         (tmp / "trajectory.csv").write_text("\n".join(rows) + "\n")
         (tmp / "run.json").write_text(json.dumps(run_json(result, params_used), indent=2) + "\n")
         if result.config.mcap_out:
-            from tagloc_cli.replay_mcap import write_run_mcap
+            from tagloc_cli.replay.outputs import write_run_mcap
 
             write_run_mcap(result, tmp / "run.mcap")
