@@ -1,23 +1,15 @@
 """Replay a log through the filter: log events in stamp order -> estimates -> a run folder.
 
-The package's names, as ``tagloc_cli.replay`` has always offered them.
+The data flow, one module each: :mod:`~tagloc_cli.replay.config` (what to replay) ->
+:mod:`~tagloc_cli.replay.loop` (the event loop, fed by :mod:`~tagloc_cli.replay.odometry` and
+:mod:`~tagloc_cli.replay.scans`) -> :mod:`~tagloc_cli.replay.outputs` (the run folder).
+The names below are the package's API, importable from ``tagloc_cli.replay`` as before.
 """
 
-from tagloc_cli.replay.loop import (
-    MAX_ODOM_GAP_NS,
-    ODOM_JUMP_M,
-    ODOM_JUMP_RAD,
-    InitialPose,
-    ProgressFn,
-    ReplayConfig,
-    ReplayProgress,
-    ReplayResult,
-    UpdateRecord,
-    run_json,
-    run_replay,
-    write_run,
-)
-from tagloc_cli.replay.odometry import OdomHistory
+from tagloc_cli.replay.config import InitialPose, ProgressFn, ReplayConfig, ReplayProgress
+from tagloc_cli.replay.loop import ReplayResult, UpdateRecord, run_replay
+from tagloc_cli.replay.odometry import MAX_ODOM_GAP_NS, ODOM_JUMP_M, ODOM_JUMP_RAD, OdomHistory
+from tagloc_cli.replay.outputs import run_json, write_run, write_run_mcap
 
 __all__ = [
     "MAX_ODOM_GAP_NS",
@@ -33,4 +25,5 @@ __all__ = [
     "run_json",
     "run_replay",
     "write_run",
+    "write_run_mcap",
 ]

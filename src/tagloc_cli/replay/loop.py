@@ -1,109 +1,36 @@
-"""Replay a log through the filter: log events in stamp order -> estimates -> a run folder.
+"""The replay's event loop: log events in stamp order -> the filter -> one UpdateRecord per update.
 
 The loop, per scan (in header-stamp order):
 
 1. odometry poses are kept in a short history; the scan waits until odometry has passed its
    stamp, then takes the odometry pose interpolated at that stamp (nav2 looks up odom -> base
-   at the scan's stamp the same way);
-2. the laser's pose in the base frame comes from the log's TF at the scan's stamp;
+   at the scan's stamp the same way) (:mod:`tagloc_cli.replay.odometry`);
+2. the laser's pose in the base frame comes from the log's TF at the scan's stamp
+   (:mod:`tagloc_cli.replay.scans`);
 3. the filter's gate (update_min_d / update_min_a) decides whether this scan updates;
 4. when it does: predict with the odometry increment, weight by the laser (and in fused mode
    by / with tag fixes: :mod:`tagloc_cli.fusion`), resample, estimate.
 
-Nothing here prints: progress goes through ``progress(ReplayProgress)``.
+Nothing here prints: progress goes through ``progress(ReplayProgress)``. The run folder is
+:mod:`tagloc_cli.replay.outputs`.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tagloc_cli import __version__
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
-from tagloc_cli.io_utils import atomic_path
 from tagloc_cli.maps import OccupancyMap, load_map
-from tagloc_cli.mcl.laser import range_limits
-from tagloc_cli.replay.odometry import OdomHistory
-from tagloc_cli.trajectory import format_tum
-
-# Odometry holes longer than this are not interpolated across (the scan is skipped).
-MAX_ODOM_GAP_NS = 500_000_000
-# A jump of odometry between two consecutive messages beyond these is a reset, not motion.
-ODOM_JUMP_M = 1.0
-ODOM_JUMP_RAD = 1.0
-
-
-@dataclass
-class InitialPose:
-    """How the filter starts: a pose with covariance, the first ground-truth pose, or global."""
-
-    kind: str = "pose"  # "pose" | "gt" | "global"
-    pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    # None: the filter parameters' initial_cov_xx / _yy / _aa (nav2: 0.25, 0.25, (pi/12)^2)
-    cov_diag: tuple[float, float, float] | None = None
-
-    @classmethod
-    def from_nav2(cls, value: Any, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
-        """nav2's ``initial_pose: {x, y, z, yaw}`` (or a 3-list) from a parameters file."""
-        if isinstance(value, dict):
-            try:
-                vals = [float(value.get("x", 0.0)), float(value.get("y", 0.0)), float(value.get("yaw", 0.0))]
-            except (TypeError, ValueError):
-                raise ParamError(f"initial_pose: expected numbers x, y, yaw, got {value!r}") from None
-        else:
-            return cls.parse(",".join(str(v) for v in value), cov_diag)
-        return cls("pose", np.array(vals), cov_diag)
-
-    @classmethod
-    def parse(cls, text: str | None, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
-        cov = cov_diag
-        if text is None or text == "gt":
-            return cls("gt", np.zeros(3), cov)
-        if text == "global":
-            return cls("global", np.zeros(3), cov)
-        parts = text.split(",")
-        try:
-            vals = [float(p) for p in parts]
-        except ValueError:
-            vals = []
-        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-            raise ParamError(f"--initial-pose: expected 'x,y,yaw', 'gt' or 'global', got {text!r}")
-        return cls("pose", np.array(vals), cov)
-
-
-@dataclass
-class ReplayProgress:
-    log_time_s: float
-    log_duration_s: float
-    updates: int
-    wall_s: float
-
-
-@dataclass
-class ReplayConfig:
-    log_path: Path
-    map_path: Path
-    mode: str = "amcl"  # "amcl" | "fused"
-    params: dict[str, Any] = field(default_factory=dict)  # filter parameters (nav2 names)
-    fusion: dict[str, Any] = field(default_factory=dict)  # tag fusion parameters
-    tags_path: Path | None = None
-    seed: int = 0
-    initial: InitialPose = field(default_factory=InitialPose)
-    topics: dict[str, str] = field(default_factory=dict)
-    camera_info_path: Path | None = None
-    camera_frame: str | None = None
-    base_frame: str | None = None  # default: the odometry's child frame
-    odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
-    mcap_out: bool = False
+from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
+from tagloc_cli.replay.odometry import MAX_ODOM_GAP_NS, ODOM_JUMP_M, ODOM_JUMP_RAD, OdomHistory
+from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose
 
 
 @dataclass
@@ -147,9 +74,6 @@ class ReplayResult:
         return np.array([r.pose for r in self.records], dtype=np.float64).reshape(-1, 3)
 
 
-ProgressFn = Callable[[ReplayProgress], None]
-
-
 def _first_ground_truth(reader: Any, at_ns: int | None) -> np.ndarray:
     """The ground-truth pose at (or just after) ``at_ns``, interpolated when possible."""
     if "ground_truth" not in reader.roles:
@@ -179,7 +103,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
     """Replay ``config.log_path`` through the filter and return every update's estimate."""
     from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
-    from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
+    from tagloc_cli.mcl import Amcl, AmclParams
 
     t_wall0 = time.perf_counter()
     if config.mode not in ("amcl", "fused"):
@@ -270,7 +194,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                         pending_scans[0].stamp_ns <= odom.last_stamp_ns:
                     scan = pending_scans.pop(0)
                     rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
-                                        counters, fusion, LaserObservation, config)
+                                        counters, fusion, config)
                     if rec is not None:
                         records.append(rec)
             elif isinstance(ev, ScanEvent):
@@ -331,62 +255,24 @@ def _duration_hint(reader: Any) -> float:
     return 0.0
 
 
-def _laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
-                counters: Counters) -> tuple[np.ndarray, bool] | None:
-    """The laser's planar pose in base_link and whether it is mounted upside down (its z axis
-    points down: beam angles then turn the other way in base_link, as nav2 finds by turning
-    angle_min and angle_increment through the TF)."""
-    if scan.frame_id in cache:
-        return cache[scan.frame_id]
-    from tagloc_cli.logs.tf import TfError
-
-    try:
-        T = tf.lookup(base_frame, scan.frame_id, int(scan.stamp_ns))
-    except TfError as exc:
-        if counters.counts.get("scan_no_tf", 0) == 0 and not tf.frames():
-            raise LogError(f"no TF in the log: the laser frame {scan.frame_id!r} cannot be placed "
-                           f"in {base_frame!r}") from None
-        counters.warn_once("scan_no_tf", f"no TF from {base_frame!r} to the laser frame "
-                           f"{scan.frame_id!r} at some scans ({exc}); those scans were skipped")
-        return None
-    found = (geo.se3_to_se2(T), bool(T[2, 2] < 0.0))
-    if tf.is_static_chain(base_frame, scan.frame_id):
-        cache[scan.frame_id] = found
-    return found
-
-
 def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
-                  laser_obs_cls: Any, config: ReplayConfig) -> UpdateRecord | None:
+                  config: ReplayConfig) -> UpdateRecord | None:
     odom_pose = odom.at(int(scan.stamp_ns), MAX_ODOM_GAP_NS)
     if odom_pose is None:
         counters.warn_once("scan_odom_gap", "scans falling in a gap of the odometry were skipped")
         return None
     assert base_frame is not None
-    found = _laser_pose(scan, tf, base_frame, laser_cache, counters)
+    found = laser_pose(scan, tf, base_frame, laser_cache, counters)
     if found is None:
         return None
-    laser_pose, upside_down = found
-    if not scan.range_max_m > scan.range_min_m:
-        counters.warn_once("scan_bad_range_max", f"scans on {scan.topic!r} give range_max "
-                           f"{scan.range_max_m!r} m, not above range_min {scan.range_min_m!r} m: "
-                           f"the readings were kept and laser_max_range "
-                           f"({amcl.params.laser_max_range:g} m) taken as the maximum")
-    _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, amcl.params)
-    r = scan.ranges_m
-    # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
-    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < range_max_m))):
-        counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
-                           "skipped")
+    pose_in_base, upside_down = found
+    if not has_usable_readings(scan, amcl.params, counters):
         return None
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    # Upside down, the laser frame's x axis still gives the yaw (se3_to_se2) and a beam at angle a
-    # points at yaw - a in base_link.
-    angles = -scan.angles_rad if upside_down else scan.angles_rad
-    obs = laser_obs_cls(ranges_m=scan.ranges_m, angles_rad=angles, laser_pose_in_base=laser_pose,
-                        range_min_m=scan.range_min_m, range_max_m=scan.range_max_m)
+    obs = laser_observation(scan, pose_in_base, upside_down)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
@@ -411,58 +297,3 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
         segment=segment,
         particles=amcl.filter.poses.copy() if config.mcap_out else None,
     )
-
-
-# ---------------------------------------------------------------------- outputs
-
-
-def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any]:
-    cfg = result.config
-    log_path = Path(cfg.log_path)
-    size = (sum(f.stat().st_size for f in log_path.rglob("*") if f.is_file())
-            if log_path.is_dir() else log_path.stat().st_size)
-    return {
-        "tagloc_version": __version__,
-        "command": "replay",
-        "mode": cfg.mode,
-        "log": {"path": str(cfg.log_path), "abspath": str(log_path.resolve()), "size_bytes": size},
-        "map": str(Path(cfg.map_path).resolve()),
-        "tags": str(Path(cfg.tags_path).resolve()) if cfg.tags_path else None,
-        "topics": result.topics,
-        "params": params_used,
-        "fusion": cfg.fusion if cfg.mode == "fused" else None,
-        "seed": cfg.seed,
-        "initial_pose": {"kind": cfg.initial.kind, "pose": [float(v) for v in cfg.initial.pose],
-                         "cov_diag": None if cfg.initial.cov_diag is None else list(cfg.initial.cov_diag)},
-        "laser_range_m": result.laser_range_m,
-        "wall_s": round(result.wall_s, 4),
-        "log_duration_s": round(result.log_duration_s, 4),
-        "realtime_factor": round(result.realtime_factor, 2),
-        "counts": dict(sorted(result.counters.counts.items())),
-        "warnings": list(result.counters.warnings),
-        "fusion_stats": result.fusion_stats,
-    }
-
-
-def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) -> None:
-    """Write the run folder atomically (built beside ``out_dir``, then renamed)."""
-    stamps = result.stamps_ns()
-    poses = result.poses()
-    odom = np.array([r.odom_pose for r in result.records]).reshape(-1, 3)
-    with atomic_path(out_dir, directory=True) as tmp:
-        tmp.mkdir()
-        (tmp / "trajectory.tum").write_text(format_tum(stamps, poses, header="timestamp tx ty tz qx qy qz qw"))
-        (tmp / "odometry.tum").write_text(format_tum(stamps, odom, header="odometry (odom frame) at each update"))
-        rows = ["stamp_ns,x_m,y_m,yaw_rad,cov_xx,cov_xy,cov_yy,cov_yawyaw,n_particles,n_eff,reason,"
-                "n_tags,tag_ids,segment"]
-        for r in result.records:
-            c = r.cov
-            rows.append(f"{r.stamp_ns},{r.pose[0]:.6f},{r.pose[1]:.6f},{r.pose[2]:.6f},{c[0, 0]:.6g},"
-                        f"{c[0, 1]:.6g},{c[1, 1]:.6g},{c[2, 2]:.6g},{r.n_particles},{r.n_eff:.2f},"
-                        f"{r.reason},{len(r.tag_ids)},{';'.join(str(i) for i in r.tag_ids)},{r.segment}")
-        (tmp / "trajectory.csv").write_text("\n".join(rows) + "\n")
-        (tmp / "run.json").write_text(json.dumps(run_json(result, params_used), indent=2) + "\n")
-        if result.config.mcap_out:
-            from tagloc_cli.replay.outputs import write_run_mcap
-
-            write_run_mcap(result, tmp / "run.mcap")

@@ -8,6 +8,12 @@ import numpy as np
 
 from tagloc_cli import geometry as geo
 
+# Odometry holes longer than this are not interpolated across (the scan is skipped).
+MAX_ODOM_GAP_NS = 500_000_000
+# A jump of odometry between two consecutive messages beyond these is a reset, not motion.
+ODOM_JUMP_M = 1.0
+ODOM_JUMP_RAD = 1.0
+
 
 class OdomHistory:
     """A short, stamp-ordered history of odometry poses, interpolated at a query stamp.

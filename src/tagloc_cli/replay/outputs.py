@@ -1,4 +1,7 @@
-"""The run as an MCAP for Foxglove: estimate, particles, map -> odom, tag fixes.
+"""A replay's run folder: trajectory.tum, odometry.tum, trajectory.csv, run.json, and with
+``--mcap-out`` run.mcap.
+
+run.mcap is the run for Foxglove: estimate, particles, map -> odom, tag fixes.
 
 Topics: ``/tagloc/pose`` (geometry_msgs/PoseWithCovarianceStamped, map frame),
 ``/tagloc/particles`` (geometry_msgs/PoseArray), ``/tf`` with map -> odom (REP-105: computed from
@@ -9,12 +12,70 @@ them). Open it beside the original log: the stamps are the log's header stamps.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tagloc_cli import __version__
 from tagloc_cli import geometry as geo
+from tagloc_cli.io_utils import atomic_path
+from tagloc_cli.replay.loop import ReplayResult
+from tagloc_cli.trajectory import format_tum
+
+
+def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any]:
+    cfg = result.config
+    log_path = Path(cfg.log_path)
+    size = (sum(f.stat().st_size for f in log_path.rglob("*") if f.is_file())
+            if log_path.is_dir() else log_path.stat().st_size)
+    return {
+        "tagloc_version": __version__,
+        "command": "replay",
+        "mode": cfg.mode,
+        "log": {"path": str(cfg.log_path), "abspath": str(log_path.resolve()), "size_bytes": size},
+        "map": str(Path(cfg.map_path).resolve()),
+        "tags": str(Path(cfg.tags_path).resolve()) if cfg.tags_path else None,
+        "topics": result.topics,
+        "params": params_used,
+        "fusion": cfg.fusion if cfg.mode == "fused" else None,
+        "seed": cfg.seed,
+        "initial_pose": {"kind": cfg.initial.kind, "pose": [float(v) for v in cfg.initial.pose],
+                         "cov_diag": None if cfg.initial.cov_diag is None else list(cfg.initial.cov_diag)},
+        "laser_range_m": result.laser_range_m,
+        "wall_s": round(result.wall_s, 4),
+        "log_duration_s": round(result.log_duration_s, 4),
+        "realtime_factor": round(result.realtime_factor, 2),
+        "counts": dict(sorted(result.counters.counts.items())),
+        "warnings": list(result.counters.warnings),
+        "fusion_stats": result.fusion_stats,
+    }
+
+
+def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) -> None:
+    """Write the run folder atomically (built beside ``out_dir``, then renamed)."""
+    stamps = result.stamps_ns()
+    poses = result.poses()
+    odom = np.array([r.odom_pose for r in result.records]).reshape(-1, 3)
+    with atomic_path(out_dir, directory=True) as tmp:
+        tmp.mkdir()
+        (tmp / "trajectory.tum").write_text(format_tum(stamps, poses, header="timestamp tx ty tz qx qy qz qw"))
+        (tmp / "odometry.tum").write_text(format_tum(stamps, odom, header="odometry (odom frame) at each update"))
+        rows = ["stamp_ns,x_m,y_m,yaw_rad,cov_xx,cov_xy,cov_yy,cov_yawyaw,n_particles,n_eff,reason,"
+                "n_tags,tag_ids,segment"]
+        for r in result.records:
+            c = r.cov
+            rows.append(f"{r.stamp_ns},{r.pose[0]:.6f},{r.pose[1]:.6f},{r.pose[2]:.6f},{c[0, 0]:.6g},"
+                        f"{c[0, 1]:.6g},{c[1, 1]:.6g},{c[2, 2]:.6g},{r.n_particles},{r.n_eff:.2f},"
+                        f"{r.reason},{len(r.tag_ids)},{';'.join(str(i) for i in r.tag_ids)},{r.segment}")
+        (tmp / "trajectory.csv").write_text("\n".join(rows) + "\n")
+        (tmp / "run.json").write_text(json.dumps(run_json(result, params_used), indent=2) + "\n")
+        if result.config.mcap_out:
+            write_run_mcap(result, tmp / "run.mcap")
+
+
+# ---------------------------------------------------------------------- run.mcap
 
 
 def _pose_msg(store: Any, pose: np.ndarray) -> Any:

@@ -1,0 +1,84 @@
+"""What a replay is asked to do: the log, map, mode and parameters (ReplayConfig), how the filter
+starts (InitialPose), and what a progress report says (ReplayProgress, ProgressFn).
+
+Plain data, no log reading: the CLI, the experiment and the batch build these.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.errors import ParamError
+
+
+@dataclass
+class InitialPose:
+    """How the filter starts: a pose with covariance, the first ground-truth pose, or global."""
+
+    kind: str = "pose"  # "pose" | "gt" | "global"
+    pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # None: the filter parameters' initial_cov_xx / _yy / _aa (nav2: 0.25, 0.25, (pi/12)^2)
+    cov_diag: tuple[float, float, float] | None = None
+
+    @classmethod
+    def from_nav2(cls, value: Any, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
+        """nav2's ``initial_pose: {x, y, z, yaw}`` (or a 3-list) from a parameters file."""
+        if isinstance(value, dict):
+            try:
+                vals = [float(value.get("x", 0.0)), float(value.get("y", 0.0)), float(value.get("yaw", 0.0))]
+            except (TypeError, ValueError):
+                raise ParamError(f"initial_pose: expected numbers x, y, yaw, got {value!r}") from None
+        else:
+            return cls.parse(",".join(str(v) for v in value), cov_diag)
+        return cls("pose", np.array(vals), cov_diag)
+
+    @classmethod
+    def parse(cls, text: str | None, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
+        cov = cov_diag
+        if text is None or text == "gt":
+            return cls("gt", np.zeros(3), cov)
+        if text == "global":
+            return cls("global", np.zeros(3), cov)
+        parts = text.split(",")
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError:
+            vals = []
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+            raise ParamError(f"--initial-pose: expected 'x,y,yaw', 'gt' or 'global', got {text!r}")
+        return cls("pose", np.array(vals), cov)
+
+
+@dataclass
+class ReplayProgress:
+    log_time_s: float
+    log_duration_s: float
+    updates: int
+    wall_s: float
+
+
+@dataclass
+class ReplayConfig:
+    log_path: Path
+    map_path: Path
+    mode: str = "amcl"  # "amcl" | "fused"
+    params: dict[str, Any] = field(default_factory=dict)  # filter parameters (nav2 names)
+    fusion: dict[str, Any] = field(default_factory=dict)  # tag fusion parameters
+    tags_path: Path | None = None
+    seed: int = 0
+    initial: InitialPose = field(default_factory=InitialPose)
+    topics: dict[str, str] = field(default_factory=dict)
+    camera_info_path: Path | None = None
+    camera_frame: str | None = None
+    base_frame: str | None = None  # default: the odometry's child frame
+    odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
+    mcap_out: bool = False
+
+
+ProgressFn = Callable[[ReplayProgress], None]

@@ -1,0 +1,68 @@
+"""A scan, made ready for the laser model: where the laser sits on the robot (the log's TF at the
+scan's stamp), whether its readings are usable, and the LaserObservation the filter weighs.
+
+Each check counts and warns once through :class:`tagloc_cli.diagnostics.Counters`; a scan that
+fails one is skipped by the loop.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import LogError
+from tagloc_cli.mcl.laser import LaserObservation, range_limits
+
+
+def laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
+               counters: Counters) -> tuple[np.ndarray, bool] | None:
+    """The laser's planar pose in base_link and whether it is mounted upside down (its z axis
+    points down: beam angles then turn the other way in base_link, as nav2 finds by turning
+    angle_min and angle_increment through the TF)."""
+    if scan.frame_id in cache:
+        return cache[scan.frame_id]
+    from tagloc_cli.logs.tf import TfError
+
+    try:
+        T = tf.lookup(base_frame, scan.frame_id, int(scan.stamp_ns))
+    except TfError as exc:
+        if counters.counts.get("scan_no_tf", 0) == 0 and not tf.frames():
+            raise LogError(f"no TF in the log: the laser frame {scan.frame_id!r} cannot be placed "
+                           f"in {base_frame!r}") from None
+        counters.warn_once("scan_no_tf", f"no TF from {base_frame!r} to the laser frame "
+                           f"{scan.frame_id!r} at some scans ({exc}); those scans were skipped")
+        return None
+    found = (geo.se3_to_se2(T), bool(T[2, 2] < 0.0))
+    if tf.is_static_chain(base_frame, scan.frame_id):
+        cache[scan.frame_id] = found
+    return found
+
+
+def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
+    """Whether the scan has a reading the laser model can use (``params``: the filter's
+    AmclParams, for laser_max_range when the scan's own range_max is not above range_min)."""
+    if not scan.range_max_m > scan.range_min_m:
+        counters.warn_once("scan_bad_range_max", f"scans on {scan.topic!r} give range_max "
+                           f"{scan.range_max_m!r} m, not above range_min {scan.range_min_m!r} m: "
+                           f"the readings were kept and laser_max_range "
+                           f"({params.laser_max_range:g} m) taken as the maximum")
+    _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
+    r = scan.ranges_m
+    # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
+    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < range_max_m))):
+        counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
+                           "skipped")
+        return False
+    return True
+
+
+def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool) -> LaserObservation:
+    """The scan as the laser model weighs it, beams turned into base_link's sense of rotation."""
+    # Upside down, the laser frame's x axis still gives the yaw (se3_to_se2) and a beam at angle a
+    # points at yaw - a in base_link.
+    angles = -scan.angles_rad if upside_down else scan.angles_rad
+    return LaserObservation(ranges_m=scan.ranges_m, angles_rad=angles, laser_pose_in_base=pose_in_base,
+                            range_min_m=scan.range_min_m, range_max_m=scan.range_max_m)
