@@ -29,7 +29,7 @@ from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
 from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
-from tagloc_cli.replay.odometry import MAX_ODOM_GAP_NS, ODOM_JUMP_M, ODOM_JUMP_RAD, OdomHistory
+from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose
 
 
@@ -146,11 +146,10 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                 mean, None if config.initial.cov_diag is None else np.diag(config.initial.cov_diag))
 
         records: list[UpdateRecord] = []
-        odom = OdomHistory()
+        odom = OdomFeed(counters)
         pending_scans: list[Any] = []
         base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
-        last_odom_pose: np.ndarray | None = None
         last_scan_ns = -1
         laser_range_m: float | None = None
         log_start_ns: int | None = None
@@ -168,30 +167,14 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
             if isinstance(ev, OdomEvent):
                 if base_frame is None:
                     base_frame = ev.child_frame_id or "base_link"
-                pose = np.asarray(ev.pose, dtype=np.float64)
-                if not np.all(np.isfinite(pose)):
-                    # A driver's NaN (e.g. an uninitialised quaternion) would poison every particle.
-                    counters.warn_once("odom_not_finite", f"odometry on {ev.topic!r} with NaN/inf poses "
-                                       "was skipped")
+                verdict = odom.push(stamp, ev.pose, ev.topic)
+                if verdict == "skip":
                     continue
-                if last_odom_pose is not None:
-                    if odom.last_stamp_ns is not None and stamp < odom.last_stamp_ns:
-                        counters.warn_once("odom_backwards", f"odometry on {ev.topic!r} went back in "
-                                           "time; those messages were skipped")
-                        continue
-                    d = pose - last_odom_pose
-                    if math.hypot(d[0], d[1]) > ODOM_JUMP_M or abs(geo.wrap_angle(d[2])) > ODOM_JUMP_RAD:
-                        counters.warn_once("odom_jump", f"odometry on {ev.topic!r} jumped by "
-                                           f"{math.hypot(d[0], d[1]):.2f} m at t={stamp / 1e9:.3f} s; "
-                                           "treated as a reset (no motion applied)")
-                        # the next update restarts from here without motion (as after init)
-                        amcl.odom_at_update = None
-                        odom.reset()
-                last_odom_pose = pose
-                odom.push(stamp, pose)
+                if verdict == "reset":
+                    # the next update restarts from here without motion (as after init)
+                    amcl.odom_at_update = None
                 # release scans that odometry has now passed
-                while pending_scans and odom.last_stamp_ns is not None and \
-                        pending_scans[0].stamp_ns <= odom.last_stamp_ns:
+                while pending_scans and odom.passed(pending_scans[0].stamp_ns):
                     scan = pending_scans.pop(0)
                     rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
                                         counters, fusion, config)
@@ -255,12 +238,11 @@ def _duration_hint(reader: Any) -> float:
     return 0.0
 
 
-def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: str | None,
+def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
                   config: ReplayConfig) -> UpdateRecord | None:
-    odom_pose = odom.at(int(scan.stamp_ns), MAX_ODOM_GAP_NS)
+    odom_pose = odom.at_scan(int(scan.stamp_ns))
     if odom_pose is None:
-        counters.warn_once("scan_odom_gap", "scans falling in a gap of the odometry were skipped")
         return None
     assert base_frame is not None
     found = laser_pose(scan, tf, base_frame, laser_cache, counters)
@@ -277,7 +259,7 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomHistory, tf: Any, base_frame: 
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
     if fusion is not None:
-        fusion.bind(odom, base_frame)
+        fusion.bind(odom.history, base_frame)
         # Algorithm 1: the tag fixes since the last update enter before the laser weighting, so
         # injected particles are weighed by the laser like every other one.
         tag_ids = fusion.before_laser(amcl, int(scan.stamp_ns), odom_pose)
