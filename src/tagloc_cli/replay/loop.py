@@ -1,0 +1,281 @@
+"""The replay's event loop: log events in stamp order -> the filter -> one UpdateRecord per update.
+
+The loop, per scan (in header-stamp order):
+
+1. odometry poses are kept in a short history; the scan waits until odometry has passed its
+   stamp, then takes the odometry pose interpolated at that stamp (nav2 looks up odom -> base
+   at the scan's stamp the same way) (:mod:`tagloc_cli.replay.odometry`);
+2. the laser's pose in the base frame comes from the log's TF at the scan's stamp
+   (:mod:`tagloc_cli.replay.scans`);
+3. the filter's gate (update_min_d / update_min_a) decides whether this scan updates;
+4. when it does: predict with the odometry increment, weight by the laser (and in fused mode
+   by / with tag fixes: :mod:`tagloc_cli.fusion`), resample, estimate.
+
+Nothing here prints: progress goes through ``progress(ReplayProgress)``. The run folder is
+:mod:`tagloc_cli.replay.outputs`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import LogError, ParamError
+from tagloc_cli.maps import OccupancyMap, load_map
+from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
+from tagloc_cli.replay.odometry import OdomFeed
+from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose
+
+
+@dataclass
+class UpdateRecord:
+    stamp_ns: int
+    pose: np.ndarray
+    cov: np.ndarray
+    n_particles: int
+    n_eff: float
+    reason: str
+    odom_pose: np.ndarray
+    tag_ids: list[int] = field(default_factory=list)
+    segment: str = ""
+    particles: np.ndarray | None = None  # kept only when an MCAP is written
+
+
+@dataclass
+class ReplayResult:
+    config: ReplayConfig
+    records: list[UpdateRecord]
+    topics: dict[str, str]
+    counters: Counters
+    wall_s: float
+    log_start_ns: int
+    log_end_ns: int
+    laser_range_m: float | None
+    fusion_stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def log_duration_s(self) -> float:
+        return max(0.0, (self.log_end_ns - self.log_start_ns) / 1e9)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.log_duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def stamps_ns(self) -> np.ndarray:
+        return np.array([r.stamp_ns for r in self.records], dtype=np.int64)
+
+    def poses(self) -> np.ndarray:
+        return np.array([r.pose for r in self.records], dtype=np.float64).reshape(-1, 3)
+
+
+def _first_ground_truth(reader: Any, at_ns: int | None) -> np.ndarray:
+    """The ground-truth pose at (or just after) ``at_ns``, interpolated when possible."""
+    if "ground_truth" not in reader.roles:
+        raise LogError(f"--initial-pose gt: log {str(reader.path)!r} has no ground-truth topic; "
+                       "give --initial-pose x,y,yaw or --global (or --ground-truth-topic)")
+    prev = None
+    for ev in reader.events(roles={"ground_truth"}):
+        if at_ns is None or ev.stamp_ns >= at_ns:
+            if prev is None or at_ns is None:
+                return np.asarray(ev.pose, dtype=np.float64)
+            f = (at_ns - prev.stamp_ns) / max(1, ev.stamp_ns - prev.stamp_ns)
+            return geo.se2_interpolate(prev.pose, ev.pose, f)
+        prev = ev
+    if prev is not None:
+        return np.asarray(prev.pose, dtype=np.float64)
+    raise LogError(f"--initial-pose gt: ground-truth topic {reader.roles['ground_truth']!r} in "
+                   f"{str(reader.path)!r} has no messages")
+
+
+def _first_stamp(reader: Any, role: str) -> int | None:
+    for ev in reader.events(roles={role}):
+        return int(ev.stamp_ns)
+    return None
+
+
+def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> ReplayResult:
+    """Replay ``config.log_path`` through the filter and return every update's estimate."""
+    from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
+    from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
+    from tagloc_cli.mcl import Amcl, AmclParams
+
+    t_wall0 = time.perf_counter()
+    if config.mode not in ("amcl", "fused"):
+        raise ParamError(f"--mode: expected 'amcl' or 'fused', got {config.mode!r}")
+    params = AmclParams.from_mapping(config.params)
+    occ_map: OccupancyMap = load_map(config.map_path)
+    rng = np.random.default_rng(config.seed)
+    counters = Counters()
+
+    reader = open_log(config.log_path, topics=config.topics or None)
+    try:
+        roles = dict(reader.roles)
+        if "scan" not in roles:
+            raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
+                           f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
+        tf = reader.tf_buffer()
+        # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
+        tf_odom = resolve_odometry(reader, config.odom_frame, config.base_frame)
+        if tf_odom is not None:
+            roles["odom"] = roles.get("tf", "/tf")
+            roles["odom_from_tf"] = tf_odom.describe()
+
+        fusion = None
+        if config.mode == "fused":
+            from tagloc_cli.fusion import TagFusion
+
+            fusion = TagFusion.from_config(config, reader, tf, occ_map, counters)
+
+        # Initialise at the first scan's stamp.
+        first_scan_ns = _first_stamp(reader, "scan")
+        if first_scan_ns is None:
+            raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
+        amcl = Amcl(params, occ_map, rng)
+        if config.initial.kind == "global":
+            amcl.initialize_global()
+        else:
+            mean = (_first_ground_truth(reader, first_scan_ns) if config.initial.kind == "gt"
+                    else config.initial.pose)
+            amcl.initialize_gaussian(
+                mean, None if config.initial.cov_diag is None else np.diag(config.initial.cov_diag))
+
+        records: list[UpdateRecord] = []
+        odom = OdomFeed(counters)
+        pending_scans: list[Any] = []
+        base_frame = config.base_frame
+        laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
+        last_scan_ns = -1
+        laser_range_m: float | None = None
+        log_start_ns: int | None = None
+        log_end_ns = 0
+        # total duration for progress: cheap estimate from topic infos when present
+        duration_hint_s = _duration_hint(reader)
+        last_progress = 0.0
+
+        want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
+        for ev in odometry_events(reader, want, tf_odom):
+            stamp = int(ev.stamp_ns)
+            if log_start_ns is None:
+                log_start_ns = stamp
+            log_end_ns = max(log_end_ns, stamp)
+            if isinstance(ev, OdomEvent):
+                if base_frame is None:
+                    base_frame = ev.child_frame_id or "base_link"
+                verdict = odom.push(stamp, ev.pose, ev.topic)
+                if verdict == "skip":
+                    continue
+                if verdict == "reset":
+                    # the next update restarts from here without motion (as after init)
+                    amcl.odom_at_update = None
+                # release scans that odometry has now passed
+                while pending_scans and odom.passed(pending_scans[0].stamp_ns):
+                    scan = pending_scans.pop(0)
+                    rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
+                                        counters, fusion, config)
+                    if rec is not None:
+                        records.append(rec)
+            elif isinstance(ev, ScanEvent):
+                counters.add("scans")
+                if stamp <= last_scan_ns:
+                    counters.warn_once("scan_backwards", f"scans on {ev.topic!r} with non-increasing "
+                                       "stamps (bursts or time going back) were skipped")
+                    continue
+                last_scan_ns = stamp
+                if laser_range_m is None and math.isfinite(ev.range_max_m):
+                    laser_range_m = float(ev.range_max_m)
+                pending_scans.append(ev)
+                if len(pending_scans) > 200:
+                    # odometry stopped: do not keep scans forever
+                    pending_scans.pop(0)
+                    counters.warn_once("scan_no_odom", "scans without odometry after them were "
+                                       "skipped")
+            elif fusion is not None:
+                fusion.on_event(ev)
+            if progress is not None:
+                now = time.perf_counter()
+                if now - last_progress > 0.2:
+                    last_progress = now
+                    progress(ReplayProgress((stamp - (log_start_ns or stamp)) / 1e9, duration_hint_s,
+                                            len(records), now - t_wall0))
+        if pending_scans:
+            counters.add("scans_after_last_odom", len(pending_scans))
+        if counters.counts.get("scans", 0) == 0:
+            raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
+        if not records:
+            raise LogError(f"no scan of {roles['scan']!r} in {str(config.log_path)!r} could be used "
+                           f"(counts: {counters.counts}); check the odometry topic and the TF from "
+                           "the base frame to the laser frame")
+        if progress is not None:
+            progress(ReplayProgress(duration_hint_s, duration_hint_s, len(records),
+                                    time.perf_counter() - t_wall0))
+        counters.counts["updates"] = len(records)
+        counters.counts.setdefault("warnings", 0)
+        counters.counts["warnings"] = len(counters.warnings)
+        return ReplayResult(
+            config=config, records=records, topics=roles, counters=counters,
+            wall_s=time.perf_counter() - t_wall0, log_start_ns=log_start_ns or 0,
+            log_end_ns=log_end_ns, laser_range_m=laser_range_m,
+            fusion_stats=fusion.stats() if fusion is not None else {},
+        )
+    finally:
+        reader.close()
+
+
+def _duration_hint(reader: Any) -> float:
+    try:
+        info = reader.topics[reader.roles["scan"]]
+        first, last = info.first_stamp_ns, info.last_stamp_ns
+        if first is not None and last is not None:
+            return max(0.0, (last - first) / 1e9)
+    except (AttributeError, KeyError, TypeError):
+        pass
+    return 0.0
+
+
+def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str | None,
+                  laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
+                  config: ReplayConfig) -> UpdateRecord | None:
+    odom_pose = odom.at_scan(int(scan.stamp_ns))
+    if odom_pose is None:
+        return None
+    assert base_frame is not None
+    found = laser_pose(scan, tf, base_frame, laser_cache, counters)
+    if found is None:
+        return None
+    pose_in_base, upside_down = found
+    if not has_usable_readings(scan, amcl.params, counters):
+        return None
+    if not amcl.begin_update(odom_pose):
+        counters.add("gated_out")
+        return None
+    obs = laser_observation(scan, pose_in_base, upside_down)
+    reason = "init" if amcl.odom_at_update is None else "gate"
+    amcl.predict(odom_pose)
+    tag_ids: list[int] = []
+    if fusion is not None:
+        fusion.bind(odom.history, base_frame)
+        # Algorithm 1: the tag fixes since the last update enter before the laser weighting, so
+        # injected particles are weighed by the laser like every other one.
+        tag_ids = fusion.before_laser(amcl, int(scan.stamp_ns), odom_pose)
+    weighted = amcl.correct_laser(obs)
+    if not weighted:
+        counters.add("scans_unweighted")
+    weighted = weighted or bool(tag_ids)
+    amcl.finish_update(odom_pose, weighted)
+    est = amcl.estimate()
+    if tag_ids:
+        reason = "tag"
+    segment = fusion.segment(int(scan.stamp_ns)) if fusion is not None else ""
+    return UpdateRecord(
+        stamp_ns=int(scan.stamp_ns), pose=np.asarray(est.pose, dtype=np.float64).copy(),
+        cov=np.asarray(est.cov, dtype=np.float64).copy(), n_particles=int(est.n_particles),
+        n_eff=float(est.n_eff), reason=reason, odom_pose=odom_pose.copy(), tag_ids=tag_ids,
+        segment=segment,
+        particles=amcl.filter.poses.copy() if config.mcap_out else None,
+    )
