@@ -2,17 +2,10 @@
 
 See :mod:`tagloc_cli.logs` for the formats, the ordering guarantee and the corrupt-log policy.
 
-Two sources sit under :class:`LogReader`:
-
-- rosbags' low-level readers (ROS1 ``.bag``; rosbag2 folders with sqlite3 or mcap storage,
-  split or not; standalone ``.db3``; standalone ``.mcap`` with the ``ros2`` profile);
-- the mcap library's reader for any other ``.mcap`` (``ros1`` profile: ``ros1msg`` schemas,
-  ``ros1`` encoding; channels with ``cdr`` encoding are read too).
-
-The typestore is built per log: the log's own definitions, completed with the default
-typestore (ROS1 noetic + tf2_msgs, or ROS2 humble) for types the log does not define. So a
-log without definitions, or with some missing, still reads. Messages are deserialized with
-the typestore's compiled functions directly (the same functions rosbags' AnyReader calls).
+This is the format-neutral part: :class:`LogReader` (topics and roles, decoders, the event
+stream merged by header stamp through the reorder window, TF, the header pass, stats) over a
+format backend from :mod:`tagloc_cli.logs.formats` (which picks and opens it); the LaserScan and
+Header fast paths are in :mod:`tagloc_cli.logs.fastscan`.
 """
 
 from __future__ import annotations
@@ -23,60 +16,24 @@ from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
-
-import numpy as np
-import yaml
-from mcap.reader import NonSeekingReader, make_reader
-from rosbags.interfaces import Connection, MessageDefinitionFormat, Nodetype
-from rosbags.rosbag1 import Reader as Bag1Reader
-from rosbags.rosbag2 import Reader as Bag2Reader
-from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
-from rosbags.typesys.store import Typestore
+from typing import Any
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
+from tagloc_cli.logs.fastscan import ScanParser, header_first, peek_header, scan_parser, standard_scan
+from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
+from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
+from tagloc_cli.logs.formats.detect import open_source
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
 from tagloc_cli.logs.tf import TfBuffer
-from tagloc_cli.logs.typestores import ros1_typestore, ros2_name, ros2_typestore
 
 __all__ = ["LogReader", "ReaderStats", "TopicInfo", "open_log"]
-
-ROS1_MAGIC = b"#ROSBAG V2.0\n"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-SQLITE_MAGIC = b"SQLite format 3\x00"
 
 DEFAULT_REORDER_WINDOW_NS = 500_000_000
 DEFAULT_MAX_REORDER_WINDOW_NS = 5_000_000_000
 DEFAULT_MISMATCH_NS = 500_000_000
 # Record-time margin around [start_ns, end_ns) when reading a header-stamp range.
 _RANGE_MARGIN_NS = 10_000_000_000
-
-_REPAIR = {
-    "ros1": "rosbag reindex",
-    "ros2-sqlite3": "ros2 bag reindex",
-    "ros2-mcap": "ros2 bag reindex / mcap recover",
-    "mcap": "mcap recover",
-    "mcap-ros1": "mcap recover",
-}
-
-
-@dataclass
-class TopicInfo:
-    """One topic. ``count`` from the log's index; stamps and frames after ``scan_topics()``."""
-
-    name: str
-    msgtype: str  # ROS2 spelling ("pkg/msg/Name"); "" when the log names no type
-    count: int | None
-    has_definition: bool
-    encoding: str = ""  # "ros1" or "cdr"
-    first_stamp_ns: int | None = None  # header stamps (record time for headerless types)
-    last_stamp_ns: int | None = None
-    first_record_ns: int | None = None
-    last_record_ns: int | None = None
-    frame_ids: tuple[str, ...] = ()
-    has_header: bool = False
 
 
 @dataclass
@@ -101,486 +58,6 @@ class ReaderStats:
             self.warnings.append(text)
 
 
-def _why(exc: BaseException) -> str:
-    """An exception as one short line (library messages can span many lines)."""
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    text = lines[0] if lines else ""
-    if len(text) > 160:
-        text = text[:157] + "..."
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-# --------------------------------------------------------------------------- typestores
-
-
-def _closure(fielddefs: dict[str, Any], names: Iterable[str]) -> dict[str, Any]:
-    """``names`` and every type they contain, from ``fielddefs``."""
-    out: dict[str, Any] = {}
-    stack = list(names)
-    while stack:
-        name = stack.pop()
-        if name in out or name not in fielddefs:
-            continue
-        out[name] = fielddefs[name]
-        for _fname, (node, desc) in fielddefs[name][1]:
-            if node == Nodetype.NAME:
-                stack.append(desc)
-            elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
-                stack.append(desc[0][1])
-    return out
-
-
-def _compose_store(own: dict[str, Any], needed: Iterable[str], default: Typestore, path: Path) -> Typestore:
-    typs = dict(own)
-    missing = [n for n in needed if n not in typs]
-    if missing:
-        for name, fd in _closure(dict(default.fielddefs), missing).items():
-            typs.setdefault(name, fd)
-    store = get_typestore(Stores.EMPTY)
-    try:
-        store.register(typs)
-    except Exception as exc:  # conflicting or malformed definitions
-        raise LogError(f"{str(path)!r}: message definitions cannot be used ({_why(exc)})") from None
-    return store
-
-
-def _parse_msgdef(fmt: str, data: str, msgtype: str) -> dict[str, Any]:
-    if fmt == "idl":
-        sep = "=" * 80 + "\n"
-        typs: dict[str, Any] = {}
-        if data.startswith(f"{sep}IDL: "):
-            for part in data.split(sep)[1:]:
-                _hdr, idl = part.split("\n", 1)
-                typs.update(get_types_from_idl(idl))
-        else:
-            typs.update(get_types_from_idl(data))
-        return typs
-    return dict(get_types_from_msg(data, msgtype))
-
-
-Decoder = Callable[[bytes | memoryview], Any]
-
-
-def _make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> Decoder:
-    try:
-        msgdef = store.get_msgdef(msgtype)
-    except Exception as exc:  # a definition naming a type that is defined nowhere
-        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({_why(exc)})") from None
-    cls = msgdef.cls
-    errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
-    if encoding == "ros1":
-        func = msgdef.deserialize_ros1
-
-        def decode_ros1(raw: bytes | memoryview) -> Any:
-            try:
-                msg, pos = func(raw, 0, cls, store)
-            except errors as exc:
-                raise LogError(f"{where}: corrupt message ({_why(exc)})") from None
-            if pos != len(raw):
-                raise LogError(f"{where}: corrupt message (size {len(raw)}, decoded {pos})")
-            return msg
-
-        return decode_ros1
-
-    le, be = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be
-
-    def decode_cdr(raw: bytes | memoryview) -> Any:
-        if len(raw) < 4 or raw[0] != 0 or raw[1] > 1:
-            raise LogError(f"{where}: corrupt message (bad CDR encapsulation header)")
-        try:
-            msg, pos = (le if raw[1] else be)(memoryview(raw)[4:], 0, cls, store)
-        except errors as exc:
-            raise LogError(f"{where}: corrupt message ({_why(exc)})") from None
-        if pos + 4 + 3 < len(raw):
-            raise LogError(f"{where}: corrupt message (size {len(raw)}, decoded {pos + 4})")
-        return msg
-
-    return decode_cdr
-
-
-def _header_first(store: Typestore, msgtype: str) -> bool:
-    fd = store.fielddefs.get(msgtype)
-    if not fd or not fd[1]:
-        return False
-    name, (node, desc) = fd[1][0]
-    return name == "header" and node == Nodetype.NAME and desc == "std_msgs/msg/Header"
-
-
-def _peek_header(raw: bytes | memoryview, encoding: str) -> tuple[int, str]:
-    """(stamp_ns, frame_id) of a message starting with std_msgs/Header, without decoding it."""
-    if encoding == "ros1":
-        _seq, sec, nsec, n = struct.unpack_from("<IIII", raw, 0)
-        fid = bytes(raw[16 : 16 + n])
-    else:
-        little = raw[1] == 1
-        sec, nsec, n = struct.unpack_from("<iII" if little else ">iII", raw, 4)
-        fid = bytes(raw[16 : 16 + max(n - 1, 0)])
-    return sec * 1_000_000_000 + nsec, fid.decode("utf-8", "replace")
-
-
-_U32 = struct.Struct("<I")
-_ROS1_STAMP = struct.Struct("<III")
-_SCAN_FLOATS = {"<": struct.Struct("<7fI"), ">": struct.Struct(">7fI")}  # 7 floats, ranges count
-_CDR_STAMP = {"<": struct.Struct("<iII"), ">": struct.Struct(">iII")}
-_CDR_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
-
-ScanFields = tuple[int, str, float, float, float, float, Any]
-
-
-def _standard_scan(store: Typestore, encoding: str) -> bool:
-    """True when the log's LaserScan (and Header, Time) has the standard field layout."""
-    default = ros1_typestore() if encoding == "ros1" else ros2_typestore()
-    names = ("sensor_msgs/msg/LaserScan", "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
-    return all(n in store.fielddefs and store.fielddefs[n][1] == default.fielddefs[n][1] for n in names)
-
-
-def _parse_scan_ros1(raw: bytes | memoryview) -> ScanFields | None:
-    """LaserScan fields straight from ROS1 bytes (None: not the standard layout)."""
-    try:
-        sec, nsec, n = _ROS1_STAMP.unpack_from(raw, 4)
-        p = 16 + n
-        fid = bytes(raw[16:p]).decode()
-        amin, _amax, inc, _ti, _st, rmin, rmax, count = _SCAN_FLOATS["<"].unpack_from(raw, p)
-        ranges = np.frombuffer(raw, "<f4", count, p + 32)
-        p += 32 + 4 * count
-        (icount,) = _U32.unpack_from(raw, p)
-    except (struct.error, ValueError, UnicodeDecodeError):
-        return None
-    if p + 4 + 4 * icount != len(raw):
-        return None
-    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges
-
-
-def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
-    """LaserScan fields straight from CDR bytes (None: not the standard layout)."""
-    try:
-        e = "<" if raw[1] == 1 else ">"
-        sec, nsec, n = _CDR_STAMP[e].unpack_from(raw, 4)
-        fid = bytes(raw[16 : 16 + n - 1]).decode() if n else ""
-        p = 4 + ((12 + n + 3) & ~3)  # CDR aligns the floats to 4 bytes from the payload start
-        amin, _amax, inc, _ti, _st, rmin, rmax, count = _SCAN_FLOATS[e].unpack_from(raw, p)
-        ranges = np.frombuffer(raw, e + "f4", count, p + 32)
-        p += 32 + 4 * count
-        (icount,) = _CDR_U32[e].unpack_from(raw, p)
-    except (struct.error, ValueError, UnicodeDecodeError, IndexError):
-        return None
-    end = p + 4 + 4 * icount
-    if not end <= len(raw) <= end + 3:
-        return None
-    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges
-
-
-ScanParser = Callable[[bytes | memoryview], ScanFields | None]
-
-
-def _scan_parser(encoding: str) -> ScanParser:
-    """A per-topic LaserScan parser that learns the topic's frame_id layout.
-
-    PERF: a topic's frame_id rarely changes, so once its length is known the stamp, frame_id
-    and the seven floats plus the ranges count are read by one precompiled struct; any other
-    layout goes through the general parser.
-    """
-    general = _parse_scan_ros1 if encoding == "ros1" else _parse_scan_cdr
-    names: dict[bytes, str] = {}
-    last: list[Any] = [None]  # (key, struct, offset of the ranges, byte order)
-
-    def learn(raw: bytes | memoryview) -> ScanFields | None:
-        out = general(raw)
-        if out is None:
-            return None
-        if encoding == "ros1":
-            (n,) = _U32.unpack_from(raw, 12)
-            e, fmt, p = "<", f"<4xIII{n}s7fI", 16 + n
-        else:
-            e = "<" if raw[1] == 1 else ">"
-            (n,) = _CDR_U32[e].unpack_from(raw, 12)
-            pad = ((12 + n + 3) & ~3) - (12 + n)
-            fmt, p = f"{e}4xiII{n}s{pad}x7fI", 4 + ((12 + n + 3) & ~3)
-        st = struct.Struct(fmt)
-        last[0] = (n, st, p + 32, e + "f4", e)
-        return out
-
-    frombuffer = np.frombuffer
-
-    def frame_of(fidb: bytes) -> str | None:
-        try:
-            fid = (fidb[:-1] if encoding != "ros1" and fidb.endswith(b"\0") else fidb).decode()
-        except UnicodeDecodeError:
-            return None
-        names[fidb] = fid
-        return fid
-
-    # PERF: one closure per encoding, so the hot path tests no encoding string.
-    def parse_ros1(raw: bytes | memoryview) -> ScanFields | None:
-        lay = last[0]
-        if lay is None:
-            return learn(raw)
-        n, st, off, dt, _e = lay
-        try:
-            sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
-        except struct.error:
-            return general(raw)
-        if nn != n:
-            return learn(raw)
-        fid = names.get(fidb)
-        if fid is None:
-            fid = frame_of(fidb)
-            if fid is None:
-                return None
-        end = off + 4 * count
-        size = len(raw)
-        if end + 4 > size:
-            return None
-        (icount,) = _U32.unpack_from(raw, end)
-        if end + 4 + 4 * icount != size:
-            return None
-        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off)
-
-    def parse_cdr(raw: bytes | memoryview) -> ScanFields | None:
-        lay = last[0]
-        if lay is None:
-            return learn(raw)
-        n, st, off, dt, e = lay
-        if (raw[1] == 1) != (e == "<"):
-            return learn(raw)
-        try:
-            sec, nsec, nn, fidb, amin, _amax, inc, _ti, _sc, rmin, rmax, count = st.unpack_from(raw, 0)
-        except struct.error:
-            return general(raw)
-        if nn != n:
-            return learn(raw)
-        fid = names.get(fidb)
-        if fid is None:
-            fid = frame_of(fidb)
-            if fid is None:
-                return None
-        end = off + 4 * count
-        size = len(raw)
-        if end + 4 > size:
-            return None
-        (icount,) = _CDR_U32[e].unpack_from(raw, end)
-        end += 4 + 4 * icount
-        if not end <= size <= end + 3:
-            return None
-        return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off)
-
-    return parse_ros1 if encoding == "ros1" else parse_cdr
-
-
-# --------------------------------------------------------------------------- sources
-
-
-class _Source:
-    format: str
-    store: Typestore
-    topics: dict[str, TopicInfo]
-
-    def raw_conn(
-        self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
-        """``(conn, record_ns, data)``; ``conn.topic`` is the topic (no per-message tuple)."""
-        raise NotImplementedError
-
-    def raw(
-        self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[str, int, bytes | memoryview]]:
-        for conn, t_ns, data in self.raw_conn(topics, start, stop):
-            yield conn.topic, t_ns, data
-
-    def close(self) -> None:
-        raise NotImplementedError
-
-
-class _RosbagsSource(_Source):
-    def __init__(self, path: Path, fmt: str) -> None:
-        self.path = path
-        self.format = fmt
-        ros1 = fmt == "ros1"
-        self.reader: Bag1Reader | Bag2Reader = Bag1Reader(path) if ros1 else Bag2Reader(path)
-        self.reader.open()
-        conns: list[Connection] = list(self.reader.connections)
-        self.conns: dict[str, list[Connection]] = {}
-        for c in conns:
-            self.conns.setdefault(c.topic, []).append(c)
-        own: dict[str, Any] = {}
-        for c in conns:
-            if c.msgdef.format == MessageDefinitionFormat.NONE or not c.msgdef.data:
-                continue
-            fmtname = "idl" if c.msgdef.format == MessageDefinitionFormat.IDL else "msg"
-            try:
-                own.update(_parse_msgdef(fmtname, c.msgdef.data, c.msgtype))
-            except Exception as exc:  # rosbags' parsers raise several kinds on bad text
-                raise LogError(
-                    f"{path}: message definition of {c.msgtype!r} on topic {c.topic!r} "
-                    f"cannot be parsed ({_why(exc)})"
-                ) from None
-        self.store = _compose_store(
-            own,
-            {c.msgtype for c in conns},
-            ros1_typestore() if ros1 else ros2_typestore(),
-            path,
-        )
-        self.topics = {}
-        for topic, cs in sorted(self.conns.items()):
-            msgtype = ros2_name(cs[0].msgtype)
-            info = TopicInfo(
-                topic,
-                msgtype,
-                sum(c.msgcount for c in cs),
-                msgtype in self.store.fielddefs,
-                "ros1" if ros1 else "cdr",
-            )
-            if ros1 and isinstance(self.reader, Bag1Reader):
-                # The ROS1 index gives each connection's record times without reading data.
-                idx = [self.reader.indexes[c.id] for c in cs if self.reader.indexes.get(c.id)]
-                if idx:
-                    info.first_record_ns = min(i[0].time for i in idx)
-                    info.last_record_ns = max(i[-1].time for i in idx)
-            self.topics[topic] = info
-
-    def raw_conn(
-        self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
-        conns = [c for t in topics for c in self.conns.get(t, [])]
-        if not conns:  # rosbags yields everything for an empty list
-            return iter(())
-        return self.reader.messages(connections=conns, start=start, stop=stop)
-
-    def close(self) -> None:
-        self.reader.close()
-
-
-class _McapSource(_Source):
-    def __init__(self, path: Path, profile: str) -> None:
-        self.path = path
-        self.file: IO[bytes] = path.open("rb")
-        self.reader = make_reader(self.file)
-        summary = self.reader.get_summary()
-        counts: dict[int, int] = {}
-        if summary is None:
-            # No summary section (a streamed file): one pass finds channels and counts.
-            schemas: dict[int, Any] = {}
-            channels: dict[int, Any] = {}
-            self.file.seek(0)
-            for schema, channel, _msg in NonSeekingReader(self.file).iter_messages():
-                channels[channel.id] = channel
-                if schema is not None:
-                    schemas[schema.id] = schema
-                counts[channel.id] = counts.get(channel.id, 0) + 1
-            self.file.seek(0)
-            self.reader = make_reader(self.file)
-            self.indexed = False
-        else:
-            schemas, channels = dict(summary.schemas), dict(summary.channels)
-            if summary.statistics is not None:
-                counts = dict(summary.statistics.channel_message_counts)
-            self.indexed = True
-        encodings = {c.message_encoding for c in channels.values()}
-        ros1 = profile == "ros1" or ("ros1" in encodings and "cdr" not in encodings)
-        self.format = "mcap-ros1" if ros1 else "mcap"
-        own: dict[str, Any] = {}
-        types: dict[str, str] = {}
-        for cid, ch in channels.items():
-            sch = schemas.get(ch.schema_id)
-            msgtype = ros2_name(sch.name) if sch is not None and sch.name else ""
-            types[ch.topic] = types.get(ch.topic) or msgtype
-            if sch is None or not sch.data:
-                continue
-            kind = {"ros1msg": "msg", "ros2msg": "msg", "ros2idl": "idl"}.get(sch.encoding)
-            if kind is None:
-                continue
-            try:
-                own.update(_parse_msgdef(kind, bytes(sch.data).decode(), msgtype))
-            except Exception as exc:  # rosbags' parsers raise several kinds on bad text
-                raise LogError(
-                    f"{path}: schema {sch.name!r} of channel {cid} ({ch.topic!r}) cannot be "
-                    f"parsed ({_why(exc)})"
-                ) from None
-        self.store = _compose_store(
-            own,
-            {t for t in types.values() if t},
-            ros1_typestore() if ros1 else ros2_typestore(),
-            path,
-        )
-        self.topics = {}
-        for topic in sorted(types):
-            chans = [c for c in channels.values() if c.topic == topic]
-            enc = chans[0].message_encoding
-            msgtype = types[topic]
-            decodable = enc in {"ros1", "cdr"} and msgtype in self.store.fielddefs
-            self.topics[topic] = TopicInfo(
-                topic,
-                msgtype,
-                sum(counts.get(c.id, 0) for c in chans) if counts or not self.indexed else None,
-                decodable,
-                enc,
-            )
-
-    def iter_native(
-        self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[Any, Any, Any]]:
-        """The mcap library's own ``(schema, channel, message)`` stream."""
-        if not topics:
-            return iter(())
-        return self.reader.iter_messages(
-            topics=list(topics), starting_at=start, ending_before=stop, log_time_order=True
-        )
-
-    def raw_conn(
-        self, topics: Collection[str], start: int | None, stop: int | None
-    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
-        for _schema, channel, message in self.iter_native(topics, start, stop):
-            yield channel, message.log_time, message.data
-
-    def close(self) -> None:
-        self.file.close()
-
-
-# --------------------------------------------------------------------------- the reader
-
-
-def _detect(path: Path) -> tuple[str, str]:
-    """(kind, detail): kind in ros1, ros2-dir, db3, mcap; detail = storage id or profile."""
-    if not path.exists():
-        raise LogError(f"log {str(path)!r} does not exist")
-    if path.is_dir():
-        meta = path / "metadata.yaml"
-        if not meta.is_file():
-            data = sorted(p.name for p in path.iterdir() if p.suffix in {".db3", ".mcap"})
-            hint = f" (data files {data}: run 'ros2 bag reindex')" if data else ""
-            raise LogError(f"{str(path)!r} is a folder without metadata.yaml, not a rosbag2 bag{hint}")
-        try:
-            info = yaml.safe_load(meta.read_text(encoding="utf-8"))
-            storage = str(info["rosbag2_bagfile_information"]["storage_identifier"])
-        except Exception as exc:  # any YAML or layout problem is a bad metadata file
-            raise LogError(f"{str(meta)!r}: unreadable rosbag2 metadata ({_why(exc)})") from None
-        return "ros2-dir", storage
-    with path.open("rb") as f:
-        head = f.read(16)
-    if head.startswith(ROS1_MAGIC):
-        return "ros1", ""
-    if head.startswith(b"#ROSBAG V"):
-        version = head[9:12].decode("ascii", "replace")
-        raise LogError(f"{str(path)!r}: ROS1 bag version {version} not supported; expected 2.0")
-    if head.startswith(MCAP_MAGIC):
-        try:
-            with path.open("rb") as f:
-                f.seek(len(MCAP_MAGIC))
-                # Header record: opcode 0x01, u64 length, then profile string (u32 length).
-                opcode, _length, n = struct.unpack("<BQI", f.read(13))
-                profile = f.read(n).decode("utf-8", "replace") if opcode == 1 else ""
-        except struct.error:
-            raise LogError(f"{str(path)!r}: truncated MCAP file (no header record)") from None
-        return "mcap", profile
-    if head.startswith(SQLITE_MAGIC):
-        if path.suffix != ".db3":
-            raise LogError(f"{str(path)!r}: SQLite file is read as a rosbag2 storage only as .db3")
-        return "db3", ""
-    raise LogError(
-        f"{str(path)!r} is not a ROS log: expected a ROS1 .bag, an .mcap file, a rosbag2 "
-        f"folder or a .db3 (first bytes {head[:8]!r})"
-    )
-
 
 def open_log(
     path: Path | str,
@@ -590,32 +67,7 @@ def open_log(
 ) -> LogReader:
     """Open a log; ``topics`` chooses topics for roles (``{"scan": "/front/scan"}``)."""
     path = Path(path)
-    kind, detail = _detect(path)
-    if kind == "ros2-dir":
-        fmt = {"sqlite3": "ros2-sqlite3", "mcap": "ros2-mcap"}.get(detail)
-        if fmt is None:
-            raise LogError(
-                f"{str(path)!r}: rosbag2 storage {detail!r} not supported; expected sqlite3 or mcap"
-            )
-    elif kind == "db3":
-        fmt = "ros2-sqlite3"
-    elif kind == "mcap":
-        fmt = "mcap" if detail == "ros2" and path.suffix == ".mcap" else "mcap-ros1"
-    else:
-        fmt = "ros1"
-    source: _Source
-    try:
-        source = _McapSource(path, detail) if kind == "mcap" and fmt == "mcap-ros1" else _RosbagsSource(path, fmt)
-    except LogError:
-        raise
-    except Exception as exc:
-        # rosbags, mcap, sqlite and the decompressors each raise their own kinds on a
-        # damaged file; all of them mean the same thing to the user.
-        raise LogError(
-            f"{str(path)!r}: cannot read {fmt} log, truncated or corrupted? "
-            f"({_why(exc)}; "
-            f"try '{_REPAIR[fmt]}')"
-        ) from None
+    source = open_source(path)
     try:
         return LogReader(path, source, topics or {}, mismatch_threshold_ns)
     except BaseException:
@@ -647,7 +99,7 @@ class LogReader:
     """An open log. Use :func:`open_log`; close it (or use ``with``)."""
 
     def __init__(
-        self, path: Path, source: _Source, chosen: dict[str, str], mismatch_threshold_ns: int
+        self, path: Path, source: Source, chosen: dict[str, str], mismatch_threshold_ns: int
     ) -> None:
         self.path = path
         self._src = source
@@ -721,7 +173,7 @@ class LogReader:
                 raise LogError(f"topic {topic!r} not in {str(self.path)!r}; available: {sorted(self.topics)}")
             self._require_definition(topic)
             info = self.topics[topic]
-            dec = _make_decoder(
+            dec = make_decoder(
                 self._src.store,
                 info.msgtype,
                 info.encoding,
@@ -751,7 +203,7 @@ class LogReader:
         # A damaged chunk or page shows up only when it is read.
         return LogError(
             f"{str(self.path)!r}: cannot read {self.format} log, truncated or corrupted? "
-            f"({_why(exc)}; try '{_REPAIR.get(self.format, 'a repair tool')}')"
+            f"({why(exc)}; try '{REPAIR.get(self.format, 'a repair tool')}')"
         )
 
     def messages(
@@ -840,9 +292,9 @@ class LogReader:
         fast: dict[str, ScanParser] = {}
         for topic, rs in by_topic.items():
             enc = self.topics[topic].encoding
-            if rs == ["scan"] and _standard_scan(self._src.store, enc):
+            if rs == ["scan"] and standard_scan(self._src.store, enc):
                 self._require_definition(topic)
-                fast[topic] = _scan_parser(enc)
+                fast[topic] = scan_parser(enc)
         # PERF: a fast-parsed topic gets its decoder only if one of its messages needs it
         # (compiling rosbags' deserializer costs milliseconds per log); the standard layout
         # it has was checked above, so building it later cannot fail.
@@ -864,12 +316,8 @@ class LogReader:
         }
         # PERF: the mcap library's (schema, channel, message) tuples are unpacked here rather
         # than through one more generator layer.
-        mcap_items = isinstance(self._src, _McapSource)
-        it = (
-            self._src.iter_native(list(by_topic), rec_start, rec_stop)
-            if isinstance(self._src, _McapSource)
-            else self._src.raw_conn(list(by_topic), rec_start, rec_stop)
-        )
+        mcap_items = self._src.mcap_items
+        it = self._src.items(list(by_topic), rec_start, rec_stop)
         while True:
             try:
                 a, b, c = next(it)
@@ -986,7 +434,7 @@ class LogReader:
         """
         names = [t for t, i in self.topics.items() if i.has_definition] if topics is None else list(topics)
         store = self._src.store
-        headered = {t: _header_first(store, self.topics[t].msgtype) for t in names}
+        headered = {t: header_first(store, self.topics[t].msgtype) for t in names}
         tf_types = ROLE_TYPES["tf"]
         frames: dict[str, set[str]] = {t: set() for t in names}
         counts = dict.fromkeys(names, 0)
@@ -1004,7 +452,7 @@ class LogReader:
             stamp = t_rec
             if headered[topic]:
                 try:
-                    stamp, fid = _peek_header(raw, info.encoding)
+                    stamp, fid = peek_header(raw, info.encoding)
                 except (struct.error, IndexError):
                     raise LogError(
                         f"{str(self.path)!r} topic {topic!r}: corrupt message at record time "

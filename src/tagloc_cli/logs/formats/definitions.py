@@ -1,0 +1,108 @@
+"""A log's typestore and its decoders: message definitions parsed, completed, compiled.
+
+The typestore is built per log: the log's own definitions, completed with the default
+typestore (ROS1 noetic + tf2_msgs, or ROS2 humble) for types the log does not define. So a
+log without definitions, or with some missing, still reads. Messages are deserialized with
+the typestore's compiled functions directly (the same functions rosbags' AnyReader calls).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from rosbags.interfaces import Nodetype
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+from tagloc_cli.errors import LogError
+from tagloc_cli.logs.formats.base import why
+
+
+def _closure(fielddefs: dict[str, Any], names: Iterable[str]) -> dict[str, Any]:
+    """``names`` and every type they contain, from ``fielddefs``."""
+    out: dict[str, Any] = {}
+    stack = list(names)
+    while stack:
+        name = stack.pop()
+        if name in out or name not in fielddefs:
+            continue
+        out[name] = fielddefs[name]
+        for _fname, (node, desc) in fielddefs[name][1]:
+            if node == Nodetype.NAME:
+                stack.append(desc)
+            elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
+                stack.append(desc[0][1])
+    return out
+
+
+def compose_store(own: dict[str, Any], needed: Iterable[str], default: Typestore, path: Path) -> Typestore:
+    typs = dict(own)
+    missing = [n for n in needed if n not in typs]
+    if missing:
+        for name, fd in _closure(dict(default.fielddefs), missing).items():
+            typs.setdefault(name, fd)
+    store = get_typestore(Stores.EMPTY)
+    try:
+        store.register(typs)
+    except Exception as exc:  # conflicting or malformed definitions
+        raise LogError(f"{str(path)!r}: message definitions cannot be used ({why(exc)})") from None
+    return store
+
+
+def parse_msgdef(fmt: str, data: str, msgtype: str) -> dict[str, Any]:
+    if fmt == "idl":
+        sep = "=" * 80 + "\n"
+        typs: dict[str, Any] = {}
+        if data.startswith(f"{sep}IDL: "):
+            for part in data.split(sep)[1:]:
+                _hdr, idl = part.split("\n", 1)
+                typs.update(get_types_from_idl(idl))
+        else:
+            typs.update(get_types_from_idl(data))
+        return typs
+    return dict(get_types_from_msg(data, msgtype))
+
+
+Decoder = Callable[[bytes | memoryview], Any]
+
+
+def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> Decoder:
+    try:
+        msgdef = store.get_msgdef(msgtype)
+    except Exception as exc:  # a definition naming a type that is defined nowhere
+        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+    cls = msgdef.cls
+    errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
+    if encoding == "ros1":
+        func = msgdef.deserialize_ros1
+
+        def decode_ros1(raw: bytes | memoryview) -> Any:
+            try:
+                msg, pos = func(raw, 0, cls, store)
+            except errors as exc:
+                raise LogError(f"{where}: corrupt message ({why(exc)})") from None
+            if pos != len(raw):
+                raise LogError(f"{where}: corrupt message (size {len(raw)}, decoded {pos})")
+            return msg
+
+        return decode_ros1
+
+    le, be = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be
+
+    def decode_cdr(raw: bytes | memoryview) -> Any:
+        if len(raw) < 4 or raw[0] != 0 or raw[1] > 1:
+            raise LogError(f"{where}: corrupt message (bad CDR encapsulation header)")
+        try:
+            msg, pos = (le if raw[1] else be)(memoryview(raw)[4:], 0, cls, store)
+        except errors as exc:
+            raise LogError(f"{where}: corrupt message ({why(exc)})") from None
+        if pos + 4 + 3 < len(raw):
+            raise LogError(f"{where}: corrupt message (size {len(raw)}, decoded {pos + 4})")
+        return msg
+
+    return decode_cdr
+
