@@ -40,7 +40,10 @@ def test_two_runs_table_and_report(setup):
     assert "report written to" in res.stderr
     doc = json.loads((root / "rep" / "metrics.json").read_text())
     assert [r["technique"] for r in doc["comparison"]] == ["AMCL", "Proposed"]
-    assert doc["settings"]["max_gap_s"] == 0.1
+    # The default matching gap comes from the ground truth's rate; each run records the value used.
+    assert doc["settings"]["max_gap_s"] == "auto"
+    gaps = [r["association"]["max_gap_s"] for r in doc["runs"]]
+    assert all(g >= 0.1 for g in gaps) and len(set(gaps)) == 1
 
 
 def test_options_reach_the_library(setup):

@@ -97,3 +97,33 @@ def test_no_overlap_names_both_ranges_and_option():
     assert "1.000..2.000 s" in msg and "100.000..100.100 s" in msg
     assert "--max-gap 0.1 s" in msg and "est.tum" in msg and "gt.tum" in msg
     assert "\n" not in msg
+
+
+def test_auto_gap_follows_the_ground_truths_rate():
+    from tagloc_cli.evaluation.association import auto_max_gap_s
+
+    # 8 Hz (0.125 s apart, as a real reflector localization): 1.5 periods.
+    gt8 = traj(np.arange(0, 5, 0.125), np.zeros((40, 3)), "gt8")
+    assert auto_max_gap_s(gt8) == pytest.approx(0.1875)
+    # Sparse, irregular (a SLAM-corrected ground truth, one pose per corrected scan): the median.
+    sparse = traj([0.0, 0.3, 0.9, 1.4, 3.4, 3.8], np.zeros((6, 3)), "sparse")
+    assert auto_max_gap_s(sparse) == pytest.approx(1.5 * 0.5)  # periods 0.3 0.4 0.5 0.6 2.0
+    # Dense motion capture keeps the 0.1 s floor; equal stamps do not count as periods.
+    mocap = traj([0.0, 0.01, 0.01, 0.02, 0.03], np.zeros((5, 3)), "mocap")
+    assert auto_max_gap_s(mocap) == pytest.approx(0.1)
+    assert auto_max_gap_s(traj([1.0], np.zeros((1, 3)), "one")) == pytest.approx(0.1)
+
+
+def test_evaluate_matches_an_8hz_ground_truth_by_default():
+    from tagloc_cli.evaluation.api import evaluate_trajectory
+
+    gt = traj(np.arange(0, 5, 0.125), np.c_[np.arange(40) * 0.1, np.zeros((40, 2))], "gt8")
+    stamps = np.arange(0.06, 4.8, 0.1)  # never on a ground-truth stamp
+    est = traj(stamps, np.c_[stamps * 0.8 + 0.01, np.zeros((len(stamps), 2))], "est")
+    # A fixed 0.1 s gap is shorter than the ground truth's period: nothing matches.
+    with pytest.raises(EvaluationError, match="could be matched"):
+        evaluate_trajectory(gt, est, max_gap_s=0.1)
+    ev = evaluate_trajectory(gt, est)
+    assert ev.association.n_matched == len(stamps)
+    assert ev.max_gap_s == pytest.approx(0.1875)
+    np.testing.assert_allclose(ev.position_error_m, 0.01, atol=1e-9)

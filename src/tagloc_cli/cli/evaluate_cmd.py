@@ -55,12 +55,13 @@ def evaluate(
         str, typer.Option("--align", help="Alignment before measuring: none, origin or se2.")
     ] = "none",
     max_gap_s: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--max-gap",
-            help="Largest ground-truth gap (s) an estimate may be interpolated across.",
+            help="Largest ground-truth gap (s) an estimate may be interpolated across "
+            "(default: 1.5x the ground truth's median period, at least 0.1 s).",
         ),
-    ] = 0.1,
+    ] = None,
     delta_m: Annotated[
         float, typer.Option("--delta", help="Travelled distance (m) of the relative pose error.")
     ] = 1.0,

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError, TaglocError
 from tagloc_cli.evaluation.alignment import ALIGN_MODES, alignment_transform, apply_transform
-from tagloc_cli.evaluation.association import Association, associate, interpolate_poses
+from tagloc_cli.evaluation.association import Association, associate, auto_max_gap_s, interpolate_poses
 from tagloc_cli.evaluation.metrics import (
     TrajectoryMetrics,
     compute_metrics,
@@ -74,6 +74,7 @@ class TrajectoryEvaluation:
     segments: list[str]  # (M,) segment label per matched estimate ("" when none)
     metrics: TrajectoryMetrics
     start_ns: int  # stamp of the first estimate (matched or not): time zero of the run
+    max_gap_s: float = 0.1  # the largest ground-truth gap interpolated across (given, or automatic)
 
     @property
     def stamps_ns(self) -> I64:
@@ -138,6 +139,7 @@ class RunEvaluation:
                 "n_estimates": a.n_estimates, "n_matched": a.n_matched,
                 "n_before_ground_truth": a.n_before, "n_after_ground_truth": a.n_after,
                 "n_in_ground_truth_gaps": a.n_in_gaps,
+                "max_gap_s": ev.max_gap_s,
             },
             "metrics": self.metrics.to_dict(),
             "map": self.map_path,
@@ -194,18 +196,22 @@ def evaluate_trajectory(
     estimate: Trajectory,
     *,
     align: str = "none",
-    max_gap_s: float = 0.1,
+    max_gap_s: float | None = None,
     delta_m: float = 1.0,
     converge_threshold_m: float = 0.3,
     converge_hold_s: float = 2.0,
     lost_threshold_m: float = 1.0,
     segments: Sequence[str] | None = None,
 ) -> TrajectoryEvaluation:
-    """Associate, align and measure one estimate (``segments``: one label per estimate)."""
+    """Associate, align and measure one estimate (``segments``: one label per estimate).
+
+    ``max_gap_s`` None: from the ground truth's own rate (:func:`auto_max_gap_s`)."""
     _check_settings(align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
                     lost_threshold_m)
     if len(estimate) == 0:
         raise EvaluationError(f"estimate {estimate.source!r} has no poses")
+    if max_gap_s is None:
+        max_gap_s = auto_max_gap_s(ground_truth)
     assoc = associate(ground_truth, estimate, max_gap_ns=round(max_gap_s * NS_PER_S))
     idx = assoc.est_index
     raw = estimate.poses[idx]
@@ -243,11 +249,12 @@ def evaluate_trajectory(
         segments=segs,
         metrics=metrics,
         start_ns=int(estimate.stamps_ns[0]),
+        max_gap_s=float(max_gap_s),
     )
 
 
 def _check_settings(
-    align: str, max_gap_s: float, delta_m: float, converge_threshold_m: float,
+    align: str, max_gap_s: float | None, delta_m: float, converge_threshold_m: float,
     converge_hold_s: float, lost_threshold_m: float,
 ) -> None:
     if align not in ALIGN_MODES:
@@ -258,6 +265,8 @@ def _check_settings(
         ("--converge-hold", converge_hold_s, True), ("--lost-threshold", lost_threshold_m, False),
     ]
     for name, value, zero_ok in checks:
+        if value is None:  # --max-gap: automatic
+            continue
         ok = math.isfinite(value) and (value >= 0 if zero_ok else value > 0)
         if not ok:
             want = ">= 0" if zero_ok else "> 0"
@@ -440,7 +449,7 @@ def evaluate_runs(
     run_dirs: Sequence[str | Path],
     ground_truth: str | Path | Trajectory | None = None,
     align: str = "none",
-    max_gap_s: float = 0.1,
+    max_gap_s: float | None = None,
     delta_m: float = 1.0,
     converge_threshold_m: float = 0.3,
     converge_hold_s: float = 2.0,
@@ -452,7 +461,8 @@ def evaluate_runs(
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
-    log's by 0.2 s needs -0.2."""
+    log's by 0.2 s needs -0.2. ``max_gap_s`` None (the default) takes each ground truth's own
+    rate (:func:`~tagloc_cli.evaluation.association.auto_max_gap_s`)."""
     if not run_dirs:
         raise EvaluationError("no run folders given")
     _check_settings(align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
@@ -512,11 +522,12 @@ def evaluate_runs(
             name = f"{run.name}-{n}"
             n += 1
         names.add(name)
-        runs.append(_run_evaluation(run, name, gt, gt_desc, ev, max_gap_s))
+        runs.append(_run_evaluation(run, name, gt, gt_desc, ev))
     if progress is not None:
         progress("evaluate", total, total)
     settings = {
-        "ground_truth": source.describe(), "align": align, "max_gap_s": max_gap_s,
+        "ground_truth": source.describe(), "align": align,
+        "max_gap_s": "auto" if max_gap_s is None else max_gap_s,
         "delta_m": delta_m, "converge_threshold_m": converge_threshold_m,
         "converge_hold_s": converge_hold_s, "lost_threshold_m": lost_threshold_m,
         "time_offset_s": time_offset_s,
@@ -527,8 +538,8 @@ def evaluate_runs(
 
 def _run_evaluation(
     run: RunData, name: str, gt: Trajectory, gt_desc: str, ev: TrajectoryEvaluation,
-    max_gap_s: float,
 ) -> RunEvaluation:
+    max_gap_s = ev.max_gap_s
     rj = run.run_json or {}
     warnings = list(run.warnings)
     a = ev.association

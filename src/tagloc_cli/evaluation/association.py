@@ -62,6 +62,31 @@ def _fmt_range(traj: Trajectory) -> str:
     return f"{a:.3f}..{b:.3f} s"
 
 
+#: The matching gap never goes below this (s): interpolating a ground truth across 0.1 s at robot
+#: speeds costs well under a centimetre, and a dense motion-capture stream keeps the tolerance
+#: it always had.
+MIN_AUTO_MAX_GAP_S = 0.1
+#: The automatic matching gap is this many times the ground truth's median sample period.
+AUTO_GAP_PERIODS = 1.5
+
+
+def auto_max_gap_s(ground_truth: Trajectory) -> float:
+    """The largest ground-truth gap an estimate may be interpolated across, from the ground
+    truth's own rate: 1.5x its median sample period, at least 0.1 s.
+
+    A fixed 0.1 s matches nothing in an 8 Hz ground truth (0.125 s apart) and only a handful of
+    estimates in a sparse SLAM-corrected one (0.3-2 s apart); 1.5 periods bridges one regular
+    sample spacing and refuses real holes (a dropout of two samples or more)."""
+    g = ground_truth.stamps_ns
+    if g.shape[0] < 2:
+        return MIN_AUTO_MAX_GAP_S
+    periods = np.diff(g)
+    periods = periods[periods > 0]
+    if periods.size == 0:
+        return MIN_AUTO_MAX_GAP_S
+    return max(MIN_AUTO_MAX_GAP_S, AUTO_GAP_PERIODS * float(np.median(periods)) / NS_PER_S)
+
+
 def associate(
     ground_truth: Trajectory, estimate: Trajectory, *, max_gap_ns: int,
     require_match: bool = True,

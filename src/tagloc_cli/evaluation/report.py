@@ -138,12 +138,20 @@ def _run_facts(run: RunEvaluation) -> list[tuple[str, str]]:
         ("technique", f"{run.technique} (mode {run.mode or 'unknown'})"),
         ("laser range", run.laser_range_label()),
         ("ground truth", run.ground_truth),
-        ("matched estimates", f"{m.n_matched} of {m.n_estimates}"),
+        ("matched estimates", f"{m.n_matched} of {m.n_estimates} (ground-truth gaps up to "
+                              f"{ev.max_gap_s:.3g} s interpolated)"),
         ("duration", f"{m.duration_s:.2f} s"),
         ("alignment", f"{ev.align} (x {t[0]:.4f} m, y {t[1]:.4f} m, yaw {t[2]:.5f} rad)"),
         (f"time to converge (< {m.converge_threshold_m:g} m for {m.converge_hold_s:g} s)", conv),
         (f"time lost (> {m.lost_threshold_m:g} m)", f"{100.0 * _nz(m.lost_fraction):.1f} %"),
     ]
+
+
+def gap_setting(value: Any) -> str:
+    """The --max-gap setting in words: a number of seconds, or the automatic rule."""
+    if isinstance(value, int | float):
+        return f"{value:g} s"
+    return "from each ground truth's rate (1.5 x its median period, at least 0.1 s)"
 
 
 def _nz(v: float) -> float:
@@ -171,7 +179,7 @@ def report_markdown(result: EvaluationResult, figures: dict[str, list[str]]) -> 
     lines = ["# tagloc evaluation", ""]
     lines.append(
         f"Ground truth: {s['ground_truth']}; alignment: {s['align']}; largest ground-truth gap "
-        f"{s['max_gap_s']:g} s; RPE over {s['delta_m']:g} m."
+        f"{gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m."
     )
     lines.append("")
     lines.append("## Comparison")
@@ -224,7 +232,7 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
         "<h1>tagloc evaluation</h1>",
         "<p>" + html.escape(
             f"Ground truth: {s['ground_truth']}; alignment: {s['align']}; largest ground-truth "
-            f"gap {s['max_gap_s']:g} s; RPE over {s['delta_m']:g} m."
+            f"gap {gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m."
         ) + "</p>",
         "<h2>Comparison</h2>",
     ]
