@@ -197,3 +197,48 @@ def test_inspect_finds_odometry_on_tf(tmp_path: Path) -> None:
     assert res.odometry_from_tf == "TF odom -> base_link"
     code, out, _err = _run(path)
     assert code == 0 and "odometry from TF odom -> base_link" in out
+
+
+def _jarvis_like(path: Path, *, inverted_localizer: bool = False) -> Path:
+    """As the real lab robot's log: no Odometry topic, odom with two dynamic children in TF
+    (the base, and a map-contours frame another node publishes), the laser mounted on /tf, and
+    the robot's own localization as TF map -> odom (or odom -> map, inverted)."""
+    s = typestore_for("ros1")
+    with LogWriter(path, "ros1") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i in range(4):
+            t = T0 + i * 50_000_000
+            loc = ("odom", "map") if inverted_localizer else ("map", "odom")
+            w.write("/tf", t, build.tf_message(s, [
+                (t, "odom", "base_footprint", (0.01 * i, 0, 0), (0, 0, 0, 1)),
+                (t, "base_footprint", "laser", (0.1, 0, 0.2), (0, 0, 0, 1)),
+                (t, "odom", "map_contours", (0, 0, 0), (0, 0, 0, 1)),
+                (t, *loc, (14.5, 1.0, 0), (0, 0, 0, 1)),
+            ]))
+            w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 0.1, np.ones(10), 0.1, 5.0))
+    return path
+
+
+def test_inspect_several_odom_children_names_them_and_the_base(tmp_path: Path) -> None:
+    path = _jarvis_like(tmp_path / "jarvis.bag")
+    res = inspect_log(path)
+    assert not res.replay_ok
+    (line,) = [p for p in res.replay_problems if "odom" in p]
+    assert "['base_footprint', 'map_contours']" in line
+    assert "--base-frame base_footprint" in line and "'laser' hangs below 'base_footprint'" in line
+    # The robot's own localization is reported, not used.
+    assert res.localizer_tf == ["TF map -> odom (4 samples)"]
+    ok = inspect_log(path, base_frame="base_footprint")
+    assert ok.replay_ok, ok.replay_problems
+    assert ok.odometry_from_tf == "TF odom -> base_footprint"
+    code, out, _err = _run(path, "--base-frame", "base_footprint")
+    assert code == 0 and "replay: ok" in out and "another localizer's output" in out
+    wrong = inspect_log(path, base_frame="base_link")
+    assert any("--base-frame 'base_link'" in p for p in wrong.replay_problems)
+
+
+def test_inspect_reports_an_inverted_localizer_edge(tmp_path: Path) -> None:
+    res = inspect_log(_jarvis_like(tmp_path / "circ.bag", inverted_localizer=True), base_frame="base_footprint")
+    assert res.replay_ok, res.replay_problems
+    assert res.localizer_tf == ["TF odom -> map (4 samples) (inverted: map below odom)"]

@@ -53,6 +53,14 @@ def inspect(
             help="Ground-truth topic: Odometry, PoseStamped or PoseWithCovarianceStamped.",
         ),
     ] = None,
+    odom_frame: Annotated[
+        str, typer.Option("--odom-frame", help="Odometry frame, for odometry from TF (as replay).")
+    ] = "odom",
+    base_frame: Annotated[
+        str | None,
+        typer.Option("--base-frame", help="Robot base frame, for odometry from TF when the odometry frame "
+                     "has several dynamic children (as replay)."),
+    ] = None,
 ) -> None:
     with user_errors():
         from tagloc_cli.logs.inspect import inspect_log
@@ -68,7 +76,7 @@ def inspect(
             )
             if topic
         }
-        res = inspect_log(log, chosen)
+        res = inspect_log(log, chosen, odom_frame=odom_frame, base_frame=base_frame)
     for w in res.warnings:
         print_warning(w)
     if json_out:
@@ -147,5 +155,8 @@ def inspect(
     verdict("replay", res.replay_ok, res.replay_problems)
     if res.odometry_from_tf:
         con.print(f"  - no odom topic: odometry from {res.odometry_from_tf}", highlight=False, markup=False)
+    for edge in res.localizer_tf:
+        con.print(f"  - {edge}: another localizer's output (what the robot believed); replay ignores it and "
+                  "estimates map -> odom itself", highlight=False, markup=False)
     verdict("tag fusion", res.fusion_ok, res.fusion_problems)
     verdict("evaluation", res.evaluation_ok, res.evaluation_problems)

@@ -17,7 +17,7 @@ from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLE_OPTIONS
-from tagloc_cli.logs.tf_odometry import find_tf_odometry
+from tagloc_cli.logs.tf_odometry import dynamic_children, find_tf_odometry
 
 __all__ = ["InspectResult", "inspect_log"]
 
@@ -55,6 +55,9 @@ class InspectResult:
     evaluation_problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     odometry_from_tf: str = ""  # set when there is no odom topic and replay would read TF instead
+    # Another localizer's output recorded in the log (a TF edge between the map and odom frames):
+    # what the robot believed while driving; replay ignores it and estimates map -> odom itself.
+    localizer_tf: list[str] = field(default_factory=list)
 
     @property
     def replay_ok(self) -> bool:
@@ -159,13 +162,18 @@ def _info_summary(reader: LogReader, topic: str) -> dict[str, Any] | None:
     }
 
 
-def inspect_log(path: Path | str, topics: dict[str, str] | None = None) -> InspectResult:
-    """Summarize ``path`` for localization (see the module docstring)."""
+def inspect_log(path: Path | str, topics: dict[str, str] | None = None, *, odom_frame: str = "odom",
+                base_frame: str | None = None, map_frame: str = "map") -> InspectResult:
+    """Summarize ``path`` for localization (see the module docstring).
+
+    ``odom_frame`` / ``base_frame`` are replay's ``--odom-frame`` / ``--base-frame``: where odometry
+    is read from TF when the log has no Odometry topic."""
     with open_log(path, topics=topics) as reader:
-        return _inspect(reader)
+        return _inspect(reader, odom_frame, base_frame, map_frame)
 
 
-def _inspect(reader: LogReader) -> InspectResult:
+def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None = None,
+             map_frame: str = "map") -> InspectResult:
     infos = reader.scan_topics()
     role_of = {t: r for r, t in reader.roles.items()}
     rows = []
@@ -221,7 +229,8 @@ def _inspect(reader: LogReader) -> InspectResult:
         camera=camera,
         camera_info=cinfo,
     )
-    _verdict(res, reader)
+    _verdict(res, reader, odom_frame, base_frame)
+    res.localizer_tf = _localizer_edges(edges, odom_frame, map_frame)
     res.warnings = list(reader.stats.warnings)
     for kind, what in (
         (
@@ -240,7 +249,19 @@ def _inspect(reader: LogReader) -> InspectResult:
     return res
 
 
-def _verdict(res: InspectResult, reader: LogReader) -> None:
+def _localizer_edges(edges: list[dict[str, Any]], odom_frame: str, map_frame: str) -> list[str]:
+    """TF edges between the map and odom frames, in either direction: another localizer's output."""
+    found = []
+    for e in edges:
+        if {e["parent"], e["child"]} == {odom_frame, map_frame}:
+            kind = "static" if e["static"] else f"{e['samples']} samples"
+            inverted = " (inverted: map below odom)" if e["parent"] == odom_frame else ""
+            found.append(f"TF {e['parent']} -> {e['child']} ({kind}){inverted}")
+    return found
+
+
+def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
+             base_frame: str | None = None) -> None:
     roles = res.roles
     for role, cands in sorted(res.ambiguous.items()):
         option = ROLE_OPTIONS.get(role, "an explicit topic choice")
@@ -258,10 +279,11 @@ def _verdict(res: InspectResult, reader: LogReader) -> None:
     tf = reader.tf_buffer()
     odom_child = _odom_child(reader)
     if "odom" not in roles and "odom" not in res.ambiguous:
-        tf_odom = find_tf_odometry(tf)  # what replay falls back to, as nav2's AMCL reads TF
+        # What replay falls back to, as nav2's AMCL reads TF.
+        tf_odom = find_tf_odometry(tf, odom_frame, base_frame)
         if tf_odom is None:
-            res.replay_problems.append("no odometry (nav_msgs/Odometry, nor a dynamic TF from 'odom' to one "
-                                       "base frame): replay impossible")
+            res.replay_problems.append(_no_tf_odometry(tf, odom_frame, base_frame,
+                                                       None if res.scan is None else res.scan["frame_id"]))
         else:
             res.odometry_from_tf = tf_odom.describe()
             odom_child = tf_odom.base_frame
@@ -295,6 +317,23 @@ def _verdict(res: InspectResult, reader: LogReader) -> None:
                 )
     if "ground_truth" not in roles and "ground_truth" not in res.ambiguous:
         res.evaluation_problems.append("no ground truth: evaluation needs a TUM file or topic")
+
+
+def _no_tf_odometry(tf: Any, odom_frame: str, base_frame: str | None, laser_frame: str | None) -> str:
+    """Why there is no TF odometry, and what to pass when there is a choice."""
+    children = dynamic_children(tf, odom_frame)
+    if base_frame is not None:
+        return (f"no odometry: no dynamic TF from {odom_frame!r} to --base-frame {base_frame!r} (nor to a frame "
+                f"with a static chain to it); dynamic children of {odom_frame!r}: {children}")
+    if len(children) > 1:
+        # The base is the child the sensors hang below; name it when the laser says which.
+        below = [c for c in children if laser_frame and tf.is_ancestor(c, laser_frame)]
+        hint = f" (the laser {laser_frame!r} hangs below {below[0]!r})" if len(below) == 1 else ""
+        pick = below[0] if len(below) == 1 else children[0]
+        return (f"no odometry topic, and {odom_frame!r} has several dynamic children in TF {children}: "
+                f"choose the robot's base with --base-frame, e.g. --base-frame {pick}{hint}")
+    return (f"no odometry (nav_msgs/Odometry, nor a dynamic TF from {odom_frame!r} to one base frame): "
+            "replay impossible")
 
 
 def _odom_child(reader: LogReader) -> str:

@@ -170,6 +170,11 @@ class TfBuffer:
             return False
         return bool(set(self._chain(target)) & set(self._chain(source)))
 
+    def is_ancestor(self, ancestor: str, frame: str) -> bool:
+        """True when ``frame`` hangs below ``ancestor`` in the tree (or is it)."""
+        ancestor, frame = ancestor.lstrip("/"), frame.lstrip("/")
+        return ancestor in self._chain(frame)
+
     def _path(self, target: str, source: str) -> tuple[list[str], list[str], str] | None:
         """Chains up from source and target to their lowest common ancestor (None: no path)."""
         up_s = self._chain(source)
