@@ -116,3 +116,16 @@ def make_run(
 def tum_line(stamp_ns: int, x: float, y: float, yaw: float) -> str:
     q = geometry.quat_from_yaw(yaw)
     return f"{format_stamp_s(stamp_ns)} {x} {y} 0 {q[0]} {q[1]} {q[2]} {q[3]}"
+
+
+def test_laser_range_label_from_the_readings_seen():
+    from tagloc_cli.evaluation.api import laser_range_label
+
+    assert laser_range_label(5.0) == "Low (5 m)"
+    assert laser_range_label(20.0, 19.7) == "High (20 m)"  # readings reach the rated range
+    assert laser_range_label(5.0, 4.99) == "Low (5 m)"
+    # A 360-degree scanner rated 250 m whose readings stop at 19.3 m indoors.
+    assert laser_range_label(250.0, 19.3) == "High (20 m seen, 250 m rated)"
+    assert laser_range_label(30.0, 5.2) == "Low (6 m seen, 30 m rated)"
+    assert laser_range_label(None, 3.0) == "unknown"
+    assert laser_range_label(20.0, float("nan")) == "High (20 m)"

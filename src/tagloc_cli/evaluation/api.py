@@ -96,13 +96,14 @@ class RunEvaluation:
     map_path: str | None = None
     tags_path: str | None = None
     warnings: list[str] = field(default_factory=list)
+    laser_max_reading_m: float | None = None  # the longest valid reading the run's scans gave
 
     @property
     def metrics(self) -> TrajectoryMetrics:
         return self.evaluation.metrics
 
     def laser_range_label(self) -> str:
-        return laser_range_label(self.laser_range_m)
+        return laser_range_label(self.laser_range_m, self.laser_max_reading_m)
 
     def comparison_row(self) -> dict[str, Any]:
         m = self.metrics
@@ -129,6 +130,7 @@ class RunEvaluation:
             "mode": self.mode,
             "technique": self.technique,
             "laser_range_m": self.laser_range_m,
+            "laser_max_reading_m": self.laser_max_reading_m,
             "laser_range": self.laser_range_label(),
             "ground_truth": self.ground_truth,
             "alignment": {
@@ -181,9 +183,21 @@ def technique_label(mode: str | None, tag_update: str | None = None) -> str:
     return mode or "unknown"
 
 
-def laser_range_label(range_m: float | None) -> str:
+#: Readings reaching this share of range_max count as reaching it (a 5 m laser in a corridor
+#: returns 4.99 m at most, not 5).
+_RANGE_REACHED = 0.8
+
+
+def laser_range_label(range_m: float | None, max_reading_m: float | None = None) -> str:
+    """"Low (5 m)" / "High (20 m)", by the laser's range_max, or by the longest reading actually
+    seen when that stops well short of it (a scanner rated 250 m whose readings end at 20 m
+    indoors is labelled "High (20 m seen, 250 m rated)")."""
     if range_m is None or not math.isfinite(range_m):
         return "unknown"
+    if max_reading_m is not None and math.isfinite(max_reading_m) and 0 < max_reading_m < _RANGE_REACHED * range_m:
+        seen = math.ceil(max_reading_m)
+        kind = "Low" if seen <= LOW_RANGE_MAX_M else "High"
+        return f"{kind} ({seen:g} m seen, {range_m:g} m rated)"
     kind = "Low" if range_m <= LOW_RANGE_MAX_M else "High"
     return f"{kind} ({range_m:g} m)"
 
@@ -552,6 +566,8 @@ def _run_evaluation(
     mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
     lr = rj.get("laser_range_m")
     laser_range = float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None
+    mr = rj.get("laser_max_reading_m")
+    max_reading = float(mr) if isinstance(mr, int | float) and math.isfinite(mr) else None
     # The ground truth drawn in the figures: the part the estimate spans.
     t0, t1 = int(run.estimate.stamps_ns[0]), int(run.estimate.stamps_ns[-1])
     lo = max(int(np.searchsorted(gt.stamps_ns, t0, side="left")) - 1, 0)
@@ -583,6 +599,7 @@ def _run_evaluation(
         mode=mode,
         technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
         laser_range_m=laser_range,
+        laser_max_reading_m=max_reading,
         ground_truth=gt_desc,
         evaluation=ev,
         ground_truth_traj=gt_part,
