@@ -20,7 +20,7 @@ import numpy as np
 
 from tagloc_cli import geometry
 from tagloc_cli.evaluation import evaluate_runs, write_report
-from tagloc_cli.trajectory import write_tum
+from tagloc_cli.trajectory.tum import write_tum
 
 BASE_NS = 1_700_000_000 * 1_000_000_000
 DURATION_S = 3600.0

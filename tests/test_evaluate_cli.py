@@ -134,7 +134,7 @@ def test_bad_align_and_no_ground_truth_for_bare_tum(setup):
 def test_time_offset_shifts_the_ground_truth(tmp_path):
     """A ground truth on a clock 0.5 s ahead: the moving robot's error is large until the offset
     is given back, then it is the run's own (offset 0.05 m in y, small noise)."""
-    from tagloc_cli.trajectory import read_tum, write_tum
+    from tagloc_cli.trajectory.tum import read_tum, write_tum
 
     gt = make_ground_truth(tmp_path / "gt.tum")
     g = read_tum(gt)

@@ -6,7 +6,7 @@ import pytest
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError
 from tagloc_cli.evaluation.association import associate
-from tagloc_cli.trajectory import Trajectory
+from tagloc_cli.trajectory.types import Trajectory
 
 S = 1_000_000_000
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 
 from tagloc_cli.evaluation.api import evaluate_runs, evaluate_trajectory
-from tagloc_cli.trajectory import read_tum
+from tagloc_cli.trajectory.tum import read_tum
 
 DATA = Path(__file__).parent / "data" / "evo"
 

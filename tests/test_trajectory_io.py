@@ -7,13 +7,9 @@ from hypothesis import strategies as st
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError
-from tagloc_cli.trajectory import (
-    format_stamp_s,
-    parse_stamp_ns,
-    read_run_csv,
-    read_tum,
-    write_tum,
-)
+from tagloc_cli.trajectory.run_csv import read_run_csv
+from tagloc_cli.trajectory.stamps import format_stamp_s, parse_stamp_ns
+from tagloc_cli.trajectory.tum import read_tum, write_tum
 from test_evaluation_support import write_run_csv
 
 

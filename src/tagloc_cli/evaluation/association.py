@@ -9,7 +9,7 @@ An estimate is **matched** when its stamp equals a ground-truth stamp, or when b
 samples exist and are at most ``max_gap_ns`` apart. Estimates before the first or after the last
 ground-truth sample, or inside a longer ground-truth gap, are not matched (a gap means the truth
 is unknown there; interpolating across it would invent it). The rule is
-:func:`tagloc_cli.trajectory.bracket_stamps`, which the tag survey's robot poses share.
+:func:`tagloc_cli.trajectory.interpolation.bracket_stamps`, which the tag survey's robot poses share.
 
 DEPARTURE: evo associates by nearest timestamp (``max_diff`` 0.01 s) and does not interpolate.
 When estimate stamps are a subset of ground-truth stamps both give the same pairs.
@@ -24,7 +24,9 @@ from numpy.typing import NDArray
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError
-from tagloc_cli.trajectory import NS_PER_S, Trajectory, bracket_stamps
+from tagloc_cli.trajectory.interpolation import bracket_stamps
+from tagloc_cli.trajectory.stamps import NS_PER_S
+from tagloc_cli.trajectory.types import Trajectory
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
