@@ -60,7 +60,7 @@ _GT: dict[str, Any] = {}
 
 
 def _ground_truth(log: str) -> Any:
-    from tagloc_cli.evaluation.api import read_log_ground_truth
+    from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
 
     if log not in _GT:
         _GT[log] = read_log_ground_truth(log)
@@ -70,7 +70,7 @@ def _ground_truth(log: str) -> Any:
 def run_job(job: Job) -> dict[str, Any]:
     from tagloc_cli.evaluation.api import evaluate_trajectory
     from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
-    from tagloc_cli.trajectory import Trajectory
+    from tagloc_cli.trajectory.types import Trajectory
 
     fused = job.mode != "amcl"
     cfg = ReplayConfig(Path(job.log), Path(job.map), mode="fused" if fused else "amcl",

@@ -26,9 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
-    from tagloc_cli.evaluation.api import evaluate_trajectory, read_log_ground_truth
+    from tagloc_cli.evaluation.api import evaluate_trajectory
+    from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
     from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
-    from tagloc_cli.trajectory import Trajectory
+    from tagloc_cli.trajectory.types import Trajectory
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)

@@ -89,8 +89,8 @@ def stats(values: list[float]) -> str:
 
 def diagnose(log: Path, params: dict[str, Any], result: Any) -> None:
     from tagloc_cli import geometry as geo
-    from tagloc_cli.evaluation.api import read_log_ground_truth
     from tagloc_cli.evaluation.association import interpolate_poses
+    from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
     from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
     from tagloc_cli.maps import load_map
     from tagloc_cli.mcl import AmclParams, LaserObservation, make_laser_model
@@ -169,8 +169,8 @@ def nav2_reference(python: str, log: Path, map_path: Path, params: dict[str, Any
                    result: Any, tmp: Path) -> dict[str, float]:
     """The nav2 C core on the scans tagloc updated at (beam model); errors as tagloc's."""
     from tagloc_cli import geometry as geo
-    from tagloc_cli.evaluation.api import read_log_ground_truth
     from tagloc_cli.evaluation.association import interpolate_poses
+    from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
     from tagloc_cli.logs import ScanEvent, open_log
     from tagloc_cli.maps import load_map
     from tagloc_cli.mcl import AmclParams

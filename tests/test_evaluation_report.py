@@ -10,7 +10,8 @@ import pytest
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError, OutputError, TaglocError
-from tagloc_cli.evaluation.api import evaluate_runs, parse_ground_truth
+from tagloc_cli.evaluation.api import evaluate_runs
+from tagloc_cli.evaluation.ground_truth import parse_ground_truth
 from tagloc_cli.evaluation.report import write_report
 from test_evaluation_support import (
     BASE_NS,

@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 
 from tagloc_cli import geometry
-from tagloc_cli.trajectory import format_stamp_s, write_tum
+from tagloc_cli.trajectory.stamps import format_stamp_s
+from tagloc_cli.trajectory.tum import write_tum
 
 BASE_NS = 1_700_000_000 * 1_000_000_000
 
@@ -119,7 +120,7 @@ def tum_line(stamp_ns: int, x: float, y: float, yaw: float) -> str:
 
 
 def test_laser_range_label_from_the_readings_seen():
-    from tagloc_cli.evaluation.api import laser_range_label
+    from tagloc_cli.evaluation.results import laser_range_label
 
     assert laser_range_label(5.0) == "Low (5 m)"
     assert laser_range_label(20.0, 19.7) == "High (20 m)"  # readings reach the rated range

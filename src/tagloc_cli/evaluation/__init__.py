@@ -1,20 +1,16 @@
 """Trajectory evaluation: association, alignment, metrics (pure math), reports and figures.
 
 Entry points: :func:`evaluate_runs` / :func:`evaluate_trajectory` (``api``) and
-:func:`write_report` (``report``, imported lazily because it pulls in matplotlib).
+:func:`write_report` (``report``, imported lazily because it pulls in matplotlib). What they read:
+run folders (``run_folder``) and ground truth (``ground_truth``); what they give back: ``results``.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from tagloc_cli.evaluation.api import (
-    EvaluationResult,
-    RunEvaluation,
-    TrajectoryEvaluation,
-    evaluate_runs,
-    evaluate_trajectory,
-)
+from tagloc_cli.evaluation.api import evaluate_runs, evaluate_trajectory
+from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation, TrajectoryEvaluation
 
 
 def write_report(*args: Any, **kwargs: Any) -> Any:

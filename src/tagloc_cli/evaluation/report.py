@@ -1,4 +1,4 @@
-"""Write an :class:`~tagloc_cli.evaluation.api.EvaluationResult` as a report folder.
+"""Write an :class:`~tagloc_cli.evaluation.results.EvaluationResult` as a report folder.
 
 The folder holds ``metrics.json`` (everything), ``errors.csv`` (one row per matched estimate with a
 ``run`` column), ``report.md``, ``report.html`` (self-contained: figures embedded as base64 PNG)
@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from tagloc_cli.errors import OutputError, TaglocError
-from tagloc_cli.evaluation.api import EvaluationResult, RunEvaluation
 from tagloc_cli.evaluation.metrics import ErrorStats
+from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation
 from tagloc_cli.io_utils import atomic_path
 
 ProgressFn = Callable[[str, int, int], None]

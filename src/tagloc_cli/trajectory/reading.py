@@ -20,6 +20,7 @@ I64 = NDArray[np.int64]
 
 
 def check_increasing(path: Path | str, stamps_ns: I64, linenos: Sequence[int]) -> None:
+    """Raise naming the first stamp that is not after the one before (``linenos``: each stamp's line)."""
     if stamps_ns.shape[0] < 2:
         return
     bad = np.flatnonzero(np.diff(stamps_ns) <= 0)

@@ -1,0 +1,118 @@
+"""Where a run's ground truth comes from (:func:`parse_ground_truth`: a log's topic, a TUM file, a
+:class:`~tagloc_cli.trajectory.Trajectory`, or the log a run's run.json names,
+:func:`run_log_source`) and reading it from a log (:func:`read_log_ground_truth`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli import geometry
+from tagloc_cli.errors import EvaluationError, TaglocError
+from tagloc_cli.evaluation.run_folder import RunData, resolve_near
+from tagloc_cli.trajectory.interpolation import sort_by_stamp
+from tagloc_cli.trajectory.types import Trajectory
+
+_LOG_SUFFIXES = (".bag", ".mcap", ".db3")
+
+
+@dataclass(frozen=True)
+class GroundTruthSource:
+    kind: str  # "run_log" | "log" | "tum" | "trajectory"
+    path: str | None = None
+    topic: str | None = None
+    trajectory: Trajectory | None = None
+
+    def describe(self) -> str:
+        if self.kind == "tum":
+            return f"TUM file {self.path}"
+        if self.kind == "trajectory":
+            return f"trajectory {self.trajectory.source if self.trajectory else ''}"
+        if self.kind == "log":
+            return f"log {self.path} topic {self.topic or '(ground-truth role)'}"
+        return "ground-truth role of each run's log"
+
+
+def parse_ground_truth(spec: str | Path | Trajectory | None) -> GroundTruthSource:
+    """``None``, ``"LOG:/topic"``, ``"LOG"`` (a log file or rosbag2 folder) or a TUM file."""
+    if spec is None:
+        return GroundTruthSource("run_log")
+    if isinstance(spec, Trajectory):
+        return GroundTruthSource("trajectory", trajectory=spec)
+    s = str(spec)
+    head, sep, tail = s.rpartition(":")
+    if sep and tail.startswith("/") and head and not Path(s).exists():
+        if not Path(head).exists():
+            raise EvaluationError(f"ground-truth log {head!r} (from {s!r}) does not exist")
+        return GroundTruthSource("log", path=head, topic=tail)
+    p = Path(s)
+    if not p.exists():
+        raise EvaluationError(
+            f"ground truth {s!r} does not exist; expected a TUM file, LOG or LOG:/topic"
+        )
+    if p.is_dir() or p.suffix.lower() in _LOG_SUFFIXES:
+        return GroundTruthSource("log", path=s, topic=None)
+    return GroundTruthSource("tum", path=s)
+
+
+def read_log_ground_truth(path: str | Path, topic: str | None = None) -> Trajectory:
+    """Ground truth from a log through ``tagloc_cli.logs`` (sorted by stamp, duplicates dropped)."""
+    # Imported at call time: reading logs pulls in rosbags/mcap, which TUM-only use never needs.
+    from tagloc_cli.logs import GroundTruthEvent, open_log
+
+    topics = {"ground_truth": topic} if topic else {}
+    stamps: list[int] = []
+    mats: list[Any] = []
+    with open_log(path, topics=topics) as reader:
+        try:
+            gt_topic = reader.topic_for("ground_truth")
+        except TaglocError as exc:
+            raise EvaluationError(
+                f"{exc} (for evaluate: pass --ground-truth {path}:/topic or a TUM file)"
+            ) from None
+        for ev in reader.events(roles={"ground_truth"}):
+            if not isinstance(ev, GroundTruthEvent):
+                continue
+            stamps.append(int(ev.stamp_ns))
+            mats.append(np.asarray(ev.pose_se3, dtype=np.float64))
+    name = f"{path}:{gt_topic}"
+    if not stamps:
+        raise EvaluationError(f"ground-truth topic {gt_topic!r} in {str(path)!r} has no messages")
+    st, m = sort_by_stamp(stamps, np.stack(mats))
+    positions, quats = geometry.se3_to_tq(m)
+    poses = geometry.se3_to_se2(m)
+    if not np.all(np.isfinite(poses)):
+        k = int(np.flatnonzero(~np.all(np.isfinite(poses), axis=1))[0])
+        raise EvaluationError(
+            f"ground truth {name!r}: pose at stamp {int(st[k])} ns is not finite (NaN/inf)"
+        )
+    return Trajectory(st, poses, positions=positions, quats=quats, source=name)
+
+
+def run_log_source(run: RunData) -> tuple[str, str | None]:
+    """The log a run's run.json names (found as :func:`resolve_near` finds it) and its ground-truth topic."""
+    rj = run.run_json
+    if rj is None:
+        raise EvaluationError(
+            f"run {str(run.path)!r} has no run.json naming its log; pass --ground-truth "
+            "(a TUM file or LOG:/topic)"
+        )
+    log = rj.get("log") or {}
+    if isinstance(log, str):
+        log = {"path": log}
+    if not isinstance(log, dict) or not log.get("path"):
+        raise EvaluationError(
+            f"{str(run.path / 'run.json')!r}: no log.path; pass --ground-truth"
+        )
+    found = resolve_near(run.path, log.get("path"), log.get("abspath"))
+    if found is None:
+        raise EvaluationError(
+            f"log {log.get('path')!r} named in {str(run.path / 'run.json')!r} does not exist; "
+            "pass --ground-truth (a TUM file or LOG:/topic)"
+        )
+    topics = rj.get("topics") or {}
+    topic = topics.get("ground_truth") if isinstance(topics, dict) else None
+    return str(found), topic
