@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 import test_batch_support
 from tagloc_cli.batch import EngineSpec, RayEngine, Task, load_manifest, run_batch, run_tasks
-from tagloc_cli.batch.engines import check_address
+from tagloc_cli.batch.engines.ray_engine import check_address
 from tagloc_cli.cli.app import app
 from tagloc_cli.errors import BatchError
 from test_batch_support import (

@@ -31,15 +31,10 @@ case runs in a fresh single-threaded worker either way.
 from __future__ import annotations
 
 from tagloc_cli.batch.cases import CaseSpec, DigestCache, expand_cases, run_case
-from tagloc_cli.batch.engines import (
-    Engine,
-    EngineSpec,
-    LocalEngine,
-    Outcome,
-    RayEngine,
-    Task,
-    run_tasks,
-)
+from tagloc_cli.batch.engines.base import Engine, Outcome, Task, run_tasks
+from tagloc_cli.batch.engines.local_engine import LocalEngine
+from tagloc_cli.batch.engines.ray_engine import RayEngine
+from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import Manifest, load_manifest
 from tagloc_cli.batch.run import BatchProgress, BatchResult, run_batch
 

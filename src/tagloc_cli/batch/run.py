@@ -28,7 +28,8 @@ from tagloc_cli.batch.cases import (
     run_case,
     write_case,
 )
-from tagloc_cli.batch.engines import EngineEvent, EngineSpec, Outcome, Task
+from tagloc_cli.batch.engines.base import EngineEvent, Outcome, Task
+from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import Manifest
 from tagloc_cli.errors import BatchError
 from tagloc_cli.io_utils import write_text_atomic

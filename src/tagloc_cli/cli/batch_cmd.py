@@ -67,7 +67,7 @@ def progress_display(label: str) -> Progress:
 def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: str,
                   address: str | None, case_timeout: float | None, force: bool,
                   quiet: bool) -> None:
-    from tagloc_cli.batch.engines import EngineSpec
+    from tagloc_cli.batch.engines.spec import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
     from tagloc_cli.batch.run import BatchProgress, run_batch
 

@@ -27,7 +27,7 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
                  jobs: int | None, address: str | None, case_timeout: float | None, seed: int,
                  set_name: str | None, parallel_trials: int | None, force: bool,
                  quiet: bool, resume: bool = False) -> None:
-    from tagloc_cli.batch.engines import EngineSpec
+    from tagloc_cli.batch.engines.spec import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
     from tagloc_cli.batch.tune import journal_path, load_space
     from tagloc_cli.cli.common import check_output_path
