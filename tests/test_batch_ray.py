@@ -124,7 +124,8 @@ def test_unreachable_address_fails_fast(tmp_path: Path) -> None:
 
 def test_tune_on_ray_gives_the_local_trials(ray_local: None, tmp_path: Path) -> None:
     pytest.importorskip("optuna")
-    from tagloc_cli.batch.tune import load_space, run_tune
+    from tagloc_cli.batch.tune.search import run_tune
+    from tagloc_cli.batch.tune.space import load_space
 
     m = load_manifest(_manifest(tmp_path))
     space = tmp_path / "space.yaml"

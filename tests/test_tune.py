@@ -10,7 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from tagloc_cli.batch import EngineSpec, load_manifest
-from tagloc_cli.batch.tune import case_objective, load_space, match_holdout, run_tune
+from tagloc_cli.batch.tune.objective import case_objective
+from tagloc_cli.batch.tune.search import match_holdout, run_tune
+from tagloc_cli.batch.tune.space import load_space
 from tagloc_cli.cli.app import app
 from tagloc_cli.errors import BatchError, OutputError
 from test_batch_support import scripted_case, simulated_corridor, write_map, write_script

@@ -29,7 +29,8 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
                  quiet: bool, resume: bool = False) -> None:
     from tagloc_cli.batch.engines.spec import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
-    from tagloc_cli.batch.tune import journal_path, load_space
+    from tagloc_cli.batch.tune.journal import journal_path
+    from tagloc_cli.batch.tune.space import load_space
     from tagloc_cli.cli.common import check_output_path
     from tagloc_cli.errors import BatchError
 
@@ -59,7 +60,8 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
 
 
 def _run(manifest: Any, space: Any, out_dir: Path, kwargs: dict[str, Any], quiet: bool, trials: int) -> Any:
-    from tagloc_cli.batch.tune import TuneProgress, run_tune
+    from tagloc_cli.batch.tune.results import TuneProgress
+    from tagloc_cli.batch.tune.search import run_tune
     from tagloc_cli.cli.batch_cmd import progress_display
 
     if quiet:

@@ -1,0 +1,161 @@
+"""The search space: a YAML file mapping parameter names (nav2 AMCL names, tagloc ``tag_*`` names)
+to ``{low, high}`` (with ``log: true``, ``int: true``, ``step: S``) or ``{choices: [...]}``, read and
+checked into one :class:`Dimension` (an Optuna distribution) per parameter."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from tagloc_cli.batch.manifest import resolve_params
+from tagloc_cli.errors import BatchError, ParamError
+
+SPACE_KEYS = ("low", "high", "log", "int", "step", "choices")
+
+
+
+@dataclass(frozen=True)
+class Dimension:
+    name: str
+    kind: str  # "float" | "int" | "categorical"
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    choices: tuple[Any, ...] = ()
+
+    def distribution(self) -> Any:
+        import optuna
+
+        if self.kind == "categorical":
+            return optuna.distributions.CategoricalDistribution(list(self.choices))
+        assert self.low is not None and self.high is not None
+        if self.kind == "int":
+            step = int(self.step) if self.step is not None else 1
+            return optuna.distributions.IntDistribution(int(self.low), int(self.high), log=self.log,
+                                                        step=step)
+        return optuna.distributions.FloatDistribution(float(self.low), float(self.high),
+                                                      log=self.log, step=self.step)
+
+    def describe(self) -> str:
+        if self.kind == "categorical":
+            return f"{self.name} in {list(self.choices)}"
+        scale = ", log" if self.log else ""
+        return f"{self.name} in [{self.low:g}, {self.high:g}] ({self.kind}{scale})"
+
+
+def _param_types() -> dict[str, str]:
+    """name -> "float" | "int" | "bool" | "str" | "other" for every filter and fusion parameter."""
+    from tagloc_cli.fusion import FusionParams
+    from tagloc_cli.mcl import AmclParams
+
+    out: dict[str, str] = {}
+    for cls in (AmclParams, FusionParams):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = hints.get(f.name)
+            names = {float: "float", int: "int", bool: "bool", str: "str"}
+            out[f.name] = names.get(tp, "other") if isinstance(tp, type) else "other"
+    return out
+
+
+def load_space(path: Path | str, base: dict[str, Any] | None = None, mode: str = "amcl") -> list[Dimension]:
+    """Read and check a search space; every problem is listed in one :class:`BatchError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise BatchError(f"search space {str(path)!r} does not exist")
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError):
+        raise BatchError(f"search space {str(path)!r} is not valid YAML") from None
+    if not isinstance(doc, dict) or not doc:
+        raise BatchError(f"search space {str(path)!r}: expected a mapping of parameter names to "
+                         "{low, high} or {choices}")
+    types = _param_types()
+    problems: list[str] = []
+    dims: list[Dimension] = []
+    for name, spec in doc.items():
+        name = str(name)
+        if name not in types:
+            close = difflib.get_close_matches(name, sorted(types), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            problems.append(f"unknown parameter {name!r}{hint}")
+            continue
+        try:
+            dims.append(_dimension(name, spec, types[name]))
+        except BatchError as exc:
+            problems.append(str(exc))
+            continue
+        # Every choice and both bounds must be values the filter accepts. A refusal that names
+        # another parameter (min_particles above max_particles) depends on the other values
+        # drawn, so it only fails those trials.
+        d = dims[-1]
+        for v in (d.choices if d.kind == "categorical" else (d.low, d.high)):
+            try:
+                resolve_params({**(base or {}), name: v}, mode, name)
+            except ParamError as exc:
+                if f"'{name}'" in str(exc).split(":", 1)[-1] or d.kind == "categorical":
+                    problems.append(f"{exc}")
+                    break
+    if problems:
+        n = len(problems)
+        raise BatchError(f"search space {str(path)!r}: {n} problem{'s' if n > 1 else ''}: "
+                         + "; ".join(problems))
+    return dims
+
+
+def _dimension(name: str, spec: Any, ptype: str) -> Dimension:
+    if not isinstance(spec, dict):
+        raise BatchError(f"{name}: expected {{low, high}} or {{choices: [...]}}, got {spec!r}")
+    for k in spec:
+        if k not in SPACE_KEYS:
+            close = difflib.get_close_matches(str(k), SPACE_KEYS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise BatchError(f"{name}: unknown key {k!r}{hint}")
+    if "choices" in spec:
+        if set(spec) - {"choices"}:
+            raise BatchError(f"{name}: choices cannot be combined with {sorted(set(spec) - {'choices'})}")
+        ch = spec["choices"]
+        if not isinstance(ch, list) or not ch or not all(
+                v is None or isinstance(v, str | int | float | bool) for v in ch):
+            raise BatchError(f"{name}.choices: expected a non-empty list of values, got {ch!r}")
+        return Dimension(name, "categorical", choices=tuple(ch))
+    if ptype not in ("float", "int"):
+        raise BatchError(f"{name}: a {ptype} parameter takes {{choices: [...]}}, not a range")
+    low, high = spec.get("low"), spec.get("high")
+    for k, v in (("low", low), ("high", high)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise BatchError(f"{name}.{k}: expected a number, got {v!r}")
+    assert isinstance(low, int | float) and isinstance(high, int | float)
+    if not low < high:
+        raise BatchError(f"{name}: low {low!r} must be below high {high!r}")
+    log = spec.get("log", False)
+    if not isinstance(log, bool):
+        raise BatchError(f"{name}.log: expected true or false, got {log!r}")
+    if log and low <= 0:
+        raise BatchError(f"{name}: log: true needs low > 0, got {low!r}")
+    is_int = spec.get("int", ptype == "int")
+    if not isinstance(is_int, bool):
+        raise BatchError(f"{name}.int: expected true or false, got {is_int!r}")
+    if ptype == "int" and not is_int:
+        raise BatchError(f"{name} is an integer parameter; drop int: false")
+    step = spec.get("step")
+    if step is not None:
+        if isinstance(step, bool) or not isinstance(step, int | float) or not step > 0:
+            raise BatchError(f"{name}.step: expected a number > 0, got {step!r}")
+        if log:
+            raise BatchError(f"{name}: step and log: true cannot be combined")
+    if is_int:
+        if float(low) != int(low) or float(high) != int(high):
+            raise BatchError(f"{name}: an integer range needs integer low and high, got "
+                             f"{low!r}, {high!r}")
+        return Dimension(name, "int", int(low), int(high), log, int(step) if step else None)
+    return Dimension(name, "float", float(low), float(high), log,
+                     float(step) if step is not None else None)
