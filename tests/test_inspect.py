@@ -242,3 +242,35 @@ def test_inspect_reports_an_inverted_localizer_edge(tmp_path: Path) -> None:
     res = inspect_log(_jarvis_like(tmp_path / "circ.bag", inverted_localizer=True), base_frame="base_footprint")
     assert res.replay_ok, res.replay_problems
     assert res.localizer_tf == ["TF odom -> map (4 samples) (inverted: map below odom)"]
+
+
+def _interleaved_tf(path: Path, *, edge_goes_back: bool = False) -> Path:
+    """/tf from two publishers, as on the real lab robot: odometry (odom -> base_footprint,
+    25 Hz, fresh stamps) and a localizer (map -> odom, 8 Hz, stamped 0.3 s in the past when it is
+    recorded). Each edge is in order; the topic's stamps jump back at every localizer message."""
+    s = typestore_for("ros1")
+    with LogWriter(path, "ros1") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_footprint", "laser", (0.1, 0, 0.2), (0, 0, 0, 1))]))
+        for i in range(100):
+            t = T0 + i * 40_000_000
+            w.write("/tf", t, build.tf_message(s, [(t, "odom", "base_footprint", (0.01 * i, 0, 0), (0, 0, 0, 1))]))
+            if i % 3 == 0 and i > 10:
+                st = t - 300_000_000
+                if edge_goes_back and i == 60:
+                    st -= 2_000_000_000
+                w.write("/tf", t, build.tf_message(s, [(st, "map", "odom", (1.0, 0, 0), (0, 0, 0, 1))]))
+            if i % 4 == 0:
+                w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 0.1, np.ones(10), 0.1, 5.0))
+    return path
+
+
+def test_interleaved_tf_publishers_are_not_stamps_going_backwards(tmp_path: Path) -> None:
+    res = inspect_log(_interleaved_tf(tmp_path / "tf.bag"))
+    assert not [w for w in res.warnings if "backwards" in w], res.warnings
+    assert res.replay_ok, res.replay_problems
+    bad = inspect_log(_interleaved_tf(tmp_path / "bad.bag", edge_goes_back=True))
+    (line,) = [w for w in bad.warnings if "backwards" in w]
+    assert "'/tf'" in line and "1 message(s)" in line, line

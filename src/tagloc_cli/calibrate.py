@@ -34,12 +34,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli import __version__
-from tagloc_cli import geometry as geo
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.mcl.amcl import UpdateGate
 from tagloc_cli.mcl.motion_fit import COMPONENTS, AlphaFit, DriftCheck, drift_check, fit_alphas, increment_errors
 from tagloc_cli.mcl.params import MOTION_MODELS, AmclParams
-from tagloc_cli.replay import ODOM_JUMP_M, ODOM_JUMP_RAD  # the replay's reset rule, the same here
+from tagloc_cli.replay.odometry import odometry_resets  # the replay's reset rule, the same here
 from tagloc_cli.trajectory import NS_PER_S, interpolate_planar, sort_by_stamp
 
 F64 = NDArray[np.float64]
@@ -188,8 +187,7 @@ def calibrate_odometry(
 
     # Increments as the gate cuts them; a reset (jump) ends one and starts the next after it.
     gate = UpdateGate(update_min_d, update_min_a)
-    step = np.diff(o_ps, axis=0)
-    jump = (np.hypot(step[:, 0], step[:, 1]) > ODOM_JUMP_M) | (np.abs(geo.wrap_angle(step[:, 2])) > ODOM_JUMP_RAD)
+    jump = odometry_resets(o_st, o_ps) != 0
     starts: list[int] = []
     ends: list[int] = []
     start = 0

@@ -83,6 +83,9 @@ def replay(
     base_frame: Annotated[str | None, typer.Option(
         "--base-frame", help="Robot base frame (nav2's base_frame_id; default: the odometry's child "
                              "frame).")] = None,
+    odom_max_gap_s: Annotated[float, typer.Option(
+        "--odom-max-gap", help="Longest odometry gap (s) a scan is interpolated across (tf2's buffer "
+                               "length, as nav2 reads odometry); scans in longer gaps are skipped.")] = 10.0,
     mcap_out: Annotated[bool, typer.Option(
         "--mcap-out", help="Also write run.mcap (pose, particles, map->odom) for Foxglove.")] = False,
     quiet: Annotated[bool, typer.Option(
@@ -114,7 +117,8 @@ def replay(
         config = ReplayConfig(
             log_path=log, map_path=map_path, mode=mode, params=filter_params, fusion=fusion_params,
             tags_path=tags, seed=seed, initial=init, topics=topics, camera_info_path=camera_info,
-            camera_frame=camera_frame, odom_frame=odom_frame, base_frame=base_frame, mcap_out=mcap_out)
+            camera_frame=camera_frame, odom_frame=odom_frame, base_frame=base_frame, mcap_out=mcap_out,
+            odom_max_gap_s=odom_max_gap_s)
         result = _run_replay(config, quiet)
         from tagloc_cli.mcl import AmclParams
 

@@ -182,7 +182,8 @@ class FrameFixes:
             if res is None:
                 continue
             fix, cov = res
-            odom_then = self.odom.at(int(f.event.stamp_ns), 500_000_000) if self.odom is not None else None
+            # The replay's odometry gap limit (the history's own), as for the scans.
+            odom_then = self.odom.at(int(f.event.stamp_ns)) if self.odom is not None else None
             if odom_then is None:
                 self.counters.add("fixes_no_odom")
                 continue

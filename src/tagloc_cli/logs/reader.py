@@ -25,7 +25,7 @@ from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
 from tagloc_cli.logs.formats.detect import open_source
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
-from tagloc_cli.logs.tf import TfBuffer
+from tagloc_cli.logs.tf import TfBuffer, edge_backwards
 
 __all__ = ["LogReader", "ReaderStats", "TopicInfo", "open_log"]
 
@@ -245,10 +245,10 @@ class LogReader:
             f"{(stamp - t_rec) / 1e9:+.3f} s (more than {mismatch / 1e9:g} s)",
         )
 
-    def _warn_backwards(self, topic: str, p: int, stamp: int) -> None:
+    def _warn_backwards(self, topic: str, p: int, stamp: int, what: str = "header stamps") -> None:
         stats = self.stats
         stats.count(stats.backwards, topic)
-        stats.warn_once("backwards", topic, f"topic {topic!r}: header stamps go backwards ({p} -> {stamp} ns)")
+        stats.warn_once("backwards", topic, f"topic {topic!r}: {what} go backwards ({p} -> {stamp} ns)")
 
     def _drop_late(self, topic: str, stamp: int, t_rec: int, window: int, max_window: int) -> int:
         """Counts a late event (dropped); returns the reorder window, widened to fit it."""
@@ -305,6 +305,7 @@ class LogReader:
         seq = 0
         last_out = -(2**63)
         prev: dict[str, int] = {}
+        prev_edge: dict[tuple[str, str, str], int] = {}
         angles = self._angles
         push, pop = heapq.heappush, heapq.heappop
         scan_from_fields = ev.scan_event_from_fields
@@ -379,10 +380,15 @@ class LogReader:
                 if not static:
                     if stamp - t_rec > mismatch or t_rec - stamp > mismatch:
                         self._warn_mismatch(topic, stamp, t_rec)
-                    p = prev.get(topic)
-                    if p is not None and stamp < p:
-                        self._warn_backwards(topic, p, stamp)
-                    prev[topic] = stamp
+                    if tf:
+                        back = edge_backwards(prev_edge, topic, tfs)
+                        if back is not None:
+                            self._warn_backwards(topic, back[1], back[2], f"stamps of TF edge {back[0]}")
+                    else:
+                        p = prev.get(topic)
+                        if p is not None and stamp < p:
+                            self._warn_backwards(topic, p, stamp)
+                        prev[topic] = stamp
                     if stamp < last_out:
                         window = self._drop_late(topic, stamp, t_rec, window, max_reorder_window_ns)
                         continue
@@ -441,6 +447,7 @@ class LogReader:
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         prev: dict[str, int] = {}
+        prev_edge: dict[tuple[str, str, str], int] = {}
         rec_first: dict[str, int] = {}
         rec_last: dict[str, int] = {}
         stats = self.stats
@@ -464,10 +471,13 @@ class LogReader:
                 tfs = ev.tf_transforms(self.decoder(topic)(raw))
                 frames[topic].update(p for _s, p, _c, _m in tfs)
                 stamp = max((s for s, _p, _c, _m in tfs), default=0) or t_rec
+                # Several publishers interleave on /tf: order is per edge, not per topic.
+                if edge_backwards(prev_edge, topic, tfs) is not None:
+                    stats.count(stats.backwards, topic)
             if headered[topic] or info.msgtype in tf_types:
                 if abs(stamp - t_rec) > self.mismatch_threshold_ns:
                     stats.count(stats.stamp_mismatch, topic)
-                if topic in prev and stamp < prev[topic]:
+                if headered[topic] and topic in prev and stamp < prev[topic]:
                     stats.count(stats.backwards, topic)
             prev[topic] = stamp
             first[topic] = min(first.get(topic, stamp), stamp)

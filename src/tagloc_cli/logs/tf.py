@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,7 +25,7 @@ from tagloc_cli.errors import LogError
 
 F64 = NDArray[np.float64]
 
-__all__ = ["TfBuffer", "TfError"]
+__all__ = ["TfBuffer", "TfError", "edge_backwards"]
 
 
 class TfError(LogError):
@@ -226,3 +227,21 @@ class TfBuffer:
                 break
             m = self._edges[child].at(stamp_ns, tol, child) @ m
         return m
+
+
+def edge_backwards(prev: dict[tuple[str, str, str], int], topic: str,
+                   tfs: list[tuple[int, str, str, Any]]) -> tuple[str, int, int] | None:
+    """The first TF edge of a message whose stamp is older than that edge's previous one on the
+    same topic (``"parent -> child"``, previous, now), updating ``prev``; None when in order.
+
+    TF from several publishers (odometry at 50 Hz, a localizer at 8 Hz, a driver's mount)
+    interleaves on one topic with stamps that jump back and forth; only an edge going back in time
+    is a problem."""
+    found = None
+    for s, parent, child, _m in tfs:
+        key = (topic, parent, child)
+        p = prev.get(key)
+        if p is not None and s < p and found is None:
+            found = (f"{parent} -> {child}", p, s)
+        prev[key] = s
+    return found

@@ -8,13 +8,11 @@ The names below are the package's API, importable from ``tagloc_cli.replay`` as 
 
 from tagloc_cli.replay.config import InitialPose, ProgressFn, ReplayConfig, ReplayProgress
 from tagloc_cli.replay.loop import ReplayResult, UpdateRecord, run_replay
-from tagloc_cli.replay.odometry import MAX_ODOM_GAP_NS, ODOM_JUMP_M, ODOM_JUMP_RAD, OdomHistory
+from tagloc_cli.replay.odometry import DEFAULT_ODOM_MAX_GAP_S, OdomHistory, odometry_resets
 from tagloc_cli.replay.outputs import run_json, write_run, write_run_mcap
 
 __all__ = [
-    "MAX_ODOM_GAP_NS",
-    "ODOM_JUMP_M",
-    "ODOM_JUMP_RAD",
+    "DEFAULT_ODOM_MAX_GAP_S",
     "InitialPose",
     "OdomHistory",
     "ProgressFn",
@@ -22,6 +20,7 @@ __all__ = [
     "ReplayProgress",
     "ReplayResult",
     "UpdateRecord",
+    "odometry_resets",
     "run_json",
     "run_replay",
     "write_run",

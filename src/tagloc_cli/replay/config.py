@@ -78,6 +78,8 @@ class ReplayConfig:
     camera_frame: str | None = None
     base_frame: str | None = None  # default: the odometry's child frame
     odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
+    # Longest odometry gap a scan is interpolated across (tf2's buffer length, as nav2 reads odometry).
+    odom_max_gap_s: float = 10.0
     mcap_out: bool = False
 
 

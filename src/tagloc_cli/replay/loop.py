@@ -108,6 +108,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
     t_wall0 = time.perf_counter()
     if config.mode not in ("amcl", "fused"):
         raise ParamError(f"--mode: expected 'amcl' or 'fused', got {config.mode!r}")
+    if not (math.isfinite(config.odom_max_gap_s) and config.odom_max_gap_s > 0):
+        raise ParamError(f"--odom-max-gap: expected a number of seconds > 0, got {config.odom_max_gap_s!r}")
     params = AmclParams.from_mapping(config.params)
     occ_map: OccupancyMap = load_map(config.map_path)
     rng = np.random.default_rng(config.seed)
@@ -146,7 +148,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                 mean, None if config.initial.cov_diag is None else np.diag(config.initial.cov_diag))
 
         records: list[UpdateRecord] = []
-        odom = OdomFeed(counters)
+        odom = OdomFeed(counters, config.odom_max_gap_s)
         pending_scans: list[Any] = []
         base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
@@ -159,6 +161,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         last_progress = 0.0
 
         want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
+        stats_before = {k: dict(getattr(reader.stats, k)) for k in ("backwards", "late_dropped")}
         for ev in odometry_events(reader, want, tf_odom):
             stamp = int(ev.stamp_ns)
             if log_start_ns is None:
@@ -190,11 +193,19 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
                 pending_scans.append(ev)
-                if len(pending_scans) > 200:
-                    # odometry stopped: do not keep scans forever
-                    pending_scans.pop(0)
-                    counters.warn_once("scan_no_odom", "scans without odometry after them were "
-                                       "skipped")
+                # A scan waits for odometry past its stamp, unless the gap it waits in is already
+                # longer than can be bridged (odometry stopped, or a hole beyond tf2's buffer).
+                # The next odometry comes after this stamp, so once this scan is out of reach of the
+                # last odometry sample, every waiting scan is.
+                if odom.beyond_reach(stamp):
+                    for _ in pending_scans:
+                        odom.skip_unbridgeable()
+                    pending_scans.clear()
+                elif odom.history.last_stamp_ns is None:
+                    # No odometry yet: scans that could never be interpolated are not kept forever.
+                    while stamp - pending_scans[0].stamp_ns > odom.max_gap_ns:
+                        pending_scans.pop(0)
+                        counters.add("scans_before_odom")
             elif fusion is not None:
                 fusion.on_event(ev)
             if progress is not None:
@@ -205,6 +216,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                                             len(records), now - t_wall0))
         if pending_scans:
             counters.add("scans_after_last_odom", len(pending_scans))
+        odom.finish()
+        _reader_disorder(reader, roles, stats_before, counters)
         if counters.counts.get("scans", 0) == 0:
             raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
         if not records:
@@ -225,6 +238,27 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         )
     finally:
         reader.close()
+
+
+def _reader_disorder(reader: Any, roles: dict[str, str], before: dict[str, dict[str, int]],
+                     counters: Counters) -> None:
+    """What the reader met in this pass on the scan and odometry topics: messages out of stamp
+    order (sorted within its reorder window) and later than that (dropped), counted and said once."""
+    from tagloc_cli.logs.reader import DEFAULT_REORDER_WINDOW_NS
+
+    window = f"{DEFAULT_REORDER_WINDOW_NS / 1e9:g} s"
+    for role in ("odom", "scan"):
+        topic = roles.get(role)
+        if topic is None:
+            continue
+        for kind, key, what in (("backwards", "out_of_order", f"out of stamp order, sorted within the "
+                                 f"reader's reorder window ({window})"),
+                                ("late_dropped", "late_dropped", f"later than the reorder window ({window}), "
+                                 "dropped")):
+            n = getattr(reader.stats, kind).get(topic, 0) - before[kind].get(topic, 0)
+            if n > 0:
+                counters.counts[f"{role}_{key}"] = n
+                counters.warnings.append(f"{role} topic {topic!r}: {n} message(s) {what}")
 
 
 def _duration_hint(reader: Any) -> float:

@@ -1,28 +1,93 @@
 """Odometry between the log and the filter: which odometry messages count, and the pose at a scan.
 
-Every odometry rule of the replay lives here: a message that is not finite or goes back in time
-is skipped, one that jumps further than ODOM_JUMP_M / ODOM_JUMP_RAD is a reset (no motion across
-it), a scan waits until odometry has passed its stamp and takes the pose interpolated there,
-and a scan in a hole longer than MAX_ODOM_GAP_NS is skipped.
+Every odometry rule of the replay lives here (the calibration uses the same reset rule):
+
+- a message that is not finite is skipped (a driver's NaN would poison every particle);
+- a message older than the last one kept is skipped (the reader already sorts each topic by
+  header stamp within its reorder window; what is still out of order is counted);
+- a **reset** is a physically implausible motion for the time it took: faster than
+  ``ODOM_MAX_SPEED_MPS`` or turning faster than ``ODOM_MAX_TURN_RATE_RAD_S`` over the time since the
+  previous pose *began* (odometry that froze and then caught up moved over the whole freeze),
+  or a pose that snaps back to the origin. No motion is applied across a reset;
+- any other motion across a gap, however long, is one increment: the motion model scales its
+  noise with its size, as for any increment;
+- a scan waits until odometry has passed its stamp and takes the pose interpolated there, across
+  gaps up to ``odom_max_gap`` (default 10 s, tf2's buffer length: nav2 reads odometry through tf2,
+  which interpolates between any two samples it holds). Gaps over 0.5 s that are bridged are
+  counted; a scan in a longer gap is skipped, counted, and the longest such gap reported.
+
+DEPARTURE: nav2 applies whatever odometry delta tf2 gives as motion; tagloc treats a physically
+implausible one as a reset (an odometry driver restarting, a log spliced from two runs), which
+would otherwise throw every particle metres away. The bounds are physical, not fitted: real logs
+have a 2.95 s hole in which the robot turned 1.06 rad, odometry frozen 0.8 s that then caught up
+by 0.47 m and 1.49 rad, and odometry in bursts 0.5-2 s apart, all of it real motion (a fixed
+1 m / 1 rad step rule, tagloc's earlier one, took the first two for resets).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 
-# Odometry holes longer than this are not interpolated across (the scan is skipped).
-MAX_ODOM_GAP_NS = 500_000_000
-# A jump of odometry between two consecutive messages beyond these is a reset, not motion.
-ODOM_JUMP_M = 1.0
-ODOM_JUMP_RAD = 1.0
+#: tf2's default buffer: the longest odometry gap a scan is interpolated across (``--odom-max-gap``).
+DEFAULT_ODOM_MAX_GAP_S = 10.0
+#: Bridged gaps longer than this are counted and reported (shorter ones are sample spacing).
+BRIDGED_GAP_NS = 500_000_000
+#: A reset: faster than any robot a planar laser localizes indoors (the fastest warehouse and
+#: service robots drive 2-3 m/s and turn under 3 rad/s) ...
+ODOM_MAX_SPEED_MPS = 10.0
+ODOM_MAX_TURN_RATE_RAD_S = 2.0 * math.pi
+#: ... judged over at least this long: stamps closer than 0.1 s (two publishers' jitter, a burst
+#: of queued messages) say nothing about speed. So a reset needs > 1 m or > 0.63 rad in 0.1 s.
+ODOM_MIN_DT_NS = 100_000_000
+#: A pose this close to the origin, reached by a step longer than ODOM_SNAP_MIN_M, is a driver
+#: (re)start: odometry restarting at zero, whatever the time since the last message.
+ODOM_ORIGIN_EPS = 1e-4
+ODOM_SNAP_MIN_M = 0.1
+
+# Why a step is a reset (the codes :func:`reset_reasons` returns).
+RESET_NONE, RESET_SPEED, RESET_TURN, RESET_ORIGIN = 0, 1, 2, 3
+RESET_WORDS = {RESET_SPEED: "speed", RESET_TURN: "turn rate", RESET_ORIGIN: "snap to the origin"}
+
+
+def reset_reasons(dist_m: ArrayLike, dyaw_rad: ArrayLike, dt_ns: ArrayLike, pose: ArrayLike) -> NDArray[np.int64]:
+    """Per step, why it is a reset (``RESET_*``; ``RESET_NONE`` for motion).
+
+    ``dist_m`` / ``dyaw_rad``: the step's length and (wrapped) rotation; ``dt_ns``: the time it took
+    (since the previous pose began, capped at the bridging limit by the caller); ``pose``: ``(..., 3)``
+    the pose the step ends at. Vectorized: the replay calls it per message, the calibration over a
+    whole log."""
+    dist = np.asarray(dist_m, dtype=np.float64)
+    dyaw = np.abs(np.asarray(dyaw_rad, dtype=np.float64))
+    dt_s = np.maximum(np.asarray(dt_ns, dtype=np.float64), ODOM_MIN_DT_NS) / 1e9
+    p = np.asarray(pose, dtype=np.float64)
+    at_origin = np.all(np.abs(p) < ODOM_ORIGIN_EPS, axis=-1) & (dist > ODOM_SNAP_MIN_M)
+    out = np.where(dist / dt_s > ODOM_MAX_SPEED_MPS, RESET_SPEED, RESET_NONE)
+    out = np.where((out == RESET_NONE) & (dyaw / dt_s > ODOM_MAX_TURN_RATE_RAD_S), RESET_TURN, out)
+    return np.where(at_origin, RESET_ORIGIN, out).astype(np.int64)
+
+
+def odometry_resets(stamps_ns: NDArray[np.int64], poses: NDArray[np.float64],
+                    max_gap_ns: int = round(DEFAULT_ODOM_MAX_GAP_S * 1e9)) -> NDArray[np.int64]:
+    """:func:`reset_reasons` for each step ``i-1 -> i`` of a stamp-ordered odometry, ``(N-1,)``: the
+    rule :class:`OdomFeed` applies message by message, over a whole array."""
+    n = int(stamps_ns.shape[0])
+    if n < 2:
+        return np.zeros(0, dtype=np.int64)
+    step = np.diff(poses, axis=0)
+    # Where each run of identical poses began: the previous pose's time for the next step.
+    changed = np.r_[True, np.any(step != 0.0, axis=1)]
+    began = np.maximum.accumulate(np.where(changed, np.arange(n), 0))
+    dt = np.minimum(stamps_ns[1:] - stamps_ns[began[:-1]], max_gap_ns)
+    return reset_reasons(np.hypot(step[:, 0], step[:, 1]), geo.wrap_angle(step[:, 2]), dt, poses[1:])
 
 
 class OdomHistory:
@@ -30,11 +95,13 @@ class OdomHistory:
 
     Odometry arrives at 20-50 Hz, scans at ~10 Hz with their own stamps: the filter wants the
     odometry pose *at the scan's stamp*, as nav2 gets it from the odom -> base TF.
+    ``max_gap_ns`` is the longest gap :meth:`at` interpolates across unless told otherwise.
     """
 
-    def __init__(self, max_len: int = 512) -> None:
+    def __init__(self, max_len: int = 512, max_gap_ns: int = round(DEFAULT_ODOM_MAX_GAP_S * 1e9)) -> None:
         self._stamps: deque[int] = deque(maxlen=max_len)
         self._poses: deque[np.ndarray] = deque(maxlen=max_len)
+        self.max_gap_ns = int(max_gap_ns)
 
     def __len__(self) -> int:
         return len(self._stamps)
@@ -60,14 +127,24 @@ class OdomHistory:
         self._stamps.clear()
         self._poses.clear()
 
-    def at(self, stamp_ns: int, max_gap_ns: int) -> np.ndarray | None:
+    def bracket_gap_ns(self, stamp_ns: int) -> int | None:
+        """The spacing of the two samples around ``stamp_ns`` (0 on a sample; None outside)."""
+        stamps = self._stamps
+        if not stamps or stamp_ns < stamps[0] or stamp_ns > stamps[-1]:
+            return None
+        arr = np.fromiter(stamps, dtype=np.int64, count=len(stamps))
+        i = int(np.searchsorted(arr, stamp_ns, side="left"))
+        return 0 if arr[i] == stamp_ns else int(arr[i] - arr[i - 1])
+
+    def at(self, stamp_ns: int, max_gap_ns: int | None = None) -> np.ndarray | None:
         """Pose at ``stamp_ns`` by linear interpolation (yaw on the shortest arc).
 
         None when the stamp is outside the history or the neighbouring samples are more than
-        ``max_gap_ns`` apart (a hole in the odometry: the caller skips and counts the scan).
+        ``max_gap_ns`` (default: the history's own) apart (the caller skips and counts the scan).
         """
         if not self._stamps:
             return None
+        limit = self.max_gap_ns if max_gap_ns is None else max_gap_ns
         stamps = self._stamps
         if stamp_ns < stamps[0] or stamp_ns > stamps[-1]:
             return None
@@ -76,7 +153,7 @@ class OdomHistory:
         if arr[i] == stamp_ns:
             return self._poses[i].copy()
         t0, t1 = int(arr[i - 1]), int(arr[i])
-        if t1 - t0 > max_gap_ns:
+        if t1 - t0 > limit:
             return None
         f = (stamp_ns - t0) / (t1 - t0)
         return geo.se2_interpolate(self._poses[i - 1], self._poses[i], f)
@@ -85,24 +162,47 @@ class OdomHistory:
 OdomVerdict = Literal["skip", "reset", "motion"]
 
 
+@dataclass
+class _Gaps:
+    """Scans met in gaps of one kind, and the longest such gap with its start (for the closing
+    warning)."""
+
+    scans: int = 0
+    gap_ns: int = 0
+    start_ns: int = 0
+
+    def gap(self, gap_ns: int, start_ns: int) -> None:
+        if gap_ns > self.gap_ns:
+            self.gap_ns, self.start_ns = gap_ns, start_ns
+
+
 class OdomFeed:
     """The replay's odometry messages, checked one by one into an :class:`OdomHistory`.
 
-    :meth:`push` says what a message was: ``"skip"`` (not used), ``"reset"`` (a jump: the history
-    restarts at it and the filter must apply no motion across it) or ``"motion"``.
+    :meth:`push` says what a message was: ``"skip"`` (not used), ``"reset"`` (implausible motion:
+    the history restarts at it and the filter must apply no motion across it) or ``"motion"``.
+    :meth:`finish` adds the closing warnings (bridged and over-long gaps) to the counters.
     """
 
-    def __init__(self, counters: Counters) -> None:
-        self.history = OdomHistory()
+    def __init__(self, counters: Counters, max_gap_s: float = DEFAULT_ODOM_MAX_GAP_S) -> None:
+        self.max_gap_ns = round(max_gap_s * 1e9)
+        self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
         self._counters = counters
         self._last_pose: np.ndarray | None = None
+        self._began_ns = 0  # when the last pose value was first seen (odometry may freeze)
+        self._bridged = _Gaps()
+        self._too_long = _Gaps()
+        self._topic = ""
+        self._first_ns: int | None = None
 
     def push(self, stamp_ns: int, pose: ArrayLike, topic: str) -> OdomVerdict:
         """Check one odometry message (``pose`` in the odom frame, from ``topic``) and keep it."""
         counters = self._counters
+        self._topic = topic
+        if self._first_ns is None:
+            self._first_ns = stamp_ns
         pose = np.asarray(pose, dtype=np.float64)
         if not np.all(np.isfinite(pose)):
-            # A driver's NaN (e.g. an uninitialised quaternion) would poison every particle.
             counters.warn_once("odom_not_finite", f"odometry on {topic!r} with NaN/inf poses "
                                "was skipped")
             return "skip"
@@ -111,15 +211,29 @@ class OdomFeed:
             last_stamp_ns = self.history.last_stamp_ns
             if last_stamp_ns is not None and stamp_ns < last_stamp_ns:
                 counters.warn_once("odom_backwards", f"odometry on {topic!r} went back in "
-                                   "time; those messages were skipped")
+                                   "time beyond the reader's reorder window; those messages were skipped")
                 return "skip"
             d = pose - self._last_pose
-            if math.hypot(d[0], d[1]) > ODOM_JUMP_M or abs(geo.wrap_angle(d[2])) > ODOM_JUMP_RAD:
-                counters.warn_once("odom_jump", f"odometry on {topic!r} jumped by "
-                                   f"{math.hypot(d[0], d[1]):.2f} m at t={stamp_ns / 1e9:.3f} s; "
-                                   "treated as a reset (no motion applied)")
+            dist, dyaw = math.hypot(d[0], d[1]), float(geo.wrap_angle(d[2]))
+            dt_ns = min(stamp_ns - self._began_ns, self.max_gap_ns)
+            why = int(reset_reasons(dist, dyaw, dt_ns, pose))
+            if why != RESET_NONE:
+                counters.add(f"odom_reset_{RESET_WORDS[why].replace(' ', '_')}")
+                rate = (f"{dist / max(dt_ns, ODOM_MIN_DT_NS) * 1e9:.1f} m/s, "
+                        f"{abs(dyaw) / max(dt_ns, ODOM_MIN_DT_NS) * 1e9:.1f} rad/s")
+                counters.warn_once("odom_jump", f"odometry on {topic!r} jumped by {dist:.2f} m and "
+                                   f"{abs(dyaw):.2f} rad in {dt_ns / 1e9:.3f} s at {self._when(stamp_ns)} "
+                                   f"({rate}; trigger: {RESET_WORDS[why]}, bounds {ODOM_MAX_SPEED_MPS:g} m/s, "
+                                   f"{ODOM_MAX_TURN_RATE_RAD_S:.2f} rad/s, or a snap to the origin): treated as "
+                                   "a reset (no motion applied)")
                 self.history.reset()
                 verdict = "reset"
+            elif last_stamp_ns is not None and stamp_ns - last_stamp_ns > BRIDGED_GAP_NS:
+                counters.add("odom_gaps_over_0_5s")
+                if stamp_ns - last_stamp_ns > self.max_gap_ns:
+                    self._too_long.gap(stamp_ns - last_stamp_ns, last_stamp_ns)
+        if self._last_pose is None or verdict == "reset" or np.any(pose != self._last_pose):
+            self._began_ns = stamp_ns
         self._last_pose = pose
         self.history.push(stamp_ns, pose)
         return verdict
@@ -128,9 +242,51 @@ class OdomFeed:
         """Whether odometry has reached ``stamp_ns`` (a scan there can be interpolated)."""
         return self.history.last_stamp_ns is not None and stamp_ns <= self.history.last_stamp_ns
 
+    def beyond_reach(self, stamp_ns: int) -> bool:
+        """Whether a scan at ``stamp_ns`` can no longer be bridged: the odometry's last sample is
+        more than the gap limit before it (the next one can only come later)."""
+        last = self.history.last_stamp_ns
+        return last is not None and stamp_ns - last > self.max_gap_ns
+
+    def skip_unbridgeable(self) -> None:
+        """Count a scan dropped in an odometry gap longer than the limit (its length is known when
+        odometry comes back: :meth:`push` notes it)."""
+        self._too_long.scans += 1
+        self._counters.add("scan_odom_gap")
+
     def at_scan(self, stamp_ns: int) -> np.ndarray | None:
-        """The odometry pose at a scan's stamp; None (counted once) in a gap of the odometry."""
-        odom_pose = self.history.at(stamp_ns, MAX_ODOM_GAP_NS)
-        if odom_pose is None:
-            self._counters.warn_once("scan_odom_gap", "scans falling in a gap of the odometry were skipped")
-        return odom_pose
+        """The odometry pose at a scan's stamp; None (counted) outside the odometry or in a gap
+        longer than the limit."""
+        gap = self.history.bracket_gap_ns(stamp_ns)
+        if gap is None:
+            self._counters.warn_once("scan_outside_odom", "scans outside the odometry's time span "
+                                     "(before its first message or right after a reset) were skipped")
+            return None
+        if gap > self.max_gap_ns:
+            self.skip_unbridgeable()
+            return None
+        if gap > BRIDGED_GAP_NS:
+            self._bridged.scans += 1
+            self._bridged.gap(gap, stamp_ns)
+            self._counters.add("scan_odom_gap_bridged")
+        return self.history.at(stamp_ns, self.max_gap_ns)
+
+    def _when(self, stamp_ns: int) -> str:
+        rel = (stamp_ns - (self._first_ns or stamp_ns)) / 1e9
+        return f"t={rel:.2f} s into the odometry (stamp {stamp_ns / 1e9:.3f} s)"
+
+    def finish(self) -> None:
+        """The closing warnings: what was bridged, what was too long (with the longest of each)."""
+        limit = f"--odom-max-gap {self.max_gap_ns / 1e9:g} s"
+        b, t = self._bridged, self._too_long
+        if b.scans:
+            self._counters.warnings.append(
+                f"{b.scans} scan(s) interpolated across odometry gaps over {BRIDGED_GAP_NS / 1e9:g} s on "
+                f"{self._topic!r} (longest {b.gap_ns / 1e9:.2f} s, around {self._when(b.start_ns)}), as tf2 "
+                f"does within its buffer ({limit})")
+        if t.scans:
+            longest = (f"longest {t.gap_ns / 1e9:.2f} s, from {self._when(t.start_ns)}" if t.gap_ns
+                       else "odometry did not come back")
+            self._counters.warnings.append(
+                f"{t.scans} scan(s) in odometry gaps longer than {limit} on {self._topic!r} were skipped "
+                f"({longest})")
