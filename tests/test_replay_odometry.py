@@ -254,3 +254,19 @@ def test_array_rule_equals_the_feed() -> None:
     verdicts = [feed.push(int(s), p, "/odom") for s, p in zip(stamps, poses, strict=True)]
     assert [v == "reset" for v in verdicts[1:]] == (codes != RESET_NONE).tolist()
     assert {50, 200, 300} <= {int(i) + 1 for i in np.flatnonzero(codes)}
+
+
+def test_the_run_records_the_longest_reading(office: Path, baseline: Any, tmp_path: Path) -> None:
+    """The range label comes from what the laser reached (issue 13: a 250 m scanner indoors)."""
+    import json
+
+    from tagloc_cli.evaluation.api import laser_range_label
+    from tagloc_cli.replay import write_run
+
+    seen = baseline.laser_max_reading_m
+    assert seen is not None and 3.0 < seen < 20.0  # the office's walls, a 20 m laser
+    write_run(baseline, tmp_path / "run", {})
+    doc = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert doc["laser_max_reading_m"] == seen and doc["laser_range_m"] == 20.0
+    label = laser_range_label(doc["laser_range_m"], seen)
+    assert label == ("High (20 m)" if seen >= 16.0 else f"{'Low' if seen <= 7 else 'High'} ({int(np.ceil(seen))} m seen, 20 m rated)")

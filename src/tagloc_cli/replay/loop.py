@@ -30,7 +30,7 @@ from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
 from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
 from tagloc_cli.replay.odometry import OdomFeed
-from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose
+from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose, longest_reading
 
 
 @dataclass
@@ -58,6 +58,7 @@ class ReplayResult:
     log_end_ns: int
     laser_range_m: float | None
     fusion_stats: dict[str, Any] = field(default_factory=dict)
+    laser_max_reading_m: float | None = None  # the longest valid reading of any scan
 
     @property
     def log_duration_s(self) -> float:
@@ -154,6 +155,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_scan_ns = -1
         laser_range_m: float | None = None
+        max_reading_m = -math.inf
         log_start_ns: int | None = None
         log_end_ns = 0
         # total duration for progress: cheap estimate from topic infos when present
@@ -192,6 +194,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                 last_scan_ns = stamp
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
+                max_reading_m = max(max_reading_m, longest_reading(ev))
                 pending_scans.append(ev)
                 # A scan waits for odometry past its stamp, unless the gap it waits in is already
                 # longer than can be bridged (odometry stopped, or a hole beyond tf2's buffer).
@@ -234,6 +237,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
             config=config, records=records, topics=roles, counters=counters,
             wall_s=time.perf_counter() - t_wall0, log_start_ns=log_start_ns or 0,
             log_end_ns=log_end_ns, laser_range_m=laser_range_m,
+            laser_max_reading_m=max_reading_m if math.isfinite(max_reading_m) else None,
             fusion_stats=fusion.stats() if fusion is not None else {},
         )
     finally:

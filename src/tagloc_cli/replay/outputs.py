@@ -44,6 +44,7 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
         "initial_pose": {"kind": cfg.initial.kind, "pose": [float(v) for v in cfg.initial.pose],
                          "cov_diag": None if cfg.initial.cov_diag is None else list(cfg.initial.cov_diag)},
         "laser_range_m": result.laser_range_m,
+        "laser_max_reading_m": result.laser_max_reading_m,
         "wall_s": round(result.wall_s, 4),
         "log_duration_s": round(result.log_duration_s, 4),
         "realtime_factor": round(result.realtime_factor, 2),

@@ -7,6 +7,7 @@ fails one is skipped by the loop.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,14 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
                            "skipped")
         return False
     return True
+
+
+def longest_reading(scan: Any) -> float:
+    """The scan's longest valid reading (finite, short of its range_max): what the laser really
+    reaches here, for the run's range label (a scanner rated 250 m may see 20 m indoors)."""
+    r = scan.ranges_m
+    ok = np.isfinite(r) & (r < scan.range_max_m) & (r > scan.range_min_m)
+    return float(r[ok].max()) if ok.any() else -math.inf
 
 
 def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool) -> LaserObservation:
