@@ -270,3 +270,26 @@ def test_the_run_records_the_longest_reading(office: Path, baseline: Any, tmp_pa
     assert doc["laser_max_reading_m"] == seen and doc["laser_range_m"] == 20.0
     label = laser_range_label(doc["laser_range_m"], seen)
     assert label == ("High (20 m)" if seen >= 16.0 else f"{'Low' if seen <= 7 else 'High'} ({int(np.ceil(seen))} m seen, 20 m rated)")
+
+
+def test_another_localizers_map_to_odom_is_ignored(office: Path, baseline: Any, tmp_path: Path) -> None:
+    """A log that recorded the robot's own localization as TF map -> odom: replay estimates
+    map -> odom itself, bit for bit as without it."""
+    store = typestore_for("ros1")
+    src, dst = office / "log.bag", tmp_path / "localized.bag"
+    with open_log(src) as reader:
+        topics = {t: i.msgtype for t, i in reader.topics.items()}
+        items = list(reader.messages(list(topics)))
+    with LogWriter(dst, "ros1") as w:
+        for topic, msgtype in topics.items():
+            w.add_topic(topic, msgtype, latching=topic == "/tf_static")
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        last = 0
+        for topic, t_rec, msg in items:
+            w.write(topic, t_rec, msg)
+            if topic == "/scan" and t_rec - last > S // 8:
+                last = t_rec
+                w.write("/tf", t_rec, build.tf_message(store, [(t_rec - 50_000_000, "map", "odom",
+                                                                (14.5, -1.8, 0.0), (0, 0, 0.0157, 0.9999))]))
+    res = _replay(office, dst)
+    assert res.poses().tobytes() == baseline.poses().tobytes()
