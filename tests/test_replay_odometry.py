@@ -269,7 +269,8 @@ def test_the_run_records_the_longest_reading(office: Path, baseline: Any, tmp_pa
     doc = json.loads((tmp_path / "run" / "run.json").read_text())
     assert doc["laser_max_reading_m"] == seen and doc["laser_range_m"] == 20.0
     label = laser_range_label(doc["laser_range_m"], seen)
-    assert label == ("High (20 m)" if seen >= 16.0 else f"{'Low' if seen <= 7 else 'High'} ({int(np.ceil(seen))} m seen, 20 m rated)")
+    kind = "Low" if seen <= 7 else "High"
+    assert label == ("High (20 m)" if seen >= 16.0 else f"{kind} ({int(np.ceil(seen))} m seen, 20 m rated)")
 
 
 def test_another_localizers_map_to_odom_is_ignored(office: Path, baseline: Any, tmp_path: Path) -> None:
