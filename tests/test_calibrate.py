@@ -35,7 +35,7 @@ def _drive(n: int, rng: np.random.Generator, *, jump_at: int | None = None):
         odom[i] = odom[i - 1] + [d * np.cos(odom[i - 1, 2]), d * np.sin(odom[i - 1, 2]), turn]
         truth[i] = model.sample(truth[i - 1:i], odom[i - 1], odom[i], rng)[0]
     if jump_at is not None:
-        odom[jump_at:, 0] += 5.0  # an odometry reset: 5 m in one message
+        odom[jump_at:, 0] += 8.0  # an odometry reset: 8 m in one message
     return odom, truth
 
 

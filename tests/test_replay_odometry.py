@@ -223,14 +223,15 @@ def test_out_of_order_odometry_is_sorted_and_counted(office: Path, baseline: Any
 
 
 def test_reset_rule_is_physical() -> None:
-    # 1.06 rad and 0.38 m in 2.95 s (aces): motion. The same in one 30 Hz period: a turn reset.
+    # 1.06 rad and 0.38 m in 2.95 s (aces): motion. A 2 rad heading jump in one 30 Hz period: a reset.
     assert reset_reasons(0.38, 1.06, int(2.95 * S), [5.0, 1.0, 0.3]) == RESET_NONE
-    assert reset_reasons(0.38, 1.06, S // 30, [5.0, 1.0, 0.3]) == RESET_TURN
+    assert reset_reasons(0.38, 2.0, S // 30, [5.0, 1.0, 0.3]) == RESET_TURN
     # 7.4 m in 50 ms: a speed reset; 7.4 m in 5 s (a fast robot after a hole): motion.
     assert reset_reasons(7.4, 0.0, S // 20, [9.0, 0.0, 0.0]) == RESET_SPEED
     assert reset_reasons(7.4, 0.0, 5 * S, [9.0, 0.0, 0.0]) == RESET_NONE
-    # Stamps 1 ms apart (two publishers' jitter) are judged 0.1 s apart: 5 cm is no reset.
-    assert reset_reasons(0.05, 0.02, 1_000_000, [1.0, 0.0, 0.0]) == RESET_NONE
+    # intel: odometry stamped on arrival in bursts, content that caught up by 0.92 m and 0.91 rad
+    # stamped 1 ms after the last message: judged over the reader's 0.5 s window, it is motion.
+    assert reset_reasons(0.92, 0.91, 1_000_000, [1.0, 8.0, 2.0]) == RESET_NONE
     # Back at exactly zero from 3 m away, however slowly: a driver restart.
     assert reset_reasons(3.0, 0.2, 60 * S, [0.0, 0.0, 0.0]) == RESET_ORIGIN
     # Starting from zero and creeping away from it is not.
@@ -245,7 +246,7 @@ def test_array_rule_equals_the_feed() -> None:
     stamps = np.cumsum(rng.integers(5, 80, n) * 1_000_000).astype(np.int64)
     steps = rng.normal(0, [0.02, 0.02, 0.03], (n, 3))
     steps[rng.random(n) < 0.2] = 0.0  # frozen stretches
-    steps[[50, 200]] = [[3.0, 0, 0], [0, 0, 2.0]]  # a jump, a spin
+    steps[[50, 200]] = [[6.0, 0, 0], [0, 0, 2.0]]  # a jump, a spin
     poses = np.cumsum(steps, axis=0)
     poses[300] = 0.0  # a restart at zero
     poses[:, 2] = geo.wrap_angle(poses[:, 2])

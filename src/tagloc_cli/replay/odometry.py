@@ -41,13 +41,16 @@ from tagloc_cli.diagnostics import Counters
 DEFAULT_ODOM_MAX_GAP_S = 10.0
 #: Bridged gaps longer than this are counted and reported (shorter ones are sample spacing).
 BRIDGED_GAP_NS = 500_000_000
-#: A reset: faster than any robot a planar laser localizes indoors (the fastest warehouse and
-#: service robots drive 2-3 m/s and turn under 3 rad/s) ...
+#: A reset: faster than any robot a planar laser localizes indoors drives (the fastest warehouse
+#: and service robots: 2-3 m/s), or turning faster than half a turn per second sustained ...
 ODOM_MAX_SPEED_MPS = 10.0
-ODOM_MAX_TURN_RATE_RAD_S = 2.0 * math.pi
-#: ... judged over at least this long: stamps closer than 0.1 s (two publishers' jitter, a burst
-#: of queued messages) say nothing about speed. So a reset needs > 1 m or > 0.63 rad in 0.1 s.
-ODOM_MIN_DT_NS = 100_000_000
+ODOM_MAX_TURN_RATE_RAD_S = math.pi
+#: ... judged over at least the reader's reorder window (0.5 s): the stamp uncertainty tagloc
+#: accepts everywhere else. Real odometry is stamped on arrival in bursts (intel: 1 ms apart,
+#: then 0.5-3 s of nothing), so content that caught up by 0.9 m or 0.9 rad carries a stamp 1 ms
+#: after the last; that time says nothing about speed. A reset therefore needs > 5 m, or a heading
+#: jump of > 90 degrees, at once (or a snap to the origin, at any size over ODOM_SNAP_MIN_M).
+ODOM_MIN_DT_NS = 500_000_000
 #: A pose this close to the origin, reached by a step longer than ODOM_SNAP_MIN_M, is a driver
 #: (re)start: odometry restarting at zero, whatever the time since the last message.
 ODOM_ORIGIN_EPS = 1e-4
