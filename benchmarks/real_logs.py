@@ -1,0 +1,356 @@
+"""Laser-only accuracy on the real logs of ``../shared/real_logs`` (tagloc's models and nav2's C core).
+
+    python benchmarks/real_logs.py [--logs intel aces jarvis_complex jarvis_circular]
+        [--variants default likelihood_field beam likelihood_field_prob]
+        [--variant NAME:key=value,key=value ...] [--seeds 3] [--jobs 2]
+        [--nav2-python /work/amcl-venv/bin/python] [--results FILE.jsonl] [--table-only]
+        [--data /work/shared/real_logs] [--odom-rules today|lenient]
+
+Each (log, variant, seed) is one ``run_replay`` (mode ``amcl``, no tags) from the log's start pose
+(the first ground-truth pose, given as ``--initial-pose`` in the real logs' README) with the
+parameters' initial covariance (nav2's default), on the log's scan topic and base frame. Scoring
+is the README's: every estimate is paired with the ground-truth pose nearest in time (the TUM file
+next to the log), kept when that pose is within 0.2 s; the figures are the mean position error
+and the mean |yaw error| over the run, then mean +- std (sample std) over the seeds. The median
+of the published position covariance (xx + yy, m^2) is printed too: a cloud that never contracts
+shows there.
+
+Variants: ``default`` is tagloc's defaults (whatever ``laser_model_type`` they name), each nav2
+model name is nav2's defaults with that model, and ``--variant NAME:key=value,...`` adds any
+parameter set (nav2 names and tagloc extras), e.g. ``--variant lf_tuned:z_hit=0.9,z_rand=0.1``.
+
+``--odom-rules lenient`` (the default here) neutralizes two rules of ``tagloc_cli.replay`` in this
+process only, so that the comparison of laser models is not dominated by them: an odometry step
+beyond 1 m / 1 rad between two messages counts as a reset (aces has a 2.95 s hole in which the
+robot turned 1.06 rad), and scans in an odometry gap over 0.5 s are dropped (15 % of intel's
+scans). Lenient sets the jump thresholds to +inf and the gap to 10 s (the constants are patched
+wherever they live, ``replay`` or ``replay_support``). ``--odom-rules today`` keeps them.
+
+With ``--nav2-python`` the nav2_amcl C core (PyPI ``amcl``, beam model only, GPL: a separate venv,
+never a tagloc dependency) gets the very scans tagloc updated at (the first variant's seed 0 run:
+the update gate depends on the odometry only) with the same odometry poses, laser mount, start
+pose and covariance, and nav2's default beam parameters. That binding seeds its own generator: one
+deterministic run per log. Its KLD bound uses pf_alloc's hard-coded pf_err 0.01 / pf_z 3, so it
+keeps more particles than nav2's node would (see benchmarks/replay_accuracy.py).
+
+Every result is appended to ``--results`` (JSON lines; rows already there for the same log,
+variant, parameters, seed and odometry rules are reused, not rerun), and one table per log is
+printed from the file: ``--table-only`` just prints them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent.parent / "shared" / "real_logs"
+MAX_GT_GAP_NS = 200_000_000
+
+
+@dataclass(frozen=True)
+class RealLog:
+    name: str
+    bag: str
+    map: str
+    gt: str
+    start: tuple[float, float, float]
+    scan_topic: str | None = None
+    base_frame: str | None = None
+
+
+LOGS = {
+    "intel": RealLog("intel", "freiburg/intel/intel.bag", "freiburg/intel/map.yaml",
+                     "freiburg/intel/gt.tum", (0.600266, -0.0320327, -0.354665)),
+    "aces": RealLog("aces", "freiburg/aces/aces.bag", "freiburg/aces/map.yaml",
+                    "freiburg/aces/gt.tum", (0.89706, -0.180771, -0.454003)),
+    "jarvis_complex": RealLog(
+        "jarvis_complex", "jarvis/jarvis_complex_path_fast.bag", "jarvis/maps/i-108_10mm.yaml",
+        "jarvis/jarvis_complex_path_fast.gt.tum", (19.3063, 4.6334, 3.1144),
+        "/driver_laser_navigation/laser_scan", "base_footprint"),
+    "jarvis_circular": RealLog(
+        "jarvis_circular", "jarvis/jarvis_circular_path_fast.bag", "jarvis/maps/i-108_10mm.yaml",
+        "jarvis/jarvis_circular_path_fast.gt.tum", (14.8847, 6.0476, 3.1202),
+        "/driver_laser_navigation/laser_scan", "base_footprint"),
+}
+NAV2_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
+
+
+def lenient_odometry_rules() -> None:
+    """Patch replay's odometry-jump and odometry-gap constants, in this process only."""
+    import importlib
+
+    for mod_name in ("tagloc_cli.replay", "tagloc_cli.replay_support"):
+        mod = importlib.import_module(mod_name)
+        for name, value in (("ODOM_JUMP_M", math.inf), ("ODOM_JUMP_RAD", math.inf),
+                            ("MAX_ODOM_GAP_NS", 10_000_000_000)):
+            if hasattr(mod, name):
+                setattr(mod, name, value)
+
+
+def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
+    name, _, rest = spec.partition(":")
+    params: dict[str, Any] = {}
+    for item in filter(None, rest.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--variant {spec!r}: expected NAME:key=value,...")
+        params[key.strip()] = yaml.safe_load(value)
+    return name, params
+
+
+def score(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray, est: np.ndarray
+          ) -> tuple[float, float, int]:
+    """Mean position and |yaw| error against the nearest ground-truth pose within 0.2 s."""
+    from tagloc_cli import geometry as geo
+
+    j = np.clip(np.searchsorted(gt_stamps, stamps), 1, gt_stamps.size - 1)
+    prev_closer = np.abs(stamps - gt_stamps[j - 1]) <= np.abs(gt_stamps[j] - stamps)
+    j = np.where(prev_closer, j - 1, j)
+    keep = np.abs(gt_stamps[j] - stamps) <= MAX_GT_GAP_NS
+    truth, e = gt_poses[j[keep]], est[keep]
+    pos = np.hypot(e[:, 0] - truth[:, 0], e[:, 1] - truth[:, 1])
+    yaw = np.abs(geo.wrap_angle(e[:, 2] - truth[:, 2]))
+    return float(pos.mean()), float(yaw.mean()), int(keep.sum())
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
+    from tagloc_cli.trajectory import read_tum
+
+    if task["odom_rules"] == "lenient":
+        lenient_odometry_rules()
+    log = LOGS[task["log"]]
+    data = Path(task["data"])
+    topics = {"scan": log.scan_topic} if log.scan_topic else {}
+    cfg = ReplayConfig(log_path=data / log.bag, map_path=data / log.map, params=task["params"],
+                       seed=task["seed"], initial=InitialPose("pose", np.array(log.start)),
+                       topics=topics, base_frame=log.base_frame)
+    t0 = time.perf_counter()
+    result = run_replay(cfg)
+    wall = time.perf_counter() - t0
+    gt = read_tum(data / log.gt)
+    est = result.poses()
+    pos, yaw, n = score(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
+    cov = np.array([r.cov[0, 0] + r.cov[1, 1] for r in result.records])
+    row = {k: task[k] for k in ("log", "variant", "params", "seed", "odom_rules")}
+    row.update(pos=pos, yaw=yaw, n=n, cov_med=float(np.median(cov)), wall_s=round(wall, 1),
+               particles_med=float(np.median([r.n_particles for r in result.records])),
+               counts=result.counters.counts)
+    if task.get("keep_updates"):
+        row["update_stamps"] = result.stamps_ns().tolist()
+        row["update_odom"] = [r.odom_pose.tolist() for r in result.records]
+    return row
+
+
+# --------------------------------------------------------------------------- nav2 C core
+
+
+NAV2_WORKER = r'''
+import sys
+import numpy as np
+import amcl
+d = np.load(sys.argv[1], allow_pickle=True)
+p = {k: float(v) for k, v in zip(d["pnames"], d["pvalues"])}
+grid = amcl.create_occupancy_grid_from_list(d["grid"].astype(int).tolist(), float(d["res"]),
+                                            float(d["origin"][0]), float(d["origin"][1]))
+loc = amcl.AMCL(int(p["min_particles"]), int(p["max_particles"]), p["recovery_alpha_slow"],
+                p["recovery_alpha_fast"],
+                amcl.MotionParameters(p["alpha1"], p["alpha2"], p["alpha3"], p["alpha4"], p["alpha5"]),
+                amcl.LaserParameters(p["z_hit"], p["z_short"], p["z_max"], p["z_rand"], p["sigma_hit"],
+                                     p["lambda_short"], 0.0, int(p["max_beams"])), "differential")
+loc.set_map(grid)
+m = d["mount"]
+loc.set_laser_pose(amcl.Vector3D(float(m[0]), float(m[1]), float(m[2])))
+cov = amcl.Matrix3D()
+for i, v in enumerate(d["init_cov"]):
+    cov.set(i, i, float(v))
+t = d["init"]
+loc.set_initial_pose(amcl.Vector3D(float(t[0]), float(t[1]), float(t[2])), cov)
+for r, a, rmax, o in zip(d["ranges"], d["angles"], d["range_max"], d["odom"]):
+    scan = amcl.create_laser_scan_from_list([[float(x), float(b)] for x, b in zip(r, a)], float(rmax))
+    loc.update(scan, amcl.Vector3D(float(o[0]), float(o[1]), float(o[2])))
+    e = loc.get_pose_mean()
+    print(e.x, e.y, e.theta, flush=True)
+'''
+
+
+def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[list[float]]
+             ) -> dict[str, Any]:
+    """nav2's C core on the scans (stamps) tagloc updated at, with the same odometry poses."""
+    from tagloc_cli import geometry as geo
+    from tagloc_cli.logs import ScanEvent, open_log
+    from tagloc_cli.maps import load_map
+    from tagloc_cli.mcl import AmclParams, LaserObservation
+    from tagloc_cli.mcl.laser import prepare_scan
+    from tagloc_cli.trajectory import read_tum
+
+    log = LOGS[task["log"]]
+    data = Path(task["data"])
+    p = AmclParams.from_mapping({"laser_model_type": "beam"})
+    occ = load_map(data / log.map)
+    if abs(occ.origin[2]) > 1e-12:
+        raise SystemExit("the nav2 binding takes no map origin yaw")
+    want = set(stamps)
+    scans: dict[int, Any] = {}
+    reader = open_log(data / log.bag, topics={"scan": log.scan_topic} if log.scan_topic else None)
+    try:
+        tf = reader.tf_buffer()
+        for ev in reader.events(roles={"scan"}):
+            if isinstance(ev, ScanEvent) and ev.stamp_ns in want and ev.stamp_ns not in scans:
+                scans[int(ev.stamp_ns)] = ev
+        first = scans[stamps[0]]
+        T = tf.lookup(log.base_frame or "base_link", first.frame_id, int(first.stamp_ns))
+    finally:
+        reader.close()
+    mount = geo.se3_to_se2(T)
+    sign = -1.0 if T[2, 2] < 0.0 else 1.0  # upside down: beams turn the other way (as replay)
+    ranges, angles, rmax = [], [], []
+    for s in stamps:
+        ev = scans[s]
+        # nav2's own range rules (amcl_node.cpp); the binding subsamples the beams itself
+        obs = LaserObservation(ev.ranges_m, ev.angles_rad, np.zeros(3), ev.range_min_m,
+                               ev.range_max_m)
+        q = AmclParams.from_mapping({"laser_model_type": "beam",
+                                     "max_beams": max(2, ev.ranges_m.size)})
+        prep = prepare_scan(obs, q)
+        ranges.append(prep.ranges_m)
+        angles.append(sign * ev.angles_rad)
+        rmax.append(prep.range_max_m)
+    names = ["min_particles", "max_particles", "recovery_alpha_slow", "recovery_alpha_fast",
+             "alpha1", "alpha2", "alpha3", "alpha4", "alpha5", "z_hit", "z_short", "z_max",
+             "z_rand", "sigma_hit", "lambda_short", "max_beams"]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "nav2_inputs.npz"
+        np.savez(npz, grid=occ.grid, res=occ.resolution_m, origin=occ.origin, mount=mount,
+                 init=np.array(log.start),
+                 init_cov=np.array([p.initial_cov_xx, p.initial_cov_yy, p.initial_cov_aa]),
+                 ranges=np.array(ranges, dtype=object), angles=np.array(angles, dtype=object),
+                 range_max=np.array(rmax), odom=np.array(odom),
+                 pnames=np.array(names), pvalues=np.array([float(getattr(p, n)) for n in names]))
+        out = subprocess.run([python, "-c", NAV2_WORKER, str(npz)], capture_output=True,
+                             text=True, check=True).stdout
+    est = np.array([[float(v) for v in line.split()] for line in out.strip().splitlines()])
+    gt = read_tum(data / log.gt)
+    pos, yaw, n = score(gt.stamps_ns, gt.poses, np.asarray(stamps, dtype=np.int64), est)
+    return {"log": task["log"], "variant": "nav2 C core (beam)", "params": {}, "seed": 0,
+            "odom_rules": task["odom_rules"], "pos": pos, "yaw": yaw, "n": n,
+            "cov_med": math.nan, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def key(row: dict[str, Any]) -> tuple[Any, ...]:
+    return (row["log"], row["variant"], json.dumps(row["params"], sort_keys=True), row["seed"],
+            row["odom_rules"])
+
+
+def mean_std(values: list[float]) -> str:
+    v = np.asarray(values, dtype=np.float64)
+    sd = float(v.std(ddof=1)) if v.size > 1 else 0.0
+    return f"{v.mean():.3f} ± {sd:.3f}"
+
+
+def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -> None:
+    for log in logs:
+        mine = [r for r in rows if r["log"] == log and r["odom_rules"] == odom_rules]
+        if not mine:
+            continue
+        print(f"\n### {log} (odometry rules: {odom_rules})\n")
+        print("| variant | seeds | position (m) | yaw (rad) | median cov xx+yy (m²) | params |")
+        print("|---|---|---|---|---|---|")
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for r in mine:
+            groups.setdefault((r["variant"], json.dumps(r["params"], sort_keys=True)), []).append(r)
+        for (variant, params), rs in groups.items():
+            rs = sorted(rs, key=lambda r: r["seed"])
+            cov = np.nanmedian([r["cov_med"] for r in rs]) if any(
+                math.isfinite(r["cov_med"]) for r in rs) else math.nan
+            print(f"| {variant} | {len(rs)} | {mean_std([r['pos'] for r in rs])} | "
+                  f"{mean_std([r['yaw'] for r in rs])} | "
+                  f"{'-' if not math.isfinite(cov) else f'{cov:.3f}'} | {params} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
+    ap.add_argument("--variants", nargs="*", default=["default", *NAV2_MODELS],
+                    help="'default' (tagloc's defaults) and / or nav2 model names")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME:key=value,...",
+                    help="a named parameter set; repeatable")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
+    ap.add_argument("--jobs", type=int, default=1, help="processes (at most 2 on a shared machine)")
+    ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package")
+    ap.add_argument("--results", type=Path, default=Path("real_logs_results.jsonl"))
+    ap.add_argument("--table-only", action="store_true")
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("TAGLOC_REAL_LOGS", DATA)))
+    ap.add_argument("--odom-rules", choices=["lenient", "today"], default="lenient")
+    args = ap.parse_args()
+
+    rows: list[dict[str, Any]] = []
+    if args.results.is_file():
+        rows = [json.loads(line) for line in args.results.read_text().splitlines() if line.strip()]
+    if args.table_only:
+        print_tables(rows, args.logs, args.odom_rules)
+        return
+    variants: list[tuple[str, dict[str, Any]]] = []
+    for v in args.variants:
+        if v == "default":
+            variants.append(("default", {}))
+        elif v in NAV2_MODELS:
+            variants.append((v, {"laser_model_type": v}))
+        else:
+            raise SystemExit(f"--variants: unknown {v!r} (use --variant NAME:key=value,...)")
+    variants += [parse_variant(s) for s in args.variant]
+    done = {key(r) for r in rows}
+    tasks = []
+    for log in args.logs:
+        for i, (name, params) in enumerate(variants):
+            for seed in range(args.seeds):
+                t = {"log": log, "variant": name, "params": params, "seed": seed,
+                     "odom_rules": args.odom_rules, "data": str(args.data),
+                     "keep_updates": bool(args.nav2_python) and i == 0 and seed == 0}
+                if key(t) not in done or t["keep_updates"]:
+                    tasks.append(t)
+
+    def record(row: dict[str, Any]) -> None:
+        slim = {k: v for k, v in row.items() if not k.startswith("update_")}
+        if key(slim) not in done:
+            done.add(key(slim))
+            rows.append(slim)
+            with args.results.open("a") as fh:
+                fh.write(json.dumps(slim) + "\n")
+        print(f"{row['log']} {row['variant']} seed {row['seed']}: position {row['pos']:.4f} m "
+              f"|yaw| {row['yaw']:.4f} rad  cov {row['cov_med']:.3f}  ({row['n']} scored, "
+              f"{row['wall_s']} s)", file=sys.stderr, flush=True)
+
+    nav2_inputs: dict[str, dict[str, Any]] = {}
+    with ProcessPoolExecutor(max_workers=max(1, min(2, args.jobs))) as pool:
+        for row in pool.map(run_one, tasks):
+            if "update_stamps" in row:
+                nav2_inputs[row["log"]] = row
+            record(row)
+    if args.nav2_python:
+        for log, row in nav2_inputs.items():
+            task = {"log": log, "odom_rules": args.odom_rules, "data": str(args.data)}
+            record(run_nav2(args.nav2_python, task, row["update_stamps"], row["update_odom"]))
+    print_tables(rows, args.logs, args.odom_rules)
+
+
+if __name__ == "__main__":
+    main()
