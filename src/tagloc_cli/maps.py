@@ -126,6 +126,12 @@ class OccupancyMap:
         if not occ.any():
             d = np.full(self.grid.shape, key, dtype=np.float32)
         else:
+            # DEPARTURE: the exact Euclidean distance transform (OpenCV's DIST_MASK_PRECISE, Felzenszwalb
+            # and Huttenlocher's algorithm), not nav2's map_cspace brushfire, which propagates each
+            # obstacle cell's distance through a queue of neighbours and over-estimates the distance
+            # in 10-16 % of the cells of real maps, by up to 0.17 m (0.05 m cells). nav2's own
+            # map_cspace (since April 2025) also seeds that queue with an uninitialised distance and
+            # can corrupt most of the field on some runs; nothing of it is copied here.
             # distanceTransform measures to the nearest zero pixel: obstacles are the zeros.
             src = np.where(occ, 0, 255).astype(np.uint8)
             raw = np.asarray(cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))

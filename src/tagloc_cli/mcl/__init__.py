@@ -2,7 +2,8 @@
 
 Public API (see each module): :class:`AmclParams` / :func:`load_amcl_params`;
 :class:`DifferentialMotionModel`, :class:`OmniMotionModel`; :class:`LaserObservation`,
-:class:`LikelihoodFieldModel`, :class:`LikelihoodFieldProbModel`, :class:`BeamModel`;
+:class:`LikelihoodFieldModel`, :class:`LikelihoodFieldProbModel`, :class:`BeamModel` (nav2's) and
+:class:`LikelihoodFieldTemperedModel`, :class:`BeamTemperedModel` (tagloc's);
 :class:`ParticleFilter`, :class:`Estimate`; :class:`UpdateGate`; :class:`Amcl`.
 """
 
@@ -12,10 +13,12 @@ from tagloc_cli.mcl.filter import Estimate, ParticleFilter
 from tagloc_cli.mcl.kld import bin_keys, kld_cut, kld_limit
 from tagloc_cli.mcl.laser import (
     BeamModel,
+    BeamTemperedModel,
     LaserModel,
     LaserObservation,
     LikelihoodFieldModel,
     LikelihoodFieldProbModel,
+    LikelihoodFieldTemperedModel,
     make_laser_model,
     prepare_scan,
 )
@@ -34,12 +37,14 @@ __all__ = [
     "Amcl",
     "AmclParams",
     "BeamModel",
+    "BeamTemperedModel",
     "DifferentialMotionModel",
     "Estimate",
     "LaserModel",
     "LaserObservation",
     "LikelihoodFieldModel",
     "LikelihoodFieldProbModel",
+    "LikelihoodFieldTemperedModel",
     "MotionModel",
     "OmniMotionModel",
     "ParticleFilter",

@@ -33,7 +33,9 @@ MOTION_MODELS = {
     "diff-corrected": "differential",
     "omni-corrected": "omnidirectional",
 }
-LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
+# nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py).
+LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob", "likelihood_field_tempered",
+                "beam_tempered")
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
@@ -105,6 +107,13 @@ class AmclParams:
     # extra: beam model only. Beams whose |measured - expected| is beyond this many sigma_hit get
     # a Gaussian term below exp(-32) ~ 1e-14, so the ray cast stops there (see laser.BeamModel).
     beam_cutoff_sigmas: float = 8.0
+    # extra: likelihood_field_tempered and beam_tempered only (laser.*TemperedModel). The product of
+    # the used beams' likelihoods is raised to min(1, tempered_effective_beams / beams used): a
+    # scan weighs as this many independent beams, however many it has.
+    tempered_effective_beams: float = 60.0
+    # extra: the tempered models only. The exponent is lowered further until the update's
+    # weights keep an effective sample size of at least this share of the particles (0: off).
+    tempered_min_ess: float = 0.0
 
     # ------------------------------------------------------------------ derived
 
@@ -153,6 +162,8 @@ class AmclParams:
         need(self.converged_dist_m > 0.0, "converged_dist_m", "a number > 0")
         for name in ("initial_cov_xx", "initial_cov_yy", "initial_cov_aa"):
             need(getattr(self, name) >= 0.0, name, "a number >= 0")
+        need(self.tempered_effective_beams > 0.0, "tempered_effective_beams", "a number > 0")
+        need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
         return self
 

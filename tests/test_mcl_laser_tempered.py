@@ -1,0 +1,196 @@
+"""tagloc's likelihood_field_tempered: the likelihood-field product raised to a tempering exponent
+(effective beams, then adaptive for a minimum effective sample size)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.laser import (
+    LaserObservation,
+    LikelihoodFieldProbModel,
+    LikelihoodFieldTemperedModel,
+    adaptive_tempering,
+    ess_fraction,
+    make_laser_model,
+    tempering_factor,
+)
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.raycast import RangeCaster
+
+
+def box_room():
+    """A 0.1 m grid: 4 m x 3 m room with a pillar (walls 100), unknown outside."""
+    g = np.full((34, 44), -1, dtype=np.int8)
+    g[2:32, 2:42] = 100
+    g[3:31, 3:41] = 0
+    g[12:16, 20:23] = 100
+    return OccupancyMap(grid=g, resolution_m=0.1, origin=np.zeros(3))
+
+
+def true_scan(m, truth, n_beams=181, noise=0.01, seed=0):
+    angles = np.linspace(-math.pi, math.pi, n_beams, endpoint=False)
+    ranges = RangeCaster(m).cast(truth[None, :2], truth[2:3], angles, 8.0)[0]
+    ranges = ranges + np.random.default_rng(seed).normal(0, noise, ranges.size)
+    return LaserObservation(ranges, angles, range_min_m=0.05, range_max_m=8.0)
+
+
+def params(**kw):
+    return AmclParams.from_mapping({"laser_model_type": "likelihood_field_tempered", **kw})
+
+
+TRUTH = np.array([1.1, 0.9, 0.4])
+
+
+def near_truth(pose):
+    return math.hypot(*(pose[:2] - TRUTH[:2])) < 0.15 and abs(pose[2] - TRUTH[2]) < 0.1
+
+
+def cloud(n=200, seed=1):
+    rng = np.random.default_rng(seed)
+    poses = TRUTH + rng.normal(0, [0.2, 0.2, 0.1], (n, 3))
+    poses[0] = TRUTH
+    return poses
+
+
+def test_named_model_and_exact_product_without_tempering():
+    m = box_room()
+    scan = true_scan(m, TRUTH)
+    poses = cloud()
+    p = params(max_beams=40, tempered_effective_beams=40)
+    model = make_laser_model(p, m)
+    assert isinstance(model, LikelihoodFieldTemperedModel)
+    nav2 = LikelihoodFieldProbModel(p, m).log_likelihood(poses, scan)
+    np.testing.assert_array_equal(model.log_likelihood(poses, scan), nav2)
+
+
+def test_tempered_equals_its_formula_on_a_hand_computed_case():
+    # two beams straight along +x from (1.0, 1.55) in a room whose walls are 0.1 m cells
+    m = box_room()
+    pose = np.array([[1.0, 1.55, 0.0]])
+    scan = LaserObservation(np.array([2.95, 2.5]), np.array([0.0, 0.0]), range_min_m=0.0,
+                            range_max_m=8.0)
+    p = params(max_beams=2, tempered_effective_beams=0.5, sigma_hit=0.2)
+    # end points at x = 3.95 (cell 39, free, 0.2 m from the wall cells of column 41) and
+    # x = 3.5 (cell 35, 0.6 m from the wall); distances between cell centres
+    d = m.distance_field_m(2.0)
+    d1, d2 = float(d[15, 39]), float(d[15, 35])
+    assert d1 == pytest.approx(0.2, abs=1e-6) and d2 == pytest.approx(0.6, abs=1e-6)
+
+    def pz(dd):
+        return 0.5 * math.exp(-dd * dd / (2 * 0.2**2)) + 0.5 / 8.0
+
+    want = 0.25 * (math.log(pz(d1)) + math.log(pz(d2)))  # kappa = 0.5 effective / 2 used
+    got = make_laser_model(p, m).log_likelihood(pose, scan)
+    assert got[0] == pytest.approx(want, rel=1e-6)
+
+
+def test_tempering_flattens_the_weights_by_the_expected_factor():
+    m = box_room()
+    scan = true_scan(m, TRUTH)
+    poses = cloud()
+    full = make_laser_model(params(max_beams=60, tempered_effective_beams=60), m)
+    tempered = make_laser_model(params(max_beams=60, tempered_effective_beams=6), m)
+    ll_full = full.log_likelihood(poses, scan)
+    ll_t = tempered.log_likelihood(poses, scan)
+    used = int(np.count_nonzero(full.last_beam_mask))
+    # log-weight differences shrink by exactly kappa = 6 / used
+    np.testing.assert_allclose(ll_t - ll_t[0], (ll_full - ll_full[0]) * 6 / used, rtol=1e-12,
+                               atol=1e-9)
+    assert ess_fraction(ll_t) > 3 * ess_fraction(ll_full)
+    # and the best particle is next to the true pose (the field is quantized to 0.1 m cells)
+    assert near_truth(poses[np.argmax(ll_t)])
+
+
+def test_more_beams_do_not_sharpen_the_weights():
+    """A scan weighs as tempered_effective_beams independent beams: 180 beams give about the
+    weights of 45, where the untempered product would be four times as sharp."""
+    m = box_room()
+    scan = true_scan(m, TRUTH, n_beams=360)
+    poses = cloud()
+    few = make_laser_model(params(max_beams=45, tempered_effective_beams=30), m)
+    many = make_laser_model(params(max_beams=180, tempered_effective_beams=30), m)
+    a, b = few.log_likelihood(poses, scan), many.log_likelihood(poses, scan)
+    spread_a, spread_b = np.std(a), np.std(b)
+    assert 0.75 < spread_b / spread_a < 1.33
+
+
+def test_adaptive_tempering_keeps_the_minimum_effective_sample_size():
+    rng = np.random.default_rng(3)
+    ll = rng.normal(0, 40, 500)  # a very peaked update: one particle takes everything
+    assert ess_fraction(ll) < 0.01
+    k = adaptive_tempering(ll, 1.0, 0.5)
+    assert 0 < k < 1
+    assert ess_fraction(k * ll) == pytest.approx(0.5, abs=0.01)
+    # never raised, never lowered when the update is already flat enough
+    assert adaptive_tempering(ll * 1e-4, 1.0, 0.5) == 1.0
+    assert adaptive_tempering(ll, 1.0, 0.0) == 1.0
+    assert tempering_factor(120, 30) == 0.25 and tempering_factor(10, 30) == 1.0
+
+
+def test_robust_to_a_fraction_of_outlier_beams():
+    """A quarter of the beams hit an unmapped obstacle 0.5 m in front of the laser: the true
+    pose must still win, and by a margin over poses 0.2 m off."""
+    m = box_room()
+    scan = true_scan(m, TRUTH, n_beams=200)
+    r = scan.ranges_m.copy()
+    r[:50] = 0.5
+    scan = LaserObservation(r, scan.angles_rad, range_min_m=0.05, range_max_m=8.0)
+    model = make_laser_model(params(max_beams=100, tempered_effective_beams=20), m)
+    probes = TRUTH + np.array([[0, 0, 0], [0.2, 0, 0], [-0.2, 0, 0], [0, 0.2, 0], [0, -0.2, 0],
+                               [0, 0, 0.1], [0, 0, -0.1]])
+    ll = model.log_likelihood(probes, scan)
+    assert np.argmax(ll) == 0
+    assert np.all(ll[0] - ll[1:] > 0.5)
+
+
+def test_adaptive_model_bounds_the_update_and_records_kappa():
+    m = box_room()
+    scan = true_scan(m, TRUTH)
+    poses = cloud(n=400)
+    model = make_laser_model(params(max_beams=60, tempered_effective_beams=60,
+                                    tempered_min_ess=0.5), m)
+    ll = model.log_likelihood(poses, scan)
+    assert isinstance(model, LikelihoodFieldTemperedModel)
+    assert model.last_kappa < 1.0
+    assert ess_fraction(ll) >= 0.5 - 1e-6
+    assert near_truth(poses[np.argmax(ll)])
+
+
+def test_parameters_are_validated():
+    from tagloc_cli.errors import ParamError
+
+    with pytest.raises(ParamError, match="tempered_effective_beams"):
+        params(tempered_effective_beams=0)
+    with pytest.raises(ParamError, match="tempered_min_ess"):
+        params(tempered_min_ess=1.0)
+
+
+def test_beam_tempered_is_the_tempered_product_of_the_beam_pz():
+    from tagloc_cli.mcl.laser import BeamTemperedModel, prepare_scan
+
+    m = box_room()
+    scan = true_scan(m, TRUTH, n_beams=90)
+    r = scan.ranges_m.copy()
+    r[3] = np.inf  # dropped (nav2: pz = 0 adds nothing to its sum)
+    r[7] = 0.01  # below range_min: becomes range_max, explained by z_max
+    r[11] = 0.4  # a short reading: z_short explains it
+    scan = LaserObservation(r, scan.angles_rad, range_min_m=0.05, range_max_m=8.0)
+    poses = cloud(n=30)
+    p = params(laser_model_type="beam_tempered", max_beams=45, tempered_effective_beams=9)
+    model = make_laser_model(p, m)
+    assert isinstance(model, BeamTemperedModel)
+    got = model.log_likelihood(poses, scan)
+    prep = prepare_scan(scan, p, "floor")
+    keep = np.isfinite(prep.ranges_m)
+    obs = prep.ranges_m[keep]
+    exp_r = RangeCaster(m).cast(poses[:, :2], poses[:, 2], prep.bearings_rad[keep], 8.0)
+    z = obs[None, :] - exp_r
+    pz = (p.z_hit * np.exp(-z * z / (2 * p.sigma_hit**2))
+          + (z < 0) * p.z_short * p.lambda_short * np.exp(-p.lambda_short * obs)[None, :]
+          + (obs == 8.0)[None, :] * p.z_max + (obs < 8.0)[None, :] * p.z_rand / 8.0)
+    want = np.log(pz).sum(axis=1) * 9 / keep.sum()
+    # the caster stops rays 8 sigma past the reading: the Gaussian term there is < 1e-14
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert near_truth(poses[np.argmax(got)])
