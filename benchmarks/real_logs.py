@@ -4,7 +4,7 @@
         [--variants default likelihood_field beam likelihood_field_prob]
         [--variant NAME:key=value,key=value ...] [--seeds 3] [--jobs 2]
         [--nav2-python /work/amcl-venv/bin/python] [--results FILE.jsonl] [--table-only]
-        [--data /work/shared/real_logs] [--odom-rules today|lenient]
+        [--data /work/shared/real_logs] [--odom-rules today|lenient] [--dump DIR]
 
 Each (log, variant, seed) is one ``run_replay`` (mode ``amcl``, no tags) from the log's start pose
 (the first ground-truth pose, given as ``--initial-pose`` in the real logs' README) with the
@@ -13,7 +13,8 @@ is the README's: every estimate is paired with the ground-truth pose nearest in 
 next to the log), kept when that pose is within 0.2 s; the figures are the mean position error
 and the mean |yaw error| over the run, then mean +- std (sample std) over the seeds. The median
 of the published position covariance (xx + yy, m^2) is printed too: a cloud that never contracts
-shows there.
+shows there. A second position figure scores against the ground truth interpolated at the
+estimate's stamp (see :func:`score_interpolated`: the jarvis logs' nearest pose is 0.04-0.08 s off).
 
 Variants: ``default`` is tagloc's defaults (whatever ``laser_model_type`` they name), each nav2
 model name is nav2's defaults with that model, and ``--variant NAME:key=value,...`` adds any
@@ -127,6 +128,26 @@ def score(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray, est: 
     return float(pos.mean()), float(yaw.mean()), int(keep.sum())
 
 
+def score_interpolated(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray,
+                       est: np.ndarray) -> float:
+    """Mean position error against the ground truth interpolated at each estimate's stamp, where
+    the two ground-truth poses around it are at most 0.25 s apart (else the nearest within 0.2 s,
+    as :func:`score`). On the jarvis logs the ground truth is one pose per scan shifted by the
+    clock offset (+0.07 to +0.09 s): the nearest pose is then 0.04-0.08 s away from the scan,
+    2-4 cm along the path at 0.45 m/s, which penalizes a filter for following the scan."""
+    j = np.clip(np.searchsorted(gt_stamps, stamps), 1, gt_stamps.size - 1)
+    t0, t1 = gt_stamps[j - 1], gt_stamps[j]
+    bracket = (t0 <= stamps) & (stamps <= t1) & (t1 - t0 <= 250_000_000)
+    f = np.where(bracket, (stamps - t0) / np.maximum(1, t1 - t0), 0.0)
+    xy = gt_poses[j - 1, :2] + f[:, None] * (gt_poses[j, :2] - gt_poses[j - 1, :2])
+    prev_closer = np.abs(stamps - t0) <= np.abs(t1 - stamps)
+    near = np.where(prev_closer, j - 1, j)
+    ok_near = np.abs(gt_stamps[near] - stamps) <= MAX_GT_GAP_NS
+    xy = np.where(bracket[:, None], xy, gt_poses[near, :2])
+    keep = bracket | ok_near
+    return float(np.hypot(*(est[keep, :2] - xy[keep]).T).mean())
+
+
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
     from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
     from tagloc_cli.trajectory import read_tum
@@ -145,11 +166,18 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     gt = read_tum(data / log.gt)
     est = result.poses()
     pos, yaw, n = score(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
+    pos_interp = score_interpolated(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
     cov = np.array([r.cov[0, 0] + r.cov[1, 1] for r in result.records])
     row = {k: task[k] for k in ("log", "variant", "params", "seed", "odom_rules")}
-    row.update(pos=pos, yaw=yaw, n=n, cov_med=float(np.median(cov)), wall_s=round(wall, 1),
+    row.update(pos=pos, yaw=yaw, n=n, pos_interp=pos_interp, cov_med=float(np.median(cov)), wall_s=round(wall, 1),
                particles_med=float(np.median([r.n_particles for r in result.records])),
                counts=result.counters.counts)
+    if task.get("dump"):
+        name = f"{task['log']}_{task['variant']}_seed{task['seed']}.tum"
+        from tagloc_cli.trajectory import format_tum
+
+        Path(task["dump"]).mkdir(parents=True, exist_ok=True)
+        (Path(task["dump"]) / name).write_text(format_tum(result.stamps_ns(), est))
     if task.get("keep_updates"):
         row["update_stamps"] = result.stamps_ns().tolist()
         row["update_odom"] = [r.odom_pose.tolist() for r in result.records]
@@ -246,10 +274,12 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
                              text=True, check=True).stdout
     est = np.array([[float(v) for v in line.split()] for line in out.strip().splitlines()])
     gt = read_tum(data / log.gt)
-    pos, yaw, n = score(gt.stamps_ns, gt.poses, np.asarray(stamps, dtype=np.int64), est)
+    st = np.asarray(stamps, dtype=np.int64)
+    pos, yaw, n = score(gt.stamps_ns, gt.poses, st, est)
+    pos_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
     return {"log": task["log"], "variant": "nav2 C core (beam)", "params": {}, "seed": 0,
             "odom_rules": task["odom_rules"], "pos": pos, "yaw": yaw, "n": n,
-            "cov_med": math.nan, "wall_s": round(time.perf_counter() - t0, 1)}
+            "pos_interp": pos_interp, "cov_med": math.nan, "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 # --------------------------------------------------------------------------- tables
@@ -272,8 +302,9 @@ def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -
         if not mine:
             continue
         print(f"\n### {log} (odometry rules: {odom_rules})\n")
-        print("| variant | seeds | position (m) | yaw (rad) | median cov xx+yy (m²) | params |")
-        print("|---|---|---|---|---|---|")
+        print("| variant | seeds | position (m) | yaw (rad) | position, interpolated gt (m) "
+              "| median cov xx+yy (m²) | params |")
+        print("|---|---|---|---|---|---|---|")
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in mine:
             groups.setdefault((r["variant"], json.dumps(r["params"], sort_keys=True)), []).append(r)
@@ -281,8 +312,10 @@ def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -
             rs = sorted(rs, key=lambda r: r["seed"])
             cov = np.nanmedian([r["cov_med"] for r in rs]) if any(
                 math.isfinite(r["cov_med"]) for r in rs) else math.nan
+            interp = [r["pos_interp"] for r in rs if "pos_interp" in r]
             print(f"| {variant} | {len(rs)} | {mean_std([r['pos'] for r in rs])} | "
                   f"{mean_std([r['yaw'] for r in rs])} | "
+                  f"{mean_std(interp) if len(interp) == len(rs) else '-'} | "
                   f"{'-' if not math.isfinite(cov) else f'{cov:.3f}'} | {params} |")
 
 
@@ -300,6 +333,7 @@ def main() -> None:
     ap.add_argument("--table-only", action="store_true")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("TAGLOC_REAL_LOGS", DATA)))
     ap.add_argument("--odom-rules", choices=["lenient", "today"], default="lenient")
+    ap.add_argument("--dump", type=Path, help="also write each run's estimates (TUM) here")
     args = ap.parse_args()
 
     rows: list[dict[str, Any]] = []
@@ -324,8 +358,9 @@ def main() -> None:
             for seed in range(args.seeds):
                 t = {"log": log, "variant": name, "params": params, "seed": seed,
                      "odom_rules": args.odom_rules, "data": str(args.data),
+                     "dump": str(args.dump) if args.dump else None,
                      "keep_updates": bool(args.nav2_python) and i == 0 and seed == 0}
-                if key(t) not in done or t["keep_updates"]:
+                if key(t) not in done or t["keep_updates"] or args.dump:
                     tasks.append(t)
 
     def record(row: dict[str, Any]) -> None:
