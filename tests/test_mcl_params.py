@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import yaml
 
@@ -14,7 +15,8 @@ def test_defaults_are_nav2s():
     assert (p.alpha1, p.alpha2, p.alpha3, p.alpha4, p.alpha5) == (0.2,) * 5
     assert p.robot_model_type == "nav2_amcl::DifferentialMotionModel"
     assert p.motion_model == "differential"
-    assert p.laser_model_type == "likelihood_field"
+    # the one departure: tagloc's default laser model is its own (nav2: likelihood_field)
+    assert p.laser_model_type == "beam_tempered" and p.tempered_effective_beams == 5.0
     assert (p.z_hit, p.z_short, p.z_max, p.z_rand, p.sigma_hit) == (0.5, 0.05, 0.05, 0.5, 0.2)
     assert (p.lambda_short, p.laser_likelihood_max_dist, p.max_beams) == (0.1, 2.0, 60)
     assert (p.laser_min_range, p.laser_max_range) == (-1.0, 100.0)
@@ -86,3 +88,23 @@ def test_bad_files(tmp_path):
     wrong.write_text(yaml.safe_dump({"amcl": {"ros__parameters": {"zhit": 0.1}}}))
     with pytest.raises(ParamError, match=r"wrong.yaml.*'zhit'.*'z_hit'"):
         load_amcl_params(wrong)
+
+
+@pytest.mark.parametrize("kind", ["likelihood_field", "beam", "likelihood_field_prob"])
+def test_a_nav2_file_naming_a_model_gets_exactly_nav2s_model(tmp_path, kind):
+    from tagloc_cli.maps import OccupancyMap
+    from tagloc_cli.mcl.laser import (
+        BeamModel,
+        LikelihoodFieldModel,
+        LikelihoodFieldProbModel,
+        make_laser_model,
+    )
+
+    f = tmp_path / "nav2.yaml"
+    f.write_text(f"amcl:\n  ros__parameters:\n    laser_model_type: {kind}\n")
+    p = load_amcl_params(f)
+    assert p.laser_model_type == kind
+    m = OccupancyMap(grid=np.zeros((4, 4), dtype=np.int8), resolution_m=0.1, origin=np.zeros(3))
+    want = {"likelihood_field": LikelihoodFieldModel, "beam": BeamModel,
+            "likelihood_field_prob": LikelihoodFieldProbModel}[kind]
+    assert type(make_laser_model(p, m)) is want

@@ -1,8 +1,9 @@
 """AMCL parameters with nav2_amcl's names and defaults, so a nav2 ``amcl`` YAML means the same here.
 
 Every default below was checked against nav2_amcl's ``src/amcl_node.cpp`` (the ``add_parameter``
-calls in ``AmclNode::AmclNode``) unless the comment names another file. Parameters nav2 does not
-have are marked ``extra``; each says where its value comes from.
+calls in ``AmclNode::AmclNode``) unless the comment names another file, except
+``laser_model_type``: tagloc's default model is its own ``beam_tempered`` (nav2:
+``likelihood_field``). Parameters nav2 does not have are marked ``extra``; each says where its value comes from.
 
 :func:`AmclParams.from_mapping` accepts a plain mapping of these names; :func:`load_amcl_params`
 reads a YAML file that is either that mapping or a nav2 parameters file
@@ -61,7 +62,11 @@ class AmclParams:
     alpha5: float = 0.2  # strafe noise from translation (omni only)
     robot_model_type: str = "nav2_amcl::DifferentialMotionModel"
     # --- laser model (amcl_node.cpp; meaning: sensors/laser/*.cpp)
-    laser_model_type: str = "likelihood_field"
+    # DEPARTURE: tagloc's default is its own beam_tempered (the beam model's product of per-beam
+    # likelihoods, tempered; laser.BeamTemperedModel), not nav2's likelihood_field: on four real
+    # logs nav2's default was 1.2-1.6x worse than nav2's beam (see benchmarks/real_logs.py). A
+    # parameters file that names laser_model_type gets exactly that model with nav2's formula.
+    laser_model_type: str = "beam_tempered"
     z_hit: float = 0.5
     z_short: float = 0.05
     z_max: float = 0.05
@@ -109,8 +114,10 @@ class AmclParams:
     beam_cutoff_sigmas: float = 8.0
     # extra: likelihood_field_tempered and beam_tempered only (laser.*TemperedModel). The product of
     # the used beams' likelihoods is raised to min(1, tempered_effective_beams / beams used): a
-    # scan weighs as this many independent beams, however many it has.
-    tempered_effective_beams: float = 60.0
+    # scan weighs as this many independent beams, however many it has. 5 was chosen on the
+    # plateau 3-10 measured on the real logs intel, aces and jarvis (one seed each; 20 and 60, the
+    # untempered product at nav2's max_beams, were worse on intel and aces): a fitted constant.
+    tempered_effective_beams: float = 5.0
     # extra: the tempered models only. The exponent is lowered further until the update's
     # weights keep an effective sample size of at least this share of the particles (0: off).
     tempered_min_ess: float = 0.0
