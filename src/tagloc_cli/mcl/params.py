@@ -1,8 +1,9 @@
 """AMCL parameters with nav2_amcl's names and defaults, so a nav2 ``amcl`` YAML means the same here.
 
 Every default below was checked against nav2_amcl's ``src/amcl_node.cpp`` (the ``add_parameter``
-calls in ``AmclNode::AmclNode``) unless the comment names another file. Parameters nav2 does not
-have are marked ``extra``; each says where its value comes from.
+calls in ``AmclNode::AmclNode``) unless the comment names another file, except
+``laser_model_type``: tagloc's default model is its own ``beam_tempered`` (nav2:
+``likelihood_field``). Parameters nav2 does not have are marked ``extra``; each says where its value comes from.
 
 :func:`AmclParams.from_mapping` accepts a plain mapping of these names; :func:`load_amcl_params`
 reads a YAML file that is either that mapping or a nav2 parameters file
@@ -33,7 +34,9 @@ MOTION_MODELS = {
     "diff-corrected": "differential",
     "omni-corrected": "omnidirectional",
 }
-LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
+# nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py).
+LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob", "likelihood_field_tempered",
+                "beam_tempered")
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
@@ -59,7 +62,11 @@ class AmclParams:
     alpha5: float = 0.2  # strafe noise from translation (omni only)
     robot_model_type: str = "nav2_amcl::DifferentialMotionModel"
     # --- laser model (amcl_node.cpp; meaning: sensors/laser/*.cpp)
-    laser_model_type: str = "likelihood_field"
+    # DEPARTURE: tagloc's default is its own beam_tempered (the beam model's product of per-beam
+    # likelihoods, tempered; laser.BeamTemperedModel), not nav2's likelihood_field: on four real
+    # logs nav2's default was 1.2-1.6x worse than nav2's beam (see benchmarks/real_logs.py). A
+    # parameters file that names laser_model_type gets exactly that model with nav2's formula.
+    laser_model_type: str = "beam_tempered"
     z_hit: float = 0.5
     z_short: float = 0.05
     z_max: float = 0.05
@@ -105,6 +112,15 @@ class AmclParams:
     # extra: beam model only. Beams whose |measured - expected| is beyond this many sigma_hit get
     # a Gaussian term below exp(-32) ~ 1e-14, so the ray cast stops there (see laser.BeamModel).
     beam_cutoff_sigmas: float = 8.0
+    # extra: likelihood_field_tempered and beam_tempered only (laser.*TemperedModel). The product of
+    # the used beams' likelihoods is raised to min(1, tempered_effective_beams / beams used): a
+    # scan weighs as this many independent beams, however many it has. 5 was chosen on the
+    # plateau 3-10 measured on the real logs intel, aces and jarvis (one seed each; 20 and 60, the
+    # untempered product at nav2's max_beams, were worse on intel and aces): a fitted constant.
+    tempered_effective_beams: float = 5.0
+    # extra: the tempered models only. The exponent is lowered further until the update's
+    # weights keep an effective sample size of at least this share of the particles (0: off).
+    tempered_min_ess: float = 0.0
 
     # ------------------------------------------------------------------ derived
 
@@ -153,6 +169,8 @@ class AmclParams:
         need(self.converged_dist_m > 0.0, "converged_dist_m", "a number > 0")
         for name in ("initial_cov_xx", "initial_cov_yy", "initial_cov_aa"):
             need(getattr(self, name) >= 0.0, name, "a number >= 0")
+        need(self.tempered_effective_beams > 0.0, "tempered_effective_beams", "a number > 0")
+        need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
         return self
 
