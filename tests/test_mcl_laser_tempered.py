@@ -7,13 +7,11 @@ import numpy as np
 import pytest
 
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.mcl.laser import (
-    LaserObservation,
-    LikelihoodFieldProbModel,
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldProbModel, make_laser_model
+from tagloc_cli.mcl.laser_tempered import (
     LikelihoodFieldTemperedModel,
     adaptive_tempering,
     ess_fraction,
-    make_laser_model,
     tempering_factor,
 )
 from tagloc_cli.mcl.params import AmclParams
@@ -168,7 +166,8 @@ def test_parameters_are_validated():
 
 
 def test_beam_tempered_is_the_tempered_product_of_the_beam_pz():
-    from tagloc_cli.mcl.laser import BeamTemperedModel, prepare_scan
+    from tagloc_cli.mcl.laser import prepare_scan
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 
     m = box_room()
     scan = true_scan(m, TRUTH, n_beams=90)

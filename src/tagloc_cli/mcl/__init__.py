@@ -13,15 +13,14 @@ from tagloc_cli.mcl.filter import Estimate, ParticleFilter
 from tagloc_cli.mcl.kld import bin_keys, kld_cut, kld_limit
 from tagloc_cli.mcl.laser import (
     BeamModel,
-    BeamTemperedModel,
     LaserModel,
     LaserObservation,
     LikelihoodFieldModel,
     LikelihoodFieldProbModel,
-    LikelihoodFieldTemperedModel,
     make_laser_model,
     prepare_scan,
 )
+from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
 from tagloc_cli.mcl.motion import (
     DifferentialMotionModel,
     MotionModel,

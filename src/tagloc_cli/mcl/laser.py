@@ -15,7 +15,8 @@ the total; we add ``log p`` and subtract the logsumexp). What ``p`` is:
 * ``likelihood_field_prob`` (LikelihoodFieldModelProb::sensorFunction): ``log p = sum log pz``
   (the likelihood-field ``pz``), optionally with beam skipping.
 
-tagloc's own models (not nav2's; nav2's three above keep their formulas exactly):
+tagloc's own models (not nav2's; nav2's three above keep their formulas exactly), in
+:mod:`tagloc_cli.mcl.laser_tempered`:
 
 * ``likelihood_field_tempered``: ``log p = kappa * sum log pz`` (the product of
   ``likelihood_field_prob``, tempered for the correlation between beams).
@@ -304,79 +305,6 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         return total
 
 
-class LikelihoodFieldTemperedModel(LikelihoodFieldProbModel):
-    """tagloc's ``likelihood_field_tempered``: Probabilistic Robotics' likelihood field (a product
-    of per-beam likelihoods, ``log p = sum log pz`` with nav2's ``pz``), tempered for the
-    correlation between beams.
-
-    The product treats every beam as independent evidence; on a real map the beams' errors are
-    not independent (a wall drawn 5 cm off, a row of chairs the map lacks, the same unmapped person
-    seen by ten neighbouring beams), so the untempered product is far too sure of itself: the
-    cloud collapses onto whatever pose fits the map's errors best and cannot come back (nav2's
-    ``likelihood_field_prob`` on real logs). Probabilistic Robotics (sec. 6.3 and 6.4, "in
-    practice") dampens the product by an exponent; here it is ``log p = kappa * sum log pz`` with
-
-    * ``kappa = min(1, tempered_effective_beams / B)``: a scan of ``B`` used beams weighs as much as
-      ``tempered_effective_beams`` independent ones. More beams then average the map's errors out
-      instead of sharpening the weights (more beams at the same confidence).
-    * and, when ``tempered_min_ess > 0``, ``kappa`` is lowered further (never raised) until the
-      effective sample size of the update's weights is at least ``tempered_min_ess * N``
-      (adaptive tempering as in sequential Monte Carlo samplers): one scan may not discard more
-      than that share of the cloud, so a scan that the map explains badly (a wrong pose hypothesis
-      fitting slightly better than the truth) cannot wipe out the true one in a single update.
-
-    DEPARTURE (from the textbook product): both dampings above; beam skipping is nav2's (off by
-    default). ``pz`` keeps nav2's unnormalized Gaussian ``z_hit exp(-d^2 / 2 sigma_hit^2) + z_rand /
-    range_max``: the normalizing constant is the same for every particle and cancels.
-    With ``tempered_effective_beams >= max_beams`` and ``tempered_min_ess = 0`` the model is
-    nav2's ``likelihood_field_prob`` exactly.
-    """
-
-    def log_likelihood(self, poses: F64, scan: LaserObservation,
-                       converged: bool | None = None) -> F64 | None:
-        ll = super().log_likelihood(poses, scan, converged)
-        if ll is None:
-            return None
-        used = int(np.count_nonzero(self.last_beam_mask))
-        kappa = tempering_factor(used, self.params.tempered_effective_beams)
-        self.last_kappa = adaptive_tempering(ll, kappa, self.params.tempered_min_ess)
-        return ll * self.last_kappa
-
-    last_kappa: float = 1.0
-
-
-def tempering_factor(used_beams: int, effective_beams: float) -> float:
-    """``min(1, effective_beams / used_beams)``: the exponent that makes ``used_beams``
-    correlated beams weigh as ``effective_beams`` independent ones."""
-    if used_beams <= 0:
-        return 1.0
-    return min(1.0, float(effective_beams) / float(used_beams))
-
-
-def ess_fraction(log_weights: F64) -> float:
-    """Kish's effective sample size of normalized ``exp(log_weights)``, as a fraction of N."""
-    lw = np.asarray(log_weights, dtype=np.float64)
-    if lw.size == 0:
-        return 1.0
-    w = np.exp(lw - lw.max())
-    return float(w.sum() ** 2 / (lw.size * np.dot(w, w)))
-
-
-def adaptive_tempering(ll: F64, kappa: float, min_ess: float, iterations: int = 30) -> float:
-    """The largest exponent ``k <= kappa`` whose weights ``exp(k * ll)`` keep an effective sample
-    size of at least ``min_ess * N`` (bisection; the ESS falls as ``k`` grows)."""
-    if min_ess <= 0.0 or ess_fraction(kappa * ll) >= min_ess:
-        return kappa
-    lo, hi = 0.0, kappa  # ess(lo * ll) = 1 >= min_ess; ess(hi * ll) < min_ess
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        if ess_fraction(mid * ll) >= min_ess:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
 def _chunks(n_particles: int, n_beams: int, rays: int = 16384) -> list[tuple[int, int]]:
     """Particle ranges of about ``rays`` rays: the (N, B) temporaries stay small and in cache
     (whole-set temporaries of 10^5 x 60 doubles made the update 5x slower per particle)."""
@@ -495,61 +423,13 @@ class BeamModel:
         return sums
 
 
-class BeamTemperedModel(BeamModel):
-    """tagloc's ``beam_tempered``: Probabilistic Robotics' beam model (sec. 6.3) as a product of
-    per-beam likelihoods, ``log p = kappa * sum log pz`` with nav2's beam ``pz`` (hit, short, max,
-    random), tempered as ``likelihood_field_tempered`` (``kappa = min(1,
-    tempered_effective_beams / B)``, then lowered to keep ``tempered_min_ess`` when set).
-
-    Against the likelihood field it keeps the ray cast: a reading short of the expected range
-    (a person, furniture the map lacks) is explained by ``z_short`` instead of pulling the pose
-    toward the nearest wall, and a max-range reading by ``z_max``.
-    DEPARTURE (from nav2's ``beam``): nav2 uses ``1 + sum pz^3``, not the product; both dampings
-    above are not in the textbook either (see LikelihoodFieldTemperedModel).
-    """
-
-    last_kappa: float = 1.0
-
-    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
-        p = self.params
-        prep = prepare_scan(scan, p, self.rule)
-        rmax = prep.range_max_m
-        if not math.isfinite(rmax):
-            raise ParamError("the beam model casts rays to range_max, but the scan's range_max is "
-                             f"{scan.range_max_m!r} and laser_max_range is "
-                             f"{p.laser_max_range!r}; set laser_max_range > 0")
-        if rmax <= 0:
-            return None
-        beams = np.flatnonzero(np.isfinite(prep.ranges_m))
-        if beams.size == 0:
-            return None
-        poses = np.asarray(poses, dtype=np.float64)
-        obs = prep.ranges_m[beams]
-        limit = obs + p.beam_cutoff_sigmas * p.sigma_hit
-        short, const = self._beam_terms(obs, rmax)
-        scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
-
-        def log_sums(expected: F64) -> F64:
-            z = obs[None, :] - expected
-            pz = p.z_hit * np.exp(z * z * scale)
-            pz += (z < 0.0) * short[None, :]
-            pz += const[None, :]
-            # a beam no term explains (all weights 0) would give -inf: floor it at the
-            # smallest positive double so one impossible beam cannot zero a particle
-            np.maximum(pz, np.finfo(np.float64).tiny, out=pz)
-            return np.log(pz).sum(axis=1)
-
-        ll = self.caster.cast_reduce(laser_origins(poses, prep.offset_xy), poses[:, 2],
-                                     prep.bearings_rad[beams], rmax, log_sums, limit)
-        kappa = tempering_factor(beams.size, p.tempered_effective_beams)
-        self.last_kappa = adaptive_tempering(ll, kappa, p.tempered_min_ess)
-        return ll * self.last_kappa
-
-
 def make_laser_model(params: AmclParams, occ_map: OccupancyMap,
                      caster: RangeCaster | None = None
                      ) -> LikelihoodFieldModel | LikelihoodFieldProbModel | BeamModel:
     """The model named by ``params.laser_model_type``."""
+    # tagloc's own models build on nav2's, so they live apart and are imported here.
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
+
     if params.laser_model_type == "likelihood_field_tempered":
         return LikelihoodFieldTemperedModel(params, occ_map)
     if params.laser_model_type == "beam_tempered":

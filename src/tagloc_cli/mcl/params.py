@@ -63,7 +63,7 @@ class AmclParams:
     robot_model_type: str = "nav2_amcl::DifferentialMotionModel"
     # --- laser model (amcl_node.cpp; meaning: sensors/laser/*.cpp)
     # DEPARTURE: tagloc's default is its own beam_tempered (the beam model's product of per-beam
-    # likelihoods, tempered; laser.BeamTemperedModel), not nav2's likelihood_field: on four real
+    # likelihoods, tempered; laser_tempered.BeamTemperedModel), not nav2's likelihood_field: on four real
     # logs nav2's default was 1.2-1.6x worse than nav2's beam (see benchmarks/real_logs.py). A
     # parameters file that names laser_model_type gets exactly that model with nav2's formula.
     laser_model_type: str = "beam_tempered"
@@ -112,7 +112,7 @@ class AmclParams:
     # extra: beam model only. Beams whose |measured - expected| is beyond this many sigma_hit get
     # a Gaussian term below exp(-32) ~ 1e-14, so the ray cast stops there (see laser.BeamModel).
     beam_cutoff_sigmas: float = 8.0
-    # extra: likelihood_field_tempered and beam_tempered only (laser.*TemperedModel). The product of
+    # extra: likelihood_field_tempered and beam_tempered only (laser_tempered.*TemperedModel). The product of
     # the used beams' likelihoods is raised to min(1, tempered_effective_beams / beams used): a
     # scan weighs as this many independent beams, however many it has. 5 was chosen on the
     # plateau 3-10 measured on the real logs intel, aces and jarvis (one seed each; 20 and 60, the
