@@ -56,7 +56,7 @@ import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent.parent / "shared" / "real_logs"
+DATA = ROOT.parent / "shared" / "real_logs"  # ../shared/ beside the checkout
 MAX_GT_GAP_NS = 200_000_000
 
 
