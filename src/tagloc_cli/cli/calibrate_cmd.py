@@ -32,6 +32,10 @@ HELP = "\n\n".join([
     "Drift check: systematic errors add up over consecutive increments faster than nav2's "
     "independent noise predicts; --inflate auto (the default) scales the alphas until the "
     "predicted yaw and distance drift over 10 increments in a row covers the observed one.",
+    "Ground truth from a TUM file instead (--ground-truth FILE.tum, stamps on the log's clock or "
+    "shifted by --time-offset); its frame does not matter, each increment is compared in the "
+    "robot's frame. --start / --end fit only part of the log (seconds from its first odometry "
+    "message), so that the rest is held out for a replay that checks the alphas.",
     "The gate, motion model and topics may come from --params (a tagloc or nav2 parameters "
     "file); options override it. Without --out the parameters file goes to stdout.",
 ])
@@ -69,8 +73,9 @@ def _error_lines(cal: OdometryCalibration) -> list[str]:
     for name, mean, rms in zip(COMPONENTS[cal.model], f.mean_error, f.rms_error, strict=True):
         parts.append(f"{name} mean {mean:+.4f} rms {rms:.4f}")
     within = "-" if not math.isfinite(f.within_2sigma) else f"{100 * f.within_2sigma:.1f} %"
+    window = "" if cal.start_s is None and cal.end_s is None else f" in {cal.window_text()}"
     lines = [
-        f"{f.n_increments} increments ({cal.distance_m:.1f} m, {math.degrees(cal.rotation_rad):.0f} deg of "
+        f"{f.n_increments} increments{window} ({cal.distance_m:.1f} m, {math.degrees(cal.rotation_rad):.0f} deg of "
         f"odometry); left out: {f.n_outliers} outliers, {cal.n_left_out_gaps} outside the ground truth, "
         f"{cal.n_left_out_jumps} odometry jumps",
         "increment errors (truth - odometry): " + "; ".join(parts),
@@ -103,6 +108,24 @@ def calibrate(
     odom_topic: Annotated[str | None, typer.Option("--odom-topic", help="Odometry topic (default: detected).")] = None,
     ground_truth_topic: Annotated[str | None, typer.Option(
         "--ground-truth-topic", help="Ground-truth topic (default: detected).")] = None,
+    ground_truth: Annotated[Path | None, typer.Option(
+        "--ground-truth", help="Ground truth from a TUM file (t x y z qx qy qz qw) instead of a topic of the "
+                               "log.")] = None,
+    odom_frame: Annotated[str, typer.Option(
+        "--odom-frame", help="Without an odom topic, odometry is the TF from this frame to the base "
+                             "(nav2's odom_frame_id; as replay).")] = "odom",
+    base_frame: Annotated[str | None, typer.Option(
+        "--base-frame", help="Robot base frame, for odometry from TF when the odometry frame has several "
+                             "dynamic children (nav2's base_frame_id; as replay).")] = None,
+    time_offset_s: Annotated[float, typer.Option(
+        "--time-offset", help="Seconds added to the ground truth's stamps (a ground truth on another "
+                              "clock; as evaluate).")] = 0.0,
+    start_s: Annotated[float | None, typer.Option(
+        "--start", help="Fit only the odometry from this many seconds after the log's first odometry "
+                        "message (hold the rest out).")] = None,
+    end_s: Annotated[float | None, typer.Option(
+        "--end", help="Fit only the odometry up to this many seconds after the log's first odometry "
+                      "message.")] = None,
     max_gap_s: Annotated[float, typer.Option(
         "--max-gap", help="Largest ground-truth gap (s) an increment end may be interpolated across.")] = 0.2,
     inflate: Annotated[str, typer.Option(
@@ -115,6 +138,13 @@ def calibrate(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or summary on stderr.")] = False,
 ) -> None:
     with user_errors():
+        # Refused before the log is read.
+        if ground_truth is not None and ground_truth_topic:
+            raise ParamError(f"--ground-truth {str(ground_truth)!r} and --ground-truth-topic "
+                             f"{ground_truth_topic!r}: expected one of them (a TUM file, or a topic of the log)")
+        if ground_truth is not None and not ground_truth.is_file():
+            raise ParamError(f"--ground-truth {str(ground_truth)!r}: no such file; expected a TUM file "
+                             "(t x y z qx qy qz qw)")
         base: dict[str, Any] = {}
         if params_file is not None:
             from tagloc_cli.params import load_params_file, split_overrides
@@ -147,7 +177,9 @@ def calibrate(
 
             cal = calibrate_odometry(
                 log, robot_model_type=model, update_min_d=d, update_min_a=a, odom_topic=odom_topic,
-                ground_truth_topic=ground_truth_topic, max_gap_s=max_gap_s, inflate=factor,
+                ground_truth_topic=ground_truth_topic, ground_truth=ground_truth, odom_frame=odom_frame,
+                base_frame=base_frame, time_offset_s=time_offset_s, start_s=start_s, end_s=end_s,
+                max_gap_s=max_gap_s, inflate=factor,
                 outlier_sigmas=outlier_sigmas, progress=progress)
         for w in cal.warnings:
             print_warning(w)
