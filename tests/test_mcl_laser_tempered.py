@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldProbModel, make_laser_model
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser_models import make_laser_model
 from tagloc_cli.mcl.laser_tempered import (
     LikelihoodFieldTemperedModel,
     adaptive_tempering,

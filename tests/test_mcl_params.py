@@ -97,8 +97,8 @@ def test_a_nav2_file_naming_a_model_gets_exactly_nav2s_model(tmp_path, kind):
         BeamModel,
         LikelihoodFieldModel,
         LikelihoodFieldProbModel,
-        make_laser_model,
     )
+    from tagloc_cli.mcl.laser_models import make_laser_model
 
     f = tmp_path / "nav2.yaml"
     f.write_text(f"amcl:\n  ros__parameters:\n    laser_model_type: {kind}\n")

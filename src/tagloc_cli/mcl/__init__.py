@@ -17,9 +17,9 @@ from tagloc_cli.mcl.laser import (
     LaserObservation,
     LikelihoodFieldModel,
     LikelihoodFieldProbModel,
-    make_laser_model,
     prepare_scan,
 )
+from tagloc_cli.mcl.laser_models import make_laser_model
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
 from tagloc_cli.mcl.motion import (
     DifferentialMotionModel,

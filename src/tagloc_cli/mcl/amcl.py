@@ -18,11 +18,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.filter import F64, Estimate, ParticleFilter
-from tagloc_cli.mcl.laser import (
-    LaserObservation,
-    LikelihoodFieldProbModel,
-    make_laser_model,
-)
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser_models import make_laser_model
 from tagloc_cli.mcl.motion import angle_diff, make_motion_model
 from tagloc_cli.mcl.params import AmclParams
 

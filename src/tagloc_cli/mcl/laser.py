@@ -421,21 +421,3 @@ class BeamModel:
             return z.reshape(rows, b).sum(axis=1)
 
         return sums
-
-
-def make_laser_model(params: AmclParams, occ_map: OccupancyMap,
-                     caster: RangeCaster | None = None
-                     ) -> LikelihoodFieldModel | LikelihoodFieldProbModel | BeamModel:
-    """The model named by ``params.laser_model_type``."""
-    # tagloc's own models build on nav2's, so they live apart and are imported here.
-    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
-
-    if params.laser_model_type == "likelihood_field_tempered":
-        return LikelihoodFieldTemperedModel(params, occ_map)
-    if params.laser_model_type == "beam_tempered":
-        return BeamTemperedModel(params, occ_map, caster)
-    if params.laser_model_type == "beam":
-        return BeamModel(params, occ_map, caster)
-    if params.laser_model_type == "likelihood_field_prob":
-        return LikelihoodFieldProbModel(params, occ_map)
-    return LikelihoodFieldModel(params, occ_map)

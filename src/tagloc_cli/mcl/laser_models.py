@@ -1,0 +1,25 @@
+"""The laser model a filter uses: the one ``laser_model_type`` names (nav2's three in
+:mod:`tagloc_cli.mcl.laser`, tagloc's tempered products in :mod:`tagloc_cli.mcl.laser_tempered`)."""
+
+from __future__ import annotations
+
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.laser import BeamModel, LikelihoodFieldModel, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.mcl.raycast import RangeCaster
+
+
+def make_laser_model(params: AmclParams, occ_map: OccupancyMap,
+                     caster: RangeCaster | None = None
+                     ) -> LikelihoodFieldModel | LikelihoodFieldProbModel | BeamModel:
+    """The model named by ``params.laser_model_type``."""
+    if params.laser_model_type == "likelihood_field_tempered":
+        return LikelihoodFieldTemperedModel(params, occ_map)
+    if params.laser_model_type == "beam_tempered":
+        return BeamTemperedModel(params, occ_map, caster)
+    if params.laser_model_type == "beam":
+        return BeamModel(params, occ_map, caster)
+    if params.laser_model_type == "likelihood_field_prob":
+        return LikelihoodFieldProbModel(params, occ_map)
+    return LikelihoodFieldModel(params, occ_map)
