@@ -6,6 +6,11 @@ The one place the map conventions live:
   the left; image row 0 is the *top* of the picture, so images are flipped on load and save.
 - Values as nav2 stores them: 0 free, 100 occupied, -1 unknown; ``scale`` mode keeps 0..100 in
   between and ``raw`` mode stores the pixel value itself when it is 0..100.
+- Pixels become values by nav2's current map_io rule (inclusive thresholds, ``round(100 * ratio)``
+  in scale mode, an image's alpha making any pixel that is not opaque unknown, 16-bit samples
+  reduced to 8 bits); the map YAML's ``tagloc_pixel_rule: nav2-jazzy`` or ``ros1`` picks the rule
+  of nav2 up to Jazzy (strict thresholds, alpha averaged in trinary mode, 16-bit precision) or of
+  ROS1 map_server (strict, ``1 + 98 * ratio`` truncated) instead.
 - ``origin = [x, y, yaw]`` is the pose, in the world (map) frame, of the lower-left corner of cell
   (row 0, col 0). A cell's centre is at ``(col + 0.5, row + 0.5) * resolution`` in the grid frame.
   A non-zero yaw rotates the grid about that corner (map_server accepts it; tagloc honours it).
@@ -165,40 +170,159 @@ def _check_thresh(value: Any, key: str, path: Path) -> float:
     return v
 
 
+# The pixel -> occupancy rule of three map servers; the map YAML's `tagloc_pixel_rule` key (or
+# load_map's `pixel_rule`) picks one. All three read the image into the same 16-bit quanta that
+# GraphicsMagick (nav2's image library, 16-bit build on Ubuntu) holds: an 8-bit sample v is
+# 257 * v, a 16-bit sample is itself, a PGM with another maxval is scaled to 0..65535.
+PIXEL_RULES = ("nav2", "nav2-jazzy", "ros1")
+PIXEL_RULE_KEY = "tagloc_pixel_rule"
+_QMAX = 65535
+
+
+def _quanta(image: NDArray[Any], maxval: int | None) -> tuple[NDArray[np.int64], NDArray[np.int64] | None]:
+    """Image as OpenCV reads it (B, G, R[, A]; uint8 / uint16) -> (R, G, B) quanta, alpha quanta."""
+    img = np.asarray(image)
+    if img.dtype == np.uint8:
+        full = 255
+    elif img.dtype == np.uint16:
+        full = _QMAX
+    else:
+        raise MapError(f"map image has {img.dtype} samples; expected 8-bit or 16-bit")
+    q = img.astype(np.int64)
+    if maxval is not None and maxval != full:
+        # GraphicsMagick's ScaleAnyToQuantum: (MaxRGB * v) / maxval + 0.5, truncated
+        q = np.minimum((_QMAX * q * 2 + maxval) // (2 * maxval), _QMAX)
+    elif full == 255:
+        q = q * 257
+    if q.ndim == 2:
+        q = q[..., None]
+    alpha = None
+    if q.shape[2] in (2, 4):
+        alpha = q[..., -1]
+        q = q[..., :-1]
+    if q.shape[2] == 1:
+        q = np.repeat(q, 3, axis=2)  # a grey pixel is R = G = B in all three servers
+    else:
+        q = q[..., ::-1]  # BGR -> RGB
+    return q, alpha
+
+
+def _nav2(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
+          occ_t: float, free_t: float) -> NDArray[np.int8]:
+    """nav2's map_io since April 2025 (Eigen loader): 8-bit grey, float32, inclusive thresholds."""
+    # GraphicsMagick's Rec.601 intensity (306 R + 601 G + 117 B) >> 10, then its 8-bit export
+    # (quantum / 257, truncated); exact for grey pixels.
+    grey = ((306 * q[..., 0] + 601 * q[..., 1] + 117 * q[..., 2]) >> 10) // 257
+    if mode == "raw":  # the grey level itself when 0..100; negate and alpha play no part
+        return np.where(grey <= 100, grey, UNKNOWN).astype(np.int8)
+    f32 = np.float32
+    n = grey.astype(f32) / f32(255)
+    if not negate:
+        n = f32(1) - n
+    out = np.full(n.shape, UNKNOWN, dtype=np.int8)
+    out[n >= f32(occ_t)] = OCCUPIED
+    out[n <= f32(free_t)] = FREE
+    if mode == "scale":
+        mid = (n > f32(free_t)) & (n < f32(occ_t))
+        x = ((n - f32(free_t)) / f32(occ_t - free_t)) * f32(100)
+        # Eigen's round(): half away from zero (x > 0 here)
+        out[mid] = np.floor(x.astype(np.float64) + 0.5)[mid].astype(np.int8)
+    if alpha is not None:  # any pixel not fully opaque is unknown, in trinary and scale alike
+        out[alpha // 257 < 255] = UNKNOWN
+    return out
+
+
+def _nav2_jazzy(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
+                occ_t: float, free_t: float) -> NDArray[np.int8]:
+    """nav2's map_io through Jazzy (per-pixel loop): channel mean, double, strict thresholds."""
+    chans = q
+    if mode == "trinary" and alpha is not None:
+        # trinary averages the opacity in with R, G, B: an opaque 205 pixel is free
+        chans = np.concatenate([q, alpha[..., None]], axis=2)
+    shade = chans.sum(axis=2).astype(np.float64) / chans.shape[2] / _QMAX
+    if mode == "raw":
+        v = np.floor(shade * 255 + 0.5)  # std::round
+        return np.where((v >= 0) & (v <= 100), v, UNKNOWN).astype(np.int8)
+    occ = shade if negate else 1.0 - shade
+    out = np.full(occ.shape, UNKNOWN, dtype=np.int8)
+    opaque = np.ones(occ.shape, bool) if (alpha is None or mode != "scale") else alpha == _QMAX
+    mid = opaque & ~(occ > occ_t) & ~(occ < free_t)
+    out[opaque & (occ > occ_t)] = OCCUPIED
+    out[opaque & (occ < free_t)] = FREE
+    if mode == "scale":
+        scaled = np.rint((occ - free_t) / (occ_t - free_t) * 100.0)  # std::rint: half to even
+        out[mid] = scaled[mid].astype(np.int8)
+    return out
+
+
+def _ros1(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
+          occ_t: float, free_t: float) -> NDArray[np.int8]:
+    """ROS1 map_server (noetic image_loader): 8-bit channel mean, strict, 1 + 98 * ratio."""
+    v8 = q >> 8  # SDL reads 8 bits a sample: the high byte of a 16-bit one
+    a8 = None if alpha is None else alpha >> 8
+    chans = v8 if (mode != "trinary" or a8 is None) else np.concatenate([v8, a8[..., None]], axis=2)
+    avg = chans.sum(axis=2) / chans.shape[2]
+    if negate:
+        avg = 255 - avg
+    if mode == "raw":  # the mean itself, truncated to a byte and stored as int8 (wraps)
+        return np.floor(avg).astype(np.uint8).view(np.int8)
+    occ = (255 - avg) / 255.0
+    out = np.full(occ.shape, UNKNOWN, dtype=np.int8)
+    mid = ~(occ > occ_t) & ~(occ < free_t)
+    out[occ > occ_t] = OCCUPIED
+    out[occ < free_t] = FREE
+    if mode == "scale":
+        if a8 is not None:
+            mid &= a8 != 0  # `alpha < 1.0` on a 0..255 byte: only a fully transparent pixel
+        ratio = (occ - free_t) / (occ_t - free_t)
+        out[mid] = np.floor(1 + 98 * ratio)[mid].astype(np.int8)  # assigned to unsigned char
+    return out
+
+
+_RULES = {"nav2": _nav2, "nav2-jazzy": _nav2_jazzy, "ros1": _ros1}
+
+
 def pixels_to_grid(
     image: NDArray[Any], *, mode: str, negate: bool, occupied_thresh: float, free_thresh: float,
+    rule: str = "nav2", maxval: int | None = None,
 ) -> NDArray[np.int8]:
-    """map_server's pixel rules on an image as read (row 0 = top); returns row 0 = bottom."""
-    img = np.asarray(image)
-    alpha = None
-    if img.ndim == 3:
-        if img.shape[2] == 4:
-            alpha = img[..., 3]
-            img = img[..., :3]
-        avg = img.astype(np.float64).mean(axis=2)
-    else:
-        avg = img.astype(np.float64)
-    maxval = 65535.0 if img.dtype == np.uint16 else 255.0
-    if mode == "raw":
-        val = np.where(avg <= 100, np.rint(avg), -1).astype(np.int8)
-        return np.ascontiguousarray(val[::-1])
-    p = avg / maxval if negate else (maxval - avg) / maxval
-    out = np.full(p.shape, UNKNOWN, dtype=np.int8)
-    occ = p > occupied_thresh
-    free = p < free_thresh
-    out[occ] = OCCUPIED
-    out[free] = FREE
-    if mode == "scale":
-        mid = ~occ & ~free
-        scaled = np.rint(99.0 * (p - free_thresh) / (occupied_thresh - free_thresh))
-        out[mid] = scaled[mid].astype(np.int8)
-        if alpha is not None:
-            out[alpha == 0] = UNKNOWN
+    """A map server's pixel rules on an image as OpenCV reads it (row 0 = top, B, G, R[, A]).
+
+    ``rule``: ``nav2`` (nav2's map_io today), ``nav2-jazzy`` (nav2 up to Jazzy) or ``ros1``
+    (ROS1 map_server). ``maxval``: a PGM's declared maximum, when not 255 / 65535. Returns the
+    grid with row 0 at the bottom.
+    """
+    if rule not in _RULES:
+        raise MapError(f"pixel rule {rule!r} unknown; expected one of {list(PIXEL_RULES)}")
+    q, alpha = _quanta(image, maxval)
+    out = _RULES[rule](q, alpha, mode, negate, occupied_thresh, free_thresh)
     return np.ascontiguousarray(out[::-1])
 
 
-def load_map(path: Path | str) -> OccupancyMap:
-    """Load a map_server YAML and its image."""
+def _pnm_maxval(path: Path) -> int | None:
+    """The maxval of a PGM / PPM file (OpenCV leaves samples unscaled), else None."""
+    with path.open("rb") as f:
+        head = f.read(1024)
+    if head[:2] not in (b"P2", b"P3", b"P5", b"P6"):
+        return None
+    tokens: list[bytes] = []
+    for line in head[2:].splitlines():
+        tokens += line.split(b"#", 1)[0].split()
+        if len(tokens) >= 3:
+            try:
+                maxval = int(tokens[2])
+            except ValueError:
+                return None
+            return maxval if 0 < maxval <= _QMAX else None
+    return None
+
+
+def load_map(path: Path | str, pixel_rule: str | None = None) -> OccupancyMap:
+    """Load a map_server YAML and its image.
+
+    ``pixel_rule`` (else the YAML's ``tagloc_pixel_rule``, else ``nav2``) names the map server
+    whose pixel rule is followed; see ``pixels_to_grid``.
+    """
     path = Path(path)
     if not path.is_file():
         raise MapError(f"map YAML {str(path)!r} does not exist")
@@ -237,6 +361,10 @@ def load_map(path: Path | str) -> OccupancyMap:
     negate_raw = meta.get("negate", 0)
     if negate_raw not in (0, 1, True, False):
         raise MapError(f"map {str(path)!r}: negate must be 0 or 1, got {negate_raw!r}")
+    rule = pixel_rule if pixel_rule is not None else str(meta.get(PIXEL_RULE_KEY, "nav2"))
+    if rule not in PIXEL_RULES:
+        raise MapError(f"map {str(path)!r}: {PIXEL_RULE_KEY} {rule!r} unknown; expected one of "
+                       f"{list(PIXEL_RULES)}")
     image_path = Path(str(meta["image"]))
     if not image_path.is_absolute():
         image_path = path.parent / image_path
@@ -246,9 +374,11 @@ def load_map(path: Path | str) -> OccupancyMap:
     if image is None:
         raise MapError(f"map {str(path)!r}: image {str(image_path)!r} could not be read "
                        "(expected pgm, png or bmp)")
-    # OpenCV reads BGR(A): the channel mean does not care about the order, alpha stays last.
+    if image.dtype not in (np.uint8, np.uint16):
+        raise MapError(f"map {str(path)!r}: image {str(image_path)!r} has {image.dtype} samples; "
+                       "expected 8-bit or 16-bit")
     grid = pixels_to_grid(image, mode=mode, negate=bool(negate_raw), occupied_thresh=occ_t,
-                          free_thresh=free_t)
+                          free_thresh=free_t, rule=rule, maxval=_pnm_maxval(image_path))
     return OccupancyMap(grid=grid, resolution_m=resolution, origin=origin, occupied_thresh=occ_t,
                         free_thresh=free_t)
 
