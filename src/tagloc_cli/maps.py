@@ -180,7 +180,7 @@ _QMAX = 65535
 
 
 def _quanta(image: NDArray[Any], maxval: int | None) -> tuple[NDArray[np.int64], NDArray[np.int64] | None]:
-    """Image as OpenCV reads it (B, G, R[, A]; uint8 / uint16) -> (R, G, B) quanta, alpha quanta."""
+    """Image as OpenCV reads it (grey or B, G, R[, A]; 8 / 16 bit) -> grey or R, G, B quanta, alpha."""
     img = np.asarray(image)
     if img.dtype == np.uint8:
         full = 255
@@ -200,11 +200,21 @@ def _quanta(image: NDArray[Any], maxval: int | None) -> tuple[NDArray[np.int64],
     if q.shape[2] in (2, 4):
         alpha = q[..., -1]
         q = q[..., :-1]
-    if q.shape[2] == 1:
-        q = np.repeat(q, 3, axis=2)  # a grey pixel is R = G = B in all three servers
-    else:
+    if q.shape[2] == 3:
         q = q[..., ::-1]  # BGR -> RGB
-    return q, alpha
+    return q, alpha  # q: one channel (grey, R = G = B in all three servers) or R, G, B
+
+
+def _rgb_sum(q: NDArray[np.int64]) -> NDArray[np.int64]:
+    """R + G + B of each pixel (3 * grey for a one-channel image)."""
+    return 3 * q[..., 0] if q.shape[2] == 1 else q.sum(axis=2)
+
+
+def _channel_mean(q: NDArray[np.int64], alpha: NDArray[np.int64] | None) -> NDArray[np.float64]:
+    """Mean of R, G, B, and of alpha too when given."""
+    if alpha is None:
+        return _rgb_sum(q) / 3
+    return (_rgb_sum(q) + alpha) / 4
 
 
 def _nav2(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
@@ -212,7 +222,10 @@ def _nav2(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, nega
     """nav2's map_io since April 2025 (Eigen loader): 8-bit grey, float32, inclusive thresholds."""
     # GraphicsMagick's Rec.601 intensity (306 R + 601 G + 117 B) >> 10, then its 8-bit export
     # (quantum / 257, truncated); exact for grey pixels.
-    grey = ((306 * q[..., 0] + 601 * q[..., 1] + 117 * q[..., 2]) >> 10) // 257
+    if q.shape[2] == 1:
+        grey = q[..., 0] // 257
+    else:
+        grey = ((306 * q[..., 0] + 601 * q[..., 1] + 117 * q[..., 2]) >> 10) // 257
     if mode == "raw":  # the grey level itself when 0..100; negate and alpha play no part
         return np.where(grey <= 100, grey, UNKNOWN).astype(np.int8)
     f32 = np.float32
@@ -235,11 +248,8 @@ def _nav2(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, nega
 def _nav2_jazzy(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
                 occ_t: float, free_t: float) -> NDArray[np.int8]:
     """nav2's map_io through Jazzy (per-pixel loop): channel mean, double, strict thresholds."""
-    chans = q
-    if mode == "trinary" and alpha is not None:
-        # trinary averages the opacity in with R, G, B: an opaque 205 pixel is free
-        chans = np.concatenate([q, alpha[..., None]], axis=2)
-    shade = chans.sum(axis=2).astype(np.float64) / chans.shape[2] / _QMAX
+    # trinary averages the opacity in with R, G, B: an opaque 205 pixel is free
+    shade = _channel_mean(q, alpha if mode == "trinary" else None) / _QMAX
     if mode == "raw":
         v = np.floor(shade * 255 + 0.5)  # std::round
         return np.where((v >= 0) & (v <= 100), v, UNKNOWN).astype(np.int8)
@@ -260,8 +270,7 @@ def _ros1(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, nega
     """ROS1 map_server (noetic image_loader): 8-bit channel mean, strict, 1 + 98 * ratio."""
     v8 = q >> 8  # SDL reads 8 bits a sample: the high byte of a 16-bit one
     a8 = None if alpha is None else alpha >> 8
-    chans = v8 if (mode != "trinary" or a8 is None) else np.concatenate([v8, a8[..., None]], axis=2)
-    avg = chans.sum(axis=2) / chans.shape[2]
+    avg = _channel_mean(v8, a8 if mode == "trinary" else None)  # trinary averages alpha in
     if negate:
         avg = 255 - avg
     if mode == "raw":  # the mean itself, truncated to a byte and stored as int8 (wraps)
