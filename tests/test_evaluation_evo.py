@@ -77,7 +77,7 @@ def test_matches_evo_ape(align):
         want = EVO[(align, relation)]
         got = stats.to_dict()
         for key, value in want.items():
-            assert got[key] == pytest.approx(value, abs=1e-6), (align, relation, key)
+            assert got[key] == pytest.approx(value, abs=1e-9), (align, relation, key)
     if align == "se2":
         assert tuple(ev.transform) == pytest.approx(EVO_SE2, abs=1e-9)
 
@@ -89,6 +89,6 @@ def test_matches_evo_through_run_folder(tmp_path):
     shutil.copy(DATA / "est.tum", run / "trajectory.tum")
     res = evaluate_runs([run], ground_truth=DATA / "gt.tum", align="se2")
     m = res.runs[0].metrics
-    assert m.position_m.rmse == pytest.approx(EVO[("se2", "trans_part")]["rmse"], abs=1e-6)
-    assert m.yaw_rad.mean == pytest.approx(EVO[("se2", "angle_rad")]["mean"], abs=1e-6)
+    assert m.position_m.rmse == pytest.approx(EVO[("se2", "trans_part")]["rmse"], abs=1e-9)
+    assert m.yaw_rad.mean == pytest.approx(EVO[("se2", "angle_rad")]["mean"], abs=1e-9)
     assert res.runs[0].evaluation.association.n_unmatched == 416 - EVO_MATCHED

@@ -62,30 +62,59 @@ def test_lost_fraction_is_time_weighted():
     assert time_fraction(lost, w, within=np.array([0, 0, 1, 1, 0], bool)) == pytest.approx(0.8)
 
 
-def test_rpe_pairs_follow_travelled_distance():
+def test_rpe_consecutive_pairs_by_hand():
+    # Samples every 0.5 m on a line. evo's consecutive rule marks a pose each time 1 m of path
+    # has accumulated since the last mark (the first mark at 1 m, not at the start) and pairs
+    # neighbouring marks; no tolerance.
     xy = np.column_stack([np.arange(0, 5.01, 0.5), np.zeros(11)])
-    d = travelled_distance(xy)
-    np.testing.assert_allclose(d[-1], 5.0)
-    i, j = rpe_pairs(d, 1.0)
+    np.testing.assert_allclose(travelled_distance(xy)[-1], 5.0)
+    i, j = rpe_pairs(xy, 1.0, "consecutive")
+    np.testing.assert_array_equal(i, [2, 4, 6, 8])
+    np.testing.assert_array_equal(j, [4, 6, 8, 10])
+    # 0.7 m: a mark at every 1.0 m of path (the accumulator restarts at each mark).
+    i, j = rpe_pairs(xy, 0.7, "consecutive")
+    np.testing.assert_array_equal(i, [2, 4, 6, 8])
+    # Uneven steps 0.6, 0.6, 0.3, 0.3, 0.6, 0.6: 1.2 m at pose 2 (mark, restart), then
+    # 0.3 + 0.3 + 0.6 = 1.2 m at pose 5 (mark), 0.6 m left over: one pair (2, 5).
+    x = np.cumsum([0.0, 0.6, 0.6, 0.3, 0.3, 0.6, 0.6])
+    i, j = rpe_pairs(np.column_stack([x, np.zeros(7)]), 1.0, "consecutive")
+    np.testing.assert_array_equal(i, [2])
+    np.testing.assert_array_equal(j, [5])
+
+
+def test_rpe_all_pairs_by_hand():
+    xy = np.column_stack([np.arange(0, 5.01, 0.5), np.zeros(11)])
+    # 1.04 m: the pose 1.0 m further is the closest (0.04 <= 10 % of 1.04); the last two poses
+    # have no later pose within 0.104 m of 1.04 m.
+    i, j = rpe_pairs(xy, 1.04, "all")
     np.testing.assert_array_equal(i, np.arange(9))
     np.testing.assert_array_equal(j, np.arange(9) + 2)
-    i, j = rpe_pairs(d, 0.7)  # the next sample is 1.0 m away: outside evo's 10 % tolerance
+    i, j = rpe_pairs(xy, 0.7, "all")  # 0.5 or 1.0 m away: 0.2 m off, outside the 10 %
     assert i.size == 0
+    # A standstill (repeated positions): the earliest of the equally close poses.
+    x = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 2.0])
+    i, j = rpe_pairs(np.column_stack([x, np.zeros(6)]), 1.0, "all")
+    np.testing.assert_array_equal(i, [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(j, [2, 2, 5, 5, 5])
 
 
 def test_rpe_zero_for_rigid_offset_and_known_for_scale():
     n = 41
     gt = np.column_stack([np.linspace(0, 10, n), np.zeros(n), np.zeros(n)])
-    d = travelled_distance(gt[:, :2])
     off = geometry.se2_compose(np.array([1.0, 2.0, 0.5])[None, :], gt)
-    m = compute_metrics(np.arange(n) * S, off, gt, d, n_estimates=n, start_ns=0, delta_m=1.0)
+    m = compute_metrics(np.arange(n) * S, off, gt, n_estimates=n, start_ns=0, delta_m=1.0,
+                        rpe_pair_mode="all")
     assert m.rpe.n_pairs == n - 4
+    assert m.rpe.pairs == "all"
     assert m.rpe.translation.max == pytest.approx(0.0, abs=1e-12)
     assert m.rpe.yaw.max == pytest.approx(0.0, abs=1e-12)
     assert m.position_m.min > 1.0  # the absolute error sees the offset
     scaled = gt.copy()
     scaled[:, 0] *= 1.1
-    m = compute_metrics(np.arange(n) * S, scaled, gt, d, n_estimates=n, start_ns=0, delta_m=1.0)
+    # Pairs along the estimate's path (evo's rule): 1.1 m of it per 1 m of ground truth.
+    m = compute_metrics(np.arange(n) * S, scaled, gt, n_estimates=n, start_ns=0, delta_m=1.1,
+                        rpe_pair_mode="all")
+    assert m.rpe.n_pairs == n - 4
     assert m.rpe.translation.mean == pytest.approx(0.1)
 
 
@@ -97,7 +126,7 @@ def test_compute_metrics_segments_and_lost():
     est[:50, 1] = 2.0  # lost for the first half
     est[50:, 1] = 0.1
     seg = ["no_tags"] * 50 + ["tags"] * 50
-    m = compute_metrics(t, est, gt, travelled_distance(gt[:, :2]), n_estimates=n, start_ns=0,
+    m = compute_metrics(t, est, gt, n_estimates=n, start_ns=0,
                         lost_threshold_m=1.0, converge_threshold_m=0.3, converge_hold_s=2.0,
                         segments=seg)
     assert m.converge_time_s == pytest.approx(5.0)

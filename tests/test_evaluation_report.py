@@ -86,7 +86,7 @@ def test_two_runs_full_report(two_runs):
 
 def test_segments_and_convergence_follow_the_data(tmp_path):
     gt = make_ground_truth(tmp_path / "gt.tum")
-    run = make_run(tmp_path / "r", offset_m=0.0, noise_m=0.0)
+    run = make_run(tmp_path / "r", offset_m=0.0, noise_m=0.0, with_tum=False)  # edits the CSV
     # Make the estimate lost (2 m off) for the first 3 s, then exact.
     csv_path = run / "trajectory.csv"
     lines = csv_path.read_text().splitlines()
@@ -108,7 +108,7 @@ def test_segments_and_convergence_follow_the_data(tmp_path):
 
 def test_alignment_modes_through_evaluate_runs(tmp_path):
     gt = make_ground_truth(tmp_path / "gt.tum")
-    run = make_run(tmp_path / "r", offset_m=0.0, noise_m=0.0, yaw_noise_rad=0.0)
+    run = make_run(tmp_path / "r", offset_m=0.0, noise_m=0.0, yaw_noise_rad=0.0, with_tum=False)
     # A rigidly moved estimate: only the aligned modes see it as exact.
     csv_path = run / "trajectory.csv"
     t = np.array([1.0, -2.0, 0.4])

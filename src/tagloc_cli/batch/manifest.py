@@ -48,7 +48,7 @@ TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
             "topics", "name")
 SET_KEYS = ("mode", "params", "overrides", "initial")
-EVALUATE_KEYS = {"align": str, "max_gap_s": float, "delta_m": float,
+EVALUATE_KEYS = {"align": str, "max_gap_s": float, "delta_m": float, "rpe_pairs": str,
                  "converge_threshold_m": float, "converge_hold_s": float,
                  "lost_threshold_m": float}
 MODES = ("amcl", "fused")

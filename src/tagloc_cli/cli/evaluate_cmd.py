@@ -65,6 +65,15 @@ def evaluate(
     delta_m: Annotated[
         float, typer.Option("--delta", help="Travelled distance (m) of the relative pose error.")
     ] = 1.0,
+    rpe_pairs: Annotated[
+        str,
+        typer.Option(
+            "--rpe-pairs",
+            help="RPE pairs, as evo_rpe -u m forms them along the estimate's path: consecutive "
+            "(evo's default: marks every --delta of path, each paired with the next) or all "
+            "(evo's --all_pairs: every pose with the one closest to --delta further, within 10 %).",
+        ),
+    ] = "consecutive",
     converge_threshold_m: Annotated[
         float,
         typer.Option("--converge-threshold", help="Position error (m) counted as converged."),
@@ -84,6 +93,14 @@ def evaluate(
     force: Annotated[
         bool, typer.Option("--force", help="Replace REPORT_DIR if it exists.")
     ] = False,
+    save_ground_truth: Annotated[
+        bool,
+        typer.Option(
+            "--save-ground-truth",
+            help="Also write each run's ground truth as used (at the matched estimate stamps) "
+            "as REPORT_DIR/ground_truth_<run>.tum, for evo or any other tool.",
+        ),
+    ] = False,
 ) -> None:
     with user_errors():
         # Refuse before the work, not after it.
@@ -100,9 +117,10 @@ def evaluate(
                 run_dirs, ground_truth=ground_truth, align=align, max_gap_s=max_gap_s,
                 delta_m=delta_m, converge_threshold_m=converge_threshold_m,
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
-                time_offset_s=time_offset_s, progress=progress,
+                time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
             )
-            write_report(result, out_dir, force=force, progress=progress)
+            write_report(result, out_dir, force=force, progress=progress,
+                         save_ground_truth=save_ground_truth)
         for w in result.warnings:
             print_warning(w)
         # Compact for an 80-column terminal: units in the title, two-line number headers.

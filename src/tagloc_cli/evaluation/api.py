@@ -18,8 +18,8 @@ frame), ``"origin"`` (the first matched estimate moved onto the ground truth the
 :mod:`tagloc_cli.evaluation.alignment`.
 
 A run argument may also be a TUM file (the estimate alone; then ``ground_truth`` is required).
-The estimate is read from ``trajectory.csv`` when present (it carries the segment and tag
-columns), else from ``trajectory.tum``.
+The estimate's poses are read from ``trajectory.tum`` (full precision, what evo reads), the
+segment and tag columns from ``trajectory.csv`` (see :mod:`~tagloc_cli.evaluation.run_folder`).
 
 The pieces these entry points put together have modules of their own, their names importable from
 here as before: the result types (:mod:`~tagloc_cli.evaluation.results`), the ground-truth sources
@@ -45,7 +45,7 @@ from tagloc_cli.evaluation.ground_truth import (
     read_log_ground_truth,
     run_log_source,
 )
-from tagloc_cli.evaluation.metrics import compute_metrics, position_errors, travelled_distance, yaw_errors
+from tagloc_cli.evaluation.metrics import RPE_PAIR_MODES, compute_metrics, position_errors, yaw_errors
 from tagloc_cli.evaluation.results import (
     LOW_RANGE_MAX_M,
     EvaluationResult,
@@ -77,12 +77,15 @@ def evaluate_trajectory(
     converge_hold_s: float = 2.0,
     lost_threshold_m: float = 1.0,
     segments: Sequence[str] | None = None,
+    rpe_pairs: str = "consecutive",
 ) -> TrajectoryEvaluation:
     """Associate, align and measure one estimate (``segments``: one label per estimate).
 
-    ``max_gap_s`` None: from the ground truth's own rate (:func:`auto_max_gap_s`)."""
+    ``max_gap_s`` None: from the ground truth's own rate (:func:`auto_max_gap_s`).
+    ``rpe_pairs``: ``consecutive`` (evo_rpe's default) or ``all`` (evo's ``--all_pairs``); see
+    :mod:`tagloc_cli.evaluation.metrics`."""
     _check_settings(align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
-                    lost_threshold_m)
+                    lost_threshold_m, rpe_pairs)
     if len(estimate) == 0:
         raise EvaluationError(f"estimate {estimate.source!r} has no poses")
     if max_gap_s is None:
@@ -94,11 +97,9 @@ def evaluate_trajectory(
     # "none" keeps the poses bit for bit (no round trip through the identity).
     est_all = estimate.poses if align == "none" else apply_transform(transform, estimate.poses)
     matched = est_all[idx]
-    # Travelled distance along the full ground truth, read off at the matched stamps.
-    d_gt = travelled_distance(ground_truth.poses[:, :2])
-    d = np.interp(
-        assoc.stamps_ns.astype(np.float64), ground_truth.stamps_ns.astype(np.float64), d_gt
-    )
+    # RPE pairs follow the path of the aligned matched estimate, as evo's do (z as read: a
+    # planar alignment leaves it alone).
+    path = np.column_stack([matched[:, :2], estimate.full_positions()[idx, 2]])
     segs = [""] * len(idx)
     if segments is not None:
         if len(segments) != len(estimate):
@@ -108,8 +109,9 @@ def evaluate_trajectory(
             )
         segs = [segments[k] for k in idx.tolist()]
     metrics = compute_metrics(
-        assoc.stamps_ns, matched, assoc.gt_poses, d,
+        assoc.stamps_ns, matched, assoc.gt_poses,
         n_estimates=len(estimate), start_ns=int(estimate.stamps_ns[0]), delta_m=delta_m,
+        rpe_pair_mode=rpe_pairs, pair_positions=path,
         converge_threshold_m=converge_threshold_m, converge_hold_s=converge_hold_s,
         lost_threshold_m=lost_threshold_m, segments=segs if segments is not None else None,
     )
@@ -130,10 +132,14 @@ def evaluate_trajectory(
 
 def _check_settings(
     align: str, max_gap_s: float | None, delta_m: float, converge_threshold_m: float,
-    converge_hold_s: float, lost_threshold_m: float,
+    converge_hold_s: float, lost_threshold_m: float, rpe_pairs: str = "consecutive",
 ) -> None:
     if align not in ALIGN_MODES:
         raise EvaluationError(f"--align {align!r} unknown; expected one of {list(ALIGN_MODES)}")
+    if rpe_pairs not in RPE_PAIR_MODES:
+        raise EvaluationError(
+            f"--rpe-pairs {rpe_pairs!r} unknown; expected one of {list(RPE_PAIR_MODES)}"
+        )
     checks = [
         ("--max-gap", max_gap_s, True), ("--delta", delta_m, False),
         ("--converge-threshold", converge_threshold_m, False),
@@ -162,6 +168,7 @@ def evaluate_runs(
     lost_threshold_m: float = 1.0,
     time_offset_s: float = 0.0,
     progress: ProgressFn | None = None,
+    rpe_pairs: str = "consecutive",
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
 
@@ -172,7 +179,7 @@ def evaluate_runs(
     if not run_dirs:
         raise EvaluationError("no run folders given")
     _check_settings(align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
-                    lost_threshold_m)
+                    lost_threshold_m, rpe_pairs)
     if not math.isfinite(time_offset_s):
         raise EvaluationError(f"--time-offset {time_offset_s!r} is not a finite number of seconds")
     offset_ns = round(time_offset_s * NS_PER_S)
@@ -218,7 +225,7 @@ def evaluate_runs(
             ev = evaluate_trajectory(
                 gt, run.estimate, align=align, max_gap_s=max_gap_s, delta_m=delta_m,
                 converge_threshold_m=converge_threshold_m, converge_hold_s=converge_hold_s,
-                lost_threshold_m=lost_threshold_m, segments=segments,
+                lost_threshold_m=lost_threshold_m, segments=segments, rpe_pairs=rpe_pairs,
             )
         except EvaluationError as exc:
             raise EvaluationError(f"run {str(rd)!r}: {exc}") from None
@@ -234,7 +241,7 @@ def evaluate_runs(
     settings = {
         "ground_truth": source.describe(), "align": align,
         "max_gap_s": "auto" if max_gap_s is None else max_gap_s,
-        "delta_m": delta_m, "converge_threshold_m": converge_threshold_m,
+        "delta_m": delta_m, "rpe_pairs": rpe_pairs, "converge_threshold_m": converge_threshold_m,
         "converge_hold_s": converge_hold_s, "lost_threshold_m": lost_threshold_m,
         "time_offset_s": time_offset_s,
     }

@@ -6,10 +6,22 @@
   position error here is planar (the estimate has no z; a ground truth at robot height would
   otherwise add a constant).
 - Statistics as evo reports them: mean, median, RMSE, std (population, ddof 0), min, max.
-- Relative pose error over a travelled distance ``delta_m``: for each matched estimate ``i`` the
-  first later estimate ``j`` whose ground-truth travelled distance from ``i`` reaches ``delta_m``
-  (pairs whose actual distance is more than 10 % off ``delta_m`` are dropped, evo's tolerance);
-  the error is ``(gt_i⁻¹ gt_j)⁻¹ (est_i⁻¹ est_j)``, split into translation norm and |yaw|.
+- Relative pose error over a travelled distance ``delta_m``, paired as evo pairs them
+  (``evo_rpe -d DELTA -u m``), by the path length along the (aligned) matched *estimate*, as
+  evo measures it, not along the ground truth:
+
+  - ``consecutive`` (evo's default): walking along the estimate, a pose is marked each time the
+    distance accumulated since the last mark (from the first pose, for the first mark) reaches
+    ``delta_m``; the first mark is therefore the first pose at least ``delta_m`` from the start,
+    not the start itself. Each mark is paired with the next mark; there is no tolerance.
+  - ``all`` (evo's ``--all_pairs``): every pose ``i`` but the last is paired with the later pose
+    whose path distance from ``i`` is closest to ``delta_m`` (the earliest one on a tie), and the
+    pair is dropped when that distance is more than ``0.1 * delta_m`` off (evo's
+    ``rel_delta_tol``).
+
+  The error is ``(gt_i⁻¹ gt_j)⁻¹ (est_i⁻¹ est_j)`` (evo's ``rpe_base``), split into translation
+  norm (evo ``-r trans_part``) and |yaw| (``-r angle_rad``; for yaw-only rotations the rotation
+  angle of the error). DEPARTURE (as for the absolute error): planar, z is not part of it.
 - Time to converge: seconds from the first estimate to the first matched estimate that starts a
   stretch of consecutive matched estimates, all with position error below the threshold, lasting
   at least ``hold_s`` (from its first to its last sample). None when it never converges.
@@ -22,7 +34,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,7 +46,10 @@ from tagloc_cli import geometry
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
+#: evo's ``rel_delta_tol``: in ``all`` mode a pair more than this share of ``delta_m`` off is dropped.
 RPE_REL_TOL = 0.1
+#: How RPE pairs are formed (see the module docstring); ``consecutive`` is evo_rpe's default.
+RPE_PAIR_MODES: tuple[str, ...] = ("consecutive", "all")
 
 
 def _num(v: float) -> float | None:
@@ -102,25 +117,100 @@ class RelativeError:
     n_pairs: int
     translation: ErrorStats
     yaw: ErrorStats
+    pairs: str = "consecutive"
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "delta_m": self.delta_m, "n_pairs": self.n_pairs,
+            "delta_m": self.delta_m, "pairs": self.pairs, "n_pairs": self.n_pairs,
             "translation_m": self.translation.to_dict(), "yaw_rad": self.yaw.to_dict(),
         }
 
 
-def rpe_pairs(travelled_m: ArrayLike, delta_m: float) -> tuple[I64, I64]:
-    """Index pairs (i, j): j the first index whose distance from i reaches ``delta_m``."""
-    d = np.asarray(travelled_m, dtype=np.float64)
-    if d.size < 2 or delta_m <= 0:
+def _path_steps(positions: ArrayLike) -> F64:
+    p = np.asarray(positions, dtype=np.float64)
+    if p.shape[0] < 2:
+        return np.zeros(0)
+    return np.linalg.norm(np.diff(p, axis=0), axis=1)
+
+
+def rpe_pairs_consecutive(positions: ArrayLike, delta_m: float) -> tuple[I64, I64]:
+    """evo's consecutive pairs by path length (see the module docstring)."""
+    steps = _path_steps(positions)
+    marks: list[int] = []
+    if delta_m > 0:
+        # Sequential on purpose: the accumulated distance restarts at 0.0 at each mark, as in
+        # evo, so the marks fall on the same poses even when a step lands exactly on delta.
+        acc = 0.0
+        for k, step in enumerate(steps.tolist(), start=1):
+            acc += step
+            if acc >= delta_m:
+                marks.append(k)
+                acc = 0.0
+    m = np.asarray(marks, dtype=np.int64)
+    return m[:-1].copy(), m[1:].copy()
+
+
+def _first_true(lo: I64, hi: I64, pred: Callable[[I64, I64], NDArray[np.bool_]]) -> I64:
+    """Per row r, the first k in [lo[r], hi[r]) with pred(r, k) (monotone in k), else hi[r]."""
+    lo = lo.copy()
+    hi = hi.copy()
+    rows = np.arange(lo.size, dtype=np.int64)
+    while True:
+        open_ = lo < hi
+        if not np.any(open_):
+            return lo
+        r = rows[open_]
+        mid = (lo[r] + hi[r]) // 2
+        ok = pred(r, mid)
+        hi[r[ok]] = mid[ok]
+        lo[r[~ok]] = mid[~ok] + 1
+
+
+def rpe_pairs_all(
+    positions: ArrayLike, delta_m: float, rel_tol: float = RPE_REL_TOL
+) -> tuple[I64, I64]:
+    """evo's ``--all_pairs`` by path length (see the module docstring).
+
+    evo scans all later poses for each pose (O(N²)); the path distance only grows along the
+    trajectory, so a binary search finds the same pose: the last one short of ``delta_m`` or the
+    first one reaching it, whichever is closer (the earlier on a tie), moved back to the first
+    pose at that same distance. Every comparison uses the same floating-point expressions as the
+    scan, ``|(d[k] - d[i]) - delta|``, so the choice is the scan's, ties included."""
+    d = travelled_distance(positions)
+    n = d.size
+    if n < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    i = np.arange(d.size, dtype=np.int64)
-    j = np.searchsorted(d, d + delta_m, side="left").astype(np.int64)
-    ok = (j < d.size) & (j > i)
-    i, j = i[ok], j[ok]
-    ok = np.abs((d[j] - d[i]) - delta_m) <= RPE_REL_TOL * delta_m
+    i = np.arange(n - 1, dtype=np.int64)
+    end = np.full(n - 1, n, dtype=np.int64)
+
+    def diff(r: I64, k: I64) -> F64:
+        return np.abs((d[k] - d[i[r]]) - delta_m)
+
+    # First k > i with (d[k] - d[i]) >= delta (the distances only grow, so this is monotone).
+    p = _first_true(i + 1, end, lambda r, k: (d[k] - d[i[r]]) >= delta_m)
+    has_after = p < n
+    has_before = p - 1 > i
+    rows = np.arange(n - 1, dtype=np.int64)
+    after = np.where(has_after, diff(rows, np.minimum(p, n - 1)), np.inf)
+    before = np.where(has_before, diff(rows, np.maximum(p - 1, 0)), np.inf)
+    take_before = before <= after
+    cand = np.where(take_before, p - 1, p)
+    best = np.where(take_before, before, after)
+    # The earliest pose with the same value: the values fall towards the crossing, so on the
+    # "before" side the first k whose value is <= best; on the "after" side p is already first.
+    first = _first_true(i + 1, cand + 1, lambda r, k: diff(r, k) <= best[r])
+    j = np.where(take_before, first, cand)
+    ok = (has_after | has_before) & (best <= delta_m * rel_tol)
     return i[ok], j[ok]
+
+
+def rpe_pairs(positions: ArrayLike, delta_m: float, mode: str = "consecutive") -> tuple[I64, I64]:
+    """Index pairs (i, j) over ``positions`` (N, 2 or 3) for the RPE over ``delta_m``."""
+    if mode == "consecutive":
+        return rpe_pairs_consecutive(positions, delta_m)
+    if mode == "all":
+        return rpe_pairs_all(positions, delta_m)
+    raise ValueError(f"RPE pair mode {mode!r} unknown; expected one of {list(RPE_PAIR_MODES)}")
 
 
 def relative_errors(
@@ -227,29 +317,32 @@ def compute_metrics(
     stamps_ns: ArrayLike,
     est_poses: ArrayLike,
     gt_poses: ArrayLike,
-    gt_travelled_m: ArrayLike,
     *,
     n_estimates: int,
     start_ns: int,
     delta_m: float = 1.0,
+    rpe_pair_mode: str = "consecutive",
+    pair_positions: ArrayLike | None = None,
     converge_threshold_m: float = 0.3,
     converge_hold_s: float = 2.0,
     lost_threshold_m: float = 1.0,
     segments: Sequence[str] | None = None,
 ) -> TrajectoryMetrics:
-    """All metrics for matched estimates (already aligned). ``gt_travelled_m`` is the ground
-    truth's travelled distance at each matched stamp."""
+    """All metrics for matched estimates (already aligned). RPE pairs are picked along the path of
+    ``pair_positions`` (N, 2 or 3; default: the estimates' x, y), as evo picks them along the
+    estimate."""
     t = np.asarray(stamps_ns, dtype=np.int64)
     e = np.asarray(est_poses, dtype=np.float64).reshape(-1, 3)
     g = np.asarray(gt_poses, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(gt_travelled_m, dtype=np.float64)
     pos = position_errors(e, g)
     yaw = yaw_errors(e, g)
     w = hold_weights(t)
     lost = pos > lost_threshold_m
-    pi, pj = rpe_pairs(d, delta_m)
+    path = e[:, :2] if pair_positions is None else np.asarray(pair_positions, dtype=np.float64)
+    pi, pj = rpe_pairs(path, delta_m, rpe_pair_mode)
     rt, ry = relative_errors(e, g, pi, pj)
-    rpe = RelativeError(delta_m, int(pi.size), ErrorStats.of(rt), ErrorStats.of(ry))
+    rpe = RelativeError(delta_m, int(pi.size), ErrorStats.of(rt), ErrorStats.of(ry),
+                        rpe_pair_mode)
     seg_metrics: dict[str, SegmentMetrics] = {}
     if segments is not None and len(segments) == t.size:
         labels = np.asarray(segments, dtype=object)
@@ -265,7 +358,7 @@ def compute_metrics(
                 lost_fraction=time_fraction(lost, w, m),
                 rpe=RelativeError(
                     delta_m, int(in_pairs.sum()), ErrorStats.of(rt[in_pairs]),
-                    ErrorStats.of(ry[in_pairs]),
+                    ErrorStats.of(ry[in_pairs]), rpe_pair_mode,
                 ),
             )
     return TrajectoryMetrics(

@@ -5,7 +5,10 @@ The folder holds ``metrics.json`` (everything), ``errors.csv`` (one row per matc
 and the PNG figures, per run: ``errors_<run>.png`` (position and yaw error against time, as the
 paper's Figs. 5-8), ``trajectory_<run>.png`` (ground truth, odometry aligned at its first pose,
 estimate, tags and where tags were seen, over the map image when the run names one) and
-``histogram_<run>.png``.
+``histogram_<run>.png``. With ``save_ground_truth``, also ``ground_truth_<run>.tum``: the ground
+truth the run was measured against, one row per matched estimate at its stamp (interpolated as
+the evaluation did, planar: z 0, yaw-only rotation, 12 decimals), so
+``evo_ape tum ground_truth_<run>.tum RUN/trajectory.tum`` sees exactly tagloc's pairs.
 
 The folder is built under a temporary name beside the target and renamed when complete; an
 existing target is refused unless ``force``.
@@ -24,11 +27,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tagloc_cli.errors import OutputError, TaglocError
 from tagloc_cli.evaluation.metrics import ErrorStats
 from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation
 from tagloc_cli.io_utils import atomic_path
+from tagloc_cli.trajectory.tum import write_tum
 
 ProgressFn = Callable[[str, int, int], None]
 
@@ -174,12 +179,17 @@ _SEGMENT_HEADER = ["segment", "n", "duration (s)", "pos. mean (m)", "pos. RMSE (
                    "pos. max (m)", "yaw mean (rad)", "yaw max (rad)", "lost (%)"]
 
 
+def _pairs_note(settings: dict[str, Any]) -> str:
+    mode = settings.get("rpe_pairs")
+    return f" ({mode} pairs)" if mode else ""
+
+
 def report_markdown(result: EvaluationResult, figures: dict[str, list[str]]) -> str:
     s = result.settings
     lines = ["# tagloc evaluation", ""]
     lines.append(
         f"Ground truth: {s['ground_truth']}; alignment: {s['align']}; largest ground-truth gap "
-        f"{gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m."
+        f"{gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m{_pairs_note(s)}."
     )
     lines.append("")
     lines.append("## Comparison")
@@ -232,7 +242,7 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
         "<h1>tagloc evaluation</h1>",
         "<p>" + html.escape(
             f"Ground truth: {s['ground_truth']}; alignment: {s['align']}; largest ground-truth "
-            f"gap {gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m."
+            f"gap {gap_setting(s['max_gap_s'])}; RPE over {s['delta_m']:g} m{_pairs_note(s)}."
         ) + "</p>",
         "<h2>Comparison</h2>",
     ]
@@ -435,11 +445,27 @@ def figure_trajectory(run: RunEvaluation, warnings: list[str]) -> bytes:
 # --------------------------------------------------------------------------- folder
 
 
+def _matched_ground_truth(run: RunEvaluation) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    a = run.evaluation.association
+    return a.stamps_ns, a.gt_poses
+
+
+def _ground_truth_header(run: RunEvaluation) -> str:
+    ev = run.evaluation
+    return "\n".join([
+        f"ground truth of run {run.name!r} as tagloc evaluate used it: {run.ground_truth}",
+        f"interpolated at the {ev.association.n_matched} matched estimate stamps (largest gap "
+        f"{ev.max_gap_s:g} s); planar: z 0, yaw-only rotation; before any alignment",
+        "timestamp tx ty tz qx qy qz qw",
+    ])
+
+
 def write_report(
     result: EvaluationResult, out_dir: str | Path, *, force: bool = False,
-    progress: ProgressFn | None = None,
+    progress: ProgressFn | None = None, save_ground_truth: bool = False,
 ) -> Path:
-    """Write the report folder atomically; returns its path."""
+    """Write the report folder atomically; returns its path. ``save_ground_truth``: each run's
+    matched ground truth as ``ground_truth_<run>.tum`` (see the module docstring)."""
     out = Path(out_dir)
     if (out.exists() or out.is_symlink()) and not force:
         raise OutputError(f"report folder {str(out)!r} exists; pass --force to overwrite it")
@@ -448,6 +474,7 @@ def write_report(
     figures: dict[str, list[str]] = {}
     images: dict[str, list[tuple[str, bytes]]] = {}
     extra_warnings: list[str] = []
+    gt_files: dict[str, str] = {}
     total = len(result.runs)
     with atomic_path(out, directory=True) as tmp:
         tmp.mkdir()
@@ -465,6 +492,10 @@ def write_report(
                 (tmp / name).write_bytes(data)
             figures[run.name] = [n for n, _ in pngs]
             images[run.name] = pngs
+            if save_ground_truth:
+                gt_files[run.name] = f"ground_truth_{base}.tum"
+                write_tum(tmp / gt_files[run.name], *_matched_ground_truth(run), decimals=12,
+                          header=_ground_truth_header(run))
             run.warnings.extend(w for w in run_warn if w not in run.warnings)
             extra_warnings += [f"{run.name}: {w}" for w in run_warn]
         if progress is not None:
@@ -475,6 +506,8 @@ def write_report(
             "errors_csv": "errors.csv", "report_md": "report.md", "report_html": "report.html",
             "figures": figures,
         }
+        if save_ground_truth:
+            doc["files"]["ground_truth"] = gt_files
         (tmp / "metrics.json").write_text(
             json.dumps(_clean(doc), indent=2, allow_nan=False) + "\n", encoding="utf-8"
         )

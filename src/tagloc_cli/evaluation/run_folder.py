@@ -1,13 +1,21 @@
 """A run folder as ``tagloc replay --out`` wrote it (or a bare TUM estimate): :func:`load_run` reads
-the estimate (trajectory.csv, else trajectory.tum), run.json and odometry.tum into a :class:`RunData`;
-:func:`resolve_near` finds the files run.json names."""
+the estimate, run.json and odometry.tum into a :class:`RunData`; :func:`resolve_near` finds the
+files run.json names.
+
+The estimate's poses come from trajectory.tum when the folder has it: 9 decimals, the very numbers
+evo reads from it, where trajectory.csv rounds them to 6 (a 1e-6 difference from evo's APE). The
+CSV still gives the per-update columns (segment, tags, covariance, ...), row by row: both files
+have one row per filter update with the same stamps. When they disagree (a file edited by hand),
+the CSV is used alone, with a warning."""
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from tagloc_cli.errors import EvaluationError
 from tagloc_cli.trajectory.run_csv import read_run_csv
@@ -36,9 +44,21 @@ def load_run(path: str | Path) -> RunData:
     csv_path = p / "trajectory.csv"
     tum_path = p / "trajectory.tum"
     table: RunTable | None = None
+    warnings: list[str] = []
     if csv_path.is_file():
         table = read_run_csv(csv_path)
         estimate = table.trajectory
+        if tum_path.is_file():
+            tum = read_tum(tum_path)
+            if np.array_equal(tum.stamps_ns, table.stamps_ns):
+                table = replace(table, trajectory=tum)
+                estimate = tum
+            else:
+                warnings.append(
+                    f"{str(tum_path)!r} and {str(csv_path)!r} have different stamps "
+                    f"({len(tum)} and {len(table.trajectory)} rows); poses read from the CSV "
+                    "(6 decimals)"
+                )
     elif tum_path.is_file():
         estimate = read_tum(tum_path)
     else:
@@ -48,7 +68,6 @@ def load_run(path: str | Path) -> RunData:
         )
     run_json: dict[str, Any] | None = None
     rj = p / "run.json"
-    warnings: list[str] = []
     if rj.is_file():
         try:
             loaded = json.loads(rj.read_text(encoding="utf-8"))

@@ -134,9 +134,10 @@ def read_tum(path: Path | str) -> Trajectory:
 
 def format_tum(
     stamps_ns: ArrayLike, poses: ArrayLike, *, z_m: ArrayLike | None = None,
-    quats: ArrayLike | None = None, header: str | None = None,
+    quats: ArrayLike | None = None, header: str | None = None, decimals: int = 9,
 ) -> str:
-    """The text of a TUM file. ``quats`` (N, 4) overrides the yaw-only rotation from ``poses``."""
+    """The text of a TUM file. ``quats`` (N, 4) overrides the yaw-only rotation from ``poses``;
+    ``decimals`` of the pose numbers (the stamp always has 9: exact ns)."""
     st = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     ps = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     n = st.shape[0]
@@ -149,7 +150,7 @@ def format_tum(
         parts.extend(f"# {h}" if not h.startswith("#") else h for h in header.splitlines())
     nums = np.column_stack([ps[:, 0], ps[:, 1], z, q])
     body = [
-        format_stamp_s(int(t)) + " " + " ".join(f"{v:.9f}" for v in row)
+        format_stamp_s(int(t)) + " " + " ".join(f"{v:.{decimals}f}" for v in row)
         for t, row in zip(st.tolist(), nums.tolist(), strict=True)
     ]
     parts.extend(body)
@@ -158,10 +159,10 @@ def format_tum(
 
 def write_tum(
     path: Path | str, stamps_ns: ArrayLike, poses: ArrayLike, *, z_m: ArrayLike | None = None,
-    quats: ArrayLike | None = None, header: str | None = None,
+    quats: ArrayLike | None = None, header: str | None = None, decimals: int = 9,
 ) -> None:
     """Write a TUM file atomically (temporary name, then rename). ``t`` gets 9 decimals
-    from the integer ns, the pose numbers 9 decimals (nm / nrad)."""
-    text = format_tum(stamps_ns, poses, z_m=z_m, quats=quats, header=header)
+    from the integer ns, the pose numbers ``decimals`` (default 9: nm / nrad)."""
+    text = format_tum(stamps_ns, poses, z_m=z_m, quats=quats, header=header, decimals=decimals)
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
