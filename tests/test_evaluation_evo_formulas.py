@@ -290,3 +290,14 @@ def test_fixture_copy_through_a_run_folder(tmp_path):
                         rpe_pairs="consecutive")
     _, (r_t, _), _ = reference(DATA / "gt.tum", DATA / "est.tum", "none", 1.0, "consecutive")
     assert_stats(res.runs[0].metrics.rpe.translation, stats(r_t), "RPE trans")
+
+
+def test_no_rpe_pairs_is_a_warning(tmp_path):
+    # 20 m of driving and a 50 m delta: evo stops with "empty index list"; tagloc keeps the
+    # absolute errors and says why the RPE is empty.
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    run = make_run(tmp_path / "run")
+    res = evaluate_runs([run], ground_truth=gt, delta_m=50.0)
+    r = res.runs[0]
+    assert r.metrics.rpe.n_pairs == 0 and r.metrics.position_m.n > 0
+    assert any("no RPE pairs over 50 m" in w and "--delta" in w for w in r.warnings)

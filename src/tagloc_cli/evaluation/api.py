@@ -262,6 +262,14 @@ def _run_evaluation(
             f"({a.n_before} before it, {a.n_after} after it, {a.n_in_gaps} in gaps over "
             f"{max_gap_s:g} s)"
         )
+    m = ev.metrics
+    if m.n_matched and m.rpe.n_pairs == 0:
+        # evo stops with an error here; the other metrics still mean something.
+        path_m = float(np.sum(np.hypot(*np.diff(ev.matched_est[:, :2], axis=0).T)))
+        warnings.append(
+            f"no RPE pairs over {m.rpe.delta_m:g} m ({m.rpe.pairs} pairs; the matched estimate "
+            f"travels {path_m:.3g} m); a smaller --delta gives some"
+        )
     mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
     lr = rj.get("laser_range_m")
     laser_range = float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None
