@@ -164,9 +164,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert res.exit_code == 2 and "update_min_d" in res.output
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--odom-topic", "/nope", "--quiet"])
     assert res.exit_code == 2 and "/nope" in res.output
+    # a missing output folder is created (as the README's `--out cal/a.yaml` expects)
     res = runner.invoke(app, ["calibrate-odometry", str(log), "--out", str(tmp_path / "missing" / "a.yaml"),
                               "--quiet"])
-    assert res.exit_code == 2 and "does not exist" in res.output
+    assert res.exit_code == 0 and (tmp_path / "missing" / "a.yaml").is_file()
     with pytest.raises(LogError):
         calibrate_odometry(tmp_path / "nothing.bag")
 

@@ -312,7 +312,7 @@ def test_cli_writes_tag_map_and_table(survey_log: Path, tmp_path: Path) -> None:
         ("run_without_tum", "has no trajectory.tum"),
         ("bad_sizes", "--tag-sizes item"),
         ("snap_without_map", "--snap-to-map needs"),
-        ("out_folder_missing", "output folder .* does not exist"),
+        ("out_parent_is_file", "cannot write .*: .* is a file, not a folder"),
         ("bad_family", "--family 'tag99' unknown"),
     ],
 )
@@ -332,8 +332,9 @@ def test_cli_bad_input_one_line_exit_2(survey_log: Path, tmp_path: Path, what: s
         args += ["--tag-sizes", "3:0.2"]
     elif what == "snap_without_map":
         args += ["--snap-to-map"]
-    elif what == "out_folder_missing":
-        args[2] = str(tmp_path / "nope" / "tags.yaml")
+    elif what == "out_parent_is_file":
+        (tmp_path / "a_file").write_text("x")
+        args[2] = str(tmp_path / "a_file" / "tags.yaml")
     elif what == "bad_family":
         args += ["--family", "tag99"]
     r = _cli(*args)

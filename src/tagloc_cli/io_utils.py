@@ -12,7 +12,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from tagloc_cli.errors import OutputError
+from tagloc_cli.errors import OutputError, TaglocError
 
 
 @contextlib.contextmanager
@@ -25,8 +25,7 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
     """
     target = Path(target)
     parent = target.parent if str(target.parent) else Path(".")
-    if not parent.exists():
-        raise OutputError(f"output folder {str(parent)!r} does not exist")
+    make_parents(target)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
     tmp = tmp_dir / target.name
     try:
@@ -38,6 +37,59 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
         os.replace(tmp, target)
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not (p.exists() or p.is_symlink()) and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_writable(target: Path | str) -> None:
+    """Refuse, before any work, an output that cannot be written.
+
+    The nearest existing folder above ``target`` must be a folder in which a file can be
+    created (missing folders in between are created when the output is written). The check
+    creates and removes a probe file, so it sees what the writer will see (read-only mounts,
+    ACLs, root's rights) rather than what the mode bits suggest.
+    """
+    target = Path(target)
+    if target.exists() and target.is_dir() and not os.access(target, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write {str(target)!r}: permission denied")
+    anchor = _nearest_existing(target.absolute().parent)
+    if not anchor.is_dir():
+        raise OutputError(f"cannot write {str(target)!r}: {str(anchor)!r} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".tagloc-probe.", suffix=".tmp", dir=anchor)
+    except PermissionError:
+        raise OutputError(f"cannot write {str(target)!r}: permission denied") from None
+    except OSError as exc:
+        raise OutputError(f"cannot write {str(target)!r}: {exc.strerror or exc}") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def make_parents(target: Path | str) -> None:
+    """Create the missing folders above ``target`` (as ``mkdir -p``), as one-line errors."""
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    if parent.is_dir():
+        return
+    check_writable(target)
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create folder {str(parent)!r}: {exc.strerror or exc}") from None
+
+
+def check_input_file(path: Path | str, what: str, error: type[TaglocError] = TaglocError) -> None:
+    """A path that must be an existing file: say whether it is missing or a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{what} {str(path)!r} is a folder; expected a file")
+    if not path.is_file():
+        raise error(f"{what} {str(path)!r} does not exist")
 
 
 def write_text_atomic(target: Path | str, text: str) -> None:

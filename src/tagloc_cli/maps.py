@@ -23,7 +23,7 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import MapError
-from tagloc_cli.io_utils import atomic_path, write_text_atomic
+from tagloc_cli.io_utils import atomic_path, check_input_file, write_text_atomic
 
 FREE = 0
 OCCUPIED = 100
@@ -200,8 +200,7 @@ def pixels_to_grid(
 def load_map(path: Path | str) -> OccupancyMap:
     """Load a map_server YAML and its image."""
     path = Path(path)
-    if not path.is_file():
-        raise MapError(f"map YAML {str(path)!r} does not exist")
+    check_input_file(path, "map YAML", MapError)
     try:
         meta = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError):
@@ -217,8 +216,9 @@ def load_map(path: Path | str) -> OccupancyMap:
     except (TypeError, ValueError):
         raise MapError(f"map {str(path)!r}: resolution must be a number, got "
                        f"{meta['resolution']!r}") from None
-    if not resolution > 0:
-        raise MapError(f"map {str(path)!r}: resolution must be positive, got {resolution}")
+    if not (resolution > 0 and np.isfinite(resolution)):
+        raise MapError(f"map {str(path)!r}: resolution must be a positive finite number, got "
+                       f"{resolution}")
     origin_raw = meta["origin"]
     if not isinstance(origin_raw, list) or len(origin_raw) != 3:
         raise MapError(f"map {str(path)!r}: origin must be [x, y, yaw], got {origin_raw!r}")
@@ -226,6 +226,10 @@ def load_map(path: Path | str) -> OccupancyMap:
         origin = np.array([float(v) for v in origin_raw])
     except (TypeError, ValueError):
         raise MapError(f"map {str(path)!r}: origin must be three numbers, got {origin_raw!r}") from None
+    if not np.all(np.isfinite(origin)):
+        # a nan or inf origin (seen in real maps) would poison every world<->cell conversion
+        raise MapError(f"map {str(path)!r}: origin must be three finite numbers [x, y, yaw], got "
+                       f"{origin_raw!r}")
     occ_t = _check_thresh(meta.get("occupied_thresh", 0.65), "occupied_thresh", path)
     free_t = _check_thresh(meta.get("free_thresh", 0.196), "free_thresh", path)
     if free_t >= occ_t:
@@ -240,8 +244,7 @@ def load_map(path: Path | str) -> OccupancyMap:
     image_path = Path(str(meta["image"]))
     if not image_path.is_absolute():
         image_path = path.parent / image_path
-    if not image_path.is_file():
-        raise MapError(f"map {str(path)!r}: image {str(image_path)!r} does not exist")
+    check_input_file(image_path, f"map {str(path)!r}: image", MapError)
     image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise MapError(f"map {str(path)!r}: image {str(image_path)!r} could not be read "

@@ -16,12 +16,12 @@ from typing import Any
 import yaml
 
 from tagloc_cli.errors import ParamError
+from tagloc_cli.io_utils import check_input_file
 
 
 def load_params_file(path: Path | str) -> dict[str, Any]:
     path = Path(path)
-    if not path.is_file():
-        raise ParamError(f"parameters file {str(path)!r} does not exist")
+    check_input_file(path, "parameters file", ParamError)
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:

@@ -28,7 +28,7 @@ import yaml
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import TagMapError
-from tagloc_cli.io_utils import write_text_atomic
+from tagloc_cli.io_utils import check_input_file, write_text_atomic
 from tagloc_cli.tags.families import FAMILIES
 
 F64 = np.ndarray
@@ -144,8 +144,7 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
 
 def load_tagmap(path: Path | str) -> TagMap:
     path = Path(path)
-    if not path.is_file():
-        raise TagMapError(f"tag map {str(path)!r} does not exist")
+    check_input_file(path, "tag map", TagMapError)
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:

@@ -43,6 +43,7 @@ from typing import Any
 import yaml
 
 from tagloc_cli.errors import BatchError, TaglocError
+from tagloc_cli.io_utils import check_input_file
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
@@ -271,8 +272,7 @@ def load_manifest(path: Path | str) -> Manifest:
     from tagloc_cli.params import load_params_file
 
     path = Path(path)
-    if not path.is_file():
-        raise BatchError(f"manifest {str(path)!r} does not exist")
+    check_input_file(path, "manifest", BatchError)
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:

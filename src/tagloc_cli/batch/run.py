@@ -32,7 +32,7 @@ from tagloc_cli.batch.engines.base import EngineEvent, Outcome, Task
 from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import Manifest
 from tagloc_cli.errors import BatchError
-from tagloc_cli.io_utils import write_text_atomic
+from tagloc_cli.io_utils import check_writable, write_text_atomic
 
 RESULTS_CSV = "results.csv"
 SUMMARY_CSV = "summary.csv"
@@ -49,6 +49,14 @@ class BatchProgress:
     failed: int
     running: int
     elapsed_s: float
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a batch: the finished cases are written (the folder resumes); how many."""
+
+    def __init__(self, done: int, total: int, out_dir: Path) -> None:
+        super().__init__(f"interrupted: {done} of {total} cases done")
+        self.done, self.total, self.out_dir = done, total, out_dir
 
 
 @dataclass
@@ -133,6 +141,9 @@ def run_batch(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise BatchError(f"--out {str(out_dir)!r} exists and is not a folder")
+    check_writable(out_dir)
+    if out_dir.is_dir():
+        check_writable(out_dir / RESULTS_CSV)  # resuming: the folder itself must be writable
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     digests = DigestCache(out_dir / DIGESTS_JSON)
@@ -182,6 +193,7 @@ def run_batch(
         report()
 
     engine_name, startup_s = engine.engine, 0.0
+    interrupted = False
     report()
     try:
         if order:
@@ -193,6 +205,9 @@ def run_batch(
                 while eng.busy:
                     for o in eng.poll(timeout_s=0.5):
                         finish(o)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
     finally:
         ordered = [rows[n] for n in names if n in rows]
         summary = summarize(ordered, list(manifest.sets))
@@ -208,14 +223,17 @@ def run_batch(
             "engine": engine_name, "jobs": engine.jobs, "address": engine.address,
             "case_timeout_s": engine.timeout_s, "cases": len(cases), "skipped": skipped,
             "ran": state["done"], "failed": [r["case"] for r in ordered if r["status"] != "ok"],
+            "interrupted": interrupted, "done": sum(r["status"] == "ok" for r in ordered),
             "wall_s": round(wall, 3), "engine_startup_s": round(startup_s, 3),
             "seeds": manifest.seeds, "params": list(manifest.sets),
             "logs": [str(e.log) for e in manifest.logs],
         }, indent=2) + "\n")
+        if interrupted:
+            raise BatchInterrupted(sum(r["status"] == "ok" for r in ordered), len(cases), out_dir)
     return BatchResult(
         rows=ordered, summary=summary, skipped=skipped, ran=state["done"], wall_s=wall,
         engine=engine_name, startup_s=startup_s, out_dir=out_dir,
         failed=[r for r in ordered if r["status"] != "ok"])
 
 
-__all__ = ["BatchProgress", "BatchResult", "read_results_csv", "run_batch", "summarize"]
+__all__ = ["BatchInterrupted", "BatchProgress", "BatchResult", "read_results_csv", "run_batch", "summarize"]

@@ -2,14 +2,87 @@
 
 from __future__ import annotations
 
+import os
 import sys
-from typing import Annotated
+from collections.abc import Sequence
+from typing import Annotated, Any
 
 import typer
+from typer._click import exceptions as click  # typer's own copy of click: its exceptions
+from typer.core import TyperGroup
 
 from tagloc_cli import __version__
 
+
+def _quiet_opencv() -> None:
+    """OpenCV logs its own "[ERROR:0@...] imread_" line before tagloc's: silence it, so an
+    unreadable image is one line. The variable is read when cv2 is first imported."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None:  # already imported (a library user, a test session)
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+
+_quiet_opencv()
+
+
+# typer's long wording for a value of the wrong type -> what a user reads at a glance
+_EXPECTED = (("Input should be a valid integer", "expected an integer"),
+             ("Input should be a valid number", "expected a number"),
+             ("Input should be a valid boolean", "expected true or false"))
+
+
+def usage_error_line(exc: click.UsageError) -> str:
+    """One line for a usage error: the option, what was wrong, where the help is."""
+    if isinstance(exc, click.BadParameter) and not isinstance(exc, click.MissingParameter):
+        hint = exc.param_hint if isinstance(exc.param_hint, str) else None
+        if hint is None and exc.param is not None:
+            opts = getattr(exc.param, "opts", None) or [exc.param.name or "?"]
+            hint = opts[0]  # the option's main spelling (--max-particles, not --max_particles)
+        msg = exc.message.rstrip(".")
+        for typer_says, expected in _EXPECTED:
+            if msg.startswith(typer_says):
+                msg = expected
+        if msg.startswith("Input should be "):  # "... greater than or equal to 0"
+            msg = "expected " + msg[len("Input should be "):]
+        msg = f"{hint.strip(chr(39))}: {msg}" if hint else msg
+    else:
+        msg = exc.format_message().rstrip(".")
+    msg = " ".join(msg.split())  # click's messages may span lines
+    path = exc.ctx.command_path if exc.ctx is not None else "tagloc"
+    return f"tagloc: error: {msg} (see '{path} --help')"
+
+
+class _OneLineUsageErrors(TyperGroup):
+    """Usage errors (a bad option value, a missing option) as one stderr line, exit 2,
+    instead of typer's boxed panel: the same shape as every other tagloc error."""
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             windows_expand_args: bool = True, **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode,
+                                windows_expand_args, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except click.NoArgsIsHelpError as exc:
+            exc.show()  # the help itself, as typer shows it
+            sys.exit(exc.exit_code)
+        except click.UsageError as exc:
+            sys.stderr.write(usage_error_line(exc) + "\n")
+            sys.stderr.flush()
+            sys.exit(2)
+        except click.ClickException as exc:
+            sys.stderr.write(f"tagloc: error: {' '.join(exc.format_message().split())}\n")
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            sys.stderr.write("tagloc: interrupted\n")
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineUsageErrors,
     name="tagloc",
     help="Offline Monte Carlo Localization with AprilTag fusion for recorded ROS logs.",
     no_args_is_help=True,

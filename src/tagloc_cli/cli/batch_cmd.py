@@ -10,8 +10,9 @@ still finishes and lists them), 2 for bad input (the manifest, the engine option
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.progress import (
@@ -25,6 +26,9 @@ from rich.progress import (
 from rich.table import Table
 
 from tagloc_cli.cli.common import err, out, print_error, user_errors
+
+if TYPE_CHECKING:
+    from tagloc_cli.batch.run import BatchResult
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
@@ -67,10 +71,30 @@ def progress_display(label: str) -> Progress:
 def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: str,
                   address: str | None, case_timeout: float | None, force: bool,
                   quiet: bool) -> None:
+    from tagloc_cli.batch.run import BatchInterrupted
+
+    try:
+        result = _run(manifest_path, out_dir, spec_options=(jobs, engine, address, case_timeout),
+                      force=force, quiet=quiet)
+    except BatchInterrupted as exc:
+        sys.stderr.write(f"tagloc: interrupted: {exc.done} of {exc.total} cases done; run the same "
+                         "command to resume\n")
+        raise typer.Exit(code=130) from None
+    if result.failed:
+        for r in result.failed:
+            print_error(f"case {r['case']} failed: {r['error']}")
+        print_error(f"{len(result.failed)} of {len(result.rows)} cases failed; see "
+                    f"{out_dir / 'results.csv'} and each case's metrics.json")
+        raise typer.Exit(code=1)
+
+
+def _run(manifest_path: Path, out_dir: Path, spec_options: tuple[int | None, str, str | None,
+         float | None], force: bool, quiet: bool) -> BatchResult:
     from tagloc_cli.batch.engines.spec import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
     from tagloc_cli.batch.run import BatchProgress, run_batch
 
+    jobs, engine, address, case_timeout = spec_options
     with user_errors():
         spec = EngineSpec(engine=engine, jobs=jobs, timeout_s=case_timeout, address=address)
         spec.check()
@@ -93,12 +117,7 @@ def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: 
                                     f"{result.ran} run, {result.skipped} already done "
                                     f"({result.wall_s:.1f} s, {result.engine})"))
         out.print(str(out_dir / "results.csv"), highlight=False, soft_wrap=True)
-    if result.failed:
-        for r in result.failed:
-            print_error(f"case {r['case']} failed: {r['error']}")
-        print_error(f"{len(result.failed)} of {len(result.rows)} cases failed; see "
-                    f"{out_dir / 'results.csv'} and each case's metrics.json")
-        raise typer.Exit(code=1)
+    return result
 
 
 def register(app: typer.Typer) -> None:

@@ -39,6 +39,10 @@ def user_errors() -> Iterator[None]:
 
 
 def check_output_path(path: Path, force: bool, what: str = "output") -> None:
-    """Refuse to overwrite an existing output unless ``--force``."""
+    """Refuse to overwrite an existing output unless ``--force``; refuse an unwritable one
+    before any work (missing parent folders are created when the output is written)."""
+    from tagloc_cli.io_utils import check_writable
+
     if path.exists() and not force:
         raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
+    check_writable(path)

@@ -15,7 +15,7 @@ import typer
 from tagloc_cli import geometry as geo
 from tagloc_cli.cli.common import out, user_errors
 from tagloc_cli.errors import CameraError, OutputError, ParamError
-from tagloc_cli.io_utils import write_bytes_atomic
+from tagloc_cli.io_utils import check_writable, write_bytes_atomic
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, load_camera_yaml
 from tagloc_cli.tags.detect import BACKENDS, FrameDetections, detect_inputs, make_detector
 from tagloc_cli.tags.families import FAMILIES
@@ -173,8 +173,7 @@ def detect(
         if annotate is not None:
             if annotate.exists() and not annotate.is_dir():
                 raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
-            if not annotate.parent.exists() and str(annotate.parent):
-                raise OutputError(f"--annotate: folder {str(annotate.parent)!r} does not exist")
+            check_writable(annotate / "x.png")
         detector = make_detector(family, backend)
         frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
                                image_topic=image_topic, sigma_px=sigma_px,
@@ -183,7 +182,7 @@ def detect(
         used: set[str] = set()
         for fr in frames:
             if annotate is not None:
-                annotate.mkdir(exist_ok=True)
+                annotate.mkdir(parents=True, exist_ok=True)
                 ok, buf = cv2.imencode(".png", _annotated(fr))
                 if not ok:
                     raise CameraError(f"{fr.source}: the annotated image cannot be encoded")

@@ -55,7 +55,7 @@ def replay(
     params_file: Annotated[Path | None, typer.Option(
         "--params", help="YAML of parameters: a plain mapping or a nav2 parameters file.")] = None,
     seed: Annotated[int, typer.Option(
-        "--seed", help="Seed of the run's random generator (same seed, same trajectory).")] = 0,
+        "--seed", min=0, help="Seed of the run's random generator (same seed, same trajectory).")] = 0,
     initial_pose: Annotated[str | None, typer.Option(
         "--initial-pose", help="'x,y,yaw' in the map frame, or 'gt' (first ground-truth pose). "
         "Default: the params file's initial_pose when set_initial_pose is true, else gt.")] = None,

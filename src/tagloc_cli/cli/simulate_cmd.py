@@ -71,7 +71,7 @@ def register(app: typer.Typer) -> None:
         fmt: Annotated[str | None, typer.Option(
             "--format", help="ros1, ros2-mcap, ros2-sqlite3, mcap or mcap-ros1 (default: from "
             "the --out suffix).")] = None,
-        seed: Annotated[int | None, typer.Option(help="Random seed (default 0).")] = None,
+        seed: Annotated[int | None, typer.Option(min=0, help="Random seed (default 0).")] = None,
         duration: Annotated[float | None, typer.Option(
             help="Seconds of log (default: the scripted path's length).")] = None,
         speed: Annotated[float | None, typer.Option(help="Cruise speed, m/s (default 0.5).")] = None,
@@ -141,8 +141,8 @@ def register(app: typer.Typer) -> None:
             _positive("--odom-rate", odom_rate)
             _positive("--gt-rate", gt_rate)
             _positive("--kidnap", kidnap)
-            if write_maps is not None and not write_maps.is_dir():
-                raise ParamError(f"--write-maps folder {str(write_maps)!r} does not exist")
+            if write_maps is not None and write_maps.exists() and not write_maps.is_dir():
+                raise ParamError(f"--write-maps {str(write_maps)!r} is a file; expected a folder")
 
             def configure(base: SimConfig) -> SimConfig:
                 cfg = base
@@ -183,14 +183,13 @@ def register(app: typer.Typer) -> None:
                     targets = [out_path]
                 for n, target in zip(names, targets, strict=True):
                     cfg = configure(SAMPLES[n].config())
-                    if fmt is not None:
-                        cfg.format = fmt
+                    cfg.format = infer_format(target, fmt if fmt is not None else cfg.format)
                     jobs.append((cfg, target))
             else:
                 assert world is not None
                 cfg = configure(SimConfig(world=world))
                 if out_path is not None:
-                    cfg.format = fmt if fmt is not None else infer_format(out_path)
+                    cfg.format = infer_format(out_path, fmt)
                     jobs.append((cfg, out_path))
             for cfg, target in jobs:
                 cfg.validate()

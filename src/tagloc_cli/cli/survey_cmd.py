@@ -164,9 +164,6 @@ def tag_survey(
         check_output_path(out_path, force, "output tag map")
         if out_path.is_dir():
             raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
-        parent = out_path.parent if str(out_path.parent) else Path(".")
-        if not parent.is_dir():
-            raise OutputError(f"output folder {str(parent)!r} does not exist")
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
         from tagloc_cli.tags.survey.aggregate import AggregateOptions
 

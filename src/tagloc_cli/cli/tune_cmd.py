@@ -127,7 +127,7 @@ def register(app: typer.Typer) -> None:
             "--address", help="Ray cluster address (default: a local Ray instance).")] = None,
         case_timeout: Annotated[float | None, typer.Option(
             "--case-timeout", help="Seconds a case may run; past it the trial fails.")] = None,
-        seed: Annotated[int, typer.Option("--seed", help="Seed of the TPE sampler.")] = 0,
+        seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the TPE sampler.")] = 0,
         set_name: Annotated[str | None, typer.Option(
             "--set", help="Parameter set of the manifest to start from (default: the first).")] = None,
         parallel_trials: Annotated[int | None, typer.Option(

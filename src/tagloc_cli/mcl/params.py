@@ -22,6 +22,7 @@ from typing import Any
 import yaml
 
 from tagloc_cli.errors import ParamError
+from tagloc_cli.io_utils import check_input_file
 
 MOTION_MODELS = {
     "nav2_amcl::DifferentialMotionModel": "differential",
@@ -287,8 +288,7 @@ def extract_amcl_mapping(doc: Any, *, source: str = "parameters") -> dict[str, A
 def load_amcl_params(path: Path | str, overrides: dict[str, Any] | None = None) -> AmclParams:
     """Read AMCL parameters from a YAML file (plain mapping or nav2 file), then apply overrides."""
     path = Path(path)
-    if not path.is_file():
-        raise ParamError(f"parameter file {str(path)!r} does not exist")
+    check_input_file(path, "parameter file", ParamError)
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError):

@@ -10,11 +10,34 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tagloc_cli.errors import ParamError
+
+if TYPE_CHECKING:
+    from tagloc_cli.diagnostics import Counters
+    from tagloc_cli.maps import OccupancyMap
+
+
+def check_start_pose(pose: np.ndarray, occ_map: OccupancyMap, kind: str, counters: Counters) -> None:
+    """Refuse a start outside the map (the filter would run to the end, lost, and say nothing);
+    warn for a start on an occupied or unknown cell (a wrong map, origin or frame is likely)."""
+    from tagloc_cli.maps import FREE, UNKNOWN
+
+    where = "the first ground-truth pose (--initial-pose gt)" if kind == "gt" else "--initial-pose"
+    x, y = float(pose[0]), float(pose[1])
+    cell = occ_map.world_to_cell(np.array([x, y]))
+    if not bool(occ_map.in_bounds(cell)):
+        xmin, xmax, ymin, ymax = occ_map.world_extent()
+        raise ParamError(f"{where} ({x:.3f}, {y:.3f}) is outside the map (x {xmin:.3f}..{xmax:.3f}, "
+                         f"y {ymin:.3f}..{ymax:.3f} m); expected a start in the map frame")
+    value = int(occ_map.grid[int(cell[1]), int(cell[0])])
+    if value != FREE:
+        what = "unknown" if value == UNKNOWN else "occupied"
+        counters.warn_once("start_not_free", f"{where} ({x:.3f}, {y:.3f}) is on an {what} cell of "
+                           "the map; check the map, its origin and the pose's frame")
 
 
 @dataclass
@@ -81,6 +104,11 @@ class ReplayConfig:
     # Longest odometry gap a scan is interpolated across (tf2's buffer length, as nav2 reads odometry).
     odom_max_gap_s: float = 10.0
     mcap_out: bool = False
+
+    def __post_init__(self) -> None:
+        # numpy's generators take seeds >= 0 only; say so here rather than as numpy's ValueError
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ParamError(f"seed must be a non-negative integer, got {self.seed!r}")
 
 
 ProgressFn = Callable[[ReplayProgress], None]

@@ -28,7 +28,7 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
-from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
+from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, check_start_pose
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose, longest_reading
 
@@ -145,6 +145,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         else:
             mean = (_first_ground_truth(reader, first_scan_ns) if config.initial.kind == "gt"
                     else config.initial.pose)
+            check_start_pose(mean, occ_map, config.initial.kind, counters)
             amcl.initialize_gaussian(
                 mean, None if config.initial.cov_diag is None else np.diag(config.initial.cov_diag))
 

@@ -127,6 +127,8 @@ class SimConfig:
             if not (math.isfinite(v) and v >= 0):
                 raise ParamError(f"{name} must be >= 0, got {v!r}")
 
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ParamError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.format not in WRITE_FORMATS:
             raise ParamError(f"format must be one of {sorted(WRITE_FORMATS)}, got {self.format!r}")
         if self.duration_s is not None:

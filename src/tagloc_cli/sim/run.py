@@ -39,8 +39,9 @@ import numpy as np
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import OutputError, SimError
+from tagloc_cli.io_utils import check_writable, make_parents
 from tagloc_cli.logs import build
-from tagloc_cli.logs.writer import LogWriter
+from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
 from tagloc_cli.sim.camera import CameraRenderer, base_to_link
 from tagloc_cli.sim.config import SimConfig
 from tagloc_cli.sim.laser import LaserSim
@@ -80,9 +81,28 @@ class SimResult:
         return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def infer_format(path: Path | str) -> str:
-    """ros1 for ``.bag``, mcap for ``.mcap``, otherwise a rosbag2 MCAP folder."""
+# The formats written as one file, and the suffix that file carries; the others are rosbag2 folders.
+_FILE_SUFFIX = {"ros1": ".bag", "mcap": ".mcap", "mcap-ros1": ".mcap"}
+_KNOWN_SUFFIXES = (".bag", ".mcap", ".db3")
+
+
+def infer_format(path: Path | str, fmt: str | None = None) -> str:
+    """The format to write at ``path``: ``fmt`` when given and consistent with the suffix,
+    else from the suffix (ros1 for ``.bag``, mcap for ``.mcap``, a rosbag2 MCAP folder for no
+    suffix). A suffix that names no log format, or contradicts ``fmt``, is refused: a
+    ``--out x.txt`` silently becoming a rosbag2 folder named ``x.txt`` surprises everyone."""
     suffix = Path(path).suffix.lower()
+    if fmt is not None and fmt not in WRITE_FORMATS:
+        return fmt  # SimConfig.validate names the known formats
+    if fmt is not None:
+        want = _FILE_SUFFIX.get(fmt)
+        if want is not None and suffix != want:
+            raise SimError(f"output {str(path)!r}: --format {fmt} writes a {want} file; "
+                           f"name it *{want} or drop --format")
+        if want is None and suffix in _KNOWN_SUFFIXES:
+            raise SimError(f"output {str(path)!r}: --format {fmt} writes a rosbag2 folder, "
+                           f"not a {suffix} file; drop the {suffix} suffix")
+        return fmt
     if suffix == ".bag":
         return "ros1"
     if suffix == ".mcap":
@@ -90,6 +110,9 @@ def infer_format(path: Path | str) -> str:
     if suffix == ".db3":
         raise SimError(f"output {str(path)!r}: a rosbag2 sqlite3 log is a folder; drop the .db3 "
                        "suffix and pass --format ros2-sqlite3")
+    if suffix:
+        raise SimError(f"output {str(path)!r}: suffix {suffix!r} names no log format; expected .bag "
+                       "(ROS1), .mcap (MCAP file) or no suffix (a rosbag2 folder), or pass --format")
     return "ros2-mcap"
 
 
@@ -151,8 +174,7 @@ def simulate(
     out = Path(out_path)
     if (out.exists() or out.is_symlink()) and not force:
         raise OutputError(f"output {str(out)!r} exists; pass --force to overwrite it")
-    if not out.parent.is_dir():
-        raise OutputError(f"output folder {str(out.parent)!r} does not exist")
+    check_writable(out)
     occ = world.occupancy_map()
     rc = GridRaycaster(occ)
     tagmap = world.tag_map()
@@ -308,8 +330,9 @@ def write_world_maps(world_name: str, out_dir: Path | str) -> list[Path]:
     from tagloc_cli.tagmap import save_tagmap
 
     out = Path(out_dir)
-    if not out.is_dir():
-        raise OutputError(f"maps folder {str(out)!r} does not exist")
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"maps folder {str(out)!r} is a file, not a folder")
+    make_parents(out / "maps")
     world = get_world(world_name)
     try:
         save_map(world.occupancy_map(), out / f"{world.name}.yaml")

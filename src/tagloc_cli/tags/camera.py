@@ -188,6 +188,8 @@ def load_camera_yaml(path: Path | str) -> CameraModel:
     """Read a ROS camera calibration YAML (``camera_calibration`` / ``camera_info_manager``)."""
     p = Path(path)
     where = f"camera calibration {str(p)!r}"
+    if p.is_dir():
+        raise CameraError(f"{where} is a folder; expected a file")
     if not p.is_file():
         raise CameraError(f"{where} does not exist")
     try:

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.errors import CameraError, LogError, ParamError
+from tagloc_cli.io_utils import check_input_file
 from tagloc_cli.tags.camera import CameraModel
 from tagloc_cli.tags.detection import Detection, quad_center  # also imported from here by callers
 from tagloc_cli.tags.families import FAMILIES, dictionary
@@ -308,8 +309,7 @@ def _size_for(tag_size_m: TagSize, tag_id: int) -> float | None:
 def read_gray_image(path: Path | str) -> NDArray[np.uint8]:
     """Read an image file as 8-bit greyscale, or raise :class:`CameraError` in one line."""
     p = Path(path)
-    if not p.is_file():
-        raise CameraError(f"image {str(p)!r} does not exist")
+    check_input_file(p, "image", CameraError)
     data = np.fromfile(p, dtype=np.uint8)
     img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
     if img is None:

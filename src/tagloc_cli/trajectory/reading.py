@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.errors import EvaluationError
+from tagloc_cli.io_utils import check_input_file
 from tagloc_cli.trajectory.stamps import format_stamp_s
 
 I64 = NDArray[np.int64]
@@ -36,8 +37,7 @@ def check_increasing(path: Path | str, stamps_ns: I64, linenos: Sequence[int]) -
 def read_text(path: Path | str) -> str:
     """A trajectory file's text; a missing or unreadable file is an EvaluationError naming it."""
     p = Path(path)
-    if not p.is_file():
-        raise EvaluationError(f"trajectory file {str(path)!r} does not exist")
+    check_input_file(p, "trajectory file", EvaluationError)
     try:
         return p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:

@@ -23,6 +23,7 @@ from tagloc_cli.batch.tune.outputs import write_tune
 from tagloc_cli.batch.tune.results import TrialRecord, TuneProgress, TuneResult
 from tagloc_cli.batch.tune.space import Dimension
 from tagloc_cli.errors import BatchError, TaglocError
+from tagloc_cli.io_utils import check_writable, make_parents
 
 
 def match_holdout(entries: list[LogEntry], patterns: list[str], base: Path) -> list[LogEntry]:
@@ -77,8 +78,7 @@ def run_tune(
     if jpath.exists() and not resume and not force:
         raise OutputError(f"{str(jpath)!r} holds an interrupted search: pass --resume to continue it, or "
                           "--force to start over")
-    if not Path(out_dir).parent.exists() and str(Path(out_dir).parent):
-        raise OutputError(f"output folder {str(Path(out_dir).parent)!r} does not exist")
+    check_writable(Path(out_dir))
     try:
         import optuna
     except ImportError:
@@ -186,6 +186,7 @@ def run_tune(
                 done = [r.evaluation.value for r in records if r.evaluation.value is not None]
                 best_value[0] = min(done) if done else None
                 report()
+            make_parents(jpath)
             journal = Journal(jpath, header={**header, "parallel_trials": k}, append=journaled is not None)
             while len(records) < trials:
                 n = min(k, trials - len(records))

@@ -16,6 +16,7 @@ import yaml
 
 from tagloc_cli.batch.manifest import resolve_params
 from tagloc_cli.errors import BatchError, ParamError
+from tagloc_cli.io_utils import check_input_file
 
 SPACE_KEYS = ("low", "high", "log", "int", "step", "choices")
 
@@ -69,8 +70,7 @@ def _param_types() -> dict[str, str]:
 def load_space(path: Path | str, base: dict[str, Any] | None = None, mode: str = "amcl") -> list[Dimension]:
     """Read and check a search space; every problem is listed in one :class:`BatchError`."""
     path = Path(path)
-    if not path.is_file():
-        raise BatchError(f"search space {str(path)!r} does not exist")
+    check_input_file(path, "search space", BatchError)
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError):
