@@ -122,6 +122,15 @@ def read_results_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+def check_out_dir(out_dir: Path) -> None:
+    """The results folder: a folder (or nothing yet) that can be written, checked before any work."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise BatchError(f"--out {str(out_dir)!r} exists and is not a folder")
+    check_writable(out_dir)
+    if out_dir.is_dir():
+        check_writable(out_dir / RESULTS_CSV)  # resuming: the folder itself must be writable
+
+
 def run_batch(
     manifest: Manifest,
     out_dir: Path,
@@ -139,11 +148,7 @@ def run_batch(
     engine = engine or EngineSpec()
     engine.check()
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise BatchError(f"--out {str(out_dir)!r} exists and is not a folder")
-    check_writable(out_dir)
-    if out_dir.is_dir():
-        check_writable(out_dir / RESULTS_CSV)  # resuming: the folder itself must be writable
+    check_out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     digests = DigestCache(out_dir / DIGESTS_JSON)
@@ -236,4 +241,5 @@ def run_batch(
         failed=[r for r in ordered if r["status"] != "ok"])
 
 
-__all__ = ["BatchInterrupted", "BatchProgress", "BatchResult", "read_results_csv", "run_batch", "summarize"]
+__all__ = ["BatchInterrupted", "BatchProgress", "BatchResult", "check_out_dir", "read_results_csv",
+           "run_batch", "summarize"]

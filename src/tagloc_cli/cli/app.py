@@ -120,7 +120,7 @@ _register()
 def main() -> None:
     """Console-script entry point: unexpected failures exit 1 with one line (no traceback)."""
     try:
-        app()
+        app(prog_name="tagloc")  # also as `python -m tagloc_cli`: errors name `tagloc CMD --help`
     except SystemExit:
         raise
     except KeyboardInterrupt:

@@ -92,13 +92,14 @@ def _run(manifest_path: Path, out_dir: Path, spec_options: tuple[int | None, str
          float | None], force: bool, quiet: bool) -> BatchResult:
     from tagloc_cli.batch.engines.spec import EngineSpec
     from tagloc_cli.batch.manifest import load_manifest
-    from tagloc_cli.batch.run import BatchProgress, run_batch
+    from tagloc_cli.batch.run import BatchProgress, check_out_dir, run_batch
 
     jobs, engine, address, case_timeout = spec_options
     with user_errors():
         spec = EngineSpec(engine=engine, jobs=jobs, timeout_s=case_timeout, address=address)
         spec.check()
         manifest = load_manifest(manifest_path)
+        check_out_dir(out_dir)  # before the progress display starts
         if quiet:
             result = run_batch(manifest, out_dir, spec, force=force)
         else:

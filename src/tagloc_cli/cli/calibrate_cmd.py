@@ -125,9 +125,9 @@ def calibrate(
         d = update_min_d if update_min_d is not None else float(base.get("update_min_d", 0.25))
         a = update_min_a if update_min_a is not None else float(base.get("update_min_a", 0.2))
         if out_path is not None:
-            check_output_path(out_path, force, "output parameters file")
             if out_path.is_dir():
                 raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
+            check_output_path(out_path, force, "output parameters file")
         factor: float | str = "auto"
         if inflate != "auto":
             try:

@@ -161,9 +161,9 @@ def tag_survey(
         if not (max_spread_deg > 0):
             raise ParamError(f"--max-spread-deg {max_spread_deg!r}: expected > 0")
         sizes = parse_tag_sizes(tag_sizes)
-        check_output_path(out_path, force, "output tag map")
         if out_path.is_dir():
             raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
+        check_output_path(out_path, force, "output tag map")
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
         from tagloc_cli.tags.survey.aggregate import AggregateOptions
 
