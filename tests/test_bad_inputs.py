@@ -331,6 +331,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("simulate-seed", ["simulate", "corridor", "--out", "{T}/x.bag", "--seed", "-1"], "--seed", None),
     ("simulate-config-missing", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                  "{D}/nope_sim.yaml"], "nope_sim.yaml", None),
+    ("simulate-config-folder", ["simulate", "corridor", "--out", "{T}/x.bag", "--config", "{D}/nometa"],
+     "is a folder", None),
     ("simulate-config-not-yaml", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                   "{D}/sim_not_yaml.yaml"], "sim_not_yaml.yaml", None),
     ("simulate-config-bad-key", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",

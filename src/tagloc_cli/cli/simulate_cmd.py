@@ -10,6 +10,7 @@ import yaml
 
 from tagloc_cli.cli.common import check_output_path, err, user_errors
 from tagloc_cli.errors import ParamError, SimError
+from tagloc_cli.io_utils import check_input_file
 from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
 from tagloc_cli.sim.run import SimResult, infer_format, simulate, write_world_maps
 from tagloc_cli.sim.samples import SAMPLES, get_sample
@@ -147,8 +148,7 @@ def register(app: typer.Typer) -> None:
             def configure(base: SimConfig) -> SimConfig:
                 cfg = base
                 if config_file is not None:
-                    if not config_file.is_file():
-                        raise ParamError(f"--config file {str(config_file)!r} does not exist")
+                    check_input_file(config_file, "--config file", ParamError)
                     try:
                         data = yaml.safe_load(config_file.read_text(encoding="utf-8"))
                     except (yaml.YAMLError, UnicodeDecodeError):
@@ -175,9 +175,9 @@ def register(app: typer.Typer) -> None:
                 if out_path is None:
                     raise ParamError("--sample needs --out (a folder with --sample all)")
                 if sample == "all":
-                    if not out_path.is_dir():
-                        raise ParamError(f"--sample all: --out {str(out_path)!r} must be an "
-                                         "existing folder")
+                    if out_path.exists() and not out_path.is_dir():
+                        raise ParamError(f"--sample all: --out {str(out_path)!r} is a file; "
+                                         "expected a folder (created if missing)")
                     targets = [out_path / SAMPLES[n].file_name for n in names]
                 else:
                     targets = [out_path]
