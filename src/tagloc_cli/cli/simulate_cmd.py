@@ -10,6 +10,7 @@ import yaml
 
 from tagloc_cli.cli.common import check_output_path, err, user_errors
 from tagloc_cli.errors import ParamError, SimError
+from tagloc_cli.io_utils import check_input_file
 from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
 from tagloc_cli.sim.run import SimResult, infer_format, simulate, write_world_maps
 from tagloc_cli.sim.samples import SAMPLES, get_sample
@@ -71,7 +72,7 @@ def register(app: typer.Typer) -> None:
         fmt: Annotated[str | None, typer.Option(
             "--format", help="ros1, ros2-mcap, ros2-sqlite3, mcap or mcap-ros1 (default: from "
             "the --out suffix).")] = None,
-        seed: Annotated[int | None, typer.Option(help="Random seed (default 0).")] = None,
+        seed: Annotated[int | None, typer.Option(min=0, help="Random seed (default 0).")] = None,
         duration: Annotated[float | None, typer.Option(
             help="Seconds of log (default: the scripted path's length).")] = None,
         speed: Annotated[float | None, typer.Option(help="Cruise speed, m/s (default 0.5).")] = None,
@@ -141,14 +142,13 @@ def register(app: typer.Typer) -> None:
             _positive("--odom-rate", odom_rate)
             _positive("--gt-rate", gt_rate)
             _positive("--kidnap", kidnap)
-            if write_maps is not None and not write_maps.is_dir():
-                raise ParamError(f"--write-maps folder {str(write_maps)!r} does not exist")
+            if write_maps is not None and write_maps.exists() and not write_maps.is_dir():
+                raise ParamError(f"--write-maps {str(write_maps)!r} is a file; expected a folder")
 
             def configure(base: SimConfig) -> SimConfig:
                 cfg = base
                 if config_file is not None:
-                    if not config_file.is_file():
-                        raise ParamError(f"--config file {str(config_file)!r} does not exist")
+                    check_input_file(config_file, "--config file", ParamError)
                     try:
                         data = yaml.safe_load(config_file.read_text(encoding="utf-8"))
                     except (yaml.YAMLError, UnicodeDecodeError):
@@ -175,22 +175,21 @@ def register(app: typer.Typer) -> None:
                 if out_path is None:
                     raise ParamError("--sample needs --out (a folder with --sample all)")
                 if sample == "all":
-                    if not out_path.is_dir():
-                        raise ParamError(f"--sample all: --out {str(out_path)!r} must be an "
-                                         "existing folder")
+                    if out_path.exists() and not out_path.is_dir():
+                        raise ParamError(f"--sample all: --out {str(out_path)!r} is a file; "
+                                         "expected a folder (created if missing)")
                     targets = [out_path / SAMPLES[n].file_name for n in names]
                 else:
                     targets = [out_path]
                 for n, target in zip(names, targets, strict=True):
                     cfg = configure(SAMPLES[n].config())
-                    if fmt is not None:
-                        cfg.format = fmt
+                    cfg.format = infer_format(target, fmt if fmt is not None else cfg.format)
                     jobs.append((cfg, target))
             else:
                 assert world is not None
                 cfg = configure(SimConfig(world=world))
                 if out_path is not None:
-                    cfg.format = fmt if fmt is not None else infer_format(out_path)
+                    cfg.format = infer_format(out_path, fmt)
                     jobs.append((cfg, out_path))
             for cfg, target in jobs:
                 cfg.validate()
