@@ -35,11 +35,11 @@ def test_two_runs_table_and_report(setup):
     root, gt, a, b = setup
     res = run_cli(a, b, "--ground-truth", gt, "--out", root / "rep", "--align", "none")
     assert res.exit_code == 0, res.stderr
-    assert "AMCL" in res.stdout and "Proposed" in res.stdout
+    assert "AMCL" in res.stdout and "Proposed (paper)" in res.stdout
     assert "Low 5 m" in res.stdout and "High 20 m" in res.stdout
     assert "report written to" in res.stderr
     doc = json.loads((root / "rep" / "metrics.json").read_text())
-    assert [r["technique"] for r in doc["comparison"]] == ["AMCL", "Proposed"]
+    assert [r["technique"] for r in doc["comparison"]] == ["AMCL", "Proposed (paper)"]
     # The default matching gap comes from the ground truth's rate; each run records the value used.
     assert doc["settings"]["max_gap_s"] == "auto"
     gaps = [r["association"]["max_gap_s"] for r in doc["runs"]]

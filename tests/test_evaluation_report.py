@@ -40,7 +40,7 @@ def test_two_runs_full_report(two_runs):
     root, gt, runs = two_runs
     res = evaluate_runs(runs, ground_truth=gt)
     rows = res.comparison()
-    assert [r["technique"] for r in rows] == ["AMCL", "Proposed"]
+    assert [r["technique"] for r in rows] == ["AMCL", "Proposed (paper)"]
     assert [r["laser_range"] for r in rows] == ["Low (5 m)", "High (20 m)"]
     # The run with the larger offset has the larger error (offset 0.3 vs 0.05 m in y).
     assert rows[0]["position_mean_m"] > 0.25 > 0.1 > rows[1]["position_mean_m"]
@@ -73,7 +73,7 @@ def test_two_runs_full_report(two_runs):
     assert table[0]["time_s"] == "0.000000000" and table[0]["segment"] == "tags"
 
     md = (out / "report.md").read_text()
-    assert "| AMCL | Low (5 m) |" in md and "| Proposed | High (20 m) |" in md
+    assert "| AMCL | Low (5 m) |" in md and "| Proposed (paper) | High (20 m) |" in md
     assert "![errors_amcl_low.png](errors_amcl_low.png)" in md
 
     html = (out / "report.html").read_text()
@@ -82,6 +82,17 @@ def test_two_runs_full_report(two_runs):
     assert all(base64.b64decode(i)[:8] == PNG_MAGIC for i in imgs)
     # Self-contained: every src is an embedded image, nothing is linked.
     assert html.count("src=") == 6 and "href=" not in html
+
+
+def test_technique_follows_the_recorded_update(tmp_path):
+    # A fused run is labelled by the update its run.json records; one that records none is not
+    # taken for the paper's method.
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    updates = ("hybrid", "weight", "resample", None)
+    runs = [make_run(tmp_path / str(u), mode="fused", tag_update=u) for u in updates]
+    runs.append(make_run(tmp_path / "laser", mode="amcl"))
+    labels = [r.technique for r in evaluate_runs(runs, ground_truth=gt).runs]
+    assert labels == ["Fused (hybrid)", "Fused (weight)", "Proposed (paper)", "Fused", "AMCL"]
 
 
 def test_segments_and_convergence_follow_the_data(tmp_path):

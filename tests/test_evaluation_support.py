@@ -80,6 +80,7 @@ def make_run(
     duration_s: float = 20.0,
     rate_hz: float = 10.0, t0_s: float = 0.0, log: str = "run.bag", map_path: Path | None = None,
     tags_path: Path | None = None, with_csv: bool = True, with_tum: bool = True,
+    tag_update: str | None = "resample",
 ) -> Path:
     """A run folder as replay writes it: estimate = truth + offset in y + noise."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -107,6 +108,7 @@ def make_run(
         "tags": str(tags_path) if tags_path else None,
         "topics": {"scan": "/scan", "odom": "/odom", "ground_truth": "/ground_truth"},
         "params": {}, "seed": seed, "laser_range_m": laser_range_m,
+        "fusion": {"tag_update": tag_update} if mode == "fused" and tag_update else None,
         "wall_s": 1.0, "log_duration_s": duration_s, "realtime_factor": duration_s,
         "counts": {"scans": len(k), "updates": len(k), "warnings": 0}, "warnings": [],
     }

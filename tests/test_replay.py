@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,40 @@ def test_replay_amcl_writes_the_run_folder(corridor, tmp_path):
     assert np.all(np.diff(traj.stamps_ns) > 0)
     # tracking from the first ground-truth pose keeps the error bounded on this short run
     assert _gt_error(out, corridor / "log") < 1.0
+    # The start actually used (the corridor's path starts at x = 6 m), and where it came from.
+    start = info["initial_pose"]
+    truth = _first_truth(corridor / "log")
+    assert start["kind"] == "gt" and start["source"].startswith("default")
+    assert np.abs(np.array(start["pose"]) - truth).max() < 0.05 and start["pose"][0] > 5.0
+    assert "'/ground_truth'" in start["pose_from"] and "first scan" in start["pose_from"]
+    assert start["cov_diag"] == [0.25, 0.25, (np.pi / 12) ** 2]
+    assert "initial_cov_xx" in start["cov_from"]
+
+
+def _first_truth(log: Path) -> np.ndarray:
+    """The log's first ground-truth pose, read here with the evaluation's reader."""
+    from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
+
+    return read_log_ground_truth(log).poses[0]
+
+
+def test_given_initial_pose_and_cov_are_recorded(corridor, tmp_path):
+    out = tmp_path / "run"
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out", str(out),
+             "--initial-pose", "6.1,0.05,0.02", "--initial-cov", "0.04,0.09,0.01"])
+    start = json.loads((out / "run.json").read_text())["initial_pose"]
+    assert (start["kind"], start["source"], start["pose"]) == ("pose", "--initial-pose",
+                                                               [6.1, 0.05, 0.02])
+    assert (start["cov_diag"], start["cov_from"]) == ([0.04, 0.09, 0.01], "--initial-cov")
+    p = tmp_path / "nav2.yaml"
+    p.write_text("amcl:\n  ros__parameters:\n    set_initial_pose: true\n"
+                 "    initial_pose: {x: 6.2, y: -0.1, z: 0.0, yaw: 0.03}\n"
+                 "    initial_cov_xx: 0.5\n")
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out",
+             str(tmp_path / "file"), "--params", str(p)])
+    start = json.loads((tmp_path / "file" / "run.json").read_text())["initial_pose"]
+    assert start["pose"] == [6.2, -0.1, 0.03] and "--params" in start["source"]
+    assert start["cov_diag"][:2] == [0.5, 0.25] and "initial_cov_xx" in start["cov_from"]
 
 
 def test_same_seed_same_trajectory_bit_for_bit(corridor):
@@ -88,6 +123,16 @@ def test_fused_beats_amcl_in_the_corridor(corridor, tmp_path):
              "--tags", str(corridor / "corridor_tags.yaml"), "--mcap-out"])
     info = json.loads((tmp_path / "f" / "run.json").read_text())
     assert info["fusion_stats"]["fixes_accepted"] > 0
+    # Every fusion parameter the run used is recorded (the default update is hybrid), with the
+    # tag map's family for the empty tag_family, and evaluate labels the run by that update.
+    from tagloc_cli.evaluation import evaluate_runs
+    from tagloc_cli.fusion import FusionParams
+
+    fusion = info["fusion"]
+    assert set(fusion) == {f.name for f in fields(FusionParams)}
+    assert fusion["tag_update"] == "hybrid" and fusion["tag_family"] == "tag36h11"
+    assert fusion["tag_gate_chi2"] == FusionParams().tag_gate_chi2
+    assert evaluate_runs([tmp_path / "f"]).runs[0].technique == "Fused (hybrid)"
     csv = (tmp_path / "f" / "trajectory.csv").read_text().splitlines()[1:]
     assert any(r.split(",")[11] != "0" for r in csv)  # n_tags column used
     assert (tmp_path / "f" / "run.mcap").stat().st_size > 0

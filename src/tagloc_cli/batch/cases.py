@@ -216,10 +216,10 @@ def run_case(spec: CaseSpec) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     fp = spec.filter_params
-    cov = spec.initial.cov_diag or (float(fp.get("initial_cov_xx", 0.25)),
-                                    float(fp.get("initial_cov_yy", 0.25)),
-                                    float(fp.get("initial_cov_aa", (math.pi / 12) ** 2)))
-    initial = InitialPose(spec.initial.kind, np.array(spec.initial.pose, dtype=np.float64), cov)
+    # No initial_cov in the manifest: the filter's initial_cov_* (the replay's own default).
+    initial = InitialPose(spec.initial.kind, np.array(spec.initial.pose, dtype=np.float64),
+                          spec.initial.cov_diag, source="manifest initial_pose",
+                          cov_source="manifest initial_cov")
     config = ReplayConfig(
         log_path=Path(spec.log), map_path=Path(spec.map_path), mode=spec.mode,
         params=dict(fp), fusion=dict(spec.fusion_params),

@@ -143,12 +143,16 @@ def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str 
     if initial_cov:
         cov = _parse_cov(initial_cov)
     if global_init:
-        return InitialPose.parse("global", cov)
-    if initial_pose is not None:
-        return InitialPose.parse(initial_pose, cov)
-    if filter_params.get("set_initial_pose") and "initial_pose" in filter_params:
-        return InitialPose.from_nav2(filter_params["initial_pose"], cov)
-    return InitialPose.parse("gt", cov)
+        init, init.source = InitialPose.parse("global", cov), "--global"
+    elif initial_pose is not None:
+        init, init.source = InitialPose.parse(initial_pose, cov), "--initial-pose"
+    elif filter_params.get("set_initial_pose") and "initial_pose" in filter_params:
+        init = InitialPose.from_nav2(filter_params["initial_pose"], cov)
+        init.source = "--params initial_pose (set_initial_pose: true)"
+    else:
+        init, init.source = InitialPose.parse("gt", cov), "default (the first ground-truth pose)"
+    init.cov_source = "--initial-cov"
+    return init
 
 
 def _run_replay(config: ReplayConfig, quiet: bool) -> ReplayResult:

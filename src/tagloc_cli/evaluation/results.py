@@ -135,13 +135,15 @@ def _num(v: float | None) -> float | None:
 
 
 def technique_label(mode: str | None, tag_update: str | None = None) -> str:
-    """run.json ``mode`` (and the fusion's ``tag_update``) to the paper's Table 1 wording."""
+    """run.json ``mode`` and the fusion's ``tag_update`` to a Table 1 row name: "AMCL",
+    "Proposed (paper)" for the paper's resampling update, "Fused (hybrid)" / "Fused (weight)" for
+    tagloc's; a fused run whose run.json does not say which update it used is just "Fused"."""
     if mode == "amcl":
         return "AMCL"
     if mode == "fused":
-        if tag_update in (None, "resample"):
-            return "Proposed"
-        return f"Fused ({tag_update})"
+        if tag_update == "resample":
+            return "Proposed (paper)"
+        return f"Fused ({tag_update})" if tag_update else "Fused"
     return mode or "unknown"
 
 

@@ -101,7 +101,7 @@ class TagFusion:
 
     def stats(self) -> dict[str, Any]:
         return {
-            "params": self.p.to_dict(),
+            "params": self.p.to_dict(self.source.family),
             "frames_detected": self.source.n_frames,
             "unknown_tag_ids": {str(k): v for k, v in sorted(self.source.unknown_ids.items())},
             "fixes": len(self.policy.fixes_log),

@@ -96,8 +96,13 @@ class FusionParams:
         if self.tag_lost_fixes < 1:
             raise ParamError(f"tag_lost_fixes: expected at least 1, got {self.tag_lost_fixes}")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+    def to_dict(self, tag_family: str | None = None) -> dict[str, Any]:
+        """Every parameter by name; ``tag_family`` (the tag map's, when this one's is empty) gives
+        the family the detector actually used."""
+        d = asdict(self)
+        if not self.tag_family and tag_family:
+            d["tag_family"] = tag_family
+        return d
 
 
 def _as_bool(value: Any) -> bool:

@@ -74,8 +74,8 @@ class ImageSource:
         self.camera = camera
         self.counters = counters
         self.topic = image_topic
-        family = params.tag_family or tagmap.family
-        self.detector = make_detector(family, params.tag_detector)
+        self.family = params.tag_family or tagmap.family
+        self.detector = make_detector(self.family, params.tag_detector)
         self.known_ids = frozenset(tagmap.tags)
         self.n_frames = 0
         self.unknown_ids: dict[int, int] = {}

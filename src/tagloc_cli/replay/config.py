@@ -25,6 +25,20 @@ class InitialPose:
     pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
     # None: the filter parameters' initial_cov_xx / _yy / _aa (nav2: 0.25, 0.25, (pi/12)^2)
     cov_diag: tuple[float, float, float] | None = None
+    # Who chose this start and the covariance (run.json says so): an option, a file, a manifest.
+    source: str = "given"
+    cov_source: str = "given"
+
+    def used(self, pose: np.ndarray | None, cov_diag: tuple[float, float, float] | None,
+             pose_from: str) -> dict[str, Any]:
+        """What run.json records: the start and covariance the filter actually got, and whence."""
+        return {
+            "kind": self.kind, "source": self.source,
+            "pose": None if pose is None else [float(v) for v in pose], "pose_from": pose_from,
+            "cov_diag": None if cov_diag is None else [float(v) for v in cov_diag],
+            "cov_from": (None if cov_diag is None else self.cov_source if self.cov_diag is not None
+                         else "filter parameters initial_cov_xx, initial_cov_yy, initial_cov_aa"),
+        }
 
     @classmethod
     def from_nav2(cls, value: Any, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:

@@ -59,6 +59,7 @@ class ReplayResult:
     laser_range_m: float | None
     fusion_stats: dict[str, Any] = field(default_factory=dict)
     laser_max_reading_m: float | None = None  # the longest valid reading of any scan
+    initial_used: dict[str, Any] = field(default_factory=dict)  # InitialPose.used: run.json's start
 
     @property
     def log_duration_s(self) -> float:
@@ -142,11 +143,16 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         amcl = Amcl(params, occ_map, rng)
         if config.initial.kind == "global":
             amcl.initialize_global()
+            initial_used = config.initial.used(None, None, "uniform over the map's free space")
         else:
             mean = (_first_ground_truth(reader, first_scan_ns) if config.initial.kind == "gt"
                     else config.initial.pose)
-            amcl.initialize_gaussian(
-                mean, None if config.initial.cov_diag is None else np.diag(config.initial.cov_diag))
+            cov_diag = config.initial.cov_diag or (params.initial_cov_xx, params.initial_cov_yy,
+                                                   params.initial_cov_aa)
+            amcl.initialize_gaussian(mean, np.diag(cov_diag))
+            initial_used = config.initial.used(mean, cov_diag, (
+                f"ground truth {roles['ground_truth']!r} at the first scan's stamp {first_scan_ns}"
+                if config.initial.kind == "gt" else "given"))
 
         records: list[UpdateRecord] = []
         odom = OdomFeed(counters, config.odom_max_gap_s)
@@ -239,6 +245,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
             log_end_ns=log_end_ns, laser_range_m=laser_range_m,
             laser_max_reading_m=max_reading_m if math.isfinite(max_reading_m) else None,
             fusion_stats=fusion.stats() if fusion is not None else {},
+            initial_used=initial_used,
         )
     finally:
         reader.close()

@@ -39,10 +39,9 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
         "tags": str(Path(cfg.tags_path).resolve()) if cfg.tags_path else None,
         "topics": result.topics,
         "params": params_used,
-        "fusion": cfg.fusion if cfg.mode == "fused" else None,
+        "fusion": fusion_used(result) if cfg.mode == "fused" else None,
         "seed": cfg.seed,
-        "initial_pose": {"kind": cfg.initial.kind, "pose": [float(v) for v in cfg.initial.pose],
-                         "cov_diag": None if cfg.initial.cov_diag is None else list(cfg.initial.cov_diag)},
+        "initial_pose": result.initial_used,
         "laser_range_m": result.laser_range_m,
         "laser_max_reading_m": result.laser_max_reading_m,
         "wall_s": round(result.wall_s, 4),
@@ -50,8 +49,19 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
         "realtime_factor": round(result.realtime_factor, 2),
         "counts": dict(sorted(result.counters.counts.items())),
         "warnings": list(result.counters.warnings),
-        "fusion_stats": result.fusion_stats,
+        "fusion_stats": {k: v for k, v in result.fusion_stats.items() if k != "params"},
     }
+
+
+def fusion_used(result: ReplayResult) -> dict[str, Any]:
+    """Every tag-fusion parameter the run used (defaults included), as ``params`` is for the
+    filter: what the fusion reported, else the configuration's overrides over the defaults."""
+    used = result.fusion_stats.get("params")
+    if used is None:
+        from tagloc_cli.fusion import FusionParams
+
+        used = FusionParams.from_mapping(result.config.fusion).to_dict()
+    return dict(used)
 
 
 def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) -> None:
