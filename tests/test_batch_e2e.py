@@ -42,6 +42,16 @@ def test_batch_replays_evaluates_and_resumes(corridor: Path, tmp_path: Path) -> 
     r = CliRunner().invoke(app, ["batch", str(m), "--out", str(out), "--jobs", "2"])
     assert r.exit_code == 0, r.stderr
     assert "rank" in r.stdout and "noisy" in r.stdout
+    # stderr is not a terminal here: one progress line per finished case, no live bar
+    assert [ln.split(" cases")[0] for ln in r.stderr.splitlines() if ln.startswith("batch: ")] == [
+        f"batch: {k}/4" for k in range(1, 5)]
+    # the summary table in one unit (radians, as results.csv), each row whole on one line
+    assert "yaw mean (rad)" in r.stdout and "(deg)" not in r.stdout
+    for s in _rows(out / "summary.csv"):
+        line = next(ln for ln in r.stdout.splitlines() if f" {s['params']} " in ln)
+        yaw = f"{float(s['yaw_mean_mean']):.3f} ± {float(s['yaw_mean_std']):.3f}"
+        pos = f"{float(s['pos_mean_mean']):.3f} ± {float(s['pos_mean_std']):.3f}"
+        assert yaw in line and pos in line, (yaw, line)
     rows = _rows(out / "results.csv")
     assert [row["case"] for row in rows] == ["corridor__amcl__s0", "corridor__amcl__s1",
                                               "corridor__noisy__s0", "corridor__noisy__s1"]
@@ -61,6 +71,8 @@ def test_batch_replays_evaluates_and_resumes(corridor: Path, tmp_path: Path) -> 
 
     run = json.loads((out / "corridor__amcl__s1" / "run" / "run.json").read_text())
     assert run["seed"] == 1 and run["params"]["max_particles"] == 300
+    assert run["initial_pose"]["source"] == "manifest initial_pose"
+    assert run["initial_pose"]["kind"] == "gt" and run["initial_pose"]["pose"] != [0.0, 0.0, 0.0]
 
     # the same batch with one worker gives the same trajectories, bit for bit
     out1 = tmp_path / "res1"

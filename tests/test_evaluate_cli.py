@@ -153,3 +153,26 @@ def test_time_offset_shifts_the_ground_truth(tmp_path):
     assert means["plain"] > 2 * means["shifted"]
     res = run_cli(run, "-g", ahead, "-o", tmp_path / "bad", "--time-offset", "nan")
     assert_user_error(res, "--time-offset")
+
+
+def test_quiet_prints_only_the_report_folder(setup):
+    root, gt, a, b = setup
+    res = run_cli(a, b, "-g", gt, "-o", root / "rep", "-q")
+    assert res.exit_code == 0, res.stderr
+    assert res.stdout.strip() == str(root / "rep") and res.stderr == ""
+    assert (root / "rep" / "metrics.json").is_file()
+
+
+def test_table_to_a_pipe_is_never_cut(tmp_path):
+    # Written to a file or pipe (as here), the table keeps every row whole on one line, however
+    # long the run's name: no 80-column folding.
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    name = "a_run_folder_with_a_rather_long_name_from_a_parameter_sweep_seed_0001"
+    run = make_run(tmp_path / name, mode="fused", tag_update="hybrid", laser_range_m=20.0)
+    res = run_cli(run, "-g", gt, "-o", tmp_path / "rep")
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    row = doc["comparison"][0]
+    line = next(ln for ln in res.stdout.splitlines() if name in ln)
+    assert "Fused (hybrid)" in line and f"{row['position_mean_m']:.3f}" in line
+    assert f"{row['yaw_max_rad']:.3f}" in line

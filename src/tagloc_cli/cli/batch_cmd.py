@@ -10,6 +10,7 @@ still finishes and lists them), 2 for bad input (the manifest, the engine option
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -24,7 +25,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from tagloc_cli.cli.common import err, out, print_error, user_errors
+from tagloc_cli.cli.common import err, out, print_error, print_table, progress_lines, user_errors
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
@@ -38,20 +39,20 @@ def summary_table(summary: list[dict[str, Any]], title: str) -> Table:
     t = Table(title=title, title_justify="left")
     for col, just in (("rank", "right"), ("params", "left"), ("mode", "left"), ("ok", "right"),
                       ("pos mean (m)", "right"), ("pos RMSE (m)", "right"),
-                      ("yaw mean (deg)", "right"), ("wall (s)", "right")):
+                      ("yaw mean (rad)", "right"), ("wall (s)", "right")):
         t.add_column(col, justify=just)  # type: ignore[arg-type]
     order = sorted(summary, key=lambda s: (s["rank"] is None, s["rank"] or 0, s["params"]))
 
-    def pm(s: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
+    def pm(s: dict[str, Any], key: str, digits: int = 3) -> str:
         m, sd = s[f"{key}_mean"], s[f"{key}_std"]
         if m is None:
             return "-"
-        return f"{m * scale:.{digits}f} ± {sd * scale:.{digits}f}"
+        return f"{m:.{digits}f} ± {sd:.{digits}f}"
 
     for s in order:
         t.add_row(str(s["rank"] or "-"), s["params"], str(s["mode"] or "-"),
                   f"{s['n_ok']}/{s['n_cases']}", pm(s, "pos_mean"), pm(s, "pos_rmse"),
-                  pm(s, "yaw_mean", 180.0 / math.pi, 2), _fmt(s["wall_s_mean"], 1))
+                  pm(s, "yaw_mean"), _fmt(s["wall_s_mean"], 1))
     return t
 
 
@@ -62,6 +63,20 @@ def progress_display(label: str) -> Progress:
         TextColumn("{task.fields[note]}"),
         TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
         console=err, transient=True)
+
+
+def _line_progress() -> Callable[[Any], None]:
+    """One stderr line per finished case (stderr is a log, not a terminal)."""
+    seen = {"done": 0}
+
+    def on_progress(p: Any) -> None:
+        if p.done > seen["done"]:
+            seen["done"] = p.done
+            failed = f", {p.failed} failed" if p.failed else ""
+            err.print(f"batch: {p.done}/{p.total} cases done{failed} ({p.elapsed_s:.0f} s)",
+                      markup=False, highlight=False, soft_wrap=True)
+
+    return on_progress
 
 
 def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: str,
@@ -77,6 +92,8 @@ def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: 
         manifest = load_manifest(manifest_path)
         if quiet:
             result = run_batch(manifest, out_dir, spec, force=force)
+        elif progress_lines():
+            result = run_batch(manifest, out_dir, spec, force=force, progress=_line_progress())
         else:
             prog = progress_display("batch")
             with prog:
@@ -89,7 +106,7 @@ def batch_command(manifest_path: Path, out_dir: Path, jobs: int | None, engine: 
 
                 result = run_batch(manifest, out_dir, spec, force=force, progress=on_progress)
         if not quiet:
-            out.print(summary_table(result.summary, f"{len(result.rows)} cases, "
+            print_table(summary_table(result.summary, f"{len(result.rows)} cases, "
                                     f"{result.ran} run, {result.skipped} already done "
                                     f"({result.wall_s:.1f} s, {result.engine})"))
         out.print(str(out_dir / "results.csv"), highlight=False, soft_wrap=True)

@@ -6,6 +6,7 @@ import contextlib
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -15,6 +16,24 @@ from tagloc_cli.errors import OutputError, TaglocError
 # Data goes to stdout, diagnostics (progress, warnings, errors) to stderr.
 out = Console()
 err = Console(stderr=True)
+
+
+def print_table(table: Any) -> None:
+    """A rich table on stdout; written to a file or a pipe it keeps its natural width (never
+    cut to 80 columns: a CI log or ``> file`` has no terminal width to fit)."""
+    if out.is_terminal:
+        out.print(table)
+        return
+    from rich.measure import Measurement
+
+    width = Measurement.get(out, out.options.update_width(10_000), table).maximum
+    Console(file=out.file, width=max(width, 1), color_system=None).print(table)
+
+
+def progress_lines() -> bool:
+    """Progress as one plain line per finished step: stderr is not a terminal (a CI log, a
+    redirect), where a live bar shows nothing until it ends."""
+    return not err.is_terminal
 
 
 def print_error(message: str) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Annotated
 
@@ -10,7 +11,14 @@ from rich import box
 from rich.table import Table
 from rich.text import Text
 
-from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
+from tagloc_cli.cli.common import (
+    check_output_path,
+    err,
+    out,
+    print_table,
+    print_warning,
+    user_errors,
+)
 
 # Paragraphs are single lines: rich rewraps them to the terminal.
 HELP = "\n\n".join([
@@ -84,6 +92,10 @@ def evaluate(
     force: Annotated[
         bool, typer.Option("--force", help="Replace REPORT_DIR if it exists.")
     ] = False,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress display and no table: only the "
+                                                 "report folder on stdout (warnings still shown).")
+    ] = False,
 ) -> None:
     with user_errors():
         # Refuse before the work, not after it.
@@ -91,10 +103,11 @@ def evaluate(
         from tagloc_cli.evaluation.api import evaluate_runs
         from tagloc_cli.evaluation.report import comparison_table, write_report
 
-        with err.status("evaluating...") as status:
+        with contextlib.nullcontext() if quiet else err.status("evaluating...") as status:
 
             def progress(stage: str, done: int, total: int) -> None:
-                status.update(f"{stage} {done}/{total}")
+                if status is not None:
+                    status.update(f"{stage} {done}/{total}")
 
             result = evaluate_runs(
                 run_dirs, ground_truth=ground_truth, align=align, max_gap_s=max_gap_s,
@@ -105,6 +118,9 @@ def evaluate(
             write_report(result, out_dir, force=force, progress=progress)
         for w in result.warnings:
             print_warning(w)
+        if quiet:
+            out.print(str(out_dir), markup=False, highlight=False, soft_wrap=True)
+            return
         # Compact for an 80-column terminal: units in the title, two-line number headers.
         _, rows = comparison_table(result)
         table = Table(title="Evaluation (position m, yaw rad)", box=box.SIMPLE_HEAD,
@@ -118,5 +134,5 @@ def evaluate(
         for r in rows:
             r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]
             table.add_row(*(Text(c) for c in r))
-        out.print(table)
+        print_table(table)
         err.print(f"report written to {out_dir}", markup=False, highlight=False)
