@@ -5,7 +5,8 @@ Each case is a replay of a shipped corridor log (``corridor_low``: 5 m laser, ``
 ground truth without alignment. "fused" is the paper's method (``--tag-update resample``); a
 third technique, "hybrid" (tagloc's gated weighting with injection only when lost), shows what
 goes beyond the paper. Cases run in worker processes (``jobs``); the same seeds give the same
-numbers whatever the number of jobs.
+numbers whatever the number of jobs. The folder's ``report/`` holds Table 1 and each row's error
+against time over all seeds (:mod:`tagloc_cli.experiment_report`).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ PAPER_TABLE1 = {
     ("fused", "high"): (0.24, 0.053),
 }
 MODES = ("amcl", "fused", "hybrid")
-TECHNIQUES = {"amcl": "AMCL", "fused": "Proposed (paper)", "hybrid": "tagloc hybrid"}
+# evaluate's labels for the same runs (technique_label): one name per technique everywhere
+TECHNIQUES = {"amcl": "AMCL", "fused": "Proposed (paper)", "hybrid": "Fused (hybrid)"}
 LOGS = {"low": "corridor_low.bag", "high": "corridor_high.bag"}
 
 
@@ -56,6 +58,10 @@ class CaseResult:
     pos_max_m: float
     wall_s: float
     realtime_factor: float
+    # per matched estimate: seconds since the run's first estimate, position and yaw error
+    time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    position_error_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    yaw_error_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -126,19 +132,25 @@ def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: 
         log_path=Path(sample_dir) / LOGS[case.laser], map_path=Path(maps_dir) / "corridor.yaml",
         mode="amcl" if case.mode == "amcl" else "fused", params=filt, fusion=fus,
         tags_path=Path(maps_dir) / "corridor_tags.yaml" if case.mode != "amcl" else None,
-        seed=case.seed, initial=InitialPose.parse("gt"))
+        seed=case.seed, initial=InitialPose("gt", source="experiment (the first ground-truth pose)"))
     result = run_replay(cfg)
     out = Path(runs_dir) / case.name
     write_run(result, out, AmclParams.from_mapping(filt).to_dict())
-    ev = evaluate_runs([out]).runs[0].metrics
-    return CaseResult(case, float(ev.position_m.mean), float(ev.yaw_rad.mean), float(ev.position_m.rmse),
-                      float(ev.position_m.max), result.wall_s, result.realtime_factor)
+    run = evaluate_runs([out]).runs[0]
+    ev, m = run.evaluation, run.metrics
+    return CaseResult(case, float(m.position_m.mean), float(m.yaw_rad.mean), float(m.position_m.rmse),
+                      float(m.position_m.max), result.wall_s, result.realtime_factor,
+                      (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9,
+                      np.asarray(ev.position_error_m, dtype=np.float64),
+                      np.asarray(ev.yaw_error_rad, dtype=np.float64))
 
 
 def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: int = 10, jobs: int = 1,
                    params: dict[str, Any] | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> ExperimentResult:
-    """Run every case into ``out_dir/runs`` and return the results (``out_dir`` is written whole)."""
+                   progress: Callable[[int, int, CaseResult], None] | None = None) -> ExperimentResult:
+    """Run every case into ``out_dir/runs`` and return the results (``out_dir`` is written whole).
+
+    ``progress(done, total, case_result)`` after each finished case."""
     if seeds < 1:
         raise ParamError(f"--seeds: expected at least 1, got {seeds}")
     if jobs < 1:
@@ -165,7 +177,7 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
             for i, c in enumerate(cases):
                 results.append(_run_case(c, str(sample_dir), str(maps_dir), str(runs), extra))
                 if progress:
-                    progress(i + 1, len(cases))
+                    progress(i + 1, len(cases), results[-1])
         else:
             with ProcessPoolExecutor(max_workers=jobs) as pool:
                 futs = [pool.submit(_run_case, c, str(sample_dir), str(maps_dir), str(runs), extra)
@@ -176,7 +188,7 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
                     except TaglocError:
                         raise
                     if progress:
-                        progress(i + 1, len(cases))
+                        progress(i + 1, len(cases), results[-1])
         order = {c.name: i for i, c in enumerate(cases)}
         results.sort(key=lambda r: order[r.case.name])
         exp = ExperimentResult(results, time.perf_counter() - t0, jobs,
@@ -184,15 +196,11 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
                                 "maps_dir": str(maps_dir)})
         (tmp / "experiment.json").write_text(json.dumps(exp.to_dict(), indent=2) + "\n")
         (tmp / "table1.md").write_text(table_markdown(exp))
-        _write_seed0_report(exp, runs, tmp / "report")
+        from tagloc_cli.experiment_report import write_experiment_report
+
+        # The report names the run folders as they are after the rename, not inside ``tmp``.
+        write_experiment_report(exp, runs, out_dir / "runs", tmp / "report")
     return exp
-
-
-def _write_seed0_report(exp: ExperimentResult, runs: Path, out: Path) -> None:
-    from tagloc_cli.evaluation import evaluate_runs, write_report
-
-    dirs = sorted(runs / c.case.name for c in exp.cases if c.case.seed == 0)
-    write_report(evaluate_runs(dirs), out)
 
 
 def _fmt(mean: float, std: float, digits: int = 3) -> str:

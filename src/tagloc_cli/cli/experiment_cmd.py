@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from tagloc_cli.cli.common import check_output_path, err, out, user_errors
+from tagloc_cli.cli.common import check_output_path, err, out, print_table, progress_lines, user_errors
+
+if TYPE_CHECKING:
+    from tagloc_cli.experiment import CaseResult
 
 
 def experiment(
@@ -36,13 +39,16 @@ def experiment(
         params = load_params_file(params_file) if params_file else {}
         if quiet:
             res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params)
+        elif progress_lines():
+            res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
+                                 progress=_case_line)
         else:
             prog = Progress(TextColumn("[bold]experiment"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("cases"), TimeElapsedColumn(), console=err, transient=True)
             with prog:
                 task = prog.add_task("cases", total=6 * seeds)
                 res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
-                                     progress=lambda done, total: prog.update(task, completed=done))
+                                     progress=lambda done, total, _: prog.update(task, completed=done))
     table = Table(title=f"Table 1: corridor, mean ± std over {seeds} seeds (paper's numbers beside)")
     for col in ("Technique", "Laser range", "Pos. error (m)", "Yaw error (rad)", "RMSE (m)", "max (m)",
                 "paper pos.", "paper yaw"):
@@ -51,12 +57,19 @@ def experiment(
         table.add_row(r["technique"], r["laser_range"], f"{r['pos_mean_m']:.3f} ± {r['pos_std_m']:.3f}",
                       f"{r['yaw_mean_rad']:.3f} ± {r['yaw_std_rad']:.3f}", f"{r['rmse_m']:.3f}",
                       f"{r['max_m']:.3f}", _paper(r["paper_pos_m"], 2), _paper(r["paper_yaw_rad"], 3))
-    out.print(table)
+    print_table(table)
     for line in table_markdown(res).splitlines():
         if line.startswith("- gain"):
             out.print(line[2:], highlight=False)
     err.print(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {jobs} job(s); written to {out_dir}",
               highlight=False)
+
+
+def _case_line(done: int, total: int, c: CaseResult) -> None:
+    """One stderr line per finished case (stderr is a log, not a terminal)."""
+    err.print(f"experiment: {done}/{total} {c.case.name}: pos mean {c.pos_mean_m:.3f} m, yaw mean "
+              f"{c.yaw_mean_rad:.3f} rad ({c.wall_s:.1f} s)", markup=False, highlight=False,
+              soft_wrap=True)
 
 
 def _paper(v: float, digits: int) -> str:
