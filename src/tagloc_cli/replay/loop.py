@@ -152,7 +152,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
             amcl.initialize_gaussian(mean, np.diag(cov_diag))
             initial_used = config.initial.used(mean, cov_diag, (
                 f"ground truth {roles['ground_truth']!r} at the first scan's stamp {first_scan_ns}"
-                if config.initial.kind == "gt" else "given"))
+                if config.initial.kind == "gt" else "the pose given"))
 
         records: list[UpdateRecord] = []
         odom = OdomFeed(counters, config.odom_max_gap_s)

@@ -41,7 +41,8 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
         "params": params_used,
         "fusion": fusion_used(result) if cfg.mode == "fused" else None,
         "seed": cfg.seed,
-        "initial_pose": result.initial_used,
+        # a result built without run_replay's record names at least the kind of start asked for
+        "initial_pose": result.initial_used or {"kind": cfg.initial.kind, "source": cfg.initial.source},
         "laser_range_m": result.laser_range_m,
         "laser_max_reading_m": result.laser_max_reading_m,
         "wall_s": round(result.wall_s, 4),
