@@ -87,7 +87,8 @@ def replay(
         "--odom-max-gap", help="Longest odometry gap (s) a scan is interpolated across (tf2's buffer "
                                "length, as nav2 reads odometry); scans in longer gaps are skipped.")] = 10.0,
     mcap_out: Annotated[bool, typer.Option(
-        "--mcap-out", help="Also write run.mcap (pose, particles, map->odom) for Foxglove.")] = False,
+        "--mcap-out", help="Also write run.mcap for Foxglove (map, scans, TF, particles, estimate and "
+                           "ground-truth paths, error, tags and fixes) and print how to open it.")] = False,
     quiet: Annotated[bool, typer.Option(
         "--quiet", "-q", help="No progress display.")] = False,
     force: Annotated[bool, typer.Option(
@@ -96,7 +97,7 @@ def replay(
 ) -> None:
     """Replay a log through AMCL (or AMCL + AprilTag fusion) and write a run folder."""
     from tagloc_cli.params import load_params_file, split_overrides
-    from tagloc_cli.replay import ReplayConfig, write_run
+    from tagloc_cli.replay import ReplayConfig
 
     # typer passes the generated options in the parameter table's order; unset ones are None
     overrides = {n: v for n, v in filter_options.items() if v is not None}
@@ -119,17 +120,22 @@ def replay(
             tags_path=tags, seed=seed, initial=init, topics=topics, camera_info_path=camera_info,
             camera_frame=camera_frame, odom_frame=odom_frame, base_frame=base_frame, mcap_out=mcap_out,
             odom_max_gap_s=odom_max_gap_s)
-        result = _run_replay(config, quiet)
         from tagloc_cli.mcl import AmclParams
 
         used = AmclParams.from_mapping(filter_params).to_dict()
-        write_run(result, out_dir, used)
+        result = _run_replay(config, quiet, out_dir, used)
         for w in result.counters.warnings:
             print_warning(w)
         if not quiet:
             err.print(f"{len(result.records)} updates from {result.counters.counts.get('scans', 0)} scans, "
                       f"{result.log_duration_s:.1f} s of log in {result.wall_s:.1f} s "
-                      f"(x{result.realtime_factor:.0f} real time)", highlight=False)
+                      f"(x{result.realtime_factor:.0f} real time){_mcap_note(result)}", highlight=False,
+                      soft_wrap=True)
+            if result.mcap is not None:
+                from tagloc_cli.replay.mcap_out import layout_path
+
+                err.print(f"open {str(out_dir / 'run.mcap')!r} in Foxglove (Open local file), then "
+                          f"Layouts > Import from file: {str(layout_path())!r}", highlight=False, soft_wrap=True)
         out.print(str(out_dir), highlight=False, soft_wrap=True)
 
 
@@ -151,13 +157,19 @@ def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str 
     return InitialPose.parse("gt", cov)
 
 
-def _run_replay(config: ReplayConfig, quiet: bool) -> ReplayResult:
-    """The replay, with a progress bar on stderr unless ``quiet``."""
-    from tagloc_cli.replay import ReplayProgress, run_replay
+def _mcap_note(result: ReplayResult) -> str:
+    if result.mcap is None:
+        return ""
+    return f"; run.mcap {result.mcap.size_bytes / 1e6:.1f} MB written in {result.mcap.write_s:.1f} s of it"
+
+
+def _run_replay(config: ReplayConfig, quiet: bool, out_dir: Path, used: dict[str, Any]) -> ReplayResult:
+    """The replay into its run folder, with a progress bar on stderr unless ``quiet``."""
+    from tagloc_cli.replay import ReplayProgress, replay_to_folder
 
     prog = _progress_display(quiet)
     if prog is None:
-        return run_replay(config)
+        return replay_to_folder(config, out_dir, used)
     with prog:
         task = prog.add_task("replay", total=1.0, logt=0.0, ups=0.0, rtf=0.0)
 
@@ -167,7 +179,7 @@ def _run_replay(config: ReplayConfig, quiet: bool) -> ReplayResult:
                         ups=p.updates / p.wall_s if p.wall_s > 0 else 0.0,
                         rtf=p.log_time_s / p.wall_s if p.wall_s > 0 else 0.0)
 
-        return run_replay(config, progress=on_progress)
+        return replay_to_folder(config, out_dir, used, progress=on_progress)
 
 
 def raise_missing(what: str, path: Path) -> None:

@@ -9,7 +9,7 @@ The names below are the package's API, importable from ``tagloc_cli.replay`` as 
 from tagloc_cli.replay.config import InitialPose, ProgressFn, ReplayConfig, ReplayProgress
 from tagloc_cli.replay.loop import ReplayResult, UpdateRecord, run_replay
 from tagloc_cli.replay.odometry import DEFAULT_ODOM_MAX_GAP_S, OdomHistory, odometry_resets
-from tagloc_cli.replay.outputs import run_json, write_run, write_run_mcap
+from tagloc_cli.replay.outputs import replay_to_folder, run_json, write_run
 
 __all__ = [
     "DEFAULT_ODOM_MAX_GAP_S",
@@ -21,8 +21,8 @@ __all__ = [
     "ReplayResult",
     "UpdateRecord",
     "odometry_resets",
+    "replay_to_folder",
     "run_json",
     "run_replay",
     "write_run",
-    "write_run_mcap",
 ]

@@ -10,7 +10,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -84,3 +84,18 @@ class ReplayConfig:
 
 
 ProgressFn = Callable[[ReplayProgress], None]
+
+
+class ReplaySink(Protocol):
+    """What the replay loop streams its updates to as they happen (run.mcap:
+    :class:`tagloc_cli.replay.mcap_out.RunMcap`)."""
+
+    def roles(self, available: dict[str, Any]) -> set[str]:
+        """Log roles to read besides the loop's own (their events go to :meth:`ground_truth`)."""
+        ...
+
+    def start(self, occ_map: Any, tf: Any, roles: dict[str, Any]) -> None: ...
+
+    def ground_truth(self, ev: Any) -> None: ...
+
+    def update(self, rec: Any, scan: Any, amcl: Any, fusion: Any, base_frame: str) -> None: ...

@@ -28,7 +28,7 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
-from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress
+from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, ReplaySink
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose, longest_reading
 
@@ -44,7 +44,6 @@ class UpdateRecord:
     odom_pose: np.ndarray
     tag_ids: list[int] = field(default_factory=list)
     segment: str = ""
-    particles: np.ndarray | None = None  # kept only when an MCAP is written
 
 
 @dataclass
@@ -59,6 +58,7 @@ class ReplayResult:
     laser_range_m: float | None
     fusion_stats: dict[str, Any] = field(default_factory=dict)
     laser_max_reading_m: float | None = None  # the longest valid reading of any scan
+    mcap: Any = None  # replay.mcap_out.McapSummary when run.mcap was streamed
 
     @property
     def log_duration_s(self) -> float:
@@ -100,9 +100,12 @@ def _first_stamp(reader: Any, role: str) -> int | None:
     return None
 
 
-def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> ReplayResult:
-    """Replay ``config.log_path`` through the filter and return every update's estimate."""
-    from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
+def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
+               sink: ReplaySink | None = None) -> ReplayResult:
+    """Replay ``config.log_path`` through the filter and return every update's estimate.
+
+    ``sink`` (run.mcap) sees the ground truth and every update as they happen."""
+    from tagloc_cli.logs import GroundTruthEvent, OdomEvent, ScanEvent, open_log
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.mcl import Amcl, AmclParams
 
@@ -134,6 +137,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
             from tagloc_cli.fusion import TagFusion
 
             fusion = TagFusion.from_config(config, reader, tf, occ_map, counters)
+        if sink is not None:
+            sink.start(occ_map, tf, roles)
 
         # Initialise at the first scan's stamp.
         first_scan_ns = _first_stamp(reader, "scan")
@@ -163,6 +168,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
         last_progress = 0.0
 
         want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
+        want |= sink.roles(roles) if sink is not None else set()
         stats_before = {k: dict(getattr(reader.stats, k)) for k in ("backwards", "late_dropped")}
         for ev in odometry_events(reader, want, tf_odom):
             stamp = int(ev.stamp_ns)
@@ -185,6 +191,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                                         counters, fusion, config)
                     if rec is not None:
                         records.append(rec)
+                        if sink is not None:
+                            sink.update(rec, scan, amcl, fusion, base_frame)
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
@@ -209,6 +217,9 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None) -> Repl
                     while stamp - pending_scans[0].stamp_ns > odom.max_gap_ns:
                         pending_scans.pop(0)
                         counters.add("scans_before_odom")
+            elif isinstance(ev, GroundTruthEvent):
+                if sink is not None:
+                    sink.ground_truth(ev)
             elif fusion is not None:
                 fusion.on_event(ev)
             if progress is not None:
@@ -315,5 +326,4 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str
         cov=np.asarray(est.cov, dtype=np.float64).copy(), n_particles=int(est.n_particles),
         n_eff=float(est.n_eff), reason=reason, odom_pose=odom_pose.copy(), tag_ids=tag_ids,
         segment=segment,
-        particles=amcl.filter.poses.copy() if config.mcap_out else None,
     )

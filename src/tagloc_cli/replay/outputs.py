@@ -1,27 +1,26 @@
 """A replay's run folder: trajectory.tum, odometry.tum, trajectory.csv, run.json, and with
-``--mcap-out`` run.mcap.
+``--mcap-out`` run.mcap (streamed while the replay runs: :mod:`tagloc_cli.replay.mcap_out`).
 
-run.mcap is the run for Foxglove: estimate, particles, map -> odom, tag fixes.
-
-Topics: ``/tagloc/pose`` (geometry_msgs/PoseWithCovarianceStamped, map frame),
-``/tagloc/particles`` (geometry_msgs/PoseArray), ``/tf`` with map -> odom (REP-105: computed from
-the map -> base estimate and the odometry's odom -> base at the same stamp), and in fused mode
-``/tagloc/tag_fixes`` (PoseArray of the robot poses the tags implied, at the updates that used
-them). Open it beside the original log: the stamps are the log's header stamps.
+:func:`replay_to_folder` is the whole command: the folder is built under a temporary name beside
+``out_dir`` (run.mcap inside it as the replay goes) and renamed once everything is written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tagloc_cli import __version__
-from tagloc_cli import geometry as geo
+from tagloc_cli.errors import OutputError
 from tagloc_cli.io_utils import atomic_path
-from tagloc_cli.replay.loop import ReplayResult
+from tagloc_cli.replay.config import ProgressFn, ReplayConfig
+from tagloc_cli.replay.loop import ReplayResult, run_replay
 from tagloc_cli.trajectory import format_tum
 
 
@@ -54,13 +53,53 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
     }
 
 
-def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) -> None:
-    """Write the run folder atomically (built beside ``out_dir``, then renamed)."""
+def replay_to_folder(config: ReplayConfig, out_dir: Path, params_used: dict[str, Any],
+                     progress: ProgressFn | None = None) -> ReplayResult:
+    """Replay ``config`` into the run folder ``out_dir``. With ``config.mcap_out``, run.mcap is
+    streamed into the folder during the replay; its cost is ``result.mcap.write_s`` (part of
+    ``result.wall_s``)."""
+    from tagloc_cli.replay.mcap_out import RunMcap
+
+    with _run_folder(out_dir) as tmp:
+        if not config.mcap_out:
+            result = run_replay(config, progress)
+        else:
+            mcap = RunMcap(tmp / "run.mcap", odom_frame=config.odom_frame, tags_path=config.tags_path,
+                           fused=config.mode == "fused")
+            try:
+                result = run_replay(config, progress, sink=mcap)
+                t0 = time.perf_counter()
+                result.mcap = mcap.close()
+                result.wall_s += time.perf_counter() - t0
+            finally:
+                mcap.abort()
+        write_run(result, out_dir, params_used, staged=tmp)
+    return result
+
+
+@contextlib.contextmanager
+def _run_folder(out_dir: Path, staged: Path | None = None) -> Iterator[Path]:
+    """The run's temporary folder beside ``out_dir``, renamed to it at the end (``staged``: one
+    made already, by :func:`replay_to_folder`)."""
+    if staged is not None:
+        yield staged
+        return
+    with atomic_path(out_dir, directory=True) as tmp:
+        tmp.mkdir()
+        yield tmp
+
+
+def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any], *,
+              staged: Path | None = None) -> None:
+    """Write the run folder atomically (built beside ``out_dir``, then renamed). run.mcap is
+    streamed during the replay: a config with ``mcap_out`` goes through :func:`replay_to_folder`."""
+    if result.config.mcap_out and staged is None:
+        raise OutputError(f"run folder {str(out_dir)!r}: run.mcap is written while replaying; "
+                          "use replay_to_folder for a replay with mcap_out")
     stamps = result.stamps_ns()
     poses = result.poses()
     odom = np.array([r.odom_pose for r in result.records]).reshape(-1, 3)
-    with atomic_path(out_dir, directory=True) as tmp:
-        tmp.mkdir()
+    with _run_folder(out_dir, staged) as tmp:
         (tmp / "trajectory.tum").write_text(format_tum(stamps, poses, header="timestamp tx ty tz qx qy qz qw"))
         (tmp / "odometry.tum").write_text(format_tum(stamps, odom, header="odometry (odom frame) at each update"))
         rows = ["stamp_ns,x_m,y_m,yaw_rad,cov_xx,cov_xy,cov_yy,cov_yawyaw,n_particles,n_eff,reason,"
@@ -72,58 +111,3 @@ def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any]) 
                         f"{r.reason},{len(r.tag_ids)},{';'.join(str(i) for i in r.tag_ids)},{r.segment}")
         (tmp / "trajectory.csv").write_text("\n".join(rows) + "\n")
         (tmp / "run.json").write_text(json.dumps(run_json(result, params_used), indent=2) + "\n")
-        if result.config.mcap_out:
-            write_run_mcap(result, tmp / "run.mcap")
-
-
-# ---------------------------------------------------------------------- run.mcap
-
-
-def _pose_msg(store: Any, pose: np.ndarray) -> Any:
-    q = geo.quat_from_yaw(pose[2])
-    P = store.types["geometry_msgs/msg/Pose"]
-    Pt = store.types["geometry_msgs/msg/Point"]
-    Q = store.types["geometry_msgs/msg/Quaternion"]
-    return P(position=Pt(x=float(pose[0]), y=float(pose[1]), z=0.0),
-             orientation=Q(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
-
-
-def write_run_mcap(result: Any, path: Path) -> None:
-    from tagloc_cli.logs import LogWriter, build
-
-    odom_frame = "odom"
-    base_frame = result.config.base_frame or "base_link"
-    fixes_by_stamp: dict[int, list[list[float]]] = {}
-    for f in result.fusion_stats.get("fix_log", []):
-        if f.get("accepted"):
-            fixes_by_stamp.setdefault(int(f["stamp_ns"]), []).append(f["pose"])
-    # LogWriter is atomic itself; ``path`` is already inside the run's temporary folder.
-    with LogWriter(path, "mcap") as w:
-        s = w.store
-        w.add_topic("/tagloc/pose", "geometry_msgs/msg/PoseWithCovarianceStamped")
-        w.add_topic("/tagloc/particles", "geometry_msgs/msg/PoseArray")
-        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
-        if fixes_by_stamp:
-            w.add_topic("/tagloc/tag_fixes", "geometry_msgs/msg/PoseArray")
-        PoseArray = s.types["geometry_msgs/msg/PoseArray"]
-        for r in result.records:
-            t = int(r.stamp_ns)
-            cov6 = np.zeros((6, 6))
-            cov6[:2, :2] = r.cov[:2, :2]
-            cov6[5, 5] = r.cov[2, 2]
-            cov6[0, 5] = cov6[5, 0] = r.cov[0, 2]
-            cov6[1, 5] = cov6[5, 1] = r.cov[1, 2]
-            w.write("/tagloc/pose", t, build.pose_with_covariance_stamped(s, t, "map", tuple(r.pose), cov6))
-            if r.particles is not None:
-                msg = PoseArray(header=build.header(s, t, "map"),
-                                poses=[_pose_msg(s, p) for p in r.particles])
-                w.write("/tagloc/particles", t, msg)
-            map_odom = geo.se2_compose(r.pose, geo.se2_inverse(r.odom_pose))
-            q = geo.quat_from_yaw(map_odom[2])
-            w.write("/tf", t, build.tf_message(s, [(t, "map", odom_frame,
-                                                    (map_odom[0], map_odom[1], 0.0), tuple(q))]))
-            if t in fixes_by_stamp:
-                msg = PoseArray(header=build.header(s, t, "map"),
-                                poses=[_pose_msg(s, np.array(p)) for p in fixes_by_stamp[t]])
-                w.write("/tagloc/tag_fixes", t, msg)
-    del base_frame
