@@ -6,8 +6,9 @@
 Each run is ``tagloc replay``'s library call (:func:`tagloc_cli.replay.replay_to_folder`) in a fresh
 Python process (so one-off costs such as building the ROS2 typestore count), timed around the
 call; the figures are the median over ``--repeats`` runs of each kind, alternated so that load on
-a shared machine hits both alike. Prints both wall times, the overhead in per cent, run.mcap's
-size, the writer's own time (serializing and writing, ``result.mcap.write_s``) and whether the
+a shared machine hits both alike. Prints both wall times and both CPU times (the process's own:
+what the wall time is on an idle machine), the overheads in per cent, run.mcap's size, the
+writer's own time (serializing and writing, ``result.mcap.write_s``) and whether the wall-time
 overhead is within ``--target`` per cent. Exit 1 when it is not.
 """
 
@@ -31,11 +32,11 @@ from tagloc_cli.replay import InitialPose, ReplayConfig, replay_to_folder
 log, map_yaml, tags, mode, out, mcap = sys.argv[1:7]
 cfg = ReplayConfig(Path(log), Path(map_yaml), mode=mode, tags_path=Path(tags) if tags else None,
                    initial=InitialPose.parse("gt"), mcap_out=mcap == "1")
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 r = replay_to_folder(cfg, Path(out), {})
-wall = time.perf_counter() - t0
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 m = r.mcap
-print(json.dumps({"wall_s": wall, "updates": len(r.records),
+print(json.dumps({"wall_s": wall, "cpu_s": cpu, "updates": len(r.records),
                   "mcap_bytes": m.size_bytes if m else 0, "mcap_write_s": m.write_s if m else 0.0}))
 """
 
@@ -69,12 +70,15 @@ def main() -> None:
             with_mcap.append(_run(args, Path(tmp) / f"mcap{i}", True))
     a = statistics.median(r["wall_s"] for r in plain)
     b = statistics.median(r["wall_s"] for r in with_mcap)
+    ca = statistics.median(r["cpu_s"] for r in plain)
+    cb = statistics.median(r["cpu_s"] for r in with_mcap)
     write_s = statistics.median(r["mcap_write_s"] for r in with_mcap)
     size = with_mcap[-1]["mcap_bytes"]
     over = 100.0 * (b - a) / a
     print(f"log {args.log} ({args.mode}, {int(plain[-1]['updates'])} updates), median of {args.repeats}:")
-    print(f"  replay without --mcap-out: {a:7.2f} s")
-    print(f"  replay with    --mcap-out: {b:7.2f} s   (+{over:.1f} %, target <= {args.target:g} %)")
+    print(f"  replay without --mcap-out: {a:7.2f} s wall, {ca:6.2f} s CPU")
+    print(f"  replay with    --mcap-out: {b:7.2f} s wall, {cb:6.2f} s CPU   (wall +{over:.1f} %, "
+          f"CPU +{100.0 * (cb - ca) / ca:.1f} %; target <= {args.target:g} %)")
     print(f"  run.mcap: {size / 1e6:.2f} MB, writer's own time {write_s:.2f} s")
     if over > args.target:
         sys.exit(1)

@@ -136,7 +136,8 @@ def test_tf_chain_places_the_scan_where_the_filter_did(corridor):
         tf = reader.tf_buffer()
         scans = {int(ev.stamp_ns): ev for ev in reader.events(roles={"scan"})}
         base_laser = tf.lookup("base_link", "laser", None)
-    assert set(mounts) == {("base_link", "laser")}
+    # the laser's mount and the log's other static edges (the camera's)
+    assert set(mounts) == {(p, c) for p, c, s in tf.edges() if s} and ("base_link", "laser") in mounts
     assert np.allclose(mounts[("base_link", "laser")], base_laser, atol=1e-9)
     assert math.degrees(geo.se3_to_se2(base_laser)[2]) == pytest.approx(10.0)
     rows = _csv(corridor / "run")

@@ -358,8 +358,10 @@ class RunMcap:
             data=np.ascontiguousarray(m.grid, dtype=np.int8).reshape(-1))
 
     def _mount(self, base: str, laser: str, t: int) -> list[tuple[str, str]]:
-        """The log's TF edges from the base down to the laser: static ones go to /tf_static now,
-        dynamic ones (a moving mount) are returned to be sent with every update."""
+        """The log's TF edges from the base down to the laser: static ones go to /tf_static now
+        (with the first laser, every static edge of the log: the camera's mount too, but none
+        that ends in the map, odom or base frame, which run.mcap's own /tf places), dynamic ones
+        (a moving mount) are returned to be sent with every update."""
         from tagloc_cli.logs.tf import TfError
 
         tf = self._tf
@@ -375,6 +377,9 @@ class RunMcap:
         if frame != base:
             # the base is not above the laser in the log's tree: one edge base -> laser
             chain = [(base, laser, bool(tf.is_static_chain(base, laser)))]
+        if not self._static_sent:
+            own = {self.map_frame, self.odom_frame, base}
+            chain += [(p, c, True) for p, c, s in tf.edges() if s and c not in own and (p, c, True) not in chain]
         static, dynamic = [], []
         for p, c, s in chain:
             if s and (p, c) not in self._static_sent:
