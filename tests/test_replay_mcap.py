@@ -290,43 +290,58 @@ def test_a_failed_replay_leaves_nothing(corridor, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("frame", ["m", "ma", "map", "mapx", "world_frame"])
-def test_packed_messages_equal_rosbags_serialization(tmp_path, frame):
+def test_packed_messages_equal_rosbags_serialization(frame):
     """The messages packed by hand are byte for byte what rosbags serializes, whatever the frame
     name's length does to the alignment."""
     from types import SimpleNamespace
 
     from tagloc_cli.logs import build
-    from tagloc_cli.replay.mcap_out import RunMcap
+    from tagloc_cli.replay import mcap_messages as msgs
 
     s = ros2_typestore()
-    w = RunMcap(tmp_path / "x.mcap", map_frame=frame)
     t = 1_700_000_123_456_789_012
     poses = np.array([[1.0, -2.0, 0.3], [0.5, 0.25, -3.0], [7.0, 8.0, 3.1]])
 
-    def pose(p):
-        return build.pose_stamped(s, t, frame, tuple(p)).pose
+    def ser(msg, name):
+        return bytes(s.serialize_cdr(msg, name))
 
-    pa = s.types["geometry_msgs/msg/PoseArray"](header=build.header(s, t, frame), poses=[pose(p) for p in poses])
-    assert w._particles_cdr(t, poses) == bytes(s.serialize_cdr(pa, "geometry_msgs/msg/PoseArray"))
     stamped = [build.pose_stamped(s, t + i, frame, tuple(p)) for i, p in enumerate(poses)]
+    pa = s.types["geometry_msgs/msg/PoseArray"](header=build.header(s, t, frame), poses=[m.pose for m in stamped])
+    assert msgs.pose_array_cdr(t, frame, poses) == ser(pa, "geometry_msgs/msg/PoseArray")
     path = s.types["nav_msgs/msg/Path"](header=build.header(s, t, frame), poses=stamped)
-    packed = w._path_cdr(t, [(t + i, *map(float, p)) for i, p in enumerate(poses)])
-    assert packed == bytes(s.serialize_cdr(path, "nav_msgs/msg/Path"))
+    packed = msgs.path_cdr(t, frame, [(t + i, *map(float, p)) for i, p in enumerate(poses)])
+    assert packed == ser(path, "nav_msgs/msg/Path")
+    assert msgs.pose_stamped_cdr(t, frame, poses[2]) == ser(build.pose_stamped(s, t, frame, tuple(poses[2])),
+                                                            "geometry_msgs/msg/PoseStamped")
+    assert msgs.float64_cdr(0.125) == ser(s.types["std_msgs/msg/Float64"](data=0.125), "std_msgs/msg/Float64")
     cov = np.array([[0.1, 0.02, 0.003], [0.02, 0.2, 0.004], [0.003, 0.004, 0.05]])
-    rec = SimpleNamespace(pose=poses[1], cov=cov)
-    got = s.deserialize_cdr(w._pose_cdr(t, rec), "geometry_msgs/msg/PoseWithCovarianceStamped")
-    assert got.header.frame_id == frame and got.pose.pose.position.y == 0.25
-    c6 = np.asarray(got.pose.covariance).reshape(6, 6)
-    assert c6[0, 1] == 0.02 and c6[5, 5] == 0.05 and c6[1, 5] == 0.004
+    cov6 = np.zeros((6, 6))
+    cov6[np.ix_([0, 1, 5], [0, 1, 5])] = cov
+    ref = build.pose_with_covariance_stamped(s, t, frame, tuple(poses[1]), cov6)
+    assert msgs.pose_cov_cdr(t, frame, poses[1], cov) == ser(ref, "geometry_msgs/msg/PoseWithCovarianceStamped")
     scan = SimpleNamespace(stamp_ns=t, frame_id=frame, angle_min_rad=-1.0, angle_increment_rad=0.5,
                            ranges_m=np.array([1.0, np.inf, np.nan, 2.5, 4.0]), range_min_m=0.1, range_max_m=5.0)
     ref = build.laser_scan(s, t, frame, -1.0, 0.5, scan.ranges_m, 0.1, 5.0)
-    assert w._scan_cdr(scan) == bytes(s.serialize_cdr(ref, "sensor_msgs/msg/LaserScan"))
-    edges = [("map", frame, (1.0, 2.0, 0.5)), (frame, "laser", geo.se3_from_se2(np.array([0.2, 0.0, 0.1]), 0.3))]
-    tfm = build.tf_message(s, [(t, p, c, *geo.se3_to_tq(geo.se3_from_se2(np.array(m), 0.0) if len(m) == 3 else m))
-                               for p, c, m in edges])
-    got_tf = s.deserialize_cdr(w._tf_cdr(t, edges), "tf2_msgs/msg/TFMessage")
-    for a, b in zip(got_tf.transforms, tfm.transforms, strict=True):
-        assert (a.header.frame_id, a.child_frame_id) == (b.header.frame_id, b.child_frame_id)
+    assert msgs.scan_cdr(scan) == ser(ref, "sensor_msgs/msg/LaserScan")
+    mount = geo.se3_from_tq([0.2, 0.0, 0.3], geo.quat_from_rpy(0.0, 0.1, 0.2))
+    planar = (1.0, 2.0, 0.5)
+    tfm = build.tf_message(s, [(t, "map", frame, (1.0, 2.0, 0.0), geo.quat_from_yaw(0.5)),
+                               (t, frame, "laser", *geo.se3_to_tq(mount))])
+    got = s.deserialize_cdr(msgs.tf_cdr(t, [("map", frame, planar), (frame, "laser", mount)]), "tf2_msgs/msg/TFMessage")
+    for a, b in zip(got.transforms, tfm.transforms, strict=True):
+        assert (a.header.frame_id, a.child_frame_id, a.header.stamp) == (b.header.frame_id, b.child_frame_id,
+                                                                          b.header.stamp)
         assert np.allclose(_se3(a), _se3(b), atol=1e-12)
-    w.abort()
+
+
+def test_laser_only_run_same_seed_same_bytes(corridor, tmp_path):
+    """Without tags there is no tag map or fix topic, and the same seed writes the same file."""
+    cfg = ReplayConfig(corridor / "log", corridor / "corridor.yaml", seed=4, initial=InitialPose.parse("gt"),
+                       mcap_out=True)
+    a = replay_to_folder(cfg, tmp_path / "a", {})
+    replay_to_folder(cfg, tmp_path / "b", {})
+    assert a.mcap is not None and a.mcap.write_s > 0 and a.mcap.messages > len(a.records)
+    assert a.mcap.size_bytes == (tmp_path / "a" / "run.mcap").stat().st_size
+    assert (tmp_path / "a" / "run.mcap").read_bytes() == (tmp_path / "b" / "run.mcap").read_bytes()
+    channels, _, _, _ = _read(tmp_path / "a" / "run.mcap")
+    assert set(channels) == (set(PER_UPDATE) | set(ONCE)) - {"/tagloc/tags"}

@@ -40,7 +40,6 @@ scan, both paths and the error plot.
 from __future__ import annotations
 
 import math
-import struct
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -54,6 +53,7 @@ from mcap.writer import Writer as McapWriter
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import OutputError
+from tagloc_cli.replay import mcap_messages as msgs
 
 LAYOUT_FILE = "foxglove_layout.json"
 _LIBRARY = "tagloc"
@@ -119,51 +119,6 @@ def fix_outcome(action: str, tag_update: str) -> str:
     if action == "lost" and tag_update == "weight":
         return "reinitialized"
     return "injected"
-
-
-class _Cdr:
-    """A CDR (little endian) message packed field by field, for the messages written at every
-    update: rosbags' message objects cost more per update than the filter (hundreds of Pose
-    objects per PoseArray). Alignment counts from the start of the body, after the 4-byte
-    encapsulation header. The tests read every message back with rosbags' deserializer."""
-
-    __slots__ = ("b",)
-
-    def __init__(self) -> None:
-        self.b = bytearray(b"\x00\x01\x00\x00")
-
-    def align(self, n: int) -> None:
-        self.b.extend(b"\0" * ((-(len(self.b) - 4)) % n))
-
-    def u32(self, v: int) -> None:
-        self.align(4)
-        self.b.extend(struct.pack("<I", v))
-
-    def string(self, text: bytes) -> None:
-        self.align(4)
-        self.b.extend(struct.pack("<I", len(text) + 1))
-        self.b.extend(text + b"\0")
-
-    def header(self, t: int, frame: bytes) -> None:
-        self.align(4)
-        self.b.extend(struct.pack("<iI", t // 1_000_000_000, t % 1_000_000_000))
-        self.string(frame)
-
-    def f64(self, *values: float) -> None:
-        self.align(8)
-        self.b.extend(struct.pack(f"<{len(values)}d", *values))
-
-    def f32(self, *values: float) -> None:
-        self.align(4)
-        self.b.extend(struct.pack(f"<{len(values)}f", *values))
-
-    def planar_pose(self, x: float, y: float, yaw: float) -> None:
-        """geometry_msgs/Pose (or Transform: the same 7 doubles) of a planar pose."""
-        self.f64(x, y, 0.0, 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
-
-    def raw(self, data: bytes, alignment: int) -> None:
-        self.align(alignment)
-        self.b.extend(data)
 
 
 class _Clock:
@@ -278,9 +233,9 @@ class RunMcap:
             if laser not in self._mounts:
                 self._mounts[laser] = self._mount(base_frame, laser, t)
             self._write_tf(t, rec, base_frame, laser)
-            self._write_raw("/tagloc/scan", t, self._scan_cdr(scan))
-            self._write_raw("/tagloc/pose", t, self._pose_cdr(t, rec))
-            self._write_raw("/tagloc/particles", t, self._particles_cdr(t, amcl.filter.poses))
+            self._write_raw("/tagloc/scan", t, msgs.scan_cdr(scan))
+            self._write_raw("/tagloc/pose", t, msgs.pose_cov_cdr(t, self.map_frame, rec.pose, rec.cov))
+            self._write_raw("/tagloc/particles", t, msgs.pose_array_cdr(t, self.map_frame, amcl.filter.poses))
             pose = np.asarray(rec.pose, dtype=np.float64)
             self._est.append((t, float(pose[0]), float(pose[1]), float(pose[2])))
             if self._has_gt:
@@ -296,9 +251,10 @@ class RunMcap:
         with self._clock:
             if self._first_ns is not None:
                 t0 = self._first_ns
-                self._write_raw("/tagloc/path", t0, self._path_cdr(t0, self._est))
+                self._write_raw("/tagloc/path", t0, msgs.path_cdr(t0, self.map_frame, self._est))
                 if self._has_gt:
-                    self._write_raw("/tagloc/ground_truth/path", t0, self._path_cdr(t0, self._gt_path))
+                    self._write_raw("/tagloc/ground_truth/path", t0,
+                                    msgs.path_cdr(t0, self.map_frame, self._gt_path))
             self._closed = True
             self._w.finish()
             self._file.close()
@@ -331,31 +287,13 @@ class RunMcap:
 
     # ------------------------------------------------------------------ messages
 
-    def _t(self, name: str) -> Any:
-        return self.store.types[name]
-
-    def _header(self, t: int, frame: str) -> Any:
-        T = self.store.types
-        return T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](sec=t // 1_000_000_000, nanosec=t % 1_000_000_000),
-            frame_id=frame)
-
     def _latched(self, t: int) -> None:
-        self._write("/map", t, self._grid_msg(t))
+        from tagloc_cli.tagmap import load_tagmap
+
+        self._write("/map", t, msgs.grid_msg(self.store, t, self.map_frame, self._occ_map))
         if "/tagloc/tags" in self._channels:
-            self._write("/tagloc/tags", t, self._tags_msg(t))
-
-    def _grid_msg(self, t: int) -> Any:
-        from tagloc_cli.logs import build
-
-        m = self._occ_map
-        info = self._t("nav_msgs/msg/MapMetaData")(
-            map_load_time=build.time_msg(self.store, t), resolution=float(m.resolution_m),
-            width=int(m.cols), height=int(m.rows), origin=_pose(self.store, m.origin))
-        # OccupancyGrid is row-major from cell (0, 0) at the origin: the grid's own order.
-        return self._t("nav_msgs/msg/OccupancyGrid")(
-            header=self._header(t, self.map_frame), info=info,
-            data=np.ascontiguousarray(m.grid, dtype=np.int8).reshape(-1))
+            assert self.tags_path is not None
+            self._write("/tagloc/tags", t, msgs.tags_msg(self.store, t, self.map_frame, load_tagmap(self.tags_path)))
 
     def _mount(self, base: str, laser: str, t: int) -> list[tuple[str, str]]:
         """The log's TF edges from the base down to the laser: static ones go to /tf_static now
@@ -391,21 +329,8 @@ class RunMcap:
             elif not s:
                 dynamic.append((p, c))
         if static:
-            self._write_raw("/tf_static", t, self._tf_cdr(t, static))
+            self._write_raw("/tf_static", t, msgs.tf_cdr(t, static))
         return dynamic
-
-    def _tf_cdr(self, t: int, edges: list[tuple[str, str, Any]]) -> bytes:
-        c = _Cdr()
-        c.u32(len(edges))
-        for p, ch, m in edges:
-            c.header(t, p.encode())
-            c.string(ch.encode())
-            if len(m) == 3:
-                c.planar_pose(float(m[0]), float(m[1]), float(m[2]))
-            else:
-                t3, q4 = geo.se3_to_tq(np.asarray(m, dtype=np.float64))
-                c.f64(*(float(v) for v in np.concatenate([np.ravel(t3), np.ravel(q4)])))
-        return bytes(c.b)
 
     def _write_tf(self, t: int, rec: Any, base: str, laser: str) -> None:
         from tagloc_cli.logs.tf import TfError
@@ -423,63 +348,7 @@ class RunMcap:
                 edges.append((p, ch, self._tf.lookup(p, ch, t)))
             except TfError:
                 continue
-        self._write_raw("/tf", t, self._tf_cdr(t, edges))
-
-    def _scan_cdr(self, scan: Any) -> bytes:
-        """sensor_msgs/LaserScan as the filter read it: the log's ranges, no intensities, angle_max
-        from angle_min and the increment (as build.laser_scan makes it)."""
-        ranges = np.asarray(scan.ranges_m, dtype="<f4").reshape(-1)
-        inc = float(scan.angle_increment_rad)
-        c = _Cdr()
-        c.header(int(scan.stamp_ns), scan.frame_id.lstrip("/").encode())
-        c.f32(float(scan.angle_min_rad), float(scan.angle_min_rad + (len(ranges) - 1) * inc), inc, 0.0, 0.0,
-              float(scan.range_min_m), float(scan.range_max_m))
-        c.u32(len(ranges))
-        c.raw(ranges.tobytes(), 4)
-        c.u32(0)  # intensities
-        return bytes(c.b)
-
-    def _pose_cdr(self, t: int, rec: Any) -> bytes:
-        """geometry_msgs/PoseWithCovarianceStamped: the planar covariance in the 6x6 (x, y, yaw)."""
-        cv = np.asarray(rec.cov, dtype=np.float64)
-        cov6 = np.zeros((6, 6))
-        cov6[:2, :2] = cv[:2, :2]
-        cov6[5, 5] = cv[2, 2]
-        cov6[0, 5] = cov6[5, 0] = cv[0, 2]
-        cov6[1, 5] = cov6[5, 1] = cv[1, 2]
-        c = _Cdr()
-        c.header(t, self.map_frame.encode())
-        c.planar_pose(float(rec.pose[0]), float(rec.pose[1]), float(rec.pose[2]))
-        c.raw(cov6.astype("<f8").tobytes(), 8)
-        return bytes(c.b)
-
-    def _particles_cdr(self, t: int, poses: np.ndarray) -> bytes:
-        """geometry_msgs/PoseArray in CDR, the poses packed by numpy (thousands of Pose objects
-        per update would cost more than the filter's own update)."""
-        p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-        body = np.zeros((p.shape[0], 7), dtype="<f8")
-        body[:, 0] = p[:, 0]
-        body[:, 1] = p[:, 1]
-        half = 0.5 * p[:, 2]
-        body[:, 5] = np.sin(half)
-        body[:, 6] = np.cos(half)
-        c = _Cdr()
-        c.header(t, self.map_frame.encode())
-        c.u32(p.shape[0])
-        c.raw(body.tobytes(), 8)
-        return bytes(c.b)
-
-    def _path_cdr(self, t: int, poses: list[tuple[int, float, float, float]]) -> bytes:
-        """nav_msgs/Path in CDR, packed here (a path of thousands of PoseStamped objects would
-        cost more than the rest of the file)."""
-        frame = self.map_frame.encode()
-        c = _Cdr()
-        c.header(t, frame)
-        c.u32(len(poses))
-        for stamp, x, y, yaw in poses:
-            c.header(stamp, frame)
-            c.planar_pose(x, y, yaw)
-        return bytes(c.b)
+        self._write_raw("/tf", t, msgs.tf_cdr(t, edges))
 
     # ------------------------------------------------------------------ ground truth, errors
 
@@ -513,50 +382,11 @@ class RunMcap:
         gt = self._gt_at(t)
         if gt is None:
             return
-        c = _Cdr()
-        c.header(t, self.map_frame.encode())
-        c.planar_pose(float(gt[0]), float(gt[1]), float(gt[2]))
-        self._write_raw("/tagloc/ground_truth/pose", t, bytes(c.b))
-        for topic, value in (("/tagloc/error/position_m", math.hypot(est[0] - gt[0], est[1] - gt[1])),
-                             ("/tagloc/error/yaw_rad", abs(float(geo.wrap_angle(est[2] - gt[2]))))):
-            c = _Cdr()
-            c.f64(float(value))
-            self._write_raw(topic, t, bytes(c.b))
+        self._write_raw("/tagloc/ground_truth/pose", t, msgs.pose_stamped_cdr(t, self.map_frame, gt))
+        self._write_raw("/tagloc/error/position_m", t, msgs.float64_cdr(math.hypot(est[0] - gt[0], est[1] - gt[1])))
+        self._write_raw("/tagloc/error/yaw_rad", t, msgs.float64_cdr(abs(float(geo.wrap_angle(est[2] - gt[2])))))
 
     # ------------------------------------------------------------------ tags
-
-    def _marker(self, t: int, ns: int | str, mid: int, mtype: int, pose: Any, scale: tuple[float, float, float],
-                rgba: tuple[float, float, float, float], text: str = "", lifetime_ns: int = 0) -> Any:
-        M = self._t("visualization_msgs/msg/Marker")
-        return M(header=self._header(t, self.map_frame), ns=str(ns), id=int(mid), type=int(mtype), action=0,
-                 pose=pose, scale=self._t("geometry_msgs/msg/Vector3")(x=scale[0], y=scale[1], z=scale[2]),
-                 color=self._t("std_msgs/msg/ColorRGBA")(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
-                 lifetime=self._t("builtin_interfaces/msg/Duration")(sec=lifetime_ns // 1_000_000_000,
-                                                                      nanosec=lifetime_ns % 1_000_000_000),
-                 frame_locked=False, points=[], colors=[], texture_resource="",
-                 texture=self._t("sensor_msgs/msg/CompressedImage")(
-                     header=self._header(0, ""), format="", data=np.zeros(0, np.uint8)),
-                 uv_coordinates=[], text=text, mesh_resource="",
-                 mesh_file=self._t("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, np.uint8)),
-                 mesh_use_embedded_materials=False)
-
-    def _tags_msg(self, t: int) -> Any:
-        from tagloc_cli.tagmap import load_tagmap
-
-        assert self.tags_path is not None
-        tagmap = load_tagmap(self.tags_path)
-        markers = []
-        for tid in tagmap.ids():
-            tag = tagmap.tags[tid]
-            size = float(tag.size_m)
-            # the tag's square lies in its frame's x-y plane
-            pose = _pose(self.store, (tag.position_m, tag.orientation_xyzw))
-            markers.append(self._marker(t, "tags", tid, 1, pose, (size, size, 0.01), (0.1, 0.1, 0.1, 0.9)))
-            above = np.asarray(tag.position_m, dtype=np.float64) + np.array([0.0, 0.0, 0.5 * size + 0.15])
-            label = _pose(self.store, (above, np.array([0.0, 0.0, 0.0, 1.0])))
-            markers.append(self._marker(t, "tag_ids", tid, 9, label, (0.0, 0.0, 0.2), (1.0, 1.0, 1.0, 1.0),
-                                        text=f"tag {tid}"))
-        return self._t("visualization_msgs/msg/MarkerArray")(markers=markers)
 
     def _fixes(self, t: int, fusion: Any) -> None:
         log = fusion.policy.fixes_log
@@ -571,24 +401,12 @@ class RunMcap:
             r, g, b = _OUTCOME_COLOURS[outcome]
             p = np.asarray(f["pose"], dtype=np.float64)
             self._fix_id += 1
-            markers.append(self._marker(t, outcome, self._fix_id, 0, _pose(self.store, p), (0.5, 0.08, 0.08),
-                                        (r, g, b, 1.0), lifetime_ns=_FIX_LIFETIME_NS))
+            markers.append(msgs.marker(self.store, t, self.map_frame, outcome, self._fix_id, msgs.MARKER_ARROW,
+                                       msgs.pose_msg(self.store, p), (0.5, 0.08, 0.08), (r, g, b, 1.0),
+                                       lifetime_ns=_FIX_LIFETIME_NS))
             ids = ",".join(str(i) for i in f.get("tags", []))
-            label = _pose(self.store, (np.array([p[0], p[1], 0.3]), np.array([0.0, 0.0, 0.0, 1.0])))
-            markers.append(self._marker(t, f"{outcome}_label", self._fix_id, 9, label, (0.0, 0.0, 0.15),
-                                        (r, g, b, 1.0), text=f"tag {ids}: {outcome}", lifetime_ns=_FIX_LIFETIME_NS))
-        self._write("/tagloc/tag_fixes", t, self._t("visualization_msgs/msg/MarkerArray")(markers=markers))
-
-
-def _pose(store: Any, pose: Any) -> Any:
-    """geometry_msgs/Pose of ``(x, y, yaw)`` or ``(t_xyz, q_xyzw)``."""
-    if len(pose) == 2:
-        t = np.asarray(pose[0], dtype=np.float64).reshape(3)
-        q = geo.quat_normalize(np.asarray(pose[1], dtype=np.float64).reshape(4))
-    else:
-        p = np.asarray(pose, dtype=np.float64).reshape(3)
-        t, q = np.array([p[0], p[1], 0.0]), geo.quat_from_yaw(p[2])
-    T = store.types
-    return T["geometry_msgs/msg/Pose"](
-        position=T["geometry_msgs/msg/Point"](x=float(t[0]), y=float(t[1]), z=float(t[2])),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+            label = msgs.pose_msg(self.store, (np.array([p[0], p[1], 0.3]), np.array([0.0, 0.0, 0.0, 1.0])))
+            markers.append(msgs.marker(self.store, t, self.map_frame, f"{outcome}_label", self._fix_id,
+                                       msgs.MARKER_TEXT, label, (0.0, 0.0, 0.15), (r, g, b, 1.0),
+                                       text=f"tag {ids}: {outcome}", lifetime_ns=_FIX_LIFETIME_NS))
+        self._write("/tagloc/tag_fixes", t, self.store.types["visualization_msgs/msg/MarkerArray"](markers=markers))
