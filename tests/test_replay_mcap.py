@@ -345,3 +345,13 @@ def test_laser_only_run_same_seed_same_bytes(corridor, tmp_path):
     assert (tmp_path / "a" / "run.mcap").read_bytes() == (tmp_path / "b" / "run.mcap").read_bytes()
     channels, _, _, _ = _read(tmp_path / "a" / "run.mcap")
     assert set(channels) == (set(PER_UPDATE) | set(ONCE)) - {"/tagloc/tags"}
+
+
+@pytest.mark.parametrize(("action", "update", "outcome"), [
+    ("accept", "hybrid", "accepted"), ("reject", "weight", "rejected"), ("inject", "resample", "injected"),
+    ("lost", "hybrid", "injected"), ("lost", "weight", "reinitialized")])
+def test_fix_outcome_names_what_the_policy_did(action, update, outcome):
+    from tagloc_cli.replay.mcap_out import fix_outcome
+
+    # hybrid relocalises by injecting particles around the fix; weight mode restarts the filter at it
+    assert fix_outcome(action, update) == outcome
