@@ -264,6 +264,8 @@ def test_the_loop_streams_to_its_sink_and_keeps_no_particles(corridor):
     rec = _Recorder()
     streamed = run_replay(cfg, sink=rec)
     assert streamed.poses().tobytes() == plain.poses().tobytes()  # reading the ground truth too changes nothing
+    assert (streamed.log_start_ns, streamed.log_end_ns) == (plain.log_start_ns, plain.log_end_ns)
+    assert streamed.counters.counts == plain.counters.counts
     ups = [n for kind, n in rec.calls if kind == "update"]
     assert rec.calls[0] == ("start", 0)
     assert ups == [r.n_particles for r in streamed.records]

@@ -171,6 +171,10 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         want |= sink.roles(roles) if sink is not None else set()
         stats_before = {k: dict(getattr(reader.stats, k)) for k in ("backwards", "late_dropped")}
         for ev in odometry_events(reader, want, tf_odom):
+            if isinstance(ev, GroundTruthEvent):  # read for the sink only: the log's span is unchanged
+                if sink is not None:
+                    sink.ground_truth(ev)
+                continue
             stamp = int(ev.stamp_ns)
             if log_start_ns is None:
                 log_start_ns = stamp
@@ -217,9 +221,6 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                     while stamp - pending_scans[0].stamp_ns > odom.max_gap_ns:
                         pending_scans.pop(0)
                         counters.add("scans_before_odom")
-            elif isinstance(ev, GroundTruthEvent):
-                if sink is not None:
-                    sink.ground_truth(ev)
             elif fusion is not None:
                 fusion.on_event(ev)
             if progress is not None:
