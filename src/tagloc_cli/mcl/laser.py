@@ -343,7 +343,9 @@ class BeamModel:
         self.map = occ_map
         self.caster = caster if caster is not None else RangeCaster(occ_map)
 
-    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+    def beams_used(self, scan: LaserObservation) -> tuple[PreparedScan, NDArray[np.int64], F64, float] | None:
+        """The prepared scan, the beams the model uses, their readings and range_max; None when
+        no beam is usable."""
         p = self.params
         prep = prepare_scan(scan, p, self.rule)
         rmax = prep.range_max_m
@@ -358,17 +360,26 @@ class BeamModel:
         beams = np.flatnonzero(np.isfinite(prep.ranges_m))
         if beams.size == 0:
             return None
+        return prep, beams, prep.ranges_m[beams], rmax
+
+    def cast(self, poses: F64, prep: PreparedScan, beams: NDArray[np.int64], obs: F64, rmax: float,
+             reduce: Callable[[F64], F64]) -> F64:
+        """``reduce`` of the expected ranges of ``beams`` from each pose, chunk by chunk."""
         poses = np.asarray(poses, dtype=np.float64)
-        obs = prep.ranges_m[beams]
         # Stop casting once the expected range exceeds the reading by the cutoff: beyond it the
         # Gaussian term is below exp(-cutoff^2 / 2) and the other terms do not depend on the
         # exact expected range, so reporting range_max there changes pz by < z_hit * 1e-14.
-        limit = obs + p.beam_cutoff_sigmas * p.sigma_hit
+        limit = obs + self.params.beam_cutoff_sigmas * self.params.sigma_hit
         # the ray caster hands over the expected ranges chunk by chunk (still in cache)
-        total = self.caster.cast_reduce(
-            laser_origins(poses, prep.offset_xy), poses[:, 2], prep.bearings_rad[beams], rmax,
-            self._pz_cubed_sums(obs, rmax), limit)
-        return np.log1p(total)
+        return self.caster.cast_reduce(
+            laser_origins(poses, prep.offset_xy), poses[:, 2], prep.bearings_rad[beams], rmax, reduce, limit)
+
+    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+        used = self.beams_used(scan)
+        if used is None:
+            return None
+        prep, beams, obs, rmax = used
+        return np.log1p(self.cast(poses, prep, beams, obs, rmax, self._pz_cubed_sums(obs, rmax)))
 
     def _beam_terms(self, obs: F64, rmax: float) -> tuple[F64, F64]:
         """Per beam: the short-reading term (used where expected > measured) and the constant

@@ -12,18 +12,13 @@ keep their formulas exactly.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from tagloc_cli.errors import ParamError
 from tagloc_cli.mcl.laser import (
     F64,
     BeamModel,
     LaserObservation,
     LikelihoodFieldProbModel,
-    laser_origins,
-    prepare_scan,
 )
 
 
@@ -117,20 +112,10 @@ class BeamTemperedModel(BeamModel):
 
     def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
         p = self.params
-        prep = prepare_scan(scan, p, self.rule)
-        rmax = prep.range_max_m
-        if not math.isfinite(rmax):
-            raise ParamError("the beam model casts rays to range_max, but the scan's range_max is "
-                             f"{scan.range_max_m!r} and laser_max_range is "
-                             f"{p.laser_max_range!r}; set laser_max_range > 0")
-        if rmax <= 0:
+        used = self.beams_used(scan)
+        if used is None:
             return None
-        beams = np.flatnonzero(np.isfinite(prep.ranges_m))
-        if beams.size == 0:
-            return None
-        poses = np.asarray(poses, dtype=np.float64)
-        obs = prep.ranges_m[beams]
-        limit = obs + p.beam_cutoff_sigmas * p.sigma_hit
+        prep, beams, obs, rmax = used
         short, const = self._beam_terms(obs, rmax)
         scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
 
@@ -144,8 +129,7 @@ class BeamTemperedModel(BeamModel):
             np.maximum(pz, np.finfo(np.float64).tiny, out=pz)
             return np.log(pz).sum(axis=1)
 
-        ll = self.caster.cast_reduce(laser_origins(poses, prep.offset_xy), poses[:, 2],
-                                     prep.bearings_rad[beams], rmax, log_sums, limit)
+        ll = self.cast(poses, prep, beams, obs, rmax, log_sums)
         kappa = tempering_factor(beams.size, p.tempered_effective_beams)
         self.last_kappa = adaptive_tempering(ll, kappa, p.tempered_min_ess)
         return ll * self.last_kappa
