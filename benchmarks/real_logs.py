@@ -171,33 +171,8 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- nav2 C core
 
 
-NAV2_WORKER = r'''
-import sys
-import numpy as np
-import amcl
-d = np.load(sys.argv[1], allow_pickle=True)
-p = {k: float(v) for k, v in zip(d["pnames"], d["pvalues"])}
-grid = amcl.create_occupancy_grid_from_list(d["grid"].astype(int).tolist(), float(d["res"]),
-                                            float(d["origin"][0]), float(d["origin"][1]))
-loc = amcl.AMCL(int(p["min_particles"]), int(p["max_particles"]), p["recovery_alpha_slow"],
-                p["recovery_alpha_fast"],
-                amcl.MotionParameters(p["alpha1"], p["alpha2"], p["alpha3"], p["alpha4"], p["alpha5"]),
-                amcl.LaserParameters(p["z_hit"], p["z_short"], p["z_max"], p["z_rand"], p["sigma_hit"],
-                                     p["lambda_short"], 0.0, int(p["max_beams"])), "differential")
-loc.set_map(grid)
-m = d["mount"]
-loc.set_laser_pose(amcl.Vector3D(float(m[0]), float(m[1]), float(m[2])))
-cov = amcl.Matrix3D()
-for i, v in enumerate(d["init_cov"]):
-    cov.set(i, i, float(v))
-t = d["init"]
-loc.set_initial_pose(amcl.Vector3D(float(t[0]), float(t[1]), float(t[2])), cov)
-for r, a, rmax, o in zip(d["ranges"], d["angles"], d["range_max"], d["odom"]):
-    scan = amcl.create_laser_scan_from_list([[float(x), float(b)] for x, b in zip(r, a)], float(rmax))
-    loc.update(scan, amcl.Vector3D(float(o[0]), float(o[1]), float(o[2])))
-    e = loc.get_pose_mean()
-    print(e.x, e.y, e.theta, flush=True)
-'''
+# The same worker as replay_accuracy.py's (one script drives the binding for both benchmarks).
+from replay_accuracy import NAV2_WORKER  # noqa: E402
 
 
 def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[list[float]]
