@@ -12,9 +12,17 @@ interleaved frame by frame, one warm-up frame each) and prints, per configuratio
 - median / 90th-percentile corner error (px) over the found tags' corners, official pixel
   convention, against the exact projected corners;
 - recall by distance band;
-- ms per frame (median of the per-frame times, one thread).
+- ms per frame (median of the per-frame times, one thread unless the configuration says).
+
+``--source sim`` uses the simulator's frames instead: those of the shipped sample logs
+(``tagloc_cli.sim.samples``: corridor, office, symmetric), rendered by ``sim.camera`` at
+``--frames`` stamps spread over each run, JPEG-encoded at the sample's quality and decoded;
+the truth is the drawn tags' exact corners (fully visible tags only). The decision-margin
+table (``--margins``) gives, for the default official-library configuration, the recall and the
+false detections left by each minimum decision margin.
 
     python benchmarks/detector_compare.py [--frames 60] [--seed 1] [--tag-size 0.16]
+    python benchmarks/detector_compare.py --source sim [--frames 150]
 """
 
 from __future__ import annotations
@@ -33,15 +41,21 @@ from tagrender import TagSpec, default_K, look_at_tag, project_official, render,
 
 W, H = 640, 480
 K = default_K(W, H, 500.0)
-BANDS = [(1.0, 2.0), (2.0, 4.0), (4.0, 6.01)]
+BANDS = [(0.0, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, 50.0)]
 CONFIGS: list[tuple[str, str, dict[str, object]]] = [
-    ("opencv apriltag-refine ppc8 ecr1 (tagloc default)", "opencv", {}),
+    ("apriltag lib (tagloc default: decimate 1)", "apriltag", {}),
+    ("apriltag lib, quad_decimate=1.5", "apriltag", {"quad_decimate": 1.5}),
+    ("apriltag lib, quad_decimate=2 (lib default)", "apriltag", {"quad_decimate": 2.0}),
+    ("apriltag lib, refine_edges off", "apriltag", {"refine_edges": False}),
+    ("apriltag lib, decode_sharpening=0", "apriltag", {"decode_sharpening": 0.0}),
+    ("apriltag lib, decode_sharpening=0.5", "apriltag", {"decode_sharpening": 0.5}),
+    ("apriltag lib, nthreads=2", "apriltag", {"nthreads": 2}),
+    ("opencv apriltag-refine ppc8 ecr1 (opencv default)", "opencv", {}),
     ("opencv apriltag-refine, OpenCV defaults", "opencv",
      {"perspective_remove_pixel_per_cell": 4, "error_correction_rate": 0.6}),
     ("opencv subpix refine", "opencv", {"corner_refinement": "subpix"}),
-    ("apriltag lib, quad_decimate=1 (tagloc default)", "apriltag", {}),
-    ("apriltag lib, quad_decimate=2", "apriltag", {"quad_decimate": 2.0}),
 ]
+MARGINS = (0.0, 5.0, 10.0, 20.0, 30.0, 50.0)
 
 
 def make_frames(n: int, rng: np.random.Generator, size_m: float):
@@ -77,16 +91,65 @@ def make_frames(n: int, rng: np.random.Generator, size_m: float):
     return frames
 
 
+def sim_frames(n_per_sample: int, seed: int):
+    """Frames of the shipped sample logs' cameras, truth from the renderer (see the docstring)."""
+    import cv2
+
+    from tagloc_cli.sim.camera import CameraRenderer
+    from tagloc_cli.sim.raycast import GridRaycaster
+    from tagloc_cli.sim.run import build_trajectory
+    from tagloc_cli.sim.samples import get_sample
+    from tagloc_cli.sim.worlds import get_world
+    from tagloc_cli.tags.pose import tag_object_points
+
+    frames = []
+    for name in ("corridor_low", "office", "symmetric_kidnap"):
+        cfg = get_sample(name).config()
+        world = get_world(cfg.world)
+        tagmap = world.tag_map()
+        renderer = CameraRenderer(cfg.camera, GridRaycaster(world.occupancy_map()), tagmap,
+                                  world.wall_height_m)
+        traj = build_trajectory(cfg, world)
+        dur = cfg.duration_s if cfg.duration_s is not None else traj.natural_duration_s
+        stamps = np.linspace(0, round(dur * 1e9) - 1, n_per_sample).astype(np.int64)
+        rng = np.random.default_rng(seed)
+        w, h = cfg.camera.width, cfg.camera.height
+        for pose in traj.truth(stamps):
+            img, drawn = renderer.render(pose, rng)
+            if cfg.camera.image_format == "jpeg":
+                _ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY,
+                                                     cfg.camera.jpeg_quality])
+                img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+            truth, depth = {}, {}
+            for d in drawn:
+                obj = tag_object_points(tagmap.size_of(d.tag_id))
+                rvec, _ = cv2.Rodrigues(d.T_cam_tag[:3, :3])
+                px, _ = cv2.projectPoints(obj, rvec, d.T_cam_tag[:3, 3], renderer.K, renderer.D)
+                px = px.reshape(4, 2) + 0.5  # renderer: OpenCV's pixel centres; truth: official
+                inside = px.min() > 1 and px[:, 0].max() < w - 1 and px[:, 1].max() < h - 1
+                if d.visible_fraction > 0.999 and inside:
+                    truth[d.tag_id] = px
+                    depth[d.tag_id] = float(np.linalg.norm(d.T_cam_tag[:3, 3]))
+                else:  # drawn but cut by a wall or the image edge: neither found nor false
+                    depth[d.tag_id] = float("nan")
+            frames.append((img, truth, depth))
+    return frames
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--tag-size", type=float, default=0.16)
+    ap.add_argument("--source", choices=("render", "sim"), default="render")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
-    frames = make_frames(args.frames, rng, args.tag_size)
+    if args.source == "sim":
+        frames = sim_frames(args.frames, args.seed)
+    else:
+        frames = make_frames(args.frames, rng, args.tag_size)
     n_truth = sum(len(t) for _, t, _ in frames)
-    band_truth = [sum(lo <= d < hi for _, _, ds in frames for d in ds.values())
+    band_truth = [sum(lo <= d < hi for _, t, ds in frames for i, d in ds.items() if i in t)
                   for lo, hi in BANDS]
 
     detectors = []
@@ -101,6 +164,7 @@ def main() -> None:
 
     stats = {name: {"found": 0, "false": 0, "errs": [], "ms": [], "band": [0] * len(BANDS)}
              for name, _ in detectors}
+    margins: dict[str, list[float]] = {"true": [], "false": []}
     for img, truth, dist in frames:
         for name, det in detectors:
             t0 = time.perf_counter()
@@ -108,8 +172,13 @@ def main() -> None:
             stats[name]["ms"].append(1e3 * (time.perf_counter() - t0))
             for d in dets:
                 gt = truth.get(d.id)
+                if gt is None and d.id in dist:
+                    continue  # a partly visible tag (simulator frames): not scored
                 e = None if gt is None else np.linalg.norm(d.corners_px - gt, axis=1)
-                if e is None or e.max() > 4.0:
+                ok = e is not None and e.max() <= 4.0
+                if name == detectors[0][0]:
+                    margins["true" if ok else "false"].append(d.decision_margin)
+                if not ok:
                     stats[name]["false"] += 1
                     continue
                 stats[name]["found"] += 1
@@ -118,9 +187,13 @@ def main() -> None:
                     if lo <= dist[d.id] < hi:
                         stats[name]["band"][b] += 1
 
-    edge_px = [K[0, 0] * args.tag_size / d for d in (1.0, 6.0)]
-    print(f"{len(frames)} frames {W}x{H}, {n_truth} tags of {args.tag_size} m at 1-6 m "
-          f"({edge_px[1]:.0f}-{edge_px[0]:.0f} px edge when frontal), seed {args.seed}")
+    if args.source == "sim":
+        print(f"{len(frames)} simulator frames of the sample logs ({args.frames} per sample), "
+              f"{n_truth} fully visible tags, seed {args.seed}")
+    else:
+        edge_px = [K[0, 0] * args.tag_size / d for d in (1.0, 6.0)]
+        print(f"{len(frames)} frames {W}x{H}, {n_truth} tags of {args.tag_size} m at 1-6 m "
+              f"({edge_px[1]:.0f}-{edge_px[0]:.0f} px edge when frontal), seed {args.seed}")
     bands = "  ".join(f"{lo:.0f}-{hi:.0f}m(n={n})" for (lo, hi), n in zip(BANDS, band_truth,
                                                                         strict=True))
     print(f"{'configuration':50s} {'recall':>6s} {'false':>5s} {'med px':>6s} {'p90 px':>6s} "
@@ -133,6 +206,14 @@ def main() -> None:
         print(f"{name:50s} {s['found'] / n_truth:6.3f} {s['false']:5d} "
               f"{np.median(errs):6.3f} {np.percentile(errs, 90):6.3f} "
               f"{np.median(s['ms']):8.1f}  {by_band}")
+
+    tm, fm = np.array(margins["true"]), np.array(margins["false"])
+    print(f"\nminimum decision margin, {detectors[0][0]}:")
+    for m in MARGINS:
+        print(f"  >= {m:4.0f}: recall {(tm >= m).sum() / n_truth:6.3f}, false {(fm >= m).sum()}")
+    if tm.size:
+        print(f"  true detections' margins: min {tm.min():.1f}, 1st percentile "
+              f"{np.percentile(tm, 1):.1f}; false: {np.sort(fm).round(1).tolist()}")
 
 
 if __name__ == "__main__":

@@ -68,7 +68,37 @@ def test_json_output_has_official_corners_and_pose(files, scene):
         q_true = geo.matrix_to_quat(T[:3, :3])
         assert abs(float(np.dot(d["pose"]["q"], q_true))) > np.cos(np.radians(2.5) / 2)
         assert np.asarray(d["cov"]).shape == (6, 6)
+        # The default detector is the official library: it reports both.
+        assert d["decision_margin"] > 20 and d["hamming"] == 0
+
+
+@pytest.mark.parametrize("spelling", ["--detector", "--tag-detector"])
+def test_opencv_backend_by_either_option_spelling(files, scene, spelling):
+    _, truth = scene
+    png, _ = files
+    code, out, err = _run([png, "--json", spelling, "opencv"])
+    assert code == 0, err
+    dets = {d["id"]: d for d in json.loads(out)[0]["detections"]}
+    assert sorted(dets) == [2, 7]
+    for tid, d in dets.items():
+        np.testing.assert_allclose(d["corners"], truth[tid], atol=0.6)
         assert d["decision_margin"] is None and d["hamming"] is None  # OpenCV gives neither
+
+
+def test_official_library_options_on_the_command_line(files):
+    png, _ = files
+    opts = ["--quad-decimate", "1.5", "--no-refine-edges", "--decode-sharpening", "0.5",
+            "--nthreads", "2"]
+    code, out, err = _run([png, "--json", *opts])
+    assert code == 0, err
+    margins = sorted(d["decision_margin"] for d in json.loads(out)[0]["detections"])
+    assert len(margins) == 2
+    cut = (margins[0] + margins[1]) / 2  # between the two tags' margins
+    code, out, err = _run([png, "--json", "--min-decision-margin", cut, *opts])
+    assert code == 0, err
+    kept = [d["decision_margin"] for d in json.loads(out)[0]["detections"]]
+    assert len(kept) == 1 and kept[0] > cut
+    assert "--tag-detector" not in CliRunner().invoke(app, ["detect", "--help"]).stdout
 
 
 def test_annotate_writes_images(files, tmp_path):
@@ -95,6 +125,10 @@ def test_annotate_writes_images(files, tmp_path):
         (lambda t, png, cam: [png, "--sigma-px", "0"], "--sigma-px"),
         (lambda t, png, cam: [png, "--family", "tag99"], "--family"),
         (lambda t, png, cam: [png, "--detector", "magic"], "--detector"),
+        (lambda t, png, cam: [png, "--detector", "opencv", "--quad-decimate", "2"],
+         "--quad-decimate: options of --detector apriltag"),
+        (lambda t, png, cam: [png, "--quad-decimate", "0.5"], "quad_decimate"),
+        (lambda t, png, cam: [png, "--nthreads", "0"], "nthreads"),
         (lambda t, png, cam: [t / "notalog.bag"], "notalog.bag"),
         (lambda t, png, cam: [t / "small.png", "--camera-info", cam], "calibration is for 640x480"),
     ],

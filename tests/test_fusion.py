@@ -60,11 +60,30 @@ def test_unknown_parameter_names_the_closest_one():
     ({"tag_lost_fixes": 2.5}, "tag_lost_fixes: expected int, got 2.5"),
     ({"tag_yaw_prior": "maybe"}, "tag_yaw_prior: expected bool, got 'maybe'"),
     ({"tag_level_sigma_rad": "x"}, "tag_level_sigma_rad: expected float, got 'x'"),
+    ({"tag_detector": "magic"}, "tag_detector: expected one of ['apriltag', 'opencv'], got 'magic'"),
+    ({"tag_quad_decimate": 0.5}, "tag_quad_decimate: expected a number >= 1, got 0.5"),
+    ({"tag_decode_sharpening": -1}, "tag_decode_sharpening: expected a number in [0, 10]"),
+    ({"tag_nthreads": 0}, "tag_nthreads: expected at least 1, got 0"),
+    ({"tag_min_decision_margin": -3}, "tag_min_decision_margin: expected a non-negative number"),
 ])
 def test_bad_parameter_values_are_named(data, needle):
     with pytest.raises(ParamError) as exc:
         FusionParams.from_mapping(data)
     assert needle in str(exc.value)
+
+
+def test_the_official_detector_is_the_default_and_its_options_come_from_params():
+    assert FusionParams().tag_detector == "apriltag"
+    assert FusionParams().detector_options() == {"quad_decimate": 1.0, "refine_edges": True,
+                                                 "decode_sharpening": 0.25, "nthreads": 1}
+    p = FusionParams.from_mapping({"tag_quad_decimate": "2", "tag_refine_edges": "false",
+                                   "tag_decode_sharpening": 0.5, "tag_nthreads": 2})
+    assert p.detector_options() == {"quad_decimate": 2.0, "refine_edges": False,
+                                    "decode_sharpening": 0.5, "nthreads": 2}
+    d = p.to_dict()  # what run.json records
+    assert (d["tag_detector"], d["tag_quad_decimate"], d["tag_refine_edges"]) == ("apriltag", 2.0, False)
+    # The OpenCV backend takes none of the official library's options.
+    assert FusionParams.from_mapping({"tag_detector": "opencv", "tag_nthreads": 2}).detector_options() == {}
 
 
 def test_parameters_from_strings_get_their_types():

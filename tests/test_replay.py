@@ -151,6 +151,19 @@ def test_gated_tag_updates_run(corridor, tmp_path, update):
     assert info["counts"].get("fixes_weighted", 0) > 0
 
 
+def test_detector_options_share_detect_names_and_old_spelling_is_a_hidden_alias(corridor, tmp_path):
+    help_text = runner.invoke(app, ["replay", "--help"], terminal_width=200).stdout
+    assert "--detector" in help_text and "--quad-decimate" in help_text
+    assert "--tag-detector" not in help_text and "--tag-quad-decimate" not in help_text
+    out = tmp_path / "cv"
+    _replay([str(corridor / "log"), "--map", str(corridor / "corridor.yaml"), "--out", str(out),
+             "--mode", "fused", "--tags", str(corridor / "corridor_tags.yaml"),
+             "--tag-detector", "opencv", "--quad-decimate", "1.5", "--no-refine-edges", "--nthreads", "2"])
+    fusion = json.loads((out / "run.json").read_text())["fusion"]
+    assert fusion["tag_detector"] == "opencv"
+    assert (fusion["tag_quad_decimate"], fusion["tag_refine_edges"], fusion["tag_nthreads"]) == (1.5, False, 2)
+
+
 def test_nav2_params_file_read_unchanged(corridor, tmp_path):
     p = tmp_path / "nav2.yaml"
     p.write_text("amcl:\n  ros__parameters:\n    use_sim_time: true\n    base_frame_id: base_link\n"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tagloc_cli.errors import ParamError
-from tagloc_cli.tags import detect as detect_mod
+from tagloc_cli.tags import apriltag_lib
 from tagloc_cli.tags.detect import as_gray, make_detector
 from tagloc_cli.tags.detection import Detection, quad_center
 from tagrender import TagSpec, default_K, look_at_tag, render
@@ -40,7 +40,7 @@ def test_corner_zero_follows_the_tag_when_it_is_rolled():
     # (-1, +1) corner, is now at another screen position; the detector must follow the tag.
     T = look_at_tag(1.2, roll_rad=np.pi / 2)
     img, truth = render(640, 480, K, [TagSpec(11, 0.2, T)])
-    det = _one(make_detector().detect(img), 11)
+    det = _one(make_detector(backend="opencv").detect(img), 11)
     np.testing.assert_allclose(det.corners_px, truth[11], atol=0.5)
     # (-1, +1) rotated by +90° about z (x right, y down) lands top-left on screen.
     assert det.corners_px[0, 0] < det.center_px[0] and det.corners_px[0, 1] < det.center_px[1]
@@ -50,22 +50,23 @@ def test_corner_zero_follows_the_tag_when_it_is_rolled():
 def test_other_refinements_are_shifted_to_the_official_pixel_convention(refinement):
     T = look_at_tag(1.0, yaw_rad=0.4, pitch_rad=-0.2)
     img, truth = render(640, 480, K, [TagSpec(3, 0.2, T)])
-    det = _one(make_detector(corner_refinement=refinement).detect(img), 3)
+    det = _one(make_detector(backend="opencv", corner_refinement=refinement).detect(img), 3)
     err = det.corners_px - truth[3]
     # Without the +0.5 shift these refinements read about 0.5 px low in x and y.
     assert abs(err.mean()) < 0.3
     assert np.abs(err).max() < 1.5
 
 
-def test_several_tags_sorted_by_id_and_nothing_in_an_empty_image():
+@pytest.mark.parametrize("backend", ["apriltag", "opencv"])
+def test_several_tags_sorted_by_id_and_nothing_in_an_empty_image(backend):
     specs = [TagSpec(9, 0.16, look_at_tag(1.6, offset_xy_m=(-0.35, 0.0))),
              TagSpec(2, 0.16, look_at_tag(2.0, yaw_rad=-0.5, offset_xy_m=(0.4, 0.1)))]
     img, truth = render(640, 480, K, specs)
-    dets = make_detector().detect(img)
+    dets = make_detector(backend=backend).detect(img)
     assert [d.id for d in dets] == [2, 9]
     for d in dets:
         np.testing.assert_allclose(d.corners_px, truth[d.id], atol=0.6)
-    assert make_detector().detect(np.full((120, 160), 128, np.uint8)) == []
+    assert make_detector(backend=backend).detect(np.full((120, 160), 128, np.uint8)) == []
 
 
 def test_bgr_input_is_converted_and_bad_arrays_refused():
@@ -84,18 +85,18 @@ def test_bad_options_give_one_line_param_errors():
     with pytest.raises(ParamError, match="backend"):
         make_detector(backend="magic")
     with pytest.raises(ParamError, match="corner_refinement"):
-        make_detector(corner_refinement="best")
+        make_detector(backend="opencv", corner_refinement="best")
     with pytest.raises(ParamError, match="no_such_field"):
-        make_detector(no_such_field=3)
+        make_detector(backend="opencv", no_such_field=3)
     # snake_case names reach OpenCV's DetectorParameters.
-    d = make_detector(min_marker_perimeter_rate=0.01)
+    d = make_detector(backend="opencv", min_marker_perimeter_rate=0.01)
     assert d.params.minMarkerPerimeterRate == pytest.approx(0.01)  # type: ignore[attr-defined]
 
 
 def test_missing_pupil_apriltags_is_a_clear_param_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "pupil_apriltags", None)  # import now raises ImportError
-    monkeypatch.setattr(detect_mod, "_APRILTAG_CACHE", {})
-    with pytest.raises(ParamError, match=r"pip install tagloc\[apriltag\]"):
+    monkeypatch.setattr(apriltag_lib, "_APRILTAG_CACHE", {})
+    with pytest.raises(ParamError, match=r"pupil-apriltags.*--detector opencv"):
         make_detector(backend="apriltag")
 
 
@@ -127,3 +128,40 @@ def test_both_backends_agree_on_ids_and_corner_order():
     assert make_detector(backend="apriltag")._detector is make_detector(backend="apriltag")._detector  # type: ignore[attr-defined]
     with pytest.raises(ParamError, match="tag36h10"):
         make_detector("tag36h10", backend="apriltag")
+
+
+def test_the_official_library_is_the_default_backend():
+    img, truth = render(640, 480, K, [TagSpec(5, 0.2, look_at_tag(1.5, yaw_rad=0.3))])
+    d = make_detector()
+    assert d.backend == "apriltag"
+    det = _one(d.detect(img), 5)
+    # The official library reports a decision margin and a Hamming distance; OpenCV neither.
+    assert det.hamming == 0 and det.decision_margin > 20
+    np.testing.assert_allclose(det.corners_px, truth[5], atol=0.5)
+    assert d.settings() == {"backend": "apriltag", "family": "tag36h11", "min_decision_margin": 0.0,
+                            "quad_decimate": 1.0, "quad_sigma": 0.0, "refine_edges": True,
+                            "decode_sharpening": 0.25, "nthreads": 1}
+
+
+def test_min_decision_margin_drops_weak_detections_after_detection():
+    img, _ = render(640, 480, K, [TagSpec(5, 0.2, look_at_tag(1.5, yaw_rad=0.3))])
+    margin = _one(make_detector().detect(img), 5).decision_margin
+    assert [d.id for d in make_detector(min_decision_margin=margin - 1).detect(img)] == [5]
+    assert make_detector(min_decision_margin=margin + 1).detect(img) == []
+    # OpenCV reports no margin (nan): a minimum keeps its detections.
+    assert [d.id for d in make_detector(backend="opencv", min_decision_margin=1e6).detect(img)] == [5]
+    with pytest.raises(ParamError, match="min_decision_margin"):
+        make_detector(min_decision_margin=-1)
+
+
+def test_official_options_reach_the_library_and_bad_values_are_named():
+    d = make_detector(quad_decimate=2.0, refine_edges=False, decode_sharpening=0.5, nthreads=2)
+    lib = d._detector.tag_detector_ptr.contents  # type: ignore[attr-defined]
+    assert lib.quad_decimate == pytest.approx(2.0) and lib.refine_edges == 0
+    assert lib.decode_sharpening == pytest.approx(0.5) and lib.nthreads == 2
+    for kwargs, needle in (({"quad_decimate": 0.5}, "quad_decimate"),
+                           ({"decode_sharpening": -1.0}, "decode_sharpening"),
+                           ({"nthreads": 0}, "nthreads"), ({"nthreads": 1.5}, "nthreads"),
+                           ({"corner_refinement": "none"}, "corner_refinement")):
+        with pytest.raises(ParamError, match=needle):
+            make_detector(**kwargs)

@@ -14,10 +14,21 @@ import typer
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.cli.common import out, user_errors
+from tagloc_cli.cli.detector_options import (
+    DecodeSharpeningOpt,
+    DetectorAliasOpt,
+    DetectorOpt,
+    MinMarginOpt,
+    NthreadsOpt,
+    QuadDecimateOpt,
+    RefineEdgesOpt,
+    build_detector,
+    detector_settings,
+)
 from tagloc_cli.errors import CameraError, OutputError, ParamError
 from tagloc_cli.io_utils import check_writable, write_bytes_atomic
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, load_camera_yaml
-from tagloc_cli.tags.detect import BACKENDS, FrameDetections, detect_inputs, make_detector
+from tagloc_cli.tags.detect import FrameDetections, detect_inputs
 from tagloc_cli.tags.families import FAMILIES
 
 HELP = (
@@ -146,9 +157,13 @@ def detect(
                      "poses.", show_default=False),
     ] = None,
     family: Annotated[str, typer.Option("--family", help="AprilTag family.")] = "tag36h11",
-    backend: Annotated[
-        str, typer.Option("--detector", help="Detector: opencv or apriltag (pupil-apriltags).")
-    ] = "opencv",
+    backend: DetectorOpt = "apriltag",
+    backend_alias: DetectorAliasOpt = None,
+    quad_decimate: QuadDecimateOpt = None,
+    refine_edges: RefineEdgesOpt = None,
+    decode_sharpening: DecodeSharpeningOpt = None,
+    nthreads: NthreadsOpt = None,
+    min_decision_margin: MinMarginOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
     annotate: Annotated[
         Path | None,
@@ -163,8 +178,9 @@ def detect(
     with user_errors():
         if family not in FAMILIES:
             raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
-        if backend not in BACKENDS:
-            raise ParamError(f"--detector {backend!r} unknown; expected one of {list(BACKENDS)}")
+        backend, det_options = detector_settings(backend, backend_alias, quad_decimate,
+                                                 refine_edges, decode_sharpening, nthreads,
+                                                 min_decision_margin)
         if tag_size_m is not None and not (tag_size_m > 0 and math.isfinite(tag_size_m)):
             raise ParamError(f"--tag-size {tag_size_m!r}: expected a positive number of metres")
         if not (sigma_px > 0 and math.isfinite(sigma_px)):
@@ -174,7 +190,7 @@ def detect(
             if annotate.exists() and not annotate.is_dir():
                 raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
             check_writable(annotate / "x.png")
-        detector = make_detector(family, backend)
+        detector = build_detector(family, backend, det_options)
         frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
                                image_topic=image_topic, sigma_px=sigma_px,
                                keep_images=annotate is not None)

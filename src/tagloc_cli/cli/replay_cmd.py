@@ -204,6 +204,20 @@ def _parse_cov(text: str) -> tuple[float, float, float]:
     return (vals[0], vals[1], vals[2])
 
 
+# Fusion parameters of the tag detector: the option names detect and tag-survey use (one name on
+# every command); the parameter's own spellings (--tag-detector, --tag_detector) stay as hidden
+# aliases, and params files and manifests keep the tag_* names.
+_DETECTOR_OPTIONS = {
+    "tag_detector": "--detector",
+    "tag_quad_decimate": "--quad-decimate",
+    "tag_refine_edges": "--refine-edges/--no-refine-edges",
+    "tag_decode_sharpening": "--decode-sharpening",
+    "tag_nthreads": "--nthreads",
+    "tag_min_decision_margin": "--min-decision-margin",
+}
+_ALIAS = "__alias"
+
+
 def _filter_options() -> list[inspect.Parameter]:
     """One option per tunable parameter, under its nav2 name (``--z-hit`` and ``--z_hit``)."""
     from tagloc_cli.params import tunable_parameters
@@ -214,10 +228,24 @@ def _filter_options() -> list[inspect.Parameter]:
         decls = [f"--{name.replace('_', '-')}"]
         if "_" in name:
             decls.append(f"--{name}")
+        if name in _DETECTOR_OPTIONS:
+            extra.append(P(name + _ALIAS, P.KEYWORD_ONLY, default=None, annotation=Annotated[
+                typ | None, typer.Option(*decls, hidden=True)]))
+            decls = [_DETECTOR_OPTIONS[name]]
+            help_text = f"{help_text}; params files: {name}"
         extra.append(P(name, P.KEYWORD_ONLY, default=None,
                        annotation=Annotated[typ | None, typer.Option(*decls, help=help_text,
                                                                      rich_help_panel="Filter")]))
     return extra
+
+
+def _merge_aliases(options: dict[str, Any]) -> None:
+    """Hidden alias spellings into their parameter (the alias when only it is given)."""
+    for key in [k for k in options if k.endswith(_ALIAS)]:
+        value = options.pop(key)
+        name = key[: -len(_ALIAS)]
+        if options.get(name) is None:
+            options[name] = value
 
 
 def register(app: typer.Typer) -> None:
@@ -227,6 +255,7 @@ def register(app: typer.Typer) -> None:
            if p.kind is not inspect.Parameter.VAR_KEYWORD]
 
     def command(**options: Any) -> None:
+        _merge_aliases(options)
         replay(**options)
 
     command.__signature__ = inspect.Signature(own + _filter_options())  # type: ignore[attr-defined]

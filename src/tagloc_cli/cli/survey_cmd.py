@@ -13,10 +13,20 @@ from rich.table import Table
 from rich.text import Text
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
+from tagloc_cli.cli.detector_options import (
+    DecodeSharpeningOpt,
+    DetectorAliasOpt,
+    DetectorOpt,
+    MinMarginOpt,
+    NthreadsOpt,
+    QuadDecimateOpt,
+    RefineEdgesOpt,
+    build_detector,
+    detector_settings,
+)
 from tagloc_cli.errors import OutputError, ParamError
 from tagloc_cli.tagmap import save_tagmap
 from tagloc_cli.tags.camera import load_camera_yaml
-from tagloc_cli.tags.detect import BACKENDS
 from tagloc_cli.tags.families import FAMILIES
 from tagloc_cli.tags.survey.api import parse_tag_sizes, survey_tags
 from tagloc_cli.tags.survey.poses import GROUND_TRUTH
@@ -99,9 +109,13 @@ def tag_survey(
         bool, typer.Option("--snap-to-map", help="Move each tag onto the nearest wall of --map.")
     ] = False,
     family: Annotated[str, typer.Option("--family", help="AprilTag family.")] = "tag36h11",
-    backend: Annotated[
-        str, typer.Option("--detector", help="Detector: opencv or apriltag (pupil-apriltags).")
-    ] = "opencv",
+    backend: DetectorOpt = "apriltag",
+    backend_alias: DetectorAliasOpt = None,
+    quad_decimate: QuadDecimateOpt = None,
+    refine_edges: RefineEdgesOpt = None,
+    decode_sharpening: DecodeSharpeningOpt = None,
+    nthreads: NthreadsOpt = None,
+    min_decision_margin: MinMarginOpt = None,
     tag_size_m: Annotated[
         float, typer.Option("--tag-size", help="Tag size in metres (black border edge).")
     ] = 0.2,
@@ -154,8 +168,9 @@ def tag_survey(
     with user_errors():
         if family not in FAMILIES:
             raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
-        if backend not in BACKENDS:
-            raise ParamError(f"--detector {backend!r} unknown; expected one of {list(BACKENDS)}")
+        backend, det_options = detector_settings(backend, backend_alias, quad_decimate,
+                                                 refine_edges, decode_sharpening, nthreads,
+                                                 min_decision_margin)
         if not (max_reprojection_px > 0):
             raise ParamError(f"--max-reprojection-px {max_reprojection_px!r}: expected > 0")
         if not (max_spread_deg > 0):
@@ -176,7 +191,7 @@ def tag_survey(
 
             result = survey_tags(
                 log, poses, map_path=map_path, snap_to_map=snap_to_map, family=family,
-                backend=backend, tag_size_m=tag_size_m, tag_sizes_m=sizes,
+                detector=build_detector(family, backend, det_options), tag_size_m=tag_size_m, tag_sizes_m=sizes,
                 image_topic=image_topic, camera=camera, base_frame=base_frame,
                 min_sightings=min_sightings, max_spread_m=max_spread_m,
                 max_spread_yaw_rad=math.radians(max_spread_deg), refine=refine,

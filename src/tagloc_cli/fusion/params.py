@@ -10,6 +10,7 @@ from tagloc_cli.errors import ParamError
 
 TAG_UPDATES = ("resample", "weight", "hybrid")
 TAG_FRAMES = ("latest", "window", "all")
+TAG_DETECTORS = ("apriltag", "opencv")
 
 
 @dataclass
@@ -40,7 +41,13 @@ class FusionParams:
     tag_lost_s: float = 1.0  # consistent rejected fixes for this long: lost (see package doc)
     tag_lost_fixes: int = 3  # ... and at least this many frames of them
     tag_confirm_s: float = 10.0  # one tag id overrules a filter confirmed longer ago than this
-    tag_detector: str = "opencv"  # opencv | apriltag (pupil-apriltags)
+    tag_detector: str = "apriltag"  # apriltag (the official library) | opencv
+    # The official library's options (tags.apriltag_lib: defaults measured there); opencv
+    # ignores them. tag_min_decision_margin above applies to either (opencv reports none).
+    tag_quad_decimate: float = 1.0  # 1: full resolution (2 loses the small, far tags)
+    tag_refine_edges: bool = True
+    tag_decode_sharpening: float = 0.25
+    tag_nthreads: int = 1
     tag_family: str = ""  # empty: the tag map's family
 
     @classmethod
@@ -78,6 +85,16 @@ class FusionParams:
             raise ParamError(f"tag_update: expected one of {list(TAG_UPDATES)}, got {self.tag_update!r}")
         if self.tag_frames not in TAG_FRAMES:
             raise ParamError(f"tag_frames: expected one of {list(TAG_FRAMES)}, got {self.tag_frames!r}")
+        if self.tag_detector not in TAG_DETECTORS:
+            raise ParamError(f"tag_detector: expected one of {list(TAG_DETECTORS)}, got "
+                             f"{self.tag_detector!r}")
+        if not (self.tag_quad_decimate >= 1.0 and math.isfinite(self.tag_quad_decimate)):
+            raise ParamError(f"tag_quad_decimate: expected a number >= 1, got {self.tag_quad_decimate}")
+        if not 0.0 <= self.tag_decode_sharpening <= 10.0:
+            raise ParamError(f"tag_decode_sharpening: expected a number in [0, 10], got "
+                             f"{self.tag_decode_sharpening}")
+        if self.tag_nthreads < 1:
+            raise ParamError(f"tag_nthreads: expected at least 1, got {self.tag_nthreads}")
         if not 0.0 < self.tag_resample_fraction <= 1.0:
             raise ParamError(f"tag_resample_fraction: expected a number in (0, 1], got "
                              f"{self.tag_resample_fraction}")
@@ -87,7 +104,8 @@ class FusionParams:
             if not (v > 0 and math.isfinite(v)):
                 raise ParamError(f"{name}: expected a positive number, got {v}")
         for name in ("tag_min_sigma_xy_m", "tag_min_sigma_yaw_rad", "tag_lost_s", "tag_lost_ratio",
-                     "tag_level_sigma_rad", "tag_ambiguity_chi2", "tag_confirm_s"):
+                     "tag_level_sigma_rad", "tag_ambiguity_chi2", "tag_confirm_s",
+                     "tag_min_decision_margin"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ParamError(f"{name}: expected a non-negative number, got {v}")
@@ -103,6 +121,13 @@ class FusionParams:
         if not self.tag_family and tag_family:
             d["tag_family"] = tag_family
         return d
+
+    def detector_options(self) -> dict[str, Any]:
+        """The detector backend's own options (``tags.detect.make_detector``)."""
+        if self.tag_detector != "apriltag":
+            return {}
+        return {"quad_decimate": self.tag_quad_decimate, "refine_edges": self.tag_refine_edges,
+                "decode_sharpening": self.tag_decode_sharpening, "nthreads": self.tag_nthreads}
 
 
 def _as_bool(value: Any) -> bool:

@@ -75,7 +75,8 @@ class ImageSource:
         self.counters = counters
         self.topic = image_topic
         self.family = params.tag_family or tagmap.family
-        self.detector = make_detector(self.family, params.tag_detector)
+        # The margin is applied below (counted), not by the detector.
+        self.detector = make_detector(self.family, params.tag_detector, **params.detector_options())
         self.known_ids = frozenset(tagmap.tags)
         self.n_frames = 0
         self.unknown_ids: dict[int, int] = {}

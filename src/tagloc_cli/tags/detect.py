@@ -1,4 +1,5 @@
-"""AprilTag detection with OpenCV's ArUco module or the official library (pupil-apriltags).
+"""AprilTag detection with the official library (pupil-apriltags, ``tags.apriltag_lib``, the
+default) or OpenCV's ArUco module.
 
 Every detector returns :class:`Detection` objects in the OFFICIAL AprilTag conventions, whatever
 the backend:
@@ -19,7 +20,6 @@ tag size are known, estimates each tag's pose (``tags.pose``).
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -40,7 +40,7 @@ from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_t
 
 F64 = NDArray[np.float64]
 
-BACKENDS = ("opencv", "apriltag")
+BACKENDS = ("apriltag", "opencv")  # the first is the default
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".pnm", ".bmp", ".tif", ".tiff")
 
 # OpenCV corner i -> official corner: official[k] = opencv[_OPENCV_TO_OFFICIAL[k]].
@@ -52,10 +52,6 @@ _REFINEMENTS = {
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "none": cv2.aruco.CORNER_REFINE_NONE,
 }
-
-# Families the official library (as packaged by pupil-apriltags) knows.
-_APRILTAG_LIB_FAMILIES = ("tag36h11", "tag25h9", "tag16h5")
-
 
 def is_convex_ccw(corners_px: F64) -> bool:
     """True when the quad p0..p3 is convex and counter-clockwise on screen (y down)."""
@@ -81,17 +77,34 @@ def as_gray(image: NDArray[Any], source: str = "image") -> NDArray[np.uint8]:
 
 
 class TagDetector:
-    """Base of the detector backends: ``detect(gray_uint8) -> list[Detection]``."""
+    """Base of the detector backends: ``detect(gray_uint8) -> list[Detection]``.
+
+    ``min_decision_margin``: detections whose decision margin is below are dropped after
+    detection (the official library's confidence; OpenCV reports none, nan, and keeps all).
+    """
 
     backend: str = ""
 
-    def __init__(self, family: str) -> None:
+    def __init__(self, family: str, min_decision_margin: float = 0.0) -> None:
         if family not in FAMILIES:
             raise ParamError(f"unknown tag family {family!r}; known: {sorted(FAMILIES)}")
+        if not (min_decision_margin >= 0 and math.isfinite(min_decision_margin)):
+            raise ParamError(f"min_decision_margin {min_decision_margin!r}: expected a "
+                             "non-negative number")
         self.family = family
+        self.min_decision_margin = float(min_decision_margin)
 
     def detect(self, gray: NDArray[np.uint8]) -> list[Detection]:
         raise NotImplementedError
+
+    def keep_confident(self, dets: list[Detection]) -> list[Detection]:
+        m = self.min_decision_margin
+        return [d for d in dets if not d.decision_margin < m]  # nan: no margin, kept
+
+    def settings(self) -> dict[str, Any]:
+        """The backend and its options, as a run records them."""
+        return {"backend": self.backend, "family": self.family,
+                "min_decision_margin": self.min_decision_margin}
 
 
 def _camel(name: str) -> str:
@@ -118,9 +131,10 @@ class OpenCVTagDetector(TagDetector):
         corner_refinement: str = "apriltag",
         perspective_remove_pixel_per_cell: int = 8,
         error_correction_rate: float = 1.0,
+        min_decision_margin: float = 0.0,
         **params: Any,
     ) -> None:
-        super().__init__(family)
+        super().__init__(family, min_decision_margin)
         if corner_refinement not in _REFINEMENTS:
             raise ParamError(f"corner_refinement {corner_refinement!r} unknown; expected one of "
                              f"{sorted(_REFINEMENTS)}")
@@ -141,6 +155,9 @@ class OpenCVTagDetector(TagDetector):
             except (TypeError, ValueError):
                 raise ParamError(f"OpenCV detector option {key!r}: bad value {value!r}") from None
         self.params = p
+        self.options = {"corner_refinement": corner_refinement,
+                        "perspective_remove_pixel_per_cell": int(perspective_remove_pixel_per_cell),
+                        "error_correction_rate": float(error_correction_rate), **params}
         self._detector = cv2.aruco.ArucoDetector(dictionary(family), p)
         # CORNER_REFINE_APRILTAG already reports official pixel coordinates (centre at i+0.5);
         # the other refinements use OpenCV's (centre at i) and read 0.5 px low in x and y.
@@ -167,105 +184,19 @@ class OpenCVTagDetector(TagDetector):
         out.sort(key=lambda d: d.id)
         return out
 
-
-# One official-library detector per (family, options), alive for the whole process:
-# pupil-apriltags can segfault when a Detector is destroyed (APRILTAG-FACTS).
-_APRILTAG_CACHE: dict[tuple[Any, ...], Any] = {}
+    def settings(self) -> dict[str, Any]:
+        return {**super().settings(), **self.options}
 
 
-def _neutralise_apriltag_detectors() -> None:
-    # At interpreter exit the cached detectors would be garbage-collected and their __del__
-    # would call apriltag_detector_destroy, the call that crashes. The process is ending, so
-    # leak them instead: a None pointer makes pupil-apriltags' __del__ do nothing.
-    for det in _APRILTAG_CACHE.values():
-        with contextlib.suppress(Exception):
-            det.tag_detector_ptr = None
-
-
-atexit.register(_neutralise_apriltag_detectors)
-
-
-def _apriltag_lib_detector(family: str, options: dict[str, Any]) -> Any:
-    key = (family, *sorted(options.items()))
-    if key in _APRILTAG_CACHE:
-        return _APRILTAG_CACHE[key]
-    try:
-        import pupil_apriltags
-    except ImportError:
-        raise ParamError("detector 'apriltag' needs the optional package pupil-apriltags: "
-                         "pip install tagloc[apriltag]") from None
-    det = pupil_apriltags.Detector(
-        families=family,
-        nthreads=int(options["nthreads"]),
-        quad_decimate=float(options["quad_decimate"]),
-        quad_sigma=float(options["quad_sigma"]),
-        refine_edges=int(bool(options["refine_edges"])),
-        decode_sharpening=float(options["decode_sharpening"]),
-    )
-    # pupil-apriltags 1.0.4 stores decode_sharpening through int(), turning the library's
-    # default 0.25 into 0; write the double field directly so the value given is the one used.
-    det.tag_detector_ptr.contents.decode_sharpening = float(options["decode_sharpening"])
-    _APRILTAG_CACHE[key] = det
-    return det
-
-
-class AprilTagLibDetector(TagDetector):
-    """The official AprilTag 3 library through pupil-apriltags (optional dependency).
-
-    ``quad_decimate`` defaults to 1 (full resolution), not the library's 2: on real photos it
-    raised recall from 0.85 to 0.99 for 29 instead of 8 ms per 640x480 image (APRILTAG-FACTS).
-    """
-
-    backend = "apriltag"
-
-    def __init__(
-        self,
-        family: str = "tag36h11",
-        quad_decimate: float = 1.0,
-        quad_sigma: float = 0.0,
-        refine_edges: bool = True,
-        decode_sharpening: float = 0.25,
-        nthreads: int = 1,
-    ) -> None:
-        super().__init__(family)
-        if family not in _APRILTAG_LIB_FAMILIES:
-            raise ParamError(f"detector 'apriltag' has no family {family!r}; it knows "
-                             f"{list(_APRILTAG_LIB_FAMILIES)} (use --detector opencv)")
-        if not (quad_decimate >= 1.0):
-            raise ParamError(f"quad_decimate {quad_decimate!r}: expected a number >= 1")
-        if int(nthreads) < 1:
-            raise ParamError(f"nthreads {nthreads!r}: expected an integer >= 1")
-        self.options = {
-            "quad_decimate": float(quad_decimate),
-            "quad_sigma": float(quad_sigma),
-            "refine_edges": bool(refine_edges),
-            "decode_sharpening": float(decode_sharpening),
-            "nthreads": int(nthreads),
-        }
-        self._detector = _apriltag_lib_detector(family, self.options)
-
-    def detect(self, gray: NDArray[np.uint8]) -> list[Detection]:
-        img = as_gray(gray)
-        out = [
-            Detection(
-                int(r.tag_id),
-                np.asarray(r.corners, dtype=np.float64).reshape(4, 2),
-                np.asarray(r.center, dtype=np.float64).reshape(2),
-                float(r.decision_margin),
-                int(r.hamming),
-                self.family,
-            )
-            for r in self._detector.detect(img)
-        ]
-        out.sort(key=lambda d: d.id)
-        return out
-
-
-def make_detector(family: str = "tag36h11", backend: str = "opencv", **options: Any) -> TagDetector:
-    """A detector for ``family`` with the ``"opencv"`` or ``"apriltag"`` backend."""
+def make_detector(family: str = "tag36h11", backend: str = "apriltag", **options: Any) -> TagDetector:
+    """A detector for ``family`` with the ``"apriltag"`` (official library, the default) or
+    ``"opencv"`` backend; ``options`` are the backend's (``tags.apriltag_lib``, or
+    :class:`OpenCVTagDetector`)."""
     if backend == "opencv":
         return OpenCVTagDetector(family, **options)
     if backend == "apriltag":
+        from tagloc_cli.tags.apriltag_lib import AprilTagLibDetector
+
         try:
             return AprilTagLibDetector(family, **options)
         except TypeError as exc:

@@ -61,7 +61,7 @@ def survey_tags(
     map_path: Path | str | None = None,
     snap_to_map: bool = False,
     family: str = "tag36h11",
-    backend: str = "opencv",
+    backend: str = "apriltag",
     detector: TagDetector | None = None,
     tag_size_m: float = 0.2,
     tag_sizes_m: Mapping[int, float] | None = None,
