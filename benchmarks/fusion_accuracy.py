@@ -114,7 +114,7 @@ def sightings_ns(log: Path, tags: Path, max_distance_m: float = 6.0) -> np.ndarr
     from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
     tm = load_tagmap(tags)
-    det = make_detector(tm.family, "opencv")
+    det = make_detector(tm.family)  # the default backend, the one the fused replays use
     out = []
     with open_log(log) as reader:
         cam = None

@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--truth", type=Path, required=True, help="true tag map YAML")
     ap.add_argument("--poses", default=GROUND_TRUTH, help="ground-truth or a replay RUN_DIR")
     ap.add_argument("--map", type=Path, default=None, help="occupancy map YAML (adds snapped variants)")
-    ap.add_argument("--detector", default="opencv")
+    ap.add_argument("--detector", default="apriltag", choices=("apriltag", "opencv"))
     args = ap.parse_args()
 
     truth = load_tagmap(args.truth)

@@ -304,6 +304,36 @@ def test_cli_writes_tag_map_and_table(survey_log: Path, tmp_path: Path) -> None:
     assert "min-sightings 50" in r3.stderr
 
 
+@pytest.mark.parametrize(("args", "backend", "options"), [
+    ((), "apriltag", {}),
+    (("--tag-detector", "opencv"), "opencv", {}),
+    (("--detector", "apriltag", "--quad-decimate", "1.5", "--nthreads", "2",
+      "--min-decision-margin", "5"), "apriltag",
+     {"quad_decimate": 1.5, "nthreads": 2, "min_decision_margin": 5.0}),
+])
+def test_cli_detector_options(survey_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                              args: tuple[str, ...], backend: str, options: dict) -> None:
+    from tagloc_cli.tags import detect
+
+    made: list[tuple[str, dict]] = []
+    real = detect.make_detector
+
+    def spy(family: str, backend: str, **opts: object) -> detect.TagDetector:
+        made.append((backend, opts))
+        return real(family, backend, **opts)
+
+    monkeypatch.setattr(detect, "make_detector", spy)
+    out = tmp_path / "tags.yaml"
+    r = _cli(str(survey_log), "--out", str(out), "--min-sightings", "3", *args)
+    assert r.exit_code == 0, r.output
+    assert made == [(backend, options)]
+    assert load_tagmap(out).ids() == sorted(TRUE_TAGS)
+    r = _cli(str(survey_log), "--out", str(tmp_path / "t2.yaml"), "--detector", "opencv",
+             "--refine-edges")
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "--refine-edges: options of --detector apriltag" in r.stderr
+
+
 @pytest.mark.parametrize(
     ("what", "pattern"),
     [
