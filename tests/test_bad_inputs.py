@@ -276,9 +276,6 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("experiment-out-parent-is-file", ["experiment", "--out", "{T}/file/exp"],
      "is a file, not a folder", "file"),
     # detect
-    ("detect-missing-image", ["detect", "{D}/nope.png"], "nope.png", None),
-    ("detect-corrupt-png", ["detect", "{D}/corrupt.png"], "corrupt.png", None),
-    ("detect-fake-jpg", ["detect", "{D}/fake.jpg"], "fake.jpg", None),
     ("detect-family", ["detect", L, "--family", "tag99"], "--family", None),
     ("detect-detector", ["detect", L, "--detector", "eyes"], "--detector", None),
     ("detect-tag-size", ["detect", L, "--tag-size", "-1"], "--tag-size", None),
@@ -290,7 +287,6 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("detect-camera-info-not-yaml", ["detect", L, "--camera-info", "{D}/camera_not_yaml.yaml"],
      "camera_not_yaml.yaml", None),
     ("detect-annotate-is-file", ["detect", L, "--annotate", "{T}/file"], "--annotate", "file"),
-    ("detect-unknown-image-topic", ["detect", L, "--image-topic", "/nope"], "/nope", None),
     # tag-survey
     ("survey-missing-log", ["tag-survey", "{D}/nope.bag", "--out", "{T}/tags.yaml"], "nope.bag",
      None),
@@ -580,8 +576,7 @@ def _drop_file_override() -> None:
 @pytest.mark.parametrize(("args", "name"), [
     (["replay", "{D}/log.bag", "--map", "{D}/map_corrupt_image.yaml", "--out", "{T}/run"],
      "corrupt.pgm"),
-    (["detect", "{D}/corrupt.png"], "corrupt.png"),
-], ids=["map-image", "detect-image"])
+], ids=["map-image"])
 def test_opencv_says_nothing_of_its_own(D: Path, tmp_path: Path, args: list[str],
                                         name: str) -> None:
     """Item 6: no "[ERROR:0@...] imread_" line before tagloc's own."""
@@ -589,6 +584,20 @@ def test_opencv_says_nothing_of_its_own(D: Path, tmp_path: Path, args: list[str]
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert res.returncode == 2 and len(lines) == 1, res.stderr
     assert lines[0].startswith("tagloc: error: ") and name in lines[0]
+
+
+@pytest.mark.parametrize(("args", "name"), [
+    (["{D}/nope.png"], "nope.png"), (["{D}/corrupt.png"], "corrupt.png"),
+    (["{D}/fake.jpg"], "fake.jpg"), (["{D}/log.bag", "--image-topic", "/nope"], "/nope"),
+])
+def test_detect_input_that_fails_is_one_warning_and_exit_1(D: Path, args: list[str],
+                                                           name: str) -> None:
+    """Issue 15: an input detect cannot read is reported (OpenCV says nothing of its own) and
+    the command exits 1 after the other inputs (here none)."""
+    res = _tagloc(["detect", *(a.replace("{D}", str(D)) for a in args)])
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("tagloc: warning: ") and name in lines[0]
 
 
 def test_usage_errors_are_one_line_in_a_real_shell(D: Path) -> None:

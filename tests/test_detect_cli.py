@@ -87,16 +87,13 @@ def test_annotate_writes_images(files, tmp_path):
 @pytest.mark.parametrize(
     ("make_args", "pattern"),
     [
-        (lambda t, png, cam: [t / "missing.png"], "does not exist"),
-        (lambda t, png, cam: [t / "junk.png"], "cannot be decoded"),
         (lambda t, png, cam: [png, "--camera-info", t / "bad.yaml"], "camera_matrix"),
         (lambda t, png, cam: [png, "--camera-info", t / "nope.yaml"], "does not exist"),
+        (lambda t, png, cam: [png, "--camera-info", t], "is a folder"),
         (lambda t, png, cam: [png, "--tag-size", "-0.1"], "--tag-size"),
         (lambda t, png, cam: [png, "--sigma-px", "0"], "--sigma-px"),
         (lambda t, png, cam: [png, "--family", "tag99"], "--family"),
         (lambda t, png, cam: [png, "--detector", "magic"], "--detector"),
-        (lambda t, png, cam: [t / "notalog.bag"], "notalog.bag"),
-        (lambda t, png, cam: [t / "small.png", "--camera-info", cam], "calibration is for 640x480"),
     ],
 )
 def test_bad_input_is_one_stderr_line_and_exit_2(tmp_path, files, make_args, pattern):
@@ -110,6 +107,46 @@ def test_bad_input_is_one_stderr_line_and_exit_2(tmp_path, files, make_args, pat
     assert pattern in err
     assert err.count("\n") == 1 and err.startswith("tagloc: error:")
     assert "Traceback" not in err and out == ""
+
+
+@pytest.mark.parametrize("as_json", [True, False])
+def test_unreadable_inputs_are_reported_and_the_others_processed(tmp_path, files, as_json):
+    png, cam = files
+    (tmp_path / "junk.png").write_bytes(b"not an image at all")
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((60, 80), 128, np.uint8))
+    (tmp_path / "notalog.bag").write_bytes(b"definitely not a bag")
+    bad = [tmp_path / "missing.png", tmp_path / "junk.png", tmp_path / "small.png",
+           tmp_path / "notalog.bag"]
+    args = [bad[0], png, bad[1], bad[2], bad[3], png, "--camera-info", cam, "--tag-size", "0.16"]
+    code, out, err = _run([*args, "--json"] if as_json else args)
+    assert code == 1
+    lines = err.splitlines()
+    assert len(lines) == 4 and all(ln.startswith("tagloc: warning:") for ln in lines)
+    for path, why in zip(bad, ["does not exist", "cannot be decoded", "calibration is for 640x480",
+                               "notalog.bag"], strict=True):
+        assert any(str(path) in ln and why in ln for ln in lines), (path, lines)
+    if not as_json:
+        assert out.count(f"{png}: 2 tag(s)") == 2 and out.count("pose t [") == 4
+        return
+    data = json.loads(out)
+    assert [r["image"] for r in data] == [str(bad[0]), str(png), str(bad[1]), str(bad[2]),
+                                          str(bad[3]), str(png)]
+    for i in (0, 2, 3, 4):
+        assert set(data[i]) <= {"image", "log", "error"} and data[i]["error"]
+    assert data[4]["log"] == str(bad[3])
+    for i in (1, 5):
+        assert "error" not in data[i] and sorted(d["id"] for d in data[i]["detections"]) == [2, 7]
+        assert all("pose" in d for d in data[i]["detections"])
+
+
+def test_tag_size_without_calibration_warns_once_no_pose(files):
+    png, _ = files
+    code, out, err = _run([png, png, "--tag-size", "0.16", "--json"])
+    assert code == 0
+    assert err.count("\n") == 1 and "--tag-size" in err and "no pose can be computed" in err
+    assert all("pose" not in d for r in json.loads(out) for d in r["detections"])
+    code, _, err = _run([png, "--json"])  # no size asked: nothing to warn about
+    assert code == 0 and err == ""
 
 
 def _write_log(path, scene_img):
@@ -145,4 +182,5 @@ def test_log_input_uses_its_camera_info(tmp_path, scene):
     assert [r["stamp_ns"] for r in data] == [1_000_000_001, 1_100_000_001]
     assert all("pose" in d for r in data for d in r["detections"])
     code, _, err = _run([log, "--image-topic", "/nope"])
-    assert code == 2 and "/nope" in err
+    # a log without images on the topic asked is one input that failed: a warning, exit 1
+    assert code == 1 and "/nope" in err and err.startswith("tagloc: warning:")

@@ -6,19 +6,16 @@ import json
 import math
 import re
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import cv2
-import numpy as np
 import typer
 
-from tagloc_cli import geometry as geo
-from tagloc_cli.cli.common import out, user_errors
-from tagloc_cli.errors import CameraError, OutputError, ParamError
-from tagloc_cli.io_utils import check_writable, write_bytes_atomic
-from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, load_camera_yaml
-from tagloc_cli.tags.detect import BACKENDS, FrameDetections, detect_inputs, make_detector
-from tagloc_cli.tags.families import FAMILIES
+from tagloc_cli.cli.common import out, print_warning, user_errors
+
+if TYPE_CHECKING:  # numpy and OpenCV are imported when the command runs, not for --help
+    import numpy as np
+
+    from tagloc_cli.tags.detect import FrameDetections
 
 HELP = (
     "Detect AprilTags in image files (png/jpg/pgm) or in the images of logs.\n\n"
@@ -40,6 +37,14 @@ def _num(v: float, nd: int = 3) -> float | None:
 
 
 def frame_to_json(fr: FrameDetections) -> dict[str, Any]:
+    from tagloc_cli import geometry as geo
+
+    if fr.error is not None:
+        rec: dict[str, Any] = {"image": fr.source}
+        if fr.log_path is not None:
+            rec["log"] = fr.log_path
+        rec["error"] = fr.error
+        return rec
     dets = []
     for d, p in zip(fr.detections, fr.poses, strict=True):
         entry: dict[str, Any] = {
@@ -62,7 +67,7 @@ def frame_to_json(fr: FrameDetections) -> dict[str, Any]:
             # camera frame (tags.pose).
             entry["cov"] = [[float(f"{v:.6g}") for v in row] for row in p.cov_cam_tag]
         dets.append(entry)
-    rec: dict[str, Any] = {"image": fr.source}
+    rec = {"image": fr.source}
     if fr.log_path is not None:
         rec.update({"log": fr.log_path, "topic": fr.topic, "stamp_ns": fr.stamp_ns,
                     "frame_id": fr.frame_id})
@@ -73,6 +78,8 @@ def frame_to_json(fr: FrameDetections) -> dict[str, Any]:
 
 
 def frame_to_text(fr: FrameDetections) -> list[str]:
+    from tagloc_cli import geometry as geo
+
     lines = [f"{fr.source}: {len(fr.detections)} tag(s)"]
     for d, p in zip(fr.detections, fr.poses, strict=True):
         quality = (f"margin {d.decision_margin:.1f}" if math.isfinite(d.decision_margin) else
@@ -95,6 +102,11 @@ def frame_to_text(fr: FrameDetections) -> list[str]:
 
 
 def _annotated(fr: FrameDetections) -> np.ndarray:
+    import cv2
+    import numpy as np
+
+    from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX
+
     assert fr.gray is not None
     img = cv2.cvtColor(fr.gray, cv2.COLOR_GRAY2BGR)
     shift = 4
@@ -161,37 +173,72 @@ def detect(
     ] = 1.0,
 ) -> None:
     with user_errors():
-        if family not in FAMILIES:
-            raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
-        if backend not in BACKENDS:
-            raise ParamError(f"--detector {backend!r} unknown; expected one of {list(BACKENDS)}")
-        if tag_size_m is not None and not (tag_size_m > 0 and math.isfinite(tag_size_m)):
-            raise ParamError(f"--tag-size {tag_size_m!r}: expected a positive number of metres")
-        if not (sigma_px > 0 and math.isfinite(sigma_px)):
-            raise ParamError(f"--sigma-px {sigma_px!r}: expected a positive number of pixels")
-        camera = load_camera_yaml(camera_info) if camera_info is not None else None
-        if annotate is not None:
-            if annotate.exists() and not annotate.is_dir():
-                raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
-            check_writable(annotate / "x.png")
-        detector = make_detector(family, backend)
-        frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
-                               image_topic=image_topic, sigma_px=sigma_px,
-                               keep_images=annotate is not None)
-        records: list[dict[str, Any]] = []
-        used: set[str] = set()
-        for fr in frames:
-            if annotate is not None:
-                annotate.mkdir(parents=True, exist_ok=True)
-                ok, buf = cv2.imencode(".png", _annotated(fr))
-                if not ok:
-                    raise CameraError(f"{fr.source}: the annotated image cannot be encoded")
-                write_bytes_atomic(annotate / _annotation_name(fr, used), buf.tobytes())
+        failed = _detect(inputs, image_topic, camera_info, tag_size_m, family, backend,
+                         as_json, annotate, sigma_px)
+    if failed:
+        # Exit 1, not 2: the other inputs were processed and their results printed; 2 says
+        # the command was asked something wrong and produced nothing.
+        raise typer.Exit(code=1)
+
+
+def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | None,
+            tag_size_m: float | None, family: str, backend: str, as_json: bool,
+            annotate: Path | None, sigma_px: float) -> int:
+    """Run the detection and print it; the number of inputs that could not be read."""
+    import cv2
+
+    from tagloc_cli.errors import CameraError, OutputError, ParamError
+    from tagloc_cli.io_utils import check_writable, write_bytes_atomic
+    from tagloc_cli.tags.camera import load_camera_yaml
+    from tagloc_cli.tags.detect import BACKENDS, detect_inputs, make_detector
+    from tagloc_cli.tags.families import FAMILIES
+
+    if family not in FAMILIES:
+        raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
+    if backend not in BACKENDS:
+        raise ParamError(f"--detector {backend!r} unknown; expected one of {list(BACKENDS)}")
+    if tag_size_m is not None and not (tag_size_m > 0 and math.isfinite(tag_size_m)):
+        raise ParamError(f"--tag-size {tag_size_m!r}: expected a positive number of metres")
+    if not (sigma_px > 0 and math.isfinite(sigma_px)):
+        raise ParamError(f"--sigma-px {sigma_px!r}: expected a positive number of pixels")
+    camera = load_camera_yaml(camera_info) if camera_info is not None else None
+    if annotate is not None:
+        if annotate.exists() and not annotate.is_dir():
+            raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
+        check_writable(annotate / "x.png")
+    detector = make_detector(family, backend)
+    frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
+                           image_topic=image_topic, sigma_px=sigma_px,
+                           keep_images=annotate is not None, keep_going=True)
+    records: list[dict[str, Any]] = []
+    used: set[str] = set()
+    failed = 0
+    no_pose_said = False
+    for fr in frames:
+        if fr.error is not None:
+            failed += 1
+            print_warning(fr.error + ("; skipped" if len(inputs) > 1 else ""))
             if as_json:
                 records.append(frame_to_json(fr))
-            else:
-                for line in frame_to_text(fr):
-                    out.print(line, markup=False, highlight=False, soft_wrap=True)
+            continue
+        if tag_size_m is not None and fr.camera is None and not no_pose_said:
+            no_pose_said = True
+            where = ("no --camera-info" if fr.image_path is not None else
+                     f"no --camera-info and no CameraInfo in {fr.log_path} for {fr.topic}")
+            print_warning(f"--tag-size given but {where}: no pose can be computed "
+                          f"(first: {fr.source})")
+        if annotate is not None:
+            annotate.mkdir(parents=True, exist_ok=True)
+            ok, buf = cv2.imencode(".png", _annotated(fr))
+            if not ok:
+                raise CameraError(f"{fr.source}: the annotated image cannot be encoded")
+            write_bytes_atomic(annotate / _annotation_name(fr, used), buf.tobytes())
         if as_json:
-            # One frame per line: valid JSON that stays readable and greppable.
-            typer.echo("[" + ",\n ".join(json.dumps(r) for r in records) + "]")
+            records.append(frame_to_json(fr))
+        else:
+            for line in frame_to_text(fr):
+                out.print(line, markup=False, highlight=False, soft_wrap=True)
+    if as_json:
+        # One frame per line: valid JSON that stays readable and greppable.
+        typer.echo("[" + ",\n ".join(json.dumps(r) for r in records) + "]")
+    return failed

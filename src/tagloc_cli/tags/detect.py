@@ -292,6 +292,7 @@ class FrameDetections:
     frame_id: str | None = None
     camera: CameraModel | None = None
     gray: NDArray[np.uint8] | None = field(default=None, repr=False)
+    error: str | None = None  # set (no detections) when this input could not be read
 
 
 TagSize = float | Mapping[int, float] | None
@@ -373,6 +374,7 @@ def detect_inputs(
     sigma_px: float = 1.0,
     keep_images: bool = False,
     progress: Callable[[str], None] | None = None,
+    keep_going: bool = False,
 ) -> Iterator[FrameDetections]:
     """Detect tags in image files and logs, one :class:`FrameDetections` per image.
 
@@ -381,11 +383,16 @@ def detect_inputs(
     ``image_topic`` when given). Poses are estimated when intrinsics (``camera``, else the
     log's CameraInfo for that image topic) and the tag size are known. The paths and
     parameters are checked before the first frame is produced.
+
+    With ``keep_going``, an input that cannot be read (a missing or undecodable image, one
+    that does not fit the calibration, a log that cannot be opened) does not stop the others:
+    it gives one :class:`FrameDetections` with ``error`` set (after the frames it did give),
+    and the next input is processed. Only the parameters are then checked up front.
     """
     paths = [Path(p) for p in inputs]
     if not paths:
         raise ParamError("no input given; expected image files or logs")
-    for p in paths:
+    for p in [] if keep_going else paths:
         if not p.exists():
             if is_image_path(p):
                 raise CameraError(f"image {str(p)!r} does not exist")
@@ -403,7 +410,7 @@ def detect_inputs(
     if not (sigma_px > 0 and math.isfinite(sigma_px)):
         raise ParamError(f"sigma_px {sigma_px!r}: expected a positive number of pixels")
     return _detect_inputs(paths, detector, camera, tag_size_m, image_topic, sigma_px,
-                          keep_images, progress)
+                          keep_images, progress, keep_going)
 
 
 def _detect_inputs(
@@ -415,24 +422,48 @@ def _detect_inputs(
     sigma_px: float,
     keep_images: bool,
     progress: Callable[[str], None] | None,
+    keep_going: bool = False,
 ) -> Iterator[FrameDetections]:
     for path in paths:
-        if is_image_path(path) and path.is_file():
-            if progress:
-                progress(str(path))
-            gray = read_gray_image(path)
-            h, w = gray.shape
-            if camera is not None:
-                _check_camera_size(camera, w, h, f"image {str(path)!r}")
-            dets = detector.detect(gray)
-            yield FrameDetections(
-                source=str(path), detections=dets,
-                poses=_poses(dets, camera, tag_size_m, sigma_px), width=w, height=h,
-                image_path=str(path), camera=camera, gray=gray if keep_images else None,
-            )
-        else:
-            yield from _detect_log(path, detector, camera, tag_size_m, image_topic, sigma_px,
+        try:
+            yield from _detect_one(path, detector, camera, tag_size_m, image_topic, sigma_px,
                                    keep_images, progress)
+        except (CameraError, LogError, ParamError) as exc:
+            if not keep_going:
+                raise
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            image = is_image_path(path) and not path.is_dir()
+            yield FrameDetections(source=str(path), detections=[], poses=[], width=0, height=0,
+                                  image_path=str(path) if image else None,
+                                  log_path=None if image else str(path), error=msg)
+
+
+def _detect_one(
+    path: Path,
+    detector: TagDetector,
+    camera: CameraModel | None,
+    tag_size_m: TagSize,
+    image_topic: str | None,
+    sigma_px: float,
+    keep_images: bool,
+    progress: Callable[[str], None] | None,
+) -> Iterator[FrameDetections]:
+    if is_image_path(path) and not path.is_dir():
+        if progress:
+            progress(str(path))
+        gray = read_gray_image(path)
+        h, w = gray.shape
+        if camera is not None:
+            _check_camera_size(camera, w, h, f"image {str(path)!r}")
+        dets = detector.detect(gray)
+        yield FrameDetections(
+            source=str(path), detections=dets,
+            poses=_poses(dets, camera, tag_size_m, sigma_px), width=w, height=h,
+            image_path=str(path), camera=camera, gray=gray if keep_images else None,
+        )
+    else:
+        yield from _detect_log(path, detector, camera, tag_size_m, image_topic, sigma_px,
+                               keep_images, progress)
 
 
 def _detect_log(
