@@ -16,19 +16,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from tagloc_cli.cli.common import err, out, print_error, print_table, progress_lines, user_errors
 
 if TYPE_CHECKING:
+    from rich.progress import Progress
+
     from tagloc_cli.batch.run import BatchResult
 
 
@@ -61,6 +55,15 @@ def summary_table(summary: list[dict[str, Any]], title: str) -> Table:
 
 
 def progress_display(label: str) -> Progress:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     return Progress(
         TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("{task.fields[failed]} failed"), TextColumn("{task.fields[running]} running"),

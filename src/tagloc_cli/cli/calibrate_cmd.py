@@ -5,19 +5,19 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich import box
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from tagloc_cli.calibrate import OdometryCalibration, calibrate_odometry
 from tagloc_cli.cli.common import check_output_path, err, print_warning, user_errors
 from tagloc_cli.errors import OutputError, ParamError
 from tagloc_cli.io_utils import atomic_path
-from tagloc_cli.mcl.motion_fit import COMPONENTS
 from tagloc_cli.mcl.params import AmclParams
+
+if TYPE_CHECKING:  # the calibration (numpy, the log reader) is imported when the command runs
+    from tagloc_cli.calibrate import OdometryCalibration
 
 HELP = "\n\n".join([
     "Fit the motion model's noise (nav2's alpha1..alpha5) to a log with ground truth, and write "
@@ -68,6 +68,8 @@ def result_table(cal: OdometryCalibration) -> Table:
 
 
 def _error_lines(cal: OdometryCalibration) -> list[str]:
+    from tagloc_cli.mcl.motion_fit import COMPONENTS
+
     f = cal.fit
     parts = []
     for name, mean, rms in zip(COMPONENTS[cal.model], f.mean_error, f.rms_error, strict=True):
@@ -137,6 +139,8 @@ def calibrate(
     force: Annotated[bool, typer.Option("--force", help="Overwrite --out if it exists.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or summary on stderr.")] = False,
 ) -> None:
+    from tagloc_cli.calibrate import calibrate_odometry
+
     with user_errors():
         # Refused before the log is read.
         if ground_truth is not None and ground_truth_topic:
@@ -166,6 +170,8 @@ def calibrate(
                 raise ParamError(f"--inflate {inflate!r}: expected a number > 0 or 'auto'") from None
             if not (math.isfinite(factor) and factor > 0):
                 raise ParamError(f"--inflate {inflate!r}: expected a number > 0 or 'auto'")
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
         with Progress(TextColumn("reading odometry and ground truth"), BarColumn(),
                       TextColumn("{task.description}"), TimeElapsedColumn(),
                       console=err, transient=True, disable=quiet) as bar:

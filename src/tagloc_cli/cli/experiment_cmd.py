@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_table, progress_lines, user_errors
@@ -43,6 +42,8 @@ def experiment(
             res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
                                  progress=_case_line)
         else:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
             prog = Progress(TextColumn("[bold]experiment"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("cases"), TimeElapsedColumn(), console=err, transient=True)
             with prog:

@@ -17,17 +17,20 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
 
 if TYPE_CHECKING:
+    from rich.progress import Progress
+
     from tagloc_cli.replay import InitialPose, ReplayConfig, ReplayResult
 
 
 def _progress_display(quiet: bool) -> Progress | None:
     if quiet:
         return None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     return Progress(
         TextColumn("[bold]replay"),
         BarColumn(),

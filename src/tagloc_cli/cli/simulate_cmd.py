@@ -3,18 +3,40 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-import yaml
+from typer.core import TyperCommand
 
 from tagloc_cli.cli.common import check_output_path, err, user_errors
 from tagloc_cli.errors import ParamError, SimError
 from tagloc_cli.io_utils import check_input_file
-from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
-from tagloc_cli.sim.run import SimResult, infer_format, simulate, write_world_maps
-from tagloc_cli.sim.samples import SAMPLES, get_sample
-from tagloc_cli.sim.worlds import WORLDS, get_world
+
+if TYPE_CHECKING:  # the simulator (numpy, OpenCV, the log writer) is imported when it runs
+    from tagloc_cli.sim.config import SimConfig
+    from tagloc_cli.sim.run import SimResult
+
+_WORLDS, _SAMPLES = "\x00worlds\x00", "\x00samples\x00"  # placeholders in the help
+
+
+class _NamesInHelp(TyperCommand):
+    """simulate's help names the worlds and samples; they are read (sim.worlds imports numpy
+    and OpenCV) when this command's options are first needed, not for ``tagloc --help``."""
+
+    _names_filled = False
+
+    def get_params(self, ctx: Any) -> Any:
+        if not self._names_filled:
+            from tagloc_cli.sim.samples import SAMPLES
+            from tagloc_cli.sim.worlds import WORLDS
+
+            self._names_filled = True
+            for param in self.params:
+                text = getattr(param, "help", None)
+                if text:
+                    param.help = (text.replace(_WORLDS, ", ".join(sorted(WORLDS)))  # type: ignore[attr-defined]
+                                  .replace(_SAMPLES, ", ".join(SAMPLES)))
+        return super().get_params(ctx)
 
 
 def _positive(option: str, value: float | None, allow_zero: bool = False) -> None:
@@ -51,6 +73,8 @@ def _summary(res: SimResult) -> None:
 def _run(cfg: SimConfig, path: Path, force: bool) -> SimResult:
     from rich.progress import BarColumn, Progress, TextColumn
 
+    from tagloc_cli.sim.run import simulate
+
     with Progress(TextColumn("simulate"), BarColumn(), TextColumn("{task.completed:.0f}/"
                   "{task.total:.0f} s"), console=err, transient=True) as bar:
         task = bar.add_task("sim", total=1.0)
@@ -62,10 +86,10 @@ def _run(cfg: SimConfig, path: Path, force: bool) -> SimResult:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("simulate")
+    @app.command("simulate", cls=_NamesInHelp)
     def simulate_cmd(
         world: Annotated[str | None, typer.Argument(
-            help=f"World to simulate: {', '.join(sorted(WORLDS))}.", show_default=False)] = None,
+            help=f"World to simulate: {_WORLDS}.", show_default=False)] = None,
         out_path: Annotated[Path | None, typer.Option(
             "--out", "-o", help="Output log: .bag (ROS1), .mcap (standalone MCAP) or a folder "
             "(rosbag2). With --sample all: the folder for all sample files.")] = None,
@@ -105,13 +129,20 @@ def register(app: typer.Typer) -> None:
         write_maps: Annotated[Path | None, typer.Option(
             help="Also write the world's map (YAML + PGM) and tag map into this folder.")] = None,
         sample: Annotated[str | None, typer.Option(
-            help=f"Regenerate a shipped sample ({', '.join(SAMPLES)}, or all) with its exact "
+            help=f"Regenerate a shipped sample ({_SAMPLES}, or all) with its exact "
             "settings.")] = None,
         list_all: Annotated[bool, typer.Option(
             "--list", help="List the worlds and samples and exit.")] = False,
         force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
     ) -> None:
         """Simulate a robot run (laser, odometry, camera with AprilTags, ground truth) to a log."""
+        import yaml
+
+        from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
+        from tagloc_cli.sim.run import infer_format, write_world_maps
+        from tagloc_cli.sim.samples import SAMPLES, get_sample
+        from tagloc_cli.sim.worlds import WORLDS, get_world
+
         with user_errors():
             if list_all:
                 for name in sorted(WORLDS):

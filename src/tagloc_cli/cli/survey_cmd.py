@@ -4,23 +4,20 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich import box
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from rich.text import Text
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
 from tagloc_cli.errors import OutputError, ParamError
-from tagloc_cli.tagmap import save_tagmap
-from tagloc_cli.tags.camera import load_camera_yaml
-from tagloc_cli.tags.detect import BACKENDS
-from tagloc_cli.tags.families import FAMILIES
-from tagloc_cli.tags.survey.api import parse_tag_sizes, survey_tags
-from tagloc_cli.tags.survey.poses import GROUND_TRUTH
-from tagloc_cli.tags.survey.result import SurveyResult
+
+if TYPE_CHECKING:  # the survey (numpy, OpenCV, the log reader) is imported when the command runs
+    from tagloc_cli.tags.survey.result import SurveyResult
+
+GROUND_TRUTH = "ground-truth"  # tags.survey.poses.GROUND_TRUTH, without importing the survey
 
 HELP = "\n\n".join([
     "Survey the AprilTags of a log into a tag map (the file 'replay --tags' reads).",
@@ -151,6 +148,12 @@ def tag_survey(
     ] = 1.0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite --out if it exists.")] = False,
 ) -> None:
+    from tagloc_cli.tagmap import save_tagmap
+    from tagloc_cli.tags.camera import load_camera_yaml
+    from tagloc_cli.tags.detect import BACKENDS
+    from tagloc_cli.tags.families import FAMILIES
+    from tagloc_cli.tags.survey.api import parse_tag_sizes, survey_tags
+
     with user_errors():
         if family not in FAMILIES:
             raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
@@ -165,6 +168,8 @@ def tag_survey(
             raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
         check_output_path(out_path, force, "output tag map")
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
         from tagloc_cli.tags.survey.aggregate import AggregateOptions
 
         with Progress(TextColumn("surveying"), BarColumn(), MofNCompleteColumn(),

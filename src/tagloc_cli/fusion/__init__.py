@@ -77,17 +77,53 @@ The package, in the order of the data flow:
 - :mod:`.fusion`: :class:`TagFusion`, the one object the replay loop drives, composing them.
 """
 
-from tagloc_cli.fusion.fusion import TagFusion
-from tagloc_cli.fusion.gaussian import (
-    chi2_3_cdf,
-    chi2_3_quantile,
-    fix_log_likelihood,
-    fuse_yaw_prior,
-    mahalanobis2,
-    sample_around,
-)
-from tagloc_cli.fusion.params import TAG_FRAMES, TAG_UPDATES, FusionParams
-from tagloc_cli.tags.level import LevelTagProblem, TagObservation, level_tag_fixes
+# The names below are imported on first use (PEP 562), so that importing one light module
+# of the package (its parameters, for the CLI's options) does not import numpy and the rest.
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from tagloc_cli.fusion.fusion import TagFusion
+    from tagloc_cli.fusion.gaussian import (
+        chi2_3_cdf,
+        chi2_3_quantile,
+        fix_log_likelihood,
+        fuse_yaw_prior,
+        mahalanobis2,
+        sample_around,
+    )
+    from tagloc_cli.fusion.params import TAG_FRAMES, TAG_UPDATES, FusionParams
+    from tagloc_cli.tags.level import LevelTagProblem, TagObservation, level_tag_fixes
+
+_EXPORTS = {
+    "TagFusion": "tagloc_cli.fusion.fusion",
+    "chi2_3_cdf": "tagloc_cli.fusion.gaussian",
+    "chi2_3_quantile": "tagloc_cli.fusion.gaussian",
+    "fix_log_likelihood": "tagloc_cli.fusion.gaussian",
+    "fuse_yaw_prior": "tagloc_cli.fusion.gaussian",
+    "mahalanobis2": "tagloc_cli.fusion.gaussian",
+    "sample_around": "tagloc_cli.fusion.gaussian",
+    "TAG_FRAMES": "tagloc_cli.fusion.params",
+    "TAG_UPDATES": "tagloc_cli.fusion.params",
+    "FusionParams": "tagloc_cli.fusion.params",
+    "LevelTagProblem": "tagloc_cli.tags.level",
+    "TagObservation": "tagloc_cli.tags.level",
+    "level_tag_fixes": "tagloc_cli.tags.level",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 # the names importable from tagloc_cli.fusion before it became a package
 __all__ = ["TAG_FRAMES", "TAG_UPDATES", "FusionParams", "LevelTagProblem", "TagFusion", "TagObservation",
