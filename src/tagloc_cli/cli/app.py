@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import sys
 from collections.abc import Sequence
 from typing import Annotated, Any
 
 import typer
+import typer.main
 from typer._click import exceptions as click  # typer's own copy of click: its exceptions
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
 from tagloc_cli import __version__
+from tagloc_cli.cli.commands import COMMANDS, complete_options, register_module
 
 
 def _quiet_opencv() -> None:
@@ -53,9 +56,66 @@ def usage_error_line(exc: click.UsageError) -> str:
     return f"tagloc: error: {msg} (see '{path} --help')"
 
 
+# The commands are registered here, one module at a time when first needed, not on ``app``:
+# typer would build every command (every option of replay's parameter table) for any call.
+_commands = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+_registered: set[str] = set()
+_built: dict[tuple[str, bool], click.Command] = {}
+
+
+def _command(name: str, help_line_only: bool) -> click.Command | None:
+    """The command ``name``: the whole command, or for the root's help a command that has only
+    its help (its module imported, its options not built)."""
+    key = (name, help_line_only)
+    if key in _built:
+        return _built[key]
+    module = COMMANDS.get(name)
+    if module is None:
+        return None
+    if module not in _registered:
+        _registered.add(module)
+        register_module(_commands, module)
+    info = next(i for i in _commands.registered_commands if i.name == name)
+    if help_line_only:
+        assert info.callback is not None
+        text = info.help
+        cmd: click.Command = TyperCommand(
+            name=name, help=inspect.getdoc(info.callback) if text is None else inspect.cleandoc(text),
+            short_help=info.short_help, hidden=info.hidden, deprecated=info.deprecated,
+            rich_markup_mode=app.rich_markup_mode, rich_help_panel=info.rich_help_panel)
+    else:
+        complete_options(module, info.callback)
+        cmd = typer.main.get_command_from_info(
+            info, pretty_exceptions_short=app.pretty_exceptions_short,
+            rich_markup_mode=app.rich_markup_mode)
+    _built[key] = cmd
+    return cmd
+
+
 class _OneLineUsageErrors(TyperGroup):
     """Usage errors (a bad option value, a missing option) as one stderr line, exit 2,
-    instead of typer's boxed panel: the same shape as every other tagloc error."""
+    instead of typer's boxed panel: the same shape as every other tagloc error.
+
+    Its commands are built when used (:func:`_command`): its own help lists them from their
+    help lines alone, a command's call or help builds that command only."""
+
+    _help_lines_only = False
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: Any, cmd_name: str) -> click.Command | None:
+        cmd = _command(cmd_name, self._help_lines_only)
+        if cmd is None and not self.commands:  # a typo: "Did you mean ...?" reads the names
+            self.commands.update({n: c for n in COMMANDS if (c := _command(n, True))})
+        return cmd
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        self._help_lines_only = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._help_lines_only = False
 
     def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True,
@@ -105,16 +165,6 @@ def _root(
     ] = False,
 ) -> None:
     """tagloc: replay robot logs through AMCL, with or without AprilTag fusion."""
-
-
-def _register() -> None:
-    # Each command lives in its own module and registers itself on the app.
-    from tagloc_cli.cli import commands
-
-    commands.register_all(app)
-
-
-_register()
 
 
 def main() -> None:

@@ -14,7 +14,6 @@ from rich.table import Table
 from tagloc_cli.cli.common import check_output_path, err, print_warning, user_errors
 from tagloc_cli.errors import OutputError, ParamError
 from tagloc_cli.io_utils import atomic_path
-from tagloc_cli.mcl.params import AmclParams
 
 if TYPE_CHECKING:  # the calibration (numpy, the log reader) is imported when the command runs
     from tagloc_cli.calibrate import OdometryCalibration
@@ -50,6 +49,8 @@ def _fmt(v: float) -> str:
 
 
 def result_table(cal: OdometryCalibration) -> Table:
+    from tagloc_cli.mcl.params import AmclParams
+
     defaults = AmclParams()
     table = Table(title=f"Motion noise of {cal.odom_topic} ({cal.model}, gate {cal.update_min_d:g} m / "
                   f"{cal.update_min_a:g} rad)", box=box.SIMPLE_HEAD, title_justify="left",
@@ -140,6 +141,7 @@ def calibrate(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or summary on stderr.")] = False,
 ) -> None:
     from tagloc_cli.calibrate import calibrate_odometry
+    from tagloc_cli.mcl.params import AmclParams
 
     with user_errors():
         # Refused before the log is read.

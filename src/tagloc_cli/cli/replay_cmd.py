@@ -224,14 +224,18 @@ def _filter_options() -> list[inspect.Parameter]:
 
 
 def register(app: typer.Typer) -> None:
+    def command(**options: Any) -> None:
+        replay(**options)
+
+    command.__doc__ = replay.__doc__
+    app.command("replay")(command)
+
+
+def complete_options(command: Any) -> None:
+    """Called (cli/app.py) before the command's options are built, not for the root's help line:
+    the options generated from the parameter tables cost the import of the parameter modules."""
     # typer reads a command's options from its signature: replay's own, then the generated ones
     # in place of its **filter_options (a wrapper carries them, so replay's signature stays its own).
     own = [p for p in inspect.signature(replay, eval_str=True).parameters.values()
            if p.kind is not inspect.Parameter.VAR_KEYWORD]
-
-    def command(**options: Any) -> None:
-        replay(**options)
-
-    command.__signature__ = inspect.Signature(own + _filter_options())  # type: ignore[attr-defined]
-    command.__doc__ = replay.__doc__
-    app.command("replay")(command)
+    command.__signature__ = inspect.Signature(own + _filter_options())
