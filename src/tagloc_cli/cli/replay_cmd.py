@@ -17,17 +17,20 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tagloc_cli.cli.common import check_output_path, err, out, print_warning, user_errors
 
 if TYPE_CHECKING:
+    from rich.progress import Progress
+
     from tagloc_cli.replay import InitialPose, ReplayConfig, ReplayResult
 
 
 def _progress_display(quiet: bool) -> Progress | None:
     if quiet:
         return None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     return Progress(
         TextColumn("[bold]replay"),
         BarColumn(),
@@ -249,15 +252,19 @@ def _merge_aliases(options: dict[str, Any]) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    # typer reads a command's options from its signature: replay's own, then the generated ones
-    # in place of its **filter_options (a wrapper carries them, so replay's signature stays its own).
-    own = [p for p in inspect.signature(replay, eval_str=True).parameters.values()
-           if p.kind is not inspect.Parameter.VAR_KEYWORD]
-
     def command(**options: Any) -> None:
         _merge_aliases(options)
         replay(**options)
 
-    command.__signature__ = inspect.Signature(own + _filter_options())  # type: ignore[attr-defined]
     command.__doc__ = replay.__doc__
     app.command("replay")(command)
+
+
+def complete_options(command: Any) -> None:
+    """Called (cli/app.py) before the command's options are built, not for the root's help line:
+    the options generated from the parameter tables cost the import of the parameter modules."""
+    # typer reads a command's options from its signature: replay's own, then the generated ones
+    # in place of its **filter_options (a wrapper carries them, so replay's signature stays its own).
+    own = [p for p in inspect.signature(replay, eval_str=True).parameters.values()
+           if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    command.__signature__ = inspect.Signature(own + _filter_options())
