@@ -94,6 +94,11 @@ def register(app: typer.Typer) -> None:
         jpeg_quality: Annotated[int | None, typer.Option(help="JPEG quality 1-100 (80).")] = None,
         distortion: Annotated[str | None, typer.Option(
             help="plumb_bob k1,k2,p1,p2,k3 applied to the images (default none).")] = None,
+        detections: Annotated[str | None, typer.Option(
+            help="Also write recorded tag detections on /camera/detections: apriltag_msgs or "
+                 "isaac_ros (ROS2 logs), apriltag_ros (ROS1 logs).")] = None,
+        images: Annotated[bool, typer.Option(
+            help="Write the camera images (--no-images: detections only).")] = True,
         kidnap: Annotated[float | None, typer.Option(
             help="Kidnap the robot at this time, s (ground truth jumps, odometry does not).")
         ] = None,
@@ -161,7 +166,8 @@ def register(app: typer.Typer) -> None:
                     "laser.rate_hz": laser_rate, "laser.noise_std_m": laser_noise,
                     "laser.no_return": no_return, "odom.rate_hz": odom_rate,
                     "ground_truth.rate_hz": gt_rate, "camera.image_format": image_format,
-                    "camera.jpeg_quality": jpeg_quality,
+                    "camera.jpeg_quality": jpeg_quality, "camera.detections": detections,
+                    "camera.images": None if images else "false",
                 }
                 items = [f"{k}={v}" for k, v in direct.items() if v is not None]
                 if distortion is not None:

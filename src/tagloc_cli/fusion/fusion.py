@@ -20,7 +20,7 @@ from tagloc_cli.errors import ParamError
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.policy import LazyEstimate, UpdatePolicy
-from tagloc_cli.fusion.source import ImageSource, image_camera
+from tagloc_cli.fusion.source import DetectionSource, ImageSource, image_camera
 
 F64 = NDArray[np.float64]
 
@@ -30,10 +30,10 @@ class TagFusion:
 
     def __init__(self, params: FusionParams, tagmap: Any, camera: Any | None, tf: Any,
                  camera_frame: str | None, counters: Counters, image_topic: str,
-                 global_start: bool = False) -> None:
+                 global_start: bool = False, source: DetectionSource | None = None) -> None:
         self.p = params
         self.counters = counters
-        self.source = ImageSource(params, tagmap, camera, counters, image_topic)
+        self.source = source or ImageSource(params, tagmap, camera, counters, image_topic)
         self.fixes = FrameFixes(params, tagmap, camera, tf, camera_frame, counters, self.source)
         self.policy = UpdatePolicy(params, counters, global_start)
 
@@ -48,10 +48,18 @@ class TagFusion:
             raise ParamError("--mode fused needs --tags TAGMAP.yaml")
         tagmap = load_tagmap(config.tags_path)
         log = str(config.log_path)
-        camera = image_camera(config, reader, tf, log)
         initial = getattr(config, "initial", None)
+        global_start = getattr(initial, "kind", "") == "global"
+        if choose_tag_source(params.tag_source, reader, log, counters) == "detections":
+            from tagloc_cli.fusion.source_detections import RecordedSource, detections_camera
+
+            camera = detections_camera(config, reader, tf, log)
+            source = RecordedSource(params, tagmap, camera, counters, reader.roles["detections"])
+            return cls(params, tagmap, camera, tf, config.camera_frame, counters, "",
+                       global_start=global_start, source=source)
+        camera = image_camera(config, reader, tf, log)
         return cls(params, tagmap, camera, tf, config.camera_frame, counters, reader.roles["image"],
-                   global_start=getattr(initial, "kind", "") == "global")
+                   global_start=global_start)
 
     def roles(self) -> set[str]:
         return self.fixes.roles()
@@ -102,6 +110,8 @@ class TagFusion:
     def stats(self) -> dict[str, Any]:
         return {
             "params": self.p.to_dict(self.source.family),
+            "tag_source": "detections" if self.source.role == "detections" else "images",
+            "tag_topic": self.source.topic,
             "frames_detected": self.source.n_frames,
             "unknown_tag_ids": {str(k): v for k, v in sorted(self.source.unknown_ids.items())},
             "fixes": len(self.policy.fixes_log),
@@ -109,3 +119,30 @@ class TagFusion:
             "lost": self.policy.n_lost,
             "fix_log": self.policy.fixes_log,
         }
+
+
+def choose_tag_source(wanted: str, reader: Any, log: str, counters: Counters | None = None) -> str:
+    """``images`` or ``detections`` for ``tag_source`` (``auto``: images when the log has both).
+
+    ``auto`` says which it used (a note in ``counters``) when the log has detections; a source
+    asked for and absent is refused here, naming what the log has.
+    """
+    from tagloc_cli.errors import LogError
+
+    has_images, has_dets = "image" in reader.roles, "detections" in reader.roles
+    if wanted == "auto":
+        choice = "detections" if has_dets and not has_images else "images"
+        if has_dets and counters is not None:
+            topic = reader.roles["image" if choice == "images" else "detections"]
+            why = "the log has both; images preferred" if has_images else "the log has no images"
+            counters.warn_once("tag_source", f"tag source: {choice} on {topic!r} (auto: {why}; "
+                               "--tag-source chooses)")
+        return choice
+    if wanted == "detections" and not has_dets:
+        from tagloc_cli.fusion.source_detections import detections_topic
+
+        detections_topic(reader, log)  # raises, naming the supported types
+    if wanted == "images" and not has_images and has_dets:
+        raise LogError(f"--tag-source images: log {log!r} has no image topic, but detections on "
+                       f"{reader.roles['detections']!r}; use --tag-source detections")
+    return wanted

@@ -10,6 +10,7 @@ from tagloc_cli.errors import ParamError
 
 TAG_UPDATES = ("resample", "weight", "hybrid")
 TAG_FRAMES = ("latest", "window", "all")
+TAG_SOURCES = ("auto", "images", "detections")
 
 
 @dataclass
@@ -42,6 +43,7 @@ class FusionParams:
     tag_confirm_s: float = 10.0  # one tag id overrules a filter confirmed longer ago than this
     tag_detector: str = "opencv"  # opencv | apriltag (pupil-apriltags)
     tag_family: str = ""  # empty: the tag map's family
+    tag_source: str = "auto"  # images | detections (a recorded topic) | auto (images when both)
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any]) -> FusionParams:
@@ -76,6 +78,8 @@ class FusionParams:
     def validate(self) -> None:
         if self.tag_update not in TAG_UPDATES:
             raise ParamError(f"tag_update: expected one of {list(TAG_UPDATES)}, got {self.tag_update!r}")
+        if self.tag_source not in TAG_SOURCES:
+            raise ParamError(f"tag_source: expected one of {list(TAG_SOURCES)}, got {self.tag_source!r}")
         if self.tag_frames not in TAG_FRAMES:
             raise ParamError(f"tag_frames: expected one of {list(TAG_FRAMES)}, got {self.tag_frames!r}")
         if not 0.0 < self.tag_resample_fraction <= 1.0:

@@ -3,8 +3,8 @@
 A source turns one log event (a *frame*) into the tags seen in it, each as its detection (the
 corners) and its pose in the camera optical frame (:class:`Sighting`); :mod:`.fixes` makes robot
 fixes of them (camera TF, level-base refinement, eq. 1) and never asks how they were found.
-Today's only source is :class:`ImageSource` (decode, detect, IPPE pose); a source of recorded
-detection messages plugs in here as a second implementation of the same protocol.
+:class:`ImageSource` (decode, detect, IPPE pose) is one; recorded detection messages are the
+other (:class:`~.source_detections.RecordedSource`).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ class DetectionSource(Protocol):
 
     role: str  # the log role whose events are the frames (the replay reads that role for it)
     topic: str  # that role's topic, for messages
+    family: str  # the tag family (the params', else the tag map's)
     frame_counter: str  # the Counters key that counts the frames seen
     n_frames: int  # frames read (the fusion stats' ``frames_detected``)
     unknown_ids: dict[int, int]  # times each id missing from the tag map was seen

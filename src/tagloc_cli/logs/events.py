@@ -23,12 +23,14 @@ from numpy.typing import NDArray
 from tagloc_cli import geometry
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import images
+from tagloc_cli.logs.typestores import ros2_name
 
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
 
 __all__ = [
     "CameraInfoEvent",
+    "DetectionsEvent",
     "Event",
     "GroundTruthEvent",
     "ImageEvent",
@@ -148,7 +150,39 @@ class TfEvent:
     transforms: list[tuple[int, str, str, F64]]  # (stamp_ns, parent, child, T_parent_child)
 
 
-Event = ScanEvent | OdomEvent | GroundTruthEvent | ImageEvent | CameraInfoEvent | TfEvent
+@dataclass(frozen=True, slots=True)
+class RecordedTag:
+    """One tag of a recorded detection message, whichever of the three types it came from.
+
+    ``corners_px`` (4, 2) in the official order and pixel convention (the detector's own, as
+    apriltag_ros publishes them), None when the message has no corners (ROS1 apriltag_ros).
+    ``T_cam_tag`` (4, 4) the tag pose in the message's frame, None when it has none
+    (apriltag_msgs); ``cov`` (6, 6) its covariance as the message gives it (ROS order x, y, z,
+    rotation about x, y, z), all zero when unset.
+    """
+
+    id: int
+    family: str
+    corners_px: F64 | None
+    decision_margin: float
+    hamming: int
+    size_m: float  # nan when the message does not say
+    T_cam_tag: F64 | None
+    cov: F64 | None
+    ids: tuple[int, ...] = ()  # a ROS1 bundle's ids (more than one): not a single tag
+
+
+@dataclass(frozen=True, slots=True)
+class DetectionsEvent:
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    msgtype: str  # the ROS2 spelling of the message type
+    tags: tuple[RecordedTag, ...]
+
+
+Event = (ScanEvent | OdomEvent | GroundTruthEvent | ImageEvent | CameraInfoEvent | TfEvent
+         | DetectionsEvent)
 
 
 # --------------------------------------------------------------------------- conversion
@@ -359,3 +393,35 @@ def tf_transforms(msg: Any) -> list[tuple[int, str, str, F64]]:
 def tf_event(transforms: list[tuple[int, str, str, F64]], topic: str, stamp_ns: int, static: bool) -> TfEvent:
     parent = transforms[0][1] if transforms else ""
     return TfEvent(stamp_ns, topic, parent, static, transforms)
+
+
+def _corners(pts: Any) -> F64:
+    return np.array([[float(p.x), float(p.y)] for p in pts], dtype=np.float64).reshape(4, 2)
+
+
+def _pose_cov(pwcs: Any) -> tuple[F64, F64]:
+    _pose, m = _pose_arrays(pwcs.pose.pose)
+    return m, np.asarray(pwcs.pose.covariance, dtype=np.float64).reshape(6, 6).copy()
+
+
+def detections_event(msg: Any, topic: str, stamp_ns: int) -> DetectionsEvent:
+    """A detection array of any of the three supported types (``logs.typestores``)."""
+    nan = float("nan")
+    tags: list[RecordedTag] = []
+    for d in msg.detections:
+        if hasattr(d, "homography"):  # apriltag_msgs: corners, no pose
+            tags.append(RecordedTag(int(d.id), str(d.family), _corners(d.corners),
+                                    float(d.decision_margin), int(d.hamming), nan, None, None))
+        elif hasattr(d, "corners"):  # isaac_ros: corners and pose, no size
+            m, cov = _pose_cov(d.pose)
+            tags.append(RecordedTag(int(d.id), str(d.family), _corners(d.corners), nan, -1, nan,
+                                    m, cov))
+        else:  # ROS1 apriltag_ros: ids and sizes (one of each for a single tag), pose
+            ids = tuple(int(i) for i in d.id)
+            sizes = [float(x) for x in d.size]
+            m, cov = _pose_cov(d.pose)
+            tags.append(RecordedTag(ids[0] if ids else -1, "", None, nan, -1,
+                                    sizes[0] if sizes else nan, m, cov,
+                                    ids if len(ids) != 1 else ()))
+    return DetectionsEvent(stamp_ns, topic, frame(msg.header.frame_id), ros2_name(msg.__msgtype__),
+                           tuple(tags))

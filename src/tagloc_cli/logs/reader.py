@@ -85,6 +85,7 @@ _TIE_ORDER = {
     "camera_info": 4,
     "scan": 5,
     "image": 6,
+    "detections": 6,
 }
 
 _CONVERT: dict[str, Callable[[Any, str, int], ev.Event]] = {
@@ -92,6 +93,7 @@ _CONVERT: dict[str, Callable[[Any, str, int], ev.Event]] = {
     "ground_truth": ev.ground_truth_event,
     "image": ev.image_event,
     "camera_info": ev.camera_info_event,
+    "detections": ev.detections_event,
 }
 
 

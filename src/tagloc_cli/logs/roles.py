@@ -13,6 +13,9 @@ Candidates are found by message type, then narrowed by the usual topic names:
   (``X`` and ``X/compressed``) the raw ``Image`` is chosen: it is lossless (JPEG artefacts
   move tag corners) and needs no decoding.
 - ``camera_info``: sensor_msgs/CameraInfo; several -> the one in the image's namespace.
+- ``detections``: recorded AprilTag detections (``apriltag_ros/AprilTagDetectionArray`` of ROS1,
+  ``apriltag_msgs/msg/AprilTagDetectionArray``, ``isaac_ros_apriltag_interfaces/msg/
+  AprilTagDetectionArray``); several -> the one named ``detections`` (``.../detections``).
 - ``tf`` / ``tf_static``: tf2_msgs/TFMessage (or ROS1 tf/tfMessage) on ``/tf`` /
   ``/tf_static`` (or a single ``.../tf`` / ``.../tf_static``).
 
@@ -23,9 +26,9 @@ always win.
 
 from __future__ import annotations
 
-from tagloc_cli.logs.typestores import ros2_name
+from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES, ros2_name
 
-ROLES = ("scan", "odom", "image", "camera_info", "tf", "tf_static", "ground_truth")
+ROLES = ("scan", "odom", "image", "camera_info", "tf", "tf_static", "ground_truth", "detections")
 
 _TF_TYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
 ROLE_TYPES: dict[str, frozenset[str]] = {
@@ -42,6 +45,7 @@ ROLE_TYPES: dict[str, frozenset[str]] = {
     "camera_info": frozenset({"sensor_msgs/msg/CameraInfo"}),
     "tf": _TF_TYPES,
     "tf_static": _TF_TYPES,
+    "detections": frozenset(DETECTION_ARRAY_TYPES),
 }
 
 #: The command-line option that chooses each role.
@@ -51,6 +55,7 @@ ROLE_OPTIONS = {
     "image": "--image-topic",
     "camera_info": "--camera-info-topic",
     "ground_truth": "--ground-truth-topic",
+    "detections": "--detections-topic",
 }
 
 _GT_EXACT = ("/ground_truth", "/base_pose_ground_truth", "/gt")
@@ -133,6 +138,12 @@ def detect_roles(
         near = [t for t in infos if _namespace(t) == ns]
         infos = near or infos
     settle("camera_info", infos)
+
+    dets = of("detections")
+    if len(dets) > 1:
+        named = [t for t in dets if _segments(t)[-1:] == ["detections"]]
+        dets = named if len(named) == 1 else dets
+    settle("detections", dets)
 
     for role, last in (("tf", "tf"), ("tf_static", "tf_static")):
         cands = [t for t in of(role) if _segments(t)[-1:] == [last]]

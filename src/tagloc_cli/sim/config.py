@@ -94,6 +94,12 @@ class CameraConfig:
     link_frame_id: str = "camera_link"
     frame_id: str = "camera_optical_frame"
     latency_ms: float = 30.0
+    # recorded detections (sim.detections): "none", apriltag_msgs / isaac_ros (ROS2 formats),
+    # apriltag_ros (ROS1 formats); written on {topic_prefix}/detections beside the images
+    detections: str = "none"
+    images: bool = True  # False: detections (and camera_info) only, no image topic
+    detection_sigma_px: float = 0.3  # corner noise; the official detector's is 0.1-0.3 px
+    detection_min_side_px: float = 12.0
 
 
 @dataclass
@@ -142,6 +148,16 @@ class SimConfig:
         if self.ros1_compression not in (None, "lz4", "bz2"):
             raise ParamError(f"ros1_compression must be lz4, bz2 or empty, got "
                              f"{self.ros1_compression!r}")
+        cam = self.camera
+        if cam.detections != "none":
+            from tagloc_cli.logs.typestores import ROS1_FORMATS
+            from tagloc_cli.sim.detections import check_kind
+
+            check_kind(cam.detections, self.format in ROS1_FORMATS)
+        elif not cam.images and cam.rate_hz > 0:
+            raise ParamError("camera.images false needs camera.detections (a detections topic "
+                             "instead of the images)")
+        nonneg("camera.detection_sigma_px", cam.detection_sigma_px)
         la = self.laser
         positive("laser.rate_hz", la.rate_hz)
         positive("laser.range_max_m", la.range_max_m)

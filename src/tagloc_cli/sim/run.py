@@ -44,6 +44,7 @@ from tagloc_cli.logs import build
 from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
 from tagloc_cli.sim.camera import CameraRenderer, base_to_link
 from tagloc_cli.sim.config import SimConfig
+from tagloc_cli.sim.detections import DETECTION_TYPES, detection_array, seen_tags
 from tagloc_cli.sim.laser import LaserSim
 from tagloc_cli.sim.odometry import simulate_odometry
 from tagloc_cli.sim.raycast import GridRaycaster
@@ -211,6 +212,16 @@ def simulate(
     image_topic = f"{cam_prefix}/image_raw" if raw_image else f"{cam_prefix}/image_raw/compressed"
     info_topic = f"{cam_prefix}/camera_info"
     tf_on = odom_cfg.publish_tf
+    dets_kind = cam_cfg.detections
+    dets_topic = f"{cam_prefix}/detections"
+    # The detections' noise has a stream of its own: the images are the same with or without.
+    dets_rng = _spare.spawn(1)[0]
+    sizes = {tid: t.size_m for tid, t in tagmap.tags.items()}
+    dets_cam = None
+    if dets_kind != "none" and renderer is not None:
+        from tagloc_cli.tags.camera import CameraModel
+
+        dets_cam = CameraModel(renderer.K, renderer.D, "plumb_bob", cam_cfg.width, cam_cfg.height)
 
     # Event queue: (record_ns, order, stream, index); order breaks ties deterministically.
     streams: list[tuple[str, np.ndarray, float]] = [
@@ -245,8 +256,11 @@ def simulate(
             w.add_topic(odom_cfg.topic, "nav_msgs/msg/Odometry")
             w.add_topic(laser_cfg.topic, "sensor_msgs/msg/LaserScan")
             if renderer is not None:
-                w.add_topic(image_topic, "sensor_msgs/msg/Image" if raw_image
-                            else "sensor_msgs/msg/CompressedImage")
+                if cam_cfg.images:
+                    w.add_topic(image_topic, "sensor_msgs/msg/Image" if raw_image
+                                else "sensor_msgs/msg/CompressedImage")
+                if dets_kind != "none":
+                    w.add_topic(dets_topic, DETECTION_TYPES[dets_kind])
                 w.add_topic(info_topic, "sensor_msgs/msg/CameraInfo")
             w.add_topic(gt_cfg.topic, "nav_msgs/msg/Odometry")
 
@@ -288,13 +302,20 @@ def simulate(
                 else:
                     assert renderer is not None and K is not None
                     img, drawn = renderer.render(cam_poses[k], cam_rng)
-                    if raw_image:
-                        msg = build.image(s, stamp, cam_cfg.frame_id, img, "mono8")
-                    else:
-                        fmt = "png" if cam_cfg.image_format == "png" else "jpeg"
-                        data = build.encode_image(img, fmt, cam_cfg.jpeg_quality)
-                        msg = build.compressed_image(s, stamp, cam_cfg.frame_id, data, fmt)
-                    emit(w, image_topic, rec_ns, msg)
+                    if dets_kind != "none":
+                        seen = seen_tags(drawn, sizes, K, renderer.D, cam_cfg.width,
+                                         cam_cfg.height, cam_cfg.detection_sigma_px,
+                                         cam_cfg.detection_min_side_px, dets_rng)
+                        emit(w, dets_topic, rec_ns, detection_array(
+                            s, dets_kind, stamp, cam_cfg.frame_id, tagmap.family, seen, dets_cam))
+                    if cam_cfg.images:
+                        if raw_image:
+                            msg = build.image(s, stamp, cam_cfg.frame_id, img, "mono8")
+                        else:
+                            fmt = "png" if cam_cfg.image_format == "png" else "jpeg"
+                            data = build.encode_image(img, fmt, cam_cfg.jpeg_quality)
+                            msg = build.compressed_image(s, stamp, cam_cfg.frame_id, data, fmt)
+                        emit(w, image_topic, rec_ns, msg)
                     emit(w, info_topic, rec_ns, build.camera_info(
                         s, stamp, cam_cfg.frame_id, cam_cfg.width, cam_cfg.height, K,
                         renderer.D, "plumb_bob"))

@@ -172,6 +172,9 @@ def level_tag_fixes(est: Any, det: Any, camera: Any, T_map_tag: F64, T_base_cam:
     from tagloc_cli.tags.fix import robot_pose_from_tag
     from tagloc_cli.tags.pose import pose_difference, tag_object_points
 
+    if getattr(det, "pose_only", False):  # a recorded pose without corners: nothing to refine
+        fix = robot_pose_from_tag(T_map_tag, T_base_cam, est, stamp_ns)
+        return TagObservation(int(det.id), [fix], False, math.inf)
     corners = np.asarray(det.corners_px, dtype=np.float64).reshape(4, 2) + OFFICIAL_TO_CAMERA_PX
     und = camera.undistort_points(corners)
     problem = LevelTagProblem(camera.K, und, tag_object_points(est.size_m),
