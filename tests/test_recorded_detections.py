@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from tagloc_cli import geometry as geo
+from tagloc_cli.cli.app import app
 from tagloc_cli.errors import LogError, ParamError, SimError
 from tagloc_cli.evaluation.association import interpolate_poses
 from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
@@ -19,7 +22,9 @@ from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.sim.config import SimConfig
 from tagloc_cli.sim.run import simulate, write_world_maps
+from tagloc_cli.tagmap import load_tagmap
 from tagloc_cli.tags.detect import make_detector
+from tagloc_cli.tags.survey import GROUND_TRUTH, survey_tags
 
 
 def _sim(d: Path, name: str, fmt: str, detections: str, images: bool = True, seed: int = 7) -> Path:
@@ -254,3 +259,57 @@ def test_a_detections_topic_and_no_tag_map_is_refused(logs):
     cfg = dataclasses.replace(cfg, tags_path=None)
     with pytest.raises(ParamError, match="--tags"):
         run_replay(cfg)
+
+
+# --------------------------------------------------------------------------- detect and survey
+
+
+def test_detect_prints_a_logs_recorded_detections_in_the_image_json(logs):
+    runner = CliRunner()
+    rec = runner.invoke(app, ["detect", str(logs["both"]), "--json", "--tag-size", "0.2",
+                              "--tag-source", "detections"])
+    img = runner.invoke(app, ["detect", str(logs["both"]), "--json", "--tag-size", "0.2"])
+    assert rec.exit_code == 0 and img.exit_code == 0, rec.output + img.output
+    r, i = json.loads(rec.stdout), json.loads(img.stdout)
+    assert all(f["topic"] == "/camera/detections" for f in r)
+    assert all(f["topic"] == "/camera/image_raw/compressed" for f in i)
+    rd = [d for f in r for d in f["detections"]]
+    idt = [d for f in i for d in f["detections"]]
+    assert rd and set(rd[0]) == set(idt[0]) and set(r[0]) == set(i[0])
+    by_stamp = {f["stamp_ns"]: {d["id"]: d for d in f["detections"]} for f in i}
+    for f in r:
+        for d in f["detections"]:
+            other = by_stamp[f["stamp_ns"]].get(d["id"])
+            if other is not None:
+                assert np.allclose(d["pose"]["t"], other["pose"]["t"], atol=0.1)
+    # a detections-only log: auto reads its detections (pose-only: the recorded poses)
+    only = runner.invoke(app, ["detect", str(logs["ros1"]), "--json"])
+    assert only.exit_code == 0, only.output
+    frames = json.loads(only.stdout)
+    assert any(f["detections"] and f["detections"][0]["pose"] for f in frames)
+
+
+def test_survey_from_recorded_detections_finds_the_tags(logs):
+    truth = load_tagmap(logs["dir"] / "corridor_tags.yaml")
+    for key in ("corners", "ros1"):
+        res = survey_tags(logs[key], GROUND_TRUTH, min_sightings=3, tag_source="detections")
+        assert res.tagmap.tags, key
+        for tid, t in res.tagmap.tags.items():
+            err = np.linalg.norm(t.T_map_tag[:3, 3] - truth.tags[tid].T_map_tag[:3, 3])
+            assert err < 0.05, (key, tid, err)
+
+
+def test_bad_tag_source_options_exit_2_with_one_line(logs, tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["simulate", "corridor", "--out", str(tmp_path / "x.bag"),
+                              "--detections", "apriltag_msgs"])
+    assert res.exit_code == 2 and "apriltag_ros" in res.output and "Traceback" not in res.output
+    res = runner.invoke(app, ["tag-survey", str(logs["ros1"]), "--out", str(tmp_path / "t.yaml"),
+                              "--tag-source", "images"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    res = runner.invoke(app, ["replay", str(logs["ros1"]), "--map",
+                              str(logs["dir"] / "corridor.yaml"), "--mode", "fused", "--tags",
+                              str(logs["dir"] / "corridor_tags.yaml"),
+                              "--out", str(tmp_path / "run"), "--tag-source", "everything"])
+    assert res.exit_code == 2 and "tag_source" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "run").exists()

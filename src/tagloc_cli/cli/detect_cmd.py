@@ -13,11 +13,11 @@ import numpy as np
 import typer
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.cli.common import out, user_errors
+from tagloc_cli.cli.common import out, print_warning, user_errors
 from tagloc_cli.errors import CameraError, OutputError, ParamError
 from tagloc_cli.io_utils import check_writable, write_bytes_atomic
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, load_camera_yaml
-from tagloc_cli.tags.detect import BACKENDS, FrameDetections, detect_inputs, make_detector
+from tagloc_cli.tags.detect import BACKENDS, FrameDetections, make_detector
 from tagloc_cli.tags.families import FAMILIES
 
 HELP = (
@@ -159,6 +159,10 @@ def detect(
         float, typer.Option("--sigma-px", help="Corner noise (px, 1 sigma) for the pose "
                             "covariance.")
     ] = 1.0,
+    tag_source: Annotated[
+        str, typer.Option("--tag-source", help="Logs: images, detections (a recorded detections "
+                          "topic), or auto (the images, else the detections).")
+    ] = "auto",
 ) -> None:
     with user_errors():
         if family not in FAMILIES:
@@ -175,13 +179,16 @@ def detect(
                 raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
             check_writable(annotate / "x.png")
         detector = make_detector(family, backend)
-        frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
-                               image_topic=image_topic, sigma_px=sigma_px,
-                               keep_images=annotate is not None)
+        from tagloc_cli.tags.recorded import frames_of_inputs
+
+        notes: list[str] = []
+        frames = frames_of_inputs(inputs, detector, tag_source=tag_source, camera=camera,
+                                  tag_size_m=tag_size_m, image_topic=image_topic, sigma_px=sigma_px,
+                                  keep_images=annotate is not None, warnings=notes)
         records: list[dict[str, Any]] = []
         used: set[str] = set()
         for fr in frames:
-            if annotate is not None:
+            if annotate is not None and fr.gray is not None:  # recorded detections: no image
                 annotate.mkdir(parents=True, exist_ok=True)
                 ok, buf = cv2.imencode(".png", _annotated(fr))
                 if not ok:
@@ -192,6 +199,8 @@ def detect(
             else:
                 for line in frame_to_text(fr):
                     out.print(line, markup=False, highlight=False, soft_wrap=True)
+        for note in notes:
+            print_warning(note)
         if as_json:
             # One frame per line: valid JSON that stays readable and greppable.
             typer.echo("[" + ",\n ".join(json.dumps(r) for r in records) + "]")

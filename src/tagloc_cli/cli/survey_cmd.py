@@ -133,6 +133,10 @@ def tag_survey(
         str | None, typer.Option("--image-topic", help="Image topic (default: the log's).",
                                  show_default=False)
     ] = None,
+    tag_source: Annotated[
+        str, typer.Option("--tag-source", help="images, detections (the log's recorded "
+                          "detections topic), or auto (the images, else the detections).")
+    ] = "auto",
     camera_info: Annotated[
         Path | None,
         typer.Option("--camera-info", help="ROS camera calibration YAML (overrides the log's "
@@ -156,6 +160,8 @@ def tag_survey(
             raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
         if backend not in BACKENDS:
             raise ParamError(f"--detector {backend!r} unknown; expected one of {list(BACKENDS)}")
+        if tag_source not in ("auto", "images", "detections"):
+            raise ParamError(f"--tag-source {tag_source!r}: expected auto, images or detections")
         if not (max_reprojection_px > 0):
             raise ParamError(f"--max-reprojection-px {max_reprojection_px!r}: expected > 0")
         if not (max_spread_deg > 0):
@@ -178,6 +184,7 @@ def tag_survey(
                 log, poses, map_path=map_path, snap_to_map=snap_to_map, family=family,
                 backend=backend, tag_size_m=tag_size_m, tag_sizes_m=sizes,
                 image_topic=image_topic, camera=camera, base_frame=base_frame,
+                tag_source=tag_source,
                 min_sightings=min_sightings, max_spread_m=max_spread_m,
                 max_spread_yaw_rad=math.radians(max_spread_deg), refine=refine,
                 max_gap_s=max_gap_s, max_snap_m=max_snap_m,

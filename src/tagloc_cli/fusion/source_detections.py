@@ -15,18 +15,9 @@ one of three types:
 Pose-only detections (no corners, or no camera) keep the message's covariance when it is not all
 zero (ROS order x, y, z, rotation about x, y, z of the camera frame: the order and the
 left-multiplied camera-frame rotation of ``tags.pose``). A zero covariance (apriltag_ros leaves
-it unset) is replaced by a model of the pixel noise ``tag_sigma_px`` seen at distance ``d`` by a
-camera of focal length ``f`` (the CameraInfo's fx, else 600 px), for a tag of side ``s`` viewed at
-an angle ``θ`` between its normal and the line of sight::
-
-    σ_x = σ_y = σ d / f                  (across the line of sight)
-    σ_z = σ d² / (f s)                   (depth: from the tag's apparent size)
-    σ_tilt = 4 σ d / (f s max(cos θ, 0.25))   (about the tag's in-plane axes x, y)
-    σ_roll = σ d / (f s)                 (about the tag's normal)
-
-the first-order propagation of corner noise through the projection of a square, made
-conservative for the tilt (poorly observed face-on, where IPPE has its two solutions); the
-rotation block is built in the tag frame and turned into the camera frame.
+it unset) is replaced by :func:`~tagloc_cli.tags.recorded.pose_only_covariance`, a model of the
+pixel noise ``tag_sigma_px`` over distance and viewing angle (documented there), with the
+CameraInfo's focal length (else 600 px).
 
 Sizes: a detection whose size differs from the tag map's (more than 0.5 %) is warned once. With
 corners, the tag map's size is used (the corners do not depend on it); a pose-only detection's
@@ -50,11 +41,12 @@ from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.source import Sighting
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.tags.detection import Detection, quad_center
+from tagloc_cli.tags.recorded import REFERENCE_FOCAL_PX, pose_only_covariance
+
+__all__ = ["PoseOnlyDetection", "RecordedSource", "detections_camera", "pose_only_covariance"]
 
 F64 = NDArray[np.float64]
 
-#: focal length of the covariance model when the log has no CameraInfo
-REFERENCE_FOCAL_PX = 600.0
 _SIZE_TOLERANCE = 0.005
 
 
@@ -63,22 +55,6 @@ class PoseOnlyDetection(Detection):
     """A recorded detection without corners: ``tags.level`` takes its pose as it is."""
 
     pose_only: bool = True
-
-
-def pose_only_covariance(T_cam_tag: F64, size_m: float, sigma_px: float, focal_px: float) -> F64:
-    """The model covariance (6, 6) over ``[tx, ty, tz, rx, ry, rz]`` (module doc)."""
-    t = np.asarray(T_cam_tag[:3, 3], dtype=np.float64)
-    R = np.asarray(T_cam_tag[:3, :3], dtype=np.float64)
-    d = max(float(np.linalg.norm(t)), 1e-3)
-    cos_view = abs(float(R[:, 2] @ t)) / d
-    k = sigma_px / focal_px
-    s = max(size_m, 1e-3)
-    cov = np.zeros((6, 6))
-    cov[:3, :3] = np.diag([(k * d) ** 2, (k * d) ** 2, (k * d * d / s) ** 2])
-    tilt = 4.0 * k * d / (s * max(cos_view, 0.25))
-    roll = k * d / s
-    cov[3:, 3:] = R @ np.diag([tilt ** 2, tilt ** 2, roll ** 2]) @ R.T
-    return cov
 
 
 class RecordedSource:

@@ -79,12 +79,14 @@ def survey_tags(
     aggregate: AggregateOptions | None = None,
     max_snap_m: float = 0.3,
     progress: Progress | None = None,
+    tag_source: str = "auto",
 ) -> SurveyResult:
     """Survey the tags of ``log_path`` with robot poses from the ground truth or a run folder.
 
     ``poses`` is ``"ground-truth"`` (the log's ground-truth role, in the map frame) or a
     ``tagloc replay`` run folder. See the package docstring (:mod:`tagloc_cli.tags.survey`)
-    for the method.
+    for the method. ``tag_source`` (images | detections | auto): where the tags come from
+    (``tags.survey.sightings.gather_sightings``).
     """
     log = Path(log_path)
     if not log.exists():
@@ -118,7 +120,8 @@ def survey_tags(
 
     seen = gather_sightings(log, robot, det, camera=camera, image_topic=image_topic,
                             base_frame=base_frame, tag_size_m=tag_size_m, tag_sizes_m=sizes,
-                            sigma_px=sigma_px, max_gap_s=max_gap_s, progress=progress)
+                            sigma_px=sigma_px, max_gap_s=max_gap_s, progress=progress,
+                            tag_source=tag_source)
     warnings.extend(seen.warnings)
     by_tag = seen.by_tag
     result = SurveyResult(TagMap(family=det.family, default_size_m=tag_size_m), {},

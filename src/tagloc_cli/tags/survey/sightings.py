@@ -64,6 +64,17 @@ def make_sighting(est: TagPoseEstimate, corners_px: F64, camera: CameraModel, T_
     )
 
 
+class _Sizes(dict[int, float]):
+    """Per-id sizes with a default for the others (what ``tags.recorded`` asks with ``get``)."""
+
+    def __init__(self, sizes: Mapping[int, float], default: float) -> None:
+        super().__init__(sizes)
+        self.default = default
+
+    def get(self, key: int, default: Any = None) -> Any:
+        return super().get(key, self.default)
+
+
 @dataclass
 class _Frame:
     stamp_ns: int
@@ -103,6 +114,7 @@ def gather_sightings(
     sigma_px: float,
     max_gap_s: float,
     progress: Progress | None,
+    tag_source: str = "images",
 ) -> LogSightings:
     """Detect the tags in every image of ``log`` and place each detection in the map.
 
@@ -111,12 +123,21 @@ def gather_sightings(
     else ``tag_size_m``) give one :class:`Sighting` per detection. Frames outside the poses,
     without CameraInfo or without the mount TF at their stamp are skipped and counted; a
     LogError / EvaluationError when nothing at all can be placed.
+
+    ``tag_source`` ``detections`` reads the log's recorded detections instead of its images
+    (``tags.recorded``); ``auto`` does when the log has detections and no images.
     """
     from tagloc_cli.logs import TfError, open_log
 
     warnings: list[str] = []
     with open_log(log, topics={"image": image_topic} if image_topic else None) as reader:
-        topic = reader.topic_for("image")
+        recorded = tag_source == "detections" or (
+            tag_source == "auto" and "image" not in reader.roles and "detections" in reader.roles)
+        if recorded and "detections" not in reader.roles:
+            from tagloc_cli.fusion.source_detections import detections_topic
+
+            detections_topic(reader, str(log))  # raises, naming the supported types
+        topic = reader.roles["detections"] if recorded else reader.topic_for("image")
         total = reader.topics[topic].count
         tf = reader.tf_buffer()
         frames: list[_Frame] = []
@@ -128,8 +149,16 @@ def gather_sightings(
             if progress is not None:
                 progress(n_frames, total)
 
-        for fd in detect_inputs([log], det, camera=camera, image_topic=topic,
-                                sigma_px=sigma_px, progress=on_frame):
+        if recorded:
+            from tagloc_cli.tags.recorded import recorded_frames
+
+            found = recorded_frames(log, reader, camera=camera, tag_size_m=_Sizes(tag_sizes_m,
+                                    tag_size_m), sigma_px=sigma_px, warnings=warnings,
+                                    progress=on_frame)
+        else:
+            found = detect_inputs([log], det, camera=camera, image_topic=topic, sigma_px=sigma_px,
+                                  progress=on_frame)
+        for fd in found:
             if fd.detections:
                 frames.append(_Frame(int(fd.stamp_ns or 0), str(fd.frame_id or ""), fd.camera,
                                      fd.detections))
