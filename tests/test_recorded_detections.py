@@ -313,3 +313,23 @@ def test_bad_tag_source_options_exit_2_with_one_line(logs, tmp_path):
                               "--out", str(tmp_path / "run"), "--tag-source", "everything"])
     assert res.exit_code == 2 and "tag_source" in res.output and "Traceback" not in res.output
     assert not (tmp_path / "run").exists()
+
+
+def test_a_ros2_bag_without_definitions_reads_the_types_tagloc_registers(logs, tmp_path):
+    import shutil
+    import sqlite3
+
+    bare = tmp_path / "bare"
+    shutil.copytree(logs["corners"], bare)
+    for db in bare.glob("*.db3"):
+        con = sqlite3.connect(db)
+        con.execute("DELETE FROM message_definitions")
+        con.commit()
+        con.close()
+    with open_log(bare) as r:
+        assert r.roles["detections"] == "/camera/detections"
+        tags = [t for e in r.events(roles={"detections"}) for t in e.tags]
+    with open_log(logs["corners"]) as r:
+        want = [t for e in r.events(roles={"detections"}) for t in e.tags]
+    assert len(tags) == len(want) > 10
+    assert all(np.array_equal(a.corners_px, b.corners_px) for a, b in zip(tags, want, strict=True))

@@ -296,9 +296,13 @@ def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
             res.replay_problems.append(
                 f"no TF between {odom_child!r} and the laser frame {laser!r}: laser mount unknown"
             )
-    if "image" not in roles and "image" not in res.ambiguous:
-        res.fusion_problems.append("no camera images: tag fusion unavailable")
-    if "camera_info" not in roles and "camera_info" not in res.ambiguous:
+    dets_type = reader.topics[roles["detections"]].msgtype if "detections" in roles else ""
+    if "image" not in roles and "image" not in res.ambiguous and not dets_type:
+        res.fusion_problems.append("no camera images or recorded tag detections: tag fusion "
+                                   "unavailable")
+    # recorded poses (ROS1 apriltag_ros, Isaac ROS) need no intrinsics
+    posed = dets_type and "apriltag_msgs" not in dets_type and "image" not in roles
+    if "camera_info" not in roles and "camera_info" not in res.ambiguous and not posed:
         res.fusion_problems.append("no camera_info: tag fusion unavailable")
     if res.camera is not None:
         if not res.camera.get("decodes", False):
