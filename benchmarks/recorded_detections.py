@@ -19,6 +19,7 @@ import statistics
 import time
 from pathlib import Path
 
+from tagloc_cli.errors import LogError
 from tagloc_cli.evaluation import evaluate_runs
 from tagloc_cli.mcl import AmclParams
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay, write_run
@@ -49,13 +50,22 @@ def main() -> None:
         for source in ("images", "detections"):
             errs, speeds = [], []
             for seed in range(args.seeds):
-                e, x = _case(log, args.maps, source, seed, args.runs / f"{log.name}_{source}_{seed}")
+                try:
+                    e, x = _case(log, args.maps, source, seed,
+                                 args.runs / f"{log.name}_{source}_{seed}")
+                except LogError as exc:  # a detections-only log has no images
+                    print(f"{log.name:24s} {source:10s} {exc}", flush=True)
+                    break
                 errs.append(e)
                 speeds.append(x)
+            if not errs:
+                continue
             means[source] = statistics.fmean(errs)
             print(f"{log.name:24s} {source:10s} mean position error {means[source]:.4f} m "
                   f"(seeds: {', '.join(f'{e:.4f}' for e in errs)}); replay x"
                   f"{statistics.median(speeds):.0f} real time", flush=True)
+        if len(means) < 2:
+            continue
         rel = means["detections"] / means["images"] - 1.0
         print(f"{log.name:24s} detections vs images: {100 * rel:+.1f} %", flush=True)
 

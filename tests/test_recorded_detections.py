@@ -16,7 +16,6 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.errors import LogError, ParamError, SimError
 from tagloc_cli.evaluation.association import interpolate_poses
 from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
-from tagloc_cli.fusion.source_detections import pose_only_covariance
 from tagloc_cli.logs import LogWriter, open_log
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
@@ -24,6 +23,7 @@ from tagloc_cli.sim.config import SimConfig
 from tagloc_cli.sim.run import simulate, write_world_maps
 from tagloc_cli.tagmap import load_tagmap
 from tagloc_cli.tags.detect import make_detector
+from tagloc_cli.tags.recorded import pose_only_estimate, reference_camera
 from tagloc_cli.tags.survey import GROUND_TRUTH, survey_tags
 
 
@@ -210,18 +210,31 @@ def test_a_pose_only_size_that_differs_from_the_tag_map_is_warned_and_scaled(log
     assert _mean_error(r, tmp_path / "size.bag") < 0.15
 
 
-def test_pose_only_covariance_grows_with_distance_and_viewing_angle():
+def test_the_pose_only_model_keeps_the_pose_and_grows_with_distance_and_viewing_angle():
     def pose(dist, view_deg):
         R = geo.quat_to_matrix(geo.quat_from_rpy(0.0, math.radians(view_deg), 0.0))
-        return geo.se3_from_rt(R, [0.0, 0.0, dist])
+        return geo.se3_from_rt(R, [0.1, 0.0, dist])
 
-    near = pose_only_covariance(pose(1.0, 0.0), 0.2, 1.0, 600.0)
-    far = pose_only_covariance(pose(4.0, 0.0), 0.2, 1.0, 600.0)
-    oblique = pose_only_covariance(pose(4.0, 70.0), 0.2, 1.0, 600.0)
-    assert far[2, 2] == pytest.approx(256 * near[2, 2])  # depth: sigma ~ d^2
-    assert far[0, 0] == pytest.approx(16 * near[0, 0])  # across: sigma ~ d
-    assert np.trace(oblique[3:, 3:]) > 2 * np.trace(far[3:, 3:])
+    cam = reference_camera()
+    covs = {}
+    for key, (dist, view) in {"near": (1.0, 0.0), "far": (4.0, 0.0), "oblique": (4.0, 60.0)}.items():
+        T = pose(dist, view)
+        _det, est = pose_only_estimate(3, T, 0.2, cam, 1.0)
+        assert np.allclose(est.T_cam_tag, T, atol=1e-6)  # the recorded pose, as it was
+        covs[key] = est.cov_cam_tag
+    near, far, oblique = covs["near"], covs["far"], covs["oblique"]
+    assert 100 < far[2, 2] / near[2, 2] < 400  # depth: sigma ~ d^2
+    assert 8 < far[0, 0] / near[0, 0] < 40  # across the line of sight: sigma ~ d
+    assert not np.allclose(oblique[3:, 3:], far[3:, 3:], rtol=0.2)  # the viewing angle counts
     assert np.all(np.linalg.eigvalsh(oblique) > 0)
+
+
+def test_a_pose_only_log_without_camera_info_fuses_with_the_reference_camera(logs, tmp_path):
+    _copy_ros1(logs["ros1"], tmp_path / "noinfo.bag",
+               lambda topic, msg: None if topic.endswith("camera_info") else msg)
+    r = run_replay(_config(logs["dir"], tmp_path / "noinfo.bag"))
+    assert r.fusion_stats["fixes_accepted"] >= 10
+    assert _mean_error(r, tmp_path / "noinfo.bag") < 0.15
 
 
 # --------------------------------------------------------------------------- bad input

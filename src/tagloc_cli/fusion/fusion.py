@@ -55,7 +55,7 @@ class TagFusion:
 
             camera = detections_camera(config, reader, tf, log)
             source = RecordedSource(params, tagmap, camera, counters, reader.roles["detections"])
-            return cls(params, tagmap, camera, tf, config.camera_frame, counters, "",
+            return cls(params, tagmap, source.camera, tf, config.camera_frame, counters, "",
                        global_start=global_start, source=source)
         camera = image_camera(config, reader, tf, log)
         return cls(params, tagmap, camera, tf, config.camera_frame, counters, reader.roles["image"],

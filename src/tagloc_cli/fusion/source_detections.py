@@ -12,12 +12,12 @@ one of three types:
 - ROS1 ``apriltag_ros/AprilTagDetectionArray``: ids, sizes, pose with covariance; no corners.
   A bundle (several ids in one detection) is not one tag: skipped and counted.
 
-Pose-only detections (no corners, or no camera) keep the message's covariance when it is not all
-zero (ROS order x, y, z, rotation about x, y, z of the camera frame: the order and the
-left-multiplied camera-frame rotation of ``tags.pose``). A zero covariance (apriltag_ros leaves
-it unset) is replaced by :func:`~tagloc_cli.tags.recorded.pose_only_covariance`, a model of the
-pixel noise ``tag_sigma_px`` over distance and viewing angle (documented there), with the
-CameraInfo's focal length (else 600 px).
+Pose-only detections (no corners, or corners and no CameraInfo) keep the message's covariance
+when it is not all zero, and their pose is then used as recorded. A zero covariance (apriltag_ros
+leaves it unset) gets the model of :mod:`tagloc_cli.tags.recorded` (documented there): corners
+projected from the recorded pose through the camera (the CameraInfo, else a reference pinhole),
+then the image path, so the covariance is the pixel-noise one of that distance and viewing angle
+and the level-base refinement applies.
 
 Sizes: a detection whose size differs from the tag map's (more than 0.5 %) is warned once. With
 corners, the tag map's size is used (the corners do not depend on it); a pose-only detection's
@@ -41,9 +41,9 @@ from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.source import Sighting
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.tags.detection import Detection, quad_center
-from tagloc_cli.tags.recorded import REFERENCE_FOCAL_PX, pose_only_covariance
+from tagloc_cli.tags.recorded import pose_only_estimate, reference_camera
 
-__all__ = ["PoseOnlyDetection", "RecordedSource", "detections_camera", "pose_only_covariance"]
+__all__ = ["PoseOnlyDetection", "RecordedSource", "detections_camera"]
 
 F64 = NDArray[np.float64]
 
@@ -71,12 +71,13 @@ class RecordedSource:
                  topic: str) -> None:
         self.p = params
         self.tagmap = tagmap
-        self.camera = camera
         self.counters = counters
         self.topic = topic
         self.family = params.tag_family or tagmap.family
         self.known_ids = frozenset(tagmap.tags)
-        self.focal_px = float(camera.K[0, 0]) if camera is not None else REFERENCE_FOCAL_PX
+        # without a CameraInfo (pose-only logs) the reference camera projects the recorded poses
+        self.calibrated = camera is not None
+        self.camera: Any = camera if camera is not None else reference_camera()
         self.n_frames = 0
         self.unknown_ids: dict[int, int] = {}
 
@@ -119,7 +120,7 @@ class RecordedSource:
                 continue
             size = self.tagmap.size_of(tag.id)
             family = self.family
-            if tag.corners_px is not None and self.camera is not None:
+            if tag.corners_px is not None and self.calibrated:
                 self._size_check(tag.id, tag.size_m, pose_only=False)
                 det = Detection(tag.id, tag.corners_px, quad_center(tag.corners_px), margin,
                                 tag.hamming, family)
@@ -134,17 +135,22 @@ class RecordedSource:
             elif tag.T_cam_tag is not None:
                 T = np.array(tag.T_cam_tag, dtype=np.float64)
                 T[:3, 3] *= self._size_check(tag.id, tag.size_m, pose_only=True)
-                cov = tag.cov
-                if cov is None or not np.any(cov):
-                    cov = pose_only_covariance(T, size, p.tag_sigma_px, self.focal_px)
+                if tag.cov is None or not np.any(tag.cov):
+                    # the model (tags.recorded): the image path on corners projected from the pose
                     self.counters.add("detections_model_covariance")
-                corners = (tag.corners_px if tag.corners_px is not None
-                           else np.full((4, 2), np.nan))
-                det = PoseOnlyDetection(tag.id, corners, np.full(2, np.nan), margin, tag.hamming,
-                                        family)
-                est = TagPoseEstimate(tag.id, size, T, 0.0, T, math.inf, False,
-                                      np.asarray(cov, dtype=np.float64), decision_margin=margin,
-                                      sigma_px=p.tag_sigma_px)
+                    try:
+                        det, est = pose_only_estimate(tag.id, T, size, self.camera, p.tag_sigma_px,
+                                                      margin, tag.hamming)
+                    except DegenerateTagError:
+                        self.counters.add("detections_degenerate")
+                        continue
+                    det.family = family
+                else:
+                    det = PoseOnlyDetection(tag.id, np.full((4, 2), np.nan), np.full(2, np.nan),
+                                            margin, tag.hamming, family)
+                    est = TagPoseEstimate(tag.id, size, T, 0.0, T, math.inf, False,
+                                          np.asarray(tag.cov, dtype=np.float64),
+                                          decision_margin=margin, sigma_px=p.tag_sigma_px)
             else:  # corners without a camera: from_config refuses that up front
                 self.counters.add("detections_no_camera")
                 continue

@@ -5,22 +5,22 @@ one frame per detection-array message. Corners (apriltag_msgs, isaac_ros) are ke
 (the official order and pixel convention, as apriltag_ros publishes them) and the pose is
 tagloc's own PnP with the CameraInfo (``camera``, else the log's), as for images. A pose-only
 detection (ROS1 apriltag_ros) keeps its recorded pose, scaled by the given size over the
-message's when they differ (a pose from a wrong size is off by that ratio), and gets corners
-projected from that pose, so that what needs corners (the survey's refinement) still works; with
-no camera they are projected by a reference pinhole (``REFERENCE_FOCAL_PX``, principal point at
-the origin) and the frame carries that camera. Its covariance is the message's when not all zero, else
-:func:`pose_only_covariance`: pixel noise ``σ`` seen at distance ``d`` by a camera of focal length
-``f`` (the CameraInfo's fx, else the reference's), for a tag of side ``s`` viewed at an angle ``θ``
-between its normal and the line of sight::
+message's when they differ (a pose from a wrong size is off by that ratio).
 
-    σ_x = σ_y = σ d / f                        (across the line of sight)
-    σ_z = σ d² / (f s)                         (depth: from the tag's apparent size)
-    σ_tilt = 4 σ d / (f s max(cos θ, 0.25))    (about the tag's in-plane axes x, y)
-    σ_roll = σ d / (f s)                       (about the tag's normal)
-
-the first-order propagation of corner noise through the projection of a square, made
-conservative for the tilt (poorly observed face-on, where IPPE has its two solutions); the
-rotation block is built in the tag frame and turned into the camera frame.
+Pose-only covariance model (:func:`pose_only_estimate`). A pose-only detection whose message
+covariance is all zero (apriltag_ros leaves it unset) gets the covariance an image detection of
+the same tag at the same pose would get: its corners are projected from the recorded pose through
+the camera (the CameraInfo, else a reference 640x480 pinhole of focal length
+``REFERENCE_FOCAL_PX``) and go through tagloc's own IPPE, whose covariance is the
+first-order propagation of isotropic corner noise ``sigma_px`` (``tags.pose``). That is a model of
+distance and viewing angle: for a tag of side ``s`` at distance ``d`` seen by a focal length ``f``,
+roughly ``σ_lateral ≈ σ d / f``, ``σ_depth ≈ σ d² / (f s)`` and a tilt error that grows as the
+tag is seen face-on or edge-on, exactly as the pixels would have said. The pose is the recorded
+one (the projected corners reproduce it); IPPE's second solution (the planar ambiguity) comes
+with it, so that the fusion's level-base refinement and ambiguity handling work as for images.
+A non-zero message covariance is used as it is (ROS order x, y, z, rotation about x, y, z of the
+camera frame: the order and left-multiplied camera-frame rotation of ``tags.pose``); the pose is
+then taken as recorded, with no refinement.
 """
 
 from __future__ import annotations
@@ -40,30 +40,17 @@ from tagloc_cli.tags.detect import FrameDetections, TagSize, _size_for
 from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
 
-#: focal length of the reference camera (and of the covariance model) when there is no CameraInfo
+#: focal length of the reference camera (the covariance model's when there is no CameraInfo)
 REFERENCE_FOCAL_PX = 600.0
 F64 = NDArray[np.float64]
 
 
-def pose_only_covariance(T_cam_tag: F64, size_m: float, sigma_px: float, focal_px: float) -> F64:
-    """The model covariance (6, 6) over ``[tx, ty, tz, rx, ry, rz]`` (module doc)."""
-    t = np.asarray(T_cam_tag[:3, 3], dtype=np.float64)
-    R = np.asarray(T_cam_tag[:3, :3], dtype=np.float64)
-    d = max(float(np.linalg.norm(t)), 1e-3)
-    cos_view = abs(float(R[:, 2] @ t)) / d
-    k = sigma_px / focal_px
-    s = max(size_m, 1e-3)
-    cov = np.zeros((6, 6))
-    cov[:3, :3] = np.diag([(k * d) ** 2, (k * d) ** 2, (k * d * d / s) ** 2])
-    tilt = 4.0 * k * d / (s * max(cos_view, 0.25))
-    roll = k * d / s
-    cov[3:, 3:] = R @ np.diag([tilt ** 2, tilt ** 2, roll ** 2]) @ R.T
-    return cov
-
-
 def reference_camera() -> CameraModel:
-    K = np.array([[REFERENCE_FOCAL_PX, 0.0, 0.0], [0.0, REFERENCE_FOCAL_PX, 0.0], [0.0, 0.0, 1.0]])
-    return CameraModel(K, np.zeros(5), "plumb_bob", 0, 0)
+    """A 640x480 pinhole of focal length ``REFERENCE_FOCAL_PX``, centred, undistorted (projected
+    corners may fall outside its image: they are only a model)."""
+    f = REFERENCE_FOCAL_PX
+    K = np.array([[f, 0.0, 319.5], [0.0, f, 239.5], [0.0, 0.0, 1.0]])
+    return CameraModel(K, np.zeros(5), "plumb_bob", 640, 480)
 
 
 def project_corners(T_cam_tag: np.ndarray, size_m: float, camera: CameraModel) -> np.ndarray:
@@ -76,6 +63,18 @@ def project_corners(T_cam_tag: np.ndarray, size_m: float, camera: CameraModel) -
     uv, _ = cv2.projectPoints(tag_object_points(size_m), rvec,
                               np.asarray(T_cam_tag[:3, 3], dtype=np.float64), camera.K, camera.D)
     return np.asarray(uv, dtype=np.float64).reshape(4, 2) - OFFICIAL_TO_CAMERA_PX
+
+
+def pose_only_estimate(tag_id: int, T_cam_tag: F64, size_m: float, camera: CameraModel,
+                       sigma_px: float, margin: float = math.nan, hamming: int = -1
+                       ) -> tuple[Detection, TagPoseEstimate]:
+    """The model of a pose-only detection (module doc): projected corners and their IPPE estimate.
+
+    Raises ``DegenerateTagError`` for a pose the camera cannot see (behind it, edge-on).
+    """
+    c = project_corners(T_cam_tag, size_m, camera)
+    det = Detection(tag_id, c, quad_center(c), margin, hamming)
+    return det, estimate_tag_pose(det, camera, size_m, sigma_px=sigma_px)
 
 
 def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_size_m: TagSize,
@@ -138,12 +137,19 @@ def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_
             if size is None:
                 continue
             frame_cam = frame_cam or reference_camera()
-            c = project_corners(T, size, frame_cam)
-            dets.append(Detection(t.id, c, quad_center(c), t.decision_margin, t.hamming))
-            cov = t.cov if t.cov is not None and np.any(t.cov) else pose_only_covariance(
-                T, size, sigma_px, float(frame_cam.K[0, 0]))
-            poses.append(TagPoseEstimate(t.id, size, T, 0.0, T, math.inf, False, cov,
-                                         sigma_px=sigma_px))
+            if t.cov is not None and np.any(t.cov):
+                c = project_corners(T, size, frame_cam)
+                dets.append(Detection(t.id, c, quad_center(c), t.decision_margin, t.hamming))
+                poses.append(TagPoseEstimate(t.id, size, T, 0.0, T, math.inf, False, t.cov,
+                                             sigma_px=sigma_px))
+                continue
+            try:
+                d, est = pose_only_estimate(t.id, T, size, frame_cam, sigma_px, t.decision_margin,
+                                            t.hamming)
+            except DegenerateTagError:
+                continue
+            dets.append(d)
+            poses.append(est)
         yield FrameDetections(source=f"{path}:{topic}@{ev.stamp_ns}", detections=dets, poses=poses,
                               width=frame_cam.width if frame_cam else 0,
                               height=frame_cam.height if frame_cam else 0, log_path=str(path),
