@@ -8,7 +8,8 @@ Usage::
 
 For each log, each tag source (``images`` and ``detections``) and each seed: a fused replay
 (the experiment's: the paper's resample update, starting at the first ground-truth pose), its
-mean position error against the log's ground truth, and the replay's speed (x real time).
+mean position error against the log's ground truth, and the replay's speed (x real time). The
+images are detected by ``--detector`` (default: the official library, which apriltag_ros uses).
 Prints one line per (log, source) and the detections' error relative to the images'.
 """
 
@@ -25,9 +26,11 @@ from tagloc_cli.mcl import AmclParams
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay, write_run
 
 
-def _case(log: Path, maps: Path, source: str, seed: int, out: Path) -> tuple[float, float]:
+def _case(log: Path, maps: Path, source: str, seed: int, out: Path, detector: str
+          ) -> tuple[float, float]:
     cfg = ReplayConfig(log_path=log, map_path=maps / "corridor.yaml", mode="fused",
-                       fusion={"tag_update": "resample", "tag_source": source},
+                       fusion={"tag_update": "resample", "tag_source": source,
+                               "tag_detector": detector},
                        tags_path=maps / "corridor_tags.yaml", seed=seed,
                        initial=InitialPose("gt", source="benchmark"))
     t0 = time.perf_counter()
@@ -43,6 +46,8 @@ def main() -> None:
     ap.add_argument("logs", nargs="+", type=Path)
     ap.add_argument("--maps", type=Path, default=Path("maps"))
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--detector", default="apriltag",
+                    help="the images' detector (apriltag: the official library, as apriltag_ros)")
     ap.add_argument("--runs", type=Path, default=Path("/tmp/tagloc_recorded_runs"))
     args = ap.parse_args()
     for log in args.logs:
@@ -52,7 +57,7 @@ def main() -> None:
             for seed in range(args.seeds):
                 try:
                     e, x = _case(log, args.maps, source, seed,
-                                 args.runs / f"{log.name}_{source}_{seed}")
+                                 args.runs / f"{log.name}_{source}_{seed}", args.detector)
                 except LogError as exc:  # a detections-only log has no images
                     print(f"{log.name:24s} {source:10s} {exc}", flush=True)
                     break

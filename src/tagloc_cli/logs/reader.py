@@ -84,16 +84,14 @@ _TIE_ORDER = {
     "ground_truth": 3,
     "camera_info": 4,
     "scan": 5,
-    "image": 6,
-    "detections": 6,
+    "image": 6, "detections": 6,
 }
 
 _CONVERT: dict[str, Callable[[Any, str, int], ev.Event]] = {
     "odom": ev.odom_event,
     "ground_truth": ev.ground_truth_event,
     "image": ev.image_event,
-    "camera_info": ev.camera_info_event,
-    "detections": ev.detections_event,
+    "camera_info": ev.camera_info_event, "detections": ev.detections_event,
 }
 
 

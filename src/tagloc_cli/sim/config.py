@@ -98,8 +98,10 @@ class CameraConfig:
     # apriltag_ros (ROS1 formats); written on {topic_prefix}/detections beside the images
     detections: str = "none"
     images: bool = True  # False: detections (and camera_info) only, no image topic
-    detection_sigma_px: float = 0.3  # corner noise; the official detector's is 0.1-0.3 px
-    detection_min_side_px: float = 12.0
+    # What the official library (quad_decimate 1) does on these frames, measured against the
+    # true corners on corridor_low: 0.1 px RMS per axis, tags found down to a 6 px side.
+    detection_sigma_px: float = 0.1
+    detection_min_side_px: float = 6.0
 
 
 @dataclass

@@ -3,9 +3,11 @@
 The renderer knows the true pose of every tag it draws (:class:`~tagloc_cli.sim.camera.DrawnTag`),
 so the detections are the true corners projected through the camera (distortion included), in
 the OFFICIAL order and pixel convention (a pixel's centre at i + 0.5), plus Gaussian corner noise
-of ``sigma_px``. A tag is "detected" when the whole of its sheet is visible, its black square's
-shortest side is at least ``min_side_px`` and its four corners lie inside the image: what a
-detector finds on the rendered image, give or take the borderline tags.
+of ``sigma_px`` (default 0.1 px: the official detector's RMS error per axis on the simulator's
+frames, measured against these true corners). A tag is "detected" when the whole of its sheet
+is visible, its black square's shortest side is at least ``min_side_px`` (default 6 px, the
+smallest the official library finds on those frames) and its four corners lie inside the
+image: what that detector finds on the rendered image, give or take the borderline tags.
 
 Message types (``--detections`` of ``tagloc simulate``):
 

@@ -14,11 +14,14 @@ topic                           type                         frames
 /camera/image_raw/compressed    sensor_msgs/CompressedImage  camera_optical_frame
   (or /camera/image_raw, Image)
 /camera/camera_info             sensor_msgs/CameraInfo       camera_optical_frame
+/camera/detections (optional)   camera.detections' type      camera_optical_frame
+  (sim.detections; camera.images false drops the images)
 /ground_truth                   nav_msgs/Odometry            map / base_link (as Gazebo p3d)
 ==============================  ===========================  ===============================
 
 Randomness: one ``numpy.random.default_rng(seed)``, split with ``Generator.spawn`` into four
-child streams in a fixed order: laser, odometry, camera, spare. Each sensor draws the same
+child streams in a fixed order: laser, odometry, camera, spare (the spare's first child draws the
+recorded detections' corner noise, so the images are the same with or without them). Each sensor draws the same
 amount per message whatever its settings, so two runs that differ only in, say, the laser range
 share the exact same odometry noise and image noise (the paper's low/high-range pair).
 
