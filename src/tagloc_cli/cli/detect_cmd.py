@@ -186,13 +186,17 @@ def detect(
         float, typer.Option("--sigma-px", help="Corner noise (px, 1 sigma) for the pose "
                             "covariance.")
     ] = 1.0,
+    tag_source: Annotated[
+        str, typer.Option("--tag-source", help="Logs: images, detections (a recorded detections "
+                          "topic), or auto (the images, else the detections).")
+    ] = "auto",
 ) -> None:
     with user_errors():
         backend, det_options = detector_settings(backend, backend_alias, quad_decimate,
                                                  refine_edges, decode_sharpening, nthreads,
                                                  min_decision_margin)
         failed = _detect(inputs, image_topic, camera_info, tag_size_m, family, backend,
-                         det_options, as_json, annotate, sigma_px)
+                         det_options, as_json, annotate, sigma_px, tag_source)
     if failed:
         # Exit 1, not 2: the other inputs were processed and their results printed; 2 says
         # the command was asked something wrong and produced nothing.
@@ -201,15 +205,15 @@ def detect(
 
 def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | None,
             tag_size_m: float | None, family: str, backend: str, det_options: dict[str, object],
-            as_json: bool, annotate: Path | None, sigma_px: float) -> int:
+            as_json: bool, annotate: Path | None, sigma_px: float, tag_source: str = "auto") -> int:
     """Run the detection and print it; the number of inputs that could not be read."""
     import cv2
 
     from tagloc_cli.errors import CameraError, OutputError, ParamError
     from tagloc_cli.io_utils import check_writable, write_bytes_atomic
     from tagloc_cli.tags.camera import load_camera_yaml
-    from tagloc_cli.tags.detect import detect_inputs
     from tagloc_cli.tags.families import FAMILIES
+    from tagloc_cli.tags.recorded import frames_of_inputs
 
     if family not in FAMILIES:
         raise ParamError(f"--family {family!r} unknown; known: {sorted(FAMILIES)}")
@@ -223,9 +227,10 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
             raise OutputError(f"--annotate {str(annotate)!r} exists and is not a folder")
         check_writable(annotate / "x.png")
     detector = build_detector(family, backend, det_options)
-    frames = detect_inputs(inputs, detector, camera=camera, tag_size_m=tag_size_m,
-                           image_topic=image_topic, sigma_px=sigma_px,
-                           keep_images=annotate is not None, keep_going=True)
+    notes: list[str] = []
+    frames = frames_of_inputs(inputs, detector, tag_source=tag_source, camera=camera,
+                              tag_size_m=tag_size_m, image_topic=image_topic, sigma_px=sigma_px,
+                              keep_images=annotate is not None, warnings=notes, keep_going=True)
     records: list[dict[str, Any]] = []
     used: set[str] = set()
     failed = 0
@@ -243,7 +248,7 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
                      f"no --camera-info and no CameraInfo in {fr.log_path} for {fr.topic}")
             print_warning(f"--tag-size given but {where}: no pose can be computed "
                           f"(first: {fr.source})")
-        if annotate is not None:
+        if annotate is not None and fr.gray is not None:  # recorded detections: no image
             annotate.mkdir(parents=True, exist_ok=True)
             ok, buf = cv2.imencode(".png", _annotated(fr))
             if not ok:
@@ -254,6 +259,8 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
         else:
             for line in frame_to_text(fr):
                 out.print(line, markup=False, highlight=False, soft_wrap=True)
+    for note in notes:
+        print_warning(note)
     if as_json:
         # One frame per line: valid JSON that stays readable and greppable.
         typer.echo("[" + ",\n ".join(json.dumps(r) for r in records) + "]")

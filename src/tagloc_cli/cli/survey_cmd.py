@@ -145,6 +145,10 @@ def tag_survey(
         str | None, typer.Option("--image-topic", help="Image topic (default: the log's).",
                                  show_default=False)
     ] = None,
+    tag_source: Annotated[
+        str, typer.Option("--tag-source", help="images, detections (the log's recorded "
+                          "detections topic), or auto (the images, else the detections).")
+    ] = "auto",
     camera_info: Annotated[
         Path | None,
         typer.Option("--camera-info", help="ROS camera calibration YAML (overrides the log's "
@@ -174,6 +178,8 @@ def tag_survey(
         backend, det_options = detector_settings(backend, backend_alias, quad_decimate,
                                                  refine_edges, decode_sharpening, nthreads,
                                                  min_decision_margin)
+        if tag_source not in ("auto", "images", "detections"):
+            raise ParamError(f"--tag-source {tag_source!r}: expected auto, images or detections")
         if not (max_reprojection_px > 0):
             raise ParamError(f"--max-reprojection-px {max_reprojection_px!r}: expected > 0")
         if not (max_spread_deg > 0):
@@ -198,6 +204,7 @@ def tag_survey(
                 log, poses, map_path=map_path, snap_to_map=snap_to_map, family=family,
                 detector=build_detector(family, backend, det_options), tag_size_m=tag_size_m, tag_sizes_m=sizes,
                 image_topic=image_topic, camera=camera, base_frame=base_frame,
+                tag_source=tag_source,
                 min_sightings=min_sightings, max_spread_m=max_spread_m,
                 max_spread_yaw_rad=math.radians(max_spread_deg), refine=refine,
                 max_gap_s=max_gap_s, max_snap_m=max_snap_m,
