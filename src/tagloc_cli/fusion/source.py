@@ -151,22 +151,28 @@ def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
     return camera
 
 
-def _check_camera_tf(config: Any, reader: Any, tf: Any, log: str) -> None:
-    """Refuse fused mode up front when the camera frame cannot be placed on the robot."""
+def camera_and_base_frames(config: Any, reader: Any, role: str, what: str, log: str) -> tuple[str, str]:
+    """The camera frame (``--camera-frame``, else the first ``role`` event's frame_id) and the
+    robot's base frame (``--base-frame``, else the odometry's child frame) a fix is placed with."""
     cam_frame = config.camera_frame
     if cam_frame is None:
-        for ev in reader.events(roles={"image"}):
+        for ev in reader.events(roles={role}):
             cam_frame = ev.frame_id
             break
     if not cam_frame:
-        raise LogError(f"--mode fused: the images on {reader.roles['image']!r} in {log!r} have no "
+        raise LogError(f"--mode fused: the {what} on {reader.roles[role]!r} in {log!r} have no "
                        "frame_id; give --camera-frame (the camera's optical frame in TF)")
     base = config.base_frame
     if base is None and "odom" in reader.roles:
         for ev in reader.events(roles={"odom"}):
             base = ev.child_frame_id or "base_link"
             break
-    base = base or "base_link"
+    return cam_frame, base or "base_link"
+
+
+def _check_camera_tf(config: Any, reader: Any, tf: Any, log: str) -> None:
+    """Refuse fused mode up front when the camera frame cannot be placed on the robot."""
+    cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log)
     if not tf.can_transform(base, cam_frame):
         frames = tf.frames()
         raise LogError(f"--mode fused: no TF from {base!r} to the camera frame {cam_frame!r} in "

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.params import FusionParams
-from tagloc_cli.fusion.source import Sighting
+from tagloc_cli.fusion.source import Sighting, camera_and_base_frames
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.recorded import pose_only_estimate, reference_camera
@@ -199,20 +199,7 @@ def detections_topic(reader: Any, log: str) -> str:
 def check_detections_tf(config: Any, reader: Any, tf: Any, log: str) -> None:
     """Refuse fused mode when the detections' frame cannot be placed on the robot."""
     topic = reader.roles["detections"]
-    cam_frame = config.camera_frame
-    if cam_frame is None:
-        for ev in reader.events(roles={"detections"}):
-            cam_frame = ev.frame_id
-            break
-    if not cam_frame:
-        raise LogError(f"--mode fused: the detections on {topic!r} in {log!r} have no frame_id; "
-                       "give --camera-frame (the camera's optical frame in TF)")
-    base = config.base_frame
-    if base is None and "odom" in reader.roles:
-        for ev in reader.events(roles={"odom"}):
-            base = ev.child_frame_id or "base_link"
-            break
-    base = base or "base_link"
+    cam_frame, base = camera_and_base_frames(config, reader, "detections", "detections", log)
     if tf.can_transform(base, cam_frame):
         return
     frames = tf.frames()
