@@ -79,8 +79,9 @@ The package, in the order of the data flow:
 
 # The names below are imported on first use (PEP 562), so that importing one light module
 # of the package (its parameters, for the CLI's options) does not import numpy and the rest.
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from tagloc_cli.lazy_exports import lazy_exports
 
 if TYPE_CHECKING:
     from tagloc_cli.fusion.fusion import TagFusion
@@ -112,17 +113,7 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
 
 
 # the names importable from tagloc_cli.fusion before it became a package
