@@ -45,6 +45,9 @@ def test_wall_tag_frame_convention():
         ("tags:\n  - {id: 1, position: [0, 0, 0], orientation: [0, 0, 0, 1]}\n"
          "  - {id: 1, position: [0, 0, 0], orientation: [0, 0, 0, 1]}\n", "twice"),
         ("tags: [\n", "not valid YAML"),
+        # a typo in a top-level key would silently leave the default size in place
+        ("tag_size_m: 0.16\ntags: []\n", "unknown key 'tag_size_m'; did you mean 'default_size_m'"),
+        ("colour: red\ntags: []\n", r"unknown key 'colour' \(known"),
     ],
 )
 def test_malformed_tag_maps(tmp_path, text, pattern):

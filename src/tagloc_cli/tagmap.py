@@ -19,6 +19,7 @@ normal n has its z axis along -n.
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -104,9 +105,19 @@ def _positive(value: Any, where: str) -> float:
     return v
 
 
+#: The tag map's top-level keys (per-tag entries may carry extra keys: the survey's statistics).
+TOP_KEYS = ("frame_id", "family", "default_size_m", "tags")
+
+
 def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
     if not isinstance(data, dict):
         raise TagMapError(f"{source}: expected a mapping with a 'tags' list, got {type(data).__name__}")
+    for key in data:
+        if key not in TOP_KEYS:
+            # A typo (tag_size_m for default_size_m) would otherwise fall back to a default unseen.
+            close = difflib.get_close_matches(str(key), TOP_KEYS, n=1, cutoff=0.5)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise TagMapError(f"{source}: unknown key {key!r}{hint} (known: {list(TOP_KEYS)})")
     family = str(data.get("family", "tag36h11"))
     if family not in FAMILIES:
         raise TagMapError(f"{source}: family {family!r} unknown; known: {sorted(FAMILIES)}")
