@@ -88,9 +88,9 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # tag maps
     w("tags_list.yaml", "- 1\n")
     w("tags_not_yaml.yaml", "tags: [unclosed\n")
-    w("tags_zero_q.yaml", "family: tag36h11\ntag_size_m: 0.16\ntags:\n  - id: 0\n"
+    w("tags_zero_q.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n  - id: 0\n"
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0, 0, 0, 0]\n")
-    w("tags_dup.yaml", "family: tag36h11\ntag_size_m: 0.16\ntags:\n"
+    w("tags_dup.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n"
       + "  - id: 3\n    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n" * 2)
     w("tags_neg_size.yaml", "family: tag36h11\ndefault_size_m: -0.16\ntags:\n  - id: 0\n"
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")

@@ -17,7 +17,7 @@ from test_batch_support import write_map
 def _tree(tmp_path: Path) -> Path:
     write_map(tmp_path)
     (tmp_path / "tags.yaml").write_text(
-        "family: tag36h11\ntag_size_m: 0.16\ntags:\n  - id: 0\n    position: [1.0, 0.02, 0.5]\n"
+        "family: tag36h11\ndefault_size_m: 0.16\ntags:\n  - id: 0\n    position: [1.0, 0.02, 0.5]\n"
         "    orientation: [0.5, -0.5, -0.5, 0.5]\n")
     logs = tmp_path / "logs"
     logs.mkdir()
