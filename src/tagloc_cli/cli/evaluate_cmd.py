@@ -32,6 +32,10 @@ HELP = "\n\n".join([
     "frame), origin (the first matched estimate moved onto the ground truth there), or se2 "
     "(least-squares rotation and translation on x, y without scale, yaw rotated alike; equals "
     "evo's -a on planar trajectories).",
+    "Onboard localizer (--reference log): also compare each run with the localizer the robot "
+    "ran while the log was recorded (a TF map -> odom composed with the log's odom -> base, or a "
+    "pose topic in the map frame such as /amcl_pose; 'tagloc inspect' lists them). Reported as "
+    "agreement with the onboard localizer, not as accuracy.",
     "REPORT_DIR (--out) gets metrics.json, errors.csv, report.md, report.html and PNG figures.",
 ])
 
@@ -109,6 +113,24 @@ def evaluate(
             "as REPORT_DIR/ground_truth_<run>.tum, for evo or any other tool.",
         ),
     ] = False,
+    reference: Annotated[
+        str | None,
+        typer.Option("--reference", help="'log': also measure agreement with the onboard localizer "
+                                         "recorded in each run's log (the best candidate, named in "
+                                         "the report)."),
+    ] = None,
+    reference_topic: Annotated[
+        str | None,
+        typer.Option("--reference-topic", help="The onboard localizer to compare with: a pose topic, "
+                                               "or the TF topic for map -> odom (implies --reference "
+                                               "log)."),
+    ] = None,
+    base_frame: Annotated[
+        str | None,
+        typer.Option("--base-frame", help="The robot's base frame in the log's TF, composed with a "
+                                          "map -> odom reference (default: the only dynamic child "
+                                          "of odom, else the odometry topic)."),
+    ] = None,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress display and no table: only the "
                                                  "report folder on stdout (warnings still shown).")
@@ -131,6 +153,7 @@ def evaluate(
                 delta_m=delta_m, converge_threshold_m=converge_threshold_m,
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
                 time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
+                reference=reference, reference_topic=reference_topic, base_frame=base_frame,
             )
             write_report(result, out_dir, force=force, progress=progress,
                          save_ground_truth=save_ground_truth)
@@ -153,4 +176,22 @@ def evaluate(
             r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]
             table.add_row(*(Text(c) for c in r))
         print_table(table)
+        _print_onboard(result)
         err.print(f"report written to {out_dir}", markup=False, highlight=False)
+
+
+def _print_onboard(result: object) -> None:
+    from tagloc_cli.evaluation.onboard import TITLE, summary_rows
+
+    header, rows = summary_rows(getattr(result, "runs", []))
+    if not rows:
+        return
+    table = Table(title=TITLE, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)
+    keep = [0, 2, 3, 4, 5, 6, 7]  # the reference's long description goes below the table
+    for k in keep:
+        table.add_column(header[k], justify="left" if k == 0 else "right", overflow="fold")
+    for r in rows:
+        table.add_row(*(Text(r[k]) for k in keep))
+    print_table(table)
+    for r in rows:
+        err.print(f"{r[0]}: onboard reference {r[1]}", markup=False, highlight=False)

@@ -156,7 +156,14 @@ def inspect(
     if res.odometry_from_tf:
         con.print(f"  - no odom topic: odometry from {res.odometry_from_tf}", highlight=False, markup=False)
     for edge in res.localizer_tf:
-        con.print(f"  - {edge}: another localizer's output (what the robot believed); replay ignores it and "
-                  "estimates map -> odom itself", highlight=False, markup=False)
+        what = ("a placeholder, not a localizer" if "placeholder" in edge else
+                "another localizer's output (what the robot believed)")
+        con.print(f"  - {edge}: {what}; replay ignores it and estimates map -> odom itself",
+                  highlight=False, markup=False)
     verdict("tag fusion", res.fusion_ok, res.fusion_problems)
     verdict("evaluation", res.evaluation_ok, res.evaluation_problems)
+    if res.localizers:
+        con.print("onboard localizer output (evaluate --reference log compares a run with the "
+                  "first; --reference-topic chooses):", highlight=False)
+        for c in res.localizers:
+            con.print(f"  - {c['description']}", highlight=False, markup=False)

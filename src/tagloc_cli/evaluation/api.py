@@ -46,6 +46,7 @@ from tagloc_cli.evaluation.ground_truth import (
     run_log_source,
 )
 from tagloc_cli.evaluation.metrics import RPE_PAIR_MODES, compute_metrics, position_errors, yaw_errors
+from tagloc_cli.evaluation.onboard import OnboardReferences, check_reference
 from tagloc_cli.evaluation.results import (
     LOW_RANGE_MAX_M,
     EvaluationResult,
@@ -169,8 +170,15 @@ def evaluate_runs(
     time_offset_s: float = 0.0,
     progress: ProgressFn | None = None,
     rpe_pairs: str = "consecutive",
+    reference: str | None = None,
+    reference_topic: str | None = None,
+    base_frame: str | None = None,
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
+
+    ``reference="log"`` (or a ``reference_topic``) also compares each run with the onboard
+    localizer recorded in its log (:mod:`~tagloc_cli.evaluation.onboard`; ``base_frame``: the
+    robot's base in the log's TF, for a map -> odom reference): agreement, not accuracy.
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
@@ -184,6 +192,8 @@ def evaluate_runs(
         raise EvaluationError(f"--time-offset {time_offset_s!r} is not a finite number of seconds")
     offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
+    ref_kind = check_reference(reference, reference_topic)
+    refs = OnboardReferences(reference_topic, base_frame) if ref_kind else None
     cache: dict[tuple[str, str | None], Trajectory] = {}
 
     def gt_for(run: RunData) -> tuple[Trajectory, str]:
@@ -236,6 +246,9 @@ def evaluate_runs(
             n += 1
         names.add(name)
         runs.append(_run_evaluation(run, name, gt, gt_desc, ev))
+        if refs is not None:
+            runs[-1].onboard = refs.agreement(run, _run_log(run), delta_m=delta_m,
+                                              rpe_pairs=rpe_pairs)
     if progress is not None:
         progress("evaluate", total, total)
     settings = {
@@ -245,8 +258,18 @@ def evaluate_runs(
         "converge_hold_s": converge_hold_s, "lost_threshold_m": lost_threshold_m,
         "time_offset_s": time_offset_s,
     }
+    if ref_kind:
+        settings["reference"] = ref_kind
+        settings["reference_topic"] = reference_topic or "best candidate"
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
+
+
+def _run_log(run: RunData) -> str:
+    if run.run_json is None:
+        raise EvaluationError(f"estimate {str(run.path)!r} is a bare TUM file: it names no log for "
+                              "--reference log")
+    return run_log_source(run)[0]
 
 
 def _run_evaluation(

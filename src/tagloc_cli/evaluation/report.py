@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.errors import OutputError, TaglocError
+from tagloc_cli.evaluation import onboard
 from tagloc_cli.evaluation.metrics import ErrorStats
 from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation
 from tagloc_cli.io_utils import atomic_path
@@ -197,6 +198,7 @@ def report_markdown(result: EvaluationResult, figures: dict[str, list[str]]) -> 
     header, rows = comparison_table(result)
     lines += _md_table(header, rows)
     lines.append("")
+    lines += onboard.report_markdown(result.runs)
     for run in result.runs:
         lines.append(f"## {run.name}")
         lines.append("")
@@ -248,6 +250,7 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
     ]
     header, rows = comparison_table(result)
     parts.append(_html_table(header, rows))
+    parts.append(onboard.report_html(result.runs))
     for run in result.runs:
         parts.append(f"<h2>{html.escape(run.name)}</h2><ul>")
         parts += [f"<li>{html.escape(k)}: {html.escape(v)}</li>" for k, v in _run_facts(run)]
@@ -508,6 +511,7 @@ def write_report(
         }
         if save_ground_truth:
             doc["files"]["ground_truth"] = gt_files
+        doc["files"].update(onboard.write_files(result.runs, tmp))
         (tmp / "metrics.json").write_text(
             json.dumps(_clean(doc), indent=2, allow_nan=False) + "\n", encoding="utf-8"
         )

@@ -59,6 +59,8 @@ class RunEvaluation:
     tags_path: str | None = None
     warnings: list[str] = field(default_factory=list)
     laser_max_reading_m: float | None = None  # the longest valid reading the run's scans gave
+    # evaluation.onboard.OnboardAgreement with --reference log: agreement, never accuracy
+    onboard: Any = None
 
     @property
     def metrics(self) -> TrajectoryMetrics:
@@ -80,6 +82,10 @@ class RunEvaluation:
             "position_max_m": _num(m.position_m.max),
             "yaw_rmse_rad": _num(m.yaw_rad.rmse),
             "yaw_max_rad": _num(m.yaw_rad.max),
+            **({} if self.onboard is None else {
+                "onboard_position_difference_mean_m": _num(self.onboard.evaluation.metrics.position_m.mean),
+                "onboard_yaw_difference_mean_rad": _num(self.onboard.evaluation.metrics.yaw_rad.mean),
+            }),
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -109,6 +115,7 @@ class RunEvaluation:
             "map": self.map_path,
             "tags": self.tags_path,
             "warnings": list(self.warnings),
+            **({} if self.onboard is None else {"onboard_agreement": self.onboard.to_dict()}),
         }
 
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
+from tagloc_cli.logs.localizer import find_localizers, map_odom_edges
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLE_OPTIONS
 from tagloc_cli.logs.tf_odometry import dynamic_children, find_tf_odometry
@@ -58,6 +59,9 @@ class InspectResult:
     # Another localizer's output recorded in the log (a TF edge between the map and odom frames):
     # what the robot believed while driving; replay ignores it and estimates map -> odom itself.
     localizer_tf: list[str] = field(default_factory=list)
+    # Every localizer output, best first (logs.localizer): what evaluate --reference log compares
+    # a run with (topic, type, frame, rate, time span).
+    localizers: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def replay_ok(self) -> bool:
@@ -230,7 +234,9 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         camera_info=cinfo,
     )
     _verdict(res, reader, odom_frame, base_frame)
-    res.localizer_tf = _localizer_edges(edges, odom_frame, map_frame)
+    res.localizer_tf = _localizer_edges(reader, odom_frame, map_frame)
+    res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
+                                                           odom_frame=odom_frame)]
     res.warnings = list(reader.stats.warnings)
     for kind, what in (
         (
@@ -249,14 +255,16 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     return res
 
 
-def _localizer_edges(edges: list[dict[str, Any]], odom_frame: str, map_frame: str) -> list[str]:
-    """TF edges between the map and odom frames, in either direction: another localizer's output."""
+def _localizer_edges(reader: LogReader, odom_frame: str, map_frame: str) -> list[str]:
+    """TF edges between the map and odom frames, in either direction: another localizer's output
+    (or a placeholder for one, see :mod:`tagloc_cli.logs.localizer`)."""
+    tf = reader.tf_buffer()
     found = []
-    for e in edges:
-        if {e["parent"], e["child"]} == {odom_frame, map_frame}:
-            kind = "static" if e["static"] else f"{e['samples']} samples"
-            inverted = " (inverted: map below odom)" if e["parent"] == odom_frame else ""
-            found.append(f"TF {e['parent']} -> {e['child']} ({kind}){inverted}")
+    for parent, child, static, placeholder in map_odom_edges(tf, map_frame, odom_frame):
+        kind = "static" if static else f"{tf.samples(parent, child)} samples"
+        inverted = " (inverted: map below odom)" if parent == odom_frame else ""
+        fake = " (a placeholder: static or the identity throughout)" if placeholder else ""
+        found.append(f"TF {parent} -> {child} ({kind}){inverted}{fake}")
     return found
 
 

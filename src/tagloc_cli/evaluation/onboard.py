@@ -1,0 +1,217 @@
+"""Agreement with the onboard localizer: a run compared with what the robot believed while
+driving (``tagloc evaluate --reference log``).
+
+The reference is another localizer's output recorded in the run's log
+(:mod:`tagloc_cli.logs.localizer`: a TF map -> odom composed with the log's odom -> base, or a
+pose topic such as ``/amcl_pose``). The run's estimates are matched to it exactly as to a ground
+truth (:func:`~tagloc_cli.evaluation.association.associate`: interpolation, the automatic gap from
+the reference's own rate), in the map frame, without alignment.
+
+This is **agreement, not accuracy**: the onboard localizer has its own errors, and a run that
+matches it to a centimetre may share them. It is reported under its own name
+(``onboard_agreement`` in metrics.json, ``onboard_agreement.csv``, its own report section),
+beside the accuracy against ground truth when the log has both.
+"""
+
+from __future__ import annotations
+
+import html
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.errors import EvaluationError, TaglocError
+from tagloc_cli.evaluation.results import TrajectoryEvaluation
+from tagloc_cli.evaluation.run_folder import RunData
+from tagloc_cli.trajectory.types import Trajectory
+
+#: Shares of time the run stays within these distances (m) of the onboard localizer.
+WITHIN_M = (0.1, 0.3, 1.0)
+#: The one value ``--reference`` takes today.
+REFERENCE_KINDS = ("log",)
+
+TITLE = "Agreement with the onboard localizer (not accuracy)"
+
+
+@dataclass
+class OnboardAgreement:
+    """One run against its log's onboard localizer."""
+
+    reference: dict[str, Any]  # the LocalizerOutput as a dict (topic, type, frame, rate, span)
+    source: str  # where the reference poses came from, in words
+    chosen: str  # why this reference: the best of the candidates, or --reference-topic
+    candidates: list[str]
+    evaluation: TrajectoryEvaluation
+    within: dict[str, float]  # share of matched time within each of WITHIN_M
+
+    def to_dict(self) -> dict[str, Any]:
+        ev = self.evaluation
+        a = ev.association
+        m = ev.metrics
+        return {
+            "meaning": "agreement with the onboard localizer recorded in the log, not accuracy",
+            "reference": dict(self.reference),
+            "reference_source": self.source,
+            "chosen": self.chosen,
+            "candidates": list(self.candidates),
+            "association": {
+                "n_estimates": a.n_estimates, "n_matched": a.n_matched,
+                "n_before_reference": a.n_before, "n_after_reference": a.n_after,
+                "n_in_reference_gaps": a.n_in_gaps, "max_gap_s": ev.max_gap_s,
+            },
+            "position_difference_m": m.position_m.to_dict(),
+            "yaw_difference_rad": m.yaw_rad.to_dict(),
+            "time_within_m": dict(self.within),
+        }
+
+
+def check_reference(reference: str | None, reference_topic: str | None) -> str | None:
+    """The reference kind asked for (``--reference-topic`` alone implies ``log``), or None."""
+    if reference is None:
+        return "log" if reference_topic is not None else None
+    if reference not in REFERENCE_KINDS:
+        raise EvaluationError(f"--reference {reference!r} unknown; expected one of "
+                              f"{list(REFERENCE_KINDS)} (the onboard localizer in the run's log)")
+    return reference
+
+
+class OnboardReferences:
+    """The onboard references of the logs a set of runs names, each log read once."""
+
+    def __init__(self, topic: str | None = None, base_frame: str | None = None,
+                 map_frame: str = "map", odom_frame: str = "odom") -> None:
+        self.topic = topic
+        self.base_frame = base_frame
+        self.map_frame = map_frame
+        self.odom_frame = odom_frame
+        self._cache: dict[str, tuple[Any, str, list[str]]] = {}
+
+    def _reference(self, log: str) -> tuple[Any, str, list[str]]:
+        if log not in self._cache:
+            from tagloc_cli.logs import open_log
+            from tagloc_cli.logs.localizer import choose_reference, find_localizers, read_reference
+
+            with open_log(log) as reader:
+                cands = find_localizers(reader, map_frame=self.map_frame, odom_frame=self.odom_frame)
+                pick = choose_reference(cands, self.topic, log, map_frame=self.map_frame,
+                                        odom_frame=self.odom_frame)
+                ref = read_reference(reader, pick, base_frame=self.base_frame)
+            listed = [c.describe() for c in cands]
+            chosen = (f"--reference-topic {self.topic}" if self.topic is not None else
+                      f"the best of {len(cands)} candidate(s) (TF map -> odom first, then "
+                      "amcl_pose, then by type and message count)")
+            self._cache[log] = (ref, chosen, listed)
+        return self._cache[log]
+
+    def agreement(self, run: RunData, log: str, *, delta_m: float = 1.0,
+                  rpe_pairs: str = "consecutive") -> OnboardAgreement:
+        """``run`` against the onboard localizer of ``log`` (see the module docstring)."""
+        from tagloc_cli.evaluation.api import evaluate_trajectory
+
+        try:
+            ref, chosen, listed = self._reference(log)
+        except TaglocError as exc:
+            raise EvaluationError(str(exc)) from None
+        traj: Trajectory = ref.at(run.estimate.stamps_ns)
+        where = f"onboard localizer {ref.output.describe()} of {log!r}"
+        if len(traj) == 0:
+            raise EvaluationError(f"run {str(run.path)!r}: the {where} gives no pose at any of the "
+                                  f"run's {len(run.estimate)} stamps (no overlap in time)")
+        try:
+            ev = evaluate_trajectory(traj, run.estimate, align="none", max_gap_s=None,
+                                     delta_m=delta_m, rpe_pairs=rpe_pairs)
+        except EvaluationError as exc:
+            raise EvaluationError(f"run {str(run.path)!r} against the {where}: {exc}") from None
+        from tagloc_cli.evaluation.metrics import hold_weights, time_fraction
+
+        w = hold_weights(ev.stamps_ns)
+        within = {f"{d:g}": time_fraction(ev.position_error_m <= d, w) for d in WITHIN_M}
+        return OnboardAgreement(ref.output.to_dict(), ref.source, chosen, listed, ev, within)
+
+
+# --------------------------------------------------------------------------- report pieces
+
+
+def _cell(v: float | None, digits: int = 3) -> str:
+    if v is None or not np.isfinite(v):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def summary_rows(runs: list[Any]) -> tuple[list[str], list[list[str]]]:
+    """The report's table: one row per run that has an onboard agreement."""
+    header = ["run", "reference", "matched", "pos. diff. mean (m)", "pos. diff. max (m)",
+              "yaw diff. mean (rad)"] + [f"within {d:g} m (%)" for d in WITHIN_M]
+    rows = []
+    for r in runs:
+        ob: OnboardAgreement | None = getattr(r, "onboard", None)
+        if ob is None:
+            continue
+        m = ob.evaluation.metrics
+        rows.append([
+            r.name, ob.reference.get("description", ""), f"{m.n_matched} of {m.n_estimates}",
+            _cell(m.position_m.mean), _cell(m.position_m.max), _cell(m.yaw_rad.mean),
+            *(_cell(100.0 * ob.within[f"{d:g}"], 1) for d in WITHIN_M),
+        ])
+    return header, rows
+
+
+def report_markdown(runs: list[Any]) -> list[str]:
+    header, rows = summary_rows(runs)
+    if not rows:
+        return []
+    lines = [f"## {TITLE}", "",
+             "Each run against the localizer the robot ran while the log was recorded, in the "
+             "map frame: how far the offline run is from what the robot believed. Both have "
+             "errors; this is not accuracy.", ""]
+    lines += ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines.append("")
+    for r in runs:
+        if getattr(r, "onboard", None) is not None:
+            lines.append(f"- {r.name}: reference {r.onboard.source}; chosen as {r.onboard.chosen}")
+    lines.append("")
+    return lines
+
+
+def report_html(runs: list[Any]) -> str:
+    header, rows = summary_rows(runs)
+    if not rows:
+        return ""
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    notes = "".join(f"<li>{html.escape(r.name)}: reference {html.escape(r.onboard.source)}; "
+                    f"chosen as {html.escape(r.onboard.chosen)}</li>"
+                    for r in runs if getattr(r, "onboard", None) is not None)
+    return (f"<h2>{html.escape(TITLE)}</h2><p>Each run against the localizer the robot ran while "
+            "the log was recorded, in the map frame. Both have errors; this is not accuracy.</p>"
+            f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table><ul>{notes}</ul>")
+
+
+def agreement_csv(runs: list[Any]) -> str | None:
+    """``onboard_agreement.csv``: one row per matched estimate; None when no run has one."""
+    lines = ["run,stamp_ns,time_s,position_difference_m,yaw_difference_rad"]
+    any_run = False
+    for r in runs:
+        ob: OnboardAgreement | None = getattr(r, "onboard", None)
+        if ob is None:
+            continue
+        any_run = True
+        ev = ob.evaluation
+        rel = (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
+        name = r.name if not any(c in r.name for c in ',"\n\r') else '"' + r.name.replace('"', '""') + '"'
+        for s, t, pe, ye in zip(ev.stamps_ns.tolist(), rel.tolist(), ev.position_error_m.tolist(),
+                                ev.yaw_error_rad.tolist(), strict=True):
+            lines.append(f"{name},{s},{t:.9f},{pe:.9f},{ye:.9f}")
+    return "\n".join(lines) + "\n" if any_run else None
+
+
+def write_files(runs: list[Any], folder: Path) -> dict[str, str]:
+    """The onboard files of a report folder; their names for metrics.json's ``files``."""
+    text = agreement_csv(runs)
+    if text is None:
+        return {}
+    (folder / "onboard_agreement.csv").write_text(text, encoding="utf-8")
+    return {"onboard_agreement_csv": "onboard_agreement.csv"}
