@@ -49,10 +49,12 @@ def _q(yaw: float) -> tuple[float, float, float, float]:
 
 
 def onboard_log(path: Path, fmt: str, *, tf: str = "dynamic", amcl: bool = True,
-                inverted: bool = False, odom_tf: bool = True, second_child: bool = False) -> Path:
+                inverted: bool = False, odom_tf: bool = True, second_child: bool = False,
+                frame: tuple[float, float, float] | None = None) -> Path:
     """Odometry (topic and TF odom -> base_link) and ground truth at 10 Hz, the localizer at 5 Hz
     on stamps 30 ms off the odometry's: TF map -> odom (``tf`` "dynamic", "identity", "static"
-    or "none") and /amcl_pose; and an operator's /initialpose and /goal_pose (not localizers)."""
+    or "none") and /amcl_pose; and an operator's /initialpose and /goal_pose (not localizers).
+    ``frame``: the localizer's map frame is this far from the truth's (and E is zero)."""
     s = typestore_for(fmt)
     with LogWriter(path, fmt) as w:
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
@@ -82,7 +84,7 @@ def onboard_log(path: Path, fmt: str, *, tf: str = "dynamic", amcl: bool = True,
                 if tfs:
                     w.write("/tf", t, build.tf_message(s, tfs))
                 continue
-            b = belief(ts)[0]
+            b = belief(ts)[0] if frame is None else geometry.se2_compose(frame, truth(ts)[0])
             o = geometry.se2_compose(geometry.se2_inverse(M0), truth(ts)[0])
             lo = geometry.se2_compose(b, geometry.se2_inverse(o))  # map -> odom
             if tf in ("dynamic", "identity"):
@@ -233,6 +235,22 @@ def test_report_keeps_agreement_apart_from_accuracy(tmp_path: Path) -> None:
     plain = evaluate_runs([run])
     assert "onboard_agreement" not in plain.to_dict()["runs"][0]
     assert onboard.report_markdown(plain.runs) == [] and onboard.write_files(plain.runs, tmp_path) == {}
+
+
+def test_reference_align_fits_a_localizer_in_another_map_frame(tmp_path: Path) -> None:
+    log = onboard_log(tmp_path / "l.bag", "ros1", frame=(14.5, -3.0, 0.03))
+    run = run_folder(tmp_path / "run", log)
+    raw = evaluate_runs([run], reference="log").runs[0]
+    assert raw.onboard.evaluation.metrics.position_m.median > 10.0
+    (hint,) = [w for w in raw.warnings if "onboard localizer" in w]
+    assert "map frame is likely not the run's map's" in hint and "--reference-align se2" in hint
+    fit = evaluate_runs([run], reference="log", reference_align="se2")
+    ob = fit.runs[0].onboard
+    assert fit.runs[0].evaluation.align == "none"  # the ground truth's alignment is its own
+    assert ob.evaluation.metrics.position_m.max == pytest.approx(0.0, abs=1e-6)
+    # the run moved into the localizer's frame: the frame offset itself
+    np.testing.assert_allclose(ob.evaluation.transform, [14.5, -3.0, 0.03], atol=1e-6)
+    assert fit.settings["reference_align"] == "se2" and not ob.warnings
 
 
 def _cli(*args: object) -> tuple[int, str, str]:

@@ -125,6 +125,12 @@ def evaluate(
                                                "or the TF topic for map -> odom (implies --reference "
                                                "log)."),
     ] = None,
+    reference_align: Annotated[
+        str | None,
+        typer.Option("--reference-align", help="Alignment before comparing with the onboard "
+                                               "localizer: none, origin or se2 (default: --align's; "
+                                               "se2 when its map frame is not the run's map's)."),
+    ] = None,
     base_frame: Annotated[
         str | None,
         typer.Option("--base-frame", help="The robot's base frame in the log's TF, composed with a "
@@ -154,6 +160,7 @@ def evaluate(
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
                 time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
                 reference=reference, reference_topic=reference_topic, base_frame=base_frame,
+                reference_align=reference_align,
             )
             write_report(result, out_dir, force=force, progress=progress,
                          save_ground_truth=save_ground_truth)
@@ -187,7 +194,7 @@ def _print_onboard(result: object) -> None:
     if not rows:
         return
     table = Table(title=TITLE, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)
-    keep = [0, 2, 3, 4, 5, 6, 7]  # the reference's long description goes below the table
+    keep = [0, *range(2, len(header))]  # the reference's long description goes below the table
     for k in keep:
         table.add_column(header[k], justify="left" if k == 0 else "right", overflow="fold")
     for r in rows:

@@ -173,12 +173,14 @@ def evaluate_runs(
     reference: str | None = None,
     reference_topic: str | None = None,
     base_frame: str | None = None,
+    reference_align: str | None = None,
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
 
     ``reference="log"`` (or a ``reference_topic``) also compares each run with the onboard
     localizer recorded in its log (:mod:`~tagloc_cli.evaluation.onboard`; ``base_frame``: the
-    robot's base in the log's TF, for a map -> odom reference): agreement, not accuracy.
+    robot's base in the log's TF, for a map -> odom reference; ``reference_align``: its alignment,
+    default ``align``): agreement, not accuracy.
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
@@ -193,6 +195,9 @@ def evaluate_runs(
     offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
     ref_kind = check_reference(reference, reference_topic)
+    ref_align = align if reference_align is None else reference_align
+    _check_settings(ref_align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
+                    lost_threshold_m, rpe_pairs)
     refs = OnboardReferences(reference_topic, base_frame) if ref_kind else None
     cache: dict[tuple[str, str | None], Trajectory] = {}
 
@@ -247,8 +252,10 @@ def evaluate_runs(
         names.add(name)
         runs.append(_run_evaluation(run, name, gt, gt_desc, ev))
         if refs is not None:
-            runs[-1].onboard = refs.agreement(run, _run_log(run), delta_m=delta_m,
-                                              rpe_pairs=rpe_pairs)
+            ob = refs.agreement(run, _run_log(run), align=ref_align, delta_m=delta_m,
+                                rpe_pairs=rpe_pairs)
+            runs[-1].onboard = ob
+            runs[-1].warnings.extend(ob.warnings)
     if progress is not None:
         progress("evaluate", total, total)
     settings = {
@@ -261,6 +268,7 @@ def evaluate_runs(
     if ref_kind:
         settings["reference"] = ref_kind
         settings["reference_topic"] = reference_topic or "best candidate"
+        settings["reference_align"] = ref_align
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
 

@@ -5,7 +5,9 @@ The reference is another localizer's output recorded in the run's log
 (:mod:`tagloc_cli.logs.localizer`: a TF map -> odom composed with the log's odom -> base, or a
 pose topic such as ``/amcl_pose``). The run's estimates are matched to it exactly as to a ground
 truth (:func:`~tagloc_cli.evaluation.association.associate`: interpolation, the automatic gap from
-the reference's own rate), in the map frame, without alignment.
+the reference's own rate), in the map frame, aligned as the ground truth is (``--align``; none
+by default) or as ``--reference-align`` says: an onboard localizer whose map frame is not the
+run's map's (a reflector layout's, a SLAM session's) needs ``se2``.
 
 This is **agreement, not accuracy**: the onboard localizer has its own errors, and a run that
 matches it to a centimetre may share them. It is reported under its own name
@@ -16,7 +18,7 @@ beside the accuracy against ground truth when the log has both.
 from __future__ import annotations
 
 import html
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +31,9 @@ from tagloc_cli.trajectory.types import Trajectory
 
 #: Shares of time the run stays within these distances (m) of the onboard localizer.
 WITHIN_M = (0.1, 0.3, 1.0)
+#: A median difference above this (m) without alignment suggests the onboard localizer's map
+#: frame is another than the run's map's (a real robot's reflector layout sat 14.5 m away).
+FRAME_HINT_M = 2.0
 #: The one value ``--reference`` takes today.
 REFERENCE_KINDS = ("log",)
 
@@ -45,6 +50,7 @@ class OnboardAgreement:
     candidates: list[str]
     evaluation: TrajectoryEvaluation
     within: dict[str, float]  # share of matched time within each of WITHIN_M
+    warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         ev = self.evaluation
@@ -64,6 +70,10 @@ class OnboardAgreement:
             "position_difference_m": m.position_m.to_dict(),
             "yaw_difference_rad": m.yaw_rad.to_dict(),
             "time_within_m": dict(self.within),
+            "alignment": {"mode": ev.align, "transform": {
+                "x_m": float(ev.transform[0]), "y_m": float(ev.transform[1]),
+                "yaw_rad": float(ev.transform[2])}},
+            "warnings": list(self.warnings),
         }
 
 
@@ -105,9 +115,11 @@ class OnboardReferences:
             self._cache[log] = (ref, chosen, listed)
         return self._cache[log]
 
-    def agreement(self, run: RunData, log: str, *, delta_m: float = 1.0,
+    def agreement(self, run: RunData, log: str, *, align: str = "none", delta_m: float = 1.0,
                   rpe_pairs: str = "consecutive") -> OnboardAgreement:
-        """``run`` against the onboard localizer of ``log`` (see the module docstring)."""
+        """``run`` against the onboard localizer of ``log`` (see the module docstring), aligned
+        as the ground truth is (``align``: a localizer whose map frame is not the run's map's
+        needs ``se2``; see :data:`FRAME_HINT_M`)."""
         from tagloc_cli.evaluation.api import evaluate_trajectory
 
         try:
@@ -120,7 +132,7 @@ class OnboardReferences:
             raise EvaluationError(f"run {str(run.path)!r}: the {where} gives no pose at any of the "
                                   f"run's {len(run.estimate)} stamps (no overlap in time)")
         try:
-            ev = evaluate_trajectory(traj, run.estimate, align="none", max_gap_s=None,
+            ev = evaluate_trajectory(traj, run.estimate, align=align, max_gap_s=None,
                                      delta_m=delta_m, rpe_pairs=rpe_pairs)
         except EvaluationError as exc:
             raise EvaluationError(f"run {str(run.path)!r} against the {where}: {exc}") from None
@@ -128,7 +140,15 @@ class OnboardReferences:
 
         w = hold_weights(ev.stamps_ns)
         within = {f"{d:g}": time_fraction(ev.position_error_m <= d, w) for d in WITHIN_M}
-        return OnboardAgreement(ref.output.to_dict(), ref.source, chosen, listed, ev, within)
+        warnings = []
+        med = ev.metrics.position_m.median
+        if align == "none" and np.isfinite(med) and med > FRAME_HINT_M:
+            warnings.append(
+                f"the run and the onboard localizer differ by {med:.3g} m (median): its map frame "
+                "is likely not the run's map's; --reference-align se2 compares them after a rigid "
+                "fit")
+        return OnboardAgreement(ref.output.to_dict(), ref.source, chosen, listed, ev, within,
+                                warnings)
 
 
 # --------------------------------------------------------------------------- report pieces
@@ -171,7 +191,9 @@ def report_markdown(runs: list[Any]) -> list[str]:
     lines.append("")
     for r in runs:
         if getattr(r, "onboard", None) is not None:
-            lines.append(f"- {r.name}: reference {r.onboard.source}; chosen as {r.onboard.chosen}")
+            ob = r.onboard
+            lines.append(f"- {r.name}: reference {ob.source}; chosen as {ob.chosen}; alignment "
+                         f"{ob.evaluation.align}")
     lines.append("")
     return lines
 
@@ -183,7 +205,8 @@ def report_html(runs: list[Any]) -> str:
     h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
     notes = "".join(f"<li>{html.escape(r.name)}: reference {html.escape(r.onboard.source)}; "
-                    f"chosen as {html.escape(r.onboard.chosen)}</li>"
+                    f"chosen as {html.escape(r.onboard.chosen)}; alignment "
+                    f"{html.escape(r.onboard.evaluation.align)}</li>"
                     for r in runs if getattr(r, "onboard", None) is not None)
     return (f"<h2>{html.escape(TITLE)}</h2><p>Each run against the localizer the robot ran while "
             "the log was recorded, in the map frame. Both have errors; this is not accuracy.</p>"
