@@ -16,7 +16,6 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.errors import EvaluationError, LogError
 from tagloc_cli.evaluation import onboard
 from tagloc_cli.evaluation.api import evaluate_runs
-from tagloc_cli.evaluation.report import write_report
 from tagloc_cli.logs import LogWriter, build, open_log, typestore_for
 from tagloc_cli.logs.inspect import inspect_log
 from tagloc_cli.logs.localizer import choose_reference, find_localizers, read_reference
@@ -215,7 +214,12 @@ def test_report_keeps_agreement_apart_from_accuracy(tmp_path: Path) -> None:
     log = onboard_log(tmp_path / "l.bag", "ros1")
     est = belief(np.arange(N) * DT / 1e9)  # the run agrees with the onboard localizer exactly
     run = run_folder(tmp_path / "run", log, est)
-    out = write_report(evaluate_runs([run], reference="log"), tmp_path / "rep")
+    # through the CLI: its table, then the report folder it wrote
+    code, stdout, stderr = _cli("evaluate", run, "--reference", "log", "--out", tmp_path / "rep")
+    assert code == 0, stderr
+    assert "Agreement with the onboard localizer (not accuracy)" in stdout
+    assert "run: onboard reference TF map -> odom on /tf" in stderr
+    out = tmp_path / "rep"
     doc = json.loads((out / "metrics.json").read_text())
     r = doc["runs"][0]
     assert r["onboard_agreement"]["position_difference_m"]["max"] == pytest.approx(0.0, abs=1e-8)
@@ -265,13 +269,9 @@ def _one_error_line(code: int, err: str) -> str:
     return lines[0]
 
 
-def test_cli_evaluate_reference_and_its_bad_input(tmp_path: Path) -> None:
+def test_cli_evaluate_reference_bad_input(tmp_path: Path) -> None:
     log = onboard_log(tmp_path / "l.bag", "ros1")
     run = run_folder(tmp_path / "run", log)
-    code, out, err = _cli("evaluate", run, "--reference", "log", "--out", tmp_path / "rep")
-    assert code == 0, err
-    assert "Agreement with the onboard localizer (not accuracy)" in out
-    assert "onboard reference TF map -> odom on /tf" in err
     line = _one_error_line(*_cli("evaluate", run, "--reference-topic", "/nope", "--out", tmp_path / "r2")[::2])
     assert "'/nope'" in line and "['/tf', '/amcl_pose']" in line
     line = _one_error_line(*_cli("evaluate", run, "--reference", "gps", "--out", tmp_path / "r3")[::2])

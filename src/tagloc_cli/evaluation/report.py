@@ -8,7 +8,9 @@ estimate, tags and where tags were seen, over the map image when the run names o
 ``histogram_<run>.png``. With ``save_ground_truth``, also ``ground_truth_<run>.tum``: the ground
 truth the run was measured against, one row per matched estimate at its stamp (interpolated as
 the evaluation did, planar: z 0, yaw-only rotation, 12 decimals), so
-``evo_ape tum ground_truth_<run>.tum RUN/trajectory.tum`` sees exactly tagloc's pairs.
+``evo_ape tum ground_truth_<run>.tum RUN/trajectory.tum`` sees exactly tagloc's pairs. With an
+onboard reference (``--reference log``), ``onboard_agreement.csv`` and a report section of their
+own (:mod:`~tagloc_cli.evaluation.onboard`).
 
 The folder is built under a temporary name beside the target and renamed when complete; an
 existing target is refused unless ``force``.
