@@ -14,9 +14,10 @@ What counts as a localizer's output (the same rule in every format):
   ``/tf``), is a placeholder some drivers and simulators publish when no localizer runs: listed
   by ``inspect``, never a candidate. (A dynamic edge that is constant but not the identity stays
   a candidate: a localizer whose robot stood still.) DEPARTURE from the issue's wording ("from a node other than
-  the odometry"): ROS1 bags name each connection's publisher (callerid), rosbag2 and MCAP do not;
-  the rule above needs no publisher name, so a ROS1 and a ROS2 recording of one robot get the
-  same answer.
+  the odometry"): ROS1 bags can name each connection's publisher (callerid), rosbag2 and MCAP do
+  not, and a bag rewritten by a tool keeps one connection without it (the real jarvis bags' /tf:
+  one connection, callerid absent). The rule above needs no publisher name, so a ROS1 and a ROS2
+  recording of one robot get the same answer.
 - a topic of type PoseWithCovarianceStamped, Odometry or PoseStamped whose header frame is the
   map frame, with at least two messages, that is neither the log's ground truth (nor on a
   ground-truth name) nor an operator's input (``/initialpose``, goals, clicked points) nor a
@@ -156,7 +157,10 @@ def find_localizers(reader: Any, *, map_frame: str = "map", odom_frame: str = "o
              and not is_ground_truth_name(t) and not _is_operator_input(t)]
     poses: list[LocalizerOutput] = []
     if names:
-        for t, info in reader.scan_topics(names).items():
+        # inspect has read every header already; evaluate reads those topics' headers only.
+        known = all(reader.topics[t].first_stamp_ns is not None for t in names)
+        infos = {t: reader.topics[t] for t in names} if known else reader.scan_topics(names)
+        for t, info in infos.items():
             frames = {f.lstrip("/") for f in info.frame_ids}
             if frames != {map_frame.lstrip("/")} or int(info.count or 0) < 2:
                 continue
