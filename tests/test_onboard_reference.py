@@ -235,6 +235,7 @@ def test_report_keeps_agreement_apart_from_accuracy(tmp_path: Path) -> None:
     assert "## Agreement with the onboard localizer (not accuracy)" in md
     assert "TF map -> odom on /tf" in md
     assert "Agreement with the onboard localizer" in (out / "report.html").read_text()
+    assert "onboard_run.png" in doc["files"]["figures"]["run"] and (out / "onboard_run.png").stat().st_size
     # without --reference nothing of it (no section, no file)
     plain = evaluate_runs([run])
     assert "onboard_agreement" not in plain.to_dict()["runs"][0]

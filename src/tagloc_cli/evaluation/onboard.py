@@ -231,6 +231,43 @@ def agreement_csv(runs: list[Any]) -> str | None:
     return "\n".join(lines) + "\n" if any_run else None
 
 
+def figure(run: Any) -> bytes | None:
+    """``onboard_<run>.png``: the difference from the onboard localizer against time, with the
+    error against ground truth on the same axes when the run has one (None without a reference)."""
+    ob: OnboardAgreement | None = getattr(run, "onboard", None)
+    if ob is None:
+        return None
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 5), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ev = ob.evaluation
+    t = (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
+    ax1.plot(t, ev.position_error_m, lw=0.9, color="tab:purple", label="onboard localizer difference")
+    ax2.plot(t, ev.yaw_error_rad, lw=0.9, color="tab:purple")
+    gt = getattr(run, "evaluation", None)
+    if gt is not None:
+        tg = (gt.stamps_ns - gt.start_ns).astype(np.float64) / 1e9
+        ax1.plot(tg, gt.position_error_m, lw=0.9, color="tab:blue", label="error against ground truth")
+        ax2.plot(tg, gt.yaw_error_rad, lw=0.9, color="tab:blue")
+    ax1.set_ylabel("position (m)")
+    ax2.set_ylabel("|yaw| (rad)")
+    ax2.set_xlabel("time since first estimate (s)")
+    ax1.set_title(f"{run.name}: against the onboard localizer (agreement, not accuracy)")
+    for ax in (ax1, ax2):
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    ax1.legend(loc="upper right", fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return buf.getvalue()
+
+
 def write_files(runs: list[Any], folder: Path) -> dict[str, str]:
     """The onboard files of a report folder; their names for metrics.json's ``files``."""
     text = agreement_csv(runs)

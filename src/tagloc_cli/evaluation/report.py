@@ -493,6 +493,8 @@ def write_report(
                 (f"trajectory_{base}.png", figure_trajectory(run, run_warn)),
                 (f"histogram_{base}.png", figure_histogram(run)),
             ]
+            if (ob_png := onboard.figure(run)) is not None:
+                pngs.append((f"onboard_{base}.png", ob_png))
             for name, data in pngs:
                 (tmp / name).write_bytes(data)
             figures[run.name] = [n for n, _ in pngs]
