@@ -274,7 +274,12 @@ def test_cli_evaluate_reference_bad_input(tmp_path: Path) -> None:
     log = onboard_log(tmp_path / "l.bag", "ros1")
     run = run_folder(tmp_path / "run", log)
     line = _one_error_line(*_cli("evaluate", run, "--reference-topic", "/nope", "--out", tmp_path / "r2")[::2])
-    assert "'/nope'" in line and "['/tf', '/amcl_pose']" in line
+    assert "'/nope' is not in" in line and "['/tf', '/amcl_pose']" in line
+    # in the log, but an operator's input
+    line = _one_error_line(*_cli("evaluate", run, "--reference-topic", "/initialpose", "--out",
+                                 tmp_path / "r5")[::2])
+    assert "'/initialpose' (geometry_msgs/msg/PoseWithCovarianceStamped)" in line
+    assert "is not a localizer output" in line and "['/tf', '/amcl_pose']" in line
     line = _one_error_line(*_cli("evaluate", run, "--reference", "gps", "--out", tmp_path / "r3")[::2])
     assert "'gps'" in line and "['log']" in line
     bare = onboard_log(tmp_path / "bare.bag", "ros1", tf="none", amcl=False)

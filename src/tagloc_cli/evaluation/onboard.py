@@ -106,7 +106,8 @@ class OnboardReferences:
             with open_log(log) as reader:
                 cands = find_localizers(reader, map_frame=self.map_frame, odom_frame=self.odom_frame)
                 pick = choose_reference(cands, self.topic, log, map_frame=self.map_frame,
-                                        odom_frame=self.odom_frame)
+                                        odom_frame=self.odom_frame,
+                                        topics={t: i.msgtype for t, i in reader.topics.items()})
                 ref = read_reference(reader, pick, base_frame=self.base_frame)
             listed = [c.describe() for c in cands]
             chosen = (f"--reference-topic {self.topic}" if self.topic is not None else

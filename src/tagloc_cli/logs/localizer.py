@@ -175,9 +175,11 @@ def find_localizers(reader: Any, *, map_frame: str = "map", odom_frame: str = "o
 
 
 def choose_reference(candidates: list[LocalizerOutput], topic: str | None, log: str, *,
-                     map_frame: str = "map", odom_frame: str = "odom") -> LocalizerOutput:
+                     map_frame: str = "map", odom_frame: str = "odom",
+                     topics: dict[str, str] | None = None) -> LocalizerOutput:
     """``topic`` None: the best candidate; else the candidate on that topic (the TF topic names
-    the map -> odom edge). A :class:`LogError` of one line when there is none."""
+    the map -> odom edge). A :class:`LogError` of one line when there is none, saying whether
+    the topic is in the log at all (``topics``: the log's topic -> type)."""
     if topic is None:
         if not candidates:
             raise LogError(
@@ -190,8 +192,11 @@ def choose_reference(candidates: list[LocalizerOutput], topic: str | None, log: 
         if c.topic == topic:
             return c
     listed = [c.topic for c in candidates] or "none"
-    raise LogError(f"--reference-topic {topic!r} is not a localizer output in {log!r}; "
-                   f"candidates: {listed}")
+    if topics is not None and topic in topics:
+        raise LogError(f"--reference-topic {topic!r} ({topics[topic] or 'no type'}) in {log!r} is not "
+                       f"a localizer output (a pose topic in frame {map_frame!r}, or the TF "
+                       f"{map_frame} -> {odom_frame}); candidates: {listed}")
+    raise LogError(f"--reference-topic {topic!r} is not in {log!r}; candidates: {listed}")
 
 
 def _edge_gap_ns(stamps: I64) -> int:
