@@ -13,6 +13,7 @@ so maps with a rotated origin work too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -44,6 +45,16 @@ class Segments:
     normal_sign: NDArray[np.int8]  # +1: the free side is towards +axis, -1: towards -axis
 
 
+def _segments(parts: list[tuple[NDArray[Any], ...]]) -> Segments:
+    """The faces of several masks as one Segments (each field concatenated)."""
+    return Segments(
+        np.concatenate([q[0] for q in parts]).astype(np.float64, copy=False),
+        np.concatenate([q[1] for q in parts]).astype(np.float64, copy=False),
+        np.concatenate([q[2] for q in parts]).astype(np.float64, copy=False),
+        np.concatenate([q[3] for q in parts]).astype(np.int8, copy=False),
+    )
+
+
 class GridRaycaster:
     """Cast rays on an :class:`OccupancyMap`; obstacles are cells with value 100."""
 
@@ -64,16 +75,16 @@ class GridRaycaster:
         left, right = p[1:-1, :-1], p[1:-1, 1:]
         v_rt = right & ~left  # obstacle right, free left: face looks -x
         v_lt = left & ~right  # face looks +x
-        h_parts = []
+        h_parts: list[tuple[NDArray[Any], ...]] = []
         for mask, sign in ((h_up, -1), (h_dn, 1)):
             line, a, b = _runs(mask)
             h_parts.append((line * res, a * res, b * res, np.full(line.shape, sign, np.int8)))
-        v_parts = []
+        v_parts: list[tuple[NDArray[Any], ...]] = []
         for mask, sign in ((v_rt, -1), (v_lt, 1)):
             line, a, b = _runs(mask.T)
             v_parts.append((line * res, a * res, b * res, np.full(line.shape, sign, np.int8)))
-        self.h = Segments(*(np.concatenate([q[i] for q in h_parts]) for i in range(4)))
-        self.v = Segments(*(np.concatenate([q[i] for q in v_parts]) for i in range(4)))
+        self.h = _segments(h_parts)
+        self.v = _segments(v_parts)
         self._c = float(np.cos(occ_map.origin[2]))
         self._s = float(np.sin(occ_map.origin[2]))
 
