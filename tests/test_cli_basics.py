@@ -44,7 +44,7 @@ def test_root_help_lists_every_command_without_heavy_imports():
     assert res.returncode == 0, res.stderr
     listed = [line.split()[1] for line in res.stdout.splitlines()
               if len(line.split()) > 1 and line.split()[1] in COMMANDS]
-    assert listed == list(COMMANDS) and len(listed) == 10
+    assert listed == list(COMMANDS) and len(listed) == 11
     assert not mods & set(HEAVY), sorted(mods & set(HEAVY))
 
 

@@ -45,3 +45,8 @@ class CameraError(TaglocError):
 
 class BatchError(TaglocError):
     """A batch manifest, a tuning space or a compute engine (Ray address) that cannot be used."""
+
+
+class PlanError(TaglocError):
+    """A tag-placement plan that cannot be made: a route off the map or through walls, a camera
+    that can never see a wall, a map without free space."""

@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "simulate": "simulate_cmd",
     "inspect": "inspect_cmd",
     "tag-survey": "survey_cmd",
+    "plan-tags": "plan_tags_cmd",
     "batch": "batch_cmd",
     "tune": "tune_cmd",
     "calibrate-odometry": "calibrate_cmd",

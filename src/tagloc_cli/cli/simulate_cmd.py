@@ -15,6 +15,7 @@ from tagloc_cli.io_utils import check_input_file
 if TYPE_CHECKING:  # the simulator (numpy, OpenCV, the log writer) is imported when it runs
     from tagloc_cli.sim.config import SimConfig
     from tagloc_cli.sim.run import SimResult
+    from tagloc_cli.sim.worlds import World
 
 _WORLDS, _SAMPLES = "\x00worlds\x00", "\x00samples\x00"  # placeholders in the help
 
@@ -70,7 +71,7 @@ def _summary(res: SimResult) -> None:
                   f"({share:.0%})")
 
 
-def _run(cfg: SimConfig, path: Path, force: bool) -> SimResult:
+def _run(cfg: SimConfig, path: Path, force: bool, world: World | None = None) -> SimResult:
     from rich.progress import BarColumn, Progress, TextColumn
 
     from tagloc_cli.sim.run import simulate
@@ -82,7 +83,23 @@ def _run(cfg: SimConfig, path: Path, force: bool) -> SimResult:
         def report(done_s: float, total_s: float) -> None:
             bar.update(task, completed=done_s, total=total_s)
 
-        return simulate(cfg, path, report, force=force)
+        return simulate(cfg, path, report, force=force, world=world)
+
+
+def _world_from_files(map_path: Path, tags_path: Path | None, route: Path | None,
+                      route_source: str) -> World:
+    from tagloc_cli.maps import load_map
+    from tagloc_cli.planning.route import check_route, read_route
+    from tagloc_cli.sim.map_world import world_from_files
+    from tagloc_cli.tagmap import load_tagmap
+
+    if route is None:
+        raise ParamError("--map needs --route (the poses the robot drives)")
+    occ = load_map(map_path)
+    tagmap = load_tagmap(tags_path) if tags_path is not None else None
+    rt = read_route(route, route_source)
+    check_route(rt.poses, occ, f"{str(route)!r}", str(map_path))
+    return world_from_files(occ, tagmap, rt.poses, map_path.stem)
 
 
 def register(app: typer.Typer) -> None:
@@ -138,6 +155,17 @@ def register(app: typer.Typer) -> None:
             "settings.")] = None,
         list_all: Annotated[bool, typer.Option(
             "--list", help="List the worlds and samples and exit.")] = False,
+        map_path: Annotated[Path | None, typer.Option(
+            "--map", help="A world from files instead of WORLD: this map (map_server YAML), "
+            "with --tags and --route (e.g. a 'tagloc plan-tags' plan to check).")] = None,
+        tags_path: Annotated[Path | None, typer.Option(
+            "--tags", help="With --map: the tag map whose tags the camera sees (default none).")
+        ] = None,
+        route: Annotated[Path | None, typer.Option(
+            help="With --map: the route to drive (a log, a run folder, a TUM or CSV file, as "
+            "plan-tags reads it).")] = None,
+        route_source: Annotated[str, typer.Option(
+            help="With --route LOG: auto, ground-truth or odometry.")] = "auto",
         force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
     ) -> None:
         """Simulate a robot run (laser, odometry, camera with AprilTags, ground truth) to a log."""
@@ -155,6 +183,14 @@ def register(app: typer.Typer) -> None:
                 for s in SAMPLES.values():
                     typer.echo(f"sample {s.name} -> {s.file_name}: {s.description}")
                 return
+            file_world = None
+            if map_path is not None:
+                if world is not None or sample is not None:
+                    raise ParamError("give one of WORLD, --sample or --map, not several")
+                file_world = _world_from_files(map_path, tags_path, route, route_source)
+                world = "corridor"  # the configuration's defaults; the world is file_world
+            elif tags_path is not None or route is not None:
+                raise ParamError("--tags and --route need --map (a world from files)")
             if sample is not None:
                 if world is not None:
                     raise ParamError(f"give either a WORLD ({world!r}) or --sample, not both")
@@ -232,12 +268,15 @@ def register(app: typer.Typer) -> None:
                 cfg.validate()
                 check_output_path(target, force)
             map_worlds = sorted({c.world for c, _ in jobs} if jobs else {world or ""})
+            if write_maps is not None and file_world is not None:
+                raise ParamError("--write-maps writes a built-in world's maps; with --map the "
+                                 "map and tag map are files already")
             if write_maps is not None:
                 for name in map_worlds:
                     for f in (f"{name}.yaml", f"{name}.pgm", f"{name}_tags.yaml"):
                         check_output_path(write_maps / f, force, "map file")
             for cfg, target in jobs:
-                _summary(_run(cfg, target, force))
+                _summary(_run(cfg, target, force, file_world))
             if write_maps is not None:
                 for name in map_worlds:
                     if name not in WORLDS:

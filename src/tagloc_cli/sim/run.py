@@ -166,15 +166,18 @@ def simulate(
     progress: Progress | None = None,
     *,
     force: bool = False,
+    world: World | None = None,
 ) -> SimResult:
     """Simulate ``config`` and write the log to ``out_path`` (atomically); returns statistics.
 
-    Refuses an existing ``out_path`` unless ``force``. On any failure nothing is left under
-    ``out_path`` (an existing file there is kept).
+    ``world`` replaces the built-in world ``config.world`` names (``sim.map_world``: a map, a
+    tag map and a route from files). Refuses an existing ``out_path`` unless ``force``. On any
+    failure nothing is left under ``out_path`` (an existing file there is kept).
     """
     wall0 = time.perf_counter()
     config.validate()
-    world = get_world(config.world)
+    if world is None:
+        world = get_world(config.world)
     out = Path(out_path)
     if (out.exists() or out.is_symlink()) and not force:
         raise OutputError(f"output {str(out)!r} exists; pass --force to overwrite it")

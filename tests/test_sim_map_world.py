@@ -1,0 +1,98 @@
+"""A simulated world from files: map + tag map + route (the plan-tags check loop)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tagloc_cli.cli.app import app
+from tagloc_cli.errors import SimError
+from tagloc_cli.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap, save_map
+from tagloc_cli.planning.route import read_route
+from tagloc_cli.sim.map_world import route_path, simplify, world_from_files
+from tagloc_cli.tagmap import TagMap, TagPose, save_tagmap, wall_tag_orientation
+
+RES = 0.05
+
+
+def corridor(length: float = 8.0) -> OccupancyMap:
+    """Free x 0..length, y -1..1; 0.2 m walls; unknown beyond; origin (-1, -2)."""
+    cols, rows = round((length + 2) / RES), round(4 / RES)
+    grid = np.full((rows, cols), UNKNOWN, np.int8)
+    grid[16:64, 16:cols - 16] = OCCUPIED
+    grid[20:60, 20:cols - 20] = FREE
+    return OccupancyMap(grid, RES, np.array([-1.0, -2.0, 0.0]))
+
+
+def test_simplify_keeps_the_corners_and_drops_the_collinear_points() -> None:
+    xy = np.concatenate([np.column_stack([np.linspace(0, 5, 51), np.zeros(51)]),
+                         np.column_stack([np.full(30, 5.0), np.linspace(0.1, 3, 30)])])
+    np.testing.assert_allclose(simplify(xy, 0.02), [[0, 0], [5, 0], [5, 3]])
+
+
+def test_route_path_follows_the_route_and_rounds_its_corners() -> None:
+    xy = np.concatenate([np.column_stack([np.linspace(0, 5, 51), np.zeros(51)]),
+                         np.column_stack([np.full(30, 5.0), np.linspace(0.1, 3, 30)])])
+    poses = np.column_stack([xy, np.zeros(len(xy))])
+    path = route_path(poses, radius_m=1.0)
+    np.testing.assert_allclose(path.pose_at(0.0)[0], [0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(path.pose_at(path.length_m)[0, :2], [5, 3], atol=1e-9)
+    # A 90-degree corner rounded with r = 1 m: 2 m of straights replaced by a quarter circle.
+    assert path.length_m == pytest.approx(8.0 - 2.0 + np.pi / 2, abs=1e-6)
+    pts = path.pose_at(np.linspace(0, path.length_m, 200))[:, :2]
+    # Every path point is on one of the route's two lines or inside the corner's arc region.
+    off = np.minimum(np.abs(pts[:, 1]), np.abs(pts[:, 0] - 5.0))
+    assert np.all((off < 1e-6) | ((pts[:, 0] > 4.0 - 1e-9) & (pts[:, 1] < 1.0 + 1e-9)))
+
+
+def test_a_world_from_files_is_simulated_along_the_route_with_its_tags(tmp_path: Path) -> None:
+    occ = corridor()
+    mp = tmp_path / "c.yaml"
+    save_map(occ, mp)
+    tm = TagMap("tag36h11", 0.2, "map", {0: TagPose(0, 0.2, np.array([4.0, 1.0, 0.8]),
+                                                    wall_tag_orientation(-np.pi / 2))})
+    tags = tmp_path / "t.yaml"
+    save_tagmap(tm, tags)
+    route = tmp_path / "r.csv"
+    route.write_text("x,y\n1,0\n6,0\n")
+    out = tmp_path / "log.bag"
+    res = CliRunner().invoke(app, ["simulate", "--map", str(mp), "--tags", str(tags), "--route",
+                                   str(route), "--out", str(out), "--camera-rate", "2",
+                                   "--speed", "1.0", "--laser-range", "4", "--gt-rate", "10",
+                                   "--odom-rate", "10", "--laser-rate", "5"])
+    assert res.exit_code == 0, res.stderr
+    assert "world c" in res.stdout
+    # The camera (30 deg to the left) sees the tag on the left wall while driving past.
+    line = next(ln for ln in res.stdout.splitlines() if "stage route" in ln)
+    seen = int(line.split(",")[1].split()[0])
+    assert seen >= 1
+    gt = read_route(out).poses
+    assert np.abs(gt[:, 1]).max() < 1e-6
+    assert gt[:, 0].min() == pytest.approx(1.0, abs=1e-6)
+    assert gt[:, 0].max() == pytest.approx(6.0, abs=1e-3)
+
+
+def test_bad_world_inputs_are_one_line_errors(tmp_path: Path) -> None:
+    occ = corridor()
+    mp = tmp_path / "c.yaml"
+    save_map(occ, mp)
+    through = tmp_path / "wall.csv"
+    through.write_text("x,y\n3,0\n3,3\n")
+
+    def sim(*args: str) -> str:
+        res = CliRunner().invoke(app, ["simulate", *args, "--out", str(tmp_path / "x.bag")])
+        assert res.exit_code == 2, res.stderr
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1, res.stderr
+        return lines[0]
+
+    assert "crosses a wall" in sim("--map", str(mp), "--route", str(through))
+    assert "--map needs --route" in sim("--map", str(mp))
+    assert "need --map" in sim("corridor", "--route", str(through))
+    assert "not several" in sim("corridor", "--map", str(mp), "--route", str(through))
+    turned = OccupancyMap(occ.grid, RES, np.array([-1.0, -2.0, 0.3]))
+    with pytest.raises(SimError, match="origin yaw"):
+        world_from_files(turned, None, np.array([[1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]), "c")
