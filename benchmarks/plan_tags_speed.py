@@ -5,8 +5,8 @@
 The route: along the shipped corridor map's first corridor from x = 1 m to x = 39 m, then up
 the second corridor to y = 13 m (51.0 m in all, every 0.1 m: 510 poses), with a 1 m corner.
 Each laser range (5 m, the paper's low-range laser, and 20 m) is planned ``--reps`` times in
-this process; the figures are the median wall and CPU (``time.process_time``) seconds, the
-steps' shares from the last run, and what the plan chose.
+this process; the figures are the median wall and CPU (``time.process_time``) seconds and what
+the plan chose (on a shared machine the wall time includes waiting for a core; CPU does not).
 """
 
 from __future__ import annotations
@@ -43,28 +43,16 @@ def main() -> None:
         laser = replace(LaserGeometry(), range_max_m=range_m)
         walls, cpus = [], []
         res = None
-        steps: dict[str, float] = {}
         for _ in range(args.reps):
-            last = [time.perf_counter()]
-            stamps: dict[str, float] = {}
-
-            def step(msg: str, last: list[float] = last, stamps: dict[str, float] = stamps) -> None:
-                now = time.perf_counter()
-                stamps[msg.split(" ")[0]] = now - last[0]
-                last[0] = now
-
             t0, c0 = time.perf_counter(), time.process_time()
-            res = plan_tags(occ, route, laser, CameraGeometry(), TagSpec(), progress=step)
+            res = plan_tags(occ, route, laser, CameraGeometry(), TagSpec())
             walls.append(time.perf_counter() - t0)
             cpus.append(time.process_time() - c0)
-            steps = stamps
         assert res is not None
         print(f"laser {range_m:4.0f} m: {len(res.s_m)} poses, {len(res.candidates.xy)} candidates, "
               f"{len(res.chosen)} tags, {len(res.stretches)} blind stretches; wall "
               f"{statistics.median(walls):.2f} s, cpu {statistics.median(cpus):.2f} s "
               f"(median of {args.reps})")
-        print("   step times of the last run (s, each until the next step starts): " + ", ".join(
-            f"before '{k}' {v:.2f}" for k, v in steps.items()))
 
 
 if __name__ == "__main__":

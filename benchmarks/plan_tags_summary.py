@@ -3,9 +3,9 @@
     python benchmarks/plan_tags_summary.py LOOP_DIR
     python benchmarks/plan_tags_summary.py --curve EVAL_DIR --log LOG --stretches PLAN_stretches.csv
 
-The first form prints, per layout folder under LOOP_DIR (``LOOP_DIR/<name>/s<seed>/eval``), the
-tags in its tag map (from the replay's run.json), each seed's mean position error and the mean
-over seeds, and each layout's ratio to the one named ``shipped``. The second prints a run's
+The first form prints, per layout folder under LOOP_DIR (``LOOP_DIR/<name>/s<seed>/eval``),
+each seed's mean position error and the mean over seeds (with ``--split-s``: before and after
+that time of log, too), and each layout's ratio to the one named ``shipped``. The second prints a run's
 position error binned by distance along the route (the log's ground truth gives the distance at
 each stamp), marking the bins inside the plan's blind stretches: where laser-only AMCL's error
 grows against where plan-tags predicts it.
@@ -27,7 +27,14 @@ def _mean_position(eval_dir: Path) -> float:
     return float(m["runs"][0]["metrics"]["position_m"]["mean"])
 
 
-def summary(root: Path) -> None:
+def _split_means(eval_dir: Path, split_s: float) -> tuple[float, float]:
+    rows = list(csv.DictReader((eval_dir / "errors.csv").open()))
+    t = np.array([float(r["time_s"]) for r in rows])
+    e = np.array([float(r["position_error_m"]) for r in rows])
+    return float(e[t < split_s].mean()), float(e[t >= split_s].mean())
+
+
+def summary(root: Path, split_s: float | None = None) -> None:
     means: dict[str, list[float]] = {}
     for layout in sorted(p for p in root.iterdir() if p.is_dir()):
         seeds = sorted((p for p in layout.glob("s*") if (p / "eval" / "metrics.json").is_file()),
@@ -39,6 +46,10 @@ def summary(root: Path) -> None:
         print(f"{layout.name}: {len(vals)} seeds ({', '.join(s.name for s in seeds)}); mean position "
               f"error per seed " + " ".join(f"{v:.4f}" for v in vals)
               + f"; mean {statistics.mean(vals):.4f} m, sd {statistics.pstdev(vals):.4f} m")
+        if split_s is not None:
+            parts = np.array([_split_means(s / "eval", split_s) for s in seeds])
+            print(f"   before {split_s:g} s of log: mean {parts[:, 0].mean():.4f} m; from then on: "
+                  f"{parts[:, 1].mean():.4f} m (means over seeds)")
     if "shipped" in means:
         ref = statistics.mean(means["shipped"])
         for name, vals in means.items():
@@ -77,13 +88,15 @@ def main() -> None:
     ap.add_argument("--log", type=Path, help="the log whose ground truth gives the distance")
     ap.add_argument("--stretches", type=Path, help="a plan's _stretches.csv")
     ap.add_argument("--bin-m", type=float, default=2.0)
+    ap.add_argument("--split-s", type=float, help="also the mean error before / after this "
+                    "time of log (corridor_low's route reaches the turn at about 61 s)")
     args = ap.parse_args()
     if args.curve is not None:
         if args.log is None:
             ap.error("--curve needs --log")
         curve(args.curve, args.log, args.stretches, args.bin_m)
     if args.loop_dir is not None:
-        summary(args.loop_dir)
+        summary(args.loop_dir, args.split_s)
 
 
 if __name__ == "__main__":
