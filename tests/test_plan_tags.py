@@ -229,6 +229,15 @@ def test_routes_from_csv_and_tum(tmp_path: Path) -> None:
     bad.write_text("a,b\n1,2\n")
     with pytest.raises(PlanError, match=r"line 1: header .* no x and y"):
         read_route(bad)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trajectory.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 3 0 0 0 0 0 1\n")
+    r = read_route(run)
+    assert "run folder" in r.source and r.poses[1, 0] == pytest.approx(3.0)
+    with pytest.raises(PlanError, match="neither a run folder"):
+        read_route(tmp_path)
+    with pytest.raises(PlanError, match="does not exist"):
+        read_route(tmp_path / "nope.csv")
     poses, s = resample(read_route(csv).poses, 0.5)
     np.testing.assert_allclose(s, [0.0, 0.5, 1.0, 1.5, 2.0])
     np.testing.assert_allclose(poses[3, :2], [1.0, 0.5])

@@ -12,6 +12,7 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.errors import SimError
 from tagloc_cli.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap, save_map
 from tagloc_cli.planning.route import read_route
+from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, camera_from_log, laser_from_log
 from tagloc_cli.sim.map_world import route_path, simplify, world_from_files
 from tagloc_cli.tagmap import TagMap, TagPose, save_tagmap, wall_tag_orientation
 
@@ -73,6 +74,22 @@ def test_a_world_from_files_is_simulated_along_the_route_with_its_tags(tmp_path:
     assert np.abs(gt[:, 1]).max() < 1e-6
     assert gt[:, 0].min() == pytest.approx(1.0, abs=1e-6)
     assert gt[:, 0].max() == pytest.approx(6.0, abs=1e-3)
+    # The same log as a route from its odometry (in the odom frame, which starts at the
+    # route's start pose here only up to the odometry's own error).
+    odo = read_route(out, "odometry")
+    assert "odometry of log" in odo.source
+    travelled = np.hypot(*np.diff(odo.poses[:, :2], axis=0).T).sum()
+    assert travelled == pytest.approx(5.0, rel=0.05)
+    # The plan reads the sensors' geometry from the log: the simulator's laser and camera.
+    laser = laser_from_log(out, LaserGeometry())
+    assert laser.range_max_m == pytest.approx(4.0)
+    assert (laser.mount_x_m, laser.mount_y_m) == pytest.approx((0.2, 0.0))
+    assert laser.angle_max_rad - laser.angle_min_rad == pytest.approx(np.radians(270), abs=1e-4)
+    cam = camera_from_log(out, CameraGeometry(width_px=1, hfov_deg=10.0, mount_yaw_deg=0.0))
+    assert (cam.width_px, cam.height_px) == (640, 480)
+    assert cam.hfov_deg == pytest.approx(80.0, abs=1e-6)
+    assert (cam.mount_yaw_deg, cam.mount_pitch_deg) == pytest.approx((30.0, -5.0), abs=1e-6)
+    assert cam.mount_z_m == pytest.approx(0.45)
 
 
 def test_bad_world_inputs_are_one_line_errors(tmp_path: Path) -> None:
