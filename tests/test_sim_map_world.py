@@ -113,3 +113,15 @@ def test_bad_world_inputs_are_one_line_errors(tmp_path: Path) -> None:
     turned = OccupancyMap(occ.grid, RES, np.array([-1.0, -2.0, 0.3]))
     with pytest.raises(SimError, match="origin yaw"):
         world_from_files(turned, None, np.array([[1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]), "c")
+
+
+def test_a_route_too_close_to_a_wall_is_refused_by_the_simulator(tmp_path: Path) -> None:
+    mp = tmp_path / "c.yaml"
+    save_map(corridor(), mp)
+    route = tmp_path / "hug.csv"
+    route.write_text("x,y\n1,0.9\n6,0.9\n")  # 0.1 m from the left wall: free, but no clearance
+    res = CliRunner().invoke(app, ["simulate", "--map", str(mp), "--route", str(route), "--out",
+                                   str(tmp_path / "x.bag"), "--camera-rate", "0"])
+    assert res.exit_code == 2, res.stderr
+    assert "keep the route 0.25 m from obstacles" in res.stderr
+    assert not (tmp_path / "x.bag").exists()

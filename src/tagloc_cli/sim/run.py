@@ -143,9 +143,12 @@ def _check_trajectory(world: World, traj: Trajectory, stamps_ns: np.ndarray) -> 
     bad = np.nonzero(~(ok & clear))[0]
     if bad.size:
         i = int(bad[0])
+        # A world from files (sim.map_world, no rectangles) has no --kidnap: its route is at fault.
+        hint = ("shorten --duration or move --kidnap" if world.free else
+                "keep the route 0.25 m from obstacles (rounded corners cut inside them)")
         raise SimError(
             f"world {world.name!r}: the robot would leave free space at t={stamps_ns[i] / 1e9:.2f} s "
-            f"(pose {np.round(poses[i], 2).tolist()}); shorten --duration or move --kidnap"
+            f"(pose {np.round(poses[i], 2).tolist()}); {hint}"
         )
 
 
