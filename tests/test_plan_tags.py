@@ -326,3 +326,22 @@ def test_cli_refuses_a_route_through_walls_and_a_map_without_free_space(tmp_path
     save_map(OccupancyMap(np.full((40, 40), OCCUPIED, np.int8), RES), solid)
     line = one_error_line(*run(solid, "--route", route, "--out", tmp_path / "t.yaml")[::2])
     assert "no free cell" in line
+
+
+def test_cli_reads_the_filters_noise_from_a_parameters_file(tmp_path: Path) -> None:
+    mp, route = _files(tmp_path)
+    calm = tmp_path / "calm_params.yaml"
+    calm.write_text("amcl:\n  ros__parameters:\n    alpha3: 0.02\n    update_min_d: 0.2\n")
+    worst = {}
+    for name, extra in (("default", []), ("calm", ["--params", calm])):
+        code, stdout, stderr = run(mp, "--route", route, "--out", tmp_path / f"{name}.yaml",
+                                   "--laser-range-m", 3, "--no-figure", *extra)
+        assert code == 0, stderr
+        worst[name] = float(stdout.split("worst drift ")[1].split(" m")[0])
+    # alpha3 0.02 per 0.2 m against nav2's 0.2 per 0.25 m: 12.5x less variance per metre.
+    assert worst["calm"] < 0.4 * worst["default"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("alpha3: [1]\n")
+    line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
+                               bad)[::2])
+    assert "alpha3 must be a float" in line

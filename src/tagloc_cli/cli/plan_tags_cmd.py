@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich import box
@@ -69,9 +69,17 @@ def plan_tags_cmd(
                                                         "the log's, else 270).")] = None,
     laser_mount: Annotated[str | None, typer.Option(help="Laser in base_link as x,y,yaw_deg "
                                                     "(default: the log's TF, else 0.2,0,0).")] = None,
-    laser_beams: Annotated[int, typer.Option(help="Beams the filter uses (nav2 max_beams).")] = 60,
-    laser_sigma_m: Annotated[float, typer.Option(help="Likelihood-field sigma_hit, m.")] = 0.2,
-    base_frame: Annotated[str, typer.Option(help="The robot's frame in the log's TF.")] = "base_link",
+    laser_beams: Annotated[int | None, typer.Option(
+        help="Beams the filter uses (nav2 max_beams; default: --params', else 60).")] = None,
+    laser_sigma_m: Annotated[float | None, typer.Option(
+        help="Likelihood-field sigma_hit, m (default: --params', else 0.2).")] = None,
+    base_frame: Annotated[str | None, typer.Option(
+        help="The robot's frame in the log's TF (default: --params' base_frame_id, else "
+             "base_link).")] = None,
+    params: Annotated[Path | None, typer.Option(
+        "--params", help="The filter's parameters file (tagloc or nav2, as 'replay --params' "
+        "reads; e.g. from calibrate-odometry): alpha3, update_min_d, max_beams, sigma_hit, "
+        "base_frame_id. Options override it.")] = None,
     camera_size: Annotated[str | None, typer.Option(
         help="Camera resolution WIDTHxHEIGHT, px (default: the log's camera_info, else "
              "640x480).")] = None,
@@ -89,13 +97,14 @@ def plan_tags_cmd(
                                               "this many pixels across.")] = 20.0,
     max_incidence_deg: Annotated[float, typer.Option(help="Largest angle between a tag's normal "
                                                      "and the line of sight, deg.")] = 60.0,
-    alpha3: Annotated[float, typer.Option(help="The filter's alpha3 (translation noise from "
-                                          "translation, nav2's): the drift where the laser is "
-                                          "blind.")] = 0.2,
+    alpha3: Annotated[float | None, typer.Option(
+        help="The filter's alpha3 (translation noise from translation): the drift where the "
+             "laser is blind (default: --params', else nav2's 0.2).")] = None,
     odom_scale_error: Annotated[float, typer.Option(help="Odometry systematic distance error "
                                                     "(wheel radius), fraction.")] = 0.01,
-    update_min_d: Annotated[float, typer.Option(help="The filter's update_min_d (one scan per "
-                                                "this many metres), m.")] = 0.25,
+    update_min_d: Annotated[float | None, typer.Option(
+        help="The filter's update_min_d (one scan per this many metres), m (default: --params', "
+             "else 0.25).")] = None,
     figure: Annotated[bool, typer.Option(help="Write the figure OUT.png.")] = True,
     force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
 ) -> None:
@@ -113,6 +122,26 @@ def plan_tags_cmd(
     )
 
     with user_errors():
+        from tagloc_cli.params import load_params_file
+
+        given = load_params_file(params) if params is not None else {}
+
+        def pick(value: Any, key: str, default: Any) -> Any:
+            if value is not None:
+                return value
+            if key in given:
+                try:
+                    return type(default)(given[key])
+                except (TypeError, ValueError):
+                    raise ParamError(f"parameters file {str(params)!r}: {key} must be a "
+                                     f"{type(default).__name__}, got {given[key]!r}") from None
+            return default
+
+        alpha3 = pick(alpha3, "alpha3", 0.2)
+        update_min_d = pick(update_min_d, "update_min_d", 0.25)
+        laser_beams = pick(laser_beams, "max_beams", 60)
+        laser_sigma_m = pick(laser_sigma_m, "sigma_hit", 0.2)
+        base_frame = pick(base_frame, "base_frame_id", "base_link")
         for name, value in (("--alpha3", alpha3),
                             ("--odom-scale-error", odom_scale_error)):
             if not value >= 0:
