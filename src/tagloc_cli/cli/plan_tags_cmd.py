@@ -112,7 +112,7 @@ def plan_tags_cmd(
     from tagloc_cli.planning.information import DriftModel
     from tagloc_cli.planning.outputs import side_paths, write_plan
     from tagloc_cli.planning.plan import PlanOptions, plan_tags
-    from tagloc_cli.planning.route import _is_log, check_route, read_route
+    from tagloc_cli.planning.route import check_route, is_log, read_route
     from tagloc_cli.planning.sensors import (
         CameraGeometry,
         LaserGeometry,
@@ -163,7 +163,7 @@ def plan_tags_cmd(
         rt = read_route(route, route_source)
         check_route(rt.poses, occ, f"{str(route)!r}", str(map_path))
         laser = LaserGeometry(beams=laser_beams, sigma_m=laser_sigma_m)
-        if _is_log(route):
+        if is_log(route):
             laser = laser_from_log(route, laser, base_frame)
         if laser_range_m is not None:
             laser = replace(laser, range_max_m=laser_range_m)
@@ -175,7 +175,7 @@ def plan_tags_cmd(
             laser = replace(laser, mount_x_m=mount[0], mount_y_m=mount[1],
                             mount_yaw_rad=math.radians(mount[2]))
         camera = CameraGeometry()
-        if _is_log(route):
+        if is_log(route):
             camera = camera_from_log(route, camera, base_frame)
         if size is not None:
             camera = replace(camera, width_px=size[0], height_px=size[1])

@@ -40,7 +40,7 @@ class Route:
     source: str
 
 
-def _is_log(p: Path) -> bool:
+def is_log(p: Path) -> bool:
     if p.is_dir():
         return (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3"))
     return p.suffix.lower() in LOG_SUFFIXES
@@ -59,7 +59,7 @@ def read_route(spec: str | Path, source: str = "auto", topic: str | None = None)
 
         run = load_run(p)
         return Route(np.asarray(run.estimate.poses, np.float64), f"run folder {str(p)!r}")
-    if _is_log(p):
+    if is_log(p):
         return _from_log(p, source, topic)
     if p.is_dir():
         raise PlanError(f"route {str(p)!r} is a folder that is neither a run folder "
@@ -218,4 +218,4 @@ def check_route(poses: F64, occ: OccupancyMap, route_name: str, map_name: str) -
                     "route in free space")
 
 
-__all__ = ["ROUTE_SOURCES", "Route", "check_route", "moving_poses", "read_route", "resample"]
+__all__ = ["ROUTE_SOURCES", "Route", "check_route", "is_log", "moving_poses", "read_route", "resample"]
