@@ -204,6 +204,9 @@ def test_plan_on_a_corridor_finds_the_blind_stretch_and_covers_it() -> None:
         assert tp.position_m[2] == pytest.approx(0.8)
         assert abs(abs(tp.position_m[1]) - 1.0) < 1e-9  # on a side wall
     assert set(st.tags_seen) <= set(res.tagmap.tags) and len(st.tags_seen) >= 1
+    # Ids follow the route (the corridor runs along +x): whoever hangs them walks it once.
+    xs = [res.tagmap.tags[i].position_m[0] for i in sorted(res.tagmap.tags)]
+    assert xs == sorted(xs) and sorted(res.tagmap.tags) == list(range(len(xs)))
 
 
 def test_a_room_seen_all_round_needs_no_tag() -> None:

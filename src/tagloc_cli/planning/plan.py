@@ -74,7 +74,7 @@ class PlanResult:
     drift_before_m: F64  # (N,) predicted worst-direction std, no tags
     drift_after_m: F64  # (N,) with the chosen tags
     candidates: Candidates
-    chosen: list[int]
+    chosen: list[int]  # candidate indices, in tag id order (route order)
     visible: NDArray[np.bool_]  # (N, C)
     stretches: list[Stretch]
     reached: bool
@@ -139,23 +139,25 @@ def plan_tags(occ: OccupancyMap, route_poses: F64, laser: LaserGeometry, camera:
     say("choosing tags")
     cover = greedy_cover(poses[:, :2], info_pos, fix_info, model, options.max_drift_m,
                          options.max_tags, lambda n, worst: say(f"{n} tags, worst drift {worst:.3f} m"))
-    ids = {c: options.first_id + k for k, c in enumerate(cover.chosen)}
+    # Ids in route order (the first pose that sees each tag), as whoever hangs them walks it.
+    chosen = sorted(cover.chosen, key=lambda c: (int(np.argmax(vis[:, c])), c))
+    ids = {c: options.first_id + k for k, c in enumerate(chosen)}
     tags = {
         ids[c]: TagPose(id=ids[c], size_m=tag.size_m,
                         position_m=np.array([cands.xy[c, 0], cands.xy[c, 1], tag.height_m]),
                         orientation_xyzw=wall_tag_orientation(float(cands.normal_yaw_rad[c])))
-        for c in cover.chosen
+        for c in chosen
     }
     tagmap = TagMap(family="tag36h11", default_size_m=tag.size_m, frame_id="map", tags=tags)
     rows = []
     for i0, i1 in blind_before:
-        seen = sorted({ids[c] for c in cover.chosen if vis[i0:i1 + 1, c].any()})
+        seen = sorted({ids[c] for c in chosen if vis[i0:i1 + 1, c].any()})
         rows.append(Stretch(float(s[i0]), float(s[i1]), float(before[i0:i1 + 1].max()),
                             float(cover.drift_after_m[i0:i1 + 1].max()), seen))
     return PlanResult(
         poses=poses, s_m=s, weakest_info=lam, weakest_dir_rad=direction,
         yaw_info=fisher[:, 2, 2], std_along_before_m=along, drift_before_m=before,
-        drift_after_m=cover.drift_after_m, candidates=cands, chosen=cover.chosen, visible=vis,
+        drift_after_m=cover.drift_after_m, candidates=cands, chosen=chosen, visible=vis,
         stretches=rows, reached=cover.reached, tagmap=tagmap, max_detect_m=d_max,
     )
 
