@@ -20,11 +20,12 @@ HELP = "\n\n".join([
     "ROUTE is a log (its ground truth, or --route-source odometry), a run folder, a TUM file or "
     "a CSV of poses (x,y[,yaw]). A log also gives the laser's range, field of view and mount, "
     "and the camera's resolution, focal length and mount (camera_info, TF); options override "
-    "them. At every --step-m of the route a scan is rendered on the map and "
-    "its Fisher information about the pose computed; odometry noise accumulates where it is "
-    "weak (the drift model: the filter's --alpha3 per --update-min-d, --odom-scale-error). Candidate tags hang on "
-    "walls facing free space at --tag-height-m; a camera pose sees one inside its field of view, "
-    "unoccluded, within --max-incidence-deg, and at least --min-tag-px pixels across.",
+    "them. At every --step-m of the route a scan is rendered on the map and its Fisher "
+    "information about the pose computed; where it is weak the filter's motion noise adds up "
+    "(the drift model: --alpha3 per --update-min-d, or --params; --odom-scale-error). Candidate "
+    "tags hang on walls facing free space at --tag-height-m; a camera pose sees one inside its "
+    "field of view, unoccluded, within --max-incidence-deg, and at least --min-tag-px pixels "
+    "across.",
     "Writes OUT (the tag map 'replay --tags' reads), OUT_poses.csv (per pose: the weakest "
     "direction, its information, the predicted std along it, the drift before and after), "
     "OUT_stretches.csv and OUT.png; prints the blind stretches before and after. Check the plan "
