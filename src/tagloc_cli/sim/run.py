@@ -143,9 +143,12 @@ def _check_trajectory(world: World, traj: Trajectory, stamps_ns: np.ndarray) -> 
     bad = np.nonzero(~(ok & clear))[0]
     if bad.size:
         i = int(bad[0])
+        # A world from files (sim.map_world, no rectangles) has no --kidnap: its route is at fault.
+        hint = ("shorten --duration or move --kidnap" if world.free else
+                "keep the route 0.25 m from obstacles (rounded corners cut inside them)")
         raise SimError(
             f"world {world.name!r}: the robot would leave free space at t={stamps_ns[i] / 1e9:.2f} s "
-            f"(pose {np.round(poses[i], 2).tolist()}); shorten --duration or move --kidnap"
+            f"(pose {np.round(poses[i], 2).tolist()}); {hint}"
         )
 
 
@@ -166,15 +169,18 @@ def simulate(
     progress: Progress | None = None,
     *,
     force: bool = False,
+    world: World | None = None,
 ) -> SimResult:
     """Simulate ``config`` and write the log to ``out_path`` (atomically); returns statistics.
 
-    Refuses an existing ``out_path`` unless ``force``. On any failure nothing is left under
-    ``out_path`` (an existing file there is kept).
+    ``world`` replaces the built-in world ``config.world`` names (``sim.map_world``: a map, a
+    tag map and a route from files). Refuses an existing ``out_path`` unless ``force``. On any
+    failure nothing is left under ``out_path`` (an existing file there is kept).
     """
     wall0 = time.perf_counter()
     config.validate()
-    world = get_world(config.world)
+    if world is None:
+        world = get_world(config.world)
     out = Path(out_path)
     if (out.exists() or out.is_symlink()) and not force:
         raise OutputError(f"output {str(out)!r} exists; pass --force to overwrite it")
