@@ -137,7 +137,7 @@ def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: 
     out = Path(runs_dir) / case.name
     write_run(result, out, AmclParams.from_mapping(filt).to_dict())
     run = evaluate_runs([out]).runs[0]
-    ev, m = run.evaluation, run.metrics
+    ev, m = run.gt_evaluation, run.metrics
     return CaseResult(case, float(m.position_m.mean), float(m.yaw_rad.mean), float(m.position_m.rmse),
                       float(m.position_m.max), result.wall_s, result.realtime_factor,
                       (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9,

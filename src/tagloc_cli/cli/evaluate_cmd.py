@@ -32,6 +32,11 @@ HELP = "\n\n".join([
     "frame), origin (the first matched estimate moved onto the ground truth there), or se2 "
     "(least-squares rotation and translation on x, y without scale, yaw rotated alike; equals "
     "evo's -a on planar trajectories).",
+    "Without ground truth (a log with no ground-truth topic), or with --map: each filter update "
+    "is judged by the run's own scans at its poses: map agreement (the share of scan end points "
+    "within --agreement-dist of a wall), the cloud's spread, nav2's w_fast / w_slow and the tag "
+    "fixes; suspect segments (agreement well below the run's typical level or the spread blowing "
+    "up, for at least --min-suspect-s) are listed and shaded on a timeline figure.",
     "REPORT_DIR (--out) gets metrics.json, errors.csv, report.md, report.html and PNG figures.",
 ])
 
@@ -109,6 +114,22 @@ def evaluate(
             "as REPORT_DIR/ground_truth_<run>.tum, for evo or any other tool.",
         ),
     ] = False,
+    map_path: Annotated[
+        str | None,
+        typer.Option("--map", help="Judge every run by map agreement against this map YAML ('run': "
+                                   "each run's own map; runs without ground truth always are)."),
+    ] = None,
+    log_path: Annotated[
+        Path | None,
+        typer.Option("--log", help="The runs' log, when it has moved from where run.json says."),
+    ] = None,
+    agreement_dist_m: Annotated[
+        float, typer.Option("--agreement-dist",
+                            help="Distance (m) from a wall within which a scan end point agrees.")
+    ] = 0.10,
+    min_suspect_s: Annotated[
+        float, typer.Option("--min-suspect-s", help="Shortest suspect segment (s) listed.")
+    ] = 2.0,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress display and no table: only the "
                                                  "report folder on stdout (warnings still shown).")
@@ -131,6 +152,8 @@ def evaluate(
                 delta_m=delta_m, converge_threshold_m=converge_threshold_m,
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
                 time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
+                map_path=map_path, log_path=log_path, agreement_dist_m=agreement_dist_m,
+                min_suspect_s=min_suspect_s,
             )
             write_report(result, out_dir, force=force, progress=progress,
                          save_ground_truth=save_ground_truth)
@@ -147,7 +170,10 @@ def evaluate(
         table.add_column("run", overflow="fold", min_width=min(longest, 18))
         table.add_column("technique", no_wrap=True)
         table.add_column("laser", no_wrap=True)
-        for h in ("pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"):
+        heads = ["pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"]
+        if any(r.judgement is not None for r in result.runs):
+            heads += ["agree\nmean", "agree\np10", "susp.\nshare", "rank\nerr", "rank\nagree"]
+        for h in heads:
             table.add_column(h, justify="right", no_wrap=True)
         for r in rows:
             r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]

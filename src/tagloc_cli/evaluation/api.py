@@ -41,8 +41,10 @@ from tagloc_cli.evaluation.alignment import ALIGN_MODES, alignment_transform, ap
 from tagloc_cli.evaluation.association import associate, auto_max_gap_s, interpolate_poses
 from tagloc_cli.evaluation.ground_truth import (
     GroundTruthSource,
+    log_has_ground_truth,
     parse_ground_truth,
     read_log_ground_truth,
+    run_log_path,
     run_log_source,
 )
 from tagloc_cli.evaluation.metrics import RPE_PAIR_MODES, compute_metrics, position_errors, yaw_errors
@@ -169,8 +171,18 @@ def evaluate_runs(
     time_offset_s: float = 0.0,
     progress: ProgressFn | None = None,
     rpe_pairs: str = "consecutive",
+    map_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    agreement_dist_m: float = 0.10,
+    min_suspect_s: float = 2.0,
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
+
+    Map agreement (:mod:`~tagloc_cli.evaluation.judge`): with ``map_path`` (a map YAML, or
+    ``"run"`` for each run's own map) every run is also judged by its scans at its poses; a run
+    whose log has no ground truth (and ``ground_truth`` None) is judged that way alone, with
+    its own map unless ``map_path`` says otherwise. ``log_path``: the runs' log, when it has moved
+    from where run.json says it was.
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
@@ -182,6 +194,12 @@ def evaluate_runs(
                     lost_threshold_m, rpe_pairs)
     if not math.isfinite(time_offset_s):
         raise EvaluationError(f"--time-offset {time_offset_s!r} is not a finite number of seconds")
+    if not (math.isfinite(agreement_dist_m) and agreement_dist_m > 0):
+        raise EvaluationError(f"--agreement-dist {agreement_dist_m!r} is not a number > 0 (m)")
+    if not (math.isfinite(min_suspect_s) and min_suspect_s >= 0):
+        raise EvaluationError(f"--min-suspect-s {min_suspect_s!r} is not a number >= 0 (s)")
+    if map_path is not None and str(map_path) != "run" and not Path(map_path).is_file():
+        raise EvaluationError(f"--map {str(map_path)!r} does not exist; expected a map YAML or 'run'")
     offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
     cache: dict[tuple[str, str | None], Trajectory] = {}
@@ -203,7 +221,7 @@ def evaluate_runs(
                 raise EvaluationError(
                     f"estimate {str(run.path)!r} is a bare TUM file; pass --ground-truth"
                 )
-            path, topic = run_log_source(run)
+            path, topic = run_log_source(run, log_path)
         key = (path, topic)
         if key not in cache:
             cache[key] = read_log_ground_truth(path, topic)
@@ -216,6 +234,12 @@ def evaluate_runs(
         if progress is not None:
             progress("evaluate", k, total)
         run = load_run(rd)
+        if source.kind == "run_log" and run.run_json is not None:
+            path, topic = run_log_source(run, log_path)
+            if not log_has_ground_truth(path, topic):
+                runs.append(_judged_only(run, _unique(run.name, names), map_path, log_path,
+                                         agreement_dist_m, min_suspect_s))
+                continue
         gt, gt_desc = gt_for(run)
         if offset_ns:
             gt = replace(gt, stamps_ns=gt.stamps_ns + offset_ns)
@@ -229,13 +253,10 @@ def evaluate_runs(
             )
         except EvaluationError as exc:
             raise EvaluationError(f"run {str(rd)!r}: {exc}") from None
-        name = run.name
-        n = 2
-        while name in names:
-            name = f"{run.name}-{n}"
-            n += 1
-        names.add(name)
-        runs.append(_run_evaluation(run, name, gt, gt_desc, ev))
+        one = _run_evaluation(run, _unique(run.name, names), gt, gt_desc, ev)
+        if map_path is not None:
+            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s)
+        runs.append(one)
     if progress is not None:
         progress("evaluate", total, total)
     settings = {
@@ -245,8 +266,71 @@ def evaluate_runs(
         "converge_hold_s": converge_hold_s, "lost_threshold_m": lost_threshold_m,
         "time_offset_s": time_offset_s,
     }
+    if any(r.judgement is not None for r in runs):
+        settings.update({"map": "each run's own" if map_path in (None, "run") else str(map_path),
+                         "agreement_dist_m": agreement_dist_m, "min_suspect_s": min_suspect_s})
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
+
+
+def _unique(name: str, names: set[str]) -> str:
+    out, n = name, 2
+    while out in names:
+        out = f"{name}-{n}"
+        n += 1
+    names.add(out)
+    return out
+
+
+def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
+           log_path: str | Path | None, agreement_dist_m: float, min_suspect_s: float) -> None:
+    """Map agreement and suspects of ``run`` into ``one`` (its map: ``map_spec``, or the run's)."""
+    from tagloc_cli.evaluation.judge import judge_run
+
+    if map_spec is None or str(map_spec) == "run":
+        rj = run.run_json or {}
+        found = resolve_near(run.path, rj.get("map"))
+        if found is None:
+            raise EvaluationError(
+                f"run {str(run.path)!r}: its map {rj.get('map')!r} (run.json) does not exist; pass "
+                "--map MAP.yaml for map agreement")
+        map_file = str(found)
+    else:
+        map_file = str(map_spec)
+    log = run_log_path(run, log_path)
+    try:
+        j = judge_run(run, log, map_file, agreement_dist_m=agreement_dist_m,
+                      min_suspect_s=min_suspect_s)
+    except EvaluationError as exc:
+        msg = str(exc)
+        raise EvaluationError(msg if msg.startswith("run ") else f"run {str(run.path)!r}: {msg}") from None
+    one.judgement = j
+    one.warnings.extend(j.warnings)
+    if one.map_path is None or map_spec not in (None, "run"):
+        one.map_path = map_file
+
+
+def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path: str | Path | None,
+                 agreement_dist_m: float, min_suspect_s: float) -> RunEvaluation:
+    """A run whose log has no ground truth: judged by map agreement alone."""
+    rj = run.run_json or {}
+    mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
+    lr, mr = rj.get("laser_range_m"), rj.get("laser_max_reading_m")
+    one = RunEvaluation(
+        name=name, path=str(run.path), mode=mode,
+        technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
+        laser_range_m=float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None,
+        laser_max_reading_m=float(mr) if isinstance(mr, int | float) and math.isfinite(mr) else None,
+        ground_truth="none (the log has no ground-truth topic)", evaluation=None,
+        ground_truth_traj=None,
+        n_tags=run.table.n_tags if run.table is not None else None,
+        warnings=list(run.warnings), estimate=run.estimate,
+    )
+    if rj.get("tags"):
+        found = resolve_near(run.path, rj.get("tags"))
+        one.tags_path = str(found) if found is not None else None
+    _judge(one, run, map_spec, log_path, agreement_dist_m, min_suspect_s)
+    return one
 
 
 def _run_evaluation(
@@ -315,6 +399,7 @@ def _run_evaluation(
         map_path=map_path,
         tags_path=tags_path,
         warnings=warnings,
+        estimate=run.estimate,
     )
 
 

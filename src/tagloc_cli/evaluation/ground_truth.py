@@ -92,27 +92,50 @@ def read_log_ground_truth(path: str | Path, topic: str | None = None) -> Traject
     return Trajectory(st, poses, positions=positions, quats=quats, source=name)
 
 
-def run_log_source(run: RunData) -> tuple[str, str | None]:
-    """The log a run's run.json names (found as :func:`resolve_near` finds it) and its ground-truth topic."""
+def run_log_path(run: RunData, override: str | Path | None = None) -> str:
+    """The run's log: ``override`` (``--log``, for a log that has moved), else the one its
+    run.json names (found as :func:`resolve_near` finds it)."""
+    if override is not None:
+        if not Path(override).exists():
+            raise EvaluationError(f"--log {str(override)!r} does not exist")
+        return str(override)
     rj = run.run_json
     if rj is None:
         raise EvaluationError(
             f"run {str(run.path)!r} has no run.json naming its log; pass --ground-truth "
-            "(a TUM file or LOG:/topic)"
+            "(a TUM file or LOG:/topic) or --log"
         )
     log = rj.get("log") or {}
     if isinstance(log, str):
         log = {"path": log}
     if not isinstance(log, dict) or not log.get("path"):
         raise EvaluationError(
-            f"{str(run.path / 'run.json')!r}: no log.path; pass --ground-truth"
+            f"{str(run.path / 'run.json')!r}: no log.path; pass --ground-truth or --log"
         )
     found = resolve_near(run.path, log.get("path"), log.get("abspath"))
     if found is None:
         raise EvaluationError(
-            f"log {log.get('path')!r} named in {str(run.path / 'run.json')!r} does not exist; "
-            "pass --ground-truth (a TUM file or LOG:/topic)"
+            f"log {log.get('path')!r} named in {str(run.path / 'run.json')!r} does not exist (it "
+            f"was at {log.get('abspath') or log.get('path')!r} when the run was replayed); pass "
+            "--log to say where it is now, or --ground-truth (a TUM file or LOG:/topic)"
         )
+    return str(found)
+
+
+def run_log_source(run: RunData, override: str | Path | None = None) -> tuple[str, str | None]:
+    """The run's log (:func:`run_log_path`) and its ground-truth topic from run.json."""
+    path = run_log_path(run, override)
+    rj = run.run_json or {}
     topics = rj.get("topics") or {}
     topic = topics.get("ground_truth") if isinstance(topics, dict) else None
-    return str(found), topic
+    return path, topic
+
+
+def log_has_ground_truth(path: str | Path, topic: str | None) -> bool:
+    """Whether the log has a ground-truth topic (the one named, or one the role detection finds)."""
+    from tagloc_cli.logs import open_log
+
+    if topic:
+        return True  # named: reading it says what is wrong if it is not there
+    with open_log(path) as reader:
+        return "ground_truth" in reader.roles

@@ -60,8 +60,13 @@ def format_cell(value: Any) -> str:
 
 def comparison_table(result: EvaluationResult) -> tuple[list[str], list[list[str]]]:
     """Header and rows (strings) of the comparison table, one row per run."""
-    header = [h for _, h in COMPARISON_COLUMNS]
-    rows = [[format_cell(row[k]) for k, _ in COMPARISON_COLUMNS] for row in result.comparison()]
+    from tagloc_cli.evaluation.timeline import AGREEMENT_COLUMNS
+
+    cols = COMPARISON_COLUMNS
+    if any(r.judgement is not None for r in result.runs):
+        cols = cols + AGREEMENT_COLUMNS
+    header = [h for _, h in cols]
+    rows = [[format_cell(row.get(k)) for k, _ in cols] for row in result.comparison()]
     return header, rows
 
 
@@ -87,9 +92,14 @@ def _clean(obj: Any) -> Any:
 
 def errors_csv(result: EvaluationResult) -> str:
     """One row per matched estimate; ``time_s`` counts from the run's first estimate."""
+    if any(r.judgement is not None for r in result.runs):
+        from tagloc_cli.evaluation.timeline import errors_csv_judged
+
+        return errors_csv_judged(result)
     lines = ["run,stamp_ns,time_s,position_error_m,yaw_error_rad,segment"]
     for run in result.runs:
         ev = run.evaluation
+        assert ev is not None  # a run without ground truth is always judged
         st = ev.stamps_ns
         rel = _rel_seconds(run)
         name = _csv_field(run.name)
@@ -134,8 +144,11 @@ def _run_stats_table(run: RunEvaluation) -> list[str]:
 
 
 def _run_facts(run: RunEvaluation) -> list[tuple[str, str]]:
-    m = run.metrics
     ev = run.evaluation
+    if ev is None:
+        return [("folder", run.path), ("technique", f"{run.technique} (mode {run.mode or 'unknown'})"),
+                ("laser range", run.laser_range_label()), ("ground truth", run.ground_truth)]
+    m = run.metrics
     conv = "never" if m.converge_time_s is None else f"{m.converge_time_s:.2f} s"
     t = ev.transform
     return [
@@ -202,9 +215,14 @@ def report_markdown(result: EvaluationResult, figures: dict[str, list[str]]) -> 
         lines.append("")
         lines += [f"- {k}: {v}" for k, v in _run_facts(run)]
         lines.append("")
-        lines += _run_stats_table(run)
-        lines.append("")
-        seg = _segment_rows(run)
+        if run.evaluation is not None:
+            lines += _run_stats_table(run)
+            lines.append("")
+        if run.judgement is not None:
+            from tagloc_cli.evaluation.timeline import agreement_markdown
+
+            lines += agreement_markdown(run)
+        seg = _segment_rows(run) if run.evaluation is not None else []
         if seg:
             lines.append("By segment:")
             lines.append("")
@@ -231,6 +249,20 @@ def _html_table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _html_stats(run: RunEvaluation) -> str:
+    m = run.metrics
+    stat_rows = []
+    for label, st in (
+        ("position error (m)", m.position_m), ("yaw error (rad)", m.yaw_rad),
+        (f"RPE translation, {m.rpe.delta_m:g} m (m)", m.rpe.translation),
+        (f"RPE yaw, {m.rpe.delta_m:g} m (rad)", m.rpe.yaw),
+    ):
+        stat_rows.append([label] + [format_cell(v) for v in
+                                    (st.mean, st.median, st.rmse, st.std, st.min, st.max)]
+                         + [str(st.n)])
+    return _html_table(["metric", "mean", "median", "RMSE", "std", "min", "max", "n"], stat_rows)
+
+
 def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, bytes]]]) -> str:
     s = result.settings
     parts = [
@@ -252,19 +284,13 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
         parts.append(f"<h2>{html.escape(run.name)}</h2><ul>")
         parts += [f"<li>{html.escape(k)}: {html.escape(v)}</li>" for k, v in _run_facts(run)]
         parts.append("</ul>")
-        m = run.metrics
-        stat_rows = []
-        for label, st in (
-            ("position error (m)", m.position_m), ("yaw error (rad)", m.yaw_rad),
-            (f"RPE translation, {m.rpe.delta_m:g} m (m)", m.rpe.translation),
-            (f"RPE yaw, {m.rpe.delta_m:g} m (rad)", m.rpe.yaw),
-        ):
-            stat_rows.append([label] + [format_cell(v) for v in
-                                        (st.mean, st.median, st.rmse, st.std, st.min, st.max)]
-                             + [str(st.n)])
-        parts.append(_html_table(
-            ["metric", "mean", "median", "RMSE", "std", "min", "max", "n"], stat_rows))
-        seg = _segment_rows(run)
+        if run.evaluation is not None:
+            parts.append(_html_stats(run))
+        if run.judgement is not None:
+            from tagloc_cli.evaluation.timeline import agreement_html
+
+            parts.append(agreement_html(run, _html_table))
+        seg = _segment_rows(run) if run.evaluation is not None else []
         if seg:
             parts.append("<p>By segment:</p>" + _html_table(_SEGMENT_HEADER, seg))
         for w in run.warnings:
@@ -299,7 +325,7 @@ def _png(fig: Any) -> bytes:
 
 def _rel_seconds(run: RunEvaluation) -> np.ndarray:
     """Matched stamps in seconds since the run's first estimate (the convergence time's zero)."""
-    ev = run.evaluation
+    ev = run.gt_evaluation
     return (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
 
 
@@ -316,7 +342,7 @@ def _spans(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
 
 def figure_errors(run: RunEvaluation) -> bytes:
     Figure = _figure_module()
-    ev = run.evaluation
+    ev = run.gt_evaluation
     m = run.metrics
     t = _rel_seconds(run)
     fig = Figure(figsize=(9, 5.5), layout="constrained")
@@ -350,7 +376,7 @@ def figure_errors(run: RunEvaluation) -> bytes:
 
 def figure_histogram(run: RunEvaluation) -> bytes:
     Figure = _figure_module()
-    ev = run.evaluation
+    ev = run.gt_evaluation
     fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     if ev.position_error_m.size:
@@ -378,6 +404,7 @@ def figure_trajectory(run: RunEvaluation, warnings: list[str]) -> bytes:
 
     ev = run.evaluation
     fig = Figure(figsize=(8, 8), layout="constrained")
+    empty = np.zeros((0, 3))
     ax = fig.subplots()
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
@@ -400,14 +427,19 @@ def figure_trajectory(run: RunEvaluation, warnings: list[str]) -> bytes:
             ys.append(np.array([y0, y1]))
         except TaglocError as exc:
             warnings.append(f"map not drawn: {exc}")
-    gt = run.ground_truth_traj.poses
-    ax.plot(gt[:, 0], gt[:, 1], color="black", lw=1.4, label="ground truth", zorder=3)
+    gt = run.ground_truth_traj.poses if run.ground_truth_traj is not None else empty
+    if gt.size:
+        ax.plot(gt[:, 0], gt[:, 1], color="black", lw=1.4, label="ground truth", zorder=3)
     if run.odometry_aligned is not None:
         o = run.odometry_aligned
         ax.plot(o[:, 0], o[:, 1], color="tab:gray", lw=1.0, ls="--",
                 label="odometry (aligned at first pose)", zorder=2)
-    est = ev.est_aligned
-    label = "estimate" if ev.align == "none" else f"estimate (aligned: {ev.align})"
+    if ev is not None:
+        est = ev.est_aligned
+        label = "estimate" if ev.align == "none" else f"estimate (aligned: {ev.align})"
+    else:
+        est = run.estimate.poses if run.estimate is not None else empty
+        label = "estimate"
     ax.plot(est[:, 0], est[:, 1], color="tab:blue", lw=1.0, label=label, zorder=4)
     if run.n_tags is not None and run.n_tags.shape[0] == est.shape[0]:
         seen = run.n_tags > 0
@@ -446,18 +478,36 @@ def figure_trajectory(run: RunEvaluation, warnings: list[str]) -> bytes:
 
 
 def _matched_ground_truth(run: RunEvaluation) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    assert run.evaluation is not None
     a = run.evaluation.association
     return a.stamps_ns, a.gt_poses
 
 
 def _ground_truth_header(run: RunEvaluation) -> str:
     ev = run.evaluation
+    assert ev is not None
     return "\n".join([
         f"ground truth of run {run.name!r} as tagloc evaluate used it: {run.ground_truth}",
         f"interpolated at the {ev.association.n_matched} matched estimate stamps (largest gap "
         f"{ev.max_gap_s:g} s); planar: z 0, yaw-only rotation; before any alignment",
         "timestamp tx ty tz qx qy qz qw",
     ])
+
+
+def _figures(run: RunEvaluation, base: str, run_warn: list[str]) -> list[tuple[str, bytes]]:
+    if run.evaluation is None:
+        pngs = [(f"trajectory_{base}.png", figure_trajectory(run, run_warn))]
+    else:
+        pngs = [
+            (f"errors_{base}.png", figure_errors(run)),
+            (f"trajectory_{base}.png", figure_trajectory(run, run_warn)),
+            (f"histogram_{base}.png", figure_histogram(run)),
+        ]
+    if run.judgement is not None:
+        from tagloc_cli.evaluation.timeline import figure_timeline
+
+        pngs.insert(0, (f"timeline_{base}.png", figure_timeline(run, _figure_module(), _png)))
+    return pngs
 
 
 def write_report(
@@ -483,16 +533,12 @@ def write_report(
                 progress("figures", k, total)
             base = _safe_name(run.name)
             run_warn: list[str] = []
-            pngs = [
-                (f"errors_{base}.png", figure_errors(run)),
-                (f"trajectory_{base}.png", figure_trajectory(run, run_warn)),
-                (f"histogram_{base}.png", figure_histogram(run)),
-            ]
+            pngs = _figures(run, base, run_warn)
             for name, data in pngs:
                 (tmp / name).write_bytes(data)
             figures[run.name] = [n for n, _ in pngs]
             images[run.name] = pngs
-            if save_ground_truth:
+            if save_ground_truth and run.evaluation is not None:
                 gt_files[run.name] = f"ground_truth_{base}.tum"
                 write_tum(tmp / gt_files[run.name], *_matched_ground_truth(run), decimals=12,
                           header=_ground_truth_header(run))

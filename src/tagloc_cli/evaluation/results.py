@@ -50,43 +50,82 @@ class RunEvaluation:
     mode: str | None
     technique: str
     laser_range_m: float | None
-    ground_truth: str
-    evaluation: TrajectoryEvaluation
-    ground_truth_traj: Trajectory  # the ground truth within the estimate's time span
+    ground_truth: str  # "none" for a run judged without ground truth
+    evaluation: TrajectoryEvaluation | None  # None: no ground truth (judged by map agreement)
+    ground_truth_traj: Trajectory | None  # the ground truth within the estimate's time span
     odometry_aligned: F64 | None = None  # (N, 3) odometry moved onto the truth at its first pose
     n_tags: I64 | None = None  # per estimate (all of them), when the run has trajectory.csv
     map_path: str | None = None
     tags_path: str | None = None
     warnings: list[str] = field(default_factory=list)
     laser_max_reading_m: float | None = None  # the longest valid reading the run's scans gave
+    judgement: Any = None  # evaluation.judge.RunJudgement: map agreement, suspects (with --map)
+    estimate: Trajectory | None = None  # the run's estimate as read (drawn when no ground truth)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.evaluation is not None
+
+    @property
+    def gt_evaluation(self) -> TrajectoryEvaluation:
+        """The evaluation against ground truth (for code that only meets runs that have one)."""
+        if self.evaluation is None:
+            raise ValueError(f"run {self.name!r} has no ground truth")
+        return self.evaluation
 
     @property
     def metrics(self) -> TrajectoryMetrics:
+        if self.evaluation is None:
+            raise ValueError(f"run {self.name!r} has no ground truth: no error metrics")
         return self.evaluation.metrics
 
     def laser_range_label(self) -> str:
         return laser_range_label(self.laser_range_m, self.laser_max_reading_m)
 
     def comparison_row(self) -> dict[str, Any]:
-        m = self.metrics
-        return {
+        row: dict[str, Any] = {
             "run": self.name,
             "technique": self.technique,
             "laser_range": self.laser_range_label(),
             "laser_range_m": self.laser_range_m,
-            "position_mean_m": _num(m.position_m.mean),
-            "yaw_mean_rad": _num(m.yaw_rad.mean),
-            "position_rmse_m": _num(m.position_m.rmse),
-            "position_max_m": _num(m.position_m.max),
-            "yaw_rmse_rad": _num(m.yaw_rad.rmse),
-            "yaw_max_rad": _num(m.yaw_rad.max),
         }
+        if self.evaluation is None:
+            row.update({k: None for k in ("position_mean_m", "yaw_mean_rad", "position_rmse_m",
+                                          "position_max_m", "yaw_rmse_rad", "yaw_max_rad")})
+        else:
+            m = self.metrics
+            row.update({
+                "position_mean_m": _num(m.position_m.mean),
+                "yaw_mean_rad": _num(m.yaw_rad.mean),
+                "position_rmse_m": _num(m.position_m.rmse),
+                "position_max_m": _num(m.position_m.max),
+                "yaw_rmse_rad": _num(m.yaw_rad.rmse),
+                "yaw_max_rad": _num(m.yaw_rad.max),
+            })
+        if self.judgement is not None:
+            sm = self.judgement.summary()
+            row.update({
+                "agreement_mean": _num(sm["agreement"]["mean"]),
+                "agreement_p10": _num(sm["agreement"]["p10"]),
+                "suspect_share": _num(sm["suspect_share"]),
+            })
+        return row
 
     def to_dict(self) -> dict[str, Any]:
+        judged = None if self.judgement is None else self.judgement.to_dict()
         ev = self.evaluation
+        if ev is None:
+            return {
+                "name": self.name, "path": self.path, "mode": self.mode,
+                "technique": self.technique, "laser_range_m": self.laser_range_m,
+                "laser_max_reading_m": self.laser_max_reading_m,
+                "laser_range": self.laser_range_label(), "ground_truth": None,
+                "metrics": None, "agreement": judged, "map": self.map_path,
+                "tags": self.tags_path, "warnings": list(self.warnings),
+            }
         a = ev.association
         t = ev.transform
-        return {
+        out = {
             "name": self.name,
             "path": self.path,
             "mode": self.mode,
@@ -110,6 +149,9 @@ class RunEvaluation:
             "tags": self.tags_path,
             "warnings": list(self.warnings),
         }
+        if judged is not None:
+            out["agreement"] = judged
+        return out
 
 
 @dataclass
@@ -119,7 +161,13 @@ class EvaluationResult:
     warnings: list[str] = field(default_factory=list)
 
     def comparison(self) -> list[dict[str, Any]]:
-        return [r.comparison_row() for r in self.runs]
+        rows = [r.comparison_row() for r in self.runs]
+        if any(r.judgement is not None for r in self.runs):
+            # Ranks (1 = best) by error and by agreement: a user without ground truth ranks by
+            # the second; with it, the two orders side by side show whether agreement can be trusted.
+            _rank(rows, "position_mean_m", "rank_error", reverse=False)
+            _rank(rows, "agreement_mean", "rank_agreement", reverse=True)
+        return rows
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -128,6 +176,15 @@ class EvaluationResult:
             "comparison": self.comparison(),
             "warnings": list(self.warnings),
         }
+
+
+def _rank(rows: list[dict[str, Any]], key: str, out: str, *, reverse: bool) -> None:
+    have = [(r[key], k) for k, r in enumerate(rows) if r.get(key) is not None]
+    have.sort(key=lambda p: -p[0] if reverse else p[0])
+    for r in rows:
+        r[out] = None
+    for place, (_, k) in enumerate(have, start=1):
+        rows[k][out] = place
 
 
 def _num(v: float | None) -> float | None:

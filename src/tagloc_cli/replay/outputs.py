@@ -53,6 +53,11 @@ def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any
     }
 
 
+def _ratio(v: float) -> str:
+    """nav2's w_fast / w_slow as written: empty while its averages are unset."""
+    return "" if not np.isfinite(v) else f"{v:.6g}"
+
+
 def fusion_used(result: ReplayResult) -> dict[str, Any]:
     """Every tag-fusion parameter the run used (defaults included), as ``params`` is for the
     filter: what the fusion reported, else the configuration's overrides over the defaults."""
@@ -114,11 +119,12 @@ def write_run(result: ReplayResult, out_dir: Path, params_used: dict[str, Any], 
         (tmp / "trajectory.tum").write_text(format_tum(stamps, poses, header="timestamp tx ty tz qx qy qz qw"))
         (tmp / "odometry.tum").write_text(format_tum(stamps, odom, header="odometry (odom frame) at each update"))
         rows = ["stamp_ns,x_m,y_m,yaw_rad,cov_xx,cov_xy,cov_yy,cov_yawyaw,n_particles,n_eff,reason,"
-                "n_tags,tag_ids,segment"]
+                "n_tags,tag_ids,segment,w_fast_w_slow"]
         for r in result.records:
             c = r.cov
             rows.append(f"{r.stamp_ns},{r.pose[0]:.6f},{r.pose[1]:.6f},{r.pose[2]:.6f},{c[0, 0]:.6g},"
                         f"{c[0, 1]:.6g},{c[1, 1]:.6g},{c[2, 2]:.6g},{r.n_particles},{r.n_eff:.2f},"
-                        f"{r.reason},{len(r.tag_ids)},{';'.join(str(i) for i in r.tag_ids)},{r.segment}")
+                        f"{r.reason},{len(r.tag_ids)},{';'.join(str(i) for i in r.tag_ids)},{r.segment},"
+                        f"{_ratio(r.w_ratio)}")
         (tmp / "trajectory.csv").write_text("\n".join(rows) + "\n")
         (tmp / "run.json").write_text(json.dumps(run_json(result, params_used), indent=2) + "\n")

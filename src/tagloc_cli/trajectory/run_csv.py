@@ -20,7 +20,7 @@ I64 = NDArray[np.int64]
 #: Columns of the run folder's trajectory.csv, in order (see notes/RUNDIR.md).
 RUN_CSV_COLUMNS: tuple[str, ...] = (
     "stamp_ns", "x_m", "y_m", "yaw_rad", "cov_xx", "cov_xy", "cov_yy", "cov_yawyaw",
-    "n_particles", "n_eff", "reason", "n_tags", "tag_ids", "segment",
+    "n_particles", "n_eff", "reason", "n_tags", "tag_ids", "segment", "w_fast_w_slow",
 )
 _RUN_CSV_REQUIRED = ("stamp_ns", "x_m", "y_m", "yaw_rad")
 
@@ -169,4 +169,5 @@ def read_run_csv(path: Path | str) -> RunTable:
         tag_ids=tag_ids,
         segment=column("segment") or [""] * n,
         columns=tuple(header),
+        w_fast_w_slow=as_float("w_fast_w_slow", required=False) if "w_fast_w_slow" in col else None,
     )

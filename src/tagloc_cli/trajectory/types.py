@@ -84,6 +84,7 @@ class RunTable:
     tag_ids: list[tuple[int, ...]]
     segment: list[str]
     columns: tuple[str, ...] = field(default=())
+    w_fast_w_slow: F64 | None = None  # the column as read (None: an older run without it)
 
     @property
     def stamps_ns(self) -> I64:
@@ -92,3 +93,10 @@ class RunTable:
     @property
     def poses(self) -> F64:
         return self.trajectory.poses
+
+    @property
+    def w_ratio(self) -> F64:
+        """nav2's w_fast / w_slow per update (NaN: unset then, or a run written without it)."""
+        if self.w_fast_w_slow is None:
+            return np.full(len(self.trajectory), np.nan)
+        return self.w_fast_w_slow
