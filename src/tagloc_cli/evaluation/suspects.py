@@ -3,9 +3,12 @@
 Two signals, each judged against the run's own typical level (a run in a cluttered building never
 reaches the agreement of a simulated corridor, so fixed thresholds would not travel):
 
-- **agreement**: ``typical`` is the median agreement of the updates whose cloud is tight (spread
-  under its own median: a global start or a lost stretch must not drag the reference down), ``σ``
-  1.4826 x their median absolute deviation (the normal-equivalent scale). An update is suspect
+- **agreement**: ``typical`` is the 75th percentile of the agreement of the updates whose cloud
+  is tight (spread under its own median: a global start must not drag the reference down); the
+  75th percentile, not the median, so that a run lost for up to three quarters of its time still
+  has its good level as the reference. ``σ`` is 1.4826 x the median absolute deviation of the
+  upper half of those values (the normal-equivalent scale of the good level's jitter; the lower
+  half may be the lost part). An update is suspect
   when its agreement is below ``typical - max(k_mad σ, rel_drop typical)``: at least
   ``rel_drop`` (15 %) of the run's typical share of end points off the walls, and beyond its usual
   jitter. The MAD alone would flag a 2 % dip in a simulated run whose agreement is always 0.99.
@@ -89,8 +92,9 @@ def suspect_rule(agreement: F64, spread_m: F64) -> SuspectRule:
         tight &= ~s_ok | (s <= typ_s)
     ref = a[tight] if tight.sum() >= 5 else a[np.isfinite(a)]
     if ref.size:
-        typ_a = float(np.median(ref))
-        sigma = 1.4826 * float(np.median(np.abs(ref - typ_a)))
+        typ_a = float(np.percentile(ref, 75))
+        upper = ref[ref >= np.median(ref)]
+        sigma = 1.4826 * float(np.median(np.abs(upper - np.median(upper))))
         thr_a = typ_a - max(K_MAD * sigma, REL_DROP * typ_a)
     else:
         typ_a = sigma = thr_a = np.nan
