@@ -295,3 +295,11 @@ def test_replay_records_the_ratio_and_evaluate_uses_the_runs_map(world, tmp_path
     assert t.columns[-1] == "w_fast_w_slow" and np.isfinite(t.w_ratio).all() and np.ptp(t.w_ratio) > 0
     j = evaluate_runs([out]).runs[0].judgement
     assert j.map_path == str(room.resolve()) and np.nanmean(j.agreement) > 0.9
+
+
+def test_tf_odometry_base_frame_is_read_from_run_json():
+    from tagloc_cli.evaluation.scan_source import _tf_odometry_base
+
+    assert _tf_odometry_base("TF odom -> base_footprint") == "base_footprint"
+    assert _tf_odometry_base("TF odom -> a (+ static a -> base_link)") == "base_link"
+    assert _tf_odometry_base(None) is None and _tf_odometry_base("/odom") is None

@@ -41,9 +41,13 @@ class RunScans:
 
 
 def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, Any] | None = None,
-                   params: dict[str, Any] | None = None,
+                   params: dict[str, Any] | None = None, base_frame: str | None = None,
                    progress: Callable[[int, int], None] | None = None) -> RunScans:
-    """The scans of ``log_path`` at ``stamps_ns`` (the run's updates), ready for agreement."""
+    """The scans of ``log_path`` at ``stamps_ns`` (the run's updates), ready for agreement.
+
+    ``base_frame`` None: the frame replay took by default (the odometry's child frame, or the base
+    of the log's TF odometry); ``topics`` is run.json's (its ``odom_from_tf`` names the TF
+    odometry's base frame)."""
     from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
     from tagloc_cli.logs.tf_odometry import resolve_odometry
     from tagloc_cli.mcl import AmclParams
@@ -52,6 +56,8 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
 
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     chosen = {r: str(t) for r, t in (topics or {}).items() if r in _ROLES and isinstance(t, str)}
+    if (topics or {}).get("odom_from_tf"):
+        chosen.pop("odom", None)  # replay names /tf as the odom topic of a TF odometry
     amcl_params = AmclParams.from_mapping(_known_params(params or {}))
     counters = Counters()
     with open_log(log_path, topics=chosen) as reader:
@@ -60,10 +66,11 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
                                   f"{chosen.get('scan', '(sensor_msgs/LaserScan)')!r} for map agreement")
         topic = reader.roles["scan"]
         tf = reader.tf_buffer()
-        base_frame: str | None = None
-        tf_odom = resolve_odometry(reader, "odom", None) if "odom" not in reader.roles else None
-        if tf_odom is not None:
-            base_frame = tf_odom.base_frame
+        base_frame = base_frame or _tf_odometry_base((topics or {}).get("odom_from_tf"))
+        if base_frame is not None:
+            pass
+        elif "odom" not in reader.roles:
+            base_frame = resolve_odometry(reader, "odom", None).base_frame  # type: ignore[union-attr]
         else:
             for ev in reader.events(roles={"odom"}):
                 if isinstance(ev, OdomEvent):
@@ -102,6 +109,14 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
             range_max_m=np.array([r for _, (_, _, r) in items], dtype=np.float64),
         )))
     return RunScans(groups, n_found, int(stamps.size) - n_found, topic, list(counters.warnings))
+
+
+def _tf_odometry_base(described: Any) -> str | None:
+    """The base frame in run.json's ``topics.odom_from_tf`` ("TF odom -> base_footprint", or
+    "TF odom -> a (+ static a -> base_link)"): the frame after the last arrow."""
+    if not isinstance(described, str) or "->" not in described:
+        return None
+    return described.rsplit("->", 1)[1].strip().rstrip(")").strip() or None
 
 
 def _known_params(params: dict[str, Any]) -> dict[str, Any]:
