@@ -21,7 +21,9 @@ and the same run with every pose perturbed by 0.3 m in a random direction and 5 
   (default ``--min-suspect-s`` 2 s), and over all good runs of all logs, the share of the time
   with true error < 0.2 m flagged.
 
-Time weights: each update holds until the next one.
+True error: against the ground-truth pose nearest in time, kept within 0.2 s (the real logs'
+README rule). Time weights: each update holds until the next one; only updates with a true error
+count in the time shares.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "real_logs"  # ../shared/ beside the checkout (--data otherwise)
 sys.path.insert(0, str(ROOT / "src"))
+MAX_GT_GAP_NS = 200_000_000
 
 
 @dataclass(frozen=True)
@@ -100,16 +103,19 @@ def replay(case: Case, data: Path, out: Path, seed: int, global_start: bool = Fa
 
 
 def true_error(case: Case, data: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    from tagloc_cli.evaluation.association import interpolate_poses
+    """Position error against the ground-truth pose nearest in time, kept within 0.2 s (the real
+    logs' README rule: aces' and intel's ground truth are a few seconds apart, not interpolable);
+    NaN where there is none."""
     from tagloc_cli.evaluation.ground_truth import read_log_ground_truth
     from tagloc_cli.trajectory.tum import read_tum
 
     log, _, gt_path = _paths(case, data)
     gt = read_tum(gt_path) if gt_path is not None else read_log_ground_truth(log)
-    idx, at = interpolate_poses(gt, stamps_ns, max_gap_ns=500_000_000)
-    err = np.full(stamps_ns.size, np.nan)
-    err[idx] = np.hypot(poses[idx, 0] - at[:, 0], poses[idx, 1] - at[:, 1])
-    return err
+    k = np.clip(np.searchsorted(gt.stamps_ns, stamps_ns), 1, len(gt) - 1)
+    near = np.where(np.abs(gt.stamps_ns[k - 1] - stamps_ns) <= np.abs(gt.stamps_ns[k] - stamps_ns), k - 1, k)
+    ok = np.abs(gt.stamps_ns[near] - stamps_ns) <= MAX_GT_GAP_NS
+    err = np.hypot(poses[:, 0] - gt.poses[near, 0], poses[:, 1] - gt.poses[near, 1])
+    return np.where(ok, err, np.nan)
 
 
 def windows(stamps_ns: np.ndarray, window_s: float) -> list[np.ndarray]:
@@ -176,6 +182,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--window-s", type=float, default=5.0)
     ap.add_argument("--results", type=Path, default=None)
+    ap.add_argument("--keep", type=Path, default=None, help="write the run folders here (else a temporary one)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     pooled_a: list[float] = []
@@ -185,8 +192,10 @@ def main() -> None:
     correct_t = correct_flagged = 0.0
     report: dict[str, Any] = {"logs": {}}
     print(f"{'log':18s} {'updates':>7s} {'windows':>7s} {'lower':>7s} {'good agr':>8s} "
-          f"{'pert agr':>8s} {'judge s':>7s}")
-    with tempfile.TemporaryDirectory() as tmp:
+          f"{'pert agr':>8s} {'mean err':>8s} {'<0.2m s':>8s} {'flagged':>7s} {'judge s':>7s}")
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        tmp = str(args.keep) if args.keep else tmp_dir
+        Path(tmp).mkdir(parents=True, exist_ok=True)
         for name in args.logs:
             case = CASES[name]
             if case.real and not (args.data / case.log).exists():
@@ -196,6 +205,8 @@ def main() -> None:
             n_win = n_lower = 0
             for w in windows(r["stamps"], args.window_s):
                 ga, ba = np.nanmean(r["good"][w]), np.nanmean(r["bad"][w])
+                if not np.isfinite(r["err"][w]).any():
+                    continue  # no ground truth in this window
                 ge, be = np.nanmean(r["err"][w]), np.nanmean(r["err_bad"][w])
                 pooled_a += [ga, ba]
                 pooled_e += [ge, be]
@@ -206,15 +217,19 @@ def main() -> None:
                     n_lower += int(ba < ga)
             d = durations(r["stamps"])
             ok = np.isfinite(r["err"]) & (r["err"] < 0.2)
-            correct_t += float(d[ok].sum())
-            correct_flagged += float(d[ok & r["in_suspect"]].sum())
+            ok_t, ok_f = float(d[ok].sum()), float(d[ok & r["in_suspect"]].sum())
+            correct_t += ok_t
+            correct_flagged += ok_f
             share = n_lower / n_win if n_win else float("nan")
             report["logs"][name] = {"updates": r["n_updates"], "windows": n_win, "perturbed_lower": share,
                                     "good_agreement": float(np.nanmean(r["good"])),
                                     "perturbed_agreement": float(np.nanmean(r["bad"])),
-                                    "judge_s": r["judge_s"], "suspects": r["suspects"]}
+                                    "judge_s": r["judge_s"], "suspects": r["suspects"],
+                                    "mean_error_m": float(np.nanmean(r["err"])), "correct_s": ok_t,
+                                    "correct_flagged_s": ok_f}
             print(f"{name:18s} {r['n_updates']:7d} {n_win:7d} {100 * share:6.1f}% "
-                  f"{np.nanmean(r['good']):8.3f} {np.nanmean(r['bad']):8.3f} {r['judge_s']:7.2f}")
+                  f"{np.nanmean(r['good']):8.3f} {np.nanmean(r['bad']):8.3f} {np.nanmean(r['err']):8.3f} "
+                  f"{ok_t:8.1f} {100 * ok_f / ok_t if ok_t else float('nan'):6.1f}% {r['judge_s']:7.2f}")
         rho_all = spearman(np.array(pooled_a), np.array(pooled_e))
         rho_good = spearman(np.array(good_a), np.array(good_e))
         print(f"Spearman (windowed agreement vs windowed true error): all runs {rho_all:+.3f} "

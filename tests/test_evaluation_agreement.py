@@ -163,7 +163,7 @@ def test_the_typical_level_ignores_a_lost_start_with_a_wide_cloud():
     spread = np.r_[np.full(40, 5.0), np.full(60, 0.1)]
     rule = suspect_rule(a, spread)
     assert rule.typical_agreement == pytest.approx(0.95)
-    assert rule.agreement_threshold == pytest.approx(0.95 * 0.85)
+    assert rule.agreement_threshold == pytest.approx(0.95 * 2 / 3)
 
 
 def test_tag_events_kind_and_innovation_against_the_prediction():

@@ -10,8 +10,11 @@ reaches the agreement of a simulated corridor, so fixed thresholds would not tra
   upper half of those values (the normal-equivalent scale of the good level's jitter; the lower
   half may be the lost part). An update is suspect
   when its agreement is below ``typical - max(k_mad σ, rel_drop typical)``: at least
-  ``rel_drop`` (15 %) of the run's typical share of end points off the walls, and beyond its usual
-  jitter. The MAD alone would flag a 2 % dip in a simulated run whose agreement is always 0.99.
+  ``rel_drop`` (a third) of the run's typical share of end points off the walls, and beyond its
+  usual jitter. The MAD alone would flag a 2 % dip in a simulated run whose agreement is always
+  0.99; and a correct run on a real log dips by a quarter where the map is thin (aces: 9.6 % of
+  its time below a 15 % drop, 2.2 % below a third), while a run 0.3 m / 5 deg off loses three
+  quarters of its agreement (benchmarks/agreement_validation.py).
 - **spread**: the cloud's position standard deviation ``sqrt(cov_xx + cov_yy)`` above
   ``max(k_spread x its median, spread_min_m)``: the cloud exploded (a global start, a filter
   that lost track and spread out).
@@ -32,7 +35,7 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 K_MAD = 4.0
-REL_DROP = 0.15
+REL_DROP = 1.0 / 3.0
 K_SPREAD = 4.0
 SPREAD_MIN_M = 0.5
 MERGE_GAP_S = 1.0
