@@ -18,8 +18,9 @@ and the same run with every pose perturbed by 0.3 m in a random direction and 5 
   alone;
 - **suspects on symmetric_kidnap**: laser-only runs from the true start (kidnapped at 50 s) and
   from a global start: the share of the time with true error > 0.5 m inside a suspect segment
-  (default ``--min-suspect-s`` 2 s), and over all good runs of all logs, the share of the time
-  with true error < 0.2 m flagged.
+  (default ``--min-suspect-s`` 2 s), judged by the laser and the cloud alone, then with the tags
+  the log's camera saw (``evaluate --tags maps/symmetric_tags.yaml``); and over all good runs of
+  all logs (laser and cloud signals), the share of the time with true error < 0.2 m flagged.
 
 True error: against the ground-truth pose nearest in time, kept within 0.2 s (the real logs'
 README rule). Time weights: each update holds until the next one; only updates with a true error
@@ -141,7 +142,8 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def judge_folder(case: Case, data: Path, run_dir: Path, rng: np.random.Generator) -> dict[str, Any]:
+def judge_folder(case: Case, data: Path, run_dir: Path, rng: np.random.Generator,
+                 tags: Path | None = None) -> dict[str, Any]:
     from tagloc_cli.evaluation.agreement import perturb_poses, scan_agreement
     from tagloc_cli.evaluation.judge import judge_run
     from tagloc_cli.evaluation.run_folder import load_run
@@ -151,7 +153,7 @@ def judge_folder(case: Case, data: Path, run_dir: Path, rng: np.random.Generator
     log, map_path, _ = _paths(case, data)
     run = load_run(run_dir)
     t0 = time.perf_counter()
-    j = judge_run(run, log, map_path)
+    j = judge_run(run, log, map_path, tags_path=tags)
     judge_s = time.perf_counter() - t0
     assert run.table is not None and run.run_json is not None
     poses = run.table.poses
@@ -236,16 +238,19 @@ def main() -> None:
               f"({len(pooled_a)} windows), good runs alone {rho_good:+.3f} ({len(good_a)} windows)")
         report["spearman_all"], report["spearman_good"] = rho_all, rho_good
         case = CASES["symmetric_kidnap"]
+        tag_map = ROOT / "maps" / "symmetric_tags.yaml"
         for label, glob in (("kidnap (true start)", False), ("global start", True)):
-            r = judge_folder(case, args.data, replay(case, args.data, Path(tmp) / f"sym_{glob}", args.seed,
-                                                     global_start=glob), rng)
-            d = durations(r["stamps"])
-            wrong = np.isfinite(r["err"]) & (r["err"] > 0.5)
-            cov = float(d[wrong & r["in_suspect"]].sum() / d[wrong].sum()) if wrong.any() else float("nan")
-            print(f"symmetric_kidnap {label}: error > 0.5 m for {d[wrong].sum():.1f} s of "
-                  f"{d.sum():.1f} s; suspects cover {100 * cov:.1f} % of it; suspects "
-                  f"{[(round(s['start_s'], 1), round(s['end_s'], 1), s['signals']) for s in r['suspects']]}")
-            report[f"symmetric_{'global' if glob else 'kidnap'}_coverage"] = cov
+            folder = replay(case, args.data, Path(tmp) / f"sym_{glob}", args.seed, global_start=glob)
+            for signals, tags in (("laser + cloud", None), ("laser + cloud + tags seen", tag_map)):
+                r = judge_folder(case, args.data, folder, rng, tags=tags)
+                d = durations(r["stamps"])
+                wrong = np.isfinite(r["err"]) & (r["err"] > 0.5)
+                cov = float(d[wrong & r["in_suspect"]].sum() / d[wrong].sum()) if wrong.any() else float("nan")
+                print(f"symmetric_kidnap {label}, {signals}: error > 0.5 m for {d[wrong].sum():.1f} s of "
+                      f"{d.sum():.1f} s; suspects cover {100 * cov:.1f} % of it; suspects "
+                      f"{[(round(s['start_s'], 1), round(s['end_s'], 1), s['signals']) for s in r['suspects']]}")
+                key = f"symmetric_{'global' if glob else 'kidnap'}_coverage{'_tags' if tags else ''}"
+                report[key] = cov
     fp = correct_flagged / correct_t if correct_t else float("nan")
     print(f"correct time (true error < 0.2 m) flagged, over the good runs: {100 * fp:.2f} % of "
           f"{correct_t:.0f} s")

@@ -303,3 +303,25 @@ def test_tf_odometry_base_frame_is_read_from_run_json():
     assert _tf_odometry_base("TF odom -> base_footprint") == "base_footprint"
     assert _tf_odometry_base("TF odom -> a (+ static a -> base_link)") == "base_link"
     assert _tf_odometry_base(None) is None and _tf_odometry_base("/odom") is None
+
+
+def test_what_the_tags_last_said_holds_and_becomes_a_suspect_signal():
+    from tagloc_cli.evaluation.tag_check import TagCheck
+
+    st = T0 + np.arange(100) * 100_000_000  # 10 s
+    fixes = T0 + np.array([5, 40, 75]) * 100_000_000
+    tc = TagCheck(fixes, np.array([0.01, 18.0, 0.02]), np.zeros(3), np.array([False, True, False]), "t.yaml")
+    held = tc.held(st)
+    assert not held[:40].any() and held[40:75].all() and not held[75:].any()
+    found, _ = find_suspects(st, np.full(100, 0.99), np.full(100, 0.1), tags_disagree=held)
+    assert [(s.start_s, round(s.end_s, 6), s.signals) for s in found] == [(4.0, 7.5, ("tags",))]
+
+
+def test_tags_on_a_log_without_images_is_a_clear_error(world, tmp_path):
+    _, room, log = world
+    run = _run(tmp_path / "run", log, room, _truth(np.arange(N)))
+    tags = tmp_path / "tags.yaml"
+    tags.write_text("family: tag36h11\ndefault_size_m: 0.2\ntags:\n- id: 0\n  position: [1.0, 0.0, 0.5]\n"
+                    "  orientation: [0.0, 0.0, 0.0, 1.0]\n")
+    res = _evaluate(str(run), "--out", str(tmp_path / "r"), "--tags", str(tags))
+    assert res.exit_code == 2 and "--tags" in res.output and "no image topic" in res.output

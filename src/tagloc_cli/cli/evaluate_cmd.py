@@ -123,6 +123,11 @@ def evaluate(
         Path | None,
         typer.Option("--log", help="The runs' log, when it has moved from where run.json says."),
     ] = None,
+    tags_path: Annotated[
+        Path | None,
+        typer.Option("--tags", help="Tag map: check the tags the log's camera saw against each judged "
+                                    "run's poses (sees what the laser cannot: a symmetric building)."),
+    ] = None,
     agreement_dist_m: Annotated[
         float, typer.Option("--agreement-dist",
                             help="Distance (m) from a wall within which a scan end point agrees.")
@@ -153,7 +158,7 @@ def evaluate(
                 converge_hold_s=converge_hold_s, lost_threshold_m=lost_threshold_m,
                 time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
                 map_path=map_path, log_path=log_path, agreement_dist_m=agreement_dist_m,
-                min_suspect_s=min_suspect_s,
+                min_suspect_s=min_suspect_s, tags_path=tags_path,
             )
             write_report(result, out_dir, force=force, progress=progress,
                          save_ground_truth=save_ground_truth)

@@ -175,6 +175,7 @@ def evaluate_runs(
     log_path: str | Path | None = None,
     agreement_dist_m: float = 0.10,
     min_suspect_s: float = 2.0,
+    tags_path: str | Path | None = None,
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
 
@@ -182,7 +183,8 @@ def evaluate_runs(
     ``"run"`` for each run's own map) every run is also judged by its scans at its poses; a run
     whose log has no ground truth (and ``ground_truth`` None) is judged that way alone, with
     its own map unless ``map_path`` says otherwise. ``log_path``: the runs' log, when it has moved
-    from where run.json says it was.
+    from where run.json says it was. ``tags_path``: a tag map; the tags the log's camera saw are
+    then checked against each judged run's poses (a signal of its own for suspect segments).
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
@@ -200,6 +202,8 @@ def evaluate_runs(
         raise EvaluationError(f"--min-suspect-s {min_suspect_s!r} is not a number >= 0 (s)")
     if map_path is not None and str(map_path) != "run" and not Path(map_path).is_file():
         raise EvaluationError(f"--map {str(map_path)!r} does not exist; expected a map YAML or 'run'")
+    if tags_path is not None and not Path(tags_path).is_file():
+        raise EvaluationError(f"--tags {str(tags_path)!r} does not exist; expected a tag map YAML")
     offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
     cache: dict[tuple[str, str | None], Trajectory] = {}
@@ -238,7 +242,7 @@ def evaluate_runs(
             path, topic = run_log_source(run, log_path)
             if not log_has_ground_truth(path, topic):
                 runs.append(_judged_only(run, _unique(run.name, names), map_path, log_path,
-                                         agreement_dist_m, min_suspect_s))
+                                         agreement_dist_m, min_suspect_s, tags_path))
                 continue
         gt, gt_desc = gt_for(run)
         if offset_ns:
@@ -255,7 +259,7 @@ def evaluate_runs(
             raise EvaluationError(f"run {str(rd)!r}: {exc}") from None
         one = _run_evaluation(run, _unique(run.name, names), gt, gt_desc, ev)
         if map_path is not None:
-            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s)
+            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s, tags_path)
         runs.append(one)
     if progress is not None:
         progress("evaluate", total, total)
@@ -268,7 +272,8 @@ def evaluate_runs(
     }
     if any(r.judgement is not None for r in runs):
         settings.update({"map": "each run's own" if map_path in (None, "run") else str(map_path),
-                         "agreement_dist_m": agreement_dist_m, "min_suspect_s": min_suspect_s})
+                         "agreement_dist_m": agreement_dist_m, "min_suspect_s": min_suspect_s,
+                         "tags_checked": "no" if tags_path is None else str(tags_path)})
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
 
@@ -283,7 +288,8 @@ def _unique(name: str, names: set[str]) -> str:
 
 
 def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
-           log_path: str | Path | None, agreement_dist_m: float, min_suspect_s: float) -> None:
+           log_path: str | Path | None, agreement_dist_m: float, min_suspect_s: float,
+           tags_path: str | Path | None = None) -> None:
     """Map agreement and suspects of ``run`` into ``one`` (its map: ``map_spec``, or the run's)."""
     from tagloc_cli.evaluation.judge import judge_run
 
@@ -300,7 +306,7 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
     log = run_log_path(run, log_path)
     try:
         j = judge_run(run, log, map_file, agreement_dist_m=agreement_dist_m,
-                      min_suspect_s=min_suspect_s)
+                      min_suspect_s=min_suspect_s, tags_path=tags_path)
     except EvaluationError as exc:
         msg = str(exc)
         raise EvaluationError(msg if msg.startswith("run ") else f"run {str(run.path)!r}: {msg}") from None
@@ -311,7 +317,8 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
 
 
 def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path: str | Path | None,
-                 agreement_dist_m: float, min_suspect_s: float) -> RunEvaluation:
+                 agreement_dist_m: float, min_suspect_s: float,
+                 tags_path: str | Path | None) -> RunEvaluation:
     """A run whose log has no ground truth: judged by map agreement alone."""
     rj = run.run_json or {}
     mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
@@ -329,7 +336,7 @@ def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path:
     if rj.get("tags"):
         found = resolve_near(run.path, rj.get("tags"))
         one.tags_path = str(found) if found is not None else None
-    _judge(one, run, map_spec, log_path, agreement_dist_m, min_suspect_s)
+    _judge(one, run, map_spec, log_path, agreement_dist_m, min_suspect_s, tags_path)
     return one
 
 

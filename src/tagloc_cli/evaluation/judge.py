@@ -52,6 +52,7 @@ class RunJudgement:
     agreement_dist_m: float
     min_suspect_s: float
     warnings: list[str] = field(default_factory=list)
+    tag_check: Any = None  # evaluation.tag_check.TagCheck with --tags
 
     @property
     def in_suspect(self) -> NDArray[np.bool_]:
@@ -74,6 +75,8 @@ class RunJudgement:
             "tag_fixes": self.tags.counts(),
             "tag_innovation_m": summary(self.tags.innovation_m),
             "tag_innovation_yaw_rad": summary(self.tags.innovation_yaw_rad),
+            "tags_seen": None if self.tag_check is None else {
+                **self.tag_check.counts(), "offset_m": summary(self.tag_check.offset_m)},
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -125,8 +128,10 @@ def map_mismatch(run_map: str | None, used: Path) -> str | None:
 
 
 def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
-              agreement_dist_m: float = 0.10, min_suspect_s: float = 2.0) -> RunJudgement:
-    """Map agreement, spread, tag events and suspect segments of one run folder."""
+              agreement_dist_m: float = 0.10, min_suspect_s: float = 2.0,
+              tags_path: str | Path | None = None) -> RunJudgement:
+    """Map agreement, spread, tag events and suspect segments of one run folder (``tags_path``:
+    also the tags its camera saw, :mod:`~tagloc_cli.evaluation.tag_check`)."""
     from tagloc_cli.evaluation.scan_source import read_run_scans
     from tagloc_cli.maps import load_map
 
@@ -163,7 +168,17 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
         spread = np.sqrt(np.maximum(t.cov[:, 0] + t.cov[:, 2], 0.0))
         spread_yaw = np.sqrt(np.maximum(t.cov[:, 3], 0.0))
     spread = np.where(np.isfinite(t.cov[:, 0] + t.cov[:, 2]), spread, np.nan)
-    suspects, rule = find_suspects(stamps, agree, spread, min_suspect_s=min_suspect_s)
+    check = None
+    if tags_path is not None:
+        from tagloc_cli.evaluation.scan_source import run_base_frame
+        from tagloc_cli.evaluation.tag_check import check_tags
+
+        check = check_tags(log_path, tags_path, stamps, t.poses, t.cov, topics=rj.get("topics") or {},
+                           base_frame=scans.base_frame or run_base_frame(rj.get("topics") or {}))
+        if len(check.stamps_ns) == 0:
+            warnings.append(f"--tags: no tag of {str(tags_path)!r} was seen in {str(log_path)!r}")
+    suspects, rule = find_suspects(stamps, agree, spread, min_suspect_s=min_suspect_s,
+                                   tags_disagree=None if check is None else check.held(stamps))
     fix_log = ((rj.get("fusion_stats") or {}).get("fix_log") or []) if rj.get("mode") == "fused" else []
     odo = run.odometry.poses if run.odometry is not None and len(run.odometry) == k else None
     events = tag_events(fix_log, stamps, t.poses, odo)
@@ -172,5 +187,5 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
         spread_yaw_rad=spread_yaw, n_particles=t.n_particles, w_ratio=t.w_ratio, suspects=suspects,
         rule=rule, tags=events, map_path=str(map_path), log_path=str(log_path),
         agreement_dist_m=float(agreement_dist_m), min_suspect_s=float(min_suspect_s),
-        warnings=warnings,
+        warnings=warnings, tag_check=check,
     )

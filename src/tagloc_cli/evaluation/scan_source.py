@@ -38,6 +38,7 @@ class RunScans:
     n_missing: int
     topic: str
     warnings: list[str]
+    base_frame: str | None = None  # the robot frame the laser was placed in
 
 
 def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, Any] | None = None,
@@ -108,7 +109,12 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
             range_min_m=np.array([r for _, (_, r, _) in items], dtype=np.float64),
             range_max_m=np.array([r for _, (_, _, r) in items], dtype=np.float64),
         )))
-    return RunScans(groups, n_found, int(stamps.size) - n_found, topic, list(counters.warnings))
+    return RunScans(groups, n_found, int(stamps.size) - n_found, topic, list(counters.warnings), base_frame)
+
+
+def run_base_frame(topics: dict[str, Any]) -> str:
+    """The base frame run.json's topics imply without opening the log (TF odometry's, else base_link)."""
+    return _tf_odometry_base(topics.get("odom_from_tf")) or "base_link"
 
 
 def _tf_odometry_base(described: Any) -> str | None:

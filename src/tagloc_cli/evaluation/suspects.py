@@ -19,6 +19,9 @@ reaches the agreement of a simulated corridor, so fixed thresholds would not tra
   ``max(k_spread x its median, spread_min_m)``: the cloud exploded (a global start, a filter
   that lost track and spread out).
 
+- **tags** (with ``evaluate --tags``, :mod:`~tagloc_cli.evaluation.tag_check`): the last tag fix
+  the camera gave disagreed with the run's pose.
+
 Flagged updates hold until the next update; flagged stretches closer than ``merge_gap_s`` are
 joined; a segment is kept when it lasts at least ``min_suspect_s``.
 """
@@ -59,7 +62,7 @@ class Suspect:
     end_s: float
     start_ns: int
     end_ns: int
-    signals: tuple[str, ...]  # "agreement", "spread"
+    signals: tuple[str, ...]  # "agreement", "spread", "tags"
     min_agreement: float
     max_spread_m: float
 
@@ -72,6 +75,8 @@ class Suspect:
         if "agreement" in self.signals:
             parts.append(f"agreement down to {self.min_agreement:.2f} (typical "
                          f"{rule.typical_agreement:.2f}, threshold {rule.agreement_threshold:.2f})")
+        if "tags" in self.signals:
+            parts.append("the tags seen disagree with the pose")
         if "spread" in self.signals:
             parts.append(f"spread up to {self.max_spread_m:.2f} m (typical "
                          f"{rule.typical_spread_m:.2f} m, threshold {rule.spread_threshold_m:.2f} m)")
@@ -117,7 +122,8 @@ def flagged(agreement: F64, spread_m: F64, rule: SuspectRule) -> tuple[NDArray[n
 
 def find_suspects(stamps_ns: I64, agreement: F64, spread_m: F64, *, min_suspect_s: float = 2.0,
                   rule: SuspectRule | None = None,
-                  merge_gap_s: float = MERGE_GAP_S) -> tuple[list[Suspect], SuspectRule]:
+                  merge_gap_s: float = MERGE_GAP_S,
+                  tags_disagree: NDArray[np.bool_] | None = None) -> tuple[list[Suspect], SuspectRule]:
     """Suspect segments of one run, and the rule that found them."""
     st = np.asarray(stamps_ns, dtype=np.int64)
     a = np.asarray(agreement, dtype=np.float64)
@@ -126,7 +132,8 @@ def find_suspects(stamps_ns: I64, agreement: F64, spread_m: F64, *, min_suspect_
     if st.size == 0:
         return [], rule
     low, wide = flagged(a, s, rule)
-    mask = low | wide
+    tags = np.zeros(st.size, dtype=bool) if tags_disagree is None else np.asarray(tags_disagree, dtype=bool)
+    mask = low | wide | tags
     t = (st - st[0]).astype(np.float64) / 1e9
     step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     t_end = np.append(t[1:], t[-1] + step)  # each update holds until the next
@@ -145,7 +152,8 @@ def find_suspects(stamps_ns: I64, agreement: F64, spread_m: F64, *, min_suspect_
         if t1 - t0 < min_suspect_s:
             continue
         sl = slice(i0, i1 + 1)
-        sig = tuple(n for n, m in (("agreement", low[sl]), ("spread", wide[sl])) if m.any())
+        sig = tuple(n for n, m in (("agreement", low[sl]), ("spread", wide[sl]), ("tags", tags[sl]))
+                    if m.any())
         aa = a[sl][np.isfinite(a[sl])]
         ss = s[sl][np.isfinite(s[sl])]
         end_ns = int(st[i1 + 1]) if i1 + 1 < st.size else int(st[-1] + round(step * 1e9))

@@ -125,6 +125,10 @@ def _facts(run: RunEvaluation) -> list[str]:
         f"{r.typical_spread_m:.2f} m), for at least {j.min_suspect_s:g} s",
         f"time in suspect segments: {sm['suspect_s']:.1f} s ({100.0 * _nz(sm['suspect_share']):.1f} %)",
     ]
+    if tc := j.tag_check:
+        c = tc.counts()
+        out.append(f"tags seen ({tc.tags_path}): {c['fixes']} frames gave a fix, {c['disagree']} "
+                   "disagreed with the run's pose")
     if len(j.tags):
         inn = sm["tag_innovation_m"]
         out.append(f"tag fixes: {tags['accepted']} accepted, {tags['rejected']} rejected, "
@@ -172,7 +176,9 @@ def figure_timeline(run: RunEvaluation, figure: Any, png: Any) -> bytes:
     st = j.stamps_ns
     t = (st - st[0]) / 1e9
     has_gt = run.evaluation is not None
-    n = 3 + int(has_gt) + int(len(j.tags) > 0)
+    tc = j.tag_check
+    has_tags = len(j.tags) > 0 or (tc is not None and tc.stamps_ns.size > 0)
+    n = 3 + int(has_gt) + int(has_tags)
     fig = figure(figsize=(10, 1.9 * n + 0.6), layout="constrained")
     axes = list(np.atleast_1d(fig.subplots(n, 1, sharex=True)))
     k = 0
@@ -196,7 +202,7 @@ def figure_timeline(run: RunEvaluation, figure: Any, png: Any) -> bytes:
     s_ax.axhline(j.rule.spread_threshold_m, color="tab:red", lw=0.7, ls=":")
     s_ax.set_yscale("log")
     s_ax.set_ylabel("spread (m)")
-    if len(j.tags):
+    if has_tags:
         e_ax = axes[k + 3]
         te = (j.tags.stamps_ns - st[0]) / 1e9
         kinds = np.asarray(j.tags.kind, dtype=object)
@@ -205,7 +211,14 @@ def figure_timeline(run: RunEvaluation, figure: Any, png: Any) -> bytes:
             m = kinds == kind
             if m.any():
                 e_ax.scatter(te[m], j.tags.innovation_m[m], s=12, color=color, marker=marker, label=kind)
-        e_ax.set_ylabel("tag fix\ninnovation (m)")
+        if tc is not None and tc.stamps_ns.size:
+            tt = (tc.stamps_ns - st[0]) / 1e9
+            for m, color, label in ((~tc.disagree, "tab:blue", "tag seen, agrees"),
+                                    (tc.disagree, "tab:red", "tag seen, disagrees")):
+                if m.any():
+                    e_ax.scatter(tt[m], tc.offset_m[m], s=10, color=color, marker="s", label=label)
+        e_ax.set_ylabel("tag fix vs\npose (m)")
+        e_ax.set_yscale("symlog", linthresh=0.1)
         e_ax.legend(loc="upper right", fontsize=8)
     spans = [(s.start_s, s.duration_s) for s in j.suspects]
     for ax in axes:

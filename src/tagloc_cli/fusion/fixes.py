@@ -163,6 +163,13 @@ class FrameFixes:
         c[2, 2] = max(c[2, 2], p.tag_min_sigma_yaw_rad ** 2)
         return c
 
+    def frame_fix(self, ev: Any, estimate: Callable[[], Any]) -> tuple[Any, F64] | None:
+        """One frame's fix at its own stamp and its covariance (None: no usable tag), ambiguous
+        tags resolved against ``estimate``: the fix as the update would make it, without carrying
+        it by odometry (for judging a run's poses by the tags it saw: evaluation.tag_check)."""
+        observations = self._observe(ev)
+        return self._frame_fix(observations, estimate) if observations else None
+
     def for_update(self, stamp_ns: int, odom_now: np.ndarray,
                    estimate: Callable[[], Any]) -> list[tuple[Any, F64, F64]]:
         """Fixes from the frames since the last update, carried to ``stamp_ns``."""
