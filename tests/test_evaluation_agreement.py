@@ -325,3 +325,16 @@ def test_tags_on_a_log_without_images_is_a_clear_error(world, tmp_path):
                     "  orientation: [0.0, 0.0, 0.0, 1.0]\n")
     res = _evaluate(str(run), "--out", str(tmp_path / "r"), "--tags", str(tags))
     assert res.exit_code == 2 and "--tags" in res.output and "no image topic" in res.output
+
+
+def test_a_run_without_ground_truth_or_map_says_what_to_pass(world, tmp_path):
+    from tagloc_cli.errors import EvaluationError
+
+    _, room, log = world
+    run = _run(tmp_path / "run", log, room, _truth(np.arange(N)))
+    rj = json.loads((run / "run.json").read_text())
+    rj.pop("map")
+    (run / "run.json").write_text(json.dumps(rj))
+    with pytest.raises(EvaluationError, match=r"run\.json names no map; pass --map"):
+        evaluate_runs([run])
+    assert evaluate_runs([run], map_path=room).runs[0].judgement is not None

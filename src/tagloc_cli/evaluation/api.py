@@ -297,9 +297,9 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
         rj = run.run_json or {}
         found = resolve_near(run.path, rj.get("map"))
         if found is None:
-            raise EvaluationError(
-                f"run {str(run.path)!r}: its map {rj.get('map')!r} (run.json) does not exist; pass "
-                "--map MAP.yaml for map agreement")
+            what = f"its map {rj.get('map')!r} (run.json) does not exist" if rj.get("map") else \
+                "run.json names no map"
+            raise EvaluationError(f"run {str(run.path)!r}: {what}; pass --map MAP.yaml for map agreement")
         map_file = str(found)
     else:
         map_file = str(map_spec)
