@@ -22,7 +22,8 @@ from tagloc_cli.cli.common import (
 
 # Paragraphs are single lines: rich rewraps them to the terminal.
 HELP = "\n\n".join([
-    "Compare replay runs with ground truth; write metrics, tables and figures.",
+    "Compare replay runs with ground truth, or judge them by the map without it; write metrics, "
+    "tables and figures.",
     "Each estimate is matched to the ground truth interpolated at its stamp (linear in x, y; "
     "shorter arc in yaw). An estimate outside the ground truth's time range, or between two "
     "ground-truth samples more than --max-gap apart, is not matched.",
