@@ -22,7 +22,8 @@ from tagloc_cli.cli.common import (
 
 # Paragraphs are single lines: rich rewraps them to the terminal.
 HELP = "\n\n".join([
-    "Compare replay runs with ground truth; write metrics, tables and figures.",
+    "Compare replay runs with ground truth, or judge them by the map without it; write metrics, "
+    "tables and figures.",
     "Each estimate is matched to the ground truth interpolated at its stamp (linear in x, y; "
     "shorter arc in yaw). An estimate outside the ground truth's time range, or between two "
     "ground-truth samples more than --max-gap apart, is not matched.",
@@ -32,6 +33,12 @@ HELP = "\n\n".join([
     "frame), origin (the first matched estimate moved onto the ground truth there), or se2 "
     "(least-squares rotation and translation on x, y without scale, yaw rotated alike; equals "
     "evo's -a on planar trajectories).",
+    "Without ground truth (a log with no ground-truth topic), or with --map: each filter update "
+    "is judged by the run's own scans at its poses: map agreement (the share of scan end points "
+    "within --agreement-dist of a wall), the cloud's spread, nav2's w_fast / w_slow and the tag "
+    "fixes; suspect segments (agreement well below the run's typical level or the spread blowing "
+    "up, for at least --min-suspect-s) are listed and shaded on a timeline figure.",
+
     "Onboard localizer (--reference log): also compare each run with the localizer the robot "
     "ran while the log was recorded (a TF map -> odom composed with the log's odom -> base, or a "
     "pose topic in the map frame such as /amcl_pose; 'tagloc inspect' lists them). Reported as "
@@ -137,6 +144,27 @@ def evaluate(
                                           "map -> odom reference (default: the only dynamic child "
                                           "of odom, else the odometry topic)."),
     ] = None,
+    map_path: Annotated[
+        str | None,
+        typer.Option("--map", help="Judge every run by map agreement against this map YAML ('run': "
+                                   "each run's own map; runs without ground truth always are)."),
+    ] = None,
+    log_path: Annotated[
+        Path | None,
+        typer.Option("--log", help="The runs' log, when it has moved from where run.json says."),
+    ] = None,
+    tags_path: Annotated[
+        Path | None,
+        typer.Option("--tags", help="Tag map: check the tags the log's camera saw against each judged "
+                                    "run's poses (sees what the laser cannot: a symmetric building)."),
+    ] = None,
+    agreement_dist_m: Annotated[
+        float, typer.Option("--agreement-dist",
+                            help="Distance (m) from a wall within which a scan end point agrees.")
+    ] = 0.10,
+    min_suspect_s: Annotated[
+        float, typer.Option("--min-suspect-s", help="Shortest suspect segment (s) listed.")
+    ] = 2.0,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress display and no table: only the "
                                                  "report folder on stdout (warnings still shown).")
@@ -161,6 +189,8 @@ def evaluate(
                 time_offset_s=time_offset_s, progress=progress, rpe_pairs=rpe_pairs,
                 reference=reference, reference_topic=reference_topic, base_frame=base_frame,
                 reference_align=reference_align,
+                map_path=map_path, log_path=log_path, agreement_dist_m=agreement_dist_m,
+                min_suspect_s=min_suspect_s, tags_path=tags_path,
             )
             write_report(result, out_dir, force=force, progress=progress,
                          save_ground_truth=save_ground_truth)
@@ -177,7 +207,10 @@ def evaluate(
         table.add_column("run", overflow="fold", min_width=min(longest, 18))
         table.add_column("technique", no_wrap=True)
         table.add_column("laser", no_wrap=True)
-        for h in ("pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"):
+        heads = ["pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"]
+        if any(r.judgement is not None for r in result.runs):
+            heads += ["agree\nmean", "agree\np10", "susp.\nshare", "rank\nerr", "rank\nagree"]
+        for h in heads:
             table.add_column(h, justify="right", no_wrap=True)
         for r in rows:
             r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]

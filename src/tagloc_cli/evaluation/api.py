@@ -41,8 +41,10 @@ from tagloc_cli.evaluation.alignment import ALIGN_MODES, alignment_transform, ap
 from tagloc_cli.evaluation.association import associate, auto_max_gap_s, interpolate_poses
 from tagloc_cli.evaluation.ground_truth import (
     GroundTruthSource,
+    log_has_ground_truth,
     parse_ground_truth,
     read_log_ground_truth,
+    run_log_path,
     run_log_source,
 )
 from tagloc_cli.evaluation.metrics import RPE_PAIR_MODES, compute_metrics, position_errors, yaw_errors
@@ -174,6 +176,11 @@ def evaluate_runs(
     reference_topic: str | None = None,
     base_frame: str | None = None,
     reference_align: str | None = None,
+    map_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    agreement_dist_m: float = 0.10,
+    min_suspect_s: float = 2.0,
+    tags_path: str | Path | None = None,
 ) -> EvaluationResult:
     """Evaluate each run against its ground truth. See the module docstring.
 
@@ -181,6 +188,13 @@ def evaluate_runs(
     localizer recorded in its log (:mod:`~tagloc_cli.evaluation.onboard`; ``base_frame``: the
     robot's base in the log's TF, for a map -> odom reference; ``reference_align``: its alignment,
     default ``align``): agreement, not accuracy.
+
+    Map agreement (:mod:`~tagloc_cli.evaluation.judge`): with ``map_path`` (a map YAML, or
+    ``"run"`` for each run's own map) every run is also judged by its scans at its poses; a run
+    whose log has no ground truth (and ``ground_truth`` None) is judged that way alone, with
+    its own map unless ``map_path`` says otherwise. ``log_path``: the runs' log, when it has moved
+    from where run.json says it was. ``tags_path``: a tag map; the tags the log's camera saw are
+    then checked against each judged run's poses (a signal of its own for suspect segments).
 
     ``time_offset_s`` is added to the ground truth's stamps before matching: a ground truth
     recorded on another clock (motion capture on its own machine) whose stamps run ahead of the
@@ -192,6 +206,14 @@ def evaluate_runs(
                     lost_threshold_m, rpe_pairs)
     if not math.isfinite(time_offset_s):
         raise EvaluationError(f"--time-offset {time_offset_s!r} is not a finite number of seconds")
+    if not (math.isfinite(agreement_dist_m) and agreement_dist_m > 0):
+        raise EvaluationError(f"--agreement-dist {agreement_dist_m!r} is not a number > 0 (m)")
+    if not (math.isfinite(min_suspect_s) and min_suspect_s >= 0):
+        raise EvaluationError(f"--min-suspect-s {min_suspect_s!r} is not a number >= 0 (s)")
+    if map_path is not None and str(map_path) != "run" and not Path(map_path).is_file():
+        raise EvaluationError(f"--map {str(map_path)!r} does not exist; expected a map YAML or 'run'")
+    if tags_path is not None and not Path(tags_path).is_file():
+        raise EvaluationError(f"--tags {str(tags_path)!r} does not exist; expected a tag map YAML")
     offset_ns = round(time_offset_s * NS_PER_S)
     source = parse_ground_truth(ground_truth)
     ref_kind = check_reference(reference, reference_topic)
@@ -218,7 +240,7 @@ def evaluate_runs(
                 raise EvaluationError(
                     f"estimate {str(run.path)!r} is a bare TUM file; pass --ground-truth"
                 )
-            path, topic = run_log_source(run)
+            path, topic = run_log_source(run, log_path)
         key = (path, topic)
         if key not in cache:
             cache[key] = read_log_ground_truth(path, topic)
@@ -226,11 +248,19 @@ def evaluate_runs(
 
     runs: list[RunEvaluation] = []
     names: set[str] = set()
+    loaded: list[RunData] = []
     total = len(run_dirs)
     for k, rd in enumerate(run_dirs):
         if progress is not None:
             progress("evaluate", k, total)
         run = load_run(rd)
+        loaded.append(run)
+        if source.kind == "run_log" and run.run_json is not None:
+            path, topic = run_log_source(run, log_path)
+            if not log_has_ground_truth(path, topic):
+                runs.append(_judged_only(run, _unique(run.name, names), map_path, log_path,
+                                         agreement_dist_m, min_suspect_s, tags_path))
+                continue
         gt, gt_desc = gt_for(run)
         if offset_ns:
             gt = replace(gt, stamps_ns=gt.stamps_ns + offset_ns)
@@ -244,18 +274,16 @@ def evaluate_runs(
             )
         except EvaluationError as exc:
             raise EvaluationError(f"run {str(rd)!r}: {exc}") from None
-        name = run.name
-        n = 2
-        while name in names:
-            name = f"{run.name}-{n}"
-            n += 1
-        names.add(name)
-        runs.append(_run_evaluation(run, name, gt, gt_desc, ev))
-        if refs is not None:
-            ob = refs.agreement(run, _run_log(run), align=ref_align, delta_m=delta_m,
+        one = _run_evaluation(run, _unique(run.name, names), gt, gt_desc, ev)
+        if map_path is not None:
+            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s, tags_path)
+        runs.append(one)
+    if refs is not None:
+        for one, run in zip(runs, loaded, strict=True):
+            ob = refs.agreement(run, _run_log(run, log_path), align=ref_align, delta_m=delta_m,
                                 rpe_pairs=rpe_pairs)
-            runs[-1].onboard = ob
-            runs[-1].warnings.extend(ob.warnings)
+            one.onboard = ob
+            one.warnings.extend(ob.warnings)
     if progress is not None:
         progress("evaluate", total, total)
     settings = {
@@ -269,15 +297,81 @@ def evaluate_runs(
         settings["reference"] = ref_kind
         settings["reference_topic"] = reference_topic or "best candidate"
         settings["reference_align"] = ref_align
+    if any(r.judgement is not None for r in runs):
+        settings.update({"map": "each run's own" if map_path in (None, "run") else str(map_path),
+                         "agreement_dist_m": agreement_dist_m, "min_suspect_s": min_suspect_s,
+                         "tags_checked": "no" if tags_path is None else str(tags_path)})
     warnings = [f"{r.name}: {w}" for r in runs for w in r.warnings]
     return EvaluationResult(runs=runs, settings=settings, warnings=warnings)
 
 
-def _run_log(run: RunData) -> str:
+def _run_log(run: RunData, log_path: str | Path | None = None) -> str:
     if run.run_json is None:
         raise EvaluationError(f"estimate {str(run.path)!r} is a bare TUM file: it names no log for "
                               "--reference log")
-    return run_log_source(run)[0]
+    return run_log_path(run, log_path)
+
+
+def _unique(name: str, names: set[str]) -> str:
+    out, n = name, 2
+    while out in names:
+        out = f"{name}-{n}"
+        n += 1
+    names.add(out)
+    return out
+
+
+def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
+           log_path: str | Path | None, agreement_dist_m: float, min_suspect_s: float,
+           tags_path: str | Path | None = None) -> None:
+    """Map agreement and suspects of ``run`` into ``one`` (its map: ``map_spec``, or the run's)."""
+    from tagloc_cli.evaluation.judge import judge_run
+
+    if map_spec is None or str(map_spec) == "run":
+        rj = run.run_json or {}
+        found = resolve_near(run.path, rj.get("map"))
+        if found is None:
+            what = f"its map {rj.get('map')!r} (run.json) does not exist" if rj.get("map") else \
+                "run.json names no map"
+            raise EvaluationError(f"run {str(run.path)!r}: {what}; pass --map MAP.yaml for map agreement")
+        map_file = str(found)
+    else:
+        map_file = str(map_spec)
+    log = run_log_path(run, log_path)
+    try:
+        j = judge_run(run, log, map_file, agreement_dist_m=agreement_dist_m,
+                      min_suspect_s=min_suspect_s, tags_path=tags_path)
+    except EvaluationError as exc:
+        msg = str(exc)
+        raise EvaluationError(msg if msg.startswith("run ") else f"run {str(run.path)!r}: {msg}") from None
+    one.judgement = j
+    one.warnings.extend(j.warnings)
+    if one.map_path is None or map_spec not in (None, "run"):
+        one.map_path = map_file
+
+
+def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path: str | Path | None,
+                 agreement_dist_m: float, min_suspect_s: float,
+                 tags_path: str | Path | None) -> RunEvaluation:
+    """A run whose log has no ground truth: judged by map agreement alone."""
+    rj = run.run_json or {}
+    mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
+    lr, mr = rj.get("laser_range_m"), rj.get("laser_max_reading_m")
+    one = RunEvaluation(
+        name=name, path=str(run.path), mode=mode,
+        technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
+        laser_range_m=float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None,
+        laser_max_reading_m=float(mr) if isinstance(mr, int | float) and math.isfinite(mr) else None,
+        ground_truth="none (the log has no ground-truth topic)", evaluation=None,
+        ground_truth_traj=None,
+        n_tags=run.table.n_tags if run.table is not None else None,
+        warnings=list(run.warnings), estimate=run.estimate,
+    )
+    if rj.get("tags"):
+        found = resolve_near(run.path, rj.get("tags"))
+        one.tags_path = str(found) if found is not None else None
+    _judge(one, run, map_spec, log_path, agreement_dist_m, min_suspect_s, tags_path)
+    return one
 
 
 def _run_evaluation(
@@ -346,6 +440,7 @@ def _run_evaluation(
         map_path=map_path,
         tags_path=tags_path,
         warnings=warnings,
+        estimate=run.estimate,
     )
 
 

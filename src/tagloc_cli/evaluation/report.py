@@ -5,9 +5,14 @@ The folder holds ``metrics.json`` (everything), ``errors.csv`` (one row per matc
 and the PNG figures, per run: ``errors_<run>.png`` (position and yaw error against time, as the
 paper's Figs. 5-8), ``trajectory_<run>.png`` (ground truth, odometry aligned at its first pose,
 estimate, tags and where tags were seen, over the map image when the run names one) and
-``histogram_<run>.png``. With ``save_ground_truth``, also ``ground_truth_<run>.tum``: the ground
-truth the run was measured against, one row per matched estimate at its stamp (interpolated as
-the evaluation did, planar: z 0, yaw-only rotation, 12 decimals), so
+``histogram_<run>.png`` (:mod:`~tagloc_cli.evaluation.figures`). A run judged by map agreement
+(:mod:`~tagloc_cli.evaluation.judge`: with ``--map``, or without ground truth) adds
+``timeline_<run>.png``, its signals and suspect segments in the report, and errors.csv then has
+one row per filter update with the agreement columns (:mod:`~tagloc_cli.evaluation.timeline`); a
+run without ground truth has only the trajectory figure besides. With ``save_ground_truth``, also
+``ground_truth_<run>.tum``: the ground truth the run was measured against, one row per matched
+estimate at its stamp (interpolated as the evaluation did, planar: z 0, yaw-only rotation, 12
+decimals), so
 ``evo_ape tum ground_truth_<run>.tum RUN/trajectory.tum`` sees exactly tagloc's pairs. With an
 onboard reference (``--reference log``), ``onboard_agreement.csv`` and a report section of their
 own (:mod:`~tagloc_cli.evaluation.onboard`).
@@ -20,7 +25,6 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import json
 import math
 import re
@@ -31,8 +35,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tagloc_cli.errors import OutputError, TaglocError
+from tagloc_cli.errors import OutputError
 from tagloc_cli.evaluation import onboard
+from tagloc_cli.evaluation.figures import (
+    figure_errors,
+    figure_histogram,
+    figure_module,
+    figure_trajectory,
+    png_bytes,
+    rel_seconds,
+)
 from tagloc_cli.evaluation.metrics import ErrorStats
 from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation
 from tagloc_cli.io_utils import atomic_path
@@ -63,8 +75,13 @@ def format_cell(value: Any) -> str:
 
 def comparison_table(result: EvaluationResult) -> tuple[list[str], list[list[str]]]:
     """Header and rows (strings) of the comparison table, one row per run."""
-    header = [h for _, h in COMPARISON_COLUMNS]
-    rows = [[format_cell(row[k]) for k, _ in COMPARISON_COLUMNS] for row in result.comparison()]
+    from tagloc_cli.evaluation.timeline import AGREEMENT_COLUMNS
+
+    cols = COMPARISON_COLUMNS
+    if any(r.judgement is not None for r in result.runs):
+        cols = cols + AGREEMENT_COLUMNS
+    header = [h for _, h in cols]
+    rows = [[format_cell(row.get(k)) for k, _ in cols] for row in result.comparison()]
     return header, rows
 
 
@@ -90,11 +107,16 @@ def _clean(obj: Any) -> Any:
 
 def errors_csv(result: EvaluationResult) -> str:
     """One row per matched estimate; ``time_s`` counts from the run's first estimate."""
+    if any(r.judgement is not None for r in result.runs):
+        from tagloc_cli.evaluation.timeline import errors_csv_judged
+
+        return errors_csv_judged(result)
     lines = ["run,stamp_ns,time_s,position_error_m,yaw_error_rad,segment"]
     for run in result.runs:
         ev = run.evaluation
+        assert ev is not None  # a run without ground truth is always judged
         st = ev.stamps_ns
-        rel = _rel_seconds(run)
+        rel = rel_seconds(run)
         name = _csv_field(run.name)
         segs = [_csv_field(s) for s in ev.segments]
         for s_ns, t, pe, ye, seg in zip(
@@ -137,8 +159,11 @@ def _run_stats_table(run: RunEvaluation) -> list[str]:
 
 
 def _run_facts(run: RunEvaluation) -> list[tuple[str, str]]:
-    m = run.metrics
     ev = run.evaluation
+    if ev is None:
+        return [("folder", run.path), ("technique", f"{run.technique} (mode {run.mode or 'unknown'})"),
+                ("laser range", run.laser_range_label()), ("ground truth", run.ground_truth)]
+    m = run.metrics
     conv = "never" if m.converge_time_s is None else f"{m.converge_time_s:.2f} s"
     t = ev.transform
     return [
@@ -206,9 +231,14 @@ def report_markdown(result: EvaluationResult, figures: dict[str, list[str]]) -> 
         lines.append("")
         lines += [f"- {k}: {v}" for k, v in _run_facts(run)]
         lines.append("")
-        lines += _run_stats_table(run)
-        lines.append("")
-        seg = _segment_rows(run)
+        if run.evaluation is not None:
+            lines += _run_stats_table(run)
+            lines.append("")
+        if run.judgement is not None:
+            from tagloc_cli.evaluation.timeline import agreement_markdown
+
+            lines += agreement_markdown(run)
+        seg = _segment_rows(run) if run.evaluation is not None else []
         if seg:
             lines.append("By segment:")
             lines.append("")
@@ -235,6 +265,20 @@ def _html_table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _html_stats(run: RunEvaluation) -> str:
+    m = run.metrics
+    stat_rows = []
+    for label, st in (
+        ("position error (m)", m.position_m), ("yaw error (rad)", m.yaw_rad),
+        (f"RPE translation, {m.rpe.delta_m:g} m (m)", m.rpe.translation),
+        (f"RPE yaw, {m.rpe.delta_m:g} m (rad)", m.rpe.yaw),
+    ):
+        stat_rows.append([label] + [format_cell(v) for v in
+                                    (st.mean, st.median, st.rmse, st.std, st.min, st.max)]
+                         + [str(st.n)])
+    return _html_table(["metric", "mean", "median", "RMSE", "std", "min", "max", "n"], stat_rows)
+
+
 def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, bytes]]]) -> str:
     s = result.settings
     parts = [
@@ -257,19 +301,13 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
         parts.append(f"<h2>{html.escape(run.name)}</h2><ul>")
         parts += [f"<li>{html.escape(k)}: {html.escape(v)}</li>" for k, v in _run_facts(run)]
         parts.append("</ul>")
-        m = run.metrics
-        stat_rows = []
-        for label, st in (
-            ("position error (m)", m.position_m), ("yaw error (rad)", m.yaw_rad),
-            (f"RPE translation, {m.rpe.delta_m:g} m (m)", m.rpe.translation),
-            (f"RPE yaw, {m.rpe.delta_m:g} m (rad)", m.rpe.yaw),
-        ):
-            stat_rows.append([label] + [format_cell(v) for v in
-                                        (st.mean, st.median, st.rmse, st.std, st.min, st.max)]
-                             + [str(st.n)])
-        parts.append(_html_table(
-            ["metric", "mean", "median", "RMSE", "std", "min", "max", "n"], stat_rows))
-        seg = _segment_rows(run)
+        if run.evaluation is not None:
+            parts.append(_html_stats(run))
+        if run.judgement is not None:
+            from tagloc_cli.evaluation.timeline import agreement_html
+
+            parts.append(agreement_html(run, _html_table))
+        seg = _segment_rows(run) if run.evaluation is not None else []
         if seg:
             parts.append("<p>By segment:</p>" + _html_table(_SEGMENT_HEADER, seg))
         for w in run.warnings:
@@ -284,185 +322,40 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
     return "\n".join(parts) + "\n"
 
 
-# --------------------------------------------------------------------------- figures
-
-
-def _figure_module() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    return Figure
-
-
-def _png(fig: Any) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return buf.getvalue()
-
-
-def _rel_seconds(run: RunEvaluation) -> np.ndarray:
-    """Matched stamps in seconds since the run's first estimate (the convergence time's zero)."""
-    ev = run.evaluation
-    return (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
-
-
-def _spans(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
-    """(start, width) of the runs of ``mask``; each sample holds until the next one."""
-    if t.size == 0 or not np.any(mask):
-        return []
-    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1)  # one past the last sample of the run
-    t_end = np.append(t, t[-1])
-    return list(zip(t[starts].tolist(), (t_end[ends] - t[starts]).tolist(), strict=True))
-
-
-def figure_errors(run: RunEvaluation) -> bytes:
-    Figure = _figure_module()
-    ev = run.evaluation
-    m = run.metrics
-    t = _rel_seconds(run)
-    fig = Figure(figsize=(9, 5.5), layout="constrained")
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    ax1.plot(t, ev.position_error_m, lw=0.9, color="tab:blue", label="position error")
-    ax1.axhline(m.lost_threshold_m, color="tab:red", lw=0.7, ls=":", label="lost threshold")
-    ax1.axhline(m.converge_threshold_m, color="tab:green", lw=0.7, ls=":",
-                label="converge threshold")
-    ax2.plot(t, ev.yaw_error_rad, lw=0.9, color="tab:orange", label="yaw error")
-    if m.converge_time_s is not None:
-        for ax in (ax1, ax2):
-            ax.axvline(m.converge_time_s, color="tab:green", lw=0.8, ls="--")
-    spans = _spans(t, np.asarray(ev.segments, dtype=object) == "tags")
-    if spans:
-        # Shade where the run reports tags in use (the paper's two stages). One collection of
-        # rectangles: cheap even when the segment flips thousands of times.
-        for ax in (ax1, ax2):
-            ax.broken_barh(spans, (0, 1), transform=ax.get_xaxis_transform(), color="tab:green",
-                           alpha=0.12, lw=0, label="segment 'tags'")
-    ax1.set_ylabel("position error (m)")
-    ax2.set_ylabel("|yaw error| (rad)")
-    ax2.set_xlabel("time since first estimate (s)")
-    ax1.set_title(f"{run.name}: {run.technique}, laser range {run.laser_range_label()}")
-    ax1.set_ylim(bottom=0)
-    ax2.set_ylim(bottom=0)
-    ax1.legend(loc="upper right", fontsize=8)
-    ax1.grid(alpha=0.3)
-    ax2.grid(alpha=0.3)
-    return _png(fig)
-
-
-def figure_histogram(run: RunEvaluation) -> bytes:
-    Figure = _figure_module()
-    ev = run.evaluation
-    fig = Figure(figsize=(9, 3.5), layout="constrained")
-    ax1, ax2 = fig.subplots(1, 2)
-    if ev.position_error_m.size:
-        ax1.hist(ev.position_error_m, bins=50, color="tab:blue", alpha=0.8)
-        ax2.hist(ev.yaw_error_rad, bins=50, color="tab:orange", alpha=0.8)
-    ax1.set_xlabel("position error (m)")
-    ax2.set_xlabel("|yaw error| (rad)")
-    ax1.set_ylabel("estimates")
-    ax1.set_title(f"{run.name}: error histogram")
-    return _png(fig)
-
-
-def _load_tags(path: str) -> tuple[list[int], np.ndarray]:
-    from tagloc_cli.tagmap import load_tagmap
-
-    tm = load_tagmap(path)
-    ids = tm.ids()
-    pos = np.array([tm.tags[i].position_m[:2] for i in ids], dtype=np.float64).reshape(-1, 2)
-    return ids, pos
-
-
-def figure_trajectory(run: RunEvaluation, warnings: list[str]) -> bytes:
-    Figure = _figure_module()
-    from matplotlib.transforms import Affine2D
-
-    ev = run.evaluation
-    fig = Figure(figsize=(8, 8), layout="constrained")
-    ax = fig.subplots()
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    if run.map_path:
-        try:
-            from tagloc_cli.maps import grid_to_pixels, load_map
-
-            occ = load_map(run.map_path)
-            pixels = grid_to_pixels(occ.grid)  # row 0 = top of the picture
-            w = occ.cols * occ.resolution_m
-            h = occ.rows * occ.resolution_m
-            im = ax.imshow(pixels, cmap="gray", vmin=0, vmax=255, origin="upper",
-                           extent=(0.0, w, 0.0, h), interpolation="nearest", zorder=0)
-            ox, oy, oyaw = (float(v) for v in occ.origin)
-            # The grid's lower-left corner sits at the origin pose (yaw rotates about it).
-            im.set_transform(Affine2D().rotate(oyaw).translate(ox, oy) + ax.transData)
-            ax.set_facecolor("0.8")  # so the map's free (white) area stands out
-            x0, x1, y0, y1 = occ.world_extent()
-            xs.append(np.array([x0, x1]))
-            ys.append(np.array([y0, y1]))
-        except TaglocError as exc:
-            warnings.append(f"map not drawn: {exc}")
-    gt = run.ground_truth_traj.poses
-    ax.plot(gt[:, 0], gt[:, 1], color="black", lw=1.4, label="ground truth", zorder=3)
-    if run.odometry_aligned is not None:
-        o = run.odometry_aligned
-        ax.plot(o[:, 0], o[:, 1], color="tab:gray", lw=1.0, ls="--",
-                label="odometry (aligned at first pose)", zorder=2)
-    est = ev.est_aligned
-    label = "estimate" if ev.align == "none" else f"estimate (aligned: {ev.align})"
-    ax.plot(est[:, 0], est[:, 1], color="tab:blue", lw=1.0, label=label, zorder=4)
-    if run.n_tags is not None and run.n_tags.shape[0] == est.shape[0]:
-        seen = run.n_tags > 0
-        if np.any(seen):
-            ax.scatter(est[seen, 0], est[seen, 1], s=6, color="tab:green", zorder=5,
-                       label="tags seen")
-    if run.tags_path:
-        try:
-            ids, pos = _load_tags(run.tags_path)
-            if pos.size:
-                ax.scatter(pos[:, 0], pos[:, 1], marker="s", s=40, color="tab:red", zorder=6,
-                           label="tags")
-                for tid, (x, y) in zip(ids, pos, strict=True):
-                    ax.annotate(str(tid), (x, y), textcoords="offset points", xytext=(4, 4),
-                                fontsize=8, color="tab:red", zorder=6)
-                xs.append(pos[:, 0])
-                ys.append(pos[:, 1])
-        except TaglocError as exc:
-            warnings.append(f"tag map not drawn: {exc}")
-    xs += [gt[:, 0], est[:, 0]]
-    ys += [gt[:, 1], est[:, 1]]
-    allx = np.concatenate([a for a in xs if a.size] or [np.zeros(1)])
-    ally = np.concatenate([a for a in ys if a.size] or [np.zeros(1)])
-    pad = 0.05 * max(float(np.ptp(allx)), float(np.ptp(ally)), 1.0)
-    ax.set_xlim(float(allx.min()) - pad, float(allx.max()) + pad)
-    ax.set_ylim(float(ally.min()) - pad, float(ally.max()) + pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"{run.name}: trajectories")
-    ax.legend(loc="best", fontsize=8)
-    return _png(fig)
-
-
 # --------------------------------------------------------------------------- folder
 
 
 def _matched_ground_truth(run: RunEvaluation) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    assert run.evaluation is not None
     a = run.evaluation.association
     return a.stamps_ns, a.gt_poses
 
 
 def _ground_truth_header(run: RunEvaluation) -> str:
     ev = run.evaluation
+    assert ev is not None
     return "\n".join([
         f"ground truth of run {run.name!r} as tagloc evaluate used it: {run.ground_truth}",
         f"interpolated at the {ev.association.n_matched} matched estimate stamps (largest gap "
         f"{ev.max_gap_s:g} s); planar: z 0, yaw-only rotation; before any alignment",
         "timestamp tx ty tz qx qy qz qw",
     ])
+
+
+def _figures(run: RunEvaluation, base: str, run_warn: list[str]) -> list[tuple[str, bytes]]:
+    if run.evaluation is None:
+        pngs = [(f"trajectory_{base}.png", figure_trajectory(run, run_warn))]
+    else:
+        pngs = [
+            (f"errors_{base}.png", figure_errors(run)),
+            (f"trajectory_{base}.png", figure_trajectory(run, run_warn)),
+            (f"histogram_{base}.png", figure_histogram(run)),
+        ]
+    if run.judgement is not None:
+        from tagloc_cli.evaluation.timeline import figure_timeline
+
+        pngs.insert(0, (f"timeline_{base}.png", figure_timeline(run, figure_module(), png_bytes)))
+    return pngs
 
 
 def write_report(
@@ -488,18 +381,14 @@ def write_report(
                 progress("figures", k, total)
             base = _safe_name(run.name)
             run_warn: list[str] = []
-            pngs = [
-                (f"errors_{base}.png", figure_errors(run)),
-                (f"trajectory_{base}.png", figure_trajectory(run, run_warn)),
-                (f"histogram_{base}.png", figure_histogram(run)),
-            ]
+            pngs = _figures(run, base, run_warn)
             if (ob_png := onboard.figure(run)) is not None:
                 pngs.append((f"onboard_{base}.png", ob_png))
             for name, data in pngs:
                 (tmp / name).write_bytes(data)
             figures[run.name] = [n for n, _ in pngs]
             images[run.name] = pngs
-            if save_ground_truth:
+            if save_ground_truth and run.evaluation is not None:
                 gt_files[run.name] = f"ground_truth_{base}.tum"
                 write_tum(tmp / gt_files[run.name], *_matched_ground_truth(run), decimals=12,
                           header=_ground_truth_header(run))
