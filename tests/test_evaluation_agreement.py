@@ -347,7 +347,7 @@ def test_a_run_without_ground_truth_or_map_says_what_to_pass(world, tmp_path):
 def test_no_ground_truth_with_the_onboard_localizer_as_reference(world, tmp_path):
     """A log without ground truth but with the robot's own localizer: judged by the map, and
     compared with the localizer (agreement with it, reported apart)."""
-    d, room, _ = world
+    _, room, _ = world
     log = _log(tmp_path / "loc.bag", localizer_dx_m=0.05)
     run = _run(tmp_path / "run", log, room, _truth(np.arange(N)))
     out = tmp_path / "report"
