@@ -316,9 +316,13 @@ def test_what_the_tags_last_said_holds_and_becomes_a_suspect_signal():
     fixes = T0 + np.array([5, 40, 75]) * 100_000_000
     tc = TagCheck(fixes, np.array([0.01, 18.0, 0.02]), np.zeros(3), np.array([False, True, False]), "t.yaml")
     held = tc.held(st)
-    assert not held[:40].any() and held[40:75].all() and not held[75:].any()
+    # held from the last agreeing fix (0.5 s) through the contradiction (4.0 s) to the next agreeing one
+    assert not held[:6].any() and held[6:75].all() and not held[75:].any()
     found, _ = find_suspects(st, np.full(100, 0.99), np.full(100, 0.1), tags_disagree=held)
-    assert [(s.start_s, round(s.end_s, 6), s.signals) for s in found] == [(4.0, 7.5, ("tags",))]
+    assert [(s.start_s, round(s.end_s, 6), s.signals) for s in found] == [(0.6, 7.5, ("tags",))]
+    # a disagreeing first fix counts back to the start; no fix after the last one: nothing after
+    first = TagCheck(fixes, np.array([18.0, 0.01, 0.02]), np.zeros(3), np.array([True, False, False]), "t.yaml")
+    assert first.held(st)[:40].all() and not first.held(st)[40:].any()
 
 
 def test_tags_on_a_log_without_images_is_a_clear_error(world, tmp_path):

@@ -8,7 +8,11 @@ frame_fix`, fusion's default parameters), at its own stamp. The run's pose is in
 with the run's covariance plus the fix's, is beyond fusion's gate (``tag_gate_chi2``, 3 dof 99.9 %)
 and it is more than 0.3 m or 0.15 rad away (a cloud far tighter than the tag map's accuracy must
 not make every fix disagree). What the tags last said holds until they say something again: a
-run the tags contradicted stays suspect until a fix agrees.
+run the tags contradicted stays suspect until a fix agrees. And backwards: the time between the
+last agreeing fix and a disagreeing one is suspect too, since the run went wrong somewhere in it
+and nothing in between confirmed it (a kidnap in a symmetric building is invisible to the laser
+until the camera sees a tag again; the suspect segment then spans the whole unconfirmed stretch,
+not only the time after the first contradiction).
 """
 
 from __future__ import annotations
@@ -43,12 +47,19 @@ class TagCheck:
     tags_path: str
 
     def held(self, stamps_ns: I64) -> NDArray[np.bool_]:
-        """Per update: the last fix at or before it disagreed (False before any fix)."""
+        """Per update: suspect by the tags, i.e. the last fix at or before it disagreed, or the
+        next fix after it does (the stretch since the last agreeing fix was never confirmed;
+        before the first fix, a disagreeing first fix counts back to the start)."""
         st = np.asarray(stamps_ns, dtype=np.int64)
-        if self.stamps_ns.size == 0:
+        n = self.stamps_ns.size
+        if n == 0:
             return np.zeros(st.size, dtype=bool)
         k = np.searchsorted(self.stamps_ns, st, side="right") - 1
-        return np.where(k >= 0, self.disagree[np.maximum(k, 0)], False)
+        before = np.where(k >= 0, self.disagree[np.maximum(k, 0)], False)
+        after = np.where(k + 1 < n, self.disagree[np.minimum(k + 1, n - 1)], False)
+        kk = np.maximum(k, 0)
+        confirmed_now = (k >= 0) & (self.stamps_ns[kk] == st) & ~self.disagree[kk]
+        return before | (after & ~confirmed_now)
 
     def counts(self) -> dict[str, int]:
         return {"fixes": int(self.stamps_ns.size), "disagree": int(self.disagree.sum())}
