@@ -54,20 +54,29 @@ def _log_normalize(log_w: F64) -> tuple[F64, float]:
     return log_w - total, total
 
 
-def _moments(poses: F64, w: F64, cos_yaw: F64, sin_yaw: F64) -> tuple[F64, F64]:
-    """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale)."""
+def _moments(x: F64, y: F64, w: F64, cos_yaw: F64, sin_yaw: F64) -> tuple[F64, F64]:
+    """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale).
+
+    PERF: weighted sums are numpy's pairwise sums of products, not BLAS dot products: from
+    ~10^4 elements OpenBLAS runs a dot product on its thread pool, and with the cores shared
+    one waits for a thread that is not scheduled (24 ms wall for a 10^5 dot instead of 0.1 ms);
+    the pairwise sum is as accurate and the same on any core count.
+    """
     total = float(w.sum())
     wn = w / total
-    mx = float(wn @ poses[:, 0])
-    my = float(wn @ poses[:, 1])
-    c = float(wn @ cos_yaw)
-    s = float(wn @ sin_yaw)
+    t = np.multiply(wn, x)
+    mx = float(t.sum())
+    my = float(np.multiply(wn, y, out=t).sum())
+    c = float(np.multiply(wn, cos_yaw, out=t).sum())
+    s = float(np.multiply(wn, sin_yaw, out=t).sum())
     cov = np.zeros((3, 3))
-    dx = poses[:, 0] - mx
-    dy = poses[:, 1] - my
-    cov[0, 0] = float(wn @ (dx * dx))
-    cov[1, 1] = float(wn @ (dy * dy))
-    cov[0, 1] = cov[1, 0] = float(wn @ (dx * dy))
+    dx = x - mx
+    dy = y - my
+    wdx = np.multiply(wn, dx)
+    cov[0, 0] = float(np.multiply(wdx, dx, out=t).sum())
+    cov[0, 1] = cov[1, 0] = float(np.multiply(wdx, dy, out=t).sum())
+    np.multiply(wn, dy, out=wdx)
+    cov[1, 1] = float(np.multiply(wdx, dy, out=t).sum())
     r = math.hypot(c, s)
     # pf.c: -2 log(R) "correct formula for circular statistics". DEPARTURE: pf.c forgets to
     # normalize a cluster's sums by the cluster weight first; we normalize (exact for the set).
@@ -212,7 +221,8 @@ class ParticleFilter:
             return False
         m = p.max_particles
         idx = systematic_resample(self.weights, m, self.rng)
-        cand = self.poses[idx[self.rng.permutation(m)]]
+        # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
+        cand = self.poses.take(idx[self.rng.permutation(m)], axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
         self.last_n_random = 0
@@ -225,8 +235,11 @@ class ParticleFilter:
         if w_diff > 0.0:
             # nav2: "Reset averages, to avoid spiraling off into complete randomness."
             self.reset_recovery()
-        keys = bin_keys(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
-        n_keep = kld_cut(keys, p.pf_err, p.pf_z, p.min_particles, p.max_particles)
+        if p.min_particles >= p.max_particles:
+            n_keep = m  # a fixed count: no bins to count (kld_cut would keep all)
+        else:
+            keys = bin_keys(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+            n_keep = kld_cut(keys, p.pf_err, p.pf_z, p.min_particles, p.max_particles)
         self.set_particles(cand[:n_keep])
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
@@ -266,14 +279,15 @@ class ParticleFilter:
         labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
         cw = np.bincount(labels, weights=w, minlength=n_clusters)
         best = int(np.argmax(cw))
-        cy, sy = np.cos(self.poses[:, 2]), np.sin(self.poses[:, 2])
+        x, y, yaw = np.ascontiguousarray(self.poses.T)
+        cy, sy = np.cos(yaw), np.sin(yaw)
         if n_clusters == 1:
-            pose, cov = _moments(self.poses, w, cy, sy)
+            pose, cov = _moments(x, y, w, cy, sy)
             cluster_cov = cov.copy()
         else:
             sel = labels == best
-            pose, cluster_cov = _moments(self.poses[sel], w[sel], cy[sel], sy[sel])
-            _, cov = _moments(self.poses, w, cy, sy)
+            pose, cluster_cov = _moments(x[sel], y[sel], w[sel], cy[sel], sy[sel])
+            _, cov = _moments(x, y, w, cy, sy)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=float(cw[best]), n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)

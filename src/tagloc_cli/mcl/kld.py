@@ -42,13 +42,19 @@ def bin_indices(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
     nav2 bins yaw as floor(yaw / size) of unwrapped angles; our yaws are wrapped, and the yaw bin
     counts from -pi so that bins tile the circle (with 10 degrees the boundaries are nav2's).
     """
+    return np.stack(bin_columns(poses, bin_xy_m, bin_yaw_rad), axis=-1)
+
+
+def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
+                ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`bin_indices` as three contiguous columns (x, y, yaw bins)."""
     p = np.asarray(poses, dtype=np.float64)
     nyaw = n_yaw_bins(bin_yaw_rad)
     ix = np.floor(p[:, 0] / bin_xy_m).astype(np.int64)
     iy = np.floor(p[:, 1] / bin_xy_m).astype(np.int64)
     ia = np.floor((wrap_angle(p[:, 2]) + math.pi) / bin_yaw_rad).astype(np.int64)
     np.clip(ia, 0, nyaw - 1, out=ia)
-    return np.stack([ix, iy, ia], axis=-1)
+    return ix, iy, ia
 
 
 def pack_bins(bins: NDArray[np.int64]) -> NDArray[np.int64]:

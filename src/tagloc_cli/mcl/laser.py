@@ -44,6 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster
 
@@ -197,9 +198,15 @@ class _FieldLookup:
 
 
 class LikelihoodFieldModel:
-    """nav2's ``likelihood_field``: p = 1 + sum pz^3 over the non-max, non-NaN beams."""
+    """nav2's ``likelihood_field``: p = 1 + sum pz^3 over the non-max, non-NaN beams.
+
+    The end points and the sum run in float32 (:mod:`tagloc_cli.mcl.field_sum`); ``exact = True``
+    (class or instance) keeps the float64 reference path (end points as nav2 computes them, the
+    float32 field summed in float64).
+    """
 
     rule = "floor"
+    exact = False
 
     def __init__(self, params: AmclParams, occ_map: OccupancyMap) -> None:
         self.params = params
@@ -208,6 +215,7 @@ class LikelihoodFieldModel:
         self._dist = occ_map.distance_field_m(self.max_dist_m)  # float32, cached by the map
         self._lookup = _FieldLookup(occ_map)
         self._cache: dict[float, NDArray[Any]] = {}
+        self._field_sum = FieldSum(occ_map.rows, occ_map.cols)
 
     def _pz(self, d: NDArray[np.floating], range_max: float) -> NDArray[np.float64]:
         p = self.params
@@ -237,6 +245,12 @@ class LikelihoodFieldModel:
             return None  # (an infinite range_max is fine here: z_rand / range_max = 0, as nav2)
         poses = np.asarray(poses, dtype=np.float64)
         field_ = self._cube_field(prep.range_max_m)
+        if not self.exact:
+            m = self.map
+            sums = self._field_sum(field_, m.world_to_grid(laser_origins(poses, prep.offset_xy)),
+                                   poses[:, 2] - m.origin[2],
+                                   prep.ranges_m[beams] / m.resolution_m, prep.bearings_rad[beams])
+            return np.log1p(sums.astype(np.float64))
         total = np.empty(poses.shape[0])
         for lo, hi in _chunks(poses.shape[0], beams.size):
             idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
@@ -326,10 +340,17 @@ def beam_skip_mask(near_count: NDArray[Any], n_particles: int, params: AmclParam
 
 def set_converged(poses: F64, dist_m: float) -> bool:
     """pf.c ``pf_update_converged``: every particle within dist of the plain mean in x and y."""
-    if poses.shape[0] == 0:
+    n = poses.shape[0]
+    if n == 0:
         return False
-    mean = poses[:, :2].mean(axis=0)
-    return bool(np.all(np.abs(poses[:, :2] - mean) <= dist_m))
+    # PERF: per column, |x - mean| <= d for all x <=> max - mean <= d and mean - min <= d (the
+    # rounded difference is monotonic in x; NaN fails both). The mean is summed in row order,
+    # as poses[:, :2].mean(axis=0) sums (same bits); axis-0 reductions of (N, 2) are 10x slower.
+    for col in (poses[:, 0], poses[:, 1]):
+        mean = np.cumsum(col)[-1] / n
+        if not (col.max() - mean <= dist_m and mean - col.min() <= dist_m):
+            return False
+    return True
 
 
 class BeamModel:

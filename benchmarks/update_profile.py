@@ -1,0 +1,98 @@
+"""Where one filter update's time goes: motion, sensor, weights, resample, cluster/estimate.
+
+    python benchmarks/update_profile.py [--counts 2000 10000 100000] [--reps 9]
+        [--models likelihood_field beam beam_tempered]
+
+Same map, path and scans as ``benchmarks/filter_speed.py`` (0.05 m corridor with an L-turn,
+360-beam scans, 60 used beams, min_particles = max_particles = N). Each update runs the pieces
+of ``Amcl.step`` one by one and times each (median ms over the timed updates):
+
+* ``motion``: ``Amcl.predict`` (the odometry model's sampling);
+* ``sensor``: the laser model's log-likelihoods (scan preparation, end points / ray casting,
+  the per-beam terms and their sum);
+* ``weights``: ``ParticleFilter.update`` (add, normalize, w_slow / w_fast);
+* ``resample``: ``Amcl.finish_update`` (systematic draw, shuffle, recovery, KLD cut, bins);
+* ``estimate``: ``Amcl.estimate`` (clusters, the heaviest cluster's mean, covariances).
+
+Times are CPU time of this thread (``time.thread_time``): on a shared machine they leave out
+the waits for a core, so the split stays readable under load. ``total`` is the sum; the last
+column is the largest stage and its share. The replay-side stages (log
+reading, decoding, detection, output) are profiled by the replay benchmarks, not here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from filter_speed import INIT_STD, RANGE_MAX, RES, make_inputs
+
+STAGES = ("motion", "sensor", "weights", "resample", "estimate")
+
+
+def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
+            warmup: int = 2) -> dict[str, float]:
+    from tagloc_cli.maps import OccupancyMap
+    from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
+    from tagloc_cli.mcl.laser import LikelihoodFieldProbModel
+
+    m = OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
+    params = AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
+                                      "max_particles": n, "update_min_d": 0.0,
+                                      "update_min_a": 0.0})
+    amcl = Amcl(params, m, np.random.default_rng(1))
+    amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
+    scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05, range_max_m=RANGE_MAX)
+             for r in inputs["ranges"]]
+    times: dict[str, list[float]] = {s: [] for s in STAGES}
+    for i in range(warmup + reps):
+        odom = inputs["odom"][i]
+        t = [time.thread_time()]
+        amcl.begin_update(odom, force=True)
+        amcl.predict(odom)
+        t.append(time.thread_time())
+        if isinstance(amcl.laser, LikelihoodFieldProbModel):
+            ll = amcl.laser.log_likelihood(amcl.filter.poses, scans[i],
+                                           converged=amcl.filter.converged)
+        else:
+            ll = amcl.laser.log_likelihood(amcl.filter.poses, scans[i])
+        t.append(time.thread_time())
+        weighted = ll is not None and amcl.filter.update(ll)
+        t.append(time.thread_time())
+        amcl.finish_update(odom, weighted)
+        t.append(time.thread_time())
+        amcl.estimate()
+        t.append(time.thread_time())
+        if i >= warmup:
+            for s, a, b in zip(STAGES, t[:-1], t[1:], strict=True):
+                times[s].append((b - a) * 1e3)
+    return {s: float(np.median(v)) for s, v in times.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--counts", type=int, nargs="+", default=[2000, 10000, 100000])
+    ap.add_argument("--reps", type=int, default=9, help="timed updates (fewer at 1e5)")
+    ap.add_argument("--models", nargs="+", default=["likelihood_field", "beam", "beam_tempered"])
+    args = ap.parse_args()
+    inputs = make_inputs(2 + args.reps)
+    print("| model | particles | " + " | ".join(f"{s} ms" for s in STAGES)
+          + " | total ms | largest stage |")
+    print("|" + "---|" * (len(STAGES) + 4))
+    for model in args.models:
+        for n in args.counts:
+            reps = args.reps if n < 50000 else max(3, args.reps // 3)
+            st = profile(inputs, model, n, reps)
+            total = sum(st.values())
+            top = max(st, key=lambda s: st[s])
+            print(f"| {model} | {n:,} | " + " | ".join(f"{st[s]:.3f}" for s in STAGES)
+                  + f" | {total:.3f} | {top} {100 * st[top] / total:.0f}% |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""Sum of a per-cell table over every particle's beam end points: the likelihood field's kernel.
+
+The likelihood field's ``pz^3`` (or ``log pz``) depends on the end point's cell only, so a beam
+costs one gather from a table precomputed per cell, and the update is bound by the index
+arithmetic. This kernel does that arithmetic at numpy's limit:
+
+* float32 end points (half the bytes of float64, twice the SIMD lanes). The particle's
+  grid position, ``cos``/``sin`` of its yaw and the beams' ``r cos b`` / ``r sin b`` are
+  computed in float64 and rounded once; an end point then carries an error of about 1e-7 of its
+  grid coordinate (1e-4 cells on a 1000-cell map), so a beam ending that close to a cell border
+  may land in the neighbouring cell. The reference (``_FieldLookup.flat_indices``, float64)
+  stays, and the tests compare both.
+* beams-major ``(B, P)`` layout: each beam's terms are scalars broadcast along a contiguous row
+  of particles (numpy's fast path), and the sum over beams is a row-wise add.
+* off-map end points without float clipping: the shifted coordinate (+1 for the padding ring)
+  is truncated to int32 and read as uint32, so a negative one becomes >= 2^31; one unsigned
+  minimum per axis then sends every off-map end point to the padding ring (either side of it
+  holds the same off-map value), exactly where the float64 reference clips them.
+* the flat index in uint32, gathered with ``take(mode="wrap")`` (indices are always in range;
+  the wrap mode skips the bounds error path) into a float32 buffer, summed in float32 (60
+  terms: a relative error near 1e-6, far below the weights' own noise).
+
+Chunks of about ``CHUNK_RAYS`` end points keep every buffer in cache; buffers are kept between
+calls.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+CHUNK_RAYS = 32768
+_MAX_CELLS = 2.0**29  # origin and range each: |x| < 2^30
+
+
+class FieldSum:
+    """``sum_beams table[cell(end point)]`` per particle for one padded map table layout."""
+
+    def __init__(self, rows: int, cols: int) -> None:
+        self.rows, self.cols = rows, cols
+        self._bufs: dict[str, NDArray[Any]] = {}
+
+    def _buffers(self, size: int) -> dict[str, NDArray[Any]]:
+        bufs = self._bufs
+        if bufs.get("xy", np.zeros(0)).size < 2 * size:
+            bufs["xy"] = np.empty(2 * size, dtype=np.float32)
+            bufs["ixy"] = np.empty(2 * size, dtype=np.int32)
+            bufs["idx"] = np.empty(size, dtype=np.intp)
+            bufs["val"] = np.empty(size, dtype=np.float32)
+        return bufs
+
+    def __call__(self, table32: NDArray[np.float32], origin_cells: F64, yaw_grid: F64,
+                 range_cells: F64, bearings: F64) -> NDArray[np.float32]:
+        """Per particle ``(N,)`` float32 sums.
+
+        ``table32``: the padded table ((rows + 2) x (cols + 2), flat, float32); ``origin_cells``
+        ``(N, 2)``: the laser's continuous grid position (col, row) per particle; ``yaw_grid``
+        ``(N,)``: its yaw in the grid frame; ``range_cells``, ``bearings`` ``(B,)``: the used
+        beams' readings in cells and bearings in the base frame.
+        """
+        n, b = origin_cells.shape[0], range_cells.shape[0]
+        out = np.empty(n, dtype=np.float32)
+        if n == 0 or b == 0:
+            out[:] = 0.0
+            return out
+        # Bounded so that every end point stays within +-2^30 cells, where the int32 cast is
+        # defined: anything beyond the bounds is off the map either way.
+        r = np.minimum(range_cells, _MAX_CELLS)
+        ca, sa = r * np.cos(bearings), r * np.sin(bearings)
+        # (x; y) = A @ (cos yaw; sin yaw; ox; oy): x = ca c - sa s + ox, y = sa c + ca s + oy
+        a = np.zeros((2 * b, 4), dtype=np.float32)
+        a[:b, 0], a[:b, 1], a[:b, 2] = ca, -sa, 1.0
+        a[b:, 0], a[b:, 1], a[b:, 3] = sa, ca, 1.0
+        q = np.empty((4, n), dtype=np.float32)
+        q[0] = np.cos(yaw_grid)
+        q[1] = np.sin(yaw_grid)
+        q[2:] = np.clip(origin_cells + 1.0, -_MAX_CELLS, _MAX_CELLS).T  # +1: the padding ring
+        p = max(1, min(n, CHUNK_RAYS // b))
+        bufs = self._buffers(b * p)
+        xmax, ymax = np.uint32(self.cols + 1), np.uint32(self.rows + 1)
+        width = np.uint32(self.cols + 2)
+        with np.errstate(invalid="ignore"):  # a NaN coordinate casts to some off-map index
+            for lo in range(0, n, p):
+                hi = min(n, lo + p)
+                m = b * (hi - lo)
+                xy = bufs["xy"][:2 * m].reshape(2 * b, hi - lo)
+                np.matmul(a, q[:, lo:hi], out=xy)
+                # truncation == floor on the map side (>= 0); read as uint32, a negative value
+                # is >= 2^31 and clips to the far side of the padding ring
+                ixy = bufs["ixy"][:2 * m].reshape(2 * b, hi - lo)
+                np.copyto(ixy, xy, casting="unsafe")
+                u = ixy.view(np.uint32)
+                ux, uy = u[:b], u[b:]
+                np.minimum(ux, xmax, out=ux)
+                np.minimum(uy, ymax, out=uy)
+                uy *= width
+                uy += ux
+                idx = bufs["idx"][:m].reshape(b, hi - lo)
+                np.copyto(idx, uy)
+                val = bufs["val"][:m].reshape(b, hi - lo)
+                np.take(table32, idx, out=val, mode="wrap")
+                np.add.reduce(val, axis=0, out=out[lo:hi])
+        return out
