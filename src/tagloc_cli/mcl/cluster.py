@@ -25,39 +25,64 @@ _DENSE_CELLS_PER_PARTICLE = 8
 _DENSE_CELLS_MIN = 1 << 16
 
 
-def _unique_bins(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
-                 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """Sorted unique packed keys of the bins ``(ix, iy, ia)``, their bin triples ``(k, 3)`` and
-    each particle's index into them: ``np.unique(pack_bins(bins), return_inverse=True)``.
+def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
+               ) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """The occupied bins as a graph: their count ``k``, each particle's bin (0 .. k-1, in the
+    order of the packed keys), and the edges ``src -> dst`` between touching bins.
 
     PERF: when the occupied box of bins is small (the usual case: a cloud a few metres wide),
-    an occupancy grid over it replaces the sort (9 ms at 10^5 particles): its flat index orders
-    bins as the packed keys do (x, then y, then yaw), so the result is the same.
+    an occupancy grid over it (padded by one bin in x and y) replaces np.unique's sort and the
+    neighbour search by sorted keys: its flat index orders bins as the packed keys do (x, then
+    y, then yaw), so bins, edges and labels are the same.
     """
     x0, y0 = int(ix.min()), int(iy.min())
-    ex, ey = int(ix.max()) - x0 + 1, int(iy.max()) - y0 + 1
+    ex, ey = int(ix.max()) - x0 + 3, int(iy.max()) - y0 + 3  # +2: the padding
     cells = ex * ey * nyaw
     if cells > max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_PARTICLE * ix.shape[0]):
-        bins = np.stack([ix, iy, ia], axis=-1)
-        uniq, first, inverse = np.unique(pack_bins(bins), return_index=True, return_inverse=True)
-        return uniq, bins[first], inverse.reshape(-1)
-    flat = ix - x0
+        return _sorted_bin_graph(ix, iy, ia, nyaw)
+    flat = ix - (x0 - 1)
     flat *= ey
     flat += iy
-    flat -= y0
+    flat -= y0 - 1
     flat *= nyaw
     flat += ia
     occupied = np.zeros(cells, dtype=bool)
     occupied[flat] = True
     cells_used = np.flatnonzero(occupied)
-    rank = np.empty(cells, dtype=np.int64)
-    rank[cells_used] = np.arange(cells_used.size)
-    ub = np.empty((cells_used.size, 3), dtype=np.int64)
-    rest, ub[:, 2] = np.divmod(cells_used, nyaw)
-    ub[:, 0], ub[:, 1] = np.divmod(rest, ey)
-    ub[:, 0] += x0
-    ub[:, 1] += y0
-    return pack_bins(ub), ub, rank[flat]
+    k = cells_used.size
+    rank = np.full(cells, -1, dtype=np.int64)
+    rank[cells_used] = np.arange(k)
+    inverse = rank[flat]
+    if k == 1:
+        return 1, inverse, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    xy_cell, yaw = np.divmod(cells_used, nyaw)
+    # neighbour (dx, dy, dyaw): same (x, y) block shifted by (dx ey + dy) nyaw, yaw wrapped
+    off = ((_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw)[None, :]
+    nb_yaw = yaw[:, None] + _NEIGHBOURS[None, :, 2]
+    nb_yaw %= nyaw
+    nb = (xy_cell * nyaw)[:, None] + off
+    nb += nb_yaw
+    nbr = rank[nb.ravel()]
+    found = np.flatnonzero(nbr >= 0)
+    return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found]
+
+
+def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64],
+                      nyaw: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`_bin_graph` for any spread: sorted packed keys, neighbours by binary search."""
+    bins = np.stack([ix, iy, ia], axis=-1)
+    uniq, first, inverse = np.unique(pack_bins(bins), return_index=True, return_inverse=True)
+    k = uniq.size
+    if k == 1:
+        return 1, inverse.reshape(-1), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ub = bins[first]  # bin triple of each unique key
+    # all 26 neighbours of every occupied bin at once: (k, 26, 3)
+    nb = ub[:, None, :] + _NEIGHBOURS[None, :, :]
+    nb[..., 2] %= nyaw
+    nk = pack_bins(nb).ravel()
+    pos = np.minimum(np.searchsorted(uniq, nk), k - 1)
+    found = np.flatnonzero(uniq[pos] == nk)
+    return k, inverse.reshape(-1), found // _NEIGHBOURS.shape[0], pos[found]
 
 
 def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
@@ -67,30 +92,23 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     if n == 0:
         return np.zeros(0, dtype=np.int64), 0
     nyaw = n_yaw_bins(bin_yaw_rad)
-    uniq, ub, inverse = _unique_bins(*bin_columns(poses, bin_xy_m, bin_yaw_rad), nyaw)
-    k = uniq.size
+    k, inverse, src, dst = _bin_graph(*bin_columns(poses, bin_xy_m, bin_yaw_rad), nyaw)
     if k == 1:
         return np.zeros(n, dtype=np.int64), 1
-    # all 26 neighbours of every occupied bin at once: (k, 26, 3)
-    nb = ub[:, None, :] + _NEIGHBOURS[None, :, :]
-    nb[..., 2] %= nyaw
-    nk = pack_bins(nb).ravel()
-    pos = np.minimum(np.searchsorted(uniq, nk), k - 1)
-    found = np.flatnonzero(uniq[pos] == nk)
-    src = found // _NEIGHBOURS.shape[0]
-    dst = pos[found]
     labels = np.arange(k, dtype=np.int64)
     while src.size:
         new = labels.copy()
         np.minimum.at(new, src, labels[dst])
         while True:  # pointer jumping
             jumped = new[new]
-            if np.array_equal(jumped, new):
+            if (jumped == new).all():
                 break
             new = jumped
-        if np.array_equal(new, labels):
+        if (new == labels).all():
             break
         labels = new
-    # renumber 0..c-1 in order of first appearance of the root
-    roots, dense = np.unique(labels, return_inverse=True)
-    return dense[inverse].astype(np.int64), int(roots.size)
+    # renumber 0..c-1 in order of the roots (each root is its own label, the smallest bin of
+    # its cluster): a label's number is the count of roots below it
+    is_root = labels == np.arange(k)
+    number = np.cumsum(is_root) - 1
+    return number[labels][inverse], int(number[-1] + 1)

@@ -53,13 +53,15 @@ class FieldSum:
         return bufs
 
     def __call__(self, table32: NDArray[np.float32], origin_cells: F64, yaw_grid: F64,
-                 range_cells: F64, bearings: F64) -> NDArray[np.float32]:
+                 range_cells: F64, bearings: F64,
+                 cos_sin_yaw: tuple[F64, F64] | None = None) -> NDArray[np.float32]:
         """Per particle ``(N,)`` float32 sums.
 
         ``table32``: the padded table ((rows + 2) x (cols + 2), flat, float32); ``origin_cells``
         ``(N, 2)``: the laser's continuous grid position (col, row) per particle; ``yaw_grid``
         ``(N,)``: its yaw in the grid frame; ``range_cells``, ``bearings`` ``(B,)``: the used
-        beams' readings in cells and bearings in the base frame.
+        beams' readings in cells and bearings in the base frame; ``cos_sin_yaw``: cos and sin
+        of ``yaw_grid`` when the caller has them.
         """
         n, b = origin_cells.shape[0], range_cells.shape[0]
         out = np.empty(n, dtype=np.float32)
@@ -75,8 +77,9 @@ class FieldSum:
         a[:b, 0], a[:b, 1], a[:b, 2] = ca, -sa, 1.0
         a[b:, 0], a[b:, 1], a[b:, 3] = sa, ca, 1.0
         q = np.empty((4, n), dtype=np.float32)
-        q[0] = np.cos(yaw_grid)
-        q[1] = np.sin(yaw_grid)
+        if cos_sin_yaw is None:
+            cos_sin_yaw = np.cos(yaw_grid), np.sin(yaw_grid)
+        q[0], q[1] = cos_sin_yaw
         q[2:] = np.clip(origin_cells + 1.0, -_MAX_CELLS, _MAX_CELLS).T  # +1: the padding ring
         p = max(1, min(n, CHUNK_RAYS // b))
         bufs = self._buffers(b * p)

@@ -247,9 +247,17 @@ class LikelihoodFieldModel:
         field_ = self._cube_field(prep.range_max_m)
         if not self.exact:
             m = self.map
-            sums = self._field_sum(field_, m.world_to_grid(laser_origins(poses, prep.offset_xy)),
-                                   poses[:, 2] - m.origin[2],
-                                   prep.ranges_m[beams] / m.resolution_m, prep.bearings_rad[beams])
+            x, y, yaw = np.ascontiguousarray(poses.T)
+            c, s = np.cos(yaw), np.sin(yaw)
+            ox, oy = prep.offset_xy
+            origins = np.empty((x.size, 2))
+            origins[:, 0] = x + c * ox - s * oy  # laser_origins, with the cos / sin shared
+            origins[:, 1] = y + s * ox + c * oy
+            # the grid frame's yaw: the same cos / sin when the map is not rotated
+            cs = (c, s) if m.origin[2] == 0.0 else None
+            sums = self._field_sum(field_, m.world_to_grid(origins), yaw - m.origin[2],
+                                   prep.ranges_m[beams] / m.resolution_m, prep.bearings_rad[beams],
+                                   cs)
             return np.log1p(sums.astype(np.float64))
         total = np.empty(poses.shape[0])
         for lo, hi in _chunks(poses.shape[0], beams.size):

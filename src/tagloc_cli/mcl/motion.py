@@ -84,7 +84,9 @@ class DifferentialMotionModel:
 
     def stddevs(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
         """Noise standard deviations of (rot1, trans, rot2), nav2's formulas."""
-        rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
+        return self._stddevs(*self.decompose(odom_prev, odom_now))
+
+    def _stddevs(self, rot1: float, trans: float, rot2: float) -> tuple[float, float, float]:
         # Backward motion is treated like forward motion: the noise uses the smaller of the
         # angle to 0 and to pi.
         r1 = min(abs(angle_diff(rot1, 0.0)), abs(angle_diff(rot1, np.pi)))
@@ -98,7 +100,7 @@ class DifferentialMotionModel:
                rng: np.random.Generator) -> F64:
         p = np.asarray(poses, dtype=np.float64)
         rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
-        s1, st, s2 = self.stddevs(odom_prev, odom_now)
+        s1, st, s2 = self._stddevs(rot1, trans, rot2)
         z = rng.standard_normal((p.shape[0], 3))
         # nav2: rot1_hat = angle_diff(rot1, n1), trans_hat = trans - n2, rot2_hat = angle_diff(rot2, n3)
         rot1_hat = wrap_angle(rot1 - s1 * z[:, 0])

@@ -30,8 +30,12 @@ def systematic_counts(weights: NDArray[np.float64], n: int, rng: np.random.Gener
     scaled[-1] = n  # no drift: the last pointer always lands inside
     u = rng.random()
     edges = np.ceil(scaled - u).astype(np.int64)
-    np.clip(edges, 0, n, out=edges)
-    counts = np.diff(edges, prepend=0)
+    # np.clip and np.diff(prepend=0), without their Python wrappers (a third of the cost at 2000)
+    np.maximum(edges, 0, out=edges)
+    np.minimum(edges, n, out=edges)
+    counts = np.empty_like(edges)
+    counts[0] = edges[0]
+    np.subtract(edges[1:], edges[:-1], out=counts[1:])
     return counts
 
 

@@ -1,0 +1,184 @@
+"""The filter's fast paths against the plain numpy references they replace.
+
+The float32 likelihood-field kernel against the float64 end points (the same cells except within
+float32 rounding of a cell border, the off-map ring on both sides); wrap_angle's fmod form
+against np.mod's; the dense-grid cluster graph against the sorted one; the max/min convergence test
+against the plain one; the pairwise-sum moments against a float64 reference.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from tagloc_cli.geometry import wrap_angle
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl import cluster, field_sum
+from tagloc_cli.mcl.cluster import _bin_graph, _sorted_bin_graph, cluster_labels
+from tagloc_cli.mcl.field_sum import FieldSum
+from tagloc_cli.mcl.kld import bin_columns, bin_indices, pack_bins
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldModel, prepare_scan, set_converged
+from tagloc_cli.mcl.params import AmclParams
+
+
+def _map(rows=37, cols=53, yaw=0.0):
+    g = np.zeros((rows, cols), dtype=np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    g[10:14, 20:25] = 100
+    return OccupancyMap(grid=g, resolution_m=0.1, origin=np.array([-1.3, 0.7, yaw]))
+
+
+def _flat_reference(rows, cols, origin_cells, yaw, r_cells, bearings):
+    """Padded flat cell index of every end point, (B, N), in float64 with clipping."""
+    ang = yaw[None, :] + bearings[:, None]
+    x = origin_cells[None, :, 0] + 1.0 + r_cells[:, None] * np.cos(ang)
+    y = origin_cells[None, :, 1] + 1.0 + r_cells[:, None] * np.sin(ang)
+    ix = np.floor(np.clip(x, 0.0, cols + 1.0)).astype(np.int64)
+    iy = np.floor(np.clip(y, 0.0, rows + 1.0)).astype(np.int64)
+    return iy * (cols + 2) + ix, x, y
+
+
+@pytest.mark.parametrize("chunk", [7, 32768])
+def test_field_sum_reads_the_cells_of_the_float64_end_points(monkeypatch, chunk):
+    monkeypatch.setattr(field_sum, "CHUNK_RAYS", chunk)  # several chunks, and a partial one
+    rows, cols = 37, 53
+    rng = np.random.default_rng(4)
+    n = 300
+    # origins on, near and far off the map (both sides), ranges up to far beyond it
+    origin = np.column_stack([rng.uniform(-80, cols + 80, n), rng.uniform(-80, rows + 80, n)])
+    origin[:100] = np.column_stack([rng.uniform(0, cols, 100), rng.uniform(0, rows, 100)])
+    yaw = rng.uniform(-4, 4, n)
+    r = rng.uniform(0, 40, 23)
+    r[0] = 1e12  # clamped, still off the map
+    b = rng.uniform(-math.pi, math.pi, 23)
+    want, x, y = _flat_reference(rows, cols, origin, yaw, r, b)
+    # one distinct, exactly representable value per map cell (its flat index) and -1 on the
+    # whole padding ring (the off-map value): the sum over one beam reads the cell back
+    table = np.arange((rows + 2) * (cols + 2), dtype=np.float32).reshape(rows + 2, cols + 2)
+    table[0, :] = table[-1, :] = table[:, 0] = table[:, -1] = -1.0
+    table = table.ravel()
+    fs = FieldSum(rows, cols)
+    got = np.stack([fs(table, origin, yaw, r[j:j + 1], b[j:j + 1]) for j in range(r.size)])
+    # end points within float32 rounding of a cell border may fall either side
+    near_border = (np.abs(x - np.round(x)) < 1e-3) | (np.abs(y - np.round(y)) < 1e-3)
+    assert near_border.mean() < 0.01
+    np.testing.assert_array_equal(got[~near_border], table[want[~near_border]])
+    off = table[want] == -1.0
+    assert off.mean() > 0.3 and (~off).mean() > 0.15  # both kinds were exercised
+    # all beams at once: the float32 sum of the same cells
+    ones = np.ones_like(table)
+    np.testing.assert_array_equal(fs(ones, origin, yaw, r, b), np.full(n, r.size, np.float32))
+
+
+def test_field_sum_of_no_particles_or_beams():
+    fs = FieldSum(3, 4)
+    table = np.ones(5 * 6, dtype=np.float32)
+    assert fs(table, np.zeros((0, 2)), np.zeros(0), np.ones(2), np.zeros(2)).shape == (0,)
+    np.testing.assert_array_equal(fs(table, np.ones((2, 2)), np.zeros(2), np.zeros(0), np.zeros(0)),
+                                  [0.0, 0.0])
+
+
+@pytest.mark.parametrize("map_yaw", [0.0, 0.3])
+def test_likelihood_field_fast_path_matches_the_exact_one(map_yaw):
+    m = _map(yaw=map_yaw)
+    params = AmclParams.from_mapping({"laser_model_type": "likelihood_field", "max_beams": 40})
+    rng = np.random.default_rng(2)
+    poses = np.column_stack([rng.uniform(-1.5, 4.5, 500), rng.uniform(0.5, 4.6, 500),
+                             rng.uniform(-math.pi, math.pi, 500)])
+    angles = np.linspace(-2.0, 2.0, 121)
+    ranges = rng.uniform(0.1, 4.0, angles.size)
+    ranges[3] = np.nan
+    scan = LaserObservation(ranges, angles, laser_pose_in_base=np.array([0.2, -0.05, 0.1]),
+                            range_min_m=0.05, range_max_m=5.0)
+    fast = LikelihoodFieldModel(params, m)
+    exact = LikelihoodFieldModel(params, m)
+    exact.exact = True
+    got, want = fast.log_likelihood(poses, scan), exact.log_likelihood(poses, scan)
+    assert got is not None and want is not None
+    close = np.isclose(got, want, rtol=2e-6, atol=0.0)
+    # a particle differs only where one of its end points sits on a cell border (float32)
+    assert close.mean() > 0.97
+    np.testing.assert_allclose(got, want, rtol=0.05)
+    assert prepare_scan(scan, params).ranges_m.size > 30  # many beams per particle
+
+
+def test_wrap_angle_equals_the_np_mod_formula_bit_for_bit():
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.normal(0, 4, 20000), rng.uniform(-1e6, 1e6, 2000),
+                        [math.pi, -math.pi, 0.0, -0.0, 2 * math.pi, -2 * math.pi, 3 * math.pi,
+                         -3 * math.pi, 1e-300, -1e-300, math.nextafter(math.pi, 4),
+                         math.nextafter(-math.pi, -4), np.inf, -np.inf, np.nan]])
+    with np.errstate(invalid="ignore"):  # inf and NaN: NaN, as np.mod
+        ref = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+        ref = np.where(ref <= -np.pi, ref + 2.0 * np.pi, ref)
+        got = wrap_angle(a)
+    np.testing.assert_array_equal(got.view(np.int64), ref.view(np.int64))
+    assert float(wrap_angle(-math.pi)) == math.pi and wrap_angle(1.0).shape == ()
+    assert np.all((got[np.isfinite(got)] > -math.pi) & (got[np.isfinite(got)] <= math.pi))
+
+
+def test_dense_bin_graph_equals_the_sorted_one():
+    rng = np.random.default_rng(1)
+    for n, spread in ((1, 1.0), (50, 0.2), (3000, 1.0), (3000, 500.0)):  # the last: sort path
+        p = rng.normal(3.0, spread, (n, 3))
+        p[:, 2] = rng.uniform(-4, 4, n)
+        cols = bin_columns(p, 0.5, math.radians(10))
+        k, inv, src, dst = _bin_graph(*cols, 36)
+        k2, inv2, src2, dst2 = _sorted_bin_graph(*cols, 36)
+        assert k == k2
+        np.testing.assert_array_equal(inv, inv2)
+        np.testing.assert_array_equal(src, src2)
+        np.testing.assert_array_equal(dst, dst2)
+        # the bins are numbered as np.unique orders the packed keys
+        _, i3 = np.unique(pack_bins(bin_indices(p, 0.5, math.radians(10))), return_inverse=True)
+        np.testing.assert_array_equal(inv, i3.reshape(-1))
+
+
+def test_clusters_of_two_separate_clouds_and_one_across_the_yaw_seam(monkeypatch):
+    rng = np.random.default_rng(5)
+    a = np.column_stack([rng.normal(0, 0.1, 200), rng.normal(0, 0.1, 200), rng.normal(0, 0.05, 200)])
+    b = a + np.array([5.0, 0.0, 0.0])
+    seam = a + np.array([0.0, 3.0, 0.0])
+    seam[:, 2] = wrap_angle(math.pi + rng.normal(0, 0.05, 200))  # both ends of the yaw bins
+    poses = np.vstack([a, b, seam])
+    labels, k = cluster_labels(poses, 0.5, math.radians(10))
+    assert k == 3
+    assert [len(set(labels[i:i + 200])) for i in (0, 200, 400)] == [1, 1, 1]
+    # the same labels (numbers included) as through np.unique's sort
+    monkeypatch.setattr(cluster, "_DENSE_CELLS_MIN", 0)
+    monkeypatch.setattr(cluster, "_DENSE_CELLS_PER_PARTICLE", 0)
+    sorted_labels, sorted_k = cluster_labels(poses, 0.5, math.radians(10))
+    assert sorted_k == k
+    np.testing.assert_array_equal(sorted_labels, labels)
+
+
+def test_set_converged_equals_the_plain_test():
+    rng = np.random.default_rng(3)
+    for t in range(400):
+        n = int(rng.integers(1, 200))
+        p = rng.normal(rng.normal(0, 50), rng.uniform(0.01, 0.5), (n, 3))
+        dev = float(np.abs(p[:, :2] - p[:, :2].mean(axis=0)).max())
+        d = dev if t % 2 else dev * (1 - 1e-15)  # exactly at, and just inside, the bound
+        if t % 9 == 0:
+            p[-1, 1] = np.nan
+        want = bool(np.all(np.abs(p[:, :2] - p[:, :2].mean(axis=0)) <= d))
+        assert set_converged(p, d) == want
+    assert not set_converged(np.zeros((0, 3)), 1.0)
+
+
+def test_moments_match_a_plain_weighted_reference():
+    from tagloc_cli.mcl.filter import _moments
+
+    rng = np.random.default_rng(8)
+    p = rng.normal([2.0, -1.0, 3.0], [0.4, 0.2, 0.3], (20000, 3))
+    p[:, 2] = wrap_angle(p[:, 2])
+    w = rng.random(20000)
+    x, y, yaw = np.ascontiguousarray(p.T)
+    mean, cov = _moments(x, y, w, np.cos(yaw), np.sin(yaw))
+    wn = w / w.sum()
+    mx, my = np.dot(wn, x), np.dot(wn, y)
+    c, s = np.dot(wn, np.cos(yaw)), np.dot(wn, np.sin(yaw))
+    np.testing.assert_allclose(mean, [mx, my, math.atan2(s, c)], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cov[:2, :2], np.cov(np.vstack([x, y]), aweights=w, bias=True),
+                               rtol=1e-9)
+    assert cov[2, 2] == pytest.approx(-2.0 * math.log(math.hypot(c, s)), rel=1e-9)
