@@ -240,7 +240,8 @@ def main() -> None:
     cols = [c for c in ["nav2 beam", *args.models] if c in rows[0]]
     head = "| particles | " + " | ".join(f"{c} ms" for c in cols)
     if "nav2 beam" in cols:
-        head += " | beam / nav2 | beam / nav2 (CPU time) | likelihood_field / nav2 beam"
+        head += (" | beam / nav2 | beam / nav2 (CPU time) | likelihood_field / nav2 beam"
+                 " | likelihood_field / nav2 (CPU time)")
     print(head + " |")
     print("|" + "---|" * head.count("|"))
     for row in rows:
@@ -252,6 +253,8 @@ def main() -> None:
                          else "-")
             cells.append(f"{row['likelihood_field'] / nv:.3f}x" if "likelihood_field" in row
                          else "-")
+            cells.append(f"{row['cpu likelihood_field'] / row['cpu nav2 beam']:.3f}x"
+                         if "likelihood_field" in row else "-")
         print("| " + " | ".join(cells) + " |")
     # linear growth check: time per particle at the largest vs the 2000 count
     by_n = {r["n"]: r for r in rows}
@@ -260,8 +263,10 @@ def main() -> None:
         for model in args.models:
             per_small = by_n[2000][model] / 2000
             per_big = big[model] / big["n"]
+            cpu_growth = big[f"cpu {model}"] / by_n[2000][f"cpu {model}"]
             print(f"{model}: ms per 1000 particles at 2000: {per_small * 1e3:.3f}, "
-                  f"at {big['n']:,}: {per_big * 1e3:.3f}")
+                  f"at {big['n']:,}: {per_big * 1e3:.3f}; growth 2000 -> {big['n']:,}: "
+                  f"{big[model] / by_n[2000][model]:.1f}x (CPU time {cpu_growth:.1f}x)")
 
 
 if __name__ == "__main__":
