@@ -1,27 +1,30 @@
 """Sum of a per-cell table over every particle's beam end points: the likelihood field's kernel.
 
-The likelihood field's ``pz^3`` (or ``log pz``) depends on the end point's cell only, so a beam
-costs one gather from a table precomputed per cell, and the update is bound by the index
-arithmetic. This kernel does that arithmetic at numpy's limit:
+The likelihood field's ``pz^3`` depends on the end point's cell only, so a beam costs one gather
+from a table precomputed per cell, and the update is bound by the index arithmetic. This
+kernel does that arithmetic at numpy's limit (``benchmarks/update_profile.py``: the sensor
+stage at 2 000 particles x 60 beams went from 1.9 ms to about 0.55 ms of CPU time):
 
-* float32 end points (half the bytes of float64, twice the SIMD lanes). The particle's
-  grid position, ``cos``/``sin`` of its yaw and the beams' ``r cos b`` / ``r sin b`` are
-  computed in float64 and rounded once; an end point then carries an error of about 1e-7 of its
-  grid coordinate (1e-4 cells on a 1000-cell map), so a beam ending that close to a cell border
-  may land in the neighbouring cell. The reference (``_FieldLookup.flat_indices``, float64)
-  stays, and the tests compare both.
-* beams-major ``(B, P)`` layout: each beam's terms are scalars broadcast along a contiguous row
-  of particles (numpy's fast path), and the sum over beams is a row-wise add.
-* off-map end points without float clipping: the shifted coordinate (+1 for the padding ring)
-  is truncated to int32 and read as uint32, so a negative one becomes >= 2^31; one unsigned
-  minimum per axis then sends every off-map end point to the padding ring (either side of it
-  holds the same off-map value), exactly where the float64 reference clips them.
-* the flat index in uint32, gathered with ``take(mode="wrap")`` (indices are always in range;
-  the wrap mode skips the bounds error path) into a float32 buffer, summed in float32 (60
-  terms: a relative error near 1e-6, far below the weights' own noise).
+* float32 end points (half the bytes of float64, twice the SIMD lanes). The particle's grid
+  position, ``cos``/``sin`` of its yaw and the beams' ``r cos b`` / ``r sin b`` are computed in
+  float64 and rounded once; an end point then carries an error of about 1e-7 of its grid
+  coordinate (1e-4 cells on a 1000-cell map), so a beam ending that close to a cell border may
+  land in the neighbouring cell. The float64 reference (``_FieldLookup.flat_indices``, used with
+  ``LikelihoodFieldModel.exact = True``) stays, and the tests compare both.
+* both coordinates of all of a chunk's end points from one float32 matrix product, beams-major:
+  ``(x; y) = A (2B x 4) @ (cos yaw; sin yaw; ox; oy) (4 x P)``; elementwise, the same took 8
+  broadcast passes, 3x the time. The chunk keeps ``m n k = 2B x P x 4 <= 2^18``, OpenBLAS's
+  threshold below which a product runs on the calling thread (a threaded call waits for a core
+  when other jobs share the machine).
+* off-map end points without float clipping: the shifted coordinate (+1 for the padding ring) is
+  truncated to int32 and read as uint32, so a negative one is >= 2^31; one unsigned minimum
+  per axis then sends every off-map end point to the padding ring (either side of it holds the
+  same off-map value), where the float64 reference clips them.
+* the flat index gathered with ``take(mode="wrap")`` (indices are always in range; the wrap mode
+  skips the bounds error path) into a float32 buffer, summed over beams in float32 (60 terms: a
+  relative error near 1e-6, far below the weights' own noise).
 
-Chunks of about ``CHUNK_RAYS`` end points keep every buffer in cache; buffers are kept between
-calls.
+Buffers are kept between calls.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
-CHUNK_RAYS = 32768
+CHUNK_RAYS = 32768  # end points per chunk: 2 x 32768 x 4 = 2^18 (see above)
 _MAX_CELLS = 2.0**29  # origin and range each: |x| < 2^30
 
 

@@ -200,9 +200,11 @@ class _FieldLookup:
 class LikelihoodFieldModel:
     """nav2's ``likelihood_field``: p = 1 + sum pz^3 over the non-max, non-NaN beams.
 
-    The end points and the sum run in float32 (:mod:`tagloc_cli.mcl.field_sum`); ``exact = True``
-    (class or instance) keeps the float64 reference path (end points as nav2 computes them, the
-    float32 field summed in float64).
+    DEPARTURE (rounding only): the end points and the sum run in float32
+    (:mod:`tagloc_cli.mcl.field_sum`, 3x faster), so an end point within ~1e-4 cells of a cell
+    border may read the neighbouring cell (replay accuracy over 10 seeds unchanged, see the
+    module). ``exact = True`` (class or instance) keeps the float64 reference path (end points
+    in double as nav2, the float32 field summed in float64).
     """
 
     rule = "floor"
