@@ -102,17 +102,25 @@ def test_likelihood_field_fast_path_matches_the_exact_one(map_yaw):
     assert prepare_scan(scan, params).ranges_m.size > 30  # many beams per particle
 
 
-def test_wrap_angle_equals_the_np_mod_formula_bit_for_bit():
+@pytest.mark.parametrize("wide", [False, True])  # within +-3 pi (no fmod), and beyond
+def test_wrap_angle_equals_the_np_mod_formula_bit_for_bit(wide):
     rng = np.random.default_rng(0)
-    a = np.concatenate([rng.normal(0, 4, 20000), rng.uniform(-1e6, 1e6, 2000),
-                        [math.pi, -math.pi, 0.0, -0.0, 2 * math.pi, -2 * math.pi, 3 * math.pi,
-                         -3 * math.pi, 1e-300, -1e-300, math.nextafter(math.pi, 4),
-                         math.nextafter(-math.pi, -4), np.inf, -np.inf, np.nan]])
+    edges = [math.pi, -math.pi, 0.0, -0.0, 2 * math.pi, -2 * math.pi, 1e-300, -1e-300,
+             math.nextafter(math.pi, 4), math.nextafter(-math.pi, -4),
+             math.nextafter(3 * math.pi, 0), -math.nextafter(3 * math.pi, 0),
+             math.nextafter(-math.pi, 0), 3 * math.pi - 2 * math.pi]
+    a = np.concatenate([rng.uniform(-3 * math.pi, 3 * math.pi, 20000) * 0.999999,
+                        rng.normal(0, 1, 2000), edges])
+    if wide:
+        a = np.concatenate([a, rng.uniform(-1e6, 1e6, 2000), [3 * math.pi, -3 * math.pi],
+                            [np.inf, -np.inf, np.nan]])
     with np.errstate(invalid="ignore"):  # inf and NaN: NaN, as np.mod
         ref = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
         ref = np.where(ref <= -np.pi, ref + 2.0 * np.pi, ref)
         got = wrap_angle(a)
     np.testing.assert_array_equal(got.view(np.int64), ref.view(np.int64))
+    for i in range(0, a.size, 97):  # one by one too (0-d arrays)
+        assert wrap_angle(a[i]).view(np.int64) == ref[i].view(np.int64) or a[i] != a[i]
     assert float(wrap_angle(-math.pi)) == math.pi and wrap_angle(1.0).shape == ()
     assert np.all((got[np.isfinite(got)] > -math.pi) & (got[np.isfinite(got)] <= math.pi))
 

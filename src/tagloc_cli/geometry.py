@@ -32,7 +32,12 @@ def wrap_angle(angle_rad: ArrayLike) -> F64:
     # (a + π) mod 2π - π, with mod as numpy's (fmod, plus 2π where negative: the same bits,
     # 3x faster than np.mod's divmod), in place.
     wrapped = np.add(a, np.pi, out=np.empty_like(a))
-    np.fmod(wrapped, _TWO_PI, out=wrapped)
+    if wrapped.size and wrapped.min() > -_TWO_PI and wrapped.max() < 2.0 * _TWO_PI:
+        # the usual case, |a| < 3π: fmod(w, 2π) is w, or w - 2π for w >= 2π (exact: Sterbenz),
+        # so two masked additions give its bits (2.5x faster than fmod at 10^5)
+        np.subtract(wrapped, _TWO_PI, out=wrapped, where=wrapped >= _TWO_PI)
+    else:
+        np.fmod(wrapped, _TWO_PI, out=wrapped)
     np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
     wrapped -= np.pi
     # mod maps +π to -π; the half-open interval we promise is (-π, π].
