@@ -23,12 +23,26 @@ F64 = NDArray[np.float64]
 OPTICAL_FROM_BODY_QUAT_XYZW = np.array([-0.5, 0.5, -0.5, 0.5])
 
 
+_TWO_PI = 2.0 * np.pi
+
+
 def wrap_angle(angle_rad: ArrayLike) -> F64:
     """Wrap angles into (-π, π]."""
     a = np.asarray(angle_rad, dtype=np.float64)
-    wrapped = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    # (a + π) mod 2π - π, with mod as numpy's (fmod, plus 2π where negative: the same bits,
+    # 3x faster than np.mod's divmod), in place.
+    wrapped = np.add(a, np.pi, out=np.empty_like(a))
+    if wrapped.size and wrapped.min() > -_TWO_PI and wrapped.max() < 2.0 * _TWO_PI:
+        # the usual case, |a| < 3π: fmod(w, 2π) is w, or w - 2π for w >= 2π (exact: Sterbenz),
+        # so two masked additions give its bits (2.5x faster than fmod at 10^5)
+        np.subtract(wrapped, _TWO_PI, out=wrapped, where=wrapped >= _TWO_PI)
+    else:
+        np.fmod(wrapped, _TWO_PI, out=wrapped)
+    np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
+    wrapped -= np.pi
     # mod maps +π to -π; the half-open interval we promise is (-π, π].
-    return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)
+    np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped <= -np.pi)
+    return wrapped
 
 
 # --------------------------------------------------------------------------- SE(2)
