@@ -14,6 +14,7 @@ max-range (as nav2's AMCL does).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +24,7 @@ from numpy.typing import NDArray
 from tagloc_cli import geometry
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import images
+from tagloc_cli.logs.fastmsg import OdomFields, TfRow
 from tagloc_cli.logs.typestores import ros2_name
 
 F64 = NDArray[np.float64]
@@ -281,15 +283,50 @@ _object_new = object.__new__
 )
 
 
+def se3_scalar(tx: float, ty: float, tz: float, qx: float, qy: float, qz: float, qw: float) -> F64:
+    """``geometry.se3_from_tq`` for one transform, in Python floats: the same operations in the
+    same order (the norm summed left to right, as numpy reduces four values), so bit-identical
+    (tests compare both), ten times faster than numpy's array path for one 4x4. An all-zero
+    quaternion (unset orientation) is the identity."""
+    if not (qx or qy or qz or qw):
+        qw = 1.0
+    n = _sqrt(((qx * qx + qy * qy) + qz * qz) + qw * qw)
+    if n == 0.0:
+        raise ValueError("zero-length quaternion")
+    x, y, z, w = qx / n, qy / n, qz / n, qw / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), tx],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), ty],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), tz],
+        [0.0, 0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def tf_matrices(rows: list[TfRow]) -> F64:
+    """``(N, 4, 4)`` of :data:`TfRow` s in one vectorized call (bit-identical to :func:`se3_scalar`
+    row by row: numpy's norm over the last axis of four sums left to right too)."""
+    if not rows:
+        return np.zeros((0, 4, 4))
+    v = np.array([r[3:] for r in rows], dtype=np.float64)
+    q = v[:, 3:]
+    q[~np.any(q, axis=1)] = (0.0, 0.0, 0.0, 1.0)  # unset orientation: identity
+    return geometry.se3_from_tq(v[:, :3], q)
+
+
 def _pose_arrays(p: Any) -> tuple[F64, F64]:
     pos, o = p.position, p.orientation
-    t = np.array([pos.x, pos.y, pos.z], dtype=np.float64)
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    if not np.any(q):  # an all-zero quaternion (unset orientation) means identity
-        q[3] = 1.0
-    m = geometry.se3_from_tq(t, q)
-    pose = np.array([t[0], t[1], float(geometry.yaw_from_matrix(m[:3, :3]))])
-    return pose, m
+    return pose_from_tq(float(pos.x), float(pos.y), float(pos.z), float(o.x), float(o.y), float(o.z),
+                        float(o.w))
+
+
+def pose_from_tq(tx: float, ty: float, tz: float, qx: float, qy: float, qz: float,
+                 qw: float) -> tuple[F64, F64]:
+    """The planar pose ``[x, y, yaw]`` and the 4x4 of a position and orientation."""
+    m = se3_scalar(tx, ty, tz, qx, qy, qz, qw)
+    return np.array([tx, ty, float(_arctan2(m[1, 0], m[0, 0]))]), m
+
+
+_sqrt = math.sqrt
+_arctan2 = np.arctan2  # numpy's, as geometry.yaw_from_matrix: the same bits on every platform
 
 
 def odom_event(msg: Any, topic: str, stamp_ns: int) -> OdomEvent:
@@ -305,6 +342,15 @@ def odom_event(msg: Any, topic: str, stamp_ns: int) -> OdomEvent:
         np.array([tw.linear.x, tw.linear.y, tw.angular.z], dtype=np.float64),
         np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6).copy(),
     )
+
+
+def odom_event_from_fields(topic: str, stamp_ns: int, fields: OdomFields) -> OdomEvent:
+    """:func:`odom_event` from :func:`tagloc_cli.logs.fastmsg.odom_parser`'s fields (the same event)."""
+    _stamp, fid, child, v = fields
+    pose, m = pose_from_tq(*v[:7])
+    return OdomEvent(stamp_ns, topic, frame(fid), frame(child), pose, m,
+                     np.array([v[43], v[44], v[48]], dtype=np.float64),
+                     np.array(v[7:43], dtype=np.float64).reshape(6, 6))
 
 
 def ground_truth_event(msg: Any, topic: str, stamp_ns: int) -> GroundTruthEvent:
@@ -371,23 +417,24 @@ def camera_info_event(msg: Any, topic: str, stamp_ns: int) -> CameraInfoEvent:
     )
 
 
-def tf_transforms(msg: Any) -> list[tuple[int, str, str, F64]]:
-    out = []
+def tf_rows(msg: Any) -> list[TfRow]:
+    """A decoded TFMessage's transforms as :data:`TfRow` s (what the fast parser gives from bytes)."""
+    out: list[TfRow] = []
     for ts in msg.transforms:
-        tr = ts.transform
-        t = (tr.translation.x, tr.translation.y, tr.translation.z)
-        q = (tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w)
-        if not any(q):
-            q = (0.0, 0.0, 0.0, 1.0)
-        out.append(
-            (
-                stamp_of(ts.header),
-                frame(ts.header.frame_id),
-                frame(ts.child_frame_id),
-                geometry.se3_from_tq(t, q),
-            )
-        )
+        tr, st = ts.transform, ts.header.stamp
+        t, q = tr.translation, tr.rotation
+        out.append((int(st.sec) * 1_000_000_000 + int(st.nanosec), ts.header.frame_id, ts.child_frame_id,
+                    float(t.x), float(t.y), float(t.z), float(q.x), float(q.y), float(q.z), float(q.w)))
     return out
+
+
+def tf_transforms(msg: Any) -> list[tuple[int, str, str, F64]]:
+    return transforms_from_rows(tf_rows(msg))
+
+
+def transforms_from_rows(rows: list[TfRow]) -> list[tuple[int, str, str, F64]]:
+    """``(stamp_ns, parent, child, T_parent_child)`` of each row, frames without a leading '/'."""
+    return [(r[0], frame(r[1]), frame(r[2]), se3_scalar(*r[3:])) for r in rows]
 
 
 def tf_event(transforms: list[tuple[int, str, str, F64]], topic: str, stamp_ns: int, static: bool) -> TfEvent:

@@ -20,7 +20,8 @@ from typing import Any
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
-from tagloc_cli.logs.fastscan import ScanParser, header_first, peek_header, scan_parser, standard_scan
+from tagloc_cli.logs.fastmsg import ODOM_NAMES, TF_NAMES, TfRow, odom_parser, standard_layout, tf_parser
+from tagloc_cli.logs.fastscan import header_first, peek_header, scan_parser, standard_scan
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
 from tagloc_cli.logs.formats.detect import open_source
@@ -289,12 +290,22 @@ class LogReader:
         hi = 2**63 if end_ns is None else int(end_ns)
         # PERF: scans skip rosbags' generic deserializer when the layout is the standard one
         # (tests check both paths give identical events).
-        fast: dict[str, ScanParser] = {}
+        # Odometry likewise (fastmsg). Each fast topic: its parser, tie order and event builder.
+        angles = self._angles
+        scan_from_fields = ev.scan_event_from_fields
+
+        def scan_event(topic: str, stamp: int, f: Any) -> ev.Event:
+            return scan_from_fields(topic, stamp, f[1], f[2], f[3], f[4], f[5], f[6], angles)
+
+        fast: dict[str, tuple[Callable[[Any], Any], int, Callable[[str, int, Any], ev.Event]]] = {}
         for topic, rs in by_topic.items():
             enc = self.topics[topic].encoding
             if rs == ["scan"] and standard_scan(self._src.store, enc):
                 self._require_definition(topic)
-                fast[topic] = scan_parser(enc)
+                fast[topic] = (scan_parser(enc), _TIE_ORDER["scan"], scan_event)
+            elif rs == ["odom"] and standard_layout(self._src.store, enc, ODOM_NAMES):
+                self._require_definition(topic)
+                fast[topic] = (odom_parser(enc), _TIE_ORDER["odom"], ev.odom_event_from_fields)
         # PERF: a fast-parsed topic gets its decoder only if one of its messages needs it
         # (compiling rosbags' deserializer costs milliseconds per log); the standard layout
         # it has was checked above, so building it later cannot fail.
@@ -306,10 +317,7 @@ class LogReader:
         last_out = -(2**63)
         prev: dict[str, int] = {}
         prev_edge: dict[tuple[str, str, str], int] = {}
-        angles = self._angles
         push, pop = heapq.heappush, heapq.heappop
-        scan_from_fields = ev.scan_event_from_fields
-        scan_tie = _TIE_ORDER["scan"]
         # PERF: per topic, its roles with what the loop needs of each, worked out once.
         plan = {
             t: tuple((role, _TIE_ORDER[role], role in ("tf", "tf_static"), role == "tf_static") for role in rs)
@@ -332,12 +340,12 @@ class LogReader:
                 raise
             except Exception as exc:
                 raise self._read_error(exc) from None
-            parse = fast.get(topic)
-            fields = parse(raw) if parse is not None else None
+            quick = fast.get(topic)
+            fields = quick[0](raw) if quick is not None else None
             if fields is not None:
-                # PERF: a fast-parsed scan (its topic has the one role "scan"), without the
-                # per-role loop below; the same checks in the same order.
-                stamp, fid, amin, inc, rmin, rmax, ranges = fields
+                # PERF: a fast-parsed scan or odometry (its topic has that one role), without
+                # the per-role loop below; the same checks in the same order.
+                stamp = fields[0]
                 if stamp == 0:  # DEPARTURE: as below, record time instead of 0
                     self._note_zero(topic)
                     stamp = t_rec
@@ -350,8 +358,7 @@ class LogReader:
                 if stamp < last_out:
                     window = self._drop_late(topic, stamp, t_rec, window, max_reorder_window_ns)
                 elif lo <= stamp < hi:
-                    scan = scan_from_fields(topic, stamp, fid, amin, inc, rmin, rmax, ranges, angles)
-                    push(heap, (stamp, scan_tie, seq, scan))
+                    push(heap, (stamp, quick[1], seq, quick[2](topic, stamp, fields)))  # type: ignore[index]
                     seq += 1
                 bound = t_rec - window
                 while heap and heap[0][0] < bound:
@@ -421,10 +428,26 @@ class LogReader:
         if self._tf is None:
             buf = TfBuffer(tolerance_ns=tolerance_ns)
             topics = {self.roles[r]: r for r in ("tf", "tf_static") if r in self.roles}
-            for topic, t_rec, msg in self.messages(list(topics)):
+            # PERF: raw bytes through the fast TF parser (rosbags for any other layout), every
+            # transform's 4x4 built in one vectorized call; added in the log's order.
+            rows: list[tuple[bool, int, str, str]] = []
+            values: list[TfRow] = []
+            parsers = {t: tf_parser(self.topics[t].encoding) for t in topics
+                       if standard_layout(self._src.store, self.topics[t].encoding, TF_NAMES)}
+            for topic in topics:
+                self._require_definition(topic)
+            for topic, t_rec, raw in self._raw(list(topics), None, None):
+                parse = parsers.get(topic)
+                got = parse(raw) if parse is not None else None
+                if got is None:
+                    got = ev.tf_rows(self.decoder(topic)(raw))
                 static = topics[topic] == "tf_static"
-                tfs = ev.tf_transforms(msg)
-                buf.add_transforms([(s or t_rec, p, c, m) for s, p, c, m in tfs], static)
+                for r in got:
+                    rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
+                values += got
+            mats = ev.tf_matrices(values)
+            for (static, stamp, parent, child), m in zip(rows, mats, strict=True):
+                buf.add(parent, child, stamp, m, static)
             self._tf = buf
         self._tf.tolerance_ns = int(tolerance_ns)
         return self._tf

@@ -26,8 +26,8 @@ by 0.47 m and 1.49 rad, and odometry in bursts 0.5-2 s apart, all of it real mot
 
 from __future__ import annotations
 
+import bisect
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -55,6 +55,7 @@ ODOM_MIN_DT_NS = 500_000_000
 #: (re)start: odometry restarting at zero, whatever the time since the last message.
 ODOM_ORIGIN_EPS = 1e-4
 ODOM_SNAP_MIN_M = 0.1
+_isfinite = math.isfinite
 
 # Why a step is a reset (the codes :func:`reset_reasons` returns).
 RESET_NONE, RESET_SPEED, RESET_TURN, RESET_ORIGIN = 0, 1, 2, 3
@@ -76,6 +77,32 @@ def reset_reasons(dist_m: ArrayLike, dyaw_rad: ArrayLike, dt_ns: ArrayLike, pose
     out = np.where(dist / dt_s > ODOM_MAX_SPEED_MPS, RESET_SPEED, RESET_NONE)
     out = np.where((out == RESET_NONE) & (dyaw / dt_s > ODOM_MAX_TURN_RATE_RAD_S), RESET_TURN, out)
     return np.where(at_origin, RESET_ORIGIN, out).astype(np.int64)
+
+
+def reset_reason(dist_m: float, dyaw_rad: float, dt_ns: int, x: float, y: float, yaw: float) -> int:
+    """:func:`reset_reasons` for one step, in Python floats (the same operations, so the same
+    verdicts; tests compare both). PERF: the replay asks once per odometry message."""
+    dyaw = abs(dyaw_rad)
+    dt_s = float(max(dt_ns, ODOM_MIN_DT_NS)) / 1e9
+    if abs(x) < ODOM_ORIGIN_EPS and abs(y) < ODOM_ORIGIN_EPS and abs(yaw) < ODOM_ORIGIN_EPS \
+            and dist_m > ODOM_SNAP_MIN_M:
+        return RESET_ORIGIN
+    if dist_m / dt_s > ODOM_MAX_SPEED_MPS:
+        return RESET_SPEED
+    if dyaw / dt_s > ODOM_MAX_TURN_RATE_RAD_S:
+        return RESET_TURN
+    return RESET_NONE
+
+
+def wrap_scalar(a: float) -> float:
+    """:func:`tagloc_cli.geometry.wrap_angle` of one float (Python's % is numpy's mod: fmod, then
+    the divisor's sign; tests compare both)."""
+    w = (a + _PI) % _TWO_PI - _PI
+    return w + _TWO_PI if w <= -_PI else w
+
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 def odometry_resets(stamps_ns: NDArray[np.int64], poses: NDArray[np.float64],
@@ -102,8 +129,11 @@ class OdomHistory:
     """
 
     def __init__(self, max_len: int = 512, max_gap_ns: int = round(DEFAULT_ODOM_MAX_GAP_S * 1e9)) -> None:
-        self._stamps: deque[int] = deque(maxlen=max_len)
-        self._poses: deque[np.ndarray] = deque(maxlen=max_len)
+        # PERF: plain lists searched by bisect (a deque's middle is O(n) to index, and building
+        # an array of it for every query cost more than the rest of the odometry feed).
+        self._stamps: list[int] = []
+        self._poses: list[tuple[float, float, float]] = []
+        self._max_len = int(max_len)
         self.max_gap_ns = int(max_gap_ns)
 
     def __len__(self) -> int:
@@ -117,14 +147,22 @@ class OdomHistory:
     def first_stamp_ns(self) -> int | None:
         return self._stamps[0] if self._stamps else None
 
-    def push(self, stamp_ns: int, pose: np.ndarray) -> None:
-        if self._stamps and stamp_ns <= self._stamps[-1]:
-            if stamp_ns == self._stamps[-1]:
+    def push(self, stamp_ns: int, pose: ArrayLike) -> None:
+        x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+        self.push_xyz(stamp_ns, x, y, yaw)
+
+    def push_xyz(self, stamp_ns: int, x: float, y: float, yaw: float) -> None:
+        stamps = self._stamps
+        if stamps and stamp_ns <= stamps[-1]:
+            if stamp_ns == stamps[-1]:
                 # A burst with identical stamps: keep the newest pose for that instant.
-                self._poses[-1] = np.asarray(pose, dtype=np.float64)
+                self._poses[-1] = (x, y, yaw)
             return
-        self._stamps.append(int(stamp_ns))
-        self._poses.append(np.asarray(pose, dtype=np.float64))
+        stamps.append(int(stamp_ns))
+        self._poses.append((x, y, yaw))
+        if len(stamps) > self._max_len:  # the oldest sample leaves, as from a bounded deque
+            del stamps[0]
+            del self._poses[0]
 
     def reset(self) -> None:
         self._stamps.clear()
@@ -135,9 +173,8 @@ class OdomHistory:
         stamps = self._stamps
         if not stamps or stamp_ns < stamps[0] or stamp_ns > stamps[-1]:
             return None
-        arr = np.fromiter(stamps, dtype=np.int64, count=len(stamps))
-        i = int(np.searchsorted(arr, stamp_ns, side="left"))
-        return 0 if arr[i] == stamp_ns else int(arr[i] - arr[i - 1])
+        i = bisect.bisect_left(stamps, stamp_ns)
+        return 0 if stamps[i] == stamp_ns else stamps[i] - stamps[i - 1]
 
     def at(self, stamp_ns: int, max_gap_ns: int | None = None) -> np.ndarray | None:
         """Pose at ``stamp_ns`` by linear interpolation (yaw on the shortest arc).
@@ -145,21 +182,23 @@ class OdomHistory:
         None when the stamp is outside the history or the neighbouring samples are more than
         ``max_gap_ns`` (default: the history's own) apart (the caller skips and counts the scan).
         """
-        if not self._stamps:
+        stamps = self._stamps
+        if not stamps:
             return None
         limit = self.max_gap_ns if max_gap_ns is None else max_gap_ns
-        stamps = self._stamps
         if stamp_ns < stamps[0] or stamp_ns > stamps[-1]:
             return None
-        arr = np.fromiter(stamps, dtype=np.int64, count=len(stamps))
-        i = int(np.searchsorted(arr, stamp_ns, side="left"))
-        if arr[i] == stamp_ns:
-            return self._poses[i].copy()
-        t0, t1 = int(arr[i - 1]), int(arr[i])
+        i = bisect.bisect_left(stamps, stamp_ns)
+        if stamps[i] == stamp_ns:
+            return np.array(self._poses[i], dtype=np.float64)
+        t0, t1 = stamps[i - 1], stamps[i]
         if t1 - t0 > limit:
             return None
         f = (stamp_ns - t0) / (t1 - t0)
-        return geo.se2_interpolate(self._poses[i - 1], self._poses[i], f)
+        # geometry.se2_interpolate's operations on floats (the same bits; tests compare both)
+        a, b = self._poses[i - 1], self._poses[i]
+        yaw = wrap_scalar(a[2] + f * wrap_scalar(b[2] - a[2]))
+        return np.array((a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), yaw), dtype=np.float64)
 
 
 OdomVerdict = Literal["skip", "reset", "motion"]
@@ -191,7 +230,7 @@ class OdomFeed:
         self.max_gap_ns = round(max_gap_s * 1e9)
         self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
         self._counters = counters
-        self._last_pose: np.ndarray | None = None
+        self._last_pose: tuple[float, float, float] | None = None
         self._began_ns = 0  # when the last pose value was first seen (odometry may freeze)
         self._bridged = _Gaps()
         self._too_long = _Gaps()
@@ -204,22 +243,24 @@ class OdomFeed:
         self._topic = topic
         if self._first_ns is None:
             self._first_ns = stamp_ns
-        pose = np.asarray(pose, dtype=np.float64)
-        if not np.all(np.isfinite(pose)):
+        # PERF: three floats, not numpy arrays: this runs for every odometry message
+        x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+        if not (_isfinite(x) and _isfinite(y) and _isfinite(yaw)):
             counters.warn_once("odom_not_finite", f"odometry on {topic!r} with NaN/inf poses "
                                "was skipped")
             return "skip"
         verdict: OdomVerdict = "motion"
-        if self._last_pose is not None:
+        last = self._last_pose
+        if last is not None:
             last_stamp_ns = self.history.last_stamp_ns
             if last_stamp_ns is not None and stamp_ns < last_stamp_ns:
                 counters.warn_once("odom_backwards", f"odometry on {topic!r} went back in "
                                    "time beyond the reader's reorder window; those messages were skipped")
                 return "skip"
-            d = pose - self._last_pose
-            dist, dyaw = math.hypot(d[0], d[1]), float(geo.wrap_angle(d[2]))
+            dx, dy = x - last[0], y - last[1]
+            dist, dyaw = math.hypot(dx, dy), wrap_scalar(yaw - last[2])
             dt_ns = min(stamp_ns - self._began_ns, self.max_gap_ns)
-            why = int(reset_reasons(dist, dyaw, dt_ns, pose))
+            why = reset_reason(dist, dyaw, dt_ns, x, y, yaw)
             if why != RESET_NONE:
                 counters.add(f"odom_reset_{RESET_WORDS[why].replace(' ', '_')}")
                 rate = (f"{dist / max(dt_ns, ODOM_MIN_DT_NS) * 1e9:.1f} m/s, "
@@ -235,10 +276,10 @@ class OdomFeed:
                 counters.add("odom_gaps_over_0_5s")
                 if stamp_ns - last_stamp_ns > self.max_gap_ns:
                     self._too_long.gap(stamp_ns - last_stamp_ns, last_stamp_ns)
-        if self._last_pose is None or verdict == "reset" or np.any(pose != self._last_pose):
+        if last is None or verdict == "reset" or (x, y, yaw) != last:
             self._began_ns = stamp_ns
-        self._last_pose = pose
-        self.history.push(stamp_ns, pose)
+        self._last_pose = (x, y, yaw)
+        self.history.push_xyz(stamp_ns, x, y, yaw)
         return verdict
 
     def passed(self, stamp_ns: int) -> bool:

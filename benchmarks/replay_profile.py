@@ -1,0 +1,215 @@
+"""Where a replay's time goes, per filter update: log reading and decoding, odometry, scan
+preparation, the filter (one block, with its four calls beside it), tag fixes, output writing.
+
+    python benchmarks/replay_profile.py LOG MAP [--tags TAGS] [--initial-pose x,y,yaw|gt]
+        [--scan-topic T] [--base-frame F] [--set key=value ...] [--fusion key=value ...]
+        [--mcap-out] [--seed 0] [--plain]
+
+One replay through :func:`tagloc_cli.replay.replay_to_folder` (the whole of ``tagloc replay``,
+into a temporary run folder), in this process. Each stage is timed by wrapping the functions the
+replay loop calls (``perf_counter`` around each call; the wrappers cost about 0.3 us a call,
+which the figures include):
+
+- read + decode: the time spent getting the next event out of the reader (``odometry_events``),
+  with the TF buffer and the first-stamp passes (``LogReader.tf_buffer``, ``_first_stamp``);
+- odometry: ``OdomFeed`` (push, passed, at_scan, ...);
+- scan prep: the scan's mount from TF, its usable readings, the LaserObservation, longest reading;
+- filter: ``Amcl.begin_update`` / ``predict`` / ``correct_laser`` / ``finish_update`` /
+  ``estimate`` (the filter's own cost, issue 17's other half), each also printed alone;
+- tags: ``TagFusion.on_event`` (frames kept, detections gathered), ``before_laser`` (fixes: images
+  decoded and detected or detections read, poses, the policy), ``bind``, ``segment``;
+- output: run.mcap (``RunMcap.update`` / ``ground_truth`` / ``close``) and the run folder's files;
+- setup: the map's loading and the filter's construction (its laser model's tables);
+- loop: everything else inside ``run_replay`` (the event loop itself, map loading, start-up).
+
+Prints, per stage, total seconds, ms per update and share of the whole, then the real-time
+factor with and without the filter (the replay's part: the whole minus the filter's). The stages
+are timed in this process's CPU time by default (``--clock cpu``: on a shared machine a call's
+wall time includes other jobs' turns); the run's wall time and CPU time are both printed. ``--plain``
+then times one more replay without the wrappers (the honest wall time; the profile's own overhead
+is the difference; the profiled run, being first, also pays the one-off costs a CLI run pays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+TOTALS: dict[str, float] = defaultdict(float)
+CALLS: dict[str, int] = defaultdict(int)
+
+
+# The stages' clock: the process's CPU time by default (on a shared machine the wall time of a
+# call includes other jobs' turns; --clock wall for wall time).
+CLOCK: list[Callable[[], float]] = [time.process_time]
+
+
+def _timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    clock = CLOCK[0]
+
+    def wrapper(*args: Any, **kw: Any) -> Any:
+        t0 = clock()
+        try:
+            return fn(*args, **kw)
+        finally:
+            TOTALS[stage] += clock() - t0
+            CALLS[stage] += 1
+
+    return wrapper
+
+
+def _timed_iter(stage: str, it: Iterator[Any]) -> Iterator[Any]:
+    clock = CLOCK[0]
+    while True:
+        t0 = clock()
+        try:
+            item = next(it)
+        except StopIteration:
+            TOTALS[stage] += clock() - t0
+            return
+        TOTALS[stage] += clock() - t0
+        yield item
+
+
+_ORIGINALS: list[tuple[Any, str, Any]] = []
+
+
+def _patch(obj: Any, name: str, stage: str) -> None:
+    _ORIGINALS.append((obj, name, getattr(obj, name)))
+    setattr(obj, name, _timed(stage, getattr(obj, name)))
+
+
+def uninstall() -> None:
+    while _ORIGINALS:
+        obj, name, fn = _ORIGINALS.pop()
+        setattr(obj, name, fn)
+
+
+def install() -> None:
+    """Wrap what the replay loop calls (module attributes the loop imports at call time)."""
+    import tagloc_cli.logs.tf_odometry as tfo
+    from tagloc_cli.logs.reader import LogReader
+    from tagloc_cli.mcl import Amcl
+    from tagloc_cli.replay import loop, outputs
+    from tagloc_cli.replay.mcap_out import RunMcap
+    from tagloc_cli.replay.odometry import OdomFeed
+
+    events = tfo.odometry_events
+    _ORIGINALS.append((tfo, "odometry_events", events))
+    tfo.odometry_events = lambda *a, **k: _timed_iter("read + decode", iter(events(*a, **k)))
+    _patch(LogReader, "tf_buffer", "read + decode")
+    _patch(loop, "_first_stamp", "read + decode")
+    _patch(loop, "_first_ground_truth", "read + decode")
+    for name in ("push", "passed", "beyond_reach", "at_scan", "skip_unbridgeable", "finish"):
+        _patch(OdomFeed, name, "odometry")
+    for name in ("laser_pose", "has_usable_readings", "laser_observation", "longest_reading"):
+        _patch(loop, name, "scan prep")
+    _patch(loop, "load_map", "setup (map, filter)")
+    _patch(Amcl, "__init__", "setup (map, filter)")
+    for name in ("begin_update", "predict", "correct_laser", "finish_update", "estimate"):
+        _patch(Amcl, name, f"filter.{name}")
+    for name in ("update", "ground_truth", "close"):
+        _patch(RunMcap, name, "output")
+    _patch(outputs, "write_run", "output")
+    try:
+        from tagloc_cli.fusion.fusion import TagFusion
+    except ImportError:  # pragma: no cover - fusion is part of the package
+        return
+    for name in ("on_event", "bind"):
+        _patch(TagFusion, name, "tags.frames")
+    for name in ("before_laser", "segment"):
+        _patch(TagFusion, name, "tags.fixes")
+
+
+def _parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def replay_once(args: argparse.Namespace) -> Any:
+    from tagloc_cli.replay import InitialPose, ReplayConfig, replay_to_folder
+
+    topics = {"scan": args.scan_topic} if args.scan_topic else {}
+    cfg = ReplayConfig(Path(args.log), Path(args.map), mode="fused" if args.tags else "amcl",
+                       params=_parse_sets(args.set), fusion=_parse_sets(args.fusion),
+                       tags_path=Path(args.tags) if args.tags else None, seed=args.seed,
+                       initial=InitialPose.parse(args.initial_pose), topics=topics,
+                       base_frame=args.base_frame, mcap_out=args.mcap_out)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = replay_to_folder(cfg, Path(tmp) / "run", {})
+        return result, time.perf_counter() - t0, time.process_time() - c0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("log")
+    ap.add_argument("map")
+    ap.add_argument("--tags", help="tag map: a fused replay")
+    ap.add_argument("--initial-pose", default=None, help="x,y,yaw or gt (default: gt)")
+    ap.add_argument("--scan-topic")
+    ap.add_argument("--base-frame")
+    ap.add_argument("--set", action="append", default=[], help="filter parameter key=value")
+    ap.add_argument("--fusion", action="append", default=[], help="fusion parameter key=value")
+    ap.add_argument("--mcap-out", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plain", action="store_true", help="then time one replay without the wrappers")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="the stages' clock: this process's CPU time (default) or wall time")
+    args = ap.parse_args()
+    CLOCK[0] = time.process_time if args.clock == "cpu" else time.perf_counter
+
+    import tagloc_cli.fusion.fusion
+    import tagloc_cli.mcl
+    import tagloc_cli.replay.mcap_out  # noqa: F401
+
+    install()
+    result, wall_s, cpu_s = replay_once(args)
+    wall = cpu_s if args.clock == "cpu" else wall_s
+    plain = None
+    if args.plain:
+        uninstall()
+        _result, *plain = replay_once(args)
+    n = max(1, len(result.records))
+    dur = result.log_duration_s
+    print(f"# {args.log}: {dur:.1f} s of log, {len(result.records)} updates, "
+          f"{result.counters.counts.get('scans', 0)} scans, mode {result.config.mode}")
+    filt = sum(v for k, v in TOTALS.items() if k.startswith("filter."))
+    stages = {k: v for k, v in TOTALS.items() if not k.startswith("filter.")}
+    stages["filter (all)"] = filt
+    stages["loop + rest"] = wall - sum(stages.values())
+    order = ["setup (map, filter)", "read + decode", "odometry", "scan prep", "filter (all)", "tags.frames",
+             "tags.fixes", "output", "loop + rest"]
+    print(f"{'stage':22} {'total s':>8} {'ms/update':>10} {'share':>6}")
+    for k in order:
+        if k in stages:
+            v = stages[k]
+            print(f"{k:22} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}%")
+    for k in sorted(k for k in TOTALS if k.startswith("filter.")):
+        v = TOTALS[k]
+        print(f"  {k:20} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}%")
+    print(f"{'total (' + args.clock + ')':22} {wall:8.3f} {1e3 * wall / n:10.3f}")
+    print(f"profiled run: wall {wall_s:.3f} s, CPU {cpu_s:.3f} s; x real time by wall {dur / wall_s:.1f}, "
+          f"by CPU {dur / cpu_s:.1f}")
+    print(f"x real time ({args.clock}) of the replay without the filter: {dur / max(wall - filt, 1e-9):.1f}; "
+          f"of the filter alone: {dur / max(filt, 1e-9):.1f}")
+    if plain:
+        pw, pc = plain
+        print(f"plain run (no wrappers): wall {pw:.3f} s, CPU {pc:.3f} s; x real time by wall {dur / pw:.1f}, "
+              f"by CPU {dur / pc:.1f}")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""The TF and Odometry fast paths (logs.fastmsg, events.se3_scalar) give what rosbags' decoding and
+numpy's geometry give, bit for bit; the replay's scalar odometry rules match their array forms."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from logbuild import write_log
+from tagloc_cli import geometry
+from tagloc_cli.logs import events as ev
+from tagloc_cli.logs import open_log
+from tagloc_cli.logs.fastmsg import odom_parser, tf_parser
+from tagloc_cli.replay.odometry import (
+    OdomHistory,
+    reset_reason,
+    reset_reasons,
+    wrap_scalar,
+)
+
+FORMATS = [("ros1", "log.bag"), ("mcap", "log.mcap"), ("ros2-sqlite3", "log")]
+
+
+def _raw(reader, topic: str) -> list[tuple[bytes, object]]:
+    dec = reader.decoder(topic)
+    return [(bytes(raw), dec(raw)) for _t, _rec, raw in reader._raw([topic], None, None)]
+
+
+@pytest.mark.parametrize(("fmt", "name"), FORMATS)
+def test_odometry_fast_path_is_rosbags_decoding(tmp_path: Path, fmt: str, name: str) -> None:
+    path = write_log(tmp_path / name, fmt)
+    with open_log(path) as r:
+        fast = list(r.events({"odom"}))
+        slow = [ev.odom_event(m, t, ev.stamp_of(m.header)) for t, _, m in r.messages(["/odom"])]
+        parse = odom_parser(r.topics["/odom"].encoding)
+        raws = _raw(r, "/odom")
+    assert len(fast) == len(slow) > 3
+    for a, b in zip(fast, slow, strict=True):
+        assert (a.stamp_ns, a.topic, a.frame_id, a.child_frame_id) == (b.stamp_ns, b.topic, b.frame_id,
+                                                                       b.child_frame_id)
+        for f in ("pose", "pose_se3", "twist", "pose_cov"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    raw, _msg = raws[0]
+    assert parse(raw) is not None
+    # anything but the exact layout goes to rosbags
+    assert parse(raw[:-9]) is None and parse(raw + bytes(16)) is None
+
+
+@pytest.mark.parametrize(("fmt", "name"), FORMATS)
+def test_tf_fast_path_is_rosbags_decoding(tmp_path: Path, fmt: str, name: str) -> None:
+    path = write_log(tmp_path / name, fmt)
+    with open_log(path) as r:
+        parse = tf_parser(r.topics["/tf"].encoding)
+        raws = _raw(r, "/tf") + _raw(r, "/tf_static")
+        tf = r.tf_buffer()
+    assert raws
+    for raw, msg in raws:
+        assert parse(raw) == ev.tf_rows(msg)
+        assert parse(raw[:-1]) is None and parse(raw + bytes(16)) is None
+        # the buffer holds each message's matrices as numpy's geometry builds them
+        for ts in msg.transforms:
+            tr = ts.transform
+            T = geometry.se3_from_tq([tr.translation.x, tr.translation.y, tr.translation.z],
+                                     [tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w])
+            stamp = ev.stamp_of(ts.header)
+            got = tf.lookup(ev.frame(ts.header.frame_id), ev.frame(ts.child_frame_id),
+                            stamp if stamp else None)
+            np.testing.assert_array_equal(got, T)
+
+
+def test_se3_scalar_and_tf_matrices_are_numpys_bits() -> None:
+    rng = np.random.default_rng(3)
+    q = rng.standard_normal((500, 4)) * np.exp(rng.uniform(-8, 8, (500, 1)))
+    q[::9, :3] *= 1e-7  # nearly yaw-only, as robots' quaternions are
+    t = rng.uniform(-50, 50, (500, 3))
+    ref = np.array([geometry.se3_from_tq(t[i], q[i]) for i in range(500)])
+    one = np.array([ev.se3_scalar(*t[i], *q[i]) for i in range(500)])
+    np.testing.assert_array_equal(one, ref)
+    rows = [(0, "a", "b", *t[i], *q[i]) for i in range(500)]
+    np.testing.assert_array_equal(ev.tf_matrices(rows), ref)
+    # an unset (all-zero) orientation is the identity, in both
+    np.testing.assert_array_equal(ev.se3_scalar(1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0)[:3, :3], np.eye(3))
+    np.testing.assert_array_equal(ev.tf_matrices([(0, "a", "b", 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0)])[0, :3, :3],
+                                  np.eye(3))
+    pose, m = ev.pose_from_tq(*t[0], *q[0])
+    assert pose[2] == geometry.yaw_from_matrix(ref[0][:3, :3]) and pose[0] == t[0, 0]
+    np.testing.assert_array_equal(m, ref[0])
+
+
+def test_scalar_odometry_rules_match_the_array_forms() -> None:
+    rng = np.random.default_rng(4)
+    n = 4000
+    a = rng.uniform(-40, 40, n)
+    a[:4] = [np.pi, -np.pi, 3 * np.pi, 0.0]
+    np.testing.assert_array_equal([wrap_scalar(float(v)) for v in a], geometry.wrap_angle(a))
+    dist = np.abs(rng.standard_normal(n)) * rng.choice([0.01, 1.0, 10.0], n)
+    dyaw = rng.uniform(-np.pi, np.pi, n) * rng.choice([0.01, 1.0], n)
+    dt = rng.integers(0, 3_000_000_000, n)
+    pose = rng.uniform(-1, 1, (n, 3)) * rng.choice([1e-5, 1.0], (n, 1))
+    want = reset_reasons(dist, dyaw, dt, pose)
+    got = [reset_reason(float(dist[i]), float(dyaw[i]), int(dt[i]), *map(float, pose[i])) for i in range(n)]
+    np.testing.assert_array_equal(got, want)
+    assert len(set(want.tolist())) == 4  # every verdict was exercised
+
+
+def test_history_interpolation_is_se2_interpolate() -> None:
+    rng = np.random.default_rng(5)
+    h = OdomHistory(max_len=8)
+    stamps = np.cumsum(rng.integers(1, 50_000_000, 20))
+    poses = rng.uniform(-3.2, 3.2, (20, 3))
+    for s, p in zip(stamps, poses, strict=True):
+        h.push(int(s), p)
+    assert len(h) == 8 and h.first_stamp_ns == stamps[12]  # the oldest leave, as from a deque
+    assert h.at(int(stamps[11])) is None
+    for i in range(12, 19):
+        q = int(rng.integers(stamps[i], stamps[i + 1]))
+        f = (q - int(stamps[i])) / (int(stamps[i + 1]) - int(stamps[i]))
+        np.testing.assert_array_equal(h.at(q), geometry.se2_interpolate(poses[i], poses[i + 1], f))
+        assert h.bracket_gap_ns(q) == (0 if q == stamps[i] else stamps[i + 1] - stamps[i])
+    np.testing.assert_array_equal(h.at(int(stamps[15])), poses[15])
+    assert h.at(int(stamps[15]) + 1, max_gap_ns=0) is None
