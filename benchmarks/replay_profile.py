@@ -11,7 +11,8 @@ replay loop calls (``perf_counter`` around each call; the wrappers cost about 0.
 which the figures include):
 
 - read + decode: the time spent getting the next event out of the reader (``odometry_events``),
-  with the TF buffer and the first-stamp passes (``LogReader.tf_buffer``, ``_first_stamp``);
+  with opening the log (its index), the TF pass and the first-stamp passes (``open_log``,
+  ``LogReader.tf_buffer``, ``_first_stamp``);
 - odometry: ``OdomFeed`` (push, passed, at_scan, ...);
 - scan prep: the scan's mount from TF, its usable readings, the LaserObservation, longest reading;
 - filter: ``Amcl.begin_update`` / ``predict`` / ``correct_laser`` / ``finish_update`` /
@@ -19,7 +20,8 @@ which the figures include):
 - tags: ``TagFusion.on_event`` (frames kept, detections gathered), ``before_laser`` (fixes: images
   decoded and detected or detections read, poses, the policy), ``bind``, ``segment``;
 - output: run.mcap (``RunMcap.update`` / ``ground_truth`` / ``close``) and the run folder's files;
-- setup: the map's loading and the filter's construction (its laser model's tables);
+- setup: the map's loading (with its distance field), the filter's construction (its laser
+  model's tables: the filter's cost, but once per run);
 - loop: everything else inside ``run_replay`` (the event loop itself, map loading, start-up).
 
 Prints, per stage, total seconds, ms per update and share of the whole, then the real-time
@@ -105,6 +107,9 @@ def install() -> None:
     events = tfo.odometry_events
     _ORIGINALS.append((tfo, "odometry_events", events))
     tfo.odometry_events = lambda *a, **k: _timed_iter("read + decode", iter(events(*a, **k)))
+    import tagloc_cli.logs as logs_pkg
+
+    _patch(logs_pkg, "open_log", "read + decode")
     _patch(LogReader, "tf_buffer", "read + decode")
     _patch(loop, "_first_stamp", "read + decode")
     _patch(loop, "_first_ground_truth", "read + decode")
@@ -112,8 +117,8 @@ def install() -> None:
         _patch(OdomFeed, name, "odometry")
     for name in ("laser_pose", "has_usable_readings", "laser_observation", "longest_reading"):
         _patch(loop, name, "scan prep")
-    _patch(loop, "load_map", "setup (map, filter)")
-    _patch(Amcl, "__init__", "setup (map, filter)")
+    _patch(loop, "load_map", "setup: map")
+    _patch(Amcl, "__init__", "setup: filter")
     for name in ("begin_update", "predict", "correct_laser", "finish_update", "estimate"):
         _patch(Amcl, name, f"filter.{name}")
     for name in ("update", "ground_truth", "close"):
@@ -185,11 +190,11 @@ def main() -> None:
     dur = result.log_duration_s
     print(f"# {args.log}: {dur:.1f} s of log, {len(result.records)} updates, "
           f"{result.counters.counts.get('scans', 0)} scans, mode {result.config.mode}")
-    filt = sum(v for k, v in TOTALS.items() if k.startswith("filter."))
+    filt = sum(v for k, v in TOTALS.items() if k.startswith("filter.")) + TOTALS.get("setup: filter", 0.0)
     stages = {k: v for k, v in TOTALS.items() if not k.startswith("filter.")}
-    stages["filter (all)"] = filt
+    stages["filter (all)"] = filt - TOTALS.get("setup: filter", 0.0)
     stages["loop + rest"] = wall - sum(stages.values())
-    order = ["setup (map, filter)", "read + decode", "odometry", "scan prep", "filter (all)", "tags.frames",
+    order = ["setup: map", "setup: filter", "read + decode", "odometry", "scan prep", "filter (all)", "tags.frames",
              "tags.fixes", "output", "loop + rest"]
     print(f"{'stage':22} {'total s':>8} {'ms/update':>10} {'share':>6}")
     for k in order:
@@ -202,6 +207,7 @@ def main() -> None:
     print(f"{'total (' + args.clock + ')':22} {wall:8.3f} {1e3 * wall / n:10.3f}")
     print(f"profiled run: wall {wall_s:.3f} s, CPU {cpu_s:.3f} s; x real time by wall {dur / wall_s:.1f}, "
           f"by CPU {dur / cpu_s:.1f}")
+    print("(the filter: its updates and its construction)")
     print(f"x real time ({args.clock}) of the replay without the filter: {dur / max(wall - filt, 1e-9):.1f}; "
           f"of the filter alone: {dur / max(filt, 1e-9):.1f}")
     if plain:

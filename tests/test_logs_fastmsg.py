@@ -121,3 +121,42 @@ def test_history_interpolation_is_se2_interpolate() -> None:
         assert h.bracket_gap_ns(q) == (0 if q == stamps[i] else stamps[i + 1] - stamps[i])
     np.testing.assert_array_equal(h.at(int(stamps[15])), poses[15])
     assert h.at(int(stamps[15]) + 1, max_gap_ns=0) is None
+
+
+def _digest(events: list) -> list[tuple]:
+    out = []
+    for e in events:
+        arr = e.ranges_m if hasattr(e, "ranges_m") else getattr(e, "pose", np.zeros(0))
+        out.append((type(e).__name__, e.topic, e.stamp_ns, np.nan_to_num(arr, nan=-1.0).tobytes()))
+    return out
+
+
+def test_kept_messages_give_the_events_a_second_pass_gives(tmp_path: Path, monkeypatch) -> None:
+    from tagloc_cli.logs import tf_pass
+
+    path = write_log(tmp_path / "log.bag", "ros1", compression="bz2")
+    with open_log(path) as r:
+        want = _digest(list(r.events({"scan", "odom"})))
+        want_img = _digest(list(r.events({"scan", "image"})))
+        want_first = _digest(list(r.events({"scan"}, start_ns=None)))[:1]
+    with open_log(path) as r:
+        r.keep_for_events({"scan", "odom", "ground_truth"})
+        r.tf_buffer()
+        assert r._stash is not None and r._stash[0] == {"/scan", "/odom", "/ground_truth"}
+        r._src.items = None  # a pass over the file now would fail: the kept messages serve
+        assert _digest(list(r.events({"scan", "odom"}))) == want
+        assert _digest(list(r.events({"scan"})))[:1] == want_first
+    with open_log(path) as r:
+        r.keep_for_events({"scan", "odom"})
+        r.tf_buffer()
+        assert _digest(list(r.events({"scan", "image"}))) == want_img  # images were not kept
+    monkeypatch.setattr(tf_pass, "KEEP_BUDGET_BYTES", 2000)
+    with open_log(path) as r:
+        r.keep_for_events({"scan", "odom"})
+        r.tf_buffer()
+        assert r._stash is None  # over the budget: nothing kept, the log is read again
+        assert _digest(list(r.events({"scan", "odom"}))) == want
+    with open_log(write_log(tmp_path / "log.mcap", "mcap")) as r:
+        r.keep_for_events({"scan", "odom"})
+        r.tf_buffer()
+        assert r._stash is None  # ROS1 bags only

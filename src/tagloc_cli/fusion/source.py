@@ -25,7 +25,11 @@ if TYPE_CHECKING:  # tags.pose loads OpenCV: imported when a frame is detected
 
 @dataclass
 class Sighting:
-    """One tag of a frame: its detection (corners, id, margin) and its pose in the camera frame."""
+    """One tag of a frame: its detection (corners, id, margin) and its pose in the camera frame.
+
+    ``est.cov_cam_tag`` is NaN when the detection has corners: fusion refines the pose with the
+    level-base prior (:mod:`tagloc_cli.tags.level`), which gives its own covariance; a recorded
+    pose-only detection carries the message's covariance."""
 
     det: Detection
     est: TagPoseEstimate
@@ -112,7 +116,9 @@ class ImageSource:
                 self.counters.add("detections_low_margin")
                 continue
             try:
-                est = estimate_tag_pose(det, camera, self.tagmap.size_of(det.id), sigma_px=p.tag_sigma_px)
+                # PERF: no pixel-noise covariance: the level-base refinement makes its own
+                est = estimate_tag_pose(det, camera, self.tagmap.size_of(det.id), sigma_px=p.tag_sigma_px,
+                                        covariance=False)
             except DegenerateTagError:
                 self.counters.add("detections_degenerate")
                 continue

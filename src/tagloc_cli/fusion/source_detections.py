@@ -125,7 +125,9 @@ class RecordedSource:
                 det = Detection(tag.id, tag.corners_px, quad_center(tag.corners_px), margin,
                                 tag.hamming, family)
                 try:
-                    est = estimate_tag_pose(det, self.camera, size, sigma_px=p.tag_sigma_px)
+                    # PERF: no pixel-noise covariance: the level-base refinement makes its own
+                    est = estimate_tag_pose(det, self.camera, size, sigma_px=p.tag_sigma_px,
+                                            covariance=False)
                 except DegenerateTagError:
                     self.counters.add("detections_degenerate")
                     continue
@@ -140,7 +142,7 @@ class RecordedSource:
                     self.counters.add("detections_model_covariance")
                     try:
                         det, est = pose_only_estimate(tag.id, T, size, self.camera, p.tag_sigma_px,
-                                                      margin, tag.hamming)
+                                                      margin, tag.hamming, covariance=False)
                     except DegenerateTagError:
                         self.counters.add("detections_degenerate")
                         continue

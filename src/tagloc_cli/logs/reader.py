@@ -11,7 +11,6 @@ Header fast paths are in :mod:`tagloc_cli.logs.fastscan`.
 from __future__ import annotations
 
 import heapq
-import struct
 from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +19,8 @@ from typing import Any
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
-from tagloc_cli.logs.fastmsg import ODOM_NAMES, TF_NAMES, TfRow, odom_parser, standard_layout, tf_parser
-from tagloc_cli.logs.fastscan import header_first, peek_header, scan_parser, standard_scan
+from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
+from tagloc_cli.logs.fastscan import scan_parser, standard_scan
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
 from tagloc_cli.logs.formats.detect import open_source
@@ -111,6 +110,9 @@ class LogReader:
         self._decoders: dict[str, Decoder] = {}
         self._tf: TfBuffer | None = None
         self._angles = ev.AngleCache()
+        # Raw messages kept from the TF pass for a later events() pass (keep_for_events)
+        self._keep: set[str] = set()
+        self._stash: tuple[frozenset[str], list[tuple[Any, Any, Any]]] | None = None
         for role, topic in chosen.items():
             self._check_choice(role, topic)
         known = {t: i.msgtype for t, i in self.topics.items() if i.has_definition}
@@ -326,7 +328,14 @@ class LogReader:
         # PERF: the mcap library's (schema, channel, message) tuples are unpacked here rather
         # than through one more generator layer.
         mcap_items = self._src.mcap_items
-        it = self._src.items(list(by_topic), rec_start, rec_stop)
+        stash = self._stash
+        it: Iterator[tuple[Any, Any, Any]]
+        if stash is not None and start_ns is None and end_ns is None and set(by_topic) <= stash[0]:
+            # PERF: the messages the TF pass kept (keep_for_events), in the order read
+            mcap_items = False
+            it = (m for m in stash[1] if m[0].topic in by_topic)
+        else:
+            it = self._src.items(list(by_topic), rec_start, rec_stop)
         while True:
             try:
                 a, b, c = next(it)
@@ -426,95 +435,32 @@ class LogReader:
     def tf_buffer(self, tolerance_ns: int = 100_000_000) -> TfBuffer:
         """A TfBuffer with every transform of the tf and tf_static roles (read once, cached)."""
         if self._tf is None:
-            buf = TfBuffer(tolerance_ns=tolerance_ns)
-            topics = {self.roles[r]: r for r in ("tf", "tf_static") if r in self.roles}
-            # PERF: raw bytes through the fast TF parser (rosbags for any other layout), every
-            # transform's 4x4 built in one vectorized call; added in the log's order.
-            rows: list[tuple[bool, int, str, str]] = []
-            values: list[TfRow] = []
-            parsers = {t: tf_parser(self.topics[t].encoding) for t in topics
-                       if standard_layout(self._src.store, self.topics[t].encoding, TF_NAMES)}
-            for topic in topics:
-                self._require_definition(topic)
-            for topic, t_rec, raw in self._raw(list(topics), None, None):
-                parse = parsers.get(topic)
-                got = parse(raw) if parse is not None else None
-                if got is None:
-                    got = ev.tf_rows(self.decoder(topic)(raw))
-                static = topics[topic] == "tf_static"
-                for r in got:
-                    rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
-                values += got
-            mats = ev.tf_matrices(values)
-            for (static, stamp, parent, child), m in zip(rows, mats, strict=True):
-                buf.add(parent, child, stamp, m, static)
-            self._tf = buf
+            from tagloc_cli.logs.tf_pass import read_tf
+
+            self._tf, self._stash = read_tf(self, self._keep)
         self._tf.tolerance_ns = int(tolerance_ns)
         return self._tf
+
+    def keep_for_events(self, roles: Iterable[str]) -> None:
+        """Ask the TF pass (:meth:`tf_buffer`, before it runs) to keep the raw messages of
+        ``roles`` (those present) for a later :meth:`events` over a subset of them.
+
+        PERF: a replay reads the log twice, TF first (every scan needs it), then its events; in a
+        ROS1 bag with compressed chunks each pass decompresses every chunk (bz2: most of the
+        read time). Kept up to ``tf_pass.KEEP_BUDGET_BYTES``; beyond, events() reads the log.
+        Only ROS1 bags: rosbags orders their messages by (record time, position in the file),
+        so a subset of one pass is in the order a pass over the subset gives."""
+        if self.format == "ros1" and self._tf is None:
+            self._keep = {self.roles[r] for r in roles if r in self.roles}
 
     # ------------------------------------------------------------------ one pass over headers
 
     def scan_topics(self, topics: Iterable[str] | None = None) -> dict[str, TopicInfo]:
-        """One pass over ``topics`` (default all decodable): header stamps, frames, counts.
+        """One pass over ``topics`` (default all decodable): header stamps, frames, counts
+        (:func:`tagloc_cli.logs.header_pass.scan_topics`)."""
+        from tagloc_cli.logs.header_pass import scan_topics
 
-        Only the header of each message is parsed (no full deserialization), except for TF
-        messages, whose frames are their transforms' parents and children. Also counts the
-        stamp/record mismatches and backward stamps into ``stats``.
-        """
-        names = [t for t, i in self.topics.items() if i.has_definition] if topics is None else list(topics)
-        store = self._src.store
-        headered = {t: header_first(store, self.topics[t].msgtype) for t in names}
-        tf_types = ROLE_TYPES["tf"]
-        frames: dict[str, set[str]] = {t: set() for t in names}
-        counts = dict.fromkeys(names, 0)
-        first: dict[str, int] = {}
-        last: dict[str, int] = {}
-        prev: dict[str, int] = {}
-        prev_edge: dict[tuple[str, str, str], int] = {}
-        rec_first: dict[str, int] = {}
-        rec_last: dict[str, int] = {}
-        stats = self.stats
-        for topic, t_rec, raw in self._raw(names, None, None):
-            info = self.topics[topic]
-            counts[topic] += 1
-            rec_first.setdefault(topic, t_rec)
-            rec_last[topic] = t_rec
-            stamp = t_rec
-            if headered[topic]:
-                try:
-                    stamp, fid = peek_header(raw, info.encoding)
-                except (struct.error, IndexError):
-                    raise LogError(
-                        f"{str(self.path)!r} topic {topic!r}: corrupt message at record time "
-                        f"{t_rec} ns (header unreadable)"
-                    ) from None
-                frames[topic].add(ev.frame(fid))
-                stamp = stamp or t_rec
-            elif info.msgtype in tf_types:
-                tfs = ev.tf_transforms(self.decoder(topic)(raw))
-                frames[topic].update(p for _s, p, _c, _m in tfs)
-                stamp = max((s for s, _p, _c, _m in tfs), default=0) or t_rec
-                # Several publishers interleave on /tf: order is per edge, not per topic.
-                if edge_backwards(prev_edge, topic, tfs) is not None:
-                    stats.count(stats.backwards, topic)
-            if headered[topic] or info.msgtype in tf_types:
-                if abs(stamp - t_rec) > self.mismatch_threshold_ns:
-                    stats.count(stats.stamp_mismatch, topic)
-                if headered[topic] and topic in prev and stamp < prev[topic]:
-                    stats.count(stats.backwards, topic)
-            prev[topic] = stamp
-            first[topic] = min(first.get(topic, stamp), stamp)
-            last[topic] = max(last.get(topic, stamp), stamp)
-        for t in names:
-            info = self.topics[t]
-            info.count = counts[t]
-            info.has_header = headered[t]
-            info.first_stamp_ns = first.get(t)
-            info.last_stamp_ns = last.get(t)
-            info.first_record_ns = rec_first.get(t)
-            info.last_record_ns = rec_last.get(t)
-            info.frame_ids = tuple(sorted(frames[t]))
-        return {t: self.topics[t] for t in names}
+        return scan_topics(self, topics)
 
     # ------------------------------------------------------------------ lifetime
 

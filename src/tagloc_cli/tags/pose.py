@@ -180,6 +180,7 @@ def estimate_tag_pose(
     sigma_px: float = 1.0,
     ambiguity_ratio: float = 1.5,
     refine: bool = True,
+    covariance: bool = True,
 ) -> TagPoseEstimate:
     """Pose of the tag of ``det`` (official tag frame) in the camera optical frame.
 
@@ -194,6 +195,10 @@ def estimate_tag_pose(
     squared corner residuals (4 corners) is below 9 σ², a likelihood ratio above about 1 % against
     it, so corner noise of size σ could well have swapped the two. Raises
     :class:`DegenerateTagError` when no pose exists.
+
+    ``covariance=False`` leaves ``cov_cam_tag`` NaN: for callers that replace it (tag fusion's
+    level-base refinement, :mod:`tagloc_cli.tags.level`, computes its own), the pixel-noise
+    covariance is a third of the estimate's cost.
     """
     if not (size_m > 0 and math.isfinite(size_m)):
         raise ParamError(f"tag size {size_m!r} m: expected a positive number of metres")
@@ -236,7 +241,10 @@ def estimate_tag_pose(
         err1 = _rms(_project(K, polished, obj), und)
         if np.all(np.isfinite(polished)) and polished[2, 3] > 0 and err1 <= best_err:
             best, best_err = polished, err1
-    cov, singular = pose_covariance(camera, best, obj, corners, sigma_px)
+    if covariance:
+        cov, singular = pose_covariance(camera, best, obj, corners, sigma_px)
+    else:
+        cov, singular = np.full((6, 6), np.nan), False
     ambiguous = bool(alt_err <= ambiguity_ratio * max(best_err, sigma_px))
     return TagPoseEstimate(
         tag_id=int(det.id), size_m=float(size_m), T_cam_tag=best,

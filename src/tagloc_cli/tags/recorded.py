@@ -66,15 +66,16 @@ def project_corners(T_cam_tag: np.ndarray, size_m: float, camera: CameraModel) -
 
 
 def pose_only_estimate(tag_id: int, T_cam_tag: F64, size_m: float, camera: CameraModel,
-                       sigma_px: float, margin: float = math.nan, hamming: int = -1
-                       ) -> tuple[Detection, TagPoseEstimate]:
-    """The model of a pose-only detection (module doc): projected corners and their IPPE estimate.
+                       sigma_px: float, margin: float = math.nan, hamming: int = -1,
+                       covariance: bool = True) -> tuple[Detection, TagPoseEstimate]:
+    """The model of a pose-only detection (module doc): projected corners and their IPPE estimate
+    (``covariance``: as :func:`tagloc_cli.tags.pose.estimate_tag_pose`'s).
 
     Raises ``DegenerateTagError`` for a pose the camera cannot see (behind it, edge-on).
     """
     c = project_corners(T_cam_tag, size_m, camera)
     det = Detection(tag_id, c, quad_center(c), margin, hamming)
-    return det, estimate_tag_pose(det, camera, size_m, sigma_px=sigma_px)
+    return det, estimate_tag_pose(det, camera, size_m, sigma_px=sigma_px, covariance=covariance)
 
 
 def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_size_m: TagSize,

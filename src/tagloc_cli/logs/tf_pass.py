@@ -1,0 +1,67 @@
+"""The TF pass: every transform of a log's tf and tf_static topics into a TfBuffer, read once,
+and (on request) the raw messages of other topics kept for the events pass that follows.
+
+PERF: raw bytes through the fast TF parser (:mod:`tagloc_cli.logs.fastmsg`; rosbags for any other
+layout), every transform's 4x4 built in one vectorized call, added in the log's order (what
+adding each message's transforms as decoded gave, bit for bit).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tagloc_cli.logs import events as ev
+from tagloc_cli.logs.fastmsg import TF_NAMES, TfRow, standard_layout, tf_parser
+from tagloc_cli.logs.tf import TfBuffer
+
+#: The most raw message bytes the TF pass keeps for the events pass (LogReader.keep_for_events).
+KEEP_BUDGET_BYTES = 256 * 2**20
+
+Kept = tuple[frozenset[str], list[tuple[Any, Any, Any]]]
+
+
+class _Conn:
+    """What the events loop reads of a kept message's connection: its topic."""
+
+    __slots__ = ("topic",)
+
+    def __init__(self, topic: str) -> None:
+        self.topic = topic
+
+
+def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
+    """``reader``'s TF, and the raw messages of the topics ``keep`` (None when there were none to
+    keep, or more than :data:`KEEP_BUDGET_BYTES` of them)."""
+    topics = {reader.roles[r]: r for r in ("tf", "tf_static") if r in reader.roles}
+    for topic in topics:
+        reader._require_definition(topic)
+    store = reader._src.store
+    parsers = {t: tf_parser(reader.topics[t].encoding) for t in topics
+               if standard_layout(store, reader.topics[t].encoding, TF_NAMES)}
+    keep = {t for t in keep if t not in topics}
+    kept: list[tuple[Any, int, Any]] | None = []
+    size, conns = 0, {t: _Conn(t) for t in keep}
+    rows: list[tuple[bool, int, str, str]] = []
+    values: list[TfRow] = []
+    for topic, t_rec, raw in reader._raw([*topics, *keep], None, None):
+        if topic in conns:
+            if kept is not None:
+                size += len(raw)
+                if size > KEEP_BUDGET_BYTES:  # too big to hold: events() reads the log again
+                    kept = None
+                else:
+                    kept.append((conns[topic], t_rec, raw))
+            continue
+        parse = parsers.get(topic)
+        got = parse(raw) if parse is not None else None
+        if got is None:
+            got = ev.tf_rows(reader.decoder(topic)(raw))
+        static = topics[topic] == "tf_static"
+        for r in got:
+            rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
+        values += got
+    buf = TfBuffer()
+    mats = ev.tf_matrices(values)
+    for (static, stamp, parent, child), m in zip(rows, mats, strict=True):
+        buf.add(parent, child, stamp, m, static)
+    return buf, (frozenset(keep), kept) if keep and kept is not None else None
