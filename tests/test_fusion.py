@@ -193,6 +193,23 @@ def test_level_prior_resolves_an_oblique_wall_tag_that_ippe_calls_ambiguous(tag_
     assert wrong.tilt_rad > 0.05  # the mirror solution tilts the robot
 
 
+@pytest.mark.parametrize("sigma_tilt", [0.03, 0.0])
+def test_level_problem_jacobian_is_the_central_difference_one(sigma_tilt):
+    from tagloc_cli.tags.level import LevelTagProblem, _corner_whitening
+
+    det, cam, T_mt, T_bc = _synthetic_detection(2.5, np.random.default_rng(4), -0.25)
+    est = estimate_tag_pose(det, cam, 0.2)
+    corners = np.asarray(det.corners_px) - 0.5
+    problem = LevelTagProblem(cam.K, cam.undistort_points(corners), tag_object_points(0.2),
+                              _corner_whitening(cam, corners, 1.0), T_mt, T_bc, sigma_tilt)
+    for T in (est.T_cam_tag, est.alt_T_cam_tag):
+        R, t = T[:3, :3], T[:3, 3]
+        J, Jn = problem.jacobian(R, t), problem.numeric_jacobian(R, t)
+        assert J.shape == Jn.shape == (10 if sigma_tilt else 8, 6)
+        np.testing.assert_allclose(J, Jn, rtol=0, atol=1e-6 * np.abs(Jn).max())
+        assert np.abs(J[:, 3:]).max() > 1.0  # the rotation columns are not trivially zero
+
+
 # --------------------------------------------------------------------------- gating and lost
 
 

@@ -130,3 +130,21 @@ def test_bad_inputs():
     bad[0, 0] = 2.0
     with pytest.raises(ParamError, match="rotation"):
         robot_pose_from_tag(np.eye(4), bad, est)
+
+
+def test_closed_form_jacobian_is_the_central_difference_one():
+    from tagloc_cli.tags.fix import fix_jacobian, fix_jacobian_numeric
+    from tagloc_cli.tags.pose import so3_exp
+
+    rng = np.random.default_rng(8)
+    for _ in range(30):
+        mats = []
+        for scale in (5.0, 0.3, 1.0):
+            T = np.eye(4)
+            T[:3, :3] = so3_exp(rng.normal(size=3))
+            T[:3, 3] = rng.normal(size=3) * scale
+            mats.append(T)
+        mats[2][2, 3] += 3.0  # the tag in front of the camera
+        J, Jn = fix_jacobian(*mats), fix_jacobian_numeric(*mats)
+        np.testing.assert_allclose(J, Jn, rtol=0, atol=1e-6 * np.abs(Jn).max())
+        assert np.all(J[2, :3] == 0.0) and np.abs(J[:2, :3]).max() > 0.1

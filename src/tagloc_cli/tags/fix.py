@@ -5,9 +5,9 @@
 ``T_map_tag`` comes from the tag map (official tag frame), ``T_base_cam`` is the camera OPTICAL
 frame in base_link (from the log's TF), ``T_cam_tag`` from :func:`tags.pose.estimate_tag_pose`.
 The 3-D result is projected onto the plane as ``[x, y, yaw]`` (``geometry.se3_to_se2``) and the
-tag pose covariance (6x6, ``tags.pose`` parameterisation) is carried through the chain by
-central differences to a 3x3 covariance of ``[x, y, yaw]`` in the map frame. The tag map and
-the camera mount are taken as exact.
+tag pose covariance (6x6, ``tags.pose`` parameterisation) is carried through the chain by its
+Jacobian (closed form; central differences as the reference) to a 3x3 covariance of
+``[x, y, yaw]`` in the map frame. The tag map and the camera mount are taken as exact.
 """
 
 from __future__ import annotations
@@ -69,8 +69,36 @@ def _check_se3(T: F64, name: str) -> F64:
 
 
 def fix_jacobian(T_map_tag: F64, T_base_cam: F64, T_cam_tag: F64) -> F64:
-    """d[x, y, yaw]/d[δt, δr] (3x6) of eq. 1 w.r.t. the tag pose perturbation, central
-    differences (the yaw difference wrapped)."""
+    """d[x, y, yaw]/d[δt, δr] (3x6) of eq. 1 w.r.t. the tag pose perturbation, in closed form.
+
+    PERF: what :func:`fix_jacobian_numeric` (central differences, twelve 4x4 chains) gives, to
+    its own accuracy (tests compare them), in a few small products. With T_cam_tag' = (Exp(δr) R,
+    t + δt) and (R_c, t_c) = T_base_cam⁻¹: T_map_base = T_map_tag · T_cam_tag'⁻¹ · T_base_cam⁻¹,
+    whose translation is R_A R'ᵀ (t_c - t - δt) + t_A and whose rotation is R_A R'ᵀ R_c, with
+    R'ᵀ ≈ Rᵀ (I - [δr]x). So d t/dδt = -R_A Rᵀ, d t/dδr = R_A Rᵀ [t_c - t]x, and the yaw of the
+    rotation's first column m (m + R_A Rᵀ [R_c e_x]x δr) moves by (m_x dm_y - m_y dm_x) / (m_x² + m_y²).
+    """
+    R_A = np.asarray(T_map_tag, dtype=np.float64)[:3, :3]
+    R, t = np.asarray(T_cam_tag, dtype=np.float64)[:3, :3], np.asarray(T_cam_tag, dtype=np.float64)[:3, 3]
+    cam_base = geo.se3_inverse(T_base_cam)
+    P = R_A @ R.T
+    w = cam_base[:3, 3] - t
+    q0 = cam_base[:3, 0]
+    J = np.zeros((3, 6))
+    J[:2, :3] = -P[:2]
+    J[:2, 3:] = (P @ _skew(w))[:2]
+    m = P @ q0
+    G = P @ _skew(q0)
+    J[2, 3:] = (m[0] * G[1] - m[1] * G[0]) / (m[0] * m[0] + m[1] * m[1])
+    return J
+
+
+def _skew(v: F64) -> F64:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def fix_jacobian_numeric(T_map_tag: F64, T_base_cam: F64, T_cam_tag: F64) -> F64:
+    """:func:`fix_jacobian` by central differences (the yaw difference wrapped): the reference."""
     J = np.empty((3, 6))
     for k in range(6):
         d = np.zeros(6)

@@ -37,6 +37,14 @@ def _so3_exp_batch(w: F64) -> F64:
     return out
 
 
+def _skew_batch(v: F64) -> F64:
+    """[v]x (B, 3, 3) of vectors (B, 3): [v]x w = v x w."""
+    K = np.zeros((v.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -v[:, 2], v[:, 1], v[:, 2]
+    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -v[:, 0], -v[:, 1], v[:, 0]
+    return K
+
+
 class LevelTagProblem:
     """Least squares for one tag's pose in the camera frame with a level-base prior.
 
@@ -58,6 +66,10 @@ class LevelTagProblem:
         # base z axis expressed in the camera frame: R_base_camᵀ e_z
         self.z_in_cam = np.asarray(T_base_cam, dtype=np.float64)[:3, :3].T[:, 2]
         self.inv_tilt = 0.0 if sigma_tilt_rad <= 0 else 1.0 / float(sigma_tilt_rad)
+        # the Jacobian's constants: W_k · A (pixels from normalized coordinates), [z]x
+        A = np.array([[self.fx, self.skew], [0.0, self.fy]])
+        self.whiten_A = self.whiten @ A
+        self.skew_z = _skew_batch(self.z_in_cam[None])[0]
 
     @property
     def n_residuals(self) -> int:
@@ -79,7 +91,35 @@ class LevelTagProblem:
     def _perturb(self, R: F64, t: F64, d: F64) -> tuple[F64, F64]:
         return _so3_exp_batch(d[:, 3:]) @ R[None], t[None] + d[:, :3]
 
-    def jacobian(self, R: F64, t: F64, h: float = 1e-6) -> F64:
+    def jacobian(self, R: F64, t: F64) -> F64:
+        """d residuals / d[δt, δr] (8 or 10 x 6) at T_cam_tag = (R, t), in closed form.
+
+        PERF: the solver's cost was its Jacobian by central differences (12 residual evaluations
+        through 12 rotation exponentials per iteration); this is the same derivative exactly
+        (:meth:`numeric_jacobian` is kept as the reference the tests compare it with, to 1e-6).
+        Corner k: q = R·obj_k, p = q + t; d p/dδt = I, d p/dδr = -[q]x (Exp(δr)·q ≈ q + δr x q);
+        pixels A·(X/Z, Y/Z) with A = [[fx, skew], [0, fy]]; whitened by W_k. Tilt: R'ᵀ z ≈
+        Rᵀ z + Rᵀ [z]x δr, so d b/dδr = R_map_tag Rᵀ [z]x.
+        """
+        q = self.obj @ R.T  # (4, 3)
+        p = q + t
+        iz = 1.0 / p[:, 2]
+        d_uv = np.zeros((4, 2, 3))  # d (u, v) / d p
+        d_uv[:, 0, 0] = iz
+        d_uv[:, 1, 1] = iz
+        d_uv[:, 0, 2] = -p[:, 0] * iz * iz
+        d_uv[:, 1, 2] = -p[:, 1] * iz * iz
+        M = self.whiten_A @ d_uv  # (4, 2, 3): d r_k / d p
+        J = np.empty((self.n_residuals, 6))
+        J[:8, :3] = M.reshape(8, 3)
+        J[:8, 3:] = -(M @ _skew_batch(q)).reshape(8, 3)
+        if self.inv_tilt != 0.0:
+            J[8:, :3] = 0.0
+            J[8:, 3:] = self.inv_tilt * (self.R_map_tag @ R.T @ self.skew_z)[:2]
+        return J
+
+    def numeric_jacobian(self, R: F64, t: F64, h: float = 1e-6) -> F64:
+        """:meth:`jacobian` by central differences (the reference)."""
         d = np.zeros((12, 6))
         d[np.arange(6), np.arange(6)] = h
         d[6 + np.arange(6), np.arange(6)] = -h
