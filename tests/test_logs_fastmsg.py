@@ -160,3 +160,18 @@ def test_kept_messages_give_the_events_a_second_pass_gives(tmp_path: Path, monke
         r.keep_for_events({"scan", "odom"})
         r.tf_buffer()
         assert r._stash is None  # ROS1 bags only
+
+
+def test_definitions_parsed_once_per_process_give_the_same_typestore(tmp_path: Path) -> None:
+    from tagloc_cli.logs.formats import definitions
+
+    path = write_log(tmp_path / "log.bag", "ros1")
+    with open_log(path) as r1:
+        before = definitions._parse_msgdef.cache_info().hits
+        with open_log(path) as r2:
+            assert definitions._parse_msgdef.cache_info().hits > before  # the second open reused them
+            assert r1._src.store.fielddefs == r2._src.store.fielddefs
+            a = definitions.parse_msgdef("msg", "float64 x\nstring name", "my_msgs/msg/T")
+            a["extra"] = None  # a caller's update does not reach the cache
+            assert "extra" not in definitions.parse_msgdef("msg", "float64 x\nstring name", "my_msgs/msg/T")
+            assert _digest(list(r1.events({"scan", "odom"}))) == _digest(list(r2.events({"scan", "odom"})))

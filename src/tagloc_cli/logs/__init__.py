@@ -32,6 +32,9 @@ Every bad input is a ``LogError`` (``TfError`` for TF lookups) with one line nam
 topic or frame.
 """
 
+from typing import TYPE_CHECKING
+
+from tagloc_cli.lazy_exports import lazy_exports
 from tagloc_cli.logs.events import (
     CameraInfoEvent,
     Event,
@@ -45,7 +48,13 @@ from tagloc_cli.logs.reader import LogReader, ReaderStats, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLES
 from tagloc_cli.logs.tf import TfBuffer, TfError
 from tagloc_cli.logs.typestores import typestore_for
-from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
+
+if TYPE_CHECKING:
+    from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
+
+# PERF: the writer (rosbags' rosbag2 and mcap writers) loads on first use: a replay only reads.
+__getattr__, __dir__ = lazy_exports(globals(), {"WRITE_FORMATS": "tagloc_cli.logs.writer",
+                                                "LogWriter": "tagloc_cli.logs.writer"})
 
 __all__ = [
     "ROLES",

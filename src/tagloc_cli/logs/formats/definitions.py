@@ -8,6 +8,7 @@ the typestore's compiled functions directly (the same functions rosbags' AnyRead
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -54,6 +55,16 @@ def compose_store(own: dict[str, Any], needed: Iterable[str], default: Typestore
 
 
 def parse_msgdef(fmt: str, data: str, msgtype: str) -> dict[str, Any]:
+    """The types a connection's definition text gives (a fresh dict: callers update it).
+
+    PERF: memoized per process: rosbags' PEG parser takes ~0.1 s for a bag's few definitions,
+    and a batch or tune worker opens the same logs case after case (the result is plain
+    nested tuples and lists, never modified by the callers)."""
+    return dict(_parse_msgdef(fmt, data, msgtype))
+
+
+@functools.lru_cache(maxsize=256)
+def _parse_msgdef(fmt: str, data: str, msgtype: str) -> dict[str, Any]:
     if fmt == "idl":
         sep = "=" * 80 + "\n"
         typs: dict[str, Any] = {}

@@ -9,7 +9,6 @@ import yaml
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs.formats.base import REPAIR, Source, why
-from tagloc_cli.logs.formats.mcap_source import McapSource
 from tagloc_cli.logs.formats.rosbags_source import RosbagsSource
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
@@ -77,7 +76,13 @@ def open_source(path: Path) -> Source:
         fmt = "ros1"
     source: Source
     try:
-        source = McapSource(path, detail) if kind == "mcap" and fmt == "mcap-ros1" else RosbagsSource(path, fmt)
+        if kind == "mcap" and fmt == "mcap-ros1":
+            # PERF: the mcap library is imported for the logs that need it only (start-up time)
+            from tagloc_cli.logs.formats.mcap_source import McapSource
+
+            source = McapSource(path, detail)
+        else:
+            source = RosbagsSource(path, fmt)
     except LogError:
         raise
     except Exception as exc:

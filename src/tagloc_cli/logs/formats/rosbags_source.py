@@ -7,11 +7,13 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rosbags.interfaces import Connection, MessageDefinitionFormat
 from rosbags.rosbag1 import Reader as Bag1Reader
-from rosbags.rosbag2 import Reader as Bag2Reader
+
+if TYPE_CHECKING:
+    from rosbags.rosbag2 import Reader as Bag2Reader
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs.formats.base import Source, TopicInfo, why
@@ -24,6 +26,9 @@ class RosbagsSource(Source):
         self.path = path
         self.format = fmt
         ros1 = fmt == "ros1"
+        if not ros1:
+            # PERF: rosbag2's reader (and its storage plugins) imported for ROS2 logs only
+            from rosbags.rosbag2 import Reader as Bag2Reader
         self.reader: Bag1Reader | Bag2Reader = Bag1Reader(path) if ros1 else Bag2Reader(path)
         self.reader.open()
         conns: list[Connection] = list(self.reader.connections)
