@@ -47,14 +47,13 @@ from tagloc_cli.logs.events import (
 from tagloc_cli.logs.reader import LogReader, ReaderStats, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLES
 from tagloc_cli.logs.tf import TfBuffer, TfError
-from tagloc_cli.logs.typestores import typestore_for
+from tagloc_cli.logs.typestores import WRITE_FORMATS, typestore_for
 
 if TYPE_CHECKING:
-    from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
+    from tagloc_cli.logs.writer import LogWriter
 
 # PERF: the writer (rosbags' rosbag2 and mcap writers) loads on first use: a replay only reads.
-__getattr__, __dir__ = lazy_exports(globals(), {"WRITE_FORMATS": "tagloc_cli.logs.writer",
-                                                "LogWriter": "tagloc_cli.logs.writer"})
+__getattr__, __dir__ = lazy_exports(globals(), {"LogWriter": "tagloc_cli.logs.writer"})
 
 __all__ = [
     "ROLES",
