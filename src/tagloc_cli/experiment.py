@@ -117,7 +117,9 @@ class ExperimentResult:
         }
 
 
-def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: dict[str, Any]) -> CaseResult:
+def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: dict[str, Any],
+              degradation: Any | None = None) -> CaseResult:
+    """One case; ``degradation`` (a fusion.degrade.Degradation) applies to the fused modes."""
     from tagloc_cli.evaluation import evaluate_runs
     from tagloc_cli.mcl import AmclParams
     from tagloc_cli.params import split_overrides
@@ -132,7 +134,8 @@ def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: 
         log_path=Path(sample_dir) / LOGS[case.laser], map_path=Path(maps_dir) / "corridor.yaml",
         mode="amcl" if case.mode == "amcl" else "fused", params=filt, fusion=fus,
         tags_path=Path(maps_dir) / "corridor_tags.yaml" if case.mode != "amcl" else None,
-        seed=case.seed, initial=InitialPose("gt", source="experiment (the first ground-truth pose)"))
+        seed=case.seed, initial=InitialPose("gt", source="experiment (the first ground-truth pose)"),
+        degradation=degradation if case.mode != "amcl" else None)
     result = run_replay(cfg)
     out = Path(runs_dir) / case.name
     write_run(result, out, AmclParams.from_mapping(filt).to_dict())

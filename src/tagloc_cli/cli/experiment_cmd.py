@@ -27,12 +27,33 @@ def experiment(
     params_file: Annotated[Path | None, typer.Option("--params", help="Parameters YAML applied to every "
                                                      "case (plain or nav2 file).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
-    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --out folder.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing --out folder; run a "
+                                        "sweep of more than --max-cases cases.")] = False,
+    sweep: Annotated[list[str] | None, typer.Option(
+        "--sweep", help="NAME=V1,V2,...: Table 1's techniques at each value of one degradation "
+        "(repeatable; --list-sweeps names them).")] = None,
+    sweep_file: Annotated[Path | None, typer.Option(
+        "--sweep-file", help="YAML mapping NAME: [values] of the sweeps to run.")] = None,
+    max_cases: Annotated[int, typer.Option("--max-cases", help="Refuse a sweep of more cases than "
+                                           "this without --force.")] = 300,
+    list_sweeps: Annotated[bool, typer.Option("--list-sweeps", help="List the degradations a "
+                                              "sweep can vary, and exit.")] = False,
 ) -> None:
-    """Run {amcl, fused (paper), hybrid} x {low-, high-range laser} x seeds and print Table 1."""
+    """Run {amcl, fused (paper), hybrid} x {low-, high-range laser} x seeds and print Table 1, or
+    with --sweep the same techniques against a degradation's size."""
     from tagloc_cli.experiment import run_experiment, table_markdown
     from tagloc_cli.params import load_params_file
 
+    if list_sweeps:
+        from tagloc_cli.experiment_sweep import known_sweeps
+
+        for name, what in known_sweeps().items():
+            out.print(f"{name}: {what}", highlight=False, markup=False, soft_wrap=True)
+        return
+    if sweep or sweep_file:
+        _run_sweeps(sweep or [], sweep_file, out_dir, seeds, jobs, sample_dir, maps_dir, params_file,
+                    quiet, force, max_cases)
+        return
     with user_errors():
         check_output_path(out_dir, force, "experiment folder")
         params = load_params_file(params_file) if params_file else {}
@@ -64,6 +85,30 @@ def experiment(
             out.print(line[2:], highlight=False)
     err.print(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {jobs} job(s); written to {out_dir}",
               highlight=False)
+
+
+def _run_sweeps(texts: list[str], sweep_file: Path | None, out_dir: Path, seeds: int, jobs: int,
+                sample_dir: Path, maps_dir: Path, params_file: Path | None, quiet: bool, force: bool,
+                max_cases: int) -> None:
+    from tagloc_cli.experiment_sweep import load_sweep_file, parse_sweep, run_sweep
+    from tagloc_cli.experiment_sweep_report import sweep_markdown
+    from tagloc_cli.params import load_params_file
+
+    with user_errors():
+        sweeps = [parse_sweep(t) for t in texts]
+        if sweep_file is not None:
+            sweeps += load_sweep_file(sweep_file)
+        check_output_path(out_dir, force, "experiment folder")
+        params = load_params_file(params_file) if params_file else {}
+
+        def line(done: int, total: int, key: str) -> None:
+            if not quiet:
+                err.print(f"sweep: {done}/{total} {key}", markup=False, highlight=False)
+
+        res = run_sweep(sweeps, sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params,
+                        max_cases=max_cases, force=force, progress=line)
+    out.print(sweep_markdown(res), highlight=False, markup=False, soft_wrap=True)
+    err.print(f"written to {out_dir} (sweep.md, sweep.json, figures/)", highlight=False)
 
 
 def _case_line(done: int, total: int, c: CaseResult) -> None:

@@ -50,16 +50,36 @@ class TagFusion:
         log = str(config.log_path)
         initial = getattr(config, "initial", None)
         global_start = getattr(initial, "kind", "") == "global"
-        if choose_tag_source(params.tag_source, reader, log, counters) == "detections":
+        recorded = choose_tag_source(params.tag_source, reader, log, counters) == "detections"
+        if recorded:
             from tagloc_cli.fusion.source_detections import RecordedSource, detections_camera
 
             camera = detections_camera(config, reader, tf, log)
+        else:
+            camera = image_camera(config, reader, tf, log)
+        degradation = getattr(config, "degradation", None)
+        det_rng = None
+        if degradation is not None and degradation.active:
+            from tagloc_cli.fusion.degrade import degrade_inputs
+
+            # the wrong map, intrinsics and mount are built into the source and the fixes alike
+            tagmap, camera, tf, det_rng = degrade_inputs(degradation, int(config.seed), tagmap,
+                                                         camera, tf, counters)
+        source: DetectionSource
+        if recorded:
             source = RecordedSource(params, tagmap, camera, counters, reader.roles["detections"])
-            return cls(params, tagmap, source.camera, tf, config.camera_frame, counters, "",
-                       global_start=global_start, source=source)
-        camera = image_camera(config, reader, tf, log)
-        return cls(params, tagmap, camera, tf, config.camera_frame, counters, reader.roles["image"],
-                   global_start=global_start)
+            camera, topic = source.camera, ""
+        else:
+            topic = reader.roles["image"]
+            source = ImageSource(params, tagmap, camera, counters, topic)
+        if det_rng is not None:
+            from tagloc_cli.fusion.degrade import DegradedSource
+
+            assert degradation is not None
+
+            source = DegradedSource(source, degradation, tagmap, camera, params, counters, det_rng)
+        return cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
+                   global_start=global_start, source=source)
 
     def roles(self) -> set[str]:
         return self.fixes.roles()
@@ -118,6 +138,7 @@ class TagFusion:
             "fixes_accepted": sum(1 for f in self.policy.fixes_log if f["accepted"]),
             "lost": self.policy.n_lost,
             "fix_log": self.policy.fixes_log,
+            **({"degradation": self.source.d.to_dict()} if hasattr(self.source, "d") else {}),
         }
 
 

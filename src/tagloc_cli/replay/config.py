@@ -118,6 +118,9 @@ class ReplayConfig:
     # Longest odometry gap a scan is interpolated across (tf2's buffer length, as nav2 reads odometry).
     odom_max_gap_s: float = 10.0
     mcap_out: bool = False
+    # Replay-time errors of the tag pipeline (fusion.degrade.Degradation): a sensitivity study's
+    # wrong tag map, calibration and detections; None: the log's own.
+    degradation: Any | None = None
 
     def __post_init__(self) -> None:
         # numpy's generators take seeds >= 0 only; say so here rather than as numpy's ValueError

@@ -14,7 +14,8 @@ Rendering (grey levels, one frame in a few milliseconds):
   for anti-aliased edges, and hidden where a wall is nearer than the tag along the pixel's ray.
 - Distortion (plumb_bob), when configured, is applied by rendering an ideal pinhole image large
   enough to cover the distorted field of view and remapping it.
-- Then optional Gaussian blur and Gaussian pixel noise.
+- Then optional motion blur (the mean of the scenes over the exposure's poses), Gaussian blur,
+  an exposure gain and Gaussian pixel noise.
 
 Pixel convention: OpenCV's (and ROS CameraInfo's): the centre of pixel i is at i.
 """
@@ -155,15 +156,41 @@ class CameraRenderer:
     # ------------------------------------------------------------------ rendering
 
     def render(
-        self, base_pose: F64, rng: np.random.Generator | None
+        self, base_pose: F64, rng: np.random.Generator | None, *,
+        blur_poses: F64 | None = None, gain: float = 1.0,
     ) -> tuple[NDArray[np.uint8], list[DrawnTag]]:
         """The image seen from a base_link pose in the map, and the tags drawn in it.
 
         With ``rng`` None no pixel noise is added (for tests); otherwise exactly one
-        ``standard_normal`` array of the image's size is drawn per frame.
+        ``standard_normal`` array of the image's size is drawn per frame. ``blur_poses`` (K, 3):
+        the robot's other poses during the exposure; the image is the mean of the scenes seen
+        from all of them (motion blur as the sensor integrates it), the tags drawn are those of
+        ``base_pose``. ``gain`` scales the scene's light (an exposure error), before the noise.
         """
         cfg = self.cfg
-        pose = np.asarray(base_pose, dtype=np.float64)
+        img, drawn = self._scene(np.asarray(base_pose, dtype=np.float64))
+        if blur_poses is not None and len(blur_poses):
+            acc = img.astype(np.float32, copy=True)
+            for p in np.asarray(blur_poses, dtype=np.float64):
+                acc += self._scene(p)[0]
+            img = acc / np.float32(len(blur_poses) + 1)
+        if self.distorted:
+            img = cv2.remap(img, self.map_x, self.map_y, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+        if cfg.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px)
+        if gain != 1.0:
+            img = img * np.float32(gain)
+        if rng is not None:
+            noise = rng.standard_normal(img.shape, dtype=np.float32)
+            if cfg.noise_std > 0:
+                img = img + noise * np.float32(cfg.noise_std)
+        np.maximum(img, 0.0, out=img)
+        out = cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (values are >= 0 here)
+        return np.asarray(out, dtype=np.uint8), drawn
+
+    def _scene(self, pose: F64) -> tuple[NDArray[Any], list[DrawnTag]]:
+        """The ideal pinhole scene (float32 grey levels) from a base_link pose, and its tags."""
         T_mo = self.T_map_optical(pose)
         cam_xy = T_mo[:2, 3]
         dist64, kind = self.raycaster.cast(cam_xy, pose[2] + self.az_bins, self.max_range)
@@ -180,18 +207,7 @@ class CameraRenderer:
         img = np.where(dh > self.floor_dist, self.floor_val, img)
         img = np.where(dh > self.ceil_dist, self.ceil_val, img)
         drawn = self._draw_tags(img, pose, T_mo, dh)
-        if self.distorted:
-            img = cv2.remap(img, self.map_x, self.map_y, cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_REPLICATE)
-        if cfg.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px)
-        if rng is not None:
-            noise = rng.standard_normal(img.shape, dtype=np.float32)
-            if cfg.noise_std > 0:
-                img = img + noise * np.float32(cfg.noise_std)
-        np.maximum(img, 0.0, out=img)
-        out = cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (values are >= 0 here)
-        return np.asarray(out, dtype=np.uint8), drawn
+        return img, drawn
 
     def _texture(self, tag_id: int, px_per_cell: int) -> NDArray[np.float32]:
         """Official tag with its white margin, 0 = ink, 1 = paper, (n, n) float32."""

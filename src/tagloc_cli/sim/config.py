@@ -38,6 +38,12 @@ class LaserConfig:
     frame_id: str = "laser"
     topic: str = "/scan"
     latency_ms: float = 5.0  # record time after the header stamp
+    # Degradation: beams that read exactly range_max although something is in range (dark or
+    # glossy surfaces, a driver's error code), written as range_max whatever ``no_return`` says.
+    max_range_prob: float = 0.0
+    # Degradation: the scanner sits turned by this much more than the TF (mount_yaw_deg) says,
+    # a mount calibration error that biases every laser-only heading estimate by as much.
+    mount_yaw_error_deg: float = 0.0
 
 
 @dataclass
@@ -63,12 +69,21 @@ class OdomConfig:
     frame_id: str = "odom"
     publish_tf: bool = True
     latency_ms: float = 2.0
+    # Degradations (odometry.py): a heading drift per metre travelled (a caster pulling the robot
+    # to one side, a warm gyro fused into the odometry), and wheel slip episodes (Poisson, per
+    # second of the run) during which one wheel's encoder reports slip_fraction more travel
+    # than the ground saw.
+    heading_drift_rad_per_m: float = 0.0
+    slip_rate_hz: float = 0.0
+    slip_duration_s: float = 0.5
+    slip_fraction: float = 0.2
 
     def zero_noise(self) -> OdomConfig:
         """A copy with every random and systematic error off (odometry == ground truth)."""
         return dataclasses.replace(
             self, alpha1_rad2_per_rad=0.0, alpha2_rad2_per_m=0.0, alpha3_m2_per_m=0.0,
-            alpha4_m2_per_rad=0.0, left_wheel_scale=1.0, right_wheel_scale=1.0, track_scale=1.0)
+            alpha4_m2_per_rad=0.0, left_wheel_scale=1.0, right_wheel_scale=1.0, track_scale=1.0,
+            heading_drift_rad_per_m=0.0, slip_rate_hz=0.0)
 
 
 @dataclass
@@ -102,6 +117,14 @@ class CameraConfig:
     # true corners on corridor_low: 0.1 px RMS per axis, tags found down to a 6 px side.
     detection_sigma_px: float = 0.1
     detection_min_side_px: float = 6.0
+    # Degradations (run.py, camera.py): the exposure's length, over which the robot's motion
+    # blurs the image (rendered at sub-frame poses and averaged); a per-frame exposure gain
+    # error (std of the gain, a fraction); the camera clock running ahead of the laser's
+    # (the header says t + offset for an image taken at t); frames lost by the driver.
+    motion_blur_exposure_ms: float = 0.0
+    exposure_noise: float = 0.0
+    clock_offset_ms: float = 0.0
+    frame_drop_prob: float = 0.0
 
 
 @dataclass
@@ -180,6 +203,10 @@ class SimConfig:
             raise ParamError(f"laser.no_return must be one of {list(NO_RETURN_ENCODINGS)}, got "
                              f"{la.no_return!r}")
         nonneg("laser.latency_ms", la.latency_ms)
+        _probability("laser.max_range_prob", la.max_range_prob)
+        if not (math.isfinite(la.mount_yaw_error_deg) and abs(la.mount_yaw_error_deg) <= 30):
+            raise ParamError(f"laser.mount_yaw_error_deg must be within +-30, got "
+                             f"{la.mount_yaw_error_deg!r}")
         od = self.odom
         positive("odom.rate_hz", od.rate_hz)
         for name in ("alpha1_rad2_per_rad", "alpha2_rad2_per_m", "alpha3_m2_per_m",
@@ -187,6 +214,13 @@ class SimConfig:
             nonneg(f"odom.{name}", getattr(od, name))
         for name in ("left_wheel_scale", "right_wheel_scale", "track_scale", "track_m"):
             positive(f"odom.{name}", getattr(od, name))
+        if not (math.isfinite(od.heading_drift_rad_per_m) and abs(od.heading_drift_rad_per_m) <= 0.5):
+            raise ParamError(f"odom.heading_drift_rad_per_m must be within +-0.5 rad/m, got "
+                             f"{od.heading_drift_rad_per_m!r}")
+        nonneg("odom.slip_rate_hz", od.slip_rate_hz)
+        positive("odom.slip_duration_s", od.slip_duration_s)
+        if not (math.isfinite(od.slip_fraction) and -1 < od.slip_fraction <= 5):
+            raise ParamError(f"odom.slip_fraction must be in (-1, 5], got {od.slip_fraction!r}")
         ca = self.camera
         nonneg("camera.rate_hz", ca.rate_hz)
         if ca.width < 16 or ca.height < 16:
@@ -211,7 +245,24 @@ class SimConfig:
             raise ParamError(f"camera.mount_pitch_deg must be within +-60, got "
                              f"{ca.mount_pitch_deg}")
         nonneg("camera.latency_ms", ca.latency_ms)
+        nonneg("camera.motion_blur_exposure_ms", ca.motion_blur_exposure_ms)
+        if ca.rate_hz > 0 and ca.motion_blur_exposure_ms > 1000.0 / ca.rate_hz:
+            raise ParamError(f"camera.motion_blur_exposure_ms ({ca.motion_blur_exposure_ms}) must "
+                             f"not exceed the frame period ({1000.0 / ca.rate_hz:g} ms)")
+        if not (math.isfinite(ca.exposure_noise) and 0 <= ca.exposure_noise <= 1):
+            raise ParamError(f"camera.exposure_noise must be in [0, 1], got {ca.exposure_noise!r}")
+        if not (math.isfinite(ca.clock_offset_ms) and abs(ca.clock_offset_ms) <= 10_000):
+            raise ParamError(f"camera.clock_offset_ms must be within +-10000 ms, got "
+                             f"{ca.clock_offset_ms!r}")
+        _probability("camera.frame_drop_prob", ca.frame_drop_prob, upper_open=True)
         positive("ground_truth.rate_hz", self.ground_truth.rate_hz)
+
+
+def _probability(name: str, v: float, upper_open: bool = False) -> None:
+    ok = math.isfinite(v) and v >= 0 and (v < 1 if upper_open else v <= 1)
+    if not ok:
+        raise ParamError(f"{name} must be a probability in [0, 1{')' if upper_open else ']'}, "
+                         f"got {v!r}")
 
 
 # --------------------------------------------------------------------------- overrides

@@ -1,4 +1,5 @@
-"""2-D laser scanner: exact ray casting on the map grid, Gaussian noise, dropouts.
+"""2-D laser scanner: exact ray casting on the map grid, Gaussian noise, dropouts, spurious
+max-range readings.
 
 All beams of a scan are taken at one pose (the header stamp): a 10 Hz scanner at 0.5 m/s moves
 5 cm during a sweep, which real drivers also leave uncorrected.
@@ -36,7 +37,9 @@ class LaserSim:
         self.raycaster = raycaster
         self.angle_min, self.angle_inc, self.n_beams = beam_angles(cfg)
         self.angles = self.angle_min + self.angle_inc * np.arange(self.n_beams)
-        self.mount = np.array([cfg.mount_x_m, cfg.mount_y_m, np.deg2rad(cfg.mount_yaw_deg)])
+        # The true mount (the TF written to the log says mount_yaw_deg alone).
+        self.mount = np.array([cfg.mount_x_m, cfg.mount_y_m,
+                               np.deg2rad(cfg.mount_yaw_deg + cfg.mount_yaw_error_deg)])
 
     def true_ranges(self, base_pose: F64) -> F64:
         """Noise-free ranges (inf where nothing is within range_max) from a base_link pose."""
@@ -44,8 +47,12 @@ class LaserSim:
         d, _ = self.raycaster.cast(lp[:2], lp[2] + self.angles, self.cfg.range_max_m)
         return d
 
-    def scan(self, base_pose: F64, rng: np.random.Generator) -> NDArray[np.float32]:
-        """One scan as written to the log (float32, no-return beams encoded per config)."""
+    def scan(self, base_pose: F64, rng: np.random.Generator,
+             degrade_rng: np.random.Generator | None = None) -> NDArray[np.float32]:
+        """One scan as written to the log (float32, no-return beams encoded per config).
+
+        ``degrade_rng`` draws the spurious max-range readings (``max_range_prob``); a stream of
+        its own, so that the noise and dropouts are the same with or without them."""
         cfg = self.cfg
         d = self.true_ranges(base_pose)
         # Always draw the same amount per scan, so streams stay aligned across settings.
@@ -55,4 +62,8 @@ class LaserSim:
         no_return = ~np.isfinite(d) | dropped | (r > cfg.range_max_m)
         r = np.maximum(r, cfg.range_min_m)
         r[no_return] = np.inf if cfg.no_return == "inf" else cfg.range_max_m
+        if cfg.max_range_prob > 0:
+            if degrade_rng is None:
+                raise ValueError("laser.max_range_prob > 0 needs a degrade_rng")
+            r[degrade_rng.random(self.n_beams) < cfg.max_range_prob] = cfg.range_max_m
         return r.astype(np.float32)

@@ -15,6 +15,14 @@ shrink as the odometry rate grows; with linear variance, the error after a path 
 depend on how often odometry is published (after d metres the along-track sigma is
 sqrt(alpha3 d)).
 
+Degradations (off by default): a heading drift proportional to the distance travelled
+(``heading_drift_rad_per_m``, a caster pulling to one side), and wheel slip episodes: a
+Poisson process of ``slip_rate_hz`` over the run's time, each lasting ``slip_duration_s`` on a
+random wheel whose encoder then reports ``slip_fraction`` more travel than the ground saw (a
+spinning wheel on a smooth floor). A slip turns the odometry's heading by about
+slip_fraction * travel / track: the burst errors AMCL's smooth alphas do not expect.
+Their random draws come after the noise's, so the odometry without them is unchanged.
+
 With every alpha 0 and every scale 1 the odometry is exactly the start-relative kinematic pose.
 """
 
@@ -45,14 +53,16 @@ def simulate_odometry(
     trans = np.where(backwards, -trans, trans)
     rot1 = np.where(np.abs(trans) < 1e-12, 0.0,
                     np.arctan2(np.where(backwards, -dy, dy), np.where(backwards, -dx, dx)))
-    # 1. systematic: wheel radii and track width.
-    half_track = 0.5 * cfg.track_m
-    left = (trans - dth * half_track) * cfg.left_wheel_scale
-    right = (trans + dth * half_track) * cfg.right_wheel_scale
-    trans_m = 0.5 * (left + right)
-    dth_m = (right - left) / (cfg.track_m * cfg.track_scale)
     # 2. random: always draw three normals per step so the stream does not depend on settings.
     z = rng.standard_normal((max(n - 1, 0), 3))
+    # 1. systematic: wheel radii and track width, slipping wheels, heading drift.
+    half_track = 0.5 * cfg.track_m
+    slip_left, slip_right = _slip(cfg, np.asarray(stamps_ns, dtype=np.int64), rng)
+    left = (trans - dth * half_track) * cfg.left_wheel_scale * slip_left
+    right = (trans + dth * half_track) * cfg.right_wheel_scale * slip_right
+    trans_m = 0.5 * (left + right)
+    dth_m = (right - left) / (cfg.track_m * cfg.track_scale)
+    dth_m = dth_m + cfg.heading_drift_rad_per_m * np.abs(trans)
     var_rot = cfg.alpha1_rad2_per_rad * np.abs(dth) + cfg.alpha2_rad2_per_m * np.abs(trans)
     var_trans = cfg.alpha3_m2_per_m * np.abs(trans) + cfg.alpha4_m2_per_rad * np.abs(dth)
     sd_half_rot = np.sqrt(0.5 * var_rot)
@@ -74,3 +84,22 @@ def simulate_odometry(
         twists[1:, 0] = trans_n / dt
         twists[1:, 2] = (rot1_n + rot2_n) / dt
     return poses, twists
+
+
+def _slip(cfg: OdomConfig, stamps_ns: NDArray[np.int64], rng: np.random.Generator) -> tuple[F64, F64]:
+    """Per-increment factors on the left and right encoder travel (1 where no wheel slips).
+
+    Always draws two uniforms per increment (episode start, which wheel)."""
+    m = max(stamps_ns.size - 1, 0)
+    u = rng.random((m, 2))
+    left, right = np.ones(m), np.ones(m)
+    if cfg.slip_rate_hz <= 0 or m == 0:
+        return left, right
+    dt_s = np.diff(stamps_ns).astype(np.float64) / 1e9
+    starts = np.nonzero(u[:, 0] < -np.expm1(-cfg.slip_rate_hz * dt_s))[0]
+    t_s = stamps_ns[:-1].astype(np.float64) / 1e9
+    for i in starts:  # few episodes: a loop over them, each a vectorized window
+        window = (t_s >= t_s[i]) & (t_s < t_s[i] + cfg.slip_duration_s)
+        target = left if u[i, 1] < 0.5 else right
+        target[window] = 1.0 + cfg.slip_fraction
+    return left, right

@@ -205,7 +205,10 @@ def simulate(
     gt_poses = traj.truth(t_gt)
     gt_twists = traj.twist(t_gt)
     scan_poses = traj.truth(t_scan)
-    cam_poses = traj.truth(t_cam)
+    # A camera clock running ahead by clock_offset_ms stamps at t the image taken at t - offset.
+    cam_offset_ns = round(cam_cfg.clock_offset_ms * 1e6)
+    cam_poses = traj.truth(t_cam - cam_offset_ns)
+    blur_poses = _exposure_poses(traj, t_cam - cam_offset_ns, cam_cfg.motion_blur_exposure_ms)
     cam_s = traj.arc_length(t_cam)
 
     t0 = round(config.start_time_s * 1e9)
@@ -219,6 +222,9 @@ def simulate(
     dets_topic = f"{cam_prefix}/detections"
     # The detections' noise has a stream of its own: the images are the same with or without.
     dets_rng = _spare.spawn(1)[0]
+    # The degradations' draws (spurious max-range beams, exposure gain, dropped frames): the
+    # spare's second child, so that every sensor's own noise is the same with or without them.
+    deg_laser_rng, deg_cam_rng = _spare.spawn(1)[0].spawn(2)
     sizes = {tid: t.size_m for tid, t in tagmap.tags.items()}
     dets_cam = None
     if dets_kind != "none" and renderer is not None:
@@ -297,14 +303,23 @@ def simulate(
                     emit(w, gt_cfg.topic, rec_ns, build.odometry(
                         s, stamp, "map", base, gt_poses[k], twist=gt_twists[k]))
                 elif name == "scan":
-                    ranges = laser.scan(scan_poses[k], laser_rng)
+                    ranges = laser.scan(scan_poses[k], laser_rng, deg_laser_rng)
                     emit(w, laser_cfg.topic, rec_ns, build.laser_scan(
                         s, stamp, laser_cfg.frame_id, laser.angle_min, laser.angle_inc, ranges,
                         laser_cfg.range_min_m, laser_cfg.range_max_m,
                         scan_time_s=1.0 / laser_cfg.rate_hz))
                 else:
                     assert renderer is not None and K is not None
-                    img, drawn = renderer.render(cam_poses[k], cam_rng)
+                    # Two draws per frame whatever the settings: the gain, the drop.
+                    gain = max(0.05, 1.0 + cam_cfg.exposure_noise * deg_cam_rng.standard_normal())
+                    dropped = deg_cam_rng.random() < cam_cfg.frame_drop_prob
+                    # A dropped frame is still rendered: the image noise stays aligned.
+                    img, drawn = renderer.render(
+                        cam_poses[k], cam_rng, gain=gain,
+                        blur_poses=None if blur_poses is None else blur_poses[k])
+                    if dropped:
+                        counts["camera_frames_dropped"] = counts.get("camera_frames_dropped", 0) + 1
+                        continue
                     if dets_kind != "none":
                         seen = seen_tags(drawn, sizes, K, renderer.D, cam_cfg.width,
                                          cam_cfg.height, cam_cfg.detection_sigma_px,
@@ -346,6 +361,22 @@ def simulate(
         counts=counts,
         stages={k: v for k, v in stages.items() if v.frames},
     )
+
+
+# Scenes averaged for a motion-blurred frame: the centre pose and these many others over the
+# exposure (at 0.5 rad/s and 20 ms the image moves ~4 px; 7 samples keep each step under 1 px).
+_BLUR_SAMPLES = 6  # even: the centre is the middle of _BLUR_SAMPLES + 1 evenly spaced times
+
+
+def _exposure_poses(traj: Trajectory, capture_ns: np.ndarray, exposure_ms: float) -> np.ndarray | None:
+    """(N, _BLUR_SAMPLES, 3) true poses over each frame's exposure, centred on its capture time
+    (the centre itself excluded); None without motion blur."""
+    if exposure_ms <= 0 or capture_ns.size == 0:
+        return None
+    half = 0.5 * exposure_ms * 1e6
+    offsets = np.delete(np.linspace(-half, half, _BLUR_SAMPLES + 1), _BLUR_SAMPLES // 2)
+    t = np.rint(capture_ns[:, None] + offsets[None, :]).astype(np.int64)
+    return traj.truth(t.reshape(-1)).reshape(capture_ns.size, -1, 3)
 
 
 def write_world_maps(world_name: str, out_dir: Path | str) -> list[Path]:
