@@ -155,3 +155,23 @@ def test_dropout_and_wrong_ids_and_random_detections() -> None:
     src = _source(Degradation(detection_dropout=0.3, false_random_rate=0.3), seed=1)
     c = [[(s.det.id, s.est.T_cam_tag.tobytes()) for s in src.read(None) or []] for _ in range(30)]
     assert c != a
+
+
+def test_replay_degrade_option_is_checked(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from tagloc_cli.cli.app import app
+
+    log = tmp_path / "log.bag"
+    log.write_bytes(b"")
+    base = ["replay", str(log), "--map", str(tmp_path / "m.yaml"), "--out", str(tmp_path / "r")]
+    runner = CliRunner()
+    res = runner.invoke(app, [*base, "--mode", "fused", "--tags", str(tmp_path / "t.yaml"),
+                              "--degrade", "tag_map=0.1"])
+    assert res.exit_code == 2 and "--degrade: unknown degradation 'tag_map'" in res.stderr
+    res = runner.invoke(app, [*base, "--mode", "fused", "--tags", str(tmp_path / "t.yaml"),
+                              "--degrade", "false_id_rate=2"])
+    assert res.exit_code == 2 and "false_id_rate: '2' is out of range; expected 0..1" in res.stderr
+    res = runner.invoke(app, [*base, "--degrade", "tag_map_m=0.1"])
+    assert res.exit_code == 2 and "needs --mode fused" in res.stderr
+    assert not (tmp_path / "r").exists()

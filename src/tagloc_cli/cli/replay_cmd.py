@@ -92,6 +92,10 @@ def replay(
     mcap_out: Annotated[bool, typer.Option(
         "--mcap-out", help="Also write run.mcap for Foxglove (map, scans, TF, particles, estimate and "
                            "ground-truth paths, error, tags and fixes) and print how to open it.")] = False,
+    degrade: Annotated[list[str] | None, typer.Option(
+        "--degrade", help="NAME=VALUE: a replay-time error of the tag pipeline (tag_map_m, "
+                          "focal_pct, mount_yaw_deg, detection_dropout, false_id_rate, ...; "
+                          "'tagloc experiment --list-sweeps'), drawn from --seed. Repeatable.")] = None,
     quiet: Annotated[bool, typer.Option(
         "--quiet", "-q", help="No progress display.")] = False,
     force: Annotated[bool, typer.Option(
@@ -122,7 +126,7 @@ def replay(
             log_path=log, map_path=map_path, mode=mode, params=filter_params, fusion=fusion_params,
             tags_path=tags, seed=seed, initial=init, topics=topics, camera_info_path=camera_info,
             camera_frame=camera_frame, odom_frame=odom_frame, base_frame=base_frame, mcap_out=mcap_out,
-            odom_max_gap_s=odom_max_gap_s)
+            odom_max_gap_s=odom_max_gap_s, degradation=_degradation(degrade or [], mode))
         from tagloc_cli.mcl import AmclParams
 
         used = AmclParams.from_mapping(filter_params).to_dict()
@@ -268,3 +272,22 @@ def complete_options(command: Any) -> None:
     own = [p for p in inspect.signature(replay, eval_str=True).parameters.values()
            if p.kind is not inspect.Parameter.VAR_KEYWORD]
     command.__signature__ = inspect.Signature(own + _filter_options())
+
+
+def _degradation(items: list[str], mode: str) -> Any:
+    """``--degrade NAME=VALUE`` items as a fusion.degrade.Degradation (None without any)."""
+    if not items:
+        return None
+    from tagloc_cli.errors import ParamError
+    from tagloc_cli.fusion.degrade import Degradation
+
+    if mode != "fused":
+        raise ParamError("--degrade applies to the tag pipeline: it needs --mode fused")
+    values: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ParamError(f"--degrade {item!r}: expected NAME=VALUE, e.g. tag_map_m=0.05")
+        name, value = item.split("=", 1)
+        values[name.strip()] = value.strip()
+    return Degradation.from_mapping(values, "--degrade")
+
