@@ -62,6 +62,7 @@ class CaseResult:
     time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     position_error_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     yaw_error_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cpu_s: float = math.nan  # the case's CPU seconds, when its runner measured them (sweeps)
 
 
 @dataclass

@@ -196,7 +196,11 @@ def _replay(arg: tuple[SweepCase, str, str, str, dict[str, Any]]) -> CaseResult:
     degradation = None
     if sc.value is not None and sc.sweep not in SIM_SWEEPS:
         degradation = Degradation.from_mapping({sc.sweep: sc.value})
-    return _run_case(sc.case, sample_dir, maps_dir, runs_dir, extra, degradation=degradation)
+    cpu0 = time.process_time()
+    res = _run_case(sc.case, sample_dir, maps_dir, runs_dir, extra, degradation=degradation)
+    # CPU seconds of the case (replay + evaluation): a load-independent cost on a shared machine
+    res.cpu_s = time.process_time() - cpu0
+    return res
 
 
 # ------------------------------------------------------------------------ results
@@ -257,10 +261,12 @@ class SweepResult:
         return {
             "settings": self.settings, "seeds": self.seeds, "wall_s": round(self.wall_s, 2),
             "jobs": self.jobs, "sweeps": {s.name: list(s.values) for s in self.sweeps},
+            "cases_cpu_s": round(sum(r.cpu_s for r in self.cases.values()), 2),
             "table": self.rows(), "crossings": self.crossings(),
             "cases": [{"key": sc.key, "sweep": sc.sweep, "value": sc.value, "mode": sc.case.mode,
                        "laser": sc.case.laser, "seed": sc.case.seed, "pos_mean_m": r.pos_mean_m,
-                       "yaw_mean_rad": r.yaw_mean_rad, "wall_s": r.wall_s}
+                       "yaw_mean_rad": r.yaw_mean_rad, "wall_s": r.wall_s,
+                       "cpu_s": round(r.cpu_s, 3)}
                       for sc, r in sorted(self.cases.items(), key=lambda kv: kv[0].key)],
         }
 

@@ -52,7 +52,9 @@ def sweep_markdown(res: SweepResult) -> str:
                     else f"does not beat AMCL even at {min(sw.values):g}")
             lines.append(f"- {TECHNIQUES[c['mode']]}, {_RANGE[c['laser']]}: {text}")
         lines.append("")
-    lines.append(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {res.jobs} job(s)")
+    cpu = sum(r.cpu_s for r in res.cases.values())
+    lines.append(f"{len(res.cases)} cases in {res.wall_s:.1f} s with {res.jobs} job(s) (the cases' "
+                 f"CPU time: {cpu:.1f} s)")
     return "\n".join(lines) + "\n"
 
 
