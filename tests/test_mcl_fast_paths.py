@@ -190,3 +190,15 @@ def test_moments_match_a_plain_weighted_reference():
     np.testing.assert_allclose(cov[:2, :2], np.cov(np.vstack([x, y]), aweights=w, bias=True),
                                rtol=1e-9)
     assert cov[2, 2] == pytest.approx(-2.0 * math.log(math.hypot(c, s)), rel=1e-9)
+
+
+def test_cone_skip_tables_equal_the_reference_sweep() -> None:
+    """The ray caster's cone tables (transposed int16 sweep) hold exactly the reference's values."""
+    from tagloc_cli.mcl.raycast import _cone, _cone_reference, _row_run
+
+    rng = np.random.default_rng(7)
+    for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (1, 5, 0.5), (6, 1, 0.4)):
+        nonfree = rng.random((h, w)) < p
+        run = _row_run(nonfree)
+        for q in (1, 2, 4, 8, 16, 64, 256):
+            assert np.array_equal(_cone(nonfree, run, q), _cone_reference(nonfree, run, q)), (h, w, q)
