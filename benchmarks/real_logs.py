@@ -4,7 +4,7 @@
         [--variants default likelihood_field beam likelihood_field_prob]
         [--variant NAME:key=value,key=value ...] [--seeds 3] [--jobs 2]
         [--nav2-python /work/amcl-venv/bin/python] [--results FILE.jsonl] [--table-only]
-        [--data /work/shared/real_logs] [--dump DIR]
+        [--data /work/shared/real_logs] [--dump DIR] [--split DIR]
 
 Each (log, variant, seed) is one ``run_replay`` (mode ``amcl``, no tags) from the log's start pose
 (the first ground-truth pose, given as ``--initial-pose`` in the real logs' README) with the
@@ -31,6 +31,11 @@ the update gate depends on the odometry only) with the same odometry poses, lase
 pose and covariance, and nav2's default beam parameters. That binding seeds its own generator: one
 deterministic run per log. Its KLD bound uses pf_alloc's hard-coded pf_err 0.01 / pf_z 3, so it
 keeps more particles than nav2's node would (see benchmarks/replay_accuracy.py).
+
+``--split DIR`` adds the halves benchmarks/split_real_logs.py cut into DIR (``intel_a``,
+``intel_b``, ``aces_a``, ``aces_b``: each from its own first ground-truth pose) to ``--logs``'
+choices. With ``--dump``, nav2's estimate is written there too (``<log>_nav2_seed0.tum``), so it
+can be scored by ``tagloc evaluate`` exactly as tagloc's runs are.
 
 Every result is appended to ``--results`` (JSON lines; rows already there for the same log,
 variant, parameters, seed and odometry rules are reused, not rerun), and one table per log is
@@ -88,6 +93,15 @@ LOGS = {
 NAV2_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
 
 
+def add_split_logs(folder: Path) -> None:
+    """The halves of benchmarks/split_real_logs.py (absolute paths: ``data / abs`` is abs)."""
+    for d in sorted(Path(folder).resolve().glob("*_[ab]")):
+        start = tuple(float(v) for v in (d / "start.txt").read_text().split(","))
+        assert len(start) == 3
+        LOGS[d.name] = RealLog(d.name, str(d / f"{d.name}.bag"), str(d / "map.yaml"), str(d / "gt.tum"),
+                               (start[0], start[1], start[2]))
+
+
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     name, _, rest = spec.partition(":")
     params: dict[str, Any] = {}
@@ -138,6 +152,8 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
     from tagloc_cli.trajectory import read_tum
 
+    if task["log"] not in LOGS and task.get("split"):  # a spawned worker
+        add_split_logs(Path(task["split"]))
     log = LOGS[task["log"]]
     data = Path(task["data"])
     topics = {"scan": log.scan_topic} if log.scan_topic else {}
@@ -236,6 +252,11 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
     st = np.asarray(stamps, dtype=np.int64)
     pos, yaw, n = score(gt.stamps_ns, gt.poses, st, est)
     pos_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
+    if task.get("dump"):
+        from tagloc_cli.trajectory import format_tum
+
+        Path(task["dump"]).mkdir(parents=True, exist_ok=True)
+        (Path(task["dump"]) / f"{task['log']}_nav2_seed0.tum").write_text(format_tum(st, est))
     return {"log": task["log"], "variant": "nav2 C core (beam)", "params": {}, "seed": 0,
             "odom_rules": task["odom_rules"], "pos": pos, "yaw": yaw, "n": n,
             "pos_interp": pos_interp, "cov_med": math.nan, "wall_s": round(time.perf_counter() - t0, 1)}
@@ -279,6 +300,8 @@ def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -
 
 
 def main() -> None:
+    if "--split" in sys.argv[1:-1]:  # before --logs' choices are fixed
+        add_split_logs(Path(sys.argv[sys.argv.index("--split") + 1]))
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
     ap.add_argument("--variants", nargs="*", default=["default", *NAV2_MODELS],
@@ -294,6 +317,8 @@ def main() -> None:
     ap.add_argument("--odom-rules", choices=["replay"], default="replay",
                     help="label of the odometry rules the rows were measured with (replay's own)")
     ap.add_argument("--dump", type=Path, help="also write each run's estimates (TUM) here")
+    ap.add_argument("--split", type=Path, help="the folder of benchmarks/split_real_logs.py: its halves "
+                    "become logs")
     args = ap.parse_args()
 
     rows: list[dict[str, Any]] = []
@@ -319,6 +344,7 @@ def main() -> None:
                 t = {"log": log, "variant": name, "params": params, "seed": seed,
                      "odom_rules": args.odom_rules, "data": str(args.data),
                      "dump": str(args.dump) if args.dump else None,
+                     "split": str(args.split) if args.split else None,
                      "keep_updates": bool(args.nav2_python) and i == 0 and seed == 0}
                 if key(t) not in done or t["keep_updates"] or args.dump:
                     tasks.append(t)
@@ -342,7 +368,8 @@ def main() -> None:
             record(row)
     if args.nav2_python:
         for log, row in nav2_inputs.items():
-            task = {"log": log, "odom_rules": args.odom_rules, "data": str(args.data)}
+            task = {"log": log, "odom_rules": args.odom_rules, "data": str(args.data),
+                    "dump": str(args.dump) if args.dump else None}
             record(run_nav2(args.nav2_python, task, row["update_stamps"], row["update_odom"]))
     print_tables(rows, args.logs, args.odom_rules)
 

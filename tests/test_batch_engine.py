@@ -241,3 +241,15 @@ def test_summary_ranks_sets_by_mean_position_error(tmp_path: Path) -> None:
     with open(tmp_path / "out" / "summary.csv", newline="") as fh:
         summary = list(csv.DictReader(fh))
     assert [s["params"] for s in summary] == ["base", "high"] and summary[0]["rank"] == "1"
+
+
+def test_batch_records_and_lists_cases_scored_on_few_estimates(tmp_path: Path) -> None:
+    m = _manifest(tmp_path, {"dense.bag": {}, "sparse.bag": {"matched": 0.3}},
+                  sets="  base: {mode: amcl}\n", seeds="[0]")
+    out = tmp_path / "out"
+    res = run_batch(load_manifest(m), out, EngineSpec(jobs=2), case_fn=scripted_case)
+    rows = {r["log"]: r for r in _rows(out)}
+    assert float(rows["sparse"]["matched_fraction"]) == pytest.approx(0.3)
+    assert float(rows["dense"]["matched_fraction"]) == 1.0
+    assert res.low_match == ["sparse__base__s0 (30 % matched)"]
+    assert json.loads((out / "batch.json").read_text())["low_match_cases"] == res.low_match

@@ -142,3 +142,19 @@ def test_tune_on_ray_gives_the_local_trials(ray_local: None, tmp_path: Path) -> 
     assert all(t.state == "complete" for t in ray_r.trials)
     assert ray_r.holdout_best is not None and ray_r.holdout_best.value is None
     assert "scripted failure in c" in ray_r.holdout_best.error
+
+
+def test_without_an_address_ray_starts_a_fresh_local_instance(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A stopped 'ray start' leaves a cluster file behind; ray.init() without an address would try
+    # to join it and refuse num_cpus. address="local" always starts an instance of our own.
+    seen: dict[str, object] = {}
+
+    def fake_init(**kw: object) -> None:
+        seen.update(kw)
+        raise ValueError("When connecting to an existing cluster, num_cpus and num_gpus must not be provided")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", fake_init)
+    with pytest.raises(BatchError, match="cannot start a local Ray instance: ValueError"):
+        RayEngine(jobs=2)
+    assert seen["address"] == "local" and seen["num_cpus"] == 2

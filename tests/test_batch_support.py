@@ -66,8 +66,12 @@ def scripted_case(spec: CaseSpec) -> dict[str, Any]:
             raise TimeoutError("the other case never ran alongside this one")
     a1 = float(spec.filter_params["alpha1"])
     pos = 0.1 + (a1 - 0.3) ** 2 + 0.001 * spec.seed + float(script.get("offset", 0.0))
+    if script.get("diverge_above") is not None and a1 > script["diverge_above"] \
+            and spec.seed in script.get("diverge_seeds", [spec.seed]):
+        pos = 5.0  # lost: metres off
     metrics = {"pos_mean": pos, "pos_rmse": pos * 1.2, "pos_max": pos * 2, "yaw_mean": 0.01 * a1,
-               "yaw_rmse": 0.02, "converge_time_s": 0.0, "lost_fraction": 0.0, "n_updates": 5}
+               "yaw_rmse": 0.02, "converge_time_s": 0.0, "lost_fraction": 0.0, "n_updates": 5,
+               "matched_fraction": script.get("matched", 1.0)}
     files = {} if not spec.keep_run else {"trajectory.tum": f"# {spec.name} {pos!r}\n".encode()}
     return {"metrics": metrics, "files": files, "wall_s": 0.01, "evaluation": {}, "warnings": []}
 

@@ -94,7 +94,7 @@ def test_tune_finds_the_minimum_and_writes_its_outputs(tmp_path: Path) -> None:
                              "laser_model_type: {choices: [likelihood_field, beam]}\n"))
     out = tmp_path / "tune"
     res = run_tune(man, dims, out, trials=16, holdout=["h"], engine=EngineSpec(jobs=2), seed=3,
-                   case_fn=scripted_case)
+                   prune=False, case_fn=scripted_case)
     # scripted metrics: pos_mean = 0.1 + (alpha1 - 0.3)^2 + 0.001 seed + 0.01 * log index
     assert res.baseline.value == pytest.approx(0.1 + 0.01 + 0.0005 + 0.005)
     assert res.best.evaluation.value is not None and res.baseline.value is not None
@@ -133,7 +133,7 @@ def test_tune_finds_the_minimum_and_writes_its_outputs(tmp_path: Path) -> None:
     # the same seed: the same trials, whatever the number of workers
     again = run_tune(man, dims, tmp_path / "again", trials=16, holdout=["h"],
                      engine=EngineSpec(jobs=1), seed=3, parallel_trials=res.parallel_trials,
-                     case_fn=scripted_case)
+                     prune=False, case_fn=scripted_case)
     assert [t.params for t in again.trials] == [t.params for t in res.trials]
     assert [t.evaluation.value for t in again.trials] == [t.evaluation.value for t in res.trials]
 
@@ -175,7 +175,7 @@ def test_tune_cli_on_a_real_replay(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["tune", str(m), "--space", str(space), "--trials", "3",
                                  "--out", str(out), "--jobs", "2", "--seed", "1"])
     assert r.exit_code == 0, r.stderr
-    assert "baseline" in r.stdout and str(out / "best_params.yaml") in r.stdout.replace("\n", "")
+    assert "defaults" in r.stdout and str(out / "best_params.yaml") in r.stdout.replace("\n", "")
     with open(out / "trials.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 3 and all(r["state"] == "complete" for r in rows)
@@ -245,12 +245,16 @@ def test_an_interrupted_search_resumes_to_the_same_trials(tmp_path: Path) -> Non
         script = json.loads((tmp_path / f"{name}.bag").read_text())
         (tmp_path / f"{name}.bag").write_text(json.dumps({**script, "calls": str(calls)}))
     res = run_tune(man, dims, out, resume=True, **opts)
-    # the same 9 trials as the uninterrupted search, and only the 5 missing ones were run
+    # the same 9 trials as the uninterrupted search (pruned the same), and only the 5 missing ones
+    # were run
     assert [t.params for t in res.trials] == [t.params for t in whole.trials]
+    assert [t.state for t in res.trials] == [t.state for t in whole.trials]
+    assert any(t.state == "pruned" for t in whole.trials[4:])  # the pruner's state was restored
     assert [t.evaluation.value for t in res.trials] == [t.evaluation.value for t in whole.trials]
     assert res.baseline.value == whole.baseline.value
     ran = calls.read_text().split()
-    assert len(ran) == 5 * 2 * 2 and not any(r.startswith("baseline") for r in ran)
+    assert len(ran) == sum(t.evaluation.n_cases for t in whole.trials[4:])
+    assert not any(r.startswith("baseline") for r in ran)
     assert not journal.exists() and (out / "best_params.yaml").is_file()
     with pytest.raises(BatchError, match="nothing to resume"):
         run_tune(man, dims, tmp_path / "never", resume=True, **opts)

@@ -29,13 +29,16 @@ from tagloc_cli.batch.manifest import InitialSpec, LogEntry, Manifest, ParamSet
 from tagloc_cli.io_utils import atomic_path, write_text_atomic
 
 METRICS_FILE = "metrics.json"
+#: below this fraction of a case's estimates matched to the ground truth, batch and tune warn
+#: (evaluate's figures then describe a few poses, not the run)
+MIN_MATCHED_FRACTION = 0.9
 RUN_SUBDIR = "run"
 #: results.csv columns, in order
 ROW_FIELDS = ("case", "log", "params", "mode", "seed", "status", "pos_mean", "pos_rmse",
               "pos_max", "yaw_mean", "yaw_rmse", "converge_time_s", "lost_fraction",
-              "n_updates", "wall_s", "key", "error")
+              "n_updates", "matched_fraction", "wall_s", "key", "error")
 METRIC_FIELDS = ("pos_mean", "pos_rmse", "pos_max", "yaw_mean", "yaw_rmse", "converge_time_s",
-                 "lost_fraction", "n_updates")
+                 "lost_fraction", "n_updates", "matched_fraction")
 
 
 # --------------------------------------------------------------------------- digests
@@ -237,11 +240,16 @@ def run_case(spec: CaseSpec) -> dict[str, Any]:
                     files[f.relative_to(run_dir).as_posix()] = f.read_bytes()
     run = ev.runs[0]
     m = run.metrics
+    # evaluate's own matching (the gap from the ground truth's rate unless the manifest sets
+    # max_gap_s): the fraction of estimates it scored says whether the figure means anything
+    a = run.evaluation.association
+    matched = a.n_matched / a.n_estimates if a.n_estimates else None
     metrics = {
         "pos_mean": _num(m.position_m.mean), "pos_rmse": _num(m.position_m.rmse),
         "pos_max": _num(m.position_m.max), "yaw_mean": _num(m.yaw_rad.mean),
         "yaw_rmse": _num(m.yaw_rad.rmse), "converge_time_s": _num(m.converge_time_s),
         "lost_fraction": _num(m.lost_fraction), "n_updates": len(result.records),
+        "matched_fraction": matched,
     }
     evaluation = run.to_dict()
     evaluation["path"] = RUN_SUBDIR
@@ -318,6 +326,6 @@ def finished_row(results_dir: Path, spec: CaseSpec) -> dict[str, Any] | None:
 
 
 __all__ = [
-    "METRICS_FILE", "ROW_FIELDS", "CaseSpec", "DigestCache", "case_key", "expand_cases",
+    "METRICS_FILE", "MIN_MATCHED_FRACTION", "ROW_FIELDS", "CaseSpec", "DigestCache", "case_key", "expand_cases",
     "finished_row", "make_case", "result_row", "run_case", "write_case",
 ]

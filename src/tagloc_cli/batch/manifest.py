@@ -11,6 +11,7 @@ logs:                                 # each entry: one log, or a glob of logs s
     initial_cov: [0.25, 0.25, 0.0685] # optional diagonal
     topics: {scan: /scan}             # optional role -> topic
     name: corridor                    # optional label in case names (default: the file stem)
+    reference_error_m: 0.12           # optional: a reference's error on it (tune's summary)
 defaults: {max_particles: 3000}       # applied to every set (the set's own values win)
 params:                               # named parameter sets
   amcl: {mode: amcl}
@@ -47,7 +48,7 @@ from tagloc_cli.io_utils import check_input_file
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
-            "topics", "name")
+            "topics", "name", "reference_error_m")
 SET_KEYS = ("mode", "params", "overrides", "initial")
 EVALUATE_KEYS = {"align": str, "max_gap_s": float, "delta_m": float, "rpe_pairs": str,
                  "converge_threshold_m": float, "converge_hold_s": float,
@@ -82,6 +83,7 @@ class LogEntry:
     initial: InitialSpec
     topics: dict[str, str]
     given: str  # the log as written in the manifest (glob or path)
+    reference_error_m: float | None = None  # a reference's error on this log (e.g. nav2's)
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,7 @@ class Manifest:
     seeds: list[int]
     evaluate: dict[str, Any] = field(default_factory=dict)
     raw_sets: dict[str, dict[str, Any]] = field(default_factory=dict)  # merged, for tune
+    seeds_given: bool = False  # the file wrote seeds: (tune's --seeds default defers to it)
 
 
 def _closest(name: str, valid: Any) -> str:
@@ -376,6 +379,11 @@ def load_manifest(path: Path | str) -> Manifest:
                 if role not in ROLES:
                     problems.add(f"{where}.topics: unknown role {role!r}{_closest(role, ROLES)}")
                 topics[str(role)] = topic
+        ref = entry.get("reference_error_m")
+        if ref is not None and (isinstance(ref, bool) or not isinstance(ref, int | float)
+                                or not math.isfinite(ref) or ref < 0):
+            problems.add(f"{where}.reference_error_m: expected metres >= 0, got {ref!r}")
+            ref = None
         if map_path is None:
             continue
         for log in found:
@@ -388,7 +396,7 @@ def load_manifest(path: Path | str) -> Manifest:
                 label = f"{label}-{labels[label]}"
             labels.setdefault(label, 1)
             logs.append(LogEntry(i, log, label, map_path, tags_path, gt, gt_file, init, topics,
-                                 given))
+                                 given, None if ref is None else float(ref)))
 
     # ---- parameter sets
     sets_raw = doc.get("params")
@@ -444,7 +452,7 @@ def load_manifest(path: Path | str) -> Manifest:
                                    tuple(str(f) for f in (*d_files, *files)))
     problems.raise_if_any()
     return Manifest(path=path, logs=logs, sets=sets, seeds=seeds, evaluate=evaluate,
-                    raw_sets=raw_sets)
+                    raw_sets=raw_sets, seeds_given="seeds" in doc)
 
 
 def _check_map(path: Path, where: str, given: str, problems: _Problems) -> bool:

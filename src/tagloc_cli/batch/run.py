@@ -19,6 +19,7 @@ from typing import Any
 
 from tagloc_cli import __version__
 from tagloc_cli.batch.cases import (
+    MIN_MATCHED_FRACTION,
     ROW_FIELDS,
     CaseSpec,
     DigestCache,
@@ -70,6 +71,7 @@ class BatchResult:
     startup_s: float
     out_dir: Path
     failed: list[dict[str, Any]] = field(default_factory=list)
+    low_match: list[str] = field(default_factory=list)  # cases scored on < 90 % of their estimates
 
     @property
     def ok(self) -> bool:
@@ -120,6 +122,20 @@ def _csv_text(rows: list[dict[str, Any]], fields: tuple[str, ...] | list[str]) -
 def read_results_csv(path: Path) -> list[dict[str, str]]:
     with open(path, newline="", encoding="utf-8") as fh:
         return list(csv.DictReader(fh))
+
+
+def low_match_cases(rows: list[dict[str, Any]]) -> list[str]:
+    """'case (F % matched)' for each ok case whose figures come from fewer than
+    MIN_MATCHED_FRACTION of its estimates (a ground truth too sparse for the matching gap)."""
+    out = []
+    for r in rows:
+        try:
+            mf = float(r.get("matched_fraction"))  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            continue
+        if r.get("status") == "ok" and mf < MIN_MATCHED_FRACTION:
+            out.append(f"{r['case']} ({100 * mf:.0f} % matched)")
+    return out
 
 
 def check_out_dir(out_dir: Path) -> None:
@@ -223,12 +239,13 @@ def run_batch(
         fields.append("wall_s_mean")
         write_text_atomic(out_dir / SUMMARY_CSV, _csv_text(summary, fields))
         wall = time.perf_counter() - t0
+        low = low_match_cases(ordered)
         write_text_atomic(out_dir / BATCH_JSON, json.dumps({
             "tagloc_version": __version__, "manifest": str(manifest.path.resolve()),
             "engine": engine_name, "jobs": engine.jobs, "address": engine.address,
             "case_timeout_s": engine.timeout_s, "cases": len(cases), "skipped": skipped,
             "ran": state["done"], "failed": [r["case"] for r in ordered if r["status"] != "ok"],
-            "interrupted": interrupted, "done": sum(r["status"] == "ok" for r in ordered),
+            "low_match_cases": low, "interrupted": interrupted, "done": sum(r["status"] == "ok" for r in ordered),
             "wall_s": round(wall, 3), "engine_startup_s": round(startup_s, 3),
             "seeds": manifest.seeds, "params": list(manifest.sets),
             "logs": [str(e.log) for e in manifest.logs],
@@ -238,7 +255,7 @@ def run_batch(
     return BatchResult(
         rows=ordered, summary=summary, skipped=skipped, ran=state["done"], wall_s=wall,
         engine=engine_name, startup_s=startup_s, out_dir=out_dir,
-        failed=[r for r in ordered if r["status"] != "ok"])
+        failed=[r for r in ordered if r["status"] != "ok"], low_match=low)
 
 
 __all__ = ["BatchInterrupted", "BatchProgress", "BatchResult", "check_out_dir", "read_results_csv",

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 from rich.table import Table
 
-from tagloc_cli.cli.common import err, out, print_error, print_table, progress_lines, user_errors
+from tagloc_cli.cli.common import err, out, print_error, print_table, print_warning, progress_lines, user_errors
 
 if TYPE_CHECKING:
     from rich.progress import Progress
@@ -137,6 +137,11 @@ def _run(manifest_path: Path, out_dir: Path, spec_options: tuple[int | None, str
             print_table(summary_table(result.summary, f"{len(result.rows)} cases, "
                                     f"{result.ran} run, {result.skipped} already done "
                                     f"({result.wall_s:.1f} s, {result.engine})"))
+        if result.low_match:
+            print_warning(f"{len(result.low_match)} case(s) matched fewer than 90 % of their estimates to "
+                          f"the ground truth, so their figures describe only those: "
+                          f"{', '.join(result.low_match[:5])}{' ...' if len(result.low_match) > 5 else ''}"
+                          " (a sparse ground truth: set evaluate: {max_gap_s: ...} in the manifest)")
         out.print(str(out_dir / "results.csv"), highlight=False, soft_wrap=True)
     return result
 

@@ -106,7 +106,10 @@ class RayEngine(SlotEngine):
             else:
                 n = jobs if jobs is not None else default_jobs()
                 try:
-                    ray.init(num_cpus=n, include_dashboard=False,
+                    # address="local": a fresh instance of our own. Without it ray.init joins
+                    # whatever cluster file a stopped 'ray start' left behind, and then refuses
+                    # num_cpus ("When connecting to an existing cluster, ...").
+                    ray.init(address="local", num_cpus=n, include_dashboard=False,
                              # a small store: results are a few hundred kB per case
                              object_store_memory=256 * 1024 * 1024, **common)
                 except Exception as exc:

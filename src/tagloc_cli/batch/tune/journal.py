@@ -11,9 +11,7 @@ from tagloc_cli.batch.tune.objective import Evaluation
 from tagloc_cli.batch.tune.results import TrialRecord
 from tagloc_cli.errors import BatchError
 
-JOURNAL_VERSION = 1
-
-
+JOURNAL_VERSION = 2  # 2: trials' intermediate values and pruning
 
 def journal_path(out_dir: Path | str) -> Path:
     """Where a search keeps its finished rounds while it runs: beside the output folder (which
@@ -79,12 +77,15 @@ class Journal:
             for r in records:
                 fh.write(self._json.dumps({"kind": "trial", "round": n_round, "number": r.number,
                                            "state": r.state, "params": r.params,
+                                           "intermediate": r.intermediate,
+                                           "pruned_after": r.pruned_after, "reason": r.prune_reason,
                                            "evaluation": r.evaluation.to_dict()}, default=str) + "\n")
 
 
 def replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]],
                   records: list[TrialRecord], jpath: Path) -> None:
-    """Ask a journaled round again and tell it the journaled results (no cases run)."""
+    """Ask a journaled round again and tell it the journaled results (no cases run): the same
+    intermediate reports, so the pruner sees what it saw the first time."""
     import optuna
 
     asked = [study.ask(fixed_distributions=dims) for _ in entries]
@@ -94,9 +95,16 @@ def replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]]
                              f"{dict(trial.params)}; the journal belongs to another search (--force starts over)")
     for trial, e in zip(asked, entries, strict=True):
         ev = Evaluation.from_dict(e["evaluation"])
+        inter = [float(v) for v in e.get("intermediate", [])]
+        for step, v in enumerate(inter):
+            trial.report(v, step)
+        rec = TrialRecord(trial.number, str(e["state"]), dict(trial.params), ev, inter,
+                          str(e.get("pruned_after", "")), str(e.get("reason", "")))
         if e["state"] == "complete" and ev.value is not None:
             study.tell(trial, ev.value)
-            records.append(TrialRecord(trial.number, "complete", dict(trial.params), ev))
+        elif e["state"] == "pruned":
+            study.tell(trial, state=optuna.trial.TrialState.PRUNED)
         else:
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
-            records.append(TrialRecord(trial.number, "failed", dict(trial.params), ev))
+            rec.state = "failed"
+        records.append(rec)

@@ -3,11 +3,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tagloc_cli.batch.tune.objective import Evaluation
+from tagloc_cli.batch.tune.objective import Evaluation, Scoring
+
+
+@dataclass
+class TrialRecord:
+    number: int
+    state: str  # "complete" | "pruned" | "failed"
+    params: dict[str, Any]
+    evaluation: Evaluation
+    intermediate: list[float] = field(default_factory=list)  # the value after each tuning log
+    pruned_after: str = ""  # the last log a pruned trial ran
+    prune_reason: str = ""  # "diverged" | "median" (Optuna's MedianPruner)
 
 
 @dataclass
@@ -21,14 +32,8 @@ class TuneProgress:
     cases_done: int
     cases_running: int
     elapsed_s: float
-
-
-@dataclass
-class TrialRecord:
-    number: int
-    state: str  # "complete" | "failed"
-    params: dict[str, Any]
-    evaluation: Evaluation
+    trials_pruned: int = 0
+    finished: list[TrialRecord] = field(default_factory=list)  # told since the last report
 
 
 @dataclass
@@ -49,3 +54,12 @@ class TuneResult:
     engine: str
     startup_s: float
     parallel_trials: int
+    scoring: Scoring = field(default_factory=Scoring)
+    seeds: list[int] = field(default_factory=list)
+    tuning_logs: list[str] = field(default_factory=list)
+    holdout_logs: list[str] = field(default_factory=list)
+    selected_by: str = "mean"  # "mean" | "cv"
+    cv: dict[str, Any] | None = None
+    reference: dict[str, float] | None = None  # log label -> reference error
+    warnings: list[str] = field(default_factory=list)
+    prune: bool = True

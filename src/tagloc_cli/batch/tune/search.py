@@ -1,6 +1,14 @@
 """The search itself: :func:`run_tune` asks Optuna's TPE sampler for trials in rounds, runs each
 trial's cases (and the baseline's, and the held-out logs') on the batch engine, tells the sampler
-their values and writes the folder; :func:`match_holdout` picks the held-out logs."""
+their values and writes the folder; :func:`match_holdout` picks the held-out logs.
+
+A round runs log by log (every trial's seeds of the first tuning log, then of the second, ...):
+after each log a trial reports its value so far to Optuna, and unless it is the last log, a
+trial that diverged there (a seed above ``diverged_m``) or that Optuna's MedianPruner finds
+worse than the median of the finished trials at that log is pruned: it runs no further logs.
+Deciding in trial order once the log's cases have all finished keeps the search deterministic
+on any engine and any number of workers.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +17,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,13 +26,18 @@ from tagloc_cli.batch.cases import CaseSpec, DigestCache, make_case, run_case
 from tagloc_cli.batch.engines.base import Engine, Outcome, Task
 from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import LogEntry, Manifest, ParamSet, resolve_params
+from tagloc_cli.batch.tune.generalize import cross_validate, holdout_entries, reference_errors, select
 from tagloc_cli.batch.tune.journal import JOURNAL_VERSION, Journal, journal_path, read_journal, replay_round
-from tagloc_cli.batch.tune.objective import OBJECTIVES, Evaluation, aggregate_cases
+from tagloc_cli.batch.tune.objective import Evaluation, Scoring, aggregate_cases
 from tagloc_cli.batch.tune.outputs import write_tune
 from tagloc_cli.batch.tune.results import TrialRecord, TuneProgress, TuneResult
 from tagloc_cli.batch.tune.space import Dimension
 from tagloc_cli.errors import BatchError, TaglocError
 from tagloc_cli.io_utils import check_writable, make_parents
+
+#: MedianPruner: no pruning by the median before this many trials have completed
+PRUNE_STARTUP_TRIALS = 5
+DEFAULT_SEEDS = 3
 
 
 def match_holdout(entries: list[LogEntry], patterns: list[str], base: Path) -> list[LogEntry]:
@@ -43,6 +57,27 @@ def match_holdout(entries: list[LogEntry], patterns: list[str], base: Path) -> l
     return chosen
 
 
+def tune_seeds(manifest: Manifest, seeds: int | None) -> list[int]:
+    """``--seeds N``: seeds 0..N-1; unset: the manifest's ``seeds:``, else 0..2."""
+    if seeds is None:
+        return list(manifest.seeds) if manifest.seeds_given else list(range(DEFAULT_SEEDS))
+    if isinstance(seeds, bool) or seeds < 1:
+        raise BatchError(f"--seeds {seeds}: expected an integer >= 1 (runs per log in each trial)")
+    return list(range(seeds))
+
+
+@dataclass
+class _Asked:
+    trial: Any
+    cases: dict[str, list[CaseSpec]] = field(default_factory=dict)  # log label -> its seeds
+    error: str = ""
+    state: str = "complete"
+    intermediate: list[float] = field(default_factory=list)
+    pruned_after: str = ""
+    reason: str = ""
+    evaluation: Evaluation | None = None
+
+
 def run_tune(
     manifest: Manifest,
     space: list[Dimension],
@@ -51,7 +86,14 @@ def run_tune(
     trials: int = 40,
     objective: str = "mean",
     yaw_weight: float = 1.0,
+    aggregate: str = "mean",
+    diverged_m: float | None = 1.0,
+    seeds: int | None = None,
+    prune: bool = True,
+    cv: bool = False,
     holdout: list[str] | None = None,
+    holdout_manifest: Manifest | None = None,
+    reference: dict[str, float] | None = None,
     engine: EngineSpec | None = None,
     seed: int = 0,
     set_name: str | None = None,
@@ -83,12 +125,10 @@ def run_tune(
         import optuna
     except ImportError:
         raise BatchError("tagloc tune needs Optuna: pip install 'tagloc[tune]'") from None
-    if objective not in OBJECTIVES:
-        raise BatchError(f"--objective {objective!r}: expected one of {list(OBJECTIVES)}")
+    scoring = Scoring(objective, yaw_weight, aggregate, diverged_m)
+    scoring.check()
     if trials < 1:
         raise BatchError(f"--trials {trials}: expected an integer >= 1")
-    if not math.isfinite(yaw_weight) or yaw_weight < 0:
-        raise BatchError(f"--yaw-weight {yaw_weight!r}: expected a number >= 0")
     if parallel_trials is not None and parallel_trials < 1:
         raise BatchError(f"--parallel-trials {parallel_trials}: expected an integer >= 1")
     if not space:
@@ -98,36 +138,50 @@ def run_tune(
     if set_name not in manifest.sets:
         raise BatchError(f"--set {set_name!r} is not a parameter set of the manifest; sets: "
                          f"{list(manifest.sets)}")
+    seed_list = tune_seeds(manifest, seeds)
     base: ParamSet = manifest.sets[set_name]
     held = match_holdout(manifest.logs, holdout or [], manifest.path.parent)
     tune_logs = [e for e in manifest.logs if e not in held]
     if not tune_logs:
         raise BatchError("every log of the manifest is held out; nothing is left to tune on")
+    if holdout_manifest is not None:
+        held = held + holdout_entries(manifest, holdout_manifest)
+    labels = [e.label for e in tune_logs]
+    if len(set(labels + [e.label for e in held])) < len(labels) + len(held):
+        raise BatchError(f"two tuning or held-out logs share the label of another (tuning {labels}, held out "
+                         f"{[e.label for e in held]}); give them distinct 'name:' labels")
+    refs = reference_errors(tune_logs + held, reference,
+                            "--reference-errors" if reference is not None else "manifest reference_error_m")
+    if cv and len(tune_logs) < 2:
+        raise BatchError(f"--cv leaves one tuning log out at a time: it needs at least 2, got {labels}")
     engine = engine or EngineSpec()
     engine.check()
     out_dir = Path(out_dir)
     digests = DigestCache(None)
     t0 = time.perf_counter()
     dims = {d.name: d.distribution() for d in space}
-    seeds = manifest.seeds
 
-    def cases_for(prefix: str, entries: list[LogEntry], fp: dict[str, Any],
-                  tp: dict[str, Any]) -> list[CaseSpec]:
-        return [make_case(e, base, s, manifest.evaluate, digests, filter_params=fp,
-                          fusion_params=tp, name=f"{prefix}/{e.label}__s{s}", keep_run=False)
-                for e in entries for s in seeds]
+    def cases_for(prefix: str, entry: LogEntry, fp: dict[str, Any], tp: dict[str, Any]) -> list[CaseSpec]:
+        return [make_case(entry, base, s, manifest.evaluate, digests, filter_params=fp,
+                          fusion_params=tp, name=f"{prefix}/{entry.label}__s{s}", keep_run=False)
+                for s in seed_list]
+
+    def all_cases(prefix: str, entries: list[LogEntry], fp: dict[str, Any], tp: dict[str, Any]
+                  ) -> list[CaseSpec]:
+        return [c for e in entries for c in cases_for(prefix, e, fp, tp)]
 
     records: list[TrialRecord] = []
     state: dict[str, Any] = {"cases_done": 0, "running": 0, "stage": "baseline+trials"}
     best_value: list[float | None] = [None]
     baseline_value: list[float | None] = [None]
 
-    def report() -> None:
+    def report(finished: list[TrialRecord] | None = None) -> None:
         if progress is not None:
             progress(TuneProgress(state["stage"], trials, len(records),
-                                  sum(r.state != "complete" for r in records), best_value[0],
+                                  sum(r.state == "failed" for r in records), best_value[0],
                                   baseline_value[0], state["cases_done"], state["running"],
-                                  time.perf_counter() - t0))
+                                  time.perf_counter() - t0, sum(r.state == "pruned" for r in records),
+                                  list(finished or [])))
 
     def run_round(eng: Engine, cases: list[CaseSpec]) -> dict[str, Outcome]:
         out: dict[str, Outcome] = {}
@@ -141,10 +195,9 @@ def run_tune(
         return out
 
     header = {"kind": "header", "version": JOURNAL_VERSION, "tagloc_version": __version__,
-              "manifest": str(manifest.path.resolve()), "objective": objective, "yaw_weight": yaw_weight,
+              "manifest": str(manifest.path.resolve()), "scoring": scoring.to_dict(), "prune": prune,
               "seed": seed, "set": set_name, "space": [d.describe() for d in space],
-              "tuning_logs": [e.label for e in tune_logs], "holdout_logs": [e.label for e in held],
-              "seeds": list(seeds)}
+              "tuning_logs": labels, "holdout_logs": [e.label for e in held], "seeds": seed_list}
     journaled: tuple[Evaluation | None, list[list[dict[str, Any]]], int] | None = None
     if resume:
         journaled = read_journal(jpath, header)
@@ -155,7 +208,9 @@ def run_tune(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             sampler = optuna.samplers.TPESampler(seed=seed)
-            study = optuna.create_study(direction="minimize", sampler=sampler)
+            pruner = (optuna.pruners.MedianPruner(n_startup_trials=PRUNE_STARTUP_TRIALS) if prune
+                      else optuna.pruners.NopPruner())
+            study = optuna.create_study(direction="minimize", sampler=sampler, pruner=pruner)
         with engine.build() as eng:
             startup_s = eng.startup_s
 
@@ -163,10 +218,10 @@ def run_tune(
                 state["running"] += 1 if ev.what == "start" else -1
 
             eng.on_event = on_event
-            per_trial = len(tune_logs) * len(seeds)
-            k = parallel_trials or max(1, math.ceil(eng.slots / per_trial))
-            base_cases = cases_for("baseline", tune_logs, base.filter_params, base.fusion_params)
-            first = True
+            # a round's cases run log by log: fill the workers with one log's seeds of k trials
+            k = parallel_trials or max(1, math.ceil(eng.slots / len(seed_list)))
+            base_cases = all_cases("baseline", tune_logs, base.filter_params, base.fusion_params)
+            baseline: Evaluation | None = None
             n_round = 0
             if journaled is not None:
                 baseline_j, rounds_j, k = journaled
@@ -175,7 +230,6 @@ def run_tune(
                 if baseline_j is not None:
                     baseline = baseline_j
                     baseline_value[0] = baseline.value
-                    first = False
                     state["stage"] = "trials"
                 for entries in rounds_j:
                     if len(records) + len(entries) > trials:
@@ -183,73 +237,105 @@ def run_tune(
                                          f"--trials {trials} is fewer")
                     replay_round(study, dims, entries, records, jpath)
                     n_round += 1
-                done = [r.evaluation.value for r in records if r.evaluation.value is not None]
+                done = [r.evaluation.value for r in records
+                        if r.state == "complete" and r.evaluation.value is not None]
                 best_value[0] = min(done) if done else None
                 report()
             make_parents(jpath)
             journal = Journal(jpath, header={**header, "parallel_trials": k}, append=journaled is not None)
             while len(records) < trials:
                 n = min(k, trials - len(records))
-                asked = []
-                round_cases: list[CaseSpec] = list(base_cases) if first else []
+                asked: list[_Asked] = []
                 for _ in range(n):
                     trial = study.ask(fixed_distributions=dims)
-                    mapping = {**base.mapping, **trial.params}
                     try:
-                        fp, tp = resolve_params(mapping, base.mode, f"trial {trial.number}")
-                        cs = cases_for(f"trial{trial.number:04d}", tune_logs, fp, tp)
-                        asked.append((trial, cs, ""))
-                        round_cases.extend(cs)
+                        fp, tp = resolve_params({**base.mapping, **trial.params}, base.mode,
+                                                f"trial {trial.number}")
+                        asked.append(_Asked(trial, {e.label: cases_for(f"trial{trial.number:04d}", e, fp, tp)
+                                                    for e in tune_logs}))
                     except TaglocError as exc:
-                        asked.append((trial, [], str(exc)))
-                outcomes = run_round(eng, round_cases)
-                if first:
-                    baseline = aggregate_cases(base_cases, outcomes, objective, yaw_weight)
-                    baseline_value[0] = baseline.value
-                    first = False
-                    state["stage"] = "trials"
-                    journal.add({"kind": "baseline", "evaluation": baseline.to_dict()})
-                for trial, cs, err in asked:
-                    if err:
-                        ev = Evaluation(None, 0, 0, None, None, None, 0.0, error=err)
-                    else:
-                        ev = aggregate_cases(cs, outcomes, objective, yaw_weight)
-                    if ev.value is None:
-                        study.tell(trial, state=optuna.trial.TrialState.FAIL)
-                        records.append(TrialRecord(trial.number, "failed", dict(trial.params), ev))
-                    else:
-                        study.tell(trial, ev.value)
-                        records.append(TrialRecord(trial.number, "complete", dict(trial.params), ev))
+                        asked.append(_Asked(trial, error=str(exc), state="failed"))
+                outcomes: dict[str, Outcome] = {}
+                alive = [a for a in asked if not a.error]
+                for li, entry in enumerate(tune_logs):
+                    batch = [c for a in alive for c in a.cases[entry.label]]
+                    if baseline is None and li == 0:
+                        batch = base_cases + batch  # the baseline fills the first round's workers
+                    outcomes.update(run_round(eng, batch))
+                    if baseline is None:
+                        baseline = aggregate_cases(base_cases, outcomes, scoring)
+                        baseline_value[0] = baseline.value
+                        state["stage"] = "trials"
+                        journal.add({"kind": "baseline", "evaluation": baseline.to_dict()})
+                    still = []
+                    for a in alive:
+                        ev = aggregate_cases([c for cs in a.cases.values() for c in cs], outcomes, scoring)
+                        a.evaluation = ev
+                        if ev.value is None:
+                            a.state = "failed"
+                            continue
+                        a.intermediate.append(ev.value)
+                        a.trial.report(ev.value, li)
+                        if li < len(tune_logs) - 1 and prune:
+                            diverged = any(c.get("diverged") for c in ev.per_case if c["log"] == entry.label)
+                            if diverged or a.trial.should_prune():
+                                a.state, a.pruned_after = "pruned", entry.label
+                                a.reason = "diverged" if diverged else "median"
+                                continue
+                        still.append(a)
+                    alive = still
+                finished = []
+                for a in asked:
+                    ev = a.evaluation or Evaluation(None, 0, 0, None, None, None, 0.0, error=a.error)
+                    if a.state == "complete":
+                        assert ev.value is not None
+                        study.tell(a.trial, ev.value)
                         if best_value[0] is None or ev.value < best_value[0]:
                             best_value[0] = ev.value
-                journal.add_round(n_round, records[-len(asked):])
+                    else:
+                        study.tell(a.trial, state=optuna.trial.TrialState.PRUNED if a.state == "pruned"
+                                   else optuna.trial.TrialState.FAIL)
+                    finished.append(TrialRecord(a.trial.number, a.state, dict(a.trial.params), ev,
+                                                a.intermediate, a.pruned_after, a.reason))
+                records.extend(finished)
+                journal.add_round(n_round, finished)
                 n_round += 1
-                report()
-            complete = [r for r in records if r.state == "complete"]
-            if not complete:
-                first_err = records[0].evaluation.error if records else ""
-                raise BatchError(f"all {len(records)} trials failed; the first: {first_err}")
-            best = min(complete, key=lambda r: (r.evaluation.value, r.number))
+                report(finished)
+            assert baseline is not None
+            best = select(records, baseline, labels, by_cv=cv)
+            if best is None:
+                bad = [r for r in records if r.state == "failed"]
+                first_err = bad[0].evaluation.error if bad else "every trial was pruned"
+                raise BatchError(f"no trial of {len(records)} completed; the first failure: {first_err}")
             best_fp, best_tp = resolve_params({**base.mapping, **best.params}, base.mode, "best")
             h_base = h_best = None
             if held:
                 state["stage"] = "holdout"
-                hb = cases_for("holdout-baseline", held, base.filter_params, base.fusion_params)
-                ht = cases_for("holdout-best", held, best_fp, best_tp)
+                hb = all_cases("holdout-baseline", held, base.filter_params, base.fusion_params)
+                ht = all_cases("holdout-best", held, best_fp, best_tp)
                 outcomes = run_round(eng, hb + ht)
-                h_base = aggregate_cases(hb, outcomes, objective, yaw_weight)
-                h_best = aggregate_cases(ht, outcomes, objective, yaw_weight)
+                h_base = aggregate_cases(hb, outcomes, scoring)
+                h_best = aggregate_cases(ht, outcomes, scoring)
         importance, note = _importance(study, seed)
     finally:
         optuna.logging.set_verbosity(prev_verbosity)
+    notes = []
+    for label, e in (("defaults", baseline), ("best", best.evaluation), ("held out, defaults", h_base),
+                     ("held out, best", h_best)):
+        low = e.low_match_cases() if e is not None else []
+        if low:
+            notes.append(f"{label}: fewer than 90 % of the estimates matched the ground truth in "
+                         f"{', '.join(low[:4])}{' ...' if len(low) > 4 else ''}; set evaluate: {{max_gap_s: ...}}")
     result = TuneResult(
         objective=objective, base_set=set_name, trials=records, best=best, baseline=baseline,
         best_filter_params=best_fp, best_fusion_params=best_tp, holdout_baseline=h_base,
         holdout_best=h_best, importance=importance, importance_note=note, out_dir=out_dir,
         wall_s=time.perf_counter() - t0, engine=engine.engine, startup_s=startup_s,
-        parallel_trials=k)
-    write_tune(result, space, manifest, seed, yaw_weight, [e.label for e in tune_logs],
-               [e.label for e in held])
+        parallel_trials=k, scoring=scoring, seeds=seed_list, tuning_logs=labels,
+        holdout_logs=[e.label for e in held], selected_by="cv" if cv else "mean",
+        cv=cross_validate(records, baseline, labels) if cv else None, reference=refs,
+        warnings=notes, prune=prune)
+    write_tune(result, space, manifest, seed)
     jpath.unlink(missing_ok=True)  # the folder now holds everything the journal did
     return result
 

@@ -49,7 +49,45 @@ class Dimension:
         if self.kind == "categorical":
             return f"{self.name} in {list(self.choices)}"
         scale = ", log" if self.log else ""
-        return f"{self.name} in [{self.low:g}, {self.high:g}] ({self.kind}{scale})"
+        step = f", step {self.step:g}" if self.step is not None else ""
+        return f"{self.name} in [{self.low:g}, {self.high:g}] ({self.kind}{scale}{step})"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The dimension exactly as searched (what summary.json records)."""
+        if self.kind == "categorical":
+            return {"name": self.name, "kind": self.kind, "choices": list(self.choices)}
+        return {"name": self.name, "kind": self.kind, "low": self.low, "high": self.high,
+                "log": self.log, "step": self.step}
+
+    def contains(self, value: Any) -> bool:
+        if self.kind == "categorical":
+            return value in self.choices
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return False
+        assert self.low is not None and self.high is not None
+        if not self.low <= value <= self.high:
+            return False
+        if self.step is not None:  # on the grid low + i * step (to a float's rounding)
+            i = round((value - self.low) / self.step)
+            return math.isclose(self.low + i * self.step, value, rel_tol=1e-9, abs_tol=1e-12)
+        return True
+
+
+def space_warnings(space: list[Dimension], filter_params: dict[str, Any],
+                   fusion_params: dict[str, Any]) -> list[str]:
+    """One line per dimension that excludes the base set's value: the baseline (the defaults) is
+    then a point the search can never propose, so "better than the baseline" compares the space
+    with a point outside it."""
+    out = []
+    for d in space:
+        values = {**fusion_params, **filter_params}
+        if d.name not in values:
+            continue
+        v = values[d.name]
+        if not d.contains(v):
+            out.append(f"the baseline is outside the search space: {d.name} is {v!r} in the base set, "
+                       f"the space has {d.describe().split(' in ', 1)[1]}")
+    return out
 
 
 def _param_types() -> dict[str, str]:
