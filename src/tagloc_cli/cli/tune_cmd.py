@@ -1,7 +1,11 @@
 """``tagloc tune MANIFEST.yaml --space SPACE.yaml --trials N --out DIR``: parameter search.
 
 Optuna's TPE sampler (seeded) proposes AMCL / tag-fusion parameters; each trial replays the
-manifest's logs x seeds on the batch engines (local pool or Ray) and scores the mean objective.
+manifest's logs x seeds on the batch engines (local pool or Ray), log by log (pruned after a log
+where it diverged or is worse than the median), and scores each log's seeds robustly (mean with
+a divergence penalty, or median). Held-out logs (--holdout, --holdout-manifest), --cv and a
+reference (--reference-errors) put the result beside what it gives on logs it never saw.
+Off a terminal, one stderr line per finished trial.
 DIR gets ``best_params.yaml`` (a nav2 parameters file: ``amcl: ros__parameters:``, fusion under
 ``tagloc:``), ``trials.csv``, ``objective.png``, ``importance.png`` and ``summary.json``.
 Needs the ``tune`` extra (``pip install 'tagloc[tune]'``).

@@ -2,15 +2,20 @@
 
 A trial is one parameter assignment drawn from the search space, applied over one parameter set
 of the manifest (the base: nav2's defaults when the set has no overrides) and run on every
-tuning log x seed as ordinary batch cases, on the same engines (local pool or Ray). The trial's
-value is the mean over those cases of the objective:
+tuning log x seed as ordinary batch cases, on the same engines (local pool or Ray). A case's
+objective:
 
 - ``mean``: the case's mean position error (m);
 - ``rmse``: the case's position RMSE (m);
 - ``weighted``: mean position error + ``yaw_weight`` x mean yaw error (m + W * rad).
 
-A trial with a failed case (or parameters the filter refuses, such as ``min_particles`` above a
-sampled ``max_particles``) is told to Optuna as failed and recorded with its error.
+Each log's figure is a robust aggregate over its seeds (the mean with a divergence penalty, or
+the median: :mod:`~tagloc_cli.batch.tune.objective`), and the trial's value the mean over the
+logs. Trials run log by log and are pruned after a log where they diverged or fall below
+Optuna's MedianPruner (:mod:`~tagloc_cli.batch.tune.search`). A trial with a failed case (or
+parameters the filter refuses, such as ``min_particles`` above a sampled ``max_particles``) is
+told to Optuna as failed and recorded with its error. Held-out manifests, references and
+leave-one-log-out selection: :mod:`~tagloc_cli.batch.tune.generalize`.
 
 Why plain Optuna and not Ray Tune: Ray Tune's unit is a trial running in an actor; here the unit
 is a case (a trial is several cases), and the batch engine already gives cases fault tolerance,
@@ -28,7 +33,8 @@ The search space (YAML) maps parameter names (nav2 AMCL names, tagloc ``tag_*`` 
 
 The modules, in the order a search uses them: :mod:`~tagloc_cli.batch.tune.space` (the search
 space), :mod:`~tagloc_cli.batch.tune.objective` (a case's objective, a trial's aggregate),
-:mod:`~tagloc_cli.batch.tune.search` (the driver), :mod:`~tagloc_cli.batch.tune.journal` (the
+:mod:`~tagloc_cli.batch.tune.search` (the driver), :mod:`~tagloc_cli.batch.tune.generalize`
+(held-out logs, references, cross-validation), :mod:`~tagloc_cli.batch.tune.journal` (the
 finished rounds, for ``--resume``), :mod:`~tagloc_cli.batch.tune.results` (progress, trial records,
 the result) and :mod:`~tagloc_cli.batch.tune.outputs` (the folder). The names below stay
 importable from ``tagloc_cli.batch.tune``.
