@@ -237,7 +237,14 @@ def test_cli_lines_per_trial_low_match_warning_and_the_exact_space(tmp_path: Pat
         {"name": "sigma_hit", "kind": "float", "low": 0.05, "high": 0.4, "log": True, "step": None}]
     assert any("40 % matched" in w for w in summary["warnings"])
     assert "training" in r.stdout and "held out" in r.stdout
-    r = CliRunner().invoke(app, ["tune", str(m), "--space", str(sp), "--out", str(tmp_path / "z"),
-                                 "--seeds", "0"])
-    assert r.exit_code == 2 and "--seeds 0: expected an integer >= 1" in r.stderr
-    assert "Traceback" not in r.stderr
+    ref = tmp_path / "ref.csv"
+    ref.write_text("log,error_m\na,0.2\n")
+    shared = tmp_path / "held.yaml"
+    shared.write_text("logs:\n  - log: b.bag\n    map: room.yaml\nparams:\n  x: {mode: amcl}\n")
+    for extra, msg in ((["--seeds", "0"], "--seeds 0: expected an integer >= 1"),
+                       (["--reference-errors", str(ref)], "--reference-errors: no reference error for log 'b'"),
+                       (["--holdout-manifest", str(shared)], "is also in the tuning manifest")):
+        r = CliRunner().invoke(app, ["tune", str(m), "--space", str(sp), "--out", str(tmp_path / "z"),
+                                     *extra])
+        assert r.exit_code == 2 and msg in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 2  # + a space warning
