@@ -110,6 +110,17 @@ def test_a_trial_diverging_on_its_first_log_runs_no_other(tmp_path: Path) -> Non
         assert t.evaluation.n_diverged == 1 and t.evaluation.n_cases == 3
         assert not [c for c in ran if c.startswith(f"trial{t.number:04d}/b")]
     assert res.best.params["alpha1"] <= 0.6 and res.best.state == "complete"
+    # objective.png: a log axis, the pruned trials drawn where they stopped
+    import matplotlib.pyplot as plt
+
+    from tagloc_cli.batch.tune.outputs import objective_figure
+
+    fig = objective_figure(res)
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log"
+    by_label = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert sorted(by_label["pruned (value so far)"].get_xdata()) == [t.number for t in diverging]
+    plt.close(fig)
     # without pruning the diverging trials complete, each paying 2 m for its lost seed
     res2 = run_tune(man, _space(tmp_path), tmp_path / "t2", trials=10, engine=EngineSpec(jobs=2),
                     seed=0, parallel_trials=2, prune=False, case_fn=scripted_case)

@@ -101,6 +101,19 @@ def _plots(result: TuneResult, objective_png: Path, importance_png: Path) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = objective_figure(result)
+    fig.savefig(objective_png)
+    plt.close(fig)
+    _importance_plot(result, importance_png)
+
+
+def objective_figure(result: TuneResult) -> Any:
+    """The trials' values against their number (a matplotlib Figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     label = {"mean": "mean position error (m)", "rmse": "position RMSE (m)",
              "weighted": "pos mean + W * yaw mean"}[result.objective]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
@@ -138,8 +151,11 @@ def _plots(result: TuneResult, objective_png: Path, importance_png: Path) -> Non
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(objective_png)
-    plt.close(fig)
+    return fig
+
+
+def _importance_plot(result: TuneResult, importance_png: Path) -> None:
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, max(2.5, 0.4 * len(result.importance) + 1.5)), dpi=100)
     if result.importance:
