@@ -235,6 +235,7 @@ def test_an_interrupted_search_resumes_to_the_same_trials(tmp_path: Path) -> Non
     assert journal.is_file() and not out.exists()
     lines = [json.loads(x) for x in journal.read_text().splitlines()]
     assert [x["kind"] for x in lines] == ["header", "baseline"] + ["trial"] * 4
+    spent = max(x["elapsed_s"] for x in lines if x["kind"] == "trial")
     # starting over by accident is refused; a different search cannot resume this journal
     with pytest.raises(OutputError, match="--resume"):
         run_tune(man, dims, out, **opts)
@@ -252,6 +253,7 @@ def test_an_interrupted_search_resumes_to_the_same_trials(tmp_path: Path) -> Non
     assert any(t.state == "pruned" for t in whole.trials[4:])  # the pruner's state was restored
     assert [t.evaluation.value for t in res.trials] == [t.evaluation.value for t in whole.trials]
     assert res.baseline.value == whole.baseline.value
+    assert res.wall_s >= spent > 0  # the interrupted run's working time counts in the wall time
     ran = calls.read_text().split()
     assert len(ran) == sum(t.evaluation.n_cases for t in whole.trials[4:])
     assert not any(r.startswith("baseline") for r in ran)

@@ -121,22 +121,27 @@ def _print_result(result: Any, objective: str, out_dir: Path, quiet: bool) -> No
     if not quiet:
         overall, per_log = summary_rows(result)
         n_pruned = sum(r.state == "pruned" for r in result.trials)
-        t = Table(title=f"tagloc tune: {len(result.trials)} trials ({n_pruned} pruned), {objective}, "
-                  f"{result.scoring.aggregate} of {len(result.seeds)} seeds, set {result.base_set!r}, "
-                  f"{result.wall_s:.0f} s", title_justify="left")
+        t = Table(title=f"tagloc tune: {len(result.trials)} trials ({n_pruned} pruned) in {result.wall_s / 60:.1f} "
+                  f"min; objective {objective}, {result.scoring.aggregate} over {len(result.seeds)} seeds; "
+                  f"best chosen by {'worst log (--cv)' if result.selected_by == 'cv' else 'mean'}",
+                  title_justify="left")
         for col in ("", "training", "cross-validated", "held out"):
             t.add_column(col, justify="left" if not col else "right")
         for row in overall:
             t.add_row(row["row"], _v(row["training"]), _v(row["cv"]), _v(row["held_out"]))
         out.print(t)
-        t = Table(title="per log", title_justify="left")
-        for col in ("log", "", "defaults", "best", "reference", "best/defaults", "best/reference",
-                    "diverged"):
+        t = Table(title="per log (diverged: the best's seeds above --diverged-m)", title_justify="left")
+        ref = result.reference is not None
+        cols = ["log", "", "defaults", "best", *(["reference"] if ref else []), "best/defaults",
+                *(["best/reference"] if ref else []), "diverged"]
+        for col in cols:
             t.add_column(col, justify="left" if col in ("log", "") else "right")
         for row in per_log:
-            t.add_row(row["log"], row["role"], _v(row["defaults"]), _v(row["best"]), _v(row["reference"]),
-                      _r(row["best_vs_defaults"]), _r(row["best_vs_reference"]),
-                      f"{row['best_diverged']}/{len(result.seeds)}")
+            cells = [row["log"], row["role"], _v(row["defaults"]), _v(row["best"]),
+                     *([_v(row["reference"])] if ref else []), _r(row["best_vs_defaults"]),
+                     *([_r(row["best_vs_reference"])] if ref else []),
+                     f"{row['best_diverged']}/{len(result.seeds)}"]
+            t.add_row(*cells)
         out.print(t)
         for w in result.warnings:
             print_warning(w)

@@ -72,14 +72,21 @@ class Journal:
         with self.path.open("a", encoding="utf-8") as fh:
             fh.write(self._json.dumps(entry, default=str) + "\n")
 
-    def add_round(self, n_round: int, records: list[TrialRecord]) -> None:
+    def add_round(self, n_round: int, records: list[TrialRecord], elapsed_s: float) -> None:
+        """``elapsed_s``: the search's working time so far (a resumed search goes on from it)."""
         with self.path.open("a", encoding="utf-8") as fh:
             for r in records:
                 fh.write(self._json.dumps({"kind": "trial", "round": n_round, "number": r.number,
+                                           "elapsed_s": round(elapsed_s, 3),
                                            "state": r.state, "params": r.params,
                                            "intermediate": r.intermediate,
                                            "pruned_after": r.pruned_after, "reason": r.prune_reason,
                                            "evaluation": r.evaluation.to_dict()}, default=str) + "\n")
+
+
+def journaled_elapsed_s(rounds: list[list[dict[str, Any]]]) -> float:
+    """The working time an interrupted search had spent by its last journaled round."""
+    return max((float(e.get("elapsed_s", 0.0)) for r in rounds for e in r), default=0.0)
 
 
 def replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]],

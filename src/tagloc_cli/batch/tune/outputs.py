@@ -81,7 +81,7 @@ def summary_rows(result: TuneResult) -> tuple[list[dict[str, Any]], list[dict[st
                         "held_out": _mean([ref[lab] for lab in hl])})
     per_log = []
     for role, labels, d_ev, b_ev in (("tuning", tl, result.baseline, result.best.evaluation),
-                                     ("held out", hl, hb, hbest)):
+                                     ("held-out", hl, hb, hbest)):
         for lab in labels:
             d = d_ev.per_log.get(lab) if d_ev is not None else None
             b = b_ev.per_log.get(lab) if b_ev is not None else None

@@ -27,7 +27,14 @@ from tagloc_cli.batch.engines.base import Engine, Outcome, Task
 from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import LogEntry, Manifest, ParamSet, resolve_params
 from tagloc_cli.batch.tune.generalize import cross_validate, holdout_entries, reference_errors, select
-from tagloc_cli.batch.tune.journal import JOURNAL_VERSION, Journal, journal_path, read_journal, replay_round
+from tagloc_cli.batch.tune.journal import (
+    JOURNAL_VERSION,
+    Journal,
+    journal_path,
+    journaled_elapsed_s,
+    read_journal,
+    replay_round,
+)
 from tagloc_cli.batch.tune.objective import Evaluation, Scoring, aggregate_cases
 from tagloc_cli.batch.tune.outputs import write_tune
 from tagloc_cli.batch.tune.results import TrialRecord, TuneProgress, TuneResult
@@ -227,6 +234,8 @@ def run_tune(
                 baseline_j, rounds_j, k = journaled
                 if rounds_j and len(rounds_j[-1]) < k and sum(map(len, rounds_j)) < trials:
                     rounds_j = rounds_j[:-1]  # a round cut short while being written: run it again
+                # wall time and trials per minute count the interrupted run's working time too
+                t0 -= journaled_elapsed_s(rounds_j)
                 if baseline_j is not None:
                     baseline = baseline_j
                     baseline_value[0] = baseline.value
@@ -298,7 +307,7 @@ def run_tune(
                     finished.append(TrialRecord(a.trial.number, a.state, dict(a.trial.params), ev,
                                                 a.intermediate, a.pruned_after, a.reason))
                 records.extend(finished)
-                journal.add_round(n_round, finished)
+                journal.add_round(n_round, finished, time.perf_counter() - t0)
                 n_round += 1
                 report(finished)
             assert baseline is not None
