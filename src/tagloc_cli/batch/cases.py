@@ -239,6 +239,12 @@ def run_case(spec: CaseSpec) -> dict[str, Any]:
                 if f.is_file():
                     files[f.relative_to(run_dir).as_posix()] = f.read_bytes()
     run = ev.runs[0]
+    if run.evaluation is None:
+        # evaluate judges a log without ground truth by the map alone; a case needs an error
+        from tagloc_cli.errors import EvaluationError
+
+        raise EvaluationError(f"log {spec.log!r} has no ground truth; a batch case needs one "
+                              "(give the manifest entry ground_truth: a TUM file or LOG:/topic)")
     m = run.metrics
     # evaluate's own matching (the gap from the ground truth's rate unless the manifest sets
     # max_gap_s): the fraction of estimates it scored says whether the figure means anything
