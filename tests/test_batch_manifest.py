@@ -148,3 +148,27 @@ def test_cli_bad_engine_options_exit_2(tmp_path: Path) -> None:
         r = CliRunner().invoke(app, ["batch", str(m), "--out", str(tmp_path / "o"), *args])
         assert r.exit_code == 2 and text in r.stderr, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
+    """A log entry's base_frame is checked, kept in the case (and its key) and given to replay."""
+    from logbuild import write_log
+
+    from tagloc_cli.batch.cases import run_case
+    from tagloc_cli.errors import TaglocError
+
+    _tree(tmp_path)
+    write_log(tmp_path / "logs" / "real.bag", "ros1")
+    m = tmp_path / "m.yaml"
+    m.write_text("logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: /base\n")
+    with pytest.raises(BatchError, match=r"base_frame: expected a TF frame name .* got '/base'"):
+        load_manifest(m)
+    keys = {}
+    for frame in ("base_link", "nope"):
+        m.write_text(f"logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: {frame}\n")
+        (case,) = expand_cases(load_manifest(m), DigestCache(None))
+        assert case.base_frame == frame
+        keys[frame] = case.key
+    assert keys["base_link"] != keys["nope"]
+    with pytest.raises(TaglocError, match="the TF from the base frame .nope. to the laser frame"):
+        run_case(case)

@@ -143,6 +143,7 @@ class CaseSpec:
     evaluate: dict[str, Any] = field(default_factory=dict)
     keep_run: bool = True  # return the run folder's files (batch) or only metrics (tune)
     log_size: int = 0
+    base_frame: str | None = None  # the manifest's base_frame (replay --base-frame)
 
 
 def _gt_key(entry: LogEntry, digests: DigestCache) -> Any:
@@ -173,6 +174,8 @@ def case_key(entry: LogEntry, mode: str, filter_params: dict[str, Any],
         "topics": dict(sorted(entry.topics.items())),
         "evaluate": dict(sorted(evaluate.items())),
     }
+    if entry.base_frame is not None:  # only when given: the keys of earlier results stay valid
+        parts["base_frame"] = entry.base_frame
     return hashlib.sha256(canonical_json(parts).encode()).hexdigest()
 
 
@@ -190,7 +193,7 @@ def make_case(entry: LogEntry, pset: ParamSet, seed: int, evaluate: dict[str, An
         map_path=str(entry.map_path), tags_path=str(entry.tags_path) if entry.tags_path else None,
         filter_params=dict(fp), fusion_params=dict(tp), initial=initial,
         topics=dict(entry.topics), ground_truth=entry.ground_truth, evaluate=dict(evaluate),
-        keep_run=keep_run, log_size=digests.size(entry.log))
+        keep_run=keep_run, log_size=digests.size(entry.log), base_frame=entry.base_frame)
 
 
 def expand_cases(manifest: Manifest, digests: DigestCache) -> list[CaseSpec]:
@@ -227,7 +230,7 @@ def run_case(spec: CaseSpec) -> dict[str, Any]:
         log_path=Path(spec.log), map_path=Path(spec.map_path), mode=spec.mode,
         params=dict(fp), fusion=dict(spec.fusion_params),
         tags_path=Path(spec.tags_path) if spec.tags_path else None, seed=spec.seed,
-        initial=initial, topics=dict(spec.topics))
+        initial=initial, topics=dict(spec.topics), base_frame=spec.base_frame)
     result = run_replay(config)
     files: dict[str, bytes] = {}
     with tempfile.TemporaryDirectory(prefix="tagloc-case-") as tmp:

@@ -10,6 +10,7 @@ logs:                                 # each entry: one log, or a glob of logs s
     initial_pose: gt                  # gt (default) | global | [x, y, yaw]
     initial_cov: [0.25, 0.25, 0.0685] # optional diagonal
     topics: {scan: /scan}             # optional role -> topic
+    base_frame: base_footprint        # optional: the robot's base frame in TF (replay --base-frame)
     name: corridor                    # optional label in case names (default: the file stem)
     reference_error_m: 0.12           # optional: a reference's error on it (tune's summary)
 defaults: {max_particles: 3000}       # applied to every set (the set's own values win)
@@ -48,7 +49,7 @@ from tagloc_cli.io_utils import check_input_file
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
-            "topics", "name", "reference_error_m")
+            "topics", "name", "reference_error_m", "base_frame")
 SET_KEYS = ("mode", "params", "overrides", "initial")
 EVALUATE_KEYS = {"align": str, "max_gap_s": float, "delta_m": float, "rpe_pairs": str,
                  "converge_threshold_m": float, "converge_hold_s": float,
@@ -84,6 +85,7 @@ class LogEntry:
     topics: dict[str, str]
     given: str  # the log as written in the manifest (glob or path)
     reference_error_m: float | None = None  # a reference's error on this log (e.g. nav2's)
+    base_frame: str | None = None  # the robot's base frame (replay --base-frame); None: odometry's
 
 
 @dataclass(frozen=True)
@@ -384,6 +386,12 @@ def load_manifest(path: Path | str) -> Manifest:
                                 or not math.isfinite(ref) or ref < 0):
             problems.add(f"{where}.reference_error_m: expected metres >= 0, got {ref!r}")
             ref = None
+        base_frame = entry.get("base_frame")
+        if base_frame is not None and (not isinstance(base_frame, str) or not base_frame.strip()
+                                       or base_frame.startswith("/")):
+            problems.add(f"{where}.base_frame: expected a TF frame name such as base_footprint, "
+                         f"got {base_frame!r}")
+            base_frame = None
         if map_path is None:
             continue
         for log in found:
@@ -396,7 +404,7 @@ def load_manifest(path: Path | str) -> Manifest:
                 label = f"{label}-{labels[label]}"
             labels.setdefault(label, 1)
             logs.append(LogEntry(i, log, label, map_path, tags_path, gt, gt_file, init, topics,
-                                 given, None if ref is None else float(ref)))
+                                 given, None if ref is None else float(ref), base_frame))
 
     # ---- parameter sets
     sets_raw = doc.get("params")

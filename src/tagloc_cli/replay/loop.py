@@ -249,7 +249,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         if not records:
             raise LogError(f"no scan of {roles['scan']!r} in {str(config.log_path)!r} could be used "
                            f"(counts: {counters.counts}); check the odometry topic and the TF from "
-                           "the base frame to the laser frame")
+                           f"the base frame {base_frame!r} to the laser frame")
         if progress is not None:
             progress(ReplayProgress(duration_hint_s, duration_hint_s, len(records),
                                     time.perf_counter() - t_wall0))
