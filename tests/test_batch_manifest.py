@@ -153,7 +153,6 @@ def test_cli_bad_engine_options_exit_2(tmp_path: Path) -> None:
 def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
     """A log entry's base_frame is checked, kept in the case (and its key) and given to replay."""
     from logbuild import write_log
-
     from tagloc_cli.batch.cases import run_case
     from tagloc_cli.errors import TaglocError
 
@@ -170,5 +169,5 @@ def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
         assert case.base_frame == frame
         keys[frame] = case.key
     assert keys["base_link"] != keys["nope"]
-    with pytest.raises(TaglocError, match="the TF from the base frame .nope. to the laser frame"):
+    with pytest.raises(TaglocError, match=r"the TF from the base frame 'nope' to the laser frame"):
         run_case(case)
