@@ -430,10 +430,13 @@ class BeamModel:
         pz += const[None, :]
         return pz * pz * pz
 
-    def _pz_cubed_sums(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
-        """``expected (rows, B) -> pz_cubed(obs, expected, rmax).sum(axis=1)``, bit for bit, with
-        the per-beam terms tiled once and every pass in place on flat buffers (broadcasting
-        against (B,) rows costs several times a plain elementwise pass)."""
+    def _pz_pass(self, obs: F64, rmax: float) -> Callable[[F64], tuple[F64, F64, int]]:
+        """``expected (rows, B) -> (pz, spare, rows)``: the beam model's pz (hit, short, max,
+        random) flat in a reused buffer, and a spare buffer of the same size, computed with
+        the per-beam terms tiled once and every pass in place (broadcasting against (B,) rows
+        costs several times a plain elementwise pass). The same operations on the same operands
+        as :meth:`pz_cubed`'s broadcast form, so the same bits; the callers reduce pz their way.
+        """
         p = self.params
         b = obs.size
         short, const = self._beam_terms(obs, rmax)
@@ -441,7 +444,7 @@ class BeamModel:
         bufs: dict[str, NDArray[Any]] = {}
         scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
 
-        def sums(expected: F64) -> F64:
+        def pz(expected: F64) -> tuple[F64, F64, int]:
             rows = expected.shape[0]
             n = rows * b
             if tiles.get("obs", np.zeros(0)).size < n:
@@ -458,6 +461,18 @@ class BeamModel:
             np.multiply(neg, tiles["short"][:n], out=z)
             q += z
             q += tiles["const"][:n]
+            return q, z, rows
+
+        return pz
+
+    def _pz_cubed_sums(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
+        """``expected (rows, B) -> pz_cubed(obs, expected, rmax).sum(axis=1)``, bit for bit
+        (:meth:`_pz_pass`)."""
+        b = obs.size
+        pz_pass = self._pz_pass(obs, rmax)
+
+        def sums(expected: F64) -> F64:
+            q, z, rows = pz_pass(expected)
             np.multiply(q, q, out=z)
             z *= q
             return z.reshape(rows, b).sum(axis=1)

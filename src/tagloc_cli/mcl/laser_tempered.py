@@ -13,10 +13,8 @@ keep their formulas exactly.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from tagloc_cli.mcl.laser import (
     F64,
@@ -130,35 +128,15 @@ class BeamTemperedModel(BeamModel):
         random), floored at the smallest positive double so that one beam no term explains
         cannot zero a particle.
 
-        PERF: the per-beam terms tiled once and every pass in place on flat buffers, as
-        ``BeamModel._pz_cubed_sums`` (the same operations on the same operands as the plain
-        broadcast form, so the same bits, in half the time).
+        PERF: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: the same bits as
+        the plain broadcast form, in half the time).
         """
-        p = self.params
         b = obs.size
-        short, const = self._beam_terms(obs, rmax)
-        scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
+        pz_pass = self._pz_pass(obs, rmax)
         tiny = np.finfo(np.float64).tiny
-        tiles: dict[str, F64] = {}
-        bufs: dict[str, NDArray[Any]] = {}
 
         def log_sums(expected: F64) -> F64:
-            rows = expected.shape[0]
-            n = rows * b
-            if tiles.get("obs", np.zeros(0)).size < n:
-                tiles.update(obs=np.tile(obs, rows), short=np.tile(short, rows),
-                             const=np.tile(const, rows))
-                bufs.update(z=np.empty(n), q=np.empty(n), neg=np.empty(n, dtype=bool))
-            z, q, neg = bufs["z"][:n], bufs["q"][:n], bufs["neg"][:n]
-            np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
-            np.multiply(z, z, out=q)
-            q *= scale
-            np.exp(q, out=q)
-            q *= p.z_hit
-            np.less(z, 0.0, out=neg)
-            np.multiply(neg, tiles["short"][:n], out=z)
-            q += z
-            q += tiles["const"][:n]
+            q, _, rows = pz_pass(expected)
             np.maximum(q, tiny, out=q)
             np.log(q, out=q)
             return q.reshape(rows, b).sum(axis=1)
