@@ -78,20 +78,11 @@ def known_sweeps() -> dict[str, str]:
 
 def check_sweep(name: str, values: list[Any], where: str = "--sweep") -> Sweep:
     """A named sweep with its values checked (known name, numbers in range, no duplicates)."""
-    from tagloc_cli.fusion.degrade import REPLAY_DEGRADATIONS, check_value
+    from tagloc_cli.fusion.degrade import REPLAY_DEGRADATIONS, check_number, check_value
 
     if name in SIM_SWEEPS:
         _, _, unit, lo, hi = SIM_SWEEPS[name]
-        vals = []
-        for raw in values:
-            try:
-                v = float(raw)
-            except (TypeError, ValueError):
-                raise ParamError(f"{where} {name}: expected a number, got {raw!r}") from None
-            if not (math.isfinite(v) and lo <= v <= hi):
-                raise ParamError(f"{where} {name}: {raw!r} is out of range; expected {lo:g}..{hi:g}"
-                                 f"{' ' + unit if unit else ''}")
-            vals.append(v)
+        vals = [check_number(name, raw, unit, lo, hi, where) for raw in values]
     elif name in REPLAY_DEGRADATIONS:
         vals = [check_value(name, raw, where) for raw in values]
     else:

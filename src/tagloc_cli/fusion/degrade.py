@@ -96,6 +96,12 @@ def check_value(name: str, raw: Any, where: str = "degradation") -> float:
         raise ParamError(f"{where}: unknown degradation {name!r}{hint}; known: "
                          f"{sorted(REPLAY_DEGRADATIONS)}")
     _, unit, lo, hi = REPLAY_DEGRADATIONS[name]
+    return check_number(name, raw, unit, lo, hi, where)
+
+
+def check_number(name: str, raw: Any, unit: str, lo: float, hi: float, where: str) -> float:
+    """``raw`` as a float in ``[lo, hi]``; a ParamError naming ``where``, ``name`` and the range
+    otherwise (a degradation's size, at replay or at simulate time)."""
     try:
         v = float(raw)
     except (TypeError, ValueError):
