@@ -57,6 +57,19 @@ def _strings() -> Callable[[bytes], str]:
     return name
 
 
+def _cdr_child(raw: Any, p: int, u32: struct.Struct, name: Callable[[bytes], str]) -> tuple[str, int]:
+    """After a CDR header's frame_id ending at ``p``: the next string (a child_frame_id) and the
+    offset of the 8-aligned float64 block after it (offsets from the buffer start; CDR aligns from
+    the payload's, 4)."""
+    p += -(p - 4) % 4
+    (n,) = u32.unpack_from(raw, p)
+    p += 4
+    child = name(bytes(raw[p:p + n - 1])) if n else ""
+    p += n
+    p += -(p - 4) % 8
+    return child, p
+
+
 def tf_parser(encoding: str) -> Callable[[Any], list[TfRow] | None]:
     """A parser of tf2_msgs/TFMessage bytes into :data:`TfRow` s (None: not the standard layout)."""
     name = _strings()
@@ -95,13 +108,7 @@ def tf_parser(encoding: str) -> Callable[[Any], list[TfRow] | None]:
                 sec, nsec, n = head.unpack_from(raw, p)
                 p += 12
                 parent = name(bytes(raw[p:p + n - 1])) if n else ""
-                p += n
-                p += -(p - 4) % 4
-                (n,) = u32.unpack_from(raw, p)
-                p += 4
-                child = name(bytes(raw[p:p + n - 1])) if n else ""
-                p += n
-                p += -(p - 4) % 8
+                child, p = _cdr_child(raw, p + n, u32, name)
                 out.append(cast(TfRow, (sec * 1_000_000_000 + nsec, parent, child, *seven.unpack_from(raw, p))))
                 p += 56
         except _ERRORS:
@@ -145,13 +152,7 @@ def odom_parser(encoding: str) -> Callable[[Any], OdomFields | None]:
             sec, nsec, n = head.unpack_from(raw, 4)
             p = 16
             fid = name(bytes(raw[p:p + n - 1])) if n else ""
-            p += n
-            p += -(p - 4) % 4
-            (n,) = u32.unpack_from(raw, p)
-            p += 4
-            child = name(bytes(raw[p:p + n - 1])) if n else ""
-            p += n
-            p += -(p - 4) % 8
+            child, p = _cdr_child(raw, p + n, u32, name)
             vals = _ODOM_CDR[e].unpack_from(raw, p)
         except _ERRORS:
             return None
