@@ -9,7 +9,7 @@ walls 0.1 m, unknown outside. A robot drives along it; scans have 360 beams (ran
 fixed (min_particles = max_particles = N) so every model and nav2 do the same work.
 
 With ``--nav2-python`` the same map, initial pose, odometry and scans are run through the nav2_amcl
-C core (the PyPI package ``amcl``, beam model only, GPL: install it only in a separate venv, never
+C core (the Python package ``amcl``, beam model only, GPL: install it only in a separate venv, never
 as a tagloc dependency) in a subprocess with that interpreter, one particle count at a time,
 taking turns with tagloc. Its ``update`` is nav2's odometry update + beam sensor update +
 ``pf_update_resample`` (which also computes the cluster statistics). Figures are medians in ms;
@@ -185,7 +185,7 @@ def main() -> None:
                          "medians and ratios are printed, the table uses all rounds")
     ap.add_argument("--models", nargs="+",
                     default=["likelihood_field", "likelihood_field_prob", "beam"])
-    ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package")
+    ap.add_argument("--nav2-python", help="interpreter with the `amcl` Python package")
     args = ap.parse_args()
 
     warmup = 1

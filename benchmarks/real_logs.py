@@ -25,7 +25,7 @@ gaps bridged up to 10 s, as nav2 reads odometry through tf2). Before them, this 
 replay's fixed 1 m / 1 rad reset rule and 0.5 s gap limit away; rows cached then are labelled
 ``lenient`` and not reused.
 
-With ``--nav2-python`` the nav2_amcl C core (PyPI ``amcl``, beam model only, GPL: a separate venv,
+With ``--nav2-python`` the nav2_amcl C core (the ``amcl`` Python package, beam model only, GPL: a separate venv,
 never a tagloc dependency) gets the very scans tagloc updated at (the first variant's seed 0 run:
 the update gate depends on the odometry only) with the same odometry poses, laser mount, start
 pose and covariance, and nav2's default beam parameters. That binding seeds its own generator: one
@@ -310,7 +310,7 @@ def main() -> None:
                     help="a named parameter set; repeatable")
     ap.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     ap.add_argument("--jobs", type=int, default=1, help="processes (at most 2 on a shared machine)")
-    ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package")
+    ap.add_argument("--nav2-python", help="interpreter with the `amcl` Python package")
     ap.add_argument("--results", type=Path, default=Path("real_logs_results.jsonl"))
     ap.add_argument("--table-only", action="store_true")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("TAGLOC_REAL_LOGS", DATA)))

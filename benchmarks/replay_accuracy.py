@@ -25,7 +25,7 @@ there as a bias), and how much log-likelihood a yaw offset of 0.01 / 0.03 / 0.1 
 
 With ``--nav2-python`` the scans at which tagloc's gate opened (update_min_d / update_min_a, odometry
 interpolated at each scan's stamp) are also fed, with the same odometry, initial pose and
-covariance, to the nav2_amcl C core (PyPI ``amcl``, in a separate venv: it is GPL and never a
+covariance, to the nav2_amcl C core (the ``amcl`` Python package, in a separate venv: it is GPL and never a
 tagloc dependency). That binding has the beam model only and seeds its own generator, so it is
 one deterministic run; it is printed as a reference for the beam model (``--set
 laser_model_type=beam``). Caution: the binding never sets pf_err / pf_z, so pf_alloc's
@@ -242,7 +242,7 @@ def main() -> None:
                     help="a filter parameter (nav2 name); repeatable; wins over --params")
     ap.add_argument("--diagnose", action="store_true",
                     help="also print the cloud's spread and the laser model's yaw profile")
-    ap.add_argument("--nav2-python", help="interpreter with the PyPI `amcl` package (beam model)")
+    ap.add_argument("--nav2-python", help="interpreter with the `amcl` Python package (beam model)")
     ap.add_argument("--calibrate-from", type=Path, metavar="LOG",
                     help="first fit the alphas to LOG's odometry and ground truth (as tagloc "
                          "calibrate-odometry) and replay with them; --set wins over them")

@@ -6,7 +6,7 @@
 #   benchmarks/tune_real_logs.sh [TRIALS] [DATA]     (from the project's root; writes runs/tune20/)
 #
 # Needs the real logs (../shared/real_logs, see its README) and, for nav2's rows, the separate
-# interpreter with the PyPI `amcl` binding (NAV2_PYTHON, default /work/amcl-venv/bin/python).
+# interpreter with the `amcl` Python binding (NAV2_PYTHON, default /work/amcl-venv/bin/python).
 set -euo pipefail
 TRIALS=${1:-20}
 DATA=${2:-../shared/real_logs}
