@@ -12,7 +12,7 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.errors import SimError
 from tagloc_cli.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap, save_map
 from tagloc_cli.planning.route import read_route
-from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, camera_from_log, laser_from_log
+from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, sensors_from_log
 from tagloc_cli.sim.map_world import route_path, simplify, world_from_files
 from tagloc_cli.tagmap import TagMap, TagPose, save_tagmap, wall_tag_orientation
 
@@ -81,11 +81,11 @@ def test_a_world_from_files_is_simulated_along_the_route_with_its_tags(tmp_path:
     travelled = np.hypot(*np.diff(odo.poses[:, :2], axis=0).T).sum()
     assert travelled == pytest.approx(5.0, rel=0.05)
     # The plan reads the sensors' geometry from the log: the simulator's laser and camera.
-    laser = laser_from_log(out, LaserGeometry())
+    laser, cam = sensors_from_log(out, LaserGeometry(),
+                                  CameraGeometry(width_px=1, hfov_deg=10.0, mount_yaw_deg=0.0))
     assert laser.range_max_m == pytest.approx(4.0)
     assert (laser.mount_x_m, laser.mount_y_m) == pytest.approx((0.2, 0.0))
     assert laser.angle_max_rad - laser.angle_min_rad == pytest.approx(np.radians(270), abs=1e-4)
-    cam = camera_from_log(out, CameraGeometry(width_px=1, hfov_deg=10.0, mount_yaw_deg=0.0))
     assert (cam.width_px, cam.height_px) == (640, 480)
     assert cam.hfov_deg == pytest.approx(80.0, abs=1e-6)
     assert (cam.mount_yaw_deg, cam.mount_pitch_deg) == pytest.approx((30.0, -5.0), abs=1e-6)

@@ -118,8 +118,7 @@ def plan_tags_cmd(
         CameraGeometry,
         LaserGeometry,
         TagSpec,
-        camera_from_log,
-        laser_from_log,
+        sensors_from_log,
     )
 
     with user_errors():
@@ -164,8 +163,9 @@ def plan_tags_cmd(
         rt = read_route(route, route_source)
         check_route(rt.poses, occ, f"{str(route)!r}", str(map_path))
         laser = LaserGeometry(beams=laser_beams, sigma_m=laser_sigma_m)
+        camera = CameraGeometry()
         if is_log(route):
-            laser = laser_from_log(route, laser, base_frame)
+            laser, camera = sensors_from_log(route, laser, camera, base_frame)
         if laser_range_m is not None:
             laser = replace(laser, range_max_m=laser_range_m)
         if laser_fov_deg is not None:
@@ -175,9 +175,6 @@ def plan_tags_cmd(
         if mount is not None:
             laser = replace(laser, mount_x_m=mount[0], mount_y_m=mount[1],
                             mount_yaw_rad=math.radians(mount[2]))
-        camera = CameraGeometry()
-        if is_log(route):
-            camera = camera_from_log(route, camera, base_frame)
         if size is not None:
             camera = replace(camera, width_px=size[0], height_px=size[1])
         if camera_hfov_deg is not None:

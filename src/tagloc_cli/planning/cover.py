@@ -44,11 +44,14 @@ def _score(drift_m: F64, target_m: float, step_m: F64) -> F64:
 
 
 def greedy_cover(xy: F64, laser_info: F64, fix_info: F64, model: DriftModel, target_m: float,
-                 max_tags: int, progress: Callable[[int, float], None] | None = None) -> CoverResult:
-    """``fix_info`` ``(N, C)``: the isotropic information a fix from candidate c gives at pose k."""
+                 max_tags: int, progress: Callable[[int, float], None] | None = None,
+                 before: F64 | None = None) -> CoverResult:
+    """``fix_info`` ``(N, C)``: the isotropic information a fix from candidate c gives at pose k.
+    ``before``: the drift without tags, when the caller has it (``predict_drift``'s first output)."""
     step = np.concatenate([[0.0], np.hypot(*np.diff(xy, axis=0).T)])
     step = np.maximum(step, 1e-3)
-    before, _ = predict_drift(xy, laser_info, model)
+    if before is None:
+        before, _ = predict_drift(xy, laser_info, model)
     extra = np.zeros(len(xy))
     current = before
     cur_excess = float(_score(current, target_m, step))

@@ -34,7 +34,7 @@ def side_paths(out: Path) -> dict[str, Path]:
 
 
 def poses_csv(res: PlanResult) -> str:
-    ids = {c: sorted(res.tagmap.tags)[k] for k, c in enumerate(res.chosen)}
+    ids = res.ids_by_candidate()
     lines = [",".join(POSE_COLUMNS)]
     for k in range(len(res.s_m)):
         seen = " ".join(str(ids[c]) for c in res.chosen if res.visible[k, c])
@@ -72,8 +72,7 @@ def figure_png(occ: OccupancyMap, res: PlanResult, title: str) -> bytes:
     sc = ax.scatter(res.poses[:, 0], res.poses[:, 1], c=info, s=6, cmap="viridis",
                     norm=LogNorm(vmin=1e-2, vmax=max(float(info.max()), 1.0)), zorder=3)
     fig.colorbar(sc, ax=ax, label="laser: weakest information, 1/m^2 (log)")
-    for k, c in enumerate(res.chosen):
-        tid = sorted(res.tagmap.tags)[k]
+    for c, tid in res.ids_by_candidate().items():
         seen = np.flatnonzero(res.visible[:, c])
         xy = res.candidates.xy[c]
         for i in seen[:: max(len(seen) // 8, 1)]:

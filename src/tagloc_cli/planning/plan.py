@@ -81,8 +81,9 @@ class PlanResult:
     tagmap: TagMap
     max_detect_m: float
 
-    def tag_ids(self) -> list[int]:
-        return sorted(self.tagmap.tags)
+    def ids_by_candidate(self) -> dict[int, int]:
+        """Candidate index -> tag id (ids were given in the order of ``chosen``)."""
+        return dict(zip(self.chosen, sorted(self.tagmap.tags), strict=True))
 
 
 def _why_no_candidate(occ: OccupancyMap, poses: F64, cands: Candidates, camera: CameraGeometry,
@@ -138,7 +139,8 @@ def plan_tags(occ: OccupancyMap, route_poses: F64, laser: LaserGeometry, camera:
     fix_info = np.where(vis, frames / np.square(fix_sigma_m(np.where(vis, rng, 1.0), camera, tag)), 0.0)
     say("choosing tags")
     cover = greedy_cover(poses[:, :2], info_pos, fix_info, model, options.max_drift_m,
-                         options.max_tags, lambda n, worst: say(f"{n} tags, worst drift {worst:.3f} m"))
+                         options.max_tags, lambda n, worst: say(f"{n} tags, worst drift {worst:.3f} m"),
+                         before=before)
     # Ids in route order (the first pose that sees each tag), as whoever hangs them walks it.
     chosen = sorted(cover.chosen, key=lambda c: (int(np.argmax(vis[:, c])), c))
     ids = {c: options.first_id + k for k, c in enumerate(chosen)}

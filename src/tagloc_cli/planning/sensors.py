@@ -2,15 +2,16 @@
 
 Defaults are the simulator's (``sim/config.py``), so a plan for a simulated world needs no
 options. A log given as the route gives the laser's range, field of view and mount instead
-(:func:`laser_from_log`: its first scan, and the TF from the base frame to the scan's frame),
-and the camera's resolution, focal length and mount (:func:`camera_from_log`: its first
-CameraInfo and the TF to its optical frame). Options the user gives override both.
+(its first scan, and the TF from the base frame to the scan's frame), and the camera's
+resolution, focal length and mount (its first CameraInfo and the TF to its optical frame), both
+from one opening of the log (:func:`sensors_from_log`). Options the user gives override both.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -102,56 +103,63 @@ class TagSpec:
         return camera.f_px * self.size_m / self.min_px
 
 
-def laser_from_log(path: Path | str, base: LaserGeometry, base_frame: str = "base_link") -> LaserGeometry:
+def sensors_from_log(path: Path | str, laser: LaserGeometry, camera: CameraGeometry,
+                     base_frame: str = "base_link") -> tuple[LaserGeometry, CameraGeometry]:
+    """``laser`` and ``camera`` with what the log says of them, from one opening of the log
+    (one TF pass serves both mounts): :func:`_laser_from` and :func:`_camera_from`."""
+    from tagloc_cli.logs import open_log
+
+    with open_log(path) as reader:
+        return _laser_from(reader, laser, base_frame), _camera_from(reader, camera, base_frame)
+
+
+def _laser_from(reader: Any, base: LaserGeometry, base_frame: str) -> LaserGeometry:
     """``base`` with the range, field of view and mount of the log's first scan.
 
     Without a TF from ``base_frame`` to the scan's frame the mount stays ``base``'s (the
     plan says so in its summary through the returned geometry, not by guessing).
     """
-    from tagloc_cli.logs import ScanEvent, open_log
+    from tagloc_cli.logs import ScanEvent
 
-    with open_log(path) as reader:
-        try:
-            reader.topic_for("scan")
-        except TaglocError:
-            return base
-        scan = next((e for e in reader.events(roles={"scan"}) if isinstance(e, ScanEvent)), None)
-        if scan is None:
-            return base
-        amin = float(scan.angle_min_rad)
-        amax = amin + float(scan.angle_increment_rad) * (len(scan.ranges_m) - 1)
-        out = replace(base, range_max_m=float(scan.range_max_m), angle_min_rad=min(amin, amax),
-                      angle_max_rad=max(amin, amax))
-        try:
-            T = reader.tf_buffer().lookup(base_frame, scan.frame_id, int(scan.stamp_ns))
-        except TaglocError:
-            return out
+    try:
+        reader.topic_for("scan")
+    except TaglocError:
+        return base
+    scan = next((e for e in reader.events(roles={"scan"}) if isinstance(e, ScanEvent)), None)
+    if scan is None:
+        return base
+    amin = float(scan.angle_min_rad)
+    amax = amin + float(scan.angle_increment_rad) * (len(scan.ranges_m) - 1)
+    out = replace(base, range_max_m=float(scan.range_max_m), angle_min_rad=min(amin, amax),
+                  angle_max_rad=max(amin, amax))
+    try:
+        T = reader.tf_buffer().lookup(base_frame, scan.frame_id, int(scan.stamp_ns))
+    except TaglocError:
+        return out
     x, y, yaw = geo.se3_to_se2(T)
     return replace(out, mount_x_m=float(x), mount_y_m=float(y), mount_yaw_rad=float(yaw))
 
 
-def camera_from_log(path: Path | str, base: CameraGeometry,
-                    base_frame: str = "base_link") -> CameraGeometry:
+def _camera_from(reader: Any, base: CameraGeometry, base_frame: str) -> CameraGeometry:
     """``base`` with the resolution and focal length of the log's first CameraInfo, and the
     camera's mount from the TF (its optical z axis gives the yaw and the pitch). A log without
     camera_info gives ``base`` back; without the TF, the mount stays ``base``'s."""
-    from tagloc_cli.logs import CameraInfoEvent, open_log
+    from tagloc_cli.logs import CameraInfoEvent
 
-    with open_log(path) as reader:
-        try:
-            reader.topic_for("camera_info")
-        except TaglocError:
-            return base
-        info = next((e for e in reader.events(roles={"camera_info"})
-                     if isinstance(e, CameraInfoEvent)), None)
-        if info is None or info.width < 1 or not info.K[0, 0] > 0:
-            return base
-        hfov = float(np.degrees(2 * np.arctan(0.5 * info.width / info.K[0, 0])))
-        out = replace(base, width_px=int(info.width), height_px=int(info.height), hfov_deg=hfov)
-        try:
-            T = reader.tf_buffer().lookup(base_frame, info.frame_id, int(info.stamp_ns))
-        except TaglocError:
-            return out
+    try:
+        reader.topic_for("camera_info")
+    except TaglocError:
+        return base
+    info = next((e for e in reader.events(roles={"camera_info"})
+                 if isinstance(e, CameraInfoEvent)), None)
+    if info is None or info.width < 1 or not info.K[0, 0] > 0:
+        return base
+    hfov = float(np.degrees(2 * np.arctan(0.5 * info.width / info.K[0, 0])))
+    out = replace(base, width_px=int(info.width), height_px=int(info.height), hfov_deg=hfov)
+    try:
+        T = reader.tf_buffer().lookup(base_frame, info.frame_id, int(info.stamp_ns))
+    except TaglocError:
+        return out
     z = T[:3, 2]  # the optical axis in base_link
     yaw = float(np.degrees(np.arctan2(z[1], z[0])))
     pitch = float(np.degrees(-np.arcsin(np.clip(z[2], -1.0, 1.0))))  # ROS: > 0 looks down
@@ -159,4 +167,4 @@ def camera_from_log(path: Path | str, base: CameraGeometry,
                    mount_z_m=float(T[2, 3]), mount_yaw_deg=yaw, mount_pitch_deg=pitch)
 
 
-__all__ = ["CameraGeometry", "LaserGeometry", "TagSpec", "camera_from_log", "laser_from_log"]
+__all__ = ["CameraGeometry", "LaserGeometry", "TagSpec", "sensors_from_log"]
