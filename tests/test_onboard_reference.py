@@ -306,3 +306,10 @@ def test_cli_inspect_lists_the_onboard_localizer(tmp_path: Path) -> None:
     locs = json.loads(out)["localizers"]
     assert [c["topic"] for c in locs] == ["/tf", "/amcl_pose"]
     assert locs[0]["rate_hz"] == pytest.approx(5.0) and locs[1]["frame_id"] == "map"
+
+
+def test_an_unknown_reference_alignment_is_named_as_such(tmp_path: Path) -> None:
+    log = onboard_log(tmp_path / "log.bag", "ros1")
+    run = run_folder(tmp_path / "run", log)
+    with pytest.raises(EvaluationError, match=r"--reference-align 'nope' unknown; expected one of"):
+        evaluate_runs([run], ground_truth=f"{log}:/ground_truth", reference="log", reference_align="nope")

@@ -218,10 +218,12 @@ def evaluate_runs(
     source = parse_ground_truth(ground_truth)
     ref_kind = check_reference(reference, reference_topic)
     ref_align = align if reference_align is None else reference_align
-    _check_settings(ref_align, max_gap_s, delta_m, converge_threshold_m, converge_hold_s,
-                    lost_threshold_m, rpe_pairs)
+    if ref_align not in ALIGN_MODES:
+        raise EvaluationError(f"--reference-align {ref_align!r} unknown; expected one of "
+                              f"{list(ALIGN_MODES)}")
     refs = OnboardReferences(reference_topic, base_frame) if ref_kind else None
     cache: dict[tuple[str, str | None], Trajectory] = {}
+    has_gt: dict[tuple[str, str | None], bool] = {}  # several runs of one log: opened once to ask
 
     def gt_for(run: RunData) -> tuple[Trajectory, str]:
         if source.kind == "trajectory":
@@ -257,7 +259,9 @@ def evaluate_runs(
         loaded.append(run)
         if source.kind == "run_log" and run.run_json is not None:
             path, topic = run_log_source(run, log_path)
-            if not log_has_ground_truth(path, topic):
+            if (path, topic) not in has_gt:
+                has_gt[(path, topic)] = log_has_ground_truth(path, topic)
+            if not has_gt[(path, topic)]:
                 runs.append(_judged_only(run, _unique(run.name, names), map_path, log_path,
                                          agreement_dist_m, min_suspect_s, tags_path))
                 continue

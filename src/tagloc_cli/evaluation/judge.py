@@ -170,11 +170,10 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
     spread = np.where(np.isfinite(t.cov[:, 0] + t.cov[:, 2]), spread, np.nan)
     check = None
     if tags_path is not None:
-        from tagloc_cli.evaluation.scan_source import run_base_frame
         from tagloc_cli.evaluation.tag_check import check_tags
 
         check = check_tags(log_path, tags_path, stamps, t.poses, t.cov, topics=rj.get("topics") or {},
-                           base_frame=scans.base_frame or run_base_frame(rj.get("topics") or {}))
+                           base_frame=scans.base_frame)
         if len(check.stamps_ns) == 0:
             warnings.append(f"--tags: no tag of {str(tags_path)!r} was seen in {str(log_path)!r}")
     suspects, rule = find_suspects(stamps, agree, spread, min_suspect_s=min_suspect_s,

@@ -38,7 +38,7 @@ class RunScans:
     n_missing: int
     topic: str
     warnings: list[str]
-    base_frame: str | None = None  # the robot frame the laser was placed in
+    base_frame: str  # the robot frame the laser was placed in
 
 
 def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, Any] | None = None,
@@ -68,11 +68,9 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
         topic = reader.roles["scan"]
         tf = reader.tf_buffer()
         base_frame = base_frame or _tf_odometry_base((topics or {}).get("odom_from_tf"))
-        if base_frame is not None:
-            pass
-        elif "odom" not in reader.roles:
+        if base_frame is None and "odom" not in reader.roles:
             base_frame = resolve_odometry(reader, "odom", None).base_frame  # type: ignore[union-attr]
-        else:
+        elif base_frame is None:
             for ev in reader.events(roles={"odom"}):
                 if isinstance(ev, OdomEvent):
                     base_frame = ev.child_frame_id or "base_link"
@@ -110,11 +108,6 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
             range_max_m=np.array([r for _, (_, _, r) in items], dtype=np.float64),
         )))
     return RunScans(groups, n_found, int(stamps.size) - n_found, topic, list(counters.warnings), base_frame)
-
-
-def run_base_frame(topics: dict[str, Any]) -> str:
-    """The base frame run.json's topics imply without opening the log (TF odometry's, else base_link)."""
-    return _tf_odometry_base(topics.get("odom_from_tf")) or "base_link"
 
 
 def _tf_odometry_base(described: Any) -> str | None:
