@@ -14,8 +14,6 @@ import numpy as np
 from rosbags.interfaces import Nodetype
 from rosbags.typesys.store import Typestore
 
-from tagloc_cli.logs.typestores import ros1_typestore, ros2_typestore
-
 
 def header_first(store: Typestore, msgtype: str) -> bool:
     fd = store.fielddefs.get(msgtype)
@@ -46,11 +44,9 @@ _CDR_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 ScanFields = tuple[int, str, float, float, float, float, Any]
 
 
-def standard_scan(store: Typestore, encoding: str) -> bool:
-    """True when the log's LaserScan (and Header, Time) has the standard field layout."""
-    default = ros1_typestore() if encoding == "ros1" else ros2_typestore()
-    names = ("sensor_msgs/msg/LaserScan", "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
-    return all(n in store.fielddefs and store.fielddefs[n][1] == default.fielddefs[n][1] for n in names)
+#: The types whose standard field layout :func:`scan_parser` assumes
+#: (checked with :func:`tagloc_cli.logs.fastmsg.standard_layout`).
+SCAN_NAMES = ("sensor_msgs/msg/LaserScan", "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
 
 
 def _parse_scan_ros1(raw: bytes | memoryview) -> ScanFields | None:

@@ -20,7 +20,7 @@ from typing import Any
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
-from tagloc_cli.logs.fastscan import scan_parser, standard_scan
+from tagloc_cli.logs.fastscan import SCAN_NAMES, scan_parser
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
 from tagloc_cli.logs.formats.detect import open_source
@@ -302,7 +302,7 @@ class LogReader:
         fast: dict[str, tuple[Callable[[Any], Any], int, Callable[[str, int, Any], ev.Event]]] = {}
         for topic, rs in by_topic.items():
             enc = self.topics[topic].encoding
-            if rs == ["scan"] and standard_scan(self._src.store, enc):
+            if rs == ["scan"] and standard_layout(self._src.store, enc, SCAN_NAMES):
                 self._require_definition(topic)
                 fast[topic] = (scan_parser(enc), _TIE_ORDER["scan"], scan_event)
             elif rs == ["odom"] and standard_layout(self._src.store, enc, ODOM_NAMES):
