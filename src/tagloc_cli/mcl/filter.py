@@ -194,11 +194,20 @@ class ParticleFilter:
         return float(np.logaddexp.reduce(terms))
 
     @property
+    def w_ratio(self) -> float:
+        """w_fast / w_slow; NaN while the averages are unset (before the first update, after an
+        injection: both are set and reset together)."""
+        if self.log_w_slow == -math.inf:
+            return math.nan
+        return math.exp(self.log_w_fast - self.log_w_slow)
+
+    @property
     def w_diff(self) -> float:
         """Probability that a resampled particle is a random one: max(0, 1 - w_fast / w_slow)."""
-        if self.log_w_slow == -math.inf:
+        ratio = self.w_ratio
+        if math.isnan(ratio):
             return 0.0  # nav2 divides 0 by 0 here: NaN, which never injects
-        return max(0.0, 1.0 - math.exp(self.log_w_fast - self.log_w_slow))
+        return max(0.0, 1.0 - ratio)
 
     def reset_recovery(self) -> None:
         """w_slow = w_fast = 0 (the tag fusion calls this after injecting poses)."""

@@ -338,12 +338,6 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str
         stamp_ns=int(scan.stamp_ns), pose=np.asarray(est.pose, dtype=np.float64).copy(),
         cov=np.asarray(est.cov, dtype=np.float64).copy(), n_particles=int(est.n_particles),
         n_eff=float(est.n_eff), reason=reason, odom_pose=odom_pose.copy(), tag_ids=tag_ids,
-        segment=segment, w_ratio=_w_ratio(amcl.filter),
+        segment=segment, w_ratio=amcl.filter.w_ratio,
     )
 
-
-def _w_ratio(pf: Any) -> float:
-    """w_fast / w_slow from the filter's log averages (NaN while unset, as after an injection)."""
-    if pf.log_w_slow == -math.inf or pf.log_w_fast == -math.inf:
-        return math.nan
-    return math.exp(pf.log_w_fast - pf.log_w_slow)
