@@ -290,8 +290,9 @@ class DegradedSource:
         from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
         try:
+            # as ImageSource: no pixel-noise covariance, the level-base refinement makes its own
             est = estimate_tag_pose(det, self.camera, self.tagmap.size_of(det.id),
-                                    sigma_px=self.p.tag_sigma_px)
+                                    sigma_px=self.p.tag_sigma_px, covariance=False)
         except DegenerateTagError:
             return None
         if est.distance_m > self.p.tag_max_distance_m:
