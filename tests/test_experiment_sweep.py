@@ -35,6 +35,8 @@ def test_names_and_values_are_checked(tmp_path: Path) -> None:
         parse_sweep("tag_map_m")
     with pytest.raises(ParamError, match="repeated values"):
         parse_sweep("tag_map_m=0.1,0.10")
+    with pytest.raises(ParamError, match="not apart in 6 significant digits"):
+        parse_sweep("tag_map_m=0.1000001,0.1000002")
     with pytest.raises(ParamError, match="at least one value"):
         parse_sweep("tag_map_m=")
     assert parse_sweep("clock_offset=0, 50,100").values == (0.0, 50.0, 100.0)

@@ -96,6 +96,10 @@ def check_sweep(name: str, values: list[Any], where: str = "--sweep") -> Sweep:
         raise ParamError(f"{where} {name}: expected at least one value")
     if len(set(vals)) != len(vals):
         raise ParamError(f"{where} {name}: repeated values in {values!r}")
+    if len({f"{v:g}" for v in vals}) != len(vals):
+        # case keys and folders name a value by its 6 significant digits
+        raise ParamError(f"{where} {name}: values {values!r} are not apart in 6 significant digits "
+                         f"({[f'{v:g}' for v in vals]}); the cases would share names")
     return Sweep(name, tuple(vals))
 
 
