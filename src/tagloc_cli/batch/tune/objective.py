@@ -70,7 +70,7 @@ def case_objective(metrics: dict[str, Any], objective: str, yaw_weight: float) -
     return float(pm) + yaw_weight * float(ym)
 
 
-def _mean(values: list[float]) -> float | None:
+def mean_or_none(values: list[float]) -> float | None:
     return math.fsum(values) / len(values) if values else None
 
 
@@ -166,8 +166,8 @@ def aggregate_cases(cases: list[CaseSpec], outcomes: dict[str, Outcome],
                          "diverged": diverged, "matched_fraction": mf,
                          **{k: m.get(k) for k in ("pos_mean", "pos_rmse", "yaw_mean")}})
     per_log = {lab: log_aggregate(vs, scoring) for lab, vs in by_log.items()}
-    value = _mean(list(per_log.values())) if not errors and per_log else None
+    value = mean_or_none(list(per_log.values())) if not errors and per_log else None
     return Evaluation(value=value, n_cases=len(ran), n_failed=len(ran) - sum(map(len, by_log.values())),
-                      pos_mean=_mean(pm), pos_rmse=_mean(pr), yaw_mean=_mean(ym), wall_s=wall,
+                      pos_mean=mean_or_none(pm), pos_rmse=mean_or_none(pr), yaw_mean=mean_or_none(ym), wall_s=wall,
                       error="; ".join(errors), per_case=per_case, per_log=per_log, n_diverged=n_div,
                       matched_min=min(matched) if matched else None)

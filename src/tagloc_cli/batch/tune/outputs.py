@@ -11,6 +11,7 @@ import yaml
 
 from tagloc_cli import __version__
 from tagloc_cli.batch.manifest import Manifest
+from tagloc_cli.batch.tune.objective import mean_or_none
 from tagloc_cli.batch.tune.results import TuneResult
 from tagloc_cli.batch.tune.space import Dimension
 from tagloc_cli.io_utils import atomic_path
@@ -59,10 +60,6 @@ def _trials_csv(result: TuneResult, space: list[Dimension]) -> str:
     return buf.getvalue()
 
 
-def _mean(values: list[float]) -> float | None:
-    return math.fsum(values) / len(values) if values else None
-
-
 def summary_rows(result: TuneResult) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(overall, per log): the training, cross-validated and held-out figures of the defaults,
     the best trial and the reference; and each log's figures."""
@@ -77,8 +74,8 @@ def summary_rows(result: TuneResult) -> tuple[list[dict[str, Any]], list[dict[st
          "held_out": hbest.value if hbest is not None else None},
     ]
     if ref is not None:
-        overall.append({"row": "reference", "training": _mean([ref[lab] for lab in tl]), "cv": None,
-                        "held_out": _mean([ref[lab] for lab in hl])})
+        overall.append({"row": "reference", "training": mean_or_none([ref[lab] for lab in tl]), "cv": None,
+                        "held_out": mean_or_none([ref[lab] for lab in hl])})
     per_log = []
     for role, labels, d_ev, b_ev in (("tuning", tl, result.baseline, result.best.evaluation),
                                      ("held-out", hl, hb, hbest)):
