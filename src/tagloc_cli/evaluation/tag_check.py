@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from tagloc_cli import geometry
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import EvaluationError, TaglocError
+from tagloc_cli.trajectory.interpolation import bracket_stamps
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -108,14 +109,12 @@ def check_tags(log_path: str | Path, tags_path: str | Path, stamps_ns: I64, pose
             if not source.is_frame(ev):
                 continue
             t = int(ev.stamp_ns)
-            i1 = int(np.searchsorted(st, t, side="left"))
-            if i1 >= st.size:
+            b = bracket_stamps(st, [t], MAX_POSE_GAP_NS)  # the one interpolation rule
+            if not b.valid[0]:
                 continue
-            i0 = i1 if st[i1] == t else i1 - 1
-            if i0 < 0 or st[i1] - st[i0] > MAX_POSE_GAP_NS:
-                continue
-            f = 0.0 if st[i1] == st[i0] else (t - st[i0]) / (st[i1] - st[i0])
-            pose = geometry.se2_interpolate(poses[i0], poses[i1], f)
+            i0 = int(b.lo[0])
+            i1 = i0 if b.exact[0] else int(b.hi[0])
+            pose = geometry.se2_interpolate(poses[i0], poses[i1], float(b.frac[0]))
             c = cov[i0]
             run_cov = np.array([[c[0], c[1], 0.0], [c[1], c[2], 0.0], [0.0, 0.0, c[3]]])
             run_cov = np.where(np.isfinite(run_cov), run_cov, 0.0)
