@@ -127,9 +127,17 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
-        # One read of the log for TF and the small messages the loop reads next (not images).
-        reader.keep_for_events({"scan", "odom"} | ({"ground_truth"} if sink is not None else set())
-                               | ({"detections", "camera_info"} if config.mode == "fused" else set()))
+        # One read of the log for TF and the small messages the loop reads next. Not images: a
+        # fused replay from images reads the log again for them, so nothing is kept for it.
+        keep = {"scan", "odom"} | ({"ground_truth"} if sink is not None else set())
+        if config.mode == "fused":
+            from tagloc_cli.fusion import FusionParams
+            from tagloc_cli.fusion.fusion import choose_tag_source
+
+            wanted = FusionParams.from_mapping(config.fusion).tag_source
+            recorded = choose_tag_source(wanted, reader, str(config.log_path)) == "detections"
+            keep = keep | {"detections", "camera_info"} if recorded else set()
+        reader.keep_for_events(keep)
         tf = reader.tf_buffer()
         # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
         tf_odom = resolve_odometry(reader, config.odom_frame, config.base_frame)
