@@ -40,9 +40,7 @@ from tagloc_cli.evaluation import onboard
 from tagloc_cli.evaluation.figures import (
     figure_errors,
     figure_histogram,
-    figure_module,
     figure_trajectory,
-    png_bytes,
     rel_seconds,
 )
 from tagloc_cli.evaluation.metrics import ErrorStats
@@ -306,7 +304,7 @@ def report_html(result: EvaluationResult, images: dict[str, list[tuple[str, byte
         if run.judgement is not None:
             from tagloc_cli.evaluation.timeline import agreement_html
 
-            parts.append(agreement_html(run, _html_table))
+            parts.append(agreement_html(run))
         seg = _segment_rows(run) if run.evaluation is not None else []
         if seg:
             parts.append("<p>By segment:</p>" + _html_table(_SEGMENT_HEADER, seg))
@@ -354,7 +352,7 @@ def _figures(run: RunEvaluation, base: str, run_warn: list[str]) -> list[tuple[s
     if run.judgement is not None:
         from tagloc_cli.evaluation.timeline import figure_timeline
 
-        pngs.insert(0, (f"timeline_{base}.png", figure_timeline(run, figure_module(), png_bytes)))
+        pngs.insert(0, (f"timeline_{base}.png", figure_timeline(run)))
     return pngs
 
 

@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import html
 import math
-from typing import Any
 
 import numpy as np
 
+from tagloc_cli.evaluation.figures import figure_module, png_bytes
+
+# report imports this module only inside its functions: no cycle
+from tagloc_cli.evaluation.report import _csv_field, _html_table, _md_table
 from tagloc_cli.evaluation.results import EvaluationResult, RunEvaluation
 
 #: errors.csv's columns when map agreement was computed (one row per filter update).
@@ -30,12 +33,6 @@ AGREEMENT_COLUMNS: tuple[tuple[str, str], ...] = (
 
 def _f(v: float, fmt: str = ".6f") -> str:
     return "" if v is None or not math.isfinite(v) else format(v, fmt)
-
-
-def _csv_field(s: str) -> str:
-    if any(c in s for c in ',"\n\r'):
-        return '"' + s.replace('"', '""') + '"'
-    return s
 
 
 def _gt_errors(run: RunEvaluation, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -141,11 +138,6 @@ def _nz(v: float) -> float:
     return 0.0 if not math.isfinite(v) else v
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return out + ["| " + " | ".join(r) + " |" for r in rows]
-
-
 def agreement_markdown(run: RunEvaluation) -> list[str]:
     lines = ["Map agreement (no ground truth needed):", ""]
     lines += [f"- {f}" for f in _facts(run)]
@@ -158,20 +150,21 @@ def agreement_markdown(run: RunEvaluation) -> list[str]:
     return lines
 
 
-def agreement_html(run: RunEvaluation, table: Any) -> str:
-    """``table(header, rows)``: the report's HTML table writer."""
+def agreement_html(run: RunEvaluation) -> str:
     parts = ["<p>Map agreement (no ground truth needed):</p><ul>"]
     parts += [f"<li>{html.escape(f)}</li>" for f in _facts(run)]
     parts.append("</ul>")
-    parts.append(table(_SUMMARY_HEADER, _summary_rows(run)))
+    parts.append(_html_table(_SUMMARY_HEADER, _summary_rows(run)))
     sus = _suspect_rows(run)
-    parts.append("<p>Suspect segments:</p>" + table(_SUSPECT_HEADER, sus) if sus else "<p>No suspect segment.</p>")
+    parts.append("<p>Suspect segments:</p>" + _html_table(_SUSPECT_HEADER, sus) if sus
+                 else "<p>No suspect segment.</p>")
     return "\n".join(parts)
 
 
-def figure_timeline(run: RunEvaluation, figure: Any, png: Any) -> bytes:
+def figure_timeline(run: RunEvaluation) -> bytes:
     """Error (with ground truth), agreement, spread and tag events on one time axis; suspect
-    segments shaded. ``figure`` / ``png``: the report's matplotlib Figure class and PNG writer."""
+    segments shaded."""
+    figure = figure_module()
     j = run.judgement
     st = j.stamps_ns
     t = (st - st[0]) / 1e9
@@ -228,4 +221,4 @@ def figure_timeline(run: RunEvaluation, figure: Any, png: Any) -> bytes:
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time since first update (s)")
     axes[0].set_title(f"{run.name}: timeline ({len(j.suspects)} suspect segment(s) shaded)")
-    return bytes(png(fig))
+    return bytes(png_bytes(fig))
