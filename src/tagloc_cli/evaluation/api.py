@@ -32,6 +32,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -224,6 +225,7 @@ def evaluate_runs(
     refs = OnboardReferences(reference_topic, base_frame) if ref_kind else None
     cache: dict[tuple[str, str | None], Trajectory] = {}
     has_gt: dict[tuple[str, str | None], bool] = {}  # several runs of one log: opened once to ask
+    maps: dict[str, Any] = {}  # map file -> OccupancyMap: its distance field computed once
 
     def gt_for(run: RunData) -> tuple[Trajectory, str]:
         if source.kind == "trajectory":
@@ -262,8 +264,9 @@ def evaluate_runs(
             if (path, topic) not in has_gt:
                 has_gt[(path, topic)] = log_has_ground_truth(path, topic)
             if not has_gt[(path, topic)]:
-                runs.append(_judged_only(run, _unique(run.name, names), map_path, log_path,
-                                         agreement_dist_m, min_suspect_s, tags_path))
+                one = _judged_only(run, _unique(run.name, names))
+                _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s, tags_path, maps)
+                runs.append(one)
                 continue
         gt, gt_desc = gt_for(run)
         if offset_ns:
@@ -280,7 +283,7 @@ def evaluate_runs(
             raise EvaluationError(f"run {str(rd)!r}: {exc}") from None
         one = _run_evaluation(run, _unique(run.name, names), gt, gt_desc, ev)
         if map_path is not None:
-            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s, tags_path)
+            _judge(one, run, map_path, log_path, agreement_dist_m, min_suspect_s, tags_path, maps)
         runs.append(one)
     if refs is not None:
         for one, run in zip(runs, loaded, strict=True):
@@ -327,9 +330,11 @@ def _unique(name: str, names: set[str]) -> str:
 
 def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
            log_path: str | Path | None, agreement_dist_m: float, min_suspect_s: float,
-           tags_path: str | Path | None = None) -> None:
-    """Map agreement and suspects of ``run`` into ``one`` (its map: ``map_spec``, or the run's)."""
+           tags_path: str | Path | None = None, maps: dict[str, Any] | None = None) -> None:
+    """Map agreement and suspects of ``run`` into ``one`` (its map: ``map_spec``, or the run's;
+    ``maps``: the maps already loaded, by file, filled in here)."""
     from tagloc_cli.evaluation.judge import judge_run
+    from tagloc_cli.maps import load_map
 
     if map_spec is None or str(map_spec) == "run":
         rj = run.run_json or {}
@@ -342,9 +347,12 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
     else:
         map_file = str(map_spec)
     log = run_log_path(run, log_path)
+    maps = {} if maps is None else maps
     try:
+        if map_file not in maps:
+            maps[map_file] = load_map(map_file)
         j = judge_run(run, log, map_file, agreement_dist_m=agreement_dist_m,
-                      min_suspect_s=min_suspect_s, tags_path=tags_path)
+                      min_suspect_s=min_suspect_s, tags_path=tags_path, occ=maps[map_file])
     except EvaluationError as exc:
         msg = str(exc)
         raise EvaluationError(msg if msg.startswith("run ") else f"run {str(run.path)!r}: {msg}") from None
@@ -354,10 +362,8 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
         one.map_path = map_file
 
 
-def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path: str | Path | None,
-                 agreement_dist_m: float, min_suspect_s: float,
-                 tags_path: str | Path | None) -> RunEvaluation:
-    """A run whose log has no ground truth: judged by map agreement alone."""
+def _judged_only(run: RunData, name: str) -> RunEvaluation:
+    """A run whose log has no ground truth (the caller judges it by map agreement alone)."""
     rj = run.run_json or {}
     mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
     lr, mr = rj.get("laser_range_m"), rj.get("laser_max_reading_m")
@@ -374,7 +380,6 @@ def _judged_only(run: RunData, name: str, map_spec: str | Path | None, log_path:
     if rj.get("tags"):
         found = resolve_near(run.path, rj.get("tags"))
         one.tags_path = str(found) if found is not None else None
-    _judge(one, run, map_spec, log_path, agreement_dist_m, min_suspect_s, tags_path)
     return one
 
 

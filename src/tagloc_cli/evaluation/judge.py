@@ -16,7 +16,7 @@ import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -27,6 +27,9 @@ from tagloc_cli.evaluation.agreement import DIST_CAP_M, scan_agreement, summary,
 from tagloc_cli.evaluation.run_folder import RunData
 from tagloc_cli.evaluation.suspects import Suspect, SuspectRule, find_suspects, suspect_mask
 from tagloc_cli.evaluation.tag_events import TagEvents, tag_events
+
+if TYPE_CHECKING:
+    from tagloc_cli.maps import OccupancyMap
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -129,9 +132,10 @@ def map_mismatch(run_map: str | None, used: Path) -> str | None:
 
 def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
               agreement_dist_m: float = 0.10, min_suspect_s: float = 2.0,
-              tags_path: str | Path | None = None) -> RunJudgement:
+              tags_path: str | Path | None = None, occ: OccupancyMap | None = None) -> RunJudgement:
     """Map agreement, spread, tag events and suspect segments of one run folder (``tags_path``:
-    also the tags its camera saw, :mod:`~tagloc_cli.evaluation.tag_check`)."""
+    also the tags its camera saw, :mod:`~tagloc_cli.evaluation.tag_check`; ``occ``: the map of
+    ``map_path`` when the caller has it loaded, with its distance field)."""
     from tagloc_cli.evaluation.scan_source import read_run_scans
     from tagloc_cli.maps import load_map
 
@@ -145,7 +149,8 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
     mm = map_mismatch(rj.get("map") if isinstance(rj.get("map"), str) else None, Path(map_path))
     if mm:
         warnings.append(mm)
-    occ = load_map(map_path)
+    if occ is None:
+        occ = load_map(map_path)
     scans = read_run_scans(log_path, stamps, topics=rj.get("topics") or {},
                            params=rj.get("params") or {})
     warnings += scans.warnings
