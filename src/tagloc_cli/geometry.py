@@ -238,6 +238,15 @@ def quat_slerp(q0: ArrayLike, q1: ArrayLike, fraction: ArrayLike) -> F64:
 # --------------------------------------------------------------------------- SE(3)
 
 
+def skew(v: ArrayLike) -> F64:
+    """[v]x ``(..., 3, 3)`` of vectors ``(..., 3)``: ``skew(v) @ w == cross(v, w)``."""
+    v = np.asarray(v, dtype=np.float64)
+    k = np.zeros((*v.shape[:-1], 3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 0] = -v[..., 2], v[..., 1], v[..., 2]
+    k[..., 1, 2], k[..., 2, 0], k[..., 2, 1] = -v[..., 0], -v[..., 1], v[..., 0]
+    return k
+
+
 def se3_from_tq(t: ArrayLike, q: ArrayLike) -> F64:
     """Translation ``[..., 3]`` and quaternion ``[..., 4]`` (xyzw) to ``[..., 4, 4]``."""
     t = np.asarray(t, dtype=np.float64)

@@ -86,15 +86,11 @@ def fix_jacobian(T_map_tag: F64, T_base_cam: F64, T_cam_tag: F64) -> F64:
     q0 = cam_base[:3, 0]
     J = np.zeros((3, 6))
     J[:2, :3] = -P[:2]
-    J[:2, 3:] = (P @ _skew(w))[:2]
+    J[:2, 3:] = (P @ geo.skew(w))[:2]
     m = P @ q0
-    G = P @ _skew(q0)
+    G = P @ geo.skew(q0)
     J[2, 3:] = (m[0] * G[1] - m[1] * G[0]) / (m[0] * m[0] + m[1] * m[1])
     return J
-
-
-def _skew(v: F64) -> F64:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def fix_jacobian_numeric(T_map_tag: F64, T_base_cam: F64, T_cam_tag: F64) -> F64:

@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tagloc_cli import geometry as geo
+
 F64 = NDArray[np.float64]
 
 
@@ -35,14 +37,6 @@ def _so3_exp_batch(w: F64) -> F64:
     c = np.where(small, 0.0, 1.0 - np.cos(th))[:, None, None]
     out: F64 = np.eye(3)[None] + s * K + c * (K @ K)
     return out
-
-
-def _skew_batch(v: F64) -> F64:
-    """[v]x (B, 3, 3) of vectors (B, 3): [v]x w = v x w."""
-    K = np.zeros((v.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -v[:, 2], v[:, 1], v[:, 2]
-    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -v[:, 0], -v[:, 1], v[:, 0]
-    return K
 
 
 class LevelTagProblem:
@@ -69,7 +63,7 @@ class LevelTagProblem:
         # the Jacobian's constants: W_k · A (pixels from normalized coordinates), [z]x
         A = np.array([[self.fx, self.skew], [0.0, self.fy]])
         self.whiten_A = self.whiten @ A
-        self.skew_z = _skew_batch(self.z_in_cam[None])[0]
+        self.skew_z = geo.skew(self.z_in_cam)
 
     @property
     def n_residuals(self) -> int:
@@ -112,7 +106,7 @@ class LevelTagProblem:
         M = self.whiten_A @ d_uv  # (4, 2, 3): d r_k / d p
         J = np.empty((self.n_residuals, 6))
         J[:8, :3] = M.reshape(8, 3)
-        J[:8, 3:] = -(M @ _skew_batch(q)).reshape(8, 3)
+        J[:8, 3:] = -(M @ geo.skew(q)).reshape(8, 3)
         if self.inv_tilt != 0.0:
             J[8:, :3] = 0.0
             J[8:, 3:] = self.inv_tilt * (self.R_map_tag @ R.T @ self.skew_z)[:2]

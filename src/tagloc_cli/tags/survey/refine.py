@@ -29,16 +29,6 @@ class RefineResult:
     cov: F64  # (6, 6) Gauss-Newton covariance of [δt, δr] (map frame), sigma_px corner noise
 
 
-def _skew(v: F64) -> F64:
-    """[v]× for v (..., 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
-        np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
-        np.stack([-v[..., 1], v[..., 0], z], axis=-1),
-    ], axis=-2)
-
-
 class _JointProblem:
     """Corner residuals of one tag pose in all its sightings, vectorized over sightings."""
 
@@ -75,7 +65,7 @@ class _JointProblem:
         Jp[..., 1, 2] = -self.fy * y / zs
         # dXc/dδt = Rc; dXc/dδr = -Rc [R X]× (R' = Exp(δr) R, left perturbation in the map).
         dt = np.broadcast_to(self.Rc[:, None], (*z.shape, 3, 3))
-        dr = -np.einsum("nij,kjl->nkil", self.Rc, _skew(RX))
+        dr = -np.einsum("nij,kjl->nkil", self.Rc, geo.skew(RX))
         J = np.concatenate([Jp @ dt, Jp @ dr], axis=-1)
         return r, J, front
 
