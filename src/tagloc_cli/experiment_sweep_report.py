@@ -59,18 +59,13 @@ def sweep_markdown(res: SweepResult) -> str:
 
 
 def sweep_figure(res: SweepResult, name: str) -> bytes:
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
     import numpy as np
-    from matplotlib.figure import Figure
 
+    from tagloc_cli.evaluation.figures import figure_module, png_bytes
     from tagloc_cli.experiment_sweep import known_sweeps
 
     sw = next(s for s in res.sweeps if s.name == name)
-    fig = Figure(figsize=(10, 4.2))
+    fig = figure_module()(figsize=(10, 4.2))
     axes = fig.subplots(1, len(LOGS), sharey=True)
     for ax, laser in zip(axes, LOGS, strict=True):
         for mode in MODES:
@@ -93,9 +88,7 @@ def sweep_figure(res: SweepResult, name: str) -> bytes:
     fig.suptitle(f"{known_sweeps()[name]}; {res.seeds} seeds (band: min - max, bars: ± std)",
                  fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return buf.getvalue()
+    return png_bytes(fig, dpi=110)
 
 
 def write_sweep_figures(res: SweepResult, folder: Path) -> list[Path]:

@@ -21,9 +21,9 @@ def figure_module() -> Any:
     return Figure
 
 
-def png_bytes(fig: Any) -> bytes:
+def png_bytes(fig: Any, dpi: int = 100) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fig.savefig(buf, format="png", dpi=dpi)
     return buf.getvalue()
 
 

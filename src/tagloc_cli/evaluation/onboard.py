@@ -238,14 +238,9 @@ def figure(run: Any) -> bytes | None:
     ob: OnboardAgreement | None = getattr(run, "onboard", None)
     if ob is None:
         return None
-    import io
+    from tagloc_cli.evaluation.figures import figure_module, png_bytes
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(9, 5), layout="constrained")
+    fig = figure_module()(figsize=(9, 5), layout="constrained")
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     ev = ob.evaluation
     t = (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
@@ -264,9 +259,7 @@ def figure(run: Any) -> bytes | None:
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     ax1.legend(loc="upper right", fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return buf.getvalue()
+    return png_bytes(fig)
 
 
 def write_files(runs: list[Any], folder: Path) -> dict[str, str]:

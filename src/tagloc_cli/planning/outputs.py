@@ -9,7 +9,6 @@ chosen tags and the poses that see them). All written to a temporary name, then 
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import Any
 
@@ -56,13 +55,11 @@ def stretches_csv(res: PlanResult) -> str:
 
 
 def figure_png(occ: OccupancyMap, res: PlanResult, title: str) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg")
     from matplotlib.colors import LogNorm
-    from matplotlib.figure import Figure
 
-    fig: Any = Figure(figsize=(10, 7))
+    from tagloc_cli.evaluation.figures import figure_module, png_bytes
+
+    fig: Any = figure_module()(figsize=(10, 7))
     ax, ax2 = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 1]})
     x0, x1, y0, y1 = occ.world_extent()
     shade = np.where(occ.occupied, 0.0, np.where(occ.free, 1.0, 0.75))
@@ -93,9 +90,7 @@ def figure_png(occ: OccupancyMap, res: PlanResult, title: str) -> bytes:
     ax2.set_ylabel("std, m")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return buf.getvalue()
+    return png_bytes(fig)
 
 
 def write_plan(occ: OccupancyMap, res: PlanResult, out: Path, title: str,
