@@ -149,6 +149,27 @@ def _run_case(case: Case, sample_dir: str, maps_dir: str, runs_dir: str, extra: 
                       np.asarray(ev.yaw_error_rad, dtype=np.float64))
 
 
+def check_logs(sample_dir: Path) -> None:
+    """The two corridor sample logs exist (a ParamError saying how to regenerate one otherwise)."""
+    for name in LOGS.values():
+        if not (sample_dir / name).exists():
+            raise ParamError(f"sample log {str(sample_dir / name)!r} does not exist (regenerate it with "
+                             f"'tagloc simulate --sample {name.split('.')[0]} --out {sample_dir}')")
+
+
+def check_maps_and_params(maps_dir: Path, params: dict[str, Any] | None) -> dict[str, Any]:
+    """The corridor map and tag map exist, and the extra parameters' names are known (so that a
+    bad name fails before any worker starts); the parameters, copied."""
+    from tagloc_cli.params import split_overrides
+
+    for name in ("corridor.yaml", "corridor_tags.yaml"):
+        if not (maps_dir / name).exists():
+            raise ParamError(f"map {str(maps_dir / name)!r} does not exist")
+    extra = dict(params or {})
+    split_overrides(extra)
+    return extra
+
+
 def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: int = 10, jobs: int = 1,
                    params: dict[str, Any] | None = None,
                    progress: Callable[[int, int, CaseResult], None] | None = None) -> ExperimentResult:
@@ -159,18 +180,8 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
         raise ParamError(f"--seeds: expected at least 1, got {seeds}")
     if jobs < 1:
         raise ParamError(f"--jobs: expected at least 1, got {jobs}")
-    for name in LOGS.values():
-        if not (sample_dir / name).exists():
-            raise ParamError(f"sample log {str(sample_dir / name)!r} does not exist (regenerate it with "
-                             f"'tagloc simulate --sample {name.split('.')[0]} --out {sample_dir}')")
-    for name in ("corridor.yaml", "corridor_tags.yaml"):
-        if not (maps_dir / name).exists():
-            raise ParamError(f"map {str(maps_dir / name)!r} does not exist")
-    extra = dict(params or {})
-    # validate once here so that a bad name fails before any worker starts
-    from tagloc_cli.params import split_overrides
-
-    split_overrides(extra)
+    check_logs(sample_dir)
+    extra = check_maps_and_params(maps_dir, params)
     cases = [Case(m, laser, s) for laser in ("low", "high") for m in MODES for s in range(seeds)]
     t0 = time.perf_counter()
     results: list[CaseResult] = []

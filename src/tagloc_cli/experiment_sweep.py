@@ -30,7 +30,7 @@ import numpy as np
 import yaml
 
 from tagloc_cli.errors import ParamError, TaglocError
-from tagloc_cli.experiment import LOGS, MODES, Case, CaseResult
+from tagloc_cli.experiment import LOGS, MODES, Case, CaseResult, check_logs, check_maps_and_params
 from tagloc_cli.io_utils import atomic_path
 
 # name -> (simulator setting, what it is, unit, lowest, highest)
@@ -288,7 +288,6 @@ def run_sweep(sweeps: list[Sweep], sample_dir: Path, maps_dir: Path, out_dir: Pa
     ``progress(done, total, key)`` after each task (log writing and replays alike)."""
     from tagloc_cli.batch.engines.base import Task, run_tasks
     from tagloc_cli.batch.engines.local_engine import LocalEngine
-    from tagloc_cli.params import split_overrides
 
     if seeds < 1:
         raise ParamError(f"--seeds: expected at least 1, got {seeds}")
@@ -301,15 +300,9 @@ def run_sweep(sweeps: list[Sweep], sample_dir: Path, maps_dir: Path, out_dir: Pa
     if len(cases) > max_cases and not force:
         raise ParamError(f"the sweep would run {len(cases)} cases, more than --max-cases "
                          f"{max_cases}; pass --force or fewer values / --seeds")
-    for name in ("corridor.yaml", "corridor_tags.yaml"):
-        if not (maps_dir / name).exists():
-            raise ParamError(f"map {str(maps_dir / name)!r} does not exist")
+    extra = check_maps_and_params(maps_dir, params)
     if any(s.kind == "replay" for s in sweeps):
-        for name in LOGS.values():
-            if not (sample_dir / name).exists():
-                raise ParamError(f"sample log {str(sample_dir / name)!r} does not exist")
-    extra = dict(params or {})
-    split_overrides(extra)  # a bad name fails before any worker starts
+        check_logs(sample_dir)
     t0 = time.perf_counter()
     done = 0
     n_logs = sum(len(s.values) for s in sweeps if s.kind == "sim")
