@@ -62,7 +62,8 @@ _CAP = 255  # skips are stored as uint8; a capped skip is still a valid (shorter
 
 
 def _row_run(nonfree: NDArray[np.bool_]) -> NDArray[np.int64]:
-    """Per cell: smallest i >= 1 with ``nonfree[y, x + i]`` (capped)."""
+    """Per cell: smallest i >= 1 with ``nonfree[y, x + i]`` (capped); the tests' reference for
+    :func:`_run_major`."""
     w = nonfree.shape[1]
     big = w + _CAP + 1
     cols = np.arange(w)
@@ -73,37 +74,11 @@ def _row_run(nonfree: NDArray[np.bool_]) -> NDArray[np.int64]:
     return np.minimum(nxt - cols[None, :], _CAP)
 
 
-def _cone(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) -> NDArray[np.int16]:
+def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) -> NDArray[np.int64]:
     """Cone skip for slopes in [0, 1/q] towards +x (major) and +y (minor); 0 on non-free cells.
 
-    Computed on the transpose, in int16 (values stay below _CAP + q + 1 <= 512): a block of q
-    columns is then q contiguous rows, and the right-to-left sweep reads and writes whole cache
-    lines (3-4x faster than on strided int64 columns; the same values, tests compare it with
-    :func:`_cone_reference`).
-    """
-    h, w = nonfree.shape
-    far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
-    s_t = np.full((w + q, h + 1), far, dtype=np.int16)  # s_t[x, y] = s[y, x]
-    r = np.minimum(run, q + 1).astype(np.int16)
-    box = np.empty((h, w), dtype=np.int16)
-    np.minimum(r[:-1], r[1:], out=box[:-1])
-    np.minimum(r[-1], q + 1, out=box[-1])
-    box_t = np.where(box <= q, box, far).T.copy()
-    tmp = np.empty((q, h), dtype=np.int16)
-    # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
-    for x_end in range(w, 0, -q):
-        x0 = max(0, x_end - q)
-        t = tmp[:x_end - x0]
-        np.minimum(s_t[x0 + q:x_end + q, :h], s_t[x0 + q:x_end + q, 1:h + 1], out=t)
-        t += q
-        np.minimum(box_t[x0:x_end], t, out=s_t[x0:x_end, :h])
-    out = np.minimum(s_t[:w, :h].T, _CAP)
-    out[nonfree] = 0
-    return out
-
-
-def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) -> NDArray[np.int64]:
-    """:func:`_cone` as first written (int64, column blocks): the reference its tests compare with."""
+    As first written (int64, column blocks, [minor][major] layout): the reference that the tests
+    compare :func:`_cone_major` with."""
     h, w = nonfree.shape
     far = _CAP + q
     s = np.full((h + 1, w + q), far, dtype=np.int64)
@@ -119,6 +94,55 @@ def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) 
     out = np.minimum(s[:h, :w], _CAP)
     out[nonfree] = 0
     return out
+
+
+def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
+    """:func:`_row_run` of ``nonfree_t.T``, transposed (major axis first): per cell, the smallest
+    ``i >= 1`` with ``nonfree_t[x + i, y]`` (capped). The suffix minimum runs down axis 0, over
+    whole contiguous rows."""
+    w = nonfree_t.shape[0]
+    big = w + _CAP + 1
+    xs = np.arange(w, dtype=np.int32)[:, None]
+    idx = np.where(nonfree_t, xs, np.int32(big))
+    suffix_min = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
+    nxt = np.full_like(suffix_min, big)
+    nxt[:-1] = suffix_min[1:]
+    nxt -= xs
+    return np.minimum(nxt, _CAP).astype(np.int16)
+
+
+def _cone_major(free_t: NDArray[np.int16], run_t: NDArray[np.int16], q: int,
+                out: NDArray[np.uint8]) -> None:
+    """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
+    ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``free_t`` the free cells as 0 / 1,
+    ``run_t`` from :func:`_run_major`), written as uint8.
+
+    The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
+    end in blocks of q major steps, which only depend on the steps >= q further: each block is q
+    contiguous rows, so the sweep reads and writes whole cache lines; int16 values (below
+    _CAP + q + 1 <= 512). Non-free cells get a box of 0 from the start (their cone is 0); that
+    changes no other cell's cone (a non-free cell a sub-cone starts at lies in the box of the cell
+    it bounds, which is then <= q already). Built where the table stores it: no transposes
+    (building took 1.9x as long with them).
+    """
+    w, h = run_t.shape
+    far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
+    s_t = np.full((w + q, h + 1), far, dtype=np.int16)
+    r = np.minimum(run_t, q + 1)
+    box_t = np.empty((w, h), dtype=np.int16)
+    np.minimum(r[:, :-1], r[:, 1:], out=box_t[:, :-1])
+    np.minimum(r[:, -1], q + 1, out=box_t[:, -1])
+    np.copyto(box_t, far, where=box_t > q)
+    box_t *= free_t
+    tmp = np.empty((q, h), dtype=np.int16)
+    # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
+    for x_end in range(w, 0, -q):
+        x0 = max(0, x_end - q)
+        t = tmp[:x_end - x0]
+        np.minimum(s_t[x0 + q:x_end + q, :h], s_t[x0 + q:x_end + q, 1:h + 1], out=t)
+        t += q
+        np.minimum(box_t[x0:x_end], t, out=s_t[x0:x_end, :h])
+    np.minimum(s_t[:w, :h], _CAP, out=out, casting="unsafe")
 
 
 class RangeCaster:
@@ -159,34 +183,33 @@ class RangeCaster:
         q_arr = np.array(qs, dtype=np.int64)
         cone_of_u = np.array([int(np.flatnonzero(q_arr * u <= 256)[-1]) if u else len(qs) - 1
                               for u in range(257)], dtype=np.int64)
-        # layout: [orientation][cone][row][col], one byte per cell: a ray reads consecutive
-        # bytes along its row, and its cone is a fixed offset (cone index * plane)
+        # layout: [orientation][cone][major][minor], one byte per cell; a ray's cone is a fixed
+        # offset (cone index * plane). Major-first, the tables are built where they are stored,
+        # without transposes (the cone sweep runs along the major axis over whole rows).
         self._plane = hp * wp
         self._cone_offset_of_u = (cone_of_u * self._plane).astype(np.int32)
         self._nc = len(qs)
-        tables = []
+        self._table = np.empty(8 * self._nc * self._plane, dtype=np.uint8)
         self._offsets = np.zeros(8, dtype=np.int64)
-        self._row_stride = np.zeros(8, dtype=np.int32)  # flat step of one minor unit
-        offset = 0
+        self._major_stride = np.zeros(8, dtype=np.int32)  # flat step of one major unit
         for code in range(8):
             steep, xneg, yneg = code >> 2, (code >> 1) & 1, code & 1
-            v = nonfree
+            v = nonfree  # v[minor, major] after the flips and the swap
             if xneg:
                 v = v[:, ::-1]
             if yneg:
                 v = v[::-1, :]
             if steep:
                 v = v.T
-            v = np.ascontiguousarray(v)
-            run = _row_run(v)
-            t = np.empty((self._nc, *v.shape), dtype=np.uint8)
+            v_t = np.ascontiguousarray(v.T)  # [major, minor]
+            run_t = _run_major(v_t)
+            free_t = (~v_t).astype(np.int16)
+            offset = code * self._nc * self._plane
+            planes = self._table[offset:offset + self._nc * self._plane].reshape(self._nc, *v_t.shape)
             for i, q in enumerate(qs):
-                t[i] = _cone(v, run, q)
-            tables.append(t.ravel())
+                _cone_major(free_t, run_t, q, planes[i])
             self._offsets[code] = offset
-            self._row_stride[code] = v.shape[1]
-            offset += t.size
-        self._table = np.concatenate(tables)
+            self._major_stride[code] = v_t.shape[1]
 
     @property
     def nbytes(self) -> int:
@@ -292,7 +315,7 @@ class RangeCaster:
         kp_full = ws["kp_full"][:nb]
         kfin = ws["kfin"][:nb]
         # Rays still running after the first passes, double-buffered for the compaction: start
-        # index (+ cone plane), flat step of one minor unit, slope, kp, ray id, current step k.
+        # index (+ cone plane), flat step of one major unit, slope, kp, ray id, current step k.
         cur = [ws[f"{name}0"] for name in _RAY_ARRAYS]
         alt = [ws[f"{name}1"] for name in _RAY_ARRAYS]
         x0i = x0.astype(np.int64)
@@ -305,7 +328,7 @@ class RangeCaster:
             v = (self._hp - 1 - y0i) if yneg else y0i
             if steep:
                 u, v = v, u
-            starts[:, oc] = self._offsets[oc] + v * self._row_stride[oc] + u
+            starts[:, oc] = self._offsets[oc] + u * self._major_stride[oc] + v
         # Chunks of ~16k rays: the setup and the first passes (where most rays finish) work on
         # arrays that stay in cache; the rays left then go on together.
         m = 0
@@ -321,7 +344,7 @@ class RangeCaster:
             # first pass: every start cell is free (checked above), k = 0 and n = 0
             ibuf, skip = ws["idx64"][:mc], ws["skip"][:mc]
             np.copyto(ibuf, bs)
-            np.take(self._table, ibuf, out=skip)
+            np.take(self._table, ibuf, out=skip, mode="wrap")
             np.minimum(skip, kp, out=k)
             for _ in range(_CHUNK_PASSES):
                 self._pass(ws, bs, sn, sl, kp, k, k_next, done)
@@ -385,12 +408,14 @@ class RangeCaster:
         np.multiply(k, sl, out=f)
         f += _TIE
         np.copyto(nn, f, casting="unsafe")  # truncation == floor: f > 0
-        np.multiply(nn, sn, out=idx)
+        np.multiply(k, sn, out=idx)
         idx += bs
-        idx += k
+        idx += nn
         # take() wants intp indices: converting once here beats int64 arithmetic
         np.copyto(ibuf, idx)
-        np.take(self._table, ibuf, out=skip)
+        # mode="wrap": the indices are always in range (no wrap happens), and numpy's take skips
+        # its bounds checks in that mode (40 % faster)
+        np.take(self._table, ibuf, out=skip, mode="wrap")
         # On a non-free cell skip == 0: k stays at the hit. A ray whose jump passes its last
         # step km = kp - 1 parks on kp: the jump proved km free, so kp is at most the landing
         # cell, inside the padded grid. Either way k stops changing: done.
@@ -472,9 +497,9 @@ class RangeCaster:
         adx = np.abs(dx, out=dx)
         ady = np.abs(dy, out=dy)
         np.greater(ady, adx, out=flag)
-        # flat step of one minor unit: the row length of the orientation's table
-        np.multiply(u8, self._row_stride[4] - self._row_stride[0], out=sn)
-        sn += self._row_stride[0]
+        # flat step of one major unit: the minor extent of the orientation's table
+        np.multiply(u8, self._major_stride[4] - self._major_stride[0], out=sn)
+        sn += self._major_stride[0]
         np.left_shift(u8, 2, out=u8)
         code |= u8
         dmaj = np.maximum(adx, ady, out=t)
@@ -492,8 +517,8 @@ class RangeCaster:
         np.ceil(u, out=u)
         np.copyto(i2, u, casting="unsafe")
         np.add(tiles["p8"][:mc], code, out=i1)
-        np.take(starts.ravel(), i1, out=base)
-        np.take(self._cone_offset_of_u, i2, out=i32)
+        np.take(starts.ravel(), i1, out=base, mode="wrap")  # in range: see _pass
+        np.take(self._cone_offset_of_u, i2, out=i32, mode="wrap")
         base += i32
         # n(k) = floor((2 k dmin + dmaj) / (2 dmaj)) = floor(k dmin / dmaj + 1/2): exact with
         # floor(k slope + _TIE) as long as dmaj < 2^20. Exact ties (an integer) must stay, any
