@@ -194,7 +194,7 @@ def test_moments_match_a_plain_weighted_reference():
 
 def test_cone_skip_tables_equal_the_reference_sweep() -> None:
     """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values."""
-    from tagloc_cli.mcl.raycast import _cone_major, _cone_reference, _row_run, _run_major
+    from tagloc_cli.mcl.raycast import _box_major, _cone_major, _cone_reference, _row_run, _run_major
 
     rng = np.random.default_rng(7)
     for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (1, 5, 0.5), (6, 1, 0.4),
@@ -203,8 +203,8 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
         run = _row_run(nonfree)
         run_t = _run_major(np.ascontiguousarray(nonfree.T))
         assert np.array_equal(run_t, run.T), (h, w)
-        free_t = (~nonfree.T).astype(np.int16)
+        box = _box_major(np.ascontiguousarray(nonfree.T))
         for q in (1, 2, 4, 8, 16, 64, 256):
             out = np.empty((w, h), dtype=np.uint8)
-            _cone_major(free_t, run_t, q, out)
+            _cone_major(box, q, out)
             assert np.array_equal(out, _cone_reference(nonfree, run, q).T), (h, w, q)

@@ -317,6 +317,33 @@ def test_cast_reduce_equals_reduce_of_cast_and_chunks_smaller_than_a_scan(monkey
                                   reduce(want))
 
 
+def test_raycaster_walk_of_the_last_rays_equals_the_passes(monkeypatch):
+    """The cell-by-cell walk that finishes the last rays reaches the passes' steps: walking
+    (almost) every ray, in windows of a few cells, changes no range; with limits too."""
+    from tagloc_cli.mcl import raycast
+
+    m = room()
+    rng = np.random.default_rng(21)
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), 500)] + rng.uniform(-0.05, 0.05, (500, 2))
+    yaw = rng.uniform(-np.pi, np.pi, 500)
+    bearings = np.linspace(-3.0, 3.0, 9)
+    limit = rng.uniform(0.2, 3.0, 9)
+    monkeypatch.setattr(raycast, "_WALK_RAYS", 0)
+    want = RangeCaster(m).cast(xy, yaw, bearings, 6.0)
+    want_lim = RangeCaster(m).cast(xy, yaw, bearings, 6.0, limit)
+    monkeypatch.setattr(raycast, "_WALK_RAYS", 10**6)
+    monkeypatch.setattr(raycast, "_CHUNK_PASSES", 1)
+    for steps in (1, 3, 128):
+        monkeypatch.setattr(raycast, "_WALK_STEPS", steps)
+        np.testing.assert_array_equal(RangeCaster(m).cast(xy, yaw, bearings, 6.0), want)
+        np.testing.assert_array_equal(RangeCaster(m).cast(xy, yaw, bearings, 6.0, limit), want_lim)
+    for i in range(0, 500, 50):  # and the passes against the cell-by-cell reference
+        for j, b in enumerate(bearings):
+            assert want[i, j] == pytest.approx(ref_range(m, xy[i, 0], xy[i, 1], yaw[i] + b, 6.0),
+                                               abs=1e-9)
+
+
 def test_raycaster_refuses_rays_longer_than_its_step_counter():
     m = OccupancyMap(grid=np.zeros((20, 20), dtype=np.int8), resolution_m=1e-4)
     with pytest.raises(ParamError, match="laser_max_range"):

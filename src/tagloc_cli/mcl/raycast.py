@@ -54,6 +54,11 @@ _SETUP_CHUNK = 16384
 _BLOCK_RAYS = 131072
 _COMPACT = 0.5  # compact the active rays once this fraction has finished
 _CHUNK_PASSES = 3  # passes each chunk of rays makes before the rays left go on together
+# The last few rays (at most _WALK_RAYS) are walked cell by cell, _WALK_STEPS cells per numpy
+# pass: they are rays through clutter (skips of 1-5 cells), and a pass over a handful of rays
+# costs its ~25 numpy calls' overhead (on a real map, ~25 such passes per update).
+_WALK_RAYS = 64
+_WALK_STEPS = 128
 _RAY_ARRAYS = ("base", "sn", "slope", "kp", "act", "k")
 # n(k) = floor(k slope + _TIE); see _setup_rays
 _TIE = 0.5 + 2.0**-30
@@ -111,11 +116,22 @@ def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     return np.minimum(nxt, _CAP).astype(np.int16)
 
 
-def _cone_major(free_t: NDArray[np.int16], run_t: NDArray[np.int16], q: int,
-                out: NDArray[np.uint8]) -> None:
+def _box_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
+    """Per cell (major axis first): the smallest ``i >= 1`` with a non-free cell at ``(x + i, y)``
+    or ``(x + i, y + 1)`` (capped; the row past the grid counts as free), 0 on non-free cells.
+    The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones)."""
+    run_t = _run_major(nonfree_t)
+    box = np.empty_like(run_t)
+    np.minimum(run_t[:, :-1], run_t[:, 1:], out=box[:, :-1])
+    box[:, -1] = run_t[:, -1]
+    box[nonfree_t] = 0
+    return box
+
+
+def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
-    ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``free_t`` the free cells as 0 / 1,
-    ``run_t`` from :func:`_run_major`), written as uint8.
+    ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``box`` from :func:`_box_major`),
+    written as uint8.
 
     The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
     end in blocks of q major steps, which only depend on the steps >= q further: each block is q
@@ -125,15 +141,12 @@ def _cone_major(free_t: NDArray[np.int16], run_t: NDArray[np.int16], q: int,
     it bounds, which is then <= q already). Built where the table stores it: no transposes
     (building took 1.9x as long with them).
     """
-    w, h = run_t.shape
+    w, h = box.shape
     far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
-    s_t = np.full((w + q, h + 1), far, dtype=np.int16)
-    r = np.minimum(run_t, q + 1)
-    box_t = np.empty((w, h), dtype=np.int16)
-    np.minimum(r[:, :-1], r[:, 1:], out=box_t[:, :-1])
-    np.minimum(r[:, -1], q + 1, out=box_t[:, -1])
-    np.copyto(box_t, far, where=box_t > q)
-    box_t *= free_t
+    s_t = np.empty((w + q, h + 1), dtype=np.int16)  # rows < w are written before they are read
+    s_t[w:] = far
+    s_t[:, h] = far
+    box_q = np.where(box <= q, box, far)
     tmp = np.empty((q, h), dtype=np.int16)
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
     for x_end in range(w, 0, -q):
@@ -141,7 +154,7 @@ def _cone_major(free_t: NDArray[np.int16], run_t: NDArray[np.int16], q: int,
         t = tmp[:x_end - x0]
         np.minimum(s_t[x0 + q:x_end + q, :h], s_t[x0 + q:x_end + q, 1:h + 1], out=t)
         t += q
-        np.minimum(box_t[x0:x_end], t, out=s_t[x0:x_end, :h])
+        np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, :h])
     np.minimum(s_t[:w, :h], _CAP, out=out, casting="unsafe")
 
 
@@ -202,12 +215,11 @@ class RangeCaster:
             if steep:
                 v = v.T
             v_t = np.ascontiguousarray(v.T)  # [major, minor]
-            run_t = _run_major(v_t)
-            free_t = (~v_t).astype(np.int16)
+            box = _box_major(v_t)
             offset = code * self._nc * self._plane
             planes = self._table[offset:offset + self._nc * self._plane].reshape(self._nc, *v_t.shape)
             for i, q in enumerate(qs):
-                _cone_major(free_t, run_t, q, planes[i])
+                _cone_major(box, q, planes[i])
             self._offsets[code] = offset
             self._major_stride[code] = v_t.shape[1]
 
@@ -346,8 +358,9 @@ class RangeCaster:
             np.copyto(ibuf, bs)
             np.take(self._table, ibuf, out=skip, mode="wrap")
             np.minimum(skip, kp, out=k)
-            for _ in range(_CHUNK_PASSES):
-                self._pass(ws, bs, sn, sl, kp, k, k_next, done)
+            for i in range(_CHUNK_PASSES):
+                # only the last pass's "done" is used
+                self._pass(ws, bs, sn, sl, kp, k, k_next, done if i == _CHUNK_PASSES - 1 else None)
                 k, k_next = k_next, k
             kfin[r0:r1] = k
             keep = np.flatnonzero(np.logical_not(done, out=done))
@@ -359,6 +372,9 @@ class RangeCaster:
         knbuf = ws["kn"]
         while m:
             bs, sn, sl, kp, act, k = (a[:m] for a in cur)
+            if m <= _WALK_RAYS:
+                self._walk(bs, sn, sl, kp, act, k, kfin)
+                break
             k_next, done = knbuf[:m], ws["done"][:m]
             self._pass(ws, bs, sn, sl, kp, k, k_next, done)
             # the new k is k_next: swap the buffers instead of copying
@@ -400,8 +416,9 @@ class RangeCaster:
 
     def _pass(self, ws: dict[str, Any], bs: NDArray[np.int32], sn: NDArray[np.int32],
               sl: NDArray[np.float64], kp: NDArray[np.int32], k: NDArray[np.int32],
-              k_next: NDArray[np.int32], done: NDArray[np.bool_]) -> None:
-        """One jump of every ray: ``k_next`` from ``k``; ``done`` where k stopped changing."""
+              k_next: NDArray[np.int32], done: NDArray[np.bool_] | None) -> None:
+        """One jump of every ray: ``k_next`` from ``k``; ``done`` (if given) where k stopped
+        changing."""
         m = k.shape[0]
         f, nn, idx = ws["f"][:m], ws["nn"][:m], ws["idx"][:m]
         ibuf, skip = ws["idx64"][:m], ws["skip"][:m]
@@ -421,7 +438,39 @@ class RangeCaster:
         # cell, inside the padded grid. Either way k stops changing: done.
         np.add(k, skip, out=k_next)
         np.minimum(k_next, kp, out=k_next)
-        np.equal(k_next, k, out=done)
+        if done is not None:
+            np.equal(k_next, k, out=done)
+
+    def _walk(self, bs: NDArray[np.int32], sn: NDArray[np.int32], sl: NDArray[np.float64],
+              kp: NDArray[np.int32], act: NDArray[np.int32], k: NDArray[np.int32],
+              kfin: NDArray[np.int32]) -> None:
+        """Finish the rays ``act`` cell by cell: ``kfin[act]`` = the first step from ``k`` on whose
+        cell is not free, or ``kp`` (parked) if none is before it: the step the passes reach.
+
+        Each numpy pass checks the steps ``k .. k + _WALK_STEPS - 1`` of every ray (``k``, a
+        landing, is not checked yet), with n(k) computed as in :meth:`_pass`. Steps past a ray's
+        first non-free cell may leave the grid: their indices are garbage (int32 may wrap) but
+        never used, and ``take``'s ``mode="wrap"`` keeps every lookup in bounds.
+        """
+        steps = np.arange(_WALK_STEPS, dtype=np.int32)
+        while act.size:
+            kk = np.add(k[:, None], steps)
+            np.minimum(kk, kp[:, None], out=kk)
+            f = np.multiply(kk, sl[:, None])
+            f += _TIE
+            nn = f.astype(np.int32)
+            idx = np.multiply(kk, sn[:, None])
+            idx += bs[:, None]
+            idx += nn
+            stop = np.take(self._table, idx, mode="wrap") == 0
+            stop |= kk >= kp[:, None]
+            first = stop.argmax(axis=1)
+            rows = np.arange(act.size)
+            hit = stop[rows, first]
+            kfin[act[hit]] = kk[rows[hit], first[hit]]
+            go = ~hit
+            bs, sn, sl, kp, act = bs[go], sn[go], sl[go], kp[go], act[go]
+            k = kk[go, -1] + 1
 
     def _workspace(self, nb: int, chunk: int) -> dict[str, NDArray[Any]]:
         """Buffers for ``nb`` rays in chunks of ``chunk``, kept between calls (grown as needed)."""
@@ -491,7 +540,7 @@ class RangeCaster:
         # orientation code: 4 * steep + 2 * (dx <= 0) + (dy <= 0)
         u8 = flag.view(np.uint8)
         np.less_equal(dx, 0.0, out=flag)
-        np.left_shift(u8, 1, out=code)
+        np.add(u8, u8, out=code)  # 2 * flag: uint8 adds are faster than left_shift
         np.less_equal(dy, 0.0, out=flag)
         code |= u8
         adx = np.abs(dx, out=dx)
@@ -500,7 +549,8 @@ class RangeCaster:
         # flat step of one major unit: the minor extent of the orientation's table
         np.multiply(u8, self._major_stride[4] - self._major_stride[0], out=sn)
         sn += self._major_stride[0]
-        np.left_shift(u8, 2, out=u8)
+        u8 += u8
+        u8 += u8
         code |= u8
         dmaj = np.maximum(adx, ady, out=t)
         dmin = np.minimum(adx, ady, out=adx)
