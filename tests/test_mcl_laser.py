@@ -344,6 +344,26 @@ def test_raycaster_walk_of_the_last_rays_equals_the_passes(monkeypatch):
                                                abs=1e-9)
 
 
+def test_raycaster_with_fewer_cones_gives_the_same_ranges(monkeypatch):
+    """A map too large for the table budget gets fewer cones (COARSE_QS): the same ranges."""
+    from tagloc_cli.mcl import raycast
+
+    m = room()
+    rng = np.random.default_rng(4)
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), 300)] + rng.uniform(-0.05, 0.05, (300, 2))
+    yaw = rng.uniform(-np.pi, np.pi, 300)
+    bearings = np.linspace(-3.0, 3.0, 7)
+    full = RangeCaster(m)
+    want = full.cast(xy, yaw, bearings, 6.0)
+    cells = full.nbytes // (8 * len(full.cone_qs))
+    for qs in raycast.COARSE_QS:
+        monkeypatch.setattr(raycast, "TABLE_BUDGET_BYTES", 8 * cells * len(qs))
+        rc = RangeCaster(m)
+        assert rc.cone_qs == qs
+        np.testing.assert_array_equal(rc.cast(xy, yaw, bearings, 6.0), want)
+
+
 def test_raycaster_refuses_rays_longer_than_its_step_counter():
     m = OccupancyMap(grid=np.zeros((20, 20), dtype=np.int8), resolution_m=1e-4)
     with pytest.raises(ParamError, match="laser_max_range"):

@@ -10,7 +10,8 @@ so a ray costs a few numpy passes instead of one per cell:
 
 * The grid is cropped to the free cells' bounding box, padded with a ring of non-free cells, and
   stored in 8 orientations (flips and a transpose) so that every ray goes towards +major / +minor
-  in one of them.
+  in one of them. Each orientation's tables are stored major axis first ([major][minor]): the
+  cone sweep below then runs over whole rows where the table lives, with no transposes.
 * For every cell of every orientation we precompute the *cone skip* for slopes in ``[0, 1/q]``
   (q in ``CONE_QS``): the smallest major step ``i >= 1`` at which the cone
   ``{(i, l): 0 <= l <= ceil(i / q)}`` ahead of the cell contains a non-free cell. A Bresenham
@@ -19,12 +20,17 @@ so a ray costs a few numpy passes instead of one per cell:
   ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))``, one right-to-left sweep per field.
 * A ray of slope ``m`` uses the narrowest cone with ``m <= 1/q``: per numpy pass it reads one
   byte and jumps; most rays finish in 2-4 passes. (A row-run skip that follows the ray within its
-  current row was tried: 10 % fewer passes, each 50 % dearer.)
+  current row was tried: 10 % fewer passes, each 50 % dearer. Cones matched to the ray's slope
+  interval, ``[j/S, (j+1)/S]`` with sub-cones at ``(S, j)`` and ``(S, j+1)``, were tried too:
+  exact, 11 % fewer passes on the aces map and 5 % on the corridor benchmark, no gain in time.
+  The passes left are rays through clutter and rays closing in on a wall at a grazing angle,
+  where any cone that holds every phase of the line touches the wall a cell early.)
 * Per pass a ray costs 11 elementwise operations on int32 / float64 buffers that are reused
   between calls. A ray is finished when its step ``k`` stops changing (it sits on a non-free cell,
   or it parked one step past its last step to check). Rays are set up and make their first
   passes (where ~75 % of them finish) in chunks of ~16k that stay in cache; the rest go on
-  together, dropped from the buffers (compaction) as they finish. Only each ray's final ``k`` is
+  together, dropped from the buffers (compaction) as they finish; the last few (``_WALK_RAYS``)
+  are walked cell by cell, ``_WALK_STEPS`` cells per pass. Only each ray's final ``k`` is
   kept: the ranges are computed at the end from ``k`` and the ray's slope, chunk by chunk, and
   :meth:`RangeCaster.cast_reduce` hands each chunk to the beam model while it is in cache.
   (``benchmarks/filter_speed.py``: the beam update at 2 000 particles took 0.69x of nav2's
@@ -46,9 +52,13 @@ from numpy.typing import NDArray
 from tagloc_cli.errors import MapError, ParamError
 from tagloc_cli.maps import OccupancyMap
 
-CONE_QS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+# Seven cones: dropping q = 32 and 128 left every ray's passes unchanged on the recorded
+# updates of aces, jarvis and the corridor benchmark (3.702 -> 3.704 ray-passes per ray on aces,
+# equal on the other two) and saves 2/9 of the table's bytes and of its cone sweeps.
+CONE_QS = (1, 2, 4, 8, 16, 64, 256)
 # Fewer cones when the table would be too large (8 orientations x cells x one byte per cone).
-COARSE_QS = ((1, 2, 4, 8, 16, 64, 256), (1, 4, 16, 64, 256), (1, 4, 16), (1,))
+# (1, 2, 4, 16, 256): +2 % ray-passes on aces; (1, 4, 16, 64, 256) was +18 %
+COARSE_QS = ((1, 2, 4, 16, 256), (1, 4, 16), (1,))
 TABLE_BUDGET_BYTES = 128 * 2**20
 _SETUP_CHUNK = 16384
 _BLOCK_RAYS = 131072
