@@ -126,11 +126,14 @@ def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     return np.minimum(nxt, _CAP).astype(np.int16)
 
 
-def _box_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
+def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None
+               ) -> NDArray[np.int16]:
     """Per cell (major axis first): the smallest ``i >= 1`` with a non-free cell at ``(x + i, y)``
     or ``(x + i, y + 1)`` (capped; the row past the grid counts as free), 0 on non-free cells.
-    The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones)."""
-    run_t = _run_major(nonfree_t)
+    The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones).
+    ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known."""
+    if run_t is None:
+        run_t = _run_major(nonfree_t)
     box = np.empty_like(run_t)
     np.minimum(run_t[:, :-1], run_t[:, 1:], out=box[:, :-1])
     box[:, -1] = run_t[:, -1]
@@ -215,6 +218,7 @@ class RangeCaster:
         self._table = np.empty(8 * self._nc * self._plane, dtype=np.uint8)
         self._offsets = np.zeros(8, dtype=np.int64)
         self._major_stride = np.zeros(8, dtype=np.int32)  # flat step of one major unit
+        runs: dict[tuple[int, int], NDArray[np.int16]] = {}
         for code in range(8):
             steep, xneg, yneg = code >> 2, (code >> 1) & 1, code & 1
             v = nonfree  # v[minor, major] after the flips and the swap
@@ -225,7 +229,15 @@ class RangeCaster:
             if steep:
                 v = v.T
             v_t = np.ascontiguousarray(v.T)  # [major, minor]
-            box = _box_major(v_t)
+            # the run along the major axis does not change when the minor axis is flipped (yneg
+            # when not steep, xneg when steep): computed for 4 of the 8 orientations
+            minor_flip = xneg if steep else yneg
+            key = (steep, yneg if steep else xneg)
+            if minor_flip:
+                box = _box_major(v_t, runs.pop(key)[:, ::-1])
+            else:
+                runs[key] = _run_major(v_t)
+                box = _box_major(v_t, runs[key])
             offset = code * self._nc * self._plane
             planes = self._table[offset:offset + self._nc * self._plane].reshape(self._nc, *v_t.shape)
             for i, q in enumerate(qs):
