@@ -13,7 +13,7 @@ import pytest
 
 from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.mcl import cluster, field_sum
+from tagloc_cli.mcl import field_sum, kld
 from tagloc_cli.mcl.cluster import _bin_graph, _sorted_bin_graph, cluster_labels
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.kld import bin_columns, bin_indices, pack_bins
@@ -153,8 +153,8 @@ def test_clusters_of_two_separate_clouds_and_one_across_the_yaw_seam(monkeypatch
     assert k == 3
     assert [len(set(labels[i:i + 200])) for i in (0, 200, 400)] == [1, 1, 1]
     # the same labels (numbers included) as through np.unique's sort
-    monkeypatch.setattr(cluster, "_DENSE_CELLS_MIN", 0)
-    monkeypatch.setattr(cluster, "_DENSE_CELLS_PER_PARTICLE", 0)
+    monkeypatch.setattr(kld, "DENSE_CELLS_MIN", 0)
+    monkeypatch.setattr(kld, "DENSE_CELLS_PER_PARTICLE", 0)
     sorted_labels, sorted_k = cluster_labels(poses, 0.5, math.radians(10))
     assert sorted_k == k
     np.testing.assert_array_equal(sorted_labels, labels)
@@ -182,7 +182,7 @@ def test_moments_match_a_plain_weighted_reference():
     p[:, 2] = wrap_angle(p[:, 2])
     w = rng.random(20000)
     x, y, yaw = np.ascontiguousarray(p.T)
-    mean, cov = _moments(x, y, w, np.cos(yaw), np.sin(yaw))
+    mean, cov = _moments(np.vstack([x, y, np.cos(yaw), np.sin(yaw)]), w)
     wn = w / w.sum()
     mx, my = np.dot(wn, x), np.dot(wn, y)
     c, s = np.dot(wn, np.cos(yaw)), np.dot(wn, np.sin(yaw))
@@ -202,3 +202,84 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
         run = _row_run(nonfree)
         for q in (1, 2, 4, 8, 16, 64, 256):
             assert np.array_equal(_cone(nonfree, run, q), _cone_reference(nonfree, run, q)), (h, w, q)
+
+
+def _moments_reference(x, y, w, cos_yaw, sin_yaw):
+    """The moments as five 1-D pairwise sums each (the form the (4, N) block replaced)."""
+    wn = w / float(w.sum())
+    mx, my = float((wn * x).sum()), float((wn * y).sum())
+    c, s = float((wn * cos_yaw).sum()), float((wn * sin_yaw).sum())
+    dx, dy = x - mx, y - my
+    wdx = wn * dx
+    cov = [float((wdx * dx).sum()), float((wdx * dy).sum()), float(((wn * dy) * dy).sum())]
+    return np.array([mx, my, math.atan2(s, c)]), cov
+
+
+@pytest.mark.parametrize("n", [1, 9, 130, 2000, 8193, 40001])
+def test_moments_block_equals_the_one_dimensional_sums_bit_for_bit(n):
+    from tagloc_cli.mcl.filter import _moments
+
+    rng = np.random.default_rng(n)
+    x, y, yaw = rng.normal(3.0, 0.5, n), rng.normal(-2.0, 0.3, n), rng.uniform(-3, 3, n)
+    w = rng.random(n)
+    xycs = np.vstack([x, y, np.cos(yaw), np.sin(yaw)])
+    mean, cov = _moments(xycs, w)
+    want_mean, want_cov = _moments_reference(x, y, w, np.cos(yaw), np.sin(yaw))
+    assert mean.tobytes() == want_mean.tobytes()
+    assert [cov[0, 0], cov[0, 1], cov[1, 1]] == want_cov and cov[1, 0] == cov[0, 1]
+    # an F-ordered block (what xycs[:, mask] gives) is made C-contiguous first: the same bits
+    assert _moments(np.asfortranarray(xycs), w)[0].tobytes() == want_mean.tobytes()
+
+
+@pytest.mark.parametrize("n", [1, 3, 1000, 65537])
+def test_exp_of_a_constant_array_is_the_exp_of_its_value(n):
+    """The filter fills exp(log w) and n_eff's terms of uniform weights from one exp."""
+    for v in (-math.log(n), 2.0 * -math.log(n), -7.123456789):
+        assert np.exp(np.full(n, v)).tobytes() == np.full(n, np.exp(np.array([v]))[0]).tobytes()
+
+
+def test_cached_weights_and_n_eff_equal_fresh_ones():
+    from tagloc_cli.mcl.filter import ParticleFilter
+
+    params = AmclParams.from_mapping({"min_particles": 100, "max_particles": 3000})
+    f = ParticleFilter(params, np.random.default_rng(5))
+    f.init_gaussian([1.0, 2.0, 0.3], np.diag([0.5, 0.5, 0.2]))
+    for step in range(4):
+        for _ in range(2):  # a second read comes from the cache
+            assert f.weights.tobytes() == np.exp(f.log_weights).tobytes()
+            assert f.n_eff == float(1.0 / np.sum(np.exp(2.0 * f.log_weights)))
+        w = f.weights
+        w[:] = 0.0  # a caller's copy: the filter's own weights are not touched
+        assert f.weights.sum() > 0.0
+        f.update(-np.square(f.poses[:, 0] - 1.0 - 0.1 * step))
+        f.resample()
+
+
+def test_kld_keep_equals_kld_cut_of_the_packed_keys():
+    from tagloc_cli.mcl.kld import bin_keys, kld_cut, kld_keep
+
+    rng = np.random.default_rng(12)
+    for trial in range(60):
+        m = int(rng.integers(1, 4000))
+        spread = float(rng.choice([0.05, 0.4, 2.0, 300.0]))  # the last: the sorted fallback
+        p = rng.normal(rng.normal(0, 20, 3), spread, (m, 3))
+        bxy, byaw = float(rng.choice([0.25, 0.5])), float(rng.choice([math.radians(10), 0.7]))
+        lo, hi = int(rng.integers(1, 500)), int(rng.integers(500, 5000))
+        err, z = float(rng.choice([0.01, 0.05])), float(rng.choice([0.99, 3.0]))
+        want = kld_cut(bin_keys(p, bxy, byaw), err, z, lo, hi)
+        assert kld_keep(p, bxy, byaw, err, z, lo, hi) == want, trial
+    assert kld_keep(np.zeros((0, 3)), 0.5, 0.2, 0.01, 0.99, 10, 100) == 0
+
+
+def test_field_sum_rows_form_equals_the_origin_form():
+    rows, cols = 37, 53
+    rng = np.random.default_rng(9)
+    n = 700
+    origin = np.column_stack([rng.uniform(-5, cols + 5, n), rng.uniform(-5, rows + 5, n)])
+    yaw = rng.uniform(-4, 4, n)
+    r, b = rng.uniform(0, 40, 31), rng.uniform(-math.pi, math.pi, 31)
+    table = rng.random((rows + 2) * (cols + 2)).astype(np.float32)
+    fs = FieldSum(rows, cols)
+    want = fs(table, origin, yaw, r, b)
+    q = np.vstack([np.cos(yaw), np.sin(yaw), (origin + 1.0).T]).astype(np.float32)
+    assert fs.sum_q(table, q, r, b).tobytes() == want.tobytes()

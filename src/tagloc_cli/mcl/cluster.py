@@ -12,17 +12,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from tagloc_cli.mcl.kld import bin_columns, n_yaw_bins, pack_bins
+from tagloc_cli.mcl.kld import bin_columns, dense_bins, n_yaw_bins, pack_bins
 
 # the 26 neighbour offsets (dx, dy, dyaw) of a bin
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                         if (a, b, c) != (0, 0, 0)], dtype=np.int64)
-
-
-# a dense (x, y, yaw) bin grid up to this many cells per particle (plus a constant) replaces
-# the sort of np.unique
-_DENSE_CELLS_PER_PARTICLE = 8
-_DENSE_CELLS_MIN = 1 << 16
 
 
 def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
@@ -31,30 +25,23 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     order of the packed keys), and the edges ``src -> dst`` between touching bins.
 
     PERF: when the occupied box of bins is small (the usual case: a cloud a few metres wide),
-    an occupancy grid over it (padded by one bin in x and y) replaces np.unique's sort and the
-    neighbour search by sorted keys: its flat index orders bins as the packed keys do (x, then
-    y, then yaw), so bins, edges and labels are the same.
+    an occupancy grid over it (``kld.dense_bins``, padded by one bin in x and y) replaces
+    np.unique's sort and the neighbour search by sorted keys: its flat index orders bins as the
+    packed keys do (x, then y, then yaw), so bins, edges and labels are the same.
     """
-    x0, y0 = int(ix.min()), int(iy.min())
-    ex, ey = int(ix.max()) - x0 + 3, int(iy.max()) - y0 + 3  # +2: the padding
-    cells = ex * ey * nyaw
-    if cells > max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_PARTICLE * ix.shape[0]):
+    dense = dense_bins(ix, iy, ia, nyaw)
+    if dense is None:
         return _sorted_bin_graph(ix, iy, ia, nyaw)
-    flat = ix - (x0 - 1)
-    flat *= ey
-    flat += iy
-    flat -= y0 - 1
-    flat *= nyaw
-    flat += ia
+    flat, cells, ey = dense
     occupied = np.zeros(cells, dtype=bool)
     occupied[flat] = True
     cells_used = np.flatnonzero(occupied)
     k = cells_used.size
+    if k == 1:
+        return 1, np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
     rank = np.full(cells, -1, dtype=np.int64)
     rank[cells_used] = np.arange(k)
     inverse = rank[flat]
-    if k == 1:
-        return 1, inverse, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     xy_cell, yaw = np.divmod(cells_used, nyaw)
     # neighbour (dx, dy, dyaw): same (x, y) block shifted by (dx ey + dy) nyaw, yaw wrapped
     off = ((_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw)[None, :]
@@ -65,6 +52,10 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     nbr = rank[nb.ravel()]
     found = np.flatnonzero(nbr >= 0)
     return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found]
+
+
+_NO_EDGES = np.zeros(0, dtype=np.int64)
+_NO_EDGES.flags.writeable = False
 
 
 def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64],
@@ -107,6 +98,8 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
         if (new == labels).all():
             break
         labels = new
+    if not labels.any():  # one cluster (every bin's root is bin 0)
+        return np.zeros(n, dtype=np.int64), 1
     # renumber 0..c-1 in order of the roots (each root is its own label, the smallest bin of
     # its cluster): a label's number is the count of roots below it
     is_root = labels == np.arange(k)

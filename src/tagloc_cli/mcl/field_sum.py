@@ -24,7 +24,7 @@ stage at 2 000 particles x 60 beams went from 1.9 ms to about 0.55 ms of CPU tim
   skips the bounds error path) into a float32 buffer, summed over beams in float32 (60 terms: a
   relative error near 1e-6, far below the weights' own noise).
 
-Buffers are kept between calls.
+Buffers are kept between calls (none is returned: each call's result is a new array).
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ class FieldSum:
     def __init__(self, rows: int, cols: int) -> None:
         self.rows, self.cols = rows, cols
         self._bufs: dict[str, NDArray[Any]] = {}
+        # the unsigned clip bound of each row of a chunk's (x; y) block, per beam count
+        self._bounds: dict[int, NDArray[np.uint32]] = {}
 
     def _buffers(self, size: int) -> dict[str, NDArray[Any]]:
         bufs = self._bufs
@@ -54,6 +56,14 @@ class FieldSum:
             bufs["idx"] = np.empty(size, dtype=np.intp)
             bufs["val"] = np.empty(size, dtype=np.float32)
         return bufs
+
+    def q_buffer(self, n: int) -> NDArray[np.float32]:
+        """A ``(4, n)`` float32 block for :meth:`sum_q`'s rows; reused by the next call (the
+        caller fills it and passes it straight on)."""
+        q = self._bufs.get("q")
+        if q is None or q.shape[1] != n:
+            q = self._bufs["q"] = np.empty((4, n), dtype=np.float32)
+        return q
 
     def __call__(self, table32: NDArray[np.float32], origin_cells: F64, yaw_grid: F64,
                  range_cells: F64, bearings: F64,
@@ -66,7 +76,20 @@ class FieldSum:
         beams' readings in cells and bearings in the base frame; ``cos_sin_yaw``: cos and sin
         of ``yaw_grid`` when the caller has them.
         """
-        n, b = origin_cells.shape[0], range_cells.shape[0]
+        n = origin_cells.shape[0]
+        q = self.q_buffer(n)
+        if cos_sin_yaw is None:
+            cos_sin_yaw = np.cos(yaw_grid), np.sin(yaw_grid)
+        q[0], q[1] = cos_sin_yaw
+        q[2:] = np.clip(origin_cells + 1.0, -_MAX_CELLS, _MAX_CELLS).T  # +1: the padding ring
+        return self.sum_q(table32, q, range_cells, bearings)
+
+    def sum_q(self, table32: NDArray[np.float32], q: NDArray[np.float32], range_cells: F64,
+              bearings: F64) -> NDArray[np.float32]:
+        """:meth:`__call__` with the particles given as ``q (4, N)`` float32 rows: cos and sin of
+        the grid-frame yaw, and the laser's grid position plus one (the padding ring), each
+        within ``+-2^29`` cells (:data:`_MAX_CELLS`)."""
+        n, b = q.shape[1], range_cells.shape[0]
         out = np.empty(n, dtype=np.float32)
         if n == 0 or b == 0:
             out[:] = 0.0
@@ -79,14 +102,12 @@ class FieldSum:
         a = np.zeros((2 * b, 4), dtype=np.float32)
         a[:b, 0], a[:b, 1], a[:b, 2] = ca, -sa, 1.0
         a[b:, 0], a[b:, 1], a[b:, 3] = sa, ca, 1.0
-        q = np.empty((4, n), dtype=np.float32)
-        if cos_sin_yaw is None:
-            cos_sin_yaw = np.cos(yaw_grid), np.sin(yaw_grid)
-        q[0], q[1] = cos_sin_yaw
-        q[2:] = np.clip(origin_cells + 1.0, -_MAX_CELLS, _MAX_CELLS).T  # +1: the padding ring
         p = max(1, min(n, CHUNK_RAYS // b))
         bufs = self._buffers(b * p)
-        xmax, ymax = np.uint32(self.cols + 1), np.uint32(self.rows + 1)
+        bound = self._bounds.get(b)
+        if bound is None:  # x rows clip at cols + 1, y rows at rows + 1: one minimum for both
+            bound = self._bounds[b] = np.repeat(
+                np.array([self.cols + 1, self.rows + 1], dtype=np.uint32), b)[:, None]
         width = np.uint32(self.cols + 2)
         with np.errstate(invalid="ignore"):  # a NaN coordinate casts to some off-map index
             for lo in range(0, n, p):
@@ -99,9 +120,8 @@ class FieldSum:
                 ixy = bufs["ixy"][:2 * m].reshape(2 * b, hi - lo)
                 np.copyto(ixy, xy, casting="unsafe")
                 u = ixy.view(np.uint32)
+                np.minimum(u, bound, out=u)
                 ux, uy = u[:b], u[b:]
-                np.minimum(ux, xmax, out=ux)
-                np.minimum(uy, ymax, out=uy)
                 uy *= width
                 uy += ux
                 idx = bufs["idx"][:m].reshape(b, hi - lo)

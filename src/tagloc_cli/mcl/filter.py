@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 from tagloc_cli.errors import ParamError
 from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.mcl.cluster import cluster_labels
-from tagloc_cli.mcl.kld import bin_keys, kld_cut
+from tagloc_cli.mcl.kld import kld_keep
 from tagloc_cli.mcl.laser import set_converged
 from tagloc_cli.mcl.motion import MotionModel
 from tagloc_cli.mcl.params import AmclParams
@@ -54,29 +54,33 @@ def _log_normalize(log_w: F64) -> tuple[F64, float]:
     return log_w - total, total
 
 
-def _moments(x: F64, y: F64, w: F64, cos_yaw: F64, sin_yaw: F64) -> tuple[F64, F64]:
-    """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale).
+def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
+    """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale);
+    ``xycs (4, N)``: the rows x, y, cos yaw, sin yaw (contiguous).
 
     PERF: weighted sums are numpy's pairwise sums of products, not BLAS dot products: from
     ~10^4 elements OpenBLAS runs a dot product on its thread pool, and with the cores shared
     one waits for a thread that is not scheduled (24 ms wall for a 10^5 dot instead of 0.1 ms);
-    the pairwise sum is as accurate and the same on any core count.
+    the pairwise sum is as accurate and the same on any core count. The rows are reduced
+    together (``sum(axis=1)`` of a C-contiguous block sums each row pairwise, as a 1-D sum: the
+    same bits in 10 numpy calls instead of 20).
     """
+    xycs = np.ascontiguousarray(xycs)
     total = float(w.sum())
     wn = w / total
-    t = np.multiply(wn, x)
-    mx = float(t.sum())
-    my = float(np.multiply(wn, y, out=t).sum())
-    c = float(np.multiply(wn, cos_yaw, out=t).sum())
-    s = float(np.multiply(wn, sin_yaw, out=t).sum())
+    prod = np.multiply(xycs, wn)
+    mx, my, c, s = prod.sum(axis=1).tolist()
+    d = xycs[:2] - np.array([[mx], [my]])  # dx, dy
+    wdx = np.multiply(wn, d[0])
+    sq = prod[:3]
+    np.multiply(wdx, d, out=sq[:2])  # wdx dx, wdx dy
+    np.multiply(wn, d[1], out=wdx)
+    np.multiply(wdx, d[1], out=sq[2])  # (wn dy) dy
+    cxx, cxy, cyy = sq.sum(axis=1).tolist()
     cov = np.zeros((3, 3))
-    dx = x - mx
-    dy = y - my
-    wdx = np.multiply(wn, dx)
-    cov[0, 0] = float(np.multiply(wdx, dx, out=t).sum())
-    cov[0, 1] = cov[1, 0] = float(np.multiply(wdx, dy, out=t).sum())
-    np.multiply(wn, dy, out=wdx)
-    cov[1, 1] = float(np.multiply(wdx, dy, out=t).sum())
+    cov[0, 0] = cxx
+    cov[0, 1] = cov[1, 0] = cxy
+    cov[1, 1] = cyy
     r = math.hypot(c, s)
     # pf.c: -2 log(R) "correct formula for circular statistics". DEPARTURE: pf.c forgets to
     # normalize a cluster's sums by the cluster weight first; we normalize (exact for the set).
@@ -101,6 +105,12 @@ class ParticleFilter:
         self.converged = False
         self.last_w_diff = 0.0
         self.last_n_random = 0
+        # exp(log_weights) and n_eff of the current log_weights object (log_weights is always
+        # replaced, never changed in place): resample and estimate each needed both
+        self._w_cache: tuple[F64, F64] | None = None
+        self._n_eff_cache: tuple[F64, float] | None = None
+        self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
+        self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
 
     # ------------------------------------------------------------------ state
 
@@ -110,20 +120,46 @@ class ParticleFilter:
 
     @property
     def weights(self) -> F64:
-        return np.exp(self.log_weights)
+        return self._weights().copy()
+
+    def _weights(self) -> F64:
+        """exp(log_weights), computed once per log_weights array; callers must not modify it."""
+        lw = self.log_weights
+        c = self._w_cache
+        if c is None or c[0] is not lw:
+            c = self._w_cache = (lw, np.exp(lw))
+        return c[1]
 
     @property
     def n_eff(self) -> float:
         if self.n == 0:
             return 0.0
-        return float(1.0 / np.sum(np.exp(2.0 * self.log_weights)))
+        lw = self.log_weights
+        c = self._n_eff_cache
+        if c is None or c[0] is not lw:
+            if lw is self._uniform_lw:
+                # every term is exp(2 lw[0]): the same bits as the elementwise exp (tested),
+                # summed as np.sum sums the array
+                sq = np.full(lw.size, float(np.exp(2.0 * lw[:1])[0])).sum()
+            else:
+                sq = np.sum(np.exp(2.0 * lw))
+            c = self._n_eff_cache = (lw, float(1.0 / sq))
+        return c[1]
 
     def set_particles(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> None:
-        p = np.array(poses, dtype=np.float64).reshape(-1, 3)
+        self._own_particles(np.array(poses, dtype=np.float64).reshape(-1, 3), log_weights)
+
+    def _own_particles(self, p: F64, log_weights: ArrayLike | None = None) -> None:
+        """:meth:`set_particles` for a fresh C-contiguous ``(N, 3)`` array it may keep and
+        change (no copy)."""
         p[:, 2] = wrap_angle(p[:, 2])
         self.poses = p
         if log_weights is None:
-            self.log_weights = np.full(p.shape[0], -math.log(max(p.shape[0], 1)))
+            n = p.shape[0]
+            lw = np.full(n, -math.log(max(n, 1)))
+            self.log_weights = self._uniform_lw = lw
+            # exp of a constant array is exp of its value everywhere (same bits, tested)
+            self._w_cache = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
         else:
             lw = np.asarray(log_weights, dtype=np.float64).reshape(-1)
             if lw.size != p.shape[0]:
@@ -221,7 +257,7 @@ class ParticleFilter:
         max_particles candidates at once by systematic resampling, shuffle them (a prefix of a
         shuffled systematic sample is an unbiased sample of any length), replace each by a
         free-space pose with probability w_diff, then keep the prefix nav2's one-by-one loop would
-        keep (``kld_cut``). Returns False when skipped by selective resampling (n_eff > N / 2).
+        keep (``kld_cut``, as ``kld_keep``). Returns False when skipped by selective resampling (n_eff > N / 2).
         """
         p = self.params
         if self.n == 0:
@@ -229,7 +265,7 @@ class ParticleFilter:
         if p.selective_resampling and not force and self.n_eff > 0.5 * self.n:
             return False
         m = p.max_particles
-        idx = systematic_resample(self.weights, m, self.rng)
+        idx = systematic_resample(self._weights(), m, self.rng)
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
         cand = self.poses.take(idx[self.rng.permutation(m)], axis=0)
         w_diff = self.w_diff
@@ -247,9 +283,9 @@ class ParticleFilter:
         if p.min_particles >= p.max_particles:
             n_keep = m  # a fixed count: no bins to count (kld_cut would keep all)
         else:
-            keys = bin_keys(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
-            n_keep = kld_cut(keys, p.pf_err, p.pf_z, p.min_particles, p.max_particles)
-        self.set_particles(cand[:n_keep])
+            n_keep = kld_keep(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
+                              p.min_particles, p.max_particles)
+        self._own_particles(cand[:n_keep])
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
 
@@ -284,19 +320,25 @@ class ParticleFilter:
 
     def estimate(self) -> Estimate:
         p = self.params
-        w = self.weights
+        w = self._weights()
         labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        n = self.n
+        if self._est_buf.shape[1] != n:
+            self._est_buf = np.empty((4, n))
+        xycs = self._est_buf  # rows x, y, cos yaw, sin yaw; nothing returned refers to it
+        xycs[:3] = self.poses.T
+        np.sin(xycs[2], out=xycs[3])
+        np.cos(xycs[2], out=xycs[2])
         cw = np.bincount(labels, weights=w, minlength=n_clusters)
         best = int(np.argmax(cw))
-        x, y, yaw = np.ascontiguousarray(self.poses.T)
-        cy, sy = np.cos(yaw), np.sin(yaw)
         if n_clusters == 1:
-            pose, cov = _moments(x, y, w, cy, sy)
+            pose, cov = _moments(xycs, w)
             cluster_cov = cov.copy()
         else:
             sel = labels == best
-            pose, cluster_cov = _moments(x[sel], y[sel], w[sel], cy[sel], sy[sel])
-            _, cov = _moments(x, y, w, cy, sy)
+            # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
+            pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
+            _, cov = _moments(xycs, w)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=float(cw[best]), n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)

@@ -47,14 +47,50 @@ def bin_indices(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
 
 def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
                 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """:func:`bin_indices` as three contiguous columns (x, y, yaw bins)."""
+    """:func:`bin_indices` as three contiguous columns (x, y, yaw bins).
+
+    PERF: x and y are divided, floored and cast together, as one (2, N) block (the same
+    operations on each element as column by column, in half the numpy calls).
+    """
     p = np.asarray(poses, dtype=np.float64)
     nyaw = n_yaw_bins(bin_yaw_rad)
-    ix = np.floor(p[:, 0] / bin_xy_m).astype(np.int64)
-    iy = np.floor(p[:, 1] / bin_xy_m).astype(np.int64)
-    ia = np.floor((wrap_angle(p[:, 2]) + math.pi) / bin_yaw_rad).astype(np.int64)
-    np.clip(ia, 0, nyaw - 1, out=ia)
-    return ix, iy, ia
+    xy = np.divide(p[:, :2].T, bin_xy_m, out=np.empty((2, p.shape[0])))
+    np.floor(xy, out=xy)
+    ixy = xy.astype(np.int64)
+    a = wrap_angle(p[:, 2])
+    a += math.pi
+    a /= bin_yaw_rad
+    np.floor(a, out=a)
+    ia = a.astype(np.int64)
+    np.maximum(ia, 0, out=ia)  # np.clip's bounds, without its Python wrapper
+    np.minimum(ia, nyaw - 1, out=ia)
+    return ixy[0], ixy[1], ia
+
+
+# a dense (x, y, yaw) bin grid up to this many cells per particle (plus a constant) replaces
+# sorting the bins' packed keys
+DENSE_CELLS_PER_PARTICLE = 8
+DENSE_CELLS_MIN = 1 << 16
+
+
+def dense_bins(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
+               ) -> tuple[NDArray[np.int64], int, int] | None:
+    """Each particle's cell in a dense grid over the occupied box of bins, padded by one bin in
+    x and y: ``(flat, cells, ey)`` (flat = ((x - x0 + 1) ey + y - y0 + 1) nyaw + yaw, so flat
+    indices order bins as the packed keys do: x, then y, then yaw); None when the box is too
+    large for a dense grid (:data:`DENSE_CELLS_PER_PARTICLE`)."""
+    x0, y0 = int(ix.min()), int(iy.min())
+    ex, ey = int(ix.max()) - x0 + 3, int(iy.max()) - y0 + 3  # +2: the padding
+    cells = ex * ey * nyaw
+    if cells > max(DENSE_CELLS_MIN, DENSE_CELLS_PER_PARTICLE * ix.shape[0]):
+        return None
+    flat = ix - (x0 - 1)
+    flat *= ey
+    flat += iy
+    flat -= y0 - 1
+    flat *= nyaw
+    flat += ia
+    return flat, cells, ey
 
 
 def pack_bins(bins: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -88,4 +124,35 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
     limits = kld_limit(k_n, pf_err, pf_z, min_particles, max_particles)
     n = np.arange(1, m + 1)
     stop = np.flatnonzero(n > limits)
+    return int(stop[0] + 1) if stop.size else m
+
+
+def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
+             pf_err: float, pf_z: float, min_particles: int, max_particles: int) -> int:
+    """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work.
+
+    PERF: when the candidates' bins fit a dense grid (:func:`dense_bins`), the first draw of each
+    bin is found by a minimum over the draw numbers per cell instead of np.unique's sort, and the
+    limit is computed once per bin count (k takes at most as many values as there are bins), not
+    once per draw.
+    """
+    m = poses_in_draw_order.shape[0]
+    if m == 0:
+        return 0
+    if min_particles >= max_particles:
+        return min(m, max_particles)
+    cols = bin_columns(poses_in_draw_order, bin_xy_m, bin_yaw_rad)
+    dense = dense_bins(*cols, n_yaw_bins(bin_yaw_rad))
+    if dense is None:
+        return kld_cut(pack_bins(np.stack(cols, axis=-1)), pf_err, pf_z, min_particles,
+                       max_particles)
+    flat, cells, _ = dense
+    draw = np.arange(m, dtype=np.int64)
+    first = np.full(cells, m, dtype=np.int64)
+    np.minimum.at(first, flat, draw)
+    grows = first[flat] == draw  # draw i is the first in its bin
+    k_n = np.cumsum(grows)
+    limits = kld_limit(np.arange(int(k_n[-1]) + 1), pf_err, pf_z, min_particles, max_particles)
+    draw += 1  # n = 1 .. m
+    stop = np.flatnonzero(draw > limits[k_n])
     return int(stop[0] + 1) if stop.size else m

@@ -44,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.mcl.field_sum import FieldSum
+from tagloc_cli.mcl.field_sum import _MAX_CELLS, FieldSum
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster
 
@@ -248,24 +248,53 @@ class LikelihoodFieldModel:
         poses = np.asarray(poses, dtype=np.float64)
         field_ = self._cube_field(prep.range_max_m)
         if not self.exact:
-            m = self.map
-            x, y, yaw = np.ascontiguousarray(poses.T)
-            c, s = np.cos(yaw), np.sin(yaw)
-            ox, oy = prep.offset_xy
-            origins = np.empty((x.size, 2))
-            origins[:, 0] = x + c * ox - s * oy  # laser_origins, with the cos / sin shared
-            origins[:, 1] = y + s * ox + c * oy
-            # the grid frame's yaw: the same cos / sin when the map is not rotated
-            cs = (c, s) if m.origin[2] == 0.0 else None
-            sums = self._field_sum(field_, m.world_to_grid(origins), yaw - m.origin[2],
-                                   prep.ranges_m[beams] / m.resolution_m, prep.bearings_rad[beams],
-                                   cs)
-            return np.log1p(sums.astype(np.float64))
+            # log1p in float64 of the float32 sums (cast exactly, in the ufunc's buffer)
+            return np.log1p(self._field_sums(field_, poses, prep, beams), dtype=np.float64)
         total = np.empty(poses.shape[0])
         for lo, hi in _chunks(poses.shape[0], beams.size):
             idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
             total[lo:hi] = field_.take(idx).sum(axis=1, dtype=np.float64)
         return np.log1p(total)
+
+    def _field_sums(self, table32: NDArray[np.float32], poses: F64, prep: PreparedScan,
+                    beams: NDArray[np.int64]) -> NDArray[np.float32]:
+        """``sum over beams of table32[end point's cell]`` per particle, float32 (FieldSum).
+
+        The laser's grid position is computed in float64 as :func:`laser_origins` and
+        ``OccupancyMap.world_to_grid`` do (the same operations in the same order), in a few
+        in-place passes over the kernel's own float32 rows. On an unrotated map the grid
+        transform's ``1 dx + 0 dy`` is ``dx`` (the same bits for finite poses), so it is skipped.
+        """
+        m = self.map
+        n = poses.shape[0]
+        fs = self._field_sum
+        q = fs.q_buffer(n)
+        pt = np.ascontiguousarray(poses.T)  # rows x, y, yaw
+        x, y, yaw = pt
+        ox, oy = prep.offset_xy
+        if m.origin[2] == 0.0:
+            c, s = np.cos(yaw), np.sin(yaw)
+            q[0], q[1] = c, s  # the grid frame's yaw is the world's
+            t = np.multiply(c, ox)  # x + c ox - s oy
+            x += t
+            np.multiply(s, oy, out=t)
+            x -= t
+            np.multiply(s, ox, out=t)  # y + s ox + c oy
+            y += t
+            np.multiply(c, oy, out=t)
+            y += t
+            g = pt[:2]
+            g -= m.origin[:2, None]
+            g /= m.resolution_m
+        else:
+            g = m.world_to_grid(laser_origins(poses, prep.offset_xy)).T
+            gyaw = yaw - m.origin[2]
+            q[0], q[1] = np.cos(gyaw), np.sin(gyaw)
+        g += 1.0  # the padding ring
+        np.clip(g, -_MAX_CELLS, _MAX_CELLS, out=g)
+        q[2:] = g
+        return fs.sum_q(table32, q, prep.ranges_m[beams] / m.resolution_m,
+                        prep.bearings_rad[beams])
 
 
 class LikelihoodFieldProbModel(LikelihoodFieldModel):
