@@ -283,3 +283,43 @@ def test_field_sum_rows_form_equals_the_origin_form():
     want = fs(table, origin, yaw, r, b)
     q = np.vstack([np.cos(yaw), np.sin(yaw), (origin + 1.0).T]).astype(np.float32)
     assert fs.sum_q(table, q, r, b).tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("kind", ["likelihood_field_prob", "likelihood_field_tempered"])
+@pytest.mark.parametrize("map_yaw", [0.0, 0.3])
+def test_product_likelihood_fields_fast_path_matches_the_exact_one(kind, map_yaw):
+    from tagloc_cli.mcl.laser_models import make_laser_model
+
+    m = _map(yaw=map_yaw)
+    params = AmclParams.from_mapping({"laser_model_type": kind, "max_beams": 40,
+                                      "do_beamskip": True, "beam_skip_threshold": 0.5})
+    from tagloc_cli.mcl.laser import laser_origins
+    from tagloc_cli.mcl.raycast import RangeCaster
+
+    rng = np.random.default_rng(3)
+    angles = np.linspace(-2.0, 2.0, 121)
+    mount = np.array([0.15, 0.05, -0.1])
+    truth = np.array([[2.6, 2.2, 0.4]])
+    # (+ map_yaw: on the rotated map the scan fits the cloud only in part; beams to skip too)
+    ranges = RangeCaster(m).cast(laser_origins(truth, mount[:2]), truth[:, 2] + mount[2] + map_yaw,
+                                 angles, 5.0)[0]
+    ranges[60:66] = 0.35  # a person in front of the laser: beams most particles disagree with
+    ranges[5] = np.nan
+    scan = LaserObservation(ranges, angles, laser_pose_in_base=mount, range_min_m=0.05,
+                            range_max_m=5.0)
+    fast, exact = make_laser_model(params, m), make_laser_model(params, m)
+    exact.exact = True
+    for converged in (False, True):  # True: beam skipping's mask, the same on both paths
+        spread = [0.05, 0.05, 0.02] if converged else [1.0, 1.0, 2.0]
+        poses = truth + rng.normal(0.0, spread, (400, 3))
+        got = fast.log_likelihood(poses, scan, converged=converged)
+        want = exact.log_likelihood(poses, scan, converged=converged)
+        assert got is not None and want is not None and got.dtype == np.float64
+        np.testing.assert_array_equal(fast.last_beam_mask, exact.last_beam_mask)
+        assert converged == (not fast.last_beam_mask.all())  # skipping did skip beams
+        # float32 log table and sum: a few 1e-5 nats; a particle with an end point on a cell
+        # border reads the neighbouring cell's value
+        close = np.isclose(got, want, rtol=0.0, atol=2e-4)
+        assert close.mean() > 0.9
+        np.testing.assert_allclose(got, want, rtol=0.1)
+        assert np.abs(got - want).max() > 0.0  # the float32 path ran

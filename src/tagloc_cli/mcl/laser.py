@@ -300,6 +300,13 @@ class LikelihoodFieldModel:
 class LikelihoodFieldProbModel(LikelihoodFieldModel):
     """nav2's ``likelihood_field_prob``: log p = sum log pz, with optional beam skipping.
 
+    DEPARTURE (rounding only): as :class:`LikelihoodFieldModel`, the sum over beams runs in the
+    float32 kernel (:mod:`tagloc_cli.mcl.field_sum`) on a float32 table of ``log pz``: an end
+    point within ~1e-4 cells of a cell border may read the neighbouring cell, and the sum
+    carries a relative error near 1e-6 (a few 1e-4 nats on a 60-beam sum). ``exact = True``
+    keeps the float64 reference path (float64 end points, the float64 log table summed in
+    float64). Beam skipping's count of near beams stays in float64 on either path.
+
     Beam skipping (only when ``do_beamskip`` and the particle set has converged, as nav2): a beam
     is used only if more than ``beam_skip_threshold`` of the particles see its end point within
     ``beam_skip_distance`` of an obstacle; if ``beam_skip_error_threshold`` or more of the beams
@@ -314,6 +321,7 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
     def __init__(self, params: AmclParams, occ_map: OccupancyMap) -> None:
         super().__init__(params, occ_map)
         self._log_cache: dict[float, NDArray[Any]] = {}
+        self._log_cache32: dict[float, NDArray[np.float32]] = {}
         near = self._dist < params.beam_skip_distance
         # off the map never counts as "near" (nav2 only counts cells on the map)
         self._near = self._lookup.pad(near, False)
@@ -325,6 +333,12 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
             pz_off = float(self._pz(np.array(self.max_dist_m), range_max))
             f = self._lookup.pad(np.log(self._pz(self._dist, range_max)), math.log(pz_off))
             self._log_cache[range_max] = f
+        return f
+
+    def _log_field32(self, range_max: float) -> NDArray[np.float32]:
+        f = self._log_cache32.get(range_max)
+        if f is None:
+            f = self._log_cache32[range_max] = self._log_field(range_max).astype(np.float32)
         return f
 
     def log_likelihood(self, poses: F64, scan: LaserObservation,
@@ -348,8 +362,11 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
                     near_count += self._near.take(idx).sum(axis=0)
                 use = beam_skip_mask(near_count, n, self.params)
         self.last_beam_mask = use
-        field_ = self._log_field(prep.range_max_m)
         kept = beams[use]
+        if kept.size and not self.exact:
+            sums = self._field_sums(self._log_field32(prep.range_max_m), poses, prep, kept)
+            return sums.astype(np.float64)
+        field_ = self._log_field(prep.range_max_m)
         total = np.zeros(n)
         if kept.size:
             for lo, hi in _chunks(n, kept.size):

@@ -101,18 +101,27 @@ class DifferentialMotionModel:
         p = np.asarray(poses, dtype=np.float64)
         rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
         s1, st, s2 = self._stddevs(rot1, trans, rot2)
-        z = rng.standard_normal((p.shape[0], 3))
+        n = p.shape[0]
+        z = rng.standard_normal((n, 3))
         # nav2: rot1_hat = angle_diff(rot1, n1), trans_hat = trans - n2, rot2_hat = angle_diff(rot2, n3)
-        rot1_hat = wrap_angle(rot1 - s1 * z[:, 0])
-        trans_hat = trans - st * z[:, 1]
-        rot2_hat = wrap_angle(rot2 - s2 * z[:, 2])
-        heading = p[:, 2] + rot1_hat
+        # PERF: the three noisy increments as one (3, N) block (rot1_hat, trans_hat, rot2_hat
+        # rows; both angles wrapped by one call), cos and sin of the heading as one (2, N)
+        # block: the same operations on each element as column by column, in half the calls.
+        hat = np.multiply(z.T, np.array([[s1], [st], [s2]]), out=np.empty((3, n)))
+        np.subtract(np.array([[rot1], [trans], [rot2]]), hat, out=hat)
+        hat[::2] = wrap_angle(hat[::2])
+        heading = np.add(p[:, 2], hat[0])
+        cs = np.empty((2, n))
+        np.cos(heading, out=cs[0])
+        np.sin(heading, out=cs[1])
+        cs *= hat[1]  # trans_hat cos, trans_hat sin
         out = np.empty_like(p)
-        out[:, 0] = p[:, 0] + trans_hat * np.cos(heading)
-        out[:, 1] = p[:, 1] + trans_hat * np.sin(heading)
+        np.add(p[:, 0], cs[0], out=out[:, 0])  # row by row: cs.T's inner axis would be 2 long
+        np.add(p[:, 1], cs[1], out=out[:, 1])
         # DEPARTURE: nav2 leaves particle yaw unwrapped; we wrap into (-pi, pi] (the KLD bins and
         # cluster means assume wrapped angles; no other effect).
-        out[:, 2] = wrap_angle(heading + rot2_hat)
+        heading += hat[2]
+        out[:, 2] = wrap_angle(heading)
         return out
 
 
