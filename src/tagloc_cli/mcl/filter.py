@@ -46,11 +46,17 @@ class Estimate:
     n_clusters: int
 
 
-def _log_normalize(log_w: F64) -> tuple[F64, float]:
+def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
+    """``log_w - logsumexp(log_w)`` and the logsumexp; ``in_place``: ``log_w`` is the caller's
+    fresh array and becomes the result (the same bits, one temporary less)."""
     m = float(np.max(log_w))
     if not math.isfinite(m):
         return log_w, m
-    total = m + math.log(float(np.sum(np.exp(log_w - m))))
+    t = np.subtract(log_w, m)
+    total = m + math.log(float(np.exp(t, out=t).sum()))
+    if in_place:
+        log_w -= total
+        return log_w, total
     return log_w - total, total
 
 
@@ -206,7 +212,7 @@ class ParticleFilter:
         ll = np.asarray(log_likelihoods, dtype=np.float64).reshape(-1)
         if ll.size != self.n:
             raise ValueError(f"{ll.size} log-likelihoods for {self.n} particles")
-        new, log_total = _log_normalize(self.log_weights + ll)
+        new, log_total = _log_normalize(self.log_weights + ll, in_place=True)
         if not math.isfinite(log_total):
             self.log_weights = np.full(self.n, -math.log(self.n))
             return False
@@ -222,12 +228,13 @@ class ParticleFilter:
         # nav2: w = w_avg if w == 0 else w + alpha (w_avg - w) == (1 - alpha) w + alpha w_avg
         if log_w == -math.inf:
             return log_avg
-        terms = []
-        if alpha < 1.0:
-            terms.append(math.log1p(-alpha) + log_w)
-        if alpha > 0.0:
-            terms.append(math.log(alpha) + log_avg)
-        return float(np.logaddexp.reduce(terms))
+        # np.logaddexp of the two terms is what np.logaddexp.reduce of their list computed
+        # (a reduce of one term is the term), without building an array
+        if alpha <= 0.0:
+            return math.log1p(-alpha) + log_w
+        if alpha >= 1.0:
+            return math.log(alpha) + log_avg
+        return float(np.logaddexp(math.log1p(-alpha) + log_w, math.log(alpha) + log_avg))
 
     @property
     def w_ratio(self) -> float:

@@ -236,8 +236,9 @@ class LikelihoodFieldModel:
         return f
 
     def usable_beams(self, prep: PreparedScan) -> NDArray[np.int64]:
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(prep.ranges_m) & (prep.ranges_m < prep.range_max_m)
+        # (comparisons with NaN are False without a warning: no errstate context, ~4 us)
+        ok = np.isfinite(prep.ranges_m)
+        ok &= prep.ranges_m < prep.range_max_m
         return np.flatnonzero(ok)
 
     def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:

@@ -26,10 +26,11 @@ def systematic_counts(weights: NDArray[np.float64], n: int, rng: np.random.Gener
     total = cum[-1]
     if not np.isfinite(total) or total <= 0.0:
         raise ValueError("weights must have a positive, finite sum")
-    scaled = cum * (n / total)
+    scaled = np.multiply(cum, n / total, out=cum)  # in place: the same bits, two passes less
     scaled[-1] = n  # no drift: the last pointer always lands inside
     u = rng.random()
-    edges = np.ceil(scaled - u).astype(np.int64)
+    scaled -= u
+    edges = np.ceil(scaled, out=scaled).astype(np.int64)
     # np.clip and np.diff(prepend=0), without their Python wrappers (a third of the cost at 2000)
     np.maximum(edges, 0, out=edges)
     np.minimum(edges, n, out=edges)
