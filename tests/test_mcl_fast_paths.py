@@ -323,3 +323,28 @@ def test_product_likelihood_fields_fast_path_matches_the_exact_one(kind, map_yaw
         assert close.mean() > 0.9
         np.testing.assert_allclose(got, want, rtol=0.1)
         assert np.abs(got - want).max() > 0.0  # the float32 path ran
+
+
+def test_cluster_numbers_follow_the_smallest_bin_of_each_cluster():
+    """Hooking's roots are each component's smallest bin, as min-label propagation's were: the
+    clusters are numbered in the order of their smallest (x, y, yaw) bin, on wide clouds of many
+    clusters too (both graph paths)."""
+    rng = np.random.default_rng(21)
+    for trial in range(12):
+        n = int(rng.integers(50, 1500))
+        p = rng.normal(0.0, [3.0, 3.0, 1.0], (n, 3))
+        p[:, 2] = wrap_angle(p[:, 2])
+        bins = bin_indices(p, 0.5, math.radians(10))
+        labels, k = cluster_labels(p, 0.5, math.radians(10))
+        assert k > 5, trial
+        # the smallest bin of each cluster, in cluster order, is increasing (packed-key order)
+        keys = pack_bins(bins)
+        smallest = [keys[labels == c].min() for c in range(k)]
+        assert smallest == sorted(smallest), trial
+        # and bins touching (26-neighbourhood, yaw wrapped) share a cluster
+        order = np.argsort(keys)
+        for i in order[:50]:
+            d = np.abs(bins - bins[i])
+            d[:, 2] = np.minimum(d[:, 2], 36 - d[:, 2])
+            touching = np.flatnonzero((d <= 1).all(axis=1))
+            assert (labels[touching] == labels[i]).all(), trial

@@ -1,8 +1,8 @@
 """Clusters of particles as nav2 forms them (pf_kdtree.c ``pf_kdtree_cluster``): occupied histogram
 bins that touch (26-neighbourhood in x, y, yaw) belong to one cluster.
 
-Bins are few (at most one per particle), so a vectorized neighbour lookup (sorted keys +
-searchsorted) and min-label propagation with pointer jumping replace nav2's recursive flood fill.
+Bins are few (at most one per particle), so a vectorized neighbour lookup (a dense grid, or
+sorted keys + searchsorted) and hooking with pointer jumping replace nav2's recursive flood fill.
 DEPARTURE: yaw bins wrap around (-pi and +pi touch); nav2 never wraps because its yaws are not
 wrapped either.
 """
@@ -39,19 +39,19 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     k = cells_used.size
     if k == 1:
         return 1, np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
-    rank = np.full(cells, -1, dtype=np.int64)
-    rank[cells_used] = np.arange(k)
-    inverse = rank[flat]
-    xy_cell, yaw = np.divmod(cells_used, nyaw)
-    # neighbour (dx, dy, dyaw): same (x, y) block shifted by (dx ey + dy) nyaw, yaw wrapped
-    off = ((_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw)[None, :]
-    nb_yaw = yaw[:, None] + _NEIGHBOURS[None, :, 2]
-    nb_yaw %= nyaw
-    nb = (xy_cell * nyaw)[:, None] + off
-    nb += nb_yaw
+    rank = np.full(cells, -1, dtype=np.int32)  # int32: a 4-byte grid (k < 2^31 bins)
+    rank[cells_used] = np.arange(k, dtype=np.int32)
+    inverse = rank[flat].astype(np.int64)
+    # neighbour (dx, dy, dyaw) of a bin with yaw bin a: its (x, y) block shifted by
+    # (dx ey + dy) nyaw, yaw a + dyaw wrapped; as a flat offset that depends on a only, so one
+    # (nyaw, 26) table gives every bin's 26 neighbours with a gather and an add
+    a = np.arange(nyaw)[:, None]
+    step = (_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw + (a + _NEIGHBOURS[:, 2]) % nyaw - a
+    nb = step[cells_used % nyaw]
+    nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
     found = np.flatnonzero(nbr >= 0)
-    return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found]
+    return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found].astype(np.int64)
 
 
 _NO_EDGES = np.zeros(0, dtype=np.int64)
@@ -76,6 +76,36 @@ def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[
     return k, inverse.reshape(-1), found // _NEIGHBOURS.shape[0], pos[found]
 
 
+def _component_roots(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Each bin's root: the smallest bin of its connected component (edges ``src -> dst``).
+
+    Hooking with pointer jumping (Shiloach-Vishkin): every edge whose ends have different roots
+    hangs the larger root under the smaller one, then every bin jumps to its root. A
+    component's smallest bin is never hung under another (no smaller root reaches it), so it
+    ends as the root of them all: the labels of min-label propagation, in O(log k) rounds
+    instead of one per bin of the component's diameter (15 rounds, 5.7 ms, on a 3 m wide cloud
+    of 10 000 particles; benchmarks/kld_cluster_speed.py).
+    """
+    parent = np.arange(k, dtype=np.int64)
+    one_way = src < dst  # the edges come in both directions; hooking needs one
+    src, dst = src[one_way], dst[one_way]
+    while src.size:
+        pu, pv = parent[src], parent[dst]
+        lo = np.minimum(pu, pv)
+        hi = np.maximum(pu, pv, out=pu)
+        apart = lo != hi
+        if not apart.any():
+            break
+        src, dst = src[apart], dst[apart]  # an edge within one tree stays so: dropped
+        np.minimum.at(parent, hi[apart], lo[apart])
+        while True:  # pointer jumping
+            jumped = parent[parent]
+            if (jumped == parent).all():
+                break
+            parent = jumped
+    return parent
+
+
 def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
                    ) -> tuple[NDArray[np.int64], int]:
     """Cluster label of every particle (0 .. n_clusters-1) and the number of clusters."""
@@ -86,18 +116,7 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     k, inverse, src, dst = _bin_graph(*bin_columns(poses, bin_xy_m, bin_yaw_rad), nyaw)
     if k == 1:
         return np.zeros(n, dtype=np.int64), 1
-    labels = np.arange(k, dtype=np.int64)
-    while src.size:
-        new = labels.copy()
-        np.minimum.at(new, src, labels[dst])
-        while True:  # pointer jumping
-            jumped = new[new]
-            if (jumped == new).all():
-                break
-            new = jumped
-        if (new == labels).all():
-            break
-        labels = new
+    labels = _component_roots(k, src, dst)
     if not labels.any():  # one cluster (every bin's root is bin 0)
         return np.zeros(n, dtype=np.int64), 1
     # renumber 0..c-1 in order of the roots (each root is its own label, the smallest bin of

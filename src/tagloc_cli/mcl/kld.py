@@ -68,9 +68,11 @@ def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
 
 
 # a dense (x, y, yaw) bin grid up to this many cells per particle (plus a constant) replaces
-# sorting the bins' packed keys
-DENSE_CELLS_PER_PARTICLE = 8
-DENSE_CELLS_MIN = 1 << 16
+# sorting the bins' packed keys: a grid cell costs a few ns (filled, paged in), an occupied bin
+# on the sorted path a few us (measured: benchmarks/kld_cluster_speed.py, a 3 m wide cloud of
+# 2 000 particles in a 90 000-cell box took 6 ms sorted); the int32 grids stay a few MB
+DENSE_CELLS_PER_PARTICLE = 64
+DENSE_CELLS_MIN = 1 << 18
 
 
 def dense_bins(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
@@ -147,12 +149,11 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
         return kld_cut(pack_bins(np.stack(cols, axis=-1)), pf_err, pf_z, min_particles,
                        max_particles)
     flat, cells, _ = dense
-    draw = np.arange(m, dtype=np.int64)
-    first = np.full(cells, m, dtype=np.int64)
+    draw = np.arange(m, dtype=np.int32)  # int32: a 4-byte grid (m < 2^31 draws)
+    first = np.full(cells, m, dtype=np.int32)
     np.minimum.at(first, flat, draw)
     grows = first[flat] == draw  # draw i is the first in its bin
     k_n = np.cumsum(grows)
     limits = kld_limit(np.arange(int(k_n[-1]) + 1), pf_err, pf_z, min_particles, max_particles)
-    draw += 1  # n = 1 .. m
-    stop = np.flatnonzero(draw > limits[k_n])
+    stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])  # n = 1 .. m
     return int(stop[0] + 1) if stop.size else m
