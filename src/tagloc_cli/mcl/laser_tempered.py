@@ -78,8 +78,13 @@ def ess_fraction(log_weights: F64) -> float:
     lw = np.asarray(log_weights, dtype=np.float64)
     if lw.size == 0:
         return 1.0
-    w = np.exp(lw - lw.max())
-    return float(w.sum() ** 2 / (lw.size * np.dot(w, w)))
+    w = np.subtract(lw, lw.max())
+    np.exp(w, out=w)
+    # PERF: a pairwise sum of squares, not np.dot: from 1e4 elements OpenBLAS hands a dot
+    # product to its thread pool, which waits for a free core when other jobs share the
+    # machine (and the bisection below calls this up to 30 times per update). Rounding only.
+    total = float(w.sum())
+    return float(total**2 / (lw.size * float(np.multiply(w, w, out=w).sum())))
 
 
 def adaptive_tempering(ll: F64, kappa: float, min_ess: float, iterations: int = 30) -> float:
