@@ -256,6 +256,18 @@ def main() -> None:
             cells.append(f"{row['cpu likelihood_field'] / row['cpu nav2 beam']:.3f}x"
                          if "likelihood_field" in row else "-")
         print("| " + " | ".join(cells) + " |")
+    if "nav2 beam" in cols:
+        # every model's CPU time (this thread's) and its ratio to nav2's, from the same run
+        print()
+        print("| particles | nav2 beam CPU ms | " + " | ".join(
+            f"{c} CPU ms | {c} / nav2 (CPU)" for c in args.models) + " |")
+        print("|" + "---|" * (2 + 2 * len(args.models)))
+        for row in rows:
+            nc = row["cpu nav2 beam"]
+            cells = [f"{row['n']:,}", f"{nc:.2f}"]
+            for c in args.models:
+                cells += [f"{row[f'cpu {c}']:.3f}", f"{row[f'cpu {c}'] / nc:.3f}x"]
+            print("| " + " | ".join(cells) + " |")
     # linear growth check: time per particle at the largest vs the 2000 count
     by_n = {r["n"]: r for r in rows}
     if 2000 in by_n and len(rows) > 1:
