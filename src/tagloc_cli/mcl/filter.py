@@ -62,7 +62,8 @@ def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
 
 def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
     """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale);
-    ``xycs (4, N)``: the rows x, y, cos yaw, sin yaw (contiguous).
+    ``xycs (4, N)``: the rows x, y, cos yaw, sin yaw (made C-contiguous first: an F-ordered
+    block's rows would not sum pairwise).
 
     PERF: weighted sums are numpy's pairwise sums of products, not BLAS dot products: from
     ~10^4 elements OpenBLAS runs a dot product on its thread pool, and with the cores shared
