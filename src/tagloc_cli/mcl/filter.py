@@ -156,10 +156,11 @@ class ParticleFilter:
     def set_particles(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> None:
         self._own_particles(np.array(poses, dtype=np.float64).reshape(-1, 3), log_weights)
 
-    def _own_particles(self, p: F64, log_weights: ArrayLike | None = None) -> None:
+    def _own_particles(self, p: F64, log_weights: ArrayLike | None = None,
+                       wrapped_yaw: F64 | None = None) -> None:
         """:meth:`set_particles` for a fresh C-contiguous ``(N, 3)`` array it may keep and
-        change (no copy)."""
-        p[:, 2] = wrap_angle(p[:, 2])
+        change (no copy); ``wrapped_yaw``: ``wrap_angle(p[:, 2])`` when the caller has it."""
+        p[:, 2] = wrap_angle(p[:, 2]) if wrapped_yaw is None else wrapped_yaw
         self.poses = p
         if log_weights is None:
             n = p.shape[0]
@@ -290,10 +291,13 @@ class ParticleFilter:
             self.reset_recovery()
         if p.min_particles >= p.max_particles:
             n_keep = m  # a fixed count: no bins to count (kld_cut would keep all)
+            self._own_particles(cand)
         else:
+            # the yaw set_particles stores is the one the KLD bins read: wrapped once for both
+            yaw = wrap_angle(cand[:, 2])
             n_keep = kld_keep(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
-                              p.min_particles, p.max_particles)
-        self._own_particles(cand[:n_keep])
+                              p.min_particles, p.max_particles, yaw)
+            self._own_particles(cand[:n_keep], wrapped_yaw=yaw[:n_keep])
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
 

@@ -45,9 +45,11 @@ def bin_indices(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
     return np.stack(bin_columns(poses, bin_xy_m, bin_yaw_rad), axis=-1)
 
 
-def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
+def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
+                wrapped_yaw: NDArray[np.float64] | None = None
                 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """:func:`bin_indices` as three contiguous columns (x, y, yaw bins).
+    """:func:`bin_indices` as three contiguous columns (x, y, yaw bins); ``wrapped_yaw``: the
+    caller's ``wrap_angle(poses[:, 2])`` when it has it (not modified).
 
     PERF: x and y are divided, floored and cast together, as one (2, N) block (the same
     operations on each element as column by column, in half the numpy calls).
@@ -57,8 +59,7 @@ def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
     xy = np.divide(p[:, :2].T, bin_xy_m, out=np.empty((2, p.shape[0])))
     np.floor(xy, out=xy)
     ixy = xy.astype(np.int64)
-    a = wrap_angle(p[:, 2])
-    a += math.pi
+    a = np.add(wrap_angle(p[:, 2]) if wrapped_yaw is None else wrapped_yaw, math.pi)
     a /= bin_yaw_rad
     np.floor(a, out=a)
     ia = a.astype(np.int64)
@@ -130,8 +131,10 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
 
 
 def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
-             pf_err: float, pf_z: float, min_particles: int, max_particles: int) -> int:
-    """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work.
+             pf_err: float, pf_z: float, min_particles: int, max_particles: int,
+             wrapped_yaw: NDArray[np.float64] | None = None) -> int:
+    """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work (``wrapped_yaw``:
+    as :func:`bin_columns`).
 
     PERF: when the candidates' bins fit a dense grid (:func:`dense_bins`), the first draw of each
     bin is found by a minimum over the draw numbers per cell instead of np.unique's sort, and the
@@ -143,7 +146,7 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
         return 0
     if min_particles >= max_particles:
         return min(m, max_particles)
-    cols = bin_columns(poses_in_draw_order, bin_xy_m, bin_yaw_rad)
+    cols = bin_columns(poses_in_draw_order, bin_xy_m, bin_yaw_rad, wrapped_yaw)
     dense = dense_bins(*cols, n_yaw_bins(bin_yaw_rad))
     if dense is None:
         return kld_cut(pack_bins(np.stack(cols, axis=-1)), pf_err, pf_z, min_particles,
