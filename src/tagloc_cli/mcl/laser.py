@@ -306,7 +306,8 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
     point within ~1e-4 cells of a cell border may read the neighbouring cell, and the sum
     carries a relative error near 1e-6 (a few 1e-4 nats on a 60-beam sum). ``exact = True``
     keeps the float64 reference path (float64 end points, the float64 log table summed in
-    float64). Beam skipping's count of near beams stays in float64 on either path.
+    float64). Beam skipping's count of near beams stays in float64 on either path. Replay
+    accuracy is unchanged within noise (office, 10 seeds; intel and aces, 3 seeds each).
 
     Beam skipping (only when ``do_beamskip`` and the particle set has converged, as nav2): a beam
     is used only if more than ``beam_skip_threshold`` of the particles see its end point within
