@@ -46,6 +46,7 @@ import yaml
 
 from tagloc_cli.errors import BatchError, TaglocError
 from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.log_files import LOG_SUFFIXES
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
@@ -56,7 +57,6 @@ EVALUATE_KEYS = {"align": str, "max_gap_s": float, "delta_m": float, "rpe_pairs"
                  "lost_threshold_m": float}
 MODES = ("amcl", "fused")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
-_LOG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,7 @@ def _floats(value: Any, n: int) -> list[float] | None:
 
 def _label(path: Path) -> str:
     name = path.name
-    for suf in _LOG_SUFFIXES:
+    for suf in LOG_SUFFIXES:
         if name.lower().endswith(suf):
             name = name[: -len(suf)]
             break

@@ -13,10 +13,9 @@ import numpy as np
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError, TaglocError
 from tagloc_cli.evaluation.run_folder import RunData, resolve_near
+from tagloc_cli.log_files import LOG_SUFFIXES
 from tagloc_cli.trajectory.interpolation import sort_by_stamp
 from tagloc_cli.trajectory.types import Trajectory
-
-_LOG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 @dataclass(frozen=True)
@@ -53,7 +52,7 @@ def parse_ground_truth(spec: str | Path | Trajectory | None) -> GroundTruthSourc
         raise EvaluationError(
             f"ground truth {s!r} does not exist; expected a TUM file, LOG or LOG:/topic"
         )
-    if p.is_dir() or p.suffix.lower() in _LOG_SUFFIXES:
+    if p.is_dir() or p.suffix.lower() in LOG_SUFFIXES:
         return GroundTruthSource("log", path=s, topic=None)
     return GroundTruthSource("tum", path=s)
 

@@ -24,11 +24,11 @@ from numpy.typing import NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import PlanError, TaglocError
+from tagloc_cli.log_files import LOG_SUFFIXES
 from tagloc_cli.maps import FREE, OCCUPIED, OccupancyMap
 
 F64 = NDArray[np.float64]
 
-LOG_SUFFIXES = (".bag", ".mcap", ".db3")
 ROUTE_SOURCES = ("auto", "ground-truth", "odometry")
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import OutputError, SimError
 from tagloc_cli.io_utils import check_writable, make_parents
+from tagloc_cli.log_files import LOG_SUFFIXES
 from tagloc_cli.logs import build
 from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
 from tagloc_cli.sim.camera import CameraRenderer, base_to_link
@@ -59,9 +60,6 @@ Progress = Callable[[float, float], None]  # (simulated seconds done, total seco
 # diff_drive_controller's default pose / twist covariance diagonals (x y z roll pitch yaw).
 _ODOM_POSE_COV = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]).reshape(36)
 _ODOM_TWIST_COV = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]).reshape(36)
-
-FORMAT_SUFFIX = {"ros1": ".bag", "mcap": ".mcap", "mcap-ros1": ".mcap"}
-
 
 @dataclass
 class StageStats:
@@ -87,7 +85,6 @@ class SimResult:
 
 # The formats written as one file, and the suffix that file carries; the others are rosbag2 folders.
 _FILE_SUFFIX = {"ros1": ".bag", "mcap": ".mcap", "mcap-ros1": ".mcap"}
-_KNOWN_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 def infer_format(path: Path | str, fmt: str | None = None) -> str:
@@ -103,7 +100,7 @@ def infer_format(path: Path | str, fmt: str | None = None) -> str:
         if want is not None and suffix != want:
             raise SimError(f"output {str(path)!r}: --format {fmt} writes a {want} file; "
                            f"name it *{want} or drop --format")
-        if want is None and suffix in _KNOWN_SUFFIXES:
+        if want is None and suffix in LOG_SUFFIXES:
             raise SimError(f"output {str(path)!r}: --format {fmt} writes a rosbag2 folder, "
                            f"not a {suffix} file; drop the {suffix} suffix")
         return fmt
