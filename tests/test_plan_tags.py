@@ -347,4 +347,9 @@ def test_cli_reads_the_filters_noise_from_a_parameters_file(tmp_path: Path) -> N
     bad.write_text("alpha3: [1]\n")
     line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
                                bad)[::2])
-    assert "alpha3 must be a float" in line
+    assert "bad.yaml" in line and "'alpha3' = [1]; expected a number" in line
+    # Checked as replay checks it: a misspelt name is refused, not silently ignored.
+    bad.write_text("alpah3: 0.02\n")
+    line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
+                               bad)[::2])
+    assert "unknown parameter 'alpah3'; did you mean 'alpha3'?" in line

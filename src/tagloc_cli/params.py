@@ -11,12 +11,15 @@ import dataclasses
 import difflib
 import typing
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.io_utils import check_input_file
+
+if TYPE_CHECKING:
+    from tagloc_cli.mcl import AmclParams
 
 
 def load_params_file(path: Path | str) -> dict[str, Any]:
@@ -46,6 +49,16 @@ def load_params_file(path: Path | str) -> dict[str, Any]:
     if not nav2:
         out = dict(data)
     return out
+
+
+def load_filter_params(path: Path | str) -> tuple[AmclParams, dict[str, Any]]:
+    """A parameters file's filter parameters, checked as ``replay --params`` checks them, and the
+    filter's part of the file as written (with the nav2 names tagloc ignores, e.g.
+    ``base_frame_id``); the fusion names (``tag_*``) are allowed and left out."""
+    from tagloc_cli.mcl import AmclParams
+
+    given, _ = split_overrides(load_params_file(path))
+    return AmclParams.from_mapping(given, source=f"parameters file {str(path)!r}"), given
 
 
 def _fusion_names() -> set[str]:

@@ -141,7 +141,6 @@ def calibrate(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or summary on stderr.")] = False,
 ) -> None:
     from tagloc_cli.calibrate import calibrate_odometry
-    from tagloc_cli.mcl.params import AmclParams
 
     with user_errors():
         # Refused before the log is read.
@@ -153,10 +152,9 @@ def calibrate(
                              "(t x y z qx qy qz qw)")
         base: dict[str, Any] = {}
         if params_file is not None:
-            from tagloc_cli.params import load_params_file, split_overrides
+            from tagloc_cli.params import load_filter_params
 
-            amcl_part, _ = split_overrides(load_params_file(params_file))
-            base = AmclParams.from_mapping(amcl_part, source=f"parameters file {str(params_file)!r}").to_dict()
+            base = load_filter_params(params_file)[0].to_dict()
         model = robot_model_type or base.get("robot_model_type", "nav2_amcl::DifferentialMotionModel")
         d = update_min_d if update_min_d is not None else float(base.get("update_min_d", 0.25))
         a = update_min_a if update_min_a is not None else float(base.get("update_min_a", 0.2))

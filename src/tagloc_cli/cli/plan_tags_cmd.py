@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich import box
@@ -122,26 +122,17 @@ def plan_tags_cmd(
     )
 
     with user_errors():
-        from tagloc_cli.params import load_params_file
+        from tagloc_cli.mcl import AmclParams
+        from tagloc_cli.params import load_filter_params
 
-        given = load_params_file(params) if params is not None else {}
-
-        def pick(value: Any, key: str, default: Any) -> Any:
-            if value is not None:
-                return value
-            if key in given:
-                try:
-                    return type(default)(given[key])
-                except (TypeError, ValueError):
-                    raise ParamError(f"parameters file {str(params)!r}: {key} must be a "
-                                     f"{type(default).__name__}, got {given[key]!r}") from None
-            return default
-
-        alpha3 = pick(alpha3, "alpha3", 0.2)
-        update_min_d = pick(update_min_d, "update_min_d", 0.25)
-        laser_beams = pick(laser_beams, "max_beams", 60)
-        laser_sigma_m = pick(laser_sigma_m, "sigma_hit", 0.2)
-        base_frame = pick(base_frame, "base_frame_id", "base_link")
+        # The file read and checked as replay reads it; without one, nav2's defaults.
+        filt, given = load_filter_params(params) if params is not None else (AmclParams(), {})
+        alpha3 = filt.alpha3 if alpha3 is None else alpha3
+        update_min_d = filt.update_min_d if update_min_d is None else update_min_d
+        laser_beams = filt.max_beams if laser_beams is None else laser_beams
+        laser_sigma_m = filt.sigma_hit if laser_sigma_m is None else laser_sigma_m
+        if base_frame is None:
+            base_frame = str(given.get("base_frame_id", "base_link"))
         for name, value in (("--alpha3", alpha3),
                             ("--odom-scale-error", odom_scale_error)):
             if not value >= 0:
