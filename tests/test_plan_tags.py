@@ -246,6 +246,26 @@ def test_routes_from_csv_and_tum(tmp_path: Path) -> None:
     np.testing.assert_allclose(poses[3, :2], [1.0, 0.5])
 
 
+def test_a_route_from_a_log_without_odometry_topic_reads_the_tf_odometry(tmp_path: Path) -> None:
+    """No ground truth, no Odometry topic: the route is TF odom -> base_link, as replay and the
+    survey read a log's odometry (a ground-truth route is refused with the way out)."""
+    from tagloc_cli.logs import LogWriter, build, typestore_for
+
+    s = typestore_for("ros1")
+    log = tmp_path / "tf_only.bag"
+    with LogWriter(log, "ros1") as w:
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i in range(5):
+            t = 1_000_000_000 + i * 100_000_000
+            w.write("/tf", t, build.tf_message(s, [(t, "odom", "base_link", (0.5 * i, 0.1, 0.0),
+                                                      (0, 0, 0, 1))]))
+    r = read_route(log)
+    assert r.source.startswith("odometry of log")
+    np.testing.assert_allclose(r.poses, [[0.5 * i, 0.1, 0.0] for i in range(5)], atol=1e-12)
+    with pytest.raises(PlanError, match="no ground-truth topic; pass --route-source odometry"):
+        read_route(log, "ground-truth")
+
+
 def test_a_route_off_the_map_or_through_a_wall_is_refused_with_the_place() -> None:
     occ = box_map([(0.0, 0.0, 4.0, 4.0), (5.0, 0.0, 9.0, 4.0)], (-1.0, -1.0, 10.0, 5.0))
     with pytest.raises(PlanError, match=r"crosses a wall .* at \(4\.0\d, 2\.00\) m"):

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.errors import PlanError, TaglocError
+from tagloc_cli.errors import PlanError
 from tagloc_cli.log_files import LOG_SUFFIXES
 from tagloc_cli.maps import FREE, OCCUPIED, OccupancyMap
 
@@ -46,7 +46,7 @@ def is_log(p: Path) -> bool:
     return p.suffix.lower() in LOG_SUFFIXES
 
 
-def read_route(spec: str | Path, source: str = "auto", topic: str | None = None) -> Route:
+def read_route(spec: str | Path, source: str = "auto") -> Route:
     """The route in ``spec`` (a log, a run folder, a TUM or CSV file); see the module docstring."""
     if source not in ROUTE_SOURCES:
         raise PlanError(f"route source {source!r} is unknown; expected one of {list(ROUTE_SOURCES)}")
@@ -60,7 +60,7 @@ def read_route(spec: str | Path, source: str = "auto", topic: str | None = None)
         run = load_run(p)
         return Route(np.asarray(run.estimate.poses, np.float64), f"run folder {str(p)!r}")
     if is_log(p):
-        return _from_log(p, source, topic)
+        return _from_log(p, source)
     if p.is_dir():
         raise PlanError(f"route {str(p)!r} is a folder that is neither a run folder "
                         "(trajectory.csv / .tum) nor a rosbag2 log (metadata.yaml)")
@@ -71,35 +71,21 @@ def read_route(spec: str | Path, source: str = "auto", topic: str | None = None)
     return Route(np.asarray(read_tum(p).poses, np.float64), f"TUM file {str(p)!r}")
 
 
-def _from_log(p: Path, source: str, topic: str | None) -> Route:
-    from tagloc_cli.logs import GroundTruthEvent, OdomEvent, open_log
+def _from_log(p: Path, source: str) -> Route:
+    """The log's ground truth (``auto``: when it has one), else its odometry, read by the readers
+    evaluate and tag-survey use: the ground truth sorted by stamp, the odometry from TF odom ->
+    base when the log has no Odometry topic, as replay reads it."""
+    from tagloc_cli.evaluation.ground_truth import log_has_ground_truth, read_log_ground_truth
+    from tagloc_cli.tags.survey.poses import _read_log_odometry
 
-    with open_log(p) as reader:
-        role = "odometry" if source == "odometry" else "ground-truth"
-        if source in ("auto", "ground-truth"):
-            try:
-                reader.topic_for("ground_truth")
-            except TaglocError:
-                if source == "ground-truth":
-                    raise PlanError(f"route log {str(p)!r} has no ground-truth topic; pass "
-                                    "--route-source odometry or a pose file") from None
-                role = "odometry"
-        roles = {"ground_truth"} if role == "ground-truth" else {"odom"}
-        poses: list[F64] = []
-        stamps: list[int] = []
-        for ev in reader.events(roles=roles):
-            if isinstance(ev, GroundTruthEvent):
-                poses.append(geo.se3_to_se2(np.asarray(ev.pose_se3, np.float64)))
-            elif isinstance(ev, OdomEvent):
-                poses.append(np.asarray(ev.pose, np.float64))
-            else:
-                continue
-            stamps.append(int(ev.stamp_ns))
-    if not poses:
-        raise PlanError(f"route log {str(p)!r} has no {role} messages")
-    order = np.argsort(np.asarray(stamps), kind="stable")
-    arr = np.stack(poses)[order].reshape(-1, 3)
-    return Route(arr, f"{role} of log {str(p)!r}")
+    if source != "odometry":
+        if log_has_ground_truth(p, None):
+            return Route(read_log_ground_truth(p).poses, f"ground-truth of log {str(p)!r}")
+        if source == "ground-truth":
+            raise PlanError(f"route log {str(p)!r} has no ground-truth topic; pass "
+                            "--route-source odometry or a pose file")
+    _, poses, _ = _read_log_odometry(p, None)
+    return Route(poses, f"odometry of log {str(p)!r}")
 
 
 _X_NAMES, _Y_NAMES, _YAW_NAMES = ("x", "x_m"), ("y", "y_m"), ("yaw", "yaw_rad")
