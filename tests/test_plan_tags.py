@@ -21,7 +21,7 @@ from tagloc_cli.planning.information import (
     weakest,
 )
 from tagloc_cli.planning.plan import PlanOptions, plan_tags
-from tagloc_cli.planning.route import check_route, read_route, resample
+from tagloc_cli.planning.route import check_route, is_log, read_route, resample
 from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, TagSpec
 from tagloc_cli.tagmap import load_tagmap
 
@@ -237,6 +237,8 @@ def test_routes_from_csv_and_tum(tmp_path: Path) -> None:
     (run / "trajectory.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 3 0 0 0 0 0 1\n")
     r = read_route(run)
     assert "run folder" in r.source and r.poses[1, 0] == pytest.approx(3.0)
+    (run / "run.mcap").write_bytes(b"")  # replay --mcap-out's output: the run is no log
+    assert not is_log(run) and is_log(tmp_path / "x.bag")
     with pytest.raises(PlanError, match="neither a run folder"):
         read_route(tmp_path)
     with pytest.raises(PlanError, match="does not exist"):

@@ -40,9 +40,16 @@ class Route:
     source: str
 
 
+def is_run_folder(p: Path) -> bool:
+    return p.is_dir() and ((p / "trajectory.csv").is_file() or (p / "trajectory.tum").is_file())
+
+
 def is_log(p: Path) -> bool:
+    """A log file or a rosbag2 folder; not a run folder, though ``replay --mcap-out`` leaves a
+    run.mcap in it (the run's own output, not the robot's log: no sensors to read)."""
     if p.is_dir():
-        return (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3"))
+        return (p / "metadata.yaml").is_file() or (
+            not is_run_folder(p) and (any(p.glob("*.mcap")) or any(p.glob("*.db3"))))
     return p.suffix.lower() in LOG_SUFFIXES
 
 
@@ -54,7 +61,7 @@ def read_route(spec: str | Path, source: str = "auto") -> Route:
     if not p.exists():
         raise PlanError(f"route {str(spec)!r} does not exist; expected a log, a run folder, "
                         "a TUM file or a CSV of poses")
-    if p.is_dir() and ((p / "trajectory.csv").is_file() or (p / "trajectory.tum").is_file()):
+    if is_run_folder(p):
         from tagloc_cli.evaluation.run_folder import load_run
 
         run = load_run(p)
@@ -204,4 +211,5 @@ def check_route(poses: F64, occ: OccupancyMap, route_name: str, map_name: str) -
                     "route in free space")
 
 
-__all__ = ["ROUTE_SOURCES", "Route", "check_route", "is_log", "moving_poses", "read_route", "resample"]
+__all__ = ["ROUTE_SOURCES", "Route", "check_route", "is_log", "is_run_folder", "moving_poses", "read_route",
+           "resample"]
