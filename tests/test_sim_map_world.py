@@ -110,6 +110,11 @@ def test_bad_world_inputs_are_one_line_errors(tmp_path: Path) -> None:
     assert "--map needs --route" in sim("--map", str(mp))
     assert "need --map" in sim("corridor", "--route", str(through))
     assert "not several" in sim("corridor", "--map", str(mp), "--route", str(through))
+    # The cheap checks come before the route is read: a bad option is the error, not the route.
+    assert "--duration must be > 0" in sim("--map", str(mp), "--route", str(through),
+                                           "--duration", "-1")
+    (tmp_path / "x.bag").write_bytes(b"")
+    assert "exists" in sim("--map", str(mp), "--route", str(through))
     turned = OccupancyMap(occ.grid, RES, np.array([-1.0, -2.0, 0.3]))
     with pytest.raises(SimError, match="origin yaw"):
         world_from_files(turned, None, np.array([[1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]), "c")

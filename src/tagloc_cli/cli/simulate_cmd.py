@@ -86,15 +86,13 @@ def _run(cfg: SimConfig, path: Path, force: bool, world: World | None = None) ->
         return simulate(cfg, path, report, force=force, world=world)
 
 
-def _world_from_files(map_path: Path, tags_path: Path | None, route: Path | None,
+def _world_from_files(map_path: Path, tags_path: Path | None, route: Path,
                       route_source: str) -> World:
     from tagloc_cli.maps import load_map
     from tagloc_cli.planning.route import check_route, read_route
     from tagloc_cli.sim.map_world import world_from_files
     from tagloc_cli.tagmap import load_tagmap
 
-    if route is None:
-        raise ParamError("--map needs --route (the poses the robot drives)")
     occ = load_map(map_path)
     tagmap = load_tagmap(tags_path) if tags_path is not None else None
     rt = read_route(route, route_source)
@@ -183,12 +181,12 @@ def register(app: typer.Typer) -> None:
                 for s in SAMPLES.values():
                     typer.echo(f"sample {s.name} -> {s.file_name}: {s.description}")
                 return
-            file_world = None
             if map_path is not None:
                 if world is not None or sample is not None:
                     raise ParamError("give one of WORLD, --sample or --map, not several")
-                file_world = _world_from_files(map_path, tags_path, route, route_source)
-                world = "corridor"  # the configuration's defaults; the world is file_world
+                if route is None:
+                    raise ParamError("--map needs --route (the poses the robot drives)")
+                world = "corridor"  # the configuration's defaults; the world is built from the files
             elif tags_path is not None or route is not None:
                 raise ParamError("--tags and --route need --map (a world from files)")
             if sample is not None:
@@ -268,13 +266,19 @@ def register(app: typer.Typer) -> None:
                 cfg.validate()
                 check_output_path(target, force)
             map_worlds = sorted({c.world for c, _ in jobs} if jobs else {world or ""})
-            if write_maps is not None and file_world is not None:
+            if write_maps is not None and map_path is not None:
                 raise ParamError("--write-maps writes a built-in world's maps; with --map the "
                                  "map and tag map are files already")
             if write_maps is not None:
                 for name in map_worlds:
                     for f in (f"{name}.yaml", f"{name}.pgm", f"{name}_tags.yaml"):
                         check_output_path(write_maps / f, force, "map file")
+            # The world from files last: reading a route from a log takes seconds, and every
+            # check above is a fraction of that (a bad option fails before the log is read).
+            file_world = None
+            if map_path is not None:
+                assert route is not None
+                file_world = _world_from_files(map_path, tags_path, route, route_source)
             for cfg, target in jobs:
                 _summary(_run(cfg, target, force, file_world))
             if write_maps is not None:
