@@ -1,15 +1,16 @@
 """Simulator speed: seconds of log produced per wall-clock second, corridor world, camera on.
 
     /work/venv/bin/python benchmarks/simulate_speed.py [--repeat 2] [--camera-rate 5]
-        [--format ros1] [--detect] [--sample NAME]
+        [--format ros1] [--detect] [--sample NAME] [--frame-drop 0.5]
 
 Runs ``tagloc_cli.sim.simulate`` with the default configuration (270 deg / 0.5 deg laser at
-10 Hz, odometry 30 Hz, ground truth 50 Hz, 640x480 JPEG camera) on the corridor world's full
-scripted path, into a temporary file, and prints the real-time factor of each repeat and the
-best one. ``--detect`` then runs OpenCV's AprilTag 36h11 detector (APRILTAG corner refinement)
-on every image of the log (or, with ``--sample NAME``, of the shipped ``sample_logs/`` file of
-that sample, with its own configuration) and prints the share of frames with a detection and
-the longest gap between detections, per stage of the path (and before / after a kidnapping).
+10 Hz, odometry 30 Hz, ground truth 50 Hz, 640x480 JPEG camera; ``--frame-drop``: that share of
+the camera frames dropped) on the corridor world's full scripted path, into a temporary file, and
+prints the real-time factor of each repeat and the best one. ``--detect`` then runs OpenCV's
+AprilTag 36h11 detector (APRILTAG corner refinement) on every image of the log (or, with
+``--sample NAME``, of the shipped ``sample_logs/`` file of that sample, with its own
+configuration) and prints the share of frames with a detection and the longest gap between
+detections, per stage of the path (and before / after a kidnapping).
 """
 
 from __future__ import annotations
@@ -65,10 +66,12 @@ def main() -> None:
     ap.add_argument("--sample", default=None,
                     help="with --detect: measure this shipped sample log instead")
     ap.add_argument("--laser-range", type=float, default=20.0)
+    ap.add_argument("--frame-drop", type=float, default=0.0, help="camera.frame_drop_prob")
     args = ap.parse_args()
     cfg = SimConfig(world="corridor", format=args.format)
     cfg.camera.rate_hz = args.camera_rate
     cfg.laser.range_max_m = args.laser_range
+    cfg.camera.frame_drop_prob = args.frame_drop
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / ("bench.bag" if args.format == "ros1" else "bench.mcap")
         best = 0.0
@@ -81,7 +84,8 @@ def main() -> None:
                   f"{res.duration_s / wall:.1f}x real time ({res.bytes / 1e6:.1f} MB, "
                   f"{res.counts.get('/camera/image_raw/compressed', 0)} images)")
         print(f"best: {best:.1f}x real time (corridor, camera {args.camera_rate:g} Hz, "
-              f"{cfg.camera.width}x{cfg.camera.height}, format {args.format})")
+              f"{cfg.camera.width}x{cfg.camera.height}, frames dropped {args.frame_drop:g}, "
+              f"format {args.format})")
         if args.detect:
             if args.sample is not None:
                 sample = SAMPLES[args.sample]

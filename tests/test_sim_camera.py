@@ -119,6 +119,19 @@ def test_default_camera_detects_at_3m_and_pnp_is_close() -> None:
     assert dt < 0.08 and ang < 5.0, (dt, ang)
 
 
+def test_a_skipped_frame_draws_what_a_rendered_one_draws() -> None:
+    """A dropped frame is not rendered, but the frames after it get the same noise."""
+    cam = CameraConfig(width=64, height=48, noise_std=2.0)
+    m, tm = room()
+    r = CameraRenderer(cam, GridRaycaster(m), tm, wall_height_m=2.5)
+    pose = view_from(0.0, 2.0, cam)
+    rendered, skipped = np.random.default_rng(3), np.random.default_rng(3)
+    r.render(pose, rendered)
+    r.skip(skipped)
+    np.testing.assert_array_equal(r.render(pose, rendered)[0], r.render(pose, skipped)[0])
+    r.skip(None)  # no noise, nothing drawn
+
+
 @pytest.mark.parametrize("dist_m", [1.0, 2.0, 3.0])
 def test_rendered_tag_has_exactly_the_projected_ink(dist_m: float) -> None:
     """Detector-free check of the drawing: the ink in the image is the projected ink area."""

@@ -189,6 +189,12 @@ class CameraRenderer:
         out = cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (values are >= 0 here)
         return np.asarray(out, dtype=np.uint8), drawn
 
+    def skip(self, rng: np.random.Generator | None) -> None:
+        """A frame that is not kept (dropped): :meth:`render`'s one noise draw, nothing rendered,
+        so that the frames after it get the noise they get when it is rendered."""
+        if rng is not None:
+            rng.standard_normal(self.pix_bin.shape, dtype=np.float32)
+
     def _scene(self, pose: F64) -> tuple[NDArray[Any], list[DrawnTag]]:
         """The ideal pinhole scene (float32 grey levels) from a base_link pose, and its tags."""
         T_mo = self.T_map_optical(pose)

@@ -315,14 +315,14 @@ def simulate(
                     assert renderer is not None and K is not None
                     # Two draws per frame whatever the settings: the gain, the drop.
                     gain = max(0.05, 1.0 + cam_cfg.exposure_noise * deg_cam_rng.standard_normal())
-                    dropped = deg_cam_rng.random() < cam_cfg.frame_drop_prob
-                    # A dropped frame is still rendered: the image noise stays aligned.
+                    if deg_cam_rng.random() < cam_cfg.frame_drop_prob:
+                        # Dropped: only its noise is drawn (the image noise stays aligned).
+                        renderer.skip(cam_rng)
+                        counts["camera_frames_dropped"] = counts.get("camera_frames_dropped", 0) + 1
+                        continue
                     img, drawn = renderer.render(
                         cam_poses[k], cam_rng, gain=gain,
                         blur_poses=None if blur_poses is None else blur_poses[k])
-                    if dropped:
-                        counts["camera_frames_dropped"] = counts.get("camera_frames_dropped", 0) + 1
-                        continue
                     if dets_kind != "none":
                         seen = seen_tags(drawn, sizes, K, renderer.D, cam_cfg.width,
                                          cam_cfg.height, cam_cfg.detection_sigma_px,
