@@ -2,7 +2,8 @@
 times, and the stamp anomalies counted into the reader's stats (``LogReader.scan_topics``).
 
 Only the header of each message is read (:func:`tagloc_cli.logs.fastscan.peek_header`), except
-for TF messages, whose frames are their transforms' parents and children.
+for TF messages, whose frames are their transforms' parents and children (their stamps and frames
+only, as the TF pass's parser reads them: no transform is built).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from tagloc_cli.logs.fastscan import header_first, peek_header
 from tagloc_cli.logs.formats.base import TopicInfo
 from tagloc_cli.logs.roles import ROLE_TYPES
 from tagloc_cli.logs.tf import edge_backwards
+from tagloc_cli.logs.tf_pass import tf_row_readers
 
 
 def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, TopicInfo]:
@@ -30,6 +32,8 @@ def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, T
     store = reader._src.store
     headered = {t: header_first(store, reader.topics[t].msgtype) for t in names}
     tf_types = ROLE_TYPES["tf"]
+    tf_rows = tf_row_readers(reader, [t for t in names
+                                      if not headered[t] and reader.topics[t].msgtype in tf_types])
     frames: dict[str, set[str]] = {t: set() for t in names}
     counts = dict.fromkeys(names, 0)
     first: dict[str, int] = {}
@@ -56,7 +60,7 @@ def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, T
             frames[topic].add(ev.frame(fid))
             stamp = stamp or t_rec
         elif info.msgtype in tf_types:
-            tfs = ev.tf_transforms(reader.decoder(topic)(raw))
+            tfs = [(r[0], ev.frame(r[1]), ev.frame(r[2]), None) for r in tf_rows[topic](raw)]
             frames[topic].update(p for _s, p, _c, _m in tfs)
             stamp = max((s for s, _p, _c, _m in tfs), default=0) or t_rec
             # Several publishers interleave on /tf: order is per edge, not per topic.

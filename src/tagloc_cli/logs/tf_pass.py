@@ -8,6 +8,7 @@ adding each message's transforms as decoded gave, bit for bit).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from tagloc_cli.logs import events as ev
@@ -29,15 +30,31 @@ class _Conn:
         self.topic = topic
 
 
+def tf_row_readers(reader: Any, topics: Iterable[str]) -> dict[str, Callable[[Any], list[TfRow]]]:
+    """Per TF topic, raw message bytes -> its transforms as :data:`TfRow` s: the fast parser where
+    the log's typestore has the standard layout, rosbags' decoder for any message it refuses."""
+    store = reader._src.store
+
+    def rows_of(topic: str) -> Callable[[Any], list[TfRow]]:
+        encoding = reader.topics[topic].encoding
+        parse = tf_parser(encoding) if standard_layout(store, encoding, TF_NAMES) else None
+
+        def rows(raw: Any) -> list[TfRow]:
+            got = parse(raw) if parse is not None else None
+            return ev.tf_rows(reader.decoder(topic)(raw)) if got is None else got
+
+        return rows
+
+    return {t: rows_of(t) for t in topics}
+
+
 def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
     """``reader``'s TF, and the raw messages of the topics ``keep`` (None when there were none to
     keep, or more than :data:`KEEP_BUDGET_BYTES` of them)."""
     topics = {reader.roles[r]: r for r in ("tf", "tf_static") if r in reader.roles}
     for topic in topics:
         reader._require_definition(topic)
-    store = reader._src.store
-    parsers = {t: tf_parser(reader.topics[t].encoding) for t in topics
-               if standard_layout(store, reader.topics[t].encoding, TF_NAMES)}
+    readers = tf_row_readers(reader, topics)
     keep = {t for t in keep if t not in topics}
     kept: list[tuple[Any, int, Any]] | None = []
     size, conns = 0, {t: _Conn(t) for t in keep}
@@ -52,10 +69,7 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
                 else:
                     kept.append((conns[topic], t_rec, raw))
             continue
-        parse = parsers.get(topic)
-        got = parse(raw) if parse is not None else None
-        if got is None:
-            got = ev.tf_rows(reader.decoder(topic)(raw))
+        got = readers[topic](raw)
         static = topics[topic] == "tf_static"
         for r in got:
             rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
