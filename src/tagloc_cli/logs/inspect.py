@@ -18,6 +18,7 @@ from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.localizer import find_localizers, map_odom_edges
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
 from tagloc_cli.logs.roles import ROLE_OPTIONS
+from tagloc_cli.logs.tf import TfBuffer
 from tagloc_cli.logs.tf_odometry import dynamic_children, find_tf_odometry
 
 __all__ = ["InspectResult", "inspect_log"]
@@ -234,9 +235,11 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         camera_info=cinfo,
     )
     _verdict(res, reader, odom_frame, base_frame)
-    res.localizer_tf = _localizer_edges(reader, odom_frame, map_frame)
+    # Each dynamic edge's samples tested against the identity once, for both lists.
+    mo_edges = map_odom_edges(tf, map_frame, odom_frame)
+    res.localizer_tf = _localizer_edges(tf, mo_edges, odom_frame)
     res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
-                                                           odom_frame=odom_frame)]
+                                                           odom_frame=odom_frame, edges=mo_edges)]
     res.warnings = list(reader.stats.warnings)
     for kind, what in (
         (
@@ -255,12 +258,12 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     return res
 
 
-def _localizer_edges(reader: LogReader, odom_frame: str, map_frame: str) -> list[str]:
-    """TF edges between the map and odom frames, in either direction: another localizer's output
-    (or a placeholder for one, see :mod:`tagloc_cli.logs.localizer`)."""
-    tf = reader.tf_buffer()
+def _localizer_edges(tf: TfBuffer, edges: list[tuple[str, str, bool, bool]],
+                     odom_frame: str) -> list[str]:
+    """The TF edges between the map and odom frames (:func:`map_odom_edges`), described: another
+    localizer's output (or a placeholder for one, see :mod:`tagloc_cli.logs.localizer`)."""
     found = []
-    for parent, child, static, placeholder in map_odom_edges(tf, map_frame, odom_frame):
+    for parent, child, static, placeholder in edges:
         kind = "static" if static else f"{tf.samples(parent, child)} samples"
         inverted = " (inverted: map below odom)" if parent == odom_frame else ""
         fake = " (a placeholder: static or the identity throughout)" if placeholder else ""

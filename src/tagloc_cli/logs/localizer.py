@@ -137,13 +137,17 @@ def map_odom_edges(tf: TfBuffer, map_frame: str = "map",
     return out
 
 
-def find_localizers(reader: Any, *, map_frame: str = "map", odom_frame: str = "odom") -> list[LocalizerOutput]:
+def find_localizers(reader: Any, *, map_frame: str = "map", odom_frame: str = "odom",
+                    edges: list[tuple[str, str, bool, bool]] | None = None) -> list[LocalizerOutput]:
     """The log's localizer outputs, best first (see the module docstring). Reads the TF and the
-    headers of the pose-typed topics (``reader.scan_topics`` on those only)."""
+    headers of the pose-typed topics (``reader.scan_topics`` on those only); ``edges``: the TF's
+    :func:`map_odom_edges`, when the caller has them."""
     found: list[LocalizerOutput] = []
     tf = reader.tf_buffer()
     tf_topic = reader.roles.get("tf", "/tf")
-    for parent, child, _static, placeholder in map_odom_edges(tf, map_frame, odom_frame):
+    if edges is None:
+        edges = map_odom_edges(tf, map_frame, odom_frame)
+    for parent, child, _static, placeholder in edges:
         if placeholder:
             continue
         st, _ = tf.edge_samples(parent, child)
