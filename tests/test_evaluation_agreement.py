@@ -335,6 +335,29 @@ def test_tags_on_a_log_without_images_is_a_clear_error(world, tmp_path):
     assert res.exit_code == 2 and "--tags" in res.output and "no image topic" in res.output
 
 
+def test_tags_and_scans_share_one_reader_and_one_tf_pass(world, tmp_path, monkeypatch):
+    """With --tags the scans and the tags' images are read through one open log: its TF is read
+    once (a compressed bag's chunks decompressed once), not once for each."""
+    from logbuild import N_SCANS, odom_pose, write_log
+    from tagloc_cli.evaluation.judge import judge_run
+    from tagloc_cli.evaluation.run_folder import load_run
+    from tagloc_cli.logs import tf_pass
+
+    _, room, _ = world
+    log = write_log(tmp_path / "camera.bag", "ros1")  # scans, odometry, TF, images, camera_info
+    run = _run(tmp_path / "run", log, room, np.array([odom_pose(i) for i in range(N_SCANS)]))
+    tags = tmp_path / "tags.yaml"
+    tags.write_text("family: tag36h11\ndefault_size_m: 0.2\ntags:\n- id: 0\n  position: [9.0, 0.0, 0.5]\n"
+                    "  orientation: [0.0, 0.0, 0.0, 1.0]\n")
+    passes = []
+    real = tf_pass.read_tf
+    monkeypatch.setattr(tf_pass, "read_tf", lambda reader, keep: passes.append(reader) or real(reader, keep))
+    j = judge_run(load_run(run), log, room, tags_path=tags)
+    assert j.tag_check is not None and np.isfinite(j.agreement).all()
+    assert len(passes) == 1
+    assert any("no tag of" in w for w in j.warnings)  # the images were read: no tag in them
+
+
 def test_a_run_without_ground_truth_or_map_says_what_to_pass(world, tmp_path):
     from tagloc_cli.errors import EvaluationError
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -136,7 +137,9 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
     """Map agreement, spread, tag events and suspect segments of one run folder (``tags_path``:
     also the tags its camera saw, :mod:`~tagloc_cli.evaluation.tag_check`; ``occ``: the map of
     ``map_path`` when the caller has it loaded, with its distance field)."""
-    from tagloc_cli.evaluation.scan_source import read_run_scans
+    from tagloc_cli.evaluation.scan_source import SCAN_ROLES, read_run_scans, run_topics
+    from tagloc_cli.evaluation.tag_check import TAG_ROLES, check_tags
+    from tagloc_cli.logs import open_log
     from tagloc_cli.maps import load_map
 
     if run.table is None:
@@ -151,17 +154,29 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
         warnings.append(mm)
     if occ is None:
         occ = load_map(map_path)
-    scans = read_run_scans(log_path, stamps, topics=rj.get("topics") or {},
-                           params=rj.get("params") or {})
-    warnings += scans.warnings
-    if scans.n_found == 0:
-        raise EvaluationError(
-            f"run {str(run.path)!r}: log {str(log_path)!r} has no scan on {scans.topic!r} at any of "
-            f"the run's {stamps.size} update stamps ({stamps[0]}..{stamps[-1]} ns); expected the "
-            "log the run was replayed from (--log)")
-    if scans.n_missing:
-        warnings.append(f"{scans.n_missing} of {stamps.size} updates have no scan on "
-                        f"{scans.topic!r} at their stamp in {str(log_path)!r}: no agreement there")
+    topics = rj.get("topics") or {}
+    # With --tags, one reader for the scans and the tags: one TF pass (a ROS1 bag's compressed
+    # chunks decompressed once) instead of two.
+    shared = (open_log(log_path, topics=run_topics(topics, SCAN_ROLES + TAG_ROLES))
+              if tags_path is not None else nullcontext(None))
+    with shared as reader:
+        scans = read_run_scans(log_path, stamps, topics=topics, params=rj.get("params") or {},
+                               reader=reader)
+        warnings += scans.warnings
+        if scans.n_found == 0:
+            raise EvaluationError(
+                f"run {str(run.path)!r}: log {str(log_path)!r} has no scan on {scans.topic!r} at any "
+                f"of the run's {stamps.size} update stamps ({stamps[0]}..{stamps[-1]} ns); expected "
+                "the log the run was replayed from (--log)")
+        if scans.n_missing:
+            warnings.append(f"{scans.n_missing} of {stamps.size} updates have no scan on "
+                            f"{scans.topic!r} at their stamp in {str(log_path)!r}: no agreement there")
+        check = None
+        if tags_path is not None:
+            check = check_tags(log_path, tags_path, stamps, t.poses, t.cov, topics=topics,
+                               base_frame=scans.base_frame, reader=reader)
+            if len(check.stamps_ns) == 0:
+                warnings.append(f"--tags: no tag of {str(tags_path)!r} was seen in {str(log_path)!r}")
     k = stamps.size
     agree = np.full(k, np.nan)
     dist = np.full(k, np.nan)
@@ -173,14 +188,6 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
         spread = np.sqrt(np.maximum(t.cov[:, 0] + t.cov[:, 2], 0.0))
         spread_yaw = np.sqrt(np.maximum(t.cov[:, 3], 0.0))
     spread = np.where(np.isfinite(t.cov[:, 0] + t.cov[:, 2]), spread, np.nan)
-    check = None
-    if tags_path is not None:
-        from tagloc_cli.evaluation.tag_check import check_tags
-
-        check = check_tags(log_path, tags_path, stamps, t.poses, t.cov, topics=rj.get("topics") or {},
-                           base_frame=scans.base_frame)
-        if len(check.stamps_ns) == 0:
-            warnings.append(f"--tags: no tag of {str(tags_path)!r} was seen in {str(log_path)!r}")
     suspects, rule = find_suspects(stamps, agree, spread, min_suspect_s=min_suspect_s,
                                    tags_disagree=None if check is None else check.held(stamps))
     fix_log = ((rj.get("fusion_stats") or {}).get("fix_log") or []) if rj.get("mode") == "fused" else []

@@ -10,10 +10,11 @@ filter parameters), so the end points are those the filter weighed (all beams, n
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,10 +23,34 @@ from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import EvaluationError
 from tagloc_cli.evaluation.agreement import ScanBatch
 
+if TYPE_CHECKING:
+    from tagloc_cli.logs import LogReader
+
 I64 = NDArray[np.int64]
 
 #: The roles run.json's ``topics`` may choose that the scan pass needs.
-_ROLES = ("scan", "odom", "tf", "tf_static")
+SCAN_ROLES = ("scan", "odom", "tf", "tf_static")
+
+
+def run_topics(topics: dict[str, Any] | None, roles: tuple[str, ...]) -> dict[str, str]:
+    """run.json's ``topics`` choices for ``roles``, to open the run's log with (without the odom
+    topic of a TF odometry: replay names /tf as the odom topic then)."""
+    chosen = {r: str(t) for r, t in (topics or {}).items() if r in roles and isinstance(t, str)}
+    if (topics or {}).get("odom_from_tf"):
+        chosen.pop("odom", None)
+    return chosen
+
+
+@contextmanager
+def run_log(log_path: str | Path, reader: LogReader | None, topics: dict[str, str]) -> Iterator[LogReader]:
+    """``reader`` when the caller has the log open already (left open), else the log opened."""
+    if reader is not None:
+        yield reader
+        return
+    from tagloc_cli.logs import open_log
+
+    with open_log(log_path, topics=topics) as opened:
+        yield opened
 
 
 @dataclass(frozen=True)
@@ -43,25 +68,25 @@ class RunScans:
 
 def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, Any] | None = None,
                    params: dict[str, Any] | None = None, base_frame: str | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> RunScans:
+                   progress: Callable[[int, int], None] | None = None,
+                   reader: LogReader | None = None) -> RunScans:
     """The scans of ``log_path`` at ``stamps_ns`` (the run's updates), ready for agreement.
 
     ``base_frame`` None: the frame replay took by default (the odometry's child frame, or the base
     of the log's TF odometry); ``topics`` is run.json's (its ``odom_from_tf`` names the TF
-    odometry's base frame)."""
-    from tagloc_cli.logs import OdomEvent, ScanEvent, open_log
+    odometry's base frame). ``reader``: the log already open with :func:`run_topics` for (at
+    least) :data:`SCAN_ROLES`, shared with the tag check (one TF pass)."""
+    from tagloc_cli.logs import OdomEvent, ScanEvent
     from tagloc_cli.logs.tf_odometry import resolve_odometry
     from tagloc_cli.mcl import AmclParams
     from tagloc_cli.mcl.laser import range_limits
     from tagloc_cli.replay.scans import laser_observation, laser_pose
 
     stamps = np.asarray(stamps_ns, dtype=np.int64)
-    chosen = {r: str(t) for r, t in (topics or {}).items() if r in _ROLES and isinstance(t, str)}
-    if (topics or {}).get("odom_from_tf"):
-        chosen.pop("odom", None)  # replay names /tf as the odom topic of a TF odometry
+    chosen = run_topics(topics, SCAN_ROLES)
     amcl_params = AmclParams.from_mapping(_known_params(params or {}))
     counters = Counters()
-    with open_log(log_path, topics=chosen) as reader:
+    with run_log(log_path, reader, chosen) as reader:
         if "scan" not in reader.roles:
             raise EvaluationError(f"log {str(log_path)!r} has no scan topic "
                                   f"{chosen.get('scan', '(sensor_msgs/LaserScan)')!r} for map agreement")

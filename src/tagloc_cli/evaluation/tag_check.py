@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,12 +28,17 @@ from numpy.typing import NDArray
 from tagloc_cli import geometry
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import EvaluationError, TaglocError
+from tagloc_cli.evaluation.scan_source import run_log, run_topics
 from tagloc_cli.trajectory.interpolation import bracket_stamps
+
+if TYPE_CHECKING:
+    from tagloc_cli.logs import LogReader
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-_ROLES = ("image", "camera_info", "odom", "tf", "tf_static")
+#: The roles run.json's ``topics`` may choose that the tag check needs.
+TAG_ROLES = ("image", "camera_info", "odom", "tf", "tf_static")
 MIN_OFF_M = 0.3
 MIN_OFF_RAD = 0.15
 MAX_POSE_GAP_NS = 2_000_000_000
@@ -73,27 +78,26 @@ def _const(value: Any) -> Any:
 
 
 def check_tags(log_path: str | Path, tags_path: str | Path, stamps_ns: I64, poses: F64, cov: F64, *,
-               topics: dict[str, Any] | None = None, base_frame: str = "base_link") -> TagCheck:
-    """The log's tag fixes against the run (``cov``: (K, 4) cov_xx, cov_xy, cov_yy, cov_yawyaw)."""
+               topics: dict[str, Any] | None = None, base_frame: str = "base_link",
+               reader: LogReader | None = None) -> TagCheck:
+    """The log's tag fixes against the run (``cov``: (K, 4) cov_xx, cov_xy, cov_yy, cov_yawyaw;
+    ``reader``: the log already open with :func:`~.scan_source.run_topics` for (at least)
+    :data:`TAG_ROLES`)."""
     from tagloc_cli.fusion import FusionParams
     from tagloc_cli.fusion.fixes import FrameFixes
     from tagloc_cli.fusion.gaussian import mahalanobis2
     from tagloc_cli.fusion.source import ImageSource, image_camera
-    from tagloc_cli.logs import open_log
     from tagloc_cli.tagmap import load_tagmap
 
     st = np.asarray(stamps_ns, dtype=np.int64)
     tagmap = load_tagmap(tags_path)
     fp = FusionParams.from_mapping({})
     counters = Counters()
-    chosen = {r: str(t) for r, t in (topics or {}).items() if r in _ROLES and isinstance(t, str)}
-    if (topics or {}).get("odom_from_tf"):
-        chosen.pop("odom", None)
     out_t: list[int] = []
     off_m: list[float] = []
     off_a: list[float] = []
     dis: list[bool] = []
-    with open_log(log_path, topics=chosen) as reader:
+    with run_log(log_path, reader, run_topics(topics, TAG_ROLES)) as reader:
         if "image" not in reader.roles:
             raise EvaluationError(f"--tags: log {str(log_path)!r} has no image topic to see tags in")
         tf = reader.tf_buffer()
