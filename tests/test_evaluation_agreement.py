@@ -356,6 +356,7 @@ def test_tags_and_scans_share_one_reader_and_one_tf_pass(world, tmp_path, monkey
     assert j.tag_check is not None and np.isfinite(j.agreement).all()
     assert len(passes) == 1
     assert any("no tag of" in w for w in j.warnings)  # the images were read: no tag in them
+    assert j.summary() is j.summary()  # computed once, however many parts of the report ask
 
 
 def test_a_run_without_ground_truth_or_map_says_what_to_pass(world, tmp_path):

@@ -57,12 +57,20 @@ class RunJudgement:
     min_suspect_s: float
     warnings: list[str] = field(default_factory=list)
     tag_check: Any = None  # evaluation.tag_check.TagCheck with --tags
+    _summary: dict[str, Any] | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def in_suspect(self) -> NDArray[np.bool_]:
         return suspect_mask(self.stamps_ns, self.suspects)
 
     def summary(self) -> dict[str, Any]:
+        """What the signals add up to; computed once (the report, the table and metrics.json
+        each ask for it; a judgement is complete when judge_run returns it)."""
+        if self._summary is None:
+            self._summary = self._summarize()
+        return self._summary
+
+    def _summarize(self) -> dict[str, Any]:
         w = update_durations_s(self.stamps_ns)
         total = float(w.sum())
         sus = float(w[self.in_suspect].sum())
