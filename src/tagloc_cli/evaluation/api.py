@@ -362,32 +362,46 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
         one.map_path = map_file
 
 
-def _judged_only(run: RunData, name: str) -> RunEvaluation:
-    """A run whose log has no ground truth (the caller judges it by map agreement alone)."""
+def _run_facts(run: RunData) -> dict[str, Any]:
+    """What run.json and trajectory.csv say of a run, as :class:`RunEvaluation`'s fields (the
+    same for a run with ground truth and one judged without)."""
     rj = run.run_json or {}
     mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
-    lr, mr = rj.get("laser_range_m"), rj.get("laser_max_reading_m")
-    one = RunEvaluation(
-        name=name, path=str(run.path), mode=mode,
-        technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
-        laser_range_m=float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None,
-        laser_max_reading_m=float(mr) if isinstance(mr, int | float) and math.isfinite(mr) else None,
+    return {
+        "path": str(run.path), "mode": mode,
+        "technique": technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
+        "laser_range_m": _finite(rj.get("laser_range_m")),
+        "laser_max_reading_m": _finite(rj.get("laser_max_reading_m")),
+        "n_tags": run.table.n_tags if run.table is not None else None,
+        "estimate": run.estimate,
+    }
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and math.isfinite(v) else None
+
+
+def _named_file(run: RunData, key: str) -> tuple[Any, str | None]:
+    """run.json's ``key`` (a file it names) and where it is now (None: named but not found, or
+    not named)."""
+    named = (run.run_json or {}).get(key)
+    found = resolve_near(run.path, named) if named else None
+    return named, None if found is None else str(found)
+
+
+def _judged_only(run: RunData, name: str) -> RunEvaluation:
+    """A run whose log has no ground truth (the caller judges it by map agreement alone)."""
+    return RunEvaluation(
+        name=name, **_run_facts(run),
         ground_truth="none (the log has no ground-truth topic)", evaluation=None,
-        ground_truth_traj=None,
-        n_tags=run.table.n_tags if run.table is not None else None,
-        warnings=list(run.warnings), estimate=run.estimate,
+        ground_truth_traj=None, warnings=list(run.warnings), tags_path=_named_file(run, "tags")[1],
     )
-    if rj.get("tags"):
-        found = resolve_near(run.path, rj.get("tags"))
-        one.tags_path = str(found) if found is not None else None
-    return one
 
 
 def _run_evaluation(
     run: RunData, name: str, gt: Trajectory, gt_desc: str, ev: TrajectoryEvaluation,
 ) -> RunEvaluation:
     max_gap_s = ev.max_gap_s
-    rj = run.run_json or {}
     warnings = list(run.warnings)
     a = ev.association
     if a.n_unmatched:
@@ -404,11 +418,6 @@ def _run_evaluation(
             f"no RPE pairs over {m.rpe.delta_m:g} m ({m.rpe.pairs} pairs; the matched estimate "
             f"travels {path_m:.3g} m); a smaller --delta gives some"
         )
-    mode = rj.get("mode") if isinstance(rj.get("mode"), str) else None
-    lr = rj.get("laser_range_m")
-    laser_range = float(lr) if isinstance(lr, int | float) and math.isfinite(lr) else None
-    mr = rj.get("laser_max_reading_m")
-    max_reading = float(mr) if isinstance(mr, int | float) and math.isfinite(mr) else None
     # The ground truth drawn in the figures: the part the estimate spans.
     t0, t1 = int(run.estimate.stamps_ns[0]), int(run.estimate.stamps_ns[-1])
     lo = max(int(np.searchsorted(gt.stamps_ns, t0, side="left")) - 1, 0)
@@ -421,35 +430,22 @@ def _run_evaluation(
         anchor = at[0] if idx.size else ev.est_aligned[0]
         t = geometry.se2_ominus(anchor, odo.poses[0])
         odo_aligned = apply_transform(t, odo.poses)
-    map_path = tags_path = None
-    if rj.get("map"):
-        found = resolve_near(run.path, rj.get("map"))
-        if found is None:
-            warnings.append(f"map {rj.get('map')!r} from run.json not found; drawn without it")
-        else:
-            map_path = str(found)
-    if rj.get("tags"):
-        found = resolve_near(run.path, rj.get("tags"))
-        if found is None:
-            warnings.append(f"tag map {rj.get('tags')!r} from run.json not found")
-        else:
-            tags_path = str(found)
+    map_named, map_path = _named_file(run, "map")
+    if map_named and map_path is None:
+        warnings.append(f"map {map_named!r} from run.json not found; drawn without it")
+    tags_named, tags_path = _named_file(run, "tags")
+    if tags_named and tags_path is None:
+        warnings.append(f"tag map {tags_named!r} from run.json not found")
     return RunEvaluation(
         name=name,
-        path=str(run.path),
-        mode=mode,
-        technique=technique_label(mode, (rj.get("fusion") or {}).get("tag_update")),
-        laser_range_m=laser_range,
-        laser_max_reading_m=max_reading,
+        **_run_facts(run),
         ground_truth=gt_desc,
         evaluation=ev,
         ground_truth_traj=gt_part,
         odometry_aligned=odo_aligned,
-        n_tags=run.table.n_tags if run.table is not None else None,
         map_path=map_path,
         tags_path=tags_path,
         warnings=warnings,
-        estimate=run.estimate,
     )
 
 
