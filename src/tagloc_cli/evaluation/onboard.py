@@ -180,6 +180,9 @@ def summary_rows(runs: list[Any]) -> tuple[list[str], list[list[str]]]:
 
 
 def report_markdown(runs: list[Any]) -> list[str]:
+    # report imports this module at its top: its table writers are imported here, when called
+    from tagloc_cli.evaluation.report import _md_table
+
     header, rows = summary_rows(runs)
     if not rows:
         return []
@@ -187,8 +190,7 @@ def report_markdown(runs: list[Any]) -> list[str]:
              "Each run against the localizer the robot ran while the log was recorded, in the "
              "map frame: how far the offline run is from what the robot believed. Both have "
              "errors; this is not accuracy.", ""]
-    lines += ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += _md_table(header, rows)
     lines.append("")
     for r in runs:
         if getattr(r, "onboard", None) is not None:
@@ -200,22 +202,24 @@ def report_markdown(runs: list[Any]) -> list[str]:
 
 
 def report_html(runs: list[Any]) -> str:
+    from tagloc_cli.evaluation.report import _html_table
+
     header, rows = summary_rows(runs)
     if not rows:
         return ""
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
     notes = "".join(f"<li>{html.escape(r.name)}: reference {html.escape(r.onboard.source)}; "
                     f"chosen as {html.escape(r.onboard.chosen)}; alignment "
                     f"{html.escape(r.onboard.evaluation.align)}</li>"
                     for r in runs if getattr(r, "onboard", None) is not None)
     return (f"<h2>{html.escape(TITLE)}</h2><p>Each run against the localizer the robot ran while "
             "the log was recorded, in the map frame. Both have errors; this is not accuracy.</p>"
-            f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table><ul>{notes}</ul>")
+            f"{_html_table(header, rows)}<ul>{notes}</ul>")
 
 
 def agreement_csv(runs: list[Any]) -> str | None:
     """``onboard_agreement.csv``: one row per matched estimate; None when no run has one."""
+    from tagloc_cli.evaluation.report import _csv_field
+
     lines = ["run,stamp_ns,time_s,position_difference_m,yaw_difference_rad"]
     any_run = False
     for r in runs:
@@ -225,7 +229,7 @@ def agreement_csv(runs: list[Any]) -> str | None:
         any_run = True
         ev = ob.evaluation
         rel = (ev.stamps_ns - ev.start_ns).astype(np.float64) / 1e9
-        name = r.name if not any(c in r.name for c in ',"\n\r') else '"' + r.name.replace('"', '""') + '"'
+        name = _csv_field(r.name)
         for s, t, pe, ye in zip(ev.stamps_ns.tolist(), rel.tolist(), ev.position_error_m.tolist(),
                                 ev.yaw_error_rad.tolist(), strict=True):
             lines.append(f"{name},{s},{t:.9f},{pe:.9f},{ye:.9f}")
