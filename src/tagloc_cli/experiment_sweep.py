@@ -23,6 +23,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -203,6 +204,9 @@ def _replay(arg: tuple[SweepCase, str, str, str, dict[str, Any]]) -> CaseResult:
 
 @dataclass
 class SweepResult:
+    """Every case of a sweep, finished. The table, the crossings and each cell's errors are
+    computed once, when first asked (sweep.json, sweep.md, the figures and the CLI all ask)."""
+
     sweeps: list[Sweep]
     cases: dict[SweepCase, CaseResult]
     seeds: int
@@ -210,14 +214,30 @@ class SweepResult:
     jobs: int
     settings: dict[str, Any] = field(default_factory=dict)
 
+    @cached_property
+    def _cells(self) -> dict[tuple[str, float | None, str, str], list[float]]:
+        """(sweep, value, mode, laser) -> the seeds' mean position errors, in case-key order."""
+        cells: dict[tuple[str, float | None, str, str], list[float]] = {}
+        for sc, r in sorted(self.cases.items(), key=lambda kv: kv[0].key):
+            cells.setdefault((sc.sweep, sc.value, sc.case.mode, sc.case.laser), []).append(r.pos_mean_m)
+        return cells
+
     def errors(self, sweep: Sweep, mode: str, laser: str, value: float) -> np.ndarray:
         """Each seed's mean position error (m) for one cell."""
         want: float | None = None if (sweep.kind == "replay" and mode == "amcl") else value
-        return np.array([r.pos_mean_m for sc, r in sorted(self.cases.items(), key=lambda kv: kv[0].key)
-                         if sc.sweep == sweep.name and sc.value == want and sc.case.mode == mode
-                         and sc.case.laser == laser])
+        return np.array(self._cells.get((sweep.name, want, mode, laser), []))
 
     def rows(self) -> list[dict[str, Any]]:
+        return self._rows
+
+    def crossings(self) -> list[dict[str, Any]]:
+        """Per sweep, range and fused technique: the size at which it stops beating AMCL (mean over
+        seeds), interpolated linearly between the values around the first crossing; None when it
+        beats AMCL at every value, the first value when it never does."""
+        return self._crossings
+
+    @cached_property
+    def _rows(self) -> list[dict[str, Any]]:
         rows = []
         for sw in self.sweeps:
             for laser in LOGS:
@@ -236,12 +256,10 @@ class SweepResult:
                         })
         return rows
 
-    def crossings(self) -> list[dict[str, Any]]:
-        """Per sweep, range and fused technique: the size at which it stops beating AMCL (mean over
-        seeds), interpolated linearly between the values around the first crossing; None when it
-        beats AMCL at every value, the first value when it never does."""
+    @cached_property
+    def _crossings(self) -> list[dict[str, Any]]:
         out = []
-        rows = self.rows()
+        rows = self._rows
         for sw in self.sweeps:
             for laser in LOGS:
                 for mode in MODES[1:]:
