@@ -21,7 +21,7 @@ from tagloc_cli.planning.information import (
     weakest,
 )
 from tagloc_cli.planning.plan import PlanOptions, plan_tags
-from tagloc_cli.planning.route import check_route, read_route, resample
+from tagloc_cli.planning.route import check_route, is_log, read_route, resample
 from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, TagSpec
 from tagloc_cli.tagmap import load_tagmap
 
@@ -237,6 +237,8 @@ def test_routes_from_csv_and_tum(tmp_path: Path) -> None:
     (run / "trajectory.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 3 0 0 0 0 0 1\n")
     r = read_route(run)
     assert "run folder" in r.source and r.poses[1, 0] == pytest.approx(3.0)
+    (run / "run.mcap").write_bytes(b"")  # replay --mcap-out's output: the run is no log
+    assert not is_log(run) and is_log(tmp_path / "x.bag")
     with pytest.raises(PlanError, match="neither a run folder"):
         read_route(tmp_path)
     with pytest.raises(PlanError, match="does not exist"):
@@ -244,6 +246,26 @@ def test_routes_from_csv_and_tum(tmp_path: Path) -> None:
     poses, s = resample(read_route(csv).poses, 0.5)
     np.testing.assert_allclose(s, [0.0, 0.5, 1.0, 1.5, 2.0])
     np.testing.assert_allclose(poses[3, :2], [1.0, 0.5])
+
+
+def test_a_route_from_a_log_without_odometry_topic_reads_the_tf_odometry(tmp_path: Path) -> None:
+    """No ground truth, no Odometry topic: the route is TF odom -> base_link, as replay and the
+    survey read a log's odometry (a ground-truth route is refused with the way out)."""
+    from tagloc_cli.logs import LogWriter, build, typestore_for
+
+    s = typestore_for("ros1")
+    log = tmp_path / "tf_only.bag"
+    with LogWriter(log, "ros1") as w:
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i in range(5):
+            t = 1_000_000_000 + i * 100_000_000
+            w.write("/tf", t, build.tf_message(s, [(t, "odom", "base_link", (0.5 * i, 0.1, 0.0),
+                                                      (0, 0, 0, 1))]))
+    r = read_route(log)
+    assert r.source.startswith("odometry of log")
+    np.testing.assert_allclose(r.poses, [[0.5 * i, 0.1, 0.0] for i in range(5)], atol=1e-12)
+    with pytest.raises(PlanError, match="no ground-truth topic; pass --route-source odometry"):
+        read_route(log, "ground-truth")
 
 
 def test_a_route_off_the_map_or_through_a_wall_is_refused_with_the_place() -> None:
@@ -347,4 +369,9 @@ def test_cli_reads_the_filters_noise_from_a_parameters_file(tmp_path: Path) -> N
     bad.write_text("alpha3: [1]\n")
     line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
                                bad)[::2])
-    assert "alpha3 must be a float" in line
+    assert "bad.yaml" in line and "'alpha3' = [1]; expected a number" in line
+    # Checked as replay checks it: a misspelt name is refused, not silently ignored.
+    bad.write_text("alpah3: 0.02\n")
+    line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
+                               bad)[::2])
+    assert "unknown parameter 'alpah3'; did you mean 'alpha3'?" in line

@@ -43,6 +43,7 @@ import numpy as np
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import OutputError, SimError
 from tagloc_cli.io_utils import check_writable, make_parents
+from tagloc_cli.log_files import LOG_SUFFIXES
 from tagloc_cli.logs import build
 from tagloc_cli.logs.writer import WRITE_FORMATS, LogWriter
 from tagloc_cli.sim.camera import CameraRenderer, base_to_link
@@ -59,9 +60,6 @@ Progress = Callable[[float, float], None]  # (simulated seconds done, total seco
 # diff_drive_controller's default pose / twist covariance diagonals (x y z roll pitch yaw).
 _ODOM_POSE_COV = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]).reshape(36)
 _ODOM_TWIST_COV = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]).reshape(36)
-
-FORMAT_SUFFIX = {"ros1": ".bag", "mcap": ".mcap", "mcap-ros1": ".mcap"}
-
 
 @dataclass
 class StageStats:
@@ -87,7 +85,6 @@ class SimResult:
 
 # The formats written as one file, and the suffix that file carries; the others are rosbag2 folders.
 _FILE_SUFFIX = {"ros1": ".bag", "mcap": ".mcap", "mcap-ros1": ".mcap"}
-_KNOWN_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 def infer_format(path: Path | str, fmt: str | None = None) -> str:
@@ -103,7 +100,7 @@ def infer_format(path: Path | str, fmt: str | None = None) -> str:
         if want is not None and suffix != want:
             raise SimError(f"output {str(path)!r}: --format {fmt} writes a {want} file; "
                            f"name it *{want} or drop --format")
-        if want is None and suffix in _KNOWN_SUFFIXES:
+        if want is None and suffix in LOG_SUFFIXES:
             raise SimError(f"output {str(path)!r}: --format {fmt} writes a rosbag2 folder, "
                            f"not a {suffix} file; drop the {suffix} suffix")
         return fmt
@@ -318,14 +315,14 @@ def simulate(
                     assert renderer is not None and K is not None
                     # Two draws per frame whatever the settings: the gain, the drop.
                     gain = max(0.05, 1.0 + cam_cfg.exposure_noise * deg_cam_rng.standard_normal())
-                    dropped = deg_cam_rng.random() < cam_cfg.frame_drop_prob
-                    # A dropped frame is still rendered: the image noise stays aligned.
+                    if deg_cam_rng.random() < cam_cfg.frame_drop_prob:
+                        # Dropped: only its noise is drawn (the image noise stays aligned).
+                        renderer.skip(cam_rng)
+                        counts["camera_frames_dropped"] = counts.get("camera_frames_dropped", 0) + 1
+                        continue
                     img, drawn = renderer.render(
                         cam_poses[k], cam_rng, gain=gain,
                         blur_poses=None if blur_poses is None else blur_poses[k])
-                    if dropped:
-                        counts["camera_frames_dropped"] = counts.get("camera_frames_dropped", 0) + 1
-                        continue
                     if dets_kind != "none":
                         seen = seen_tags(drawn, sizes, K, renderer.D, cam_cfg.width,
                                          cam_cfg.height, cam_cfg.detection_sigma_px,
