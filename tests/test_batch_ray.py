@@ -53,13 +53,15 @@ def _closed_port() -> int:
 def test_ray_engine_survives_raise_exit_and_timeout(ray_local: None) -> None:
     tasks = [Task("ok", square, 6), Task("raise", failing, 2), Task("exit", hard_exit, 3),
              Task("hang", sleeper, 60.0), Task("after", square, 4)]
-    with RayEngine(jobs=2, timeout_s=4.0) as eng:
+    # 10 s, not less: after "exit" kills a worker, Ray starts a new one cold, which on a loaded
+    # 2-core machine took over 4 s and timed out the healthy "after" task.
+    with RayEngine(jobs=2, timeout_s=10.0) as eng:
         assert eng.slots == 2
         out = run_tasks(eng, tasks)
     assert out["ok"].ok and out["ok"].value == 36
     assert out["raise"].kind == "error" and out["raise"].error == "RuntimeError: no good: 2"
     assert out["exit"].kind == "crash" and not out["exit"].ok
-    assert out["hang"].kind == "timeout" and "timed out after 4 s" in out["hang"].error
+    assert out["hang"].kind == "timeout" and "timed out after 10 s" in out["hang"].error
     assert out["after"].ok and out["after"].value == 16
     assert ray.is_initialized()  # an instance it did not start is left running
 
