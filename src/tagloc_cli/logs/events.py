@@ -58,6 +58,10 @@ class ScanEvent:
     range_max_m: float
     angle_min_rad: float
     angle_increment_rad: float
+    # sensor_msgs/LaserScan: the time between two beams (beam i at stamp + i * time_increment, the
+    # header stamp being the first beam's) and between two scans; 0 when the driver does not say.
+    time_increment_s: float = 0.0
+    scan_time_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,6 +238,8 @@ def scan_event(msg: Any, topic: str, stamp_ns: int, angles: AngleCache) -> ScanE
         float(msg.range_max),
         np.asarray(msg.ranges),
         angles,
+        float(msg.time_increment),
+        float(msg.scan_time),
     )
 
 
@@ -247,6 +253,8 @@ def scan_event_from_fields(
     rmax: float,
     ranges: np.ndarray,
     angles: AngleCache,
+    time_increment: float = 0.0,
+    scan_time: float = 0.0,
 ) -> ScanEvent:
     r = ranges.astype(_F64)
     # REP-117. NaN < x is False, so NaN stays NaN without its own test.
@@ -266,6 +274,8 @@ def scan_event_from_fields(
     _s_rmax(o, rmax)
     _s_amin(o, angle_min)
     _s_inc(o, increment)
+    _s_tinc(o, time_increment)
+    _s_stime(o, scan_time)
     return o
 
 
@@ -278,7 +288,8 @@ _object_new = object.__new__
 # PERF: a frozen dataclass's __init__ goes through object.__setattr__ once per field (about
 # 1 us for ScanEvent, an eighth of a scan's whole read cost). Setting the slot descriptors
 # directly builds the same object (equal, still frozen) in half the time.
-(_s_stamp, _s_topic, _s_frame, _s_angles, _s_ranges, _s_rmin, _s_rmax, _s_amin, _s_inc) = (
+(_s_stamp, _s_topic, _s_frame, _s_angles, _s_ranges, _s_rmin, _s_rmax, _s_amin, _s_inc, _s_tinc,
+ _s_stime) = (
     getattr(ScanEvent, name).__set__ for name in ScanEvent.__dataclass_fields__
 )
 

@@ -25,7 +25,8 @@ tagloc's own models (not nav2's; nav2's three above keep their formulas exactly)
 Scan preparation is nav2's (amcl_node.cpp ``updateFilter``): ``range_max`` becomes
 ``min(scan range_max, laser_max_range)`` if ``laser_max_range > 0``; ``range_min`` becomes
 ``max(scan range_min, laser_min_range)`` if ``laser_min_range > 0``; readings ``<= range_min`` are
-set to ``range_max``. Beams are subsampled like each nav2 model (see ``_beam_indices``).
+set to ``range_max``. Beams are subsampled like each nav2 model (see ``_beam_indices``). A scan
+with ``beam_motion`` is then de-skewed (:mod:`tagloc_cli.mcl.deskew`; nav2 has no de-skew).
 
 DEPARTURE (all models): a point is in cell ``floor((x - origin) / resolution)`` (map_server's rule,
 tagloc's everywhere); nav2_amcl's ``MAP_GXWX`` rounds instead, i.e. its grid is shifted by half a
@@ -44,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.deskew import deskew_beams
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster
@@ -58,6 +60,9 @@ class LaserObservation:
     ``angles_rad`` are in the laser frame (any spacing); ``laser_pose_in_base`` is the laser's
     planar pose ``[x, y, yaw]`` in the robot base frame (from TF). ``ranges_m`` may hold NaN
     (invalid) and +inf (no return). An upside-down laser is given as negated angles and yaw.
+    ``beam_motion`` ``(n, 3)``, optional: for a scan measured while the robot moved, the base's
+    pose at each beam's time in the base frame at the scan's stamp (:mod:`tagloc_cli.mcl.deskew`);
+    None: every beam measured from the pose at the stamp (nav2).
     """
 
     ranges_m: F64
@@ -65,6 +70,7 @@ class LaserObservation:
     laser_pose_in_base: F64 = field(default_factory=lambda: np.zeros(3))
     range_min_m: float = 0.0
     range_max_m: float = math.inf
+    beam_motion: F64 | None = None
 
     def __post_init__(self) -> None:
         self.ranges_m = np.asarray(self.ranges_m, dtype=np.float64).reshape(-1)
@@ -72,6 +78,11 @@ class LaserObservation:
         self.laser_pose_in_base = np.asarray(self.laser_pose_in_base, dtype=np.float64).reshape(3)
         if self.ranges_m.shape != self.angles_rad.shape:
             raise ValueError(f"scan has {self.ranges_m.size} ranges but {self.angles_rad.size} angles")
+        if self.beam_motion is not None:
+            self.beam_motion = np.asarray(self.beam_motion, dtype=np.float64)
+            if self.beam_motion.shape != (self.ranges_m.size, 3):
+                raise ValueError(f"scan has {self.ranges_m.size} ranges but beam_motion of shape "
+                                 f"{self.beam_motion.shape}")
 
     @classmethod
     def from_scan(cls, ranges_m: ArrayLike, angle_min_rad: float, angle_increment_rad: float,
@@ -86,7 +97,9 @@ class LaserObservation:
 
 @dataclass
 class PreparedScan:
-    """Subsampled beams after nav2's range rules; bearings in the base frame."""
+    """Subsampled beams after nav2's range rules; bearings in the base frame. A de-skewed scan
+    (``LaserObservation.beam_motion``) is the virtual scan of its end points seen from
+    ``offset_xy`` (:func:`tagloc_cli.mcl.deskew.deskew_beams`): the models read it unchanged."""
 
     ranges_m: F64  # (B,) after min/max rules; NaN kept
     bearings_rad: F64  # (B,) in the base frame
@@ -139,7 +152,11 @@ def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor"
     with np.errstate(invalid="ignore"):
         short = r <= range_min  # NaN compares False, as in nav2
     r[short] = range_max
-    bearings = scan.angles_rad[idx] + scan.laser_pose_in_base[2]
+    if scan.beam_motion is not None:
+        r, bearings = deskew_beams(r, scan.angles_rad[idx], scan.beam_motion[idx],
+                                   scan.laser_pose_in_base, range_max)
+    else:
+        bearings = scan.angles_rad[idx] + scan.laser_pose_in_base[2]
     return PreparedScan(r, bearings, scan.laser_pose_in_base[:2].copy(), range_max)
 
 

@@ -122,6 +122,11 @@ class AmclParams:
     # extra: the tempered models only. The exponent is lowered further until the update's
     # weights keep an effective sample size of at least this share of the particles (0: off).
     tempered_min_ess: float = 0.0
+    # extra: scan de-skew (nav2 has none; mcl/deskew.py). A scan whose time_increment is not 0 is
+    # measured beam by beam while the robot moves: each beam is moved into the base frame at the
+    # scan's stamp with the odometry's motion to its own time. No effect when time_increment is 0;
+    # false gives nav2's (and tagloc's earlier) treatment, one pose for the whole sweep.
+    scan_deskew: bool = True
 
     # ------------------------------------------------------------------ derived
 

@@ -3,8 +3,9 @@
 The loop, per scan (in header-stamp order):
 
 1. odometry poses are kept in a short history; the scan waits until odometry has passed its
-   stamp, then takes the odometry pose interpolated at that stamp (nav2 looks up odom -> base
-   at the scan's stamp the same way) (:mod:`tagloc_cli.replay.odometry`);
+   stamp (a scan to de-skew: its last beam's time), then takes the odometry pose interpolated at
+   that stamp (nav2 looks up odom -> base at the scan's stamp the same way)
+   (:mod:`tagloc_cli.replay.odometry`), and, to de-skew it, at each beam's time;
 2. the laser's pose in the base frame comes from the log's TF at the scan's stamp
    (:mod:`tagloc_cli.replay.scans`);
 3. the filter's gate (update_min_d / update_min_a) decides whether this scan updates;
@@ -30,7 +31,14 @@ from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
 from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, ReplaySink, check_start_pose
 from tagloc_cli.replay.odometry import OdomFeed
-from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose, longest_reading
+from tagloc_cli.replay.scans import (
+    beam_motion,
+    has_usable_readings,
+    laser_observation,
+    laser_pose,
+    longest_reading,
+    sweep_end_ns,
+)
 
 
 @dataclass
@@ -208,7 +216,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                     # the next update restarts from here without motion (as after init)
                     amcl.odom_at_update = None
                 # release scans that odometry has now passed
-                while pending_scans and odom.passed(pending_scans[0].stamp_ns):
+                while pending_scans and odom.passed(sweep_end_ns(pending_scans[0], params)):
                     scan = pending_scans.pop(0)
                     rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
                                         counters, fusion, config)
@@ -324,7 +332,8 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    obs = laser_observation(scan, pose_in_base, upside_down)
+    motion = beam_motion(scan, odom.history, odom_pose, odom.max_gap_ns, amcl.params, counters)
+    obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)
     tag_ids: list[int] = []

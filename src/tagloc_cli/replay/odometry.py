@@ -201,6 +201,35 @@ class OdomHistory:
         return np.array((a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), yaw), dtype=np.float64)
 
 
+    def poses_at(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> np.ndarray | None:
+        """:meth:`at` at many stamps ``(k,)`` at once, ``(k, 3)``; None when any of them is outside
+        the history or between samples more than ``max_gap_ns`` apart (scan de-skew: a pose per
+        beam)."""
+        stamps = self._stamps
+        if not stamps or stamps_ns.size == 0:
+            return None
+        t_lo, t_hi = int(stamps_ns.min()), int(stamps_ns.max())
+        if t_lo < stamps[0] or t_hi > stamps[-1]:
+            return None
+        limit = self.max_gap_ns if max_gap_ns is None else max_gap_ns
+        # only the few samples around the queries (a sweep spans a few odometry messages)
+        lo = max(0, bisect.bisect_left(stamps, t_lo) - 1)
+        hi = bisect.bisect_right(stamps, t_hi) + 1
+        st = np.asarray(stamps[lo:hi], dtype=np.int64)
+        ps = np.asarray(self._poses[lo:hi], dtype=np.float64)
+        if st.size == 1:
+            return np.repeat(ps, stamps_ns.size, axis=0)
+        j = np.clip(np.searchsorted(st, stamps_ns, side="left"), 1, st.size - 1)
+        t0, t1 = st[j - 1], st[j]
+        if np.any((t1 - t0 > limit) & (stamps_ns != t1) & (stamps_ns != t0)):
+            return None
+        f = ((stamps_ns - t0) / (t1 - t0))[:, None]
+        a, b = ps[j - 1], ps[j]
+        out = a + f * (b - a)
+        out[:, 2] = geo.wrap_angle(a[:, 2] + f[:, 0] * geo.wrap_angle(b[:, 2] - a[:, 2]))
+        return out
+
+
 OdomVerdict = Literal["skip", "reset", "motion"]
 
 

@@ -1,5 +1,6 @@
 """A scan, made ready for the laser model: where the laser sits on the robot (the log's TF at the
-scan's stamp), whether its readings are usable, and the LaserObservation the filter weighs.
+scan's stamp), whether its readings are usable, the base's motion during its sweep (de-skew,
+:mod:`tagloc_cli.mcl.deskew`) and the LaserObservation the filter weighs.
 
 Each check counts and warns once through :class:`tagloc_cli.diagnostics.Counters`; a scan that
 fails one is skipped by the loop.
@@ -15,6 +16,7 @@ import numpy as np
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
+from tagloc_cli.mcl.deskew import beam_offsets_ns, relative_motion, sweep_problem
 from tagloc_cli.mcl.laser import LaserObservation, range_limits
 
 
@@ -68,10 +70,52 @@ def longest_reading(scan: Any) -> float:
     return float(r[ok].max()) if ok.any() else -math.inf
 
 
-def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool) -> LaserObservation:
-    """The scan as the laser model weighs it, beams turned into base_link's sense of rotation."""
+def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool,
+                      beam_motion: np.ndarray | None = None) -> LaserObservation:
+    """The scan as the laser model weighs it, beams turned into base_link's sense of rotation
+    (``beam_motion``: :func:`beam_motion`'s, None for a scan taken at once)."""
     # Upside down, the laser frame's x axis still gives the yaw (se3_to_se2) and a beam at angle a
     # points at yaw - a in base_link.
     angles = -scan.angles_rad if upside_down else scan.angles_rad
     return LaserObservation(ranges_m=scan.ranges_m, angles_rad=angles, laser_pose_in_base=pose_in_base,
-                            range_min_m=scan.range_min_m, range_max_m=scan.range_max_m)
+                            range_min_m=scan.range_min_m, range_max_m=scan.range_max_m,
+                            beam_motion=beam_motion)
+
+
+def _deskewable(scan: Any, params: Any) -> bool:
+    return bool(params.scan_deskew) and scan.time_increment_s != 0.0 and scan.ranges_m.size > 1
+
+
+def sweep_end_ns(scan: Any, params: Any) -> int:
+    """The stamp of the scan's last measured beam when it is to be de-skewed (the scan then
+    waits for odometry past it), else its stamp."""
+    if not _deskewable(scan, params) or sweep_problem(scan.ranges_m.size, scan.time_increment_s,
+                                                      scan.scan_time_s) is not None:
+        return int(scan.stamp_ns)
+    # a negative time_increment puts every beam at or before the stamp
+    return int(scan.stamp_ns) + max(0, round((scan.ranges_m.size - 1) * scan.time_increment_s * 1e9))
+
+
+def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int, params: Any,
+                counters: Counters) -> np.ndarray | None:
+    """For a scan to de-skew (``scan_deskew`` and a non-zero time_increment), the base's pose at
+    each beam's time (``stamp + i * time_increment``) in the base frame at the stamp, from the
+    odometry ``history`` (:class:`tagloc_cli.replay.odometry.OdomHistory`) interpolated as for
+    the scan (``odom_pose``: its pose at the stamp). None (the scan is used as if taken at once)
+    for a scan without a time_increment, implausible timing or odometry not covering the sweep,
+    each warned once."""
+    if not _deskewable(scan, params):
+        return None
+    n = scan.ranges_m.size
+    why = sweep_problem(n, scan.time_increment_s, scan.scan_time_s)
+    if why is not None:
+        counters.warn_once("scan_deskew_implausible", f"scans on {scan.topic!r}: {why}; those scans "
+                           "were not de-skewed (used as if every beam was measured at the stamp)")
+        return None
+    poses = history.poses_at(int(scan.stamp_ns) + beam_offsets_ns(n, scan.time_increment_s), max_gap_ns)
+    if poses is None:
+        counters.warn_once("scan_deskew_no_odom", f"scans on {scan.topic!r} whose sweep the odometry "
+                           "does not cover (a reset or a gap within it) were not de-skewed")
+        return None
+    counters.add("scans_deskewed")
+    return relative_motion(np.asarray(odom_pose, dtype=np.float64), poses)

@@ -1,0 +1,247 @@
+"""Scan de-skew (issue 13): a robot turning during a laser's sweep, its beams moved to the stamp.
+
+The tiny logs are a robot turning on the spot in a 4 m x 3 m room, its 360-degree laser taking
+0.1 s per sweep (beam i at stamp + i * time_increment): without de-skew the end points are
+smeared by the turn and the filter's heading is pulled half a sweep's rotation ahead.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.logs import LogWriter, build, open_log
+from tagloc_cli.maps import OccupancyMap, save_map
+from tagloc_cli.mcl import AmclParams
+from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, relative_motion, sweep_problem
+from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldModel, prepare_scan
+from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
+from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
+from tagloc_cli.replay.odometry import OdomHistory
+from tagloc_cli.replay.scans import beam_motion
+
+T0 = 1_700_000_000_000_000_000
+S = 1_000_000_000
+OMEGA = 1.5  # rad/s, turning on the spot
+SWEEP_S = 0.1
+N_BEAMS = 360
+LASER = np.array([0.1, 0.0, 0.0])  # 10 cm ahead of the base
+START = np.array([1.3, 1.1, 0.2])
+
+
+def _rect_ranges(x: float, y: float, yaw: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Ranges from (x, y) along yaw + angles to the inner walls of the 4 m x 3 m room."""
+    a = yaw + angles
+    c, sn = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
+        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
+    return np.minimum(tx, ty)
+
+
+def _room() -> OccupancyMap:
+    g = np.zeros((60, 80), np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    return OccupancyMap(g, 0.05, np.array([0.0, 0.0, 0.0]))
+
+
+def _pose_at(t_s: np.ndarray) -> np.ndarray:
+    """The turning robot's base pose at ``t_s`` (s after T0)."""
+    t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+    return np.column_stack([np.full_like(t, START[0]), np.full_like(t, START[1]), START[2] + OMEGA * t])
+
+
+def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> np.ndarray:
+    """What the laser really measures: beam i from the laser's pose at t + i * time_increment."""
+    base = _pose_at(t_s + np.arange(angles.size) * time_increment_s)
+    lx = base[:, 0] + np.cos(base[:, 2]) * LASER[0]
+    ly = base[:, 1] + np.sin(base[:, 2]) * LASER[0]
+    out = np.empty(angles.size)
+    for i in range(angles.size):  # each beam from its own origin
+        out[i] = _rect_ranges(lx[i], ly[i], base[i, 2], angles[i:i + 1])[0]
+    return out
+
+
+def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40) -> Path:
+    angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
+    with LogWriter(path, "ros1") as w:
+        s = w.store
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_link", "laser", (0.1, 0, 0.2),
+                                                        (0.0, 0.0, 0.0, 1.0))]))
+        # odometry at 50 Hz, exact (odom frame == map frame), from before the first scan's sweep
+        # to after the last one's (a negative time_increment measures before the stamp)
+        for k in range(-10, n_scans * 5 + 15):
+            t = T0 + k * 20_000_000
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(_pose_at((t - T0) / S)[0])))
+        for i in range(n_scans):
+            t = T0 + i * 100_000_000
+            r = _skewed_ranges((t - T0) / S, angles, time_increment_s)
+            w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 2 * math.pi / N_BEAMS, r, 0.05, 8.0,
+                                                 scan_time_s=scan_time_s, time_increment_s=time_increment_s))
+    return path
+
+
+def _replay(tmp_path: Path, log: Path, **params: object) -> object:
+    map_yaml = tmp_path / "room.yaml"
+    if not map_yaml.exists():
+        save_map(_room(), map_yaml)
+    p = {"max_particles": 400, "min_particles": 100, "update_min_a": 0.1, **params}
+    cfg = ReplayConfig(log, map_yaml, params=p, seed=2,
+                       initial=InitialPose("pose", START.copy(), cov_diag=(0.01, 0.01, 0.01)))
+    return run_replay(cfg)
+
+
+def _yaw_bias(result: object) -> float:
+    """Mean signed heading error of the estimates (after the first five updates)."""
+    stamps = result.stamps_ns()  # type: ignore[attr-defined]
+    truth = _pose_at((stamps - T0) / S)
+    err = np.angle(np.exp(1j * (result.poses()[:, 2] - truth[:, 2])))  # type: ignore[attr-defined]
+    return float(err[5:].mean())
+
+
+# ------------------------------------------------------------------------------ the models
+
+
+def _observation(t_s: float, deskew: bool) -> LaserObservation:
+    angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
+    ti = SWEEP_S / N_BEAMS
+    r = _skewed_ranges(t_s, angles, ti)
+    motion = None
+    if deskew:
+        motion = relative_motion(_pose_at(t_s)[0], _pose_at(t_s + beam_offsets_ns(N_BEAMS, ti) / S))
+    return LaserObservation(r, angles, LASER, 0.05, 8.0, beam_motion=motion)
+
+
+@pytest.mark.parametrize("model", ["likelihood_field", "beam", "beam_tempered"])
+def test_a_skewed_scan_is_scored_right_only_when_deskewed(model: str) -> None:
+    params = AmclParams.from_mapping({"laser_model_type": model, "max_beams": 60})
+    cls = {"likelihood_field": LikelihoodFieldModel, "beam": BeamModel, "beam_tempered": BeamTemperedModel}
+    m = cls[model](params, _room())
+    truth = _pose_at(0.4)[0]
+    dyaw = np.linspace(-0.15, 0.15, 61)  # 5 mrad steps
+    poses = np.tile(truth, (dyaw.size, 1))
+    poses[:, 2] += dyaw
+    best = {}
+    for deskew in (False, True):
+        ll = m.log_likelihood(poses, _observation(0.4, deskew))
+        assert ll is not None
+        best[deskew] = dyaw[int(np.argmax(ll))]
+    # the turn during the sweep (0.15 rad) pulls the heading about half of it ahead...
+    assert best[False] > 0.04
+    # ...and the de-skewed scan is best at the true heading
+    assert abs(best[True]) <= 0.011
+
+
+def test_deskew_moves_end_points_to_where_the_beams_really_ended() -> None:
+    obs = _observation(0.4, True)
+    params = AmclParams.from_mapping({"max_beams": N_BEAMS})
+    prep = prepare_scan(obs, params)
+    truth = _pose_at(0.4)[0]
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    ox = truth[0] + c * prep.offset_xy[0] - s * prep.offset_xy[1]
+    oy = truth[1] + s * prep.offset_xy[0] + c * prep.offset_xy[1]
+    ex = ox + prep.ranges_m * np.cos(truth[2] + prep.bearings_rad)
+    ey = oy + prep.ranges_m * np.sin(truth[2] + prep.bearings_rad)
+    # every end point on a wall of the room (inner faces x = 0.05 / 3.95, y = 0.05 / 2.95)
+    d = np.minimum.reduce([np.abs(ex - 0.05), np.abs(ex - 3.95), np.abs(ey - 0.05), np.abs(ey - 2.95)])
+    assert d.max() < 1e-6  # (beam times are whole nanoseconds)
+    plain = prepare_scan(_observation(0.4, False), params)
+    ex = ox + plain.ranges_m * np.cos(truth[2] + plain.bearings_rad)
+    ey = oy + plain.ranges_m * np.sin(truth[2] + plain.bearings_rad)
+    d = np.minimum.reduce([np.abs(ex - 0.05), np.abs(ex - 3.95), np.abs(ey - 0.05), np.abs(ey - 2.95)])
+    assert d.max() > 0.1
+
+
+def test_deskew_keeps_max_range_and_invalid_readings_what_they_are() -> None:
+    r = np.array([1.0, 8.0, np.nan, np.inf, 7.9999])
+    angles = np.zeros(5)
+    motion = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.1], [0.0, 0.0, 0.1], [0.0, 0.0, 0.1], [-0.5, 0.0, 0.0]])
+    out_r, out_b = deskew_beams(r, angles, motion, np.zeros(3), 8.0)
+    assert out_r[1] == 8.0 and np.isnan(out_r[2]) and out_r[3] == np.inf  # no end point: reading kept
+    assert np.allclose(out_b[:4], 0.1)  # ... and turned by the beam's rotation
+    assert out_r[0] == pytest.approx(1.0) and out_b[0] == pytest.approx(0.1)
+    assert out_r[4] < 8.0  # a return moved beyond range_max stays a return
+
+
+def test_sweep_timing_checks() -> None:
+    assert sweep_problem(1440, 8.686588e-05, 0.125) is None  # the NAV350
+    assert sweep_problem(681, -9.765625e-05, 0.1) is None  # reversed sweep: same length
+    assert "longer than 1 s" in str(sweep_problem(1000, 0.002, 0.0))
+    assert "scan period" in str(sweep_problem(360, 0.001, 0.1))
+    assert "not finite" in str(sweep_problem(360, math.nan, 0.1))
+
+
+def test_history_poses_at_equals_at_and_refuses_what_it_cannot_cover() -> None:
+    h = OdomHistory(max_gap_ns=S)
+    for k, (x, yaw) in enumerate([(0.0, 3.0), (0.1, -3.1), (0.3, -3.0), (0.35, -2.9)]):
+        h.push(T0 + k * 40_000_000 + (2 * S if k == 3 else 0), (x, 0.5 * x, yaw))
+    q = np.array([T0, T0 + 10_000_000, T0 + 40_000_000, T0 + 55_000_000, T0 + 79_000_000], dtype=np.int64)
+    got = h.poses_at(q)
+    assert got is not None
+    want = np.array([h.at(int(t)) for t in q])
+    assert np.allclose(got, want, atol=1e-12, rtol=0)  # yaw across +-pi on the short arc too
+    assert h.poses_at(np.array([T0 - 1], dtype=np.int64)) is None  # before the history
+    assert h.poses_at(np.array([T0 + 100_000_000], dtype=np.int64)) is None  # in a 2 s gap > 1 s
+
+
+def test_beam_motion_warns_once_for_implausible_timing() -> None:
+    h = OdomHistory()
+    for k in range(20):
+        h.push(T0 + k * 20_000_000, (0.0, 0.0, 0.02 * k))
+
+    class Scan:
+        topic, stamp_ns, ranges_m, scan_time_s = "/scan", T0, np.ones(360), 0.1
+        time_increment_s = 0.01  # 3.6 s per sweep
+
+    counters = Counters()
+    params = AmclParams()
+    for _ in range(3):
+        assert beam_motion(Scan, h, np.zeros(3), S, params, counters) is None
+    assert counters.counts["scan_deskew_implausible"] == 3 and len(counters.warnings) == 1
+    assert "3.59 s sweep" in counters.warnings[0] and "'/scan'" in counters.warnings[0]
+    Scan.time_increment_s = 0.1 / 360
+    motion = beam_motion(Scan, h, np.zeros(3), S, params, counters)
+    assert motion is not None and motion[-1, 2] == pytest.approx(0.1 * 359 / 360)
+    assert beam_motion(Scan, h, np.zeros(3), S, AmclParams(scan_deskew=False), counters) is None
+
+
+# ------------------------------------------------------------------------------ the replay
+
+
+def test_reader_gives_the_scans_timing(tmp_path: Path) -> None:
+    log = _scan_log(tmp_path / "t.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=2)
+    with open_log(log) as reader:
+        scans = [e for e in reader.events(roles={"scan"})]
+    assert scans[0].time_increment_s == pytest.approx(SWEEP_S / N_BEAMS, rel=1e-6)
+    assert scans[0].scan_time_s == pytest.approx(0.1, rel=1e-6)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_replay_of_a_turning_robot_is_right_with_deskew(tmp_path: Path, sign: float) -> None:
+    """A sweep forwards (beam i after the stamp) or backwards (a negative time_increment)."""
+    log = _scan_log(tmp_path / "turn.bag", sign * SWEEP_S / N_BEAMS, 0.1)
+    on = _replay(tmp_path, log)
+    off = _replay(tmp_path, log, scan_deskew=False)
+    assert on.counters.counts["scans_deskewed"] == len(on.records)  # type: ignore[attr-defined]
+    assert "scans_deskewed" not in off.counters.counts  # type: ignore[attr-defined]
+    # without: the heading runs half a sweep's turn (0.075 rad) ahead (behind, sweeping backwards)
+    assert sign * _yaw_bias(off) > 0.04
+    assert abs(_yaw_bias(on)) < 0.015
+
+
+def test_no_time_increment_or_implausible_timing_replays_as_before(tmp_path: Path) -> None:
+    still = _scan_log(tmp_path / "still.bag", 0.0, 0.0, n_scans=15)
+    a, b = _replay(tmp_path, still), _replay(tmp_path, still, scan_deskew=False)
+    assert np.array_equal(a.poses(), b.poses()) and np.array_equal(a.stamps_ns(), b.stamps_ns())
+    assert a.counters.counts == b.counters.counts
+    bad = _scan_log(tmp_path / "bad.bag", 0.01, 0.1, n_scans=15)  # a 3.6 s sweep at 10 Hz
+    c, d = _replay(tmp_path, bad), _replay(tmp_path, bad, scan_deskew=False)
+    assert np.array_equal(c.poses(), d.poses())
+    assert sum("not de-skewed" in w for w in c.counters.warnings) == 1  # type: ignore[attr-defined]
