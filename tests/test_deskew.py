@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tagloc_cli.diagnostics import Counters
+from tagloc_cli.errors import ParamError
 from tagloc_cli.logs import LogWriter, build, open_log
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.mcl import AmclParams
@@ -66,7 +67,9 @@ def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> n
     return out
 
 
-def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40) -> Path:
+def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40,
+              first_beam_s: float = 0.0) -> Path:
+    """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s."""
     angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
     with LogWriter(path, "ros1") as w:
         s = w.store
@@ -82,7 +85,7 @@ def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: 
             w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(_pose_at((t - T0) / S)[0])))
         for i in range(n_scans):
             t = T0 + i * 100_000_000
-            r = _skewed_ranges((t - T0) / S, angles, time_increment_s)
+            r = _skewed_ranges((t - T0) / S + first_beam_s, angles, time_increment_s)
             w.write("/scan", t, build.laser_scan(s, t, "laser", 0.0, 2 * math.pi / N_BEAMS, r, 0.05, 8.0,
                                                  scan_time_s=scan_time_s, time_increment_s=time_increment_s))
     return path
@@ -170,6 +173,15 @@ def test_deskew_keeps_max_range_and_invalid_readings_what_they_are() -> None:
     assert out_r[4] < 8.0  # a return moved beyond range_max stays a return
 
 
+def test_beam_times_follow_what_the_stamp_means() -> None:
+    assert beam_offsets_ns(5, 0.01).tolist() == [0, 10_000_000, 20_000_000, 30_000_000, 40_000_000]
+    assert beam_offsets_ns(5, -0.01).tolist() == [0, -10_000_000, -20_000_000, -30_000_000, -40_000_000]
+    assert beam_offsets_ns(5, 0.01, "mid_sweep").tolist() == [-20_000_000, -10_000_000, 0, 10_000_000, 20_000_000]
+    assert beam_offsets_ns(5, 0.01, "last_beam").tolist() == [-40_000_000, -30_000_000, -20_000_000, -10_000_000, 0]
+    with pytest.raises(ParamError, match="scan_stamp_at"):
+        AmclParams.from_mapping({"scan_stamp_at": "middle"})
+
+
 def test_sweep_timing_checks() -> None:
     assert sweep_problem(1440, 8.686588e-05, 0.125) is None  # the NAV350
     assert sweep_problem(681, -9.765625e-05, 0.1) is None  # reversed sweep: same length
@@ -223,12 +235,17 @@ def test_reader_gives_the_scans_timing(tmp_path: Path) -> None:
     assert scans[0].scan_time_s == pytest.approx(0.1, rel=1e-6)
 
 
-@pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_replay_of_a_turning_robot_is_right_with_deskew(tmp_path: Path, sign: float) -> None:
-    """A sweep forwards (beam i after the stamp) or backwards (a negative time_increment)."""
-    log = _scan_log(tmp_path / "turn.bag", sign * SWEEP_S / N_BEAMS, 0.1)
-    on = _replay(tmp_path, log)
+@pytest.mark.parametrize(("sign", "stamp_at"), [(1.0, "first_beam"), (-1.0, "first_beam"), (1.0, "last_beam")])
+def test_replay_of_a_turning_robot_is_right_with_deskew(tmp_path: Path, sign: float, stamp_at: str) -> None:
+    """A sweep forwards (beam i after the stamp), backwards (a negative time_increment), or
+    stamped at its end (scan_stamp_at: last_beam)."""
+    ti = sign * SWEEP_S / N_BEAMS
+    first = -(N_BEAMS - 1) * ti if stamp_at == "last_beam" else 0.0
+    log = _scan_log(tmp_path / "turn.bag", ti, 0.1, first_beam_s=first)
+    on = _replay(tmp_path, log, scan_stamp_at=stamp_at)
     off = _replay(tmp_path, log, scan_deskew=False)
+    if stamp_at == "last_beam":  # the whole sweep before the stamp: the heading lags half a sweep
+        sign = -1.0
     assert on.counters.counts["scans_deskewed"] == len(on.records)  # type: ignore[attr-defined]
     assert "scans_deskewed" not in off.counters.counts  # type: ignore[attr-defined]
     # without: the heading runs half a sweep's turn (0.075 rad) ahead (behind, sweeping backwards)

@@ -322,8 +322,10 @@ def test_packed_messages_equal_rosbags_serialization(frame):
     ref = build.pose_with_covariance_stamped(s, t, frame, tuple(poses[1]), cov6)
     assert msgs.pose_cov_cdr(t, frame, poses[1], cov) == ser(ref, "geometry_msgs/msg/PoseWithCovarianceStamped")
     scan = SimpleNamespace(stamp_ns=t, frame_id=frame, angle_min_rad=-1.0, angle_increment_rad=0.5,
-                           ranges_m=np.array([1.0, np.inf, np.nan, 2.5, 4.0]), range_min_m=0.1, range_max_m=5.0)
-    ref = build.laser_scan(s, t, frame, -1.0, 0.5, scan.ranges_m, 0.1, 5.0)
+                           ranges_m=np.array([1.0, np.inf, np.nan, 2.5, 4.0]), range_min_m=0.1, range_max_m=5.0,
+                           time_increment_s=0.0078125, scan_time_s=0.125)
+    ref = build.laser_scan(s, t, frame, -1.0, 0.5, scan.ranges_m, 0.1, 5.0, scan_time_s=0.125,
+                           time_increment_s=0.0078125)
     assert msgs.scan_cdr(scan) == ser(ref, "sensor_msgs/msg/LaserScan")
     mount = geo.se3_from_tq([0.2, 0.0, 0.3], geo.quat_from_rpy(0.0, 0.1, 0.2))
     planar = (1.0, 2.0, 0.5)

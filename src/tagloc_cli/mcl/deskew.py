@@ -16,6 +16,8 @@ ground truths tagloc is judged against: de-skewing to the stamp changes where th
 nothing else. (The middle of the sweep halves the largest correction, but every pose would then
 have to move to stamp + sweep / 2: the trajectory's stamps, the odometry lookup and the
 comparison with nav2 all change for a gain the odometry's own accuracy over 60 ms does not need.)
+A driver that stamps another beam (``scan_stamp_at``: "mid_sweep", "last_beam", e.g. one stamping
+on arrival) only moves every beam's time; the reference stays the header stamp.
 
 For every beam the base's motion from the stamp to the beam's time, ``motion_i`` (the base at
 the beam's time in the base frame at the stamp, from the odometry interpolated as for the scan
@@ -78,9 +80,17 @@ def sweep_problem(n_beams: int, time_increment_s: float, scan_time_s: float) -> 
     return None
 
 
-def beam_offsets_ns(n_beams: int, time_increment_s: float) -> NDArray[np.int64]:
-    """Each beam's time after the scan's stamp, ``i * time_increment``, in integer nanoseconds."""
-    return np.rint(np.arange(n_beams, dtype=np.float64) * (float(time_increment_s) * 1e9)).astype(np.int64)
+#: Which beam the header stamp is (``scan_stamp_at``), as a fraction of the sweep's n - 1 gaps.
+_STAMP_FRACTION = {"first_beam": 0.0, "mid_sweep": 0.5, "last_beam": 1.0}
+
+
+def beam_offsets_ns(n_beams: int, time_increment_s: float, stamp_at: str = "first_beam") -> NDArray[np.int64]:
+    """Each beam's time after the scan's stamp in integer nanoseconds: ``i * time_increment``
+    (``stamp_at`` "first_beam", sensor_msgs/LaserScan's convention), ``(i - (n - 1) / 2) *
+    time_increment`` ("mid_sweep") or ``(i - (n - 1)) * time_increment`` ("last_beam": a driver
+    stamping the sweep's end)."""
+    i = np.arange(n_beams, dtype=np.float64) - _STAMP_FRACTION[stamp_at] * max(0, n_beams - 1)
+    return np.rint(i * (float(time_increment_s) * 1e9)).astype(np.int64)
 
 
 def relative_motion(ref_pose: F64, poses: F64) -> F64:

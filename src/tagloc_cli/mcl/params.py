@@ -36,6 +36,8 @@ MOTION_MODELS = {
     "omni-corrected": "omnidirectional",
 }
 # nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py).
+# What a scan's header stamp means for de-skew (mcl/deskew.py).
+SCAN_STAMPS = ("first_beam", "mid_sweep", "last_beam")
 LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob", "likelihood_field_tempered",
                 "beam_tempered")
 
@@ -127,6 +129,11 @@ class AmclParams:
     # scan's stamp with the odometry's motion to its own time. No effect when time_increment is 0;
     # false gives nav2's (and tagloc's earlier) treatment, one pose for the whole sweep.
     scan_deskew: bool = True
+    # extra: what a scan's header stamp means for de-skew: "first_beam" (sensor_msgs/LaserScan's
+    # convention: beam i at stamp + i * time_increment), "mid_sweep" (beam i at stamp + (i - (n-1)/2)
+    # * time_increment) or "last_beam" (a driver stamping the sweep's end: stamp + (i - (n-1)) *
+    # time_increment). The filter's pose stays stamped at the header stamp in every case.
+    scan_stamp_at: str = "first_beam"
 
     # ------------------------------------------------------------------ derived
 
@@ -178,6 +185,7 @@ class AmclParams:
         need(self.tempered_effective_beams > 0.0, "tempered_effective_beams", "a number > 0")
         need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
+        need(self.scan_stamp_at in SCAN_STAMPS, "scan_stamp_at", f"one of {list(SCAN_STAMPS)}")
         return self
 
     # ------------------------------------------------------------------ mapping I/O

@@ -82,14 +82,15 @@ def tf_cdr(t: int, edges: list[tuple[str, str, Any]]) -> bytes:
 
 
 def scan_cdr(scan: Any) -> bytes:
-    """sensor_msgs/LaserScan of a ScanEvent as the filter read it: the log's ranges, no
-    intensities, angle_max from angle_min and the increment (as build.laser_scan makes it)."""
+    """sensor_msgs/LaserScan of a ScanEvent as the filter read it: the log's ranges and timing
+    (time_increment, scan_time), no intensities, angle_max from angle_min and the increment (as
+    build.laser_scan makes it)."""
     ranges = np.asarray(scan.ranges_m, dtype="<f4").reshape(-1)
     inc = float(scan.angle_increment_rad)
     c = Cdr()
     c.header(int(scan.stamp_ns), scan.frame_id.lstrip("/").encode())
-    c.f32(float(scan.angle_min_rad), float(scan.angle_min_rad + (len(ranges) - 1) * inc), inc, 0.0, 0.0,
-          float(scan.range_min_m), float(scan.range_max_m))
+    c.f32(float(scan.angle_min_rad), float(scan.angle_min_rad + (len(ranges) - 1) * inc), inc,
+          float(scan.time_increment_s), float(scan.scan_time_s), float(scan.range_min_m), float(scan.range_max_m))
     c.u32(len(ranges))
     c.raw(ranges.tobytes(), 4)
     c.u32(0)  # intensities

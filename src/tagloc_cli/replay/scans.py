@@ -92,8 +92,8 @@ def sweep_end_ns(scan: Any, params: Any) -> int:
     if not _deskewable(scan, params) or sweep_problem(scan.ranges_m.size, scan.time_increment_s,
                                                       scan.scan_time_s) is not None:
         return int(scan.stamp_ns)
-    # a negative time_increment puts every beam at or before the stamp
-    return int(scan.stamp_ns) + max(0, round((scan.ranges_m.size - 1) * scan.time_increment_s * 1e9))
+    return int(scan.stamp_ns) + int(beam_offsets_ns(scan.ranges_m.size, scan.time_increment_s,
+                                                    params.scan_stamp_at).max())
 
 
 def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int, params: Any,
@@ -112,7 +112,8 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
         counters.warn_once("scan_deskew_implausible", f"scans on {scan.topic!r}: {why}; those scans "
                            "were not de-skewed (used as if every beam was measured at the stamp)")
         return None
-    poses = history.poses_at(int(scan.stamp_ns) + beam_offsets_ns(n, scan.time_increment_s), max_gap_ns)
+    poses = history.poses_at(int(scan.stamp_ns) + beam_offsets_ns(n, scan.time_increment_s, params.scan_stamp_at),
+                             max_gap_ns)
     if poses is None:
         counters.warn_once("scan_deskew_no_odom", f"scans on {scan.topic!r} whose sweep the odometry "
                            "does not cover (a reset or a gap within it) were not de-skewed")
