@@ -16,6 +16,7 @@ import pytest
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import ParamError
 from tagloc_cli.logs import LogWriter, build, open_log
+from tagloc_cli.logs.events import AngleCache, scan_event
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.mcl import AmclParams
 from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, relative_motion, sweep_problem
@@ -68,10 +69,10 @@ def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> n
 
 
 def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40,
-              first_beam_s: float = 0.0) -> Path:
+              first_beam_s: float = 0.0, fmt: str = "ros1") -> Path:
     """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s."""
     angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
-    with LogWriter(path, "ros1") as w:
+    with LogWriter(path, fmt) as w:
         s = w.store
         w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
         w.add_topic("/odom", "nav_msgs/msg/Odometry")
@@ -227,12 +228,17 @@ def test_beam_motion_warns_once_for_implausible_timing() -> None:
 # ------------------------------------------------------------------------------ the replay
 
 
-def test_reader_gives_the_scans_timing(tmp_path: Path) -> None:
-    log = _scan_log(tmp_path / "t.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=2)
+@pytest.mark.parametrize(("fmt", "name"), [("ros1", "t.bag"), ("ros2-mcap", "t"), ("ros2-sqlite3", "t")])
+def test_reader_gives_the_scans_timing(tmp_path: Path, fmt: str, name: str) -> None:
+    """Both byte layouts (ROS1, CDR), by the fast parser and by the general deserializer."""
+    log = _scan_log(tmp_path / name, -SWEEP_S / N_BEAMS, 0.1, n_scans=2, fmt=fmt)
     with open_log(log) as reader:
         scans = [e for e in reader.events(roles={"scan"})]
-    assert scans[0].time_increment_s == pytest.approx(SWEEP_S / N_BEAMS, rel=1e-6)
+        msg = next(m for t, _, m in reader.messages(["/scan"]) if t == "/scan")
+    assert scans[0].time_increment_s == pytest.approx(-SWEEP_S / N_BEAMS, rel=1e-6)
     assert scans[0].scan_time_s == pytest.approx(0.1, rel=1e-6)
+    slow = scan_event(msg, "/scan", scans[0].stamp_ns, AngleCache())
+    assert (slow.time_increment_s, slow.scan_time_s) == (scans[0].time_increment_s, scans[0].scan_time_s)
 
 
 @pytest.mark.parametrize(("sign", "stamp_at"), [(1.0, "first_beam"), (-1.0, "first_beam"), (1.0, "last_beam")])
