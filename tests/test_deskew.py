@@ -268,3 +268,29 @@ def test_no_time_increment_or_implausible_timing_replays_as_before(tmp_path: Pat
     c, d = _replay(tmp_path, bad), _replay(tmp_path, bad, scan_deskew=False)
     assert np.array_equal(c.poses(), d.poses())
     assert sum("not de-skewed" in w for w in c.counters.warnings) == 1  # type: ignore[attr-defined]
+
+
+def test_auto_deskews_tagloc_models_but_not_a_named_nav2_model(tmp_path: Path) -> None:
+    """scan_deskew "auto": on with tagloc's default model, off with nav2's beam model (nav2 has no
+    de-skew, so a parameters file naming its model gets nav2's treatment); "true" forces it."""
+    log = _scan_log(tmp_path / "turn.bag", SWEEP_S / N_BEAMS, 0.1)
+    default = _replay(tmp_path, log)
+    nav2_beam = _replay(tmp_path, log, laser_model_type="beam")
+    forced = _replay(tmp_path, log, laser_model_type="beam", scan_deskew=True)
+    assert default.counters.counts["scans_deskewed"] == len(default.records)  # type: ignore[attr-defined]
+    assert "scans_deskewed" not in nav2_beam.counters.counts  # type: ignore[attr-defined]
+    assert forced.counters.counts["scans_deskewed"] == len(forced.records)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(("value", "model", "want"), [
+    ("auto", "beam_tempered", True), ("auto", "likelihood_field_tempered", True),
+    ("auto", "beam", False), ("auto", "likelihood_field", False), ("auto", "likelihood_field_prob", False),
+    (True, "beam", True), ("false", "beam_tempered", False), ("TRUE", "likelihood_field", True)])
+def test_scan_deskew_resolves_auto_true_and_false(value: object, model: str, want: bool) -> None:
+    params = AmclParams.from_mapping({"scan_deskew": value, "laser_model_type": model})
+    assert params.deskew_enabled is want
+
+
+def test_scan_deskew_refuses_other_values() -> None:
+    with pytest.raises(ParamError, match="'scan_deskew' = 'sometimes'; expected auto, true or false"):
+        AmclParams.from_mapping({"scan_deskew": "sometimes"})

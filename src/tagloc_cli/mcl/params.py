@@ -38,6 +38,9 @@ MOTION_MODELS = {
 # nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py).
 # What a scan's header stamp means for de-skew (mcl/deskew.py).
 SCAN_STAMPS = ("first_beam", "mid_sweep", "last_beam")
+SCAN_DESKEW = ("auto", "true", "false")
+# nav2's own three models: with them, scan_deskew "auto" is off, as nav2 has no de-skew.
+NAV2_LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
 LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob", "likelihood_field_tempered",
                 "beam_tempered")
 
@@ -127,8 +130,11 @@ class AmclParams:
     # extra: scan de-skew (nav2 has none; mcl/deskew.py). A scan whose time_increment is not 0 is
     # measured beam by beam while the robot moves: each beam is moved into the base frame at the
     # scan's stamp with the odometry's motion to its own time. No effect when time_increment is 0;
-    # false gives nav2's (and tagloc's earlier) treatment, one pose for the whole sweep.
-    scan_deskew: bool = True
+    # "false" gives nav2's (and tagloc's earlier) treatment, one pose for the whole sweep. "auto"
+    # (the default) de-skews with tagloc's own models and not with nav2's three: a parameters file
+    # that names a nav2 model gets nav2's behaviour, de-skew included (on the jarvis logs nav2's
+    # beam and likelihood field were 0.6-1.5 cm worse with it). true/false are accepted too.
+    scan_deskew: str = "auto"
     # extra: what a scan's header stamp means for de-skew: "first_beam" (sensor_msgs/LaserScan's
     # convention: beam i at stamp + i * time_increment), "mid_sweep" (beam i at stamp + (i - (n-1)/2)
     # * time_increment) or "last_beam" (a driver stamping the sweep's end: stamp + (i - (n-1)) *
@@ -186,7 +192,16 @@ class AmclParams:
         need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
         need(self.scan_stamp_at in SCAN_STAMPS, "scan_stamp_at", f"one of {list(SCAN_STAMPS)}")
+        need(str(self.scan_deskew).lower() in SCAN_DESKEW, "scan_deskew", "auto, true or false")
         return self
+
+    @property
+    def deskew_enabled(self) -> bool:
+        """Whether scans with a time_increment are de-skewed (``scan_deskew`` resolved)."""
+        value = str(self.scan_deskew).lower()
+        if value == "auto":
+            return self.laser_model_type not in NAV2_LASER_MODELS
+        return value == "true"
 
     # ------------------------------------------------------------------ mapping I/O
 
@@ -268,6 +283,8 @@ def _coerce(name: str, value: Any, annotation: Any, source: str) -> Any:
         if not math.isfinite(v):
             raise ParamError(f"{source}: parameter {name!r} = {value!r}; expected a finite number")
         return v
+    if name == "scan_deskew" and isinstance(value, bool):  # a tri-state: auto | true | false
+        return "true" if value else "false"
     if not isinstance(value, str):
         raise ParamError(f"{source}: parameter {name!r} = {value!r}; expected a string")
     return value

@@ -83,7 +83,7 @@ def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool,
 
 
 def _deskewable(scan: Any, params: Any) -> bool:
-    return bool(params.scan_deskew) and scan.time_increment_s != 0.0 and scan.ranges_m.size > 1
+    return bool(params.deskew_enabled) and scan.time_increment_s != 0.0 and scan.ranges_m.size > 1
 
 
 def sweep_end_ns(scan: Any, params: Any) -> int:
