@@ -54,6 +54,10 @@ class FrameFixes:
         self.odom: Any = None
         self.base_frame = "base_link"
         self._T_base_cam: dict[str, np.ndarray] = {}
+        # Frames read ahead (preload) and their observations, computed at first use
+        self._ahead_events: list[Any] | None = None
+        self._ahead: dict[Any, tuple[np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
+        self._ahead_base = ""
 
     def roles(self) -> set[str]:
         return {self.source.role}
@@ -92,14 +96,97 @@ class FrameFixes:
             self._T_base_cam[cam_frame] = T
         return np.asarray(T)
 
+    # ------------------------------------------------------------------ frames read ahead
+
+    def preload(self, events: list[Any]) -> None:
+        """Every frame of the source, read ahead (a recorded detections topic: its frames do not
+        depend on the filter), so that their observations are computed together at the first
+        update that needs one.
+
+        PERF: the level-base refinement and eq. 1 of all the log's tags in one batch
+        (:func:`tagloc_cli.tags.level_batch.observations`) instead of one tag at a time; the
+        counters are the ones reading each frame at its update gives (replayed then, in order).
+        Only for a :class:`~tagloc_cli.fusion.source_detections.RecordedSource` (``frames_batch``).
+        """
+        self._ahead_events = events
+        self._ahead = None
+
+    def _build_ahead(self) -> None:
+        from tagloc_cli.logs.tf import TfError
+        from tagloc_cli.tags.level_batch import LevelItem, observations
+
+        assert self._ahead_events is not None
+        mounts: dict[str, np.ndarray] = dict(self._T_base_cam)
+        evs, Ts = [], []
+        for ev in self._ahead_events:
+            cam_frame = self.camera_frame or ev.frame_id
+            T = mounts.get(cam_frame)
+            if T is None:
+                try:
+                    T = np.asarray(self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns)))
+                except TfError:
+                    continue  # read at its update instead, where the TF rules say what to do
+                if self.tf.is_static_chain(self.base_frame, cam_frame):
+                    mounts[cam_frame] = T
+            evs.append(ev)
+            Ts.append(T)
+        frames = self.source.frames_batch(evs)  # type: ignore[attr-defined]
+        items, where = [], []
+        for f, (ev, T, frame) in enumerate(zip(evs, Ts, frames, strict=True)):
+            for k, (_ops, s) in enumerate(frame):
+                if s is not None:
+                    items.append(LevelItem(s.est, s.det, self.camera, self.tag_poses[s.det.id], T,
+                                           int(ev.stamp_ns)))
+                    where.append((f, k))
+        p = self.p
+        obs = observations(items, p.tag_sigma_px, p.tag_level_sigma_rad, p.tag_ambiguity_chi2)
+        done: list[list[tuple[list[Any], TagObservation | None]]] = [
+            [(ops, None) for ops, _s in frame] for frame in frames]
+        for (f, k), o in zip(where, obs, strict=True):
+            done[f][k] = (done[f][k][0], o)
+        self._ahead = {_fingerprint(ev): (T, d) for ev, T, d in zip(evs, Ts, done, strict=True)}
+        self._ahead_base = self.base_frame
+        self._ahead_events = None
+
+    def _observe_ahead(self, ev: Any) -> list[TagObservation] | None:
+        """The frame's observations from the frames read ahead (None: not read ahead)."""
+        if self._ahead is None and self._ahead_events is None:
+            return None
+        if self._ahead is None or self._ahead_base != self.base_frame:
+            if self._ahead_events is None:
+                return None
+            self._build_ahead()
+        assert self._ahead is not None
+        self.source.n_frames += 1  # what source.read() counts
+        T_base_cam = self._camera_T(ev)
+        if T_base_cam is None:
+            return []
+        entry = self._ahead.pop(_fingerprint(ev), None)
+        if entry is None or not np.array_equal(entry[0], T_base_cam):
+            return self._refine(ev, self.source._sightings(ev), T_base_cam)  # type: ignore[attr-defined]
+        out: list[TagObservation] = []
+        for ops, o in entry[1]:
+            self.source.replay_ops(ops)  # type: ignore[attr-defined]
+            if o is not None:
+                if o.ambiguous:
+                    self.counters.add("detections_ambiguous")
+                out.append(o)
+        return out
+
     def _observe(self, ev: Any) -> list[TagObservation]:
         """One frame's usable tag observations (fix candidates at the frame's stamp)."""
+        ahead = self._observe_ahead(ev)
+        if ahead is not None:
+            return ahead
         sightings = self.source.read(ev)
         if sightings is None:
             return []
         T_base_cam = self._camera_T(ev)
         if T_base_cam is None:
             return []
+        return self._refine(ev, sightings, T_base_cam)
+
+    def _refine(self, ev: Any, sightings: Any, T_base_cam: np.ndarray) -> list[TagObservation]:
         out: list[TagObservation] = []
         p = self.p
         for s in sightings:
@@ -198,3 +285,13 @@ class FrameFixes:
             pose_now = geo.se2_compose(fix.pose, delta)
             out.append((fix, pose_now, cov))
         return out
+
+
+def _fingerprint(ev: Any) -> tuple[Any, ...]:
+    """What a detections frame's observations depend on: stamp, frame and every tag's content
+    (two frames alike in all of it have the same observations)."""
+    return (int(ev.stamp_ns), ev.frame_id, tuple(
+        (t.id, t.ids, repr(t.size_m), repr(t.decision_margin), t.hamming,  # repr: NaN equal to NaN
+         None if t.T_cam_tag is None else t.T_cam_tag.tobytes(),
+         None if t.cov is None else t.cov.tobytes(),
+         None if t.corners_px is None else t.corners_px.tobytes()) for t in ev.tags))

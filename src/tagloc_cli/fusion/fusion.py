@@ -78,8 +78,11 @@ class TagFusion:
             assert degradation is not None
 
             source = DegradedSource(source, degradation, tagmap, camera, params, counters, det_rng)
-        return cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
-                   global_start=global_start, source=source)
+        fusion = cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
+                     global_start=global_start, source=source)
+        if recorded and det_rng is None:
+            fusion.fixes.preload(read_ahead(reader))
+        return fusion
 
     def roles(self) -> set[str]:
         return self.fixes.roles()
@@ -140,6 +143,20 @@ class TagFusion:
             "fix_log": self.policy.fixes_log,
             **({"degradation": self.source.d.to_dict()} if hasattr(self.source, "d") else {}),
         }
+
+
+def read_ahead(reader: Any) -> list[Any]:
+    """The log's detections frames, read before the replay (``FrameFixes.preload``).
+
+    A ROS1 bag's were kept by the TF pass (no second read); the reader's stats are left as they
+    were, so that the replay's own pass reports what it meets as without this one."""
+    import copy
+
+    stats = copy.deepcopy(reader.stats)
+    try:
+        return list(reader.events(roles={"detections"}))
+    finally:
+        reader.stats = stats
 
 
 def choose_tag_source(wanted: str, reader: Any, log: str, counters: Counters | None = None) -> str:

@@ -88,78 +88,151 @@ class RecordedSource:
         self.n_frames += 1
         return self._sightings(ev)
 
-    def _size_check(self, tid: int, size_m: float, pose_only: bool) -> float:
-        """The factor a pose-only position is scaled by (1 when the sizes agree)."""
+    def _size_check(self, tid: int, size_m: float, pose_only: bool) -> tuple[float, list[tuple[Any, ...]]]:
+        """The factor a pose-only position is scaled by (1 when the sizes agree), and the warning."""
         want = self.tagmap.size_of(tid)
         if not math.isfinite(size_m) or size_m <= 0 or abs(size_m - want) <= _SIZE_TOLERANCE * want:
-            return 1.0
+            return 1.0, []
         how = (f"the positions are scaled by {want / size_m:.4g}" if pose_only
                else "the tag map's size is used with the corners")
-        self.counters.warn_once("detections_size_mismatch",
+        return want / size_m, [("warn", "detections_size_mismatch",
                                 f"detections on {self.topic!r}: tag {tid} has size {size_m:g} m, the "
-                                f"tag map says {want:g} m; {how}")
-        return want / size_m
+                                f"tag map says {want:g} m; {how}")]
 
-    def _sightings(self, ev: Any) -> Iterator[Sighting]:
-        from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
+    # A frame is read in two steps: its plan (each tag's drops and what its pose needs, with the
+    # counter operations they cause, in order) and the poses. :meth:`_sightings` runs them tag by
+    # tag; :meth:`frames_batch` runs the plans of many frames, then every pose at once (PERF:
+    # fusion.fixes reads a whole detections topic ahead this way), with the same counts.
 
+    def _apply(self, ops: list[tuple[Any, ...]]) -> None:
+        for op in ops:
+            if op[0] == "add":
+                self.counters.add(op[1], op[2])
+            elif op[0] == "warn":
+                self.counters.warn_once(op[1], op[2])
+            else:  # "unknown": an id the tag map lacks
+                self.unknown_ids[op[1]] = self.unknown_ids.get(op[1], 0) + 1
+
+    def _plan(self, ev: Any) -> list[tuple[list[tuple[Any, ...]], tuple[Any, ...] | None]]:
+        """Per tag of the frame: the counter operations of its checks, and its pose job (None: dropped)."""
         p = self.p
-        self.counters.add("detections", len(ev.tags))
+        slots: list[tuple[list[tuple[Any, ...]], tuple[Any, ...] | None]] = [
+            ([("add", "detections", len(ev.tags))], None)]
         for tag in ev.tags:
+            ops: list[tuple[Any, ...]] = []
+            slots.append((ops, None))
             if tag.ids:
-                self.counters.warn_once("detections_bundle", f"detections on {self.topic!r}: tag "
-                                        f"bundles (ids {list(tag.ids)}) are not single tags; skipped")
+                ops.append(("warn", "detections_bundle", f"detections on {self.topic!r}: tag "
+                            f"bundles (ids {list(tag.ids)}) are not single tags; skipped"))
                 continue
             if tag.id not in self.known_ids:
-                self.unknown_ids[tag.id] = self.unknown_ids.get(tag.id, 0) + 1
-                self.counters.add("detections_unknown_id")
+                ops += [("unknown", tag.id), ("add", "detections_unknown_id", 1)]
                 continue
             margin = tag.decision_margin
             if not math.isnan(margin) and margin < p.tag_min_decision_margin:
-                self.counters.add("detections_low_margin")
+                ops.append(("add", "detections_low_margin", 1))
                 continue
             size = self.tagmap.size_of(tag.id)
-            family = self.family
             if tag.corners_px is not None and self.calibrated:
-                self._size_check(tag.id, tag.size_m, pose_only=False)
+                ops += self._size_check(tag.id, tag.size_m, pose_only=False)[1]
                 det = Detection(tag.id, tag.corners_px, quad_center(tag.corners_px), margin,
-                                tag.hamming, family)
-                try:
-                    # PERF: no pixel-noise covariance: the level-base refinement makes its own
-                    est = estimate_tag_pose(det, self.camera, size, sigma_px=p.tag_sigma_px,
-                                            covariance=False)
-                except DegenerateTagError:
-                    self.counters.add("detections_degenerate")
-                    continue
-                if est.reprojection_error_px > p.tag_max_reprojection_px:
-                    self.counters.add("detections_bad_reprojection")
-                    continue
+                                tag.hamming, self.family)
+                slots[-1] = (ops, ("corners", det, size))
             elif tag.T_cam_tag is not None:
                 T = np.array(tag.T_cam_tag, dtype=np.float64)
-                T[:3, 3] *= self._size_check(tag.id, tag.size_m, pose_only=True)
+                scale, size_ops = self._size_check(tag.id, tag.size_m, pose_only=True)
+                ops += size_ops
+                T[:3, 3] *= scale
                 if tag.cov is None or not np.any(tag.cov):
                     # the model (tags.recorded): the image path on corners projected from the pose
-                    self.counters.add("detections_model_covariance")
-                    try:
-                        det, est = pose_only_estimate(tag.id, T, size, self.camera, p.tag_sigma_px,
-                                                      margin, tag.hamming, covariance=False)
-                    except DegenerateTagError:
-                        self.counters.add("detections_degenerate")
-                        continue
-                    det.family = family
+                    ops.append(("add", "detections_model_covariance", 1))
+                    slots[-1] = (ops, ("model", tag.id, T, size, margin, tag.hamming))
                 else:
+                    from tagloc_cli.tags.pose import TagPoseEstimate
+
                     det = PoseOnlyDetection(tag.id, np.full((4, 2), np.nan), np.full(2, np.nan),
-                                            margin, tag.hamming, family)
+                                            margin, tag.hamming, self.family)
                     est = TagPoseEstimate(tag.id, size, T, 0.0, T, math.inf, False,
                                           np.asarray(tag.cov, dtype=np.float64),
                                           decision_margin=margin, sigma_px=p.tag_sigma_px)
+                    slots[-1] = (ops, ("recorded", det, est))
             else:  # corners without a camera: from_config refuses that up front
-                self.counters.add("detections_no_camera")
+                ops.append(("add", "detections_no_camera", 1))
+        return slots
+
+    def _pose(self, job: tuple[Any, ...], got: tuple[Any, Any] | None = None
+              ) -> tuple[list[tuple[Any, ...]], Sighting | None]:
+        """A job's sighting (None: dropped) and the counter operations of its drop; ``got``: a
+        model job's (det, est) already computed (``pose_only_estimates``), None when degenerate."""
+        from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
+
+        p = self.p
+        kind = job[0]
+        if kind == "corners":
+            det, size = job[1], job[2]
+            try:
+                # PERF: no pixel-noise covariance: the level-base refinement makes its own
+                est = estimate_tag_pose(det, self.camera, size, sigma_px=p.tag_sigma_px,
+                                        covariance=False)
+            except DegenerateTagError:
+                return [("add", "detections_degenerate", 1)], None
+            if est.reprojection_error_px > p.tag_max_reprojection_px:
+                return [("add", "detections_bad_reprojection", 1)], None
+        elif kind == "model":
+            if got is None:
+                return [("add", "detections_degenerate", 1)], None
+            det, est = got
+            det.family = self.family
+        else:
+            det, est = job[1], job[2]
+        if est.distance_m > p.tag_max_distance_m:
+            return [("add", "detections_too_far", 1)], None
+        return [], Sighting(det, est)
+
+    def _model(self, job: tuple[Any, ...]) -> tuple[Any, Any] | None:
+        from tagloc_cli.tags.pose import DegenerateTagError
+
+        try:
+            return pose_only_estimate(job[1], job[2], job[3], self.camera, self.p.tag_sigma_px,
+                                      job[4], job[5], covariance=False)
+        except DegenerateTagError:
+            return None
+
+    def _sightings(self, ev: Any) -> Iterator[Sighting]:
+        for ops, job in self._plan(ev):
+            self._apply(ops)
+            if job is None:
                 continue
-            if est.distance_m > p.tag_max_distance_m:
-                self.counters.add("detections_too_far")
-                continue
-            yield Sighting(det, est)
+            drop_ops, sighting = self._pose(job, self._model(job) if job[0] == "model" else None)
+            self._apply(drop_ops)
+            if sighting is not None:
+                yield sighting
+
+    def frames_batch(self, events: list[Any]
+                     ) -> list[list[tuple[list[tuple[Any, ...]], Sighting | None]]]:
+        """Per frame, per tag: (counter operations, sighting or None), what :meth:`_sightings`
+        does to the counters and yields, without doing it (:meth:`replay_ops` does), the pose-only
+        model of every frame's tags computed at once (``tags.recorded.pose_only_estimates``)."""
+        from tagloc_cli.tags.recorded import pose_only_estimates
+
+        plans = [self._plan(ev) for ev in events]
+        jobs = [job for plan in plans for _ops, job in plan if job is not None and job[0] == "model"]
+        models = iter(pose_only_estimates([j[1:] for j in jobs], self.camera, self.p.tag_sigma_px))
+        out = []
+        for plan in plans:
+            frame: list[tuple[list[tuple[Any, ...]], Sighting | None]] = []
+            for ops, job in plan:
+                if job is None:
+                    frame.append((ops, None))
+                    continue
+                drop_ops, sighting = self._pose(job, next(models) if job[0] == "model" else None)
+                frame.append((ops + drop_ops, sighting))
+            out.append(frame)
+        return out
+
+    def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
+        """Apply counter operations :meth:`frames_batch` returned."""
+        self._apply(ops)
 
 
 # ---------------------------------------------------------------------- checks before a fused replay

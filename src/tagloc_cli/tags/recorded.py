@@ -78,6 +78,80 @@ def pose_only_estimate(tag_id: int, T_cam_tag: F64, size_m: float, camera: Camer
     return det, estimate_tag_pose(det, camera, size_m, sigma_px=sigma_px, covariance=covariance)
 
 
+def pose_only_estimates(tags: list[tuple[int, F64, float, float, int]], camera: CameraModel,
+                        sigma_px: float) -> list[tuple[Detection, TagPoseEstimate] | None]:
+    """:func:`pose_only_estimate` (``covariance=False``) of many ``(tag_id, T_cam_tag, size_m,
+    margin, hamming)`` at once; None where it raises ``DegenerateTagError``.
+
+    PERF: the projection and IPPE (:func:`tagloc_cli.tags.ippe.ippe_square`) batched, for an
+    undistorted, skew-free camera and tags in front of it (any other tag goes through
+    :func:`pose_only_estimate`). DEPARTURE from :func:`tagloc_cli.tags.pose.estimate_tag_pose`:
+    no Levenberg-Marquardt polish of the best solution, which on corners projected without noise
+    is already the least-squares pose (both differ from OpenCV's by about 1e-12 m; tests compare).
+    """
+    from tagloc_cli.tags.ippe import ippe_square
+    from tagloc_cli.tags.pose import tag_object_points
+
+    out: list[tuple[Detection, TagPoseEstimate] | None] = [None] * len(tags)
+    if not tags:
+        return out
+    K = camera.K
+    fast = not camera.has_distortion and K[0, 1] == 0.0
+    T = np.asarray([t[1] for t in tags], dtype=np.float64)
+    size = np.asarray([t[2] for t in tags], dtype=np.float64)
+    obj = np.stack([tag_object_points(float(s)) for s in size])
+    pc = np.einsum("bij,bkj->bki", T[:, :3, :3], obj) + T[:, None, :3, 3]
+    front = np.all(pc[..., 2] > 1e-9, axis=1) & np.all(np.isfinite(pc), axis=(1, 2)) & fast
+    slow = [i for i in range(len(tags)) if not front[i]]
+    for i in slow:
+        tid, Ti, s, margin, hamming = tags[i]
+        try:
+            out[i] = pose_only_estimate(tid, Ti, s, camera, sigma_px, margin, hamming, covariance=False)
+        except DegenerateTagError:
+            out[i] = None
+    ix = np.flatnonzero(front)
+    if not len(ix):
+        return out
+    f = np.array([K[0, 0], K[1, 1]])
+    c = np.array([K[0, 2], K[1, 2]])
+    uv = pc[ix, :, :2] / pc[ix, :, 2:3] * f + c  # ideal pixels, K's convention
+    corners = uv - OFFICIAL_TO_CAMERA_PX
+    und = corners + OFFICIAL_TO_CAMERA_PX  # estimate_tag_pose's round trip, the same bits
+    Ra, ta, Rb, tb = ippe_square(und, K, size[ix])
+
+    def rms(R: F64, t: F64) -> F64:
+        q = np.einsum("bij,bkj->bki", R, obj[ix]) + t[:, None, :]
+        e = q[..., :2] / q[..., 2:3] * f + c - und
+        return np.asarray(np.sqrt(np.mean(np.sum(e * e, axis=2), axis=1)))
+
+    ea, eb = rms(Ra, ta), rms(Rb, tb)
+    for n, i in enumerate(ix.tolist()):
+        tid, _Ti, s, margin, hamming = tags[i]
+        sols = [(e, R, t) for e, R, t in ((ea[n], Ra[n], ta[n]), (eb[n], Rb[n], tb[n]))
+                if np.isfinite(R).all() and np.isfinite(t).all() and t[2] > 0]
+        if not sols:
+            continue
+        sols.sort(key=lambda x: float(x[0]))
+        best = np.eye(4)
+        best[:3, :3], best[:3, 3] = sols[0][1], sols[0][2]
+        if len(sols) > 1:
+            alt = np.eye(4)
+            alt[:3, :3], alt[:3, 3] = sols[1][1], sols[1][2]
+            alt_err = float(sols[1][0])
+        else:
+            alt, alt_err = best.copy(), math.inf
+        best_err = float(sols[0][0])
+        cn = corners[n].copy()
+        det = Detection(tid, cn, quad_center(cn), margin, hamming)
+        out[i] = (det, TagPoseEstimate(
+            tag_id=int(tid), size_m=float(s), T_cam_tag=best, reprojection_error_px=best_err,
+            alt_T_cam_tag=alt, alt_reprojection_error_px=alt_err,
+            ambiguous=bool(alt_err <= 1.5 * max(best_err, sigma_px)),
+            cov_cam_tag=np.full((6, 6), np.nan), decision_margin=float(margin), hamming=int(hamming),
+            sigma_px=float(sigma_px)))
+    return out
+
+
 def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_size_m: TagSize,
                     sigma_px: float, warnings: list[str],
                     progress: Callable[[str], None] | None = None) -> Iterator[FrameDetections]:

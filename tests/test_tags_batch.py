@@ -1,0 +1,157 @@
+"""The batched tag path (tags.level_batch, tags.ippe, the pose-only model batched, fusion's frames
+read ahead) against the one-tag-at-a-time reference it replaces."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.fusion.fixes import FrameFixes
+from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
+from tagloc_cli.sim.camera import T_base_optical, intrinsics
+from tagloc_cli.sim.config import CameraConfig, SimConfig
+from tagloc_cli.sim.run import simulate, write_world_maps
+from tagloc_cli.tagmap import wall_tag_orientation
+from tagloc_cli.tags.camera import CameraModel
+from tagloc_cli.tags.detection import Detection, quad_center
+from tagloc_cli.tags.ippe import ippe_square
+from tagloc_cli.tags.level import level_tag_fixes
+from tagloc_cli.tags.level_batch import LevelItem, observations
+from tagloc_cli.tags.pose import estimate_tag_pose, tag_object_points
+from tagloc_cli.tags.recorded import pose_only_estimate, pose_only_estimates, reference_camera
+
+
+def _scene(rng: np.random.Generator, n: int, k1: float = 0.0):
+    """n wall tags (0.2 m) 1 m to the left at 1.5-4 m ahead, seen from a base near the origin."""
+    cc = CameraConfig()
+    cam = CameraModel(intrinsics(cc), np.array([k1, 0.0, 0.0, 0.0, 0.0]), "plumb_bob", cc.width,
+                      cc.height)
+    T_bc = T_base_optical(cc)
+    out = []
+    for _ in range(n):
+        T_mt = geo.se3_from_tq([rng.uniform(1.5, 4.0), rng.choice([-1.0, 1.0]), 0.8],
+                               wall_tag_orientation(-math.pi / 2))
+        if T_mt[1, 3] < 0:
+            T_mt = geo.se3_from_tq([T_mt[0, 3], -1.0, 0.8], wall_tag_orientation(math.pi / 2))
+        T_ct = geo.se3_inverse(T_bc) @ T_mt
+        pc = tag_object_points(0.2) @ T_ct[:3, :3].T + T_ct[:3, 3]
+        px = cam.project(pc) + 0.5 + rng.normal(0.0, 0.3, (4, 2))
+        out.append((Detection(id=3, corners_px=px, center_px=quad_center(px)), T_mt, T_ct))
+    return cam, T_bc, out
+
+
+@pytest.mark.parametrize("k1, sigma_tilt", [(0.0, 0.03), (-0.25, 0.03), (0.0, 0.0)])
+def test_batched_observations_are_the_reference_ones(k1, sigma_tilt):
+    cam, T_bc, scene = _scene(np.random.default_rng(11), 12, k1)
+    items, ref = [], []
+    for i, (det, T_mt, _T) in enumerate(scene):
+        est = estimate_tag_pose(det, cam, 0.2, covariance=False)
+        items.append(LevelItem(est, det, cam, T_mt, T_bc, 100 + i))
+        ref.append(level_tag_fixes(est, det, cam, T_mt, T_bc, 1.0, sigma_tilt, 9.0, 100 + i))
+    got = observations(items, 1.0, sigma_tilt, 9.0)
+    assert len(got) == len(ref)
+    assert any(o.ambiguous for o in ref) or sigma_tilt  # the no-prior case has ambiguous tags
+    for g, r in zip(got, ref, strict=True):
+        assert g.tag_id == r.tag_id and g.ambiguous == r.ambiguous
+        assert len(g.candidates) == len(r.candidates)
+        if math.isfinite(r.cost_gap):
+            assert g.cost_gap == pytest.approx(r.cost_gap, rel=1e-7, abs=1e-9)
+        else:
+            assert not math.isfinite(g.cost_gap)
+        for fg, fr in zip(g.candidates, r.candidates, strict=True):
+            np.testing.assert_allclose(fg.pose, fr.pose, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(fg.cov, fr.cov, rtol=1e-6, atol=1e-15)
+            assert fg.stamp_ns == fr.stamp_ns and fg.tag_ids == fr.tag_ids
+            assert fg.tilt_rad == pytest.approx(fr.tilt_rad, abs=1e-9)
+            assert fg.distance_m == pytest.approx(fr.distance_m, abs=1e-12)
+
+
+def test_ippe_gives_opencvs_two_solutions():
+    rng = np.random.default_rng(5)
+    K = np.array([[600.0, 0.0, 319.5], [0.0, 610.0, 239.5], [0.0, 0.0, 1.0]])
+    pts, sizes, ref = [], [], []
+    for _ in range(30):
+        size = rng.uniform(0.1, 0.3)
+        R = cv2.Rodrigues(rng.normal(0.0, 0.5, 3) + np.array([0.0, math.pi, 0.0]))[0]
+        t = np.array([rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(1, 5)])
+        pc = tag_object_points(size) @ R.T + t
+        uv = pc[:, :2] / pc[:, 2:] * [600.0, 610.0] + [319.5, 239.5] + rng.normal(0, 0.5, (4, 2))
+        _n, rs, ts, _e = cv2.solvePnPGeneric(tag_object_points(size), uv.reshape(-1, 1, 2), K, None,
+                                             flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        pts.append(uv)
+        sizes.append(size)
+        ref.append([(cv2.Rodrigues(r)[0], tt.ravel()) for r, tt in zip(rs, ts, strict=True)])
+    Ra, ta, Rb, tb = ippe_square(np.array(pts), K, np.array(sizes))
+    for i, sols in enumerate(ref):
+        assert len(sols) == 2
+        mine = [(Ra[i], ta[i]), (Rb[i], tb[i])]
+        for R, t in sols:
+            d = min(max(np.abs(R - Rm).max(), np.abs(t - tm).max()) for Rm, tm in mine)
+            assert d < 1e-9
+
+
+def test_batched_pose_only_model_is_the_reference_one():
+    cam = reference_camera()
+    rng = np.random.default_rng(2)
+    tags = []
+    for k in range(10):
+        T = geo.se3_from_tq([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(1.0, 4.0)],
+                            geo.quat_from_rpy(rng.uniform(-0.6, 0.6), math.pi + rng.uniform(-0.6, 0.6), 0.3))
+        tags.append((k, T, 0.2, 50.0, 0))
+    # behind the camera: the reference's path (OpenCV) for it
+    tags.append((99, geo.se3_from_tq([0.0, 0.0, -2.0], [0.0, 0.0, 0.0, 1.0]), 0.2, 50.0, 0))
+    got = pose_only_estimates(tags, cam, 1.0)
+    for (tid, T, size, margin, hamming), g in zip(tags, got, strict=True):
+        det, est = pose_only_estimate(tid, T, size, cam, 1.0, margin, hamming, covariance=False)
+        assert g is not None
+        gdet, gest = g
+        np.testing.assert_allclose(gdet.corners_px, det.corners_px, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(gest.T_cam_tag, est.T_cam_tag, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(gest.alt_T_cam_tag, est.alt_T_cam_tag, rtol=0, atol=1e-7)
+        assert gest.ambiguous == est.ambiguous
+        assert gest.alt_reprojection_error_px == pytest.approx(est.alt_reprojection_error_px, rel=1e-6)
+        assert np.isnan(gest.cov_cam_tag).all() and gest.tag_id == tid
+
+
+@pytest.fixture(scope="module")
+def det_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("batch")
+    write_world_maps("corridor", d)
+    cfg = SimConfig(world="corridor", seed=3, format="ros1", speed_mps=0.6, duration_s=12.0)
+    cfg.laser.range_max_m = 5.0
+    cfg.camera.detections = "apriltag_ros"
+    cfg.camera.images = False
+    simulate(cfg, d / "det.bag")
+    return d
+
+
+@pytest.mark.parametrize("tag_frames", ["latest", "all"])
+def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log, monkeypatch, tag_frames):
+    def run():
+        cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
+                           tags_path=det_log / "corridor_tags.yaml", seed=1,
+                           initial=InitialPose.parse(None), fusion={"tag_frames": tag_frames})
+        return run_replay(cfg)
+
+    calls: list[int] = []
+    real = FrameFixes._build_ahead
+
+    def counted(self):
+        calls.append(1)
+        real(self)
+
+    monkeypatch.setattr(FrameFixes, "_build_ahead", counted)
+    ahead = run()
+    assert calls == [1]  # read ahead, computed once
+    monkeypatch.setattr(FrameFixes, "preload", lambda self, events: None)
+    lazy = run()
+    assert ahead.fusion_stats["fixes"] > 5
+    np.testing.assert_array_equal(ahead.poses(), lazy.poses())
+    assert ahead.counters.counts == lazy.counters.counts
+    assert list(ahead.counters.counts) == list(lazy.counters.counts)  # the same order too
+    assert ahead.counters.warnings == lazy.counters.warnings
+    assert ahead.fusion_stats == lazy.fusion_stats
