@@ -7,6 +7,7 @@ Pure numpy on SE(2) poses ``[x_m, y_m, yaw_rad]`` (yaw residuals wrapped); share
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -80,8 +81,11 @@ def chi2_3_cdf(x: float) -> float:
     return math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_3_quantile(q: float) -> float:
-    """Inverse of :func:`chi2_3_cdf` for q in (0, 1) (bisection; the CDF is monotone)."""
+    """Inverse of :func:`chi2_3_cdf` for q in (0, 1) (bisection; the CDF is monotone).
+
+    PERF: cached (the adaptive gate asks for the same few n / (n + 1) at every fix)."""
     if not 0.0 < q < 1.0:
         raise ValueError(f"quantile {q!r} not in (0, 1)")
     lo, hi = 0.0, 1.0

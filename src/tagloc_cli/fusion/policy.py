@@ -74,7 +74,7 @@ class UpdatePolicy:
             ids = frozenset(int(t) for t in fix.tag_ids)
             action = "inject"
             if mode == "resample":
-                self.inject(amcl, pose, cov)
+                self.inject(amcl, pose, cov, estimate)
                 accepted = True
             else:
                 action = self.decide(amcl, stamp_ns, ids, pose, cov, odom_now, estimate())
@@ -82,7 +82,7 @@ class UpdatePolicy:
                 if action == "lost":
                     self.n_lost += 1
                     if mode == "hybrid":
-                        self.inject(amcl, pose, cov)
+                        self.inject(amcl, pose, cov, estimate)
                     else:
                         self.reinit(amcl, pose, cov)
                 if accepted:
@@ -99,21 +99,28 @@ class UpdatePolicy:
 
     # ------------------------------------------------------------------ actions
 
-    def _proposal(self, amcl: Any, pose: F64, cov: F64) -> tuple[F64, F64]:
-        """Where injected particles are drawn: the fix, fused with the filter's yaw (package doc)."""
+    def _proposal(self, amcl: Any, pose: F64, cov: F64, estimate: LazyEstimate | None = None
+                  ) -> tuple[F64, F64]:
+        """Where injected particles are drawn: the fix, fused with the filter's yaw (package doc).
+
+        ``estimate``: the update's own (PERF: the gate of this fix computed it already, and the
+        particles have not moved since; the estimate is a clustering)."""
         if not self.p.tag_yaw_prior or amcl.filter.n == 0:
             return pose, cov
-        est = amcl.estimate()
+        est = estimate() if estimate is not None else amcl.estimate()
         out, c, used = fuse_yaw_prior(pose, cov, float(est.pose[2]), float(est.cov[2, 2]))
         if used:
             self.counters.add("fixes_yaw_prior")
         return out, c
 
-    def inject(self, amcl: Any, pose: F64, cov: F64) -> None:
+    def inject(self, amcl: Any, pose: F64, cov: F64, estimate: LazyEstimate | None = None) -> None:
         """The paper's partial resampling: ``tag_resample_fraction`` of the particles drawn
-        around the fix (with the filter's yaw when they agree), w_slow / w_fast reset."""
+        around the fix (with the filter's yaw when they agree), w_slow / w_fast reset.
+        ``estimate``: the update's lazy estimate, cleared here (the particles move)."""
         n = max(1, round(self.p.tag_resample_fraction * amcl.filter.n))
-        mean, c = self._proposal(amcl, pose, cov)
+        mean, c = self._proposal(amcl, pose, cov, estimate)
+        if estimate is not None:
+            estimate.clear()
         amcl.filter.inject(sample_around(mean, c, n, amcl.rng))
         amcl.filter.reset_recovery()
         self.counters.add("fixes_injected")

@@ -143,7 +143,7 @@ class RecordedSource:
                 scale, size_ops = self._size_check(tag.id, tag.size_m, pose_only=True)
                 ops += size_ops
                 T[:3, 3] *= scale
-                if tag.cov is None or not np.any(tag.cov):
+                if tag.cov is None or not tag.cov.any():
                     # the model (tags.recorded): the image path on corners projected from the pose
                     ops.append(("add", "detections_model_covariance", 1))
                     slots[-1] = (ops, ("model", tag.id, T, size, margin, tag.hamming))

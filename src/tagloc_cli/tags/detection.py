@@ -44,3 +44,20 @@ def quad_center(corners_px: F64) -> F64:
     b = p1 - p0
     s = (b[0] * d2[1] - b[1] * d2[0]) / denom
     return p0 + s * d1
+
+
+def quad_centers(corners_px: F64) -> F64:
+    """:func:`quad_center` of many quads (B, 4, 2) at once, the same arithmetic (the same bits)."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    p0, p1, p2, p3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
+    d1 = p2 - p0
+    d2 = p3 - p1
+    denom = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    b = p1 - p0
+    flat = np.abs(denom) < 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (b[:, 0] * d2[:, 1] - b[:, 1] * d2[:, 0]) / denom
+    out = p0 + s[:, None] * d1
+    if flat.any():
+        out[flat] = c[flat].mean(axis=1)
+    return np.asarray(out)

@@ -255,23 +255,34 @@ def observations(items: Sequence[LevelItem], sigma_px: float, sigma_tilt_rad: fl
     # The problems: one per IPPE solution of each corner item (``starts`` of level_tag_fixes).
     K, und, obj, whiten, R_mt, z_cam, T0, owner = [], [], [], [], [], [], [], []
     refined = [i for i, it in enumerate(items) if not getattr(it.det, "pose_only", False)]
-    for i in refined:
+    # PERF: the corners of an undistorted camera are their own ideal pixels and share one whitening
+    plain: dict[int, bool] = {}
+    corners_all = (np.asarray([items[i].det.corners_px for i in refined], dtype=np.float64).reshape(-1, 4, 2)
+                   + OFFICIAL_TO_CAMERA_PX)
+    flat_w = np.broadcast_to(np.eye(2) / sigma_px, (4, 2, 2))
+    for n, i in enumerate(refined):
         it = items[i]
-        corners = np.asarray(it.det.corners_px, dtype=np.float64).reshape(4, 2) + OFFICIAL_TO_CAMERA_PX
+        corners = corners_all[n]
         cam = it.camera
-        u = cam.undistort_points(corners)
-        w = _corner_whitening(cam, corners, sigma_px)
+        if id(cam) not in plain:
+            plain[id(cam)] = not cam.has_distortion
+        if plain[id(cam)]:
+            u, w = corners, flat_w
+        else:
+            u, w = cam.undistort_points(corners), _corner_whitening(cam, corners, sigma_px)
         o = tag_object_points(it.est.size_m)
         starts = [it.est.T_cam_tag]
         if math.isfinite(it.est.alt_reprojection_error_px):
             starts.append(it.est.alt_T_cam_tag)
+        R_mt_i = np.asarray(it.T_map_tag, dtype=np.float64)[:3, :3]
+        z_i = np.asarray(it.T_base_cam, dtype=np.float64)[:3, :3].T[:, 2]
         for T in starts:
             K.append(cam.K)
             und.append(u)
             obj.append(o)
             whiten.append(w)
-            R_mt.append(np.asarray(it.T_map_tag, dtype=np.float64)[:3, :3])
-            z_cam.append(np.asarray(it.T_base_cam, dtype=np.float64)[:3, :3].T[:, 2])
+            R_mt.append(R_mt_i)
+            z_cam.append(z_i)
             T0.append(T)
             owner.append(i)
     sol_T = np.zeros((0, 4, 4))

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from tagloc_cli.errors import CameraError, LogError
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, CameraModel
 from tagloc_cli.tags.detect import FrameDetections, TagSize, _size_for
-from tagloc_cli.tags.detection import Detection, quad_center
+from tagloc_cli.tags.detection import Detection, quad_center, quad_centers
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
 
 #: focal length of the reference camera (the covariance model's when there is no CameraInfo)
@@ -99,7 +99,7 @@ def pose_only_estimates(tags: list[tuple[int, F64, float, float, int]], camera: 
     fast = not camera.has_distortion and K[0, 1] == 0.0
     T = np.asarray([t[1] for t in tags], dtype=np.float64)
     size = np.asarray([t[2] for t in tags], dtype=np.float64)
-    obj = np.stack([tag_object_points(float(s)) for s in size])
+    obj = tag_object_points(1.0)[None] * 2.0 * (0.5 * size)[:, None, None]  # the same bits
     pc = np.einsum("bij,bkj->bki", T[:, :3, :3], obj) + T[:, None, :3, 3]
     front = np.all(pc[..., 2] > 1e-9, axis=1) & np.all(np.isfinite(pc), axis=(1, 2)) & fast
     slow = [i for i in range(len(tags)) if not front[i]]
@@ -125,10 +125,13 @@ def pose_only_estimates(tags: list[tuple[int, F64, float, float, int]], camera: 
         return np.asarray(np.sqrt(np.mean(np.sum(e * e, axis=2), axis=1)))
 
     ea, eb = rms(Ra, ta), rms(Rb, tb)
+    ok_a = np.isfinite(Ra).all(axis=(1, 2)) & np.isfinite(ta).all(axis=1) & (ta[:, 2] > 0)
+    ok_b = np.isfinite(Rb).all(axis=(1, 2)) & np.isfinite(tb).all(axis=1) & (tb[:, 2] > 0)
+    centres = quad_centers(corners)
     for n, i in enumerate(ix.tolist()):
         tid, _Ti, s, margin, hamming = tags[i]
-        sols = [(e, R, t) for e, R, t in ((ea[n], Ra[n], ta[n]), (eb[n], Rb[n], tb[n]))
-                if np.isfinite(R).all() and np.isfinite(t).all() and t[2] > 0]
+        sols = [(e, R, t) for e, R, t, ok in ((ea[n], Ra[n], ta[n], ok_a[n]), (eb[n], Rb[n], tb[n], ok_b[n]))
+                if ok]
         if not sols:
             continue
         sols.sort(key=lambda x: float(x[0]))
@@ -142,7 +145,7 @@ def pose_only_estimates(tags: list[tuple[int, F64, float, float, int]], camera: 
             alt, alt_err = best.copy(), math.inf
         best_err = float(sols[0][0])
         cn = corners[n].copy()
-        det = Detection(tid, cn, quad_center(cn), margin, hamming)
+        det = Detection(tid, cn, centres[n], margin, hamming)
         out[i] = (det, TagPoseEstimate(
             tag_id=int(tid), size_m=float(s), T_cam_tag=best, reprojection_error_px=best_err,
             alt_T_cam_tag=alt, alt_reprojection_error_px=alt_err,

@@ -1,0 +1,87 @@
+"""ROS1 ``apriltag_ros/AprilTagDetectionArray`` read straight from its bytes (the :mod:`.fastmsg`
+idea for the detections role).
+
+PERF: rosbags' generic deserializer builds a header, a nested PoseWithCovarianceStamped and its
+arrays per tag (about 60 us a message here); a fused replay from a detections topic reads every
+message twice (ahead, for the batched tag fixes, and in the events pass). This parser reads the
+fixed layout with ``struct`` into the same :class:`~tagloc_cli.logs.events.DetectionsEvent` as
+``events.detections_event``; a message that does not fit the layout exactly returns None and goes
+through rosbags (tests check both give the same events). Only logs whose definitions are the
+standard ones use it (``fastmsg.standard_layout``).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.logs import events as ev
+
+ROS1_DETECTIONS_TYPE = "apriltag_ros/msg/AprilTagDetectionArray"
+DETECTION_NAMES = (ROS1_DETECTIONS_TYPE, "apriltag_ros/msg/AprilTagDetection", "std_msgs/msg/Header",
+                   "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseWithCovariance",
+                   "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point", "geometry_msgs/msg/Quaternion")
+
+# (stamp_ns, the event) as the reader's fast path takes it
+Fields = tuple[int, ev.DetectionsEvent]
+_ERRORS = (struct.error, ValueError, UnicodeDecodeError, IndexError)
+_U32 = struct.Struct("<I")
+_HEAD = struct.Struct("<4xiII")  # seq (skipped), stamp sec, nsec, frame_id length
+_POSE = struct.Struct("<7d")
+_MSGTYPE = ev.ros2_name(ROS1_DETECTIONS_TYPE)
+
+
+def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
+    """A parser of ``topic``'s ROS1 apriltag_ros detection arrays (None: not the standard layout)."""
+    names: dict[bytes, str] = {}
+    nan = math.nan
+
+    def name(b: bytes) -> str:
+        s = names.get(b)
+        if s is None:
+            s = names[b] = ev.frame(b.decode())
+        return s
+
+    def parse(raw: Any) -> Fields | None:
+        try:
+            sec, nsec, n = _HEAD.unpack_from(raw, 0)
+            p = 16 + n
+            fid = name(bytes(raw[16:p]))
+            (count,) = _U32.unpack_from(raw, p)
+            p += 4
+            tags = []
+            for _ in range(count):
+                (n,) = _U32.unpack_from(raw, p)
+                ids = struct.unpack_from(f"<{n}i", raw, p + 4)
+                p += 4 + 4 * n
+                (n,) = _U32.unpack_from(raw, p)
+                sizes = struct.unpack_from(f"<{n}d", raw, p + 4)
+                p += 4 + 8 * n
+                (n,) = _U32.unpack_from(raw, p + 12)  # the pose's own header: seq, stamp, frame_id
+                p += 16 + n
+                tx, ty, tz, qx, qy, qz, qw = _POSE.unpack_from(raw, p)
+                cov = np.frombuffer(raw, dtype="<f8", count=36, offset=p + 56).reshape(6, 6).astype(np.float64)
+                p += 56 + 288
+                m = ev.pose_from_tq(tx, ty, tz, qx, qy, qz, qw)[1]
+                tags.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1,
+                                           sizes[0] if sizes else nan, m, cov,
+                                           tuple(ids) if len(ids) != 1 else ()))
+        except _ERRORS:
+            return None
+        if p != len(raw):
+            return None
+        stamp = sec * 1_000_000_000 + nsec
+        return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(tags))
+
+    return parse
+
+
+def event_from_fields(topic: str, stamp: int, fields: Fields) -> ev.DetectionsEvent:
+    """The reader's fast-path event builder: the parsed event, at the reader's stamp (the record
+    time when the header's is 0)."""
+    e = fields[1]
+    return e if e.stamp_ns == stamp else ev.DetectionsEvent(stamp, e.topic, e.frame_id, e.msgtype, e.tags)
