@@ -155,3 +155,37 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
     assert list(ahead.counters.counts) == list(lazy.counters.counts)  # the same order too
     assert ahead.counters.warnings == lazy.counters.warnings
     assert ahead.fusion_stats == lazy.fusion_stats
+
+
+def _same_events(a, b) -> bool:
+    if (a.stamp_ns, a.topic, a.frame_id, a.msgtype, len(a.tags)) != (b.stamp_ns, b.topic, b.frame_id,
+                                                                      b.msgtype, len(b.tags)):
+        return False
+    for x, y in zip(a.tags, b.tags, strict=True):
+        for f in ("id", "family", "hamming", "ids", "corners_px"):
+            if getattr(x, f) != getattr(y, f) or type(getattr(x, f)) is not type(getattr(y, f)):
+                return False
+        for f in ("decision_margin", "size_m"):
+            if repr(getattr(x, f)) != repr(getattr(y, f)):
+                return False
+        if x.T_cam_tag.tobytes() != y.T_cam_tag.tobytes() or x.cov.tobytes() != y.cov.tobytes():
+            return False
+    return True
+
+
+def test_ros1_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch):
+    import tagloc_cli.logs.reader as reader_mod
+    from tagloc_cli.logs import open_log
+    from tagloc_cli.logs.fastdet import ros1_detections_parser
+
+    with open_log(det_log / "det.bag") as r:
+        fast = list(r.events(roles={"detections"}))
+        topic = r.roles["detections"]
+        raw = next(m for t, _ns, m in r._raw([topic], None, None))
+        monkeypatch.setattr(reader_mod, "ros1_detections_parser", lambda topic: (lambda raw: None))
+        slow = list(r.events(roles={"detections"}))
+    assert len(fast) == len(slow) > 20 and any(e.tags for e in fast)
+    assert all(_same_events(a, b) for a, b in zip(fast, slow, strict=True))
+    parse = ros1_detections_parser(topic)
+    assert parse(bytes(raw)) is not None
+    assert parse(bytes(raw)[:-3]) is None and parse(bytes(raw) + b"\0") is None  # not the layout
