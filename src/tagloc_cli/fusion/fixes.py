@@ -187,6 +187,9 @@ class FrameFixes:
         return self._refine(ev, sightings, T_base_cam)
 
     def _refine(self, ev: Any, sightings: Any, T_base_cam: np.ndarray) -> list[TagObservation]:
+        # Tag by tag (the reference): a batch of one frame's few tags runs as many LM passes as
+        # its slowest tag and costs as much as this loop; only a whole log's batch pays
+        # (measured on corridor_low's images: 0.32 s either way, 0.02 s for all frames at once).
         out: list[TagObservation] = []
         p = self.p
         for s in sightings:
