@@ -129,8 +129,13 @@ def det_log(tmp_path_factory):
     return d
 
 
-@pytest.mark.parametrize("tag_frames", ["latest", "all"])
-def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log, monkeypatch, tag_frames):
+@pytest.mark.parametrize("tag_frames, chunk", [("latest", 2048), ("all", 2048), ("latest", 7)])
+def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log, monkeypatch, tag_frames,
+                                                                         chunk):
+    import tagloc_cli.fusion.fixes as fixes_mod
+
+    monkeypatch.setattr(fixes_mod, "AHEAD_CHUNK", chunk)
+
     def run():
         cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
                            tags_path=det_log / "corridor_tags.yaml", seed=1,
@@ -138,15 +143,15 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
         return run_replay(cfg)
 
     calls: list[int] = []
-    real = FrameFixes._build_ahead
+    real = FrameFixes._build_chunk
 
     def counted(self):
         calls.append(1)
         real(self)
 
-    monkeypatch.setattr(FrameFixes, "_build_ahead", counted)
+    monkeypatch.setattr(FrameFixes, "_build_chunk", counted)
     ahead = run()
-    assert calls == [1]  # read ahead, computed once
+    assert (len(calls) == 1) if chunk > 100 else (len(calls) > 3)  # read ahead, a chunk at a time
     monkeypatch.setattr(FrameFixes, "preload", lambda self, events: None)
     lazy = run()
     assert ahead.fusion_stats["fixes"] > 5

@@ -29,6 +29,10 @@ from tagloc_cli.tags.level import TagObservation, level_tag_fixes
 
 F64 = NDArray[np.float64]
 
+#: Frames read ahead whose observations are computed in one batch (bounds the batch's arrays and
+#: the observations kept: a chunk's, not a whole log's).
+AHEAD_CHUNK = 2048
+
 
 @dataclass
 class _Frame:
@@ -56,7 +60,8 @@ class FrameFixes:
         self._T_base_cam: dict[str, np.ndarray] = {}
         # Frames read ahead (preload) and their observations, computed at first use
         self._ahead_events: list[Any] | None = None
-        self._ahead: dict[Any, tuple[np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
+        self._ahead: dict[Any, tuple[int, np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
+        self._ahead_pos = 0
         self._ahead_base = ""
 
     def roles(self) -> set[str]:
@@ -100,25 +105,30 @@ class FrameFixes:
 
     def preload(self, events: list[Any]) -> None:
         """Every frame of the source, read ahead (a recorded detections topic: its frames do not
-        depend on the filter), so that their observations are computed together at the first
-        update that needs one.
+        depend on the filter), so that their observations are computed many at a time, a chunk
+        of ``AHEAD_CHUNK`` frames at the first update that needs one of them.
 
-        PERF: the level-base refinement and eq. 1 of all the log's tags in one batch
+        PERF: the level-base refinement and eq. 1 of a chunk's tags in one batch
         (:func:`tagloc_cli.tags.level_batch.observations`) instead of one tag at a time; the
         counters are the ones reading each frame at its update gives (replayed then, in order).
         Only for a :class:`~tagloc_cli.fusion.source_detections.RecordedSource` (``frames_batch``).
         """
         self._ahead_events = events
-        self._ahead = None
+        self._ahead = {}
+        self._ahead_pos = 0
+        self._ahead_base = ""
 
-    def _build_ahead(self) -> None:
+    def _build_chunk(self) -> None:
+        """The observations of the next ``AHEAD_CHUNK`` frames read ahead."""
         from tagloc_cli.logs.tf import TfError
         from tagloc_cli.tags.level_batch import LevelItem, observations
 
-        assert self._ahead_events is not None
+        assert self._ahead_events is not None and self._ahead is not None
+        chunk = self._ahead_events[self._ahead_pos:self._ahead_pos + AHEAD_CHUNK]
+        self._ahead_pos += len(chunk)
         mounts: dict[str, np.ndarray] = dict(self._T_base_cam)
         evs, Ts = [], []
-        for ev in self._ahead_events:
+        for ev in chunk:
             cam_frame = self.camera_frame or ev.frame_id
             T = mounts.get(cam_frame)
             if T is None:
@@ -144,28 +154,35 @@ class FrameFixes:
             [(ops, None) for ops, _s in frame] for frame in frames]
         for (f, k), o in zip(where, obs, strict=True):
             done[f][k] = (done[f][k][0], o)
-        self._ahead = {_fingerprint(ev): (T, d) for ev, T, d in zip(evs, Ts, done, strict=True)}
-        self._ahead_base = self.base_frame
-        self._ahead_events = None
+        for ev, T, d in zip(evs, Ts, done, strict=True):
+            self._ahead[_fingerprint(ev)] = (int(ev.stamp_ns), T, d)
 
     def _observe_ahead(self, ev: Any) -> list[TagObservation] | None:
         """The frame's observations from the frames read ahead (None: not read ahead)."""
-        if self._ahead is None and self._ahead_events is None:
+        if self._ahead_events is None or self._ahead is None:
             return None
-        if self._ahead is None or self._ahead_base != self.base_frame:
-            if self._ahead_events is None:
+        if self._ahead_base != self.base_frame:
+            if self._ahead_base:  # the base frame changed under the frames computed: read them
+                self._ahead_events = self._ahead = None
                 return None
-            self._build_ahead()
-        assert self._ahead is not None
+            self._ahead_base = self.base_frame
         self.source.n_frames += 1  # what source.read() counts
         T_base_cam = self._camera_T(ev)
         if T_base_cam is None:
             return []
-        entry = self._ahead.pop(_fingerprint(ev), None)
-        if entry is None or not np.array_equal(entry[0], T_base_cam):
+        stamp = int(ev.stamp_ns)
+        key = _fingerprint(ev)
+        events = self._ahead_events
+        while key not in self._ahead and self._ahead_pos < len(events) \
+                and int(events[self._ahead_pos].stamp_ns) <= stamp:
+            # frames are asked for in stamp order: the ones before this one are done with
+            self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
+            self._build_chunk()
+        entry = self._ahead.pop(key, None)
+        if entry is None or not np.array_equal(entry[1], T_base_cam):
             return self._refine(ev, self.source._sightings(ev), T_base_cam)  # type: ignore[attr-defined]
         out: list[TagObservation] = []
-        for ops, o in entry[1]:
+        for ops, o in entry[2]:
             self.source.replay_ops(ops)  # type: ignore[attr-defined]
             if o is not None:
                 if o.ambiguous:

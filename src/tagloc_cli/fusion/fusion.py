@@ -81,7 +81,9 @@ class TagFusion:
         fusion = cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
                      global_start=global_start, source=source)
         if recorded and det_rng is None:
-            fusion.fixes.preload(read_ahead(reader))
+            ahead = read_ahead(reader)
+            if ahead is not None:
+                fusion.fixes.preload(ahead)
         return fusion
 
     def roles(self) -> set[str]:
@@ -145,16 +147,27 @@ class TagFusion:
         }
 
 
-def read_ahead(reader: Any) -> list[Any]:
-    """The log's detections frames, read before the replay (``FrameFixes.preload``).
+#: The most detection frames read ahead (about 1 KB each kept); a longer topic is read frame by
+#: frame at the updates, as from images.
+READ_AHEAD_MAX = 100_000
+
+
+def read_ahead(reader: Any) -> list[Any] | None:
+    """The log's detections frames, read before the replay (``FrameFixes.preload``); None when
+    there are more than :data:`READ_AHEAD_MAX`.
 
     A ROS1 bag's were kept by the TF pass (no second read); the reader's stats are left as they
     were, so that the replay's own pass reports what it meets as without this one."""
     import copy
 
     stats = copy.deepcopy(reader.stats)
+    out: list[Any] = []
     try:
-        return list(reader.events(roles={"detections"}))
+        for ev in reader.events(roles={"detections"}):
+            out.append(ev)
+            if len(out) > READ_AHEAD_MAX:
+                return None
+        return out
     finally:
         reader.stats = stats
 
