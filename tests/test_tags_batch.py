@@ -126,6 +126,8 @@ def det_log(tmp_path_factory):
     cfg.camera.detections = "apriltag_ros"
     cfg.camera.images = False
     simulate(cfg, d / "det.bag")
+    cfg.format, cfg.camera.detections = "ros2-sqlite3", "apriltag_msgs"
+    simulate(cfg, d / "msgs")
     return d
 
 
@@ -167,30 +169,36 @@ def _same_events(a, b) -> bool:
                                                                       b.msgtype, len(b.tags)):
         return False
     for x, y in zip(a.tags, b.tags, strict=True):
-        for f in ("id", "family", "hamming", "ids", "corners_px"):
+        for f in ("id", "family", "hamming", "ids"):
             if getattr(x, f) != getattr(y, f) or type(getattr(x, f)) is not type(getattr(y, f)):
+                return False
+        for f in ("corners_px", "T_cam_tag", "cov"):
+            u, v = getattr(x, f), getattr(y, f)
+            if (u is None) != (v is None) or (u is not None and u.tobytes() != v.tobytes()):
                 return False
         for f in ("decision_margin", "size_m"):
             if repr(getattr(x, f)) != repr(getattr(y, f)):
                 return False
-        if x.T_cam_tag.tobytes() != y.T_cam_tag.tobytes() or x.cov.tobytes() != y.cov.tobytes():
-            return False
     return True
 
 
-def test_ros1_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch):
+@pytest.mark.parametrize("name", ["det.bag", "msgs"])
+def test_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch, name):
     import tagloc_cli.logs.reader as reader_mod
     from tagloc_cli.logs import open_log
-    from tagloc_cli.logs.fastdet import ros1_detections_parser
+    from tagloc_cli.logs.fastdet import detections_parser
 
-    with open_log(det_log / "det.bag") as r:
+    with open_log(det_log / name) as r:
         fast = list(r.events(roles={"detections"}))
         topic = r.roles["detections"]
-        raw = next(m for t, _ns, m in r._raw([topic], None, None))
-        monkeypatch.setattr(reader_mod, "ros1_detections_parser", lambda topic: (lambda raw: None))
+        info = r.topics[topic]
+        raws = [bytes(m) for _t, _ns, m in r._raw([topic], None, None)]
+        monkeypatch.setattr(reader_mod, "detections_parser", lambda *a: None)
         slow = list(r.events(roles={"detections"}))
     assert len(fast) == len(slow) > 20 and any(e.tags for e in fast)
     assert all(_same_events(a, b) for a, b in zip(fast, slow, strict=True))
-    parse = ros1_detections_parser(topic)
-    assert parse(bytes(raw)) is not None
-    assert parse(bytes(raw)[:-3]) is None and parse(bytes(raw) + b"\0") is None  # not the layout
+    parse = detections_parser(topic, info.msgtype, info.encoding)
+    assert parse is not None
+    raw = next(b for b, e in zip(raws, fast, strict=True) if e.tags)
+    assert parse(raw) is not None
+    assert parse(raw[:-9]) is None and parse(raw + bytes(8)) is None  # not the layout

@@ -1,5 +1,6 @@
-"""ROS1 ``apriltag_ros/AprilTagDetectionArray`` read straight from its bytes (the :mod:`.fastmsg`
-idea for the detections role).
+"""Recorded detection arrays read straight from their bytes (the :mod:`.fastmsg` idea for the
+detections role): ROS1 ``apriltag_ros/AprilTagDetectionArray`` and CDR (ROS2)
+``apriltag_msgs/msg/AprilTagDetectionArray``.
 
 PERF: rosbags' generic deserializer builds a header, a nested PoseWithCovarianceStamped and its
 arrays per tag (about 60 us a message here); a fused replay from a detections topic reads every
@@ -25,6 +26,9 @@ ROS1_DETECTIONS_TYPE = "apriltag_ros/msg/AprilTagDetectionArray"
 DETECTION_NAMES = (ROS1_DETECTIONS_TYPE, "apriltag_ros/msg/AprilTagDetection", "std_msgs/msg/Header",
                    "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseWithCovariance",
                    "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point", "geometry_msgs/msg/Quaternion")
+CDR_DETECTIONS_TYPE = "apriltag_msgs/msg/AprilTagDetectionArray"
+CDR_DETECTION_NAMES = (CDR_DETECTIONS_TYPE, "apriltag_msgs/msg/AprilTagDetection", "apriltag_msgs/msg/Point",
+                       "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
 
 # (stamp_ns, the event) as the reader's fast path takes it
 Fields = tuple[int, ev.DetectionsEvent]
@@ -78,6 +82,71 @@ def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
         return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(tags))
 
     return parse
+
+
+def cdr_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
+    """A parser of ``topic``'s CDR apriltag_msgs detection arrays (None: not the standard layout).
+
+    CDR aligns each primitive to its size, counted from the payload (after the 4-byte
+    encapsulation header); the corners are the 8 float64 after the centre's 2."""
+    names: dict[bytes, str] = {}
+    nan = math.nan
+    formats = {e: (struct.Struct(e + "I"), struct.Struct(e + "iI"), struct.Struct(e + "iiff"),
+                   struct.Struct(e + "10d")) for e in "<>"}
+    msgtype = ev.ros2_name(CDR_DETECTIONS_TYPE)
+
+    def name(b: bytes, strip: bool) -> str:
+        s = names.get(b)
+        if s is None:
+            s = names[b] = ev.frame(b.decode()) if strip else b.decode()
+        return s
+
+    def parse(raw: Any) -> Fields | None:
+        try:
+            e = "<" if raw[1] == 1 else ">"
+            u32, stamp_s, four, ten = formats[e]
+            sec, nsec = stamp_s.unpack_from(raw, 4)
+            (n,) = u32.unpack_from(raw, 12)
+            p = 16 + n
+            fid = name(bytes(raw[16:p - 1]), True) if n else ""
+            p += -(p - 4) % 4
+            (count,) = u32.unpack_from(raw, p)
+            p += 4
+            tags = []
+            for _ in range(count):
+                p += -(p - 4) % 4
+                (n,) = u32.unpack_from(raw, p)
+                fam = name(bytes(raw[p + 4:p + 3 + n]), False) if n else ""
+                p += 4 + n
+                p += -(p - 4) % 4
+                tid, hamming, _goodness, margin = four.unpack_from(raw, p)
+                p += 16
+                p += -(p - 4) % 8
+                pts = ten.unpack_from(raw, p)  # centre x, y, then the 4 corners' x, y
+                p += 80 + 72  # and the homography's 9
+                corners = np.array(pts[2:], dtype=np.float64).reshape(4, 2)
+                tags.append(ev.RecordedTag(tid, fam, corners, float(margin), hamming, nan, None, None))
+        except _ERRORS:
+            return None
+        if not p <= len(raw) <= p + 7:
+            return None
+        stamp = sec * 1_000_000_000 + nsec
+        return stamp, ev.DetectionsEvent(stamp, topic, fid, msgtype, tuple(tags))
+
+    return parse
+
+
+def detections_parser(topic: str, msgtype: str, encoding: str) -> Callable[[Any], Fields | None] | None:
+    """The fast parser of a detections topic's type and encoding; None: rosbags for it."""
+    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
+        return ros1_detections_parser(topic)
+    if encoding == "cdr" and msgtype == CDR_DETECTIONS_TYPE:
+        return cdr_detections_parser(topic)
+    return None
+
+
+def layout_names(msgtype: str) -> tuple[str, ...]:
+    return DETECTION_NAMES if msgtype == ROS1_DETECTIONS_TYPE else CDR_DETECTION_NAMES
 
 
 def event_from_fields(topic: str, stamp: int, fields: Fields) -> ev.DetectionsEvent:

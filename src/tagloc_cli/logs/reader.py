@@ -19,7 +19,7 @@ from typing import Any
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
-from tagloc_cli.logs.fastdet import DETECTION_NAMES, ROS1_DETECTIONS_TYPE, ros1_detections_parser
+from tagloc_cli.logs.fastdet import detections_parser, layout_names
 from tagloc_cli.logs.fastdet import event_from_fields as det_event_from_fields
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
 from tagloc_cli.logs.fastscan import SCAN_NAMES, scan_parser
@@ -310,10 +310,10 @@ class LogReader:
             elif rs == ["odom"] and standard_layout(self._src.store, enc, ODOM_NAMES):
                 self._require_definition(topic)
                 fast[topic] = (odom_parser(enc), _TIE_ORDER["odom"], ev.odom_event_from_fields)
-            elif (rs == ["detections"] and enc == "ros1" and self.topics[topic].msgtype == ROS1_DETECTIONS_TYPE
-                  and standard_layout(self._src.store, enc, DETECTION_NAMES)):
+            elif rs == ["detections"] and (parse := detections_parser(topic, self.topics[topic].msgtype, enc)) \
+                    and standard_layout(self._src.store, enc, layout_names(self.topics[topic].msgtype)):
                 self._require_definition(topic)
-                fast[topic] = (ros1_detections_parser(topic), _TIE_ORDER["detections"], det_event_from_fields)
+                fast[topic] = (parse, _TIE_ORDER["detections"], det_event_from_fields)
         # PERF: a fast-parsed topic gets its decoder only if one of its messages needs it
         # (compiling rosbags' deserializer costs milliseconds per log); the standard layout
         # it has was checked above, so building it later cannot fail.
