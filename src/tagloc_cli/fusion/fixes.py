@@ -7,6 +7,10 @@ frame), refines each sighting with the level-base prior and turns it into fix ca
 (:func:`tagloc_cli.tags.level.level_tag_fixes`), resolves ambiguous tags against the filter's
 estimate, fuses the tags of the frame (information-weighted), inflates a single-tag frame's
 covariance, floors it, and carries the fix from the frame's stamp to the scan's by odometry.
+
+A recorded detections topic is read ahead (:meth:`FrameFixes.preload`): its frames' sightings,
+refinement and eq. 1 are computed in batches (:mod:`tagloc_cli.tags.level_batch`), the same
+fixes and counters as frame by frame.
 """
 
 from __future__ import annotations
