@@ -7,6 +7,10 @@ frame), refines each sighting with the level-base prior and turns it into fix ca
 (:func:`tagloc_cli.tags.level.level_tag_fixes`), resolves ambiguous tags against the filter's
 estimate, fuses the tags of the frame (information-weighted), inflates a single-tag frame's
 covariance, floors it, and carries the fix from the frame's stamp to the scan's by odometry.
+
+A recorded detections topic is read ahead (:meth:`FrameFixes.preload`): its frames' sightings,
+refinement and eq. 1 are computed in batches (:mod:`tagloc_cli.tags.level_batch`), the same
+fixes and counters as frame by frame.
 """
 
 from __future__ import annotations
@@ -28,6 +32,10 @@ from tagloc_cli.fusion.source import DetectionSource
 from tagloc_cli.tags.level import TagObservation, level_tag_fixes
 
 F64 = NDArray[np.float64]
+
+#: Frames read ahead whose observations are computed in one batch (bounds the batch's arrays and
+#: the observations kept: a chunk's, not a whole log's).
+AHEAD_CHUNK = 2048
 
 
 @dataclass
@@ -54,6 +62,11 @@ class FrameFixes:
         self.odom: Any = None
         self.base_frame = "base_link"
         self._T_base_cam: dict[str, np.ndarray] = {}
+        # Frames read ahead (preload) and their observations, computed at first use
+        self._ahead_events: list[Any] | None = None
+        self._ahead: dict[Any, tuple[int, np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
+        self._ahead_pos = 0
+        self._ahead_base = ""
 
     def roles(self) -> set[str]:
         return {self.source.role}
@@ -92,14 +105,112 @@ class FrameFixes:
             self._T_base_cam[cam_frame] = T
         return np.asarray(T)
 
+    # ------------------------------------------------------------------ frames read ahead
+
+    def preload(self, events: list[Any]) -> None:
+        """Every frame of the source, read ahead (a recorded detections topic: its frames do not
+        depend on the filter), so that their observations are computed many at a time, a chunk
+        of ``AHEAD_CHUNK`` frames at the first update that needs one of them.
+
+        PERF: the level-base refinement and eq. 1 of a chunk's tags in one batch
+        (:func:`tagloc_cli.tags.level_batch.observations`) instead of one tag at a time; the
+        counters are the ones reading each frame at its update gives (replayed then, in order).
+        Only for a :class:`~tagloc_cli.fusion.source_detections.RecordedSource` (``frames_batch``).
+        """
+        self._ahead_events = events
+        self._ahead = {}
+        self._ahead_pos = 0
+        self._ahead_base = ""
+
+    def _build_chunk(self) -> None:
+        """The observations of the next ``AHEAD_CHUNK`` frames read ahead."""
+        from tagloc_cli.logs.tf import TfError
+        from tagloc_cli.tags.level_batch import LevelItem, observations
+
+        assert self._ahead_events is not None and self._ahead is not None
+        chunk = self._ahead_events[self._ahead_pos:self._ahead_pos + AHEAD_CHUNK]
+        self._ahead_pos += len(chunk)
+        mounts: dict[str, np.ndarray] = dict(self._T_base_cam)
+        evs, Ts = [], []
+        for ev in chunk:
+            cam_frame = self.camera_frame or ev.frame_id
+            T = mounts.get(cam_frame)
+            if T is None:
+                try:
+                    T = np.asarray(self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns)))
+                except TfError:
+                    continue  # read at its update instead, where the TF rules say what to do
+                if self.tf.is_static_chain(self.base_frame, cam_frame):
+                    mounts[cam_frame] = T
+            evs.append(ev)
+            Ts.append(T)
+        frames = self.source.frames_batch(evs)  # type: ignore[attr-defined]
+        items, where = [], []
+        for f, (ev, T, frame) in enumerate(zip(evs, Ts, frames, strict=True)):
+            for k, (_ops, s) in enumerate(frame):
+                if s is not None:
+                    items.append(LevelItem(s.est, s.det, self.camera, self.tag_poses[s.det.id], T,
+                                           int(ev.stamp_ns)))
+                    where.append((f, k))
+        p = self.p
+        obs = observations(items, p.tag_sigma_px, p.tag_level_sigma_rad, p.tag_ambiguity_chi2)
+        done: list[list[tuple[list[Any], TagObservation | None]]] = [
+            [(ops, None) for ops, _s in frame] for frame in frames]
+        for (f, k), o in zip(where, obs, strict=True):
+            done[f][k] = (done[f][k][0], o)
+        for ev, T, d in zip(evs, Ts, done, strict=True):
+            self._ahead[_fingerprint(ev)] = (int(ev.stamp_ns), T, d)
+
+    def _observe_ahead(self, ev: Any) -> list[TagObservation] | None:
+        """The frame's observations from the frames read ahead (None: not read ahead)."""
+        if self._ahead_events is None or self._ahead is None:
+            return None
+        if self._ahead_base != self.base_frame:
+            if self._ahead_base:  # the base frame changed under the frames computed: read them
+                self._ahead_events = self._ahead = None
+                return None
+            self._ahead_base = self.base_frame
+        self.source.n_frames += 1  # what source.read() counts
+        T_base_cam = self._camera_T(ev)
+        if T_base_cam is None:
+            return []
+        stamp = int(ev.stamp_ns)
+        key = _fingerprint(ev)
+        events = self._ahead_events
+        while key not in self._ahead and self._ahead_pos < len(events) \
+                and int(events[self._ahead_pos].stamp_ns) <= stamp:
+            # frames are asked for in stamp order: the ones before this one are done with
+            self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
+            self._build_chunk()
+        entry = self._ahead.pop(key, None)
+        if entry is None or not np.array_equal(entry[1], T_base_cam):
+            return self._refine(ev, self.source._sightings(ev), T_base_cam)  # type: ignore[attr-defined]
+        out: list[TagObservation] = []
+        for ops, o in entry[2]:
+            self.source.replay_ops(ops)  # type: ignore[attr-defined]
+            if o is not None:
+                if o.ambiguous:
+                    self.counters.add("detections_ambiguous")
+                out.append(o)
+        return out
+
     def _observe(self, ev: Any) -> list[TagObservation]:
         """One frame's usable tag observations (fix candidates at the frame's stamp)."""
+        ahead = self._observe_ahead(ev)
+        if ahead is not None:
+            return ahead
         sightings = self.source.read(ev)
         if sightings is None:
             return []
         T_base_cam = self._camera_T(ev)
         if T_base_cam is None:
             return []
+        return self._refine(ev, sightings, T_base_cam)
+
+    def _refine(self, ev: Any, sightings: Any, T_base_cam: np.ndarray) -> list[TagObservation]:
+        # Tag by tag (the reference): a batch of one frame's few tags runs as many LM passes as
+        # its slowest tag and costs as much as this loop; only a whole log's batch pays
+        # (measured on corridor_low's images: 0.32 s either way, 0.02 s for all frames at once).
         out: list[TagObservation] = []
         p = self.p
         for s in sightings:
@@ -198,3 +309,13 @@ class FrameFixes:
             pose_now = geo.se2_compose(fix.pose, delta)
             out.append((fix, pose_now, cov))
         return out
+
+
+def _fingerprint(ev: Any) -> tuple[Any, ...]:
+    """What a detections frame's observations depend on: stamp, frame and every tag's content
+    (two frames alike in all of it have the same observations)."""
+    return (int(ev.stamp_ns), ev.frame_id, tuple(
+        (t.id, t.ids, repr(t.size_m), repr(t.decision_margin), t.hamming,  # repr: NaN equal to NaN
+         None if t.T_cam_tag is None else t.T_cam_tag.tobytes(),
+         None if t.cov is None else t.cov.tobytes(),
+         None if t.corners_px is None else t.corners_px.tobytes()) for t in ev.tags))
