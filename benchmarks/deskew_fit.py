@@ -42,7 +42,7 @@ def fit(name: str, data: Path, offsets_ms: list[float]) -> list[tuple[str, float
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.maps import load_map
     from tagloc_cli.mcl import AmclParams, LaserObservation
-    from tagloc_cli.mcl.deskew import beam_offsets_ns, relative_motion
+    from tagloc_cli.mcl.deskew import beam_offsets_ns
     from tagloc_cli.mcl.laser import prepare_scan
     from tagloc_cli.replay.odometry import OdomHistory
     from tagloc_cli.trajectory import read_tum
@@ -91,7 +91,7 @@ def fit(name: str, data: Path, offsets_ms: list[float]) -> list[tuple[str, float
                 if poses is None:
                     ok = False
                     break
-                motion = relative_motion(odom0, poses)
+                motion = geo.se2_between(odom0, poses)
             prep = prepare_scan(LaserObservation(ev.ranges_m, ev.angles_rad, mount, ev.range_min_m,
                                                  ev.range_max_m, beam_motion=motion), params)
             keep = np.isfinite(prep.ranges_m) & (prep.ranges_m < prep.range_max_m)

@@ -19,7 +19,8 @@ from tagloc_cli.logs import LogWriter, build, open_log
 from tagloc_cli.logs.events import AngleCache, scan_event
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.mcl import AmclParams
-from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, relative_motion, sweep_problem
+from tagloc_cli.geometry import se2_between
+from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, sweep_problem
 from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldModel, prepare_scan
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
@@ -119,7 +120,7 @@ def _observation(t_s: float, deskew: bool) -> LaserObservation:
     r = _skewed_ranges(t_s, angles, ti)
     motion = None
     if deskew:
-        motion = relative_motion(_pose_at(t_s)[0], _pose_at(t_s + beam_offsets_ns(N_BEAMS, ti) / S))
+        motion = se2_between(_pose_at(t_s)[0], _pose_at(t_s + beam_offsets_ns(N_BEAMS, ti) / S))
     return LaserObservation(r, angles, LASER, 0.05, 8.0, beam_motion=motion)
 
 

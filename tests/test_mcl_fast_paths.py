@@ -358,3 +358,22 @@ def test_cluster_numbers_follow_the_smallest_bin_of_each_cluster():
             d[:, 2] = np.minimum(d[:, 2], 36 - d[:, 2])
             touching = np.flatnonzero((d <= 1).all(axis=1))
             assert (labels[touching] == labels[i]).all(), trial
+
+
+@pytest.mark.parametrize("model_type", ["likelihood_field", "likelihood_field_prob", "likelihood_field_tempered"])
+def test_likelihood_fields_leave_the_callers_poses_alone(model_type: str) -> None:
+    """One particle (a (1, 3) array is C- and F-contiguous) and F-ordered poses: the kernel shifts
+    its own copy of x and y, never the filter's poses."""
+    from tagloc_cli.mcl import AmclParams, LaserObservation
+    from tagloc_cli.mcl.laser_models import make_laser_model
+
+    grid = np.zeros((40, 40), dtype=np.int8)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = 100
+    occ = OccupancyMap(grid, 0.05, np.array([-1.0, -1.0, 0.0]))
+    model = make_laser_model(AmclParams(laser_model_type=model_type, max_beams=30), occ)
+    scan = LaserObservation.from_scan(np.full(90, 0.6), -math.pi, 2 * math.pi / 90, 0.05, 5.0)
+    for poses in (np.array([[0.3, 0.0, 0.2]]), np.asfortranarray([[0.3, 0.0, 0.2], [0.1, 0.2, -1.0]])):
+        before = poses.copy()
+        ll = model.log_likelihood(poses, scan)
+        assert ll is not None and np.isfinite(ll).all()
+        assert np.array_equal(poses, before)

@@ -93,19 +93,6 @@ def beam_offsets_ns(n_beams: int, time_increment_s: float, stamp_at: str = "firs
     return np.rint(i * (float(time_increment_s) * 1e9)).astype(np.int64)
 
 
-def relative_motion(ref_pose: F64, poses: F64) -> F64:
-    """``ref^-1 (+) poses``: each pose ``(n, 3)`` in the frame of ``ref_pose`` (3,)."""
-    c, s = math.cos(ref_pose[2]), math.sin(ref_pose[2])
-    dx = poses[:, 0] - ref_pose[0]
-    dy = poses[:, 1] - ref_pose[1]
-    out = np.empty_like(poses)
-    out[:, 0] = c * dx + s * dy
-    out[:, 1] = -s * dx + c * dy
-    d = poses[:, 2] - ref_pose[2]
-    out[:, 2] = (d + math.pi) % (2.0 * math.pi) - math.pi
-    return out
-
-
 def deskew_beams(ranges_m: F64, angles_rad: F64, motion: F64, laser_pose_in_base: F64,
                  range_max_m: float) -> tuple[F64, F64]:
     """The virtual scan ``(ranges, bearings in the base frame)`` of the beams' end points seen from

@@ -290,8 +290,7 @@ class ParticleFilter:
             # nav2: "Reset averages, to avoid spiraling off into complete randomness."
             self.reset_recovery()
         if p.min_particles >= p.max_particles:
-            n_keep = m  # a fixed count: no bins to count (kld_cut would keep all)
-            self._own_particles(cand)
+            self._own_particles(cand)  # a fixed count: no bins to count (kld_cut would keep all)
         else:
             # the yaw set_particles stores is the one the KLD bins read: wrapped once for both
             yaw = wrap_angle(cand[:, 2])

@@ -287,7 +287,9 @@ class LikelihoodFieldModel:
         n = poses.shape[0]
         fs = self._field_sum
         q = fs.q_buffer(n)
-        pt = np.ascontiguousarray(poses.T)  # rows x, y, yaw
+        # a copy always: x and y are shifted in place below, and for one particle (or F-ordered
+        # poses) ascontiguousarray(poses.T) would be a view of the caller's poses
+        pt = poses.T.copy()  # rows x, y, yaw
         x, y, yaw = pt
         ox, oy = prep.offset_xy
         if m.origin[2] == 0.0:

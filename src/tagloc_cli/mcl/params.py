@@ -35,14 +35,13 @@ MOTION_MODELS = {
     "diff-corrected": "differential",
     "omni-corrected": "omnidirectional",
 }
-# nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py).
-# What a scan's header stamp means for de-skew (mcl/deskew.py).
+# nav2's three models (their formulas exactly), then tagloc's own (see mcl/laser.py). With nav2's
+# three, scan_deskew "auto" is off, as nav2 has no de-skew.
+NAV2_LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
+LASER_MODELS = (*NAV2_LASER_MODELS, "likelihood_field_tempered", "beam_tempered")
+# What a scan's header stamp means for de-skew (the keys of mcl/deskew.py's stamp fractions).
 SCAN_STAMPS = ("first_beam", "mid_sweep", "last_beam")
 SCAN_DESKEW = ("auto", "true", "false")
-# nav2's own three models: with them, scan_deskew "auto" is off, as nav2 has no de-skew.
-NAV2_LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob")
-LASER_MODELS = ("likelihood_field", "beam", "likelihood_field_prob", "likelihood_field_tempered",
-                "beam_tempered")
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.

@@ -16,7 +16,7 @@ import numpy as np
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
-from tagloc_cli.mcl.deskew import beam_offsets_ns, relative_motion, sweep_problem
+from tagloc_cli.mcl.deskew import beam_offsets_ns, sweep_problem
 from tagloc_cli.mcl.laser import LaserObservation, range_limits
 
 
@@ -119,4 +119,4 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
                            "does not cover (a reset or a gap within it) were not de-skewed")
         return None
     counters.add("scans_deskewed")
-    return relative_motion(np.asarray(odom_pose, dtype=np.float64), poses)
+    return geo.se2_between(np.asarray(odom_pose, dtype=np.float64), poses)  # ref^-1 (+) poses
