@@ -15,11 +15,11 @@ import pytest
 
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import ParamError
+from tagloc_cli.geometry import se2_between
 from tagloc_cli.logs import LogWriter, build, open_log
 from tagloc_cli.logs.events import AngleCache, scan_event
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.mcl import AmclParams
-from tagloc_cli.geometry import se2_between
 from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, sweep_problem
 from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldModel, prepare_scan
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
