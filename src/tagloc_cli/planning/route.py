@@ -83,7 +83,7 @@ def _from_log(p: Path, source: str) -> Route:
     evaluate and tag-survey use: the ground truth sorted by stamp, the odometry from TF odom ->
     base when the log has no Odometry topic, as replay reads it."""
     from tagloc_cli.evaluation.ground_truth import log_has_ground_truth, read_log_ground_truth
-    from tagloc_cli.tags.survey.poses import _read_log_odometry
+    from tagloc_cli.tags.survey.poses import read_log_odometry
 
     if source != "odometry":
         if log_has_ground_truth(p, None):
@@ -91,7 +91,7 @@ def _from_log(p: Path, source: str) -> Route:
         if source == "ground-truth":
             raise PlanError(f"route log {str(p)!r} has no ground-truth topic; pass "
                             "--route-source odometry or a pose file")
-    _, poses, _ = _read_log_odometry(p, None)
+    _, poses, _ = read_log_odometry(p, None)
     return Route(poses, f"odometry of log {str(p)!r}")
 
 

@@ -73,7 +73,7 @@ class RobotPoses:
         return ok & ok_o, geo.se2_compose(p, odom)
 
 
-def _read_log_odometry(log_path: Path, topic: str | None) -> tuple[I64, F64, str]:
+def read_log_odometry(log_path: Path, topic: str | None) -> tuple[I64, F64, str]:
     from tagloc_cli.logs import OdomEvent, open_log
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
 
@@ -157,10 +157,10 @@ def run_poses(run_dir: Path | str, log_path: Path | str, *, max_gap_ns: int = NS
         topics = info.get("topics") if isinstance(info.get("topics"), dict) else {}
         odom_topic = topics.get("odom") if isinstance(topics, dict) else None
         if isinstance(topics, dict) and topics.get("odom_from_tf"):
-            odom_topic = None  # the run read odometry from TF; so does _read_log_odometry
+            odom_topic = None  # the run read odometry from TF; so does read_log_odometry
         if odom_run is not None and np.array_equal(odom_run.stamps_ns, est.stamps_ns):
             try:
-                o_st, o_ps, o_name = _read_log_odometry(Path(log_path), odom_topic or None)
+                o_st, o_ps, o_name = read_log_odometry(Path(log_path), odom_topic or None)
             except TaglocError as exc:
                 warnings.append(f"log odometry not used ({exc}); run poses interpolated")
             else:
