@@ -80,6 +80,8 @@ def trial_line(r: Any, p: Any) -> str:
         what = f"pruned after {r.pruned_after} ({why})"
     else:
         what = f"failed: {e.error.split(';')[0]}"
+    if r.role:
+        what += f" (the {r.role})"
     m, sec = divmod(int(p.elapsed_s), 60)
     return (f"tune: trial {r.number + 1}/{p.trials_total} {what}; best {_v(p.best_value)} "
             f"(defaults {_v(p.baseline_value)}); {m}m{sec:02d}s")

@@ -11,7 +11,7 @@ from tagloc_cli.batch.tune.objective import Evaluation
 from tagloc_cli.batch.tune.results import TrialRecord
 from tagloc_cli.errors import BatchError
 
-JOURNAL_VERSION = 2  # 2: trials' intermediate values and pruning
+JOURNAL_VERSION = 3  # 2: trials' intermediate values and pruning; 3: trial 0 is the defaults
 
 def journal_path(out_dir: Path | str) -> Path:
     """Where a search keeps its finished rounds while it runs: beside the output folder (which
@@ -81,6 +81,7 @@ class Journal:
                                            "state": r.state, "params": r.params,
                                            "intermediate": r.intermediate,
                                            "pruned_after": r.pruned_after, "reason": r.prune_reason,
+                                           "role": r.role,
                                            "evaluation": r.evaluation.to_dict()}, default=str) + "\n")
 
 
@@ -90,7 +91,7 @@ def journaled_elapsed_s(rounds: list[list[dict[str, Any]]]) -> float:
 
 
 def replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]],
-                  records: list[TrialRecord], jpath: Path) -> None:
+                 records: list[TrialRecord], jpath: Path, trial0_role: str = "defaults") -> None:
     """Ask a journaled round again and tell it the journaled results (no cases run): the same
     intermediate reports, so the pruner sees what it saw the first time."""
     import optuna
@@ -106,7 +107,8 @@ def replay_round(study: Any, dims: dict[str, Any], entries: list[dict[str, Any]]
         for step, v in enumerate(inter):
             trial.report(v, step)
         rec = TrialRecord(trial.number, str(e["state"]), dict(trial.params), ev, inter,
-                          str(e.get("pruned_after", "")), str(e.get("reason", "")))
+                          str(e.get("pruned_after", "")), str(e.get("reason", "")),
+                          trial0_role if trial.number == 0 else "")
         if e["state"] == "complete" and ev.value is not None:
             study.tell(trial, ev.value)
         elif e["state"] == "pruned":

@@ -42,7 +42,7 @@ def _trials_csv(result: TuneResult, space: list[Dimension]) -> str:
     seed_cols = [f"{lab}@s{s}" for lab in logs for s in result.seeds]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["number", "state", "value", "worst_ratio", "n_diverged", "pruned_after",
+    w.writerow(["number", "role", "state", "value", "worst_ratio", "n_diverged", "pruned_after",
                 "prune_reason", "pos_mean", "pos_rmse", "yaw_mean", "matched_min", "n_cases",
                 "n_failed", "wall_s", *names, *logs, *seed_cols, "error"])
     from tagloc_cli.batch.tune.generalize import worst_ratio
@@ -52,7 +52,7 @@ def _trials_csv(result: TuneResult, space: list[Dimension]) -> str:
         per_case = {f"{c['log']}@s{c['seed']}": c.get("value") for c in e.per_case}
         value = e.value if r.state == "complete" else None
         wr = worst_ratio(e, result.baseline, logs) if r.state == "complete" else None
-        w.writerow([r.number, r.state, _num(value), _num(wr), e.n_diverged, r.pruned_after,
+        w.writerow([r.number, r.role, r.state, _num(value), _num(wr), e.n_diverged, r.pruned_after,
                     r.prune_reason, _num(e.pos_mean), _num(e.pos_rmse), _num(e.yaw_mean),
                     _num(e.matched_min), e.n_cases, e.n_failed, f"{e.wall_s:.3f}",
                     *[r.params.get(n, "") for n in names], *[_num(e.per_log.get(lab)) for lab in logs],
@@ -193,6 +193,10 @@ def write_tune(result: TuneResult, space: list[Dimension], manifest: Manifest, s
         "parallel_trials": result.parallel_trials,
         "table": overall, "per_log": per_log, "cv": result.cv, "reference": result.reference,
         "baseline": result.baseline.to_dict(),
+        # trial 0 is the defaults as a point of the space; baseline_trial 0: the "defaults" figures
+        # are trial 0's (no separate run), null: a base value lay outside the space (trial0_moved)
+        "baseline_trial": result.baseline_trial, "trial0": result.trial0,
+        "trial0_moved": result.trial0_moved,
         "best": {"number": best.number, "params": best.params, **best.evaluation.to_dict()},
         "holdout": None if result.holdout_best is None or result.holdout_baseline is None else {
             "baseline": result.holdout_baseline.to_dict(), "best": result.holdout_best.to_dict()},

@@ -19,6 +19,7 @@ class TrialRecord:
     intermediate: list[float] = field(default_factory=list)  # the value after each tuning log
     pruned_after: str = ""  # the last log a pruned trial ran
     prune_reason: str = ""  # "diverged" | "median" (Optuna's MedianPruner)
+    role: str = ""  # trial 0: "defaults", or "defaults, moved onto the space"
 
 
 @dataclass
@@ -63,3 +64,6 @@ class TuneResult:
     reference: dict[str, float] | None = None  # log label -> reference error
     warnings: list[str] = field(default_factory=list)
     prune: bool = True
+    trial0: dict[str, Any] = field(default_factory=dict)  # the defaults as a point of the space
+    trial0_moved: list[str] = field(default_factory=list)  # base values moved onto the space
+    baseline_trial: int | None = None  # 0 when trial 0 is the baseline (the defaults' figures)

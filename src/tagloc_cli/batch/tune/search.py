@@ -8,6 +8,14 @@ trial that diverged there (a seed above ``diverged_m``) or that Optuna's MedianP
 worse than the median of the finished trials at that log is pruned: it runs no further logs.
 Deciding in trial order once the log's cases have all finished keeps the search deterministic
 on any engine and any number of workers.
+
+Trial 0 is the defaults (the base set's values, enqueued with Optuna's ``enqueue_trial``), so
+the sampler learns from a known-good point from the start instead of only from its random
+start-up trials. When every base value lies in the space, trial 0 *is* the baseline: it is
+never pruned, and its cases are the "defaults" figures (nothing runs twice). When a base value
+lies outside, trial 0 is the defaults moved onto the space (:func:`~tagloc_cli.batch.tune.space.
+baseline_point`: clipped, snapped to the step grid, or the first choice) and runs as an ordinary
+trial, while the true defaults run on their own as the baseline.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from tagloc_cli.batch.tune.journal import (
 from tagloc_cli.batch.tune.objective import Evaluation, Scoring, aggregate_cases
 from tagloc_cli.batch.tune.outputs import write_tune
 from tagloc_cli.batch.tune.results import TrialRecord, TuneProgress, TuneResult
-from tagloc_cli.batch.tune.space import Dimension
+from tagloc_cli.batch.tune.space import Dimension, baseline_point
 from tagloc_cli.errors import BatchError, TaglocError
 from tagloc_cli.io_utils import check_writable, make_parents
 
@@ -167,6 +175,9 @@ def run_tune(
     digests = DigestCache(None)
     t0 = time.perf_counter()
     dims = {d.name: d.distribution() for d in space}
+    start_point, moved = baseline_point(space, base.filter_params, base.fusion_params)
+    trial0_is_baseline = not moved  # else trial 0 is the defaults moved onto the space
+    trial0_role = "defaults" if trial0_is_baseline else "defaults, moved onto the space"
 
     def cases_for(prefix: str, entry: LogEntry, fp: dict[str, Any], tp: dict[str, Any]) -> list[CaseSpec]:
         return [make_case(entry, base, s, manifest.evaluate, digests, filter_params=fp,
@@ -204,7 +215,8 @@ def run_tune(
     header = {"kind": "header", "version": JOURNAL_VERSION, "tagloc_version": __version__,
               "manifest": str(manifest.path.resolve()), "scoring": scoring.to_dict(), "prune": prune,
               "seed": seed, "set": set_name, "space": [d.describe() for d in space],
-              "tuning_logs": labels, "holdout_logs": [e.label for e in held], "seeds": seed_list}
+              "tuning_logs": labels, "holdout_logs": [e.label for e in held], "seeds": seed_list,
+              "trial0": start_point}
     journaled: tuple[Evaluation | None, list[list[dict[str, Any]]], int] | None = None
     if resume:
         journaled = read_journal(jpath, header)
@@ -218,6 +230,7 @@ def run_tune(
             pruner = (optuna.pruners.MedianPruner(n_startup_trials=PRUNE_STARTUP_TRIALS) if prune
                       else optuna.pruners.NopPruner())
             study = optuna.create_study(direction="minimize", sampler=sampler, pruner=pruner)
+            study.enqueue_trial(start_point)  # trial 0: the defaults (a resumed search asks it again)
         with engine.build() as eng:
             startup_s = eng.startup_s
 
@@ -244,7 +257,7 @@ def run_tune(
                     if len(records) + len(entries) > trials:
                         raise BatchError(f"{str(jpath)!r} already holds {len(records) + len(entries)} trials; "
                                          f"--trials {trials} is fewer")
-                    replay_round(study, dims, entries, records, jpath)
+                    replay_round(study, dims, entries, records, jpath, trial0_role)
                     n_round += 1
                 done = [r.evaluation.value for r in records
                         if r.state == "complete" and r.evaluation.value is not None]
@@ -268,10 +281,10 @@ def run_tune(
                 alive = [a for a in asked if not a.error]
                 for li, entry in enumerate(tune_logs):
                     batch = [c for a in alive for c in a.cases[entry.label]]
-                    if baseline is None and li == 0:
+                    if baseline is None and li == 0 and not trial0_is_baseline:
                         batch = base_cases + batch  # the baseline fills the first round's workers
                     outcomes.update(run_round(eng, batch))
-                    if baseline is None:
+                    if baseline is None and not trial0_is_baseline:
                         baseline = aggregate_cases(base_cases, outcomes, scoring)
                         baseline_value[0] = baseline.value
                         state["stage"] = "trials"
@@ -285,7 +298,8 @@ def run_tune(
                             continue
                         a.intermediate.append(ev.value)
                         a.trial.report(ev.value, li)
-                        if li < len(tune_logs) - 1 and prune:
+                        is_base = trial0_is_baseline and a.trial.number == 0  # runs every log
+                        if li < len(tune_logs) - 1 and prune and not is_base:
                             diverged = any(c.get("diverged") for c in ev.per_case if c["log"] == entry.label)
                             if diverged or a.trial.should_prune():
                                 a.state, a.pruned_after = "pruned", entry.label
@@ -305,7 +319,13 @@ def run_tune(
                         study.tell(a.trial, state=optuna.trial.TrialState.PRUNED if a.state == "pruned"
                                    else optuna.trial.TrialState.FAIL)
                     finished.append(TrialRecord(a.trial.number, a.state, dict(a.trial.params), ev,
-                                                a.intermediate, a.pruned_after, a.reason))
+                                                a.intermediate, a.pruned_after, a.reason,
+                                                trial0_role if a.trial.number == 0 else ""))
+                    if a.trial.number == 0 and trial0_is_baseline and baseline is None:
+                        baseline = ev
+                        baseline_value[0] = ev.value
+                        state["stage"] = "trials"
+                        journal.add({"kind": "baseline", "evaluation": ev.to_dict()})
                 records.extend(finished)
                 journal.add_round(n_round, finished, time.perf_counter() - t0)
                 n_round += 1
@@ -335,6 +355,9 @@ def run_tune(
         if low:
             notes.append(f"{label}: fewer than 90 % of the estimates matched the ground truth in "
                          f"{', '.join(low[:4])}{' ...' if len(low) > 4 else ''}; set evaluate: {{max_gap_s: ...}}")
+    if moved:
+        notes.append(f"trial 0 is the defaults moved onto the search space ({'; '.join(moved)}); the "
+                     "defaults themselves ran as the baseline")
     result = TuneResult(
         objective=objective, base_set=set_name, trials=records, best=best, baseline=baseline,
         best_filter_params=best_fp, best_fusion_params=best_tp, holdout_baseline=h_base,
@@ -343,7 +366,8 @@ def run_tune(
         parallel_trials=k, scoring=scoring, seeds=seed_list, tuning_logs=labels,
         holdout_logs=[e.label for e in held], selected_by="cv" if cv else "mean",
         cv=cross_validate(records, baseline, labels) if cv else None, reference=refs,
-        warnings=notes, prune=prune)
+        warnings=notes, prune=prune, trial0=dict(start_point), trial0_moved=moved,
+        baseline_trial=0 if trial0_is_baseline else None)
     write_tune(result, space, manifest, seed)
     jpath.unlink(missing_ok=True)  # the folder now holds everything the journal did
     return result

@@ -90,6 +90,42 @@ def space_warnings(space: list[Dimension], filter_params: dict[str, Any],
     return out
 
 
+def baseline_point(space: list[Dimension], filter_params: dict[str, Any], fusion_params: dict[str, Any]
+                   ) -> tuple[dict[str, Any], list[str]]:
+    """The base set's values as a point of the space (the search's trial 0) and one line per
+    dimension whose base value had to be moved onto the space.
+
+    A value outside ``[low, high]`` is clipped to the nearer bound; one off a stepped range's grid
+    goes to the nearest grid point (``low + i * step`` inside the range); an integer dimension
+    rounds; a value not among a categorical's choices becomes the first choice (the user's own
+    first pick: there is no "nearest" string). A dimension the base set has no value for is left
+    to the sampler. When no line comes back, trial 0 *is* the defaults.
+    """
+    values = {**fusion_params, **filter_params}
+    point: dict[str, Any] = {}
+    moved: list[str] = []
+    for d in space:
+        if d.name not in values:
+            moved.append(f"{d.name} has no value in the base set (trial 0 samples it)")
+            continue
+        v = values[d.name]
+        if d.contains(v) and not (d.kind == "int" and float(v) != int(v)):
+            point[d.name] = int(v) if d.kind == "int" else float(v) if d.kind == "float" else v
+            continue
+        if d.kind == "categorical" or isinstance(v, bool) or not isinstance(v, int | float):
+            p: Any = d.choices[0] if d.kind == "categorical" else d.low
+        else:
+            assert d.low is not None and d.high is not None
+            p = min(max(float(v), d.low), d.high)
+            if d.step is not None:  # nearest grid point that is still inside the range
+                top = math.floor((d.high - d.low) / d.step + 1e-9)
+                p = d.low + min(max(round((p - d.low) / d.step), 0), top) * d.step
+        p = round(p) if d.kind == "int" else float(p) if d.kind == "float" else p
+        point[d.name] = p
+        moved.append(f"{d.name} {v!r} -> {p!r}")
+    return point, moved
+
+
 def _param_types() -> dict[str, str]:
     """name -> "float" | "int" | "bool" | "str" | "other" for every filter and fusion parameter."""
     from tagloc_cli.fusion import FusionParams
