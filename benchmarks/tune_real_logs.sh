@@ -1,6 +1,6 @@
 #!/bin/bash
 # Issue 20's measurement: tune on the first halves of intel + aces (laser only, 3 seeds per trial,
-# --cv), hold out their second halves, then 9 seeds of the result on the held-out halves and the
+# --cv), hold out their second halves, then 9 seeds of the result on both halves of each and the
 # jarvis logs beside tagloc's defaults and nav2's C core (benchmarks/real_logs.py's scoring).
 #
 #   benchmarks/tune_real_logs.sh [TRIALS] [DATA]     (from the project's root; writes runs/tune20/)
@@ -8,7 +8,7 @@
 # Needs the real logs (../shared/real_logs, see its README) and, for nav2's rows, the separate
 # interpreter with the `amcl` Python binding (NAV2_PYTHON, default /work/amcl-venv/bin/python).
 set -euo pipefail
-TRIALS=${1:-20}
+TRIALS=${1:-32}
 DATA=${2:-../shared/real_logs}
 NAV2_PYTHON=${NAV2_PYTHON:-/work/amcl-venv/bin/python}
 ROOT=$(pwd)
@@ -44,9 +44,9 @@ V=$(python3 -c "
 import json; p = json.load(open('out/summary.json'))['best']['params']
 print('tuned:' + ','.join(f'{k}={v}' for k, v in p.items()))")
 cd "$ROOT"
-LOGS="intel_b aces_b jarvis_complex jarvis_circular"
+LOGS="intel_a aces_a intel_b aces_b jarvis_complex jarvis_circular"
 nice -n 5 python benchmarks/real_logs.py --logs $LOGS --variants default --seeds 3 --jobs 2 \
   --nav2-python "$NAV2_PYTHON" --split runs/split --dump runs/tune20/dump --results runs/tune20/real_logs.jsonl \
-  --data "$DATA" > /dev/null
+  --data "$(cd "$DATA" && pwd)" > /dev/null
 nice -n 5 python benchmarks/real_logs.py --logs $LOGS --variants --variant "$V" --seeds 9 --jobs 2 \
-  --split runs/split --results runs/tune20/real_logs.jsonl --data "$DATA"
+  --split runs/split --results runs/tune20/real_logs.jsonl --data "$(cd "$DATA" && pwd)"
