@@ -240,7 +240,8 @@ def test_cli_lines_per_trial_low_match_warning_and_the_exact_space(tmp_path: Pat
     assert [ln.split()[2] for ln in lines] == ["1/3", "2/3", "3/3"]
     assert all("best" in ln and "defaults" in ln for ln in lines)
     assert "the baseline is outside the search space: alpha1 is 0.2" in r.stderr
-    assert "fewer than 90 % of the estimates matched the ground truth in a seed 0 (40 % matched)" in r.stderr
+    assert ("defaults: 1 case(s) matched fewer than 90 % of their estimates to the ground truth, so their "
+            "figures describe only those: a seed 0 (40 % matched)") in r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["space"] == [
         {"name": "alpha1", "kind": "float", "low": 0.25, "high": 1.0, "log": False, "step": None},

@@ -44,6 +44,25 @@ METRIC_FIELDS = ("pos_mean", "pos_rmse", "pos_max", "yaw_mean", "yaw_rmse", "con
 # --------------------------------------------------------------------------- digests
 
 
+def low_match(matched_fraction: Any) -> bool:
+    """Whether a case's figures come from fewer than MIN_MATCHED_FRACTION of its estimates
+    (False when the fraction is unknown: a failed case, or one from before the column)."""
+    try:
+        mf = float(matched_fraction)
+    except (TypeError, ValueError):
+        return False
+    return mf < MIN_MATCHED_FRACTION
+
+
+def low_match_warning(cases: list[str], what: str = "") -> str:
+    """The one warning batch and tune give for the :func:`low_match` cases (``cases``: 'name
+    (F % matched)'); ``what`` prefixes it (tune: which figures)."""
+    shown = ", ".join(cases[:5]) + (" ..." if len(cases) > 5 else "")
+    return (f"{what}{len(cases)} case(s) matched fewer than {100 * MIN_MATCHED_FRACTION:.0f} % of their "
+            f"estimates to the ground truth, so their figures describe only those: {shown} (a sparse "
+            "ground truth: set evaluate: {max_gap_s: ...} in the manifest)")
+
+
 class DigestCache:
     """SHA-256 of files and folders, remembered by (absolute path, size, mtime_ns)."""
 

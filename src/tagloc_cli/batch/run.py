@@ -19,12 +19,12 @@ from typing import Any
 
 from tagloc_cli import __version__
 from tagloc_cli.batch.cases import (
-    MIN_MATCHED_FRACTION,
     ROW_FIELDS,
     CaseSpec,
     DigestCache,
     expand_cases,
     finished_row,
+    low_match,
     result_row,
     run_case,
     write_case,
@@ -71,7 +71,7 @@ class BatchResult:
     startup_s: float
     out_dir: Path
     failed: list[dict[str, Any]] = field(default_factory=list)
-    low_match: list[str] = field(default_factory=list)  # cases scored on < 90 % of their estimates
+    low_match: list[str] = field(default_factory=list)  # cases scored on too few of their estimates
 
     @property
     def ok(self) -> bool:
@@ -127,15 +127,8 @@ def read_results_csv(path: Path) -> list[dict[str, str]]:
 def low_match_cases(rows: list[dict[str, Any]]) -> list[str]:
     """'case (F % matched)' for each ok case whose figures come from fewer than
     MIN_MATCHED_FRACTION of its estimates (a ground truth too sparse for the matching gap)."""
-    out = []
-    for r in rows:
-        try:
-            mf = float(r.get("matched_fraction"))  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            continue
-        if r.get("status") == "ok" and mf < MIN_MATCHED_FRACTION:
-            out.append(f"{r['case']} ({100 * mf:.0f} % matched)")
-    return out
+    return [f"{r['case']} ({100 * float(r['matched_fraction']):.0f} % matched)" for r in rows
+            if r.get("status") == "ok" and low_match(r.get("matched_fraction"))]
 
 
 def check_out_dir(out_dir: Path) -> None:

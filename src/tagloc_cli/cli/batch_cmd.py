@@ -138,10 +138,9 @@ def _run(manifest_path: Path, out_dir: Path, spec_options: tuple[int | None, str
                                     f"{result.ran} run, {result.skipped} already done "
                                     f"({result.wall_s:.1f} s, {result.engine})"))
         if result.low_match:
-            print_warning(f"{len(result.low_match)} case(s) matched fewer than 90 % of their estimates to "
-                          f"the ground truth, so their figures describe only those: "
-                          f"{', '.join(result.low_match[:5])}{' ...' if len(result.low_match) > 5 else ''}"
-                          " (a sparse ground truth: set evaluate: {max_gap_s: ...} in the manifest)")
+            from tagloc_cli.batch.cases import low_match_warning
+
+            print_warning(low_match_warning(result.low_match))
         out.print(str(out_dir / "results.csv"), highlight=False, soft_wrap=True)
     return result
 

@@ -24,7 +24,7 @@ import statistics
 from dataclasses import dataclass, field
 from typing import Any
 
-from tagloc_cli.batch.cases import MIN_MATCHED_FRACTION, CaseSpec
+from tagloc_cli.batch.cases import CaseSpec, low_match
 from tagloc_cli.batch.engines.base import Outcome
 from tagloc_cli.errors import BatchError
 
@@ -118,10 +118,9 @@ class Evaluation:
                    n_diverged=int(d.get("n_diverged", 0)), matched_min=d.get("matched_min"))
 
     def low_match_cases(self) -> list[str]:
-        """'log seed S (F % matched)' for every case below MIN_MATCHED_FRACTION."""
+        """'log seed S (F % matched)' for every :func:`~tagloc_cli.batch.cases.low_match` case."""
         return [f"{c['log']} seed {c['seed']} ({100 * c['matched_fraction']:.0f} % matched)"
-                for c in self.per_case if c.get("matched_fraction") is not None
-                and c["matched_fraction"] < MIN_MATCHED_FRACTION]
+                for c in self.per_case if low_match(c.get("matched_fraction"))]
 
 
 def aggregate_cases(cases: list[CaseSpec], outcomes: dict[str, Outcome],

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from tagloc_cli import __version__
-from tagloc_cli.batch.cases import CaseSpec, DigestCache, make_case, run_case
+from tagloc_cli.batch.cases import CaseSpec, DigestCache, low_match_warning, make_case, run_case
 from tagloc_cli.batch.engines.base import Engine, Outcome, Task
 from tagloc_cli.batch.engines.spec import EngineSpec
 from tagloc_cli.batch.manifest import LogEntry, Manifest, ParamSet, resolve_params
@@ -353,8 +353,7 @@ def run_tune(
                      ("held out, best", h_best)):
         low = e.low_match_cases() if e is not None else []
         if low:
-            notes.append(f"{label}: fewer than 90 % of the estimates matched the ground truth in "
-                         f"{', '.join(low[:4])}{' ...' if len(low) > 4 else ''}; set evaluate: {{max_gap_s: ...}}")
+            notes.append(low_match_warning(low, f"{label}: "))
     if moved:
         notes.append(f"trial 0 is the defaults moved onto the search space ({'; '.join(moved)}); the "
                      "defaults themselves ran as the baseline")
