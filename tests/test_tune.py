@@ -253,6 +253,9 @@ def test_an_interrupted_search_resumes_to_the_same_trials(tmp_path: Path) -> Non
     assert any(t.state == "pruned" for t in whole.trials[4:])  # the pruner's state was restored
     assert [t.evaluation.value for t in res.trials] == [t.evaluation.value for t in whole.trials]
     assert res.baseline.value == whole.baseline.value
+    # trial 0 is the defaults moved onto the space (beam_tempered is not a choice), journaled too
+    assert res.trials[0].role == whole.trials[0].role == "defaults, moved onto the space"
+    assert res.trials[0].params == {"alpha1": 0.2, "laser_model_type": "likelihood_field"}
     assert res.wall_s >= spent > 0  # the interrupted run's working time counts in the wall time
     ran = calls.read_text().split()
     assert len(ran) == sum(t.evaluation.n_cases for t in whole.trials[4:])

@@ -43,11 +43,31 @@ def test_trial_0_is_the_baseline_run_once_and_never_pruned(tmp_path: Path) -> No
     assert rows[0]["role"] == "defaults" and rows[1]["role"] == ""
     summary = json.loads((out / "summary.json").read_text())
     assert summary["baseline_trial"] == 0 and summary["trial0"] == {"alpha1": 0.2, "max_beams": 60}
-    # the same seed: the same trials, trial 0 first
+    # the same seed: the same trials, trial 0 first; also when cut after the first round and resumed
     again = run_tune(man, dims, tmp_path / "again", trials=6, engine=EngineSpec(jobs=1), seed=0,
                      parallel_trials=2, case_fn=scripted_case)
     assert [t.params for t in again.trials] == [t.params for t in res.trials]
     assert [t.evaluation.value for t in again.trials] == [t.evaluation.value for t in res.trials]
+
+    class StopError(Exception):
+        pass
+
+    def stop(p: object) -> None:
+        if getattr(p, "trials_done", 0) >= 2:
+            raise StopError
+
+    cut = tmp_path / "cut"
+    with pytest.raises(StopError):
+        run_tune(man, dims, cut, trials=6, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
+                 case_fn=scripted_case, progress=stop)
+    calls.write_text("")
+    resumed = run_tune(man, dims, cut, trials=6, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
+                       case_fn=scripted_case, resume=True)
+    assert [t.params for t in resumed.trials] == [t.params for t in res.trials]
+    assert [t.state for t in resumed.trials] == [t.state for t in res.trials]
+    assert resumed.trials[0].role == "defaults" and resumed.baseline_trial == 0
+    assert resumed.baseline.per_case == res.baseline.per_case  # (its wall time is the first run's)
+    assert not [c for c in calls.read_text().split() if c.startswith(("trial0000", "trial0001", "baseline"))]
 
 
 def test_defaults_outside_the_space_are_moved_onto_it_and_run_on_their_own(tmp_path: Path) -> None:
