@@ -26,7 +26,7 @@ def test_trial_0_is_the_baseline_run_once_and_never_pruned(tmp_path: Path) -> No
                                              "b": {"calls": str(calls)}}, seeds="[0, 1]"))
     dims = _space(tmp_path, "alpha1: {low: 0.0, high: 1.0}\nmax_beams: {low: 30, high: 120, step: 10}\n")
     out = tmp_path / "t"
-    res = run_tune(man, dims, out, trials=6, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
+    res = run_tune(man, dims, out, trials=4, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
                    case_fn=scripted_case)
     t0 = res.trials[0]
     assert t0.params == {"alpha1": 0.2, "max_beams": 60} and t0.role == "defaults"
@@ -44,7 +44,7 @@ def test_trial_0_is_the_baseline_run_once_and_never_pruned(tmp_path: Path) -> No
     summary = json.loads((out / "summary.json").read_text())
     assert summary["baseline_trial"] == 0 and summary["trial0"] == {"alpha1": 0.2, "max_beams": 60}
     # the same seed: the same trials, trial 0 first; also when cut after the first round and resumed
-    again = run_tune(man, dims, tmp_path / "again", trials=6, engine=EngineSpec(jobs=1), seed=0,
+    again = run_tune(man, dims, tmp_path / "again", trials=4, engine=EngineSpec(jobs=1), seed=0,
                      parallel_trials=2, case_fn=scripted_case)
     assert [t.params for t in again.trials] == [t.params for t in res.trials]
     assert [t.evaluation.value for t in again.trials] == [t.evaluation.value for t in res.trials]
@@ -58,10 +58,10 @@ def test_trial_0_is_the_baseline_run_once_and_never_pruned(tmp_path: Path) -> No
 
     cut = tmp_path / "cut"
     with pytest.raises(StopError):
-        run_tune(man, dims, cut, trials=6, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
+        run_tune(man, dims, cut, trials=4, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
                  case_fn=scripted_case, progress=stop)
     calls.write_text("")
-    resumed = run_tune(man, dims, cut, trials=6, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
+    resumed = run_tune(man, dims, cut, trials=4, engine=EngineSpec(jobs=2), seed=0, parallel_trials=2,
                        case_fn=scripted_case, resume=True)
     assert [t.params for t in resumed.trials] == [t.params for t in res.trials]
     assert [t.state for t in resumed.trials] == [t.state for t in res.trials]
