@@ -215,10 +215,16 @@ def test_a_space_that_excludes_the_defaults_is_flagged(tmp_path: Path) -> None:
     dims = _space(tmp_path, "alpha1: {low: 0.3, high: 1.0}\nmax_beams: {low: 30, high: 120, step: 20}\n"
                   "z_hit: {low: 0.1, high: 0.9}\nlaser_model_type: {choices: [beam, likelihood_field]}\n")
     w = space_warnings(dims, base.filter_params, base.fusion_params)
-    assert len(w) == 3  # alpha1 0.2 below 0.3; max_beams 60 off the 30 + 20 i grid; beam_tempered
+    # alpha1 0.2 below 0.3; [30, 120] is 4.5 steps of 20; max_beams 60 off the 30 + 20 i grid;
+    # beam_tempered not a choice
+    assert len(w) == 4
     assert "alpha1 is 0.2 in the base set, the space has [0.3, 1] (float)" in w[0]
-    assert "max_beams is 60" in w[1] and "step 20" in w[1]
-    assert "laser_model_type is 'beam_tempered'" in w[2]
+    assert w[1] == "max_beams: [30, 120] is not a whole number of steps of 20; the search's highest value is 110"
+    assert "max_beams is 60" in w[2] and "step 20" in w[2]
+    assert "laser_model_type is 'beam_tempered'" in w[3]
+    whole = _space(tmp_path, "max_beams: {low: 30, high: 110, step: 20}\n"
+                   "sigma_hit: {low: 0.1, high: 0.3, step: 0.05}\n")
+    assert space_warnings(whole, {}, {}) == []
 
 
 def test_cli_lines_per_trial_low_match_warning_and_the_exact_space(tmp_path: Path,

@@ -80,6 +80,12 @@ def space_warnings(space: list[Dimension], filter_params: dict[str, Any],
     with a point outside it."""
     out = []
     for d in space:
+        if d.step is not None:
+            # Optuna silently lowers such a range's top to the last grid point below it
+            top = d.low + math.floor((d.high - d.low) / d.step + 1e-9) * d.step
+            if not math.isclose(top, d.high, rel_tol=1e-9, abs_tol=1e-12):
+                out.append(f"{d.name}: [{d.low:g}, {d.high:g}] is not a whole number of steps of "
+                           f"{d.step:g}; the search's highest value is {top:g}")
         values = {**fusion_params, **filter_params}
         if d.name not in values:
             continue
