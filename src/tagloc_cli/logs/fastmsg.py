@@ -17,7 +17,7 @@ from typing import Any, cast
 
 from rosbags.typesys.store import Typestore
 
-from tagloc_cli.logs.typestores import ros1_typestore, ros2_typestore
+from tagloc_cli.logs import std_layouts
 
 # (stamp_ns, parent, child, tx, ty, tz, qx, qy, qz, qw); frames as in the message ('/' kept)
 TfRow = tuple[int, str, str, float, float, float, float, float, float, float]
@@ -37,8 +37,10 @@ def standard_layout(store: Typestore, encoding: str, names: tuple[str, ...]) -> 
     """True when every type of ``names`` has the default typestore's field layout in ``store``."""
     if encoding not in ("ros1", "cdr"):
         return False
-    default = ros1_typestore() if encoding == "ros1" else ros2_typestore()
-    return all(n in store.fielddefs and store.fielddefs[n][1] == default.fielddefs[n][1] for n in names)
+    # PERF: the default typestores' layouts of these few types, not the typestores themselves
+    # (building ROS1 noetic's costs ~0.1 s per process: std_layouts)
+    default = std_layouts.ROS1 if encoding == "ros1" else std_layouts.CDR
+    return all(n in store.fielddefs and n in default and store.fielddefs[n][1] == default[n] for n in names)
 
 
 _ERRORS = (struct.error, ValueError, UnicodeDecodeError, IndexError)

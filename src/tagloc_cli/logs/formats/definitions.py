@@ -40,11 +40,17 @@ def _closure(fielddefs: dict[str, Any], names: Iterable[str]) -> dict[str, Any]:
     return out
 
 
-def compose_store(own: dict[str, Any], needed: Iterable[str], default: Typestore, path: Path) -> Typestore:
+def compose_store(own: dict[str, Any], needed: Iterable[str], default: Callable[[], Typestore],
+                  path: Path) -> Typestore:
+    """The log's own definitions, completed from ``default()`` for the types they lack.
+
+    PERF: ``default`` is called only when some type is missing: building the ROS1 noetic or
+    ROS2 humble typestore costs ~0.1 s per process, and a log with all its definitions (every
+    ROS1 bag, MCAP with schemas) never needs it."""
     typs = dict(own)
     missing = [n for n in needed if n not in typs]
     if missing:
-        for name, fd in _closure(dict(default.fielddefs), missing).items():
+        for name, fd in _closure(dict(default().fielddefs), missing).items():
             typs.setdefault(name, fd)
     store = get_typestore(Stores.EMPTY)
     try:

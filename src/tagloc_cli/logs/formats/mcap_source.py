@@ -71,7 +71,7 @@ class McapSource(Source):
         self.store = compose_store(
             own,
             {t for t in types.values() if t},
-            ros1_typestore() if ros1 else ros2_typestore(),
+            ros1_typestore if ros1 else ros2_typestore,
             path,
         )
         self.topics = {}

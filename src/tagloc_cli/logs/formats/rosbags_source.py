@@ -50,7 +50,7 @@ class RosbagsSource(Source):
         self.store = compose_store(
             own,
             {c.msgtype for c in conns},
-            ros1_typestore() if ros1 else ros2_typestore(),
+            ros1_typestore if ros1 else ros2_typestore,
             path,
         )
         self.topics = {}
