@@ -65,6 +65,30 @@ def test_standard_layout_against_the_tables() -> None:
     assert not standard_layout(ros1_typestore(), "json", TF_NAMES)
 
 
+def test_default_typestore_built_only_for_missing_definitions(tmp_path: Path, monkeypatch: Any) -> None:
+    """A log with every definition reads without the default typestore; one without any is
+    completed from it (and still gets the fast parsers' events)."""
+    import tagloc_cli.logs.formats.rosbags_source as rs
+    from tagloc_cli.logs import open_log
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from logbuild import _strip_definitions, write_log
+
+    built: list[str] = []
+    for name, real in (("ros1_typestore", ros1_typestore), ("ros2_typestore", ros2_typestore)):
+        monkeypatch.setattr(rs, name, lambda name=name, real=real: (built.append(name), real())[1])
+    bag = write_log(tmp_path / "log.bag", "ros1")
+    with open_log(bag) as r:
+        full = [(type(e).__name__, e.stamp_ns) for e in r.events({"scan", "odom"})]
+    assert built == [] and len(full) > 0
+    bare = write_log(tmp_path / "bare", "ros2-sqlite3")
+    _strip_definitions(bare)
+    with open_log(bare) as r:
+        stripped = [(type(e).__name__, e.stamp_ns) for e in r.events({"scan", "odom"})]
+    assert built == ["ros2_typestore"]
+    assert stripped == full
+
+
 if __name__ == "__main__":
     MODULE.write_text(render())
     sys.exit(0)
