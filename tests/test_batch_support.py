@@ -97,6 +97,11 @@ def big(n: int) -> bytes:
     return b"x" * n
 
 
+def pid_of(x: int) -> tuple[int, int]:
+    """The worker's process id (the local engine reuses its workers)."""
+    return os.getpid(), x
+
+
 def test_scripted_case_metrics_follow_alpha1(tmp_path: Path) -> None:
     from tagloc_cli.batch.manifest import InitialSpec
 

@@ -18,9 +18,10 @@ The one place the map conventions live:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -29,6 +30,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import MapError
 from tagloc_cli.io_utils import atomic_path, check_input_file, write_text_atomic
+
+T = TypeVar("T")
 
 FREE = 0
 OCCUPIED = 100
@@ -44,6 +47,8 @@ class OccupancyMap:
     occupied_thresh: float = 0.65
     free_thresh: float = 0.196
     _dist_cache: dict[float, NDArray[np.float32]] = field(default_factory=dict, repr=False)
+    # tables derived from this map alone (the ray caster), by key: see memo
+    _memo: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.grid = np.ascontiguousarray(self.grid, dtype=np.int8)
@@ -144,6 +149,14 @@ class OccupancyMap:
         d.setflags(write=False)
         self._dist_cache[key] = d
         return d
+
+    def memo(self, key: Any, build: Callable[[], T]) -> T:
+        """``build()``, once per ``key`` for this map object: for tables that depend on the map
+        and on the parameters in ``key`` only (a map cached by a worker keeps them for the
+        next case, :mod:`tagloc_cli.worker_cache`). They must be read-only."""
+        if key not in self._memo:
+            self._memo[key] = build()
+        return self._memo[key]
 
     def distance_at(self, xy: ArrayLike, max_dist_m: float) -> NDArray[np.float32]:
         """Distance field looked up at world points; points off the map get ``max_dist_m``."""

@@ -244,6 +244,11 @@ class RangeCaster:
                 _cone_major(box, q, planes[i])
             self._offsets[code] = offset
             self._major_stride[code] = v_t.shape[1]
+        # shared by every model (and, through a worker's map cache, every case) on this map: a
+        # write would change later casts, so it fails instead (the workspace _ws stays writable)
+        for a in (self._nonfree_flat, self._cone_offset_of_u, self._table, self._offsets,
+                  self._major_stride):
+            a.setflags(write=False)
 
     @property
     def nbytes(self) -> int:

@@ -27,10 +27,11 @@ import numpy as np
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
-from tagloc_cli.maps import OccupancyMap, load_map
+from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, ReplaySink, check_start_pose
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import has_usable_readings, laser_observation, laser_pose, longest_reading
+from tagloc_cli.worker_cache import cached_map
 
 
 @dataclass
@@ -117,7 +118,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
     if not (math.isfinite(config.odom_max_gap_s) and config.odom_max_gap_s > 0):
         raise ParamError(f"--odom-max-gap: expected a number of seconds > 0, got {config.odom_max_gap_s!r}")
     params = AmclParams.from_mapping(config.params)
-    occ_map: OccupancyMap = load_map(config.map_path)
+    # the map and its tables from this process's cache (a batch worker's next case reuses them)
+    occ_map: OccupancyMap = cached_map(config.map_path)
     rng = np.random.default_rng(config.seed)
     counters = Counters()
 

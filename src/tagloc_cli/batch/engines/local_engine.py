@@ -1,6 +1,8 @@
-"""The local engine: at most ``jobs`` worker processes on this machine, one fresh process per task
-(forked from a forkserver that has imported numpy and tagloc once), so that a crashed worker or a
-task past its timeout ends that task only."""
+"""The local engine: ``jobs`` long-lived worker processes on this machine (forked from a forkserver
+that has imported numpy and tagloc once), each running tasks one after another, so that what a
+task builds from files alone (the map, its tables: :mod:`tagloc_cli.worker_cache`) is built once
+per worker, not once per task. A crashed worker or a task past its timeout ends that task only:
+the worker is replaced by a fresh one for the next task."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import multiprocessing
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -48,23 +50,39 @@ def _exit_description(code: int | None) -> str:
     return f"worker process exited with code {code} before returning a result"
 
 
-def _child_main(conn: Connection, fn: Callable[[Any], Any], arg: Any) -> None:
+def _worker_main(conn: Connection) -> None:
+    """A worker's loop: ``(fn, arg)`` in, ``(status, value, detail)`` out, until ``None`` or EOF."""
     # Ctrl-C reaches the whole process group: the driver stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     worker_setup()
-    status, value, detail = call_task(fn, arg)
-    try:
-        conn.send((status, value, detail))
-    except Exception as exc:  # an unpicklable result: say so rather than die silently
-        conn.send(("error", f"result could not be sent back: {error_line(exc)}", ""))
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            break  # the driver has gone
+        if job is None:
+            break
+        fn, arg = job
+        status, value, detail = call_task(fn, arg)
+        try:
+            conn.send((status, value, detail))
+        except Exception as exc:  # an unpicklable result: say so rather than die silently
+            conn.send(("error", f"result could not be sent back: {error_line(exc)}", ""))
+        del job, fn, arg, value  # the task's data is not kept alive until the next task
     conn.close()
+
+
+@dataclass
+class _Worker:
+    proc: Any
+    conn: Connection
+    tasks_done: int = 0
 
 
 @dataclass
 class _Running:
     task: Task
-    proc: Any
-    conn: Connection
+    worker: _Worker
     start: float
     message: tuple[str, Any, str] | None = None
 
@@ -85,7 +103,7 @@ def _single_thread_env() -> Iterator[None]:
 
 
 class LocalEngine(SlotEngine):
-    """At most ``jobs`` worker processes, one per task, on this machine."""
+    """``jobs`` long-lived worker processes on this machine, one task at a time each."""
 
     name = "local"
 
@@ -102,6 +120,8 @@ class LocalEngine(SlotEngine):
         if method == "forkserver":
             self._ctx.set_forkserver_preload(PRELOAD)
         self._running: list[_Running] = []
+        self._idle: list[_Worker] = []
+        self.workers_started = 0  # worker processes started so far (tests: they are reused)
         t0 = time.perf_counter()
         with _single_thread_env():
             if method == "forkserver":
@@ -115,14 +135,30 @@ class LocalEngine(SlotEngine):
     def _n_running(self) -> int:
         return len(self._running)
 
-    def _launch(self, task: Task) -> None:
-        reader, writer = self._ctx.Pipe(duplex=False)
-        proc = self._ctx.Process(target=_child_main, args=(writer, task.fn, task.arg),
-                                 name=f"tagloc-{task.key}", daemon=True)
+    def _new_worker(self) -> _Worker:
+        conn, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(target=_worker_main, args=(child,), name="tagloc-worker",
+                                 daemon=True)
         with _single_thread_env():
             proc.start()
-        writer.close()  # the child holds its own copy; EOF reaches us when it dies
-        self._running.append(_Running(task, proc, reader, time.perf_counter()))
+        child.close()  # the child holds its own end; EOF reaches us when it dies
+        self.workers_started += 1
+        return _Worker(proc, conn)
+
+    def _launch(self, task: Task) -> None:
+        worker = self._idle.pop() if self._idle else self._new_worker()
+        start = time.perf_counter()
+        # an idle worker that died meanwhile: its end is seen in _check, as a crash
+        with contextlib.suppress(BrokenPipeError, EOFError, OSError):
+            worker.conn.send((task.fn, task.arg))
+        self._running.append(_Running(task, worker, start))
+
+    def _retire(self, worker: _Worker) -> None:
+        """End a worker that has no task (or whose task is being abandoned)."""
+        if worker.proc.is_alive():
+            worker.proc.kill()
+        worker.proc.join()
+        worker.conn.close()
 
     def poll(self, timeout_s: float | None = None) -> list[Outcome]:
         self._start_queued()
@@ -131,9 +167,9 @@ class LocalEngine(SlotEngine):
         wait_s = self._wait_s(timeout_s, min(r.start for r in self._running), time.perf_counter())
         handles: list[Any] = []
         for r in self._running:
-            handles.append(r.proc.sentinel)
+            handles.append(r.worker.proc.sentinel)
             if r.message is None:
-                handles.append(r.conn)
+                handles.append(r.worker.conn)
         wait(handles, timeout=wait_s)
         done: list[Outcome] = []
         still: list[_Running] = []
@@ -150,33 +186,28 @@ class LocalEngine(SlotEngine):
 
     def _check(self, r: _Running) -> Outcome | None:
         now = time.perf_counter()
-        if r.message is None and r.conn.poll():
+        w = r.worker
+        if r.message is None and w.conn.poll():
             try:
-                r.message = r.conn.recv()
+                r.message = w.conn.recv()
             except (EOFError, OSError):
                 r.message = None
         if r.message is not None:
-            r.proc.join(timeout=5.0)
-            if r.proc.is_alive():
-                r.proc.kill()
-                r.proc.join()
-            r.conn.close()
+            w.tasks_done += 1
+            self._idle.append(w)  # the worker waits for the next task
             status, value, detail = r.message
             wall = now - r.start
             if status == "ok":
                 return Outcome(r.task.key, True, value=value, wall_s=wall)
             return Outcome(r.task.key, False, error=str(value), detail=detail, wall_s=wall,
                            kind="error")
-        if not r.proc.is_alive():
-            r.proc.join()
-            r.conn.close()
-            what = _exit_description(r.proc.exitcode)
+        if not w.proc.is_alive():
+            self._retire(w)
+            what = _exit_description(w.proc.exitcode)
             return Outcome(r.task.key, False, error=what, detail=what, wall_s=now - r.start,
                            kind="crash")
         if self.timeout_s is not None and now - r.start >= self.timeout_s:
-            r.proc.kill()
-            r.proc.join()
-            r.conn.close()
+            self._retire(w)
             what = f"timed out after {self.timeout_s:g} s (--case-timeout)"
             return Outcome(r.task.key, False, error=what, detail=what, wall_s=now - r.start,
                            kind="timeout")
@@ -185,8 +216,12 @@ class LocalEngine(SlotEngine):
     def close(self) -> None:
         self._queue.clear()
         for r in self._running:
-            if r.proc.is_alive():
-                r.proc.kill()
-            r.proc.join()
-            r.conn.close()
+            self._retire(r.worker)
         self._running = []
+        for w in self._idle:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                w.conn.send(None)  # a clean exit: the worker ends its loop
+        for w in self._idle:
+            w.proc.join(timeout=5.0)
+            self._retire(w)
+        self._idle = []
