@@ -18,11 +18,15 @@ import argparse
 import csv
 import logging
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 from tagloc_cli.batch import EngineSpec, load_manifest, run_batch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from worker_cpu import cpu_s
 
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = [  # (log, map, tag map) of the shipped samples
@@ -88,16 +92,20 @@ def main() -> None:
             ray_start = time.perf_counter() - t
             configs.append(("ray, 2 CPUs", EngineSpec(engine="ray", jobs=2)))
         walls: dict[str, list[float]] = {name: [] for name, _ in configs}
+        cpus: dict[str, list[float]] = {name: [] for name, _ in configs}
         outs: dict[str, Path] = {}
         for rep in range(args.repeat):
             for name, spec in configs:
                 out = folder / f"{name.replace(' ', '').replace(',', '_')}"
-                t = time.perf_counter()
+                t, c = time.perf_counter(), cpu_s()
                 res = run_batch(manifest, out, spec, force=True)
                 walls[name].append(time.perf_counter() - t)
+                cpus[name].append(cpu_s() - c)  # the workers' CPU too (not Ray's)
                 outs[name] = out
-                print(f"  run {rep + 1} {name:14s} {walls[name][-1]:7.2f} s  "
-                      f"({len(res.failed)} failed)", flush=True)
+                cpu = f"CPU {cpus[name][-1]:7.2f} s" if spec.engine == "local" else "CPU n/a"
+                print(f"  run {rep + 1} {name:14s} {walls[name][-1]:7.2f} s wall, {cpu}, "
+                      f"{n_cases / walls[name][-1] * 60:.1f} cases/min  ({len(res.failed)} failed)",
+                      flush=True)
         if not args.no_ray:
             t = time.perf_counter()
             ray.shutdown()
