@@ -12,6 +12,7 @@ import pytest
 from tagloc_cli import worker_cache
 from tagloc_cli.batch import LocalEngine, Task, load_manifest, run_tasks
 from tagloc_cli.batch.cases import DigestCache, expand_cases, run_case
+from tagloc_cli.errors import ParamError
 from tagloc_cli.mcl import AmclParams
 from tagloc_cli.mcl.laser_models import make_laser_model
 from test_batch_support import hard_exit, pid_of, simulated_corridor, write_map
@@ -51,6 +52,9 @@ def test_the_budget_bounds_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyP
     worker_cache.cached_map(y2)
     assert worker_cache.cached_map(y1) is not a
     assert worker_cache.map_nbytes(a) == 80 * 80
+    monkeypatch.setenv(worker_cache.ENV_BUDGET, "lots")
+    with pytest.raises(ParamError, match="TAGLOC_CACHE_MB='lots': expected a number of megabytes"):
+        worker_cache.cached_map(y1)
 
 
 def test_the_ray_caster_is_built_once_per_map_and_read_only(tmp_path: Path) -> None:

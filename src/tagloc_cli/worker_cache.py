@@ -18,11 +18,13 @@ writable: nothing read from them survives the call.
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
+from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap, load_map
 
 ENV_BUDGET = "TAGLOC_CACHE_MB"
@@ -34,12 +36,17 @@ stats = {"map_hits": 0, "map_misses": 0}
 
 
 def budget_bytes() -> int:
-    raw = os.environ.get(ENV_BUDGET, "")
+    raw = os.environ.get(ENV_BUDGET, "").strip()
+    if not raw:
+        return int(DEFAULT_BUDGET_MB * 2**20)
     try:
-        mb = float(raw) if raw.strip() else DEFAULT_BUDGET_MB
+        mb = float(raw)
     except ValueError:
-        mb = DEFAULT_BUDGET_MB  # a malformed setting is not worth failing a batch over
-    return max(0, int(mb * 2**20))
+        mb = math.nan
+    if not (math.isfinite(mb) and mb >= 0):
+        raise ParamError(f"environment variable {ENV_BUDGET}={raw!r}: expected a number of "
+                         "megabytes >= 0 (0 turns the map cache off)")
+    return int(mb * 2**20)
 
 
 def _file_key(p: Path) -> tuple[str, int, int]:
