@@ -101,3 +101,13 @@ def test_the_local_engine_reuses_its_workers_and_replaces_a_crashed_one() -> Non
     assert pids[0] == pids[1] != pids[2] == pids[3]
     assert started == 2
     assert [out[f"t{i}"].value[1] for i in range(4)] == [0, 1, 2, 3]
+
+
+def test_a_worker_killed_while_idle_is_replaced_without_failing_the_next_task() -> None:
+    with LocalEngine(jobs=1) as eng:
+        first = run_tasks(eng, [Task("a", pid_of, 1)])["a"]
+        eng._idle[0].proc.kill()
+        eng._idle[0].proc.join()
+        second = run_tasks(eng, [Task("b", pid_of, 2)])["b"]
+    assert first.ok and second.ok and second.value[1] == 2
+    assert first.value[0] != second.value[0]

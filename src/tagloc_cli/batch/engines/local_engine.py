@@ -146,9 +146,16 @@ class LocalEngine(SlotEngine):
         return _Worker(proc, conn)
 
     def _launch(self, task: Task) -> None:
-        worker = self._idle.pop() if self._idle else self._new_worker()
+        worker = None
+        while self._idle and worker is None:
+            worker = self._idle.pop()
+            if not worker.proc.is_alive():  # died while idle: not the next task's fault
+                self._retire(worker)
+                worker = None
+        if worker is None:
+            worker = self._new_worker()
         start = time.perf_counter()
-        # an idle worker that died meanwhile: its end is seen in _check, as a crash
+        # a worker dying between the check above and this send: seen in _check, as a crash
         with contextlib.suppress(BrokenPipeError, EOFError, OSError):
             worker.conn.send((task.fn, task.arg))
         self._running.append(_Running(task, worker, start))
