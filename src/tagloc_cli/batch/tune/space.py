@@ -80,7 +80,7 @@ def space_warnings(space: list[Dimension], filter_params: dict[str, Any],
     with a point outside it."""
     out = []
     for d in space:
-        if d.step is not None:
+        if d.step is not None and d.low is not None and d.high is not None:
             # Optuna silently lowers such a range's top to the last grid point below it
             top = d.low + math.floor((d.high - d.low) / d.step + 1e-9) * d.step
             if not math.isclose(top, d.high, rel_tol=1e-9, abs_tol=1e-12):
