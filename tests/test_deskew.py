@@ -295,3 +295,49 @@ def test_scan_deskew_resolves_auto_true_and_false(value: object, model: str, wan
 def test_scan_deskew_refuses_other_values() -> None:
     with pytest.raises(ParamError, match="'scan_deskew' = 'sometimes'; expected auto, true or false"):
         AmclParams.from_mapping({"scan_deskew": "sometimes"})
+
+
+# ------------------------------------------------------------------------------ evaluate
+
+
+def _agreement_at_truth(log: Path, stamps: np.ndarray, params: dict[str, object]) -> np.ndarray:
+    from tagloc_cli.evaluation.agreement import scan_agreement
+    from tagloc_cli.evaluation.scan_source import read_run_scans
+
+    scans = read_run_scans(log, stamps, params=params)
+    assert scans.n_found == stamps.size
+    out = np.full(stamps.size, np.nan)
+    for idx, batch in scans.groups:
+        # the mean distance of the end points to the nearest wall cell's centre (0.025 m behind
+        # the walls' inner faces)
+        out[idx] = scan_agreement(_room(), _pose_at((stamps[idx] - T0) / S), batch).mean_dist_m
+    return out
+
+
+def test_map_agreement_measures_the_end_points_the_filter_weighed(tmp_path: Path) -> None:
+    """evaluate's map agreement de-skews the scans of a run that de-skewed them (run.json's
+    params), and reads the scans of a run without de-skew (or from before it) as before."""
+    log = _scan_log(tmp_path / "turn.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=4)
+    stamps = T0 + np.arange(4, dtype=np.int64) * 100_000_000
+    on = _agreement_at_truth(log, stamps, {"scan_deskew": "auto", "scan_stamp_at": "first_beam",
+                                           "laser_model_type": "beam_tempered"})
+    off = _agreement_at_truth(log, stamps, {"scan_deskew": False})
+    old = _agreement_at_truth(log, stamps, {})  # a run.json from before de-skew
+    nav2 = _agreement_at_truth(log, stamps, {"scan_deskew": "auto", "laser_model_type": "beam"})
+    # odometry is exact here: every de-skewed end point is on a wall (the first scan's sweep too)
+    assert on.max() < 0.03
+    assert off.min() > 0.2  # the smeared scan: a 0.15 rad turn in the sweep
+    assert np.array_equal(off, old) and np.array_equal(off, nav2)
+
+
+def test_map_agreement_of_scans_without_time_increment_is_unchanged_by_deskew(tmp_path: Path) -> None:
+    from tagloc_cli.evaluation.scan_source import read_run_scans
+
+    log = _scan_log(tmp_path / "still.bag", 0.0, 0.0, n_scans=4)
+    stamps = T0 + np.arange(4, dtype=np.int64) * 100_000_000
+    a = read_run_scans(log, stamps, params={"scan_deskew": True})
+    b = read_run_scans(log, stamps, params={"scan_deskew": False})
+    for (ia, ba), (ib, bb) in zip(a.groups, b.groups, strict=True):
+        assert np.array_equal(ia, ib)
+        assert ba.ranges_m.tobytes() == bb.ranges_m.tobytes()
+        assert ba.angles_rad.tobytes() == bb.angles_rad.tobytes()

@@ -5,7 +5,12 @@ Each filter update's stamp is the stamp of the scan it weighed, so the scans are
 stamp exactly. The laser's mount, its orientation and the usable readings follow replay's rules
 (:mod:`tagloc_cli.replay.scans`, :func:`tagloc_cli.mcl.laser.range_limits` with the run's own
 filter parameters), so the end points are those the filter weighed (all beams, not the
-``max_beams`` subsample).
+``max_beams`` subsample). A run that de-skewed its scans (run.json's ``scan_deskew``,
+``scan_stamp_at`` and ``laser_model_type``: :attr:`tagloc_cli.mcl.AmclParams.deskew_enabled`)
+has them de-skewed here too, with the log's odometry under replay's rules (resets, the gap
+limit: :class:`tagloc_cli.replay.odometry.OdomFeed`) and the same per-beam motion
+(:func:`tagloc_cli.replay.scans.beam_motion`); a run.json without ``scan_deskew`` comes from a
+tagloc without de-skew, so its scans are not de-skewed.
 """
 
 from __future__ import annotations
@@ -80,7 +85,7 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
     from tagloc_cli.logs.tf_odometry import resolve_odometry
     from tagloc_cli.mcl import AmclParams
     from tagloc_cli.mcl.laser import range_limits
-    from tagloc_cli.replay.scans import laser_observation, laser_pose
+    from tagloc_cli.replay.scans import deskewable, laser_observation, laser_pose
 
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     chosen = run_topics(topics, SCAN_ROLES)
@@ -104,7 +109,7 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
         t0, t1 = int(stamps[0]), int(stamps[-1]) + 1
         rows: dict[int, list[tuple[int, Any]]] = {}
         cache: dict[str, tuple[np.ndarray, bool]] = {}
-        n_found = 0
+        found_scans: list[tuple[int, Any, tuple[np.ndarray, bool]]] = []
         for ev in reader.events(roles={"scan"}, start_ns=t0, end_ns=t1):
             if not isinstance(ev, ScanEvent):
                 continue
@@ -114,12 +119,19 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
             found = laser_pose(ev, tf, base_frame, cache, counters)
             if found is None:
                 continue
-            obs = laser_observation(ev, found[0], found[1])
+            found_scans.append((k, ev, found))
+            if progress is not None and len(found_scans) % 500 == 0:
+                progress(len(found_scans), int(stamps.size))
+        # the odometry is read only when some scan is to be de-skewed (a time_increment)
+        odometry = (_RunOdometry(reader, base_frame) if any(
+            deskewable(ev, amcl_params) for _, ev, _ in found_scans) else None)
+        n_found = len(found_scans)
+        for k, ev, (pose_in_base, upside_down) in found_scans:
+            obs = laser_observation(ev, pose_in_base, upside_down)
             rmin, rmax = range_limits(obs.range_min_m, obs.range_max_m, amcl_params)
+            if odometry is not None:
+                obs = _deskew(obs, ev, odometry, amcl_params, counters, rmin, rmax)
             rows.setdefault(obs.ranges_m.size, []).append((k, (obs, rmin, rmax)))
-            n_found += 1
-            if progress is not None and n_found % 500 == 0:
-                progress(n_found, int(stamps.size))
     groups = []
     for _, items in sorted(rows.items()):
         idx = np.array([k for k, _ in items], dtype=np.int64)
@@ -144,5 +156,73 @@ def _tf_odometry_base(described: Any) -> str | None:
 
 
 def _known_params(params: dict[str, Any]) -> dict[str, Any]:
-    """The range parameters of run.json's ``params`` (the rest are the filter's business)."""
-    return {k: params[k] for k in ("laser_min_range", "laser_max_range") if k in params}
+    """The range and de-skew parameters of run.json's ``params`` (the rest are the filter's
+    business). Without ``scan_deskew`` the run predates de-skew: its scans were used whole."""
+    keys = ("laser_min_range", "laser_max_range", "laser_model_type", "scan_deskew", "scan_stamp_at")
+    known = {k: params[k] for k in keys if k in params}
+    known.setdefault("scan_deskew", False)
+    return known
+
+
+class _RunOdometry:
+    """The log's odometry as the replay kept it (:class:`tagloc_cli.replay.odometry.OdomFeed`'s
+    verdicts: skipped messages out, a reset starts a new history), one history per stretch
+    between resets, for the per-beam motion of de-skew.
+
+    The gap limit is replay's default (``--odom-max-gap``, not recorded in run.json)."""
+
+    def __init__(self, reader: LogReader, base_frame: str) -> None:
+        from tagloc_cli.logs import OdomEvent
+        from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
+        from tagloc_cli.replay.odometry import OdomFeed, OdomHistory
+
+        feed = OdomFeed(Counters())  # the replay reported the odometry's warnings already
+        self.max_gap_ns = feed.max_gap_ns
+        self.histories: list[Any] = []
+        source = resolve_odometry(reader, "odom", base_frame)
+        current = None
+        for ev in odometry_events(reader, {"odom"}, source):
+            if not isinstance(ev, OdomEvent):
+                continue
+            verdict = feed.push(int(ev.stamp_ns), ev.pose, ev.topic)
+            if verdict == "skip":
+                continue
+            if current is None or verdict == "reset":
+                current = OdomHistory(max_len=1 << 62, max_gap_ns=self.max_gap_ns)
+                self.histories.append(current)
+            current.push(int(ev.stamp_ns), ev.pose)
+        self._firsts = [h.first_stamp_ns for h in self.histories]
+
+    def history_at(self, stamp_ns: int) -> Any:
+        """The history holding ``stamp_ns`` (the last one begun at or before it), or None."""
+        import bisect
+
+        i = bisect.bisect_right(self._firsts, stamp_ns) - 1
+        return self.histories[i] if i >= 0 else None
+
+
+def _deskew(obs: Any, scan: Any, odometry: _RunOdometry, params: Any, counters: Counters,
+            range_min_m: float, range_max_m: float) -> Any:
+    """``obs`` with its readings turned into the de-skewed virtual scan the filter weighed
+    (:func:`tagloc_cli.mcl.deskew.deskew_beams`, after prepare_scan's short-reading rule), or
+    ``obs`` itself when the replay used this scan as taken at once."""
+    from tagloc_cli.mcl.deskew import deskew_beams
+    from tagloc_cli.mcl.laser import LaserObservation
+    from tagloc_cli.replay.scans import beam_motion, deskewable
+
+    if not deskewable(scan, params):
+        return obs
+    history = odometry.history_at(int(scan.stamp_ns))
+    odom_pose = None if history is None else history.at(int(scan.stamp_ns), odometry.max_gap_ns)
+    if odom_pose is None:
+        return obs
+    motion = beam_motion(scan, history, odom_pose, odometry.max_gap_ns, params, counters)
+    if motion is None:
+        return obs
+    r = obs.ranges_m.copy()
+    with np.errstate(invalid="ignore"):
+        r[r <= range_min_m] = range_max_m  # as prepare_scan, before de-skew (NaN stays NaN)
+    ranges, bearings = deskew_beams(r, obs.angles_rad, motion, obs.laser_pose_in_base, range_max_m)
+    # ScanBatch's angles are the laser frame's (its yaw is added back when placing end points)
+    return LaserObservation(ranges, bearings - obs.laser_pose_in_base[2], obs.laser_pose_in_base,
+                            obs.range_min_m, obs.range_max_m)

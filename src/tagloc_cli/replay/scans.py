@@ -82,14 +82,16 @@ def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool,
                             beam_motion=beam_motion)
 
 
-def _deskewable(scan: Any, params: Any) -> bool:
+def deskewable(scan: Any, params: Any) -> bool:
+    """Whether the scan is to be de-skewed: de-skew on (``params.deskew_enabled``), a non-zero
+    time_increment and more than one beam (its timing is checked next: :func:`beam_motion`)."""
     return bool(params.deskew_enabled) and scan.time_increment_s != 0.0 and scan.ranges_m.size > 1
 
 
 def sweep_end_ns(scan: Any, params: Any) -> int:
     """The stamp of the scan's last measured beam when it is to be de-skewed (the scan then
     waits for odometry past it), else its stamp."""
-    if not _deskewable(scan, params) or sweep_problem(scan.ranges_m.size, scan.time_increment_s,
+    if not deskewable(scan, params) or sweep_problem(scan.ranges_m.size, scan.time_increment_s,
                                                       scan.scan_time_s) is not None:
         return int(scan.stamp_ns)
     return int(scan.stamp_ns) + int(beam_offsets_ns(scan.ranges_m.size, scan.time_increment_s,
@@ -104,7 +106,7 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
     the scan (``odom_pose``: its pose at the stamp). None (the scan is used as if taken at once)
     for a scan without a time_increment, implausible timing or odometry not covering the sweep,
     each warned once."""
-    if not _deskewable(scan, params):
+    if not deskewable(scan, params):
         return None
     n = scan.ranges_m.size
     why = sweep_problem(n, scan.time_increment_s, scan.scan_time_s)
