@@ -70,8 +70,9 @@ def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> n
 
 
 def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40,
-              first_beam_s: float = 0.0, fmt: str = "ros1") -> Path:
-    """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s."""
+              first_beam_s: float = 0.0, fmt: str = "ros1", odom_jump_ns: int | None = None) -> Path:
+    """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s; the
+    odometry jumps 5 m (a reset) from ``odom_jump_ns`` on."""
     angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
     with LogWriter(path, fmt) as w:
         s = w.store
@@ -84,7 +85,8 @@ def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: 
         # to after the last one's (a negative time_increment measures before the stamp)
         for k in range(-10, n_scans * 5 + 15):
             t = T0 + k * 20_000_000
-            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(_pose_at((t - T0) / S)[0])))
+            pose = _pose_at((t - T0) / S)[0] + (5.0 if odom_jump_ns is not None and t >= odom_jump_ns else 0.0)
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(pose)))
         for i in range(n_scans):
             t = T0 + i * 100_000_000
             r = _skewed_ranges((t - T0) / S + first_beam_s, angles, time_increment_s)
@@ -295,6 +297,22 @@ def test_scan_deskew_resolves_auto_true_and_false(value: object, model: str, wan
 def test_scan_deskew_refuses_other_values() -> None:
     with pytest.raises(ParamError, match="'scan_deskew' = 'sometimes'; expected auto, true or false"):
         AmclParams.from_mapping({"scan_deskew": "sometimes"})
+
+
+def test_a_scan_whose_sweep_an_odometry_reset_cuts_is_used_without_deskew(tmp_path: Path) -> None:
+    """The odometry resets 40 ms into scan 5's 100 ms sweep: the scan is used as without de-skew
+    (warned once), not dropped, and the scans after it are de-skewed again."""
+    jump = T0 + 5 * 100_000_000 + 40_000_000
+    log = _scan_log(tmp_path / "reset.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=10, odom_jump_ns=jump)
+    on = _replay(tmp_path, log, update_min_a=0.0, update_min_d=0.0)
+    off = _replay(tmp_path, log, update_min_a=0.0, update_min_d=0.0, scan_deskew=False)
+    stamps = on.stamps_ns()  # type: ignore[attr-defined]
+    assert np.array_equal(stamps, off.stamps_ns())  # type: ignore[attr-defined]
+    assert T0 + 5 * 100_000_000 in stamps.tolist()
+    counts = on.counters.counts  # type: ignore[attr-defined]
+    assert "scan_outside_odom" not in counts
+    assert counts["scan_deskew_no_odom"] == 1 and counts["scans_deskewed"] == len(stamps) - 1
+    assert sum("does not cover" in w for w in on.counters.warnings) == 1  # type: ignore[attr-defined]
 
 
 # ------------------------------------------------------------------------------ evaluate

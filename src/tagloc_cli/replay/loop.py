@@ -5,7 +5,8 @@ The loop, per scan (in header-stamp order):
 1. odometry poses are kept in a short history; the scan waits until odometry has passed its
    stamp (a scan to de-skew: its last beam's time), then takes the odometry pose interpolated at
    that stamp (nav2 looks up odom -> base at the scan's stamp the same way)
-   (:mod:`tagloc_cli.replay.odometry`), and, to de-skew it, at each beam's time;
+   (:mod:`tagloc_cli.replay.odometry`), and, to de-skew it, at each beam's time (a scan whose
+   sweep an odometry reset cuts is used without de-skew);
 2. the laser's pose in the base frame comes from the log's TF at the scan's stamp
    (:mod:`tagloc_cli.replay.scans`);
 3. the filter's gate (update_min_d / update_min_a) decides whether this scan updates;
@@ -194,6 +195,15 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         duration_hint_s = _duration_hint(reader)
         last_progress = 0.0
 
+        def release(scan: Any, history: Any) -> None:
+            rec = _process_scan(scan, amcl, odom, history, tf, base_frame, laser_pose_cache,
+                                counters, fusion, config)
+            if rec is not None:
+                records.append(rec)
+                if sink is not None:
+                    assert base_frame is not None  # set by the first odometry message
+                    sink.update(rec, scan, amcl, fusion, base_frame)
+
         want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
         want |= sink.roles(roles) if sink is not None else set()
         stats_before = {k: dict(getattr(reader.stats, k)) for k in ("backwards", "late_dropped")}
@@ -213,17 +223,18 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                 if verdict == "skip":
                     continue
                 if verdict == "reset":
+                    # Scans the odometry before the reset had reached, waiting for the rest of
+                    # their sweep (de-skew), are used as without de-skew: the reset cut their
+                    # sweep (beam_motion finds it uncovered, warned once).
+                    before = odom.before_reset
+                    while (pending_scans and before is not None and before.last_stamp_ns is not None
+                           and pending_scans[0].stamp_ns <= before.last_stamp_ns):
+                        release(pending_scans.pop(0), before)
                     # the next update restarts from here without motion (as after init)
                     amcl.odom_at_update = None
                 # release scans that odometry has now passed
                 while pending_scans and odom.passed(sweep_end_ns(pending_scans[0], params)):
-                    scan = pending_scans.pop(0)
-                    rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
-                                        counters, fusion, config)
-                    if rec is not None:
-                        records.append(rec)
-                        if sink is not None:
-                            sink.update(rec, scan, amcl, fusion, base_frame)
+                    release(pending_scans.pop(0), odom.history)
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
@@ -316,10 +327,12 @@ def _duration_hint(reader: Any) -> float:
     return 0.0
 
 
-def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str | None,
+def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
                   config: ReplayConfig) -> UpdateRecord | None:
-    odom_pose = odom.at_scan(int(scan.stamp_ns))
+    """One scan through the filter, its odometry from ``history`` (the feed's, or the one a
+    reset closed)."""
+    odom_pose = odom.at_scan(int(scan.stamp_ns), history)
     if odom_pose is None:
         return None
     assert base_frame is not None
@@ -332,13 +345,13 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    motion = beam_motion(scan, odom.history, odom_pose, odom.max_gap_ns, amcl.params, counters)
+    motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters)
     obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
     if fusion is not None:
-        fusion.bind(odom.history, base_frame)
+        fusion.bind(history, base_frame)
         # Algorithm 1: the tag fixes since the last update enter before the laser weighting, so
         # injected particles are weighed by the laser like every other one.
         tag_ids = fusion.before_laser(amcl, int(scan.stamp_ns), odom_pose)

@@ -258,6 +258,7 @@ class OdomFeed:
     def __init__(self, counters: Counters, max_gap_s: float = DEFAULT_ODOM_MAX_GAP_S) -> None:
         self.max_gap_ns = round(max_gap_s * 1e9)
         self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
+        self.before_reset: OdomHistory | None = None  # the history the last reset closed
         self._counters = counters
         self._last_pose: tuple[float, float, float] | None = None
         self._began_ns = 0  # when the last pose value was first seen (odometry may freeze)
@@ -299,7 +300,10 @@ class OdomFeed:
                                    f"({rate}; trigger: {RESET_WORDS[why]}, bounds {ODOM_MAX_SPEED_MPS:g} m/s, "
                                    f"{ODOM_MAX_TURN_RATE_RAD_S:.2f} rad/s, or a snap to the origin): treated as "
                                    "a reset (no motion applied)")
-                self.history.reset()
+                # the history restarts; the one before stays for the scans it reached, whose
+                # sweep the reset cut (used without de-skew: the loop)
+                self.before_reset = self.history
+                self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
                 verdict = "reset"
             elif last_stamp_ns is not None and stamp_ns - last_stamp_ns > BRIDGED_GAP_NS:
                 counters.add("odom_gaps_over_0_5s")
@@ -327,10 +331,11 @@ class OdomFeed:
         self._too_long.scans += 1
         self._counters.add("scan_odom_gap")
 
-    def at_scan(self, stamp_ns: int) -> np.ndarray | None:
-        """The odometry pose at a scan's stamp; None (counted) outside the odometry or in a gap
-        longer than the limit."""
-        gap = self.history.bracket_gap_ns(stamp_ns)
+    def at_scan(self, stamp_ns: int, history: OdomHistory | None = None) -> np.ndarray | None:
+        """The odometry pose at a scan's stamp (in ``history``, default the current one); None
+        (counted) outside the odometry or in a gap longer than the limit."""
+        history = self.history if history is None else history
+        gap = history.bracket_gap_ns(stamp_ns)
         if gap is None:
             self._counters.warn_once("scan_outside_odom", "scans outside the odometry's time span "
                                      "(before its first message or right after a reset) were skipped")
@@ -342,7 +347,7 @@ class OdomFeed:
             self._bridged.scans += 1
             self._bridged.gap(gap, stamp_ns)
             self._counters.add("scan_odom_gap_bridged")
-        return self.history.at(stamp_ns, self.max_gap_ns)
+        return history.at(stamp_ns, self.max_gap_ns)
 
     def _when(self, stamp_ns: int) -> str:
         rel = (stamp_ns - (self._first_ns or stamp_ns)) / 1e9
