@@ -25,7 +25,7 @@ from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldMod
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.replay.odometry import OdomHistory
-from tagloc_cli.replay.scans import beam_motion
+from tagloc_cli.replay.scans import beam_motion, sweep_end_ns
 
 T0 = 1_700_000_000_000_000_000
 S = 1_000_000_000
@@ -313,6 +313,24 @@ def test_a_scan_whose_sweep_an_odometry_reset_cuts_is_used_without_deskew(tmp_pa
     assert "scan_outside_odom" not in counts
     assert counts["scan_deskew_no_odom"] == 1 and counts["scans_deskewed"] == len(stamps) - 1
     assert sum("does not cover" in w for w in on.counters.warnings) == 1  # type: ignore[attr-defined]
+
+
+def test_a_waiting_scan_finds_its_sweep_end_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stamp a scan waits for (its last beam's) is found when it is queued, not again at every
+    odometry message while it waits."""
+    import tagloc_cli.replay.loop as loop
+
+    calls: list[int] = []
+
+    def counted(scan: object, params: object) -> int:
+        calls.append(1)
+        return sweep_end_ns(scan, params)
+
+    monkeypatch.setattr(loop, "sweep_end_ns", counted)
+    log = _scan_log(tmp_path / "turn.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=6)
+    result = _replay(tmp_path, log)
+    assert result.counters.counts["scans"] == 6  # type: ignore[attr-defined]
+    assert len(calls) == 6  # (it was 6 scans x the ~5 odometry messages each waited for)
 
 
 # ------------------------------------------------------------------------------ evaluate

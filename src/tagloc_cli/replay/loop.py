@@ -183,7 +183,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 
         records: list[UpdateRecord] = []
         odom = OdomFeed(counters, config.odom_max_gap_s)
-        pending_scans: list[Any] = []
+        # (scan, the stamp odometry must pass before it is used: its sweep's end, found once)
+        pending_scans: list[tuple[Any, int]] = []
         base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_scan_ns = -1
@@ -228,13 +229,13 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                     # sweep (beam_motion finds it uncovered, warned once).
                     before = odom.before_reset
                     while (pending_scans and before is not None and before.last_stamp_ns is not None
-                           and pending_scans[0].stamp_ns <= before.last_stamp_ns):
-                        release(pending_scans.pop(0), before)
+                           and pending_scans[0][0].stamp_ns <= before.last_stamp_ns):
+                        release(pending_scans.pop(0)[0], before)
                     # the next update restarts from here without motion (as after init)
                     amcl.odom_at_update = None
                 # release scans that odometry has now passed
-                while pending_scans and odom.passed(sweep_end_ns(pending_scans[0], params)):
-                    release(pending_scans.pop(0), odom.history)
+                while pending_scans and odom.passed(pending_scans[0][1]):
+                    release(pending_scans.pop(0)[0], odom.history)
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
@@ -245,7 +246,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
                 max_reading_m = max(max_reading_m, longest_reading(ev))
-                pending_scans.append(ev)
+                pending_scans.append((ev, sweep_end_ns(ev, params)))
                 # A scan waits for odometry past its stamp, unless the gap it waits in is already
                 # longer than can be bridged (odometry stopped, or a hole beyond tf2's buffer).
                 # The next odometry comes after this stamp, so once this scan is out of reach of the
@@ -256,7 +257,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                     pending_scans.clear()
                 elif odom.history.last_stamp_ns is None:
                     # No odometry yet: scans that could never be interpolated are not kept forever.
-                    while stamp - pending_scans[0].stamp_ns > odom.max_gap_ns:
+                    while stamp - pending_scans[0][0].stamp_ns > odom.max_gap_ns:
                         pending_scans.pop(0)
                         counters.add("scans_before_odom")
             elif fusion is not None:
