@@ -26,6 +26,7 @@ from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.replay.odometry import OdomHistory
 from tagloc_cli.replay.scans import beam_motion, sweep_end_ns
+from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 T0 = 1_700_000_000_000_000_000
 S = 1_000_000_000
@@ -202,7 +203,11 @@ def test_history_poses_at_equals_at_and_refuses_what_it_cannot_cover() -> None:
     got = h.poses_at(q)
     assert got is not None
     want = np.array([h.at(int(t)) for t in q])
-    assert np.allclose(got, want, atol=1e-12, rtol=0)  # yaw across +-pi on the short arc too
+    # the same bits as at() (on a sample: that sample's pose), yaw across +-pi on the short arc too
+    assert got.tobytes() == want.tobytes()
+    st = np.array([T0 + k * 40_000_000 for k in range(3)] + [T0 + 120_000_000 + 2 * S], dtype=np.int64)
+    valid, ref = interpolate_planar(st, np.array(h._poses), q, S)
+    assert valid.all() and got.tobytes() == ref.tobytes()  # the evaluation's rule, the same bits
     assert h.poses_at(np.array([T0 - 1], dtype=np.int64)) is None  # before the history
     assert h.poses_at(np.array([T0 + 100_000_000], dtype=np.int64)) is None  # in a 2 s gap > 1 s
 

@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
+from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 #: tf2's default buffer: the longest odometry gap a scan is interpolated across (``--odom-max-gap``).
 DEFAULT_ODOM_MAX_GAP_S = 10.0
@@ -202,9 +203,11 @@ class OdomHistory:
 
 
     def poses_at(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> np.ndarray | None:
-        """:meth:`at` at many stamps ``(k,)`` at once, ``(k, 3)``; None when any of them is outside
-        the history or between samples more than ``max_gap_ns`` apart (scan de-skew: a pose per
-        beam)."""
+        """The poses at many stamps ``(k,)`` at once, ``(k, 3)``, by the evaluation's rule
+        (:func:`tagloc_cli.trajectory.interpolation.interpolate_planar`: the pose itself on a
+        sample, else linear between the two around it, yaw on the shortest arc, as :meth:`at`);
+        None when any of them is outside the history or between samples more than ``max_gap_ns``
+        apart (scan de-skew: a pose per beam)."""
         stamps = self._stamps
         if not stamps or stamps_ns.size == 0:
             return None
@@ -215,19 +218,9 @@ class OdomHistory:
         # only the few samples around the queries (a sweep spans a few odometry messages)
         lo = max(0, bisect.bisect_left(stamps, t_lo) - 1)
         hi = bisect.bisect_right(stamps, t_hi) + 1
-        st = np.asarray(stamps[lo:hi], dtype=np.int64)
-        ps = np.asarray(self._poses[lo:hi], dtype=np.float64)
-        if st.size == 1:
-            return np.repeat(ps, stamps_ns.size, axis=0)
-        j = np.clip(np.searchsorted(st, stamps_ns, side="left"), 1, st.size - 1)
-        t0, t1 = st[j - 1], st[j]
-        if np.any((t1 - t0 > limit) & (stamps_ns != t1) & (stamps_ns != t0)):
-            return None
-        f = ((stamps_ns - t0) / (t1 - t0))[:, None]
-        a, b = ps[j - 1], ps[j]
-        out = a + f * (b - a)
-        out[:, 2] = geo.wrap_angle(a[:, 2] + f[:, 0] * geo.wrap_angle(b[:, 2] - a[:, 2]))
-        return out
+        valid, poses = interpolate_planar(np.asarray(stamps[lo:hi], dtype=np.int64),
+                                          np.asarray(self._poses[lo:hi], dtype=np.float64), stamps_ns, limit)
+        return poses if bool(valid.all()) else None
 
 
 OdomVerdict = Literal["skip", "reset", "motion"]
