@@ -7,8 +7,10 @@ A NAV350-like scan (``--beams`` over 360 degrees, 0.125 s sweep, 8 Hz) of a robo
 ``benchmarks/filter_speed.py`` (the readings cast from its first pose). Timed (median CPU time of
 this thread, ``time.thread_time``, over ``--reps`` repetitions after a warm-up):
 
-* ``beam_motion``: the replay's per-beam base motion (the odometry interpolated at every beam's
-  time, then relative to the stamp's pose): once per update, over all beams;
+* ``beam_motion``: the replay's per-beam base motion (the odometry interpolated at a beam's
+  time, then relative to the stamp's pose), once per update: at the beams the default model
+  keeps (``max_beams``; the whole sweep's coverage still checked), as the replay computes it,
+  and at every beam, as evaluate's map agreement does;
 * ``prepare_scan`` without / with de-skew (the used beams' virtual scan);
 * the sensor stage (``log_likelihood``) of ``beam_tempered`` (tagloc's default) and
   ``likelihood_field`` at ``--particles`` particles, without / with de-skew (the models read the
@@ -43,7 +45,7 @@ def main() -> None:
     from tagloc_cli.diagnostics import Counters
     from tagloc_cli.maps import OccupancyMap
     from tagloc_cli.mcl import AmclParams, LaserObservation
-    from tagloc_cli.mcl.laser import BeamModel, LikelihoodFieldModel, prepare_scan
+    from tagloc_cli.mcl.laser import BeamModel, LikelihoodFieldModel, prepare_scan, used_beams
     from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
     from tagloc_cli.mcl.raycast import RangeCaster
     from tagloc_cli.replay.odometry import OdomHistory
@@ -80,8 +82,11 @@ def main() -> None:
     skewed = LaserObservation(ranges, angles, np.array([0.1, 0.0, 0.0]), 0.05, RANGE_MAX,
                               beam_motion=motion)
     poses = truth + rng.normal(0.0, [0.1, 0.1, 0.05], (args.particles, 3))
-    rows = [("beam_motion (all beams)", "-", median_ms(lambda: beam_motion(Scan, hist, odom0, 10**10, params,
-                                                                            counters), args.reps))]
+    rule = BeamTemperedModel.rule
+    rows = [(f"beam_motion (the {len(used_beams(n, params, rule))} used beams)", "-",
+             median_ms(lambda: beam_motion(Scan, hist, odom0, 10**10, params, counters, rule), args.reps)),
+            ("beam_motion (all beams)", "-",
+             median_ms(lambda: beam_motion(Scan, hist, odom0, 10**10, params, counters), args.reps))]
     rows.append(("prepare_scan", "off", median_ms(lambda: prepare_scan(plain, params), args.reps)))
     rows.append(("prepare_scan", "on", median_ms(lambda: prepare_scan(skewed, params), args.reps)))
     for name, cls in (("beam_tempered", BeamTemperedModel), ("likelihood_field", LikelihoodFieldModel)):

@@ -233,6 +233,41 @@ def test_beam_motion_warns_once_for_implausible_timing() -> None:
     assert beam_motion(Scan, h, np.zeros(3), S, AmclParams(scan_deskew=False), counters) is None
 
 
+@pytest.mark.parametrize("time_increment_s", [1e-4, -1e-4])
+def test_beam_motion_at_the_used_beams_only_gives_their_bits_and_the_same_verdict(time_increment_s: float) -> None:
+    """With the model's subsampling rule the motion is computed at the beams prepare_scan keeps
+    (the others NaN), bit for bit as over all beams; a gap the used beams miss still refuses."""
+    class Scan:
+        topic, stamp_ns, ranges_m, scan_time_s = "/scan", T0, np.ones(100), 0.01
+    Scan.time_increment_s = time_increment_s
+    params = AmclParams.from_mapping({"max_beams": 3})  # beams 0, 49 and 98 of 100
+    h = OdomHistory()
+    for k in range(-30, 30):  # 0.5 ms odometry, turning and driving
+        h.push(T0 + k * 500_000, (0.01 * k, 0.002 * k, 3.1 + 0.03 * k))
+    ref = h.at(T0)
+    counters = Counters()
+    every = beam_motion(Scan, h, ref, S, params, counters)
+    used = beam_motion(Scan, h, ref, S, params, counters, "floor")
+    assert every is not None and used is not None
+    kept = np.array([0, 49, 98])
+    assert used[kept].tobytes() == every[kept].tobytes()
+    assert np.isnan(np.delete(used, kept, axis=0)).all()
+    obs = [LaserObservation(np.full(100, 2.0), np.linspace(0, 1, 100), LASER, 0.05, 8.0, beam_motion=m)
+           for m in (every, used)]
+    a, b = (prepare_scan(o, params) for o in obs)
+    assert a.ranges_m.tobytes() == b.ranges_m.tobytes() and a.bearings_rad.tobytes() == b.bearings_rad.tobytes()
+    # a 2 ms hole in the odometry over beams 21..39 (none of them used), with a 1 ms gap limit
+    sign = 1 if time_increment_s > 0 else -1
+    g = OdomHistory()
+    for k in range(-30, 30):
+        if not 4 < sign * k < 8:
+            g.push(T0 + k * 500_000, (0.01 * k, 0.0, 0.0))
+    assert beam_motion(Scan, g, ref, 1_000_000, params, counters) is None
+    assert beam_motion(Scan, g, ref, 1_000_000, params, counters, "floor") is None
+    assert counters.counts["scan_deskew_no_odom"] == 2
+    assert beam_motion(Scan, g, ref, 2_000_000, params, counters, "floor") is not None  # bridged
+
+
 # ------------------------------------------------------------------------------ the replay
 
 

@@ -62,7 +62,8 @@ class LaserObservation:
     (invalid) and +inf (no return). An upside-down laser is given as negated angles and yaw.
     ``beam_motion`` ``(n, 3)``, optional: for a scan measured while the robot moved, the base's
     pose at each beam's time in the base frame at the scan's stamp (:mod:`tagloc_cli.mcl.deskew`);
-    None: every beam measured from the pose at the stamp (nav2).
+    None: every beam measured from the pose at the stamp (nav2). Only the rows of the beams
+    :func:`prepare_scan` keeps (:func:`used_beams`) are read: the others may be NaN.
     """
 
     ranges_m: F64
@@ -123,6 +124,12 @@ def _beam_indices(count: int, max_beams: int, rule: str) -> NDArray[np.int64]:
     step = (max(1, math.ceil(count / max_beams)) if rule == "ceil"
             else max(1, (count - 1) // (max_beams - 1)))
     return np.arange(0, count, step, dtype=np.int64)
+
+
+def used_beams(count: int, params: AmclParams, rule: str = "floor") -> NDArray[np.int64]:
+    """The indices of the beams :func:`prepare_scan` keeps of a scan of ``count`` beams
+    (``max_beams``; ``rule``: the model's, ``LikelihoodFieldModel.rule`` and its kin)."""
+    return _beam_indices(count, params.max_beams, rule)
 
 
 def range_limits(range_min_m: float, range_max_m: float, params: AmclParams) -> tuple[float, float]:

@@ -346,7 +346,7 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, b
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters)
+    motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters, amcl.laser.rule)
     obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)

@@ -202,6 +202,28 @@ class OdomHistory:
         return np.array((a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), yaw), dtype=np.float64)
 
 
+    def covers(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> bool:
+        """Whether :meth:`poses_at` would give a pose at every one of the increasing stamps
+        ``stamps_ns`` (k,), without interpolating them: all within the history, none strictly
+        inside a gap longer than ``max_gap_ns`` (de-skew: the whole sweep is checked, only the
+        beams the laser model uses are interpolated)."""
+        stamps = self._stamps
+        if not stamps or stamps_ns.size == 0:
+            return False
+        t_lo, t_hi = int(stamps_ns[0]), int(stamps_ns[-1])
+        if t_lo < stamps[0] or t_hi > stamps[-1]:
+            return False
+        limit = self.max_gap_ns if max_gap_ns is None else max_gap_ns
+        # the samples from the last at or before the first stamp to the first at or after the last
+        lo = bisect.bisect_right(stamps, t_lo) - 1
+        hi = bisect.bisect_left(stamps, t_hi)
+        for k in range(lo, hi):
+            a, b = stamps[k], stamps[k + 1]
+            # a long gap with a stamp strictly inside it
+            if b - a > limit and np.searchsorted(stamps_ns, b, "left") > np.searchsorted(stamps_ns, a, "right"):
+                return False
+        return True
+
     def poses_at(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> np.ndarray | None:
         """The poses at many stamps ``(k,)`` at once, ``(k, 3)``, by the evaluation's rule
         (:func:`tagloc_cli.trajectory.interpolation.interpolate_planar`: the pose itself on a

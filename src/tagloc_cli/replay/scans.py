@@ -17,7 +17,7 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.mcl.deskew import beam_offsets_ns, sweep_problem
-from tagloc_cli.mcl.laser import LaserObservation, range_limits
+from tagloc_cli.mcl.laser import LaserObservation, range_limits, used_beams
 
 
 def laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
@@ -99,13 +99,18 @@ def sweep_end_ns(scan: Any, params: Any) -> int:
 
 
 def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int, params: Any,
-                counters: Counters) -> np.ndarray | None:
+                counters: Counters, rule: str | None = None) -> np.ndarray | None:
     """For a scan to de-skew (``scan_deskew`` and a non-zero time_increment), the base's pose at
     each beam's time (``stamp + i * time_increment``) in the base frame at the stamp, from the
     odometry ``history`` (:class:`tagloc_cli.replay.odometry.OdomHistory`) interpolated as for
     the scan (``odom_pose``: its pose at the stamp). None (the scan is used as if taken at once)
     for a scan without a time_increment, implausible timing or odometry not covering the sweep,
-    each warned once."""
+    each warned once.
+
+    ``rule``: the laser model's subsampling rule (``LikelihoodFieldModel.rule`` and its kin): the
+    motion is computed only at the beams :func:`tagloc_cli.mcl.laser.prepare_scan` keeps with
+    it, the other rows are NaN (PERF: 60 of the NAV350's 1440 beams by default); the whole sweep
+    is still checked, so the verdict is the same. None: at every beam (map agreement uses all)."""
     if not deskewable(scan, params):
         return None
     n = scan.ranges_m.size
@@ -114,11 +119,17 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
         counters.warn_once("scan_deskew_implausible", f"scans on {scan.topic!r}: {why}; those scans "
                            "were not de-skewed (used as if every beam was measured at the stamp)")
         return None
-    poses = history.poses_at(int(scan.stamp_ns) + beam_offsets_ns(n, scan.time_increment_s, params.scan_stamp_at),
-                             max_gap_ns)
-    if poses is None:
+    times = int(scan.stamp_ns) + beam_offsets_ns(n, scan.time_increment_s, params.scan_stamp_at)
+    # beam times are monotonic in the beam index: increasing forwards, decreasing backwards
+    if not history.covers(times if scan.time_increment_s > 0 else times[::-1], max_gap_ns):
         counters.warn_once("scan_deskew_no_odom", f"scans on {scan.topic!r} whose sweep the odometry "
                            "does not cover (a reset or a gap within it) were not de-skewed")
         return None
     counters.add("scans_deskewed")
-    return geo.se2_between(np.asarray(odom_pose, dtype=np.float64), poses)  # ref^-1 (+) poses
+    ref = np.asarray(odom_pose, dtype=np.float64)
+    if rule is None:
+        return geo.se2_between(ref, history.poses_at(times, max_gap_ns))  # ref^-1 (+) poses
+    kept = used_beams(n, params, rule)
+    motion = np.full((n, 3), np.nan)
+    motion[kept] = geo.se2_between(ref, history.poses_at(times[kept], max_gap_ns))
+    return motion
