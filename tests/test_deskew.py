@@ -25,7 +25,8 @@ from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldMod
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.replay.odometry import OdomHistory
-from tagloc_cli.replay.scans import beam_motion
+from tagloc_cli.replay.scans import beam_motion, sweep_end_ns
+from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 T0 = 1_700_000_000_000_000_000
 S = 1_000_000_000
@@ -70,8 +71,9 @@ def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> n
 
 
 def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: int = 40,
-              first_beam_s: float = 0.0, fmt: str = "ros1") -> Path:
-    """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s."""
+              first_beam_s: float = 0.0, fmt: str = "ros1", odom_jump_ns: int | None = None) -> Path:
+    """Beam i of each scan measured at its stamp + first_beam_s + i * time_increment_s; the
+    odometry jumps 5 m (a reset) from ``odom_jump_ns`` on."""
     angles = np.arange(N_BEAMS) * (2 * math.pi / N_BEAMS)
     with LogWriter(path, fmt) as w:
         s = w.store
@@ -84,7 +86,8 @@ def _scan_log(path: Path, time_increment_s: float, scan_time_s: float, n_scans: 
         # to after the last one's (a negative time_increment measures before the stamp)
         for k in range(-10, n_scans * 5 + 15):
             t = T0 + k * 20_000_000
-            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(_pose_at((t - T0) / S)[0])))
+            pose = _pose_at((t - T0) / S)[0] + (5.0 if odom_jump_ns is not None and t >= odom_jump_ns else 0.0)
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", tuple(pose)))
         for i in range(n_scans):
             t = T0 + i * 100_000_000
             r = _skewed_ranges((t - T0) / S + first_beam_s, angles, time_increment_s)
@@ -200,7 +203,11 @@ def test_history_poses_at_equals_at_and_refuses_what_it_cannot_cover() -> None:
     got = h.poses_at(q)
     assert got is not None
     want = np.array([h.at(int(t)) for t in q])
-    assert np.allclose(got, want, atol=1e-12, rtol=0)  # yaw across +-pi on the short arc too
+    # the same bits as at() (on a sample: that sample's pose), yaw across +-pi on the short arc too
+    assert got.tobytes() == want.tobytes()
+    st = np.array([T0 + k * 40_000_000 for k in range(3)] + [T0 + 120_000_000 + 2 * S], dtype=np.int64)
+    valid, ref = interpolate_planar(st, np.array(h._poses), q, S)
+    assert valid.all() and got.tobytes() == ref.tobytes()  # the evaluation's rule, the same bits
     assert h.poses_at(np.array([T0 - 1], dtype=np.int64)) is None  # before the history
     assert h.poses_at(np.array([T0 + 100_000_000], dtype=np.int64)) is None  # in a 2 s gap > 1 s
 
@@ -224,6 +231,41 @@ def test_beam_motion_warns_once_for_implausible_timing() -> None:
     motion = beam_motion(Scan, h, np.zeros(3), S, params, counters)
     assert motion is not None and motion[-1, 2] == pytest.approx(0.1 * 359 / 360)
     assert beam_motion(Scan, h, np.zeros(3), S, AmclParams(scan_deskew=False), counters) is None
+
+
+@pytest.mark.parametrize("time_increment_s", [1e-4, -1e-4])
+def test_beam_motion_at_the_used_beams_only_gives_their_bits_and_the_same_verdict(time_increment_s: float) -> None:
+    """With the model's subsampling rule the motion is computed at the beams prepare_scan keeps
+    (the others NaN), bit for bit as over all beams; a gap the used beams miss still refuses."""
+    class Scan:
+        topic, stamp_ns, ranges_m, scan_time_s = "/scan", T0, np.ones(100), 0.01
+    Scan.time_increment_s = time_increment_s
+    params = AmclParams.from_mapping({"max_beams": 3})  # beams 0, 49 and 98 of 100
+    h = OdomHistory()
+    for k in range(-30, 30):  # 0.5 ms odometry, turning and driving
+        h.push(T0 + k * 500_000, (0.01 * k, 0.002 * k, 3.1 + 0.03 * k))
+    ref = h.at(T0)
+    counters = Counters()
+    every = beam_motion(Scan, h, ref, S, params, counters)
+    used = beam_motion(Scan, h, ref, S, params, counters, "floor")
+    assert every is not None and used is not None
+    kept = np.array([0, 49, 98])
+    assert used[kept].tobytes() == every[kept].tobytes()
+    assert np.isnan(np.delete(used, kept, axis=0)).all()
+    obs = [LaserObservation(np.full(100, 2.0), np.linspace(0, 1, 100), LASER, 0.05, 8.0, beam_motion=m)
+           for m in (every, used)]
+    a, b = (prepare_scan(o, params) for o in obs)
+    assert a.ranges_m.tobytes() == b.ranges_m.tobytes() and a.bearings_rad.tobytes() == b.bearings_rad.tobytes()
+    # a 2 ms hole in the odometry over beams 21..39 (none of them used), with a 1 ms gap limit
+    sign = 1 if time_increment_s > 0 else -1
+    g = OdomHistory()
+    for k in range(-30, 30):
+        if not 4 < sign * k < 8:
+            g.push(T0 + k * 500_000, (0.01 * k, 0.0, 0.0))
+    assert beam_motion(Scan, g, ref, 1_000_000, params, counters) is None
+    assert beam_motion(Scan, g, ref, 1_000_000, params, counters, "floor") is None
+    assert counters.counts["scan_deskew_no_odom"] == 2
+    assert beam_motion(Scan, g, ref, 2_000_000, params, counters, "floor") is not None  # bridged
 
 
 # ------------------------------------------------------------------------------ the replay
@@ -295,3 +337,83 @@ def test_scan_deskew_resolves_auto_true_and_false(value: object, model: str, wan
 def test_scan_deskew_refuses_other_values() -> None:
     with pytest.raises(ParamError, match="'scan_deskew' = 'sometimes'; expected auto, true or false"):
         AmclParams.from_mapping({"scan_deskew": "sometimes"})
+
+
+def test_a_scan_whose_sweep_an_odometry_reset_cuts_is_used_without_deskew(tmp_path: Path) -> None:
+    """The odometry resets 40 ms into scan 5's 100 ms sweep: the scan is used as without de-skew
+    (warned once), not dropped, and the scans after it are de-skewed again."""
+    jump = T0 + 5 * 100_000_000 + 40_000_000
+    log = _scan_log(tmp_path / "reset.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=10, odom_jump_ns=jump)
+    on = _replay(tmp_path, log, update_min_a=0.0, update_min_d=0.0)
+    off = _replay(tmp_path, log, update_min_a=0.0, update_min_d=0.0, scan_deskew=False)
+    stamps = on.stamps_ns()  # type: ignore[attr-defined]
+    assert np.array_equal(stamps, off.stamps_ns())  # type: ignore[attr-defined]
+    assert T0 + 5 * 100_000_000 in stamps.tolist()
+    counts = on.counters.counts  # type: ignore[attr-defined]
+    assert "scan_outside_odom" not in counts
+    assert counts["scan_deskew_no_odom"] == 1 and counts["scans_deskewed"] == len(stamps) - 1
+    assert sum("does not cover" in w for w in on.counters.warnings) == 1  # type: ignore[attr-defined]
+
+
+def test_a_waiting_scan_finds_its_sweep_end_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stamp a scan waits for (its last beam's) is found when it is queued, not again at every
+    odometry message while it waits."""
+    import tagloc_cli.replay.loop as loop
+
+    calls: list[int] = []
+
+    def counted(scan: object, params: object) -> int:
+        calls.append(1)
+        return sweep_end_ns(scan, params)
+
+    monkeypatch.setattr(loop, "sweep_end_ns", counted)
+    log = _scan_log(tmp_path / "turn.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=6)
+    result = _replay(tmp_path, log)
+    assert result.counters.counts["scans"] == 6  # type: ignore[attr-defined]
+    assert len(calls) == 6  # (it was 6 scans x the ~5 odometry messages each waited for)
+
+
+# ------------------------------------------------------------------------------ evaluate
+
+
+def _agreement_at_truth(log: Path, stamps: np.ndarray, params: dict[str, object]) -> np.ndarray:
+    from tagloc_cli.evaluation.agreement import scan_agreement
+    from tagloc_cli.evaluation.scan_source import read_run_scans
+
+    scans = read_run_scans(log, stamps, params=params)
+    assert scans.n_found == stamps.size
+    out = np.full(stamps.size, np.nan)
+    for idx, batch in scans.groups:
+        # the mean distance of the end points to the nearest wall cell's centre (0.025 m behind
+        # the walls' inner faces)
+        out[idx] = scan_agreement(_room(), _pose_at((stamps[idx] - T0) / S), batch).mean_dist_m
+    return out
+
+
+def test_map_agreement_measures_the_end_points_the_filter_weighed(tmp_path: Path) -> None:
+    """evaluate's map agreement de-skews the scans of a run that de-skewed them (run.json's
+    params), and reads the scans of a run without de-skew (or from before it) as before."""
+    log = _scan_log(tmp_path / "turn.bag", SWEEP_S / N_BEAMS, 0.1, n_scans=4)
+    stamps = T0 + np.arange(4, dtype=np.int64) * 100_000_000
+    on = _agreement_at_truth(log, stamps, {"scan_deskew": "auto", "scan_stamp_at": "first_beam",
+                                           "laser_model_type": "beam_tempered"})
+    off = _agreement_at_truth(log, stamps, {"scan_deskew": False})
+    old = _agreement_at_truth(log, stamps, {})  # a run.json from before de-skew
+    nav2 = _agreement_at_truth(log, stamps, {"scan_deskew": "auto", "laser_model_type": "beam"})
+    # odometry is exact here: every de-skewed end point is on a wall (the first scan's sweep too)
+    assert on.max() < 0.03
+    assert off.min() > 0.2  # the smeared scan: a 0.15 rad turn in the sweep
+    assert np.array_equal(off, old) and np.array_equal(off, nav2)
+
+
+def test_map_agreement_of_scans_without_time_increment_is_unchanged_by_deskew(tmp_path: Path) -> None:
+    from tagloc_cli.evaluation.scan_source import read_run_scans
+
+    log = _scan_log(tmp_path / "still.bag", 0.0, 0.0, n_scans=4)
+    stamps = T0 + np.arange(4, dtype=np.int64) * 100_000_000
+    a = read_run_scans(log, stamps, params={"scan_deskew": True})
+    b = read_run_scans(log, stamps, params={"scan_deskew": False})
+    for (ia, ba), (ib, bb) in zip(a.groups, b.groups, strict=True):
+        assert np.array_equal(ia, ib)
+        assert ba.ranges_m.tobytes() == bb.ranges_m.tobytes()
+        assert ba.angles_rad.tobytes() == bb.angles_rad.tobytes()

@@ -5,7 +5,8 @@ The loop, per scan (in header-stamp order):
 1. odometry poses are kept in a short history; the scan waits until odometry has passed its
    stamp (a scan to de-skew: its last beam's time), then takes the odometry pose interpolated at
    that stamp (nav2 looks up odom -> base at the scan's stamp the same way)
-   (:mod:`tagloc_cli.replay.odometry`), and, to de-skew it, at each beam's time;
+   (:mod:`tagloc_cli.replay.odometry`), and, to de-skew it, at each beam's time (a scan whose
+   sweep an odometry reset cuts is used without de-skew);
 2. the laser's pose in the base frame comes from the log's TF at the scan's stamp
    (:mod:`tagloc_cli.replay.scans`);
 3. the filter's gate (update_min_d / update_min_a) decides whether this scan updates;
@@ -184,7 +185,8 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 
         records: list[UpdateRecord] = []
         odom = OdomFeed(counters, config.odom_max_gap_s)
-        pending_scans: list[Any] = []
+        # (scan, the stamp odometry must pass before it is used: its sweep's end, found once)
+        pending_scans: list[tuple[Any, int]] = []
         base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_scan_ns = -1
@@ -195,6 +197,15 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         # total duration for progress: cheap estimate from topic infos when present
         duration_hint_s = _duration_hint(reader)
         last_progress = 0.0
+
+        def release(scan: Any, history: Any) -> None:
+            rec = _process_scan(scan, amcl, odom, history, tf, base_frame, laser_pose_cache,
+                                counters, fusion, config)
+            if rec is not None:
+                records.append(rec)
+                if sink is not None:
+                    assert base_frame is not None  # set by the first odometry message
+                    sink.update(rec, scan, amcl, fusion, base_frame)
 
         want = {"scan", "odom"} | (fusion.roles() if fusion is not None else set())
         want |= sink.roles(roles) if sink is not None else set()
@@ -215,17 +226,18 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                 if verdict == "skip":
                     continue
                 if verdict == "reset":
+                    # Scans the odometry before the reset had reached, waiting for the rest of
+                    # their sweep (de-skew), are used as without de-skew: the reset cut their
+                    # sweep (beam_motion finds it uncovered, warned once).
+                    before = odom.before_reset
+                    while (pending_scans and before is not None and before.last_stamp_ns is not None
+                           and pending_scans[0][0].stamp_ns <= before.last_stamp_ns):
+                        release(pending_scans.pop(0)[0], before)
                     # the next update restarts from here without motion (as after init)
                     amcl.odom_at_update = None
                 # release scans that odometry has now passed
-                while pending_scans and odom.passed(sweep_end_ns(pending_scans[0], params)):
-                    scan = pending_scans.pop(0)
-                    rec = _process_scan(scan, amcl, odom, tf, base_frame, laser_pose_cache,
-                                        counters, fusion, config)
-                    if rec is not None:
-                        records.append(rec)
-                        if sink is not None:
-                            sink.update(rec, scan, amcl, fusion, base_frame)
+                while pending_scans and odom.passed(pending_scans[0][1]):
+                    release(pending_scans.pop(0)[0], odom.history)
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
@@ -236,7 +248,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
                 max_reading_m = max(max_reading_m, longest_reading(ev))
-                pending_scans.append(ev)
+                pending_scans.append((ev, sweep_end_ns(ev, params)))
                 # A scan waits for odometry past its stamp, unless the gap it waits in is already
                 # longer than can be bridged (odometry stopped, or a hole beyond tf2's buffer).
                 # The next odometry comes after this stamp, so once this scan is out of reach of the
@@ -247,7 +259,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                     pending_scans.clear()
                 elif odom.history.last_stamp_ns is None:
                     # No odometry yet: scans that could never be interpolated are not kept forever.
-                    while stamp - pending_scans[0].stamp_ns > odom.max_gap_ns:
+                    while stamp - pending_scans[0][0].stamp_ns > odom.max_gap_ns:
                         pending_scans.pop(0)
                         counters.add("scans_before_odom")
             elif fusion is not None:
@@ -318,10 +330,12 @@ def _duration_hint(reader: Any) -> float:
     return 0.0
 
 
-def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str | None,
+def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
                   config: ReplayConfig) -> UpdateRecord | None:
-    odom_pose = odom.at_scan(int(scan.stamp_ns))
+    """One scan through the filter, its odometry from ``history`` (the feed's, or the one a
+    reset closed)."""
+    odom_pose = odom.at_scan(int(scan.stamp_ns), history)
     if odom_pose is None:
         return None
     assert base_frame is not None
@@ -334,13 +348,13 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, tf: Any, base_frame: str
     if not amcl.begin_update(odom_pose):
         counters.add("gated_out")
         return None
-    motion = beam_motion(scan, odom.history, odom_pose, odom.max_gap_ns, amcl.params, counters)
+    motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters, amcl.laser.rule)
     obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
     if fusion is not None:
-        fusion.bind(odom.history, base_frame)
+        fusion.bind(history, base_frame)
         # Algorithm 1: the tag fixes since the last update enter before the laser weighting, so
         # injected particles are weighed by the laser like every other one.
         tag_ids = fusion.before_laser(amcl, int(scan.stamp_ns), odom_pose)

@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
+from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 #: tf2's default buffer: the longest odometry gap a scan is interpolated across (``--odom-max-gap``).
 DEFAULT_ODOM_MAX_GAP_S = 10.0
@@ -201,10 +202,34 @@ class OdomHistory:
         return np.array((a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), yaw), dtype=np.float64)
 
 
+    def covers(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> bool:
+        """Whether :meth:`poses_at` would give a pose at every one of the increasing stamps
+        ``stamps_ns`` (k,), without interpolating them: all within the history, none strictly
+        inside a gap longer than ``max_gap_ns`` (de-skew: the whole sweep is checked, only the
+        beams the laser model uses are interpolated)."""
+        stamps = self._stamps
+        if not stamps or stamps_ns.size == 0:
+            return False
+        t_lo, t_hi = int(stamps_ns[0]), int(stamps_ns[-1])
+        if t_lo < stamps[0] or t_hi > stamps[-1]:
+            return False
+        limit = self.max_gap_ns if max_gap_ns is None else max_gap_ns
+        # the samples from the last at or before the first stamp to the first at or after the last
+        lo = bisect.bisect_right(stamps, t_lo) - 1
+        hi = bisect.bisect_left(stamps, t_hi)
+        for k in range(lo, hi):
+            a, b = stamps[k], stamps[k + 1]
+            # a long gap with a stamp strictly inside it
+            if b - a > limit and np.searchsorted(stamps_ns, b, "left") > np.searchsorted(stamps_ns, a, "right"):
+                return False
+        return True
+
     def poses_at(self, stamps_ns: NDArray[np.int64], max_gap_ns: int | None = None) -> np.ndarray | None:
-        """:meth:`at` at many stamps ``(k,)`` at once, ``(k, 3)``; None when any of them is outside
-        the history or between samples more than ``max_gap_ns`` apart (scan de-skew: a pose per
-        beam)."""
+        """The poses at many stamps ``(k,)`` at once, ``(k, 3)``, by the evaluation's rule
+        (:func:`tagloc_cli.trajectory.interpolation.interpolate_planar`: the pose itself on a
+        sample, else linear between the two around it, yaw on the shortest arc, as :meth:`at`);
+        None when any of them is outside the history or between samples more than ``max_gap_ns``
+        apart (scan de-skew: a pose per beam)."""
         stamps = self._stamps
         if not stamps or stamps_ns.size == 0:
             return None
@@ -215,19 +240,9 @@ class OdomHistory:
         # only the few samples around the queries (a sweep spans a few odometry messages)
         lo = max(0, bisect.bisect_left(stamps, t_lo) - 1)
         hi = bisect.bisect_right(stamps, t_hi) + 1
-        st = np.asarray(stamps[lo:hi], dtype=np.int64)
-        ps = np.asarray(self._poses[lo:hi], dtype=np.float64)
-        if st.size == 1:
-            return np.repeat(ps, stamps_ns.size, axis=0)
-        j = np.clip(np.searchsorted(st, stamps_ns, side="left"), 1, st.size - 1)
-        t0, t1 = st[j - 1], st[j]
-        if np.any((t1 - t0 > limit) & (stamps_ns != t1) & (stamps_ns != t0)):
-            return None
-        f = ((stamps_ns - t0) / (t1 - t0))[:, None]
-        a, b = ps[j - 1], ps[j]
-        out = a + f * (b - a)
-        out[:, 2] = geo.wrap_angle(a[:, 2] + f[:, 0] * geo.wrap_angle(b[:, 2] - a[:, 2]))
-        return out
+        valid, poses = interpolate_planar(np.asarray(stamps[lo:hi], dtype=np.int64),
+                                          np.asarray(self._poses[lo:hi], dtype=np.float64), stamps_ns, limit)
+        return poses if bool(valid.all()) else None
 
 
 OdomVerdict = Literal["skip", "reset", "motion"]
@@ -258,6 +273,7 @@ class OdomFeed:
     def __init__(self, counters: Counters, max_gap_s: float = DEFAULT_ODOM_MAX_GAP_S) -> None:
         self.max_gap_ns = round(max_gap_s * 1e9)
         self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
+        self.before_reset: OdomHistory | None = None  # the history the last reset closed
         self._counters = counters
         self._last_pose: tuple[float, float, float] | None = None
         self._began_ns = 0  # when the last pose value was first seen (odometry may freeze)
@@ -299,7 +315,10 @@ class OdomFeed:
                                    f"({rate}; trigger: {RESET_WORDS[why]}, bounds {ODOM_MAX_SPEED_MPS:g} m/s, "
                                    f"{ODOM_MAX_TURN_RATE_RAD_S:.2f} rad/s, or a snap to the origin): treated as "
                                    "a reset (no motion applied)")
-                self.history.reset()
+                # the history restarts; the one before stays for the scans it reached, whose
+                # sweep the reset cut (used without de-skew: the loop)
+                self.before_reset = self.history
+                self.history = OdomHistory(max_gap_ns=self.max_gap_ns)
                 verdict = "reset"
             elif last_stamp_ns is not None and stamp_ns - last_stamp_ns > BRIDGED_GAP_NS:
                 counters.add("odom_gaps_over_0_5s")
@@ -327,10 +346,11 @@ class OdomFeed:
         self._too_long.scans += 1
         self._counters.add("scan_odom_gap")
 
-    def at_scan(self, stamp_ns: int) -> np.ndarray | None:
-        """The odometry pose at a scan's stamp; None (counted) outside the odometry or in a gap
-        longer than the limit."""
-        gap = self.history.bracket_gap_ns(stamp_ns)
+    def at_scan(self, stamp_ns: int, history: OdomHistory | None = None) -> np.ndarray | None:
+        """The odometry pose at a scan's stamp (in ``history``, default the current one); None
+        (counted) outside the odometry or in a gap longer than the limit."""
+        history = self.history if history is None else history
+        gap = history.bracket_gap_ns(stamp_ns)
         if gap is None:
             self._counters.warn_once("scan_outside_odom", "scans outside the odometry's time span "
                                      "(before its first message or right after a reset) were skipped")
@@ -342,7 +362,7 @@ class OdomFeed:
             self._bridged.scans += 1
             self._bridged.gap(gap, stamp_ns)
             self._counters.add("scan_odom_gap_bridged")
-        return self.history.at(stamp_ns, self.max_gap_ns)
+        return history.at(stamp_ns, self.max_gap_ns)
 
     def _when(self, stamp_ns: int) -> str:
         rel = (stamp_ns - (self._first_ns or stamp_ns)) / 1e9
