@@ -52,6 +52,18 @@ def scan_ranges(i: int) -> np.ndarray:
     return r
 
 
+def room_ranges(x: float, y: float, yaw: float | np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Ranges from (x, y) along yaw + angles to the inner walls of a 4 m x 3 m room whose walls'
+    inner faces are at x = 0.05, 3.95 and y = 0.05, 2.95 (the room of the replay and de-skew
+    tests)."""
+    a = yaw + angles
+    c, sn = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
+        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
+    return np.minimum(tx, ty)
+
+
 def gray_image(i: int) -> np.ndarray:
     yy, xx = np.mgrid[0:48, 0:64]
     return ((xx * 3 + yy * 2 + i * 7) % 256).astype(np.uint8)

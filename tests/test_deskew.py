@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from logbuild import room_ranges
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import ParamError
 from tagloc_cli.geometry import se2_between
@@ -37,14 +38,6 @@ LASER = np.array([0.1, 0.0, 0.0])  # 10 cm ahead of the base
 START = np.array([1.3, 1.1, 0.2])
 
 
-def _rect_ranges(x: float, y: float, yaw: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Ranges from (x, y) along yaw + angles to the inner walls of the 4 m x 3 m room."""
-    a = yaw + angles
-    c, sn = np.cos(a), np.sin(a)
-    with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
-        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
-    return np.minimum(tx, ty)
 
 
 def _room() -> OccupancyMap:
@@ -66,7 +59,7 @@ def _skewed_ranges(t_s: float, angles: np.ndarray, time_increment_s: float) -> n
     ly = base[:, 1] + np.sin(base[:, 2]) * LASER[0]
     out = np.empty(angles.size)
     for i in range(angles.size):  # each beam from its own origin
-        out[i] = _rect_ranges(lx[i], ly[i], base[i, 2], angles[i:i + 1])[0]
+        out[i] = room_ranges(lx[i], ly[i], base[i, 2], angles[i:i + 1])[0]
     return out
 
 

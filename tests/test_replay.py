@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from logbuild import room_ranges
 from tagloc_cli.cli.app import app
 from tagloc_cli.logs import LogWriter, build
 from tagloc_cli.maps import OccupancyMap, save_map
@@ -298,14 +299,6 @@ def test_odom_history_interpolates_and_refuses_gaps():
     assert h.at(50, 10) is None  # a gap longer than allowed
 
 
-def _rect_ranges(x: float, y: float, yaw: float, angles: np.ndarray) -> np.ndarray:
-    """Ranges from (x, y) with heading yaw to the inner walls of the 4 m x 3 m room below."""
-    a = yaw + angles
-    c, sn = np.cos(a), np.sin(a)
-    with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
-        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
-    return np.minimum(tx, ty)
 
 
 def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m: float = 8.0,
@@ -349,7 +342,7 @@ def _mount_log(path, *, upside_down: bool, clockwise: bool = False, range_max_m:
             lx = x + np.cos(yaw) * laser_xy[0]
             ly = y + np.sin(yaw) * laser_xy[0]
             # upside down, the beam at laser angle a looks along base angle -a
-            r = _rect_ranges(lx, ly, yaw, -angles if upside_down else angles)
+            r = room_ranges(lx, ly, yaw, -angles if upside_down else angles)
             w.write("/scan", t, build.laser_scan(s, t, "laser", angle_min, inc, r, 0.05, range_max_m))
 
 
