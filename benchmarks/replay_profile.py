@@ -115,9 +115,10 @@ def install() -> None:
     _patch(loop, "_first_ground_truth", "read + decode")
     for name in ("push", "passed", "beyond_reach", "at_scan", "skip_unbridgeable", "finish"):
         _patch(OdomFeed, name, "odometry")
-    for name in ("laser_pose", "has_usable_readings", "laser_observation", "longest_reading"):
+    for name in ("laser_pose", "has_usable_readings", "laser_observation", "longest_reading", "beam_motion"):
         _patch(loop, name, "scan prep")
-    _patch(loop, "load_map", "setup: map")
+    # the worker cache's loader (one replay per process here: always a cold load)
+    _patch(loop, "cached_map", "setup: map")
     _patch(Amcl, "__init__", "setup: filter")
     for name in ("begin_update", "predict", "correct_laser", "finish_update", "estimate"):
         _patch(Amcl, name, f"filter.{name}")
