@@ -46,8 +46,7 @@ class OccupancyMap:
     origin: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     occupied_thresh: float = 0.65
     free_thresh: float = 0.196
-    _dist_cache: dict[float, NDArray[np.float32]] = field(default_factory=dict, repr=False)
-    # tables derived from this map alone (the ray caster), by key: see memo
+    # tables derived from this map alone (distance fields, the ray caster), by key: see memo
     _memo: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -128,13 +127,13 @@ class OccupancyMap:
         sphere tracing both read it). A map without obstacles is ``max_dist_m`` everywhere.
         """
         key = float(max_dist_m)
-        cached = self._dist_cache.get(key)
-        if cached is not None:
-            return cached
+        return self.memo(("distance_field_m", key), lambda: self._distance_field(key))
+
+    def _distance_field(self, max_dist_m: float) -> NDArray[np.float32]:
         occ = self.occupied
         d: NDArray[np.float32]
         if not occ.any():
-            d = np.full(self.grid.shape, key, dtype=np.float32)
+            d = np.full(self.grid.shape, max_dist_m, dtype=np.float32)
         else:
             # DEPARTURE: the exact Euclidean distance transform (OpenCV's DIST_MASK_PRECISE, Felzenszwalb
             # and Huttenlocher's algorithm), not nav2's map_cspace brushfire, which propagates each
@@ -145,9 +144,8 @@ class OccupancyMap:
             # distanceTransform measures to the nearest zero pixel: obstacles are the zeros.
             src = np.where(occ, 0, 255).astype(np.uint8)
             raw = np.asarray(cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
-            d = np.minimum(raw * np.float32(self.resolution_m), np.float32(key)).astype(np.float32)
+            d = np.minimum(raw * np.float32(self.resolution_m), np.float32(max_dist_m)).astype(np.float32)
         d.setflags(write=False)
-        self._dist_cache[key] = d
         return d
 
     def memo(self, key: Any, build: Callable[[], T]) -> T:

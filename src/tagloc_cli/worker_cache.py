@@ -4,7 +4,7 @@ same map builds them once instead of once per case.
 
 The key of a map is its YAML's and its image's resolved path, size and modification time (ns)
 and the pixel rule asked for: editing either file gives a fresh load. Whatever hangs off a map
-(``OccupancyMap.memo``: the ray caster; ``distance_field_m``: one field per cap) is keyed by the
+(``OccupancyMap.memo``: the ray caster, one distance field per cap) is keyed by the
 parameters it depends on and dropped with the map. The cache is bounded: once its maps and their
 tables hold more than ``TAGLOC_CACHE_MB`` (default 1024; ``0`` turns the cache off), the least
 recently used maps are dropped.
@@ -77,8 +77,8 @@ def _freeze(m: OccupancyMap) -> OccupancyMap:
 
 
 def map_nbytes(m: OccupancyMap) -> int:
-    """The bytes a cached map holds: its grid, distance fields and memoised tables."""
-    n = m.grid.nbytes + sum(d.nbytes for d in m._dist_cache.values())
+    """The bytes a cached map holds: its grid and memoised tables (distance fields, caster)."""
+    n = m.grid.nbytes
     for obj in m._memo.values():
         size = getattr(obj, "nbytes", 0)
         n += int(size) if isinstance(size, int) else 0
