@@ -52,15 +52,17 @@ def scan_ranges(i: int) -> np.ndarray:
     return r
 
 
-def room_ranges(x: float, y: float, yaw: float | np.ndarray, angles: np.ndarray) -> np.ndarray:
+def room_ranges(x: float, y: float, yaw: float | np.ndarray, angles: np.ndarray,
+                inset_m: float = 0.05) -> np.ndarray:
     """Ranges from (x, y) along yaw + angles to the inner walls of a 4 m x 3 m room whose walls'
-    inner faces are at x = 0.05, 3.95 and y = 0.05, 2.95 (the room of the replay and de-skew
+    inner faces are ``inset_m`` in from its edges (0.05: the room of the replay and de-skew
     tests)."""
     a = yaw + angles
     c, sn = np.cos(a), np.sin(a)
+    lo, hx, hy = inset_m, 4.0 - inset_m, 3.0 - inset_m
     with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (3.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
-        ty = np.where(sn > 0, (2.95 - y) / sn, np.where(sn < 0, (0.05 - y) / sn, np.inf))
+        tx = np.where(c > 0, (hx - x) / c, np.where(c < 0, (lo - x) / c, np.inf))
+        ty = np.where(sn > 0, (hy - y) / sn, np.where(sn < 0, (lo - y) / sn, np.inf))
     return np.minimum(tx, ty)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from logbuild import room_ranges
 from tagloc_cli.cli.app import app
 from tagloc_cli.evaluation import evaluate_runs
 from tagloc_cli.evaluation.agreement import ScanBatch, perturb_poses, scan_agreement, summary
@@ -26,13 +27,8 @@ ANGLES = -np.pi + (2 * np.pi / 240) * np.arange(240)
 
 
 def _ranges(x: float, y: float, yaw: float, angles: np.ndarray) -> np.ndarray:
-    """Ranges from (x, y) heading yaw to the inner walls of a 4 m x 3 m room (walls 0.05 m in)."""
-    a = yaw + angles
-    c, s = np.cos(a), np.sin(a)
-    with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (3.975 - x) / c, np.where(c < 0, (0.025 - x) / c, np.inf))
-        ty = np.where(s > 0, (2.975 - y) / s, np.where(s < 0, (0.025 - y) / s, np.inf))
-    return np.minimum(tx, ty)
+    """Ranges to the inner walls of a 4 m x 3 m room, 0.025 m in (its walls are 0.05 m thick)."""
+    return room_ranges(x, y, yaw, angles, inset_m=0.025)
 
 
 def _truth(i: np.ndarray) -> np.ndarray:
