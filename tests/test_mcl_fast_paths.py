@@ -210,6 +210,53 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
             assert np.array_equal(out, _cone_reference(nonfree, run, q).T), (h, w, q)
 
 
+def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
+    """Several tables of one shape swept together ((major, k, minor), into a strided view, as the
+    caster builds the four orientations of one major length) give each table's own sweep."""
+    from tagloc_cli.mcl.raycast import _box_major, _cone_major
+
+    rng = np.random.default_rng(11)
+    for w, h in ((70, 40), (5, 1), (301, 3)):
+        boxes = [_box_major(rng.random((w, h)) < p) for p in (0.02, 0.1, 0.4)]
+        stacked = np.stack(boxes, axis=1)
+        for q in (1, 2, 4, 8, 16, 64, 256):
+            table = np.zeros((3, w, h), dtype=np.uint8)
+            _cone_major(stacked, q, table.transpose(1, 0, 2))
+            for j, box in enumerate(boxes):
+                one = np.empty((w, h), dtype=np.uint8)
+                _cone_major(box, q, one)
+                assert np.array_equal(table[j], one), (w, h, q, j)
+
+
+def test_raycaster_table_is_each_orientations_cone_sweep() -> None:
+    """RangeCaster's table, orientation by orientation and cone by cone, is the one-table sweep of
+    that orientation's flipped / transposed grid (the layout the rays index)."""
+    from tagloc_cli.maps import OccupancyMap
+    from tagloc_cli.mcl.raycast import RangeCaster, _box_major, _cone_major
+
+    rng = np.random.default_rng(5)
+    grid = np.where(rng.random((23, 41)) < 0.15, 100, 0).astype(np.int8)
+    grid[0, :] = -1
+    caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
+    nonfree = caster._nonfree_flat.reshape(caster._hp, caster._wp)
+    planes = caster._table.reshape(8, len(caster.cone_qs), -1)
+    for code in range(8):
+        v = nonfree
+        if code & 2:
+            v = v[:, ::-1]
+        if code & 1:
+            v = v[::-1, :]
+        if code & 4:
+            v = v.T
+        v_t = np.ascontiguousarray(v.T)
+        assert caster._major_stride[code] == v_t.shape[1]
+        assert caster._offsets[code] == code * planes.shape[1] * planes.shape[2]
+        for i, q in enumerate(caster.cone_qs):
+            want = np.empty(v_t.shape, dtype=np.uint8)
+            _cone_major(_box_major(v_t), q, want)
+            assert np.array_equal(planes[code, i].reshape(v_t.shape), want), (code, q)
+
+
 def _moments_reference(x, y, w, cos_yaw, sin_yaw):
     """The moments as five 1-D pairwise sums each (the form the (4, N) block replaced)."""
     wn = w / float(w.sum())

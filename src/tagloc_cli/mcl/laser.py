@@ -48,7 +48,7 @@ from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.deskew import deskew_beams
 from tagloc_cli.mcl.field_sum import _MAX_CELLS, FieldSum
 from tagloc_cli.mcl.params import AmclParams
-from tagloc_cli.mcl.raycast import RangeCaster
+from tagloc_cli.mcl.raycast import RangeCaster, tile_rows
 
 F64 = NDArray[np.float64]
 
@@ -522,8 +522,8 @@ class BeamModel:
             rows = expected.shape[0]
             n = rows * b
             if tiles.get("obs", np.zeros(0)).size < n:
-                tiles.update(obs=np.tile(obs, rows), short=np.tile(short, rows),
-                             const=np.tile(const, rows))
+                tiles.update(obs=tile_rows(obs, rows), short=tile_rows(short, rows),
+                             const=tile_rows(const, rows))
                 bufs.update(z=np.empty(n), q=np.empty(n), neg=np.empty(n, dtype=bool))
             z, q, neg = bufs["z"][:n], bufs["q"][:n], bufs["neg"][:n]
             np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)

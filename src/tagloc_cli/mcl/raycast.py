@@ -144,7 +144,8 @@ def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = N
 def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
     ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``box`` from :func:`_box_major`),
-    written as uint8.
+    written as uint8. ``box`` and ``out`` may also be ``(major, k, minor)``: k tables of one shape
+    swept together (``out`` may be a strided view).
 
     The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
     end in blocks of q major steps, which only depend on the steps >= q further: each block is q
@@ -153,22 +154,34 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     changes no other cell's cone (a non-free cell a sub-cone starts at lies in the box of the cell
     it bounds, which is then <= q already). Built where the table stores it: no transposes
     (building took 1.9x as long with them).
+    PERF: for small q the sweep is a few thousand numpy calls on short rows, whose per-call cost
+    outweighs their data: the four orientations of one major length share each call (the
+    corridor map's tables: 0.075 -> 0.045 s).
     """
-    w, h = box.shape
+    w, h = box.shape[0], box.shape[-1]
+    mid = box.shape[1:-1]
     far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
-    s_t = np.empty((w + q, h + 1), dtype=np.int16)  # rows < w are written before they are read
+    s_t = np.empty((w + q, *mid, h + 1), dtype=np.int16)  # rows < w are written before read
     s_t[w:] = far
-    s_t[:, h] = far
+    s_t[..., h] = far
     box_q = np.where(box <= q, box, far)
-    tmp = np.empty((q, h), dtype=np.int16)
+    tmp = np.empty((q, *mid, h), dtype=np.int16)
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
     for x_end in range(w, 0, -q):
         x0 = max(0, x_end - q)
         t = tmp[:x_end - x0]
-        np.minimum(s_t[x0 + q:x_end + q, :h], s_t[x0 + q:x_end + q, 1:h + 1], out=t)
+        np.minimum(s_t[x0 + q:x_end + q, ..., :h], s_t[x0 + q:x_end + q, ..., 1:h + 1], out=t)
         t += q
-        np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, :h])
-    np.minimum(s_t[:w, :h], _CAP, out=out, casting="unsafe")
+        np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
+    np.minimum(s_t[:w, ..., :h], _CAP, out=out, casting="unsafe")
+
+
+def tile_rows(row: NDArray[Any], reps: int) -> NDArray[Any]:
+    """``np.tile(row, reps)`` of a 1-D ``row``: the same values, without np.tile's Python layers
+    (7 us a call against 2; several calls an update)."""
+    out = np.empty((reps, row.shape[0]), dtype=row.dtype)
+    out[...] = row
+    return out.reshape(-1)
 
 
 class RangeCaster:
@@ -181,6 +194,8 @@ class RangeCaster:
         self.resolution_m = float(occ_map.resolution_m)
         self._map = occ_map
         self._ws: dict[str, Any] = {}
+        self._tiles: dict[str, NDArray[Any]] = {}  # _run's per-beam tiles of the last bearings
+        self._tiles_key: tuple[bytes, float, int] | None = None
         free = occ_map.free  # nav2: occ_state == -1 <=> value 0; anything else stops a ray
         rows, cols = np.nonzero(free)
         if rows.size == 0:
@@ -206,9 +221,9 @@ class RangeCaster:
             raise MapError(f"map of {occ_map.rows} x {occ_map.cols} cells is too large for the beam "
                            "model's ray caster (its table would exceed 2^31 bytes)")
         # ceil(256 slope) (0..256) -> the narrowest usable cone: the largest q with q <= 1 / slope
-        q_arr = np.array(qs, dtype=np.int64)
-        cone_of_u = np.array([int(np.flatnonzero(q_arr * u <= 256)[-1]) if u else len(qs) - 1
-                              for u in range(257)], dtype=np.int64)
+        # (u = 0: the widest, len(qs) - 1; q = 1 always qualifies: u <= 256)
+        fits = np.array(qs, dtype=np.int64)[None, :] * np.arange(257, dtype=np.int64)[:, None] <= 256
+        cone_of_u = len(qs) - 1 - np.argmax(fits[:, ::-1], axis=1)
         # layout: [orientation][cone][major][minor], one byte per cell; a ray's cone is a fixed
         # offset (cone index * plane). Major-first, the tables are built where they are stored,
         # without transposes (the cone sweep runs along the major axis over whole rows).
@@ -219,6 +234,8 @@ class RangeCaster:
         self._offsets = np.zeros(8, dtype=np.int64)
         self._major_stride = np.zeros(8, dtype=np.int32)  # flat step of one major unit
         runs: dict[tuple[int, int], NDArray[np.int16]] = {}
+        # the boxes of the four orientations of one major length, stacked [major][code][minor]
+        boxes = {0: np.empty((wp, 4, hp), dtype=np.int16), 1: np.empty((hp, 4, wp), dtype=np.int16)}
         for code in range(8):
             steep, xneg, yneg = code >> 2, (code >> 1) & 1, code & 1
             v = nonfree  # v[minor, major] after the flips and the swap
@@ -234,16 +251,19 @@ class RangeCaster:
             minor_flip = xneg if steep else yneg
             key = (steep, yneg if steep else xneg)
             if minor_flip:
-                box = _box_major(v_t, runs.pop(key)[:, ::-1])
+                run_t = runs.pop(key)[:, ::-1]
             else:
-                runs[key] = _run_major(v_t)
-                box = _box_major(v_t, runs[key])
-            offset = code * self._nc * self._plane
-            planes = self._table[offset:offset + self._nc * self._plane].reshape(self._nc, *v_t.shape)
-            for i, q in enumerate(qs):
-                _cone_major(box, q, planes[i])
-            self._offsets[code] = offset
+                run_t = runs[key] = _run_major(v_t)
+            boxes[steep][:, code & 3] = _box_major(v_t, run_t)
+            self._offsets[code] = code * self._nc * self._plane
             self._major_stride[code] = v_t.shape[1]
+        cones = self._table.reshape(8, self._nc, self._plane)
+        for steep, box in boxes.items():
+            major, _, minor = box.shape
+            for i, q in enumerate(qs):
+                # codes 4 steep .. 4 steep + 3, cone i: a (major, 4, minor) view of the table
+                planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
+                _cone_major(box, q, planes.transpose(1, 0, 2))
         # shared by every model (and, through a worker's map cache, every case) on this map: a
         # write would change later casts, so it fails instead (the workspace _ws stays writable)
         for a in (self._nonfree_flat, self._cone_offset_of_u, self._table, self._offsets,
@@ -307,7 +327,7 @@ class RangeCaster:
             out[~inside] = 0.0
         elif not inside.all():
             out[~inside] = reduce(np.zeros((1, b)))[0]
-        pin = np.flatnonzero(inside)
+        pin = inside.nonzero()[0]
         if pin.size == 0:
             return out
         g = g[pin]
@@ -321,15 +341,24 @@ class RangeCaster:
                              "laser_max_range)")
         # Per-beam terms tiled over one chunk of particles (row-major (particle, beam) order):
         # elementwise products of equal-shape arrays are faster than broadcasts.
+        # PERF: those of the bearings alone are kept for the next call (a replay's scans use the
+        # same beams; the key is the bearings' bytes, so any change rebuilds them).
         per_chunk = max(1, _SETUP_CHUNK // b)
-        tiles = {"rcb": np.tile(reach * np.cos(bearings), per_chunk),
-                 "rsb": np.tile(reach * np.sin(bearings), per_chunk),
-                 "p8": np.repeat(np.arange(per_chunk, dtype=np.intp) * 8, b)}
+        bearings = np.asarray(bearings, dtype=np.float64)
+        key = (bearings.tobytes(), reach, per_chunk)
+        if self._tiles_key != key:
+            self._tiles = {"rcb": tile_rows(reach * np.cos(bearings), per_chunk),
+                           "rsb": tile_rows(reach * np.sin(bearings), per_chunk),
+                           "p8": np.repeat(np.arange(per_chunk, dtype=np.intp) * 8, b)}
+            for a in self._tiles.values():
+                a.setflags(write=False)  # kept: read only
+            self._tiles_key = key
+        tiles = dict(self._tiles)
         if limit_m is not None:
             # a ray may stop once past its limit (in major steps: a step is >= one cell long)
             klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 2.0,
                               2.0**30).astype(np.int32)
-            tiles["kp"] = np.tile(klim, per_chunk)
+            tiles["kp"] = tile_rows(klim, per_chunk)
         # Blocks of ~128k rays: bounded memory, and the passes' arrays stay in cache.
         block = max(1, _BLOCK_RAYS // b)
         for lo in range(0, ni, block):
@@ -383,17 +412,17 @@ class RangeCaster:
             # first pass: every start cell is free (checked above), k = 0 and n = 0
             ibuf, skip = ws["idx64"][:mc], ws["skip"][:mc]
             np.copyto(ibuf, bs)
-            np.take(self._table, ibuf, out=skip, mode="wrap")
+            self._table.take(ibuf, out=skip, mode="wrap")
             np.minimum(skip, kp, out=k)
             for i in range(_CHUNK_PASSES):
                 # only the last pass's "done" is used
                 self._pass(ws, bs, sn, sl, kp, k, k_next, done if i == _CHUNK_PASSES - 1 else None)
                 k, k_next = k_next, k
             kfin[r0:r1] = k
-            keep = np.flatnonzero(np.logical_not(done, out=done))
+            keep = np.logical_not(done, out=done).nonzero()[0]
             m2 = m + keep.size
             for i, src in ((0, bs), (1, sn), (2, sl), (3, kp), (5, k)):
-                np.take(src, keep, out=cur[i][m:m2])
+                src.take(keep, out=cur[i][m:m2])
             np.add(keep, r0, out=cur[4][m:m2], casting="unsafe")  # ray id
             m = m2
         knbuf = ws["kn"]
@@ -412,10 +441,10 @@ class RangeCaster:
                 kfin.put(act, k_next)
                 if n_done == m:
                     break
-                keep = np.flatnonzero(np.logical_not(done, out=done))
+                keep = np.logical_not(done, out=done).nonzero()[0]
                 m2 = keep.size
                 for src, dst in zip(cur, alt, strict=True):
-                    np.take(src[:m], keep, out=dst[:m2])
+                    src[:m].take(keep, out=dst[:m2])
                 cur, alt = alt, cur
                 m = m2
         # ranges from the final steps: n = n(k) as in the passes, range = |(k, n)| cells; a ray
@@ -458,8 +487,9 @@ class RangeCaster:
         # take() wants intp indices: converting once here beats int64 arithmetic
         np.copyto(ibuf, idx)
         # mode="wrap": the indices are always in range (no wrap happens), and numpy's take skips
-        # its bounds checks in that mode (40 % faster)
-        np.take(self._table, ibuf, out=skip, mode="wrap")
+        # its bounds checks in that mode (40 % faster). The ndarray method throughout, not
+        # np.take: the function's Python wrapper costs ~1 us a call, ~50 calls an update.
+        self._table.take(ibuf, out=skip, mode="wrap")
         # On a non-free cell skip == 0: k stays at the hit. A ray whose jump passes its last
         # step km = kp - 1 parks on kp: the jump proved km free, so kp is at most the landing
         # cell, inside the padded grid. Either way k stops changing: done.
@@ -489,7 +519,7 @@ class RangeCaster:
             idx = np.multiply(kk, sn[:, None])
             idx += bs[:, None]
             idx += nn
-            stop = np.take(self._table, idx, mode="wrap") == 0
+            stop = self._table.take(idx, mode="wrap") == 0
             stop |= kk >= kp[:, None]
             first = stop.argmax(axis=1)
             rows = np.arange(act.size)
@@ -594,8 +624,8 @@ class RangeCaster:
         np.ceil(u, out=u)
         np.copyto(i2, u, casting="unsafe")
         np.add(tiles["p8"][:mc], code, out=i1)
-        np.take(starts.ravel(), i1, out=base, mode="wrap")  # in range: see _pass
-        np.take(self._cone_offset_of_u, i2, out=i32, mode="wrap")
+        starts.ravel().take(i1, out=base, mode="wrap")  # in range: see _pass
+        self._cone_offset_of_u.take(i2, out=i32, mode="wrap")
         base += i32
         # n(k) = floor((2 k dmin + dmaj) / (2 dmaj)) = floor(k dmin / dmaj + 1/2): exact with
         # floor(k slope + _TIE) as long as dmaj < 2^20. Exact ties (an integer) must stay, any
