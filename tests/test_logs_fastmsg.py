@@ -49,6 +49,32 @@ def test_odometry_fast_path_is_rosbags_decoding(tmp_path: Path, fmt: str, name: 
 
 
 @pytest.mark.parametrize(("fmt", "name"), FORMATS)
+def test_odometry_ground_truth_fast_path_is_rosbags_decoding(tmp_path: Path, fmt: str, name: str) -> None:
+    """Ground truth of type nav_msgs/Odometry (the simulator's) goes through the Odometry parser:
+    the same events as rosbags' decoding, without building its deserializer."""
+    from tagloc_cli.logs import LogWriter, build, typestore_for
+
+    s, t0 = typestore_for(fmt), 1_700_000_000_000_000_000
+    with LogWriter(tmp_path / name, fmt) as w:
+        w.add_topic("/ground_truth", "nav_msgs/msg/Odometry")
+        for i in range(6):
+            t = t0 + i * 100_000_000
+            w.write("/ground_truth", t, build.odometry(s, t, "map", "base_link",
+                                                       (0.3 * i, -0.1 * i, 0.7 - 0.4 * i)))
+    with open_log(tmp_path / name) as r:
+        fast = list(r.events({"ground_truth"}))
+        assert "/ground_truth" not in r._decoders  # no rosbags deserializer was needed
+        slow = [ev.ground_truth_event(m, t, ev.stamp_of(m.header)) for t, _, m in r.messages(["/ground_truth"])]
+    assert len(fast) == len(slow) == 6
+    for a, b in zip(fast, slow, strict=True):
+        assert type(a) is type(b) is ev.GroundTruthEvent
+        assert (a.stamp_ns, a.topic, a.frame_id, a.child_frame_id) == (b.stamp_ns, b.topic, b.frame_id,
+                                                                       b.child_frame_id)
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.pose_se3, b.pose_se3)
+
+
+@pytest.mark.parametrize(("fmt", "name"), FORMATS)
 def test_tf_fast_path_is_rosbags_decoding(tmp_path: Path, fmt: str, name: str) -> None:
     path = write_log(tmp_path / name, fmt)
     with open_log(path) as r:

@@ -377,6 +377,14 @@ def ground_truth_event(msg: Any, topic: str, stamp_ns: int) -> GroundTruthEvent:
     return GroundTruthEvent(stamp_ns, topic, frame(msg.header.frame_id), child, pose, m)
 
 
+def ground_truth_event_from_fields(topic: str, stamp_ns: int, fields: OdomFields) -> GroundTruthEvent:
+    """:func:`ground_truth_event` of a nav_msgs/Odometry from
+    :func:`tagloc_cli.logs.fastmsg.odom_parser`'s fields (the same event)."""
+    _stamp, fid, child, v = fields
+    pose, m = pose_from_tq(*v[:7])
+    return GroundTruthEvent(stamp_ns, topic, frame(fid), frame(child), pose, m)
+
+
 def image_event(msg: Any, topic: str, stamp_ns: int) -> ImageEvent:
     data = np.asarray(msg.data, dtype=np.uint8)
     if hasattr(msg, "encoding"):  # sensor_msgs/Image

@@ -294,7 +294,8 @@ class LogReader:
         hi = 2**63 if end_ns is None else int(end_ns)
         # PERF: scans skip rosbags' generic deserializer when the layout is the standard one
         # (tests check both paths give identical events).
-        # Odometry likewise (fastmsg). Each fast topic: its parser, tie order and event builder.
+        # Odometry likewise (fastmsg), and ground truth of that type. Each fast topic: its
+        # parser, tie order and event builder.
         angles = self._angles
         scan_from_fields = ev.scan_event_from_fields
 
@@ -310,6 +311,10 @@ class LogReader:
             elif rs == ["odom"] and standard_layout(self._src.store, enc, ODOM_NAMES):
                 self._require_definition(topic)
                 fast[topic] = (odom_parser(enc), _TIE_ORDER["odom"], ev.odom_event_from_fields)
+            elif rs == ["ground_truth"] and self.topics[topic].msgtype == ODOM_NAMES[0] \
+                    and standard_layout(self._src.store, enc, ODOM_NAMES):
+                self._require_definition(topic)
+                fast[topic] = (odom_parser(enc), _TIE_ORDER["ground_truth"], ev.ground_truth_event_from_fields)
             elif rs == ["detections"] and (parse := detections_parser(topic, self.topics[topic].msgtype, enc)) \
                     and standard_layout(self._src.store, enc, layout_names(self.topics[topic].msgtype)):
                 self._require_definition(topic)
