@@ -288,8 +288,12 @@ class OdomFeed:
         self._topic = topic
         if self._first_ns is None:
             self._first_ns = stamp_ns
-        # PERF: three floats, not numpy arrays: this runs for every odometry message
-        x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+        # PERF: three floats, not numpy arrays: this runs for every odometry message (an event's
+        # pose is a float64 (3,) array: tolist gives the same floats, ten times faster)
+        if type(pose) is np.ndarray and pose.dtype == np.float64 and pose.shape == (3,):
+            x, y, yaw = pose.tolist()
+        else:
+            x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
         if not (_isfinite(x) and _isfinite(y) and _isfinite(yaw)):
             counters.warn_once("odom_not_finite", f"odometry on {topic!r} with NaN/inf poses "
                                "was skipped")
