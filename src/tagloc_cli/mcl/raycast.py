@@ -158,6 +158,10 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     outweighs their data: the four orientations of one major length share each call (the
     corridor map's tables: 0.075 -> 0.045 s).
     """
+    if q > _CAP:
+        # every sub-cone starts more than _CAP steps ahead: the capped cone is the box (<= _CAP)
+        np.copyto(out, box, casting="unsafe")
+        return
     w, h = box.shape[0], box.shape[-1]
     mid = box.shape[1:-1]
     far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
