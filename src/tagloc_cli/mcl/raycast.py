@@ -74,6 +74,12 @@ _RAY_ARRAYS = ("base", "sn", "slope", "kp", "act", "k")
 _TIE = 0.5 + 2.0**-30
 _MAX_STEPS = 2**20
 _CAP = 255  # skips are stored as uint8; a capped skip is still a valid (shorter) skip
+# Per orientation code (4 steep + 2 xneg + yneg): which of a start cell's [x, wp-1-x, y, hp-1-y]
+# is its major and its minor coordinate there
+_X_COL = np.array([(c >> 1) & 1 for c in range(8)])
+_Y_COL = np.array([2 + (c & 1) for c in range(8)])
+_MAJOR_COL = np.where(np.arange(8) >= 4, _Y_COL, _X_COL)
+_MINOR_COL = np.where(np.arange(8) >= 4, _X_COL, _Y_COL)
 
 
 def _row_run(nonfree: NDArray[np.bool_]) -> NDArray[np.int64]:
@@ -390,17 +396,18 @@ class RangeCaster:
         # index (+ cone plane), flat step of one major unit, slope, kp, ray id, current step k.
         cur = [ws[f"{name}0"] for name in _RAY_ARRAYS]
         alt = [ws[f"{name}1"] for name in _RAY_ARRAYS]
+        # flat start index of each particle in each of the 8 orientations: its (major, minor)
+        # cell there is a column of [x, flipped x, y, flipped y] (PERF: one pass over (ni, 8)
+        # arrays, not 8 over (ni,) ones)
         x0i = x0.astype(np.int64)
         y0i = y0.astype(np.int64)
-        # flat start index of each particle in each of the 8 orientations
+        cols = np.stack([x0i, self._wp - 1 - x0i, y0i, self._hp - 1 - y0i], axis=1)
         starts = np.empty((ni, 8), dtype=np.int32)
-        for oc in range(8):
-            steep, xneg, yneg = oc >> 2, (oc >> 1) & 1, oc & 1
-            u = (self._wp - 1 - x0i) if xneg else x0i
-            v = (self._hp - 1 - y0i) if yneg else y0i
-            if steep:
-                u, v = v, u
-            starts[:, oc] = self._offsets[oc] + u * self._major_stride[oc] + v
+        u = cols[:, _MAJOR_COL]
+        u *= self._major_stride
+        u += self._offsets
+        u += cols[:, _MINOR_COL]
+        starts[...] = u
         # Chunks of ~16k rays: the setup and the first passes (where most rays finish) work on
         # arrays that stay in cache; the rays left then go on together.
         m = 0
