@@ -199,3 +199,23 @@ def test_cluster_labels_match_a_plain_flood_fill():
         # the same partition (labels may be numbered differently)
         pairs = set(zip(labels.tolist(), want, strict=True))
         assert len(pairs) == n_clusters, trial
+
+
+def test_cluster_labels_of_compact_clouds_and_of_bins_two_steps_apart():
+    """A cloud whose bins are at most one step apart on every axis is one cluster (its bins all
+    touch: the estimate's shortcut); two steps apart on one axis with the bins between empty,
+    two clusters."""
+    rng = np.random.default_rng(3)
+    bin_xy, bin_yaw = 0.5, math.radians(10)
+    for trial in range(30):
+        # straddling a bin corner in x, y and yaw: up to 8 occupied bins
+        corner = np.array([0.5 * int(rng.integers(-8, 8)), 0.5 * int(rng.integers(-8, 8)),
+                           math.radians(10) * int(rng.integers(-17, 17)) + 1e-3])
+        n = int(rng.integers(1, 300))
+        poses = corner + rng.uniform(-0.24, 0.24, (n, 3)) * [1.0, 1.0, math.radians(10) / 0.5]
+        labels, n_clusters = cluster_labels(poses, bin_xy, bin_yaw)
+        assert n_clusters == 1 and labels.dtype == np.int64 and not labels.any(), trial
+        assert len(set(_flood_fill_clusters(poses, bin_xy, bin_yaw))) == 1, trial
+    poses = np.array([[0.1, 0.1, 0.05], [0.2, 0.3, 0.05], [1.1, 0.2, 0.05], [1.2, 0.4, 0.05]])
+    labels, n_clusters = cluster_labels(poses, bin_xy, bin_yaw)
+    assert n_clusters == 2 and labels.tolist() == [0, 0, 1, 1]
