@@ -15,12 +15,15 @@ filter's parameter table and the simulator's world names).
     python benchmarks/startup_speed.py [--runs 5]
 
 On a shared machine the numbers move with the load: run it when the machine is quiet, or read
-the min column.
+the min column. The commands run without ``PYTHONDONTWRITEBYTECODE`` (removed from their
+environment, and said so): with it set, every module compiles from source in every process
+(0.1-0.15 s more here), which an installed package, with its .pyc files, does not pay.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import subprocess
@@ -49,10 +52,11 @@ def _tagloc() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "tagloc_cli"]
 
 
-def _time(argv: list[str], runs: int) -> list[float]:
+def _time(argv: list[str], runs: int, env: dict[str, str]) -> list[float]:
     def once() -> float:
         t0 = time.perf_counter()
-        res = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        res = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             env=env)
         dt = time.perf_counter() - t0
         if res.returncode != 0:
             raise SystemExit(f"{' '.join(argv)} failed ({res.returncode}): {res.stderr.strip()}")
@@ -67,6 +71,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5, help="timed runs per command (after one warm-up)")
     args = ap.parse_args()
     tagloc = _tagloc()
+    env = dict(os.environ)
+    if env.pop("PYTHONDONTWRITEBYTECODE", None) is not None:
+        print("PYTHONDONTWRITEBYTECODE is set here: the timed commands run without it, so they "
+              "read (and the warm-up writes) .pyc files as an installed package does", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         jpg = Path(tmp) / "ONE.jpg"
         _write_one_tag_jpeg(jpg)
@@ -79,7 +87,7 @@ def main() -> None:
         ]
         print(f"{'command':<32} {'median s':>9} {'min s':>7} {'max s':>7}  target")
         for label, argv, target in cases:
-            times = _time(argv, args.runs)
+            times = _time(argv, args.runs, env)
             med = statistics.median(times)
             verdict = "" if target is None else (f"<= {target:.1f} s "
                                                  f"{'met' if med <= target else 'NOT met'}")
