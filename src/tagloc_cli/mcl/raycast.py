@@ -205,7 +205,7 @@ class RangeCaster:
         self._map = occ_map
         self._ws: dict[str, Any] = {}
         self._tiles: dict[str, NDArray[Any]] = {}  # _run's per-beam tiles of the last bearings
-        self._tiles_key: tuple[bytes, float, int] | None = None
+        self._tiles_key: tuple[bytes, float] | None = None
         free = occ_map.free  # nav2: occ_state == -1 <=> value 0; anything else stops a ray
         rows, cols = np.nonzero(free)
         if rows.size == 0:
@@ -244,36 +244,39 @@ class RangeCaster:
         self._offsets = np.zeros(8, dtype=np.int64)
         self._major_stride = np.zeros(8, dtype=np.int32)  # flat step of one major unit
         runs: dict[tuple[int, int], NDArray[np.int16]] = {}
-        # the boxes of the four orientations of one major length, stacked [major][code][minor]
-        boxes = {0: np.empty((wp, 4, hp), dtype=np.int16), 1: np.empty((hp, 4, wp), dtype=np.int16)}
-        for code in range(8):
-            steep, xneg, yneg = code >> 2, (code >> 1) & 1, code & 1
-            v = nonfree  # v[minor, major] after the flips and the swap
-            if xneg:
-                v = v[:, ::-1]
-            if yneg:
-                v = v[::-1, :]
-            if steep:
-                v = v.T
-            v_t = np.ascontiguousarray(v.T)  # [major, minor]
-            # the run along the major axis does not change when the minor axis is flipped (yneg
-            # when not steep, xneg when steep): computed for 4 of the 8 orientations
-            minor_flip = xneg if steep else yneg
-            key = (steep, yneg if steep else xneg)
-            if minor_flip:
-                run_t = runs.pop(key)[:, ::-1]
-            else:
-                run_t = runs[key] = _run_major(v_t)
-            boxes[steep][:, code & 3] = _box_major(v_t, run_t)
-            self._offsets[code] = code * self._nc * self._plane
-            self._major_stride[code] = v_t.shape[1]
         cones = self._table.reshape(8, self._nc, self._plane)
-        for steep, box in boxes.items():
-            major, _, minor = box.shape
+        # One major length at a time (not steep: major x, then steep: major y), so only one
+        # group's boxes are held while its cones are swept (the build's peak scratch memory).
+        for steep in (0, 1):
+            major, minor = (wp, hp) if steep == 0 else (hp, wp)
+            # the boxes of the four orientations of this major length, stacked [major][code][minor]
+            box = np.empty((major, 4, minor), dtype=np.int16)
+            for code in range(4 * steep, 4 * steep + 4):
+                xneg, yneg = (code >> 1) & 1, code & 1
+                v = nonfree  # v[minor, major] after the flips and the swap
+                if xneg:
+                    v = v[:, ::-1]
+                if yneg:
+                    v = v[::-1, :]
+                if steep:
+                    v = v.T
+                v_t = np.ascontiguousarray(v.T)  # [major, minor]
+                # the run along the major axis does not change when the minor axis is flipped
+                # (yneg when not steep, xneg when steep): computed for 2 of each group's 4
+                minor_flip = xneg if steep else yneg
+                key = (steep, yneg if steep else xneg)
+                if minor_flip:
+                    run_t = runs.pop(key)[:, ::-1]
+                else:
+                    run_t = runs[key] = _run_major(v_t)
+                box[:, code & 3] = _box_major(v_t, run_t)
+                self._offsets[code] = code * self._nc * self._plane
+                self._major_stride[code] = v_t.shape[1]
             for i, q in enumerate(qs):
                 # codes 4 steep .. 4 steep + 3, cone i: a (major, 4, minor) view of the table
                 planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
                 _cone_major(box, q, planes.transpose(1, 0, 2))
+            del box
         # shared by every model (and, through a worker's map cache, every case) on this map: a
         # write would change later casts, so it fails instead (the workspace _ws stays writable)
         for a in (self._nonfree_flat, self._cone_offset_of_u, self._table, self._offsets,
@@ -318,8 +321,9 @@ class RangeCaster:
              reduce: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None
              ) -> NDArray[np.float64]:
         origins_xy = np.asarray(origins_xy, dtype=np.float64)
+        bearings = np.asarray(bearings, dtype=np.float64)
         n = origins_xy.shape[0]
-        b = np.asarray(bearings, dtype=np.float64).shape[0]
+        b = bearings.shape[0]
         if reduce is not None and b == 0:
             return reduce(np.zeros((n, 0)))
         out = np.full((n, b), float(max_range_m)) if reduce is None else np.empty(n)
@@ -353,9 +357,8 @@ class RangeCaster:
         # elementwise products of equal-shape arrays are faster than broadcasts.
         # PERF: those of the bearings alone are kept for the next call (a replay's scans use the
         # same beams; the key is the bearings' bytes, so any change rebuilds them).
-        per_chunk = max(1, _SETUP_CHUNK // b)
-        bearings = np.asarray(bearings, dtype=np.float64)
-        key = (bearings.tobytes(), reach, per_chunk)
+        per_chunk = max(1, _SETUP_CHUNK // b)  # follows from the bearings' count, in the key
+        key = (bearings.tobytes(), reach)
         if self._tiles_key != key:
             self._tiles = {"rcb": tile_rows(reach * np.cos(bearings), per_chunk),
                            "rsb": tile_rows(reach * np.sin(bearings), per_chunk),
