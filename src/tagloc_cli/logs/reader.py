@@ -22,6 +22,7 @@ from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastdet import detections_parser, layout_names
 from tagloc_cli.logs.fastdet import event_from_fields as det_event_from_fields
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
+from tagloc_cli.logs.fastodom import odom_topic_ros1
 from tagloc_cli.logs.fastscan import SCAN_NAMES, scan_parser
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
@@ -345,6 +346,10 @@ class LogReader:
             # PERF: the messages the TF pass kept (keep_for_events), in the order read
             mcap_items = False
             it = (m for m in stash[1] if m[0].topic in by_topic)
+            for topic in [t for t in fast if by_topic[t] == ["odom"]]:  # PERF: one topic at once
+                bulk = odom_topic_ros1([m[2] for m in stash[1] if m[0].topic == topic])
+                if bulk is not None:
+                    fast[topic] = (bulk[0], fast[topic][1], bulk[1])
         else:
             it = self._src.items(list(by_topic), rec_start, rec_stop)
         while True:

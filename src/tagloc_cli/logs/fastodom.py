@@ -1,0 +1,99 @@
+"""A whole ROS1 Odometry topic's kept messages turned into events at once (the events pass's
+largest per-message cost after the scans).
+
+PERF: a replay's events pass reads every odometry message (20-50 Hz, several per scan): the byte
+parser (:func:`tagloc_cli.logs.fastmsg.odom_parser`) plus the event's four small arrays cost
+~14 us a message, 0.034 s of cl_det's 2 412. When the TF pass kept the topic's raw messages
+(``LogReader.keep_for_events``, ROS1 bags) and they all have one length and the same frame names
+(the usual case: one driver, fixed frames), their fields are read as columns of one byte array and
+the poses, 4x4s, twists and covariances computed as arrays, with the operations of
+:func:`tagloc_cli.logs.events.se3_scalar` in the same order (elementwise IEEE operations, and
+numpy's arctan2 as the per-message path uses: the same bits, tests compare both). Each event then
+holds rows of those arrays. Any message that does not fit returns None for the whole topic, and
+the topic is read message by message as before.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from tagloc_cli.logs.events import OdomEvent, frame
+
+_HEAD = 16  # seq, sec, nsec, frame_id's length
+_VALUES = 85 * 8  # pose, its covariance, twist, its covariance (float64)
+
+
+def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable[[str, int, Any], OdomEvent]] | None:
+    """For the raw ROS1 messages of one nav_msgs/Odometry topic, in the order the events loop meets
+    them: a parser that returns the next message's ``(stamp_ns, index)`` (it ignores its argument:
+    it is called once per message, in that order) and the builder of message ``index``'s event
+    (the same as :func:`tagloc_cli.logs.events.odom_event_from_fields` of its fields). None when
+    the messages are not all alike (lengths, frame names) or not the standard layout."""
+    if len(raws) < 2:
+        return None
+    size = len(raws[0])
+    if size < _HEAD + 4 + _VALUES or any(len(r) != size for r in raws):
+        return None
+    rows = np.frombuffer(b"".join(bytes(r) for r in raws), dtype=np.uint8).reshape(len(raws), size)
+    n1 = int(rows[0, 12:16].view("<u4")[0])
+    p = _HEAD + n1
+    if p + 4 > size:
+        return None
+    n2 = int(rows[0, p:p + 4].view("<u4")[0])
+    q = p + 4 + n2
+    if q + _VALUES != size or not (rows[:, 12:q] == rows[0, 12:q]).all():
+        return None  # a different layout, or frame names that change between messages
+    try:
+        fid, child = frame(bytes(rows[0, _HEAD:p]).decode()), frame(bytes(rows[0, p + 4:q]).decode())
+    except UnicodeDecodeError:
+        return None
+    stamps = (rows[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
+              + rows[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64))
+    v = rows[:, q:].copy().view("<f8").astype(np.float64)  # (N, 85), native order
+    found = _arrays(v)
+    if found is None:
+        return None
+    poses, mats, twists, covs = found
+    stamp_list = stamps.tolist()
+    counter = iter(range(len(raws)))
+
+    def parse(_raw: Any) -> tuple[int, int]:
+        k = next(counter)
+        return stamp_list[k], k
+
+    def build(topic: str, stamp_ns: int, fields: tuple[int, int]) -> OdomEvent:
+        k = fields[1]
+        return OdomEvent(stamp_ns, topic, fid, child, poses[k], mats[k], twists[k], covs[k])
+
+    return parse, build
+
+
+def _arrays(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """se3_scalar / pose_from_tq of every row, and the twist and covariance, as arrays (None: a
+    zero-length quaternion, which the per-message path refuses)."""
+    tx, ty, tz = v[:, 0], v[:, 1], v[:, 2]
+    qx, qy, qz, qw = v[:, 3].copy(), v[:, 4], v[:, 5], v[:, 6].copy()
+    unset = (qx == 0) & (qy == 0) & (qz == 0) & (qw == 0)
+    qw[unset] = 1.0  # an unset orientation is the identity
+    n = np.sqrt(((qx * qx + qy * qy) + qz * qz) + qw * qw)
+    if not (n != 0.0).all():
+        return None
+    x, y, z, w = qx / n, qy / n, qz / n, qw / n
+    m = np.zeros((len(v), 4, 4))
+    m[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    m[:, 0, 1] = 2 * (x * y - z * w)
+    m[:, 0, 2] = 2 * (x * z + y * w)
+    m[:, 1, 0] = 2 * (x * y + z * w)
+    m[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    m[:, 1, 2] = 2 * (y * z - x * w)
+    m[:, 2, 0] = 2 * (x * z - y * w)
+    m[:, 2, 1] = 2 * (y * z + x * w)
+    m[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    m[:, 0, 3], m[:, 1, 3], m[:, 2, 3], m[:, 3, 3] = tx, ty, tz, 1.0
+    poses = np.stack([tx, ty, np.arctan2(m[:, 1, 0], m[:, 0, 0])], axis=1)
+    twists = np.ascontiguousarray(v[:, [43, 44, 48]])
+    covs = np.ascontiguousarray(v[:, 7:43]).reshape(len(v), 6, 6)
+    return poses, m, twists, covs
