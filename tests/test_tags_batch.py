@@ -131,12 +131,23 @@ def det_log(tmp_path_factory):
     return d
 
 
-@pytest.mark.parametrize("tag_frames, chunk", [("latest", 2048), ("all", 2048), ("latest", 7)])
+@pytest.mark.parametrize("tag_frames, chunk, forecast", [
+    ("latest", 2048, "log"), ("latest", 2048, "none"), ("all", 2048, "log"), ("latest", 7, "none"),
+    ("latest", 3, "log"), ("latest", 2048, "wrong")])
 def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log, monkeypatch, tag_frames,
-                                                                         chunk):
+                                                                         chunk, forecast):
+    """Read ahead a chunk at a time (no forecast), or only the frames of the updates foreseen
+    (fusion.ahead; a forecast capped at a few frames, or wrong, misses frames: each is computed
+    when asked for), the replay is the one reading each frame at its update."""
+    import tagloc_cli.fusion.ahead as ahead_mod
     import tagloc_cli.fusion.fixes as fixes_mod
 
     monkeypatch.setattr(fixes_mod, "AHEAD_CHUNK", chunk)
+    if forecast == "none":
+        monkeypatch.setattr(ahead_mod, "update_forecast", lambda *a: None)
+    elif forecast == "wrong":  # foresees an update 0.1 s after each: never the right ones
+        monkeypatch.setattr(ahead_mod, "update_forecast",
+                            lambda *a: lambda stamp, pose: np.array([stamp + 100_000_000]))
 
     def run():
         cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
@@ -144,17 +155,24 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
                            initial=InitialPose.parse(None), fusion={"tag_frames": tag_frames})
         return run_replay(cfg)
 
-    calls: list[int] = []
-    real = FrameFixes._build_chunk
+    built: list[int] = []
+    real = FrameFixes._build
 
-    def counted(self):
-        calls.append(1)
-        real(self)
+    def counted(self, chunk_events):
+        built.append(len(chunk_events))
+        real(self, chunk_events)
 
-    monkeypatch.setattr(FrameFixes, "_build_chunk", counted)
+    monkeypatch.setattr(FrameFixes, "_build", counted)
     ahead = run()
-    assert (len(calls) == 1) if chunk > 100 else (len(calls) > 3)  # read ahead, a chunk at a time
-    monkeypatch.setattr(FrameFixes, "preload", lambda self, events: None)
+    frames = ahead.counters.counts["detection_frames"]
+    if forecast == "log" and tag_frames == "latest":
+        # the frames the updates use, not all of them
+        assert (len(built) == 1 if chunk > 100 else len(built) > 3) and sum(built) < frames / 2
+    elif forecast == "wrong":
+        assert len(built) > 5
+    else:
+        assert (len(built) == 1 if chunk > 100 else len(built) > 3) and sum(built) == frames
+    monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
     lazy = run()
     assert ahead.fusion_stats["fixes"] > 5
     np.testing.assert_array_equal(ahead.poses(), lazy.poses())
@@ -202,3 +220,34 @@ def test_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch, nam
     raw = next(b for b, e in zip(raws, fast, strict=True) if e.tags)
     assert parse(raw) is not None
     assert parse(raw[:-9]) is None and parse(raw + bytes(8)) is None  # not the layout
+
+
+def test_a_frames_observations_do_not_depend_on_its_batch(det_log, monkeypatch):
+    """What makes computing only the foreseen frames exact: the same frame's observations, to the
+    bit, in one batch of all frames and in batches of three."""
+    import pickle
+
+    import tagloc_cli.fusion.ahead as ahead_mod
+    import tagloc_cli.fusion.fixes as fixes_mod
+
+    monkeypatch.setattr(ahead_mod, "update_forecast", lambda *a: None)
+    real = FrameFixes._build
+
+    def run(chunk: int) -> dict:
+        monkeypatch.setattr(fixes_mod, "AHEAD_CHUNK", chunk)
+        seen: dict = {}
+
+        def keep(self, chunk_events):
+            real(self, chunk_events)
+            seen.update({k: pickle.dumps(v[2]) for k, v in self._ahead.items()})
+
+        monkeypatch.setattr(FrameFixes, "_build", keep)
+        cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
+                           tags_path=det_log / "corridor_tags.yaml", seed=1,
+                           initial=InitialPose.parse(None), fusion={"tag_frames": "all"})
+        run_replay(cfg)
+        return seen
+
+    whole, threes = run(2048), run(3)
+    assert len(whole) > 40 and whole.keys() == threes.keys()
+    assert all(whole[k] == threes[k] for k in whole)

@@ -67,6 +67,11 @@ class FrameFixes:
         self._ahead: dict[Any, tuple[int, np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
         self._ahead_pos = 0
         self._ahead_base = ""
+        # the updates foreseen (fusion.ahead): only the frames they use are computed ahead
+        self._forecast: Callable[[int, Any], np.ndarray] | None = None
+        self._frame_ns = np.zeros(0, dtype=np.int64)
+        self._built = np.zeros(0, dtype=bool)
+        self._at_update: tuple[int, Any] | None = None  # this update's stamp and odometry pose
 
     def roles(self) -> set[str]:
         return {self.source.role}
@@ -107,7 +112,7 @@ class FrameFixes:
 
     # ------------------------------------------------------------------ frames read ahead
 
-    def preload(self, events: list[Any]) -> None:
+    def preload(self, events: list[Any], forecast: Callable[[int, Any], np.ndarray] | None = None) -> None:
         """Every frame of the source, read ahead (a recorded detections topic: its frames do not
         depend on the filter), so that their observations are computed many at a time, a chunk
         of ``AHEAD_CHUNK`` frames at the first update that needs one of them.
@@ -116,20 +121,45 @@ class FrameFixes:
         (:func:`tagloc_cli.tags.level_batch.observations`) instead of one tag at a time; the
         counters are the ones reading each frame at its update gives (replayed then, in order).
         Only for a :class:`~tagloc_cli.fusion.source_detections.RecordedSource` (``frames_batch``).
+
+        ``forecast`` (:func:`tagloc_cli.fusion.ahead.update_forecast`, ``tag_frames latest`` only):
+        the updates foreseen after one, so that only the frames they use are computed, each batch
+        from the update that asked for a frame not computed yet (the same observations: a frame's
+        do not depend on its batch).
         """
         self._ahead_events = events
         self._ahead = {}
         self._ahead_pos = 0
         self._ahead_base = ""
+        self._forecast = forecast if self.p.tag_frames == "latest" else None
+        self._frame_ns = np.array([int(e.stamp_ns) for e in events], dtype=np.int64)
+        self._built = np.zeros(len(events), dtype=bool)
 
     def _build_chunk(self) -> None:
         """The observations of the next ``AHEAD_CHUNK`` frames read ahead."""
+        assert self._ahead_events is not None
+        chunk = self._ahead_events[self._ahead_pos:self._ahead_pos + AHEAD_CHUNK]
+        self._ahead_pos += len(chunk)
+        self._build(chunk)
+
+    def _build_foreseen(self, ev: Any) -> None:
+        """The observations of ``ev`` and of the frames the updates foreseen from this one use."""
+        from tagloc_cli.fusion.ahead import used_frames
+
+        assert self._ahead_events is not None and self._forecast is not None and self._at_update
+        stamp_ns, odom_pose = self._at_update
+        ups = self._forecast(stamp_ns, odom_pose)
+        ix = [i for i in used_frames(self._frame_ns, stamp_ns, ups, int(self.p.tag_max_age_s * 1e9))
+              if not self._built[i]][:AHEAD_CHUNK]
+        self._built[ix] = True
+        self._build([ev] + [self._ahead_events[i] for i in ix])
+
+    def _build(self, chunk: list[Any]) -> None:
+        """The observations of the frames ``chunk`` (read ahead), in one batch."""
         from tagloc_cli.logs.tf import TfError
         from tagloc_cli.tags.level_batch import LevelItem, observations
 
-        assert self._ahead_events is not None and self._ahead is not None
-        chunk = self._ahead_events[self._ahead_pos:self._ahead_pos + AHEAD_CHUNK]
-        self._ahead_pos += len(chunk)
+        assert self._ahead is not None
         mounts: dict[str, np.ndarray] = dict(self._T_base_cam)
         evs, Ts = [], []
         for ev in chunk:
@@ -177,7 +207,11 @@ class FrameFixes:
         stamp = int(ev.stamp_ns)
         key = _fingerprint(ev)
         events = self._ahead_events
-        while key not in self._ahead and self._ahead_pos < len(events) \
+        foresee = self._forecast is not None and self._at_update is not None
+        if foresee and key not in self._ahead:
+            self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
+            self._build_foreseen(ev)
+        while not foresee and key not in self._ahead and self._ahead_pos < len(events) \
                 and int(events[self._ahead_pos].stamp_ns) <= stamp:
             # frames are asked for in stamp order: the ones before this one are done with
             self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
@@ -284,6 +318,7 @@ class FrameFixes:
     def for_update(self, stamp_ns: int, odom_now: np.ndarray,
                    estimate: Callable[[], Any]) -> list[tuple[Any, F64, F64]]:
         """Fixes from the frames since the last update, carried to ``stamp_ns``."""
+        self._at_update = (int(stamp_ns), odom_now)
         max_age_ns = int(self.p.tag_max_age_s * 1e9)
         frames = [f for f in self.frames if 0 <= stamp_ns - int(f.event.stamp_ns) <= max_age_ns]
         later = [f for f in self.frames if int(f.event.stamp_ns) > stamp_ns]

@@ -83,7 +83,11 @@ class TagFusion:
         if recorded and det_rng is None:
             ahead = read_ahead(reader)
             if ahead is not None:
-                fusion.fixes.preload(ahead)
+                from tagloc_cli.fusion.ahead import update_forecast
+                from tagloc_cli.mcl import AmclParams
+
+                gate = AmclParams.from_mapping(getattr(config, "params", None) or {})
+                fusion.fixes.preload(ahead, update_forecast(reader, gate.update_min_d, gate.update_min_a))
         return fusion
 
     def roles(self) -> set[str]:

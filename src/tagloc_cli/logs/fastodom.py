@@ -32,6 +32,28 @@ def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable
     it is called once per message, in that order) and the builder of message ``index``'s event
     (the same as :func:`tagloc_cli.logs.events.odom_event_from_fields` of its fields). None when
     the messages are not all alike (lengths, frame names) or not the standard layout."""
+    found = odom_arrays_ros1(raws)
+    if found is None:
+        return None
+    stamps, fid, child, poses, mats, twists, covs = found
+    stamp_list = stamps.tolist()
+    counter = iter(range(len(raws)))
+
+    def parse(_raw: Any) -> tuple[int, int]:
+        k = next(counter)
+        return stamp_list[k], k
+
+    def build(topic: str, stamp_ns: int, fields: tuple[int, int]) -> OdomEvent:
+        k = fields[1]
+        return OdomEvent(stamp_ns, topic, fid, child, poses[k], mats[k], twists[k], covs[k])
+
+    return parse, build
+
+
+def odom_arrays_ros1(raws: Sequence[Any]) -> tuple[np.ndarray, str, str, np.ndarray, np.ndarray,
+                                                   np.ndarray, np.ndarray] | None:
+    """The messages' header stamps (N,) int64, frame and child frame, poses (N, 3), 4x4s, twists
+    (N, 3) and covariances (N, 6, 6), in the messages' order (None: see :func:`odom_topic_ros1`)."""
     if len(raws) < 2:
         return None
     size = len(raws[0])
@@ -54,21 +76,7 @@ def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable
               + rows[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64))
     v = rows[:, q:].copy().view("<f8").astype(np.float64)  # (N, 85), native order
     found = _arrays(v)
-    if found is None:
-        return None
-    poses, mats, twists, covs = found
-    stamp_list = stamps.tolist()
-    counter = iter(range(len(raws)))
-
-    def parse(_raw: Any) -> tuple[int, int]:
-        k = next(counter)
-        return stamp_list[k], k
-
-    def build(topic: str, stamp_ns: int, fields: tuple[int, int]) -> OdomEvent:
-        k = fields[1]
-        return OdomEvent(stamp_ns, topic, fid, child, poses[k], mats[k], twists[k], covs[k])
-
-    return parse, build
+    return None if found is None else (stamps, fid, child, *found)
 
 
 def _arrays(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:

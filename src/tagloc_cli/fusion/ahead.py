@@ -1,0 +1,85 @@
+"""Which detection frames a fused replay will use: the frames read ahead worth computing.
+
+With ``tag_frames latest`` an update uses one frame, the newest since the previous update
+(:meth:`~tagloc_cli.fusion.fixes.FrameFixes.for_update`); on cl_det 145 of 402. The updates come
+from the filter's gate, which depends on odometry alone (``update_min_d`` / ``update_min_a``
+against the odometry at the last update), so they can be foreseen from the log: the odometry and
+scan stamps the TF pass kept (ROS1 bags; ``LogReader.keep_for_events``).
+
+PERF: the read-ahead batch costs ~6 ms plus ~0.2 ms a frame (cl_det: 0.064 s for all 402 frames,
+0.032 s for the 145 used). A frame's observations do not depend on which other frames share its
+batch (tests compare), so computing only the foreseen ones changes no output. The forecast is a
+hint: it leaves out the replay's rarer rules (odometry resets, gaps, unusable scans, TF), and a
+frame it missed is computed when asked for, with a new forecast from that update on
+(``FrameFixes``). Only the speed depends on it.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+I64 = NDArray[np.int64]
+
+_STAMP = struct.Struct("<4xII")  # a ROS1 header: seq, stamp sec, nsec
+
+
+def update_forecast(reader: Any, min_d_m: float, min_a_rad: float) -> Callable[[int, Any], I64] | None:
+    """``forecast(stamp_ns, odom_pose)``: the stamps of the updates after one at ``stamp_ns`` whose
+    odometry pose was ``odom_pose``, as the gate would open on the log's scans. None when the log's
+    odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
+    from tagloc_cli.logs.fastodom import odom_arrays_ros1
+
+    stash = getattr(reader, "_stash", None)
+    odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
+    if stash is None or odom_t not in stash[0] or scan_t not in stash[0]:
+        return None
+    found = odom_arrays_ros1([m[2] for m in stash[1] if m[0].topic == odom_t])
+    try:
+        scans = [_STAMP.unpack_from(m[2], 0) for m in stash[1] if m[0].topic == scan_t]
+    except struct.error:
+        return None
+    if found is None or not scans:
+        return None
+    o_st, poses = found[0], found[3]
+    order = np.argsort(o_st, kind="stable")
+    o_st, poses = o_st[order], poses[order]
+    s_st = np.array([sec * 1_000_000_000 + nsec for sec, nsec in scans], dtype=np.int64)
+    s_st = s_st[np.concatenate([[True], s_st[1:] > np.maximum.accumulate(s_st)[:-1]])]  # as the loop
+    s_st = s_st[(s_st >= o_st[0]) & (s_st <= o_st[-1])]
+    x = np.interp(s_st, o_st, poses[:, 0])
+    y = np.interp(s_st, o_st, poses[:, 1])
+    yaw = np.interp(s_st, o_st, np.unwrap(poses[:, 2]))
+    xs, ys, yaws, stamps = x.tolist(), y.tolist(), yaw.tolist(), s_st.tolist()
+    two_pi = 2.0 * math.pi
+
+    def forecast(stamp_ns: int, odom_pose: Any) -> I64:
+        ax, ay, ayaw = (float(v) for v in odom_pose)
+        out = []
+        for k in range(int(np.searchsorted(s_st, stamp_ns, side="right")), len(stamps)):
+            dyaw = (yaws[k] - ayaw + math.pi) % two_pi - math.pi
+            if abs(xs[k] - ax) > min_d_m or abs(ys[k] - ay) > min_d_m or abs(dyaw) > min_a_rad:
+                out.append(stamps[k])
+                ax, ay, ayaw = xs[k], ys[k], yaws[k]
+        return np.array(out, dtype=np.int64)
+
+    return forecast
+
+
+def used_frames(frame_ns: I64, stamp_ns: int, updates_ns: I64, max_age_ns: int) -> list[int]:
+    """The indices into ``frame_ns`` (sorted) of the frames ``tag_frames latest`` would use at
+    ``updates_ns``, the updates after one at ``stamp_ns``: at each, the newest frame since the
+    previous update and at most ``max_age_ns`` old."""
+    if not len(updates_ns):
+        return []
+    prev = np.concatenate([[stamp_ns], updates_ns[:-1]])
+    idx = np.searchsorted(frame_ns, updates_ns, side="right") - 1
+    ok = idx >= 0
+    got = frame_ns[np.maximum(idx, 0)]
+    ok &= (got > prev) & (updates_ns - got <= max_age_ns)
+    return sorted(set(idx[ok].tolist()))
