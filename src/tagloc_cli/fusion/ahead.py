@@ -16,7 +16,6 @@ frame it missed is computed when asked for, with a new forecast from that update
 
 from __future__ import annotations
 
-import math
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -24,24 +23,27 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tagloc_cli.mcl.amcl import UpdateGate
+
 I64 = NDArray[np.int64]
 
 _STAMP = struct.Struct("<4xII")  # a ROS1 header: seq, stamp sec, nsec
 
 
-def update_forecast(reader: Any, min_d_m: float, min_a_rad: float) -> Callable[[int, Any], I64] | None:
+def update_forecast(reader: Any, gate: UpdateGate) -> Callable[[int, Any], I64] | None:
     """``forecast(stamp_ns, odom_pose)``: the stamps of the updates after one at ``stamp_ns`` whose
-    odometry pose was ``odom_pose``, as the gate would open on the log's scans. None when the log's
-    odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
+    odometry pose was ``odom_pose``, as ``gate`` (the filter's) would open on the log's scans. None
+    when the log's odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
     from tagloc_cli.logs.fastodom import odom_arrays_ros1
 
-    stash = getattr(reader, "_stash", None)
     odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
-    if stash is None or odom_t not in stash[0] or scan_t not in stash[0]:
+    odom_raw = None if odom_t is None else reader.kept_raw(odom_t)
+    scan_raw = None if scan_t is None else reader.kept_raw(scan_t)
+    if odom_raw is None or scan_raw is None:
         return None
-    found = odom_arrays_ros1([m[2] for m in stash[1] if m[0].topic == odom_t])
+    found = odom_arrays_ros1(odom_raw)
     try:
-        scans = [_STAMP.unpack_from(m[2], 0) for m in stash[1] if m[0].topic == scan_t]
+        scans = [_STAMP.unpack_from(raw, 0) for raw in scan_raw]
     except struct.error:
         return None
     if found is None or not scans:
@@ -55,17 +57,16 @@ def update_forecast(reader: Any, min_d_m: float, min_a_rad: float) -> Callable[[
     x = np.interp(s_st, o_st, poses[:, 0])
     y = np.interp(s_st, o_st, poses[:, 1])
     yaw = np.interp(s_st, o_st, np.unwrap(poses[:, 2]))
-    xs, ys, yaws, stamps = x.tolist(), y.tolist(), yaw.tolist(), s_st.tolist()
-    two_pi = 2.0 * math.pi
+    at = np.column_stack([x, y, yaw])
+    stamps = s_st.tolist()
 
     def forecast(stamp_ns: int, odom_pose: Any) -> I64:
-        ax, ay, ayaw = (float(v) for v in odom_pose)
+        last = np.asarray(odom_pose, dtype=np.float64).reshape(3)
         out = []
         for k in range(int(np.searchsorted(s_st, stamp_ns, side="right")), len(stamps)):
-            dyaw = (yaws[k] - ayaw + math.pi) % two_pi - math.pi
-            if abs(xs[k] - ax) > min_d_m or abs(ys[k] - ay) > min_d_m or abs(dyaw) > min_a_rad:
+            if gate.should_update(last, at[k]):  # the filter's own rule
                 out.append(stamps[k])
-                ax, ay, ayaw = xs[k], ys[k], yaws[k]
+                last = at[k]
         return np.array(out, dtype=np.int64)
 
     return forecast

@@ -85,9 +85,11 @@ class TagFusion:
             if ahead is not None:
                 from tagloc_cli.fusion.ahead import update_forecast
                 from tagloc_cli.mcl import AmclParams
+                from tagloc_cli.mcl.amcl import UpdateGate
 
-                gate = AmclParams.from_mapping(getattr(config, "params", None) or {})
-                fusion.fixes.preload(ahead, update_forecast(reader, gate.update_min_d, gate.update_min_a))
+                amcl = AmclParams.from_mapping(getattr(config, "params", None) or {})
+                gate = UpdateGate(amcl.update_min_d, amcl.update_min_a)
+                fusion.fixes.preload(ahead, update_forecast(reader, gate))
         return fusion
 
     def roles(self) -> set[str]:

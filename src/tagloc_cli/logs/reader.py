@@ -347,7 +347,7 @@ class LogReader:
             mcap_items = False
             it = (m for m in stash[1] if m[0].topic in by_topic)
             for topic in [t for t in fast if by_topic[t] == ["odom"]]:  # PERF: one topic at once
-                bulk = odom_topic_ros1([m[2] for m in stash[1] if m[0].topic == topic])
+                bulk = odom_topic_ros1(self.kept_raw(topic) or [])
                 if bulk is not None:
                     fast[topic] = (bulk[0], fast[topic][1], bulk[1])
         else:
@@ -468,6 +468,13 @@ class LogReader:
         so a subset of one pass is in the order a pass over the subset gives."""
         if self.format == "ros1" and self._tf is None:
             self._keep = {self.roles[r] for r in roles if r in self.roles}
+
+    def kept_raw(self, topic: str) -> list[Any] | None:
+        """The raw messages of ``topic`` the TF pass kept (:meth:`keep_for_events`), in the order
+        read; None when it kept none of that topic (not asked, not ROS1, or over the budget)."""
+        if self._stash is None or topic not in self._stash[0]:
+            return None
+        return [m[2] for m in self._stash[1] if m[0].topic == topic]
 
     # ------------------------------------------------------------------ one pass over headers
 
