@@ -106,14 +106,16 @@ def _component_roots(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> 
     return parent
 
 
-def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
+def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
+                   cols: tuple[NDArray[np.int64], ...] | None = None
                    ) -> tuple[NDArray[np.int64], int]:
-    """Cluster label of every particle (0 .. n_clusters-1) and the number of clusters."""
+    """Cluster label of every particle (0 .. n_clusters-1) and the number of clusters;
+    ``cols``: the poses' ``kld.bin_columns`` when the caller has them."""
     n = poses.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.int64), 0
     nyaw = n_yaw_bins(bin_yaw_rad)
-    ix, iy, ia = bin_columns(poses, bin_xy_m, bin_yaw_rad)
+    ix, iy, ia = bin_columns(poses, bin_xy_m, bin_yaw_rad) if cols is None else cols
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
     # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low)
     if ix.max() - ix.min() <= 1 and iy.max() - iy.min() <= 1 and ia.max() - ia.min() <= 1:

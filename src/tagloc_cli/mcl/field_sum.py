@@ -13,9 +13,13 @@ stage at 2 000 particles x 60 beams went from 1.9 ms to about 0.55 ms of CPU tim
   ``LikelihoodFieldModel.exact = True``) stays, and the tests compare both.
 * both coordinates of all of a chunk's end points from one float32 matrix product, beams-major:
   ``(x; y) = A (2B x 4) @ (cos yaw; sin yaw; ox; oy) (4 x P)``; elementwise, the same took 8
-  broadcast passes, 3x the time. The chunk keeps ``m n k = 2B x P x 4 <= 2^18``, OpenBLAS's
-  threshold below which a product runs on the calling thread (a threaded call waits for a core
-  when other jobs share the machine).
+  broadcast passes, 3x the time. The chunk keeps ``m n k = 2B x P x 4 < 2^19``: OpenBLAS
+  (0.3.31 here) gives a product ``floor(m n k / 2^18)`` threads, so below ``2^19`` it runs on the
+  calling thread (measured: 120 x 1092 x 4 single-threaded in 30 us, one column more on two
+  threads in 98 us wall: a threaded call waits for a core when other jobs share the machine).
+  The chunk was 2^18 (half): at 2 000 particles x 60 beams that was four chunks of the ~12
+  calls below instead of two (``benchmarks/update_profile.py``: the kernel 8-10 % faster at
+  2 000 and 10 000 particles, the same sums bit for bit: every end point is computed alike).
 * off-map end points without float clipping: the shifted coordinate (+1 for the padding ring) is
   truncated to int32 and read as uint32, so a negative one is >= 2^31; one unsigned minimum
   per axis then sends every off-map end point to the padding ring (either side of it holds the
@@ -35,8 +39,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
-CHUNK_RAYS = 32768  # end points per chunk: 2 x 32768 x 4 = 2^18 (see above)
+CHUNK_RAYS = 65536  # end points per chunk: 2 x 65536 x 4 = 2^19 (see above)
 _MAX_CELLS = 2.0**29  # origin and range each: |x| < 2^30
+_PLUS_MINUS = np.array([[1.0], [-1.0]])
 
 
 class FieldSum:
@@ -45,8 +50,8 @@ class FieldSum:
     def __init__(self, rows: int, cols: int) -> None:
         self.rows, self.cols = rows, cols
         self._bufs: dict[str, NDArray[Any]] = {}
-        # the unsigned clip bound of each row of a chunk's (x; y) block, per beam count
-        self._bounds: dict[int, NDArray[np.uint32]] = {}
+        # per beam count: the matrix A and the clip bounds (:meth:`_per_beam_count`)
+        self._per_b: dict[int, tuple[NDArray[np.float32], NDArray[np.uint32]]] = {}
 
     def _buffers(self, size: int) -> dict[str, NDArray[Any]]:
         bufs = self._bufs
@@ -56,6 +61,18 @@ class FieldSum:
             bufs["idx"] = np.empty(size, dtype=np.intp)
             bufs["val"] = np.empty(size, dtype=np.float32)
         return bufs
+
+    def _per_beam_count(self, b: int) -> tuple[NDArray[np.float32], NDArray[np.uint32]]:
+        """The ``(2B, 4)`` matrix A (its constant columns set; :meth:`sum_q` fills the rest
+        each call) and the unsigned clip bound of each row of a chunk's (x; y) block."""
+        got = self._per_b.get(b)
+        if got is None:
+            a = np.zeros((2 * b, 4), dtype=np.float32)
+            a[:b, 2] = a[b:, 3] = 1.0
+            # x rows clip at cols + 1, y rows at rows + 1: one minimum for both
+            bound = np.repeat(np.array([self.cols + 1, self.rows + 1], dtype=np.uint32), b)
+            got = self._per_b[b] = (a, bound[:, None])
+        return got
 
     def q_buffer(self, n: int) -> NDArray[np.float32]:
         """A ``(4, n)`` float32 block for :meth:`sum_q`'s rows; reused by the next call (the
@@ -97,17 +114,16 @@ class FieldSum:
         # Bounded so that every end point stays within +-2^30 cells, where the int32 cast is
         # defined: anything beyond the bounds is off the map either way.
         r = np.minimum(range_cells, _MAX_CELLS)
-        ca, sa = r * np.cos(bearings), r * np.sin(bearings)
         # (x; y) = A @ (cos yaw; sin yaw; ox; oy): x = ca c - sa s + ox, y = sa c + ca s + oy
-        a = np.zeros((2 * b, 4), dtype=np.float32)
-        a[:b, 0], a[:b, 1], a[:b, 2] = ca, -sa, 1.0
-        a[b:, 0], a[b:, 1], a[b:, 3] = sa, ca, 1.0
+        a, bound = self._per_beam_count(b)
+        rcs = np.empty((2, b))  # rows ca = r cos(bearing), sa = r sin(bearing)
+        np.cos(bearings, out=rcs[0])
+        np.sin(bearings, out=rcs[1])
+        rcs *= r
+        a[:b, :2].T[...] = rcs * _PLUS_MINUS  # columns ca, -sa (exact: a sign)
+        a[b:, :2].T[...] = rcs[::-1]  # columns sa, ca
         p = max(1, min(n, CHUNK_RAYS // b))
         bufs = self._buffers(b * p)
-        bound = self._bounds.get(b)
-        if bound is None:  # x rows clip at cols + 1, y rows at rows + 1: one minimum for both
-            bound = self._bounds[b] = np.repeat(
-                np.array([self.cols + 1, self.rows + 1], dtype=np.uint32), b)[:, None]
         width = np.uint32(self.cols + 2)
         with np.errstate(invalid="ignore"):  # a NaN coordinate casts to some off-map index
             for lo in range(0, n, p):

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 from tagloc_cli.errors import ParamError
 from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.mcl.cluster import cluster_labels
-from tagloc_cli.mcl.kld import kld_keep
+from tagloc_cli.mcl.kld import bin_columns, kld_keep
 from tagloc_cli.mcl.laser import set_converged
 from tagloc_cli.mcl.motion import MotionModel
 from tagloc_cli.mcl.params import AmclParams
@@ -118,6 +118,13 @@ class ParticleFilter:
         self._n_eff_cache: tuple[F64, float] | None = None
         self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
+        # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
+        # is idempotent on its outputs (the same bits: tested), so such yaws are not wrapped
+        # again (resampling and the cluster bins each re-wrapped the motion model's yaws)
+        self._wrapped: F64 | None = None
+        # the KLD bin columns of the poses array they were computed for, reused by the
+        # clustering of the estimate (the same bins: the same yaws, see _wrapped)
+        self._bins: tuple[F64, tuple[NDArray[np.int64], ...]] | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -157,11 +164,12 @@ class ParticleFilter:
         self._own_particles(np.array(poses, dtype=np.float64).reshape(-1, 3), log_weights)
 
     def _own_particles(self, p: F64, log_weights: ArrayLike | None = None,
-                       wrapped_yaw: F64 | None = None) -> None:
+                       yaw_wrapped: bool = False) -> None:
         """:meth:`set_particles` for a fresh C-contiguous ``(N, 3)`` array it may keep and
-        change (no copy); ``wrapped_yaw``: ``wrap_angle(p[:, 2])`` when the caller has it."""
-        p[:, 2] = wrap_angle(p[:, 2]) if wrapped_yaw is None else wrapped_yaw
-        self.poses = p
+        change (no copy); ``yaw_wrapped``: ``p[:, 2]`` is already wrap_angle's output."""
+        if not yaw_wrapped:
+            p[:, 2] = wrap_angle(p[:, 2])
+        self.poses = self._wrapped = p
         if log_weights is None:
             n = p.shape[0]
             lw = np.full(n, -math.log(max(n, 1)))
@@ -201,6 +209,8 @@ class ParticleFilter:
 
     def predict(self, motion_model: MotionModel, odom_prev: ArrayLike, odom_now: ArrayLike) -> None:
         self.poses = motion_model.sample(self.poses, odom_prev, odom_now, self.rng)
+        if getattr(motion_model, "wraps_yaw", False):  # its yaws are wrap_angle's output
+            self._wrapped = self.poses
 
     def update(self, log_likelihoods: ArrayLike) -> bool:
         """Multiply the weights by the likelihoods (add in log space) and normalize.
@@ -276,6 +286,7 @@ class ParticleFilter:
         m = p.max_particles
         idx = systematic_resample(self._weights(), m, self.rng)
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
+        wrapped = self._wrapped is self.poses
         cand = self.poses.take(idx[self.rng.permutation(m)], axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
@@ -285,18 +296,23 @@ class ParticleFilter:
             n_rand = int(np.count_nonzero(rand))
             if n_rand:
                 cand[rand] = self.free_space_sampler(n_rand, self.rng)
+                wrapped = False  # the sampler's yaws are not wrap_angle's
             self.last_n_random = n_rand
         if w_diff > 0.0:
             # nav2: "Reset averages, to avoid spiraling off into complete randomness."
             self.reset_recovery()
         if p.min_particles >= p.max_particles:
-            self._own_particles(cand)  # a fixed count: no bins to count (kld_cut would keep all)
+            # a fixed count: no bins to count (kld_cut would keep all)
+            self._own_particles(cand, yaw_wrapped=wrapped)
         else:
             # the yaw set_particles stores is the one the KLD bins read: wrapped once for both
-            yaw = wrap_angle(cand[:, 2])
+            if not wrapped:
+                cand[:, 2] = wrap_angle(cand[:, 2])
+            cols = bin_columns(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, cand[:, 2])
             n_keep = kld_keep(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
-                              p.min_particles, p.max_particles, yaw)
-            self._own_particles(cand[:n_keep], wrapped_yaw=yaw[:n_keep])
+                              p.min_particles, p.max_particles, cols=cols)
+            self._own_particles(cand[:n_keep], yaw_wrapped=True)
+            self._bins = (self.poses, tuple(c[:n_keep] for c in cols))
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
 
@@ -318,8 +334,11 @@ class ParticleFilter:
         order = np.lexsort((self.rng.random(self.n), self.log_weights))
         slots = np.sort(order[:m])
         new[:, 2] = wrap_angle(new[:, 2])
+        wrapped = self._wrapped is self.poses
         self.poses = self.poses.copy()
         self.poses[slots] = new
+        if wrapped:  # the kept rows' yaws were wrap_angle's, and the new rows' are
+            self._wrapped = self.poses
         lw = self.log_weights.copy()
         mean_lw = -math.log(self.n)
         extra = 0.0 if log_weights is None else np.asarray(log_weights, dtype=np.float64).reshape(m)
@@ -332,7 +351,12 @@ class ParticleFilter:
     def estimate(self) -> Estimate:
         p = self.params
         w = self._weights()
-        labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        bins = self._bins
+        if bins is None or bins[0] is not self.poses:
+            yaw = self.poses[:, 2] if self._wrapped is self.poses else None
+            bins = (self.poses, bin_columns(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad, yaw))
+        labels, n_clusters = cluster_labels(self.poses, p.kld_bin_xy_m, p.kld_bin_yaw_rad,
+                                            cols=bins[1])
         n = self.n
         if self._est_buf.shape[1] != n:
             self._est_buf = np.empty((4, n))

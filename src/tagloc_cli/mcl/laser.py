@@ -294,31 +294,30 @@ class LikelihoodFieldModel:
         n = poses.shape[0]
         fs = self._field_sum
         q = fs.q_buffer(n)
-        # a copy always: x and y are shifted in place below, and for one particle (or F-ordered
-        # poses) ascontiguousarray(poses.T) would be a view of the caller's poses
-        pt = poses.T.copy()  # rows x, y, yaw
-        x, y, yaw = pt
         ox, oy = prep.offset_xy
         if m.origin[2] == 0.0:
-            c, s = np.cos(yaw), np.sin(yaw)
-            q[0], q[1] = c, s  # the grid frame's yaw is the world's
-            t = np.multiply(c, ox)  # x + c ox - s oy
-            x += t
-            np.multiply(s, oy, out=t)
-            x -= t
-            np.multiply(s, ox, out=t)  # y + s ox + c oy
-            y += t
-            np.multiply(c, oy, out=t)
-            y += t
-            g = pt[:2]
+            # PERF: x and y as one (2, N) block: x + c ox - s oy and y + s ox + c oy as
+            # (x + c ox) + (-s) oy and (y + s ox) + c oy (a - b == a + (-b) and (-s) oy ==
+            # -(s oy) in IEEE arithmetic: the same bits in half the calls)
+            cs = np.empty((2, n))  # rows cos yaw, sin yaw (the grid frame's yaw is the world's)
+            np.cos(poses[:, 2], out=cs[0])
+            np.sin(poses[:, 2], out=cs[1])
+            q[:2] = cs
+            # a copy always: shifted in place below (a view of the caller's poses otherwise)
+            g = poses[:, :2].T.copy()
+            t = np.multiply(cs, ox)
+            g += t
+            np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
+            g += t
             g -= m.origin[:2, None]
             g /= m.resolution_m
         else:
             g = m.world_to_grid(laser_origins(poses, prep.offset_xy)).T
-            gyaw = yaw - m.origin[2]
+            gyaw = poses[:, 2] - m.origin[2]
             q[0], q[1] = np.cos(gyaw), np.sin(gyaw)
         g += 1.0  # the padding ring
-        np.clip(g, -_MAX_CELLS, _MAX_CELLS, out=g)
+        np.maximum(g, -_MAX_CELLS, out=g)  # np.clip's two passes, without its Python wrapper
+        np.minimum(g, _MAX_CELLS, out=g)
         q[2:] = g
         return fs.sum_q(table32, q, prep.ranges_m[beams] / m.resolution_m,
                         prep.bearings_rad[beams])

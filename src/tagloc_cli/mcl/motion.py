@@ -67,6 +67,8 @@ def _odom_delta(odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[F64, F64]:
 class DifferentialMotionModel:
     """nav2's DifferentialMotionModel (Probabilistic Robotics' sample_motion_model_odometry)."""
 
+    wraps_yaw = True  # sample's yaws are wrap_angle's output (ParticleFilter relies on it)
+
     def __init__(self, alpha1: float, alpha2: float, alpha3: float, alpha4: float,
                  alpha5: float = 0.0) -> None:
         self.alpha1, self.alpha2, self.alpha3, self.alpha4 = alpha1, alpha2, alpha3, alpha4
@@ -127,6 +129,8 @@ class DifferentialMotionModel:
 
 class OmniMotionModel:
     """nav2's OmniMotionModel: translation along the odometry bearing, strafe and rotation."""
+
+    wraps_yaw = True  # sample's yaws are wrap_angle's output (ParticleFilter relies on it)
 
     def __init__(self, alpha1: float, alpha2: float, alpha3: float, alpha4: float,
                  alpha5: float) -> None:

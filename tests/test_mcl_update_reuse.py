@@ -1,0 +1,121 @@
+"""Work the filter update reuses instead of redoing, against the update that redoes it.
+
+wrap_angle is idempotent on its own outputs (so wrapped yaws are not wrapped again); a filter
+whose motion model declares ``wraps_yaw`` skips those wraps and reuses the KLD bins in the
+clustering, and runs bit for bit as one that recomputes everything; FieldSum's per-beam-count
+matrix, kept between calls, is refilled for every scan.
+"""
+
+import math
+
+import numpy as np
+
+from tagloc_cli.geometry import wrap_angle
+from tagloc_cli.mcl.cluster import cluster_labels
+from tagloc_cli.mcl.field_sum import FieldSum
+from tagloc_cli.mcl.filter import ParticleFilter
+from tagloc_cli.mcl.motion import DifferentialMotionModel
+from tagloc_cli.mcl.params import AmclParams
+
+
+def _bits(a):
+    return np.ascontiguousarray(a).view(np.uint8)
+
+
+def test_wrap_angle_is_idempotent_on_its_outputs():
+    rng = np.random.default_rng(0)
+    pieces = [rng.standard_normal(20000) * s for s in (1e-300, 1e-12, 1e-3, 1.0, 3.0, 7.0, 1e4)]
+    # values a few ulps around -pi, -pi/2, 0, pi/2 and pi, and the borders themselves
+    for v in (-math.pi, -math.pi / 2, 0.0, math.pi / 2, math.pi, 2 * math.pi, -2 * math.pi):
+        near = [v]
+        for direction in (-math.inf, math.inf):
+            x = v
+            for _ in range(40):
+                x = math.nextafter(x, direction)
+                near.append(x)
+        pieces.append(np.array(near))
+    a = np.concatenate(pieces)
+    w = wrap_angle(a)
+    assert np.array_equal(_bits(wrap_angle(w)), _bits(w))
+    # not every in-range value is an output: a yaw below the grid of (a + pi) - pi changes
+    assert wrap_angle(np.array([1e-20]))[0] != 1e-20
+
+
+class _NoClaim:
+    """The differential model without its ``wraps_yaw`` claim: the filter wraps everything."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def sample(self, poses, odom_prev, odom_now, rng):
+        return self.model.sample(poses, odom_prev, odom_now, rng)
+
+
+def _run(motion, params, steps=12):
+    pf = ParticleFilter(params, np.random.default_rng(7))
+    pf.init_gaussian([0.3, -0.2, 3.0], np.diag([0.4, 0.3, 0.5]))  # yaws across +-pi
+    rng = np.random.default_rng(8)
+    out = []
+    odom = np.zeros(3)
+    for i in range(steps):
+        now = np.add(odom, [0.1, 0.02, 0.15 * (-1) ** i])
+        pf.predict(motion, odom, now)
+        odom = now
+        x, y, yaw = pf.poses.T
+        pf.update(-((x - 0.1 * i) ** 2 + y**2) / 0.2 - rng.uniform(0, 1, pf.n) - np.cos(yaw))
+        pf.resample()
+        e = pf.estimate()
+        out.append((pf.poses.copy(), pf.log_weights.copy(), e.pose, e.cov, e.cluster_cov,
+                    e.cluster_weight, e.n_clusters, e.n_eff))
+    return out
+
+
+def test_skipped_wraps_and_reused_bins_change_no_bit():
+    model = DifferentialMotionModel(0.2, 0.2, 0.2, 0.2)
+    assert model.wraps_yaw
+    for extra in ({"min_particles": 400, "max_particles": 400},
+                  {"min_particles": 50, "max_particles": 3000, "kld_bin_xy_m": 0.2}):
+        params = AmclParams.from_mapping(extra)
+        fast, slow = _run(model, params), _run(_NoClaim(model), params)
+        clusters = [step[6] for step in fast]
+        for a, b in zip(fast, slow, strict=True):
+            for x, y in zip(a, b, strict=True):
+                assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
+        if extra["min_particles"] < extra["max_particles"]:
+            assert len({step[0].shape[0] for step in fast}) > 1  # KLD did cut the set
+            assert max(clusters) > 1  # the clustering had a graph to work on
+
+
+def test_reused_bins_are_the_clustering_of_the_poses():
+    params = AmclParams.from_mapping({"min_particles": 50, "max_particles": 3000})
+    pf = ParticleFilter(params, np.random.default_rng(1))
+    pf.init_gaussian([0.0, 0.0, -3.1], np.diag([1.0, 1.0, 0.3]))
+    pf.predict(DifferentialMotionModel(0.2, 0.2, 0.2, 0.2), np.zeros(3), [0.2, 0.0, 0.1])
+    pf.update(-pf.poses[:, 0] ** 2)
+    assert pf.resample(force=True)
+    assert pf._bins is not None and pf._bins[0] is pf.poses
+    labels, k = cluster_labels(pf.poses, params.kld_bin_xy_m, params.kld_bin_yaw_rad)
+    got, got_k = cluster_labels(pf.poses, params.kld_bin_xy_m, params.kld_bin_yaw_rad,
+                                cols=pf._bins[1])
+    assert got_k == k and np.array_equal(got, labels)
+    # an injection replaces the poses: the bins are not reused for them
+    pf.inject(np.zeros((3, 3)))
+    assert pf._bins[0] is not pf.poses
+    e = pf.estimate()
+    assert e.n_particles == pf.n
+
+
+def test_field_sum_refills_its_kept_matrix_for_every_scan():
+    rows, cols = 30, 40
+    rng = np.random.default_rng(2)
+    table = rng.uniform(0, 1, (rows + 2) * (cols + 2)).astype(np.float32)
+    q = np.empty((4, 50), dtype=np.float32)
+    yaw = rng.uniform(-3, 3, 50)
+    q[0], q[1] = np.cos(yaw), np.sin(yaw)
+    q[2] = rng.uniform(1, cols, 50)
+    q[3] = rng.uniform(1, rows, 50)
+    kept = FieldSum(rows, cols)
+    for _ in range(3):
+        r = rng.uniform(0, 25, 17)
+        b = rng.uniform(-math.pi, math.pi, 17)
+        assert np.array_equal(kept.sum_q(table, q, r, b), FieldSum(rows, cols).sum_q(table, q, r, b))
