@@ -8,8 +8,8 @@ Same map, path and scans as ``benchmarks/filter_speed.py`` (0.05 m corridor with
 of ``Amcl.step`` one by one and times each (median ms over the timed updates):
 
 * ``motion``: ``Amcl.predict`` (the odometry model's sampling);
-* ``sensor``: the laser model's log-likelihoods (scan preparation, end points / ray casting,
-  the per-beam terms and their sum);
+* ``sensor``: the laser model's log-likelihoods (``Amcl.laser_log_likelihood``: scan
+  preparation, end points / ray casting, the per-beam terms and their sum);
 * ``weights``: ``ParticleFilter.update`` (add, normalize, w_slow / w_fast);
 * ``resample``: ``Amcl.finish_update`` (systematic draw, shuffle, recovery, KLD cut, bins);
 * ``estimate``: ``Amcl.estimate`` (clusters, the heaviest cluster's mean, covariances).
@@ -39,7 +39,6 @@ def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
             warmup: int = 2) -> dict[str, float]:
     from tagloc_cli.maps import OccupancyMap
     from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
-    from tagloc_cli.mcl.laser import LikelihoodFieldProbModel
 
     m = OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
     params = AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
@@ -56,11 +55,7 @@ def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
         amcl.begin_update(odom, force=True)
         amcl.predict(odom)
         t.append(time.thread_time())
-        if isinstance(amcl.laser, LikelihoodFieldProbModel):
-            ll = amcl.laser.log_likelihood(amcl.filter.poses, scans[i],
-                                           converged=amcl.filter.converged)
-        else:
-            ll = amcl.laser.log_likelihood(amcl.filter.poses, scans[i])
+        ll = amcl.laser_log_likelihood(scans[i])
         t.append(time.thread_time())
         weighted = ll is not None and amcl.filter.update(ll)
         t.append(time.thread_time())

@@ -1,8 +1,9 @@
 """Work the filter update reuses instead of redoing, against the update that redoes it.
 
 wrap_angle is idempotent on its own outputs (so wrapped yaws are not wrapped again); a filter
-whose motion model declares ``wraps_yaw`` skips those wraps and reuses the KLD bins in the
-clustering, and runs bit for bit as one that recomputes everything; FieldSum's per-beam-count
+whose motion model declares ``wraps_yaw`` skips those wraps, reuses the KLD bins in the
+clustering and carries the yaws' cos / sin through resampling, and runs bit for bit as one that
+recomputes everything; FieldSum's per-beam-count
 matrix, kept between calls, is refilled for every scan.
 """
 
@@ -51,8 +52,14 @@ class _NoClaim:
         return self.model.sample(poses, odom_prev, odom_now, rng)
 
 
-def _run(motion, params, steps=12):
-    pf = ParticleFilter(params, np.random.default_rng(7))
+def _sampler(n, rng):
+    # yaws in (-3, 3) with every bit in use: not wrap_angle outputs (the filter must wrap them)
+    return np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n),
+                            3.0 * np.tanh(rng.standard_normal(n))])
+
+
+def _run(motion, params, share_trig, steps=12):
+    pf = ParticleFilter(params, np.random.default_rng(7), _sampler)
     pf.init_gaussian([0.3, -0.2, 3.0], np.diag([0.4, 0.3, 0.5]))  # yaws across +-pi
     rng = np.random.default_rng(8)
     out = []
@@ -62,28 +69,46 @@ def _run(motion, params, steps=12):
         pf.predict(motion, odom, now)
         odom = now
         x, y, yaw = pf.poses.T
-        pf.update(-((x - 0.1 * i) ** 2 + y**2) / 0.2 - rng.uniform(0, 1, pf.n) - np.cos(yaw))
+        # the laser's use of the shared cos / sin (or its own), then the estimate's
+        cos = pf.cos_sin()[0] if share_trig else np.cos(yaw)
+        # (the last term: a falling average likelihood, so that recovery draws random poses)
+        pf.update(-((x - 0.1 * i) ** 2 + y**2) / 0.2 - rng.uniform(0, 3, pf.n) - cos - i * i)
         pf.resample()
         e = pf.estimate()
+        if share_trig:
+            # what the filter carried equals what it would compute afresh
+            yaw = pf.poses[:, 2]
+            assert np.array_equal(_bits(wrap_angle(yaw)), _bits(yaw))
+            cs = pf.cos_sin()
+            assert np.array_equal(_bits(cs), _bits(np.stack([np.cos(yaw), np.sin(yaw)])))
+            pf._trig = pf._bins = pf._wrapped = None
+            fresh = pf.estimate()
+            for a, b in zip((e.pose, e.cov, e.cluster_cov, e.cluster_weight, e.n_clusters),
+                            (fresh.pose, fresh.cov, fresh.cluster_cov, fresh.cluster_weight,
+                             fresh.n_clusters), strict=True):
+                assert np.array_equal(_bits(np.asarray(a)), _bits(np.asarray(b)))
         out.append((pf.poses.copy(), pf.log_weights.copy(), e.pose, e.cov, e.cluster_cov,
-                    e.cluster_weight, e.n_clusters, e.n_eff))
+                    e.cluster_weight, e.n_clusters, e.n_eff, pf.last_n_random))
     return out
 
 
 def test_skipped_wraps_and_reused_bins_change_no_bit():
     model = DifferentialMotionModel(0.2, 0.2, 0.2, 0.2)
     assert model.wraps_yaw
+    recovery = {"recovery_alpha_slow": 0.05, "recovery_alpha_fast": 0.5}
     for extra in ({"min_particles": 400, "max_particles": 400},
-                  {"min_particles": 50, "max_particles": 3000, "kld_bin_xy_m": 0.2}):
+                  {"min_particles": 50, "max_particles": 3000, "kld_bin_xy_m": 0.2},
+                  {"min_particles": 50, "max_particles": 3000, **recovery}):
         params = AmclParams.from_mapping(extra)
-        fast, slow = _run(model, params), _run(_NoClaim(model), params)
-        clusters = [step[6] for step in fast]
+        fast, slow = _run(model, params, True), _run(_NoClaim(model), params, False)
         for a, b in zip(fast, slow, strict=True):
             for x, y in zip(a, b, strict=True):
                 assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
         if extra["min_particles"] < extra["max_particles"]:
             assert len({step[0].shape[0] for step in fast}) > 1  # KLD did cut the set
-            assert max(clusters) > 1  # the clustering had a graph to work on
+            assert max(step[6] for step in fast) > 1  # the clustering had a graph to work on
+        if "recovery_alpha_fast" in extra:
+            assert sum(step[8] for step in fast) > 0  # random particles replaced some parents
 
 
 def test_reused_bins_are_the_clustering_of_the_poses():

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.filter import F64, Estimate, ParticleFilter
-from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldModel, LikelihoodFieldProbModel
 from tagloc_cli.mcl.laser_models import make_laser_model
 from tagloc_cli.mcl.motion import angle_diff, make_motion_model
 from tagloc_cli.mcl.params import AmclParams
@@ -128,15 +128,23 @@ class Amcl:
 
     def correct_laser(self, scan: LaserObservation | None) -> bool:
         """Weight by the laser model; False (nothing changed) for a missing / all-invalid scan."""
-        if scan is None:
-            return False
-        if isinstance(self.laser, LikelihoodFieldProbModel):
-            ll = self.laser.log_likelihood(self.filter.poses, scan, converged=self.filter.converged)
-        else:
-            ll = self.laser.log_likelihood(self.filter.poses, scan)
+        ll = self.laser_log_likelihood(scan)
         if ll is None:
             return False
         return self.filter.update(ll)
+
+    def laser_log_likelihood(self, scan: LaserObservation | None) -> F64 | None:
+        """The laser model's log-likelihoods of the particles (None: nothing to weight)."""
+        if scan is None:
+            return None
+        poses = self.filter.poses
+        if isinstance(self.laser, LikelihoodFieldProbModel):
+            return self.laser.log_likelihood(poses, scan, converged=self.filter.converged,
+                                             cos_sin=self.filter.cos_sin())
+        if isinstance(self.laser, LikelihoodFieldModel):
+            # the filter's cos / sin of the yaws: computed once, shared with the estimate
+            return self.laser.log_likelihood(poses, scan, cos_sin=self.filter.cos_sin())
+        return self.laser.log_likelihood(poses, scan)
 
     def correct(self, log_likelihoods: ArrayLike) -> bool:
         """Weight by any other sensor (e.g. a tag model): log-likelihoods (N,)."""

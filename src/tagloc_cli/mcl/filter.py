@@ -125,6 +125,9 @@ class ParticleFilter:
         # the KLD bin columns of the poses array they were computed for, reused by the
         # clustering of the estimate (the same bins: the same yaws, see _wrapped)
         self._bins: tuple[F64, tuple[NDArray[np.int64], ...]] | None = None
+        # cos and sin of the yaws of one poses array: (poses, (2, M) block, index or None); with
+        # an index, the poses' rows are the block's columns taken at it (resampled particles)
+        self._trig: tuple[F64, F64, NDArray[np.int64] | None] | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -159,6 +162,25 @@ class ParticleFilter:
                 sq = np.sum(np.exp(2.0 * lw))
             c = self._n_eff_cache = (lw, float(1.0 / sq))
         return c[1]
+
+    def cos_sin(self) -> F64:
+        """``(2, N)``: cos and sin of the particles' yaws; callers must not modify it.
+
+        PERF: computed once per poses array and carried through resampling (a resampled
+        particle's yaw is its parent's, bit for bit, so its cos and sin are the parent's: one
+        gather instead of two trigonometric passes, ~10 ns per element each): the likelihood
+        field's end points and the estimate's circular mean read the same block.
+        """
+        t = self._trig
+        if t is None or t[0] is not self.poses:
+            yaw = self.poses[:, 2]
+            cs = np.empty((2, yaw.shape[0]))
+            np.cos(yaw, out=cs[0])
+            np.sin(yaw, out=cs[1])
+            t = self._trig = (self.poses, cs, None)
+        elif t[2] is not None:
+            t = self._trig = (self.poses, t[1].take(t[2], axis=1), None)
+        return t[1]
 
     def set_particles(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> None:
         self._own_particles(np.array(poses, dtype=np.float64).reshape(-1, 3), log_weights)
@@ -287,7 +309,9 @@ class ParticleFilter:
         idx = systematic_resample(self._weights(), m, self.rng)
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
         wrapped = self._wrapped is self.poses
-        cand = self.poses.take(idx[self.rng.permutation(m)], axis=0)
+        trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
+        sel = idx[self.rng.permutation(m)]
+        cand = self.poses.take(sel, axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
         self.last_n_random = 0
@@ -297,6 +321,7 @@ class ParticleFilter:
             if n_rand:
                 cand[rand] = self.free_space_sampler(n_rand, self.rng)
                 wrapped = False  # the sampler's yaws are not wrap_angle's
+                trig = None
             self.last_n_random = n_rand
         if w_diff > 0.0:
             # nav2: "Reset averages, to avoid spiraling off into complete randomness."
@@ -304,6 +329,7 @@ class ParticleFilter:
         if p.min_particles >= p.max_particles:
             # a fixed count: no bins to count (kld_cut would keep all)
             self._own_particles(cand, yaw_wrapped=wrapped)
+            n_keep = m
         else:
             # the yaw set_particles stores is the one the KLD bins read: wrapped once for both
             if not wrapped:
@@ -313,6 +339,9 @@ class ParticleFilter:
                               p.min_particles, p.max_particles, cols=cols)
             self._own_particles(cand[:n_keep], yaw_wrapped=True)
             self._bins = (self.poses, tuple(c[:n_keep] for c in cols))
+        if trig is not None and wrapped:  # the kept yaws are the parents' bits
+            at = sel[:n_keep] if trig[2] is None else trig[2].take(sel[:n_keep])
+            self._trig = (self.poses, trig[1], at)
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
 
@@ -361,9 +390,12 @@ class ParticleFilter:
         if self._est_buf.shape[1] != n:
             self._est_buf = np.empty((4, n))
         xycs = self._est_buf  # rows x, y, cos yaw, sin yaw; nothing returned refers to it
-        xycs[:3] = self.poses.T
-        np.sin(xycs[2], out=xycs[3])
-        np.cos(xycs[2], out=xycs[2])
+        xycs[:2] = self.poses[:, :2].T
+        t = self._trig
+        if t is not None and t[0] is self.poses and t[2] is not None:
+            np.take(t[1], t[2], axis=1, out=xycs[2:])  # the resampled particles' parents'
+        else:
+            xycs[2:] = self.cos_sin()
         cw = np.bincount(labels, weights=w, minlength=n_clusters)
         best = int(np.argmax(cw))
         if n_clusters == 1:

@@ -265,7 +265,10 @@ class LikelihoodFieldModel:
         ok &= prep.ranges_m < prep.range_max_m
         return np.flatnonzero(ok)
 
-    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+    def log_likelihood(self, poses: F64, scan: LaserObservation, *,
+                       cos_sin: F64 | None = None) -> F64 | None:
+        """``cos_sin``: ``(2, N)`` cos and sin of the poses' yaws when the caller has them
+        (``ParticleFilter.cos_sin``; read, not modified)."""
         prep = prepare_scan(scan, self.params, self.rule)
         beams = self.usable_beams(prep)
         if beams.size == 0 or not prep.range_max_m > 0:
@@ -274,7 +277,7 @@ class LikelihoodFieldModel:
         field_ = self._cube_field(prep.range_max_m)
         if not self.exact:
             # log1p in float64 of the float32 sums (cast exactly, in the ufunc's buffer)
-            return np.log1p(self._field_sums(field_, poses, prep, beams), dtype=np.float64)
+            return np.log1p(self._field_sums(field_, poses, prep, beams, cos_sin), dtype=np.float64)
         total = np.empty(poses.shape[0])
         for lo, hi in _chunks(poses.shape[0], beams.size):
             idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
@@ -282,7 +285,7 @@ class LikelihoodFieldModel:
         return np.log1p(total)
 
     def _field_sums(self, table32: NDArray[np.float32], poses: F64, prep: PreparedScan,
-                    beams: NDArray[np.int64]) -> NDArray[np.float32]:
+                    beams: NDArray[np.int64], cos_sin: F64 | None = None) -> NDArray[np.float32]:
         """``sum over beams of table32[end point's cell]`` per particle, float32 (FieldSum).
 
         The laser's grid position is computed in float64 as :func:`laser_origins` and
@@ -299,9 +302,11 @@ class LikelihoodFieldModel:
             # PERF: x and y as one (2, N) block: x + c ox - s oy and y + s ox + c oy as
             # (x + c ox) + (-s) oy and (y + s ox) + c oy (a - b == a + (-b) and (-s) oy ==
             # -(s oy) in IEEE arithmetic: the same bits in half the calls)
-            cs = np.empty((2, n))  # rows cos yaw, sin yaw (the grid frame's yaw is the world's)
-            np.cos(poses[:, 2], out=cs[0])
-            np.sin(poses[:, 2], out=cs[1])
+            cs = cos_sin  # rows cos yaw, sin yaw (the grid frame's yaw is the world's)
+            if cs is None:
+                cs = np.empty((2, n))
+                np.cos(poses[:, 2], out=cs[0])
+                np.sin(poses[:, 2], out=cs[1])
             q[:2] = cs
             # a copy always: shifted in place below (a view of the caller's poses otherwise)
             g = poses[:, :2].T.copy()
@@ -369,8 +374,10 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         return f
 
     def log_likelihood(self, poses: F64, scan: LaserObservation,
-                       converged: bool | None = None) -> F64 | None:
-        """``converged``: the filter's flag (nav2 uses the set's); None computes it from poses."""
+                       converged: bool | None = None, *, cos_sin: F64 | None = None
+                       ) -> F64 | None:
+        """``converged``: the filter's flag (nav2 uses the set's); None computes it from poses.
+        ``cos_sin``: as :meth:`LikelihoodFieldModel.log_likelihood`."""
         prep = prepare_scan(scan, self.params, self.rule)
         beams = self.usable_beams(prep)
         if beams.size == 0 or not prep.range_max_m > 0:
@@ -391,7 +398,8 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         self.last_beam_mask = use
         kept = beams[use]
         if kept.size and not self.exact:
-            sums = self._field_sums(self._log_field32(prep.range_max_m), poses, prep, kept)
+            sums = self._field_sums(self._log_field32(prep.range_max_m), poses, prep, kept,
+                                    cos_sin)
             return sums.astype(np.float64)
         field_ = self._log_field(prep.range_max_m)
         total = np.zeros(n)

@@ -53,8 +53,9 @@ class LikelihoodFieldTemperedModel(LikelihoodFieldProbModel):
     """
 
     def log_likelihood(self, poses: F64, scan: LaserObservation,
-                       converged: bool | None = None) -> F64 | None:
-        ll = super().log_likelihood(poses, scan, converged)
+                       converged: bool | None = None, *, cos_sin: F64 | None = None
+                       ) -> F64 | None:
+        ll = super().log_likelihood(poses, scan, converged, cos_sin=cos_sin)
         if ll is None:
             return None
         used = int(np.count_nonzero(self.last_beam_mask))
