@@ -18,8 +18,8 @@ stage at 2 000 particles x 60 beams went from 1.9 ms to about 0.55 ms of CPU tim
   calling thread (measured: 120 x 1092 x 4 single-threaded in 30 us, one column more on two
   threads in 98 us wall: a threaded call waits for a core when other jobs share the machine).
   The chunk was 2^18 (half): at 2 000 particles x 60 beams that was four chunks of the ~12
-  calls below instead of two (``benchmarks/update_profile.py``: the kernel 8-10 % faster at
-  2 000 and 10 000 particles, the same sums bit for bit: every end point is computed alike).
+  calls below instead of two (the kernel 8-10 % faster at 2 000 and 10 000 particles in 400
+  interleaved calls, the same sums bit for bit: every end point is computed alike).
 * off-map end points without float clipping: the shifted coordinate (+1 for the padding ring) is
   truncated to int32 and read as uint32, so a negative one is >= 2^31; one unsigned minimum
   per axis then sends every off-map end point to the padding ring (either side of it holds the
@@ -50,8 +50,7 @@ class FieldSum:
     def __init__(self, rows: int, cols: int) -> None:
         self.rows, self.cols = rows, cols
         self._bufs: dict[str, NDArray[Any]] = {}
-        # per beam count: the matrix A and the clip bounds (:meth:`_per_beam_count`)
-        self._per_b: dict[int, tuple[NDArray[np.float32], NDArray[np.uint32]]] = {}
+        self._per_b: dict[int, NDArray[np.float32]] = {}  # per beam count: :meth:`_matrix`
 
     def _buffers(self, size: int) -> dict[str, NDArray[Any]]:
         bufs = self._bufs
@@ -60,19 +59,21 @@ class FieldSum:
             bufs["ixy"] = np.empty(2 * size, dtype=np.int32)
             bufs["idx"] = np.empty(size, dtype=np.intp)
             bufs["val"] = np.empty(size, dtype=np.float32)
+            # the unsigned clip bounds of the x rows (cols + 1) and the y rows (rows + 1) as
+            # full blocks: a minimum against a contiguous array runs 2x faster than against a
+            # broadcast column (16 vs 29 us for 2 x 60 x 1 000 end points)
+            bufs["bx"] = np.full(size, self.cols + 1, dtype=np.uint32)
+            bufs["by"] = np.full(size, self.rows + 1, dtype=np.uint32)
         return bufs
 
-    def _per_beam_count(self, b: int) -> tuple[NDArray[np.float32], NDArray[np.uint32]]:
-        """The ``(2B, 4)`` matrix A (its constant columns set; :meth:`sum_q` fills the rest
-        each call) and the unsigned clip bound of each row of a chunk's (x; y) block."""
-        got = self._per_b.get(b)
-        if got is None:
-            a = np.zeros((2 * b, 4), dtype=np.float32)
+    def _matrix(self, b: int) -> NDArray[np.float32]:
+        """The ``(2B, 4)`` matrix A, its constant columns set (:meth:`sum_q` fills the others
+        each call)."""
+        a = self._per_b.get(b)
+        if a is None:
+            a = self._per_b[b] = np.zeros((2 * b, 4), dtype=np.float32)
             a[:b, 2] = a[b:, 3] = 1.0
-            # x rows clip at cols + 1, y rows at rows + 1: one minimum for both
-            bound = np.repeat(np.array([self.cols + 1, self.rows + 1], dtype=np.uint32), b)
-            got = self._per_b[b] = (a, bound[:, None])
-        return got
+        return a
 
     def q_buffer(self, n: int) -> NDArray[np.float32]:
         """A ``(4, n)`` float32 block for :meth:`sum_q`'s rows; reused by the next call (the
@@ -115,7 +116,7 @@ class FieldSum:
         # defined: anything beyond the bounds is off the map either way.
         r = np.minimum(range_cells, _MAX_CELLS)
         # (x; y) = A @ (cos yaw; sin yaw; ox; oy): x = ca c - sa s + ox, y = sa c + ca s + oy
-        a, bound = self._per_beam_count(b)
+        a = self._matrix(b)
         rcs = np.empty((2, b))  # rows ca = r cos(bearing), sa = r sin(bearing)
         np.cos(bearings, out=rcs[0])
         np.sin(bearings, out=rcs[1])
@@ -136,8 +137,9 @@ class FieldSum:
                 ixy = bufs["ixy"][:2 * m].reshape(2 * b, hi - lo)
                 np.copyto(ixy, xy, casting="unsafe")
                 u = ixy.view(np.uint32)
-                np.minimum(u, bound, out=u)
                 ux, uy = u[:b], u[b:]
+                np.minimum(ux, bufs["bx"][:m].reshape(b, hi - lo), out=ux)
+                np.minimum(uy, bufs["by"][:m].reshape(b, hi - lo), out=uy)
                 uy *= width
                 uy += ux
                 idx = bufs["idx"][:m].reshape(b, hi - lo)
