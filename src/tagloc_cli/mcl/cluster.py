@@ -9,6 +9,8 @@ wrapped either.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -45,9 +47,7 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     # neighbour (dx, dy, dyaw) of a bin with yaw bin a: its (x, y) block shifted by
     # (dx ey + dy) nyaw, yaw a + dyaw wrapped; as a flat offset that depends on a only, so one
     # (nyaw, 26) table gives every bin's 26 neighbours with a gather and an add
-    a = np.arange(nyaw)[:, None]
-    step = (_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw + (a + _NEIGHBOURS[:, 2]) % nyaw - a
-    nb = step[cells_used % nyaw]
+    nb = _neighbour_steps(ey, nyaw)[cells_used % nyaw]
     nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
     found = np.flatnonzero(nbr >= 0)
@@ -56,6 +56,16 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
 
 _NO_EDGES = np.zeros(0, dtype=np.int64)
 _NO_EDGES.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=64)
+def _neighbour_steps(ey: int, nyaw: int) -> NDArray[np.int64]:
+    """The (nyaw, 26) flat offsets of :func:`_bin_graph`'s neighbours (read-only), per grid
+    shape: the same few shapes recur from update to update (7 numpy calls saved each time)."""
+    a = np.arange(nyaw)[:, None]
+    step = (_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw + (a + _NEIGHBOURS[:, 2]) % nyaw - a
+    step.flags.writeable = False
+    return step
 
 
 def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64],

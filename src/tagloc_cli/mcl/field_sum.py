@@ -55,10 +55,14 @@ class FieldSum:
     def _buffers(self, size: int) -> dict[str, NDArray[Any]]:
         bufs = self._bufs
         if bufs.get("xy", np.zeros(0)).size < 2 * size:
-            bufs["xy"] = np.empty(2 * size, dtype=np.float32)
-            bufs["ixy"] = np.empty(2 * size, dtype=np.int32)
-            bufs["idx"] = np.empty(size, dtype=np.intp)
-            bufs["val"] = np.empty(size, dtype=np.float32)
+            # two blocks of 8 bytes per end point, each holding two stages of a chunk that
+            # are not alive together (the float coordinates, then the flat indices; the int32
+            # coordinates, then the gathered values): fewer cache lines to fetch when the
+            # update starts with cold caches (another process ran in between)
+            raw = np.empty(2 * size, dtype=np.float32), np.empty(2 * size, dtype=np.int32)
+            bufs["xy"], bufs["ixy"] = raw
+            bufs["idx"] = raw[0].view(np.intp)
+            bufs["val"] = raw[1].view(np.float32)[:size]
             # the unsigned clip bounds of the x rows (cols + 1) and the y rows (rows + 1) as
             # full blocks: a minimum against a contiguous array runs 2x faster than against a
             # broadcast column (16 vs 29 us for 2 x 60 x 1 000 end points)
