@@ -16,7 +16,10 @@ of ``Amcl.step`` one by one and times each (median ms over the timed updates):
 
 Times are CPU time of this thread (``time.thread_time``): on a shared machine they leave out
 the waits for a core, so the split stays readable under load. ``total`` is the sum; the last
-column is the largest stage and its share. The replay-side stages (log
+column is the largest stage and its share. ``--idle-ms``: a sleep before each update (what
+filter_speed.py's alternation with nav2's worker does to the process; on this machine an
+update that follows a 22 ms sleep costs about twice the CPU time of one that follows another
+update, wherever its time goes). The replay-side stages (log
 reading, decoding, detection, output) are profiled by the replay benchmarks, not here.
 """
 
@@ -36,7 +39,7 @@ STAGES = ("motion", "sensor", "weights", "resample", "estimate")
 
 
 def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
-            warmup: int = 2) -> dict[str, float]:
+            warmup: int = 2, idle_ms: float = 0.0) -> dict[str, float]:
     from tagloc_cli.maps import OccupancyMap
     from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
 
@@ -51,6 +54,8 @@ def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
     times: dict[str, list[float]] = {s: [] for s in STAGES}
     for i in range(warmup + reps):
         odom = inputs["odom"][i]
+        if idle_ms > 0.0:
+            time.sleep(idle_ms / 1e3)
         t = [time.thread_time()]
         amcl.begin_update(odom, force=True)
         amcl.predict(odom)
@@ -74,6 +79,9 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[2000, 10000, 100000])
     ap.add_argument("--reps", type=int, default=9, help="timed updates (fewer at 1e5)")
     ap.add_argument("--models", nargs="+", default=["likelihood_field", "beam", "beam_tempered"])
+    ap.add_argument("--idle-ms", type=float, default=0.0,
+                    help="sleep this long before each update, as filter_speed.py's process "
+                         "sleeps while nav2's worker runs its update (~20 ms at 2 000)")
     args = ap.parse_args()
     inputs = make_inputs(2 + args.reps)
     print("| model | particles | " + " | ".join(f"{s} ms" for s in STAGES)
@@ -82,7 +90,7 @@ def main() -> None:
     for model in args.models:
         for n in args.counts:
             reps = args.reps if n < 50000 else max(3, args.reps // 3)
-            st = profile(inputs, model, n, reps)
+            st = profile(inputs, model, n, reps, idle_ms=args.idle_ms)
             total = sum(st.values())
             top = max(st, key=lambda s: st[s])
             print(f"| {model} | {n:,} | " + " | ".join(f"{st[s]:.3f}" for s in STAGES)

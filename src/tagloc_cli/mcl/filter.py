@@ -396,16 +396,19 @@ class ParticleFilter:
             np.take(t[1], t[2], axis=1, out=xycs[2:])  # the resampled particles' parents'
         else:
             xycs[2:] = self.cos_sin()
-        cw = np.bincount(labels, weights=w, minlength=n_clusters)
-        best = int(np.argmax(cw))
         if n_clusters == 1:
+            # bincount's one bin: the weights added in order from 0, as cumsum adds them
+            cluster_weight = float(np.cumsum(w)[-1])
             pose, cov = _moments(xycs, w)
             cluster_cov = cov.copy()
         else:
+            cw = np.bincount(labels, weights=w, minlength=n_clusters)
+            best = int(np.argmax(cw))
+            cluster_weight = float(cw[best])
             sel = labels == best
             # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
             pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
             _, cov = _moments(xycs, w)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
-                        cluster_weight=float(cw[best]), n_particles=self.n,
+                        cluster_weight=cluster_weight, n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)
