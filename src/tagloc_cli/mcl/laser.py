@@ -310,10 +310,11 @@ class LikelihoodFieldModel:
             q[:2] = cs
             # a copy always: shifted in place below (a view of the caller's poses otherwise)
             g = poses[:, :2].T.copy()
-            t = np.multiply(cs, ox)
-            g += t
-            np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
-            g += t
+            if ox != 0.0 or oy != 0.0:  # (a laser at the base origin adds +-0: no change
+                t = np.multiply(cs, ox)  # once the padding's +1 is added, for finite yaws)
+                g += t
+                np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
+                g += t
             g -= m.origin[:2, None]
             g /= m.resolution_m
         else:
