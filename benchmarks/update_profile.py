@@ -52,6 +52,15 @@ def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
     scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05, range_max_m=RANGE_MAX)
              for r in inputs["ranges"]]
     times: dict[str, list[float]] = {s: [] for s in STAGES}
+    sensor = getattr(amcl, "laser_log_likelihood", None)
+    if sensor is None:  # an older checkout (PYTHONPATH=<it>/src): correct_laser's sensor half
+        from tagloc_cli.mcl.laser import LikelihoodFieldProbModel
+
+        def sensor(scan: LaserObservation) -> np.ndarray | None:
+            if isinstance(amcl.laser, LikelihoodFieldProbModel):
+                return amcl.laser.log_likelihood(amcl.filter.poses, scan,
+                                                 converged=amcl.filter.converged)
+            return amcl.laser.log_likelihood(amcl.filter.poses, scan)
     for i in range(warmup + reps):
         odom = inputs["odom"][i]
         if idle_ms > 0.0:
@@ -60,7 +69,7 @@ def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
         amcl.begin_update(odom, force=True)
         amcl.predict(odom)
         t.append(time.thread_time())
-        ll = amcl.laser_log_likelihood(scans[i])
+        ll = sensor(scans[i])
         t.append(time.thread_time())
         weighted = ll is not None and amcl.filter.update(ll)
         t.append(time.thread_time())

@@ -156,9 +156,8 @@ def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor"
     range_min, range_max = range_limits(scan.range_min_m, scan.range_max_m, params)
     idx = _beam_indices(scan.ranges_m.size, params.max_beams, rule)
     r = scan.ranges_m[idx].copy()
-    with np.errstate(invalid="ignore"):
-        short = r <= range_min  # NaN compares False, as in nav2
-    r[short] = range_max
+    # NaN compares False, as in nav2 (and without a warning: no errstate context, ~3 us)
+    r[r <= range_min] = range_max
     if scan.beam_motion is not None:
         r, bearings = deskew_beams(r, scan.angles_rad[idx], scan.beam_motion[idx],
                                    scan.laser_pose_in_base, range_max)
