@@ -17,6 +17,12 @@ ratios are tagloc / nav2 from the same run (the machine is shared: absolute numb
 Each side's CPU time (``time.thread_time``) is measured too: it leaves out the time a process
 waits for a core while other jobs run, so its ratio moves less with the machine's load. With
 ``--rounds R`` the alternation runs R times in one process and every round's ratio is printed.
+Tagloc's process sleeps while nav2's worker runs its update, and on this machine an update
+that follows a ~20 ms sleep costs up to twice the CPU time of one that follows other work
+(``benchmarks/update_profile.py --idle-ms``): the first tagloc model after nav2 pays it, which
+weighs most on the fastest update (likelihood_field at 2 000 particles). Overlapping nav2's
+update with tagloc's does not help: the two then share the cores and both slow down (nav2's
+CPU time 23 -> 35 ms at 2 000 in one such trial).
 """
 
 from __future__ import annotations
