@@ -9,6 +9,8 @@ wrapped either.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -45,9 +47,7 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     # neighbour (dx, dy, dyaw) of a bin with yaw bin a: its (x, y) block shifted by
     # (dx ey + dy) nyaw, yaw a + dyaw wrapped; as a flat offset that depends on a only, so one
     # (nyaw, 26) table gives every bin's 26 neighbours with a gather and an add
-    a = np.arange(nyaw)[:, None]
-    step = (_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw + (a + _NEIGHBOURS[:, 2]) % nyaw - a
-    nb = step[cells_used % nyaw]
+    nb = _neighbour_steps(ey, nyaw)[cells_used % nyaw]
     nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
     found = np.flatnonzero(nbr >= 0)
@@ -56,6 +56,16 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
 
 _NO_EDGES = np.zeros(0, dtype=np.int64)
 _NO_EDGES.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=64)
+def _neighbour_steps(ey: int, nyaw: int) -> NDArray[np.int64]:
+    """The (nyaw, 26) flat offsets of :func:`_bin_graph`'s neighbours (read-only), per grid
+    shape: the same few shapes recur from update to update (7 numpy calls saved each time)."""
+    a = np.arange(nyaw)[:, None]
+    step = (_NEIGHBOURS[:, 0] * ey + _NEIGHBOURS[:, 1]) * nyaw + (a + _NEIGHBOURS[:, 2]) % nyaw - a
+    step.flags.writeable = False
+    return step
 
 
 def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64],
@@ -106,14 +116,16 @@ def _component_roots(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> 
     return parent
 
 
-def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float
+def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
+                   cols: tuple[NDArray[np.int64], ...] | None = None
                    ) -> tuple[NDArray[np.int64], int]:
-    """Cluster label of every particle (0 .. n_clusters-1) and the number of clusters."""
+    """Cluster label of every particle (0 .. n_clusters-1) and the number of clusters;
+    ``cols``: the poses' ``kld.bin_columns`` when the caller has them."""
     n = poses.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.int64), 0
     nyaw = n_yaw_bins(bin_yaw_rad)
-    ix, iy, ia = bin_columns(poses, bin_xy_m, bin_yaw_rad)
+    ix, iy, ia = bin_columns(poses, bin_xy_m, bin_yaw_rad) if cols is None else cols
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
     # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low)
     if ix.max() - ix.min() <= 1 and iy.max() - iy.min() <= 1 and ia.max() - ia.min() <= 1:

@@ -156,9 +156,8 @@ def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor"
     range_min, range_max = range_limits(scan.range_min_m, scan.range_max_m, params)
     idx = _beam_indices(scan.ranges_m.size, params.max_beams, rule)
     r = scan.ranges_m[idx].copy()
-    with np.errstate(invalid="ignore"):
-        short = r <= range_min  # NaN compares False, as in nav2
-    r[short] = range_max
+    # NaN compares False, as in nav2 (and without a warning: no errstate context, ~3 us)
+    r[r <= range_min] = range_max
     if scan.beam_motion is not None:
         r, bearings = deskew_beams(r, scan.angles_rad[idx], scan.beam_motion[idx],
                                    scan.laser_pose_in_base, range_max)
@@ -265,7 +264,10 @@ class LikelihoodFieldModel:
         ok &= prep.ranges_m < prep.range_max_m
         return np.flatnonzero(ok)
 
-    def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
+    def log_likelihood(self, poses: F64, scan: LaserObservation, *,
+                       cos_sin: F64 | None = None) -> F64 | None:
+        """``cos_sin``: ``(2, N)`` cos and sin of the poses' yaws when the caller has them
+        (``ParticleFilter.cos_sin``; read, not modified)."""
         prep = prepare_scan(scan, self.params, self.rule)
         beams = self.usable_beams(prep)
         if beams.size == 0 or not prep.range_max_m > 0:
@@ -274,7 +276,7 @@ class LikelihoodFieldModel:
         field_ = self._cube_field(prep.range_max_m)
         if not self.exact:
             # log1p in float64 of the float32 sums (cast exactly, in the ufunc's buffer)
-            return np.log1p(self._field_sums(field_, poses, prep, beams), dtype=np.float64)
+            return np.log1p(self._field_sums(field_, poses, prep, beams, cos_sin), dtype=np.float64)
         total = np.empty(poses.shape[0])
         for lo, hi in _chunks(poses.shape[0], beams.size):
             idx = self._lookup.flat_indices(poses[lo:hi], prep, beams)
@@ -282,7 +284,7 @@ class LikelihoodFieldModel:
         return np.log1p(total)
 
     def _field_sums(self, table32: NDArray[np.float32], poses: F64, prep: PreparedScan,
-                    beams: NDArray[np.int64]) -> NDArray[np.float32]:
+                    beams: NDArray[np.int64], cos_sin: F64 | None = None) -> NDArray[np.float32]:
         """``sum over beams of table32[end point's cell]`` per particle, float32 (FieldSum).
 
         The laser's grid position is computed in float64 as :func:`laser_origins` and
@@ -294,31 +296,33 @@ class LikelihoodFieldModel:
         n = poses.shape[0]
         fs = self._field_sum
         q = fs.q_buffer(n)
-        # a copy always: x and y are shifted in place below, and for one particle (or F-ordered
-        # poses) ascontiguousarray(poses.T) would be a view of the caller's poses
-        pt = poses.T.copy()  # rows x, y, yaw
-        x, y, yaw = pt
         ox, oy = prep.offset_xy
         if m.origin[2] == 0.0:
-            c, s = np.cos(yaw), np.sin(yaw)
-            q[0], q[1] = c, s  # the grid frame's yaw is the world's
-            t = np.multiply(c, ox)  # x + c ox - s oy
-            x += t
-            np.multiply(s, oy, out=t)
-            x -= t
-            np.multiply(s, ox, out=t)  # y + s ox + c oy
-            y += t
-            np.multiply(c, oy, out=t)
-            y += t
-            g = pt[:2]
+            # PERF: x and y as one (2, N) block: x + c ox - s oy and y + s ox + c oy as
+            # (x + c ox) + (-s) oy and (y + s ox) + c oy (a - b == a + (-b) and (-s) oy ==
+            # -(s oy) in IEEE arithmetic: the same bits in half the calls)
+            cs = cos_sin  # rows cos yaw, sin yaw (the grid frame's yaw is the world's)
+            if cs is None:
+                cs = np.empty((2, n))
+                np.cos(poses[:, 2], out=cs[0])
+                np.sin(poses[:, 2], out=cs[1])
+            q[:2] = cs
+            # a copy always: shifted in place below (a view of the caller's poses otherwise)
+            g = poses[:, :2].T.copy()
+            if ox != 0.0 or oy != 0.0:  # (a laser at the base origin adds +-0: no change
+                t = np.multiply(cs, ox)  # once the padding's +1 is added, for finite yaws)
+                g += t
+                np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
+                g += t
             g -= m.origin[:2, None]
             g /= m.resolution_m
         else:
             g = m.world_to_grid(laser_origins(poses, prep.offset_xy)).T
-            gyaw = yaw - m.origin[2]
+            gyaw = poses[:, 2] - m.origin[2]
             q[0], q[1] = np.cos(gyaw), np.sin(gyaw)
         g += 1.0  # the padding ring
-        np.clip(g, -_MAX_CELLS, _MAX_CELLS, out=g)
+        np.maximum(g, -_MAX_CELLS, out=g)  # np.clip's two passes, without its Python wrapper
+        np.minimum(g, _MAX_CELLS, out=g)
         q[2:] = g
         return fs.sum_q(table32, q, prep.ranges_m[beams] / m.resolution_m,
                         prep.bearings_rad[beams])
@@ -370,8 +374,10 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         return f
 
     def log_likelihood(self, poses: F64, scan: LaserObservation,
-                       converged: bool | None = None) -> F64 | None:
-        """``converged``: the filter's flag (nav2 uses the set's); None computes it from poses."""
+                       converged: bool | None = None, *, cos_sin: F64 | None = None
+                       ) -> F64 | None:
+        """``converged``: the filter's flag (nav2 uses the set's); None computes it from poses.
+        ``cos_sin``: as :meth:`LikelihoodFieldModel.log_likelihood`."""
         prep = prepare_scan(scan, self.params, self.rule)
         beams = self.usable_beams(prep)
         if beams.size == 0 or not prep.range_max_m > 0:
@@ -392,7 +398,8 @@ class LikelihoodFieldProbModel(LikelihoodFieldModel):
         self.last_beam_mask = use
         kept = beams[use]
         if kept.size and not self.exact:
-            sums = self._field_sums(self._log_field32(prep.range_max_m), poses, prep, kept)
+            sums = self._field_sums(self._log_field32(prep.range_max_m), poses, prep, kept,
+                                    cos_sin)
             return sums.astype(np.float64)
         field_ = self._log_field(prep.range_max_m)
         total = np.zeros(n)
