@@ -191,6 +191,7 @@ class ParticleFilter:
         change (no copy); ``yaw_wrapped``: ``p[:, 2]`` is already wrap_angle's output."""
         if not yaw_wrapped:
             p[:, 2] = wrap_angle(p[:, 2])
+        p.setflags(write=False)  # replaced, never changed in place: the caches key on it
         self.poses = self._wrapped = p
         if log_weights is None:
             n = p.shape[0]
@@ -231,6 +232,7 @@ class ParticleFilter:
 
     def predict(self, motion_model: MotionModel, odom_prev: ArrayLike, odom_now: ArrayLike) -> None:
         self.poses = motion_model.sample(self.poses, odom_prev, odom_now, self.rng)
+        self.poses.setflags(write=False)
         if getattr(motion_model, "wraps_yaw", False):  # its yaws are wrap_angle's output
             self._wrapped = self.poses
 
@@ -364,8 +366,10 @@ class ParticleFilter:
         slots = np.sort(order[:m])
         new[:, 2] = wrap_angle(new[:, 2])
         wrapped = self._wrapped is self.poses
-        self.poses = self.poses.copy()
-        self.poses[slots] = new
+        poses = self.poses.copy()
+        poses[slots] = new
+        poses.setflags(write=False)
+        self.poses = poses
         if wrapped:  # the kept rows' yaws were wrap_angle's, and the new rows' are
             self._wrapped = self.poses
         lw = self.log_weights.copy()
