@@ -424,3 +424,16 @@ def test_likelihood_fields_leave_the_callers_poses_alone(model_type: str) -> Non
         ll = model.log_likelihood(poses, scan)
         assert ll is not None and np.isfinite(ll).all()
         assert np.array_equal(poses, before)
+
+
+def test_a_nan_particle_does_not_pass_for_one_cluster():
+    # A NaN pose's bin is the most negative int64: max - min of its column wraps round. The
+    # one-cluster shortcut must not take such a cloud for a converged one (the estimate would
+    # then average every particle, NaN included, instead of the heaviest cluster).
+    poses = np.array([[0.0, 0.0, -3.1], [10.0, 10.0, -3.1], [np.nan, np.nan, np.nan]])
+    with np.errstate(invalid="ignore"):  # NaN cast to a bin
+        labels, k = cluster_labels(poses, 0.5, math.radians(10))
+    assert k == 3 and len(set(labels.tolist())) == 3
+    # the two finite particles alone are two clusters, and one particle is one
+    assert cluster_labels(poses[:2], 0.5, math.radians(10))[1] == 2
+    assert cluster_labels(poses[:1], 0.5, math.radians(10))[1] == 1

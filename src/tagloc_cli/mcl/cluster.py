@@ -127,12 +127,11 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     nyaw = n_yaw_bins(bin_yaw_rad)
     ix, iy, ia = bin_columns(poses, bin_xy_m, bin_yaw_rad) if cols is None else cols
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
-    # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low)
-    if ix.max() - ix.min() <= 1 and iy.max() - iy.min() <= 1 and ia.max() - ia.min() <= 1:
+    # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low).
+    # No subtraction: a NaN pose's bin is -2^63, and max - min would wrap round to pass the test.
+    if ix.max() <= ix.min() + 1 and iy.max() <= iy.min() + 1 and ia.max() <= ia.min() + 1:
         return np.zeros(n, dtype=np.int64), 1
-    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw)
-    if k == 1:
-        return np.zeros(n, dtype=np.int64), 1
+    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw)  # k >= 2: one bin passed the test above
     labels = _component_roots(k, src, dst)
     if not labels.any():  # one cluster (every bin's root is bin 0)
         return np.zeros(n, dtype=np.int64), 1
