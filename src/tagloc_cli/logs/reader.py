@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Callable, Collection, Iterable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -27,6 +26,7 @@ from tagloc_cli.logs.fastscan import SCAN_NAMES, scan_parser
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
 from tagloc_cli.logs.formats.detect import open_source
+from tagloc_cli.logs.reader_stats import ReaderStats
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
 from tagloc_cli.logs.tf import TfBuffer, edge_backwards
 
@@ -37,29 +37,6 @@ DEFAULT_MAX_REORDER_WINDOW_NS = 5_000_000_000
 DEFAULT_MISMATCH_NS = 500_000_000
 # Record-time margin around [start_ns, end_ns) when reading a header-stamp range.
 _RANGE_MARGIN_NS = 10_000_000_000
-
-
-@dataclass
-class ReaderStats:
-    """Counts per topic of the anomalies met while reading; ``warnings`` holds one line each."""
-
-    messages: dict[str, int] = field(default_factory=dict)
-    stamp_mismatch: dict[str, int] = field(default_factory=dict)
-    backwards: dict[str, int] = field(default_factory=dict)
-    late_dropped: dict[str, int] = field(default_factory=dict)
-    zero_stamp: dict[str, int] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    _warned: set[tuple[str, str]] = field(default_factory=set, repr=False)
-
-    def count(self, kind: dict[str, int], topic: str) -> int:
-        kind[topic] = kind.get(topic, 0) + 1
-        return kind[topic]
-
-    def warn_once(self, key: str, topic: str, text: str) -> None:
-        if (key, topic) not in self._warned:
-            self._warned.add((key, topic))
-            self.warnings.append(text)
-
 
 
 def open_log(
@@ -96,6 +73,9 @@ _CONVERT: dict[str, Callable[[Any, str, int], ev.Event]] = {
     "image": ev.image_event,
     "camera_info": ev.camera_info_event, "detections": ev.detections_event,
 }
+# the roles whose nav_msgs/Odometry messages the Odometry byte parser reads, and their events
+_ODOM_EVENT: dict[str, Callable[[str, int, Any], ev.Event]] = {
+    "odom": ev.odom_event_from_fields, "ground_truth": ev.ground_truth_event_from_fields}
 
 
 class LogReader:
@@ -309,13 +289,11 @@ class LogReader:
             if rs == ["scan"] and standard_layout(self._src.store, enc, SCAN_NAMES):
                 self._require_definition(topic)
                 fast[topic] = (scan_parser(enc), _TIE_ORDER["scan"], scan_event)
-            elif rs == ["odom"] and standard_layout(self._src.store, enc, ODOM_NAMES):
-                self._require_definition(topic)
-                fast[topic] = (odom_parser(enc), _TIE_ORDER["odom"], ev.odom_event_from_fields)
-            elif rs == ["ground_truth"] and self.topics[topic].msgtype == ODOM_NAMES[0] \
+            elif len(rs) == 1 and rs[0] in _ODOM_EVENT and self.topics[topic].msgtype == ODOM_NAMES[0] \
                     and standard_layout(self._src.store, enc, ODOM_NAMES):
+                # odometry, or a ground truth recorded as nav_msgs/Odometry: one byte parser
                 self._require_definition(topic)
-                fast[topic] = (odom_parser(enc), _TIE_ORDER["ground_truth"], ev.ground_truth_event_from_fields)
+                fast[topic] = (odom_parser(enc), _TIE_ORDER[rs[0]], _ODOM_EVENT[rs[0]])
             elif rs == ["detections"] and (parse := detections_parser(topic, self.topics[topic].msgtype, enc)) \
                     and standard_layout(self._src.store, enc, layout_names(self.topics[topic].msgtype)):
                 self._require_definition(topic)

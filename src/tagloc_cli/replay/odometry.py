@@ -121,6 +121,15 @@ def odometry_resets(stamps_ns: NDArray[np.int64], poses: NDArray[np.float64],
     return reset_reasons(np.hypot(step[:, 0], step[:, 1]), geo.wrap_angle(step[:, 2]), dt, poses[1:])
 
 
+def pose_floats(pose: ArrayLike) -> tuple[float, float, float]:
+    """``(x, y, yaw)`` of a pose as three Python floats (the same values as ``float()`` of each).
+
+    PERF: it runs for every odometry message; tolist of the float64 (3,) array is several times
+    faster than converting element by element."""
+    x, y, yaw = np.asarray(pose, dtype=np.float64).reshape(3).tolist()
+    return x, y, yaw
+
+
 class OdomHistory:
     """A short, stamp-ordered history of odometry poses, interpolated at a query stamp.
 
@@ -149,8 +158,7 @@ class OdomHistory:
         return self._stamps[0] if self._stamps else None
 
     def push(self, stamp_ns: int, pose: ArrayLike) -> None:
-        x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
-        self.push_xyz(stamp_ns, x, y, yaw)
+        self.push_xyz(stamp_ns, *pose_floats(pose))
 
     def push_xyz(self, stamp_ns: int, x: float, y: float, yaw: float) -> None:
         stamps = self._stamps
@@ -288,12 +296,7 @@ class OdomFeed:
         self._topic = topic
         if self._first_ns is None:
             self._first_ns = stamp_ns
-        # PERF: three floats, not numpy arrays: this runs for every odometry message (an event's
-        # pose is a float64 (3,) array: tolist gives the same floats, ten times faster)
-        if type(pose) is np.ndarray and pose.dtype == np.float64 and pose.shape == (3,):
-            x, y, yaw = pose.tolist()
-        else:
-            x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+        x, y, yaw = pose_floats(pose)
         if not (_isfinite(x) and _isfinite(y) and _isfinite(yaw)):
             counters.warn_once("odom_not_finite", f"odometry on {topic!r} with NaN/inf poses "
                                "was skipped")
