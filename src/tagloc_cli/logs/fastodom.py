@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from tagloc_cli import geometry
 from tagloc_cli.logs.events import OdomEvent, frame
 
 _HEAD = 16  # seq, sec, nsec, frame_id's length
@@ -74,34 +75,22 @@ def odom_arrays_ros1(raws: Sequence[Any]) -> tuple[np.ndarray, str, str, np.ndar
         return None
     stamps = (rows[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
               + rows[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64))
-    v = rows[:, q:].copy().view("<f8").astype(np.float64)  # (N, 85), native order
+    v = rows[:, q:].copy().view("<f8").astype(np.float64, copy=False)  # (N, 85), native order
     found = _arrays(v)
     return None if found is None else (stamps, fid, child, *found)
 
 
 def _arrays(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """se3_scalar / pose_from_tq of every row, and the twist and covariance, as arrays (None: a
-    zero-length quaternion, which the per-message path refuses)."""
-    tx, ty, tz = v[:, 0], v[:, 1], v[:, 2]
-    qx, qy, qz, qw = v[:, 3].copy(), v[:, 4], v[:, 5], v[:, 6].copy()
-    unset = (qx == 0) & (qy == 0) & (qz == 0) & (qw == 0)
-    qw[unset] = 1.0  # an unset orientation is the identity
-    n = np.sqrt(((qx * qx + qy * qy) + qz * qz) + qw * qw)
-    if not (n != 0.0).all():
+    zero-length quaternion, which the per-message path refuses). The same bits as the per-message
+    path: geometry's quaternion norm sums a row's four squares left to right, as it does."""
+    q = v[:, 3:7].copy()
+    q[~q.any(axis=1)] = (0.0, 0.0, 0.0, 1.0)  # an unset orientation is the identity
+    try:
+        m = geometry.se3_from_tq(v[:, :3], q)
+    except ValueError:  # a zero-length quaternion
         return None
-    x, y, z, w = qx / n, qy / n, qz / n, qw / n
-    m = np.zeros((len(v), 4, 4))
-    m[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    m[:, 0, 1] = 2 * (x * y - z * w)
-    m[:, 0, 2] = 2 * (x * z + y * w)
-    m[:, 1, 0] = 2 * (x * y + z * w)
-    m[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    m[:, 1, 2] = 2 * (y * z - x * w)
-    m[:, 2, 0] = 2 * (x * z - y * w)
-    m[:, 2, 1] = 2 * (y * z + x * w)
-    m[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    m[:, 0, 3], m[:, 1, 3], m[:, 2, 3], m[:, 3, 3] = tx, ty, tz, 1.0
-    poses = np.stack([tx, ty, np.arctan2(m[:, 1, 0], m[:, 0, 0])], axis=1)
+    poses = np.column_stack([v[:, 0], v[:, 1], geometry.yaw_from_matrix(m[:, :3, :3])])
     twists = np.ascontiguousarray(v[:, [43, 44, 48]])
     covs = np.ascontiguousarray(v[:, 7:43]).reshape(len(v), 6, 6)
     return poses, m, twists, covs
