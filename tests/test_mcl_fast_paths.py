@@ -323,7 +323,7 @@ def test_kld_keep_equals_kld_cut_of_the_packed_keys():
         assert kld_keep(p, bxy, byaw, err, z, lo, hi) == want, trial
         yaw = wrap_angle(p[:, 2])
         before = yaw.copy()
-        assert kld_keep(p, bxy, byaw, err, z, lo, hi, wrapped_yaw=yaw) == want, trial
+        assert kld_keep(p, bxy, byaw, err, z, lo, hi, cols=bin_columns(p, bxy, byaw, yaw)) == want, trial
         assert yaw.tobytes() == before.tobytes()  # the caller's yaw is read, not changed
     assert kld_keep(np.zeros((0, 3)), 0.5, 0.2, 0.01, 0.99, 10, 100) == 0
 

@@ -24,16 +24,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.mcl.amcl import UpdateGate
+from tagloc_cli.trajectory.interpolation import interpolate_planar, sort_by_stamp
 
 I64 = NDArray[np.int64]
 
 _STAMP = struct.Struct("<4xII")  # a ROS1 header: seq, stamp sec, nsec
 
 
-def update_forecast(reader: Any, gate: UpdateGate) -> Callable[[int, Any], I64] | None:
+def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[[int, Any], I64] | None:
     """``forecast(stamp_ns, odom_pose)``: the stamps of the updates after one at ``stamp_ns`` whose
-    odometry pose was ``odom_pose``, as ``gate`` (the filter's) would open on the log's scans. None
-    when the log's odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
+    odometry pose was ``odom_pose``, as ``gate`` (the filter's) would open on the log's scans, the
+    odometry interpolated at them as the replay does (gaps up to ``max_gap_ns``). None when the
+    log's odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
     from tagloc_cli.logs.fastodom import odom_arrays_ros1
 
     odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
@@ -48,16 +50,11 @@ def update_forecast(reader: Any, gate: UpdateGate) -> Callable[[int, Any], I64] 
         return None
     if found is None or not scans:
         return None
-    o_st, poses = found[0], found[3]
-    order = np.argsort(o_st, kind="stable")
-    o_st, poses = o_st[order], poses[order]
+    o_st, poses = sort_by_stamp(found[0], found[3])
     s_st = np.array([sec * 1_000_000_000 + nsec for sec, nsec in scans], dtype=np.int64)
     s_st = s_st[np.concatenate([[True], s_st[1:] > np.maximum.accumulate(s_st)[:-1]])]  # as the loop
-    s_st = s_st[(s_st >= o_st[0]) & (s_st <= o_st[-1])]
-    x = np.interp(s_st, o_st, poses[:, 0])
-    y = np.interp(s_st, o_st, poses[:, 1])
-    yaw = np.interp(s_st, o_st, np.unwrap(poses[:, 2]))
-    at = np.column_stack([x, y, yaw])
+    ok, at = interpolate_planar(o_st, poses, s_st, max_gap_ns)
+    s_st, at = s_st[ok], at[ok]
     stamps = s_st.tolist()
 
     def forecast(stamp_ns: int, odom_pose: Any) -> I64:
@@ -83,4 +80,4 @@ def used_frames(frame_ns: I64, stamp_ns: int, updates_ns: I64, max_age_ns: int) 
     ok = idx >= 0
     got = frame_ns[np.maximum(idx, 0)]
     ok &= (got > prev) & (updates_ns - got <= max_age_ns)
-    return sorted(set(idx[ok].tolist()))
+    return np.unique(idx[ok]).tolist()

@@ -10,7 +10,7 @@ source of sightings (:mod:`.source`), the fixes (:mod:`.fixes`) and the update p
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,9 @@ from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.policy import LazyEstimate, UpdatePolicy
 from tagloc_cli.fusion.source import DetectionSource, ImageSource, image_camera
+
+if TYPE_CHECKING:
+    from tagloc_cli.mcl.amcl import UpdateGate
 
 F64 = NDArray[np.float64]
 
@@ -40,7 +43,9 @@ class TagFusion:
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def from_config(cls, config: Any, reader: Any, tf: Any, occ_map: Any, counters: Counters) -> TagFusion:
+    def from_config(cls, config: Any, reader: Any, tf: Any, occ_map: Any, counters: Counters,
+                    gate: UpdateGate | None = None) -> TagFusion:
+        """``gate``: the filter's update gate, to foresee which recorded frames its updates use."""
         from tagloc_cli.tagmap import load_tagmap
 
         params = FusionParams.from_mapping(config.fusion)
@@ -83,13 +88,12 @@ class TagFusion:
         if recorded and det_rng is None:
             ahead = read_ahead(reader)
             if ahead is not None:
-                from tagloc_cli.fusion.ahead import update_forecast
-                from tagloc_cli.mcl import AmclParams
-                from tagloc_cli.mcl.amcl import UpdateGate
+                forecast = None
+                if gate is not None and params.tag_frames == "latest":  # else every frame is used
+                    from tagloc_cli.fusion.ahead import update_forecast
 
-                amcl = AmclParams.from_mapping(getattr(config, "params", None) or {})
-                gate = UpdateGate(amcl.update_min_d, amcl.update_min_a)
-                fusion.fixes.preload(ahead, update_forecast(reader, gate))
+                    forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
+                fusion.fixes.preload(ahead, forecast)
         return fusion
 
     def roles(self) -> set[str]:

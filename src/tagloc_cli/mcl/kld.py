@@ -132,10 +132,9 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
 
 def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
              pf_err: float, pf_z: float, min_particles: int, max_particles: int,
-             wrapped_yaw: NDArray[np.float64] | None = None,
              cols: tuple[NDArray[np.int64], ...] | None = None) -> int:
-    """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work (``wrapped_yaw``:
-    as :func:`bin_columns`; ``cols``: the poses' :func:`bin_columns` when the caller has them).
+    """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work (``cols``: the
+    poses' :func:`bin_columns` when the caller has them).
 
     PERF: when the candidates' bins fit a dense grid (:func:`dense_bins`), the first draw of each
     bin is found by a minimum over the draw numbers per cell instead of np.unique's sort, and the
@@ -148,7 +147,7 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
     if min_particles >= max_particles:
         return min(m, max_particles)
     if cols is None:
-        cols = bin_columns(poses_in_draw_order, bin_xy_m, bin_yaw_rad, wrapped_yaw)
+        cols = bin_columns(poses_in_draw_order, bin_xy_m, bin_yaw_rad)
     ix, iy, ia = cols
     dense = dense_bins(ix, iy, ia, n_yaw_bins(bin_yaw_rad))
     if dense is None:

@@ -159,8 +159,10 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         fusion = None
         if config.mode == "fused":
             from tagloc_cli.fusion import TagFusion
+            from tagloc_cli.mcl.amcl import UpdateGate
 
-            fusion = TagFusion.from_config(config, reader, tf, occ_map, counters)
+            fusion = TagFusion.from_config(config, reader, tf, occ_map, counters,
+                                           gate=UpdateGate(params.update_min_d, params.update_min_a))
         if sink is not None:
             sink.start(occ_map, tf, roles)
 
