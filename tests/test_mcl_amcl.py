@@ -49,6 +49,17 @@ def test_gate_is_nav2s_strict_per_axis_test():
     assert not gate.should_update([0, 0, 0], [0.2, 0.2, 0])  # 0.28 m away but per axis below
 
 
+def test_the_gate_on_floats_agrees_with_the_gate():
+    gate = UpdateGate(0.25, 0.2)
+    rng = np.random.default_rng(4)
+    a = rng.uniform([-1, -1, -4], [1, 1, 4], (2000, 3))
+    b = a + rng.normal(0.0, [0.2, 0.2, 0.25], (2000, 3))
+    b[:500, 2] = a[:500, 2] + rng.choice([-1, 1], 500) * (2 * np.pi - rng.uniform(0, 0.4, 500))  # wraps
+    got = [gate.opens(tuple(x), tuple(y)) for x, y in zip(a.tolist(), b.tolist(), strict=True)]
+    want = [gate.should_update(x, y) for x, y in zip(a, b, strict=True)]
+    assert got == want and 200 < sum(got) < 1900
+
+
 @pytest.mark.parametrize("kind", ["likelihood_field", "beam"])
 def test_tracks_a_robot_driving_through_the_room(kind):
     m = world()

@@ -147,7 +147,7 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
         monkeypatch.setattr(ahead_mod, "update_forecast", lambda *a: None)
     elif forecast == "wrong":  # foresees an update 0.1 s after each: never the right ones
         monkeypatch.setattr(ahead_mod, "update_forecast",
-                            lambda *a: lambda stamp, pose: np.array([stamp + 100_000_000]))
+                            lambda *a: lambda stamp, pose, limit: np.array([stamp + 100_000_000]))
 
     def run():
         cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
@@ -251,3 +251,32 @@ def test_a_frames_observations_do_not_depend_on_its_batch(det_log, monkeypatch):
     whole, threes = run(2048), run(3)
     assert len(whole) > 40 and whole.keys() == threes.keys()
     assert all(whole[k] == threes[k] for k in whole)
+
+
+def test_the_update_forecast_follows_the_gate_and_stops_at_its_bound(det_log):
+    from tagloc_cli.fusion.ahead import update_forecast
+    from tagloc_cli.logs import open_log
+    from tagloc_cli.mcl.amcl import UpdateGate
+
+    with open_log(det_log / "det.bag") as reader:
+        reader.keep_for_events({"scan", "odom"})
+        reader.tf_buffer()
+        gate = UpdateGate(0.25, 0.2)
+        forecast = update_forecast(reader, gate, 10**10)
+        assert forecast is not None
+        odom = [(e.stamp_ns, e.pose) for e in reader.events(["odom"])]
+    start_ns, start_pose = odom[0]
+    every = forecast(start_ns, start_pose, 10**6)
+    assert len(every) >= 5 and (np.diff(every) > 0).all()
+    # a bound keeps the first updates only: a forecast is a prefix of the longer one
+    assert forecast(start_ns, start_pose, 3).tolist() == every[:3].tolist()
+    # from a later update on, the same updates follow
+    assert forecast(int(every[1]), _odom_at(odom, int(every[1])), 10**6).tolist()[:2] == \
+        every[2:4].tolist()
+
+
+def _odom_at(odom, stamp_ns):
+    """The odometry pose at ``stamp_ns``, linear between the neighbouring messages."""
+    ts = np.array([t for t, _ in odom], dtype=np.float64)
+    poses = np.array([p for _, p in odom])
+    return np.array([np.interp(stamp_ns, ts, poses[:, k]) for k in range(3)])

@@ -31,11 +31,12 @@ I64 = NDArray[np.int64]
 _STAMP = struct.Struct("<4xII")  # a ROS1 header: seq, stamp sec, nsec
 
 
-def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[[int, Any], I64] | None:
-    """``forecast(stamp_ns, odom_pose)``: the stamps of the updates after one at ``stamp_ns`` whose
-    odometry pose was ``odom_pose``, as ``gate`` (the filter's) would open on the log's scans, the
-    odometry interpolated at them as the replay does (gaps up to ``max_gap_ns``). None when the
-    log's odometry and scans were not kept (not a ROS1 bag) or do not parse at once."""
+def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[[int, Any, int], I64] | None:
+    """``forecast(stamp_ns, odom_pose, max_updates)``: the stamps of the (at most ``max_updates``)
+    updates after one at ``stamp_ns`` whose odometry pose was ``odom_pose``, as ``gate`` (the
+    filter's) would open on the log's scans, the odometry interpolated at them as the replay does
+    (gaps up to ``max_gap_ns``). None when the log's odometry and scans were not kept (not a ROS1
+    bag) or do not parse at once."""
     from tagloc_cli.logs.fastodom import odom_arrays_ros1
 
     odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
@@ -54,16 +55,21 @@ def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[
     s_st = np.array([sec * 1_000_000_000 + nsec for sec, nsec in scans], dtype=np.int64)
     s_st = s_st[np.concatenate([[True], s_st[1:] > np.maximum.accumulate(s_st)[:-1]])]  # as the loop
     ok, at = interpolate_planar(o_st, poses, s_st, max_gap_ns)
-    s_st, at = s_st[ok], at[ok]
-    stamps = s_st.tolist()
+    s_st = s_st[ok]
+    stamps, rows = s_st.tolist(), [tuple(r) for r in at[ok].tolist()]
 
-    def forecast(stamp_ns: int, odom_pose: Any) -> I64:
-        last = np.asarray(odom_pose, dtype=np.float64).reshape(3)
-        out = []
+    def forecast(stamp_ns: int, odom_pose: Any, max_updates: int) -> I64:
+        # at most max_updates: a forecast the replay departs from (an odometry reset, a scan it
+        # cannot use) is made again from there, so a whole-log walk per miss would be quadratic
+        x, y, yaw = np.asarray(odom_pose, dtype=np.float64).reshape(3).tolist()
+        last = (x, y, yaw)
+        out: list[int] = []
         for k in range(int(np.searchsorted(s_st, stamp_ns, side="right")), len(stamps)):
-            if gate.should_update(last, at[k]):  # the filter's own rule
+            if gate.opens(last, rows[k]):  # the filter's gate rule, on floats
                 out.append(stamps[k])
-                last = at[k]
+                if len(out) >= max_updates:
+                    break
+                last = rows[k]
         return np.array(out, dtype=np.int64)
 
     return forecast

@@ -36,6 +36,9 @@ F64 = NDArray[np.float64]
 #: Frames read ahead whose observations are computed in one batch (bounds the batch's arrays and
 #: the observations kept: a chunk's, not a whole log's).
 AHEAD_CHUNK = 2048
+#: The most updates one forecast foresees (each uses one frame at most): a forecast the replay
+#: departs from is made again from there, so its walk over the log's scans stays short.
+FORECAST_UPDATES = 256
 
 
 @dataclass
@@ -68,7 +71,7 @@ class FrameFixes:
         self._ahead_pos = 0
         self._ahead_base = ""
         # the updates foreseen (fusion.ahead): only the frames they use are computed ahead
-        self._forecast: Callable[[int, Any], np.ndarray] | None = None
+        self._forecast: Callable[[int, Any, int], np.ndarray] | None = None
         self._frame_ns = np.zeros(0, dtype=np.int64)
         self._built = np.zeros(0, dtype=bool)
         self._at_update: tuple[int, Any] | None = None  # this update's stamp and odometry pose
@@ -112,7 +115,7 @@ class FrameFixes:
 
     # ------------------------------------------------------------------ frames read ahead
 
-    def preload(self, events: list[Any], forecast: Callable[[int, Any], np.ndarray] | None = None) -> None:
+    def preload(self, events: list[Any], forecast: Callable[[int, Any, int], np.ndarray] | None = None) -> None:
         """Every frame of the source, read ahead (a recorded detections topic: its frames do not
         depend on the filter), so that their observations are computed many at a time, a chunk
         of ``AHEAD_CHUNK`` frames at the first update that needs one of them.
@@ -148,7 +151,7 @@ class FrameFixes:
 
         assert self._ahead_events is not None and self._forecast is not None and self._at_update
         stamp_ns, odom_pose = self._at_update
-        ups = self._forecast(stamp_ns, odom_pose)
+        ups = self._forecast(stamp_ns, odom_pose, FORECAST_UPDATES)
         ix = [i for i in used_frames(self._frame_ns, stamp_ns, ups, int(self.p.tag_max_age_s * 1e9))
               if not self._built[i]][:AHEAD_CHUNK]
         self._built[ix] = True

@@ -41,6 +41,14 @@ class UpdateGate:
         return bool(abs(b[0] - a[0]) > self.update_min_d or abs(b[1] - a[1]) > self.update_min_d
                     or abs(angle_diff(b[2], a[2])) > self.update_min_a)
 
+    def opens(self, last: tuple[float, float, float], now: tuple[float, float, float]) -> bool:
+        """:meth:`should_update` on Python floats (a few times cheaper), for a caller that only
+        foresees updates (fusion.ahead): ``angle_diff`` with math's sin / cos, which may differ
+        from numpy's in the last bit, so a yaw step within an ulp of update_min_a may differ."""
+        d = now[2] - last[2]
+        return (abs(now[0] - last[0]) > self.update_min_d or abs(now[1] - last[1]) > self.update_min_d
+                or abs(math.atan2(math.sin(d), math.cos(d))) > self.update_min_a)
+
 
 def make_free_space_sampler(occ_map: OccupancyMap) -> Callable[[int, np.random.Generator], F64]:
     """Uniform poses over the map's free cells (nav2's NEW_UNIFORM_SAMPLING: a free cell's centre,
