@@ -66,6 +66,15 @@ def ref_range(m, x, y, angle, max_range):
     return max_range
 
 
+def free_poses(m, rng, n, jitter_m=0.0):
+    """``n`` laser positions on free cells' centres of ``m`` (moved by up to ``jitter_m``) and
+    headings uniform in [-pi, pi): the rays the caster tests start from."""
+    free = m.free_cells_world()
+    xy = free[rng.integers(0, len(free), n)]
+    if jitter_m:
+        xy = xy + rng.uniform(-jitter_m, jitter_m, (n, 2))
+    return xy, rng.uniform(-np.pi, np.pi, n)
+
 def test_raycaster_equals_bresenham_walk():
     m = room()
     rc = RangeCaster(m)
@@ -89,9 +98,7 @@ def test_raycaster_on_a_rotated_map():
     m = OccupancyMap(grid=base.grid, resolution_m=RES, origin=np.array([1.0, -2.0, 0.7]))
     rc = RangeCaster(m)
     rng = np.random.default_rng(5)
-    free = m.free_cells_world()
-    xy = free[rng.integers(0, len(free), 300)]
-    yaw = rng.uniform(-np.pi, np.pi, 300)
+    xy, yaw = free_poses(m, rng, 300)
     got = rc.cast(xy, yaw, np.array([0.0]), 6.0)[:, 0]
     want = [ref_range(m, *xy[i], yaw[i], 6.0) for i in range(300)]
     np.testing.assert_allclose(got, want, atol=1e-9)
@@ -272,9 +279,7 @@ def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):
 
     m = room()
     rng = np.random.default_rng(9)
-    free = m.free_cells_world()
-    xy = free[rng.integers(0, len(free), 400)]
-    yaw = rng.uniform(-np.pi, np.pi, 400)
+    xy, yaw = free_poses(m, rng, 400)
     bearings = np.linspace(-2, 2, 7)
     limit = rng.uniform(0.2, 3.0, 7)
     want = RangeCaster(m).cast(xy, yaw, bearings, 4.0, limit)
@@ -294,10 +299,8 @@ def test_cast_reduce_equals_reduce_of_cast_and_chunks_smaller_than_a_scan(monkey
 
     m = room()
     rng = np.random.default_rng(12)
-    free = m.free_cells_world()
-    xy = free[rng.integers(0, len(free), 300)]
+    xy, yaw = free_poses(m, rng, 300)
     xy[:5] = [[-5.0, -5.0], [1.95, 1.35], [2.05, 1.45], [0.85, 2.35], [100.0, 0.0]]  # off / in walls
-    yaw = rng.uniform(-np.pi, np.pi, 300)
     bearings = np.linspace(-3.0, 3.0, 11)
     limit = rng.uniform(0.2, 3.0, 11)
     rc = RangeCaster(m)
@@ -324,9 +327,7 @@ def test_raycaster_walk_of_the_last_rays_equals_the_passes(monkeypatch):
 
     m = room()
     rng = np.random.default_rng(21)
-    free = m.free_cells_world()
-    xy = free[rng.integers(0, len(free), 500)] + rng.uniform(-0.05, 0.05, (500, 2))
-    yaw = rng.uniform(-np.pi, np.pi, 500)
+    xy, yaw = free_poses(m, rng, 500, jitter_m=0.05)
     bearings = np.linspace(-3.0, 3.0, 9)
     limit = rng.uniform(0.2, 3.0, 9)
     monkeypatch.setattr(raycast, "_WALK_RAYS", 0)
@@ -350,9 +351,7 @@ def test_raycaster_with_fewer_cones_gives_the_same_ranges(monkeypatch):
 
     m = room()
     rng = np.random.default_rng(4)
-    free = m.free_cells_world()
-    xy = free[rng.integers(0, len(free), 300)] + rng.uniform(-0.05, 0.05, (300, 2))
-    yaw = rng.uniform(-np.pi, np.pi, 300)
+    xy, yaw = free_poses(m, rng, 300, jitter_m=0.05)
     bearings = np.linspace(-3.0, 3.0, 7)
     full = RangeCaster(m)
     want = full.cast(xy, yaw, bearings, 6.0)
