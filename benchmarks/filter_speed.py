@@ -1,6 +1,6 @@
 """Time one filter update (motion + laser + resample + estimate) per particle count and laser model.
 
-    python benchmarks/filter_speed.py [--counts 500 2000 10000 100000] [--reps 7] [--rounds 5]
+    python benchmarks/filter_speed.py [--counts 500 2000 10000 100000] [--reps 7] [--rounds 5] [--block 10]
         [--nav2-python /work/amcl-venv/bin/python]
 
 The map is a 0.05 m corridor built here: 30 m along x, then an L-turn 10 m along y, 2 m wide,
@@ -22,7 +22,9 @@ that follows a ~20 ms sleep costs up to twice the CPU time of one that follows o
 (``benchmarks/update_profile.py --idle-ms``): the first tagloc model after nav2 pays it, which
 weighs most on the fastest update (likelihood_field at 2 000 particles). Overlapping nav2's
 update with tagloc's does not help: the two then share the cores and both slow down (nav2's
-CPU time 23 -> 35 ms at 2 000 in one such trial).
+CPU time 23 -> 35 ms at 2 000 in one such trial). ``--block K`` lets each side make K updates in a
+row in its turn (the same steps, in order): only the first of each K follows a wait, as in a
+replay, where one update follows another, and the medians are of steady-state updates.
 """
 
 from __future__ import annotations
@@ -189,6 +191,11 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1,
                     help="rounds of --reps alternating updates in this process; each round's "
                          "medians and ratios are printed, the table uses all rounds")
+    ap.add_argument("--block", type=int, default=1,
+                    help="consecutive updates each side makes in its turn (1: update by update). "
+                         "A side's first update after its turn waits pays the idle penalty "
+                         "(module docstring); with a block only one in --block does, as in a "
+                         "replay, where updates follow one another")
     ap.add_argument("--models", nargs="+",
                     default=["likelihood_field", "likelihood_field_prob", "beam"])
     ap.add_argument("--nav2-python", help="interpreter with the `amcl` Python package")
@@ -214,14 +221,16 @@ def main() -> None:
                 runners[model] = TaglocRunner(inputs, model, n)
             wall: dict[str, list[float]] = {name: [] for name in runners}
             cpu: dict[str, list[float]] = {name: [] for name in runners}
-            # take turns update by update, so that load from other jobs hits every side alike;
-            # step 0 is nav2's motion-less first update, then warm-up, then the timed ones
-            for i in range(steps):
+            # take turns update by update (or --block updates at a time), so that load from other
+            # jobs hits every side alike; step 0 is nav2's motion-less first update, then
+            # warm-up, then the timed ones
+            for lo in range(0, steps, args.block):
                 for name, runner in runners.items():
-                    dt, dc = runner.step(i)
-                    if i > warmup:
-                        wall[name].append(dt)
-                        cpu[name].append(dc)
+                    for i in range(lo, min(steps, lo + args.block)):
+                        dt, dc = runner.step(i)
+                        if i > warmup:
+                            wall[name].append(dt)
+                            cpu[name].append(dc)
             for runner in runners.values():
                 if isinstance(runner, Nav2Runner):
                     runner.close()
