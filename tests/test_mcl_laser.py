@@ -430,3 +430,38 @@ def test_range_limits_follow_nav2_and_survive_a_zero_range_max():
     assert range_limits(0.05, 12.0, AmclParams(laser_max_range=8.0, laser_min_range=0.2)) == (0.2, 8.0)
     assert range_limits(0.05, 0.0, AmclParams()) == (0.05, 100.0)  # driver bug: no maximum
     assert range_limits(0.05, float("nan"), AmclParams(laser_max_range=-1.0)) == (0.05, float("inf"))
+
+
+def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
+    # exponents below -512 take libm's slow path; the floor at -500 must not change pz
+    from tagloc_cli.mcl import laser
+
+    m, _, scan = _setup(n=50, seed=5)
+    rng = np.random.default_rng(1)
+    for kw in ({}, {"z_short": 0.0}, {"z_rand": 1e-150, "z_max": 1e-150}, {"z_hit": 1.0}):
+        params = AmclParams.from_mapping({"laser_model_type": "beam", "max_beams": 60, **kw})
+        model = BeamModel(params, m)
+        prep = prepare_scan(scan, params, "floor")
+        obs = prep.ranges_m[np.isfinite(prep.ranges_m)]
+        # |z| up to 12 m: exponents from 0 to -3600, through libm's special-case range
+        expected = np.abs(obs[None, :] + rng.uniform(-12.0, 12.0, (200, obs.size)))
+        expected[:, 0] = obs[0] + np.linspace(6.0, 7.0, 200)  # z^2 / 2 sigma^2 in [450, 613]
+        _, const = model._beam_terms(obs, prep.range_max_m)
+        assert laser._exp_floor(params.z_hit, const) == laser._EXP_FLOOR
+        sums = model._pz_cubed_sums(obs, prep.range_max_m)
+        np.testing.assert_array_equal(sums(expected), model.pz_cubed(obs, expected,
+                                                                     prep.range_max_m).sum(axis=1))
+        pz, _, _ = model._pz_pass(obs, prep.range_max_m)(expected)
+        z = obs[None, :] - expected
+        plain = (params.z_hit * np.exp(z * z * (-1.0 / (2.0 * params.sigma_hit**2)))
+                 + (z < 0.0) * model._beam_terms(obs, prep.range_max_m)[0][None, :]
+                 + const[None, :])
+        np.testing.assert_array_equal(pz.reshape(plain.shape), plain)
+
+
+def test_beam_pz_has_no_exponent_floor_without_a_positive_constant_term():
+    from tagloc_cli.mcl import laser
+
+    assert laser._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
+    assert laser._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)
+    assert laser._exp_floor(0.5, np.array([1e-150])) == laser._EXP_FLOOR

@@ -444,6 +444,28 @@ def set_converged(poses: F64, dist_m: float) -> bool:
     return True
 
 
+# exp() of an argument below about -512 takes libm's slow special-case path (2-4x the cost of
+# the ordinary one, measured here); exp(-500) = 7.1e-218 is already far below any pz term's
+# half-ulp (see _exp_floor)
+_EXP_FLOOR = -500.0
+
+
+def _exp_floor(z_hit: float, const: F64) -> float | None:
+    """A lower bound for the Gaussian term's exponent that changes no pz bit, or None.
+
+    pz = (z_hit e + s) + c per beam, e = exp(q), s >= 0 the short term, c = const > 0. Raising
+    q < _EXP_FLOOR to _EXP_FLOOR changes z_hit e only below E = z_hit exp(_EXP_FLOOR) (rounded
+    up). If s >= 2^54 E, z_hit e + s rounds to s either way (a half-ulp of s exceeds E); if not,
+    the sum is below 2^55 E, under c's half-ulp once c >= 2^110 E: the sum plus c rounds to c
+    either way. So pz (and pz^3) keeps its bits when every beam's c >= 2^110 E (z_rand > 0
+    gives c >= z_rand / range_max: about 1e-184 z_hit is enough); else no floor (z_rand = 0).
+    """
+    if const.size == 0:
+        return None
+    bound = 2.0**110 * abs(z_hit) * math.exp(_EXP_FLOOR) * (1.0 + 2.0**-40)
+    return _EXP_FLOOR if float(const.min()) >= bound else None
+
+
 class BeamModel:
     """nav2's ``beam`` model: p = 1 + sum pz^3, expected ranges by exact vectorized ray casting."""
 
@@ -524,6 +546,7 @@ class BeamModel:
         tiles: dict[str, F64] = {}
         bufs: dict[str, NDArray[Any]] = {}
         scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
+        floor = _exp_floor(p.z_hit, const)
 
         def pz(expected: F64) -> tuple[F64, F64, int]:
             rows = expected.shape[0]
@@ -536,6 +559,8 @@ class BeamModel:
             np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
             np.multiply(z, z, out=q)
             q *= scale
+            if floor is not None:
+                np.maximum(q, floor, out=q)
             np.exp(q, out=q)
             q *= p.z_hit
             np.less(z, 0.0, out=neg)
