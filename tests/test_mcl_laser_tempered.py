@@ -191,6 +191,46 @@ def test_beam_tempered_is_the_tempered_product_of_the_beam_pz():
           + (z < 0) * p.z_short * p.lambda_short * np.exp(-p.lambda_short * obs)[None, :]
           + (obs == 8.0)[None, :] * p.z_max + (obs < 8.0)[None, :] * p.z_rand / 8.0)
     want = np.log(pz).sum(axis=1) * 9 / keep.sum()
-    # the caster stops rays 8 sigma past the reading: the Gaussian term there is < 1e-14
-    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    # the caster stops rays 8 sigma past the reading: the Gaussian term there is < 1e-14; its
+    # exp() runs in float32: <= 1.2e-7 per beam's log, times kappa = 9 / 44 beams
+    np.testing.assert_allclose(got, want, rtol=0, atol=44 * 1.2e-7 * 9 / 44)
     assert near_truth(poses[np.argmax(got)])
+
+
+def _beam_tempered_kernels(**kw):
+    """The beam_tempered model's fast log sums and its per-beam float64 reference, on readings
+    that include max-range ones and expected ranges from a hit to far past every reading."""
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
+
+    m = box_room()
+    model = BeamTemperedModel(params(laser_model_type="beam_tempered", **kw), m)
+    rng = np.random.default_rng(4)
+    rmax = 8.0
+    obs = rng.uniform(0.1, rmax, 61)
+    obs[:5] = rmax
+    expected = np.clip(obs[None, :] + rng.normal(0, 0.6, (70, obs.size)), 0.0, rmax)
+    expected[:, 5:9] = rmax  # far past the reading: the Gaussian term underflows
+    expected[:, 9] = obs[9]  # exact hits
+    return model._log_pz_sums(obs, rmax), model._log_pz_sums_per_beam(obs, rmax), expected
+
+
+@pytest.mark.parametrize("z_rand", [0.5, 1e-40])
+def test_beam_tempered_log_of_products_equals_the_sum_of_logs(z_rand):
+    # 1e-40: pz can be ~1e-40, so a product may hold only ~16 beams: several per particle
+    fast, per_beam, expected = _beam_tempered_kernels(z_rand=z_rand)
+    want = per_beam(expected)
+    for rows in (70, 3, 1):  # the reused buffers shrink and grow again
+        got = fast(expected[:rows])
+        assert got.shape == (rows,)
+        # float32 exp: ~6e-8 relative on the hit term, at most that much per beam's log
+        np.testing.assert_allclose(got, want[:rows], rtol=0, atol=61 * 1.2e-7)
+    assert not np.array_equal(fast(expected), want)  # it is the fast path, not the reference
+    np.testing.assert_allclose(fast(expected), want, rtol=0, atol=61 * 1.2e-7)
+
+
+def test_beam_tempered_without_random_term_keeps_the_per_beam_logs():
+    # z_rand = 0: no positive floor under pz, so no product is safe: float64 logs, floored
+    fast, per_beam, expected = _beam_tempered_kernels(z_rand=0.0)
+    got = fast(expected)
+    np.testing.assert_array_equal(got, per_beam(expected))
+    assert np.isfinite(got).all()

@@ -12,9 +12,12 @@ keep their formulas exactly.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tagloc_cli.mcl.laser import (
     F64,
@@ -22,6 +25,7 @@ from tagloc_cli.mcl.laser import (
     LaserObservation,
     LikelihoodFieldProbModel,
 )
+from tagloc_cli.mcl.raycast import tile_rows
 
 
 class LikelihoodFieldTemperedModel(LikelihoodFieldProbModel):
@@ -131,12 +135,60 @@ class BeamTemperedModel(BeamModel):
 
     def _log_pz_sums(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
         """``expected (rows, B) -> sum_beams log pz``, pz the beam model's (hit, short, max,
-        random), floored at the smallest positive double so that one beam no term explains
-        cannot zero a particle.
+        random); pz > 0 is floored (z_rand = 0) so that one beam no term explains cannot zero
+        a particle.
 
-        PERF: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: the same bits as
-        the plain broadcast form, in half the time).
+        PERF (rounding changes, measured: see the commit): with every beam's constant term
+        ``c > 0`` (``z_rand > 0``), pz lies in ``[c_min, pz_max]``, so a product of up to K
+        beams' pz stays within 1e+-290: ``sum log pz = sum over segments of log prod pz``, one
+        log per segment of <= K beams (one per particle with nav2's defaults) instead of one
+        per beam; and the Gaussian's exp() runs in float32 (numpy's SIMD loop; float64's is
+        libm's, ~5x slower here), its relative error ~1e-7 on the hit term only. Without a
+        positive floor (``z_rand = 0``), today's per-beam logs of :meth:`BeamModel._pz_pass`.
         """
+        b = obs.size
+        short, const = self._beam_terms(obs, rmax)
+        c_min = float(const.min()) if b else 0.0
+        if not c_min > 0.0:
+            return self._log_pz_sums_per_beam(obs, rmax)
+        p = self.params
+        pz_max = abs(p.z_hit) + float(short.max()) + float(const.max())
+        worst = max(-math.log(c_min), math.log(pz_max), 1e-300)
+        seg = max(1, min(b, int(_LOG_RANGE / worst)))  # beams per product
+        per_row = -(-b // seg)
+        scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
+        z_hit = p.z_hit
+        tiles: dict[str, NDArray[Any]] = {}
+
+        def log_sums(expected: F64) -> F64:
+            rows = expected.shape[0]
+            n = rows * b
+            if tiles.get("obs", np.zeros(0)).size < n:
+                tiles.update(obs=tile_rows(obs, rows), short=tile_rows(short, rows),
+                             const=tile_rows(const, rows), z=np.empty(n), q=np.empty(n),
+                             e=np.empty(n, dtype=np.float32), neg=np.empty(n, dtype=bool),
+                             starts=(np.arange(rows)[:, None] * b
+                                     + np.arange(0, b, seg)[None, :]).ravel())
+            z, q, e, neg = tiles["z"][:n], tiles["q"][:n], tiles["e"][:n], tiles["neg"][:n]
+            np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
+            np.multiply(z, z, out=q)
+            q *= scale
+            np.exp(q, out=e, dtype=np.float32, casting="same_kind")
+            np.multiply(e, z_hit, out=q, dtype=np.float64)
+            np.less(z, 0.0, out=neg)
+            np.multiply(neg, tiles["short"][:n], out=z)
+            q += z
+            q += tiles["const"][:n]
+            prods = np.multiply.reduceat(q, tiles["starts"][:rows * per_row])
+            np.log(prods, out=prods)
+            return prods if per_row == 1 else prods.reshape(rows, per_row).sum(axis=1)
+
+        return log_sums
+
+    def _log_pz_sums_per_beam(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
+        """:meth:`_log_pz_sums` as one float64 log per beam, pz floored at the smallest positive
+        double: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: the same bits as
+        the plain broadcast form)."""
         b = obs.size
         pz_pass = self._pz_pass(obs, rmax)
         tiny = np.finfo(np.float64).tiny
@@ -148,3 +200,8 @@ class BeamTemperedModel(BeamModel):
             return q.reshape(rows, b).sum(axis=1)
 
         return log_sums
+
+
+# |log| of the largest and smallest product of pz that _log_pz_sums forms: 1e+-290, clear of
+# float64's overflow and of its subnormals (below 2.2e-308)
+_LOG_RANGE = 290.0 * math.log(10.0)
