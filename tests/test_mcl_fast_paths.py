@@ -228,6 +228,36 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
                 assert np.array_equal(table[j], one), (w, h, q, j)
 
 
+def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> None:
+    """Tables whose last minor column is non-free (the caster's padded grids) take the flat-row
+    sweep, stacked or alone; each equals the int64 reference."""
+    from tagloc_cli.mcl import raycast
+    from tagloc_cli.mcl.raycast import _box_major, _cone_major, _cone_reference, _row_run
+
+    calls = []
+    flat = raycast._cone_rows
+    monkeypatch.setattr(raycast, "_cone_rows", lambda *a: (calls.append(1), flat(*a)))
+    rng = np.random.default_rng(13)
+    for w, h in ((70, 40), (9, 2), (260, 5)):
+        grids = []
+        for p in (0.02, 0.1, 0.4):
+            nonfree = rng.random((h, w)) < p  # [minor][major], as _cone_reference takes it
+            nonfree[-1] = True  # the last minor row non-free; every other border stays random
+            grids.append(nonfree)
+        boxes = [_box_major(np.ascontiguousarray(g.T)) for g in grids]
+        for q in (1, 2, 4, 8, 16, 64, 256):
+            n_calls = len(calls)
+            table = np.zeros((3, w, h), dtype=np.uint8)
+            _cone_major(np.stack(boxes, axis=1), q, table.transpose(1, 0, 2))
+            for j, g in enumerate(grids):
+                want = _cone_reference(g, _row_run(g), q).T
+                assert np.array_equal(table[j], want), (w, h, q, j)
+                one = np.empty((w, h), dtype=np.uint8)
+                _cone_major(boxes[j], q, one)
+                assert np.array_equal(one, want), (w, h, q, j)
+            assert len(calls) == n_calls + (4 if q <= raycast._CAP else 0)
+
+
 def test_raycaster_table_is_each_orientations_cone_sweep() -> None:
     """RangeCaster's table, orientation by orientation and cone by cone, is the one-table sweep of
     that orientation's flipped / transposed grid (the layout the rays index)."""
