@@ -28,7 +28,7 @@ so a ray costs a few numpy passes instead of one per cell:
 * Per pass a ray costs 11 elementwise operations on int32 / float64 buffers that are reused
   between calls. A ray is finished when its step ``k`` stops changing (it sits on a non-free cell,
   or it parked one step past its last step to check). Rays are set up and make their first
-  passes (where ~75 % of them finish) in chunks of ~16k that stay in cache; the rest go on
+  passes (where ~75 % of them finish) in chunks of ~32k that stay in cache; the rest go on
   together, dropped from the buffers (compaction) as they finish; the last few (``_WALK_RAYS``)
   are walked cell by cell, ``_WALK_STEPS`` cells per pass. Only each ray's final ``k`` is
   kept: the ranges are computed at the end from ``k`` and the ray's slope, chunk by chunk, and
@@ -60,7 +60,9 @@ CONE_QS = (1, 2, 4, 8, 16, 64, 256)
 # (1, 2, 4, 16, 256): +2 % ray-passes on aces; (1, 4, 16, 64, 256) was +18 %
 COARSE_QS = ((1, 2, 4, 16, 256), (1, 4, 16), (1,))
 TABLE_BUDGET_BYTES = 128 * 2**20
-_SETUP_CHUNK = 16384
+# 32k rays: one chunk for ~500 particles x 60 beams (half the setup's calls), and 4-9 % faster
+# than 16k at 2 000 particles too (raycast_speed's clouds on the aces and corridor maps)
+_SETUP_CHUNK = 32768
 _BLOCK_RAYS = 131072
 _COMPACT = 0.5  # compact the active rays once this fraction has finished
 _CHUNK_PASSES = 3  # passes each chunk of rays makes before the rays left go on together
@@ -441,7 +443,7 @@ class RangeCaster:
         u += self._offsets
         u += cols[:, _MINOR_COL]
         starts[...] = u
-        # Chunks of ~16k rays: the setup and the first passes (where most rays finish) work on
+        # Chunks of ~32k rays: the setup and the first passes (where most rays finish) work on
         # arrays that stay in cache; the rays left then go on together.
         m = 0
         for lo in range(0, ni, per_chunk):
