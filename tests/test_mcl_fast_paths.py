@@ -235,8 +235,14 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
     from tagloc_cli.mcl.raycast import _box_major, _cone_major, _cone_reference, _row_run
 
     calls = []
-    flat = raycast._cone_rows
-    monkeypatch.setattr(raycast, "_cone_rows", lambda *a: (calls.append(1), flat(*a)))
+    flat_rows = raycast._flat_rows
+
+    def counted(box):
+        flat = flat_rows(box)
+        calls.extend([1] if flat is not None else [])
+        return flat
+
+    monkeypatch.setattr(raycast, "_flat_rows", counted)
     rng = np.random.default_rng(13)
     for w, h in ((70, 40), (9, 2), (260, 5)):
         grids = []

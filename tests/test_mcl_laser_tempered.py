@@ -192,8 +192,8 @@ def test_beam_tempered_is_the_tempered_product_of_the_beam_pz():
           + (obs == 8.0)[None, :] * p.z_max + (obs < 8.0)[None, :] * p.z_rand / 8.0)
     want = np.log(pz).sum(axis=1) * 9 / keep.sum()
     # the caster stops rays 8 sigma past the reading: the Gaussian term there is < 1e-14; its
-    # exp() runs in float32: <= 1.2e-7 per beam's log, times kappa = 9 / 44 beams
-    np.testing.assert_allclose(got, want, rtol=0, atol=44 * 1.2e-7 * 9 / 44)
+    # exp() runs in float32: ~1.4e-7 per beam's log at these terms, times kappa = 9 / 44 beams
+    np.testing.assert_allclose(got, want, rtol=0, atol=44 * 2e-7 * 9 / 44)
     assert near_truth(poses[np.argmax(got)])
 
 
@@ -214,23 +214,39 @@ def _beam_tempered_kernels(**kw):
     return model._log_pz_sums(obs, rmax), model._log_pz_sums_per_beam(obs, rmax), expected
 
 
-@pytest.mark.parametrize("z_rand", [0.5, 1e-40])
-def test_beam_tempered_log_of_products_equals_the_sum_of_logs(z_rand):
-    # 1e-40: pz can be ~1e-40, so a product may hold only ~16 beams: several per particle
+@pytest.mark.parametrize(("z_rand", "atol_per_beam"), [(0.5, 2e-7), (1e-40, 1e-13)])
+def test_beam_tempered_log_of_products_equals_the_sum_of_logs(z_rand, atol_per_beam):
+    # 0.5: float32 exp, ~1.4e-7 per beam's log at most; 1e-40: pz can be ~1e-40, so a product
+    # may hold only ~16 beams (several per particle), and c < 1e-30 z_hit keeps the float64 exp
     fast, per_beam, expected = _beam_tempered_kernels(z_rand=z_rand)
     want = per_beam(expected)
-    for rows in (70, 3, 1):  # the reused buffers shrink and grow again
+    for rows in (1, 70, 3):  # the reused buffers (and the segments' starts) grow, then shrink
         got = fast(expected[:rows])
         assert got.shape == (rows,)
-        # float32 exp: ~6e-8 relative on the hit term, at most that much per beam's log
-        np.testing.assert_allclose(got, want[:rows], rtol=0, atol=61 * 1.2e-7)
+        np.testing.assert_allclose(got, want[:rows], rtol=0, atol=61 * atol_per_beam)
     assert not np.array_equal(fast(expected), want)  # it is the fast path, not the reference
-    np.testing.assert_allclose(fast(expected), want, rtol=0, atol=61 * 1.2e-7)
+    np.testing.assert_allclose(fast(expected), want, rtol=0, atol=61 * atol_per_beam)
 
 
-def test_beam_tempered_without_random_term_keeps_the_per_beam_logs():
-    # z_rand = 0: no positive floor under pz, so no product is safe: float64 logs, floored
-    fast, per_beam, expected = _beam_tempered_kernels(z_rand=0.0)
+def test_beam_tempered_products_are_bounded_by_the_largest_pz_too():
+    # a steep short term (lambda_short 1e5, readings of 10 um) makes pz ~1.8e3: 300 beams'
+    # product would overflow; the segments follow log(pz_max), so every sum stays finite
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
+
+    model = BeamTemperedModel(params(laser_model_type="beam_tempered", lambda_short=1e5), box_room())
+    obs = np.full(300, 1e-5)
+    expected = np.full((4, 300), 2.0)  # the readings are short: the short term applies
+    got = model._log_pz_sums(obs, 8.0)(expected)
+    want = model._log_pz_sums_per_beam(obs, 8.0)(expected)
+    assert np.isfinite(got).all() and (got > 300 * 7.0).all()  # log(1.8e3) = 7.5 per beam
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("z_rand", [0.0, 1e-310])
+def test_beam_tempered_without_a_normal_floor_keeps_the_per_beam_logs(z_rand):
+    # z_rand = 0: no positive floor under pz, so no product is safe: float64 logs, floored;
+    # 1e-310: c is subnormal, below the floor the reference applies
+    fast, per_beam, expected = _beam_tempered_kernels(z_rand=z_rand)
     got = fast(expected)
     np.testing.assert_array_equal(got, per_beam(expected))
     assert np.isfinite(got).all()

@@ -462,7 +462,7 @@ def _exp_floor(z_hit: float, const: F64) -> float | None:
     """
     if const.size == 0:
         return None
-    bound = 2.0**110 * abs(z_hit) * math.exp(_EXP_FLOOR) * (1.0 + 2.0**-40)
+    bound = 2.0**110 * z_hit * math.exp(_EXP_FLOOR) * (1.0 + 2.0**-40)
     return _EXP_FLOOR if float(const.min()) >= bound else None
 
 
@@ -533,20 +533,26 @@ class BeamModel:
         pz += const[None, :]
         return pz * pz * pz
 
-    def _pz_pass(self, obs: F64, rmax: float) -> Callable[[F64], tuple[F64, F64, int]]:
+    def _pz_pass(self, obs: F64, rmax: float, *, exp32: bool = False,
+                 terms: tuple[F64, F64] | None = None) -> Callable[[F64], tuple[F64, F64, int]]:
         """``expected (rows, B) -> (pz, spare, rows)``: the beam model's pz (hit, short, max,
         random) flat in a reused buffer, and a spare buffer of the same size, computed with
         the per-beam terms tiled once and every pass in place (broadcasting against (B,) rows
         costs several times a plain elementwise pass). The same operations on the same operands
         as :meth:`pz_cubed`'s broadcast form, so the same bits; the callers reduce pz their way.
+
+        ``exp32``: the Gaussian's exp() in float32 (numpy's SIMD loop), the rest in float64: a
+        rounding change, for tagloc's own models only (``BeamTemperedModel``). ``terms``: the
+        :meth:`_beam_terms` of ``obs`` when the caller has them.
         """
         p = self.params
         b = obs.size
-        short, const = self._beam_terms(obs, rmax)
+        short, const = self._beam_terms(obs, rmax) if terms is None else terms
         tiles: dict[str, F64] = {}
         bufs: dict[str, NDArray[Any]] = {}
         scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
-        floor = _exp_floor(p.z_hit, const)
+        # (float32's exp has no slow path to avoid: no floor there)
+        floor = None if exp32 else _exp_floor(p.z_hit, const)
 
         def pz(expected: F64) -> tuple[F64, F64, int]:
             rows = expected.shape[0]
@@ -554,15 +560,21 @@ class BeamModel:
             if tiles.get("obs", np.zeros(0)).size < n:
                 tiles.update(obs=tile_rows(obs, rows), short=tile_rows(short, rows),
                              const=tile_rows(const, rows))
-                bufs.update(z=np.empty(n), q=np.empty(n), neg=np.empty(n, dtype=bool))
+                bufs.update(z=np.empty(n), q=np.empty(n), neg=np.empty(n, dtype=bool),
+                            e=np.empty(n if exp32 else 0, dtype=np.float32))
             z, q, neg = bufs["z"][:n], bufs["q"][:n], bufs["neg"][:n]
             np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
             np.multiply(z, z, out=q)
             q *= scale
-            if floor is not None:
-                np.maximum(q, floor, out=q)
-            np.exp(q, out=q)
-            q *= p.z_hit
+            if exp32:
+                e = bufs["e"][:n]
+                np.exp(q, out=e, dtype=np.float32, casting="same_kind")
+                np.multiply(e, p.z_hit, out=q, dtype=np.float64)
+            else:
+                if floor is not None:
+                    np.maximum(q, floor, out=q)
+                np.exp(q, out=q)
+                q *= p.z_hit
             np.less(z, 0.0, out=neg)
             np.multiply(neg, tiles["short"][:n], out=z)
             q += z

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +24,6 @@ from tagloc_cli.mcl.laser import (
     LaserObservation,
     LikelihoodFieldProbModel,
 )
-from tagloc_cli.mcl.raycast import tile_rows
 
 
 class LikelihoodFieldTemperedModel(LikelihoodFieldProbModel):
@@ -138,64 +136,54 @@ class BeamTemperedModel(BeamModel):
         random); pz > 0 is floored (z_rand = 0) so that one beam no term explains cannot zero
         a particle.
 
-        PERF (rounding changes, measured: see the commit): with every beam's constant term
-        ``c > 0`` (``z_rand > 0``), pz lies in ``[c_min, pz_max]``, so a product of up to K
-        beams' pz stays within 1e+-290: ``sum log pz = sum over segments of log prod pz``, one
-        log per segment of <= K beams (one per particle with nav2's defaults) instead of one
-        per beam; and the Gaussian's exp() runs in float32 (numpy's SIMD loop; float64's is
-        libm's, ~5x slower here), its relative error ~1e-7 on the hit term only. Without a
-        positive floor (``z_rand = 0``), today's per-beam logs of :meth:`BeamModel._pz_pass`.
+        PERF (rounding changes, measured: see the commit that made them): with every beam's
+        constant term ``c`` at least the smallest normal double (``z_rand > 0``), pz lies in
+        ``[c_min, pz_max]``, so a product of up to K beams' pz stays within 1e+-290: ``sum log
+        pz = sum over segments of log prod pz``, one log per segment of <= K beams (one per
+        particle with nav2's defaults) instead of one per beam. And where ``c_min >= 1e-30
+        z_hit`` (nav2's defaults: 0.05 / range_max) the Gaussian's exp() runs in float32
+        (numpy's SIMD loop; float64's is libm's, ~5x slower here): rounding the exponent to
+        float32 and float32's exp err by about ``(|q| + 2) 2^-24`` relative on the hit term,
+        and the hit term is then either negligible beside c (below float32's normal range) or
+        near it: at most ~2e-6 on a beam's log, 1.4e-7 at nav2's defaults. Otherwise the
+        exp() stays float64; without a normal floor under pz, today's per-beam logs.
         """
         b = obs.size
-        short, const = self._beam_terms(obs, rmax)
+        terms = self._beam_terms(obs, rmax)
+        short, const = terms
         c_min = float(const.min()) if b else 0.0
-        if not c_min > 0.0:
-            return self._log_pz_sums_per_beam(obs, rmax)
+        if not c_min >= _TINY:  # z_rand = 0, or a subnormal c the reference's floor would lift
+            return self._log_pz_sums_per_beam(obs, rmax, terms)
         p = self.params
-        pz_max = abs(p.z_hit) + float(short.max()) + float(const.max())
+        pz_max = p.z_hit + float(short.max()) + float(const.max())
         worst = max(-math.log(c_min), math.log(pz_max), 1e-300)
         seg = max(1, min(b, int(_LOG_RANGE / worst)))  # beams per product
         per_row = -(-b // seg)
-        scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
-        z_hit = p.z_hit
-        tiles: dict[str, NDArray[Any]] = {}
+        pz_pass = self._pz_pass(obs, rmax, exp32=c_min >= _EXP32_MIN_C * p.z_hit, terms=terms)
+        starts: list[NDArray[np.intp]] = [np.zeros(0, dtype=np.intp)]  # grown as rows grow
 
         def log_sums(expected: F64) -> F64:
-            rows = expected.shape[0]
-            n = rows * b
-            if tiles.get("obs", np.zeros(0)).size < n:
-                tiles.update(obs=tile_rows(obs, rows), short=tile_rows(short, rows),
-                             const=tile_rows(const, rows), z=np.empty(n), q=np.empty(n),
-                             e=np.empty(n, dtype=np.float32), neg=np.empty(n, dtype=bool),
-                             starts=(np.arange(rows)[:, None] * b
-                                     + np.arange(0, b, seg)[None, :]).ravel())
-            z, q, e, neg = tiles["z"][:n], tiles["q"][:n], tiles["e"][:n], tiles["neg"][:n]
-            np.subtract(tiles["obs"][:n], expected.reshape(-1), out=z)
-            np.multiply(z, z, out=q)
-            q *= scale
-            np.exp(q, out=e, dtype=np.float32, casting="same_kind")
-            np.multiply(e, z_hit, out=q, dtype=np.float64)
-            np.less(z, 0.0, out=neg)
-            np.multiply(neg, tiles["short"][:n], out=z)
-            q += z
-            q += tiles["const"][:n]
-            prods = np.multiply.reduceat(q, tiles["starts"][:rows * per_row])
+            q, _, rows = pz_pass(expected)
+            m = rows * per_row
+            if starts[0].size < m:
+                starts[0] = (np.arange(rows)[:, None] * b + np.arange(0, b, seg)[None, :]).ravel()
+            prods = np.multiply.reduceat(q, starts[0][:m])
             np.log(prods, out=prods)
             return prods if per_row == 1 else prods.reshape(rows, per_row).sum(axis=1)
 
         return log_sums
 
-    def _log_pz_sums_per_beam(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
+    def _log_pz_sums_per_beam(self, obs: F64, rmax: float,
+                              terms: tuple[F64, F64] | None = None) -> Callable[[F64], F64]:
         """:meth:`_log_pz_sums` as one float64 log per beam, pz floored at the smallest positive
         double: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: the same bits as
         the plain broadcast form)."""
         b = obs.size
-        pz_pass = self._pz_pass(obs, rmax)
-        tiny = np.finfo(np.float64).tiny
+        pz_pass = self._pz_pass(obs, rmax, terms=terms)
 
         def log_sums(expected: F64) -> F64:
             q, _, rows = pz_pass(expected)
-            np.maximum(q, tiny, out=q)
+            np.maximum(q, _TINY, out=q)
             np.log(q, out=q)
             return q.reshape(rows, b).sum(axis=1)
 
@@ -205,3 +193,7 @@ class BeamTemperedModel(BeamModel):
 # |log| of the largest and smallest product of pz that _log_pz_sums forms: 1e+-290, clear of
 # float64's overflow and of its subnormals (below 2.2e-308)
 _LOG_RANGE = 290.0 * math.log(10.0)
+_TINY = float(np.finfo(np.float64).tiny)
+# the float32 exp only where c_min >= this times z_hit: a hit term below float32's normal range
+# (1.2e-38 z_hit) is then under 1.2e-8 of c (see _log_pz_sums)
+_EXP32_MIN_C = 1e-30

@@ -173,9 +173,9 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     w, h = box.shape[0], box.shape[-1]
     mid = box.shape[1:-1]
     far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
-    if box.flags.c_contiguous and h > 1 and not box[..., h - 1].any():
-        _cone_rows(box.reshape(w, -1), q, far, out)
-        return
+    flat = _flat_rows(box)
+    if flat is not None:
+        box, mid, h = flat, (), flat.shape[1]
     s_t = np.empty((w + q, *mid, h + 1), dtype=np.int16)  # rows < w are written before read
     s_t[w:] = far
     s_t[..., h] = far
@@ -188,34 +188,24 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
         np.minimum(s_t[x0 + q:x_end + q, ..., :h], s_t[x0 + q:x_end + q, ..., 1:h + 1], out=t)
         t += q
         np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
-    np.minimum(s_t[:w, ..., :h], _CAP, out=out, casting="unsafe")
+    np.minimum(s_t[:w, ..., :h].reshape(out.shape), _CAP, out=out, casting="unsafe")
 
 
-def _cone_rows(box: NDArray[np.int16], q: int, far: np.int16, out: NDArray[np.uint8]) -> None:
-    """:func:`_cone_major` for ``box`` (major, k * minor) whose last minor column is non-free in
-    each of the k tables (the caster's padded grids: box 0 there), swept on whole flat rows.
+def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
+    """``box`` (major, [k,] minor) as (major, k * minor) flat rows when every table's last minor
+    column is non-free (box 0: the caster's padded grids), else None.
 
     Cell j's sub-cones read j and j + 1 of the row ahead; at a table's last minor column that
     pair straddles two tables, but the cell's box is 0, so its cone is 0 whatever it reads (as
-    with the general sweep's padding column, which is then not needed). Every block is one
-    contiguous 2-D slice. PERF: 2-2.5x faster per sweep than the (major, k, minor + 1) form
-    (the corridor map's four steep orientations, q = 1: 6.8 -> 3.1 ms); the corridor map's
+    with the sweep's own padding column). :func:`_cone_major` then sweeps k tables as one, each
+    block one contiguous 2-D slice. PERF: 2-2.5x faster per sweep than the (major, k, minor + 1)
+    form (the corridor map's four steep orientations, q = 1: 6.8 -> 3.1 ms); the corridor map's
     whole construction 0.052 -> 0.046 s CPU.
     """
-    w, kh = box.shape
-    s_t = np.empty((w + q, kh), dtype=np.int16)  # rows < w are written before read
-    s_t[w:] = far
-    s_t[:w, kh - 1] = 0  # the last table's last minor column: non-free
-    box_q = np.where(box <= q, box, far)
-    tmp = np.empty((q, kh - 1), dtype=np.int16)
-    for x_end in range(w, 0, -q):
-        x0 = max(0, x_end - q)
-        ahead = s_t[x0 + q:x_end + q]
-        t = tmp[:x_end - x0]
-        np.minimum(ahead[:, :kh - 1], ahead[:, 1:], out=t)
-        t += q
-        np.minimum(box_q[x0:x_end, :kh - 1], t, out=s_t[x0:x_end, :kh - 1])
-    np.minimum(s_t[:w].reshape(out.shape), _CAP, out=out, casting="unsafe")
+    h = box.shape[-1]
+    if box.flags.c_contiguous and h > 1 and not box[..., h - 1].any():
+        return box.reshape(box.shape[0], -1)
+    return None
 
 
 def tile_rows(row: NDArray[Any], reps: int) -> NDArray[Any]:
