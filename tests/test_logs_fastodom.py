@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tagloc_cli.logs import LogWriter, build, fastodom, open_log, typestore_for
+from tagloc_cli.logs import LogWriter, build, fastodom, open_log, tf_pass, typestore_for
 from tagloc_cli.logs import events as ev
-from tagloc_cli.logs import reader as reader_mod
 from tagloc_cli.logs.fastmsg import odom_parser
 
 FIELDS = ("pose", "pose_se3", "twist", "pose_cov")
@@ -89,20 +88,29 @@ def test_replay_pass_gives_rosbags_events(tmp_path: Path, monkeypatch: pytest.Mo
     messages are alike, and gives rosbags' events either way."""
     path = _bag(tmp_path / "log.bag", child_of)
     calls: list[bool] = []
-    real = fastodom.odom_topic_ros1
+    real = fastodom.odom_arrays_ros1
 
     def spy(raws: list[bytes]) -> object:
         out = real(raws)
         calls.append(out is not None)
         return out
 
-    monkeypatch.setattr(reader_mod, "odom_topic_ros1", spy)
+    monkeypatch.setattr(tf_pass, "odom_arrays_ros1", spy)
     with open_log(path) as r:
         r.keep_for_events({"scan", "odom"})
         r.tf_buffer()
+        first = next(iter(r.events({"odom"})))
         got = [e for e in r.events({"scan", "odom"}) if isinstance(e, ev.OdomEvent)]
+        again = [e for e in r.events({"odom"}) if isinstance(e, ev.OdomEvent)]
         slow = [ev.odom_event(m, t, ev.stamp_of(m.header)) for t, _, m in r.messages(["/odom"])]
+    # the topic is parsed at once a single time for the reader's three passes
     assert calls == [child_of is None]
-    assert len(got) == len(slow) == 40
-    for a, b in zip(got, slow, strict=True):
-        _same(a, b)
+    assert len(got) == len(again) == len(slow) == 40
+    _same(first, slow[0])
+    for a, b, c in zip(got, again, slow, strict=True):
+        _same(a, c)
+        _same(b, c)
+    if child_of is None:  # the passes share the arrays, which nothing may write into
+        assert not got[0].pose.flags.writeable
+        with pytest.raises(ValueError):
+            got[0].pose[0] = 1.0

@@ -222,6 +222,40 @@ def test_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch, nam
     assert parse(raw[:-9]) is None and parse(raw + bytes(8)) is None  # not the layout
 
 
+def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
+    """A ROS1 bag's detections kept by the TF pass are parsed once per reader: every later pass
+    (first event, read-ahead, the loop) gives the events a reader without kept messages gives."""
+    import tagloc_cli.logs.reader as reader_mod
+    from tagloc_cli.logs import open_log
+    from tagloc_cli.logs.fastdet import detections_parser
+
+    calls = []
+
+    def counting(*a):
+        parse = detections_parser(*a)
+
+        def counted(raw):
+            calls.append(1)
+            return parse(raw)
+
+        return counted
+
+    with open_log(det_log / "det.bag") as r:
+        unkept = list(r.events(roles={"detections"}))
+    monkeypatch.setattr(reader_mod, "detections_parser", counting)
+    with open_log(det_log / "det.bag") as r:
+        r.keep_for_events({"scan", "odom", "detections"})
+        r.tf_buffer()
+        first = next(iter(r.events(roles={"detections"})))
+        passes = [list(r.events(roles={"detections"})), [e for e in r.events(roles={"scan", "detections"})
+                                                          if type(e).__name__ == "DetectionsEvent"]]
+    assert len(calls) == len(unkept) > 20 and any(e.tags for e in unkept)
+    assert _same_events(first, unkept[0])
+    for got in passes:
+        assert len(got) == len(unkept)
+        assert all(_same_events(a, b) for a, b in zip(got, unkept, strict=True))
+
+
 def test_a_frames_observations_do_not_depend_on_its_batch(det_log, monkeypatch):
     """What makes computing only the foreseen frames exact: the same frame's observations, to the
     bit, in one batch of all frames and in batches of three."""

@@ -37,14 +37,11 @@ def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[
     filter's) would open on the log's scans, the odometry interpolated at them as the replay does
     (gaps up to ``max_gap_ns``). None when the log's odometry and scans were not kept (not a ROS1
     bag) or do not parse at once."""
-    from tagloc_cli.logs.fastodom import odom_arrays_ros1
-
     odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
-    odom_raw = None if odom_t is None else reader.kept_raw(odom_t)
     scan_raw = None if scan_t is None else reader.kept_raw(scan_t)
-    if odom_raw is None or scan_raw is None:
+    found = None if odom_t is None else reader.kept_odom_arrays(odom_t)
+    if found is None or scan_raw is None:
         return None
-    found = odom_arrays_ros1(odom_raw)
     try:
         scans = [_STAMP.unpack_from(raw, 0) for raw in scan_raw]
     except struct.error:

@@ -34,11 +34,16 @@ def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable
     (the same as :func:`tagloc_cli.logs.events.odom_event_from_fields` of its fields). None when
     the messages are not all alike (lengths, frame names) or not the standard layout."""
     found = odom_arrays_ros1(raws)
-    if found is None:
-        return None
+    return None if found is None else odom_topic_from_arrays(found)
+
+
+def odom_topic_from_arrays(found: tuple[np.ndarray, str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+                           ) -> tuple[Callable[[Any], Any], Callable[[str, int, Any], OdomEvent]]:
+    """:func:`odom_topic_ros1`'s parser and builder from :func:`odom_arrays_ros1`'s arrays (a
+    reader builds them once per kept topic: ``LogReader.kept_odom_arrays``)."""
     stamps, fid, child, poses, mats, twists, covs = found
     stamp_list = stamps.tolist()
-    counter = iter(range(len(raws)))
+    counter = iter(range(len(stamp_list)))
 
     def parse(_raw: Any) -> tuple[int, int]:
         k = next(counter)

@@ -21,7 +21,7 @@ from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastdet import detections_parser, layout_names
 from tagloc_cli.logs.fastdet import event_from_fields as det_event_from_fields
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
-from tagloc_cli.logs.fastodom import odom_topic_ros1
+from tagloc_cli.logs.fastodom import odom_topic_from_arrays
 from tagloc_cli.logs.fastscan import SCAN_NAMES, scan_parser
 from tagloc_cli.logs.formats.base import REPAIR, Source, TopicInfo, why
 from tagloc_cli.logs.formats.definitions import Decoder, make_decoder
@@ -29,6 +29,7 @@ from tagloc_cli.logs.formats.detect import open_source
 from tagloc_cli.logs.reader_stats import ReaderStats
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
 from tagloc_cli.logs.tf import TfBuffer, edge_backwards
+from tagloc_cli.logs.tf_pass import kept_odom_arrays, kept_parser
 
 __all__ = ["LogReader", "ReaderStats", "TopicInfo", "open_log"]
 
@@ -96,6 +97,8 @@ class LogReader:
         # Raw messages kept from the TF pass for a later events() pass (keep_for_events)
         self._keep: set[str] = set()
         self._stash: tuple[frozenset[str], list[tuple[Any, Any, Any]]] | None = None
+        # what kept topics parse to, for every later pass (tf_pass.kept_odom_arrays, kept_parser)
+        self._kept_memo: dict[tuple[str, str], Any] = {}
         for role, topic in chosen.items():
             self._check_choice(role, topic)
         known = {t: i.msgtype for t, i in self.topics.items() if i.has_definition}
@@ -325,9 +328,12 @@ class LogReader:
             mcap_items = False
             it = (m for m in stash[1] if m[0].topic in by_topic)
             for topic in [t for t in fast if by_topic[t] == ["odom"]]:  # PERF: one topic at once
-                bulk = odom_topic_ros1(self.kept_raw(topic) or [])
-                if bulk is not None:
+                found = self.kept_odom_arrays(topic)
+                if found is not None:
+                    bulk = odom_topic_from_arrays(found)
                     fast[topic] = (bulk[0], fast[topic][1], bulk[1])
+            for topic in [t for t in fast if by_topic[t] == ["detections"]]:
+                fast[topic] = (kept_parser(self, topic, fast[topic][0]), *fast[topic][1:])
         else:
             it = self._src.items(list(by_topic), rec_start, rec_stop)
         while True:
@@ -453,6 +459,10 @@ class LogReader:
         if self._stash is None or topic not in self._stash[0]:
             return None
         return [m[2] for m in self._stash[1] if m[0].topic == topic]
+
+    def kept_odom_arrays(self, topic: str) -> Any:
+        """:func:`tagloc_cli.logs.tf_pass.kept_odom_arrays` (``topic``'s kept odometry as arrays)."""
+        return kept_odom_arrays(self, topic)
 
     # ------------------------------------------------------------------ one pass over headers
 

@@ -13,6 +13,7 @@ from typing import Any
 
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastmsg import TF_NAMES, TfRow, standard_layout, tf_parser
+from tagloc_cli.logs.fastodom import odom_arrays_ros1
 from tagloc_cli.logs.tf import TfBuffer
 
 #: The most raw message bytes the TF pass keeps for the events pass (LogReader.keep_for_events).
@@ -79,3 +80,39 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
     for (static, stamp, parent, child), m in zip(rows, mats, strict=True):
         buf.add(parent, child, stamp, m, static)
     return buf, (frozenset(keep), kept) if keep and kept is not None else None
+
+
+# PERF: a replay reads a kept topic up to three times (its first event for a frame name, the update
+# forecast or the detections read-ahead, the loop); what it parses to is worked out once per
+# reader (``LogReader._kept_memo``) and shared by the passes.
+
+
+def kept_odom_arrays(reader: Any, topic: str) -> Any:
+    """:func:`~tagloc_cli.logs.fastodom.odom_arrays_ros1` of ``topic``'s kept messages, built once
+    per reader (None: none kept, or they do not parse at once). Read-only: every pass's events
+    hold rows of them."""
+    key = ("odom", topic)
+    if key not in reader._kept_memo:
+        raws = reader.kept_raw(topic)
+        found = None if raws is None else odom_arrays_ros1(raws)
+        for a in found or ():
+            if hasattr(a, "setflags"):
+                a.setflags(write=False)
+        reader._kept_memo[key] = found
+    return reader._kept_memo[key]
+
+
+def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """A parser of ``topic``'s kept messages that gives what ``parse`` gives each, each parsed once
+    per reader. It ignores its argument: the events loop calls it once per message of the topic,
+    in the kept order. The parsed events are frozen, so the passes share them."""
+    key = ("parsed", topic)
+    got = reader._kept_memo.get(key)
+    if got is None:
+        got = reader._kept_memo[key] = [parse(raw) for raw in reader.kept_raw(topic) or []]
+    step = iter(got).__next__
+
+    def next_parsed(_raw: Any) -> Any:
+        return step()
+
+    return next_parsed

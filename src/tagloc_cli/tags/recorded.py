@@ -29,16 +29,19 @@ import contextlib
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.errors import CameraError, LogError
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, CameraModel
-from tagloc_cli.tags.detect import FrameDetections, TagSize, _size_for
 from tagloc_cli.tags.detection import Detection, quad_center, quad_centers
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
+
+if TYPE_CHECKING:  # PERF: tags.detect (the detectors) is imported where frames are made, not by
+    # a replay from recorded detections, which needs only the pose-only model here
+    from tagloc_cli.tags.detect import FrameDetections, TagSize
 
 #: focal length of the reference camera (the covariance model's when there is no CameraInfo)
 REFERENCE_FOCAL_PX = 600.0
@@ -162,6 +165,8 @@ def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_
 
     A size mismatch of a pose-only detection is said once in ``warnings``.
     """
+    from tagloc_cli.tags.detect import FrameDetections, _size_for
+
     if "detections" not in reader.roles:
         from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 
