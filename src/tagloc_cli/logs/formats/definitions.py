@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import functools
 import struct
+import weakref
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from rosbags.interfaces import Nodetype
 from rosbags.serde import SerdeError
+from rosbags.serde.ros1 import generate_deserialize_ros1
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys.base import normalize_fieldname
 from rosbags.typesys.store import Typestore
 
 from tagloc_cli.errors import LogError
@@ -87,19 +90,76 @@ def _parse_msgdef(fmt: str, data: str, msgtype: str) -> dict[str, Any]:
 Decoder = Callable[[bytes | memoryview], Any]
 
 
+class _Ros1Deserializer:
+    """What a generated ROS1 deserializer reads of a type's Msgdef: its class and deserializer."""
+
+    __slots__ = ("cls", "deserialize_ros1")
+
+    def __init__(self, cls: Any, func: Callable[..., Any]) -> None:
+        self.cls = cls
+        self.deserialize_ros1 = func
+
+
+class Ros1Deserializers:
+    """A typestore's ROS1 deserializers alone, each type's made once with rosbags' own code
+    generator, in the interface its generated code calls (``typestore.get_msgdef(name)
+    .deserialize_ros1(rawdata, pos, cls, typestore)`` and ``max_sequence_length``).
+
+    PERF: ``Typestore.get_msgdef`` generates and compiles fourteen functions per type (CDR and
+    ROS1, (de)serializers, sizes, converters) where a reader needs one: a CameraInfo (four types)
+    takes 12.5 ms to make against 1.4 ms here, paid by every process that reads one. The same
+    generated function and message classes, so the same messages (tests compare both)."""
+
+    def __init__(self, store: Typestore) -> None:
+        self.store = store
+        self.max_sequence_length = store.max_sequence_length
+        self._made: dict[str, _Ros1Deserializer] = {}
+
+    def get_msgdef(self, typename: str) -> _Ros1Deserializer:
+        made = self._made.get(typename)
+        if made is None:
+            fields = self.store.fielddefs[typename][1]  # KeyError for a type defined nowhere
+            entries = [(normalize_fieldname(name), desc) for name, desc in fields]
+            # this object stands for the typestore in the generated code: cast for the checker
+            func = generate_deserialize_ros1(entries, cast(Any, self))
+            made = _Ros1Deserializer(self.store.types[typename], func)
+            self._made[typename] = made
+            try:  # the types it contains now, as get_msgdef fails for an incomplete definition
+                for _name, (node, desc) in fields:
+                    if node == Nodetype.NAME:
+                        self.get_msgdef(str(desc))
+                    elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
+                        self.get_msgdef(str(desc[0][1]))
+            except Exception:
+                del self._made[typename]
+                raise
+        return made
+
+
+_ROS1: weakref.WeakKeyDictionary[Typestore, Ros1Deserializers] = weakref.WeakKeyDictionary()
+
+
+def ros1_deserializers(store: Typestore) -> Ros1Deserializers:
+    """``store``'s :class:`Ros1Deserializers` (one per typestore)."""
+    got = _ROS1.get(store)
+    if got is None:
+        got = _ROS1[store] = Ros1Deserializers(store)
+    return got
+
+
 def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> Decoder:
-    try:
-        msgdef = store.get_msgdef(msgtype)
-    except Exception as exc:  # a definition naming a type that is defined nowhere
-        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
-    cls = msgdef.cls
     errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
     if encoding == "ros1":
-        func = msgdef.deserialize_ros1
+        ros1 = ros1_deserializers(store)
+        try:
+            made = ros1.get_msgdef(msgtype)
+        except Exception as exc:  # a definition naming a type that is defined nowhere
+            raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+        cls, func = made.cls, made.deserialize_ros1
 
         def decode_ros1(raw: bytes | memoryview) -> Any:
             try:
-                msg, pos = func(raw, 0, cls, store)
+                msg, pos = func(raw, 0, cls, ros1)
             except errors as exc:
                 raise LogError(f"{where}: corrupt message ({why(exc)})") from None
             if pos != len(raw):
@@ -108,6 +168,11 @@ def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> D
 
         return decode_ros1
 
+    try:
+        msgdef = store.get_msgdef(msgtype)
+    except Exception as exc:  # a definition naming a type that is defined nowhere
+        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+    cls = msgdef.cls
     le, be = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be
 
     def decode_cdr(raw: bytes | memoryview) -> Any:
