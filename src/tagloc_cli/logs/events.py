@@ -317,7 +317,11 @@ def tf_matrices(rows: list[TfRow]) -> F64:
     row by row: numpy's norm over the last axis of four sums left to right too)."""
     if not rows:
         return np.zeros((0, 4, 4))
-    v = np.array([r[3:] for r in rows], dtype=np.float64)
+    return tf_matrices_of(np.array([r[3:] for r in rows], dtype=np.float64))
+
+
+def tf_matrices_of(v: F64) -> F64:
+    """:func:`tf_matrices` of ``(N, 7)`` rows ``[tx, ty, tz, qx, qy, qz, qw]`` (changed in place)."""
     q = v[:, 3:]
     q[~np.any(q, axis=1)] = (0.0, 0.0, 0.0, 1.0)  # unset orientation: identity
     return geometry.se3_from_tq(v[:, :3], q)

@@ -14,6 +14,7 @@ new parent replaces the old edge; ``reparented`` counts such events.
 from __future__ import annotations
 
 import bisect
+import itertools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -117,6 +118,25 @@ class TfBuffer:
             edge = _Edge(parent, static)
             self._edges[child] = edge
         edge.add(int(stamp_ns), np.asarray(T, dtype=np.float64))
+
+    def add_samples(self, parent: str, child: str, stamps_ns: list[int], mats: F64) -> None:
+        """:meth:`add` of each dynamic sample of one edge, in order (``mats (N, 4, 4)``)."""
+        parent = parent.lstrip("/")
+        child = child.lstrip("/")
+        if parent == child:
+            raise TfError(f"TF transform from frame {parent!r} to itself")
+        edge = self._edges.get(child)
+        if edge is None or edge.parent != parent or edge.static:
+            if edge is not None and edge.parent != parent:
+                self.reparented += 1
+            edge = _Edge(parent, False)
+            self._edges[child] = edge
+        st = ([edge.stamps[-1]] if edge.stamps else []) + stamps_ns
+        if any(b < a for a, b in itertools.pairwise(st)):
+            edge._sorted = False
+        edge.stamps.extend(stamps_ns)
+        edge.mats.extend(np.asarray(mats, dtype=np.float64))
+        edge._st = None
 
     def add_transforms(self, transforms: list[tuple[int, str, str, F64]], static: bool) -> None:
         for stamp_ns, parent, child, T in transforms:

@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
+
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastmsg import TF_NAMES, TfRow, standard_layout, tf_parser
 from tagloc_cli.logs.fastodom import odom_arrays_ros1
@@ -61,6 +63,17 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
     size, conns = 0, {t: _Conn(t) for t in keep}
     rows: list[tuple[bool, int, str, str]] = []
     values: list[TfRow] = []
+
+    def parse(topic: str, t_rec: int, raw: Any) -> None:
+        got = readers[topic](raw)
+        static = topics[topic] == "tf_static"
+        for r in got:
+            rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
+        values.extend(got)
+
+    # the TF messages, held for the one-edge path (None: over the budget, each parsed as read)
+    held: list[tuple[str, int, Any]] | None = []
+    held_size = 0
     for topic, t_rec, raw in reader._raw([*topics, *keep], None, None):
         if topic in conns:
             if kept is not None:
@@ -70,16 +83,83 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
                 else:
                     kept.append((conns[topic], t_rec, raw))
             continue
-        got = readers[topic](raw)
-        static = topics[topic] == "tf_static"
-        for r in got:
-            rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
-        values += got
+        if held is None:
+            parse(topic, t_rec, raw)
+            continue
+        held.append((topic, t_rec, raw))
+        held_size += len(raw)
+        if held_size > KEEP_BUDGET_BYTES:
+            for m in held:
+                parse(*m)
+            held = None
+    edge = None
+    if held:
+        dynamic = next((t for t, r in topics.items() if r == "tf"), None)
+        if dynamic is not None and reader.topics[dynamic].encoding == "ros1" and \
+                standard_layout(reader._src.store, "ros1", TF_NAMES):
+            edge = one_edge_ros1([m for m in held if m[0] == dynamic])
+        for m in held:
+            if edge is None or m[0] != dynamic:
+                parse(*m)
+        if edge is not None and any(c.lstrip("/") == edge[1].lstrip("/") for _s, _t, _p, c in rows):
+            # the edge's child has transforms on tf_static too: their order decides, so each
+            # message is added as read
+            edge = None
+            rows.clear()
+            values.clear()
+            for m in held:
+                parse(*m)
     buf = TfBuffer()
     mats = ev.tf_matrices(values)
     for (static, stamp, parent, child), m in zip(rows, mats, strict=True):
         buf.add(parent, child, stamp, m, static)
+    if edge is not None:
+        buf.add_samples(*edge)
     return buf, (frozenset(keep), kept) if keep and kept is not None else None
+
+
+_TF_HEAD = 20  # a TFMessage of one transform: count, then its header's seq, sec, nsec, frame_id length
+
+
+def one_edge_ros1(msgs: list[tuple[str, int, Any]]) -> tuple[str, str, list[int], np.ndarray] | None:
+    """A ROS1 tf topic's ``(topic, record_ns, raw)`` messages as one edge's samples at once:
+    ``(parent, child, stamps, T (N, 4, 4))``, what adding each message's transform gives (a zero
+    header stamp: the record time), or None unless every message holds one transform of the
+    same frames, with one length (then each is read as before).
+
+    PERF: a robot's /tf is mostly one driver's odom -> base_link at 20-50 Hz (a simulated log's
+    always is): parsing it message by message, and adding each sample, was a third of the TF
+    pass on top of rosbags' own read (~20 ms of cl_det's 2 412 messages)."""
+    if len(msgs) < 2:
+        return None
+    size = len(msgs[0][2])
+    if size < _TF_HEAD + 4 + 56 or any(len(m[2]) != size for m in msgs):
+        return None
+    rows = np.frombuffer(b"".join(bytes(m[2]) for m in msgs), dtype=np.uint8).reshape(len(msgs), size)
+    n1 = int(rows[0, 16:20].view("<u4")[0])
+    p = _TF_HEAD + n1
+    if p + 4 > size:
+        return None
+    n2 = int(rows[0, p:p + 4].view("<u4")[0])
+    q = p + 4 + n2
+    if int(rows[0, 0:4].view("<u4")[0]) != 1 or q + 56 != size or not (rows[:, :4] == rows[0, :4]).all() \
+            or not (rows[:, 16:q] == rows[0, 16:q]).all():
+        return None
+    try:
+        parent = ev.frame(bytes(rows[0, _TF_HEAD:p]).decode())
+        child = ev.frame(bytes(rows[0, p + 4:q]).decode())
+    except UnicodeDecodeError:
+        return None
+    if parent.lstrip("/") == child.lstrip("/"):
+        return None  # refused as each message is
+    stamps = (rows[:, 8:12].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
+              + rows[:, 12:16].copy().view("<u4")[:, 0].astype(np.int64))
+    stamps = np.where(stamps == 0, np.array([m[1] for m in msgs], dtype=np.int64), stamps)
+    try:
+        mats = ev.tf_matrices_of(rows[:, q:].copy().view("<f8").astype(np.float64, copy=False))
+    except ValueError:  # a zero-length quaternion: as each message is
+        return None
+    return parent, child, stamps.tolist(), mats
 
 
 # PERF: a replay reads a kept topic up to three times (its first event for a frame name, the update
