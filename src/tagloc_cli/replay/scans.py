@@ -54,8 +54,10 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
                            f"({params.laser_max_range:g} m) taken as the maximum")
     _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
     r = scan.ranges_m
-    # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not
-    if not np.any(np.isposinf(r) | (np.isfinite(r) & (r < range_max_m))):
+    # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not.
+    # PERF (every scan): r > -inf & r < max is isfinite(r) & r < max (+inf and NaN fail r < max),
+    # and the +inf test only runs when no return is short of the maximum
+    if not (np.logical_and(r > -np.inf, r < range_max_m).any() or np.isposinf(r).any()):
         counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
                            "skipped")
         return False
@@ -66,7 +68,8 @@ def longest_reading(scan: Any) -> float:
     """The scan's longest valid reading (finite, short of its range_max): what the laser really
     reaches here, for the run's range label (a scanner rated 250 m may see 20 m indoors)."""
     r = scan.ranges_m
-    ok = np.isfinite(r) & (r < scan.range_max_m) & (r > scan.range_min_m)
+    # PERF (every scan): no isfinite, as +inf, -inf and NaN fail one comparison or the other
+    ok = np.logical_and(r < scan.range_max_m, r > scan.range_min_m)
     return float(r[ok].max()) if ok.any() else -math.inf
 
 
