@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.gaussian import mahalanobis2
@@ -343,10 +342,28 @@ class FrameFixes:
             if odom_then is None:
                 self.counters.add("fixes_no_odom")
                 continue
-            delta = geo.se2_between(odom_then, odom_now)
-            pose_now = geo.se2_compose(fix.pose, delta)
-            out.append((fix, pose_now, cov))
+            out.append((fix, carry(fix.pose, odom_then, odom_now), cov))
         return out
+
+
+def carry(pose: Any, odom_then: Any, odom_now: Any) -> F64:
+    """``se2_compose(pose, se2_between(odom_then, odom_now))``: a fix carried by the odometry from
+    its frame's stamp to the update's, on Python floats.
+
+    PERF (every fix): the same operations in the same order as geometry's on (3,) arrays (numpy's
+    cos and sin of the same doubles; ``wrap_scalar`` gives ``wrap_angle``'s bits), without six
+    small arrays per call (tests compare both)."""
+    from tagloc_cli.replay.odometry import wrap_scalar
+
+    ax, ay, ayaw = np.asarray(odom_then, dtype=np.float64).reshape(3).tolist()
+    bx, by, byaw = np.asarray(odom_now, dtype=np.float64).reshape(3).tolist()
+    px, py, pyaw = np.asarray(pose, dtype=np.float64).reshape(3).tolist()
+    c, s = float(np.cos(ayaw)), float(np.sin(ayaw))
+    ix, iy, iyaw = -c * ax - s * ay, s * ax - c * ay, wrap_scalar(-ayaw)  # se2_inverse(odom_then)
+    c, s = float(np.cos(iyaw)), float(np.sin(iyaw))
+    dx, dy, dyaw = ix + c * bx - s * by, iy + s * bx + c * by, wrap_scalar(iyaw + byaw)  # the motion
+    c, s = float(np.cos(pyaw)), float(np.sin(pyaw))
+    return np.array([px + c * dx - s * dy, py + s * dx + c * dy, wrap_scalar(pyaw + dyaw)])
 
 
 def _fingerprint(ev: Any) -> tuple[Any, ...]:
