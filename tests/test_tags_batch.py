@@ -314,3 +314,21 @@ def _odom_at(odom, stamp_ns):
     ts = np.array([t for t, _ in odom], dtype=np.float64)
     poses = np.array([p for _, p in odom])
     return np.array([np.interp(stamp_ns, ts, poses[:, k]) for k in range(3)])
+
+
+def test_used_frames_are_the_sorted_distinct_frames_of_the_updates():
+    from tagloc_cli.fusion.ahead import used_frames
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        frames = np.sort(rng.integers(0, 10_000, int(rng.integers(1, 40)))).astype(np.int64)
+        ups = np.sort(rng.integers(0, 12_000, int(rng.integers(0, 30)))).astype(np.int64)
+        stamp, age = int(rng.integers(-100, 500)), int(rng.integers(0, 3000))
+        got = used_frames(frames, stamp, ups, age)
+        if not len(ups):
+            assert got == []
+            continue
+        prev = np.concatenate([[stamp], ups[:-1]])
+        idx = np.searchsorted(frames, ups, side="right") - 1
+        ok = (idx >= 0) & (frames[np.maximum(idx, 0)] > prev) & (ups - frames[np.maximum(idx, 0)] <= age)
+        assert got == np.unique(idx[ok]).tolist() and all(type(i) is int for i in got)

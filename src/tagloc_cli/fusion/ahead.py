@@ -83,4 +83,6 @@ def used_frames(frame_ns: I64, stamp_ns: int, updates_ns: I64, max_age_ns: int) 
     ok = idx >= 0
     got = frame_ns[np.maximum(idx, 0)]
     ok &= (got > prev) & (updates_ns - got <= max_age_ns)
-    return np.unique(idx[ok]).tolist()
+    # PERF: not np.unique, whose first call in a process imports numpy.ma (10-20 ms); the same
+    # sorted distinct indices
+    return sorted(set(idx[ok].tolist()))
