@@ -222,6 +222,40 @@ def test_detections_read_from_bytes_are_rosbags_events(det_log, monkeypatch, nam
     assert parse(raw[:-9]) is None and parse(raw + bytes(8)) is None  # not the layout
 
 
+def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
+    """A ROS1 bag's detections kept by the TF pass are parsed once per reader: every later pass
+    (first event, read-ahead, the loop) gives the events a reader without kept messages gives."""
+    import tagloc_cli.logs.reader as reader_mod
+    from tagloc_cli.logs import open_log
+    from tagloc_cli.logs.fastdet import detections_parser
+
+    calls = []
+
+    def counting(*a):
+        parse = detections_parser(*a)
+
+        def counted(raw):
+            calls.append(1)
+            return parse(raw)
+
+        return counted
+
+    with open_log(det_log / "det.bag") as r:
+        unkept = list(r.events(roles={"detections"}))
+    monkeypatch.setattr(reader_mod, "detections_parser", counting)
+    with open_log(det_log / "det.bag") as r:
+        r.keep_for_events({"scan", "odom", "detections"})
+        r.tf_buffer()
+        first = next(iter(r.events(roles={"detections"})))
+        passes = [list(r.events(roles={"detections"})), [e for e in r.events(roles={"scan", "detections"})
+                                                          if type(e).__name__ == "DetectionsEvent"]]
+    assert len(calls) == len(unkept) > 20 and any(e.tags for e in unkept)
+    assert _same_events(first, unkept[0])
+    for got in passes:
+        assert len(got) == len(unkept)
+        assert all(_same_events(a, b) for a, b in zip(got, unkept, strict=True))
+
+
 def test_a_frames_observations_do_not_depend_on_its_batch(det_log, monkeypatch):
     """What makes computing only the foreseen frames exact: the same frame's observations, to the
     bit, in one batch of all frames and in batches of three."""
@@ -280,3 +314,21 @@ def _odom_at(odom, stamp_ns):
     ts = np.array([t for t, _ in odom], dtype=np.float64)
     poses = np.array([p for _, p in odom])
     return np.array([np.interp(stamp_ns, ts, poses[:, k]) for k in range(3)])
+
+
+def test_used_frames_are_the_sorted_distinct_frames_of_the_updates():
+    from tagloc_cli.fusion.ahead import used_frames
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        frames = np.sort(rng.integers(0, 10_000, int(rng.integers(1, 40)))).astype(np.int64)
+        ups = np.sort(rng.integers(0, 12_000, int(rng.integers(0, 30)))).astype(np.int64)
+        stamp, age = int(rng.integers(-100, 500)), int(rng.integers(0, 3000))
+        got = used_frames(frames, stamp, ups, age)
+        if not len(ups):
+            assert got == []
+            continue
+        prev = np.concatenate([[stamp], ups[:-1]])
+        idx = np.searchsorted(frames, ups, side="right") - 1
+        ok = (idx >= 0) & (frames[np.maximum(idx, 0)] > prev) & (ups - frames[np.maximum(idx, 0)] <= age)
+        assert got == np.unique(idx[ok]).tolist() and all(type(i) is int for i in got)
