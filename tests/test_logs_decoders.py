@@ -76,3 +76,17 @@ def test_an_incomplete_definition_is_refused_when_its_decoder_is_made(tmp_path: 
             make_decoder(store, "my_msgs/msg/Broken", "ros1", "t")
         with pytest.raises(LogError, match="corrupt message"):
             make_decoder(store, "sensor_msgs/msg/CameraInfo", "ros1", "t")(b"\x00\x01")
+
+
+def test_without_rosbags_generator_the_decoders_use_its_typestore(tmp_path: Path, monkeypatch) -> None:
+    # a rosbags whose internals moved: the import fails, make_decoder falls back to get_msgdef
+    from tagloc_cli.logs.formats import definitions
+
+    monkeypatch.setattr(definitions, "_GENERATOR", False)
+    with open_log(_bag(tmp_path / "log.bag")) as r:
+        store = r._src.store
+        for topic, _t, raw in r._raw(list(r.topics), None, None):
+            info = r.topics[topic]
+            ours = make_decoder(store, info.msgtype, "ros1", topic)(raw)
+            assert _same(ours, store.deserialize_ros1(bytes(raw), info.msgtype)), topic
+        assert store not in definitions._ROS1  # no deserializers of our own were made

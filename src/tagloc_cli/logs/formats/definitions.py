@@ -17,12 +17,17 @@ from typing import Any, cast
 
 from rosbags.interfaces import Nodetype
 from rosbags.serde import SerdeError
-from rosbags.serde.ros1 import generate_deserialize_ros1
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
-from rosbags.typesys.base import normalize_fieldname
 from rosbags.typesys.store import Typestore
 
 from tagloc_cli.errors import LogError
+
+try:  # rosbags' ROS1 code generator alone (Ros1Deserializers); internals of rosbags 0.11
+    from rosbags.serde.ros1 import generate_deserialize_ros1
+    from rosbags.typesys.base import normalize_fieldname
+    _GENERATOR = True
+except ImportError:  # another layout of rosbags: its Typestore.get_msgdef, as before
+    _GENERATOR = False
 from tagloc_cli.logs.formats.base import why
 
 
@@ -150,16 +155,18 @@ def ros1_deserializers(store: Typestore) -> Ros1Deserializers:
 def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> Decoder:
     errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
     if encoding == "ros1":
-        ros1 = ros1_deserializers(store)
+        # the generated code calls back into ``ts`` for nested types: our deserializers or,
+        # without rosbags' generator, the typestore itself
+        ts: Any = ros1_deserializers(store) if _GENERATOR else store
         try:
-            made = ros1.get_msgdef(msgtype)
+            made = ts.get_msgdef(msgtype)
         except Exception as exc:  # a definition naming a type that is defined nowhere
             raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
         cls, func = made.cls, made.deserialize_ros1
 
         def decode_ros1(raw: bytes | memoryview) -> Any:
             try:
-                msg, pos = func(raw, 0, cls, ros1)
+                msg, pos = func(raw, 0, cls, ts)
             except errors as exc:
                 raise LogError(f"{where}: corrupt message ({why(exc)})") from None
             if pos != len(raw):
