@@ -90,3 +90,20 @@ def test_without_rosbags_generator_the_decoders_use_its_typestore(tmp_path: Path
             ours = make_decoder(store, info.msgtype, "ros1", topic)(raw)
             assert _same(ours, store.deserialize_ros1(bytes(raw), info.msgtype)), topic
         assert store not in definitions._ROS1  # no deserializers of our own were made
+
+
+def test_a_typestore_is_freed_with_its_decoders(tmp_path: Path) -> None:
+    # one typestore per log opened: a batch worker must not keep every log's for good
+    import gc
+    import weakref
+
+    from tagloc_cli.logs.formats import definitions
+
+    with open_log(_bag(tmp_path / "log.bag")) as r:
+        store = r._src.store
+        decode = make_decoder(store, "sensor_msgs/msg/CameraInfo", "ros1", "t")
+        assert store in definitions._ROS1
+        gone = weakref.ref(store)
+    del r, store, decode
+    gc.collect()
+    assert gone() is None

@@ -21,11 +21,12 @@ def _bag(path: Path, *, second_child: str | None = None, static_child: str = "la
         w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage")
         w.add_topic("/odom", "nav_msgs/msg/Odometry")
-        parent = "map" if static_child == "base_link" else "base_link"
-        w.write("/tf_static", T0, build.tf_message(s, [(T0, parent, static_child, (0.1, 0.0, 0.2),
-                                                       (0.0, 0.0, 0.0, 1.0))]))
+        parent = "map" if static_child.lstrip("/") == "base_link" else "base_link"
         for i in range(60):
             t = T0 + i * 33_000_000
+            if i == 30:  # mid-log: where adding statics first and the edge at once would differ
+                w.write("/tf_static", t, build.tf_message(s, [(t, parent, static_child, (0.1, 0.0, 0.2),
+                                                              (0.0, 0.0, 0.0, 1.0))]))
             stamp = 0 if i == 7 else t - 40_000_000 if i == 20 else t  # unset, and one going back
             q = tuple(rng.normal(size=4) * 10.0 ** rng.uniform(-3, 3))
             child = second_child if second_child is not None and i % 2 else "base_link"
@@ -76,12 +77,14 @@ def test_one_edge_gives_the_buffer_of_each_message_added(tmp_path: Path, monkeyp
     assert fast.lookup("odom", "laser", stamp).tobytes() == slow.lookup("odom", "laser", stamp).tobytes()
 
 
-@pytest.mark.parametrize("case", ["two_children", "static_child"])
+@pytest.mark.parametrize("case", ["two_children", "static_child", "static_child_slash"])
 def test_other_tf_topics_are_read_message_by_message(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                     case: str) -> None:
-    # frames that change between messages; the edge's child also on tf_static (order decides)
+    # frames that change between messages; the edge's child also on tf_static (order decides),
+    # spelt alike or with a leading slash
+    static = {"static_child": "base_link", "static_child_slash": "/base_link"}.get(case, "laser")
     path = _bag(tmp_path / "log.bag", second_child="base_footprint" if case == "two_children" else None,
-                static_child="base_link" if case == "static_child" else "laser")
+                static_child=static)
     fast, _, _ = _read(path, True, monkeypatch)
     slow, _, _ = _read(path, False, monkeypatch)
     _same_buffers(fast, slow)
@@ -113,6 +116,8 @@ def test_one_edge_refuses_what_the_per_message_parser_refuses() -> None:
     assert tf_pass.one_edge_ros1([("/tf", T0, a), ("/tf", T0, a)]) is not None
     assert tf_pass.one_edge_ros1([("/tf", T0, a)]) is None  # not worth it
     assert tf_pass.one_edge_ros1([("/tf", T0, a), ("/tf", T0, raw("base_lin", (0.0, 0.0, 0.0, 1.0)))]) is None
+    # the same length, other frames: refused by the frames' bytes
+    assert tf_pass.one_edge_ros1([("/tf", T0, a), ("/tf", T0, raw("base_lonk", (0.0, 0.0, 0.0, 1.0)))]) is None
     assert tf_pass.one_edge_ros1([("/tf", T0, a), ("/tf", T0, a[:-8])]) is None
     assert tf_pass.one_edge_ros1([("/tf", T0, a), ("/tf", T0, raw("odom", (0.0, 0.0, 0.0, 1.0)))]) is None
     tiny = raw("base_link", (1e-200, 1e-200, 1e-200, 1e-200))  # its norm underflows

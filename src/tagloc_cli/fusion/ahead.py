@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tagloc_cli.logs.tf_pass import kept_odom_arrays
 from tagloc_cli.mcl.amcl import UpdateGate
 from tagloc_cli.trajectory.interpolation import interpolate_planar, sort_by_stamp
 
@@ -39,14 +40,14 @@ def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[
     bag) or do not parse at once."""
     odom_t, scan_t = reader.roles.get("odom"), reader.roles.get("scan")
     scan_raw = None if scan_t is None else reader.kept_raw(scan_t)
-    found = None if odom_t is None else reader.kept_odom_arrays(odom_t)
+    found = None if odom_t is None else kept_odom_arrays(reader, odom_t)
     if found is None or scan_raw is None:
         return None
     try:
         scans = [_STAMP.unpack_from(raw, 0) for raw in scan_raw]
     except struct.error:
         return None
-    if found is None or not scans:
+    if not scans:
         return None
     o_st, poses = sort_by_stamp(found[0], found[3])
     s_st = np.array([sec * 1_000_000_000 + nsec for sec, nsec in scans], dtype=np.int64)

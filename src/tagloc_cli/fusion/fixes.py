@@ -353,11 +353,11 @@ def carry(pose: Any, odom_then: Any, odom_now: Any) -> F64:
     PERF (every fix): the same operations in the same order as geometry's on (3,) arrays (numpy's
     cos and sin of the same doubles; ``wrap_scalar`` gives ``wrap_angle``'s bits), without six
     small arrays per call (tests compare both)."""
-    from tagloc_cli.replay.odometry import wrap_scalar
+    from tagloc_cli.replay.odometry import pose_floats, wrap_scalar
 
-    ax, ay, ayaw = np.asarray(odom_then, dtype=np.float64).reshape(3).tolist()
-    bx, by, byaw = np.asarray(odom_now, dtype=np.float64).reshape(3).tolist()
-    px, py, pyaw = np.asarray(pose, dtype=np.float64).reshape(3).tolist()
+    ax, ay, ayaw = pose_floats(odom_then)
+    bx, by, byaw = pose_floats(odom_now)
+    px, py, pyaw = pose_floats(pose)
     c, s = float(np.cos(ayaw)), float(np.sin(ayaw))
     ix, iy, iyaw = -c * ax - s * ay, s * ax - c * ay, wrap_scalar(-ayaw)  # se2_inverse(odom_then)
     c, s = float(np.cos(iyaw)), float(np.sin(iyaw))

@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 
 from tagloc_cli import geometry
-from tagloc_cli.logs.events import OdomEvent, frame
+from tagloc_cli.logs.events import OdomEvent, frame, tf_matrices_of
 
 _HEAD = 16  # seq, sec, nsec, frame_id's length
-_VALUES = 85 * 8  # pose, its covariance, twist, its covariance (float64)
+_N_VALUES = 85  # pose, its covariance, twist, its covariance (float64)
 
 
 def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable[[str, int, Any], OdomEvent]] | None:
@@ -40,7 +40,7 @@ def odom_topic_ros1(raws: Sequence[Any]) -> tuple[Callable[[Any], Any], Callable
 def odom_topic_from_arrays(found: tuple[np.ndarray, str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
                            ) -> tuple[Callable[[Any], Any], Callable[[str, int, Any], OdomEvent]]:
     """:func:`odom_topic_ros1`'s parser and builder from :func:`odom_arrays_ros1`'s arrays (a
-    reader builds them once per kept topic: ``LogReader.kept_odom_arrays``)."""
+    reader builds them once per kept topic: ``tf_pass.kept_odom_arrays``)."""
     stamps, fid, child, poses, mats, twists, covs = found
     stamp_list = stamps.tolist()
     counter = iter(range(len(stamp_list)))
@@ -60,39 +60,53 @@ def odom_arrays_ros1(raws: Sequence[Any]) -> tuple[np.ndarray, str, str, np.ndar
                                                    np.ndarray, np.ndarray] | None:
     """The messages' header stamps (N,) int64, frame and child frame, poses (N, 3), 4x4s, twists
     (N, 3) and covariances (N, 6, 6), in the messages' order (None: see :func:`odom_topic_ros1`)."""
+    rows = fixed_rows_ros1(raws, b"", _N_VALUES)
+    if rows is None:
+        return None
+    stamps, fid, child, v = rows
+    found = _arrays(v)
+    return None if found is None else (stamps, fid, child, *found)
+
+
+def fixed_rows_ros1(raws: Sequence[Any], prefix: bytes, n_values: int
+                    ) -> tuple[np.ndarray, str, str, np.ndarray] | None:
+    """Raw ROS1 messages laid out as ``prefix``, a std_msgs/Header, a child frame string and
+    ``n_values`` float64 (an Odometry; a TFMessage of one transform after its count), read as
+    columns of one byte array: header stamps (N,) int64, frame, child frame and the values
+    ``(N, n_values)`` in native order. None unless there are two or more, all of one length, all
+    starting with ``prefix``, with the same frame names (then each is read as before)."""
     if len(raws) < 2:
         return None
-    size = len(raws[0])
-    if size < _HEAD + 4 + _VALUES or any(len(r) != size for r in raws):
+    size, o = len(raws[0]), len(prefix)
+    head, tail = o + _HEAD, 8 * n_values
+    if size < head + 4 + tail or any(len(r) != size for r in raws):
         return None
     rows = np.frombuffer(b"".join(bytes(r) for r in raws), dtype=np.uint8).reshape(len(raws), size)
-    n1 = int(rows[0, 12:16].view("<u4")[0])
-    p = _HEAD + n1
+    n1 = int(rows[0, o + 12:o + 16].view("<u4")[0])
+    p = head + n1
     if p + 4 > size:
         return None
     n2 = int(rows[0, p:p + 4].view("<u4")[0])
     q = p + 4 + n2
-    if q + _VALUES != size or not (rows[:, 12:q] == rows[0, 12:q]).all():
+    if q + tail != size or bytes(rows[0, :o]) != prefix or not (rows[:, :o] == rows[0, :o]).all() \
+            or not (rows[:, o + 12:q] == rows[0, o + 12:q]).all():
         return None  # a different layout, or frame names that change between messages
     try:
-        fid, child = frame(bytes(rows[0, _HEAD:p]).decode()), frame(bytes(rows[0, p + 4:q]).decode())
+        fid, child = frame(bytes(rows[0, head:p]).decode()), frame(bytes(rows[0, p + 4:q]).decode())
     except UnicodeDecodeError:
         return None
-    stamps = (rows[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
-              + rows[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64))
-    v = rows[:, q:].copy().view("<f8").astype(np.float64, copy=False)  # (N, 85), native order
-    found = _arrays(v)
-    return None if found is None else (stamps, fid, child, *found)
+    stamps = (rows[:, o + 4:o + 8].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
+              + rows[:, o + 8:o + 12].copy().view("<u4")[:, 0].astype(np.int64))
+    v = rows[:, q:].copy().view("<f8").astype(np.float64, copy=False)  # (N, n_values), native order
+    return stamps, fid, child, v
 
 
 def _arrays(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """se3_scalar / pose_from_tq of every row, and the twist and covariance, as arrays (None: a
     zero-length quaternion, which the per-message path refuses). The same bits as the per-message
     path: geometry's quaternion norm sums a row's four squares left to right, as it does."""
-    q = v[:, 3:7].copy()
-    q[~q.any(axis=1)] = (0.0, 0.0, 0.0, 1.0)  # an unset orientation is the identity
-    try:
-        m = geometry.se3_from_tq(v[:, :3], q)
+    try:  # (an unset orientation is the identity)
+        m = tf_matrices_of(v[:, :7].copy())
     except ValueError:  # a zero-length quaternion
         return None
     poses = np.column_stack([v[:, 0], v[:, 1], geometry.yaw_from_matrix(m[:, :3, :3])])

@@ -29,7 +29,7 @@ from tagloc_cli.logs.formats.detect import open_source
 from tagloc_cli.logs.reader_stats import ReaderStats
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
 from tagloc_cli.logs.tf import TfBuffer, edge_backwards
-from tagloc_cli.logs.tf_pass import kept_odom_arrays, kept_parser
+from tagloc_cli.logs.tf_pass import kept_odom_arrays, kept_parser, read_tf
 
 __all__ = ["LogReader", "ReaderStats", "TopicInfo", "open_log"]
 
@@ -328,7 +328,7 @@ class LogReader:
             mcap_items = False
             it = (m for m in stash[1] if m[0].topic in by_topic)
             for topic in [t for t in fast if by_topic[t] == ["odom"]]:  # PERF: one topic at once
-                found = self.kept_odom_arrays(topic)
+                found = kept_odom_arrays(self, topic)
                 if found is not None:
                     bulk = odom_topic_from_arrays(found)
                     fast[topic] = (bulk[0], fast[topic][1], bulk[1])
@@ -435,8 +435,6 @@ class LogReader:
     def tf_buffer(self, tolerance_ns: int = 100_000_000) -> TfBuffer:
         """A TfBuffer with every transform of the tf and tf_static roles (read once, cached)."""
         if self._tf is None:
-            from tagloc_cli.logs.tf_pass import read_tf
-
             self._tf, self._stash = read_tf(self, self._keep)
         self._tf.tolerance_ns = int(tolerance_ns)
         return self._tf
@@ -459,10 +457,6 @@ class LogReader:
         if self._stash is None or topic not in self._stash[0]:
             return None
         return [m[2] for m in self._stash[1] if m[0].topic == topic]
-
-    def kept_odom_arrays(self, topic: str) -> Any:
-        """:func:`tagloc_cli.logs.tf_pass.kept_odom_arrays` (``topic``'s kept odometry as arrays)."""
-        return kept_odom_arrays(self, topic)
 
     # ------------------------------------------------------------------ one pass over headers
 

@@ -55,6 +55,15 @@ class _Edge:
         self.mats.append(T)
         self._st = None
 
+    def extend(self, stamps_ns: list[int], mats: F64) -> None:
+        """:meth:`add` of each dynamic sample, in order (``mats (N, 4, 4)``)."""
+        st = self.stamps[-1:] + stamps_ns
+        if any(b < a for a, b in itertools.pairwise(st)):
+            self._sorted = False
+        self.stamps.extend(stamps_ns)
+        self.mats.extend(np.asarray(mats, dtype=np.float64))
+        self._st = None
+
     def _arrays(self) -> tuple[NDArray[np.int64], F64, F64]:
         if self._st is None:
             st = np.asarray(self.stamps, dtype=np.int64)
@@ -105,10 +114,9 @@ class TfBuffer:
         self._edges: dict[str, _Edge] = {}  # child -> edge to its parent
         self.reparented = 0
 
-    def add(self, parent: str, child: str, stamp_ns: int, T: F64, static: bool) -> None:
-        """Add ``T_parent_child`` (4x4) at ``stamp_ns``."""
-        parent = parent.lstrip("/")
-        child = child.lstrip("/")
+    def _edge_for(self, parent: str, child: str, static: bool) -> _Edge:
+        """The edge a transform ``parent -> child`` goes on: a new one when the child had none,
+        had another parent (counted) or was static and this is dynamic."""
         if parent == child:
             raise TfError(f"TF transform from frame {parent!r} to itself")
         edge = self._edges.get(child)
@@ -117,26 +125,16 @@ class TfBuffer:
                 self.reparented += 1
             edge = _Edge(parent, static)
             self._edges[child] = edge
+        return edge
+
+    def add(self, parent: str, child: str, stamp_ns: int, T: F64, static: bool) -> None:
+        """Add ``T_parent_child`` (4x4) at ``stamp_ns``."""
+        edge = self._edge_for(parent.lstrip("/"), child.lstrip("/"), static)
         edge.add(int(stamp_ns), np.asarray(T, dtype=np.float64))
 
     def add_samples(self, parent: str, child: str, stamps_ns: list[int], mats: F64) -> None:
         """:meth:`add` of each dynamic sample of one edge, in order (``mats (N, 4, 4)``)."""
-        parent = parent.lstrip("/")
-        child = child.lstrip("/")
-        if parent == child:
-            raise TfError(f"TF transform from frame {parent!r} to itself")
-        edge = self._edges.get(child)
-        if edge is None or edge.parent != parent or edge.static:
-            if edge is not None and edge.parent != parent:
-                self.reparented += 1
-            edge = _Edge(parent, False)
-            self._edges[child] = edge
-        st = ([edge.stamps[-1]] if edge.stamps else []) + stamps_ns
-        if any(b < a for a, b in itertools.pairwise(st)):
-            edge._sorted = False
-        edge.stamps.extend(stamps_ns)
-        edge.mats.extend(np.asarray(mats, dtype=np.float64))
-        edge._st = None
+        self._edge_for(parent.lstrip("/"), child.lstrip("/"), False).extend(stamps_ns, mats)
 
     def add_transforms(self, transforms: list[tuple[int, str, str, F64]], static: bool) -> None:
         for stamp_ns, parent, child, T in transforms:

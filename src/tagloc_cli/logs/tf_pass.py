@@ -15,7 +15,7 @@ import numpy as np
 
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.fastmsg import TF_NAMES, TfRow, standard_layout, tf_parser
-from tagloc_cli.logs.fastodom import odom_arrays_ros1
+from tagloc_cli.logs.fastodom import fixed_rows_ros1, odom_arrays_ros1
 from tagloc_cli.logs.tf import TfBuffer
 
 #: The most raw message bytes the TF pass keeps for the events pass (LogReader.keep_for_events).
@@ -71,8 +71,12 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
             rows.append((static, r[0] or t_rec, ev.frame(r[1]), ev.frame(r[2])))
         values.extend(got)
 
-    # the TF messages, held for the one-edge path (None: over the budget, each parsed as read)
-    held: list[tuple[str, int, Any]] | None = []
+    # the TF messages, held for the one-edge path (None: it cannot apply, or over the budget:
+    # each parsed as read)
+    dynamic = next((t for t, r in topics.items() if r == "tf"), None)
+    one_edge = dynamic is not None and reader.topics[dynamic].encoding == "ros1" and \
+        standard_layout(reader._src.store, "ros1", TF_NAMES)
+    held: list[tuple[str, int, Any]] | None = [] if one_edge else None
     held_size = 0
     for topic, t_rec, raw in reader._raw([*topics, *keep], None, None):
         if topic in conns:
@@ -94,10 +98,7 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
             held = None
     edge = None
     if held:
-        dynamic = next((t for t, r in topics.items() if r == "tf"), None)
-        if dynamic is not None and reader.topics[dynamic].encoding == "ros1" and \
-                standard_layout(reader._src.store, "ros1", TF_NAMES):
-            edge = one_edge_ros1([m for m in held if m[0] == dynamic])
+        edge = one_edge_ros1([m for m in held if m[0] == dynamic])
         for m in held:
             if edge is None or m[0] != dynamic:
                 parse(*m)
@@ -118,7 +119,7 @@ def read_tf(reader: Any, keep: set[str]) -> tuple[TfBuffer, Kept | None]:
     return buf, (frozenset(keep), kept) if keep and kept is not None else None
 
 
-_TF_HEAD = 20  # a TFMessage of one transform: count, then its header's seq, sec, nsec, frame_id length
+_ONE = (1).to_bytes(4, "little")  # a TFMessage of one transform: its count, then the transform
 
 
 def one_edge_ros1(msgs: list[tuple[str, int, Any]]) -> tuple[str, str, list[int], np.ndarray] | None:
@@ -130,33 +131,15 @@ def one_edge_ros1(msgs: list[tuple[str, int, Any]]) -> tuple[str, str, list[int]
     PERF: a robot's /tf is mostly one driver's odom -> base_link at 20-50 Hz (a simulated log's
     always is): parsing it message by message, and adding each sample, was a third of the TF
     pass on top of rosbags' own read (~20 ms of cl_det's 2 412 messages)."""
-    if len(msgs) < 2:
+    rows = fixed_rows_ros1([m[2] for m in msgs], _ONE, 7)
+    if rows is None:
         return None
-    size = len(msgs[0][2])
-    if size < _TF_HEAD + 4 + 56 or any(len(m[2]) != size for m in msgs):
-        return None
-    rows = np.frombuffer(b"".join(bytes(m[2]) for m in msgs), dtype=np.uint8).reshape(len(msgs), size)
-    n1 = int(rows[0, 16:20].view("<u4")[0])
-    p = _TF_HEAD + n1
-    if p + 4 > size:
-        return None
-    n2 = int(rows[0, p:p + 4].view("<u4")[0])
-    q = p + 4 + n2
-    if int(rows[0, 0:4].view("<u4")[0]) != 1 or q + 56 != size or not (rows[:, :4] == rows[0, :4]).all() \
-            or not (rows[:, 16:q] == rows[0, 16:q]).all():
-        return None
-    try:
-        parent = ev.frame(bytes(rows[0, _TF_HEAD:p]).decode())
-        child = ev.frame(bytes(rows[0, p + 4:q]).decode())
-    except UnicodeDecodeError:
-        return None
+    stamps, parent, child, v = rows
     if parent.lstrip("/") == child.lstrip("/"):
         return None  # refused as each message is
-    stamps = (rows[:, 8:12].copy().view("<i4")[:, 0].astype(np.int64) * 1_000_000_000
-              + rows[:, 12:16].copy().view("<u4")[:, 0].astype(np.int64))
     stamps = np.where(stamps == 0, np.array([m[1] for m in msgs], dtype=np.int64), stamps)
     try:
-        mats = ev.tf_matrices_of(rows[:, q:].copy().view("<f8").astype(np.float64, copy=False))
+        mats = ev.tf_matrices_of(v)
     except ValueError:  # a zero-length quaternion: as each message is
         return None
     return parent, child, stamps.tolist(), mats

@@ -40,12 +40,18 @@ def _closure(fielddefs: dict[str, Any], names: Iterable[str]) -> dict[str, Any]:
         if name in out or name not in fielddefs:
             continue
         out[name] = fielddefs[name]
-        for _fname, (node, desc) in fielddefs[name][1]:
-            if node == Nodetype.NAME:
-                stack.append(desc)
-            elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
-                stack.append(desc[0][1])
+        stack.extend(_nested_names(fielddefs[name][1]))
     return out
+
+
+def _nested_names(fields: Iterable[Any]) -> Iterable[str]:
+    """The type names a definition's fields contain: a field of a type, or an array or
+    sequence of one."""
+    for _fname, (node, desc) in fields:
+        if node == Nodetype.NAME:
+            yield str(desc)
+        elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
+            yield str(desc[0][1])
 
 
 def compose_store(own: dict[str, Any], needed: Iterable[str], default: Callable[[], Typestore],
@@ -116,25 +122,25 @@ class Ros1Deserializers:
     generated function and message classes, so the same messages (tests compare both)."""
 
     def __init__(self, store: Typestore) -> None:
-        self.store = store
+        # the store's definitions and classes, not the store: held here, the store would keep
+        # itself alive as the key of _ROS1 (one typestore per log opened, for good, in a worker)
+        self._fielddefs = store.fielddefs
+        self._types = store.types
         self.max_sequence_length = store.max_sequence_length
         self._made: dict[str, _Ros1Deserializer] = {}
 
     def get_msgdef(self, typename: str) -> _Ros1Deserializer:
         made = self._made.get(typename)
         if made is None:
-            fields = self.store.fielddefs[typename][1]  # KeyError for a type defined nowhere
+            fields = self._fielddefs[typename][1]  # KeyError for a type defined nowhere
             entries = [(normalize_fieldname(name), desc) for name, desc in fields]
             # this object stands for the typestore in the generated code: cast for the checker
             func = generate_deserialize_ros1(entries, cast(Any, self))
-            made = _Ros1Deserializer(self.store.types[typename], func)
+            made = _Ros1Deserializer(self._types[typename], func)
             self._made[typename] = made
             try:  # the types it contains now, as get_msgdef fails for an incomplete definition
-                for _name, (node, desc) in fields:
-                    if node == Nodetype.NAME:
-                        self.get_msgdef(str(desc))
-                    elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
-                        self.get_msgdef(str(desc[0][1]))
+                for name in _nested_names(fields):
+                    self.get_msgdef(name)
             except Exception:
                 del self._made[typename]
                 raise
