@@ -123,7 +123,10 @@ class FrameFixes:
         PERF: the level-base refinement and eq. 1 of a chunk's tags in one batch
         (:func:`tagloc_cli.tags.level_batch.observations`) instead of one tag at a time; the
         counters are the ones reading each frame at its update gives (replayed then, in order).
-        Only for a :class:`~tagloc_cli.fusion.source_detections.RecordedSource` (``frames_batch``).
+        For a :class:`~tagloc_cli.fusion.source_detections.RecordedSource`, and for an
+        :class:`~tagloc_cli.fusion.source.ImageSource` when the updates can be foreseen
+        (``fusion.fusion._preload_images``: each image is detected when first needed, as at its
+        update, but a batch's tags are refined together) (``frames_batch``).
 
         ``forecast`` (:func:`tagloc_cli.fusion.ahead.update_forecast`, ``tag_frames latest`` only):
         the updates foreseen after one, so that only the frames they use are computed, each batch
@@ -350,8 +353,11 @@ class FrameFixes:
 
 
 def _fingerprint(ev: Any) -> tuple[Any, ...]:
-    """What a detections frame's observations depend on: stamp, frame and every tag's content
-    (two frames alike in all of it have the same observations)."""
+    """What a frame's observations depend on: stamp, frame and every tag's content, or an
+    image's bytes (two frames alike in all of it have the same observations)."""
+    if not hasattr(ev, "tags"):  # an image
+        return (int(ev.stamp_ns), ev.frame_id, ev.encoding, ev.width, ev.height, ev.step,
+                ev.is_bigendian, np.asarray(ev.data).tobytes())
     return (int(ev.stamp_ns), ev.frame_id, tuple(
         (t.id, t.ids, repr(t.size_m), repr(t.decision_margin), t.hamming,  # repr: NaN equal to NaN
          None if t.T_cam_tag is None else t.T_cam_tag.tobytes(),

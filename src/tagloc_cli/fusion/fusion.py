@@ -94,6 +94,8 @@ class TagFusion:
 
                     forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
                 fusion.fixes.preload(ahead, forecast)
+        elif det_rng is None:
+            _preload_images(fusion, config, reader, tf, params, gate, log)
         return fusion
 
     def roles(self) -> set[str]:
@@ -162,24 +164,68 @@ class TagFusion:
 READ_AHEAD_MAX = 100_000
 
 
-def read_ahead(reader: Any) -> list[Any] | None:
-    """The log's detections frames, read before the replay (``FrameFixes.preload``); None when
-    there are more than :data:`READ_AHEAD_MAX`.
+#: The most image bytes (encoded, as in the log) read ahead; a log with more is detected frame
+#: by frame at the updates.
+READ_AHEAD_IMAGE_BYTES = 256 * 2**20
 
-    A ROS1 bag's were kept by the TF pass (no second read); the reader's stats are left as they
-    were, so that the replay's own pass reports what it meets as without this one."""
+
+def read_ahead(reader: Any, role: str = "detections", max_bytes: int | None = None) -> list[Any] | None:
+    """The log's detections (or ``role``'s) frames, read before the replay
+    (``FrameFixes.preload``); None when there are more than :data:`READ_AHEAD_MAX`, or their
+    data holds more than ``max_bytes``.
+
+    A ROS1 bag's detections were kept by the TF pass (no second read); the reader's stats are
+    left as they were, so that the replay's own pass reports what it meets as without this one."""
     import copy
 
     stats = copy.deepcopy(reader.stats)
     out: list[Any] = []
+    size = 0
     try:
-        for ev in reader.events(roles={"detections"}):
+        for ev in reader.events(roles={role}):
             out.append(ev)
+            if max_bytes is not None:
+                size += int(np.asarray(ev.data).nbytes)
+                if size > max_bytes:
+                    return None
             if len(out) > READ_AHEAD_MAX:
                 return None
         return out
     finally:
         reader.stats = stats
+
+
+def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params: FusionParams,
+                    gate: UpdateGate | None, log: str) -> None:
+    """The images read ahead, so that the frames the updates will use are detected and refined
+    many at a time (``FrameFixes.preload``).
+
+    PERF: the level-base refinement of every foreseen frame's tags in one batch
+    (:mod:`tagloc_cli.tags.level_batch`), not tag by tag at each update: on corridor_low's
+    images 0.79 s of a 3.2 s replay was that refinement. Each image is detected exactly when
+    the per-frame path would detect it (a frame the updates use), only earlier, so
+    ``tag_frames latest`` reads ahead only when the updates can be foreseen (a ROS1 bag:
+    :func:`tagloc_cli.fusion.ahead.update_forecast`), and ``all`` always. Only when the camera
+    is on a static TF chain (a frame the TF cannot place is counted as at its update) and the
+    images fit in :data:`READ_AHEAD_IMAGE_BYTES`.
+    """
+    from tagloc_cli.fusion.source import camera_and_base_frames
+
+    cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log)
+    if not tf.is_static_chain(base, cam_frame):
+        return
+    forecast = None
+    if params.tag_frames == "latest":
+        if gate is None:
+            return
+        from tagloc_cli.fusion.ahead import update_forecast
+
+        forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
+        if forecast is None:
+            return
+    ahead = read_ahead(reader, "image", READ_AHEAD_IMAGE_BYTES)
+    if ahead is not None:
+        fusion.fixes.preload(ahead, forecast)
 
 
 def choose_tag_source(wanted: str, reader: Any, log: str, counters: Counters | None = None) -> str:

@@ -99,36 +99,84 @@ class ImageSource:
             return None
         self.n_frames += 1
         assert self.camera is not None  # from_config refuses fused mode without intrinsics
-        return self._sightings(gray, self.camera)
+        return self._detect(gray, self.camera)
 
-    def _sightings(self, gray: Any, camera: Any) -> Iterator[Sighting]:
+    def _detect(self, gray: Any, camera: Any) -> Iterator[Sighting]:
+        for ops, s in self._frame_tags(gray, camera):
+            self._apply(ops)
+            if s is not None:
+                yield s
+
+    def _frame_tags(self, gray: Any, camera: Any) -> Iterator[tuple[list[tuple[Any, ...]], Sighting | None]]:
+        """Per tag of the frame: the counter operations of its checks, and its sighting (None:
+        dropped); the first item counts the detections. One tag's pose is estimated only when the
+        item before it has been taken (so that :meth:`_detect` counts as it goes)."""
         from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
         dets = self.detector.detect(gray)
-        self.counters.add("detections", len(dets))
+        yield [("add", "detections", len(dets))], None
         p = self.p
         for det in dets:
             if det.id not in self.known_ids:
-                self.unknown_ids[det.id] = self.unknown_ids.get(det.id, 0) + 1
-                self.counters.add("detections_unknown_id")
+                yield [("unknown", det.id), ("add", "detections_unknown_id", 1)], None
                 continue
             if not math.isnan(det.decision_margin) and det.decision_margin < p.tag_min_decision_margin:
-                self.counters.add("detections_low_margin")
+                yield [("add", "detections_low_margin", 1)], None
                 continue
             try:
                 # PERF: no pixel-noise covariance: the level-base refinement makes its own
                 est = estimate_tag_pose(det, camera, self.tagmap.size_of(det.id), sigma_px=p.tag_sigma_px,
                                         covariance=False)
             except DegenerateTagError:
-                self.counters.add("detections_degenerate")
+                yield [("add", "detections_degenerate", 1)], None
                 continue
             if est.distance_m > p.tag_max_distance_m:
-                self.counters.add("detections_too_far")
+                yield [("add", "detections_too_far", 1)], None
                 continue
             if est.reprojection_error_px > p.tag_max_reprojection_px:
-                self.counters.add("detections_bad_reprojection")
+                yield [("add", "detections_bad_reprojection", 1)], None
                 continue
-            yield Sighting(det, est)
+            yield [], Sighting(det, est)
+
+    # Frames read ahead (``FrameFixes.preload``, the fused replay's foreseen frames): each is
+    # decoded, detected and posed as :meth:`read` would, its counter operations kept, not done,
+    # until the replay reaches it (:meth:`replay_ops`); ``FrameFixes`` has counted it read.
+
+    def _apply(self, ops: list[tuple[Any, ...]]) -> None:
+        for op in ops:
+            if op[0] == "add":
+                self.counters.add(op[1], op[2])
+            elif op[0] == "unknown":  # an id the tag map lacks
+                self.unknown_ids[op[1]] = self.unknown_ids.get(op[1], 0) + 1
+            else:  # "corrupt": what read() says, and no frame read (FrameFixes counted one)
+                self.counters.warn_once("images_corrupt", f"corrupt frames on {self.topic!r} were "
+                                        "skipped")
+                self.n_frames -= 1
+
+    def _sightings(self, ev: Any) -> Iterator[Sighting]:
+        """:meth:`read` of a frame ``FrameFixes`` has already counted read."""
+        for ops, s in self._frame_ahead(ev):
+            self._apply(ops)
+            if s is not None:
+                yield s
+
+    def _frame_ahead(self, ev: Any) -> list[tuple[list[tuple[Any, ...]], Sighting | None]]:
+        try:
+            gray = ev.gray()
+        except TaglocError:
+            return [([("corrupt",)], None)]
+        assert self.camera is not None
+        return list(self._frame_tags(gray, self.camera))
+
+    def frames_batch(self, events: list[Any]
+                     ) -> list[list[tuple[list[tuple[Any, ...]], Sighting | None]]]:
+        """Per frame, per tag: (counter operations, sighting or None), what :meth:`read` does to
+        the counters and yields, without doing it (:meth:`replay_ops` does)."""
+        return [self._frame_ahead(ev) for ev in events]
+
+    def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
+        """Apply counter operations :meth:`frames_batch` returned."""
+        self._apply(ops)
 
 
 # ---------------------------------------------------------------------- checks before a fused replay

@@ -138,8 +138,9 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
-        # One read of the log for TF and the small messages the loop reads next. Not images: a
-        # fused replay from images reads the log again for them, so nothing is kept for it.
+        # One read of the log for TF and the messages the loop reads next, images too (within
+        # the pass's budget, else the events pass reads the log again): the kept scans and
+        # odometry also let a fused replay foresee its updates (fusion.ahead).
         keep = {"scan", "odom"} | ({"ground_truth"} if sink is not None else set())
         if config.mode == "fused":
             from tagloc_cli.fusion import FusionParams
@@ -147,7 +148,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 
             wanted = FusionParams.from_mapping(config.fusion).tag_source
             recorded = choose_tag_source(wanted, reader, str(config.log_path)) == "detections"
-            keep = keep | {"detections", "camera_info"} if recorded else set()
+            keep = keep | {"detections" if recorded else "image", "camera_info"}
         reader.keep_for_events(keep)
         tf = reader.tf_buffer()
         # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.

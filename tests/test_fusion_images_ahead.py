@@ -1,0 +1,110 @@
+"""A fused replay from images with its frames read ahead (fusion.fusion._preload_images): the
+foreseen frames detected and their tags refined in one batch, against each frame read, detected
+and refined at its update (the reference)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tagloc_cli.errors import LogError
+from tagloc_cli.fusion.fixes import FrameFixes
+from tagloc_cli.fusion.source import ImageSource
+from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
+from tagloc_cli.sim.config import SimConfig
+from tagloc_cli.sim.run import simulate, write_world_maps
+
+
+@pytest.fixture(scope="module")
+def img_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("imgahead")
+    write_world_maps("corridor", d)
+    cfg = SimConfig(world="corridor", seed=5, format="ros1", speed_mps=0.6, duration_s=10.0)
+    cfg.laser.range_max_m = 5.0
+    simulate(cfg, d / "img.bag")
+    return d
+
+
+def _run(d, tag_frames: str):
+    cfg = ReplayConfig(d / "img.bag", d / "corridor.yaml", mode="fused",
+                       tags_path=d / "corridor_tags.yaml", seed=1,
+                       initial=InitialPose.parse(None), fusion={"tag_frames": tag_frames})
+    return run_replay(cfg)
+
+
+@pytest.mark.parametrize("tag_frames, forecast, corrupt", [
+    ("latest", "log", False), ("latest", "log", True), ("all", "log", True), ("latest", "wrong", False)])
+def test_images_read_ahead_replay_exactly_as_images_read_at_their_update(img_log, monkeypatch, tag_frames,
+                                                                         forecast, corrupt):
+    """The same poses, counters (and their order), warnings and fusion stats; with the log's
+    forecast, one batch of the frames the updates use, each detected once, no more than the
+    reference detects. A forecast that is wrong (an update 0.1 s after each) misses every frame:
+    each is computed when asked for. Corrupt frames: counted as not read, warned once."""
+    import tagloc_cli.fusion.ahead as ahead_mod
+    from tagloc_cli.logs.events import ImageEvent
+
+    if forecast == "wrong":
+        monkeypatch.setattr(ahead_mod, "update_forecast",
+                            lambda *a: lambda stamp, pose, limit: np.array([stamp + 100_000_000]))
+    if corrupt:
+        real_gray = ImageEvent.gray
+
+        def gray(self):
+            if (self.stamp_ns // 1_000_000) % 3 == 0:
+                raise LogError(f"image at {self.stamp_ns}: corrupt (test)")
+            return real_gray(self)
+
+        monkeypatch.setattr(ImageEvent, "gray", gray)
+    built: list[int] = []
+    real_build = FrameFixes._build
+
+    def counted_build(self, chunk_events):
+        built.append(len(chunk_events))
+        real_build(self, chunk_events)
+
+    detected: list[int] = []
+    real_tags = ImageSource._frame_tags
+
+    def counted_tags(self, gray, camera):
+        detected.append(1)
+        return real_tags(self, gray, camera)
+
+    monkeypatch.setattr(FrameFixes, "_build", counted_build)
+    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    ahead = _run(img_log, tag_frames)
+    n_ahead = len(detected)
+    frames = ahead.counters.counts["images"]
+    if forecast == "wrong":
+        assert len(built) > 5
+    elif tag_frames == "latest":
+        assert len(built) == 1 and sum(built) < frames
+    else:
+        assert len(built) == 1 and sum(built) == frames
+    monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
+    detected.clear()
+    built.clear()
+    lazy = _run(img_log, tag_frames)
+    assert not built
+    assert ahead.fusion_stats["fixes"] > 5
+    if forecast == "log":
+        assert n_ahead == len(detected)
+    np.testing.assert_array_equal(ahead.poses(), lazy.poses())
+    assert ahead.counters.counts == lazy.counters.counts
+    assert list(ahead.counters.counts) == list(lazy.counters.counts)  # the same order too
+    assert ahead.counters.warnings == lazy.counters.warnings
+    assert ahead.fusion_stats == lazy.fusion_stats
+    if corrupt:
+        assert any("corrupt" in w for w in ahead.counters.warnings)
+        assert ahead.fusion_stats["frames_detected"] < frames
+
+
+def test_no_images_are_read_ahead_when_the_updates_cannot_be_foreseen(img_log, monkeypatch):
+    """``tag_frames latest`` without a forecast would detect frames no update uses: per frame."""
+    import tagloc_cli.fusion.ahead as ahead_mod
+
+    monkeypatch.setattr(ahead_mod, "update_forecast", lambda *a: None)
+    preloaded: list[int] = []
+    monkeypatch.setattr(FrameFixes, "preload",
+                        lambda self, events, forecast=None: preloaded.append(len(events)))
+    res = _run(img_log, "latest")
+    assert not preloaded and res.fusion_stats["fixes"] > 5
