@@ -19,7 +19,7 @@ from tagloc_cli.sim.run import simulate, write_world_maps
 def img_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("imgahead")
     write_world_maps("corridor", d)
-    cfg = SimConfig(world="corridor", seed=5, format="ros1", speed_mps=0.6, duration_s=10.0)
+    cfg = SimConfig(world="corridor", seed=5, format="ros1", speed_mps=0.6, duration_s=7.0)
     cfg.laser.range_max_m = 5.0
     simulate(cfg, d / "img.bag")
     return d

@@ -125,8 +125,8 @@ class FrameFixes:
         counters are the ones reading each frame at its update gives (replayed then, in order).
         For a :class:`~tagloc_cli.fusion.source_detections.RecordedSource`, and for an
         :class:`~tagloc_cli.fusion.source.ImageSource` when the updates can be foreseen
-        (``fusion.fusion._preload_images``: each image is detected when first needed, as at its
-        update, but a batch's tags are refined together) (``frames_batch``).
+        (``fusion.fusion._preload_images``: each image a foreseen update uses is detected
+        once, ahead of its update, and a batch's tags are refined together) (``frames_batch``).
 
         ``forecast`` (:func:`tagloc_cli.fusion.ahead.update_forecast`, ``tag_frames latest`` only):
         the updates foreseen after one, so that only the frames they use are computed, each batch
