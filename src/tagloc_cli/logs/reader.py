@@ -18,6 +18,7 @@ from typing import Any
 
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
+from tagloc_cli.logs import tf_pass
 from tagloc_cli.logs.fastdet import detections_parser, layout_names
 from tagloc_cli.logs.fastdet import event_from_fields as det_event_from_fields
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
@@ -29,7 +30,7 @@ from tagloc_cli.logs.formats.detect import open_source
 from tagloc_cli.logs.reader_stats import ReaderStats
 from tagloc_cli.logs.roles import ROLE_OPTIONS, ROLE_TYPES, ROLES, detect_roles
 from tagloc_cli.logs.tf import TfBuffer, edge_backwards
-from tagloc_cli.logs.tf_pass import kept_odom_arrays, kept_parser, read_tf
+from tagloc_cli.logs.tf_pass import kept_odom_arrays, kept_parser
 
 __all__ = ["LogReader", "ReaderStats", "TopicInfo", "open_log"]
 
@@ -435,7 +436,7 @@ class LogReader:
     def tf_buffer(self, tolerance_ns: int = 100_000_000) -> TfBuffer:
         """A TfBuffer with every transform of the tf and tf_static roles (read once, cached)."""
         if self._tf is None:
-            self._tf, self._stash = read_tf(self, self._keep)
+            self._tf, self._stash = tf_pass.read_tf(self, self._keep)  # (looked up: tests spy on it)
         self._tf.tolerance_ns = int(tolerance_ns)
         return self._tf
 
