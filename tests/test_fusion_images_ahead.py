@@ -78,8 +78,8 @@ def test_images_read_ahead_replay_exactly_as_images_read_at_their_update(img_log
         assert len(built) > 5
     elif tag_frames == "latest":
         assert len(built) == 1 and sum(built) < frames
-    else:
-        assert len(built) == 1 and sum(built) == frames
+    else:  # every frame but those before the first update (read as at their update)
+        assert len(built) == 1 and frames - 3 <= sum(built) < frames
     monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
     detected.clear()
     built.clear()
@@ -108,3 +108,30 @@ def test_no_images_are_read_ahead_when_the_updates_cannot_be_foreseen(img_log, m
                         lambda self, events, forecast=None: preloaded.append(len(events)))
     res = _run(img_log, "latest")
     assert not preloaded and res.fusion_stats["fixes"] > 5
+
+
+def test_frames_before_the_first_update_do_not_waste_the_read_ahead(tmp_path, monkeypatch):
+    """``tag_frames all`` on a log whose base frame is not base_link: the frames before the first
+    update (when the replay has not bound its base frame yet) are read as at their update, and
+    the batch made after it is used: each frame detected once, as by the reference."""
+    write_world_maps("corridor", tmp_path)
+    cfg = SimConfig(world="corridor", seed=6, format="ros1", speed_mps=0.6, duration_s=4.0)
+    cfg.base_frame = "base_footprint"
+    simulate(cfg, tmp_path / "img.bag")
+    detected: list[int] = []
+    real_tags = ImageSource._frame_tags
+
+    def counted_tags(self, gray, camera):
+        detected.append(1)
+        return real_tags(self, gray, camera)
+
+    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    ahead = _run(tmp_path, "all")
+    n_ahead = len(detected)
+    monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
+    detected.clear()
+    lazy = _run(tmp_path, "all")
+    assert ahead.fusion_stats["fixes"] > 2
+    assert n_ahead == len(detected) > 10
+    np.testing.assert_array_equal(ahead.poses(), lazy.poses())
+    assert ahead.fusion_stats == lazy.fusion_stats

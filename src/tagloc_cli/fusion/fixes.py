@@ -66,7 +66,9 @@ class FrameFixes:
         self._T_base_cam: dict[str, np.ndarray] = {}
         # Frames read ahead (preload) and their observations, computed at first use
         self._ahead_events: list[Any] | None = None
-        self._ahead: dict[Any, tuple[int, np.ndarray, list[tuple[list[Any], TagObservation | None]]]] | None = None
+        # fingerprint -> (stamp, T_base_cam, per tag (counter ops, observation), an image's pixels)
+        self._ahead: dict[Any, tuple[int, np.ndarray, list[tuple[list[Any], TagObservation | None]], Any]] \
+            | None = None
         self._ahead_pos = 0
         self._ahead_base = ""
         # the updates foreseen (fusion.ahead): only the frames they use are computed ahead
@@ -194,11 +196,19 @@ class FrameFixes:
         for (f, k), o in zip(where, obs, strict=True):
             done[f][k] = (done[f][k][0], o)
         for ev, T, d in zip(evs, Ts, done, strict=True):
-            self._ahead[_fingerprint(ev)] = (int(ev.stamp_ns), T, d)
+            self._ahead[_fingerprint(ev)] = (int(ev.stamp_ns), T, d, getattr(ev, "data", None))
 
     def _observe_ahead(self, ev: Any) -> list[TagObservation] | None:
         """The frame's observations from the frames read ahead (None: not read ahead)."""
         if self._ahead_events is None or self._ahead is None:
+            return None
+        if self.odom is None:
+            # not bound yet: a frame before the first update (``tag_frames all``) is read as at
+            # its update, and the batches, made from the next frame on, are for the base frame
+            # the replay binds (a miss either way would only cost time: read as at its update)
+            events = self._ahead_events
+            if self._ahead_pos < len(events) and events[self._ahead_pos].stamp_ns == ev.stamp_ns:
+                self._ahead_pos += 1
             return None
         if self._ahead_base != self.base_frame:
             if self._ahead_base:  # the base frame changed under the frames computed: read them
@@ -222,7 +232,9 @@ class FrameFixes:
             self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
             self._build_chunk()
         entry = self._ahead.pop(key, None)
-        if entry is None or not np.array_equal(entry[1], T_base_cam):
+        # (an image's key leaves out its pixels: compared here, not copied into every key)
+        if entry is None or not np.array_equal(entry[1], T_base_cam) or \
+                (entry[3] is not None and not np.array_equal(entry[3], ev.data)):
             return self._refine(ev, self.source._sightings(ev), T_base_cam)  # type: ignore[attr-defined]
         out: list[TagObservation] = []
         for ops, o in entry[2]:
@@ -371,10 +383,11 @@ def carry(pose: Any, odom_then: Any, odom_now: Any) -> F64:
 
 def _fingerprint(ev: Any) -> tuple[Any, ...]:
     """What a frame's observations depend on: stamp, frame and every tag's content, or an
-    image's bytes (two frames alike in all of it have the same observations)."""
+    image's header and size (two frames alike in all of it, and, for an image, in its pixels,
+    which the lookup compares, have the same observations)."""
     if not hasattr(ev, "tags"):  # an image
         return (int(ev.stamp_ns), ev.frame_id, ev.encoding, ev.width, ev.height, ev.step,
-                ev.is_bigendian, np.asarray(ev.data).tobytes())
+                ev.is_bigendian, np.asarray(ev.data).nbytes)
     return (int(ev.stamp_ns), ev.frame_id, tuple(
         (t.id, t.ids, repr(t.size_m), repr(t.decision_margin), t.hamming,  # repr: NaN equal to NaN
          None if t.T_cam_tag is None else t.T_cam_tag.tobytes(),

@@ -164,15 +164,9 @@ class TagFusion:
 READ_AHEAD_MAX = 100_000
 
 
-#: The most image bytes (encoded, as in the log) read ahead; a log with more is detected frame
-#: by frame at the updates.
-READ_AHEAD_IMAGE_BYTES = 256 * 2**20
-
-
-def read_ahead(reader: Any, role: str = "detections", max_bytes: int | None = None) -> list[Any] | None:
+def read_ahead(reader: Any, role: str = "detections") -> list[Any] | None:
     """The log's detections (or ``role``'s) frames, read before the replay
-    (``FrameFixes.preload``); None when there are more than :data:`READ_AHEAD_MAX`, or their
-    data holds more than ``max_bytes``.
+    (``FrameFixes.preload``); None when there are more than :data:`READ_AHEAD_MAX`.
 
     A ROS1 bag's detections were kept by the TF pass (no second read); the reader's stats are
     left as they were, so that the replay's own pass reports what it meets as without this one."""
@@ -180,14 +174,9 @@ def read_ahead(reader: Any, role: str = "detections", max_bytes: int | None = No
 
     stats = copy.deepcopy(reader.stats)
     out: list[Any] = []
-    size = 0
     try:
         for ev in reader.events(roles={role}):
             out.append(ev)
-            if max_bytes is not None:
-                size += int(np.asarray(ev.data).nbytes)
-                if size > max_bytes:
-                    return None
             if len(out) > READ_AHEAD_MAX:
                 return None
         return out
@@ -205,11 +194,15 @@ def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params
     images 0.79 s of a 3.2 s replay was that refinement. Each image is detected exactly when
     the per-frame path would detect it (a frame the updates use), only earlier, so
     ``tag_frames latest`` reads ahead only when the updates can be foreseen (a ROS1 bag:
-    :func:`tagloc_cli.fusion.ahead.update_forecast`), and ``all`` always. Only when the camera
-    is on a static TF chain (a frame the TF cannot place is counted as at its update) and the
-    images fit in :data:`READ_AHEAD_IMAGE_BYTES`.
+    :func:`tagloc_cli.fusion.ahead.update_forecast`), and ``all`` then too. Only when the TF
+    pass kept the images (a ROS1 bag within ``tf_pass.KEEP_BUDGET_BYTES``: the frames read
+    ahead are views of the kept messages, and nothing is read twice) and the camera is on a
+    static TF chain (a frame the TF cannot place is counted as at its update).
     """
     from tagloc_cli.fusion.source import camera_and_base_frames
+
+    if reader.kept_raw(reader.roles["image"]) is None:
+        return
 
     cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log)
     if not tf.is_static_chain(base, cam_frame):
@@ -223,7 +216,7 @@ def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params
         forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
         if forecast is None:
             return
-    ahead = read_ahead(reader, "image", READ_AHEAD_IMAGE_BYTES)
+    ahead = read_ahead(reader, "image")
     if ahead is not None:
         fusion.fixes.preload(ahead, forecast)
 
