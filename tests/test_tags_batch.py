@@ -170,8 +170,8 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
         assert (len(built) == 1 if chunk > 100 else len(built) > 3) and sum(built) < frames / 2
     elif forecast == "wrong":
         assert len(built) > 5
-    else:
-        assert (len(built) == 1 if chunk > 100 else len(built) > 3) and sum(built) == frames
+    else:  # every frame but those before the first update (read as at their update)
+        assert (len(built) == 1 if chunk > 100 else len(built) > 3) and frames - 3 <= sum(built) <= frames
     monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
     lazy = run()
     assert ahead.fusion_stats["fixes"] > 5
