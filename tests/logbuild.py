@@ -187,3 +187,15 @@ def _custom_type_log(path: Path) -> None:
         w.write(c2, T0, b"\x00\x01\x00\x00" + np.float64(1.5).tobytes())
     assert get_types_from_msg(custom_def, "tagloc_test/msg/Reading")
     _strip_definitions(path)
+
+
+def sim_corridor_config(d: Path, seed: int, duration_s: float) -> object:
+    """A short run of the simulator's corridor world (its maps written into ``d``), 0.6 m/s and a
+    5 m laser: the config, for a test to adjust before ``simulate``."""
+    from tagloc_cli.sim.config import SimConfig
+    from tagloc_cli.sim.run import write_world_maps
+
+    write_world_maps("corridor", d)
+    cfg = SimConfig(world="corridor", seed=seed, format="ros1", speed_mps=0.6, duration_s=duration_s)
+    cfg.laser.range_max_m = 5.0
+    return cfg

@@ -7,22 +7,32 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from logbuild import sim_corridor_config
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.source import ImageSource
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
-from tagloc_cli.sim.config import SimConfig
-from tagloc_cli.sim.run import simulate, write_world_maps
+from tagloc_cli.sim.run import simulate
 
 
 @pytest.fixture(scope="module")
 def img_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("imgahead")
-    write_world_maps("corridor", d)
-    cfg = SimConfig(world="corridor", seed=5, format="ros1", speed_mps=0.6, duration_s=7.0)
-    cfg.laser.range_max_m = 5.0
-    simulate(cfg, d / "img.bag")
+    simulate(sim_corridor_config(d, seed=5, duration_s=7.0), d / "img.bag")
     return d
+
+
+def _count_detections(monkeypatch) -> list[int]:
+    """A list that grows by one at each image's detection (ImageSource._frame_tags)."""
+    detected: list[int] = []
+    real_tags = ImageSource._frame_tags
+
+    def counted_tags(self, gray, camera):
+        detected.append(1)
+        return real_tags(self, gray, camera)
+
+    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    return detected
 
 
 def _run(d, tag_frames: str):
@@ -62,15 +72,8 @@ def test_images_read_ahead_replay_exactly_as_images_read_at_their_update(img_log
         built.append(len(chunk_events))
         real_build(self, chunk_events)
 
-    detected: list[int] = []
-    real_tags = ImageSource._frame_tags
-
-    def counted_tags(self, gray, camera):
-        detected.append(1)
-        return real_tags(self, gray, camera)
-
     monkeypatch.setattr(FrameFixes, "_build", counted_build)
-    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    detected = _count_detections(monkeypatch)
     ahead = _run(img_log, tag_frames)
     n_ahead = len(detected)
     frames = ahead.counters.counts["images"]
@@ -114,18 +117,10 @@ def test_frames_before_the_first_update_do_not_waste_the_read_ahead(tmp_path, mo
     """``tag_frames all`` on a log whose base frame is not base_link: the frames before the first
     update (when the replay has not bound its base frame yet) are read as at their update, and
     the batch made after it is used: each frame detected once, as by the reference."""
-    write_world_maps("corridor", tmp_path)
-    cfg = SimConfig(world="corridor", seed=6, format="ros1", speed_mps=0.6, duration_s=4.0)
+    cfg = sim_corridor_config(tmp_path, seed=6, duration_s=4.0)
     cfg.base_frame = "base_footprint"
     simulate(cfg, tmp_path / "img.bag")
-    detected: list[int] = []
-    real_tags = ImageSource._frame_tags
-
-    def counted_tags(self, gray, camera):
-        detected.append(1)
-        return real_tags(self, gray, camera)
-
-    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    detected = _count_detections(monkeypatch)
     ahead = _run(tmp_path, "all")
     n_ahead = len(detected)
     monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)

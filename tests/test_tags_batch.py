@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
+from logbuild import sim_corridor_config
 from tagloc_cli import geometry as geo
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.sim.camera import T_base_optical, intrinsics
-from tagloc_cli.sim.config import CameraConfig, SimConfig
-from tagloc_cli.sim.run import simulate, write_world_maps
+from tagloc_cli.sim.config import CameraConfig
+from tagloc_cli.sim.run import simulate
 from tagloc_cli.tagmap import wall_tag_orientation
 from tagloc_cli.tags.camera import CameraModel
 from tagloc_cli.tags.detection import Detection, quad_center
@@ -120,9 +121,7 @@ def test_batched_pose_only_model_is_the_reference_one():
 @pytest.fixture(scope="module")
 def det_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("batch")
-    write_world_maps("corridor", d)
-    cfg = SimConfig(world="corridor", seed=3, format="ros1", speed_mps=0.6, duration_s=12.0)
-    cfg.laser.range_max_m = 5.0
+    cfg = sim_corridor_config(d, seed=3, duration_s=12.0)
     cfg.camera.detections = "apriltag_ros"
     cfg.camera.images = False
     simulate(cfg, d / "det.bag")
