@@ -88,12 +88,7 @@ class TagFusion:
         if recorded and det_rng is None:
             ahead = read_ahead(reader)
             if ahead is not None:
-                forecast = None
-                if gate is not None and params.tag_frames == "latest":  # else every frame is used
-                    from tagloc_cli.fusion.ahead import update_forecast
-
-                    forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
-                fusion.fixes.preload(ahead, forecast)
+                fusion.fixes.preload(ahead, _update_forecast(reader, gate, params, config))
         elif det_rng is None:
             _preload_images(fusion, config, reader, tf, params, gate, log)
         return fusion
@@ -184,6 +179,17 @@ def read_ahead(reader: Any, role: str = "detections") -> list[Any] | None:
         reader.stats = stats
 
 
+def _update_forecast(reader: Any, gate: UpdateGate | None, params: FusionParams, config: Any) -> Any:
+    """The updates foreseen from the log (:func:`tagloc_cli.fusion.ahead.update_forecast`) for
+    ``tag_frames latest``; None without a gate, with ``all`` (every frame is used) or when they
+    cannot be foreseen."""
+    if gate is None or params.tag_frames != "latest":
+        return None
+    from tagloc_cli.fusion.ahead import update_forecast
+
+    return update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
+
+
 def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params: FusionParams,
                     gate: UpdateGate | None, log: str) -> None:
     """The images read ahead, so that the frames the updates will use are detected and refined
@@ -207,15 +213,9 @@ def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params
     cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log)
     if not tf.is_static_chain(base, cam_frame):
         return
-    forecast = None
-    if params.tag_frames == "latest":
-        if gate is None:
-            return
-        from tagloc_cli.fusion.ahead import update_forecast
-
-        forecast = update_forecast(reader, gate, int(config.odom_max_gap_s * 1e9))
-        if forecast is None:
-            return
+    forecast = _update_forecast(reader, gate, params, config)
+    if forecast is None and params.tag_frames == "latest":
+        return
     ahead = read_ahead(reader, "image")
     if ahead is not None:
         fusion.fixes.preload(ahead, forecast)

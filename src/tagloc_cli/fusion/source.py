@@ -94,23 +94,27 @@ class ImageSource:
         try:
             gray = ev.gray()
         except TaglocError:
-            self.counters.warn_once("images_corrupt", f"corrupt frames on {self.topic!r} were "
-                                    "skipped")
+            apply_ops(self, [self._corrupt_warning()])
             return None
         self.n_frames += 1
         assert self.camera is not None  # from_config refuses fused mode without intrinsics
-        return self._detect(gray, self.camera)
+        return self._replay(self._frame_tags(gray, self.camera))
 
-    def _detect(self, gray: Any, camera: Any) -> Iterator[Sighting]:
-        for ops, s in self._frame_tags(gray, camera):
-            self._apply(ops)
+    def _corrupt_warning(self) -> tuple[str, str, str]:
+        return ("warn", "images_corrupt", f"corrupt frames on {self.topic!r} were skipped")
+
+    def _replay(self, items: Iterable[tuple[list[tuple[Any, ...]], Sighting | None]]) -> Iterator[Sighting]:
+        """The sightings of a frame's items (:meth:`_frame_tags`), their counter operations applied
+        as each is taken."""
+        for ops, s in items:
+            apply_ops(self, ops)
             if s is not None:
                 yield s
 
     def _frame_tags(self, gray: Any, camera: Any) -> Iterator[tuple[list[tuple[Any, ...]], Sighting | None]]:
         """Per tag of the frame: the counter operations of its checks, and its sighting (None:
         dropped); the first item counts the detections. One tag's pose is estimated only when the
-        item before it has been taken (so that :meth:`_detect` counts as it goes)."""
+        item before it has been taken (so that :meth:`_replay` counts as it goes)."""
         from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
         dets = self.detector.detect(gray)
@@ -142,29 +146,15 @@ class ImageSource:
     # decoded, detected and posed as :meth:`read` would, its counter operations kept, not done,
     # until the replay reaches it (:meth:`replay_ops`); ``FrameFixes`` has counted it read.
 
-    def _apply(self, ops: list[tuple[Any, ...]]) -> None:
-        for op in ops:
-            if op[0] == "add":
-                self.counters.add(op[1], op[2])
-            elif op[0] == "unknown":  # an id the tag map lacks
-                self.unknown_ids[op[1]] = self.unknown_ids.get(op[1], 0) + 1
-            else:  # "corrupt": what read() says, and no frame read (FrameFixes counted one)
-                self.counters.warn_once("images_corrupt", f"corrupt frames on {self.topic!r} were "
-                                        "skipped")
-                self.n_frames -= 1
-
     def _sightings(self, ev: Any) -> Iterator[Sighting]:
         """:meth:`read` of a frame ``FrameFixes`` has already counted read."""
-        for ops, s in self._frame_ahead(ev):
-            self._apply(ops)
-            if s is not None:
-                yield s
+        return self._replay(self._frame_ahead(ev))
 
     def _frame_ahead(self, ev: Any) -> list[tuple[list[tuple[Any, ...]], Sighting | None]]:
         try:
             gray = ev.gray()
-        except TaglocError:
-            return [([("corrupt",)], None)]
+        except TaglocError:  # what read() says, and no frame read (FrameFixes counted one)
+            return [([self._corrupt_warning(), ("unread",)], None)]
         assert self.camera is not None
         return list(self._frame_tags(gray, self.camera))
 
@@ -176,7 +166,22 @@ class ImageSource:
 
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
-        self._apply(ops)
+        apply_ops(self, ops)
+
+
+def apply_ops(source: Any, ops: list[tuple[Any, ...]]) -> None:
+    """A source's counter operations, kept by its frames' reading until the replay reaches them:
+    ``("add", counter, n)``, ``("warn", key, message)`` (once), ``("unknown", tag_id)`` (an id
+    the tag map lacks) and ``("unread",)`` (a frame counted read that was not)."""
+    for op in ops:
+        if op[0] == "add":
+            source.counters.add(op[1], op[2])
+        elif op[0] == "warn":
+            source.counters.warn_once(op[1], op[2])
+        elif op[0] == "unknown":
+            source.unknown_ids[op[1]] = source.unknown_ids.get(op[1], 0) + 1
+        else:  # "unread"
+            source.n_frames -= 1
 
 
 # ---------------------------------------------------------------------- checks before a fused replay

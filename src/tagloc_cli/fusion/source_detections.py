@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.params import FusionParams
-from tagloc_cli.fusion.source import Sighting, camera_and_base_frames
+from tagloc_cli.fusion.source import Sighting, apply_ops, camera_and_base_frames
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.tags.detection import Detection, quad_center
 from tagloc_cli.tags.recorded import pose_only_estimate, reference_camera
@@ -103,15 +103,6 @@ class RecordedSource:
     # counter operations they cause, in order) and the poses. :meth:`_sightings` runs them tag by
     # tag; :meth:`frames_batch` runs the plans of many frames, then every pose at once (PERF:
     # fusion.fixes reads a whole detections topic ahead this way), with the same counts.
-
-    def _apply(self, ops: list[tuple[Any, ...]]) -> None:
-        for op in ops:
-            if op[0] == "add":
-                self.counters.add(op[1], op[2])
-            elif op[0] == "warn":
-                self.counters.warn_once(op[1], op[2])
-            else:  # "unknown": an id the tag map lacks
-                self.unknown_ids[op[1]] = self.unknown_ids.get(op[1], 0) + 1
 
     def _plan(self, ev: Any) -> list[tuple[list[tuple[Any, ...]], tuple[Any, ...] | None]]:
         """Per tag of the frame: the counter operations of its checks, and its pose job (None: dropped)."""
@@ -200,11 +191,11 @@ class RecordedSource:
 
     def _sightings(self, ev: Any) -> Iterator[Sighting]:
         for ops, job in self._plan(ev):
-            self._apply(ops)
+            apply_ops(self, ops)
             if job is None:
                 continue
             drop_ops, sighting = self._pose(job, self._model(job) if job[0] == "model" else None)
-            self._apply(drop_ops)
+            apply_ops(self, drop_ops)
             if sighting is not None:
                 yield sighting
 
@@ -232,7 +223,7 @@ class RecordedSource:
 
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
-        self._apply(ops)
+        apply_ops(self, ops)
 
 
 # ---------------------------------------------------------------------- checks before a fused replay
