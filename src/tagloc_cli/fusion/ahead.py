@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli.logs.tf_pass import kept_odom_arrays
 from tagloc_cli.mcl.amcl import UpdateGate
+from tagloc_cli.replay.odometry import pose_floats
 from tagloc_cli.trajectory.interpolation import interpolate_planar, sort_by_stamp
 
 I64 = NDArray[np.int64]
@@ -59,8 +60,7 @@ def update_forecast(reader: Any, gate: UpdateGate, max_gap_ns: int) -> Callable[
     def forecast(stamp_ns: int, odom_pose: Any, max_updates: int) -> I64:
         # at most max_updates: a forecast the replay departs from (an odometry reset, a scan it
         # cannot use) is made again from there, so a whole-log walk per miss would be quadratic
-        x, y, yaw = np.asarray(odom_pose, dtype=np.float64).reshape(3).tolist()
-        last = (x, y, yaw)
+        last = pose_floats(odom_pose)
         out: list[int] = []
         for k in range(int(np.searchsorted(s_st, stamp_ns, side="right")), len(stamps)):
             if gate.opens(last, rows[k]):  # the filter's gate rule, on floats
