@@ -199,3 +199,18 @@ def sim_corridor_config(d: Path, seed: int, duration_s: float) -> object:
     cfg = SimConfig(world="corridor", seed=seed, format="ros1", speed_mps=0.6, duration_s=duration_s)
     cfg.laser.range_max_m = 5.0
     return cfg
+
+
+def count_read_ahead_batches(monkeypatch: object) -> list[int]:
+    """A list that gets each read-ahead batch's frame count (fusion.fixes.FrameFixes._build)."""
+    from tagloc_cli.fusion.fixes import FrameFixes
+
+    built: list[int] = []
+    real = FrameFixes._build
+
+    def counted(self: FrameFixes, chunk_events: list[object]) -> None:
+        built.append(len(chunk_events))
+        real(self, chunk_events)
+
+    monkeypatch.setattr(FrameFixes, "_build", counted)  # type: ignore[attr-defined]
+    return built

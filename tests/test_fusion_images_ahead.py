@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from logbuild import sim_corridor_config
+from logbuild import count_read_ahead_batches, sim_corridor_config
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.source import ImageSource
@@ -65,14 +65,7 @@ def test_images_read_ahead_replay_exactly_as_images_read_at_their_update(img_log
             return real_gray(self)
 
         monkeypatch.setattr(ImageEvent, "gray", gray)
-    built: list[int] = []
-    real_build = FrameFixes._build
-
-    def counted_build(self, chunk_events):
-        built.append(len(chunk_events))
-        real_build(self, chunk_events)
-
-    monkeypatch.setattr(FrameFixes, "_build", counted_build)
+    built = count_read_ahead_batches(monkeypatch)
     detected = _count_detections(monkeypatch)
     ahead = _run(img_log, tag_frames)
     n_ahead = len(detected)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from logbuild import sim_corridor_config
+from logbuild import count_read_ahead_batches, sim_corridor_config
 from tagloc_cli import geometry as geo
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
@@ -154,14 +154,7 @@ def test_frames_read_ahead_replay_exactly_as_frames_read_at_their_update(det_log
                            initial=InitialPose.parse(None), fusion={"tag_frames": tag_frames})
         return run_replay(cfg)
 
-    built: list[int] = []
-    real = FrameFixes._build
-
-    def counted(self, chunk_events):
-        built.append(len(chunk_events))
-        real(self, chunk_events)
-
-    monkeypatch.setattr(FrameFixes, "_build", counted)
+    built = count_read_ahead_batches(monkeypatch)
     ahead = run()
     frames = ahead.counters.counts["detection_frames"]
     if forecast == "log" and tag_frames == "latest":
