@@ -125,6 +125,28 @@ def test_wrap_angle_equals_the_np_mod_formula_bit_for_bit(wide):
     assert np.all((got[np.isfinite(got)] > -math.pi) & (got[np.isfinite(got)] <= math.pi))
 
 
+def test_wrap_angle_skips_only_empty_masked_passes():
+    """The fast path skips a masked pass when the input's extremes prove its mask empty: every
+    combination (none, the >= 2 pi one, the < 0 one, both; the last fix-up at -pi or not) must
+    give the np.mod formula's bits."""
+    rng = np.random.default_rng(4)
+    tiny = math.nextafter(-math.pi, 0.0) - (-math.pi)
+    groups = [rng.uniform(-0.5, 0.5, 3000),  # small increments: no masked pass at all
+              rng.uniform(-math.pi + 1e-9, math.pi - 1e-9, 3000),
+              rng.uniform(0.5, 2.9 * math.pi, 3000),  # only the >= 2 pi pass
+              rng.uniform(-2.9 * math.pi, -0.5, 3000),  # only the < 0 pass
+              np.array([-math.pi, -math.pi + tiny, 0.1]),  # -pi: only the last fix-up
+              np.array([-math.pi + tiny, 0.2]), np.array([math.pi, 0.0, -0.0]),
+              np.array([2.0 * math.pi - 1e-12, 3.0]), np.array([-0.0]), np.zeros(0)]
+    for a in groups:
+        ref = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+        ref = np.where(ref <= -np.pi, ref + 2.0 * np.pi, ref)
+        got = wrap_angle(a)
+        np.testing.assert_array_equal(got.view(np.int64), ref.view(np.int64))
+        got[...] = 7.0  # a fresh array, never the input
+        assert not np.any(a == 7.0)
+
+
 def test_dense_bin_graph_equals_the_sorted_one():
     rng = np.random.default_rng(1)
     for n, spread in ((1, 1.0), (50, 0.2), (3000, 1.0), (3000, 500.0)):  # the last: sort path

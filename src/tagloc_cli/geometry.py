@@ -13,6 +13,8 @@ Conventions (the one place they are defined):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -32,14 +34,30 @@ def wrap_angle(angle_rad: ArrayLike) -> F64:
     # (a + π) mod 2π - π, with mod as numpy's (fmod, plus 2π where negative: the same bits,
     # 3x faster than np.mod's divmod), in place.
     wrapped = np.add(a, np.pi, out=np.empty_like(a))
-    if wrapped.size and wrapped.min() > -_TWO_PI and wrapped.max() < 2.0 * _TWO_PI:
+    lo = hi = math.nan
+    if wrapped.size:
+        # ufunc reductions, not .min() / .max(): their Python wrappers cost ~1 us a call
+        lo = float(np.minimum.reduce(wrapped, axis=None))
+        hi = float(np.maximum.reduce(wrapped, axis=None))
+    if lo > -_TWO_PI and hi < 2.0 * _TWO_PI:
         # the usual case, |a| < 3π: fmod(w, 2π) is w, or w - 2π for w >= 2π (exact: Sterbenz),
-        # so two masked additions give its bits (2.5x faster than fmod at 10^5)
-        np.subtract(wrapped, _TWO_PI, out=wrapped, where=wrapped >= _TWO_PI)
+        # so two masked additions give its bits (2.5x faster than fmod at 10^5).
+        # PERF: a masked pass whose mask is provably empty (known from lo and hi) is skipped
+        # (each costs 2-5 us at 2 000 angles, most of a wrap of small increments)
+        masked = hi >= _TWO_PI or lo < 0.0
+        if hi >= _TWO_PI:
+            np.subtract(wrapped, _TWO_PI, out=wrapped, where=wrapped >= _TWO_PI)
+        if lo < 0.0:
+            np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
+        wrapped -= np.pi
+        # with no masked pass, the smallest result is lo - π (rounding is monotonic): the
+        # last fix-up below has nothing to do unless that is <= -π
+        if not masked and lo - math.pi > -math.pi:
+            return wrapped
     else:
         np.fmod(wrapped, _TWO_PI, out=wrapped)
-    np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
-    wrapped -= np.pi
+        np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
+        wrapped -= np.pi
     # mod maps +π to -π; the half-open interval we promise is (-π, π].
     np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped <= -np.pi)
     return wrapped
