@@ -384,6 +384,14 @@ def test_kld_keep_equals_kld_cut_of_the_packed_keys():
         assert kld_keep(p, bxy, byaw, err, z, lo, hi, cols=bin_columns(p, bxy, byaw, yaw)) == want, trial
         assert yaw.tobytes() == before.tobytes()  # the caller's yaw is read, not changed
     assert kld_keep(np.zeros((0, 3)), 0.5, 0.2, 0.01, 0.99, 10, 100) == 0
+    # the cached limit table: kld_limit's values (elementwise: a longer table agrees), read-only
+    from tagloc_cli.mcl.kld import _limit_table, kld_limit
+    for size in (1, 7, 3000):
+        t = _limit_table(size, 0.05, 0.99, 500, 2000)
+        np.testing.assert_array_equal(t, kld_limit(np.arange(size), 0.05, 0.99, 500, 2000))
+        assert not t.flags.writeable
+    assert _limit_table(3000, 0.05, 0.99, 500, 2000)[:7].tolist() == _limit_table(7, 0.05, 0.99,
+                                                                                  500, 2000).tolist()
 
 
 def test_field_sum_rows_form_equals_the_origin_form():

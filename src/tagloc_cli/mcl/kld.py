@@ -3,6 +3,7 @@ and the histogram bins it counts (pf_kdtree.c: 0.5 m x 0.5 m x 10 degrees by def
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -29,6 +30,18 @@ def kld_limit(k: ArrayLike, pf_err: float, pf_z: float, min_particles: int,
     n = np.clip(n, min_particles, max_particles)
     n = np.where(kk <= 1.0, max_particles, n)
     return n.astype(np.int64)
+
+
+@functools.lru_cache(maxsize=16)
+def _limit_table(size: int, pf_err: float, pf_z: float, min_particles: int,
+                 max_particles: int) -> NDArray[np.int64]:
+    """``kld_limit(arange(size), ...)``, read-only, kept per (size, parameters): every update of
+    a run asks for the same table (size: the draws per resampling + 1). kld_limit is
+    elementwise, so a longer table holds the same values. PERF: ~10 numpy calls (np.clip's
+    wrapper among them) an update, 50-60 us in a replay of aces."""
+    table = kld_limit(np.arange(size), pf_err, pf_z, min_particles, max_particles)
+    table.flags.writeable = False
+    return table
 
 
 def n_yaw_bins(bin_yaw_rad: float) -> int:
@@ -159,6 +172,6 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
     np.minimum.at(first, flat, draw)
     grows = first[flat] == draw  # draw i is the first in its bin
     k_n = np.cumsum(grows)
-    limits = kld_limit(np.arange(int(k_n[-1]) + 1), pf_err, pf_z, min_particles, max_particles)
+    limits = _limit_table(m + 1, pf_err, pf_z, min_particles, max_particles)  # k_n <= m
     stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])  # n = 1 .. m
     return int(stop[0] + 1) if stop.size else m
