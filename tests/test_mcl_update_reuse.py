@@ -8,6 +8,7 @@ matrix, kept between calls, is refilled for every scan.
 """
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -144,3 +145,56 @@ def test_field_sum_refills_its_kept_matrix_for_every_scan():
         r = rng.uniform(0, 25, 17)
         b = rng.uniform(-math.pi, math.pi, 17)
         assert np.array_equal(kept.sum_q(table, q, r, b), FieldSum(rows, cols).sum_q(table, q, r, b))
+
+
+class _Prefix(ParticleFilter):
+    """A filter whose KLD cut starts from a given prefix guess (``last``), recording whether each
+    cut was decided inside the prefix or needed the whole set."""
+
+    last: int = 0
+    counts: ClassVar[dict[str, int]] = {"decided": 0, "whole": 0}
+
+    def _kld_cut(self, cand):
+        self._last_keep = self.last
+        n_keep, cols = super()._kld_cut(cand)
+        guess = 2 * max(self.last, self.params.min_particles)
+        self.counts["decided" if guess < cand.shape[0] and n_keep < guess else "whole"] += 1
+        assert all(c.shape[0] >= n_keep for c in cols)
+        return n_keep, cols
+
+
+def test_kld_cut_of_a_prefix_is_the_cut_of_all_candidates(monkeypatch):
+    model = DifferentialMotionModel(0.2, 0.2, 0.2, 0.2)
+    params = AmclParams.from_mapping({"min_particles": 30, "max_particles": 3000,
+                                      "kld_bin_xy_m": 0.2})
+    runs = {}
+    for last in (10**9, 0, 800, 1200):  # the whole set always; a prefix too short; longer ones
+        monkeypatch.setattr(_Prefix, "last", last)
+        monkeypatch.setattr(_Prefix, "counts", {"decided": 0, "whole": 0})
+        runs[last] = (_run_with(_Prefix, model, params), _Prefix.counts["decided"],
+                      _Prefix.counts["whole"])
+    ref = runs[10**9][0]
+    assert runs[10**9][1] == 0  # the reference never cut a prefix
+    for last in (0, 800, 1200):
+        for a, b in zip(runs[last][0], ref, strict=True):
+            for x, y in zip(a, b, strict=True):
+                assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
+    assert runs[800][1] > 0 and runs[1200][1] > 0  # cuts decided inside a prefix
+    assert runs[0][1] == 0 and runs[800][2] > 0  # and prefixes too short for the cut
+
+
+def _run_with(pf_class, motion, params, steps=10):
+    pf = pf_class(params, np.random.default_rng(3), _sampler)
+    pf.init_gaussian([0.0, 0.0, 0.5], np.diag([0.3, 0.3, 0.2]))
+    out = []
+    odom = np.zeros(3)
+    for i in range(steps):
+        now = np.add(odom, [0.1, 0.0, 0.05])
+        pf.predict(motion, odom, now)
+        odom = now
+        x, y, _ = pf.poses.T
+        pf.update(-((x - 0.05 * i) ** 2 + y**2) * (2.0 + 10 * i))  # the cloud narrows: the cut falls
+        pf.resample(force=True)
+        e = pf.estimate()
+        out.append((pf.poses.copy(), e.pose, e.cov, e.n_clusters, pf.n))
+    return out

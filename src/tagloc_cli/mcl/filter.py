@@ -118,6 +118,7 @@ class ParticleFilter:
         self._n_eff_cache: tuple[F64, float] | None = None
         self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
+        self._last_keep = 0  # the last resampling's KLD cut (where _kld_cut looks first)
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
         # is idempotent on its outputs (the same bits: tested), so such yaws are not wrapped
         # again (resampling and the cluster bins each re-wrapped the motion model's yaws)
@@ -336,9 +337,7 @@ class ParticleFilter:
             # the yaw set_particles stores is the one the KLD bins read: wrapped once for both
             if not wrapped:
                 cand[:, 2] = wrap_angle(cand[:, 2])
-            cols = bin_columns(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, cand[:, 2])
-            n_keep = kld_keep(cand, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
-                              p.min_particles, p.max_particles, cols=cols)
+            n_keep, cols = self._kld_cut(cand)
             self._own_particles(cand[:n_keep], yaw_wrapped=True)
             self._bins = (self.poses, tuple(c[:n_keep] for c in cols))
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
@@ -346,6 +345,29 @@ class ParticleFilter:
             self._trig = (self.poses, trig[1], at)
         self.converged = set_converged(self.poses, p.converged_dist_m)
         return True
+
+    def _kld_cut(self, cand: F64) -> tuple[int, tuple[NDArray[np.int64], ...]]:
+        """How many of the candidates (in draw order) nav2's loop keeps (``kld_keep``), and the
+        bin columns of at least that many first candidates.
+
+        PERF: the loop stops at the first draw n with n > limit(k_n), and k_n depends on the
+        first n draws only, so the bins of a prefix decide the cut whenever it falls inside it
+        (a cut at the prefix's end is not taken as decided: the next draw might not stop); the
+        prefix is twice the last cut (at least twice min_particles), the whole set otherwise.
+        The same cut, bins computed for ~1 000 of the 2 000 candidates of a converged cloud.
+        """
+        p = self.params
+        m = cand.shape[0]
+        guess = 2 * max(self._last_keep, p.min_particles)
+        for size in (guess, m) if guess < m else (m,):
+            head = cand[:size]
+            cols = bin_columns(head, p.kld_bin_xy_m, p.kld_bin_yaw_rad, head[:, 2])
+            n_keep = kld_keep(head, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
+                              p.min_particles, p.max_particles, cols=cols)
+            if n_keep < size or size == m:
+                break
+        self._last_keep = n_keep
+        return n_keep, cols
 
     def inject(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> NDArray[np.int64]:
         """Replace the lowest-weight particles by ``poses (M, 3)``; returns the replaced indices.

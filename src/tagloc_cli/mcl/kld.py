@@ -36,7 +36,7 @@ def kld_limit(k: ArrayLike, pf_err: float, pf_z: float, min_particles: int,
 def _limit_table(size: int, pf_err: float, pf_z: float, min_particles: int,
                  max_particles: int) -> NDArray[np.int64]:
     """``kld_limit(arange(size), ...)``, read-only, kept per (size, parameters): every update of
-    a run asks for the same table (size: the draws per resampling + 1). kld_limit is
+    a run asks for the same table (size: max_particles + 1). kld_limit is
     elementwise, so a longer table holds the same values. PERF: ~10 numpy calls (np.clip's
     wrapper among them) an update, 50-60 us in a replay of aces."""
     table = kld_limit(np.arange(size), pf_err, pf_z, min_particles, max_particles)
@@ -172,6 +172,7 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
     np.minimum.at(first, flat, draw)
     grows = first[flat] == draw  # draw i is the first in its bin
     k_n = np.cumsum(grows)
-    limits = _limit_table(m + 1, pf_err, pf_z, min_particles, max_particles)  # k_n <= m
+    # k_n <= m; one table size for every m up to max_particles (a resampling's prefixes)
+    limits = _limit_table(max(m, max_particles) + 1, pf_err, pf_z, min_particles, max_particles)
     stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])  # n = 1 .. m
     return int(stop[0] + 1) if stop.size else m
