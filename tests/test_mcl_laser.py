@@ -13,6 +13,7 @@ from tagloc_cli.mcl.laser import (
     LaserObservation,
     LikelihoodFieldModel,
     LikelihoodFieldProbModel,
+    laser_origins,
     prepare_scan,
 )
 from tagloc_cli.mcl.params import AmclParams
@@ -272,6 +273,50 @@ def test_infinite_range_max():
         BeamModel(params, m).log_likelihood(poses, scan)
     # the default laser_max_range (100 m) caps it, as nav2
     assert np.all(np.isfinite(BeamModel(AmclParams(), m).log_likelihood(poses, scan)))
+
+
+def test_unrotated_shortcuts_give_the_general_paths_ranges():
+    """On an unrotated map the caster's cells skip world_to_grid's 1 dx + 0 dy, and a laser at
+    the base origin skips laser_origins' + c 0 - s 0: both change at most a zero's sign (or a
+    non-finite coordinate's NaN), which no range depends on. Against the general paths on the
+    same poses: signed zeros, off-map and non-finite poses, NaN yaws."""
+    m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
+    rng = np.random.default_rng(21)
+    xy, yaw = free_poses(m, rng, 300, jitter_m=0.04)
+    xy[:4] = [[-0.0, 1.0], [0.0, -0.0], [1e-300, -1e-300], [4.5, 3.5]]  # zeros, a corner, off
+    xy[4:9] = [[np.nan, 1.0], [1.0, np.inf], [-np.inf, 1.0], [1.0, 1.0], [1.2, 1.1]]
+    rc = RangeCaster(m)
+    bearings = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+    with np.errstate(invalid="ignore"):
+        cells = rc.to_cells(xy)
+        general = m.world_to_grid(xy)
+    general[..., 0] -= rc._c0
+    general[..., 1] -= rc._r0
+    ok = np.isfinite(general).all(axis=1)
+    np.testing.assert_array_equal(cells[ok], general[ok])  # ==: a zero's sign may differ
+    assert not np.isfinite(cells[~ok]).all(axis=1).any()  # still off the map
+
+    # the general cells (world_to_grid) give the same ranges as the shortcut's
+    got = rc.cast(xy, yaw, bearings, 5.0)
+    rc.to_cells = lambda p: general.copy()  # type: ignore[method-assign]
+    np.testing.assert_array_equal(got, rc.cast(xy, yaw, bearings, 5.0))
+    assert np.all(got[4:7] == 0.0)  # non-finite poses read 0, as off-map ones
+
+    # the beam model with the laser at the base origin: the ranges of laser_origins' poses
+    # (a non-finite yaw takes laser_origins, whose NaN origin reads 0: never cast)
+    yaw[7:9] = [np.nan, np.inf]
+    params = AmclParams(max_beams=24)
+    model = BeamModel(params, m)
+    poses = np.column_stack([xy, yaw])
+    scan = _scan(rng.uniform(0.2, 4.0, 24), bearings, range_max_m=5.0)
+    prep, beams, obs, rmax = model.beams_used(scan)
+    assert not prep.offset_xy.any()
+    sums = model._pz_cubed_sums(obs, rmax)
+    with np.errstate(invalid="ignore"):
+        want = model.caster.cast_reduce(laser_origins(poses, prep.offset_xy), poses[:, 2],
+                                        prep.bearings_rad[beams], rmax, sums,
+                                        obs + params.beam_cutoff_sigmas * params.sigma_hit)
+        np.testing.assert_array_equal(model.cast(poses, prep, beams, obs, rmax, sums), want)
 
 
 def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):

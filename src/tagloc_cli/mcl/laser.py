@@ -504,9 +504,15 @@ class BeamModel:
         # Gaussian term is below exp(-cutoff^2 / 2) and the other terms do not depend on the
         # exact expected range, so reporting range_max there changes pz by < z_hit * 1e-14.
         limit = obs + self.params.beam_cutoff_sigmas * self.params.sigma_hit
+        yaw = poses[:, 2]
+        if prep.offset_xy[0] == 0.0 and prep.offset_xy[1] == 0.0 and np.isfinite(yaw).all():
+            # PERF: a laser at the base origin adds c 0 - s 0 = +-0 to a finite yaw's pose: the
+            # same ranges (the caster keeps no zero's sign), without 2 trig and 6 other passes
+            origins = poses[:, :2]
+        else:
+            origins = laser_origins(poses, prep.offset_xy)
         # the ray caster hands over the expected ranges chunk by chunk (still in cache)
-        return self.caster.cast_reduce(
-            laser_origins(poses, prep.offset_xy), poses[:, 2], prep.bearings_rad[beams], rmax, reduce, limit)
+        return self.caster.cast_reduce(origins, yaw, prep.bearings_rad[beams], rmax, reduce, limit)
 
     def log_likelihood(self, poses: F64, scan: LaserObservation) -> F64 | None:
         used = self.beams_used(scan)

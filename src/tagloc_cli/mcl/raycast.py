@@ -311,7 +311,15 @@ class RangeCaster:
 
     def to_cells(self, xy_world: NDArray[np.float64]) -> NDArray[np.float64]:
         """World points -> continuous coordinates in the cropped, padded grid (col, row)."""
-        g = self._map.world_to_grid(xy_world)
+        m = self._map
+        if m._cos == 1.0 and m._sin == 0.0:
+            # PERF: an unrotated map's 1 dx + 0 dy (world_to_grid) is dx, but for a zero's sign
+            # (which neither a cell nor its fraction keeps) or a non-finite coordinate (the
+            # particle is off the map either way): 2 passes instead of 10
+            g = np.subtract(xy_world, m.origin[:2])
+            g /= m.resolution_m
+        else:
+            g = m.world_to_grid(xy_world)
         g[..., 0] -= self._c0
         g[..., 1] -= self._r0
         return g
@@ -366,9 +374,10 @@ class RangeCaster:
         pin = inside.nonzero()[0]
         if pin.size == 0:
             return out
-        g = g[pin]
-        x0, y0 = x0[pin], y0[pin]
-        gyaw = np.asarray(yaws, dtype=np.float64)[pin] - self._map.origin[2]
+        yaws = np.asarray(yaws, dtype=np.float64)
+        if pin.size < n:  # (every particle on a free cell, the usual case: no copies)
+            g, x0, y0, yaws = g[pin], x0[pin], y0[pin], yaws[pin]
+        gyaw = yaws - self._map.origin[2]
         ni = pin.size
         reach = max_range_m / res
         if not reach + 2.0 < _MAX_STEPS:
@@ -398,8 +407,9 @@ class RangeCaster:
         block = max(1, _BLOCK_RAYS // b)
         for lo in range(0, ni, block):
             hi = min(ni, lo + block)
-            out[pin[lo:hi]] = self._cast_block(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi],
-                                               b, tiles, float(max_range_m), reduce)
+            rows = pin[lo:hi] if ni < n else slice(lo, hi)
+            out[rows] = self._cast_block(g[lo:hi], x0[lo:hi], y0[lo:hi], gyaw[lo:hi], b, tiles,
+                                         float(max_range_m), reduce)
         return out
 
     def _cast_block(self, g: NDArray[np.float64], x0: NDArray[np.float64],
