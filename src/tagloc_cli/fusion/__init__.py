@@ -22,7 +22,11 @@ Per filter update (when the odometry gate opens), :class:`TagFusion`:
    - ``resample`` (the paper): a fraction ``tag_resample_fraction`` of the particles is drawn
      anew around the fix, with the covariance inflated by ``tag_single_inflation`` when the
      frame held one tag (the paper's contribution 2); w_slow / w_fast are reset after an
-     injection (the paper's conclusion). Not gated, as in the paper.
+     injection (the paper's conclusion). Not gated, as in the paper. DEPARTURE, only with
+     ``tag_single_inflation_adaptive`` (off by default): the injection's scale is estimated
+     between 1 and ``tag_single_inflation`` from how well fixes of different tags agree
+     (:meth:`.policy.UpdatePolicy.inject_scale`), instead of the fixed inflation; the paper uses
+     the AprilTag covariance, and a fixed 4 is already tagloc's reading of its contribution 2.
    - ``weight``: the fix is a measurement: every particle's log-weight gains
      log N(fix; particle, Σ_fix) in the same update as the laser. Gated. When the filter is
      lost (below), it is re-initialised at the fix, as a new initial pose would.

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
-from tagloc_cli.fusion.gaussian import mahalanobis2
+from tagloc_cli.fusion.gaussian import floor_cov, mahalanobis2
 from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.source import DetectionSource
 from tagloc_cli.tags.level import TagObservation, level_tag_fixes
@@ -280,7 +280,8 @@ class FrameFixes:
         """One fix and its covariance from a frame's tags; ambiguous tags resolved or dropped.
 
         The covariance of a single-tag frame is inflated by ``tag_single_inflation`` (the
-        paper's contribution 2) for every use: injection spread, gate and weighting. For the
+        paper's contribution 2) for every use: injection spread (unless
+        ``tag_single_inflation_adaptive``: policy.UpdatePolicy.inject_scale), gate and weighting. For the
         weighting it is also a tempering: the fix is far narrower than nav2's particle cloud
         (yaw 0.03 rad against 0.2 rad with the default alphas), and a likelihood that narrow
         leaves few particles (measured on corridor_low, weight mode, 6 seeds: no inflation
@@ -318,12 +319,7 @@ class FrameFixes:
 
     def _floored(self, cov: F64) -> F64:
         # floors: the tag map and the camera mount are not exact, whatever the pixels say
-        p = self.p
-        c = np.array(cov, dtype=np.float64)
-        c[0, 0] = max(c[0, 0], p.tag_min_sigma_xy_m ** 2)
-        c[1, 1] = max(c[1, 1], p.tag_min_sigma_xy_m ** 2)
-        c[2, 2] = max(c[2, 2], p.tag_min_sigma_yaw_rad ** 2)
-        return c
+        return floor_cov(cov, self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
 
     def frame_fix(self, ev: Any, estimate: Callable[[], Any]) -> tuple[Any, F64] | None:
         """One frame's fix at its own stamp and its covariance (None: no usable tag), ambiguous

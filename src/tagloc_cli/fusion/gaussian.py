@@ -31,6 +31,15 @@ def fix_log_likelihood(poses: np.ndarray, fix_pose: np.ndarray, fix_cov: np.ndar
     return -0.5 * np.einsum("ni,ij,nj->n", d, info, d)
 
 
+def floor_cov(cov: np.ndarray, min_sigma_xy_m: float, min_sigma_yaw_rad: float) -> F64:
+    """``cov`` with its x, y and yaw variances raised to the floors (a copy)."""
+    c = np.array(cov, dtype=np.float64)
+    c[0, 0] = max(c[0, 0], min_sigma_xy_m ** 2)
+    c[1, 1] = max(c[1, 1], min_sigma_xy_m ** 2)
+    c[2, 2] = max(c[2, 2], min_sigma_yaw_rad ** 2)
+    return c
+
+
 def mahalanobis2(a: np.ndarray, b: np.ndarray, cov: np.ndarray) -> float:
     """(a - b)ᵀ cov⁻¹ (a - b) for SE(2) poses, the yaw difference wrapped."""
     d = np.array([a[0] - b[0], a[1] - b[1], float(geo.wrap_angle(a[2] - b[2]))])

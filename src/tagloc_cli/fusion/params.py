@@ -24,6 +24,9 @@ class FusionParams:
     tag_update: str = "hybrid"  # hybrid | weight | resample (the paper)
     tag_resample_fraction: float = 0.1  # share of particles drawn around a fix
     tag_single_inflation: float = 4.0  # covariance scale for single-tag frames (paper contrib. 2)
+    # DEPARTURE (off: the paper's fixed inflation): the injected particles' scale estimated from
+    # the fixes' mutual consistency, in [1, tag_single_inflation] (policy.inject_scale)
+    tag_single_inflation_adaptive: bool = False
     tag_max_distance_m: float = 6.0  # farther detections are ignored
     tag_max_age_s: float = 0.5  # frames older than this at the update are ignored
     tag_min_decision_margin: float = 0.0  # detections below are ignored (nan margin: kept)

@@ -18,6 +18,7 @@ from tagloc_cli.diagnostics import Counters
 from tagloc_cli.fusion.gaussian import (
     chi2_3_quantile,
     fix_log_likelihood,
+    floor_cov,
     fuse_yaw_prior,
     mahalanobis2,
     sample_around,
@@ -31,6 +32,14 @@ F64 = NDArray[np.float64]
 _NIS_WINDOW = 32
 _NIS_MIN = 8
 _NIS_MIN_SCALE = 1e-3  # only against degenerate data; real scales here are 0.01-1
+
+# Adaptive injection width (tag_single_inflation_adaptive, UpdatePolicy.inject_scale): pairs of
+# fixes of disjoint tag sets at most _PAIR_HORIZON_NS apart, the last _PAIR_WINDOW of them, once
+# at least _PAIR_MIN; each new fix is paired with the last _RECENT fixes.
+_PAIR_HORIZON_NS = 3_000_000_000
+_PAIR_WINDOW = 32
+_PAIR_MIN = 8
+_RECENT = 8
 
 
 class LazyEstimate:
@@ -60,6 +69,9 @@ class UpdatePolicy:
         self.counters = counters
         self.lost = LostTest(params, global_start)
         self._nis: deque[float] = deque(maxlen=_NIS_WINDOW)
+        # (stamp, tag ids, pose, odometry at its update, un-inflated floored covariance)
+        self._recent: deque[tuple[int, frozenset[int], F64, F64, F64]] = deque(maxlen=_RECENT)
+        self._pairs: deque[float] = deque(maxlen=_PAIR_WINDOW)
         self._last_tag_ns: int | None = None
         self.fixes_log: list[dict[str, Any]] = []
         self.n_lost = 0
@@ -73,8 +85,11 @@ class UpdatePolicy:
         for fix, pose, cov in fixes:
             ids = frozenset(int(t) for t in fix.tag_ids)
             action = "inject"
+            if self.p.tag_single_inflation_adaptive:
+                self._observe_pairs(int(stamp_ns), ids, fix, pose, odom_now)
+            inject_cov = self.injection_cov(fix, cov)
             if mode == "resample":
-                self.inject(amcl, pose, cov, estimate)
+                self.inject(amcl, pose, inject_cov, estimate)
                 accepted = True
             else:
                 action = self.decide(amcl, stamp_ns, ids, pose, cov, odom_now, estimate())
@@ -82,20 +97,75 @@ class UpdatePolicy:
                 if action == "lost":
                     self.n_lost += 1
                     if mode == "hybrid":
-                        self.inject(amcl, pose, cov, estimate)
+                        self.inject(amcl, pose, inject_cov, estimate)
                     else:
                         self.reinit(amcl, pose, cov)
                 if accepted:
                     amcl.correct(fix_log_likelihood(amcl.filter.poses, pose, cov))
                     self.counters.add("fixes_weighted")
                     estimate.clear()  # the next fix of this update gates against the new estimate
-            self.fixes_log.append({"stamp_ns": int(stamp_ns), "tags": sorted(ids),
-                                   "pose": [round(float(v), 4) for v in pose],
-                                   "accepted": bool(accepted), "action": action})
+            entry = {"stamp_ns": int(stamp_ns), "tags": sorted(ids),
+                     "pose": [round(float(v), 4) for v in pose],
+                     "accepted": bool(accepted), "action": action}
+            if self.p.tag_single_inflation_adaptive:
+                entry["inject_scale"] = round(self.inject_scale(), 4)
+            self.fixes_log.append(entry)
             if accepted:
                 used.extend(ids)
                 self._last_tag_ns = stamp_ns
         return sorted(set(used))
+
+    # ------------------------------------------------------------------ injection width
+
+    def inject_scale(self) -> float:
+        """The covariance scale of a single-tag fix's injected particles (``tag_single_inflation``
+        unless ``tag_single_inflation_adaptive`` and enough fix pairs were seen).
+
+        DEPARTURE from the paper (and from a fixed inflation): the scale is estimated from the
+        fixes' own consistency (covariance matching). Two fixes of disjoint tag sets, the older
+        carried by odometry to the newer one's update, differ by both fixes' errors: with a right
+        tag map that difference is distributed as s · χ²(3) in the metric of their un-inflated
+        covariances Σ_a + Σ_b, s the factor by which the covariances understate the errors. A
+        wrong tag map (a survey 0.16 m off) makes every pair of tags disagree by the map's
+        errors; a right one leaves only the pixel noise (corridor_low, over the run: the window's
+        median normalized difference² 0.13-0.54 with the true tag map, s 0.06-0.23, so 1; 4.4-460
+        with the README's surveyed one, 0.16 m off, so the inflation). s is the pairs' median over
+        χ²(3)'s median (robust to a few ambiguous flips), clipped to [1, tag_single_inflation]:
+        never narrower than the propagated covariance, never wider than the fixed inflation.
+        Fewer than 8 pairs: the fixed inflation. The odometry between the two fixes is not
+        subtracted (it only widens, the safe side), and only the injection uses it: the gate and
+        the weighting keep the fixed inflation, which is also their tempering (fixes.py).
+        Global, not per tag: one wrong tag in a right map leaves the median small (the gate of
+        ``weight`` / ``hybrid`` is what stops a single wrong tag).
+        """
+        infl = float(self.p.tag_single_inflation)
+        n = len(self._pairs)
+        if not self.p.tag_single_inflation_adaptive or n < _PAIR_MIN:
+            return infl
+        lo, hi = min(1.0, infl), max(1.0, infl)
+        s = float(np.median(np.asarray(self._pairs))) / chi2_3_quantile(0.5)
+        return min(hi, max(lo, s))
+
+    def injection_cov(self, fix: Any, cov: F64) -> F64:
+        """The covariance injected particles are drawn from: ``cov`` (the fix's, as the gate and
+        the weighting use it), or with the adaptive scale for a single-tag frame."""
+        if not self.p.tag_single_inflation_adaptive or len(fix.tag_ids) != 1:
+            return cov
+        raw = np.asarray(fix.cov, dtype=np.float64)
+        return floor_cov(raw * self.inject_scale(), self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
+
+    def _observe_pairs(self, stamp_ns: int, ids: frozenset[int], fix: Any, pose: F64,
+                       odom_now: F64) -> None:
+        """Pair this fix with the recent fixes of disjoint tag sets (:meth:`inject_scale`)."""
+        from tagloc_cli.fusion.fixes import carry
+
+        base = floor_cov(np.asarray(fix.cov, dtype=np.float64), self.p.tag_min_sigma_xy_m,
+                         self.p.tag_min_sigma_yaw_rad)
+        for t, ids_b, pose_b, odom_b, cov_b in self._recent:
+            if ids_b & ids or stamp_ns - t > _PAIR_HORIZON_NS:
+                continue
+            self._pairs.append(mahalanobis2(pose, carry(pose_b, odom_b, odom_now), base + cov_b))
+        self._recent.append((stamp_ns, ids, np.asarray(pose, dtype=np.float64), odom_now, base))
 
     # ------------------------------------------------------------------ actions
 

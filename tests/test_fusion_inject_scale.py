@@ -1,0 +1,144 @@
+"""The adaptive injection width (tag_single_inflation_adaptive): the single-tag inflation of the
+injected particles estimated from how well fixes of different tags agree (fusion.policy)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tagloc_cli import geometry as geo
+from tagloc_cli.diagnostics import Counters
+from tagloc_cli.fusion.params import FusionParams
+from tagloc_cli.fusion.policy import LazyEstimate, UpdatePolicy
+from tagloc_cli.maps import OccupancyMap
+from tagloc_cli.mcl.amcl import Amcl
+from tagloc_cli.mcl.params import AmclParams
+from tagloc_cli.tags.fix import TagFix
+
+S = 1_000_000_000
+RAW = np.diag([0.05 ** 2, 0.08 ** 2, 0.03 ** 2])  # a single tag's propagated covariance
+
+
+def _amcl() -> Amcl:
+    g = np.zeros((80, 240), dtype=np.int8)
+    g[:2, :] = g[-2:, :] = 100
+    g[:, :2] = g[:, -2:] = 100
+    amcl = Amcl(AmclParams(), OccupancyMap(grid=g, resolution_m=0.05, origin=np.zeros(3)),
+                np.random.default_rng(0))
+    amcl.initialize_gaussian([3.0, 2.0, 0.0], np.diag([0.01, 0.01, 0.002]))
+    return amcl
+
+
+def _fix(tag: int, stamp_ns: int, pose: np.ndarray) -> TagFix:
+    return TagFix(tag_id=tag, stamp_ns=stamp_ns, pose=np.asarray(pose, dtype=np.float64), cov=RAW.copy(),
+                  distance_m=2.0, reprojection_error_px=0.3, ambiguous=False, decision_margin=50.0)
+
+
+def _drive(policy: UpdatePolicy, amcl: Amcl, n: int, tag_error_m: dict[int, float], speed_mps: float = 0.0,
+           rng: np.random.Generator | None = None, n_tags: int = 4) -> list[float]:
+    """``n`` updates 0.5 s apart, each with one single-tag fix of tags 1, 2, 3, ... in turn (two
+    updates per tag, ``n_tags`` in a cycle); tag k's fix is off by ``tag_error_m[k]`` along x (a wrong tag map), plus
+    1 mm noise. The robot drives along x at ``speed_mps`` (its odometry exact). Returns the
+    injection scale after each update."""
+    rng = rng or np.random.default_rng(1)
+    out = []
+    for k in range(n):
+        t = int((1 + 0.5 * k) * S)
+        odom = np.array([speed_mps * 0.5 * k, 0.0, 0.0])
+        tag = 1 + (k // 2) % n_tags
+        truth = np.array([3.0 + odom[0], 2.0, 0.0])
+        pose = truth + np.array([tag_error_m.get(tag, 0.0), 0.0, 0.0]) + 0.001 * rng.standard_normal(3)
+        fix = _fix(tag, t, pose)
+        cov = RAW * policy.p.tag_single_inflation  # as fixes.py hands it (above the floors here)
+        policy.apply(amcl, t, odom, [(fix, pose, cov)], LazyEstimate(amcl))
+        out.append(policy.inject_scale())
+    return out
+
+
+def _policy(**params: object) -> UpdatePolicy:
+    return UpdatePolicy(FusionParams.from_mapping({"tag_update": "resample", **params}), Counters())
+
+
+def test_off_by_default_the_injection_uses_the_fixed_inflation():
+    policy, amcl = _policy(), _amcl()
+    assert policy.p.tag_single_inflation_adaptive is False
+    scales = _drive(policy, amcl, 20, {})
+    assert scales == [4.0] * 20
+    fix, cov = _fix(1, S, np.array([3.0, 2.0, 0.0])), RAW * 4.0
+    assert policy.injection_cov(fix, cov) is cov
+    assert all("inject_scale" not in e for e in policy.fixes_log)
+
+
+def test_a_consistent_tag_map_narrows_the_injection_to_the_propagated_covariance():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    scales = _drive(policy, amcl, 24, {})
+    # the fixed inflation until 8 pairs of different tags were seen: each fix is paired with the
+    # recent fixes of other tags (updates 2, 3: two pairs each with tag 1; update 4: four more)
+    assert scales[:4] == [4.0] * 4
+    assert scales[4:] == [1.0] * 20
+    fix = _fix(2, 20 * S, np.array([3.0, 2.0, 0.0]))
+    np.testing.assert_allclose(policy.injection_cov(fix, RAW * 4.0), RAW)
+    assert policy.fixes_log[-1]["inject_scale"] == 1.0
+    # the particles drawn around the last fix have the propagated spread, not twice it
+    n0 = amcl.filter.n
+    captured: list[np.ndarray] = []
+    orig = amcl.filter.inject
+    amcl.filter.inject = lambda poses, *a, **k: (captured.append(np.array(poses)), orig(poses, *a, **k))[1]
+    policy.inject(amcl, fix.pose, policy.injection_cov(fix, RAW * 4.0))
+    assert amcl.filter.n == n0
+    sd_x = float(np.std(captured[0][:, 0]))
+    assert 0.03 < sd_x < 0.07  # RAW's 0.05 m (the inflated one's is 0.10 m)
+
+
+def test_a_wrong_tag_map_keeps_the_inflation():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    # neighbouring tags surveyed 0.15 m apart from where they are, as the realistic survey
+    scales = _drive(policy, amcl, 24, {1: 0.15, 2: -0.1, 3: 0.12, 4: -0.15})
+    assert scales == [4.0] * 24
+
+
+def test_the_scale_is_clipped_between_one_and_the_inflation():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    # two tags 0.12 m apart: every pair's normalized difference² 0.12² / (2 · 0.05²) = 2.9, so
+    # the scale is 2.9 / 2.37 (χ²(3)'s median)
+    scales = _drive(policy, amcl, 40, {1: 0.06, 2: -0.06}, n_tags=2)
+    assert abs(scales[-1] - 2.88 / 2.366) < 0.1
+    fix = _fix(2, 30 * S, np.array([3.0, 2.0, 0.0]))
+    np.testing.assert_allclose(policy.injection_cov(fix, RAW * 4.0), RAW * scales[-1])
+
+
+def test_one_tag_agreeing_with_itself_is_no_evidence():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    for k in range(20):  # tag 1 alone, 0.3 m off but consistent: no pair of different tags
+        t = int((1 + 0.5 * k) * S)
+        pose = np.array([3.3, 2.0, 0.0])
+        policy.apply(amcl, t, np.zeros(3), [(_fix(1, t, pose), pose, RAW * 4.0)], LazyEstimate(amcl))
+    assert policy.inject_scale() == 4.0
+
+
+def test_the_older_fix_is_carried_by_odometry_before_the_comparison():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    # the robot drives 0.5 m between updates; fixes agree only once carried
+    scales = _drive(policy, amcl, 24, {}, speed_mps=1.0)
+    assert scales[-1] == 1.0
+
+
+def test_a_multi_tag_frame_and_the_floors_keep_their_covariance():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True, tag_min_sigma_xy_m=0.1), _amcl()
+    _drive(policy, amcl, 24, {})
+    assert policy.inject_scale() == 1.0
+    fused = TagFix(tag_id=-1, stamp_ns=S, pose=np.zeros(3), cov=RAW / 2, distance_m=2.0,
+                   reprojection_error_px=0.3, ambiguous=False, decision_margin=50.0, tag_ids=(1, 2))
+    cov = np.diag([0.1 ** 2, 0.1 ** 2, 0.015 ** 2])
+    assert policy.injection_cov(fused, cov) is cov  # never inflated: nothing to undo
+    single = _fix(3, S, np.zeros(3))
+    np.testing.assert_allclose(np.diag(policy.injection_cov(single, cov)), [0.1 ** 2, 0.1 ** 2, 0.03 ** 2])
+
+
+def test_same_inputs_same_injected_particles():
+    runs = []
+    for _ in range(2):
+        policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+        _drive(policy, amcl, 16, {}, rng=np.random.default_rng(3))
+        runs.append(np.array(amcl.filter.poses))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert np.all(np.abs(geo.wrap_angle(runs[0][:, 2])) < np.pi)
