@@ -142,3 +142,18 @@ def test_same_inputs_same_injected_particles():
         runs.append(np.array(amcl.filter.poses))
     np.testing.assert_array_equal(runs[0], runs[1])
     assert np.all(np.abs(geo.wrap_angle(runs[0][:, 2])) < np.pi)
+
+
+def test_one_wrong_tag_in_a_right_map_keeps_its_inflation_from_its_first_fix():
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    # eight tags in turn, tag 3 surveyed 0.5 m off; each visit two updates, two rounds
+    scales = _drive(policy, amcl, 32, {3: 0.5}, n_tags=8)
+    assert scales[-1] == 1.0  # the global median: most pairs agree
+    logged = [(e["tags"], e["inject_scale"]) for e in policy.fixes_log]
+    # tag 3's second visit (updates 20, 21) comes after the global scale narrowed: still 4
+    assert scales[19] == 1.0
+    assert [s for tags, s in logged if tags == [3]] == [4.0] * 4
+    assert [s for tags, s in logged[16:] if tags == [6]] == [1.0] * 2  # a right tag: narrow
+    assert policy.inject_scale() == 1.0 and policy.inject_scale(3) == 4.0
+    fix = _fix(3, 20 * S, np.array([3.5, 2.0, 0.0]))
+    np.testing.assert_allclose(policy.injection_cov(fix, RAW * 4.0), RAW * 4.0)

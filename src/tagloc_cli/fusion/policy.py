@@ -40,6 +40,8 @@ _PAIR_HORIZON_NS = 3_000_000_000
 _PAIR_WINDOW = 32
 _PAIR_MIN = 8
 _RECENT = 8
+# ... and per tag id: the last _PAIR_WINDOW pairs the tag was in, once at least _TAG_PAIR_MIN
+_TAG_PAIR_MIN = 2
 
 
 class LazyEstimate:
@@ -72,6 +74,7 @@ class UpdatePolicy:
         # (stamp, tag ids, pose, odometry at its update, un-inflated floored covariance)
         self._recent: deque[tuple[int, frozenset[int], F64, F64, F64]] = deque(maxlen=_RECENT)
         self._pairs: deque[float] = deque(maxlen=_PAIR_WINDOW)
+        self._tag_pairs: dict[int, deque[float]] = {}
         self._last_tag_ns: int | None = None
         self.fixes_log: list[dict[str, Any]] = []
         self.n_lost = 0
@@ -108,7 +111,8 @@ class UpdatePolicy:
                      "pose": [round(float(v), 4) for v in pose],
                      "accepted": bool(accepted), "action": action}
             if self.p.tag_single_inflation_adaptive:
-                entry["inject_scale"] = round(self.inject_scale(), 4)
+                scale = self.inject_scale(min(ids)) if len(ids) == 1 else 1.0
+                entry["inject_scale"] = round(scale, 4)
             self.fixes_log.append(entry)
             if accepted:
                 used.extend(ids)
@@ -117,9 +121,10 @@ class UpdatePolicy:
 
     # ------------------------------------------------------------------ injection width
 
-    def inject_scale(self) -> float:
+    def inject_scale(self, tag_id: int | None = None) -> float:
         """The covariance scale of a single-tag fix's injected particles (``tag_single_inflation``
-        unless ``tag_single_inflation_adaptive`` and enough fix pairs were seen).
+        unless ``tag_single_inflation_adaptive`` and enough fix pairs were seen); ``tag_id``: the
+        fix's tag, whose own pairs can only widen it.
 
         DEPARTURE from the paper (and from a fixed inflation): the scale is estimated from the
         fixes' own consistency (covariance matching). Two fixes of disjoint tag sets, the older
@@ -135,15 +140,21 @@ class UpdatePolicy:
         Fewer than 8 pairs: the fixed inflation. The odometry between the two fixes is not
         subtracted (it only widens, the safe side), and only the injection uses it: the gate and
         the weighting keep the fixed inflation, which is also their tempering (fixes.py).
-        Global, not per tag: one wrong tag in a right map leaves the median small (the gate of
-        ``weight`` / ``hybrid`` is what stops a single wrong tag).
+        The global median would not see one wrong tag in a right map, so a fix of tag k takes
+        the larger of the global s and the s of the pairs tag k was in (from 2 of them): a tag
+        that disagrees with its neighbours keeps the inflation from its first fix on, when the
+        neighbours' fixes are still recent (corridor_low, a tag moved 1 m: ``benchmarks/
+        fusion_accuracy.py`` case 5; the gate of ``weight`` / ``hybrid`` stops such a tag anyway).
         """
         infl = float(self.p.tag_single_inflation)
-        n = len(self._pairs)
-        if not self.p.tag_single_inflation_adaptive or n < _PAIR_MIN:
+        if not self.p.tag_single_inflation_adaptive or len(self._pairs) < _PAIR_MIN:
             return infl
+        ref = chi2_3_quantile(0.5)
+        s = float(np.median(np.asarray(self._pairs))) / ref
+        own = self._tag_pairs.get(int(tag_id)) if tag_id is not None else None
+        if own is not None and len(own) >= _TAG_PAIR_MIN:
+            s = max(s, float(np.median(np.asarray(own))) / ref)
         lo, hi = min(1.0, infl), max(1.0, infl)
-        s = float(np.median(np.asarray(self._pairs))) / chi2_3_quantile(0.5)
         return min(hi, max(lo, s))
 
     def injection_cov(self, fix: Any, cov: F64) -> F64:
@@ -152,7 +163,8 @@ class UpdatePolicy:
         if not self.p.tag_single_inflation_adaptive or len(fix.tag_ids) != 1:
             return cov
         raw = np.asarray(fix.cov, dtype=np.float64)
-        return floor_cov(raw * self.inject_scale(), self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
+        scale = self.inject_scale(int(fix.tag_ids[0]))
+        return floor_cov(raw * scale, self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
 
     def _observe_pairs(self, stamp_ns: int, ids: frozenset[int], fix: Any, pose: F64,
                        odom_now: F64) -> None:
@@ -164,7 +176,10 @@ class UpdatePolicy:
         for t, ids_b, pose_b, odom_b, cov_b in self._recent:
             if ids_b & ids or stamp_ns - t > _PAIR_HORIZON_NS:
                 continue
-            self._pairs.append(mahalanobis2(pose, carry(pose_b, odom_b, odom_now), base + cov_b))
+            d2 = mahalanobis2(pose, carry(pose_b, odom_b, odom_now), base + cov_b)
+            self._pairs.append(d2)
+            for t_id in ids | ids_b:
+                self._tag_pairs.setdefault(t_id, deque(maxlen=_PAIR_WINDOW)).append(d2)
         self._recent.append((stamp_ns, ids, np.asarray(pose, dtype=np.float64), odom_now, base))
 
     # ------------------------------------------------------------------ actions
