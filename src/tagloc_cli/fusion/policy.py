@@ -180,7 +180,8 @@ class UpdatePolicy:
             self._pairs.append(d2)
             for t_id in ids | ids_b:
                 self._tag_pairs.setdefault(t_id, deque(maxlen=_PAIR_WINDOW)).append(d2)
-        self._recent.append((stamp_ns, ids, np.asarray(pose, dtype=np.float64), odom_now, base))
+        self._recent.append((stamp_ns, ids, np.array(pose, dtype=np.float64),
+                             np.array(odom_now, dtype=np.float64), base))  # copies: kept
 
     # ------------------------------------------------------------------ actions
 
