@@ -45,7 +45,8 @@ def main() -> None:
     from tagloc_cli.diagnostics import Counters
     from tagloc_cli.maps import OccupancyMap
     from tagloc_cli.mcl import AmclParams, LaserObservation
-    from tagloc_cli.mcl.laser import BeamModel, LikelihoodFieldModel, prepare_scan, used_beams
+    from tagloc_cli.mcl.laser import LikelihoodFieldModel, prepare_scan, used_beams
+    from tagloc_cli.mcl.laser_beam import BeamModel
     from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
     from tagloc_cli.mcl.raycast import RangeCaster
     from tagloc_cli.replay.odometry import OdomHistory

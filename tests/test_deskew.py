@@ -22,7 +22,8 @@ from tagloc_cli.logs.events import AngleCache, scan_event
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.mcl import AmclParams
 from tagloc_cli.mcl.deskew import beam_offsets_ns, deskew_beams, sweep_problem
-from tagloc_cli.mcl.laser import BeamModel, LaserObservation, LikelihoodFieldModel, prepare_scan
+from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldModel, prepare_scan
+from tagloc_cli.mcl.laser_beam import BeamModel
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
 from tagloc_cli.replay.odometry import OdomHistory

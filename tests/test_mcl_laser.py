@@ -9,13 +9,13 @@ import pytest
 from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.laser import (
-    BeamModel,
     LaserObservation,
     LikelihoodFieldModel,
     LikelihoodFieldProbModel,
     laser_origins,
     prepare_scan,
 )
+from tagloc_cli.mcl.laser_beam import BeamModel
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster
 
@@ -479,7 +479,7 @@ def test_range_limits_follow_nav2_and_survive_a_zero_range_max():
 
 def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
     # exponents below -512 take libm's slow path; the floor at -500 must not change pz
-    from tagloc_cli.mcl import laser
+    from tagloc_cli.mcl import laser_beam as laser
 
     m, _, scan = _setup(n=50, seed=5)
     rng = np.random.default_rng(1)
@@ -505,7 +505,7 @@ def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
 
 
 def test_beam_pz_has_no_exponent_floor_without_a_positive_constant_term():
-    from tagloc_cli.mcl import laser
+    from tagloc_cli.mcl import laser_beam as laser
 
     assert laser._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
     assert laser._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)

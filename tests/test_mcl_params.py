@@ -93,11 +93,8 @@ def test_bad_files(tmp_path):
 @pytest.mark.parametrize("kind", ["likelihood_field", "beam", "likelihood_field_prob"])
 def test_a_nav2_file_naming_a_model_gets_exactly_nav2s_model(tmp_path, kind):
     from tagloc_cli.maps import OccupancyMap
-    from tagloc_cli.mcl.laser import (
-        BeamModel,
-        LikelihoodFieldModel,
-        LikelihoodFieldProbModel,
-    )
+    from tagloc_cli.mcl.laser import LikelihoodFieldModel, LikelihoodFieldProbModel
+    from tagloc_cli.mcl.laser_beam import BeamModel
     from tagloc_cli.mcl.laser_models import make_laser_model
 
     f = tmp_path / "nav2.yaml"

@@ -19,13 +19,13 @@ if TYPE_CHECKING:
     from tagloc_cli.mcl.filter import Estimate, ParticleFilter
     from tagloc_cli.mcl.kld import bin_keys, kld_cut, kld_limit
     from tagloc_cli.mcl.laser import (
-        BeamModel,
         LaserModel,
         LaserObservation,
         LikelihoodFieldModel,
         LikelihoodFieldProbModel,
         prepare_scan,
     )
+    from tagloc_cli.mcl.laser_beam import BeamModel
     from tagloc_cli.mcl.laser_models import make_laser_model
     from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
     from tagloc_cli.mcl.motion import (
@@ -49,7 +49,7 @@ _EXPORTS = {
     "bin_keys": "tagloc_cli.mcl.kld",
     "kld_cut": "tagloc_cli.mcl.kld",
     "kld_limit": "tagloc_cli.mcl.kld",
-    "BeamModel": "tagloc_cli.mcl.laser",
+    "BeamModel": "tagloc_cli.mcl.laser_beam",
     "LaserModel": "tagloc_cli.mcl.laser",
     "LaserObservation": "tagloc_cli.mcl.laser",
     "LikelihoodFieldModel": "tagloc_cli.mcl.laser",

@@ -1,10 +1,12 @@
 """The laser model a filter uses: the one ``laser_model_type`` names (nav2's three in
-:mod:`tagloc_cli.mcl.laser`, tagloc's tempered products in :mod:`tagloc_cli.mcl.laser_tempered`)."""
+:mod:`tagloc_cli.mcl.laser` and :mod:`tagloc_cli.mcl.laser_beam`, tagloc's tempered products in
+:mod:`tagloc_cli.mcl.laser_tempered`)."""
 
 from __future__ import annotations
 
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.mcl.laser import BeamModel, LikelihoodFieldModel, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser import LikelihoodFieldModel, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser_beam import BeamModel
 from tagloc_cli.mcl.laser_tempered import BeamTemperedModel, LikelihoodFieldTemperedModel
 from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster

@@ -18,12 +18,8 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from tagloc_cli.mcl.laser import (
-    F64,
-    BeamModel,
-    LaserObservation,
-    LikelihoodFieldProbModel,
-)
+from tagloc_cli.mcl.laser import F64, LaserObservation, LikelihoodFieldProbModel
+from tagloc_cli.mcl.laser_beam import BeamModel
 
 
 class LikelihoodFieldTemperedModel(LikelihoodFieldProbModel):

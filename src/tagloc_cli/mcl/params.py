@@ -115,7 +115,7 @@ class AmclParams:
     initial_cov_yy: float = 0.25
     initial_cov_aa: float = (math.pi / 12.0) ** 2
     # extra: beam model only. Beams whose |measured - expected| is beyond this many sigma_hit get
-    # a Gaussian term below exp(-32) ~ 1e-14, so the ray cast stops there (see laser.BeamModel).
+    # a Gaussian term below exp(-32) ~ 1e-14, so the ray cast stops there (see laser_beam.BeamModel).
     beam_cutoff_sigmas: float = 8.0
     # extra: likelihood_field_tempered and beam_tempered only (laser_tempered.*TemperedModel). The product of
     # the used beams' likelihoods is raised to min(1, tempered_effective_beams / beams used): a
