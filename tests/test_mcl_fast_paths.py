@@ -210,6 +210,21 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
             assert np.array_equal(out, _cone_reference(nonfree, run, q).T), (h, w, q)
 
 
+def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference() -> None:
+    """A major axis whose indices (plus the cap) do not fit int16 takes int32 indices: the runs
+    still equal the reference's, the last cells capped and the far end free."""
+    from tagloc_cli.mcl.raycast import _CAP, _row_run, _run_major
+
+    rng = np.random.default_rng(17)
+    for w in (2**15 - _CAP - 2, 2**15 - _CAP - 1, 33000):
+        nonfree = rng.random((2, w)) < 0.004
+        nonfree[0, w - 3] = True
+        run_t = _run_major(np.ascontiguousarray(nonfree.T))
+        assert run_t.dtype == np.int16
+        assert np.array_equal(run_t, _row_run(nonfree).T), w
+        assert run_t[w - 4, 0] == 1 and run_t[-1, 0] == _CAP
+
+
 def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
     """Several tables of one shape swept together ((major, k, minor), into a strided view, as the
     caster builds the four orientations of one major length) give each table's own sweep."""

@@ -122,16 +122,22 @@ def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) 
 def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     """:func:`_row_run` of ``nonfree_t.T``, transposed (major axis first): per cell, the smallest
     ``i >= 1`` with ``nonfree_t[x + i, y]`` (capped). The suffix minimum runs down axis 0, over
-    whole contiguous rows."""
+    whole contiguous rows; int16 where the indices fit (half the bytes of int32: 1.9 -> 1.35 ms
+    for one of the corridor map's orientations)."""
     w = nonfree_t.shape[0]
     big = w + _CAP + 1
-    xs = np.arange(w, dtype=np.int32)[:, None]
-    idx = np.where(nonfree_t, xs, np.int32(big))
-    suffix_min = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
-    nxt = np.full_like(suffix_min, big)
-    nxt[:-1] = suffix_min[1:]
-    nxt -= xs
-    return np.minimum(nxt, _CAP).astype(np.int16)
+    dt = np.int16 if big < 2**15 else np.int32
+    xs = np.arange(w, dtype=dt)[:, None]
+    idx = np.full(nonfree_t.shape, big, dtype=dt)
+    np.copyto(idx, xs, where=nonfree_t)
+    # nxt[x] = min over x' >= x of idx: the first non-free cell at or after x
+    nxt = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
+    out = np.empty(nonfree_t.shape, dtype=np.int16)
+    out[-1] = _CAP
+    # the first non-free cell strictly after x is nxt[x + 1] (the rows past the grid are free)
+    np.subtract(nxt[1:], xs[:-1], out=idx[:-1])
+    np.minimum(idx[:-1], _CAP, out=out[:-1], casting="unsafe")
+    return out
 
 
 def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None
@@ -157,11 +163,17 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
 
     The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
     end in blocks of q major steps, which only depend on the steps >= q further: each block is q
-    contiguous rows, so the sweep reads and writes whole cache lines; int16 values (below
-    _CAP + q + 1 <= 512). Non-free cells get a box of 0 from the start (their cone is 0); that
-    changes no other cell's cone (a non-free cell a sub-cone starts at lies in the box of the cell
-    it bounds, which is then <= q already). Built where the table stores it: no transposes
-    (building took 1.9x as long with them).
+    contiguous rows, so the sweep reads and writes whole cache lines; int16 values. Non-free cells
+    get a box of 0 from the start (their cone is 0); that changes no other cell's cone (a non-free
+    cell a sub-cone starts at lies in the box of the cell it bounds, which is then <= q already).
+    Built where the table stores it: no transposes (building took 1.9x as long with them).
+
+    The whole capped box serves as the cone's first term, not only its part ``<= q`` (which the
+    reference takes): a box hit beyond ``q`` steps (minor offset 0 or 1) lies inside the cone too,
+    so the sweep's cone is never above it, and a capped box (``_CAP``, no hit) is never below the
+    capped cone. Every value then stays ``<= _CAP``, and the grid's far end is ``_CAP`` ("nothing
+    within reach"). PERF: no np.where per cone and no clamping pass at the end (the corridor map's
+    sweeps 64 -> 29 ms).
     PERF: for small q the sweep is a few thousand numpy calls on short rows, whose per-call cost
     outweighs their data: the four orientations of one major length share each call (the
     corridor map's tables: 0.075 -> 0.045 s).
@@ -172,23 +184,22 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
         return
     w, h = box.shape[0], box.shape[-1]
     mid = box.shape[1:-1]
-    far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
     flat = _flat_rows(box)
     if flat is not None:
         box, mid, h = flat, (), flat.shape[1]
     s_t = np.empty((w + q, *mid, h + 1), dtype=np.int16)  # rows < w are written before read
-    s_t[w:] = far
-    s_t[..., h] = far
-    box_q = np.where(box <= q, box, far)
+    s_t[w:] = _CAP
+    s_t[..., h] = _CAP
     tmp = np.empty((q, *mid, h), dtype=np.int16)
+    step = np.int16(q)
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
     for x_end in range(w, 0, -q):
         x0 = max(0, x_end - q)
         t = tmp[:x_end - x0]
         np.minimum(s_t[x0 + q:x_end + q, ..., :h], s_t[x0 + q:x_end + q, ..., 1:h + 1], out=t)
-        t += q
-        np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
-    np.minimum(s_t[:w, ..., :h].reshape(out.shape), _CAP, out=out, casting="unsafe")
+        t += step
+        np.minimum(box[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
+    np.copyto(out, s_t[:w, ..., :h].reshape(out.shape), casting="unsafe")
 
 
 def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
