@@ -43,6 +43,7 @@ convention differs, as everywhere in tagloc: a world point is in cell ``floor((x
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -155,7 +156,15 @@ def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = N
     return box
 
 
-def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
+def _sweep_elements(box_shape: tuple[int, ...], q: int) -> int:
+    """The int16 elements :func:`_cone_major` takes of its scratch for a ``box`` of that shape."""
+    w, h = box_shape[0], box_shape[-1]
+    k = math.prod(box_shape[1:-1])
+    return (w + q) * k * (h + 1) + q * k * h
+
+
+def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
+                scratch: NDArray[np.int16] | None = None) -> None:
     """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
     ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``box`` from :func:`_box_major`),
     written as uint8. ``box`` and ``out`` may also be ``(major, k, minor)``: k tables of one shape
@@ -177,6 +186,9 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     PERF: for small q the sweep is a few thousand numpy calls on short rows, whose per-call cost
     outweighs their data: the four orientations of one major length share each call (the
     corridor map's tables: 0.075 -> 0.045 s).
+    ``scratch``: a 1-D int16 array of at least :func:`_sweep_elements` elements, reused by the
+    caller across cones. PERF: a fresh sweep buffer per cone is a fresh mapping of a few MB, each
+    of its pages faulted in on first write (the corridor map's cold build: ~40 -> ~25 ms sweeping).
     """
     if q > _CAP:
         # every sub-cone starts more than _CAP steps ahead: the capped cone is the box (<= _CAP)
@@ -187,10 +199,14 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
     flat = _flat_rows(box)
     if flat is not None:
         box, mid, h = flat, (), flat.shape[1]
-    s_t = np.empty((w + q, *mid, h + 1), dtype=np.int16)  # rows < w are written before read
+    n_s = (w + q) * math.prod(mid) * (h + 1)
+    n_tmp = q * math.prod(mid) * h
+    if scratch is None or scratch.shape[0] < n_s + n_tmp:
+        scratch = np.empty(n_s + n_tmp, dtype=np.int16)
+    s_t = scratch[:n_s].reshape(w + q, *mid, h + 1)  # rows < w are written before read
     s_t[w:] = _CAP
     s_t[..., h] = _CAP
-    tmp = np.empty((q, *mid, h), dtype=np.int16)
+    tmp = scratch[n_s:n_s + n_tmp].reshape(q, *mid, h)
     step = np.int16(q)
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
     for x_end in range(w, 0, -q):
@@ -280,6 +296,7 @@ class RangeCaster:
         cones = self._table.reshape(8, self._nc, self._plane)
         # One major length at a time (not steep: major x, then steep: major y), so only one
         # group's boxes are held while its cones are swept (the build's peak scratch memory).
+        scratch = np.empty(0, dtype=np.int16)  # the cone sweeps' buffers, shared by every cone
         for steep in (0, 1):
             major, minor = (wp, hp) if steep == 0 else (hp, wp)
             # the boxes of the four orientations of this major length, stacked [major][code][minor]
@@ -305,10 +322,13 @@ class RangeCaster:
                 box[:, code & 3] = _box_major(v_t, run_t)
                 self._offsets[code] = code * self._nc * self._plane
                 self._major_stride[code] = v_t.shape[1]
+            need = max([_sweep_elements(box.shape, q) for q in qs if q <= _CAP], default=0)
+            if scratch.shape[0] < need:
+                scratch = np.empty(need, dtype=np.int16)
             for i, q in enumerate(qs):
                 # codes 4 steep .. 4 steep + 3, cone i: a (major, 4, minor) view of the table
                 planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
-                _cone_major(box, q, planes.transpose(1, 0, 2))
+                _cone_major(box, q, planes.transpose(1, 0, 2), scratch)
             del box
         # shared by every model (and, through a worker's map cache, every case) on this map: a
         # write would change later casts, so it fails instead (the workspace _ws stays writable)
