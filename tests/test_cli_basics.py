@@ -86,3 +86,25 @@ def test_survey_default_poses_name_is_the_survey_s():
     from tagloc_cli.tags.survey.poses import GROUND_TRUTH
 
     assert CLI_GROUND_TRUTH == GROUND_TRUTH
+
+
+def test_replay_without_mcap_out_imports_no_mcap_writer(tmp_path):
+    """The run.mcap writer (mcap, its compressors) is imported only by a replay that writes run.mcap."""
+    import numpy as np
+    from logbuild import write_log
+
+    from tagloc_cli.maps import OccupancyMap, save_map
+
+    log = write_log(tmp_path / "log.bag", "ros1")
+    grid = np.zeros((120, 120), np.int8)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = 100
+    save_map(OccupancyMap(grid, 0.05, np.array([-3.0, -3.0, 0.0])), tmp_path / "room.yaml")
+    args = ["replay", str(log), "--map", str(tmp_path / "room.yaml"), "--initial-pose", "0,0,0", "-q"]
+    code = "from tagloc_cli.cli.app import main\nmain()"
+    res, mods = _modules_after(code, *args, "--out", str(tmp_path / "plain"))
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "plain" / "run.json").is_file() and "rosbags" in mods
+    assert "mcap" not in mods, sorted(mods)
+    res, mods = _modules_after(code, *args, "--out", str(tmp_path / "with"), "--mcap-out")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "with" / "run.mcap").is_file() and "mcap" in mods

@@ -74,12 +74,14 @@ def replay_to_folder(config: ReplayConfig, out_dir: Path, params_used: dict[str,
     """Replay ``config`` into the run folder ``out_dir``. With ``config.mcap_out``, run.mcap is
     streamed into the folder during the replay; its cost is ``result.mcap.write_s`` (part of
     ``result.wall_s``)."""
-    from tagloc_cli.replay.mcap_out import RunMcap
-
     with _run_folder(out_dir) as tmp:
         if not config.mcap_out:
             result = run_replay(config, progress)
         else:
+            # PERF: imported only for run.mcap (the mcap writer and its compressors: ~30 ms a
+            # process that replays without --mcap-out paid)
+            from tagloc_cli.replay.mcap_out import RunMcap
+
             mcap = RunMcap(tmp / "run.mcap", odom_frame=config.odom_frame, tags_path=config.tags_path,
                            fused=config.mode == "fused")
             try:
