@@ -141,15 +141,16 @@ def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     return out
 
 
-def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None
-               ) -> NDArray[np.int16]:
+def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None,
+               out: NDArray[np.int16] | None = None) -> NDArray[np.int16]:
     """Per cell (major axis first): the smallest ``i >= 1`` with a non-free cell at ``(x + i, y)``
     or ``(x + i, y + 1)`` (capped; the row past the grid counts as free), 0 on non-free cells.
     The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones).
-    ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known."""
+    ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known; ``out``: where to write it
+    (a view of the caster's stacked boxes), else a new array."""
     if run_t is None:
         run_t = _run_major(nonfree_t)
-    box = np.empty_like(run_t)
+    box = np.empty_like(run_t) if out is None else out
     np.minimum(run_t[:, :-1], run_t[:, 1:], out=box[:, :-1])
     box[:, -1] = run_t[:, -1]
     box[nonfree_t] = 0
@@ -256,17 +257,20 @@ class RangeCaster:
         self._tiles: dict[str, NDArray[Any]] = {}  # _run's per-beam tiles of the last bearings
         self._tiles_key: tuple[bytes, float] | None = None
         free = occ_map.free  # nav2: occ_state == -1 <=> value 0; anything else stops a ray
-        rows, cols = np.nonzero(free)
-        if rows.size == 0:
+        # the free cells' bounding box from the rows and columns holding one (PERF: np.nonzero's
+        # index arrays, MBs on a large map, were only needed for their extremes)
+        in_rows, in_cols = np.flatnonzero(free.any(axis=1)), np.flatnonzero(free.any(axis=0))
+        if in_rows.size == 0:
             # no free cell: every ray stops at once
             self._r0, self._c0, hp, wp = 0, 0, 3, 3
             nonfree = np.ones((3, 3), dtype=bool)
         else:
-            self._r0, self._c0 = int(rows.min()) - 1, int(cols.min()) - 1
-            hp = int(rows.max()) - self._r0 + 2
-            wp = int(cols.max()) - self._c0 + 2
-            nonfree = np.ones((hp, wp), dtype=bool)
-            nonfree[rows - self._r0, cols - self._c0] = False
+            self._r0, self._c0 = int(in_rows[0]) - 1, int(in_cols[0]) - 1
+            hp = int(in_rows[-1]) - self._r0 + 2
+            wp = int(in_cols[-1]) - self._c0 + 2
+            nonfree = np.ones((hp, wp), dtype=bool)  # with a ring of non-free cells
+            np.logical_not(free[self._r0 + 1:self._r0 + hp - 1, self._c0 + 1:self._c0 + wp - 1],
+                           out=nonfree[1:-1, 1:-1])
         self._hp, self._wp = hp, wp
         self._nonfree_flat = nonfree.ravel()
         qs: tuple[int, ...] = CONE_QS
@@ -296,11 +300,14 @@ class RangeCaster:
         cones = self._table.reshape(8, self._nc, self._plane)
         # One major length at a time (not steep: major x, then steep: major y), so only one
         # group's boxes are held while its cones are swept (the build's peak scratch memory).
+        # PERF: the build's buffers are made once and shared: every fresh buffer of a few MB is a
+        # fresh mapping, its pages faulted in on first write (about 2 ms per 2 MB here)
         scratch = np.empty(0, dtype=np.int16)  # the cone sweeps' buffers, shared by every cone
+        boxes = np.empty(4 * hp * wp, dtype=np.int16)  # both groups' stacked boxes, in turn
         for steep in (0, 1):
             major, minor = (wp, hp) if steep == 0 else (hp, wp)
             # the boxes of the four orientations of this major length, stacked [major][code][minor]
-            box = np.empty((major, 4, minor), dtype=np.int16)
+            box = boxes.reshape(major, 4, minor)
             for code in range(4 * steep, 4 * steep + 4):
                 xneg, yneg = (code >> 1) & 1, code & 1
                 v = nonfree  # v[minor, major] after the flips and the swap
@@ -319,7 +326,7 @@ class RangeCaster:
                     run_t = runs.pop(key)[:, ::-1]
                 else:
                     run_t = runs[key] = _run_major(v_t)
-                box[:, code & 3] = _box_major(v_t, run_t)
+                _box_major(v_t, run_t, out=box[:, code & 3])
                 self._offsets[code] = code * self._nc * self._plane
                 self._major_stride[code] = v_t.shape[1]
             need = max([_sweep_elements(box.shape, q) for q in qs if q <= _CAP], default=0)
