@@ -91,8 +91,8 @@ def test_survey_default_poses_name_is_the_survey_s():
 def test_replay_without_mcap_out_imports_no_mcap_writer(tmp_path):
     """The run.mcap writer (mcap, its compressors) is imported only by a replay that writes run.mcap."""
     import numpy as np
-    from logbuild import write_log
 
+    from logbuild import write_log
     from tagloc_cli.maps import OccupancyMap, save_map
 
     log = write_log(tmp_path / "log.bag", "ros1")

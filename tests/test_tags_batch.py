@@ -324,3 +324,48 @@ def test_used_frames_are_the_sorted_distinct_frames_of_the_updates():
         idx = np.searchsorted(frames, ups, side="right") - 1
         ok = (idx >= 0) & (frames[np.maximum(idx, 0)] > prev) & (ups - frames[np.maximum(idx, 0)] <= age)
         assert got == np.unique(idx[ok]).tolist() and all(type(i) is int for i in got)
+
+
+def test_a_fused_replay_reads_only_the_first_camera_infos(det_log, monkeypatch):
+    """The TF pass does not keep the CameraInfo topic (only its first message is used): a fused
+    replay from detections reads a few CameraInfo messages, not the whole topic, and its camera
+    is the first CameraInfo's."""
+    from collections import Counter
+
+    import rosbags.rosbag1 as rosbag1
+
+    from tagloc_cli.fusion.source_detections import detections_camera
+    from tagloc_cli.logs import open_log
+    from tagloc_cli.tags.camera import CameraModel
+
+    with open_log(det_log / "det.bag") as r:
+        topic = r.roles["camera_info"]
+        n_infos = r.topics[topic].count
+        det_topic = r.roles["detections"]
+        n_dets = r.topics[det_topic].count
+        want = CameraModel.from_camera_info_event(next(iter(r.events(roles={"camera_info"}))), topic)
+    read: Counter[str] = Counter()
+    real = rosbag1.Reader.messages
+
+    def counted(self, *a, **k):
+        for item in real(self, *a, **k):
+            read[item[0].topic] += 1
+            yield item
+
+    monkeypatch.setattr(rosbag1.Reader, "messages", counted)
+    cameras = []
+    real_camera = detections_camera
+
+    def spy(*a, **k):
+        cameras.append(real_camera(*a, **k))
+        return cameras[-1]
+
+    import tagloc_cli.fusion.source_detections as sd_mod
+
+    monkeypatch.setattr(sd_mod, "detections_camera", spy)
+    cfg = ReplayConfig(det_log / "det.bag", det_log / "corridor.yaml", mode="fused",
+                       tags_path=det_log / "corridor_tags.yaml", seed=1, initial=InitialPose.parse(None))
+    res = run_replay(cfg)
+    assert res.fusion_stats["fixes"] > 5 and n_infos > 50
+    assert 1 <= read[topic] <= 10 and read[det_topic] == n_dets
+    assert len(cameras) == 1 and np.array_equal(cameras[0].K, want.K) and np.array_equal(cameras[0].D, want.D)

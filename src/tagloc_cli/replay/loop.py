@@ -148,7 +148,9 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 
             wanted = FusionParams.from_mapping(config.fusion).tag_source
             recorded = choose_tag_source(wanted, reader, str(config.log_path)) == "detections"
-            keep = keep | {"detections" if recorded else "image", "camera_info"}
+            # (not camera_info: only its first message is read, by a pass of its own that stops
+            # there; kept, the TF pass read and held every one of them)
+            keep = keep | {"detections" if recorded else "image"}
         reader.keep_for_events(keep)
         tf = reader.tf_buffer()
         # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
