@@ -117,6 +117,24 @@ def _rgba(values):
 RGBA = [(205, 255), (254, 128), (0, 0), (0, 255), (254, 255)]
 
 
+@pytest.mark.parametrize("mode", ["trinary", "scale", "raw"])
+@pytest.mark.parametrize("negate", [False, True])
+def test_nav2_grey_8_bit_shortcut_equals_the_quanta_rule(mode, negate):
+    """An 8-bit grey image in nav2's rule skips the 16-bit quanta (its own grey level): the grid
+    equals the general path's for every grey level, mode and negate, with a PGM maxval of 255."""
+    from tagloc_cli import maps
+
+    rng = np.random.default_rng(4)
+    img = np.concatenate([np.arange(256, dtype=np.uint8), rng.integers(0, 256, 44, dtype=np.uint8)]).reshape(20, 15)
+    kw = dict(mode=mode, negate=negate, occupied_thresh=0.65, free_thresh=0.196)
+    q, alpha = maps._quanta(img, None)
+    want = np.ascontiguousarray(maps._nav2(q, alpha, mode, negate, 0.65, 0.196)[::-1])
+    for maxval in (None, 255):
+        got = maps.pixels_to_grid(img, rule="nav2", maxval=maxval, **kw)
+        assert got.dtype == np.int8 and np.array_equal(got, want), (mode, negate, maxval)
+    assert len(np.unique(want)) >= (3 if mode == "trinary" else 10)
+
+
 def test_rgba_trinary_nav2_makes_every_pixel_not_opaque_unknown(tmp_path):
     m = load_map(_write(tmp_path, _rgba(RGBA), name="a.png"))
     assert m.grid.tolist() == [[-1, -1, -1, 100, 0]]

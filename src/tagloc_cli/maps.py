@@ -237,6 +237,12 @@ def _nav2(q: NDArray[np.int64], alpha: NDArray[np.int64] | None, mode: str, nega
         grey = q[..., 0] // 257
     else:
         grey = ((306 * q[..., 0] + 601 * q[..., 1] + 117 * q[..., 2]) >> 10) // 257
+    return _nav2_grey(grey, alpha, mode, negate, occ_t, free_t)
+
+
+def _nav2_grey(grey: NDArray[Any], alpha: NDArray[np.int64] | None, mode: str, negate: bool,
+               occ_t: float, free_t: float) -> NDArray[np.int8]:
+    """:func:`_nav2` from the 8-bit grey levels (any integer dtype) on."""
     if mode == "raw":  # the grey level itself when 0..100; negate and alpha play no part
         return np.where(grey <= 100, grey, UNKNOWN).astype(np.int8)
     f32 = np.float32
@@ -314,6 +320,13 @@ def pixels_to_grid(
     """
     if rule not in _RULES:
         raise MapError(f"pixel rule {rule!r} unknown; expected one of {list(PIXEL_RULES)}")
+    img = np.asarray(image)
+    if rule == "nav2" and img.dtype == np.uint8 and img.ndim == 2 and maxval in (None, 255) \
+            and mode != "raw":
+        # PERF: an 8-bit grey image (most maps) is its own grey level in nav2's rule:
+        # (257 v) // 257 = v; without the int64 quanta (the corridor map's load 12 -> 5 ms)
+        out = _nav2_grey(img, None, mode, negate, occupied_thresh, free_thresh)
+        return np.ascontiguousarray(out[::-1])
     q, alpha = _quanta(image, maxval)
     out = _RULES[rule](q, alpha, mode, negate, occupied_thresh, free_thresh)
     return np.ascontiguousarray(out[::-1])
