@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from logbuild import room_ranges
 from tagloc_cli.cli.app import app
+from tagloc_cli.errors import LogError
 from tagloc_cli.logs import LogWriter, build
 from tagloc_cli.maps import OccupancyMap, save_map
 from tagloc_cli.replay import InitialPose, ReplayConfig, run_replay
@@ -420,3 +421,45 @@ def test_odometry_comes_from_tf_when_the_log_has_no_odom_topic(tmp_path):
                               "--out", str(tmp_path / "bad")])
     _one_line_error(res, "no dynamic TF from 'world'")
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_replay_collects_young_objects_less_often_and_restores_the_collector(tmp_path, monkeypatch):
+    """While a replay runs, the collector's young threshold is GC_YOUNG_THRESHOLD; the thresholds
+    are restored after it (and after a failure), nested scopes restore at the end of the
+    outermost, and a collector switched off (threshold 0) stays off."""
+    import gc
+
+    from tagloc_cli.replay import loop
+
+    old = gc.get_threshold()
+    try:
+        gc.set_threshold(700, 11, 12)
+        seen = []
+        real = loop._first_stamp
+
+        def spy(reader, role):
+            seen.append(gc.get_threshold())
+            return real(reader, role)
+
+        monkeypatch.setattr(loop, "_first_stamp", spy)
+        m = _room_map(tmp_path)
+        _messy_log(tmp_path / "messy.bag")
+        cfg = ReplayConfig(tmp_path / "messy.bag", m, initial=InitialPose.parse("1.0,2.0,0.0"),
+                           params={"update_min_d": 0.02})
+        assert len(run_replay(cfg).records) > 5
+        assert seen == [(loop.GC_YOUNG_THRESHOLD, 11, 12)] and gc.get_threshold() == (700, 11, 12)
+        missing = ReplayConfig(tmp_path / "nope.bag", m)
+        with pytest.raises(LogError):
+            run_replay(missing)
+        assert gc.get_threshold() == (700, 11, 12)
+        with loop.fewer_collections():
+            with loop.fewer_collections():
+                assert gc.get_threshold() == (loop.GC_YOUNG_THRESHOLD, 11, 12)
+            assert gc.get_threshold() == (loop.GC_YOUNG_THRESHOLD, 11, 12)
+        assert gc.get_threshold() == (700, 11, 12)
+        gc.set_threshold(0, 11, 12)
+        with loop.fewer_collections():
+            assert gc.get_threshold() == (0, 11, 12)
+        assert gc.get_threshold() == (0, 11, 12)
+    finally:
+        gc.set_threshold(*old)

@@ -19,8 +19,12 @@ Nothing here prints: progress goes through ``progress(ReplayProgress)``. The run
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -112,11 +116,51 @@ def _first_stamp(reader: Any, role: str) -> int | None:
     return None
 
 
+# The collector's young-generation threshold while a replay runs (Python's default: 700).
+GC_YOUNG_THRESHOLD = 10_000
+_gc_lock = threading.Lock()
+_gc_state: list[Any] = [0, None]  # replays running, the thresholds before the first of them
+
+
+@contextlib.contextmanager
+def fewer_collections() -> Iterator[None]:
+    """The garbage collector's young generation collected after ``GC_YOUNG_THRESHOLD`` new
+    container objects instead of 700, while a replay runs; the thresholds restored after.
+
+    PERF: a replay allocates many short-lived containers (events, small arrays' tuples), so the
+    default threshold runs ~45 young collections per cl_det replay, and with them a full
+    collection over every object of the process (its modules, typer's, rich's): 22-31 ms of a
+    CLI replay's CPU, 4-5 ms with this (/tmp/hdet8/cligc2.py). No reference cycle outlives the
+    replay uncollected: the next collection after it takes them. A collector switched off
+    (threshold 0) stays off; nested or concurrent replays set it once and restore it at the end
+    of the last."""
+    with _gc_lock:
+        if _gc_state[0] == 0:
+            old = gc.get_threshold()
+            _gc_state[1] = old
+            if old[0] != 0:
+                gc.set_threshold(max(old[0], GC_YOUNG_THRESHOLD), *old[1:])
+        _gc_state[0] += 1
+    try:
+        yield
+    finally:
+        with _gc_lock:
+            _gc_state[0] -= 1
+            if _gc_state[0] == 0:
+                gc.set_threshold(*_gc_state[1])
+
+
 def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
                sink: ReplaySink | None = None) -> ReplayResult:
     """Replay ``config.log_path`` through the filter and return every update's estimate.
 
     ``sink`` (run.mcap) sees the ground truth and every update as they happen."""
+    with fewer_collections():
+        return _run_replay(config, progress, sink)
+
+
+def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplaySink | None
+                ) -> ReplayResult:
     from tagloc_cli.logs import GroundTruthEvent, OdomEvent, ScanEvent, open_log
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.mcl import Amcl, AmclParams
