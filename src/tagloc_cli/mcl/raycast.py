@@ -209,14 +209,23 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     s_t[..., h] = _CAP
     tmp = scratch[n_s:n_s + n_tmp].reshape(q, *mid, h)
     step = np.int16(q)
+    # PERF: the sub-cones' two views made once, a block is then three slices along the major
+    # axis (small q: a few thousand blocks; the corridor map's sweeps 16.4 -> 14.6 ms)
+    lo, hi = s_t[..., :h], s_t[..., 1:h + 1]
+    minimum = np.minimum
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
-    for x_end in range(w, 0, -q):
-        x0 = max(0, x_end - q)
-        t = tmp[:x_end - x0]
-        np.minimum(s_t[x0 + q:x_end + q, ..., :h], s_t[x0 + q:x_end + q, ..., 1:h + 1], out=t)
+    x_end = w
+    while x_end > 0:
+        x0 = x_end - q
+        t = tmp
+        if x0 < 0:  # the last block, at the grid's near end
+            x0 = 0
+            t = tmp[:x_end]
+        minimum(lo[x0 + q:x_end + q], hi[x0 + q:x_end + q], out=t)
         t += step
-        np.minimum(box[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
-    np.copyto(out, s_t[:w, ..., :h].reshape(out.shape), casting="unsafe")
+        minimum(box[x0:x_end], t, out=lo[x0:x_end])
+        x_end = x0
+    np.copyto(out, lo[:w].reshape(out.shape), casting="unsafe")
 
 
 def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
