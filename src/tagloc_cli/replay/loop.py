@@ -128,12 +128,12 @@ def fewer_collections() -> Iterator[None]:
     container objects instead of 700, while a replay runs; the thresholds restored after.
 
     PERF: a replay allocates many short-lived containers (events, small arrays' tuples), so the
-    default threshold runs ~45 young collections per cl_det replay, and with them a full
+    default threshold runs ~45 young collections in an 80 s fused replay (145 updates), and a full
     collection over every object of the process (its modules, typer's, rich's): 22-31 ms of a
-    CLI replay's CPU, 4-5 ms with this (/tmp/hdet8/cligc2.py). No reference cycle outlives the
-    replay uncollected: the next collection after it takes them. A collector switched off
-    (threshold 0) stays off; nested or concurrent replays set it once and restore it at the end
-    of the last."""
+    CLI replay's CPU in the collector, 4-5 ms with this (measured with gc.callbacks). No
+    reference cycle outlives the replay uncollected: the next collection after it takes them.
+    A collector switched off (threshold 0) stays off; nested or concurrent replays set it once
+    and restore it at the end of the last."""
     with _gc_lock:
         if _gc_state[0] == 0:
             old = gc.get_threshold()
