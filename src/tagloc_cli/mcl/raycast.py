@@ -43,6 +43,7 @@ convention differs, as everywhere in tagloc: a world point is in cell ``floor((x
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -122,34 +123,49 @@ def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) 
 def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     """:func:`_row_run` of ``nonfree_t.T``, transposed (major axis first): per cell, the smallest
     ``i >= 1`` with ``nonfree_t[x + i, y]`` (capped). The suffix minimum runs down axis 0, over
-    whole contiguous rows."""
+    whole contiguous rows; int16 where the indices fit (half the bytes of int32: 1.9 -> 1.35 ms
+    for one of the corridor map's orientations)."""
     w = nonfree_t.shape[0]
     big = w + _CAP + 1
-    xs = np.arange(w, dtype=np.int32)[:, None]
-    idx = np.where(nonfree_t, xs, np.int32(big))
-    suffix_min = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
-    nxt = np.full_like(suffix_min, big)
-    nxt[:-1] = suffix_min[1:]
-    nxt -= xs
-    return np.minimum(nxt, _CAP).astype(np.int16)
+    dt = np.int16 if big < 2**15 else np.int32
+    xs = np.arange(w, dtype=dt)[:, None]
+    idx = np.full(nonfree_t.shape, big, dtype=dt)
+    np.copyto(idx, xs, where=nonfree_t)
+    # nxt[x] = min over x' >= x of idx: the first non-free cell at or after x
+    nxt = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
+    out = np.empty(nonfree_t.shape, dtype=np.int16)
+    out[-1] = _CAP
+    # the first non-free cell strictly after x is nxt[x + 1] (the rows past the grid are free)
+    np.subtract(nxt[1:], xs[:-1], out=idx[:-1])
+    np.minimum(idx[:-1], _CAP, out=out[:-1], casting="unsafe")
+    return out
 
 
-def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None
-               ) -> NDArray[np.int16]:
+def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None,
+               out: NDArray[np.int16] | None = None) -> NDArray[np.int16]:
     """Per cell (major axis first): the smallest ``i >= 1`` with a non-free cell at ``(x + i, y)``
     or ``(x + i, y + 1)`` (capped; the row past the grid counts as free), 0 on non-free cells.
     The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones).
-    ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known."""
+    ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known; ``out``: where to write it
+    (a view of the caster's stacked boxes), else a new array."""
     if run_t is None:
         run_t = _run_major(nonfree_t)
-    box = np.empty_like(run_t)
+    box = np.empty_like(run_t) if out is None else out
     np.minimum(run_t[:, :-1], run_t[:, 1:], out=box[:, :-1])
     box[:, -1] = run_t[:, -1]
     box[nonfree_t] = 0
     return box
 
 
-def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
+def _sweep_elements(box_shape: tuple[int, ...], q: int) -> int:
+    """The int16 elements :func:`_cone_major` takes of its scratch for a ``box`` of that shape."""
+    w, h = box_shape[0], box_shape[-1]
+    k = math.prod(box_shape[1:-1])
+    return (w + q) * k * (h + 1) + q * k * h
+
+
+def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
+                scratch: NDArray[np.int16] | None = None) -> None:
     """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
     ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``box`` from :func:`_box_major`),
     written as uint8. ``box`` and ``out`` may also be ``(major, k, minor)``: k tables of one shape
@@ -157,14 +173,23 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
 
     The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
     end in blocks of q major steps, which only depend on the steps >= q further: each block is q
-    contiguous rows, so the sweep reads and writes whole cache lines; int16 values (below
-    _CAP + q + 1 <= 512). Non-free cells get a box of 0 from the start (their cone is 0); that
-    changes no other cell's cone (a non-free cell a sub-cone starts at lies in the box of the cell
-    it bounds, which is then <= q already). Built where the table stores it: no transposes
-    (building took 1.9x as long with them).
+    contiguous rows, so the sweep reads and writes whole cache lines; int16 values. Non-free cells
+    get a box of 0 from the start (their cone is 0); that changes no other cell's cone (a non-free
+    cell a sub-cone starts at lies in the box of the cell it bounds, which is then <= q already).
+    Built where the table stores it: no transposes (building took 1.9x as long with them).
+
+    The whole capped box serves as the cone's first term, not only its part ``<= q`` (which the
+    reference takes): a box hit beyond ``q`` steps (minor offset 0 or 1) lies inside the cone too,
+    so the sweep's cone is never above it, and a capped box (``_CAP``, no hit) is never below the
+    capped cone. Every value then stays ``<= _CAP``, and the grid's far end is ``_CAP`` ("nothing
+    within reach"). PERF: no np.where per cone and no clamping pass at the end (the corridor map's
+    sweeps 64 -> 29 ms).
     PERF: for small q the sweep is a few thousand numpy calls on short rows, whose per-call cost
     outweighs their data: the four orientations of one major length share each call (the
     corridor map's tables: 0.075 -> 0.045 s).
+    ``scratch``: a 1-D int16 array of at least :func:`_sweep_elements` elements, reused by the
+    caller across cones. PERF: a fresh sweep buffer per cone is a fresh mapping of a few MB, each
+    of its pages faulted in on first write (the corridor map's cold build: ~40 -> ~25 ms sweeping).
     """
     if q > _CAP:
         # every sub-cone starts more than _CAP steps ahead: the capped cone is the box (<= _CAP)
@@ -172,23 +197,35 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8]) -> None:
         return
     w, h = box.shape[0], box.shape[-1]
     mid = box.shape[1:-1]
-    far = np.int16(_CAP + q)  # "nothing within reach"; min() with _CAP at the end
     flat = _flat_rows(box)
     if flat is not None:
         box, mid, h = flat, (), flat.shape[1]
-    s_t = np.empty((w + q, *mid, h + 1), dtype=np.int16)  # rows < w are written before read
-    s_t[w:] = far
-    s_t[..., h] = far
-    box_q = np.where(box <= q, box, far)
-    tmp = np.empty((q, *mid, h), dtype=np.int16)
+    n_s = (w + q) * math.prod(mid) * (h + 1)
+    n_tmp = q * math.prod(mid) * h
+    if scratch is None or scratch.shape[0] < n_s + n_tmp:
+        scratch = np.empty(n_s + n_tmp, dtype=np.int16)
+    s_t = scratch[:n_s].reshape(w + q, *mid, h + 1)  # rows < w are written before read
+    s_t[w:] = _CAP
+    s_t[..., h] = _CAP
+    tmp = scratch[n_s:n_s + n_tmp].reshape(q, *mid, h)
+    step = np.int16(q)
+    # PERF: the sub-cones' two views made once, a block is then three slices along the major
+    # axis (small q: a few thousand blocks; the corridor map's sweeps 16.4 -> 14.6 ms)
+    lo, hi = s_t[..., :h], s_t[..., 1:h + 1]
+    minimum = np.minimum
     # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
-    for x_end in range(w, 0, -q):
-        x0 = max(0, x_end - q)
-        t = tmp[:x_end - x0]
-        np.minimum(s_t[x0 + q:x_end + q, ..., :h], s_t[x0 + q:x_end + q, ..., 1:h + 1], out=t)
-        t += q
-        np.minimum(box_q[x0:x_end], t, out=s_t[x0:x_end, ..., :h])
-    np.minimum(s_t[:w, ..., :h].reshape(out.shape), _CAP, out=out, casting="unsafe")
+    x_end = w
+    while x_end > 0:
+        x0 = x_end - q
+        t = tmp
+        if x0 < 0:  # the last block, at the grid's near end
+            x0 = 0
+            t = tmp[:x_end]
+        minimum(lo[x0 + q:x_end + q], hi[x0 + q:x_end + q], out=t)
+        t += step
+        minimum(box[x0:x_end], t, out=lo[x0:x_end])
+        x_end = x0
+    np.copyto(out, lo[:w].reshape(out.shape), casting="unsafe")
 
 
 def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
@@ -229,17 +266,20 @@ class RangeCaster:
         self._tiles: dict[str, NDArray[Any]] = {}  # _run's per-beam tiles of the last bearings
         self._tiles_key: tuple[bytes, float] | None = None
         free = occ_map.free  # nav2: occ_state == -1 <=> value 0; anything else stops a ray
-        rows, cols = np.nonzero(free)
-        if rows.size == 0:
+        # the free cells' bounding box from the rows and columns holding one (PERF: np.nonzero's
+        # index arrays, MBs on a large map, were only needed for their extremes)
+        in_rows, in_cols = np.flatnonzero(free.any(axis=1)), np.flatnonzero(free.any(axis=0))
+        if in_rows.size == 0:
             # no free cell: every ray stops at once
             self._r0, self._c0, hp, wp = 0, 0, 3, 3
             nonfree = np.ones((3, 3), dtype=bool)
         else:
-            self._r0, self._c0 = int(rows.min()) - 1, int(cols.min()) - 1
-            hp = int(rows.max()) - self._r0 + 2
-            wp = int(cols.max()) - self._c0 + 2
-            nonfree = np.ones((hp, wp), dtype=bool)
-            nonfree[rows - self._r0, cols - self._c0] = False
+            self._r0, self._c0 = int(in_rows[0]) - 1, int(in_cols[0]) - 1
+            hp = int(in_rows[-1]) - self._r0 + 2
+            wp = int(in_cols[-1]) - self._c0 + 2
+            nonfree = np.ones((hp, wp), dtype=bool)  # with a ring of non-free cells
+            np.logical_not(free[self._r0 + 1:self._r0 + hp - 1, self._c0 + 1:self._c0 + wp - 1],
+                           out=nonfree[1:-1, 1:-1])
         self._hp, self._wp = hp, wp
         self._nonfree_flat = nonfree.ravel()
         qs: tuple[int, ...] = CONE_QS
@@ -269,10 +309,14 @@ class RangeCaster:
         cones = self._table.reshape(8, self._nc, self._plane)
         # One major length at a time (not steep: major x, then steep: major y), so only one
         # group's boxes are held while its cones are swept (the build's peak scratch memory).
+        # PERF: the build's buffers are made once and shared: every fresh buffer of a few MB is a
+        # fresh mapping, its pages faulted in on first write (about 2 ms per 2 MB here)
+        scratch = np.empty(0, dtype=np.int16)  # the cone sweeps' buffers, shared by every cone
+        boxes = np.empty(4 * hp * wp, dtype=np.int16)  # both groups' stacked boxes, in turn
         for steep in (0, 1):
             major, minor = (wp, hp) if steep == 0 else (hp, wp)
             # the boxes of the four orientations of this major length, stacked [major][code][minor]
-            box = np.empty((major, 4, minor), dtype=np.int16)
+            box = boxes.reshape(major, 4, minor)
             for code in range(4 * steep, 4 * steep + 4):
                 xneg, yneg = (code >> 1) & 1, code & 1
                 v = nonfree  # v[minor, major] after the flips and the swap
@@ -291,13 +335,16 @@ class RangeCaster:
                     run_t = runs.pop(key)[:, ::-1]
                 else:
                     run_t = runs[key] = _run_major(v_t)
-                box[:, code & 3] = _box_major(v_t, run_t)
+                _box_major(v_t, run_t, out=box[:, code & 3])
                 self._offsets[code] = code * self._nc * self._plane
                 self._major_stride[code] = v_t.shape[1]
+            need = max([_sweep_elements(box.shape, q) for q in qs if q <= _CAP], default=0)
+            if scratch.shape[0] < need:
+                scratch = np.empty(need, dtype=np.int16)
             for i, q in enumerate(qs):
                 # codes 4 steep .. 4 steep + 3, cone i: a (major, 4, minor) view of the table
                 planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
-                _cone_major(box, q, planes.transpose(1, 0, 2))
+                _cone_major(box, q, planes.transpose(1, 0, 2), scratch)
             del box
         # shared by every model (and, through a worker's map cache, every case) on this map: a
         # write would change later casts, so it fails instead (the workspace _ws stays writable)
