@@ -216,7 +216,7 @@ def test_moments_match_a_plain_weighted_reference():
 
 def test_cone_skip_tables_equal_the_reference_sweep() -> None:
     """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values."""
-    from tagloc_cli.mcl.raycast import _box_major, _cone_major, _cone_reference, _row_run, _run_major
+    from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run, _run_major
 
     rng = np.random.default_rng(7)
     for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (1, 5, 0.5), (6, 1, 0.4),
@@ -235,7 +235,7 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
 def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference() -> None:
     """A major axis whose indices (plus the cap) do not fit int16 takes int32 indices: the runs
     still equal the reference's, the last cells capped and the far end free."""
-    from tagloc_cli.mcl.raycast import _CAP, _row_run, _run_major
+    from tagloc_cli.mcl.raycast_tables import _CAP, _row_run, _run_major
 
     rng = np.random.default_rng(17)
     for w in (2**15 - _CAP - 2, 2**15 - _CAP - 1, 33000):
@@ -250,7 +250,7 @@ def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference() -
 def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
     """Several tables of one shape swept together ((major, k, minor), into a strided view, as the
     caster builds the four orientations of one major length) give each table's own sweep."""
-    from tagloc_cli.mcl.raycast import _box_major, _cone_major
+    from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major
 
     rng = np.random.default_rng(11)
     for w, h in ((70, 40), (5, 1), (301, 3)):
@@ -268,8 +268,8 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
 def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> None:
     """Tables whose last minor column is non-free (the caster's padded grids) take the flat-row
     sweep, stacked or alone; each equals the int64 reference."""
-    from tagloc_cli.mcl import raycast
-    from tagloc_cli.mcl.raycast import _box_major, _cone_major, _cone_reference, _row_run
+    from tagloc_cli.mcl import raycast_tables as raycast
+    from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run
 
     calls = []
     flat_rows = raycast._flat_rows
@@ -305,7 +305,8 @@ def test_raycaster_table_is_each_orientations_cone_sweep() -> None:
     """RangeCaster's table, orientation by orientation and cone by cone, is the one-table sweep of
     that orientation's flipped / transposed grid (the layout the rays index)."""
     from tagloc_cli.maps import OccupancyMap
-    from tagloc_cli.mcl.raycast import RangeCaster, _box_major, _cone_major
+    from tagloc_cli.mcl.raycast import RangeCaster
+    from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major
 
     rng = np.random.default_rng(5)
     grid = np.where(rng.random((23, 41)) < 0.15, 100, 0).astype(np.int8)

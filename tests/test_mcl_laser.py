@@ -392,7 +392,7 @@ def test_raycaster_walk_of_the_last_rays_equals_the_passes(monkeypatch):
 
 def test_raycaster_with_fewer_cones_gives_the_same_ranges(monkeypatch):
     """A map too large for the table budget gets fewer cones (COARSE_QS): the same ranges."""
-    from tagloc_cli.mcl import raycast
+    from tagloc_cli.mcl import raycast_tables as raycast
 
     m = room()
     rng = np.random.default_rng(4)
