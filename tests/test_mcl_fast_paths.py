@@ -309,9 +309,15 @@ def test_raycaster_table_is_each_orientations_cone_sweep() -> None:
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major
 
     rng = np.random.default_rng(5)
-    grid = np.where(rng.random((23, 41)) < 0.15, 100, 0).astype(np.int8)
-    grid[0, :] = -1
-    caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
+    # wide and tall: the groups' shared sweep buffer then serves a smaller group after a larger
+    for shape in ((23, 41), (41, 23)):
+        grid = np.where(rng.random(shape) < 0.15, 100, 0).astype(np.int8)
+        grid[0, :] = -1
+        caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
+        _check_cone_planes(caster, _box_major, _cone_major)
+
+
+def _check_cone_planes(caster, _box_major, _cone_major):
     nonfree = caster._nonfree_flat.reshape(caster._hp, caster._wp)
     planes = caster._table.reshape(8, len(caster.cone_qs), -1)
     for code in range(8):

@@ -326,9 +326,9 @@ def pixels_to_grid(
         # PERF: an 8-bit grey image (most maps) is its own grey level in nav2's rule:
         # (257 v) // 257 = v; without the int64 quanta (the corridor map's load 12 -> 5 ms)
         out = _nav2_grey(img, None, mode, negate, occupied_thresh, free_thresh)
-        return np.ascontiguousarray(out[::-1])
-    q, alpha = _quanta(image, maxval)
-    out = _RULES[rule](q, alpha, mode, negate, occupied_thresh, free_thresh)
+    else:
+        q, alpha = _quanta(image, maxval)
+        out = _RULES[rule](q, alpha, mode, negate, occupied_thresh, free_thresh)
     return np.ascontiguousarray(out[::-1])
 
 

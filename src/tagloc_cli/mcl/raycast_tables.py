@@ -91,7 +91,7 @@ def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = N
                out: NDArray[np.int16] | None = None) -> NDArray[np.int16]:
     """Per cell (major axis first): the smallest ``i >= 1`` with a non-free cell at ``(x + i, y)``
     or ``(x + i, y + 1)`` (capped; the row past the grid counts as free), 0 on non-free cells.
-    The box of every cone ``q`` is this where it is ``<= q`` (computed once for all cones).
+    The first term of every cone ``q`` (computed once for all cones; see :func:`_cone_major`).
     ``run_t``: :func:`_run_major` of ``nonfree_t`` if already known; ``out``: where to write it
     (a view of the caster's stacked boxes), else a new array."""
     if run_t is None:
@@ -147,7 +147,7 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     if flat is not None:
         box, mid, h = flat, (), flat.shape[1]
     n_s = (w + q) * math.prod(mid) * (h + 1)
-    n_tmp = q * math.prod(mid) * h
+    n_tmp = _sweep_elements((w, *mid, h), q) - n_s
     if scratch is None or scratch.shape[0] < n_s + n_tmp:
         scratch = np.empty(n_s + n_tmp, dtype=np.int16)
     s_t = scratch[:n_s].reshape(w + q, *mid, h + 1)  # rows < w are written before read
@@ -255,11 +255,14 @@ def build_cone_tables(occ_map: OccupancyMap) -> ConeTables:
     major_stride = np.zeros(8, dtype=np.int32)  # flat step of one major unit
     runs: dict[tuple[int, int], NDArray[np.int16]] = {}
     cones = table.reshape(8, nc, plane)
-    # One major length at a time (not steep: major x, then steep: major y), so only one
-    # group's boxes are held while its cones are swept (the build's peak scratch memory).
-    # PERF: the build's buffers are made once and shared: every fresh buffer of a few MB is a
-    # fresh mapping, its pages faulted in on first write (about 2 ms per 2 MB here)
-    scratch = np.empty(0, dtype=np.int16)  # the cone sweeps' buffers, shared by every cone
+    # One major length at a time (not steep: major x, then steep: major y): the two groups'
+    # boxes take turns in one buffer while their cones are swept (the build's peak scratch memory).
+    # PERF: the build's buffers are made once, at the larger group's size, and shared: every fresh
+    # buffer of a few MB is a fresh mapping, its pages faulted in on first write (about 2 ms per
+    # 2 MB here)
+    need = max([_sweep_elements((a, 4, b), q) for a, b in ((wp, hp), (hp, wp)) for q in qs if q <= _CAP],
+               default=0)
+    scratch = np.empty(need, dtype=np.int16)  # the cone sweeps' buffer, shared by every cone
     boxes = np.empty(4 * hp * wp, dtype=np.int16)  # both groups' stacked boxes, in turn
     for steep in (0, 1):
         major, minor = (wp, hp) if steep == 0 else (hp, wp)
@@ -286,18 +289,13 @@ def build_cone_tables(occ_map: OccupancyMap) -> ConeTables:
             _box_major(v_t, run_t, out=box[:, code & 3])
             offsets[code] = code * nc * plane
             major_stride[code] = v_t.shape[1]
-        need = max([_sweep_elements(box.shape, q) for q in qs if q <= _CAP], default=0)
-        if scratch.shape[0] < need:
-            scratch = np.empty(need, dtype=np.int16)
         for i, q in enumerate(qs):
             # codes 4 steep .. 4 steep + 3, cone i: a (major, 4, minor) view of the table
             planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
             _cone_major(box, q, planes.transpose(1, 0, 2), scratch)
-        del box
     # shared by every model (and, through a worker's map cache, every case) on this map: a
     # write would change later casts, so it fails instead (the workspace _ws stays writable)
-    for a in (nonfree_flat, cone_offset_of_u, table, offsets,
-              major_stride):
+    for a in (nonfree_flat, cone_offset_of_u, table, offsets, major_stride):
         a.setflags(write=False)
     return ConeTables(r0=r0, c0=c0, hp=hp, wp=wp, nonfree_flat=nonfree_flat, cone_qs=qs, plane=plane,
                       cone_offset_of_u=cone_offset_of_u, table=table, offsets=offsets,
