@@ -246,6 +246,12 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
     for got in passes:
         assert len(got) == len(unkept)
         assert all(_same_events(a, b) for a, b in zip(got, unkept, strict=True))
+    # shared by the passes, so read-only: a pass writing into one would change the next pass's
+    arrays = [a for e in passes[0] for t in e.tags for a in (t.corners_px, t.T_cam_tag, t.cov)
+              if isinstance(a, np.ndarray)]
+    assert arrays and not any(a.flags.writeable for a in arrays)
+    assert all(a.flags.writeable for e in unkept for t in e.tags for a in (t.T_cam_tag,)
+               if isinstance(a, np.ndarray))  # the unkept reader's own events stay the caller's
 
 
 def test_a_frames_observations_do_not_depend_on_its_batch(det_log, monkeypatch):
