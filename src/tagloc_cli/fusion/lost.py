@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tagloc_cli import geometry as geo
+from tagloc_cli.fusion.fixes import carry
 from tagloc_cli.fusion.gaussian import mahalanobis2
 from tagloc_cli.fusion.params import FusionParams
 
@@ -24,12 +24,21 @@ F64 = NDArray[np.float64]
 
 
 @dataclass
-class _Rejected:
+class KeptFix:
+    """A fix kept for comparison with later ones: the lost test's rejected fixes, the update
+    policy's recent fixes (policy.UpdatePolicy.inject_scale)."""
+
     stamp_ns: int
     tag_ids: frozenset[int]
     pose: F64  # the fix, at stamp_ns
     cov: F64
     odom: F64  # odometry pose at stamp_ns
+
+    def d2(self, pose: F64, cov: F64, odom_now: F64) -> float:
+        """Mahalanobis distance² of the fix ``(pose, cov)`` at odometry ``odom_now`` from this
+        one carried there by odometry, in the metric ``cov + self.cov`` (np.linalg.LinAlgError
+        when that metric is singular)."""
+        return mahalanobis2(pose, carry(self.pose, self.odom, odom_now), cov + self.cov)
 
 
 class LostTest:
@@ -37,7 +46,7 @@ class LostTest:
 
     def __init__(self, params: FusionParams, global_start: bool = False) -> None:
         self.p = params
-        self._rejected: list[_Rejected] = []
+        self._rejected: list[KeptFix] = []
         # stamp of the last accepted fix (a given initial pose counts as one; a global start not)
         self.confirmed_ns: int | None = None
         self._global_start = bool(global_start)
@@ -63,16 +72,15 @@ class LostTest:
                 odom_now: F64) -> bool:
         """Records the rejected fix; True when it and earlier ones make the filter lost."""
         p = self.p
-        agree: list[_Rejected] = []
+        agree: list[KeptFix] = []
         contradict = False
         for r in self._rejected:
-            carried = geo.se2_compose(r.pose, geo.se2_between(r.odom, odom_now))
-            if mahalanobis2(pose, carried, cov + r.cov) <= p.tag_gate_chi2:
+            if r.d2(pose, cov, odom_now) <= p.tag_gate_chi2:
                 agree.append(r)
             elif not (r.tag_ids & ids):
                 contradict = True  # another tag disagrees with both the filter and this one
-        self._rejected.append(_Rejected(int(stamp_ns), ids, np.asarray(pose, dtype=np.float64).copy(),
-                                        np.asarray(cov, dtype=np.float64).copy(), odom_now.copy()))
+        self._rejected.append(KeptFix(int(stamp_ns), ids, np.asarray(pose, dtype=np.float64).copy(),
+                                      np.asarray(cov, dtype=np.float64).copy(), odom_now.copy()))
         if len(self._rejected) > 256:
             self._rejected = self._rejected[-256:]
         first_ns = min([r.stamp_ns for r in agree], default=int(stamp_ns))
