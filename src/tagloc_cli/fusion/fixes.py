@@ -312,10 +312,7 @@ class FrameFixes:
         if not chosen:
             return None
         fix = combine_fixes(chosen)
-        cov = np.array(fix.cov, dtype=np.float64)
-        if len(chosen) == 1:
-            cov = cov * p.tag_single_inflation
-        return fix, self._floored(cov)
+        return fix, fix_cov(fix, p.tag_single_inflation if is_single(fix) else 1.0, p)
 
     def _floored(self, cov: F64) -> F64:
         # floors: the tag map and the camera mount are not exact, whatever the pixels say
@@ -355,6 +352,18 @@ class FrameFixes:
                 continue
             out.append((fix, carry(fix.pose, odom_then, odom_now), cov))
         return out
+
+
+def is_single(fix: Any) -> bool:
+    """A single-tag fix (one sighting: the inflation's case; two sightings of one id are two)."""
+    return len(fix.tag_ids) == 1
+
+
+def fix_cov(fix: Any, scale: float, p: FusionParams) -> F64:
+    """The fix's propagated covariance times ``scale``, floored (a new array; ``scale`` 1.0 gives
+    the bits of the unscaled one)."""
+    return floor_cov(np.asarray(fix.cov, dtype=np.float64) * scale, p.tag_min_sigma_xy_m,
+                     p.tag_min_sigma_yaw_rad)
 
 
 def carry(pose: Any, odom_then: Any, odom_now: Any) -> F64:
