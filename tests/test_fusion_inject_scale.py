@@ -58,11 +58,30 @@ def _policy(**params: object) -> UpdatePolicy:
     return UpdatePolicy(FusionParams.from_mapping({"tag_update": "resample", **params}), Counters())
 
 
+def _capture_injections(policy: UpdatePolicy) -> list[np.ndarray]:
+    """The covariance of every injection ``policy`` makes from now on (the objects passed)."""
+    covs: list[np.ndarray] = []
+    orig = policy.inject
+
+    def inject(amcl, pose, cov, estimate=None):
+        covs.append(cov)
+        orig(amcl, pose, cov, estimate)
+
+    policy.inject = inject  # type: ignore[method-assign]
+    return covs
+
+
 def test_off_by_default_the_injection_uses_the_fixed_inflation():
     policy, amcl = _policy(), _amcl()
     assert policy.p.tag_single_inflation_adaptive is False
-    scales = _drive(policy, amcl, 20, {})
-    assert scales == [4.0] * 20
+    covs = _capture_injections(policy)
+    given = []
+    for k in range(20):  # a consistent map, which the option would narrow to scale 1
+        t, tag = int((1 + 0.5 * k) * S), 1 + (k // 2) % 4
+        pose, cov = np.array([3.0, 2.0, 0.0]), RAW * 4.0
+        given.append(cov)
+        policy.apply(amcl, t, np.zeros(3), [(_fix(tag, t, pose), pose, cov)], LazyEstimate(amcl))
+    assert len(covs) == 20 and all(c is g for c, g in zip(covs, given, strict=True))
     fix, cov = _fix(1, S, np.array([3.0, 2.0, 0.0])), RAW * 4.0
     assert policy.injection_cov(fix, cov) is cov
     assert all("inject_scale" not in e for e in policy.fixes_log)
@@ -157,3 +176,134 @@ def test_one_wrong_tag_in_a_right_map_keeps_its_inflation_from_its_first_fix():
     assert policy.inject_scale() == 1.0 and policy.inject_scale(3) == 4.0
     fix = _fix(3, 20 * S, np.array([3.5, 2.0, 0.0]))
     np.testing.assert_allclose(policy.injection_cov(fix, RAW * 4.0), RAW * 4.0)
+
+
+# ---------------------------------------------------------------- the scale logged is the one used
+
+
+def test_a_frame_with_two_sightings_of_one_id_is_not_single_and_logs_the_scale_used():
+    # two sightings of tag 5 in one frame (a false id can make one): fixes.py fuses them and
+    # does not inflate them (two sightings), so the injection must not rescale them either
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    _drive(policy, amcl, 24, {1: 0.15, 2: -0.1, 3: 0.12, 4: -0.15})  # a wrong map: scale 4
+    assert policy.inject_scale() == 4.0
+    covs = _capture_injections(policy)
+    fused = TagFix(tag_id=-1, stamp_ns=20 * S, pose=np.array([3.0, 2.0, 0.0]), cov=RAW / 2,
+                   distance_m=2.0, reprojection_error_px=0.3, ambiguous=False, decision_margin=50.0,
+                   tag_ids=(5, 5))
+    cov = RAW / 2
+    policy.apply(amcl, 20 * S, np.zeros(3), [(fused, fused.pose, cov)], LazyEstimate(amcl))
+    assert covs == [cov] and covs[0] is cov
+    assert policy.fixes_log[-1]["tags"] == [5]
+    assert policy.fixes_log[-1]["inject_scale"] == 1.0  # what was applied, not tag 5's 4
+
+
+def test_weight_mode_never_injects_so_the_option_changes_nothing():
+    # a kidnapped filter: the fixes are rejected, then relocalise it (weight mode: re-initialise)
+    runs = []
+    for adaptive in (False, True):
+        policy = _policy(tag_update="weight", tag_single_inflation_adaptive=adaptive)
+        amcl = _amcl()
+        policy.lost.start(0)
+        _drive(policy, amcl, 12, {})
+        amcl.initialize_gaussian([5.0, 2.0, 0.0], np.diag([0.01, 0.01, 0.002]))
+        _drive(policy, amcl, 12, {})
+        runs.append((policy.fixes_log, np.array(amcl.filter.poses), dict(policy.counters.counts)))
+    assert runs[1][2].get("fixes_reinit", 0) >= 1 and runs[1][2].get("fixes_rejected", 0) >= 1
+    assert runs[0][0] == runs[1][0]  # no inject_scale key: weight mode injects nothing
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert runs[0][2] == runs[1][2]
+
+
+def test_hybrid_injects_the_adaptive_width_when_lost_and_gates_and_weights_with_the_fixed_one(
+        monkeypatch):
+    import tagloc_cli.fusion.policy as policy_mod
+
+    policy, amcl = _policy(tag_update="hybrid", tag_single_inflation_adaptive=True), _amcl()
+    weighted: list[np.ndarray] = []
+    orig_ll = policy_mod.fix_log_likelihood
+    monkeypatch.setattr(policy_mod, "fix_log_likelihood",
+                        lambda poses, pose, cov: (weighted.append(cov), orig_ll(poses, pose, cov))[1])
+    gated: list[np.ndarray] = []
+    orig_decide = policy.decide
+    policy.decide = lambda amcl_, t, ids, pose, cov, *a: (  # type: ignore[method-assign]
+        gated.append(cov), orig_decide(amcl_, t, ids, pose, cov, *a))[1]
+    covs = _capture_injections(policy)
+    policy.lost.start(0)  # a given initial pose (the run's first update does this)
+    _drive(policy, amcl, 24, {})  # a consistent map, all accepted: the scale narrows to 1
+    assert policy.inject_scale() == 1.0 and covs == []
+    assert all("inject_scale" not in e for e in policy.fixes_log)  # nothing injected
+    # the filter kidnapped 2 m away: the (consistent) fixes are rejected until they relocalise it
+    amcl.initialize_gaussian([5.0, 2.0, 0.0], np.diag([0.01, 0.01, 0.002]))
+    _drive(policy, amcl, 8, {})
+    lost = [e for e in policy.fixes_log if e["action"] == "lost"]
+    assert len(lost) == len(covs) >= 1
+    assert all(e["inject_scale"] == 1.0 for e in lost)
+    assert all("inject_scale" not in e for e in policy.fixes_log if e["action"] != "lost")
+    for c in covs:  # the propagated covariance, not the x4 inflated one the gate saw
+        np.testing.assert_allclose(c, RAW)
+    assert len(gated) == 32 and len(weighted) >= 24
+    for c in gated + weighted:  # what fixes.py hands over, unchanged
+        np.testing.assert_array_equal(c, RAW * 4.0)
+
+
+# ---------------------------------------------------------------- pairs, clip, degenerate inputs
+
+
+def _alternate(policy: UpdatePolicy, amcl: Amcl, n: int, dt_ns: int) -> None:
+    """``n`` single-tag fixes of tags 1 and 2 in turn, ``dt_ns`` apart, all at the true pose."""
+    for k in range(n):
+        t = S + k * dt_ns
+        pose = np.array([3.0, 2.0, 0.0])
+        policy.apply(amcl, t, np.zeros(3), [(_fix(1 + k % 2, t, pose), pose, RAW * 4.0)],
+                     LazyEstimate(amcl))
+
+
+def test_fixes_more_than_three_seconds_apart_make_no_pair():
+    near, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    _alternate(near, amcl, 12, 3 * S)  # the horizon itself: paired
+    assert near.inject_scale() == 1.0
+    far, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    _alternate(far, amcl, 12, 3 * S + 1)
+    assert far.inject_scale() == 4.0  # no pair, the fixed inflation
+    assert all(e["inject_scale"] == 4.0 for e in far.fixes_log)
+
+
+def test_the_scale_is_clipped_at_the_configured_inflation_and_at_one():
+    # two tags 0.12 m apart: unclipped scale 1.22 (test above); a smaller inflation caps it
+    policy, amcl = _policy(tag_single_inflation_adaptive=True, tag_single_inflation=1.1), _amcl()
+    scales = _drive(policy, amcl, 40, {1: 0.06, 2: -0.06}, n_tags=2)
+    assert scales[-1] == 1.1
+    policy, amcl = _policy(tag_single_inflation_adaptive=True, tag_single_inflation=2.0), _amcl()
+    scales = _drive(policy, amcl, 40, {1: 0.06, 2: -0.06}, n_tags=2)
+    assert 1.1 < scales[-1] < 1.4  # interior: not clipped by the larger inflation
+    policy, amcl = _policy(tag_single_inflation_adaptive=True), _amcl()
+    scales = _drive(policy, amcl, 24, {})
+    assert min(scales) == 1.0  # the pairs' scale is about 0.001 here: never narrower than 1
+
+
+def test_an_inflation_below_one_is_kept_as_it_is():
+    # tag_single_inflation 0.5 narrows single-tag fixes; the adaptive range [1, 0.5] is empty,
+    # so the option must not widen them to 1
+    policy, amcl = _policy(tag_single_inflation_adaptive=True, tag_single_inflation=0.5), _amcl()
+    scales = _drive(policy, amcl, 24, {})
+    assert scales == [0.5] * 24
+    fix, cov = _fix(1, 30 * S, np.array([3.0, 2.0, 0.0])), RAW * 0.5
+    assert policy.injection_cov(fix, cov) is cov
+
+
+def test_a_fix_without_yaw_variance_and_no_floors_makes_no_pair_and_no_crash():
+    # pose-only recorded detections may carry a zero rotation block; with the yaw floor at 0
+    # the pair's metric is singular
+    policy = _policy(tag_single_inflation_adaptive=True, tag_min_sigma_yaw_rad=0.0)
+    amcl = _amcl()
+    flat = np.diag([0.05 ** 2, 0.08 ** 2, 0.0])
+    for k in range(12):
+        t = int((1 + 0.5 * k) * S)
+        pose = np.array([3.0, 2.0, 0.0])
+        fix = TagFix(tag_id=1 + k % 2, stamp_ns=t, pose=pose, cov=flat.copy(), distance_m=2.0,
+                     reprojection_error_px=0.3, ambiguous=False, decision_margin=50.0)
+        policy.apply(amcl, t, np.zeros(3), [(fix, pose, flat * 4.0)], LazyEstimate(amcl))
+    assert policy.counters.counts["fixes_injected"] == 12
+    assert policy.inject_scale() == 4.0  # no pair could be measured
+    assert np.all(np.isfinite(amcl.filter.poses))

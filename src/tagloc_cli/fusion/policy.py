@@ -15,15 +15,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagloc_cli.diagnostics import Counters
+from tagloc_cli.fusion.fixes import fix_cov, is_single
 from tagloc_cli.fusion.gaussian import (
     chi2_3_quantile,
     fix_log_likelihood,
-    floor_cov,
     fuse_yaw_prior,
     mahalanobis2,
     sample_around,
 )
-from tagloc_cli.fusion.lost import LostTest
+from tagloc_cli.fusion.lost import KeptFix, LostTest
 from tagloc_cli.fusion.params import FusionParams
 
 F64 = NDArray[np.float64]
@@ -64,15 +64,19 @@ class LazyEstimate:
 
 
 class UpdatePolicy:
-    """Applies fixes to the filter by ``tag_update``; gates them (weight / hybrid)."""
+    """Applies fixes to the filter by ``tag_update``; gates them (weight / hybrid).
+
+    ``fixes_log``: one entry per fix; with ``tag_single_inflation_adaptive``, an entry whose fix
+    was injected (resample; hybrid when lost) has ``inject_scale``, the scale that injection used
+    (:meth:`fix_scale`; weight mode injects nothing and does not pair its fixes)."""
 
     def __init__(self, params: FusionParams, counters: Counters, global_start: bool = False) -> None:
         self.p = params
         self.counters = counters
         self.lost = LostTest(params, global_start)
         self._nis: deque[float] = deque(maxlen=_NIS_WINDOW)
-        # (stamp, tag ids, pose, odometry at its update, un-inflated floored covariance)
-        self._recent: deque[tuple[int, frozenset[int], F64, F64, F64]] = deque(maxlen=_RECENT)
+        # the recent fixes at their updates, with their un-inflated floored covariances
+        self._recent: deque[KeptFix] = deque(maxlen=_RECENT)
         self._pairs: deque[float] = deque(maxlen=_PAIR_WINDOW)
         self._tag_pairs: dict[int, deque[float]] = {}
         self._last_tag_ns: int | None = None
@@ -88,11 +92,11 @@ class UpdatePolicy:
         for fix, pose, cov in fixes:
             ids = frozenset(int(t) for t in fix.tag_ids)
             action = "inject"
-            if self.p.tag_single_inflation_adaptive:
+            scale: float | None = None  # the adaptive scale of an injection (logged)
+            if self.p.tag_single_inflation_adaptive and mode != "weight":  # weight never injects
                 self._observe_pairs(int(stamp_ns), ids, fix, pose, odom_now)
-            inject_cov = self.injection_cov(fix, cov)
             if mode == "resample":
-                self.inject(amcl, pose, inject_cov, estimate)
+                scale = self._inject_fix(amcl, fix, pose, cov, estimate)
                 accepted = True
             else:
                 action = self.decide(amcl, stamp_ns, ids, pose, cov, odom_now, estimate())
@@ -100,7 +104,7 @@ class UpdatePolicy:
                 if action == "lost":
                     self.n_lost += 1
                     if mode == "hybrid":
-                        self.inject(amcl, pose, inject_cov, estimate)
+                        scale = self._inject_fix(amcl, fix, pose, cov, estimate)
                     else:
                         self.reinit(amcl, pose, cov)
                 if accepted:
@@ -110,8 +114,7 @@ class UpdatePolicy:
             entry = {"stamp_ns": int(stamp_ns), "tags": sorted(ids),
                      "pose": [round(float(v), 4) for v in pose],
                      "accepted": bool(accepted), "action": action}
-            if self.p.tag_single_inflation_adaptive:
-                scale = self.inject_scale(min(ids)) if len(ids) == 1 else 1.0
+            if scale is not None:
                 entry["inject_scale"] = round(scale, 4)
             self.fixes_log.append(entry)
             if accepted:
@@ -136,7 +139,8 @@ class UpdatePolicy:
         median normalized difference² 0.13-0.54 with the true tag map, s 0.06-0.23, so 1; 4.4-460
         with the README's surveyed one, 0.16 m off, so the inflation). s is the pairs' median over
         χ²(3)'s median (robust to a few ambiguous flips), clipped to [1, tag_single_inflation]:
-        never narrower than the propagated covariance, never wider than the fixed inflation.
+        never narrower than the propagated covariance, never wider than the fixed inflation
+        (a ``tag_single_inflation`` <= 1 leaves no range: that factor as it is).
         Fewer than 8 pairs: the fixed inflation. The odometry between the two fixes is not
         subtracted (it only widens, the safe side), and only the injection uses it: the gate and
         the weighting keep the fixed inflation, which is also their tempering (fixes.py).
@@ -147,41 +151,63 @@ class UpdatePolicy:
         fusion_accuracy.py`` case 5; the gate of ``weight`` / ``hybrid`` stops such a tag anyway).
         """
         infl = float(self.p.tag_single_inflation)
-        if not self.p.tag_single_inflation_adaptive or len(self._pairs) < _PAIR_MIN:
+        # infl <= 1 (a narrowing, not an inflation): no range to adapt in, the fixed factor
+        if not self.p.tag_single_inflation_adaptive or len(self._pairs) < _PAIR_MIN or infl <= 1.0:
             return infl
         ref = chi2_3_quantile(0.5)
         s = float(np.median(np.asarray(self._pairs))) / ref
         own = self._tag_pairs.get(int(tag_id)) if tag_id is not None else None
         if own is not None and len(own) >= _TAG_PAIR_MIN:
             s = max(s, float(np.median(np.asarray(own))) / ref)
-        lo, hi = min(1.0, infl), max(1.0, infl)
-        return min(hi, max(lo, s))
+        return min(infl, max(1.0, s))
 
-    def injection_cov(self, fix: Any, cov: F64) -> F64:
-        """The covariance injected particles are drawn from: ``cov`` (the fix's, as the gate and
-        the weighting use it), or with the adaptive scale for a single-tag frame."""
-        if not self.p.tag_single_inflation_adaptive or len(fix.tag_ids) != 1:
+    def fix_scale(self, fix: Any) -> float:
+        """The factor on ``fix``'s propagated covariance its injection uses: a single-tag fix's
+        :meth:`inject_scale`, 1 for a multi-tag frame (never inflated)."""
+        return self.inject_scale(int(fix.tag_ids[0])) if is_single(fix) else 1.0
+
+    def injection_cov(self, fix: Any, cov: F64, scale: float | None = None) -> F64:
+        """The covariance injected particles are drawn from: ``cov`` (the fix's, as fixes.py made
+        it for the gate and the weighting), or the fix's with the adaptive ``scale`` (default:
+        :meth:`fix_scale`) for a single-tag frame."""
+        if not self.p.tag_single_inflation_adaptive or not is_single(fix):
             return cov
-        raw = np.asarray(fix.cov, dtype=np.float64)
-        scale = self.inject_scale(int(fix.tag_ids[0]))
-        return floor_cov(raw * scale, self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
+        if scale is None:
+            scale = self.fix_scale(fix)
+        if scale == self.p.tag_single_inflation:
+            return cov  # fixes.py's own: fix_cov(fix, tag_single_inflation)
+        return fix_cov(fix, scale, self.p)
+
+    def _inject_fix(self, amcl: Any, fix: Any, pose: F64, cov: F64,
+                    estimate: LazyEstimate) -> float | None:
+        """Inject around one fix; returns the adaptive scale used (None: the option is off)."""
+        if not self.p.tag_single_inflation_adaptive:
+            self.inject(amcl, pose, cov, estimate)
+            return None
+        scale = self.fix_scale(fix)
+        self.inject(amcl, pose, self.injection_cov(fix, cov, scale), estimate)
+        return scale
 
     def _observe_pairs(self, stamp_ns: int, ids: frozenset[int], fix: Any, pose: F64,
                        odom_now: F64) -> None:
         """Pair this fix with the recent fixes of disjoint tag sets (:meth:`inject_scale`)."""
-        from tagloc_cli.fusion.fixes import carry
-
-        base = floor_cov(np.asarray(fix.cov, dtype=np.float64), self.p.tag_min_sigma_xy_m,
-                         self.p.tag_min_sigma_yaw_rad)
-        for t, ids_b, pose_b, odom_b, cov_b in self._recent:
-            if ids_b & ids or stamp_ns - t > _PAIR_HORIZON_NS:
+        base = fix_cov(fix, 1.0, self.p)
+        pose = np.array(pose, dtype=np.float64)  # copies: kept
+        odom_now = np.array(odom_now, dtype=np.float64)
+        for kept in self._recent:
+            if kept.tag_ids & ids or stamp_ns - kept.stamp_ns > _PAIR_HORIZON_NS:
                 continue
-            d2 = mahalanobis2(pose, carry(pose_b, odom_b, odom_now), base + cov_b)
+            try:
+                d2 = kept.d2(pose, base, odom_now)
+            except np.linalg.LinAlgError:
+                continue  # a singular metric (zero floors, a fix without yaw variance): no pair
             self._pairs.append(d2)
-            for t_id in ids | ids_b:
-                self._tag_pairs.setdefault(t_id, deque(maxlen=_PAIR_WINDOW)).append(d2)
-        self._recent.append((stamp_ns, ids, np.array(pose, dtype=np.float64),
-                             np.array(odom_now, dtype=np.float64), base))  # copies: kept
+            for t_id in ids | kept.tag_ids:
+                own = self._tag_pairs.get(t_id)
+                if own is None:
+                    own = self._tag_pairs[t_id] = deque(maxlen=_PAIR_WINDOW)
+                own.append(d2)
+        self._recent.append(KeptFix(stamp_ns, ids, pose, base, odom_now))
 
     # ------------------------------------------------------------------ actions
 
