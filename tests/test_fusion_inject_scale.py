@@ -307,3 +307,17 @@ def test_a_fix_without_yaw_variance_and_no_floors_makes_no_pair_and_no_crash():
     assert policy.counters.counts["fixes_injected"] == 12
     assert policy.inject_scale() == 4.0  # no pair could be measured
     assert np.all(np.isfinite(amcl.filter.poses))
+
+
+def test_the_lost_test_skips_a_pair_whose_metric_is_singular():
+    # the same zero-yaw-variance fixes with the option off: hybrid's lost test pairs its rejected
+    # fixes in the same metric; a singular one is no evidence (it raised LinAlgError before)
+    from tagloc_cli.fusion.lost import LostTest
+    from tagloc_cli.fusion.params import FusionParams
+
+    test = LostTest(FusionParams.from_mapping({"tag_min_sigma_yaw_rad": 0.0}))
+    flat = np.diag([0.05 ** 2, 0.08 ** 2, 0.0])
+    pose = np.array([3.0, 2.0, 0.0])
+    got = [test.by_tags(int((1 + 0.5 * k) * S), frozenset({1 + k % 2}), pose, flat, np.zeros(3))
+           for k in range(4)]
+    assert got == [False] * 4  # no pair measured: no agreement, so not lost

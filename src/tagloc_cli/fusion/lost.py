@@ -75,7 +75,11 @@ class LostTest:
         agree: list[KeptFix] = []
         contradict = False
         for r in self._rejected:
-            if r.d2(pose, cov, odom_now) <= p.tag_gate_chi2:
+            try:
+                d2 = r.d2(pose, cov, odom_now)
+            except np.linalg.LinAlgError:
+                continue  # a singular metric (zero floors, a fix without yaw variance): no evidence
+            if d2 <= p.tag_gate_chi2:
                 agree.append(r)
             elif not (r.tag_ids & ids):
                 contradict = True  # another tag disagrees with both the filter and this one
