@@ -303,7 +303,7 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     assert np.all(got[4:7] == 0.0)  # non-finite poses read 0, as off-map ones
 
     # the beam model with the laser at the base origin: the ranges of laser_origins' poses
-    # (a non-finite yaw takes laser_origins, whose NaN origin reads 0: never cast)
+    # (a non-finite yaw: laser_origins' NaN origin reads 0, and so does the caster's guard)
     yaw[7:9] = [np.nan, np.inf]
     params = AmclParams(max_beams=24)
     model = BeamModel(params, m)
@@ -317,6 +317,36 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
                                         prep.bearings_rad[beams], rmax, sums,
                                         obs + params.beam_cutoff_sigmas * params.sigma_hit)
         np.testing.assert_array_equal(model.cast(poses, prep, beams, obs, rmax, sums), want)
+
+
+def test_raycaster_reads_zero_for_a_non_finite_yaw_without_casting_it(monkeypatch):
+    """A ray from a free cell at a NaN or infinite yaw has no direction: the caster reads 0
+    (as nav2's NaN origin did) instead of walking it. Such a ray never reaches the block caster
+    (whose walk would not end on it: the spy fails the test instead of letting it hang), so every
+    user of the caster (beam model, simulator, planning) is covered, not only the beam model."""
+    g = np.zeros((20, 20), dtype=np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    m = OccupancyMap(grid=g, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
+    rc = RangeCaster(m)
+    seen = []
+    block = rc._cast_block
+
+    def spy(g_, x0, y0, gyaw, *args):
+        seen.append(gyaw.copy())
+        assert np.isfinite(gyaw).all(), "a non-finite yaw reached the block caster"
+        return block(g_, x0, y0, gyaw, *args)
+
+    monkeypatch.setattr(rc, "_cast_block", spy)
+    xy = np.array([[1.0, 1.0], [1.05, 0.95], [1.0, 1.0], [1.0, 1.0]])
+    yaw = np.array([np.nan, np.inf, 0.0, -np.inf])
+    bearings = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    got = rc.cast(xy, yaw, bearings, 5.0)
+    assert np.all(got[[0, 1, 3]] == 0.0)
+    want = [ref_range(m, 1.0, 1.0, b, 5.0) for b in bearings]
+    np.testing.assert_allclose(got[2], want, atol=1e-9)  # the finite yaw is cast as before
+    sums = rc.cast_reduce(xy, yaw, bearings, 5.0, lambda r: r.sum(axis=1))
+    np.testing.assert_array_equal(sums, got.sum(axis=1))
+    assert len(seen) == 2 and all(s.shape == (1,) for s in seen)  # the finite row alone
 
 
 def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):

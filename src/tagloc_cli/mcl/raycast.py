@@ -413,6 +413,10 @@ class RangeCaster:
         inside = (x0 >= 0) & (x0 < self._wp) & (y0 >= 0) & (y0 < self._hp)
         cell0 = np.where(inside, y0 * self._wp + x0, 0).astype(np.int64)
         inside &= ~self._nonfree_flat.take(cell0)
+        # a NaN or infinite yaw has no direction: read 0 as a non-finite origin does (such a ray
+        # would never finish the walk). Here, not in each model, so every caller is covered.
+        yaws = np.asarray(yaws, dtype=np.float64)
+        inside &= np.isfinite(yaws)
         # nav2: a laser in a non-free (or off-map) cell reads 0
         if reduce is None:
             out[~inside] = 0.0
@@ -421,7 +425,6 @@ class RangeCaster:
         pin = inside.nonzero()[0]
         if pin.size == 0:
             return out
-        yaws = np.asarray(yaws, dtype=np.float64)
         if pin.size < n:  # (every particle on a free cell, the usual case: no copies)
             g, x0, y0, yaws = g[pin], x0[pin], y0[pin], yaws[pin]
         gyaw = yaws - self._map.origin[2]
