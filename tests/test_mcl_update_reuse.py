@@ -198,3 +198,58 @@ def _run_with(pf_class, motion, params, steps=10):
         e = pf.estimate()
         out.append((pf.poses.copy(), e.pose, e.cov, e.n_clusters, pf.n))
     return out
+
+
+def _far_cloud(m=10_000, seed=4):
+    """Candidates ~524 km out (x bins beyond 2^20 at 0.5 m), 21 x 4 bins of one yaw, and two
+    outliers (draws 3 and 7) that make the bins' box fit a dense grid for all of them but not for
+    their first 1 000 (the sorted path)."""
+    rng = np.random.default_rng(seed)
+    p = np.column_stack([524_290.0 + rng.uniform(0.0, 10.5, m), rng.uniform(0.0, 2.0, m),
+                         np.full(m, 0.1)])
+    p[3] = [524_250.0, 0.0, 0.0]
+    p[7] = [524_290.0, 75.0, 0.0]
+    return p
+
+
+def _nav2_keep(p, params):
+    """nav2's loop over the draws with a set of the bin triples (no packing, no clipping)."""
+    from tagloc_cli.mcl.kld import bin_indices, kld_limit
+
+    seen = set()
+    for n, row in enumerate(map(tuple, bin_indices(p, params.kld_bin_xy_m, params.kld_bin_yaw_rad).tolist()), 1):
+        seen.add(row)
+        if n > int(kld_limit(len(seen), params.pf_err, params.pf_z, params.min_particles,
+                              params.max_particles)):
+            return n
+    return p.shape[0]
+
+
+def test_kld_cut_counts_far_bins_alike_on_the_dense_and_sorted_paths():
+    """Bins beyond +-2^20 (524 km at 0.5 m): the sorted path counts each bin once, as the dense
+    grid and nav2 do (it packed clipped bins, merging every x bin past 2^20 into one), so a
+    prefix's cut is the whole set's."""
+    from tagloc_cli.mcl.kld import bin_columns, dense_bins, kld_keep
+
+    params = AmclParams.from_mapping({"min_particles": 500, "max_particles": 10_000,
+                                      "pf_err": 0.01})
+    bxy, byaw = params.kld_bin_xy_m, params.kld_bin_yaw_rad
+    cand = _far_cloud()
+    head = cand[:1000]
+    assert dense_bins(*bin_columns(head, bxy, byaw), 36) is None  # the sorted path
+    assert dense_bins(*bin_columns(cand, bxy, byaw), 36) is not None  # the dense one
+    args = (bxy, byaw, params.pf_err, params.pf_z, params.min_particles, params.max_particles)
+    assert kld_keep(head, *args) == _nav2_keep(head, params) == 1000
+    want = _nav2_keep(cand, params)
+    assert kld_keep(cand, *args) == want == 4893
+    # the filter cuts a prefix of 2 x 500 first: not decided there, so the whole set's cut
+    pf = ParticleFilter(params, np.random.default_rng(0))
+    pf.set_particles(cand[:500])
+    n_keep, cols = pf._kld_cut(cand.copy())
+    assert n_keep == want and all(c.shape[0] >= n_keep for c in cols)
+    # a box too wide for the packed keys' 21 bits (outliers 2^22 bins apart): still exact
+    wide = cand[:3000].copy()
+    wide[5] = [-1.1e6, 0.0, 0.0]
+    wide[9] = [1.1e6, -1.1e6, 0.0]
+    assert dense_bins(*bin_columns(wide, bxy, byaw), 36) is None
+    assert kld_keep(wide, *args) == _nav2_keep(wide, params)

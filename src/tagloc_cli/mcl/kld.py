@@ -143,11 +143,31 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
     return int(stop[0] + 1) if stop.size else m
 
 
+def _box_keys(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64]
+              ) -> NDArray[np.int64]:
+    """One int64 key per bin triple, distinct for distinct bins wherever they are: x and y are
+    counted from the box's corner (pack_bins clips bins beyond +-2^20, 524 km at 0.5 m, merging
+    them, where the dense grid and nav2's tree keep them apart), and replaced by their ranks
+    when the box is wider than a key's 21 bits. Within +-2^20 the same count as pack_bins'."""
+    x = ix - ix.min()
+    y = iy - iy.min()
+    if int(x.max()) >= 2 * _OFF:
+        x = np.unique(ix, return_inverse=True)[1].reshape(-1)
+    if int(y.max()) >= 2 * _OFF:
+        y = np.unique(iy, return_inverse=True)[1].reshape(-1)
+    x <<= 42
+    y <<= 21
+    x |= y
+    x |= ia
+    return x
+
+
 def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
              pf_err: float, pf_z: float, min_particles: int, max_particles: int,
              cols: tuple[NDArray[np.int64], ...] | None = None) -> int:
     """``kld_cut(bin_keys(poses, ...), ...)``, the same count with less work (``cols``: the
-    poses' :func:`bin_columns` when the caller has them).
+    poses' :func:`bin_columns` when the caller has them). Departure: bins beyond +-2^20 (which
+    bin_keys clips together) are counted one by one, as nav2 does, on both paths below.
 
     PERF: when the candidates' bins fit a dense grid (:func:`dense_bins`), the first draw of each
     bin is found by a minimum over the draw numbers per cell instead of np.unique's sort, and the
@@ -164,8 +184,7 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
     ix, iy, ia = cols
     dense = dense_bins(ix, iy, ia, n_yaw_bins(bin_yaw_rad))
     if dense is None:
-        return kld_cut(pack_bins(np.stack(cols, axis=-1)), pf_err, pf_z, min_particles,
-                       max_particles)
+        return kld_cut(_box_keys(ix, iy, ia), pf_err, pf_z, min_particles, max_particles)
     flat, cells, _ = dense
     draw = np.arange(m, dtype=np.int32)  # int32: a 4-byte grid (m < 2^31 draws)
     first = np.full(cells, m, dtype=np.int32)
