@@ -302,3 +302,30 @@ def test_missing_keys_and_files(tmp_path):
     (tmp_path / "b.yaml").write_text("image: bad.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     with pytest.raises(MapError, match="could not be read"):
         load_map(tmp_path / "b.yaml")
+
+
+def test_unrotated_to_grid_gives_world_to_grids_cells():
+    """The unrotated shortcut: world_to_grid's values for finite points (== : a zero's sign
+    may differ), still non-finite for non-finite ones; in place into its input; refused on a
+    rotated map (whose cells it would get wrong)."""
+    g = np.zeros((30, 40), dtype=np.int8)
+    m = OccupancyMap(grid=g, resolution_m=0.05, origin=np.array([-1.3, 2.1, 0.0]))
+    assert m.unrotated
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-3, 4, (200, 2))
+    xy[:5] = [[-1.3, 2.1], [-0.0, 0.0], [np.nan, 1.0], [1.0, np.inf], [-np.inf, -np.inf]]
+    with np.errstate(invalid="ignore"):
+        want = m.world_to_grid(xy)
+    got = m.unrotated_to_grid(xy)
+    ok = np.isfinite(want).all(axis=1)
+    assert ok.sum() == 197
+    np.testing.assert_array_equal(got[ok], want[ok])
+    assert not np.isfinite(got[~ok]).all(axis=1).any()
+    np.testing.assert_array_equal(np.floor(got[ok]), m.world_to_cell(xy[ok]))
+    rows = xy.T.copy()  # a (2, N) block converted in place through its (N, 2) view
+    assert m.unrotated_to_grid(rows.T, out=rows.T) is not None
+    np.testing.assert_array_equal(rows.T, got)
+    turned = OccupancyMap(grid=g, resolution_m=0.05, origin=np.array([-1.3, 2.1, 0.2]))
+    assert not turned.unrotated
+    with pytest.raises(ValueError, match="rotated"):
+        turned.unrotated_to_grid(xy)

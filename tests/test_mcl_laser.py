@@ -280,21 +280,25 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     the base origin skips laser_origins' + c 0 - s 0: both change at most a zero's sign (or a
     non-finite coordinate's NaN), which no range depends on. Against the general paths on the
     same poses: signed zeros, off-map and non-finite poses, NaN yaws."""
-    m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
     rng = np.random.default_rng(21)
-    xy, yaw = free_poses(m, rng, 300, jitter_m=0.04)
-    xy[:4] = [[-0.0, 1.0], [0.0, -0.0], [1e-300, -1e-300], [4.5, 3.5]]  # zeros, a corner, off
-    xy[4:9] = [[np.nan, 1.0], [1.0, np.inf], [-np.inf, 1.0], [1.0, 1.0], [1.2, 1.1]]
-    rc = RangeCaster(m)
     bearings = np.linspace(-np.pi, np.pi, 24, endpoint=False)
-    with np.errstate(invalid="ignore"):
-        cells = rc.to_cells(xy)
-        general = m.world_to_grid(xy)
-    general[..., 0] -= rc._c0
-    general[..., 1] -= rc._r0
-    ok = np.isfinite(general).all(axis=1)
-    np.testing.assert_array_equal(cells[ok], general[ok])  # ==: a zero's sign may differ
-    assert not np.isfinite(cells[~ok]).all(axis=1).any()  # still off the map
+    # room()'s own origin too: a mistake in the shortcut's origin subtraction shows there
+    for origin in ([-0.3, -0.2, 0.0], [0.0, 0.0, 0.0]):
+        m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array(origin))
+        xy, yaw = free_poses(m, rng, 300, jitter_m=0.04)
+        xy[:4] = [[-0.0, 1.0], [0.0, -0.0], [1e-300, -1e-300], [4.5, 3.5]]  # zeros, a corner, off
+        xy[4:9] = [[np.nan, 1.0], [1.0, np.inf], [-np.inf, 1.0], [1.0, 1.0], [1.2, 1.1]]
+        xy[9:11] = [[origin[0], origin[1]], [-origin[0], -origin[1]]]  # a zero dx and dy
+        rc = RangeCaster(m)
+        with np.errstate(invalid="ignore"):
+            cells = rc.to_cells(xy)
+            general = m.world_to_grid(xy)
+        general[..., 0] -= rc._c0
+        general[..., 1] -= rc._r0
+        ok = np.isfinite(general).all(axis=1)
+        assert ok.sum() == 297
+        np.testing.assert_array_equal(cells[ok], general[ok])  # ==: a zero's sign may differ
+        assert not np.isfinite(cells[~ok]).all(axis=1).any()  # still off the map
 
     # the general cells (world_to_grid) give the same ranges as the shortcut's
     got = rc.cast(xy, yaw, bearings, 5.0)

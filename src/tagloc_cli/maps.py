@@ -90,6 +90,27 @@ class OccupancyMap:
         gy = (-self._sin * dx + self._cos * dy) / self.resolution_m
         return np.stack([gx, gy], axis=-1)
 
+    @property
+    def unrotated(self) -> bool:
+        """The grid's axes are the world's (origin yaw 0): :meth:`unrotated_to_grid` applies."""
+        return self._cos == 1.0 and self._sin == 0.0
+
+    def unrotated_to_grid(self, xy: NDArray[np.float64], out: NDArray[np.float64] | None = None
+                          ) -> NDArray[np.float64]:
+        """:meth:`world_to_grid` of an :attr:`unrotated` map, as ``(xy - origin) / resolution``
+        (into ``out``, which may be ``xy``, when given).
+
+        PERF: 2 passes instead of 10. The same cells: finite points get the same values but for a
+        zero's sign (``1 dx + 0 dy`` is ``dx`` otherwise), non-finite ones an inf or NaN where
+        world_to_grid gives NaN (off every grid either way). Not inside world_to_grid: for
+        ``y = +-inf`` this keeps a finite column where world_to_grid's is NaN.
+        """
+        if not self.unrotated:
+            raise ValueError(f"unrotated_to_grid on a map rotated by {self.origin[2]} rad")
+        g = np.subtract(xy, self.origin[:2], out=out)
+        g /= self.resolution_m
+        return g
+
     def world_to_cell(self, xy: ArrayLike) -> NDArray[np.int64]:
         """World points ``[..., 2]`` to integer cells ``[..., 2]`` = (col, row) (floor)."""
         return np.floor(self.world_to_grid(xy)).astype(np.int64)

@@ -295,7 +295,7 @@ class LikelihoodFieldModel:
         fs = self._field_sum
         q = fs.q_buffer(n)
         ox, oy = prep.offset_xy
-        if m.origin[2] == 0.0:
+        if m.unrotated:
             # PERF: x and y as one (2, N) block: x + c ox - s oy and y + s ox + c oy as
             # (x + c ox) + (-s) oy and (y + s ox) + c oy (a - b == a + (-b) and (-s) oy ==
             # -(s oy) in IEEE arithmetic: the same bits in half the calls)
@@ -312,8 +312,7 @@ class LikelihoodFieldModel:
                 g += t
                 np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
                 g += t
-            g -= m.origin[:2, None]
-            g /= m.resolution_m
+            m.unrotated_to_grid(g.T, out=g.T)  # in place, (N, 2) view
         else:
             g = m.world_to_grid(laser_origins(poses, prep.offset_xy)).T
             gyaw = poses[:, 2] - m.origin[2]

@@ -359,14 +359,8 @@ class RangeCaster:
     def to_cells(self, xy_world: NDArray[np.float64]) -> NDArray[np.float64]:
         """World points -> continuous coordinates in the cropped, padded grid (col, row)."""
         m = self._map
-        if m._cos == 1.0 and m._sin == 0.0:
-            # PERF: an unrotated map's 1 dx + 0 dy (world_to_grid) is dx, but for a zero's sign
-            # (which neither a cell nor its fraction keeps) or a non-finite coordinate (the
-            # particle is off the map either way): 2 passes instead of 10
-            g = np.subtract(xy_world, m.origin[:2])
-            g /= m.resolution_m
-        else:
-            g = m.world_to_grid(xy_world)
+        # (a zero's sign, the only difference for finite points, is kept by no cell or fraction)
+        g = m.unrotated_to_grid(xy_world) if m.unrotated else m.world_to_grid(xy_world)
         g[..., 0] -= self._c0
         g[..., 1] -= self._r0
         return g
