@@ -275,6 +275,49 @@ def test_infinite_range_max():
     assert np.all(np.isfinite(BeamModel(AmclParams(), m).log_likelihood(poses, scan)))
 
 
+def _mount_formula(poses, offset_xy):
+    """The laser's world position by the mount formula, without laser_origins' shortcut."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.column_stack([poses[:, 0] + c * offset_xy[0] - s * offset_xy[1],
+                            poses[:, 1] + s * offset_xy[0] + c * offset_xy[1]])
+
+
+def test_laser_origins_of_a_laser_at_the_base_origin_and_its_users(monkeypatch):
+    """Offset (0, 0): the poses' x, y as a read-only view (the formula's values but for a zero's
+    sign; x, y kept for a non-finite yaw where the formula gives NaN); otherwise the formula. The
+    likelihood field's end-point cells and sums (rotated map too) are the formula's."""
+    import tagloc_cli.mcl.laser as laser_mod
+
+    rng = np.random.default_rng(8)
+    poses = np.column_stack([rng.uniform(0.2, 3.8, 200), rng.uniform(0.2, 2.8, 200),
+                             rng.uniform(-4, 4, 200)])
+    poses[:3] = [[0.0, -0.0, 0.3], [1.0, 1.0, np.nan], [1.2, 1.1, -np.inf]]
+    with np.errstate(invalid="ignore"):
+        want = _mount_formula(poses, np.zeros(2))
+    got = laser_origins(poses, np.zeros(2))
+    assert not got.flags.writeable and np.shares_memory(got, poses)
+    np.testing.assert_array_equal(got, poses[:, :2])
+    finite = np.r_[0, 3:200]
+    np.testing.assert_array_equal(got[finite], want[finite])  # ==: a zero's sign may differ
+    assert np.isnan(want[1:3]).all()
+    off = np.array([0.12, -0.05])
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(laser_origins(poses, off), _mount_formula(poses, off))
+    scan = _scan(rng.uniform(0.2, 4.0, 30), np.linspace(-2, 2, 30), range_max_m=5.0)
+    p = poses[finite]
+    for origin in ([-0.3, -0.2, 0.0], [1.0, -2.0, 0.7]):
+        m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array(origin))
+        model = LikelihoodFieldModel(AmclParams(max_beams=30), m)
+        prep = prepare_scan(scan, model.params)
+        beams = model.usable_beams(prep)
+        got_idx = model._lookup.flat_indices(p, prep, beams)
+        got_ll = model.log_likelihood(p, scan)
+        monkeypatch.setattr(laser_mod, "laser_origins", _mount_formula)
+        np.testing.assert_array_equal(got_idx, model._lookup.flat_indices(p, prep, beams))
+        np.testing.assert_array_equal(got_ll, model.log_likelihood(p, scan))
+        monkeypatch.undo()
+
+
 def test_unrotated_shortcuts_give_the_general_paths_ranges():
     """On an unrotated map the caster's cells skip world_to_grid's 1 dx + 0 dy, and a laser at
     the base origin skips laser_origins' + c 0 - s 0: both change at most a zero's sign (or a
@@ -306,8 +349,9 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     np.testing.assert_array_equal(got, rc.cast(xy, yaw, bearings, 5.0))
     assert np.all(got[4:7] == 0.0)  # non-finite poses read 0, as off-map ones
 
-    # the beam model with the laser at the base origin: the ranges of laser_origins' poses
-    # (a non-finite yaw: laser_origins' NaN origin reads 0, and so does the caster's guard)
+    # the beam model with the laser at the base origin (laser_origins: the poses' x, y): the
+    # ranges of the mount formula's origins (a non-finite yaw's NaN origin reads 0, and so does
+    # the caster's guard for the finite one laser_origins keeps)
     yaw[7:9] = [np.nan, np.inf]
     params = AmclParams(max_beams=24)
     model = BeamModel(params, m)
@@ -317,7 +361,7 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     assert not prep.offset_xy.any()
     sums = model._pz_cubed_sums(obs, rmax)
     with np.errstate(invalid="ignore"):
-        want = model.caster.cast_reduce(laser_origins(poses, prep.offset_xy), poses[:, 2],
+        want = model.caster.cast_reduce(_mount_formula(poses, prep.offset_xy), poses[:, 2],
                                         prep.bearings_rad[beams], rmax, sums,
                                         obs + params.beam_cutoff_sigmas * params.sigma_hit)
         np.testing.assert_array_equal(model.cast(poses, prep, beams, obs, rmax, sums), want)

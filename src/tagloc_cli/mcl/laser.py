@@ -165,7 +165,17 @@ def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor"
 
 
 def laser_origins(poses: F64, offset_xy: F64) -> F64:
-    """World positions ``(N, 2)`` of the laser for each particle."""
+    """World positions ``(N, 2)`` of the laser for each particle (read only: may be a view).
+
+    PERF: a laser at the base origin is at the poses' x, y: a read-only view of them, without 2
+    trig and 6 other passes. The formula would add ``c 0 - s 0`` (a zero's sign may differ, lost
+    at the callers' first addition), and give NaN for a non-finite yaw where this keeps x, y
+    (every caller reads that yaw's beams as NaN or 0 from the yaw itself).
+    """
+    if offset_xy[0] == 0.0 and offset_xy[1] == 0.0:
+        xy = poses[:, :2].view()
+        xy.flags.writeable = False
+        return xy
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
     x = poses[:, 0] + c * offset_xy[0] - s * offset_xy[1]
     y = poses[:, 1] + s * offset_xy[0] + c * offset_xy[1]
@@ -307,8 +317,8 @@ class LikelihoodFieldModel:
             q[:2] = cs
             # a copy always: shifted in place below (a view of the caller's poses otherwise)
             g = poses[:, :2].T.copy()
-            if ox != 0.0 or oy != 0.0:  # (a laser at the base origin adds +-0: no change
-                t = np.multiply(cs, ox)  # once the padding's +1 is added, for finite yaws)
+            if ox != 0.0 or oy != 0.0:  # (the base-origin rule of laser_origins)
+                t = np.multiply(cs, ox)
                 g += t
                 np.multiply(cs[::-1], np.array([[-oy], [oy]]), out=t)
                 g += t

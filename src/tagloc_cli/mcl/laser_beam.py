@@ -82,13 +82,8 @@ class BeamModel:
         # exact expected range, so reporting range_max there changes pz by < z_hit * 1e-14.
         limit = obs + self.params.beam_cutoff_sigmas * self.params.sigma_hit
         yaw = poses[:, 2]
-        if prep.offset_xy[0] == 0.0 and prep.offset_xy[1] == 0.0:
-            # PERF: a laser at the base origin adds c 0 - s 0 = +-0 to a finite yaw's pose: the
-            # same ranges (the caster keeps no zero's sign), without 2 trig and 6 other passes; a
-            # non-finite yaw's origin would be NaN, but the caster reads 0 for that yaw anyway
-            origins = poses[:, :2]
-        else:
-            origins = laser_origins(poses, prep.offset_xy)
+        # (a laser at the base origin: the poses' x, y; the caster reads 0 for a non-finite yaw)
+        origins = laser_origins(poses, prep.offset_xy)
         # the ray caster hands over the expected ranges chunk by chunk (still in cache)
         return self.caster.cast_reduce(origins, yaw, prep.bearings_rad[beams], rmax, reduce, limit)
 
