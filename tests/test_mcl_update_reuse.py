@@ -154,10 +154,12 @@ class _Prefix(ParticleFilter):
     last: int = 0
     counts: ClassVar[dict[str, int]] = {"decided": 0, "whole": 0}
 
+    def _kld_guess(self):
+        return 2 * max(self.last, self.params.min_particles)
+
     def _kld_cut(self, cand):
-        self._last_keep = self.last
         n_keep, cols = super()._kld_cut(cand)
-        guess = 2 * max(self.last, self.params.min_particles)
+        guess = self._kld_guess()
         self.counts["decided" if guess < cand.shape[0] and n_keep < guess else "whole"] += 1
         assert all(c.shape[0] >= n_keep for c in cols)
         return n_keep, cols
@@ -181,6 +183,23 @@ def test_kld_cut_of_a_prefix_is_the_cut_of_all_candidates(monkeypatch):
                 assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
     assert runs[800][1] > 0 and runs[1200][1] > 0  # cuts decided inside a prefix
     assert runs[0][1] == 0 and runs[800][2] > 0  # and prefixes too short for the cut
+    # the filter's own guess (twice its count, i.e. the last cut): the same results, and
+    # candidates binned as prefixes shorter than the whole set
+    from tagloc_cli.mcl import filter as filter_mod
+
+    cuts = []  # (rows binned, rows kept) of each kld_keep call
+    real = filter_mod.kld_keep
+
+    def spy(head, *args, **kw):
+        cuts.append((head.shape[0], real(head, *args, **kw)))
+        return cuts[-1][1]
+
+    monkeypatch.setattr(filter_mod, "kld_keep", spy)
+    own = _run_with(ParticleFilter, model, params)
+    for a, b in zip(own, ref, strict=True):
+        for x, y in zip(a, b, strict=True):
+            assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
+    assert any(keep < size < params.max_particles for size, keep in cuts)  # decided in a prefix
 
 
 def _run_with(pf_class, motion, params, steps=10):

@@ -118,7 +118,6 @@ class ParticleFilter:
         self._n_eff_cache: tuple[F64, float] | None = None
         self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
-        self._last_keep = 0  # the last resampling's KLD cut (where _kld_cut looks first)
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
         # is idempotent on its outputs (the same bits: tested), so such yaws are not wrapped
         # again (resampling and the cluster bins each re-wrapped the motion model's yaws)
@@ -353,12 +352,12 @@ class ParticleFilter:
         PERF: the loop stops at the first draw n with n > limit(k_n), and k_n depends on the
         first n draws only, so the bins of a prefix decide the cut whenever it falls inside it
         (a cut at the prefix's end is not taken as decided: the next draw might not stop); the
-        prefix is twice the last cut (at least twice min_particles), the whole set otherwise.
-        The same cut, bins computed for ~1 000 of the 2 000 candidates of a converged cloud.
+        prefix is :meth:`_kld_guess` long, the whole set otherwise. The same cut, bins computed
+        for ~1 000 of the 2 000 candidates of a converged cloud.
         """
         p = self.params
         m = cand.shape[0]
-        guess = 2 * max(self._last_keep, p.min_particles)
+        guess = self._kld_guess()
         for size in (guess, m) if guess < m else (m,):
             head = cand[:size]
             cols = bin_columns(head, p.kld_bin_xy_m, p.kld_bin_yaw_rad, head[:, 2])
@@ -366,8 +365,12 @@ class ParticleFilter:
                               p.min_particles, p.max_particles, cols=cols)
             if n_keep < size or size == m:
                 break
-        self._last_keep = n_keep
         return n_keep, cols
+
+    def _kld_guess(self) -> int:
+        """The prefix :meth:`_kld_cut` bins first: twice the current count (after a resampling,
+        its cut: the next cut is usually near it), at least twice min_particles."""
+        return 2 * max(self.n, self.params.min_particles)
 
     def inject(self, poses: ArrayLike, log_weights: ArrayLike | None = None) -> NDArray[np.int64]:
         """Replace the lowest-weight particles by ``poses (M, 3)``; returns the replaced indices.
