@@ -44,15 +44,15 @@ def wrap_angle(angle_rad: ArrayLike) -> F64:
         # so two masked additions give its bits (2.5x faster than fmod at 10^5).
         # PERF: a masked pass whose mask is provably empty (known from lo and hi) is skipped
         # (each costs 2-5 us at 2 000 angles, most of a wrap of small increments)
-        masked = hi >= _TWO_PI or lo < 0.0
         if hi >= _TWO_PI:
             np.subtract(wrapped, _TWO_PI, out=wrapped, where=wrapped >= _TWO_PI)
         if lo < 0.0:
             np.add(wrapped, _TWO_PI, out=wrapped, where=wrapped < 0.0)
         wrapped -= np.pi
         # with no masked pass, the smallest result is lo - π (rounding is monotonic): the
-        # last fix-up below has nothing to do unless that is <= -π
-        if not masked and lo - math.pi > -math.pi:
+        # last fix-up below has nothing to do unless that is <= -π. (lo - π > -π implies
+        # lo > 0, so no addition ran; with hi < 2π no subtraction either.)
+        if hi < _TWO_PI and lo - math.pi > -math.pi:
             return wrapped
     else:
         np.fmod(wrapped, _TWO_PI, out=wrapped)
