@@ -16,6 +16,7 @@ from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.mcl.cluster import cluster_labels
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.filter import ParticleFilter
+from tagloc_cli.mcl.kld import bin_columns
 from tagloc_cli.mcl.motion import DifferentialMotionModel
 from tagloc_cli.mcl.params import AmclParams
 
@@ -162,6 +163,10 @@ class _Prefix(ParticleFilter):
         guess = self._kld_guess()
         self.counts["decided" if guess < cand.shape[0] and n_keep < guess else "whole"] += 1
         assert all(c.shape[0] >= n_keep for c in cols)
+        # the columns of a prefix extended by the rest's: those of the rows they cover
+        p = self.params
+        want = bin_columns(cand[:cols[0].shape[0]], p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        assert all(np.array_equal(c, w) for c, w in zip(cols, want, strict=True))
         return n_keep, cols
 
 

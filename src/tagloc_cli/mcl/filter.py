@@ -358,9 +358,14 @@ class ParticleFilter:
         p = self.params
         m = cand.shape[0]
         guess = self._kld_guess()
+        cols: tuple[NDArray[np.int64], ...] = ()
         for size in (guess, m) if guess < m else (m,):
             head = cand[:size]
-            cols = bin_columns(head, p.kld_bin_xy_m, p.kld_bin_yaw_rad, head[:, 2])
+            # bins are row by row: when the prefix did not decide, only the rest is binned
+            done = cols[0].shape[0] if cols else 0
+            rest = cand[done:size]
+            more = bin_columns(rest, p.kld_bin_xy_m, p.kld_bin_yaw_rad, rest[:, 2])
+            cols = tuple(np.concatenate(ab) for ab in zip(cols, more, strict=True)) if cols else more
             n_keep = kld_keep(head, p.kld_bin_xy_m, p.kld_bin_yaw_rad, p.pf_err, p.pf_z,
                               p.min_particles, p.max_particles, cols=cols)
             if n_keep < size or size == m:
