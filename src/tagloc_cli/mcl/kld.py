@@ -137,9 +137,9 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
     grows = np.zeros(m, dtype=np.int64)
     grows[first] = 1
     k_n = np.cumsum(grows)
-    limits = kld_limit(k_n, pf_err, pf_z, min_particles, max_particles)
-    n = np.arange(1, m + 1)
-    stop = np.flatnonzero(n > limits)
+    # the kept table of kld_limit (elementwise: the same values), not ~10 passes over m draws
+    limits = _limit_table(max(m, max_particles) + 1, pf_err, pf_z, min_particles, max_particles)
+    stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])
     return int(stop[0] + 1) if stop.size else m
 
 
