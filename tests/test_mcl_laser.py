@@ -275,26 +275,73 @@ def test_infinite_range_max():
     assert np.all(np.isfinite(BeamModel(AmclParams(), m).log_likelihood(poses, scan)))
 
 
+def _mount_formula(poses, offset_xy):
+    """The laser's world position by the mount formula, without laser_origins' shortcut."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.column_stack([poses[:, 0] + c * offset_xy[0] - s * offset_xy[1],
+                            poses[:, 1] + s * offset_xy[0] + c * offset_xy[1]])
+
+
+def test_laser_origins_of_a_laser_at_the_base_origin_and_its_users(monkeypatch):
+    """Offset (0, 0): the poses' x, y as a read-only view (the formula's values but for a zero's
+    sign; x, y kept for a non-finite yaw where the formula gives NaN); otherwise the formula. The
+    likelihood field's end-point cells and sums (rotated map too) are the formula's."""
+    import tagloc_cli.mcl.laser as laser_mod
+
+    rng = np.random.default_rng(8)
+    poses = np.column_stack([rng.uniform(0.2, 3.8, 200), rng.uniform(0.2, 2.8, 200),
+                             rng.uniform(-4, 4, 200)])
+    poses[:3] = [[0.0, -0.0, 0.3], [1.0, 1.0, np.nan], [1.2, 1.1, -np.inf]]
+    with np.errstate(invalid="ignore"):
+        want = _mount_formula(poses, np.zeros(2))
+    got = laser_origins(poses, np.zeros(2))
+    assert not got.flags.writeable and np.shares_memory(got, poses)
+    np.testing.assert_array_equal(got, poses[:, :2])
+    finite = np.r_[0, 3:200]
+    np.testing.assert_array_equal(got[finite], want[finite])  # ==: a zero's sign may differ
+    assert np.isnan(want[1:3]).all()
+    off = np.array([0.12, -0.05])
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(laser_origins(poses, off), _mount_formula(poses, off))
+    scan = _scan(rng.uniform(0.2, 4.0, 30), np.linspace(-2, 2, 30), range_max_m=5.0)
+    p = poses[finite]
+    for origin in ([-0.3, -0.2, 0.0], [1.0, -2.0, 0.7]):
+        m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array(origin))
+        model = LikelihoodFieldModel(AmclParams(max_beams=30), m)
+        prep = prepare_scan(scan, model.params)
+        beams = model.usable_beams(prep)
+        got_idx = model._lookup.flat_indices(p, prep, beams)
+        got_ll = model.log_likelihood(p, scan)
+        monkeypatch.setattr(laser_mod, "laser_origins", _mount_formula)
+        np.testing.assert_array_equal(got_idx, model._lookup.flat_indices(p, prep, beams))
+        np.testing.assert_array_equal(got_ll, model.log_likelihood(p, scan))
+        monkeypatch.undo()
+
+
 def test_unrotated_shortcuts_give_the_general_paths_ranges():
     """On an unrotated map the caster's cells skip world_to_grid's 1 dx + 0 dy, and a laser at
     the base origin skips laser_origins' + c 0 - s 0: both change at most a zero's sign (or a
     non-finite coordinate's NaN), which no range depends on. Against the general paths on the
     same poses: signed zeros, off-map and non-finite poses, NaN yaws."""
-    m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
     rng = np.random.default_rng(21)
-    xy, yaw = free_poses(m, rng, 300, jitter_m=0.04)
-    xy[:4] = [[-0.0, 1.0], [0.0, -0.0], [1e-300, -1e-300], [4.5, 3.5]]  # zeros, a corner, off
-    xy[4:9] = [[np.nan, 1.0], [1.0, np.inf], [-np.inf, 1.0], [1.0, 1.0], [1.2, 1.1]]
-    rc = RangeCaster(m)
     bearings = np.linspace(-np.pi, np.pi, 24, endpoint=False)
-    with np.errstate(invalid="ignore"):
-        cells = rc.to_cells(xy)
-        general = m.world_to_grid(xy)
-    general[..., 0] -= rc._c0
-    general[..., 1] -= rc._r0
-    ok = np.isfinite(general).all(axis=1)
-    np.testing.assert_array_equal(cells[ok], general[ok])  # ==: a zero's sign may differ
-    assert not np.isfinite(cells[~ok]).all(axis=1).any()  # still off the map
+    # room()'s own origin too: a mistake in the shortcut's origin subtraction shows there
+    for origin in ([-0.3, -0.2, 0.0], [0.0, 0.0, 0.0]):
+        m = OccupancyMap(grid=room().grid, resolution_m=RES, origin=np.array(origin))
+        xy, yaw = free_poses(m, rng, 300, jitter_m=0.04)
+        xy[:4] = [[-0.0, 1.0], [0.0, -0.0], [1e-300, -1e-300], [4.5, 3.5]]  # zeros, a corner, off
+        xy[4:9] = [[np.nan, 1.0], [1.0, np.inf], [-np.inf, 1.0], [1.0, 1.0], [1.2, 1.1]]
+        xy[9:11] = [[origin[0], origin[1]], [-origin[0], -origin[1]]]  # a zero dx and dy
+        rc = RangeCaster(m)
+        with np.errstate(invalid="ignore"):
+            cells = rc.to_cells(xy)
+            general = m.world_to_grid(xy)
+        general[..., 0] -= rc._c0
+        general[..., 1] -= rc._r0
+        ok = np.isfinite(general).all(axis=1)
+        assert ok.sum() == 297
+        np.testing.assert_array_equal(cells[ok], general[ok])  # ==: a zero's sign may differ
+        assert not np.isfinite(cells[~ok]).all(axis=1).any()  # still off the map
 
     # the general cells (world_to_grid) give the same ranges as the shortcut's
     got = rc.cast(xy, yaw, bearings, 5.0)
@@ -302,8 +349,9 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     np.testing.assert_array_equal(got, rc.cast(xy, yaw, bearings, 5.0))
     assert np.all(got[4:7] == 0.0)  # non-finite poses read 0, as off-map ones
 
-    # the beam model with the laser at the base origin: the ranges of laser_origins' poses
-    # (a non-finite yaw takes laser_origins, whose NaN origin reads 0: never cast)
+    # the beam model with the laser at the base origin (laser_origins: the poses' x, y): the
+    # ranges of the mount formula's origins (a non-finite yaw's NaN origin reads 0, and so does
+    # the caster's guard for the finite one laser_origins keeps)
     yaw[7:9] = [np.nan, np.inf]
     params = AmclParams(max_beams=24)
     model = BeamModel(params, m)
@@ -313,10 +361,40 @@ def test_unrotated_shortcuts_give_the_general_paths_ranges():
     assert not prep.offset_xy.any()
     sums = model._pz_cubed_sums(obs, rmax)
     with np.errstate(invalid="ignore"):
-        want = model.caster.cast_reduce(laser_origins(poses, prep.offset_xy), poses[:, 2],
+        want = model.caster.cast_reduce(_mount_formula(poses, prep.offset_xy), poses[:, 2],
                                         prep.bearings_rad[beams], rmax, sums,
                                         obs + params.beam_cutoff_sigmas * params.sigma_hit)
         np.testing.assert_array_equal(model.cast(poses, prep, beams, obs, rmax, sums), want)
+
+
+def test_raycaster_reads_zero_for_a_non_finite_yaw_without_casting_it(monkeypatch):
+    """A ray from a free cell at a NaN or infinite yaw has no direction: the caster reads 0
+    (as nav2's NaN origin did) instead of walking it. Such a ray never reaches the block caster
+    (whose walk would not end on it: the spy fails the test instead of letting it hang), so every
+    user of the caster (beam model, simulator, planning) is covered, not only the beam model."""
+    g = np.zeros((20, 20), dtype=np.int8)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
+    m = OccupancyMap(grid=g, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
+    rc = RangeCaster(m)
+    seen = []
+    block = rc._cast_block
+
+    def spy(g_, x0, y0, gyaw, *args):
+        seen.append(gyaw.copy())
+        assert np.isfinite(gyaw).all(), "a non-finite yaw reached the block caster"
+        return block(g_, x0, y0, gyaw, *args)
+
+    monkeypatch.setattr(rc, "_cast_block", spy)
+    xy = np.array([[1.0, 1.0], [1.05, 0.95], [1.0, 1.0], [1.0, 1.0]])
+    yaw = np.array([np.nan, np.inf, 0.0, -np.inf])
+    bearings = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    got = rc.cast(xy, yaw, bearings, 5.0)
+    assert np.all(got[[0, 1, 3]] == 0.0)
+    want = [ref_range(m, 1.0, 1.0, b, 5.0) for b in bearings]
+    np.testing.assert_allclose(got[2], want, atol=1e-9)  # the finite yaw is cast as before
+    sums = rc.cast_reduce(xy, yaw, bearings, 5.0, lambda r: r.sum(axis=1))
+    np.testing.assert_array_equal(sums, got.sum(axis=1))
+    assert len(seen) == 2 and all(s.shape == (1,) for s in seen)  # the finite row alone
 
 
 def test_raycaster_blocks_and_chunks_do_not_change_results(monkeypatch):

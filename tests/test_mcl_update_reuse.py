@@ -16,6 +16,7 @@ from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.mcl.cluster import cluster_labels
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.filter import ParticleFilter
+from tagloc_cli.mcl.kld import bin_columns
 from tagloc_cli.mcl.motion import DifferentialMotionModel
 from tagloc_cli.mcl.params import AmclParams
 
@@ -154,12 +155,18 @@ class _Prefix(ParticleFilter):
     last: int = 0
     counts: ClassVar[dict[str, int]] = {"decided": 0, "whole": 0}
 
+    def _kld_guess(self):
+        return 2 * max(self.last, self.params.min_particles)
+
     def _kld_cut(self, cand):
-        self._last_keep = self.last
         n_keep, cols = super()._kld_cut(cand)
-        guess = 2 * max(self.last, self.params.min_particles)
+        guess = self._kld_guess()
         self.counts["decided" if guess < cand.shape[0] and n_keep < guess else "whole"] += 1
         assert all(c.shape[0] >= n_keep for c in cols)
+        # the columns of a prefix extended by the rest's: those of the rows they cover
+        p = self.params
+        want = bin_columns(cand[:cols[0].shape[0]], p.kld_bin_xy_m, p.kld_bin_yaw_rad)
+        assert all(np.array_equal(c, w) for c, w in zip(cols, want, strict=True))
         return n_keep, cols
 
 
@@ -181,6 +188,23 @@ def test_kld_cut_of_a_prefix_is_the_cut_of_all_candidates(monkeypatch):
                 assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
     assert runs[800][1] > 0 and runs[1200][1] > 0  # cuts decided inside a prefix
     assert runs[0][1] == 0 and runs[800][2] > 0  # and prefixes too short for the cut
+    # the filter's own guess (twice its count, i.e. the last cut): the same results, and
+    # candidates binned as prefixes shorter than the whole set
+    from tagloc_cli.mcl import filter as filter_mod
+
+    cuts = []  # (rows binned, rows kept) of each kld_keep call
+    real = filter_mod.kld_keep
+
+    def spy(head, *args, **kw):
+        cuts.append((head.shape[0], real(head, *args, **kw)))
+        return cuts[-1][1]
+
+    monkeypatch.setattr(filter_mod, "kld_keep", spy)
+    own = _run_with(ParticleFilter, model, params)
+    for a, b in zip(own, ref, strict=True):
+        for x, y in zip(a, b, strict=True):
+            assert np.array_equal(_bits(np.asarray(x)), _bits(np.asarray(y)))
+    assert any(keep < size < params.max_particles for size, keep in cuts)  # decided in a prefix
 
 
 def _run_with(pf_class, motion, params, steps=10):
@@ -198,3 +222,58 @@ def _run_with(pf_class, motion, params, steps=10):
         e = pf.estimate()
         out.append((pf.poses.copy(), e.pose, e.cov, e.n_clusters, pf.n))
     return out
+
+
+def _far_cloud(m=10_000, seed=4):
+    """Candidates ~524 km out (x bins beyond 2^20 at 0.5 m), 21 x 4 bins of one yaw, and two
+    outliers (draws 3 and 7) that make the bins' box fit a dense grid for all of them but not for
+    their first 1 000 (the sorted path)."""
+    rng = np.random.default_rng(seed)
+    p = np.column_stack([524_290.0 + rng.uniform(0.0, 10.5, m), rng.uniform(0.0, 2.0, m),
+                         np.full(m, 0.1)])
+    p[3] = [524_250.0, 0.0, 0.0]
+    p[7] = [524_290.0, 75.0, 0.0]
+    return p
+
+
+def _nav2_keep(p, params):
+    """nav2's loop over the draws with a set of the bin triples (no packing, no clipping)."""
+    from tagloc_cli.mcl.kld import bin_indices, kld_limit
+
+    seen = set()
+    for n, row in enumerate(map(tuple, bin_indices(p, params.kld_bin_xy_m, params.kld_bin_yaw_rad).tolist()), 1):
+        seen.add(row)
+        if n > int(kld_limit(len(seen), params.pf_err, params.pf_z, params.min_particles,
+                              params.max_particles)):
+            return n
+    return p.shape[0]
+
+
+def test_kld_cut_counts_far_bins_alike_on_the_dense_and_sorted_paths():
+    """Bins beyond +-2^20 (524 km at 0.5 m): the sorted path counts each bin once, as the dense
+    grid and nav2 do (it packed clipped bins, merging every x bin past 2^20 into one), so a
+    prefix's cut is the whole set's."""
+    from tagloc_cli.mcl.kld import bin_columns, dense_bins, kld_keep
+
+    params = AmclParams.from_mapping({"min_particles": 500, "max_particles": 10_000,
+                                      "pf_err": 0.01})
+    bxy, byaw = params.kld_bin_xy_m, params.kld_bin_yaw_rad
+    cand = _far_cloud()
+    head = cand[:1000]
+    assert dense_bins(*bin_columns(head, bxy, byaw), 36) is None  # the sorted path
+    assert dense_bins(*bin_columns(cand, bxy, byaw), 36) is not None  # the dense one
+    args = (bxy, byaw, params.pf_err, params.pf_z, params.min_particles, params.max_particles)
+    assert kld_keep(head, *args) == _nav2_keep(head, params) == 1000
+    want = _nav2_keep(cand, params)
+    assert kld_keep(cand, *args) == want == 4893
+    # the filter cuts a prefix of 2 x 500 first: not decided there, so the whole set's cut
+    pf = ParticleFilter(params, np.random.default_rng(0))
+    pf.set_particles(cand[:500])
+    n_keep, cols = pf._kld_cut(cand.copy())
+    assert n_keep == want and all(c.shape[0] >= n_keep for c in cols)
+    # a box too wide for the packed keys' 21 bits (outliers 2^22 bins apart): still exact
+    wide = cand[:3000].copy()
+    wide[5] = [-1.1e6, 0.0, 0.0]
+    wide[9] = [1.1e6, -1.1e6, 0.0]
+    assert dense_bins(*bin_columns(wide, bxy, byaw), 36) is None
+    assert kld_keep(wide, *args) == _nav2_keep(wide, params)

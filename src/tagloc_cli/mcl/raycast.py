@@ -112,14 +112,8 @@ class RangeCaster:
     def to_cells(self, xy_world: NDArray[np.float64]) -> NDArray[np.float64]:
         """World points -> continuous coordinates in the cropped, padded grid (col, row)."""
         m = self._map
-        if m._cos == 1.0 and m._sin == 0.0:
-            # PERF: an unrotated map's 1 dx + 0 dy (world_to_grid) is dx, but for a zero's sign
-            # (which neither a cell nor its fraction keeps) or a non-finite coordinate (the
-            # particle is off the map either way): 2 passes instead of 10
-            g = np.subtract(xy_world, m.origin[:2])
-            g /= m.resolution_m
-        else:
-            g = m.world_to_grid(xy_world)
+        # (a zero's sign, the only difference for finite points, is kept by no cell or fraction)
+        g = m.unrotated_to_grid(xy_world) if m.unrotated else m.world_to_grid(xy_world)
         g[..., 0] -= self._c0
         g[..., 1] -= self._r0
         return g
@@ -166,6 +160,10 @@ class RangeCaster:
         inside = (x0 >= 0) & (x0 < self._wp) & (y0 >= 0) & (y0 < self._hp)
         cell0 = np.where(inside, y0 * self._wp + x0, 0).astype(np.int64)
         inside &= ~self._nonfree_flat.take(cell0)
+        # a NaN or infinite yaw has no direction: read 0 as a non-finite origin does (such a ray
+        # would never finish the walk). Here, not in each model, so every caller is covered.
+        yaws = np.asarray(yaws, dtype=np.float64)
+        inside &= np.isfinite(yaws)
         # nav2: a laser in a non-free (or off-map) cell reads 0
         if reduce is None:
             out[~inside] = 0.0
@@ -174,7 +172,6 @@ class RangeCaster:
         pin = inside.nonzero()[0]
         if pin.size == 0:
             return out
-        yaws = np.asarray(yaws, dtype=np.float64)
         if pin.size < n:  # (every particle on a free cell, the usual case: no copies)
             g, x0, y0, yaws = g[pin], x0[pin], y0[pin], yaws[pin]
         gyaw = yaws - self._map.origin[2]
