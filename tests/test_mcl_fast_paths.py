@@ -268,18 +268,18 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
 def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> None:
     """Tables whose last minor column is non-free (the caster's padded grids) take the flat-row
     sweep, stacked or alone; each equals the int64 reference."""
-    from tagloc_cli.mcl import raycast_tables as raycast
+    from tagloc_cli.mcl import raycast_tables
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run
 
     calls = []
-    flat_rows = raycast._flat_rows
+    flat_rows = raycast_tables._flat_rows
 
     def counted(box):
         flat = flat_rows(box)
         calls.extend([1] if flat is not None else [])
         return flat
 
-    monkeypatch.setattr(raycast, "_flat_rows", counted)
+    monkeypatch.setattr(raycast_tables, "_flat_rows", counted)
     rng = np.random.default_rng(13)
     for w, h in ((70, 40), (9, 2), (260, 5)):
         grids = []
@@ -298,7 +298,7 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
                 one = np.empty((w, h), dtype=np.uint8)
                 _cone_major(boxes[j], q, one)
                 assert np.array_equal(one, want), (w, h, q, j)
-            assert len(calls) == n_calls + (4 if q <= raycast._CAP else 0)
+            assert len(calls) == n_calls + (4 if q <= raycast_tables._CAP else 0)
 
 
 def test_raycaster_table_is_each_orientations_cone_sweep() -> None:

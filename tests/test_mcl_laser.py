@@ -371,7 +371,7 @@ def test_raycaster_reads_zero_for_a_non_finite_yaw_without_casting_it(monkeypatc
     """A ray from a free cell at a NaN or infinite yaw has no direction: the caster reads 0
     (as nav2's NaN origin did) instead of walking it. Such a ray never reaches the block caster
     (whose walk would not end on it: the spy fails the test instead of letting it hang), so every
-    user of the caster (beam model, simulator, planning) is covered, not only the beam model."""
+    user of the caster (the beam models, and any other caller of RangeCaster) is covered."""
     g = np.zeros((20, 20), dtype=np.int8)
     g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = 100
     m = OccupancyMap(grid=g, resolution_m=RES, origin=np.array([0.0, 0.0, 0.0]))
@@ -470,7 +470,7 @@ def test_raycaster_walk_of_the_last_rays_equals_the_passes(monkeypatch):
 
 def test_raycaster_with_fewer_cones_gives_the_same_ranges(monkeypatch):
     """A map too large for the table budget gets fewer cones (COARSE_QS): the same ranges."""
-    from tagloc_cli.mcl import raycast_tables as raycast
+    from tagloc_cli.mcl import raycast_tables
 
     m = room()
     rng = np.random.default_rng(4)
@@ -479,8 +479,8 @@ def test_raycaster_with_fewer_cones_gives_the_same_ranges(monkeypatch):
     full = RangeCaster(m)
     want = full.cast(xy, yaw, bearings, 6.0)
     cells = full.nbytes // (8 * len(full.cone_qs))
-    for qs in raycast.COARSE_QS:
-        monkeypatch.setattr(raycast, "TABLE_BUDGET_BYTES", 8 * cells * len(qs))
+    for qs in raycast_tables.COARSE_QS:
+        monkeypatch.setattr(raycast_tables, "TABLE_BUDGET_BYTES", 8 * cells * len(qs))
         rc = RangeCaster(m)
         assert rc.cone_qs == qs
         np.testing.assert_array_equal(rc.cast(xy, yaw, bearings, 6.0), want)
@@ -557,7 +557,7 @@ def test_range_limits_follow_nav2_and_survive_a_zero_range_max():
 
 def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
     # exponents below -512 take libm's slow path; the floor at -500 must not change pz
-    from tagloc_cli.mcl import laser_beam as laser
+    from tagloc_cli.mcl import laser_beam
 
     m, _, scan = _setup(n=50, seed=5)
     rng = np.random.default_rng(1)
@@ -570,7 +570,7 @@ def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
         expected = np.abs(obs[None, :] + rng.uniform(-12.0, 12.0, (200, obs.size)))
         expected[:, 0] = obs[0] + np.linspace(6.0, 7.0, 200)  # z^2 / 2 sigma^2 in [450, 613]
         _, const = model._beam_terms(obs, prep.range_max_m)
-        assert laser._exp_floor(params.z_hit, const) == laser._EXP_FLOOR
+        assert laser_beam._exp_floor(params.z_hit, const) == laser_beam._EXP_FLOOR
         sums = model._pz_cubed_sums(obs, prep.range_max_m)
         np.testing.assert_array_equal(sums(expected), model.pz_cubed(obs, expected,
                                                                      prep.range_max_m).sum(axis=1))
@@ -583,8 +583,7 @@ def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
 
 
 def test_beam_pz_has_no_exponent_floor_without_a_positive_constant_term():
-    from tagloc_cli.mcl import laser_beam as laser
-
-    assert laser._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
-    assert laser._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)
-    assert laser._exp_floor(0.5, np.array([1e-150])) == laser._EXP_FLOOR
+    from tagloc_cli.mcl import laser_beam
+    assert laser_beam._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
+    assert laser_beam._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)
+    assert laser_beam._exp_floor(0.5, np.array([1e-150])) == laser_beam._EXP_FLOOR

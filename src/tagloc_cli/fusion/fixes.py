@@ -302,7 +302,7 @@ class FrameFixes:
             # with the estimate when exactly one does.
             est = estimate()
             agree = [f for f in obs.candidates
-                     if mahalanobis2(f.pose, est.pose, np.asarray(est.cluster_cov) + self._floored(f.cov))
+                     if mahalanobis2(f.pose, est.pose, np.asarray(est.cluster_cov) + fix_cov(f, 1.0, p))
                      <= p.tag_gate_chi2]
             if len(agree) == 1:
                 self.counters.add("detections_ambiguous_resolved")
@@ -313,10 +313,6 @@ class FrameFixes:
             return None
         fix = combine_fixes(chosen)
         return fix, fix_cov(fix, p.tag_single_inflation if is_single(fix) else 1.0, p)
-
-    def _floored(self, cov: F64) -> F64:
-        # floors: the tag map and the camera mount are not exact, whatever the pixels say
-        return floor_cov(cov, self.p.tag_min_sigma_xy_m, self.p.tag_min_sigma_yaw_rad)
 
     def frame_fix(self, ev: Any, estimate: Callable[[], Any]) -> tuple[Any, F64] | None:
         """One frame's fix at its own stamp and its covariance (None: no usable tag), ambiguous

@@ -34,11 +34,20 @@ class KeptFix:
     cov: F64
     odom: F64  # odometry pose at stamp_ns
 
-    def d2(self, pose: F64, cov: F64, odom_now: F64) -> float:
+    @classmethod
+    def kept(cls, stamp_ns: int, tag_ids: frozenset[int], pose: Any, cov: Any, odom: Any) -> KeptFix:
+        """A record holding float64 copies of the caller's arrays (the caller's are not its)."""
+        return cls(int(stamp_ns), tag_ids, np.array(pose, dtype=np.float64),
+                   np.array(cov, dtype=np.float64), np.array(odom, dtype=np.float64))
+
+    def d2(self, pose: F64, cov: F64, odom_now: F64) -> float | None:
         """Mahalanobis distance² of the fix ``(pose, cov)`` at odometry ``odom_now`` from this
-        one carried there by odometry, in the metric ``cov + self.cov`` (np.linalg.LinAlgError
-        when that metric is singular)."""
-        return mahalanobis2(pose, carry(self.pose, self.odom, odom_now), cov + self.cov)
+        one carried there by odometry, in the metric ``cov + self.cov``; None when that metric is
+        singular (zero floors and a fix without yaw variance): no evidence either way."""
+        try:
+            return mahalanobis2(pose, carry(self.pose, self.odom, odom_now), cov + self.cov)
+        except np.linalg.LinAlgError:
+            return None
 
 
 class LostTest:
@@ -75,16 +84,14 @@ class LostTest:
         agree: list[KeptFix] = []
         contradict = False
         for r in self._rejected:
-            try:
-                d2 = r.d2(pose, cov, odom_now)
-            except np.linalg.LinAlgError:
-                continue  # a singular metric (zero floors, a fix without yaw variance): no evidence
+            d2 = r.d2(pose, cov, odom_now)
+            if d2 is None:
+                continue
             if d2 <= p.tag_gate_chi2:
                 agree.append(r)
             elif not (r.tag_ids & ids):
                 contradict = True  # another tag disagrees with both the filter and this one
-        self._rejected.append(KeptFix(int(stamp_ns), ids, np.asarray(pose, dtype=np.float64).copy(),
-                                      np.asarray(cov, dtype=np.float64).copy(), odom_now.copy()))
+        self._rejected.append(KeptFix.kept(stamp_ns, ids, pose, cov, odom_now))
         if len(self._rejected) > 256:
             self._rejected = self._rejected[-256:]
         first_ns = min([r.stamp_ns for r in agree], default=int(stamp_ns))

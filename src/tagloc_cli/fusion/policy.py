@@ -181,33 +181,27 @@ class UpdatePolicy:
     def _inject_fix(self, amcl: Any, fix: Any, pose: F64, cov: F64,
                     estimate: LazyEstimate) -> float | None:
         """Inject around one fix; returns the adaptive scale used (None: the option is off)."""
-        if not self.p.tag_single_inflation_adaptive:
-            self.inject(amcl, pose, cov, estimate)
-            return None
-        scale = self.fix_scale(fix)
+        scale = self.fix_scale(fix) if self.p.tag_single_inflation_adaptive else None
         self.inject(amcl, pose, self.injection_cov(fix, cov, scale), estimate)
         return scale
 
     def _observe_pairs(self, stamp_ns: int, ids: frozenset[int], fix: Any, pose: F64,
                        odom_now: F64) -> None:
         """Pair this fix with the recent fixes of disjoint tag sets (:meth:`inject_scale`)."""
-        base = fix_cov(fix, 1.0, self.p)
-        pose = np.array(pose, dtype=np.float64)  # copies: kept
-        odom_now = np.array(odom_now, dtype=np.float64)
+        this = KeptFix.kept(stamp_ns, ids, pose, fix_cov(fix, 1.0, self.p), odom_now)
         for kept in self._recent:
             if kept.tag_ids & ids or stamp_ns - kept.stamp_ns > _PAIR_HORIZON_NS:
                 continue
-            try:
-                d2 = kept.d2(pose, base, odom_now)
-            except np.linalg.LinAlgError:
-                continue  # a singular metric (zero floors, a fix without yaw variance): no pair
+            d2 = kept.d2(this.pose, this.cov, this.odom)
+            if d2 is None:
+                continue  # a singular metric: no pair
             self._pairs.append(d2)
             for t_id in ids | kept.tag_ids:
                 own = self._tag_pairs.get(t_id)
                 if own is None:
                     own = self._tag_pairs[t_id] = deque(maxlen=_PAIR_WINDOW)
                 own.append(d2)
-        self._recent.append(KeptFix(stamp_ns, ids, pose, base, odom_now))
+        self._recent.append(this)
 
     # ------------------------------------------------------------------ actions
 

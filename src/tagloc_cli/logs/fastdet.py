@@ -149,6 +149,18 @@ def layout_names(msgtype: str) -> tuple[str, ...]:
     return DETECTION_NAMES if msgtype == ROS1_DETECTIONS_TYPE else CDR_DETECTION_NAMES
 
 
+def freeze_fields(fields: Fields | None) -> None:
+    """A parsed message's arrays (its tags' corners, poses, covariances) set read-only: the
+    reader's passes share what a kept topic parsed to, and a pass writing into one would change
+    the next pass's."""
+    if fields is None:
+        return
+    for t in fields[1].tags:
+        for a in (t.corners_px, t.T_cam_tag, t.cov):
+            if a is not None:
+                a.setflags(write=False)
+
+
 def event_from_fields(topic: str, stamp: int, fields: Fields) -> ev.DetectionsEvent:
     """The reader's fast-path event builder: the parsed event, at the reader's stamp (the record
     time when the header's is 0)."""

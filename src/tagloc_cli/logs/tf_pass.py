@@ -165,32 +165,22 @@ def kept_odom_arrays(reader: Any, topic: str) -> Any:
     return reader._kept_memo[key]
 
 
-def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any]) -> Callable[[Any], Any]:
+def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any],
+                freeze: Callable[[Any], None] | None = None) -> Callable[[Any], Any]:
     """A parser of ``topic``'s kept messages that gives what ``parse`` gives each, each parsed once
     per reader. It ignores its argument: the events loop calls it once per message of the topic,
-    in the kept order. The parsed events are frozen and their arrays made read-only, so the passes
-    share them."""
+    in the kept order. The parsed events are frozen and ``freeze`` makes their arrays read-only,
+    so the passes share them."""
     key = ("parsed", topic)
     got = reader._kept_memo.get(key)
     if got is None:
         got = reader._kept_memo[key] = [parse(raw) for raw in reader.kept_raw(topic) or []]
-        for fields in got:
-            _freeze_arrays(fields)
+        if freeze is not None:
+            for fields in got:
+                freeze(fields)
     step = iter(got).__next__
 
     def next_parsed(_raw: Any) -> Any:
         return step()
 
     return next_parsed
-
-
-def _freeze_arrays(fields: Any) -> None:
-    """Every numpy array of a parsed detections message (``fastdet.Fields``: its event's tags'
-    corners, poses, covariances) set read-only: a pass that wrote into one would change what the
-    next pass reads."""
-    event = fields[1] if isinstance(fields, tuple) and len(fields) > 1 else None
-    for tag in getattr(event, "tags", None) or ():
-        for name in ("corners_px", "T_cam_tag", "cov"):
-            a = getattr(tag, name, None)
-            if isinstance(a, np.ndarray):
-                a.setflags(write=False)

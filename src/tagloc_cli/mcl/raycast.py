@@ -13,7 +13,7 @@ so a ray costs a few numpy passes instead of one per cell:
   in one of them. Each orientation's tables are stored major axis first ([major][minor]): the
   cone sweep below then runs over whole rows where the table lives, with no transposes.
 * For every cell of every orientation we precompute the *cone skip* for slopes in ``[0, 1/q]``
-  (q in ``CONE_QS``): the smallest major step ``i >= 1`` at which the cone
+  (q in ``raycast_tables.CONE_QS``): the smallest major step ``i >= 1`` at which the cone
   ``{(i, l): 0 <= l <= ceil(i / q)}`` ahead of the cell contains a non-free cell. A Bresenham
   line of slope ``m <= 1/q`` stays inside that cone (its minor offset after ``i`` steps is
   ``floor(i m)`` or ``ceil(i m)``), so it can jump that many steps at once. The cone obeys

@@ -206,7 +206,6 @@ class ConeTables:
     wp: int
     nonfree_flat: NDArray[np.bool_]
     cone_qs: tuple[int, ...]
-    plane: int
     cone_offset_of_u: NDArray[np.int32]
     table: NDArray[np.uint8]
     offsets: NDArray[np.int64]
@@ -294,9 +293,9 @@ def build_cone_tables(occ_map: OccupancyMap) -> ConeTables:
             planes = cones[4 * steep:4 * steep + 4, i].reshape(4, major, minor)
             _cone_major(box, q, planes.transpose(1, 0, 2), scratch)
     # shared by every model (and, through a worker's map cache, every case) on this map: a
-    # write would change later casts, so it fails instead (the workspace _ws stays writable)
+    # write would change later casts, so it fails instead (the caster's own workspace stays writable)
     for a in (nonfree_flat, cone_offset_of_u, table, offsets, major_stride):
         a.setflags(write=False)
-    return ConeTables(r0=r0, c0=c0, hp=hp, wp=wp, nonfree_flat=nonfree_flat, cone_qs=qs, plane=plane,
+    return ConeTables(r0=r0, c0=c0, hp=hp, wp=wp, nonfree_flat=nonfree_flat, cone_qs=qs,
                       cone_offset_of_u=cone_offset_of_u, table=table, offsets=offsets,
                       major_stride=major_stride)
