@@ -584,6 +584,7 @@ def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
 
 def test_beam_pz_has_no_exponent_floor_without_a_positive_constant_term():
     from tagloc_cli.mcl import laser_beam
+
     assert laser_beam._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
     assert laser_beam._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)
     assert laser_beam._exp_floor(0.5, np.array([1e-150])) == laser_beam._EXP_FLOOR

@@ -166,7 +166,7 @@ def kept_odom_arrays(reader: Any, topic: str) -> Any:
 
 
 def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any],
-                freeze: Callable[[Any], None] | None = None) -> Callable[[Any], Any]:
+                freeze: Callable[[Any], None]) -> Callable[[Any], Any]:
     """A parser of ``topic``'s kept messages that gives what ``parse`` gives each, each parsed once
     per reader. It ignores its argument: the events loop calls it once per message of the topic,
     in the kept order. The parsed events are frozen and ``freeze`` makes their arrays read-only,
@@ -175,9 +175,8 @@ def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any],
     got = reader._kept_memo.get(key)
     if got is None:
         got = reader._kept_memo[key] = [parse(raw) for raw in reader.kept_raw(topic) or []]
-        if freeze is not None:
-            for fields in got:
-                freeze(fields)
+        for fields in got:
+            freeze(fields)
     step = iter(got).__next__
 
     def next_parsed(_raw: Any) -> Any:

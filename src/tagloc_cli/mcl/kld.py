@@ -44,11 +44,15 @@ def _limit_table(size: int, pf_err: float, pf_z: float, min_particles: int,
     return table
 
 
-def _limits(m: int, pf_err: float, pf_z: float, min_particles: int, max_particles: int
-            ) -> NDArray[np.int64]:
-    """The kept table of kld_limit for bin counts 0 .. m (k_n <= m): one table size for every m
-    up to max_particles (a resampling's prefixes and its whole set), not ~10 passes over m."""
-    return _limit_table(max(m, max_particles) + 1, pf_err, pf_z, min_particles, max_particles)
+def _cut(k_n: NDArray[np.int64], pf_err: float, pf_z: float, min_particles: int, max_particles: int) -> int:
+    """nav2's stop: the first draw n (1 .. m) with n > kld_limit(k_n), k_n the bins the first n
+    draws fill (m when none). The limits come from the kept table for bin counts 0 .. m (k_n <=
+    m): one table size for every m up to max_particles (a resampling's prefixes and its whole
+    set), not ~10 passes over m."""
+    m = k_n.size
+    limits = _limit_table(max(m, max_particles) + 1, pf_err, pf_z, min_particles, max_particles)
+    stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])
+    return int(stop[0] + 1) if stop.size else m
 
 
 def n_yaw_bins(bin_yaw_rad: float) -> int:
@@ -144,9 +148,7 @@ def kld_cut(keys_in_draw_order: NDArray[np.int64], pf_err: float, pf_z: float,
     grows = np.zeros(m, dtype=np.int64)
     grows[first] = 1
     k_n = np.cumsum(grows)
-    limits = _limits(m, pf_err, pf_z, min_particles, max_particles)
-    stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])
-    return int(stop[0] + 1) if stop.size else m
+    return _cut(k_n, pf_err, pf_z, min_particles, max_particles)
 
 
 def _box_keys(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64]
@@ -197,6 +199,4 @@ def kld_keep(poses_in_draw_order: NDArray[np.float64], bin_xy_m: float, bin_yaw_
     np.minimum.at(first, flat, draw)
     grows = first[flat] == draw  # draw i is the first in its bin
     k_n = np.cumsum(grows)
-    limits = _limits(m, pf_err, pf_z, min_particles, max_particles)
-    stop = np.flatnonzero(np.arange(1, m + 1) > limits[k_n])  # n = 1 .. m
-    return int(stop[0] + 1) if stop.size else m
+    return _cut(k_n, pf_err, pf_z, min_particles, max_particles)
