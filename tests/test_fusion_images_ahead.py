@@ -123,3 +123,44 @@ def test_frames_before_the_first_update_do_not_waste_the_read_ahead(tmp_path, mo
     assert n_ahead == len(detected) > 10
     np.testing.assert_array_equal(ahead.poses(), lazy.poses())
     assert ahead.fusion_stats == lazy.fusion_stats
+
+
+def test_a_corrupt_frame_without_tf_is_counted_as_at_its_update(img_log, monkeypatch):
+    """A frame both corrupt and without the camera's TF: the read-ahead counts and warns what the
+    frame read at its update does (its decoding first: corrupt, not read; it used to count it
+    read and warn only "no TF")."""
+    from tagloc_cli.logs.events import ImageEvent
+    from tagloc_cli.logs.tf import TfBuffer, TfError
+
+    real_gray, real_lookup = ImageEvent.gray, TfBuffer.lookup
+
+    def gray(self):
+        if (self.stamp_ns // 1_000_000) % 3 == 0:
+            raise LogError(f"image at {self.stamp_ns}: corrupt (test)")
+        return real_gray(self)
+
+    first: list[int] = []
+
+    def lookup(self, target, source, stamp_ns, tolerance_ns=None):
+        # the camera's (static) mount not yet known in the log's first 2.5 s of images
+        if "camera" in source and stamp_ns is not None:
+            first.append(first[0] if first else stamp_ns)
+            if stamp_ns - first[0] < 2_500_000_000:
+                raise TfError(f"no TF at {stamp_ns} (test)")
+        return real_lookup(self, target, source, stamp_ns, tolerance_ns)
+
+    monkeypatch.setattr(ImageEvent, "gray", gray)
+    monkeypatch.setattr(TfBuffer, "lookup", lookup)
+    built = count_read_ahead_batches(monkeypatch)
+    ahead = _run(img_log, "latest")
+    assert len(built) == 1
+    monkeypatch.setattr(FrameFixes, "preload", lambda self, events, forecast=None: None)
+    first.clear()
+    lazy = _run(img_log, "latest")
+    np.testing.assert_array_equal(ahead.poses(), lazy.poses())
+    assert ahead.counters.counts == lazy.counters.counts
+    assert list(ahead.counters.counts) == list(lazy.counters.counts)
+    assert ahead.counters.warnings == lazy.counters.warnings
+    assert ahead.fusion_stats == lazy.fusion_stats
+    assert any("corrupt" in w for w in ahead.counters.warnings)
+    assert any("no TF" in w for w in ahead.counters.warnings)

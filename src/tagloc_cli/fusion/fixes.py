@@ -114,6 +114,19 @@ class FrameFixes:
             self._T_base_cam[cam_frame] = T
         return np.asarray(T)
 
+    def _has_camera_T(self, ev: Any) -> bool:
+        """Whether :meth:`_camera_T` will place the frame's camera (without its warning)."""
+        from tagloc_cli.logs.tf import TfError
+
+        cam_frame = self.camera_frame or ev.frame_id
+        if cam_frame in self._T_base_cam:
+            return True
+        try:
+            self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns))
+        except TfError:
+            return False
+        return True
+
     # ------------------------------------------------------------------ frames read ahead
 
     def preload(self, events: list[Any], forecast: Callable[[int, Any, int], np.ndarray] | None = None) -> None:
@@ -215,6 +228,10 @@ class FrameFixes:
                 self._ahead_events = self._ahead = None
                 return None
             self._ahead_base = self.base_frame
+        if not self._has_camera_T(ev):
+            # read as at its update (None): there the frame is decoded before its TF is asked
+            # for, so a frame both corrupt and without TF counts as corrupt, not as read
+            return None
         self.source.n_frames += 1  # what source.read() counts
         T_base_cam = self._camera_T(ev)
         if T_base_cam is None:
