@@ -96,6 +96,20 @@ class FrameFixes:
         self.frames.append(frame)
 
     def _camera_T(self, ev: Any) -> np.ndarray | None:
+        """The frame's ``T_base_cam``; None (warned, or an error after many) when TF has none."""
+        T = self._find_camera_T(ev)
+        if not isinstance(T, Exception):
+            return T
+        cam_frame = self.camera_frame or ev.frame_id
+        if not self._T_base_cam and self.counters.counts.get("image_no_tf", 0) > 20:
+            raise LogError(f"--mode fused: no TF from {self.base_frame!r} to the camera frame "
+                           f"{cam_frame!r} ({T}); give --camera-frame") from None
+        self.counters.warn_once("image_no_tf", f"no TF from {self.base_frame!r} to camera frame "
+                                f"{cam_frame!r} for some images; skipped")
+        return None
+
+    def _find_camera_T(self, ev: Any) -> np.ndarray | Exception:
+        """The frame's ``T_base_cam`` (kept when its chain is static), or TF's error, unsaid."""
         from tagloc_cli.logs.tf import TfError
 
         cam_frame = self.camera_frame or ev.frame_id
@@ -104,28 +118,10 @@ class FrameFixes:
         try:
             T = self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns))
         except TfError as exc:
-            if not self._T_base_cam and self.counters.counts.get("image_no_tf", 0) > 20:
-                raise LogError(f"--mode fused: no TF from {self.base_frame!r} to the camera frame "
-                               f"{cam_frame!r} ({exc}); give --camera-frame") from None
-            self.counters.warn_once("image_no_tf", f"no TF from {self.base_frame!r} to camera frame "
-                                    f"{cam_frame!r} for some images; skipped")
-            return None
+            return exc
         if self.tf.is_static_chain(self.base_frame, cam_frame):
             self._T_base_cam[cam_frame] = T
         return np.asarray(T)
-
-    def _has_camera_T(self, ev: Any) -> bool:
-        """Whether :meth:`_camera_T` will place the frame's camera (without its warning)."""
-        from tagloc_cli.logs.tf import TfError
-
-        cam_frame = self.camera_frame or ev.frame_id
-        if cam_frame in self._T_base_cam:
-            return True
-        try:
-            self.tf.lookup(self.base_frame, cam_frame, int(ev.stamp_ns))
-        except TfError:
-            return False
-        return True
 
     # ------------------------------------------------------------------ frames read ahead
 
@@ -228,14 +224,12 @@ class FrameFixes:
                 self._ahead_events = self._ahead = None
                 return None
             self._ahead_base = self.base_frame
-        if not self._has_camera_T(ev):
+        T_base_cam = self._find_camera_T(ev)
+        if isinstance(T_base_cam, Exception):
             # read as at its update (None): there the frame is decoded before its TF is asked
             # for, so a frame both corrupt and without TF counts as corrupt, not as read
             return None
         self.source.n_frames += 1  # what source.read() counts
-        T_base_cam = self._camera_T(ev)
-        if T_base_cam is None:
-            return []
         stamp = int(ev.stamp_ns)
         key = _fingerprint(ev)
         events = self._ahead_events
