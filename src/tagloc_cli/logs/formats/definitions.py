@@ -158,16 +158,22 @@ def ros1_deserializers(store: Typestore) -> Ros1Deserializers:
     return got
 
 
+def _msgdef(ts: Any, msgtype: str, where: str) -> Any:
+    """``ts.get_msgdef(msgtype)`` (a typestore or :class:`Ros1Deserializers`), a LogError for a
+    definition naming a type that is defined nowhere."""
+    try:
+        return ts.get_msgdef(msgtype)
+    except Exception as exc:
+        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+
+
 def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> Decoder:
     errors = (SerdeError, struct.error, UnicodeDecodeError, ValueError, IndexError, KeyError)
     if encoding == "ros1":
         # the generated code calls back into ``ts`` for nested types: our deserializers or,
         # without rosbags' generator, the typestore itself
         ts: Any = ros1_deserializers(store) if _GENERATOR else store
-        try:
-            made = ts.get_msgdef(msgtype)
-        except Exception as exc:  # a definition naming a type that is defined nowhere
-            raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+        made = _msgdef(ts, msgtype, where)
         cls, func = made.cls, made.deserialize_ros1
 
         def decode_ros1(raw: bytes | memoryview) -> Any:
@@ -181,10 +187,7 @@ def make_decoder(store: Typestore, msgtype: str, encoding: str, where: str) -> D
 
         return decode_ros1
 
-    try:
-        msgdef = store.get_msgdef(msgtype)
-    except Exception as exc:  # a definition naming a type that is defined nowhere
-        raise LogError(f"{where}: message definition of {msgtype!r} is incomplete ({why(exc)})") from None
+    msgdef = _msgdef(store, msgtype, where)
     cls = msgdef.cls
     le, be = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be
 
