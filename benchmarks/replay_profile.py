@@ -3,12 +3,15 @@ preparation, the filter (one block, with its four calls beside it), tag fixes, o
 
     python benchmarks/replay_profile.py LOG MAP [--tags TAGS] [--initial-pose x,y,yaw|gt]
         [--scan-topic T] [--base-frame F] [--set key=value ...] [--fusion key=value ...]
-        [--mcap-out] [--seed 0] [--plain]
+        [--mcap-out] [--seed 0] [--plain] [--cold]
 
 One replay through :func:`tagloc_cli.replay.replay_to_folder` (the whole of ``tagloc replay``,
 into a temporary run folder), in this process. Each stage is timed by wrapping the functions the
-replay loop calls (``perf_counter`` around each call; the wrappers cost about 0.3 us a call,
-which the figures include):
+replay loop calls (the stage clock around each call). A stage's time is its own: a wrapped call
+inside another (the gate's ``Amcl.estimate`` inside ``before_laser``) counts for the inner
+stage alone, so the stages add up to the whole. The wrappers cost: with the CPU clock, a
+syscall here, about 3 us a call (two clock reads), some 40 ms over a fused replay's 13 000
+calls (measured after the runs and printed; each stage's ``timers s`` column is its calls' share):
 
 - read + decode: the time spent getting the next event out of the reader (``odometry_events``),
   with opening the log (its index), the TF pass and the first-stamp passes (``open_log``,
@@ -29,12 +32,21 @@ factor with and without the filter (the replay's part: the whole minus the filte
 are timed in this process's CPU time by default (``--clock cpu``: on a shared machine a call's
 wall time includes other jobs' turns); the run's wall time and CPU time are both printed. ``--plain``
 then times one more replay without the wrappers (the honest wall time; the profile's own overhead
-is the difference; the profiled run, being first, also pays the one-off costs a CLI run pays).
+is the difference; the profiled run, being first, also pays most of the one-off costs a CLI run
+pays). The profiled run is therefore not a CLI run's cost: the wrappers' installation imports the
+modules it wraps (the log readers with rosbags, the filter, the replay loop: some 70 modules,
+60-90 ms) before it, which a CLI replay imports inside its run, and the stage timers add their
+own cost. ``--cold`` then times one replay without the wrappers in a fresh process (the same
+imports before it as here, none of the installation's): what a ``tagloc replay`` process pays
+in its replay, the first replay's one-off costs (imports, the ray-cast tables, first touches of
+memory) included and no stage timer's.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -54,31 +66,70 @@ CALLS: dict[str, int] = defaultdict(int)
 CLOCK: list[Callable[[], float]] = [time.process_time]
 
 
+# The time of the wrapped calls running now, innermost last: each one's inner wrapped calls'
+# time, which its own stage does not count (exclusive times: the stages add up to the whole).
+_INNER: list[float] = []
+
+
 def _timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
     clock = CLOCK[0]
 
     def wrapper(*args: Any, **kw: Any) -> Any:
+        _INNER.append(0.0)
         t0 = clock()
         try:
             return fn(*args, **kw)
         finally:
-            TOTALS[stage] += clock() - t0
+            dt = clock() - t0
+            TOTALS[stage] += dt - _INNER.pop()
             CALLS[stage] += 1
+            if _INNER:
+                _INNER[-1] += dt
 
     return wrapper
 
 
 def _timed_iter(stage: str, it: Iterator[Any]) -> Iterator[Any]:
+    """``it``'s items, the time spent getting each counted to ``stage`` (as a wrapped call)."""
     clock = CLOCK[0]
     while True:
+        _INNER.append(0.0)
         t0 = clock()
         try:
             item = next(it)
         except StopIteration:
-            TOTALS[stage] += clock() - t0
             return
-        TOTALS[stage] += clock() - t0
+        finally:
+            dt = clock() - t0
+            TOTALS[stage] += dt - _INNER.pop()
+            CALLS[stage] += 1
+            if _INNER:
+                _INNER[-1] += dt
         yield item
+
+
+def timer_cost(n: int = 20_000) -> float:
+    """What one wrapped call costs beyond the call itself, in seconds of the stage clock (the
+    best of three rounds of ``n`` wrapped no-op calls against bare ones; the two clock reads
+    are most of it)."""
+    def noop() -> None:
+        return None
+
+    wrapped = _timed("(calibration)", noop)
+    best = float("inf")
+    clock = CLOCK[0]
+    for _ in range(3):
+        t0 = clock()
+        for _ in range(n):
+            wrapped()
+        t1 = clock()
+        for _ in range(n):
+            noop()
+        t2 = clock()
+        best = min(best, ((t1 - t0) - (t2 - t1)) / n)
+    TOTALS.pop("(calibration)", None)
+    CALLS.pop("(calibration)", None)
+    return max(best, 0.0)
 
 
 _ORIGINALS: list[tuple[Any, str, Any]] = []
@@ -171,8 +222,11 @@ def main() -> None:
     ap.add_argument("--mcap-out", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plain", action="store_true", help="then time one replay without the wrappers")
+    ap.add_argument("--cold", action="store_true",
+                    help="then time one replay without the wrappers in a fresh process (a CLI run's cold cost)")
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
                     help="the stages' clock: this process's CPU time (default) or wall time")
+    ap.add_argument("--cold-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     CLOCK[0] = time.process_time if args.clock == "cpu" else time.perf_counter
 
@@ -180,13 +234,28 @@ def main() -> None:
     import tagloc_cli.mcl
     import tagloc_cli.replay.mcap_out  # noqa: F401
 
+    if args.cold_child:  # --cold's fresh process: one replay, no wrappers
+        _result, child_wall, child_cpu = replay_once(args)
+        print(json.dumps({"wall_s": child_wall, "cpu_s": child_cpu}))
+        return
+    # install() imports what it wraps (the log readers and rosbags, the filter, the loop): a
+    # CLI replay imports those inside its run, the profiled run here before it (printed below)
+    n_mods, c0 = len(sys.modules), time.process_time()
     install()
+    install_cpu_s, n_mods = time.process_time() - c0, len(sys.modules) - n_mods
     result, wall_s, cpu_s = replay_once(args)
     wall = cpu_s if args.clock == "cpu" else wall_s
     plain = None
     if args.plain:
         uninstall()
         _result, *plain = replay_once(args)
+    cold = None
+    if args.cold:
+        argv = [a for a in sys.argv[1:] if a not in ("--plain", "--cold")]
+        out = subprocess.run([sys.executable, __file__, *argv, "--cold-child"], check=True,
+                             capture_output=True, text=True).stdout
+        cold = json.loads(out.strip().splitlines()[-1])
+    per_call = timer_cost()
     n = max(1, len(result.records))
     dur = result.log_duration_s
     print(f"# {args.log}: {dur:.1f} s of log, {len(result.records)} updates, "
@@ -195,19 +264,30 @@ def main() -> None:
     stages = {k: v for k, v in TOTALS.items() if not k.startswith("filter.")}
     stages["filter (all)"] = filt - TOTALS.get("setup: filter", 0.0)
     stages["loop + rest"] = wall - sum(stages.values())
+    calls = {k: v for k, v in CALLS.items() if not k.startswith("filter.")}
+    calls["filter (all)"] = sum(v for k, v in CALLS.items() if k.startswith("filter."))
     order = ["setup: map", "setup: filter", "read + decode", "odometry", "scan prep", "filter (all)", "tags.frames",
              "tags.fixes", "output", "loop + rest"]
-    print(f"{'stage':22} {'total s':>8} {'ms/update':>10} {'share':>6}")
+    # timers s: the stage's wrapped calls times one wrapper's cost (part of it lands in the stage,
+    # part around it): how much of a stage with many small calls is the profile's own
+    print(f"{'stage':22} {'total s':>8} {'ms/update':>10} {'share':>6} {'calls':>7} {'timers s':>8}")
     for k in order:
         if k in stages:
             v = stages[k]
-            print(f"{k:22} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}%")
+            c = calls.get(k, 0)
+            extra = f" {c:7d} {c * per_call:8.3f}" if c else ""
+            print(f"{k:22} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}%{extra}")
     for k in sorted(k for k in TOTALS if k.startswith("filter.")):
         v = TOTALS[k]
-        print(f"  {k:20} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}%")
+        c = CALLS.get(k, 0)
+        print(f"  {k:20} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}% {c:7d} {c * per_call:8.3f}")
     print(f"{'total (' + args.clock + ')':22} {wall:8.3f} {1e3 * wall / n:10.3f}")
+    n_calls = sum(CALLS.values())
     print(f"profiled run: wall {wall_s:.3f} s, CPU {cpu_s:.3f} s; x real time by wall {dur / wall_s:.1f}, "
           f"by CPU {dur / cpu_s:.1f}")
+    print(f"(its stage timers: {n_calls} calls, {1e6 * per_call:.2f} us each ({args.clock} clock), about "
+          f"{n_calls * per_call:.3f} s of it; not in it: the {n_mods} modules the wrappers' installation "
+          f"imported before it, CPU {install_cpu_s:.3f} s)")
     print("(the filter: its updates and its construction)")
     print(f"x real time ({args.clock}) of the replay without the filter: {dur / max(wall - filt, 1e-9):.1f}; "
           f"of the filter alone: {dur / max(filt, 1e-9):.1f}")
@@ -215,6 +295,10 @@ def main() -> None:
         pw, pc = plain
         print(f"plain run (no wrappers): wall {pw:.3f} s, CPU {pc:.3f} s; x real time by wall {dur / pw:.1f}, "
               f"by CPU {dur / pc:.1f}")
+    if cold:
+        cw, cc = cold["wall_s"], cold["cpu_s"]
+        print(f"cold run (a fresh process, no wrappers): wall {cw:.3f} s, CPU {cc:.3f} s; x real time by wall "
+              f"{dur / cw:.1f}, by CPU {dur / cc:.1f}")
     sys.stdout.flush()
 
 
