@@ -496,6 +496,7 @@ def test_beam_model_sums_match_the_plain_formula_bit_for_bit():
     m, _, scan = _setup(n=300, seed=3)
     params = AmclParams.from_mapping({"laser_model_type": "beam", "max_beams": 60})
     model = BeamModel(params, m)
+    model.exact = True  # numpy's exp: the plain formula's
     prep = prepare_scan(scan, params, "floor")
     obs = prep.ranges_m[np.isfinite(prep.ranges_m)]
     rng = np.random.default_rng(0)
@@ -507,6 +508,52 @@ def test_beam_model_sums_match_the_plain_formula_bit_for_bit():
                                                                      prep.range_max_m).sum(axis=1))
     np.testing.assert_array_equal(sums(expected), model.pz_cubed(obs, expected,
                                                                  prep.range_max_m).sum(axis=1))
+
+
+def test_fast_exp_is_within_3_ulp_of_numpys_in_place_with_its_special_values():
+    from tagloc_cli.mcl.laser_beam import fast_exp
+
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.uniform(-745.0, 709.0, 20000), rng.uniform(-5.0, 0.0, 20000),
+                        [0.0, -0.0, -1e-300, -708.5, -744.0, -746.0, -1e6, 709.7, 710.0,
+                         np.inf, -np.inf, np.nan]])
+    buf = np.concatenate([x, [1.5]])
+    view = buf[:-1]  # a view into a larger buffer, as _pz_pass's
+    with np.errstate(over="ignore"):
+        want = np.exp(x)
+    assert fast_exp(view) is view
+    assert buf[-1] == 1.5  # nothing written past the view
+    np.testing.assert_array_equal(np.isnan(view), np.isnan(want))
+    np.testing.assert_array_equal(view[np.isinf(want)], want[np.isinf(want)])
+    fin = np.isfinite(want) & (want > 0)
+    ulps = np.abs(view[fin] - want[fin]) / np.spacing(want[fin])
+    assert ulps.max() <= 3.0
+    assert np.all(view[want == 0.0] == 0.0)
+    assert fast_exp(np.zeros(0)).size == 0
+
+
+def test_beam_models_fast_exp_stays_within_rounding_of_the_exact_path():
+    """The default (cv2) exp and ``exact = True`` (numpy's) give the same pz sums and log
+    likelihoods to rounding, for nav2's beam model and the tempered one's per-beam path."""
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
+
+    m, poses, scan = _setup(n=300, seed=3)
+    for cls, kw in ((BeamModel, {"laser_model_type": "beam"}),
+                    (BeamTemperedModel, {"laser_model_type": "beam_tempered", "z_rand": 0.0})):
+        params = AmclParams.from_mapping({"max_beams": 60, **kw})
+        fast, exact = cls(params, m), cls(params, m)
+        exact.exact = True
+        got, want = fast.log_likelihood(poses, scan), exact.log_likelihood(poses, scan)
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    prep = prepare_scan(scan, params, "floor")
+    obs = prep.ranges_m[np.isfinite(prep.ranges_m)]
+    expected = np.abs(obs[None, :] + np.random.default_rng(0).normal(0, 0.3, (300, obs.size)))
+    bm = BeamModel(AmclParams.from_mapping({"laser_model_type": "beam", "max_beams": 60}), m)
+    fast_sums = bm._pz_cubed_sums(obs, prep.range_max_m)(expected)
+    bm.exact = True
+    exact_sums = bm._pz_cubed_sums(obs, prep.range_max_m)(expected)
+    np.testing.assert_allclose(fast_sums, exact_sums, rtol=1e-14)
+    assert not np.array_equal(fast_sums, exact_sums)  # the fast path is a different exp
 
 
 @pytest.mark.parametrize("kind", ["likelihood_field", "likelihood_field_prob", "beam"])
@@ -564,6 +611,7 @@ def test_beam_pz_floor_on_the_exponent_keeps_every_bit():
     for kw in ({}, {"z_short": 0.0}, {"z_rand": 1e-150, "z_max": 1e-150}, {"z_hit": 1.0}):
         params = AmclParams.from_mapping({"laser_model_type": "beam", "max_beams": 60, **kw})
         model = BeamModel(params, m)
+        model.exact = True  # numpy's exp, as the plain formula below
         prep = prepare_scan(scan, params, "floor")
         obs = prep.ranges_m[np.isfinite(prep.ranges_m)]
         # |z| up to 12 m: exponents from 0 to -3600, through libm's special-case range

@@ -12,6 +12,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -43,10 +44,28 @@ def _exp_floor(z_hit: float, const: F64) -> float | None:
     return _EXP_FLOOR if float(const.min()) >= bound else None
 
 
+def fast_exp(x: F64) -> F64:
+    """``exp(x)`` in place for a C-contiguous float64 ``x``, by OpenCV: within 3 ulp of numpy's
+    (libm's) exp, the same special values (0 below -745, inf above 709.8, NaN), on the calling
+    thread (``cv2.exp`` does not use OpenCV's thread pool). Returns ``x``."""
+    if x.size:
+        out = cv2.exp(x, dst=x)
+        if out is not x:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
+            x[...] = out.reshape(x.shape)
+    return x
+
+
 class BeamModel:
-    """nav2's ``beam`` model: p = 1 + sum pz^3, expected ranges by exact vectorized ray casting."""
+    """nav2's ``beam`` model: p = 1 + sum pz^3, expected ranges by exact vectorized ray casting.
+
+    DEPARTURE (rounding only): the Gaussian term's float64 exp() is OpenCV's (``cv2.exp``, within
+    3 ulp of libm's, about 8x faster here: numpy's float64 exp is libm's scalar loop on a CPU
+    without AVX-512, ~11 ns per beam, a sixth of the update at 2 000 particles); ``exact = True``
+    (class or instance) keeps numpy's exp, the reference the tests compare it with.
+    """
 
     rule = "floor"
+    exact = False
 
     def __init__(self, params: AmclParams, occ_map: OccupancyMap,
                  caster: RangeCaster | None = None) -> None:
@@ -121,7 +140,8 @@ class BeamModel:
         as :meth:`pz_cubed`'s broadcast form, so the same bits; the callers reduce pz their way.
 
         ``exp32``: the Gaussian's exp() in float32 (numpy's SIMD loop), the rest in float64: a
-        rounding change, for tagloc's own models only (``BeamTemperedModel``). ``terms``: the
+        rounding change, for tagloc's own models only (``BeamTemperedModel``). Otherwise the
+        float64 exp() is :func:`fast_exp` unless ``exact`` (class docstring). ``terms``: the
         :meth:`_beam_terms` of ``obs`` when the caller has them.
         """
         p = self.params
@@ -132,6 +152,7 @@ class BeamModel:
         scale = -1.0 / (2.0 * p.sigma_hit * p.sigma_hit)
         # (float32's exp has no slow path to avoid: no floor there)
         floor = None if exp32 else _exp_floor(p.z_hit, const)
+        exact = self.exact
 
         def pz(expected: F64) -> tuple[F64, F64, int]:
             rows = expected.shape[0]
@@ -152,7 +173,10 @@ class BeamModel:
             else:
                 if floor is not None:
                     np.maximum(q, floor, out=q)
-                np.exp(q, out=q)
+                if exact:
+                    np.exp(q, out=q)
+                else:
+                    fast_exp(q)
                 q *= p.z_hit
             np.less(z, 0.0, out=neg)
             np.multiply(neg, tiles["short"][:n], out=z)
