@@ -21,17 +21,19 @@ _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c 
                         if (a, b, c) != (0, 0, 0)], dtype=np.int64)
 
 
-def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
+def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int,
+               box: tuple[int, int, int, int] | None = None
                ) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """The occupied bins as a graph: their count ``k``, each particle's bin (0 .. k-1, in the
-    order of the packed keys), and the edges ``src -> dst`` between touching bins.
+    order of the packed keys), and the edges ``src -> dst`` between touching bins; ``box``:
+    ``(min ix, max ix, min iy, max iy)`` when the caller has them.
 
     PERF: when the occupied box of bins is small (the usual case: a cloud a few metres wide),
     an occupancy grid over it (``kld.dense_bins``, padded by one bin in x and y) replaces
     np.unique's sort and the neighbour search by sorted keys: its flat index orders bins as the
     packed keys do (x, then y, then yaw), so bins, edges and labels are the same.
     """
-    dense = dense_bins(ix, iy, ia, nyaw)
+    dense = dense_bins(ix, iy, ia, nyaw, box)
     if dense is None:
         return _sorted_bin_graph(ix, iy, ia, nyaw)
     flat, cells, ey = dense
@@ -129,9 +131,11 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
     # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low).
     # No subtraction: a NaN pose's bin is -2^63, and max - min would wrap round to pass the test.
-    if ix.max() <= ix.min() + 1 and iy.max() <= iy.min() + 1 and ia.max() <= ia.min() + 1:
+    box = int(ix.min()), int(ix.max()), int(iy.min()), int(iy.max())
+    if box[1] <= box[0] + 1 and box[3] <= box[2] + 1 and ia.max() <= ia.min() + 1:
         return np.zeros(n, dtype=np.int64), 1
-    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw)  # k >= 2: one bin passed the test above
+    # k >= 2: one bin passed the test above; the box's extremes are dense_bins' (4 passes less)
+    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw, box)
     labels = _component_roots(k, src, dst)
     if not labels.any():  # one cluster (every bin's root is bin 0)
         return np.zeros(n, dtype=np.int64), 1

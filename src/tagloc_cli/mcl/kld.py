@@ -100,14 +100,17 @@ DENSE_CELLS_PER_PARTICLE = 64
 DENSE_CELLS_MIN = 1 << 18
 
 
-def dense_bins(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
+def dense_bins(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int,
+               box: tuple[int, int, int, int] | None = None
                ) -> tuple[NDArray[np.int64], int, int] | None:
     """Each particle's cell in a dense grid over the occupied box of bins, padded by one bin in
     x and y: ``(flat, cells, ey)`` (flat = ((x - x0 + 1) ey + y - y0 + 1) nyaw + yaw, so flat
     indices order bins as the packed keys do: x, then y, then yaw); None when the box is too
-    large for a dense grid (:data:`DENSE_CELLS_PER_PARTICLE`)."""
-    x0, y0 = int(ix.min()), int(iy.min())
-    ex, ey = int(ix.max()) - x0 + 3, int(iy.max()) - y0 + 3  # +2: the padding
+    large for a dense grid (:data:`DENSE_CELLS_PER_PARTICLE`). ``box``: ``(min ix, max ix,
+    min iy, max iy)`` when the caller has them."""
+    x0, x1, y0, y1 = ((int(ix.min()), int(ix.max()), int(iy.min()), int(iy.max()))
+                      if box is None else box)
+    ex, ey = x1 - x0 + 3, y1 - y0 + 3  # +2: the padding
     cells = ex * ey * nyaw
     if cells > max(DENSE_CELLS_MIN, DENSE_CELLS_PER_PARTICLE * ix.shape[0]):
         return None
