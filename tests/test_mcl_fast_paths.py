@@ -14,7 +14,7 @@ import pytest
 from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl import field_sum, kld
-from tagloc_cli.mcl.cluster import _bin_graph, _sorted_bin_graph, cluster_labels
+from tagloc_cli.mcl.cluster import _bin_graph, _chained, _sorted_bin_graph, cluster_labels
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.kld import bin_columns, bin_indices, pack_bins
 from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldModel, prepare_scan, set_converged
@@ -166,6 +166,35 @@ def test_dense_bin_graph_equals_the_sorted_one():
         # the bins are numbered as np.unique orders the packed keys
         _, i3 = np.unique(pack_bins(bin_indices(p, 0.5, math.radians(10))), return_inverse=True)
         np.testing.assert_array_equal(inv, i3.reshape(-1))
+
+
+def _edges(k, pairs):
+    src = np.array([a for a, b in pairs] + [b for a, b in pairs], dtype=np.int64)
+    dst = np.array([b for a, b in pairs] + [a for a, b in pairs], dtype=np.int64)
+    return k, src, dst
+
+
+def test_chained_is_a_sufficient_test_for_one_cluster():
+    assert _chained(*_edges(3, [(0, 1), (1, 2)]))  # a path: each bin touches a lower one
+    assert _chained(*_edges(3, [(0, 2), (1, 2)]))  # bin 1's only neighbour is higher: the last
+    assert not _chained(*_edges(4, [(0, 1), (2, 3)]))  # two clusters
+    assert not _chained(*_edges(3, [(0, 1)]))  # bin 2 alone
+    # one cluster that neither direction chains (1 only above, 2 only below): says nothing
+    assert not _chained(*_edges(4, [(0, 3), (1, 3), (0, 2)]))
+    # a real blob the test decides, and two blobs it must not call one cluster
+    rng = np.random.default_rng(3)
+    blob = np.column_stack([rng.normal(0, 0.5, 400), rng.normal(0, 0.3, 400),
+                            rng.normal(0, 0.08, 400)])
+    cols = bin_columns(blob, 0.5, math.radians(10))
+    k, _, src, dst = _bin_graph(*cols, 36)
+    assert k > 8 and _chained(k, src, dst)
+    assert cluster_labels(blob, 0.5, math.radians(10))[1] == 1
+    two = np.vstack([blob, blob + np.array([6.0, 0.0, 0.0])])
+    cols = bin_columns(two, 0.5, math.radians(10))
+    k, _, src, dst = _bin_graph(*cols, 36)
+    assert not _chained(k, src, dst)
+    labels, n = cluster_labels(two, 0.5, math.radians(10))
+    assert n == 2 and len(set(labels[:400])) == 1 and len(set(labels[400:])) == 1
 
 
 def test_clusters_of_two_separate_clouds_and_one_across_the_yaw_seam(monkeypatch):
