@@ -219,3 +219,25 @@ def test_cluster_labels_of_compact_clouds_and_of_bins_two_steps_apart():
     poses = np.array([[0.1, 0.1, 0.05], [0.2, 0.3, 0.05], [1.1, 0.2, 0.05], [1.2, 0.4, 0.05]])
     labels, n_clusters = cluster_labels(poses, bin_xy, bin_yaw)
     assert n_clusters == 2 and labels.tolist() == [0, 0, 1, 1]
+
+
+def test_uniform_weights_cluster_weight_is_their_running_sum_bit_for_bit():
+    """After a resampling the weights are n copies of 1/n: the estimate's cluster weight (one
+    cluster) is their in-order sum, cached per (value, n), the same bits as the cumsum of the
+    array (which for 2 000 is not 1.0: the cache must not shortcut to it)."""
+    rng = np.random.default_rng(2)
+    pf = ParticleFilter(AmclParams(), rng)
+    pf.set_particles(np.column_stack([rng.normal(1.0, 0.05, 2000), rng.normal(2.0, 0.05, 2000),
+                                      rng.normal(0.3, 0.02, 2000)]))
+    assert pf.log_weights is pf._uniform_lw
+    e = pf.estimate()
+    assert e.n_clusters == 1
+    want = float(np.cumsum(pf.weights)[-1])
+    assert want != 1.0
+    assert e.cluster_weight == want
+    # the same weights as a plain array (not the uniform object): the general path agrees
+    pf.log_weights = pf.log_weights.copy()
+    assert pf.estimate().cluster_weight == want
+    # a different count is a different sum (the cache is keyed on n too)
+    pf.set_particles(pf.poses[:700].copy())
+    assert pf.estimate().cluster_weight == float(np.cumsum(pf.weights)[-1])

@@ -6,6 +6,7 @@ the one ``numpy.random.Generator`` given at construction, so a seed reproduces a
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -93,6 +94,12 @@ def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
     # normalize a cluster's sums by the cluster weight first; we normalize (exact for the set).
     cov[2, 2] = -2.0 * math.log(r) if r > 0.0 else math.inf
     return np.array([mx, my, math.atan2(s, c)]), cov
+
+
+@functools.lru_cache(maxsize=16)
+def _running_total(value: float, n: int) -> float:
+    """``np.cumsum(np.full(n, value))[-1]``: the sum of n copies of value, added in order."""
+    return float(np.cumsum(np.full(n, value))[-1])
 
 
 class ParticleFilter:
@@ -431,8 +438,11 @@ class ParticleFilter:
         else:
             xycs[2:] = self.cos_sin()
         if n_clusters == 1:
-            # bincount's one bin: the weights added in order from 0, as cumsum adds them
-            cluster_weight = float(np.cumsum(w)[-1])
+            # bincount's one bin: the weights added in order from 0, as cumsum adds them (PERF:
+            # uniform weights, as after every resampling, are n copies of one value: their
+            # running sum is cached per (value, n), ~10 us of a sequential pass at 2 000)
+            cluster_weight = (_running_total(float(w[0]), n) if self.log_weights is self._uniform_lw
+                              else float(np.cumsum(w)[-1]))
             pose, cov = _moments(xycs, w)
             cluster_cov = cov.copy()
         else:
