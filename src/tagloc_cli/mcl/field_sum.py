@@ -149,6 +149,6 @@ class FieldSum:
                 idx = bufs["idx"][:m].reshape(b, hi - lo)
                 np.copyto(idx, uy)
                 val = bufs["val"][:m].reshape(b, hi - lo)
-                np.take(table32, idx, out=val, mode="wrap")
+                table32.take(idx, out=val, mode="wrap")  # (the method: no Python wrapper)
                 np.add.reduce(val, axis=0, out=out[lo:hi])
         return out

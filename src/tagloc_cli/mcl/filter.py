@@ -434,7 +434,7 @@ class ParticleFilter:
         xycs[:2] = self.poses[:, :2].T
         t = self._trig
         if t is not None and t[0] is self.poses and t[2] is not None:
-            np.take(t[1], t[2], axis=1, out=xycs[2:])  # the resampled particles' parents'
+            t[1].take(t[2], axis=1, out=xycs[2:])  # the resampled particles' parents'
         else:
             xycs[2:] = self.cos_sin()
         if n_clusters == 1:
