@@ -39,7 +39,7 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     flat, cells, ey = dense
     occupied = np.zeros(cells, dtype=bool)
     occupied[flat] = True
-    cells_used = np.flatnonzero(occupied)
+    cells_used = occupied.nonzero()[0]
     k = cells_used.size
     if k == 1:
         return 1, np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
@@ -52,7 +52,7 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     nb = _neighbour_steps(ey, nyaw)[cells_used % nyaw]
     nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
-    found = np.flatnonzero(nbr >= 0)
+    found = (nbr >= 0).nonzero()[0]
     return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found].astype(np.int64)
 
 

@@ -50,7 +50,7 @@ class Estimate:
 def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     """``log_w - logsumexp(log_w)`` and the logsumexp; ``in_place``: ``log_w`` is the caller's
     fresh array and becomes the result (the same bits, one temporary less)."""
-    m = float(np.max(log_w))
+    m = float(log_w.max())
     if not math.isfinite(m):
         return log_w, m
     t = np.subtract(log_w, m)
@@ -442,7 +442,7 @@ class ParticleFilter:
             # uniform weights, as after every resampling, are n copies of one value: their
             # running sum is cached per (value, n), ~10 us of a sequential pass at 2 000)
             cluster_weight = (_running_total(float(w[0]), n) if self.log_weights is self._uniform_lw
-                              else float(np.cumsum(w)[-1]))
+                              else float(w.cumsum()[-1]))
             pose, cov = _moments(xycs, w)
             cluster_cov = cov.copy()
         else:

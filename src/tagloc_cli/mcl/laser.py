@@ -270,7 +270,7 @@ class LikelihoodFieldModel:
         # (comparisons with NaN are False without a warning: no errstate context, ~4 us)
         ok = np.isfinite(prep.ranges_m)
         ok &= prep.ranges_m < prep.range_max_m
-        return np.flatnonzero(ok)
+        return ok.nonzero()[0]
 
     def log_likelihood(self, poses: F64, scan: LaserObservation, *,
                        cos_sin: F64 | None = None) -> F64 | None:
@@ -445,7 +445,7 @@ def set_converged(poses: F64, dist_m: float) -> bool:
     # rounded difference is monotonic in x; NaN fails both). The mean is summed in row order,
     # as poses[:, :2].mean(axis=0) sums (same bits); axis-0 reductions of (N, 2) are 10x slower.
     for col in (poses[:, 0], poses[:, 1]):
-        mean = np.cumsum(col)[-1] / n
+        mean = col.cumsum()[-1] / n
         if not (col.max() - mean <= dist_m and mean - col.min() <= dist_m):
             return False
     return True

@@ -22,7 +22,7 @@ def systematic_counts(weights: NDArray[np.float64], n: int, rng: np.random.Gener
         raise ValueError("weights must be a non-empty 1-D array")
     if n <= 0:
         return np.zeros(w.size, dtype=np.int64)
-    cum = np.cumsum(w)
+    cum = w.cumsum()
     total = cum[-1]
     if not np.isfinite(total) or total <= 0.0:
         raise ValueError("weights must have a positive, finite sum")
@@ -44,4 +44,4 @@ def systematic_resample(weights: NDArray[np.float64], n: int, rng: np.random.Gen
                         ) -> NDArray[np.int64]:
     """Indices of ``n`` particles drawn systematically, in particle order."""
     counts = systematic_counts(weights, n, rng)
-    return np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+    return np.arange(counts.size, dtype=np.int64).repeat(counts)
