@@ -558,3 +558,23 @@ def test_a_nan_particle_does_not_pass_for_one_cluster():
     # the two finite particles alone are two clusters, and one particle is one
     assert cluster_labels(poses[:2], 0.5, math.radians(10))[1] == 2
     assert cluster_labels(poses[:1], 0.5, math.radians(10))[1] == 1
+
+
+def test_hypot_of_integers_is_numpys_formula_bit_for_bit():
+    """The caster's ranges |(k, n(k))| by cv2.magnitude: the same bits as np.sqrt(k*k + n*n) for
+    integer steps up to the step counter's 2^20 (and into a view, as the caster's out rows)."""
+    from tagloc_cli.mcl.raycast import _MAX_STEPS, hypot_of_integers
+
+    rng = np.random.default_rng(6)
+    k = np.concatenate([rng.integers(0, 700, 5000), rng.integers(0, _MAX_STEPS, 5000),
+                        [0, 1, _MAX_STEPS - 1, _MAX_STEPS - 1, 3]]).astype(np.float64)
+    n = np.floor(k * rng.random(k.size))
+    n[-5:] = [0, 0, _MAX_STEPS - 1, 0, 4]
+    want = np.sqrt(k * k + n * n)
+    buf = np.full(k.size + 3, -1.0)
+    view = buf[2:-1]
+    assert hypot_of_integers(k, n, view) is view
+    np.testing.assert_array_equal(view.view(np.int64), want.view(np.int64))
+    assert buf[:2].tolist() == [-1.0, -1.0] and buf[-1] == -1.0  # nothing written outside
+    assert view[-1] == 5.0 and view[0 + k.size - 5] == 0.0
+    assert hypot_of_integers(k[:0], n[:0], np.empty(0)).size == 0

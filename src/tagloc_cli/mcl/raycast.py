@@ -47,6 +47,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -69,6 +70,23 @@ _RAY_ARRAYS = ("base", "sn", "slope", "kp", "act", "k")
 # n(k) = floor(k slope + _TIE); see _setup_rays
 _TIE = 0.5 + 2.0**-30
 _MAX_STEPS = 2**20
+
+
+def hypot_of_integers(x: NDArray[np.float64], y: NDArray[np.float64],
+                      out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``sqrt(x*x + y*y)`` into ``out`` for integer-valued float64 ``x``, ``y`` below 2^26 in
+    magnitude (the casts' steps: below :data:`_MAX_STEPS`), by OpenCV's ``cv2.magnitude``.
+
+    Bit for bit numpy's ``np.sqrt(x * x + y * y)``: both squares and their sum are integers
+    below 2^53, exact however they are formed (OpenCV's SIMD loop may fuse a multiply-add), and
+    sqrt is correctly rounded in both. PERF: one pass instead of four (26 against 76 us for
+    32k rays here), on the calling thread. Returns ``out``.
+    """
+    if out.size:
+        got = cv2.magnitude(x, y, out)
+        if got is not out:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
+            out[...] = got.reshape(out.shape)
+    return out
 # Per orientation code (4 steep + 2 xneg + yneg): which of a start cell's [x, wp-1-x, y, hp-1-y]
 # is its major and its minor coordinate there
 _X_COL = np.array([(c >> 1) & 1 for c in range(8)])
@@ -302,11 +320,8 @@ class RangeCaster:
             n = np.multiply(kf, slope_full[r0:r1], out=ws["s_t"][:r1 - r0])
             n += _TIE
             np.floor(n, out=n)
-            n *= n
-            r = np.multiply(kf, kf, out=out.reshape(-1)[r0:r1] if reduce is None
-                            else rbuf[:r1 - r0])
-            r += n
-            np.sqrt(r, out=r)
+            r = hypot_of_integers(kf, n, out.reshape(-1)[r0:r1] if reduce is None
+                                  else rbuf[:r1 - r0])
             r *= self.resolution_m
             r[kfin[r0:r1] >= kp_full[r0:r1]] = maxr
             if reduce is not None:
