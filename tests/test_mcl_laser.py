@@ -636,3 +636,19 @@ def test_beam_pz_has_no_exponent_floor_without_a_positive_constant_term():
     assert laser_beam._exp_floor(0.5, np.array([0.05, 0.0])) is None  # z_rand = 0, a reading < max
     assert laser_beam._exp_floor(0.5, np.array([1e-200])) is None  # too small to absorb exp(-500)
     assert laser_beam._exp_floor(0.5, np.array([1e-150])) == laser_beam._EXP_FLOOR
+
+
+def test_cube_is_numpys_product_bit_for_bit():
+    from tagloc_cli.mcl.laser_beam import cube
+
+    rng = np.random.default_rng(9)
+    x = np.concatenate([rng.random(7000) * 3.0, rng.random(3000) * 1e-100,
+                        [0.0, 1.0, 2.0, 1e102, 1e-110, 5e-324]])
+    buf = np.full(x.size + 2, -1.0)
+    view = buf[1:-1]
+    assert cube(x, view) is view
+    with np.errstate(over="ignore", under="ignore"):
+        want = x * x * x
+    np.testing.assert_array_equal(view.view(np.int64), want.view(np.int64))
+    assert buf[0] == -1.0 and buf[-1] == -1.0
+    assert cube(x[:0], np.empty(0)).size == 0

@@ -55,6 +55,18 @@ def fast_exp(x: F64) -> F64:
     return x
 
 
+def cube(x: F64, out: F64) -> F64:
+    """``x * x * x`` into ``out`` (float64, C-contiguous, the same size) by ``cv2.pow(x, 3)``:
+    OpenCV raises to an integer power by repeated multiplication, ``x * (x * x)`` here, the same
+    bits as numpy's ``(x * x) * x`` (a product of the same two operands), in one pass instead of
+    two (42 against 81 us for 120k beams here), on the calling thread. Returns ``out``."""
+    if x.size:
+        got = cv2.pow(x, 3, out)
+        if got is not out:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
+            out[...] = got.reshape(out.shape)
+    return out
+
+
 class BeamModel:
     """nav2's ``beam`` model: p = 1 + sum pz^3, expected ranges by exact vectorized ray casting.
 
@@ -194,8 +206,6 @@ class BeamModel:
 
         def sums(expected: F64) -> F64:
             q, z, rows = pz_pass(expected)
-            np.multiply(q, q, out=z)
-            z *= q
-            return z.reshape(rows, b).sum(axis=1)
+            return cube(q, z).reshape(rows, b).sum(axis=1)
 
         return sums
