@@ -14,7 +14,7 @@ import pytest
 from tagloc_cli.geometry import wrap_angle
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl import field_sum, kld
-from tagloc_cli.mcl.cluster import _bin_graph, _sorted_bin_graph, cluster_labels
+from tagloc_cli.mcl.cluster import _bin_graph, _chained, _sorted_bin_graph, cluster_labels
 from tagloc_cli.mcl.field_sum import FieldSum
 from tagloc_cli.mcl.kld import bin_columns, bin_indices, pack_bins
 from tagloc_cli.mcl.laser import LaserObservation, LikelihoodFieldModel, prepare_scan, set_converged
@@ -156,12 +156,45 @@ def test_dense_bin_graph_equals_the_sorted_one():
         k, inv, src, dst = _bin_graph(*cols, 36)
         k2, inv2, src2, dst2 = _sorted_bin_graph(*cols, 36)
         assert k == k2
+        # the caller's box (cluster_labels' extremes) gives the same graph
+        box = int(cols[0].min()), int(cols[0].max()), int(cols[1].min()), int(cols[1].max())
+        for got, want in zip(_bin_graph(*cols, 36, box), (k, inv, src, dst), strict=True):
+            np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(inv, inv2)
         np.testing.assert_array_equal(src, src2)
         np.testing.assert_array_equal(dst, dst2)
         # the bins are numbered as np.unique orders the packed keys
         _, i3 = np.unique(pack_bins(bin_indices(p, 0.5, math.radians(10))), return_inverse=True)
         np.testing.assert_array_equal(inv, i3.reshape(-1))
+
+
+def _edges(k, pairs):
+    src = np.array([a for a, b in pairs] + [b for a, b in pairs], dtype=np.int64)
+    dst = np.array([b for a, b in pairs] + [a for a, b in pairs], dtype=np.int64)
+    return k, src, dst
+
+
+def test_chained_is_a_sufficient_test_for_one_cluster():
+    assert _chained(*_edges(3, [(0, 1), (1, 2)]))  # a path: each bin touches a lower one
+    assert _chained(*_edges(3, [(0, 2), (1, 2)]))  # bin 1's only neighbour is higher: the last
+    assert not _chained(*_edges(4, [(0, 1), (2, 3)]))  # two clusters
+    assert not _chained(*_edges(3, [(0, 1)]))  # bin 2 alone
+    # one cluster that neither direction chains (1 only above, 2 only below): says nothing
+    assert not _chained(*_edges(4, [(0, 3), (1, 3), (0, 2)]))
+    # a real blob the test decides, and two blobs it must not call one cluster
+    rng = np.random.default_rng(3)
+    blob = np.column_stack([rng.normal(0, 0.5, 400), rng.normal(0, 0.3, 400),
+                            rng.normal(0, 0.08, 400)])
+    cols = bin_columns(blob, 0.5, math.radians(10))
+    k, _, src, dst = _bin_graph(*cols, 36)
+    assert k > 8 and _chained(k, src, dst)
+    assert cluster_labels(blob, 0.5, math.radians(10))[1] == 1
+    two = np.vstack([blob, blob + np.array([6.0, 0.0, 0.0])])
+    cols = bin_columns(two, 0.5, math.radians(10))
+    k, _, src, dst = _bin_graph(*cols, 36)
+    assert not _chained(k, src, dst)
+    labels, n = cluster_labels(two, 0.5, math.radians(10))
+    assert n == 2 and len(set(labels[:400])) == 1 and len(set(labels[400:])) == 1
 
 
 def test_clusters_of_two_separate_clouds_and_one_across_the_yaw_seam(monkeypatch):
@@ -525,3 +558,23 @@ def test_a_nan_particle_does_not_pass_for_one_cluster():
     # the two finite particles alone are two clusters, and one particle is one
     assert cluster_labels(poses[:2], 0.5, math.radians(10))[1] == 2
     assert cluster_labels(poses[:1], 0.5, math.radians(10))[1] == 1
+
+
+def test_hypot_of_integers_is_numpys_formula_bit_for_bit():
+    """The caster's ranges |(k, n(k))| by cv2.magnitude: the same bits as np.sqrt(k*k + n*n) for
+    integer steps up to the step counter's 2^20 (and into a view, as the caster's out rows)."""
+    from tagloc_cli.mcl.raycast import _MAX_STEPS, hypot_of_integers
+
+    rng = np.random.default_rng(6)
+    k = np.concatenate([rng.integers(0, 700, 5000), rng.integers(0, _MAX_STEPS, 5000),
+                        [0, 1, _MAX_STEPS - 1, _MAX_STEPS - 1, 3]]).astype(np.float64)
+    n = np.floor(k * rng.random(k.size))
+    n[-5:] = [0, 0, _MAX_STEPS - 1, 0, 4]
+    want = np.sqrt(k * k + n * n)
+    buf = np.full(k.size + 3, -1.0)
+    view = buf[2:-1]
+    assert hypot_of_integers(k, n, view) is view
+    np.testing.assert_array_equal(view.view(np.int64), want.view(np.int64))
+    assert buf[:2].tolist() == [-1.0, -1.0] and buf[-1] == -1.0  # nothing written outside
+    assert view[-1] == 5.0 and view[0 + k.size - 5] == 0.0
+    assert hypot_of_integers(k[:0], n[:0], np.empty(0)).size == 0

@@ -21,23 +21,25 @@ _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c 
                         if (a, b, c) != (0, 0, 0)], dtype=np.int64)
 
 
-def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int
+def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int,
+               box: tuple[int, int, int, int] | None = None
                ) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """The occupied bins as a graph: their count ``k``, each particle's bin (0 .. k-1, in the
-    order of the packed keys), and the edges ``src -> dst`` between touching bins.
+    order of the packed keys), and the edges ``src -> dst`` between touching bins; ``box``:
+    ``(min ix, max ix, min iy, max iy)`` when the caller has them.
 
     PERF: when the occupied box of bins is small (the usual case: a cloud a few metres wide),
     an occupancy grid over it (``kld.dense_bins``, padded by one bin in x and y) replaces
     np.unique's sort and the neighbour search by sorted keys: its flat index orders bins as the
     packed keys do (x, then y, then yaw), so bins, edges and labels are the same.
     """
-    dense = dense_bins(ix, iy, ia, nyaw)
+    dense = dense_bins(ix, iy, ia, nyaw, box)
     if dense is None:
         return _sorted_bin_graph(ix, iy, ia, nyaw)
     flat, cells, ey = dense
     occupied = np.zeros(cells, dtype=bool)
     occupied[flat] = True
-    cells_used = np.flatnonzero(occupied)
+    cells_used = occupied.nonzero()[0]
     k = cells_used.size
     if k == 1:
         return 1, np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
@@ -50,7 +52,7 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     nb = _neighbour_steps(ey, nyaw)[cells_used % nyaw]
     nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
-    found = np.flatnonzero(nbr >= 0)
+    found = (nbr >= 0).nonzero()[0]
     return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found].astype(np.int64)
 
 
@@ -116,6 +118,26 @@ def _component_roots(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> 
     return parent
 
 
+def _chained(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> bool:
+    """True when every bin but the first touches a lower one, or every bin but the last a higher
+    one (edges ``src -> dst`` in both directions): then every bin reaches the first (the last),
+    so the bins form one cluster. False says nothing.
+
+    PERF: ~8 calls where :func:`_component_roots`' hooking rounds take ~30 (35 of 42 spread
+    estimates at 2 000 particles in benchmarks/update_profile.py, all of beam_tempered's, are
+    decided here). Exact: a sufficient test only.
+    """
+    down = src > dst
+    low = np.zeros(k, dtype=bool)
+    low[src[down]] = True
+    if low[1:].all():
+        return True
+    high = low  # (reused: every bin is written below)
+    high[:] = False
+    high[dst[down]] = True
+    return bool(high[:-1].all())
+
+
 def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
                    cols: tuple[NDArray[np.int64], ...] | None = None
                    ) -> tuple[NDArray[np.int64], int]:
@@ -129,9 +151,13 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
     # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low).
     # No subtraction: a NaN pose's bin is -2^63, and max - min would wrap round to pass the test.
-    if ix.max() <= ix.min() + 1 and iy.max() <= iy.min() + 1 and ia.max() <= ia.min() + 1:
+    box = int(ix.min()), int(ix.max()), int(iy.min()), int(iy.max())
+    if box[1] <= box[0] + 1 and box[3] <= box[2] + 1 and ia.max() <= ia.min() + 1:
         return np.zeros(n, dtype=np.int64), 1
-    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw)  # k >= 2: one bin passed the test above
+    # k >= 2: one bin passed the test above; the box's extremes are dense_bins' (4 passes less)
+    k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw, box)
+    if _chained(k, src, dst):
+        return np.zeros(n, dtype=np.int64), 1
     labels = _component_roots(k, src, dst)
     if not labels.any():  # one cluster (every bin's root is bin 0)
         return np.zeros(n, dtype=np.int64), 1
