@@ -13,7 +13,7 @@ is the README's: every estimate is paired with the ground-truth pose nearest in 
 next to the log), kept when that pose is within 0.2 s; the figures are the mean position error
 and the mean |yaw error| over the run, then mean +- std (sample std) over the seeds. The median
 of the published position covariance (xx + yy, m^2) is printed too: a cloud that never contracts
-shows there. A second position figure scores against the ground truth interpolated at the
+shows there. A second position and yaw figure score against the ground truth interpolated at the
 estimate's stamp (see :func:`score_interpolated`: the jarvis logs' nearest pose is 0.04-0.08 s off).
 
 Variants: ``default`` is tagloc's defaults (whatever ``laser_model_type`` they name), each nav2
@@ -129,23 +129,29 @@ def score(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray, est: 
 
 
 def score_interpolated(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray,
-                       est: np.ndarray) -> float:
-    """Mean position error against the ground truth interpolated at each estimate's stamp, where
+                       est: np.ndarray) -> tuple[float, float]:
+    """Mean position and |yaw| error against the ground truth interpolated at each estimate's stamp
+    (yaw along the shorter turn between the two poses), where
     the two ground-truth poses around it are at most 0.25 s apart (else the nearest within 0.2 s,
     as :func:`score`). On the jarvis logs the ground truth is one pose per scan shifted by the
     clock offset (+0.07 to +0.09 s): the nearest pose is then 0.04-0.08 s away from the scan,
     2-4 cm along the path at 0.45 m/s, which penalizes a filter for following the scan."""
+    from tagloc_cli import geometry as geo
+
     j = np.clip(np.searchsorted(gt_stamps, stamps), 1, gt_stamps.size - 1)
     t0, t1 = gt_stamps[j - 1], gt_stamps[j]
     bracket = (t0 <= stamps) & (stamps <= t1) & (t1 - t0 <= 250_000_000)
     f = np.where(bracket, (stamps - t0) / np.maximum(1, t1 - t0), 0.0)
-    xy = gt_poses[j - 1, :2] + f[:, None] * (gt_poses[j, :2] - gt_poses[j - 1, :2])
+    a, b = gt_poses[j - 1], gt_poses[j]
+    truth = a + f[:, None] * np.column_stack([b[:, :2] - a[:, :2], geo.wrap_angle(b[:, 2] - a[:, 2])])
     prev_closer = np.abs(stamps - t0) <= np.abs(t1 - stamps)
     near = np.where(prev_closer, j - 1, j)
     ok_near = np.abs(gt_stamps[near] - stamps) <= MAX_GT_GAP_NS
-    xy = np.where(bracket[:, None], xy, gt_poses[near, :2])
+    truth = np.where(bracket[:, None], truth, gt_poses[near])
     keep = bracket | ok_near
-    return float(np.hypot(*(est[keep, :2] - xy[keep]).T).mean())
+    e, truth = est[keep], truth[keep]
+    yaw = np.abs(geo.wrap_angle(e[:, 2] - truth[:, 2]))
+    return float(np.hypot(*(e[:, :2] - truth[:, :2]).T).mean()), float(yaw.mean())
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
@@ -166,10 +172,11 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     gt = read_tum(data / log.gt)
     est = result.poses()
     pos, yaw, n = score(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
-    pos_interp = score_interpolated(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
+    pos_interp, yaw_interp = score_interpolated(gt.stamps_ns, gt.poses, result.stamps_ns(), est)
     cov = np.array([r.cov[0, 0] + r.cov[1, 1] for r in result.records])
     row = {k: task[k] for k in ("log", "variant", "params", "seed", "odom_rules")}
-    row.update(pos=pos, yaw=yaw, n=n, pos_interp=pos_interp, cov_med=float(np.median(cov)), wall_s=round(wall, 1),
+    row.update(pos=pos, yaw=yaw, n=n, pos_interp=pos_interp, yaw_interp=yaw_interp,
+               cov_med=float(np.median(cov)), wall_s=round(wall, 1),
                particles_med=float(np.median([r.n_particles for r in result.records])),
                counts=result.counters.counts)
     if task.get("dump"):
@@ -251,7 +258,7 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
     gt = read_tum(data / log.gt)
     st = np.asarray(stamps, dtype=np.int64)
     pos, yaw, n = score(gt.stamps_ns, gt.poses, st, est)
-    pos_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
+    pos_interp, yaw_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
     if task.get("dump"):
         from tagloc_cli.trajectory import format_tum
 
@@ -259,7 +266,8 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
         (Path(task["dump"]) / f"{task['log']}_nav2_seed0.tum").write_text(format_tum(st, est))
     return {"log": task["log"], "variant": "nav2 C core (beam)", "params": {}, "seed": 0,
             "odom_rules": task["odom_rules"], "pos": pos, "yaw": yaw, "n": n,
-            "pos_interp": pos_interp, "cov_med": math.nan, "wall_s": round(time.perf_counter() - t0, 1)}
+            "pos_interp": pos_interp, "yaw_interp": yaw_interp, "cov_med": math.nan,
+            "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 # --------------------------------------------------------------------------- tables
@@ -283,8 +291,8 @@ def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -
             continue
         print(f"\n### {log} (odometry rules: {odom_rules})\n")
         print("| variant | seeds | position (m) | yaw (rad) | position, interpolated gt (m) "
-              "| median cov xx+yy (m²) | params |")
-        print("|---|---|---|---|---|---|---|")
+              "| yaw, interpolated gt (rad) | median cov xx+yy (m²) | params |")
+        print("|---|---|---|---|---|---|---|---|")
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in mine:
             groups.setdefault((r["variant"], json.dumps(r["params"], sort_keys=True)), []).append(r)
@@ -293,9 +301,11 @@ def print_tables(rows: list[dict[str, Any]], logs: list[str], odom_rules: str) -
             cov = np.nanmedian([r["cov_med"] for r in rs]) if any(
                 math.isfinite(r["cov_med"]) for r in rs) else math.nan
             interp = [r["pos_interp"] for r in rs if "pos_interp" in r]
+            yaw_interp = [r["yaw_interp"] for r in rs if "yaw_interp" in r]
             print(f"| {variant} | {len(rs)} | {mean_std([r['pos'] for r in rs])} | "
                   f"{mean_std([r['yaw'] for r in rs])} | "
                   f"{mean_std(interp) if len(interp) == len(rs) else '-'} | "
+                  f"{mean_std(yaw_interp) if len(yaw_interp) == len(rs) else '-'} | "
                   f"{'-' if not math.isfinite(cov) else f'{cov:.3f}'} | {params} |")
 
 
