@@ -241,3 +241,27 @@ def test_uniform_weights_cluster_weight_is_their_running_sum_bit_for_bit():
     # a different count is a different sum (the cache is keyed on n too)
     pf.set_particles(pf.poses[:700].copy())
     assert pf.estimate().cluster_weight == float(np.cumsum(pf.weights)[-1])
+
+
+@pytest.mark.parametrize("n", [1, 7, 700, 2000, 10001])
+def test_uniform_weights_estimate_is_the_general_paths_bit_for_bit(n):
+    """The estimate of uniform weights (after a resampling) takes its normalized weights and
+    n_eff from caches keyed on (value, n): pose, covariances and n_eff are the general path's
+    (the same weights as a plain array) bit for bit, for one cluster and for two."""
+    rng = np.random.default_rng(n)
+    for spread in (0.05, 3.0):  # one cluster; several
+        pf = ParticleFilter(AmclParams(), rng)
+        pf.set_particles(np.column_stack([rng.normal(1.0, spread, n), rng.normal(2.0, spread, n),
+                                          rng.normal(0.3, 0.02, n)]))
+        assert pf.log_weights is pf._uniform_lw
+        fast = pf.estimate()
+        pf.log_weights = pf.log_weights.copy()  # the general path: not the uniform object
+        pf._n_eff_cache = None
+        slow = pf.estimate()
+        assert fast.n_clusters == slow.n_clusters
+        for a, b in ((fast.pose, slow.pose), (fast.cov, slow.cov),
+                     (fast.cluster_cov, slow.cluster_cov)):
+            np.testing.assert_array_equal(a, b)
+        assert fast.n_eff == slow.n_eff and fast.cluster_weight == slow.cluster_weight
+        if n > 100:
+            assert (fast.n_clusters > 1) == (spread > 1.0)

@@ -61,7 +61,7 @@ def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     return log_w - total, total
 
 
-def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
+def _moments(xycs: F64, w: F64, wn: F64 | None = None) -> tuple[F64, F64]:
     """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale);
     ``xycs (4, N)``: the rows x, y, cos yaw, sin yaw (made C-contiguous first: an F-ordered
     block's rows would not sum pairwise).
@@ -71,11 +71,11 @@ def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
     one waits for a thread that is not scheduled (24 ms wall for a 10^5 dot instead of 0.1 ms);
     the pairwise sum is as accurate and the same on any core count. The rows are reduced
     together (``sum(axis=1)`` of a C-contiguous block sums each row pairwise, as a 1-D sum: the
-    same bits in 10 numpy calls instead of 20).
+    same bits in 10 numpy calls instead of 20). ``wn``: ``w / w.sum()`` when the caller has it.
     """
     xycs = np.ascontiguousarray(xycs)
-    total = float(w.sum())
-    wn = w / total
+    if wn is None:
+        wn = w / float(w.sum())
     prod = np.multiply(xycs, wn)
     mx, my, c, s = prod.sum(axis=1).tolist()
     d = xycs[:2] - np.array([[mx], [my]])  # dx, dy
@@ -100,6 +100,25 @@ def _moments(xycs: F64, w: F64) -> tuple[F64, F64]:
 def _running_total(value: float, n: int) -> float:
     """``np.cumsum(np.full(n, value))[-1]``: the sum of n copies of value, added in order."""
     return float(np.cumsum(np.full(n, value))[-1])
+
+
+@functools.lru_cache(maxsize=16)
+def _uniform_n_eff(log_weight: float, n: int) -> float:
+    """``1 / sum(exp(2 lw))`` of n log-weights equal to ``log_weight``: every term is
+    ``exp(2 lw[0])`` (the same bits as the elementwise exp, tested), summed as np.sum sums
+    the array. PERF: cached per (value, n), ~6 us an estimate at 2 000 particles."""
+    return float(1.0 / np.full(n, float(np.exp(np.array([2.0 * log_weight]))[0])).sum())
+
+
+@functools.lru_cache(maxsize=16)
+def _uniform_shares(value: float, n: int) -> F64:
+    """``w / w.sum()`` of n weights equal to ``value`` (read-only): the pairwise sum of the
+    array, then one division by it per element, so n copies of one quotient. PERF: cached per
+    (value, n) for :func:`_moments` of the uniform weights after a resampling."""
+    w = np.full(n, value)
+    shares = w / float(w.sum())
+    shares.flags.writeable = False
+    return shares
 
 
 class ParticleFilter:
@@ -162,12 +181,10 @@ class ParticleFilter:
         c = self._n_eff_cache
         if c is None or c[0] is not lw:
             if lw is self._uniform_lw:
-                # every term is exp(2 lw[0]): the same bits as the elementwise exp (tested),
-                # summed as np.sum sums the array
-                sq = np.full(lw.size, float(np.exp(2.0 * lw[:1])[0])).sum()
+                n_eff = _uniform_n_eff(float(lw[0]), lw.size)
             else:
-                sq = np.sum(np.exp(2.0 * lw))
-            c = self._n_eff_cache = (lw, float(1.0 / sq))
+                n_eff = float(1.0 / np.sum(np.exp(2.0 * lw)))
+            c = self._n_eff_cache = (lw, n_eff)
         return c[1]
 
     def cos_sin(self) -> F64:
@@ -319,7 +336,7 @@ class ParticleFilter:
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
         wrapped = self._wrapped is self.poses
         trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
-        sel = idx[self.rng.permutation(m)]
+        sel = idx.take(self.rng.permutation(m))
         cand = self.poses.take(sel, axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
@@ -441,9 +458,10 @@ class ParticleFilter:
             # bincount's one bin: the weights added in order from 0, as cumsum adds them (PERF:
             # uniform weights, as after every resampling, are n copies of one value: their
             # running sum is cached per (value, n), ~10 us of a sequential pass at 2 000)
-            cluster_weight = (_running_total(float(w[0]), n) if self.log_weights is self._uniform_lw
+            uniform = self.log_weights is self._uniform_lw
+            cluster_weight = (_running_total(float(w[0]), n) if uniform
                               else float(w.cumsum()[-1]))
-            pose, cov = _moments(xycs, w)
+            pose, cov = _moments(xycs, w, _uniform_shares(float(w[0]), n) if uniform else None)
             cluster_cov = cov.copy()
         else:
             cw = np.bincount(labels, weights=w, minlength=n_clusters)
@@ -452,7 +470,8 @@ class ParticleFilter:
             sel = labels == best
             # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
             pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
-            _, cov = _moments(xycs, w)
+            _, cov = _moments(xycs, w, _uniform_shares(float(w[0]), n)
+                              if self.log_weights is self._uniform_lw else None)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=cluster_weight, n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)

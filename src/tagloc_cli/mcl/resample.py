@@ -10,6 +10,8 @@ lowest variance of the usual schemes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -24,7 +26,7 @@ def systematic_counts(weights: NDArray[np.float64], n: int, rng: np.random.Gener
         return np.zeros(w.size, dtype=np.int64)
     cum = w.cumsum()
     total = cum[-1]
-    if not np.isfinite(total) or total <= 0.0:
+    if not math.isfinite(total) or total <= 0.0:  # (math: no numpy scalar call, ~1 us)
         raise ValueError("weights must have a positive, finite sum")
     scaled = np.multiply(cum, n / total, out=cum)  # in place: the same bits, two passes less
     scaled[-1] = n  # no drift: the last pointer always lands inside
