@@ -110,14 +110,22 @@ def _uniform_n_eff(log_weight: float, n: int) -> float:
     return float(1.0 / np.full(n, float(np.exp(np.array([2.0 * log_weight]))[0])).sum())
 
 
-@functools.lru_cache(maxsize=16)
-def _uniform_shares(value: float, n: int) -> F64:
-    """``w / w.sum()`` of n weights equal to ``value`` (read-only): the pairwise sum of the
-    array, then one division by it per element, so n copies of one quotient. PERF: cached per
-    (value, n) for :func:`_moments` of the uniform weights after a resampling."""
-    w = np.full(n, value)
-    shares = w / float(w.sum())
-    shares.flags.writeable = False
+_SHARES: dict[tuple[float, int], F64] = {}
+
+
+def _uniform_shares(w: F64) -> F64:
+    """``w / w.sum()`` (read-only) of uniform weights ``w`` (n copies of one value): the
+    pairwise sum of the array, then one division by it per element, so n copies of one
+    quotient. PERF: kept per (value, n) for :func:`_moments` of the uniform weights after a
+    resampling (the 16 latest: a KLD run's counts vary); a miss costs what the division did."""
+    key = (float(w[0]), int(w.size))
+    shares = _SHARES.get(key)
+    if shares is None:
+        shares = w / float(w.sum())
+        shares.flags.writeable = False
+        if len(_SHARES) >= 16:
+            del _SHARES[next(iter(_SHARES))]  # the oldest
+        _SHARES[key] = shares
     return shares
 
 
@@ -461,7 +469,7 @@ class ParticleFilter:
             uniform = self.log_weights is self._uniform_lw
             cluster_weight = (_running_total(float(w[0]), n) if uniform
                               else float(w.cumsum()[-1]))
-            pose, cov = _moments(xycs, w, _uniform_shares(float(w[0]), n) if uniform else None)
+            pose, cov = _moments(xycs, w, _uniform_shares(w) if uniform else None)
             cluster_cov = cov.copy()
         else:
             cw = np.bincount(labels, weights=w, minlength=n_clusters)
@@ -470,8 +478,8 @@ class ParticleFilter:
             sel = labels == best
             # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
             pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
-            _, cov = _moments(xycs, w, _uniform_shares(float(w[0]), n)
-                              if self.log_weights is self._uniform_lw else None)
+            _, cov = _moments(xycs, w, _uniform_shares(w) if self.log_weights is self._uniform_lw
+                              else None)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=cluster_weight, n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)
