@@ -97,9 +97,17 @@ def _moments(xycs: F64, w: F64, wn: F64 | None = None) -> tuple[F64, F64]:
 
 
 @functools.lru_cache(maxsize=16)
-def _running_total(value: float, n: int) -> float:
-    """``np.cumsum(np.full(n, value))[-1]``: the sum of n copies of value, added in order."""
-    return float(np.cumsum(np.full(n, value))[-1])
+def _uniform_sums(value: float, n: int) -> tuple[float, F64]:
+    """Of n weights equal to ``value`` (uniform weights, as after every resampling): their sum
+    added in order from 0 (``cumsum(w)[-1]``, as bincount's one bin adds them) and their shares
+    ``w / w.sum()`` (read-only: the pairwise sum, then one division per element, so n copies of
+    one quotient), the same bits as from the array itself. PERF: cached per (value, n), ~15 us
+    of sequential and elementwise passes an estimate at 2 000 particles (the 16 latest: a KLD
+    run's counts vary)."""
+    w = np.full(n, value)
+    shares = w / float(w.sum())
+    shares.flags.writeable = False
+    return float(w.cumsum()[-1]), shares
 
 
 @functools.lru_cache(maxsize=16)
@@ -108,25 +116,6 @@ def _uniform_n_eff(log_weight: float, n: int) -> float:
     ``exp(2 lw[0])`` (the same bits as the elementwise exp, tested), summed as np.sum sums
     the array. PERF: cached per (value, n), ~6 us an estimate at 2 000 particles."""
     return float(1.0 / np.full(n, float(np.exp(np.array([2.0 * log_weight]))[0])).sum())
-
-
-_SHARES: dict[tuple[float, int], F64] = {}
-
-
-def _uniform_shares(w: F64) -> F64:
-    """``w / w.sum()`` (read-only) of uniform weights ``w`` (n copies of one value): the
-    pairwise sum of the array, then one division by it per element, so n copies of one
-    quotient. PERF: kept per (value, n) for :func:`_moments` of the uniform weights after a
-    resampling (the 16 latest: a KLD run's counts vary); a miss costs what the division did."""
-    key = (float(w[0]), int(w.size))
-    shares = _SHARES.get(key)
-    if shares is None:
-        shares = w / float(w.sum())
-        shares.flags.writeable = False
-        if len(_SHARES) >= 16:
-            del _SHARES[next(iter(_SHARES))]  # the oldest
-        _SHARES[key] = shares
-    return shares
 
 
 class ParticleFilter:
@@ -465,11 +454,13 @@ class ParticleFilter:
         if n_clusters == 1:
             # bincount's one bin: the weights added in order from 0, as cumsum adds them (PERF:
             # uniform weights, as after every resampling, are n copies of one value: their
-            # running sum is cached per (value, n), ~10 us of a sequential pass at 2 000)
-            uniform = self.log_weights is self._uniform_lw
-            cluster_weight = (_running_total(float(w[0]), n) if uniform
-                              else float(w.cumsum()[-1]))
-            pose, cov = _moments(xycs, w, _uniform_shares(w) if uniform else None)
+            # running sum and shares are cached per (value, n), see _uniform_sums)
+            if self.log_weights is self._uniform_lw:
+                cluster_weight, shares = _uniform_sums(float(w[0]), n)
+                pose, cov = _moments(xycs, w, shares)
+            else:
+                cluster_weight = float(w.cumsum()[-1])
+                pose, cov = _moments(xycs, w)
             cluster_cov = cov.copy()
         else:
             cw = np.bincount(labels, weights=w, minlength=n_clusters)
@@ -478,8 +469,8 @@ class ParticleFilter:
             sel = labels == best
             # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
             pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
-            _, cov = _moments(xycs, w, _uniform_shares(w) if self.log_weights is self._uniform_lw
-                              else None)
+            _, cov = _moments(xycs, w, _uniform_sums(float(w[0]), n)[1]
+                              if self.log_weights is self._uniform_lw else None)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=cluster_weight, n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)
