@@ -23,8 +23,9 @@ from tagloc_cli.mcl.params import AmclParams
 from tagloc_cli.mcl.raycast import RangeCaster, tile_rows
 
 # exp() of an argument below about -512 takes libm's slow special-case path (2-4x the cost of
-# the ordinary one, measured here); exp(-500) = 7.1e-218 is already far below any pz term's
-# half-ulp (see _exp_floor)
+# the ordinary one, measured here), and cv2.exp's is ~30x slower where its results are
+# subnormal (-745 to -708); exp(-500) = 7.1e-218 is already far below any pz term's half-ulp
+# (see _exp_floor)
 _EXP_FLOOR = -500.0
 
 
@@ -148,8 +149,9 @@ class BeamModel:
         """``expected (rows, B) -> (pz, spare, rows)``: the beam model's pz (hit, short, max,
         random) flat in a reused buffer, and a spare buffer of the same size, computed with
         the per-beam terms tiled once and every pass in place (broadcasting against (B,) rows
-        costs several times a plain elementwise pass). The same operations on the same operands
-        as :meth:`pz_cubed`'s broadcast form, so the same bits; the callers reduce pz their way.
+        costs several times a plain elementwise pass). With ``exact``, the same operations on the
+        same operands as :meth:`pz_cubed`'s broadcast form, so the same bits (without, the exp's
+        last bits are OpenCV's); the callers reduce pz their way.
 
         ``exp32``: the Gaussian's exp() in float32 (numpy's SIMD loop), the rest in float64: a
         rounding change, for tagloc's own models only (``BeamTemperedModel``). Otherwise the
@@ -199,8 +201,8 @@ class BeamModel:
         return pz
 
     def _pz_cubed_sums(self, obs: F64, rmax: float) -> Callable[[F64], F64]:
-        """``expected (rows, B) -> pz_cubed(obs, expected, rmax).sum(axis=1)``, bit for bit
-        (:meth:`_pz_pass`)."""
+        """``expected (rows, B) -> pz_cubed(obs, expected, rmax).sum(axis=1)``, bit for bit with
+        ``exact`` (:meth:`_pz_pass`)."""
         b = obs.size
         pz_pass = self._pz_pass(obs, rmax)
 

@@ -172,8 +172,8 @@ class BeamTemperedModel(BeamModel):
     def _log_pz_sums_per_beam(self, obs: F64, rmax: float,
                               terms: tuple[F64, F64] | None = None) -> Callable[[F64], F64]:
         """:meth:`_log_pz_sums` as one float64 log per beam, pz floored at the smallest positive
-        double: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: the same bits as
-        the plain broadcast form)."""
+        double: pz from ``BeamModel._pz_pass`` (tiled terms, in-place passes: with ``exact``, the
+        same bits as the plain broadcast form)."""
         b = obs.size
         pz_pass = self._pz_pass(obs, rmax, terms=terms)
 
