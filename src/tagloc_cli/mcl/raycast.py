@@ -283,7 +283,7 @@ class RangeCaster:
             keep = np.logical_not(done, out=done).nonzero()[0]
             m2 = m + keep.size
             for i, src in ((0, bs), (1, sn), (2, sl), (3, kp), (5, k)):
-                src.take(keep, out=cur[i][m:m2])
+                src.take(keep, out=cur[i][m:m2], mode="wrap")
             np.add(keep, r0, out=cur[4][m:m2], casting="unsafe")  # ray id
             m = m2
         knbuf = ws["kn"]
@@ -299,13 +299,13 @@ class RangeCaster:
             n_done = int(np.count_nonzero(done))
             if n_done > _COMPACT * m or n_done == m:
                 # record every ray's k; the unfinished ones are overwritten later
-                kfin.put(act, k_next)
+                kfin[act] = k_next
                 if n_done == m:
                     break
                 keep = np.logical_not(done, out=done).nonzero()[0]
                 m2 = keep.size
                 for src, dst in zip(cur, alt, strict=True):
-                    src[:m].take(keep, out=dst[:m2])
+                    src[:m].take(keep, out=dst[:m2], mode="wrap")
                 cur, alt = alt, cur
                 m = m2
         # ranges from the final steps: n = n(k) as in the passes, range = |(k, n)| cells; a ray
@@ -357,7 +357,7 @@ class RangeCaster:
             np.equal(k_next, k, out=done)
 
     def _walk(self, bs: NDArray[np.int32], sn: NDArray[np.int32], sl: NDArray[np.float64],
-              kp: NDArray[np.int32], act: NDArray[np.int32], k: NDArray[np.int32],
+              kp: NDArray[np.int32], act: NDArray[np.intp], k: NDArray[np.int32],
               kfin: NDArray[np.int32]) -> None:
         """Finish the rays ``act`` cell by cell: ``kfin[act]`` = the first step from ``k`` on whose
         cell is not free, or ``kp`` (parked) if none is before it: the step the passes reach.
@@ -400,7 +400,9 @@ class RangeCaster:
                 ws["sn" + suffix] = np.empty(cap, dtype=np.int32)
                 ws["slope" + suffix] = np.empty(cap)
                 ws["kp" + suffix] = np.empty(cap, dtype=np.int32)
-                ws["act" + suffix] = np.empty(cap, dtype=np.int32)
+                # intp: kfin[act] = ... with intp indices is 3x faster than put() (which
+                # converts the indices and checks them) and 2x faster than with int32 ones
+                ws["act" + suffix] = np.empty(cap, dtype=np.intp)
                 ws["k" + suffix] = np.empty(cap, dtype=np.int32)
             ws["slope_full"] = np.empty(cap)
             ws["kp_full"] = np.empty(cap, dtype=np.int32)
