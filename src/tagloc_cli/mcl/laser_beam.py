@@ -20,7 +20,7 @@ from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.laser import F64, LaserObservation, PreparedScan, laser_origins, prepare_scan
 from tagloc_cli.mcl.params import AmclParams
-from tagloc_cli.mcl.raycast import RangeCaster, tile_rows
+from tagloc_cli.mcl.raycast import RangeCaster, cv2_into, tile_rows
 
 # exp() of an argument below about -512 takes libm's slow special-case path (2-4x the cost of
 # the ordinary one, measured here), and cv2.exp's is ~30x slower where its results are
@@ -49,11 +49,7 @@ def fast_exp(x: F64) -> F64:
     """``exp(x)`` in place for a C-contiguous float64 ``x``, by OpenCV: within 3 ulp of numpy's
     (libm's) exp, the same special values (0 below -745, inf above 709.8, NaN), on the calling
     thread (``cv2.exp`` does not use OpenCV's thread pool). Returns ``x``."""
-    if x.size:
-        out = cv2.exp(x, dst=x)
-        if out is not x:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
-            x[...] = out.reshape(x.shape)
-    return x
+    return cv2_into(cv2.exp(x, dst=x), x) if x.size else x
 
 
 def cube(x: F64, out: F64) -> F64:
@@ -61,11 +57,7 @@ def cube(x: F64, out: F64) -> F64:
     OpenCV raises to an integer power by repeated multiplication, ``x * (x * x)`` here, the same
     bits as numpy's ``(x * x) * x`` (a product of the same two operands), in one pass instead of
     two (42 against 81 us for 120k beams here), on the calling thread. Returns ``out``."""
-    if x.size:
-        got = cv2.pow(x, 3, out)
-        if got is not out:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
-            out[...] = got.reshape(out.shape)
-    return out
+    return cv2_into(cv2.pow(x, 3, out), out) if x.size else out
 
 
 class BeamModel:

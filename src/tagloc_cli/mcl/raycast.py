@@ -82,11 +82,19 @@ def hypot_of_integers(x: NDArray[np.float64], y: NDArray[np.float64],
     sqrt is correctly rounded in both. PERF: one pass instead of four (26 against 76 us for
     32k rays here), on the calling thread. Returns ``out``.
     """
-    if out.size:
-        got = cv2.magnitude(x, y, out)
-        if got is not out:  # (OpenCV reallocates a dst it cannot write: not for these arrays)
-            out[...] = got.reshape(out.shape)
+    return cv2_into(cv2.magnitude(x, y, out), out) if out.size else out
+
+
+def cv2_into(got: NDArray[Any], out: NDArray[Any]) -> NDArray[Any]:
+    """``out`` holding ``got``, what an OpenCV call given ``dst=out`` returned: OpenCV writes a
+    dst it can use and returns it, and returns a new array for one it cannot (a 0-d array, or
+    another size; a non-contiguous one raises), copied here. The mcl buffers given to OpenCV
+    are never reallocated; the copy keeps the result right should OpenCV ever do so."""
+    if got is not out:
+        out[...] = got.reshape(out.shape)
     return out
+
+
 # Per orientation code (4 steep + 2 xneg + yneg): which of a start cell's [x, wp-1-x, y, hp-1-y]
 # is its major and its minor coordinate there
 _X_COL = np.array([(c >> 1) & 1 for c in range(8)])
