@@ -142,8 +142,7 @@ def score_interpolated(gt_stamps: np.ndarray, gt_poses: np.ndarray, stamps: np.n
     t0, t1 = gt_stamps[j - 1], gt_stamps[j]
     bracket = (t0 <= stamps) & (stamps <= t1) & (t1 - t0 <= 250_000_000)
     f = np.where(bracket, (stamps - t0) / np.maximum(1, t1 - t0), 0.0)
-    a, b = gt_poses[j - 1], gt_poses[j]
-    truth = a + f[:, None] * np.column_stack([b[:, :2] - a[:, :2], geo.wrap_angle(b[:, 2] - a[:, 2])])
+    truth = geo.se2_interpolate(gt_poses[j - 1], gt_poses[j], f)
     prev_closer = np.abs(stamps - t0) <= np.abs(t1 - stamps)
     near = np.where(prev_closer, j - 1, j)
     ok_near = np.abs(gt_stamps[near] - stamps) <= MAX_GT_GAP_NS

@@ -61,7 +61,7 @@ def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     return log_w - total, total
 
 
-def _moments(xycs: F64, w: F64, wn: F64 | None = None) -> tuple[F64, F64]:
+def _moments(xycs: F64, w: F64, wn: F64 | float | None = None) -> tuple[F64, F64]:
     """Weighted mean (circular yaw) and nav2-style covariance for weights ``w`` (any scale);
     ``xycs (4, N)``: the rows x, y, cos yaw, sin yaw (made C-contiguous first: an F-ordered
     block's rows would not sum pairwise).
@@ -71,7 +71,8 @@ def _moments(xycs: F64, w: F64, wn: F64 | None = None) -> tuple[F64, F64]:
     one waits for a thread that is not scheduled (24 ms wall for a 10^5 dot instead of 0.1 ms);
     the pairwise sum is as accurate and the same on any core count. The rows are reduced
     together (``sum(axis=1)`` of a C-contiguous block sums each row pairwise, as a 1-D sum: the
-    same bits in 10 numpy calls instead of 20). ``wn``: ``w / w.sum()`` when the caller has it.
+    same bits in 10 numpy calls instead of 20). ``wn``: ``w / w.sum()`` when the caller has it
+    (one float for uniform weights: every share is the same quotient, broadcast to the same bits).
     """
     xycs = np.ascontiguousarray(xycs)
     if wn is None:
@@ -97,17 +98,15 @@ def _moments(xycs: F64, w: F64, wn: F64 | None = None) -> tuple[F64, F64]:
 
 
 @functools.lru_cache(maxsize=16)
-def _uniform_sums(value: float, n: int) -> tuple[float, F64]:
+def _uniform_sums(value: float, n: int) -> tuple[float, float]:
     """Of n weights equal to ``value`` (uniform weights, as after every resampling): their sum
-    added in order from 0 (``cumsum(w)[-1]``, as bincount's one bin adds them) and their shares
-    ``w / w.sum()`` (read-only: the pairwise sum, then one division per element, so n copies of
-    one quotient), the same bits as from the array itself. PERF: cached per (value, n), ~15 us
-    of sequential and elementwise passes an estimate at 2 000 particles (the 16 latest: a KLD
-    run's counts vary)."""
+    added in order from 0 (``cumsum(w)[-1]``, as bincount's one bin adds them) and their one
+    share ``value / w.sum()`` (``w / w.sum()`` is n copies of it: the pairwise sum, then one
+    division per element), the same bits as from the array itself. PERF: cached per (value, n),
+    ~15 us of sequential and elementwise passes an estimate at 2 000 particles (the 16 latest:
+    a KLD run's counts vary)."""
     w = np.full(n, value)
-    shares = w / float(w.sum())
-    shares.flags.writeable = False
-    return float(w.cumsum()[-1]), shares
+    return float(w.cumsum()[-1]), value / float(w.sum())
 
 
 @functools.lru_cache(maxsize=16)
@@ -451,16 +450,14 @@ class ParticleFilter:
             t[1].take(t[2], axis=1, out=xycs[2:])  # the resampled particles' parents'
         else:
             xycs[2:] = self.cos_sin()
+        # PERF: uniform weights, as after every resampling, are n copies of one value: their
+        # running sum and share are cached per (value, n), see _uniform_sums
+        uniform = _uniform_sums(float(w[0]), n) if self.log_weights is self._uniform_lw else None
+        share = None if uniform is None else uniform[1]
         if n_clusters == 1:
-            # bincount's one bin: the weights added in order from 0, as cumsum adds them (PERF:
-            # uniform weights, as after every resampling, are n copies of one value: their
-            # running sum and shares are cached per (value, n), see _uniform_sums)
-            if self.log_weights is self._uniform_lw:
-                cluster_weight, shares = _uniform_sums(float(w[0]), n)
-                pose, cov = _moments(xycs, w, shares)
-            else:
-                cluster_weight = float(w.cumsum()[-1])
-                pose, cov = _moments(xycs, w)
+            # bincount's one bin: the weights added in order from 0, as cumsum adds them
+            cluster_weight = float(w.cumsum()[-1]) if uniform is None else uniform[0]
+            pose, cov = _moments(xycs, w, share)
             cluster_cov = cov.copy()
         else:
             cw = np.bincount(labels, weights=w, minlength=n_clusters)
@@ -469,8 +466,7 @@ class ParticleFilter:
             sel = labels == best
             # compress, not xycs[:, sel]: that is F-ordered, whose rows would not sum pairwise
             pose, cluster_cov = _moments(xycs.compress(sel, axis=1), w[sel])
-            _, cov = _moments(xycs, w, _uniform_sums(float(w[0]), n)[1]
-                              if self.log_weights is self._uniform_lw else None)
+            _, cov = _moments(xycs, w, share)
         return Estimate(pose=pose, cov=cov, cluster_cov=cluster_cov,
                         cluster_weight=cluster_weight, n_particles=self.n,
                         n_eff=self.n_eff, n_clusters=n_clusters)

@@ -292,7 +292,7 @@ class RangeCaster:
             m2 = m + keep.size
             for i, src in ((0, bs), (1, sn), (2, sl), (3, kp), (5, k)):
                 src.take(keep, out=cur[i][m:m2], mode="wrap")
-            np.add(keep, r0, out=cur[4][m:m2], casting="unsafe")  # ray id
+            np.add(keep, r0, out=cur[4][m:m2])  # ray id (intp, as keep)
             m = m2
         knbuf = ws["kn"]
         while m:
