@@ -71,6 +71,15 @@ CLOCK: list[Callable[[], float]] = [time.process_time]
 _INNER: list[float] = []
 
 
+def _book(stage: str, dt: float) -> None:
+    """Count a wrapped call of ``dt`` to ``stage``, less its inner wrapped calls' time, and add
+    ``dt`` to the enclosing call's inner time (the call's ``_INNER`` entry is popped here)."""
+    TOTALS[stage] += dt - _INNER.pop()
+    CALLS[stage] += 1
+    if _INNER:
+        _INNER[-1] += dt
+
+
 def _timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
     clock = CLOCK[0]
 
@@ -80,11 +89,7 @@ def _timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         try:
             return fn(*args, **kw)
         finally:
-            dt = clock() - t0
-            TOTALS[stage] += dt - _INNER.pop()
-            CALLS[stage] += 1
-            if _INNER:
-                _INNER[-1] += dt
+            _book(stage, clock() - t0)
 
     return wrapper
 
@@ -100,11 +105,7 @@ def _timed_iter(stage: str, it: Iterator[Any]) -> Iterator[Any]:
         except StopIteration:
             return
         finally:
-            dt = clock() - t0
-            TOTALS[stage] += dt - _INNER.pop()
-            CALLS[stage] += 1
-            if _INNER:
-                _INNER[-1] += dt
+            _book(stage, clock() - t0)
         yield item
 
 
