@@ -103,20 +103,36 @@ def pose_difference(T: F64, T_ref: F64) -> F64:
     return np.concatenate([T[:3, 3] - T_ref[:3, 3], so3_log(T[:3, :3] @ T_ref[:3, :3].T)])
 
 
-def _project(K: F64, T: F64, obj: F64) -> F64:
+def _intrinsics(K: F64) -> tuple[F64, F64, F64]:
+    """``K``'s focal lengths, principal point and skew row, as :func:`_project_with` takes them."""
+    return np.array([K[0, 0], K[1, 1]]), np.array([K[0, 2], K[1, 2]]), np.array([K[0, 1], 0.0])
+
+
+def _project_with(intr: tuple[F64, F64, F64], T: F64, obj: F64) -> F64:
+    # PERF: the intrinsics' three small arrays are built once per tag (estimate_tag_pose
+    # projects three poses), not once per projection; the same operations in the same order
+    f, c, skew = intr
     pc = obj @ T[:3, :3].T + T[:3, 3]
     uv = pc[:, :2] / pc[:, 2:3]
-    return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]]) + \
-        uv[:, 1:2] * np.array([K[0, 1], 0.0])
+    return uv * f + c + uv[:, 1:2] * skew
+
+
+def _project(K: F64, T: F64, obj: F64) -> F64:
+    return _project_with(_intrinsics(K), T, obj)
 
 
 def _rms(a: F64, b: F64) -> float:
-    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+    # sum / n is what np.mean computes (the same add.reduce, then one division), without its
+    # Python wrapper; math.sqrt and np.sqrt are both the correctly rounded square root
+    sq = np.add.reduce((a - b) ** 2, axis=1)
+    return math.sqrt(float(np.add.reduce(sq)) / sq.shape[0])
 
 
 def _rt_to_T(rvec: NDArray[Any], tvec: NDArray[Any]) -> F64:
     T = np.eye(4)
-    T[:3, :3] = so3_exp(np.asarray(rvec).reshape(3))
+    # (so3_exp without its copies: OpenCV's rvec is float64 (3, 1) already, the same numbers)
+    r, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    T[:3, :3] = r
     T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
     return T
 
@@ -222,10 +238,11 @@ def estimate_tag_pose(
     if n < 1:
         raise DegenerateTagError(f"tag {det.id}: PnP found no pose")
     sols = [_rt_to_T(r, t) for r, t in zip(rvecs, tvecs, strict=False)]
-    sols = [T for T in sols if np.all(np.isfinite(T)) and T[2, 3] > 0]
+    sols = [T for T in sols if np.isfinite(T).all() and T[2, 3] > 0]
     if not sols:
         raise DegenerateTagError(f"tag {det.id}: no PnP solution in front of the camera")
-    errs = [_rms(_project(K, T, obj), und) for T in sols]
+    intr = _intrinsics(K)
+    errs = [_rms(_project_with(intr, T, obj), und) for T in sols]
     order = np.argsort(errs)
     best = sols[order[0]]
     best_err = errs[order[0]]
@@ -238,8 +255,8 @@ def estimate_tag_pose(
         r1, t1 = cv2.solvePnPRefineLM(obj, und.reshape(-1, 1, 2), K, None, r0.copy(),
                                       best[:3, 3].reshape(3, 1).copy())
         polished = _rt_to_T(r1, t1)
-        err1 = _rms(_project(K, polished, obj), und)
-        if np.all(np.isfinite(polished)) and polished[2, 3] > 0 and err1 <= best_err:
+        err1 = _rms(_project_with(intr, polished, obj), und)
+        if np.isfinite(polished).all() and polished[2, 3] > 0 and err1 <= best_err:
             best, best_err = polished, err1
     if covariance:
         cov, singular = pose_covariance(camera, best, obj, corners, sigma_px)
