@@ -117,10 +117,6 @@ def _project_with(intr: tuple[F64, F64, F64], T: F64, obj: F64) -> F64:
     return uv * f + c + uv[:, 1:2] * skew
 
 
-def _project(K: F64, T: F64, obj: F64) -> F64:
-    return _project_with(_intrinsics(K), T, obj)
-
-
 def _rms(a: F64, b: F64) -> float:
     # sum / n is what np.mean computes (the same add.reduce, then one division), without its
     # Python wrapper; math.sqrt and np.sqrt are both the correctly rounded square root
@@ -140,11 +136,12 @@ def _rt_to_T(rvec: NDArray[Any], tvec: NDArray[Any]) -> F64:
 def projection_jacobian(K: F64, T: F64, obj: F64, step: float = 1e-6) -> F64:
     """d(projected corners, flattened x0 y0 x1 y1 ...)/d([δt, δr]) by central differences."""
     J = np.empty((2 * len(obj), 6))
+    intr = _intrinsics(K)
     for k in range(6):
         d = np.zeros(6)
         d[k] = step
-        J[:, k] = (_project(K, perturb_pose(T, d), obj)
-                   - _project(K, perturb_pose(T, -d), obj)).ravel() / (2 * step)
+        J[:, k] = (_project_with(intr, perturb_pose(T, d), obj)
+                   - _project_with(intr, perturb_pose(T, -d), obj)).ravel() / (2 * step)
     return J
 
 
