@@ -126,9 +126,7 @@ def _rms(a: F64, b: F64) -> float:
 
 def _rt_to_T(rvec: NDArray[Any], tvec: NDArray[Any]) -> F64:
     T = np.eye(4)
-    # (so3_exp without its copies: OpenCV's rvec is float64 (3, 1) already, the same numbers)
-    r, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-    T[:3, :3] = r
+    T[:3, :3] = so3_exp(rvec)  # (OpenCV's rvec: float64 (3, 1), taken as it is)
     T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
     return T
 
