@@ -109,7 +109,7 @@ def sightings_ns(log: Path, tags: Path, max_distance_m: float = 6.0) -> np.ndarr
     """Stamps of the frames where the detector finds a tag of the map within range."""
     from tagloc_cli.logs import open_log
     from tagloc_cli.tagmap import load_tagmap
-    from tagloc_cli.tags.camera import CameraModel
+    from tagloc_cli.tags.camera import log_camera
     from tagloc_cli.tags.detect import make_detector
     from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
@@ -117,10 +117,7 @@ def sightings_ns(log: Path, tags: Path, max_distance_m: float = 6.0) -> np.ndarr
     det = make_detector(tm.family)  # the default backend, the one the fused replays use
     out = []
     with open_log(log) as reader:
-        cam = None
-        for ev in reader.events(roles={"camera_info"}):
-            cam = CameraModel.from_camera_info_event(ev, "camera_info")
-            break
+        cam = log_camera(reader)
         assert cam is not None
         for ev in reader.events(roles={"image"}):
             for d in det.detect(ev.gray()):

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _best(fn, reps: int) -> tuple[float, object]:
+def best_of(fn, reps: int) -> tuple[float, object]:
+    """The best CPU time of ``reps`` calls of ``fn``, and the last call's result."""
     best, out = float("inf"), None
     for _ in range(reps):
         t0 = time.process_time()
@@ -38,7 +39,7 @@ def main() -> None:
     from tagloc_cli.fusion.source_detections import RecordedSource
     from tagloc_cli.logs import open_log
     from tagloc_cli.tagmap import load_tagmap
-    from tagloc_cli.tags.camera import CameraModel
+    from tagloc_cli.tags.camera import log_camera
     from tagloc_cli.tags.level import level_tag_fixes
     from tagloc_cli.tags.level_batch import LevelItem, observations
 
@@ -51,15 +52,12 @@ def main() -> None:
     p = FusionParams()
     with open_log(args.log) as r:
         tf = r.tf_buffer()
-        camera = None
-        for ev in r.events(roles={"camera_info"}):
-            camera = CameraModel.from_camera_info_event(ev, "camera_info")
-            break
-        t_fast, events = _best(lambda: list(r.events(roles={"detections"})), args.reps)
+        camera = log_camera(r)
+        t_fast, events = best_of(lambda: list(r.events(roles={"detections"})), args.reps)
         parser = reader_mod.detections_parser
         reader_mod.detections_parser = lambda *a: None  # type: ignore[assignment]
         try:
-            t_slow, _ = _best(lambda: list(r.events(roles={"detections"})), args.reps)
+            t_slow, _ = best_of(lambda: list(r.events(roles={"detections"})), args.reps)
         finally:
             reader_mod.detections_parser = parser
         topic = r.roles["detections"]
@@ -80,8 +78,8 @@ def main() -> None:
                  for _ops, s in frame if s is not None]
         return observations(items, p.tag_sigma_px, p.tag_level_sigma_rad, p.tag_ambiguity_chi2)
 
-    t_ref, ref = _best(one_by_one, args.reps)
-    t_bat, bat = _best(batched, args.reps)
+    t_ref, ref = best_of(one_by_one, args.reps)
+    t_bat, bat = best_of(batched, args.reps)
     assert isinstance(ref, list) and isinstance(bat, list)
     worst = max((float(np.abs(a.pose - b.pose).max()) for o, q in zip(ref, bat, strict=True)
                  for a, b in zip(o.candidates, q.candidates, strict=True)), default=0.0)

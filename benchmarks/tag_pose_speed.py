@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import time
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tag_path_speed import best_of  # (a sibling script)
 
 
 def main() -> None:
     from tagloc_cli.logs import open_log
     from tagloc_cli.tagmap import load_tagmap
-    from tagloc_cli.tags.camera import CameraModel
+    from tagloc_cli.tags.camera import log_camera
     from tagloc_cli.tags.detect import make_detector
     from tagloc_cli.tags.pose import estimate_tag_pose
 
@@ -33,10 +36,7 @@ def main() -> None:
     tagmap = load_tagmap(args.tags)
     detector = make_detector(tagmap.family)
     with open_log(args.log) as r:
-        camera = None
-        for ev in r.events(roles={"camera_info"}):
-            camera = CameraModel.from_camera_info_event(ev, "camera_info")
-            break
+        camera = log_camera(r)
         if camera is None:
             raise SystemExit(f"{args.log}: no camera_info")
         dets = [d for ev in r.events(roles={"image"}) for d in detector.detect(ev.gray())
@@ -45,11 +45,7 @@ def main() -> None:
     for cov in (False, True):
         def run(cov: bool = cov) -> list:
             return [estimate_tag_pose(d, camera, tagmap.size_of(d.id), covariance=cov) for d in dets]
-        best = float("inf")
-        for _ in range(args.reps):
-            t0 = time.process_time()
-            out = run()
-            best = min(best, time.process_time() - t0)
+        best, out = best_of(run, args.reps)
         h = hashlib.sha256()
         for e in out:
             for a in (e.T_cam_tag, e.alt_T_cam_tag, e.cov_cam_tag):

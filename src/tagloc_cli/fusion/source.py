@@ -190,7 +190,7 @@ def apply_ops(source: Any, ops: list[tuple[Any, ...]]) -> None:
 def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
     """The camera model of the log's images; refuses fused mode up front when there are no images,
     no intrinsics, or no TF that places the camera on the robot."""
-    from tagloc_cli.tags.camera import CameraModel, load_camera_yaml
+    from tagloc_cli.tags.camera import load_camera_yaml, log_camera
 
     if "image" not in reader.roles:
         raise LogError(f"--mode fused: log {log!r} has no image topic "
@@ -198,10 +198,8 @@ def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
     camera = None
     if config.camera_info_path is not None:
         camera = load_camera_yaml(config.camera_info_path)
-    elif "camera_info" in reader.roles:
-        for ev in reader.events(roles={"camera_info"}):
-            camera = CameraModel.from_camera_info_event(ev, f"{reader.roles['camera_info']}")
-            break
+    else:
+        camera = log_camera(reader)
     if camera is None:
         raise LogError(f"--mode fused: log {log!r} has no CameraInfo for the images on "
                        f"{reader.roles['image']!r}; give --camera-info FILE (a ROS camera "

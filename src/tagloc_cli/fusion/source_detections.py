@@ -233,17 +233,15 @@ def detections_camera(config: Any, reader: Any, tf: Any, log: str) -> Any | None
     """The camera model for the detections (None when they need none); refuses fused mode up front
     for a detections topic of an unknown type, corners without a CameraInfo, or a frame that TF
     does not place on the robot."""
-    from tagloc_cli.tags.camera import CameraModel, load_camera_yaml
+    from tagloc_cli.tags.camera import load_camera_yaml, log_camera
 
     topic = detections_topic(reader, log)
     msgtype = reader.topics[topic].msgtype
     camera = None
     if config.camera_info_path is not None:
         camera = load_camera_yaml(config.camera_info_path)
-    elif "camera_info" in reader.roles:
-        for ev in reader.events(roles={"camera_info"}):
-            camera = CameraModel.from_camera_info_event(ev, f"{reader.roles['camera_info']}")
-            break
+    else:
+        camera = log_camera(reader)
     if camera is None and "apriltag_msgs" in msgtype:
         raise LogError(f"--mode fused: the detections on {topic!r} ({msgtype}) carry corners and no "
                        f"pose, and {log!r} has no CameraInfo; give --camera-info FILE")

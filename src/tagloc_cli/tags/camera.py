@@ -183,6 +183,17 @@ def _matrix_entry(data: dict[str, Any], key: str, path: str, n: int | None) -> F
     return arr
 
 
+def log_camera(reader: Any) -> CameraModel | None:
+    """The camera model of a log's first CameraInfo message (its topic named in errors), None
+    when the log has no CameraInfo topic."""
+    topic = reader.roles.get("camera_info")
+    if topic is None:
+        return None
+    for ev in reader.events(roles={"camera_info"}):
+        return CameraModel.from_camera_info_event(ev, f"{topic}")
+    return None
+
+
 def load_camera_yaml(path: Path | str) -> CameraModel:
     """Read a ROS camera calibration YAML (``camera_calibration`` / ``camera_info_manager``)."""
     p = Path(path)
