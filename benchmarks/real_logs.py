@@ -28,13 +28,16 @@ replay's fixed 1 m / 1 rad reset rule and 0.5 s gap limit away; rows cached then
 With ``--nav2-python`` the nav2_amcl C core (the ``amcl`` Python package, beam model only, GPL: a separate venv,
 never a tagloc dependency) gets the very scans tagloc updated at (the first variant's seed 0 run:
 the update gate depends on the odometry only) with the same odometry poses, laser mount, start
-pose and covariance, and nav2's default beam parameters. That binding seeds its own generator: one
-deterministic run per log. Its KLD bound uses pf_alloc's hard-coded pf_err 0.01 / pf_z 3, so it
-keeps more particles than nav2's node would (see benchmarks/replay_accuracy.py).
+pose and covariance, and nav2's default beam parameters, once per ``--nav2-seeds`` (default: as many
+as ``--seeds``). Seed 0 is the binding as it comes: it reseeds libc's drand48 itself when the
+initial cloud is drawn, so that run is the same every time (the figure earlier notes quote). Seed
+k > 0 reseeds drand48 with k right after the initial cloud: the same start, another motion and
+resampling stream, so nav2's row has a spread like tagloc's. Its KLD bound uses pf_alloc's
+hard-coded pf_err 0.01 / pf_z 3, so it keeps more particles than nav2's node would (see benchmarks/replay_accuracy.py).
 
 ``--split DIR`` adds the halves benchmarks/split_real_logs.py cut into DIR (``intel_a``,
 ``intel_b``, ``aces_a``, ``aces_b``: each from its own first ground-truth pose) to ``--logs``'
-choices. With ``--dump``, nav2's estimate is written there too (``<log>_nav2_seed0.tum``), so it
+choices. With ``--dump``, nav2's estimates are written there too (``<log>_nav2_seed<k>.tum``), so they
 can be scored by ``tagloc evaluate`` exactly as tagloc's runs are.
 
 Every result is appended to ``--results`` (JSON lines; rows already there for the same log,
@@ -197,9 +200,11 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 from replay_accuracy import NAV2_WORKER  # noqa: E402
 
 
-def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[list[float]]
-             ) -> dict[str, Any]:
-    """nav2's C core on the scans (stamps) tagloc updated at, with the same odometry poses."""
+def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[list[float]],
+             seeds: int = 1) -> list[dict[str, Any]]:
+    """nav2's C core on the scans (stamps) tagloc updated at, with the same odometry poses.
+
+    One row per seed 0 .. seeds-1 (see the module's docstring for what a nav2 seed is)."""
     from tagloc_cli import geometry as geo
     from tagloc_cli.logs import ScanEvent, open_log
     from tagloc_cli.maps import load_map
@@ -242,7 +247,9 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
     names = ["min_particles", "max_particles", "recovery_alpha_slow", "recovery_alpha_fast",
              "alpha1", "alpha2", "alpha3", "alpha4", "alpha5", "z_hit", "z_short", "z_max",
              "z_rand", "sigma_hit", "lambda_short", "max_beams"]
-    t0 = time.perf_counter()
+    gt = read_tum(data / log.gt)
+    st = np.asarray(stamps, dtype=np.int64)
+    out_rows = []
     with tempfile.TemporaryDirectory() as tmp:
         npz = Path(tmp) / "nav2_inputs.npz"
         np.savez(npz, grid=occ.grid, res=occ.resolution_m, origin=occ.origin, mount=mount,
@@ -251,22 +258,25 @@ def run_nav2(python: str, task: dict[str, Any], stamps: list[int], odom: list[li
                  ranges=np.array(ranges, dtype=object), angles=np.array(angles, dtype=object),
                  range_max=np.array(rmax), odom=np.array(odom),
                  pnames=np.array(names), pvalues=np.array([float(getattr(p, n)) for n in names]))
-        out = subprocess.run([python, "-c", NAV2_WORKER, str(npz)], capture_output=True,
-                             text=True, check=True).stdout
-    est = np.array([[float(v) for v in line.split()] for line in out.strip().splitlines()])
-    gt = read_tum(data / log.gt)
-    st = np.asarray(stamps, dtype=np.int64)
-    pos, yaw, n = score(gt.stamps_ns, gt.poses, st, est)
-    pos_interp, yaw_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
-    if task.get("dump"):
-        from tagloc_cli.trajectory import format_tum
+        for seed in range(seeds):
+            t0 = time.perf_counter()
+            out = subprocess.run([python, "-c", NAV2_WORKER, str(npz), str(seed)],
+                                 capture_output=True, text=True, check=True).stdout
+            est = np.array([[float(v) for v in line.split()] for line in out.strip().splitlines()])
+            pos, yaw, n = score(gt.stamps_ns, gt.poses, st, est)
+            pos_interp, yaw_interp = score_interpolated(gt.stamps_ns, gt.poses, st, est)
+            if task.get("dump"):
+                from tagloc_cli.trajectory import format_tum
 
-        Path(task["dump"]).mkdir(parents=True, exist_ok=True)
-        (Path(task["dump"]) / f"{task['log']}_nav2_seed0.tum").write_text(format_tum(st, est))
-    return {"log": task["log"], "variant": "nav2 C core (beam)", "params": {}, "seed": 0,
-            "odom_rules": task["odom_rules"], "pos": pos, "yaw": yaw, "n": n,
-            "pos_interp": pos_interp, "yaw_interp": yaw_interp, "cov_med": math.nan,
-            "wall_s": round(time.perf_counter() - t0, 1)}
+                Path(task["dump"]).mkdir(parents=True, exist_ok=True)
+                (Path(task["dump"]) / f"{task['log']}_nav2_seed{seed}.tum").write_text(
+                    format_tum(st, est))
+            out_rows.append({"log": task["log"], "variant": "nav2 C core (beam)", "params": {},
+                             "seed": seed, "odom_rules": task["odom_rules"], "pos": pos,
+                             "yaw": yaw, "n": n, "pos_interp": pos_interp,
+                             "yaw_interp": yaw_interp, "cov_med": math.nan,
+                             "wall_s": round(time.perf_counter() - t0, 1)})
+    return out_rows
 
 
 # --------------------------------------------------------------------------- tables
@@ -320,6 +330,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     ap.add_argument("--jobs", type=int, default=1, help="processes (at most 2 on a shared machine)")
     ap.add_argument("--nav2-python", help="interpreter with the `amcl` Python package")
+    ap.add_argument("--nav2-seeds", type=int, help="nav2 runs per log, seeds 0 .. N-1 (default: "
+                    "--seeds; seed 0 is the binding's own deterministic run)")
     ap.add_argument("--results", type=Path, default=Path("real_logs_results.jsonl"))
     ap.add_argument("--table-only", action="store_true")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("TAGLOC_REAL_LOGS", DATA)))
@@ -379,7 +391,9 @@ def main() -> None:
         for log, row in nav2_inputs.items():
             task = {"log": log, "odom_rules": args.odom_rules, "data": str(args.data),
                     "dump": str(args.dump) if args.dump else None}
-            record(run_nav2(args.nav2_python, task, row["update_stamps"], row["update_odom"]))
+            for nav2_row in run_nav2(args.nav2_python, task, row["update_stamps"],
+                                     row["update_odom"], seeds=args.nav2_seeds or args.seeds):
+                record(nav2_row)
     print_tables(rows, args.logs, args.odom_rules)
 
 

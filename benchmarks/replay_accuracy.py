@@ -157,6 +157,12 @@ for i, v in enumerate(d["init_cov"]):
     cov.set(i, i, float(v))
 t = d["init"]
 loc.set_initial_pose(amcl.Vector3D(float(t[0]), float(t[1]), float(t[2])), cov)
+# Seed 0 is the binding as it comes: pf_init reseeds drand48 from pf_pdf_gaussian_alloc's counter,
+# so every run is the same. Any other seed reseeds libc's drand48 (the only generator the C core
+# draws from) after the initial cloud is drawn: the same start, another motion/resampling stream.
+if len(sys.argv) > 2 and int(sys.argv[2]) != 0:
+    import ctypes
+    ctypes.CDLL(None).srand48(int(sys.argv[2]))
 for r, a, rmax, o in zip(d["ranges"], d["angles"], d["range_max"], d["odom"]):
     scan = amcl.create_laser_scan_from_list([[float(x), float(b)] for x, b in zip(r, a)], float(rmax))
     loc.update(scan, amcl.Vector3D(float(o[0]), float(o[1]), float(o[2])))
