@@ -208,9 +208,9 @@ def count_read_ahead_batches(monkeypatch: object) -> list[int]:
     built: list[int] = []
     real = FrameFixes._build
 
-    def counted(self: FrameFixes, chunk_events: list[object]) -> None:
+    def counted(self: FrameFixes, chunk_events: list[object], detected: list[object] | None = None) -> None:
         built.append(len(chunk_events))
-        real(self, chunk_events)
+        real(self, chunk_events, detected)
 
     monkeypatch.setattr(FrameFixes, "_build", counted)  # type: ignore[attr-defined]
     return built

@@ -1,6 +1,7 @@
 """A fused replay from images with its frames read ahead (fusion.fusion._preload_images): the
 foreseen frames detected and their tags refined in one batch, against each frame read, detected
-and refined at its update (the reference)."""
+and refined at its update (the reference). Frames are detected in the replay's thread here
+(``tag_detect_ahead: off``); test_fusion_detect_ahead.py tests the worker thread's path."""
 
 from __future__ import annotations
 
@@ -37,8 +38,8 @@ def _count_detections(monkeypatch) -> list[int]:
 
 def _run(d, tag_frames: str):
     cfg = ReplayConfig(d / "img.bag", d / "corridor.yaml", mode="fused",
-                       tags_path=d / "corridor_tags.yaml", seed=1,
-                       initial=InitialPose.parse(None), fusion={"tag_frames": tag_frames})
+                       tags_path=d / "corridor_tags.yaml", seed=1, initial=InitialPose.parse(None),
+                       fusion={"tag_frames": tag_frames, "tag_detect_ahead": "off"})
     return run_replay(cfg)
 
 

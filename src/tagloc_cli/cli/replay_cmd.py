@@ -220,6 +220,7 @@ _DETECTOR_OPTIONS = {
     "tag_refine_edges": "--refine-edges/--no-refine-edges",
     "tag_decode_sharpening": "--decode-sharpening",
     "tag_nthreads": "--nthreads",
+    "tag_detect_ahead": "--detect-ahead",
     "tag_min_decision_margin": "--min-decision-margin",
 }
 _ALIAS = "__alias"

@@ -76,6 +76,15 @@ class FrameFixes:
         self._frame_ns = np.zeros(0, dtype=np.int64)
         self._built = np.zeros(0, dtype=bool)
         self._at_update: tuple[int, Any] | None = None  # this update's stamp and odometry pose
+        # ``tag_detect_ahead`` (fusion.detect_ahead): a source's per-frame work to run on a worker
+        # thread for the foreseen frames (set by fusion._preload_images); None: in the batch
+        self.detect_ahead: Callable[[Any], Any] | None = None
+        self._pipe: Any = None  # the running DetectAhead, its events and where the replay is in it
+        self._pipe_events: list[Any] = []
+        self._pipe_ix: list[int | None] = []  # each event's index in the frames read ahead
+        self._pipe_keys: dict[Any, int] = {}
+        self._pipe_pos = 0
+        self._pipe_chunk = 1
 
     def roles(self) -> set[str]:
         return {self.source.role}
@@ -163,22 +172,67 @@ class FrameFixes:
         from tagloc_cli.fusion.ahead import used_frames
 
         assert self._ahead_events is not None and self._forecast is not None and self._at_update
+        self._stop_pipe()  # (its frames not handed over are foreseen again)
         stamp_ns, odom_pose = self._at_update
         ups = self._forecast(stamp_ns, odom_pose, FORECAST_UPDATES)
         ix = [i for i in used_frames(self._frame_ns, stamp_ns, ups, int(self.p.tag_max_age_s * 1e9))
               if not self._built[i]][:AHEAD_CHUNK]
         self._built[ix] = True
-        self._build([ev] + [self._ahead_events[i] for i in ix])
+        chunk = [ev] + [self._ahead_events[i] for i in ix]
+        if self.detect_ahead is None or len(chunk) == 1:
+            self._build(chunk)
+            return
+        from tagloc_cli.fusion.detect_ahead import DetectAhead
 
-    def _build(self, chunk: list[Any]) -> None:
-        """The observations of the frames ``chunk`` (read ahead), in one batch."""
+        self._pipe = DetectAhead(self.detect_ahead, chunk)
+        self._pipe_events, self._pipe_ix = chunk, [None, *ix]
+        self._pipe_keys = {_fingerprint(e): j for j, e in enumerate(chunk)}
+        self._pipe_pos, self._pipe_chunk = 0, 1
+        self._pull_pipe(_fingerprint(ev))
+
+    def _pull_pipe(self, key: Any) -> bool:
+        """Take the frames detected ahead up to the one of ``key`` and refine them, a chunk at a
+        time (False: that frame is not among those still to come)."""
+        from tagloc_cli.fusion.detect_ahead import MAX_CHUNK
+
+        j = self._pipe_keys.get(key, -1) if self._pipe is not None else -1
+        if j < self._pipe_pos:
+            return False
+        while self._pipe_pos <= j:
+            n = min(self._pipe_chunk, len(self._pipe_events) - self._pipe_pos)
+            frames = self._pipe.take(n)
+            self._build(self._pipe_events[self._pipe_pos:self._pipe_pos + n], frames)
+            self._pipe_pos += n
+            self._pipe_chunk = min(2 * self._pipe_chunk, MAX_CHUNK)
+        if self._pipe_pos == len(self._pipe_events):
+            self._stop_pipe()
+        return True
+
+    def _stop_pipe(self) -> None:
+        """Stop and join the worker; the frames it had not handed over are to be built again."""
+        if self._pipe is None:
+            return
+        pipe, self._pipe = self._pipe, None
+        pipe.close()
+        for i in self._pipe_ix[self._pipe_pos:]:
+            if i is not None:
+                self._built[i] = False
+        self._pipe_events, self._pipe_ix, self._pipe_keys = [], [], {}
+
+    def close(self) -> None:
+        """Release what the replay holds: the worker thread of ``tag_detect_ahead``, joined."""
+        self._stop_pipe()
+
+    def _build(self, chunk: list[Any], detected: list[Any] | None = None) -> None:
+        """The observations of the frames ``chunk`` (read ahead), in one batch; ``detected``: the
+        source's ``frames_batch`` of every frame of ``chunk``, computed already (detect ahead)."""
         from tagloc_cli.logs.tf import TfError
         from tagloc_cli.tags.level_batch import LevelItem, observations
 
         assert self._ahead is not None
         mounts: dict[str, np.ndarray] = dict(self._T_base_cam)
-        evs, Ts = [], []
-        for ev in chunk:
+        evs, Ts, kept = [], [], []
+        for j, ev in enumerate(chunk):
             cam_frame = self.camera_frame or ev.frame_id
             T = mounts.get(cam_frame)
             if T is None:
@@ -190,7 +244,11 @@ class FrameFixes:
                     mounts[cam_frame] = T
             evs.append(ev)
             Ts.append(T)
-        frames = self.source.frames_batch(evs)  # type: ignore[attr-defined]
+            kept.append(j)
+        if detected is None:
+            frames = self.source.frames_batch(evs)  # type: ignore[attr-defined]
+        else:
+            frames = [detected[j] for j in kept]
         items, where = [], []
         for f, (ev, T, frame) in enumerate(zip(evs, Ts, frames, strict=True)):
             for k, (_ops, s) in enumerate(frame):
@@ -221,6 +279,7 @@ class FrameFixes:
             return None
         if self._ahead_base != self.base_frame:
             if self._ahead_base:  # the base frame changed under the frames computed: read them
+                self._stop_pipe()
                 self._ahead_events = self._ahead = None
                 return None
             self._ahead_base = self.base_frame
@@ -236,7 +295,8 @@ class FrameFixes:
         foresee = self._forecast is not None and self._at_update is not None
         if foresee and key not in self._ahead:
             self._ahead = {k: v for k, v in self._ahead.items() if v[0] >= stamp}
-            self._build_foreseen(ev)
+            if not self._pull_pipe(key):  # not among the frames detected ahead: foresee anew
+                self._build_foreseen(ev)
         while not foresee and key not in self._ahead and self._ahead_pos < len(events) \
                 and int(events[self._ahead_pos].stamp_ns) <= stamp:
             # frames are asked for in stamp order: the ones before this one are done with

@@ -96,6 +96,10 @@ class TagFusion:
     def roles(self) -> set[str]:
         return self.fixes.roles()
 
+    def close(self) -> None:
+        """Stop and join the thread of ``tag_detect_ahead`` (the replay calls it on every exit)."""
+        self.fixes.close()
+
     def bind(self, odom_history: Any, base_frame: str) -> None:
         self.fixes.bind(odom_history, base_frame)
 
@@ -219,6 +223,12 @@ def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params
     ahead = read_ahead(reader, "image")
     if ahead is not None:
         fusion.fixes.preload(ahead, forecast)
+        from tagloc_cli.fusion.detect_ahead import wanted
+
+        if forecast is not None and wanted(params.tag_detect_ahead) \
+                and isinstance(fusion.source, ImageSource):
+            # the foreseen frames detected on a worker thread (fusion.detect_ahead)
+            fusion.fixes.detect_ahead = fusion.source._frame_ahead
 
 
 def choose_tag_source(wanted: str, reader: Any, log: str, counters: Counters | None = None) -> str:

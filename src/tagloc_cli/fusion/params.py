@@ -12,6 +12,7 @@ TAG_UPDATES = ("resample", "weight", "hybrid")
 TAG_FRAMES = ("latest", "window", "all")
 TAG_DETECTORS = ("apriltag", "opencv")
 TAG_SOURCES = ("auto", "images", "detections")
+TAG_DETECT_AHEAD = ("auto", "on", "off")  # fusion.detect_ahead.DETECT_AHEAD
 
 
 @dataclass
@@ -52,6 +53,10 @@ class FusionParams:
     tag_refine_edges: bool = True
     tag_decode_sharpening: float = 0.25
     tag_nthreads: int = 1
+    # The frames the updates will use detected on a worker thread while the filter runs (a ROS1
+    # bag's images; the same outputs): auto is on with 2+ cores to use, off in a batch, experiment
+    # or tune worker of one core (fusion.detect_ahead)
+    tag_detect_ahead: str = "auto"  # auto | on | off
     tag_family: str = ""  # empty: the tag map's family
     tag_source: str = "auto"  # images | detections (a recorded topic) | auto (images when both)
 
@@ -100,6 +105,9 @@ class FusionParams:
         if not 0.0 <= self.tag_decode_sharpening <= 10.0:
             raise ParamError(f"tag_decode_sharpening: expected a number in [0, 10], got "
                              f"{self.tag_decode_sharpening}")
+        if self.tag_detect_ahead not in TAG_DETECT_AHEAD:
+            raise ParamError(f"tag_detect_ahead: expected one of {list(TAG_DETECT_AHEAD)}, got "
+                             f"{self.tag_detect_ahead!r}")
         if self.tag_nthreads < 1:
             raise ParamError(f"tag_nthreads: expected at least 1, got {self.tag_nthreads}")
         if not 0.0 < self.tag_resample_fraction <= 1.0:

@@ -10,6 +10,7 @@ other (:class:`~.source_detections.RecordedSource`).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -83,6 +84,9 @@ class ImageSource:
         # The margin is applied below (counted), not by the detector.
         self.detector = make_detector(self.family, params.tag_detector, **params.detector_options())
         self.known_ids = frozenset(tagmap.tags)
+        # one detection at a time: frames detected ahead on a worker thread (fusion.detect_ahead)
+        # and a frame the replay thread reads itself share the library's detector object
+        self._detect_lock = threading.Lock()
         self.n_frames = 0
         self.unknown_ids: dict[int, int] = {}
 
@@ -117,7 +121,8 @@ class ImageSource:
         item before it has been taken (so that :meth:`_replay` counts as it goes)."""
         from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
-        dets = self.detector.detect(gray)
+        with self._detect_lock:
+            dets = self.detector.detect(gray)
         yield [("add", "detections", len(dets))], None
         p = self.p
         for det in dets:

@@ -177,6 +177,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     counters = Counters()
 
     reader = open_log(config.log_path, topics=config.topics or None)
+    fusion = None
     try:
         roles = dict(reader.roles)
         if "scan" not in roles:
@@ -203,7 +204,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             roles["odom"] = roles.get("tf", "/tf")
             roles["odom_from_tf"] = tf_odom.describe()
 
-        fusion = None
         if config.mode == "fused":
             from tagloc_cli.fusion import TagFusion
             from tagloc_cli.mcl.amcl import UpdateGate
@@ -344,6 +344,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             initial_used=initial_used,
         )
     finally:
+        if fusion is not None:
+            fusion.close()  # its detect-ahead thread joined before the reader's buffers go
         reader.close()
 
 

@@ -67,8 +67,13 @@ def call_task(fn: Callable[[Any], Any], arg: Any) -> tuple[str, Any, str]:
         return "error", error_line(exc), traceback.format_exc(limit=20)
 
 
-def worker_setup() -> None:
-    """One task, one core: OpenCV's own thread pool ignores OMP_NUM_THREADS."""
+def worker_setup(cores: int = 1) -> None:
+    """One task, ``cores`` cores (the machine's divided by the jobs): OpenCV's own thread pool
+    ignores OMP_NUM_THREADS, and a fused replay detects ahead on a second thread only with two
+    cores to itself (``tag_detect_ahead`` auto: fusion.detect_ahead)."""
+    from tagloc_cli.fusion.detect_ahead import set_task_cores
+
+    set_task_cores(cores)
     try:
         import cv2
 

@@ -50,11 +50,11 @@ def _exit_description(code: int | None) -> str:
     return f"worker process exited with code {code} before returning a result"
 
 
-def _worker_main(conn: Connection) -> None:
+def _worker_main(conn: Connection, cores: int = 1) -> None:
     """A worker's loop: ``(fn, arg)`` in, ``(status, value, detail)`` out, until ``None`` or EOF."""
     # Ctrl-C reaches the whole process group: the driver stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    worker_setup()
+    worker_setup(cores)
     while True:
         try:
             job = conn.recv()
@@ -137,7 +137,8 @@ class LocalEngine(SlotEngine):
 
     def _new_worker(self) -> _Worker:
         conn, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_worker_main, args=(child,), name="tagloc-worker",
+        cores = max(1, default_jobs() // self.slots)  # each worker's share of the machine
+        proc = self._ctx.Process(target=_worker_main, args=(child, cores), name="tagloc-worker",
                                  daemon=True)
         with _single_thread_env():
             proc.start()

@@ -1,0 +1,139 @@
+"""Image frames detected ahead on a worker thread (``tag_detect_ahead``), while the replay's own
+thread runs the filter.
+
+PERF: a fused replay of images spends about half its time in the AprilTag library's C detector
+(~4.5 ms a 640x480 frame, decimate 1), which releases the GIL (pupil-apriltags calls it through
+ctypes). The frames the filter's updates will use are foreseen (:mod:`.ahead`), so a second
+thread can decode, detect and pose them (``ImageSource._frame_ahead``) in their order while the
+first one corrects the filter with the scans; the replay thread takes the results in the same
+order, in chunks that it refines in one level batch (:meth:`.fixes.FrameFixes._build`). Every
+output is the serial path's: a frame's detection, pose and refinement do not depend on when or
+where they are computed (nothing in them draws random numbers), and the counter operations are
+replayed by the replay thread when it reaches each frame, as without the worker.
+
+Memory stays bounded: the worker runs at most :data:`AHEAD_FRAMES` results ahead of the
+replay thread (a result is a frame's detections and poses, a few KB; the decoded image is
+dropped once detected).
+
+``auto`` (the default) turns the worker on when the process has two cores or more to itself:
+not in a batch, experiment or tune worker that runs one task per core (:func:`set_task_cores`,
+called by those workers), where the second thread would only take a core from the next task.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+#: The most frames detected ahead and not taken yet (the worker waits beyond it). At least the
+#: largest chunk (:data:`MAX_CHUNK`), so that the worker detects the next chunk while the replay
+#: thread uses the one it took.
+AHEAD_FRAMES = 32
+#: Chunks the replay thread takes and refines at once grow 1, 2, 4, ... up to this: a small first
+#: chunk starts the replay early; larger ones pay the level batch's fixed cost (~2.5 ms a batch,
+#: measured on corridor_low) fewer times.
+MAX_CHUNK = 32
+
+DETECT_AHEAD = ("auto", "on", "off")
+
+_task_cores: int | None = None  # set by one-task-per-core workers (set_task_cores)
+
+
+def set_task_cores(cores: int | None) -> None:
+    """The cores this process may use for one task (a batch, experiment or tune worker: the
+    machine's cores divided by the jobs); None: the process's own CPU affinity."""
+    global _task_cores
+    _task_cores = None if cores is None else max(1, int(cores))
+
+
+def task_cores() -> int:
+    """The cores a replay of this process may use (:func:`set_task_cores`, else the affinity)."""
+    if _task_cores is not None:
+        return _task_cores
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def wanted(mode: str) -> bool:
+    """``tag_detect_ahead`` resolved: ``on``, ``off``, or ``auto`` (on with 2+ cores to use)."""
+    if mode == "auto":
+        return task_cores() >= 2
+    return mode == "on"
+
+
+class DetectAhead:
+    """``work(ev)`` for each of ``events`` in order, on one worker thread, at most ``ahead``
+    results waiting; :meth:`take` hands them over in the same order, :meth:`close` stops and
+    joins the worker (call it on every path: the replay does, in its ``finally``).
+
+    An exception of ``work`` (a :class:`~tagloc_cli.errors.TaglocError` or any other) ends the
+    worker and is raised, the same object, by the :meth:`take` that reaches its frame."""
+
+    def __init__(self, work: Callable[[Any], Any], events: Sequence[Any], ahead: int = AHEAD_FRAMES) -> None:
+        self._work = work
+        self._events = list(events)
+        self._ahead = max(1, int(ahead))
+        self._cond = threading.Condition()
+        self._done: deque[tuple[bool, Any]] = deque()  # (ok, result or exception), in order
+        self._stop = False
+        self.taken = 0  # results handed over
+        self._thread = threading.Thread(target=self._run, name="tagloc-detect-ahead", daemon=True)
+        self._thread.start()
+
+    def __len__(self) -> int:
+        return len(self._events)
+
+    def _run(self) -> None:
+        for ev in self._events:
+            with self._cond:
+                while len(self._done) >= self._ahead and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+            try:
+                item: tuple[bool, Any] = (True, self._work(ev))
+            except BaseException as exc:  # handed to the replay thread, raised there
+                item = (False, exc)
+            with self._cond:
+                if self._stop:
+                    return
+                self._done.append(item)
+                self._cond.notify_all()
+            if not item[0]:
+                return
+
+    def take(self, n: int) -> list[Any]:
+        """The results of the next ``n`` events, waiting for the worker as needed."""
+        if self.taken + n > len(self._events):
+            raise ValueError(f"take({n}): {len(self._events) - self.taken} events left")
+        out = []
+        for _ in range(n):
+            with self._cond:
+                while not self._done:
+                    self._cond.wait()
+                ok, value = self._done.popleft()
+                self._cond.notify_all()
+            if not ok:
+                self.close()
+                raise value
+            out.append(value)
+            self.taken += 1
+        return out
+
+    def close(self) -> None:
+        """Stop the worker (after the frame it is on) and join it; results not taken are lost."""
+        with self._cond:
+            self._stop = True
+            self._done.clear()
+            self._cond.notify_all()
+        if self._thread is not threading.current_thread():
+            self._thread.join()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
