@@ -40,15 +40,15 @@ def _workers_alive() -> list[threading.Thread]:
 
 
 def _detections_by_thread(monkeypatch) -> list[str]:
-    """The name of the thread of each image's detection (ImageSource._frame_tags)."""
+    """The name of the thread of each image's detection (ImageSource._detect_gray)."""
     names: list[str] = []
-    real = ImageSource._frame_tags
+    real = ImageSource._detect_gray
 
-    def tags(self, gray, camera):
+    def detect(self, gray):
         names.append(threading.current_thread().name)
-        return real(self, gray, camera)
+        return real(self, gray)
 
-    monkeypatch.setattr(ImageSource, "_frame_tags", tags)
+    monkeypatch.setattr(ImageSource, "_detect_gray", detect)
     return names
 
 
@@ -105,15 +105,15 @@ def test_frames_detected_ahead_replay_exactly_as_in_the_replay_thread(img_log, m
 def _failing_detector(monkeypatch, at: int) -> list[int]:
     """The ``at``-th detection (counted over every thread) raises a CameraError."""
     calls: list[int] = []
-    real = ImageSource._frame_tags
+    real = ImageSource._detect_gray
 
-    def tags(self, gray, camera):
+    def detect(self, gray):
         calls.append(1)
         if len(calls) == at:
             raise CameraError("camera 'test': the detector failed on this frame (test)")
-        return real(self, gray, camera)
+        return real(self, gray)
 
-    monkeypatch.setattr(ImageSource, "_frame_tags", tags)
+    monkeypatch.setattr(ImageSource, "_detect_gray", detect)
     return calls
 
 

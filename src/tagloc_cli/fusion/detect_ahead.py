@@ -4,12 +4,14 @@ thread runs the filter.
 PERF: a fused replay of images spends about half its time in the AprilTag library's C detector
 (~4.5 ms a 640x480 frame, decimate 1), which releases the GIL (pupil-apriltags calls it through
 ctypes). The frames the filter's updates will use are foreseen (:mod:`.ahead`), so a second
-thread can decode, detect and pose them (``ImageSource._frame_ahead``) in their order while the
-first one corrects the filter with the scans; the replay thread takes the results in the same
-order, in chunks that it refines in one level batch (:meth:`.fixes.FrameFixes._build`). Every
-output is the serial path's: a frame's detection, pose and refinement do not depend on when or
-where they are computed (nothing in them draws random numbers), and the counter operations are
-replayed by the replay thread when it reaches each frame, as without the worker.
+thread can decode and detect them (``ImageSource.detect_frame``: OpenCV's decoder and the
+library, both without the GIL) in their order while the first one corrects the filter with the
+scans. The replay thread takes the detections in the same order, in chunks, and does the rest
+as without the worker: each tag's checks and pose, one level batch a chunk
+(:meth:`.fixes.FrameFixes._build`), and each frame's counter operations when it reaches the
+frame. Every output is the serial path's: a frame's detections do not depend on the thread or
+the time they are found in (the detector is deterministic and draws no random numbers), and a
+frame's observations do not depend on its batch.
 
 Memory stays bounded: the worker runs at most :data:`AHEAD_FRAMES` results ahead of the
 replay thread (a result is a frame's detections and poses, a few KB; the decoded image is

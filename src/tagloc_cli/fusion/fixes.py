@@ -224,8 +224,8 @@ class FrameFixes:
         self._stop_pipe()
 
     def _build(self, chunk: list[Any], detected: list[Any] | None = None) -> None:
-        """The observations of the frames ``chunk`` (read ahead), in one batch; ``detected``: the
-        source's ``frames_batch`` of every frame of ``chunk``, computed already (detect ahead)."""
+        """The observations of the frames ``chunk`` (read ahead), in one batch; ``detected``: what
+        the worker of detect_ahead found in each frame of ``chunk`` (``frames_batch`` takes it)."""
         from tagloc_cli.logs.tf import TfError
         from tagloc_cli.tags.level_batch import LevelItem, observations
 
@@ -248,7 +248,7 @@ class FrameFixes:
         if detected is None:
             frames = self.source.frames_batch(evs)  # type: ignore[attr-defined]
         else:
-            frames = [detected[j] for j in kept]
+            frames = self.source.frames_batch(evs, [detected[j] for j in kept])  # type: ignore[attr-defined]
         items, where = [], []
         for f, (ev, T, frame) in enumerate(zip(evs, Ts, frames, strict=True)):
             for k, (_ops, s) in enumerate(frame):

@@ -228,7 +228,7 @@ def _preload_images(fusion: TagFusion, config: Any, reader: Any, tf: Any, params
         if forecast is not None and wanted(params.tag_detect_ahead) \
                 and isinstance(fusion.source, ImageSource):
             # the foreseen frames detected on a worker thread (fusion.detect_ahead)
-            fusion.fixes.detect_ahead = fusion.source._frame_ahead
+            fusion.fixes.detect_ahead = fusion.source.detect_frame
 
 
 def choose_tag_source(wanted: str, reader: Any, log: str, counters: Counters | None = None) -> str:

@@ -115,14 +115,31 @@ class ImageSource:
             if s is not None:
                 yield s
 
-    def _frame_tags(self, gray: Any, camera: Any) -> Iterator[tuple[list[tuple[Any, ...]], Sighting | None]]:
+    def _detect_gray(self, gray: Any) -> list[Detection]:
+        with self._detect_lock:
+            return self.detector.detect(gray)
+
+    def detect_frame(self, ev: Any) -> tuple[TaglocError | None, list[Detection] | None]:
+        """A frame decoded and detected, nothing counted: (None, its detections), or (the
+        decoding's error, None) for a corrupt frame. Thread-safe: the worker of
+        :mod:`tagloc_cli.fusion.detect_ahead` runs it (the GIL-free part of a frame's work; its
+        checks and poses are left to :meth:`frames_batch`, in the replay's thread)."""
+        try:
+            gray = ev.gray()
+        except TaglocError as exc:
+            return exc, None
+        return None, self._detect_gray(gray)
+
+    def _frame_tags(self, gray: Any, camera: Any, dets: list[Detection] | None = None
+                    ) -> Iterator[tuple[list[tuple[Any, ...]], Sighting | None]]:
         """Per tag of the frame: the counter operations of its checks, and its sighting (None:
         dropped); the first item counts the detections. One tag's pose is estimated only when the
-        item before it has been taken (so that :meth:`_replay` counts as it goes)."""
+        item before it has been taken (so that :meth:`_replay` counts as it goes). ``dets``: the
+        frame's detections, found already (``gray`` is then not used)."""
         from tagloc_cli.tags.pose import DegenerateTagError, estimate_tag_pose
 
-        with self._detect_lock:
-            dets = self.detector.detect(gray)
+        if dets is None:
+            dets = self._detect_gray(gray)
         yield [("add", "detections", len(dets))], None
         p = self.p
         for det in dets:
@@ -155,19 +172,27 @@ class ImageSource:
         """:meth:`read` of a frame ``FrameFixes`` has already counted read."""
         return self._replay(self._frame_ahead(ev))
 
-    def _frame_ahead(self, ev: Any) -> list[tuple[list[tuple[Any, ...]], Sighting | None]]:
+    def _frame_ahead(self, ev: Any, detected: tuple[Any, Any] | None = None
+                     ) -> list[tuple[list[tuple[Any, ...]], Sighting | None]]:
+        assert self.camera is not None
+        if detected is not None:
+            if detected[0] is not None:  # corrupt (detect_frame)
+                return [([self._corrupt_warning(), ("unread",)], None)]
+            return list(self._frame_tags(None, self.camera, detected[1]))
         try:
             gray = ev.gray()
         except TaglocError:  # what read() says, and no frame read (FrameFixes counted one)
             return [([self._corrupt_warning(), ("unread",)], None)]
-        assert self.camera is not None
         return list(self._frame_tags(gray, self.camera))
 
-    def frames_batch(self, events: list[Any]
+    def frames_batch(self, events: list[Any], detected: list[Any] | None = None
                      ) -> list[list[tuple[list[tuple[Any, ...]], Sighting | None]]]:
         """Per frame, per tag: (counter operations, sighting or None), what :meth:`read` does to
-        the counters and yields, without doing it (:meth:`replay_ops` does)."""
-        return [self._frame_ahead(ev) for ev in events]
+        the counters and yields, without doing it (:meth:`replay_ops` does). ``detected``: each
+        frame's :meth:`detect_frame`, done already (on the worker thread of detect_ahead)."""
+        if detected is None:
+            return [self._frame_ahead(ev) for ev in events]
+        return [self._frame_ahead(ev, d) for ev, d in zip(events, detected, strict=True)]
 
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
