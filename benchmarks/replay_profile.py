@@ -29,7 +29,7 @@ calls (measured after the runs and printed; each stage's ``timers s`` column is 
 
 Prints, per stage, total seconds, ms per update and share of the whole, then the real-time
 factor with and without the filter (the replay's part: the whole minus the filter's). The stages
-are timed in this process's CPU time by default (``--clock cpu``: on a shared machine a call's
+are timed in the replay thread's CPU time by default (``--clock cpu``: on a shared machine a call's
 wall time includes other jobs' turns); the run's wall time and CPU time are both printed. ``--plain``
 then times one more replay without the wrappers (the honest wall time; the profile's own overhead
 is the difference; the profiled run, being first, also pays most of the one-off costs a CLI run
@@ -40,6 +40,14 @@ own cost. ``--cold`` then times one replay without the wrappers in a fresh proce
 imports before it as here, none of the installation's): what a ``tagloc replay`` process pays
 in its replay, the first replay's one-off costs (imports, the ray-cast tables, first touches of
 memory) included and no stage timer's.
+
+With ``tag_detect_ahead`` on (a fused replay of a ROS1 bag's images with 2+ cores: the default;
+``--fusion tag_detect_ahead=off`` for the serial path) the images are decoded and detected on a
+second thread while the replay's thread runs the filter. The stages' CPU clock is then the
+replay thread's own (``time.thread_time``, the same as the process's without that thread):
+``tags.fixes`` holds the tags' poses, level batches and policy, and the waits for the worker
+cost it no CPU; the worker's CPU is printed on its own line. The real-time factor that counts is
+then the wall one (``by wall``): ``by CPU`` adds both threads' CPU.
 """
 
 from __future__ import annotations
@@ -58,12 +66,13 @@ from typing import Any
 import yaml
 
 TOTALS: dict[str, float] = defaultdict(float)
+OTHER_THREADS_CPU = [0.0]  # the last replay's CPU outside the replay's thread (detect ahead)
 CALLS: dict[str, int] = defaultdict(int)
 
 
-# The stages' clock: the process's CPU time by default (on a shared machine the wall time of a
+# The stages' clock: the replay thread's CPU time by default (on a shared machine the wall time of a
 # call includes other jobs' turns; --clock wall for wall time).
-CLOCK: list[Callable[[], float]] = [time.process_time]
+CLOCK: list[Callable[[], float]] = [time.thread_time]
 
 
 # The time of the wrapped calls running now, innermost last: each one's inner wrapped calls'
@@ -205,8 +214,9 @@ def replay_once(args: argparse.Namespace) -> Any:
                        initial=InitialPose.parse(args.initial_pose), topics=topics,
                        base_frame=args.base_frame, mcap_out=args.mcap_out)
     with tempfile.TemporaryDirectory() as tmp:
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         result = replay_to_folder(cfg, Path(tmp) / "run", {})
+        OTHER_THREADS_CPU[0] = (time.process_time() - c0) - (time.thread_time() - m0)
         return result, time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -226,10 +236,10 @@ def main() -> None:
     ap.add_argument("--cold", action="store_true",
                     help="then time one replay without the wrappers in a fresh process (a CLI run's cold cost)")
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
-                    help="the stages' clock: this process's CPU time (default) or wall time")
+                    help="the stages' clock: the replay thread's CPU time (default) or wall time")
     ap.add_argument("--cold-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    CLOCK[0] = time.process_time if args.clock == "cpu" else time.perf_counter
+    CLOCK[0] = time.thread_time if args.clock == "cpu" else time.perf_counter
 
     import tagloc_cli.fusion.fusion
     import tagloc_cli.mcl
@@ -245,7 +255,8 @@ def main() -> None:
     install()
     install_cpu_s, n_mods = time.process_time() - c0, len(sys.modules) - n_mods
     result, wall_s, cpu_s = replay_once(args)
-    wall = cpu_s if args.clock == "cpu" else wall_s
+    other_cpu = OTHER_THREADS_CPU[0]
+    wall = cpu_s - other_cpu if args.clock == "cpu" else wall_s
     plain = None
     if args.plain:
         uninstall()
@@ -283,6 +294,8 @@ def main() -> None:
         c = CALLS.get(k, 0)
         print(f"  {k:20} {v:8.3f} {1e3 * v / n:10.3f} {100 * v / wall:5.1f}% {c:7d} {c * per_call:8.3f}")
     print(f"{'total (' + args.clock + ')':22} {wall:8.3f} {1e3 * wall / n:10.3f}")
+    if other_cpu > 0.005:
+        print(f"other threads (the images detected ahead): CPU {other_cpu:.3f} s, not in the stages")
     n_calls = sum(CALLS.values())
     print(f"profiled run: wall {wall_s:.3f} s, CPU {cpu_s:.3f} s; x real time by wall {dur / wall_s:.1f}, "
           f"by CPU {dur / cpu_s:.1f}")

@@ -242,5 +242,8 @@ def test_auto_is_on_with_two_cores_to_use_and_off_in_a_one_core_worker(monkeypat
 def test_tag_detect_ahead_is_checked():
     assert FusionParams.from_mapping({"tag_detect_ahead": "off"}).tag_detect_ahead == "off"
     assert FusionParams().tag_detect_ahead == "auto"
+    # a params file's bare on / off, which YAML reads as booleans
+    assert FusionParams.from_mapping({"tag_detect_ahead": True}).tag_detect_ahead == "on"
+    assert FusionParams.from_mapping({"tag_detect_ahead": False}).tag_detect_ahead == "off"
     with pytest.raises(ParamError, match=r"tag_detect_ahead: expected one of \['auto', 'on', 'off'\], got 'yes'"):
         FusionParams.from_mapping({"tag_detect_ahead": "yes"})

@@ -81,6 +81,8 @@ class FusionParams:
                     kwargs[key] = int(value)
                 elif isinstance(default, float):
                     kwargs[key] = float(value)
+                elif key == "tag_detect_ahead" and isinstance(value, bool):
+                    kwargs[key] = "on" if value else "off"  # YAML reads a bare on / off as a bool
                 else:
                     kwargs[key] = str(value)
             except (TypeError, ValueError):
