@@ -247,3 +247,15 @@ def test_tag_detect_ahead_is_checked():
     assert FusionParams.from_mapping({"tag_detect_ahead": False}).tag_detect_ahead == "off"
     with pytest.raises(ParamError, match=r"tag_detect_ahead: expected one of \['auto', 'on', 'off'\], got 'yes'"):
         FusionParams.from_mapping({"tag_detect_ahead": "yes"})
+
+
+def test_batch_workers_with_one_core_each_turn_auto_off():
+    """A local engine with as many jobs as cores: its workers' replays detect in their own thread
+    (auto), the second thread would take the next task's core."""
+    from tagloc_cli.batch import LocalEngine, Task, run_tasks
+    from tagloc_cli.batch.engines.base import default_jobs
+
+    with LocalEngine(jobs=default_jobs()) as eng:
+        out = run_tasks(eng, [Task("auto", da.wanted, "auto"), Task("on", da.wanted, "on")])
+    assert out["auto"].ok and out["auto"].value is False
+    assert out["on"].ok and out["on"].value is True

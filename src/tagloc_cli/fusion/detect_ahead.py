@@ -14,8 +14,13 @@ the time they are found in (the detector is deterministic and draws no random nu
 frame's observations do not depend on its batch.
 
 Memory stays bounded: the worker runs at most :data:`AHEAD_FRAMES` results ahead of the
-replay thread (a result is a frame's detections and poses, a few KB; the decoded image is
-dropped once detected).
+replay thread (a result is a frame's detections, a few KB; the decoded image is dropped once
+detected).
+
+It pays only with a core to spare: on corridor_low (2 cores) 65-74x real time in the runs that
+had one against 47-59x without the worker; with every core busy the two measure the same (the
+worker then costs some 5-10 % more CPU). The detector's own ``nthreads=2`` was slower in every
+run (its own pool waits for a core as well).
 
 ``auto`` (the default) turns the worker on when the process has two cores or more to itself:
 not in a batch, experiment or tune worker that runs one task per core (:func:`set_task_cores`,
@@ -76,10 +81,10 @@ class DetectAhead:
     An exception of ``work`` (a :class:`~tagloc_cli.errors.TaglocError` or any other) ends the
     worker and is raised, the same object, by the :meth:`take` that reaches its frame."""
 
-    def __init__(self, work: Callable[[Any], Any], events: Sequence[Any], ahead: int = AHEAD_FRAMES) -> None:
+    def __init__(self, work: Callable[[Any], Any], events: Sequence[Any], ahead: int | None = None) -> None:
         self._work = work
         self._events = list(events)
-        self._ahead = max(1, int(ahead))
+        self._ahead = max(1, int(AHEAD_FRAMES if ahead is None else ahead))
         self._cond = threading.Condition()
         self._done: deque[tuple[bool, Any]] = deque()  # (ok, result or exception), in order
         self._stop = False
