@@ -227,14 +227,22 @@ def test_detect_ahead_closed_early_stops_after_its_current_frame():
     assert len(started) <= 1 + 2 + 1
 
 
-def test_auto_is_on_with_two_cores_to_use_and_off_in_a_one_core_worker(monkeypatch):
+def test_auto_is_on_with_two_cores_to_use_and_one_to_spare(monkeypatch):
+    """Off in a one-core worker and on a machine whose load leaves no core spare; on otherwise."""
+    import os
+
     from tagloc_cli.batch.engines.base import worker_setup
 
     monkeypatch.setattr(da, "_task_cores", None)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.2, 0.2))
     worker_setup(1)
     assert da.task_cores() == 1 and not da.wanted("auto") and da.wanted("on")
     worker_setup(2)
     assert da.wanted("auto") and not da.wanted("off")
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.6, 0.5, 0.5))  # 2 cores, 1.6 busy
+    assert not da.wanted("auto") and da.wanted("on")
+    worker_setup(4)
+    assert da.wanted("auto")
     da.set_task_cores(None)
     assert da.task_cores() >= 1
 

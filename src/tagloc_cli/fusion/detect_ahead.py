@@ -22,9 +22,14 @@ had one against 47-59x without the worker; with every core busy the two measure 
 worker then costs some 5-10 % more CPU). The detector's own ``nthreads=2`` was slower in every
 run (its own pool waits for a core as well).
 
-``auto`` (the default) turns the worker on when the process has two cores or more to itself:
-not in a batch, experiment or tune worker that runs one task per core (:func:`set_task_cores`,
-called by those workers), where the second thread would only take a core from the next task.
+``auto`` (the default) turns the worker on when the process has two cores or more to itself
+(not in a batch, experiment or tune worker that runs one task per core: :func:`set_task_cores`,
+called by those workers, where the second thread would only take a core from the next task)
+and the machine has one to spare: the 1-minute load average below the cores less half a core,
+as ``make -l`` reads it. Measured on corridor_low (2 cores, alternating CLI runs whose own loop
+added ~1 to the load): the worker took the factor from ~50x to 60-74x in most runs at a load
+below ~2.3, and lost 2-30 % above ~2.5. With every core busy its two threads hand the GIL and the frames to each
+other, and each hand-over waits for a core. The load changes only the speed, never an output.
 """
 
 from __future__ import annotations
@@ -66,10 +71,22 @@ def task_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def spare_core(cores: int) -> bool:
+    """True when the machine's 1-minute load average leaves this process a core beyond its own
+    (below ``cores - 0.5``); True where the load average is unknown."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - not a Unix
+        return True
+    return load < cores - 0.5
+
+
 def wanted(mode: str) -> bool:
-    """``tag_detect_ahead`` resolved: ``on``, ``off``, or ``auto`` (on with 2+ cores to use)."""
+    """``tag_detect_ahead`` resolved: ``on``, ``off``, or ``auto`` (on with 2+ cores to use and
+    one of them to spare: :func:`spare_core`)."""
     if mode == "auto":
-        return task_cores() >= 2
+        cores = task_cores()
+        return cores >= 2 and spare_core(cores)
     return mode == "on"
 
 

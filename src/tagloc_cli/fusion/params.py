@@ -54,8 +54,8 @@ class FusionParams:
     tag_decode_sharpening: float = 0.25
     tag_nthreads: int = 1
     # The frames the updates will use detected on a worker thread while the filter runs (a ROS1
-    # bag's images; the same outputs): auto is on with 2+ cores to use, off in a batch, experiment
-    # or tune worker of one core (fusion.detect_ahead)
+    # bag's images; the same outputs): auto is on with 2+ cores to use and one to spare (the load
+    # average), off in a batch, experiment or tune worker of one core (fusion.detect_ahead)
     tag_detect_ahead: str = "auto"  # auto | on | off
     tag_family: str = ""  # empty: the tag map's family
     tag_source: str = "auto"  # images | detections (a recorded topic) | auto (images when both)
