@@ -265,3 +265,63 @@ def test_uniform_weights_estimate_is_the_general_paths_bit_for_bit(n):
         assert fast.n_eff == slow.n_eff and fast.cluster_weight == slow.cluster_weight
         if n > 100:
             assert (fast.n_clusters > 1) == (spread > 1.0)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 2000])
+def test_shuffle_in_place_is_the_take_of_a_permutation_with_the_same_draws(n):
+    # resample shuffles its systematic indices in place where it took them at a permutation:
+    # the same Fisher-Yates swaps (numpy's permutation(n) shuffles arange(n)), the same stream
+    idx = np.sort(np.random.default_rng(n).integers(0, n, n))
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    want = idx.take(a.permutation(n))
+    got = idx.copy()
+    b.shuffle(got)
+    assert np.array_equal(got, want)
+    assert a.random() == b.random()
+
+
+def test_uniform_weights_are_kept_read_only_across_resamplings_of_one_count():
+    params = AmclParams.from_mapping({"min_particles": 300, "max_particles": 300})
+    f = ParticleFilter(params, np.random.default_rng(4))
+    f.init_gaussian([0, 0, 0], np.eye(3) * 0.1)
+    first = f.log_weights
+    for i in range(3):
+        f.update(-(f.poses[:, 0] ** 2) * (i + 1))
+        assert f.log_weights is not first
+        assert f.resample()
+        assert f.log_weights is first  # the same array: nothing rebuilt
+        assert not f.log_weights.flags.writeable and not f._weights().flags.writeable
+        assert f.log_weights.tobytes() == np.full(300, -math.log(300)).tobytes()
+        assert f._weights().tobytes() == np.exp(np.full(300, -math.log(300))).tobytes()
+    with pytest.raises(ValueError):
+        f.log_weights[0] = 0.0  # a caller cannot change the shared array
+    f.set_particles(np.zeros((5, 3)))  # another count: new arrays
+    assert f.log_weights.tobytes() == np.full(5, -math.log(5)).tobytes()
+
+
+def test_converged_is_the_test_of_the_resampled_poses_made_when_read(monkeypatch):
+    from tagloc_cli.mcl import filter as filter_mod
+    from tagloc_cli.mcl.laser import set_converged
+    from tagloc_cli.mcl.motion import DifferentialMotionModel
+
+    calls = []
+    monkeypatch.setattr(filter_mod, "set_converged",
+                        lambda p, d: calls.append(p) or set_converged(p, d))
+    params = AmclParams.from_mapping({"converged_dist_m": 0.3})
+    f = ParticleFilter(params, np.random.default_rng(5))
+    f.init_gaussian([0, 0, 0], np.diag([0.001, 0.001, 0.01]))
+    assert f.converged is False  # after an initialisation, as pf.c
+    f.update(-(f.poses[:, 0] ** 2))
+    f.resample()
+    resampled = f.poses
+    assert calls == []  # not tested until read
+    # a motion after the resampling does not change what the flag says
+    f.predict(DifferentialMotionModel(0, 0, 0, 0), [0, 0, 0], [5.0, 0, 0])
+    assert f.converged is True and len(calls) == 1 and calls[0] is resampled
+    assert f.converged is True and len(calls) == 1  # tested once
+    f.init_gaussian([0, 0, 0], np.diag([4.0, 4.0, 0.01]))
+    f.update(np.zeros(f.n))
+    f.resample()
+    assert f.converged is False and calls[-1] is f.poses
+    f.converged = True  # the tag fusion may set it
+    assert f.converged is True

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tagloc_cli.geometry import se2_between, se2_compose
+from tagloc_cli.geometry import se2_between, se2_compose, wrap_angle
 from tagloc_cli.mcl.motion import DifferentialMotionModel, OmniMotionModel
 
 
@@ -80,3 +80,59 @@ def test_same_seed_same_samples():
     a = m.sample(poses, [0, 0, 0], [0.3, 0.1, 0.2], np.random.default_rng(7))
     b = m.sample(poses, [0, 0, 0], [0.3, 0.1, 0.2], np.random.default_rng(7))
     assert np.array_equal(a, b)
+
+
+def _scalar_angle_diff(a, b):
+    return float(np.arctan2(np.sin(a - b), np.cos(a - b)))
+
+
+def _scalar_increment(m, prev, now):
+    """The differential model's increment and noise as one numpy scalar call per operation (the
+    form DifferentialMotionModel._increment batches)."""
+    prev, now = np.asarray(prev, dtype=np.float64), np.asarray(now, dtype=np.float64)
+    delta = np.array([now[0] - prev[0], now[1] - prev[1], _scalar_angle_diff(now[2], prev[2])])
+    trans = float(np.hypot(delta[0], delta[1]))
+    rot1 = (0.0 if trans < 0.01
+            else _scalar_angle_diff(float(np.arctan2(delta[1], delta[0])), prev[2]))
+    rot2 = _scalar_angle_diff(float(delta[2]), rot1)
+    r1 = min(abs(_scalar_angle_diff(rot1, 0.0)), abs(_scalar_angle_diff(rot1, np.pi)))
+    r2 = min(abs(_scalar_angle_diff(rot2, 0.0)), abs(_scalar_angle_diff(rot2, np.pi)))
+    s1 = float(np.sqrt(m.alpha1 * r1 * r1 + m.alpha2 * trans * trans))
+    st = float(np.sqrt(m.alpha3 * trans * trans + m.alpha4 * r1 * r1 + m.alpha4 * r2 * r2))
+    s2 = float(np.sqrt(m.alpha1 * r2 * r2 + m.alpha2 * trans * trans))
+    return rot1, trans, rot2, s1, st, s2
+
+
+def test_differential_increment_is_the_scalar_formulas_bit_for_bit():
+    m = DifferentialMotionModel(0.2, 0.05, 0.3, 0.1)
+    rng = np.random.default_rng(4)
+    pairs = [([0, 0, 0], [0.005, 0.005, 0.5]),  # in place: no bearing
+             ([0, 0, 0], [0.0, 0.0, 0.0]), ([1, 2, 3.1], [0.5, 2.0, -3.1]),  # the seam
+             ([0, 0, 0], [-0.5, 0.0, 0.0]), ([0, 0, -np.pi], [0.3, -0.2, np.pi]),
+             ([1e5, -1e5, 2.0], [1e5 + 0.1, -1e5 - 0.05, 2.2]),
+             ([0, 0, 0], [np.nan, 0.0, 0.1]), ([0, 0, 0], [0.2, 0.1, np.inf])]
+    for _ in range(300):
+        prev = rng.uniform(-20, 20, 3)
+        prev[2] = rng.uniform(-4, 4)
+        step = rng.normal(0, [0.3, 0.3, 0.5]) * rng.choice([1e-3, 1.0, 10.0])
+        pairs.append((prev, prev + step))
+    for prev, now in pairs:
+        with np.errstate(invalid="ignore"):  # sin / cos of the infinite yaw
+            got = m._increment(prev, now)
+            want = _scalar_increment(m, prev, now)
+            parts = m.decompose(prev, now), m.stddevs(prev, now)
+        assert np.array(got).tobytes() == np.array(want).tobytes(), (prev, now)
+        assert np.array(parts).tobytes() == np.array(got).tobytes()
+    # sample draws its noise with these and moves every particle alike: the same poses as the
+    # scalar formulas' (nav2's rot1 - n1 ... with the same draws)
+    poses = _poses(40, rng)
+    prev, now = np.array([1.0, 2.0, 0.3]), np.array([1.3, 2.1, 0.5])
+    rot1, trans, rot2, s1, st, s2 = _scalar_increment(m, prev, now)
+    z = np.random.default_rng(9).standard_normal((40, 3))
+    out = m.sample(poses, prev, now, np.random.default_rng(9))
+    r1h = wrap_angle(rot1 - s1 * z[:, 0])
+    th = trans - st * z[:, 1]
+    heading = poses[:, 2] + r1h
+    assert out[:, 0].tobytes() == (poses[:, 0] + th * np.cos(heading)).tobytes()
+    assert out[:, 1].tobytes() == (poses[:, 1] + th * np.sin(heading)).tobytes()
+    assert out[:, 2].tobytes() == wrap_angle(heading + wrap_angle(rot2 - s2 * z[:, 2])).tobytes()

@@ -147,7 +147,9 @@ class Amcl:
             return None
         poses = self.filter.poses
         if isinstance(self.laser, LikelihoodFieldProbModel):
-            return self.laser.log_likelihood(poses, scan, converged=self.filter.converged,
+            # (the flag is tested when read: only beam skipping needs it)
+            converged = self.filter.converged if self.params.do_beamskip else False
+            return self.laser.log_likelihood(poses, scan, converged=converged,
                                              cos_sin=self.filter.cos_sin())
         if isinstance(self.laser, LikelihoodFieldModel):
             # the filter's cos / sin of the yaws: computed once, shared with the estimate

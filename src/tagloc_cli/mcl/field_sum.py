@@ -65,9 +65,10 @@ class FieldSum:
             bufs["val"] = raw[1].view(np.float32)[:size]
             # the unsigned clip bounds of the x rows (cols + 1) and the y rows (rows + 1) as
             # full blocks: a minimum against a contiguous array runs 2x faster than against a
-            # broadcast column (16 vs 29 us for 2 x 60 x 1 000 end points)
-            bufs["bx"] = np.full(size, self.cols + 1, dtype=np.uint32)
-            bufs["by"] = np.full(size, self.rows + 1, dtype=np.uint32)
+            # broadcast column (16 vs 29 us for 2 x 60 x 1 000 end points); as the two rows of
+            # one (2, size) block, one minimum clips both halves of a chunk (one call less)
+            bxy = bufs["bxy"] = np.empty((2, size), dtype=np.uint32)
+            bxy[0], bxy[1] = self.cols + 1, self.rows + 1
         return bufs
 
     def _matrix(self, b: int) -> NDArray[np.float32]:
@@ -141,9 +142,9 @@ class FieldSum:
                 ixy = bufs["ixy"][:2 * m].reshape(2 * b, hi - lo)
                 np.copyto(ixy, xy, casting="unsafe")
                 u = ixy.view(np.uint32)
+                u2 = u.reshape(2, m)  # the x rows' block, then the y rows'
+                np.minimum(u2, bufs["bxy"][:, :m], out=u2)
                 ux, uy = u[:b], u[b:]
-                np.minimum(ux, bufs["bx"][:m].reshape(b, hi - lo), out=ux)
-                np.minimum(uy, bufs["by"][:m].reshape(b, hi - lo), out=uy)
                 uy *= width
                 uy += ux
                 idx = bufs["idx"][:m].reshape(b, hi - lo)

@@ -36,6 +36,7 @@ cell. Weights therefore equal nav2's on the same cells, not always on the same p
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -112,16 +113,24 @@ class LaserModel(Protocol):
         ...
 
 
+@functools.lru_cache(maxsize=32)
 def _beam_indices(count: int, max_beams: int, rule: str) -> NDArray[np.int64]:
+    """The kept beams' indices, read-only (PERF: kept per scan size: every scan of a log asks
+    for the same ones)."""
     if count == 0:
-        return np.zeros(0, dtype=np.int64)
+        return _read_only(np.zeros(0, dtype=np.int64))
     # likelihood_field_prob.cpp: step = ceil(range_count / max_beams);
     # likelihood_field_model.cpp / beam_model.cpp: step = (range_count - 1) / (max_beams - 1).
     # DEPARTURE: beam_model.cpp does not clamp the step to >= 1 (a scan with fewer beams than
     # max_beams would loop forever there); we clamp as the likelihood field does.
     step = (max(1, math.ceil(count / max_beams)) if rule == "ceil"
             else max(1, (count - 1) // (max_beams - 1)))
-    return np.arange(0, count, step, dtype=np.int64)
+    return _read_only(np.arange(0, count, step, dtype=np.int64))
+
+
+def _read_only(a: NDArray[Any]) -> NDArray[Any]:
+    a.flags.writeable = False
+    return a
 
 
 def used_beams(count: int, params: AmclParams, rule: str = "floor") -> NDArray[np.int64]:
@@ -153,14 +162,15 @@ def prepare_scan(scan: LaserObservation, params: AmclParams, rule: str = "floor"
     """nav2's range_min/range_max rules (:func:`range_limits`) and beam subsampling."""
     range_min, range_max = range_limits(scan.range_min_m, scan.range_max_m, params)
     idx = _beam_indices(scan.ranges_m.size, params.max_beams, rule)
-    r = scan.ranges_m[idx].copy()
+    r = scan.ranges_m.take(idx)  # a new array (take copies: no .copy())
     # NaN compares False, as in nav2 (and without a warning: no errstate context, ~3 us)
     r[r <= range_min] = range_max
     if scan.beam_motion is not None:
         r, bearings = deskew_beams(r, scan.angles_rad[idx], scan.beam_motion[idx],
                                    scan.laser_pose_in_base, range_max)
     else:
-        bearings = scan.angles_rad[idx] + scan.laser_pose_in_base[2]
+        bearings = scan.angles_rad.take(idx)
+        bearings += scan.laser_pose_in_base[2]
     return PreparedScan(r, bearings, scan.laser_pose_in_base[:2].copy(), range_max)
 
 

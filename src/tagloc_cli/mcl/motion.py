@@ -25,6 +25,13 @@ def angle_diff(a: float, b: float) -> float:
     return d
 
 
+def _angle_diffs(d: list[float]) -> list[float]:
+    """``angle_diff(a, b)`` of several pairs from their differences ``a - b``: one call of each
+    ufunc for all (elementwise: each element's bits are those of one scalar call)."""
+    a = np.array(d)
+    return np.arctan2(np.sin(a), np.cos(a)).tolist()
+
+
 # nav2's differential model takes no bearing (rot1 = 0) from a translation shorter than this.
 IN_PLACE_TRANS_M = 0.01
 
@@ -76,33 +83,53 @@ class DifferentialMotionModel:
 
     def decompose(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
         """(rot1, trans, rot2) of the odometry increment, as nav2 computes them."""
-        prev, delta = _odom_delta(odom_prev, odom_now)
-        trans = float(np.hypot(delta[0], delta[1]))
-        # nav2: no bearing from two nearly identical positions (in-place rotation).
-        rot1 = 0.0 if trans < IN_PLACE_TRANS_M else angle_diff(float(np.arctan2(delta[1], delta[0])),
-                                                               prev[2])
-        rot2 = angle_diff(float(delta[2]), rot1)
-        return rot1, trans, rot2
+        return self._increment(odom_prev, odom_now)[:3]
 
     def stddevs(self, odom_prev: ArrayLike, odom_now: ArrayLike) -> tuple[float, float, float]:
         """Noise standard deviations of (rot1, trans, rot2), nav2's formulas."""
-        return self._stddevs(*self.decompose(odom_prev, odom_now))
+        return self._increment(odom_prev, odom_now)[3:]
 
-    def _stddevs(self, rot1: float, trans: float, rot2: float) -> tuple[float, float, float]:
-        # Backward motion is treated like forward motion: the noise uses the smaller of the
-        # angle to 0 and to pi.
-        r1 = min(abs(angle_diff(rot1, 0.0)), abs(angle_diff(rot1, np.pi)))
-        r2 = min(abs(angle_diff(rot2, 0.0)), abs(angle_diff(rot2, np.pi)))
-        s_rot1 = np.sqrt(self.alpha1 * r1 * r1 + self.alpha2 * trans * trans)
-        s_trans = np.sqrt(self.alpha3 * trans * trans + self.alpha4 * r1 * r1 + self.alpha4 * r2 * r2)
-        s_rot2 = np.sqrt(self.alpha1 * r2 * r2 + self.alpha2 * trans * trans)
-        return float(s_rot1), float(s_trans), float(s_rot2)
+    def _increment(self, odom_prev: ArrayLike, odom_now: ArrayLike
+                   ) -> tuple[float, float, float, float, float, float]:
+        """(rot1, trans, rot2) and their noise standard deviations.
+
+        nav2: dyaw = angle_diff(yaw', yaw); rot1 = angle_diff(atan2(dy, dx), yaw) (0 for a
+        translation below IN_PLACE_TRANS_M: no bearing from two nearly identical positions);
+        rot2 = angle_diff(dyaw, rot1); the noise takes each rotation's smaller angle to 0 and to
+        pi, so that backward motion is noised like forward motion.
+        PERF: each ``angle_diff`` is ``atan2(sin(a - b), cos(a - b))``; the ones that do not
+        depend on each other share one call of each ufunc on a small array (the same
+        elementwise loops, so the same bits as one numpy scalar call each, tested): 4 rounds
+        of calls instead of 7 angle_diff calls and the scalar atan2 / hypot / sqrt.
+        """
+        px, py, pa = np.asarray(odom_prev, dtype=np.float64).reshape(3).tolist()
+        nx, ny, na = np.asarray(odom_now, dtype=np.float64).reshape(3).tolist()
+        dx, dy = nx - px, ny - py
+        trans = float(np.hypot(dx, dy))
+        # round 1: dyaw = angle_diff(na, pa) and the bearing atan2(dy, dx) by one atan2
+        yx = np.array([[0.0, dy], [0.0, dx]])
+        np.sin(na - pa, out=yx[0, :1])
+        np.cos(na - pa, out=yx[1, :1])
+        dyaw, bearing = np.arctan2(yx[0], yx[1]).tolist()
+        rot1 = 0.0
+        if not trans < IN_PLACE_TRANS_M:  # (nav2's test: a NaN translation takes a bearing)
+            rot1 = _angle_diffs([bearing - pa])[0]
+        # round 2 (above): rot1; round 3: rot2 = angle_diff(dyaw, rot1) and rot1's angles to 0
+        # and to pi; round 4: rot2's
+        rot2, r1a, r1b = _angle_diffs([dyaw - rot1, rot1 - 0.0, rot1 - np.pi])
+        r2a, r2b = _angle_diffs([rot2 - 0.0, rot2 - np.pi])
+        r1 = min(abs(r1a), abs(r1b))
+        r2 = min(abs(r2a), abs(r2b))
+        s1, st, s2 = np.sqrt(np.array([
+            self.alpha1 * r1 * r1 + self.alpha2 * trans * trans,
+            self.alpha3 * trans * trans + self.alpha4 * r1 * r1 + self.alpha4 * r2 * r2,
+            self.alpha1 * r2 * r2 + self.alpha2 * trans * trans])).tolist()
+        return rot1, trans, rot2, s1, st, s2
 
     def sample(self, poses: F64, odom_prev: ArrayLike, odom_now: ArrayLike,
                rng: np.random.Generator) -> F64:
         p = np.asarray(poses, dtype=np.float64)
-        rot1, trans, rot2 = self.decompose(odom_prev, odom_now)
-        s1, st, s2 = self._stddevs(rot1, trans, rot2)
+        rot1, trans, rot2, s1, st, s2 = self._increment(odom_prev, odom_now)
         n = p.shape[0]
         z = rng.standard_normal((n, 3))
         # nav2: rot1_hat = angle_diff(rot1, n1), trans_hat = trans - n2, rot2_hat = angle_diff(rot2, n3)
@@ -111,8 +138,8 @@ class DifferentialMotionModel:
         # block: the same operations on each element as column by column, in half the calls.
         hat = np.multiply(z.T, np.array([[s1], [st], [s2]]), out=np.empty((3, n)))
         np.subtract(np.array([[rot1], [trans], [rot2]]), hat, out=hat)
-        hat[::2] = wrap_angle(hat[::2])
-        heading = np.add(p[:, 2], hat[0])
+        rot_hat = wrap_angle(hat[::2])  # rows rot1_hat, rot2_hat (its own array: no copy back)
+        heading = np.add(p[:, 2], rot_hat[0])
         cs = np.empty((2, n))
         np.cos(heading, out=cs[0])
         np.sin(heading, out=cs[1])
@@ -122,7 +149,7 @@ class DifferentialMotionModel:
         np.add(p[:, 1], cs[1], out=out[:, 1])
         # DEPARTURE: nav2 leaves particle yaw unwrapped; we wrap into (-pi, pi] (the KLD bins and
         # cluster means assume wrapped angles; no other effect).
-        heading += hat[2]
+        heading += rot_hat[1]
         out[:, 2] = wrap_angle(heading)
         return out
 
