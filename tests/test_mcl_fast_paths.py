@@ -155,10 +155,12 @@ def test_dense_bin_graph_equals_the_sorted_one():
         cols = bin_columns(p, 0.5, math.radians(10))
         k, inv, src, dst = _bin_graph(*cols, 36)
         k2, inv2, src2, dst2 = _sorted_bin_graph(*cols, 36)
+        inv, inv2 = inv(), inv2()  # (computed on demand)
         assert k == k2
         # the caller's box (cluster_labels' extremes) gives the same graph
         box = int(cols[0].min()), int(cols[0].max()), int(cols[1].min()), int(cols[1].max())
-        for got, want in zip(_bin_graph(*cols, 36, box), (k, inv, src, dst), strict=True):
+        k3, inv3, src3, dst3 = _bin_graph(*cols, 36, box)
+        for got, want in zip((k3, inv3(), src3, dst3), (k, inv, src, dst), strict=True):
             np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(inv, inv2)
         np.testing.assert_array_equal(src, src2)

@@ -10,6 +10,7 @@ wrapped either.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,12 +22,16 @@ _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c 
                         if (a, b, c) != (0, 0, 0)], dtype=np.int64)
 
 
+Inverse = Callable[[], NDArray[np.int64]]
+
+
 def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64], nyaw: int,
                box: tuple[int, int, int, int] | None = None
-               ) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+               ) -> tuple[int, Inverse, NDArray[np.int64], NDArray[np.int64]]:
     """The occupied bins as a graph: their count ``k``, each particle's bin (0 .. k-1, in the
-    order of the packed keys), and the edges ``src -> dst`` between touching bins; ``box``:
-    ``(min ix, max ix, min iy, max iy)`` when the caller has them.
+    order of the packed keys) as a function that computes it (PERF: only a cloud of several
+    clusters needs it, ~6 us at 2 000 particles), and the edges ``src -> dst`` between
+    touching bins; ``box``: ``(min ix, max ix, min iy, max iy)`` when the caller has them.
 
     PERF: when the occupied box of bins is small (the usual case: a cloud a few metres wide),
     an occupancy grid over it (``kld.dense_bins``, padded by one bin in x and y) replaces
@@ -42,10 +47,9 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     cells_used = occupied.nonzero()[0]
     k = cells_used.size
     if k == 1:
-        return 1, np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
+        return 1, lambda: np.zeros(flat.size, dtype=np.int64), _NO_EDGES, _NO_EDGES
     rank = np.full(cells, -1, dtype=np.int32)  # int32: a 4-byte grid (k < 2^31 bins)
     rank[cells_used] = np.arange(k, dtype=np.int32)
-    inverse = rank[flat].astype(np.int64)
     # neighbour (dx, dy, dyaw) of a bin with yaw bin a: its (x, y) block shifted by
     # (dx ey + dy) nyaw, yaw a + dyaw wrapped; as a flat offset that depends on a only, so one
     # (nyaw, 26) table gives every bin's 26 neighbours with a gather and an add
@@ -53,7 +57,8 @@ def _bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int6
     nb += cells_used[:, None]
     nbr = rank[nb.ravel()]
     found = (nbr >= 0).nonzero()[0]
-    return k, inverse, found // _NEIGHBOURS.shape[0], nbr[found].astype(np.int64)
+    return (k, lambda: rank.take(flat).astype(np.int64), found // _NEIGHBOURS.shape[0],
+            nbr[found].astype(np.int64))
 
 
 _NO_EDGES = np.zeros(0, dtype=np.int64)
@@ -71,13 +76,14 @@ def _neighbour_steps(ey: int, nyaw: int) -> NDArray[np.int64]:
 
 
 def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[np.int64],
-                      nyaw: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+                      nyaw: int) -> tuple[int, Inverse, NDArray[np.int64], NDArray[np.int64]]:
     """:func:`_bin_graph` for any spread: sorted packed keys, neighbours by binary search."""
     bins = np.stack([ix, iy, ia], axis=-1)
     uniq, first, inverse = np.unique(pack_bins(bins), return_index=True, return_inverse=True)
+    inv = inverse.reshape(-1)
     k = uniq.size
     if k == 1:
-        return 1, inverse.reshape(-1), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return 1, lambda: inv, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     ub = bins[first]  # bin triple of each unique key
     # all 26 neighbours of every occupied bin at once: (k, 26, 3)
     nb = ub[:, None, :] + _NEIGHBOURS[None, :, :]
@@ -85,7 +91,7 @@ def _sorted_bin_graph(ix: NDArray[np.int64], iy: NDArray[np.int64], ia: NDArray[
     nk = pack_bins(nb).ravel()
     pos = np.minimum(np.searchsorted(uniq, nk), k - 1)
     found = np.flatnonzero(uniq[pos] == nk)
-    return k, inverse.reshape(-1), found // _NEIGHBOURS.shape[0], pos[found]
+    return k, lambda: inv, found // _NEIGHBOURS.shape[0], pos[found]
 
 
 def _component_roots(k: int, src: NDArray[np.int64], dst: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -151,8 +157,10 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     # PERF: bins at most one step apart on every axis all touch each other: one cluster, without
     # the graph (a converged cloud: 107 of the 266 estimates of a fused replay of corridor_low).
     # No subtraction: a NaN pose's bin is -2^63, and max - min would wrap round to pass the test.
-    box = int(ix.min()), int(ix.max()), int(iy.min()), int(iy.max())
-    if box[1] <= box[0] + 1 and box[3] <= box[2] + 1 and ia.max() <= ia.min() + 1:
+    # (ufunc reductions: the ndarray methods' Python wrappers cost ~1 us a call)
+    lo, hi = np.minimum.reduce, np.maximum.reduce
+    box = int(lo(ix)), int(hi(ix)), int(lo(iy)), int(hi(iy))
+    if box[1] <= box[0] + 1 and box[3] <= box[2] + 1 and int(hi(ia)) <= int(lo(ia)) + 1:
         return np.zeros(n, dtype=np.int64), 1
     # k >= 2: one bin passed the test above; the box's extremes are dense_bins' (4 passes less)
     k, inverse, src, dst = _bin_graph(ix, iy, ia, nyaw, box)
@@ -165,4 +173,4 @@ def cluster_labels(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: flo
     # its cluster): a label's number is the count of roots below it
     is_root = labels == np.arange(k)
     number = np.cumsum(is_root) - 1
-    return number[labels][inverse], int(number[-1] + 1)
+    return number[labels][inverse()], int(number[-1] + 1)

@@ -50,11 +50,12 @@ class Estimate:
 def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     """``log_w - logsumexp(log_w)`` and the logsumexp; ``in_place``: ``log_w`` is the caller's
     fresh array and becomes the result (the same bits, one temporary less)."""
-    m = float(log_w.max())
+    # (ufunc reductions: what the ndarray methods call, without their Python wrappers)
+    m = float(np.maximum.reduce(log_w))
     if not math.isfinite(m):
         return log_w, m
     t = np.subtract(log_w, m)
-    total = m + math.log(float(np.exp(t, out=t).sum()))
+    total = m + math.log(float(np.add.reduce(np.exp(t, out=t))))
     if in_place:
         log_w -= total
         return log_w, total

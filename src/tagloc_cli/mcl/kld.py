@@ -75,21 +75,21 @@ def bin_columns(poses: NDArray[np.float64], bin_xy_m: float, bin_yaw_rad: float,
     """:func:`bin_indices` as three contiguous columns (x, y, yaw bins); ``wrapped_yaw``: the
     caller's ``wrap_angle(poses[:, 2])`` when it has it (not modified).
 
-    PERF: x and y are divided, floored and cast together, as one (2, N) block (the same
-    operations on each element as column by column, in half the numpy calls).
+    PERF: x, y and the shifted yaw are floored and cast together, as one (3, N) block (the
+    same operations on each element as column by column, in fewer numpy calls).
     """
     p = np.asarray(poses, dtype=np.float64)
     nyaw = n_yaw_bins(bin_yaw_rad)
-    xy = np.divide(p[:, :2].T, bin_xy_m, out=np.empty((2, p.shape[0])))
-    np.floor(xy, out=xy)
-    ixy = xy.astype(np.int64)
-    a = np.add(wrap_angle(p[:, 2]) if wrapped_yaw is None else wrapped_yaw, math.pi)
-    a /= bin_yaw_rad
-    np.floor(a, out=a)
-    ia = a.astype(np.int64)
+    block = np.empty((3, p.shape[0]))
+    np.divide(p[:, :2].T, bin_xy_m, out=block[:2])
+    np.add(wrap_angle(p[:, 2]) if wrapped_yaw is None else wrapped_yaw, math.pi, out=block[2])
+    block[2] /= bin_yaw_rad
+    np.floor(block, out=block)
+    bins = block.astype(np.int64)
+    ia = bins[2]
     np.maximum(ia, 0, out=ia)  # np.clip's bounds, without its Python wrapper
     np.minimum(ia, nyaw - 1, out=ia)
-    return ixy[0], ixy[1], ia
+    return bins[0], bins[1], ia
 
 
 # a dense (x, y, yaw) bin grid up to this many cells per particle (plus a constant) replaces
