@@ -133,17 +133,21 @@ class DifferentialMotionModel:
         n = p.shape[0]
         z = rng.standard_normal((n, 3))
         # nav2: rot1_hat = angle_diff(rot1, n1), trans_hat = trans - n2, rot2_hat = angle_diff(rot2, n3)
-        # PERF: the three noisy increments as one (3, N) block (rot1_hat, trans_hat, rot2_hat
-        # rows; both angles wrapped by one call), cos and sin of the heading as one (2, N)
-        # block: the same operations on each element as column by column, in half the calls.
-        hat = np.multiply(z.T, np.array([[s1], [st], [s2]]), out=np.empty((3, n)))
-        np.subtract(np.array([[rot1], [trans], [rot2]]), hat, out=hat)
-        rot_hat = wrap_angle(hat[::2])  # rows rot1_hat, rot2_hat (its own array: no copy back)
+        # PERF: the two noisy angles as one contiguous (2, N) block (rot1_hat, rot2_hat rows,
+        # wrapped by one call: a strided block's every pass takes numpy's slower 2-D loop),
+        # cos and sin of the heading as one (2, N) block: the same operations on each element
+        # as column by column, in fewer calls.
+        hat = np.empty((3, n))  # rows rot1_hat, rot2_hat, trans_hat
+        np.multiply(z.T[::2], np.array([[s1], [s2]]), out=hat[:2])
+        np.subtract(np.array([[rot1], [rot2]]), hat[:2], out=hat[:2])
+        np.multiply(z[:, 1], st, out=hat[2])
+        np.subtract(trans, hat[2], out=hat[2])
+        rot_hat = wrap_angle(hat[:2])  # (its own array)
         heading = np.add(p[:, 2], rot_hat[0])
         cs = np.empty((2, n))
         np.cos(heading, out=cs[0])
         np.sin(heading, out=cs[1])
-        cs *= hat[1]  # trans_hat cos, trans_hat sin
+        cs *= hat[2]  # trans_hat cos, trans_hat sin
         out = np.empty_like(p)
         np.add(p[:, 0], cs[0], out=out[:, 0])  # row by row: cs.T's inner axis would be 2 long
         np.add(p[:, 1], cs[1], out=out[:, 1])
