@@ -49,8 +49,7 @@ class Estimate:
 
 def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     """``log_w - logsumexp(log_w)`` and the logsumexp; ``in_place``: ``log_w`` is the caller's
-    fresh array and becomes the result (the same bits, one temporary less)."""
-    # (ufunc reductions: what the ndarray methods call, without their Python wrappers)
+    fresh array and becomes the result (the same bits, one temporary less; ufunc reductions)."""
     m = float(np.maximum.reduce(log_w))
     if not math.isfinite(m):
         return log_w, m
@@ -98,18 +97,6 @@ def _moments(xycs: F64, w: F64, wn: F64 | float | None = None) -> tuple[F64, F64
     return np.array([mx, my, math.atan2(s, c)]), cov
 
 
-def _uniform_weights(n: int) -> tuple[F64, F64]:
-    """n equal log-weights ``-log n`` and their exp, read-only. PERF: the filter keeps the last
-    pair and hands the same arrays to every resampling with the same count (two np.full of n
-    an update less; nothing changes log_weights in place, see ``_w_cache``)."""
-    lw = np.full(n, -math.log(max(n, 1)))
-    # exp of a constant array is exp of its value everywhere (same bits, tested)
-    w = np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0)
-    lw.flags.writeable = False
-    w.flags.writeable = False
-    return lw, w
-
-
 @functools.lru_cache(maxsize=16)
 def _uniform_sums(value: float, n: int) -> tuple[float, float]:
     """Of n weights equal to ``value`` (uniform weights, as after every resampling): their sum
@@ -144,9 +131,7 @@ class ParticleFilter:
         # because a likelihood_field_prob average can underflow a double.
         self.log_w_slow = -math.inf
         self.log_w_fast = -math.inf
-        # pf.c's converged flag, set by each resampling; None: the poses and distance in
-        # _converged_of are not tested yet (see the converged property)
-        self._converged: bool | None = False
+        self._converged: bool | None = False  # None: _converged_of not tested yet (converged)
         self._converged_of: tuple[F64, float] | None = None
         self.last_w_diff = 0.0
         self.last_n_random = 0
@@ -155,7 +140,7 @@ class ParticleFilter:
         self._w_cache: tuple[F64, F64] | None = None
         self._n_eff_cache: tuple[F64, float] | None = None
         self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
-        self._uniform: tuple[F64, F64] | None = None  # the last _uniform_weights pair
+        self._uniform: tuple[F64, F64] | None = None  # the last uniform (log_weights, weights)
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
         # is idempotent on its outputs (the same bits: tested), so such yaws are not wrapped
@@ -172,9 +157,9 @@ class ParticleFilter:
 
     @property
     def converged(self) -> bool:
-        """pf.c's flag: at the last resampling, every particle within converged_dist_m of the
-        mean in x and y (``set_converged`` of the poses it left; False after an initialisation).
-        The poses are read-only, so a test made later gives the same answer."""
+        """pf.c's flag: every particle within converged_dist_m of the mean in x and y at the last
+        resampling (False after an initialisation). PERF: tested when first read (the poses are
+        read-only: the same answer): only beam skipping reads it (~15 us an update less)."""
         c = self._converged
         if c is None:
             assert self._converged_of is not None
@@ -250,9 +235,12 @@ class ParticleFilter:
         self.poses = self._wrapped = p
         if log_weights is None:
             n = p.shape[0]
-            u = self._uniform
+            u = self._uniform  # PERF: the last count's pair, read-only, shared (two np.full less)
             if u is None or u[0].shape[0] != n:
-                u = self._uniform = _uniform_weights(n)
+                lw = np.full(n, -math.log(max(n, 1)))
+                # exp of a constant array is exp of its value everywhere (same bits, tested)
+                u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
+                lw.flags.writeable = u[1].flags.writeable = False
             self.log_weights = self._uniform_lw = u[0]
             self._w_cache = u
         else:
@@ -368,8 +356,7 @@ class ParticleFilter:
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
         wrapped = self._wrapped is self.poses
         trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
-        # the shuffle in place: a permutation's Fisher-Yates swaps applied to idx itself, i.e.
-        # idx.take(rng.permutation(m)) with the same draws (tested), without the arange and take
+        # in place: idx.take(rng.permutation(m)) with the same draws and swaps (tested)
         self.rng.shuffle(idx)
         sel = idx
         cand = self.poses.take(sel, axis=0)
@@ -401,9 +388,7 @@ class ParticleFilter:
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
             at = sel[:n_keep] if trig[2] is None else trig[2].take(sel[:n_keep])
             self._trig = (self.poses, trig[1], at)
-        # PERF: tested when first read (pf.c tests at every resampling): only beam skipping
-        # reads it, so an update of the other models skips the test (~15 us at 2 000)
-        self._converged = None
+        self._converged = None  # tested when read (the converged property)
         self._converged_of = (self.poses, p.converged_dist_m)
         return True
 
