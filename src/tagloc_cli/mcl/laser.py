@@ -341,8 +341,10 @@ class LikelihoodFieldModel:
         np.maximum(g, -_MAX_CELLS, out=g)  # np.clip's two passes, without its Python wrapper
         np.minimum(g, _MAX_CELLS, out=g)
         q[2:] = g
-        return fs.sum_q(table32, q, prep.ranges_m[beams] / m.resolution_m,
-                        prep.bearings_rad[beams])
+        r, bearings = prep.ranges_m, prep.bearings_rad
+        if beams.size != r.size:  # (all usable: beams is arange, nothing to gather)
+            r, bearings = r.take(beams), bearings.take(beams)
+        return fs.sum_q(table32, q, r / m.resolution_m, bearings)
 
 
 class LikelihoodFieldProbModel(LikelihoodFieldModel):
