@@ -49,12 +49,12 @@ class Estimate:
 
 def _log_normalize(log_w: F64, in_place: bool = False) -> tuple[F64, float]:
     """``log_w - logsumexp(log_w)`` and the logsumexp; ``in_place``: ``log_w`` is the caller's
-    fresh array and becomes the result (the same bits, one temporary less)."""
-    m = float(log_w.max())
+    fresh array and becomes the result (the same bits, one temporary less; ufunc reductions)."""
+    m = float(np.maximum.reduce(log_w))
     if not math.isfinite(m):
         return log_w, m
     t = np.subtract(log_w, m)
-    total = m + math.log(float(np.exp(t, out=t).sum()))
+    total = m + math.log(float(np.add.reduce(np.exp(t, out=t))))
     if in_place:
         log_w -= total
         return log_w, total
@@ -131,7 +131,8 @@ class ParticleFilter:
         # because a likelihood_field_prob average can underflow a double.
         self.log_w_slow = -math.inf
         self.log_w_fast = -math.inf
-        self.converged = False
+        self._converged: bool | None = False  # None: _converged_of not tested yet (converged)
+        self._converged_of: tuple[F64, float] | None = None
         self.last_w_diff = 0.0
         self.last_n_random = 0
         # exp(log_weights) and n_eff of the current log_weights object (log_weights is always
@@ -139,6 +140,7 @@ class ParticleFilter:
         self._w_cache: tuple[F64, F64] | None = None
         self._n_eff_cache: tuple[F64, float] | None = None
         self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
+        self._uniform: tuple[F64, F64] | None = None  # the last uniform (log_weights, weights)
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
         # is idempotent on its outputs (the same bits: tested), so such yaws are not wrapped
@@ -152,6 +154,24 @@ class ParticleFilter:
         self._trig: tuple[F64, F64, NDArray[np.int64] | None] | None = None
 
     # ------------------------------------------------------------------ state
+
+    @property
+    def converged(self) -> bool:
+        """pf.c's flag: every particle within converged_dist_m of the mean in x and y at the last
+        resampling (False after an initialisation). PERF: tested when first read (the poses are
+        read-only: the same answer): only beam skipping reads it (~15 us an update less)."""
+        c = self._converged
+        if c is None:
+            assert self._converged_of is not None
+            poses, dist_m = self._converged_of
+            c = self._converged = set_converged(poses, dist_m)
+            self._converged_of = None
+        return c
+
+    @converged.setter
+    def converged(self, value: bool) -> None:
+        self._converged = bool(value)
+        self._converged_of = None
 
     @property
     def n(self) -> int:
@@ -215,10 +235,14 @@ class ParticleFilter:
         self.poses = self._wrapped = p
         if log_weights is None:
             n = p.shape[0]
-            lw = np.full(n, -math.log(max(n, 1)))
-            self.log_weights = self._uniform_lw = lw
-            # exp of a constant array is exp of its value everywhere (same bits, tested)
-            self._w_cache = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
+            u = self._uniform  # PERF: the last count's pair, read-only, shared (two np.full less)
+            if u is None or u[0].shape[0] != n:
+                lw = np.full(n, -math.log(max(n, 1)))
+                # exp of a constant array is exp of its value everywhere (same bits, tested)
+                u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
+                lw.flags.writeable = u[1].flags.writeable = False
+            self.log_weights = self._uniform_lw = u[0]
+            self._w_cache = u
         else:
             lw = np.asarray(log_weights, dtype=np.float64).reshape(-1)
             if lw.size != p.shape[0]:
@@ -332,7 +356,9 @@ class ParticleFilter:
         # take(axis=0): the rows poses[i] copies, 7x faster than fancy indexing at 10^5
         wrapped = self._wrapped is self.poses
         trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
-        sel = idx.take(self.rng.permutation(m))
+        # in place: idx.take(rng.permutation(m)) with the same draws and swaps (tested)
+        self.rng.shuffle(idx)
+        sel = idx
         cand = self.poses.take(sel, axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
@@ -362,7 +388,8 @@ class ParticleFilter:
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
             at = sel[:n_keep] if trig[2] is None else trig[2].take(sel[:n_keep])
             self._trig = (self.poses, trig[1], at)
-        self.converged = set_converged(self.poses, p.converged_dist_m)
+        self._converged = None  # tested when read (the converged property)
+        self._converged_of = (self.poses, p.converged_dist_m)
         return True
 
     def _kld_cut(self, cand: F64) -> tuple[int, tuple[NDArray[np.int64], ...]]:
