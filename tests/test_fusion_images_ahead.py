@@ -24,15 +24,15 @@ def img_log(tmp_path_factory):
 
 
 def _count_detections(monkeypatch) -> list[int]:
-    """A list that grows by one at each image's detection (ImageSource._frame_tags)."""
+    """A list that grows by one at each image's detection (ImageSource._detect_gray)."""
     detected: list[int] = []
-    real_tags = ImageSource._frame_tags
+    real_detect = ImageSource._detect_gray
 
-    def counted_tags(self, gray, camera):
+    def counted_detect(self, gray):
         detected.append(1)
-        return real_tags(self, gray, camera)
+        return real_detect(self, gray)
 
-    monkeypatch.setattr(ImageSource, "_frame_tags", counted_tags)
+    monkeypatch.setattr(ImageSource, "_detect_gray", counted_detect)
     return detected
 
 

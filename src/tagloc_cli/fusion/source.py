@@ -174,25 +174,21 @@ class ImageSource:
 
     def _frame_ahead(self, ev: Any, detected: tuple[Any, Any] | None = None
                      ) -> list[tuple[list[tuple[Any, ...]], Sighting | None]]:
+        """A frame's items (:meth:`_frame_tags`); ``detected``: its :meth:`detect_frame`, done
+        already (else done here)."""
         assert self.camera is not None
-        if detected is not None:
-            if detected[0] is not None:  # corrupt (detect_frame)
-                return [([self._corrupt_warning(), ("unread",)], None)]
-            return list(self._frame_tags(None, self.camera, detected[1]))
-        try:
-            gray = ev.gray()
-        except TaglocError:  # what read() says, and no frame read (FrameFixes counted one)
+        err, dets = detected if detected is not None else self.detect_frame(ev)
+        if err is not None:  # what read() says, and no frame read (FrameFixes counted one)
             return [([self._corrupt_warning(), ("unread",)], None)]
-        return list(self._frame_tags(gray, self.camera))
+        return list(self._frame_tags(None, self.camera, dets))
 
     def frames_batch(self, events: list[Any], detected: list[Any] | None = None
                      ) -> list[list[tuple[list[tuple[Any, ...]], Sighting | None]]]:
         """Per frame, per tag: (counter operations, sighting or None), what :meth:`read` does to
         the counters and yields, without doing it (:meth:`replay_ops` does). ``detected``: each
         frame's :meth:`detect_frame`, done already (on the worker thread of detect_ahead)."""
-        if detected is None:
-            return [self._frame_ahead(ev) for ev in events]
-        return [self._frame_ahead(ev, d) for ev, d in zip(events, detected, strict=True)]
+        found: list[Any] = [None] * len(events) if detected is None else detected
+        return [self._frame_ahead(ev, d) for ev, d in zip(events, found, strict=True)]
 
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
