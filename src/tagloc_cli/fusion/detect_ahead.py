@@ -100,7 +100,7 @@ class DetectAhead:
 
     def __init__(self, work: Callable[[Any], Any], events: Sequence[Any], ahead: int | None = None) -> None:
         self._work = work
-        self._events = list(events)
+        self.events = list(events)  # (read by FrameFixes: the frames of each result taken)
         self._ahead = max(1, int(AHEAD_FRAMES if ahead is None else ahead))
         self._cond = threading.Condition()
         self._done: deque[tuple[bool, Any]] = deque()  # (ok, result or exception), in order
@@ -109,11 +109,8 @@ class DetectAhead:
         self._thread = threading.Thread(target=self._run, name="tagloc-detect-ahead", daemon=True)
         self._thread.start()
 
-    def __len__(self) -> int:
-        return len(self._events)
-
     def _run(self) -> None:
-        for ev in self._events:
+        for ev in self.events:
             with self._cond:
                 while len(self._done) >= self._ahead and not self._stop:
                     self._cond.wait()
@@ -133,8 +130,8 @@ class DetectAhead:
 
     def take(self, n: int) -> list[Any]:
         """The results of the next ``n`` events, waiting for the worker as needed."""
-        if self.taken + n > len(self._events):
-            raise ValueError(f"take({n}): {len(self._events) - self.taken} events left")
+        if self.taken + n > len(self.events):
+            raise ValueError(f"take({n}): {len(self.events) - self.taken} events left")
         out = []
         for _ in range(n):
             with self._cond:

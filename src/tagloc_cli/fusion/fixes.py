@@ -79,11 +79,9 @@ class FrameFixes:
         # ``tag_detect_ahead`` (fusion.detect_ahead): a source's per-frame work to run on a worker
         # thread for the foreseen frames (set by fusion._preload_images); None: in the batch
         self.detect_ahead: Callable[[Any], Any] | None = None
-        self._pipe: Any = None  # the running DetectAhead, its events and where the replay is in it
-        self._pipe_events: list[Any] = []
-        self._pipe_ix: list[int | None] = []  # each event's index in the frames read ahead
-        self._pipe_keys: dict[Any, int] = {}
-        self._pipe_pos = 0
+        self._pipe: Any = None  # the running DetectAhead (its events; ``taken``: where the replay is)
+        self._pipe_ix: list[int] = []  # its events' indices in the frames read ahead, but the first's
+        self._pipe_keys: dict[Any, int] = {}  # fingerprint -> its event's position; {}: no worker
         self._pipe_chunk = 1
 
     def roles(self) -> set[str]:
@@ -185,9 +183,9 @@ class FrameFixes:
         from tagloc_cli.fusion.detect_ahead import DetectAhead
 
         self._pipe = DetectAhead(self.detect_ahead, chunk)
-        self._pipe_events, self._pipe_ix = chunk, [None, *ix]
+        self._pipe_ix = ix
         self._pipe_keys = {_fingerprint(e): j for j, e in enumerate(chunk)}
-        self._pipe_pos, self._pipe_chunk = 0, 1
+        self._pipe_chunk = 1
         self._pull_pipe(_fingerprint(ev))
 
     def _pull_pipe(self, key: Any) -> bool:
@@ -195,16 +193,17 @@ class FrameFixes:
         time (False: that frame is not among those still to come)."""
         from tagloc_cli.fusion.detect_ahead import MAX_CHUNK
 
-        j = self._pipe_keys.get(key, -1) if self._pipe is not None else -1
-        if j < self._pipe_pos:
+        j = self._pipe_keys.get(key, -1)  # (-1 also with no worker: _stop_pipe empties the keys)
+        pipe = self._pipe
+        if j < 0 or j < pipe.taken:
             return False
-        while self._pipe_pos <= j:
-            n = min(self._pipe_chunk, len(self._pipe_events) - self._pipe_pos)
-            frames = self._pipe.take(n)
-            self._build(self._pipe_events[self._pipe_pos:self._pipe_pos + n], frames)
-            self._pipe_pos += n
+        events = pipe.events
+        while pipe.taken <= j:
+            pos = pipe.taken
+            n = min(self._pipe_chunk, len(events) - pos)
+            self._build(events[pos:pos + n], pipe.take(n))
             self._pipe_chunk = min(2 * self._pipe_chunk, MAX_CHUNK)
-        if self._pipe_pos == len(self._pipe_events):
+        if pipe.taken == len(events):
             self._stop_pipe()
         return True
 
@@ -214,10 +213,9 @@ class FrameFixes:
             return
         pipe, self._pipe = self._pipe, None
         pipe.close()
-        for i in self._pipe_ix[self._pipe_pos:]:
-            if i is not None:
-                self._built[i] = False
-        self._pipe_events, self._pipe_ix, self._pipe_keys = [], [], {}
+        # its event j is frame _pipe_ix[j - 1] (the first, the frame asked for, is not foreseen)
+        self._built[self._pipe_ix[max(0, pipe.taken - 1):]] = False
+        self._pipe_ix, self._pipe_keys = [], {}
 
     def close(self) -> None:
         """Release what the replay holds: the worker thread of ``tag_detect_ahead``, joined."""
