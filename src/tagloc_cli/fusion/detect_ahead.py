@@ -49,8 +49,6 @@ AHEAD_FRAMES = 32
 #: measured on corridor_low) fewer times.
 MAX_CHUNK = 32
 
-DETECT_AHEAD = ("auto", "on", "off")
-
 _task_cores: int | None = None  # set by one-task-per-core workers (set_task_cores)
 
 
@@ -65,10 +63,9 @@ def task_cores() -> int:
     """The cores a replay of this process may use (:func:`set_task_cores`, else the affinity)."""
     if _task_cores is not None:
         return _task_cores
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    from tagloc_cli.batch.engines.base import default_jobs  # (the affinity, as batch reads it)
+
+    return default_jobs()
 
 
 def spare_core(cores: int) -> bool:

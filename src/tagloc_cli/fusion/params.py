@@ -12,7 +12,7 @@ TAG_UPDATES = ("resample", "weight", "hybrid")
 TAG_FRAMES = ("latest", "window", "all")
 TAG_DETECTORS = ("apriltag", "opencv")
 TAG_SOURCES = ("auto", "images", "detections")
-TAG_DETECT_AHEAD = ("auto", "on", "off")  # fusion.detect_ahead.DETECT_AHEAD
+TAG_DETECT_AHEAD = ("auto", "on", "off")
 
 
 @dataclass
