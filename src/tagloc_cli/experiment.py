@@ -194,13 +194,12 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
                 if progress:
                     progress(i + 1, len(cases), results[-1])
         else:
-            from tagloc_cli.batch.engines.base import default_jobs
-            from tagloc_cli.fusion.detect_ahead import set_task_cores
+            from tagloc_cli.batch.engines.base import task_share, worker_setup
 
-            # each worker's share of the cores: a fused replay detects ahead on a second thread
-            # only with two to itself (tag_detect_ahead auto)
-            with ProcessPoolExecutor(max_workers=jobs, initializer=set_task_cores,
-                                     initargs=(max(1, default_jobs() // jobs),)) as pool:
+            # each worker's share of the cores, as batch workers are told: a fused replay detects
+            # ahead on a second thread only with two to itself (tag_detect_ahead auto)
+            with ProcessPoolExecutor(max_workers=jobs, initializer=worker_setup,
+                                     initargs=(task_share(jobs),)) as pool:
                 futs = [pool.submit(_run_case, c, str(sample_dir), str(maps_dir), str(runs), extra)
                         for c in cases]
                 for i, fut in enumerate(as_completed(futs)):

@@ -52,6 +52,11 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def task_share(jobs: int) -> int:
+    """Each of ``jobs`` workers' share of the machine's cores (:func:`worker_setup`), at least 1."""
+    return max(1, default_jobs() // jobs)
+
+
 def error_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     if isinstance(exc, TaglocError):

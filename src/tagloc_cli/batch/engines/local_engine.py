@@ -24,6 +24,7 @@ from tagloc_cli.batch.engines.base import (
     check_timeout,
     default_jobs,
     error_line,
+    task_share,
     worker_setup,
 )
 from tagloc_cli.errors import BatchError
@@ -137,7 +138,7 @@ class LocalEngine(SlotEngine):
 
     def _new_worker(self) -> _Worker:
         conn, child = self._ctx.Pipe(duplex=True)
-        cores = max(1, default_jobs() // self.slots)  # each worker's share of the machine
+        cores = task_share(self.slots)
         proc = self._ctx.Process(target=_worker_main, args=(child, cores), name="tagloc-worker",
                                  daemon=True)
         with _single_thread_env():
