@@ -227,6 +227,61 @@ def test_detect_ahead_closed_early_stops_after_its_current_frame():
     assert len(started) <= 1 + 2 + 1
 
 
+def test_an_error_while_taking_stops_the_worker_there(img_log, monkeypatch):
+    """An exception in FrameFixes._pull_pipe (here the second chunk's batch) stops and joins the
+    worker at once, before the replay's own close (made a no-op here)."""
+    monkeypatch.setattr(FrameFixes, "close", lambda self: None)
+    calls: list[int] = []
+    real_batch = ImageSource.frames_batch
+
+    def frames_batch(self, events, detected=None):
+        calls.append(1)
+        if len(calls) == 2 and detected is not None:
+            raise ParamError("batch failed (test)")
+        return real_batch(self, events, detected)
+
+    monkeypatch.setattr(ImageSource, "frames_batch", frames_batch)
+    with pytest.raises(ParamError, match="batch failed"):
+        run_replay(_config(img_log, "on"))
+    assert len(calls) == 2 and not _workers_alive()
+
+
+def _take_in_thread(pipe: da.DetectAhead, n: int) -> BaseException | None:
+    """``pipe.take(n)``'s exception, run on a thread given 5 s (the test fails if it hangs)."""
+    raised: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            pipe.take(n)
+        except BaseException as exc:
+            raised.append(exc)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(5.0)
+    assert not t.is_alive(), "take hung"
+    return raised[0] if raised else None
+
+
+def test_detect_ahead_take_after_close_or_the_workers_error_raises_instead_of_hanging():
+    pipe = da.DetectAhead(lambda x: x, range(50), ahead=2)
+    assert pipe.take(1) == [0]
+    pipe.close()
+    exc = _take_in_thread(pipe, 1)
+    assert isinstance(exc, RuntimeError) and "closed" in str(exc)
+
+    def work(x: int) -> int:
+        if x == 2:
+            raise CameraError("frame 2 (test)")
+        return x
+
+    pipe = da.DetectAhead(work, range(10), ahead=4)
+    assert pipe.take(2) == [0, 1]
+    assert isinstance(_take_in_thread(pipe, 1), CameraError)
+    exc = _take_in_thread(pipe, 1)  # 7 events not handed over, and none will come
+    assert isinstance(exc, RuntimeError) and "closed" in str(exc)
+
+
 def test_auto_is_on_with_two_cores_to_use_and_one_to_spare(monkeypatch):
     """Off in a one-core worker and on a machine whose load leaves no core spare; on otherwise."""
     import os

@@ -126,14 +126,17 @@ class DetectAhead:
                 return
 
     def take(self, n: int) -> list[Any]:
-        """The results of the next ``n`` events, waiting for the worker as needed."""
+        """The results of the next ``n`` events, waiting for the worker as needed; RuntimeError
+        once closed (by :meth:`close`, or by the take that raised the worker's error)."""
         if self.taken + n > len(self.events):
             raise ValueError(f"take({n}): {len(self.events) - self.taken} events left")
         out = []
         for _ in range(n):
             with self._cond:
-                while not self._done:
+                while not self._done and not self._stop:
                     self._cond.wait()
+                if not self._done:  # closed: no result will come (close() dropped the queue)
+                    raise RuntimeError("detect-ahead pipe closed")
                 ok, value = self._done.popleft()
                 self._cond.notify_all()
             if not ok:
@@ -149,8 +152,7 @@ class DetectAhead:
             self._stop = True
             self._done.clear()
             self._cond.notify_all()
-        if self._thread is not threading.current_thread():
-            self._thread.join()
+        self._thread.join()
 
     @property
     def alive(self) -> bool:

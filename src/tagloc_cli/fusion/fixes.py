@@ -198,11 +198,15 @@ class FrameFixes:
         if j < 0 or j < pipe.taken:
             return False
         events = pipe.events
-        while pipe.taken <= j:
-            pos = pipe.taken
-            n = min(self._pipe_chunk, len(events) - pos)
-            self._build(events[pos:pos + n], pipe.take(n))
-            self._pipe_chunk = min(2 * self._pipe_chunk, MAX_CHUNK)
+        try:
+            while pipe.taken <= j:
+                pos = pipe.taken
+                n = min(self._pipe_chunk, len(events) - pos)
+                self._build(events[pos:pos + n], pipe.take(n))
+                self._pipe_chunk = min(2 * self._pipe_chunk, MAX_CHUNK)
+        except BaseException:  # the worker's error or the batch's: no pipe left half taken
+            self._stop_pipe()
+            raise
         if pipe.taken == len(events):
             self._stop_pipe()
         return True
