@@ -66,7 +66,6 @@ from typing import Any
 import yaml
 
 TOTALS: dict[str, float] = defaultdict(float)
-OTHER_THREADS_CPU = [0.0]  # the last replay's CPU outside the replay's thread (detect ahead)
 CALLS: dict[str, int] = defaultdict(int)
 
 
@@ -204,7 +203,9 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def replay_once(args: argparse.Namespace) -> Any:
+def replay_once(args: argparse.Namespace) -> tuple[Any, float, float, float]:
+    """One replay: its result, wall time, process CPU time, and the CPU time of threads other
+    than the replay's (detect ahead's worker)."""
     from tagloc_cli.replay import InitialPose, ReplayConfig, replay_to_folder
 
     topics = {"scan": args.scan_topic} if args.scan_topic else {}
@@ -216,8 +217,8 @@ def replay_once(args: argparse.Namespace) -> Any:
     with tempfile.TemporaryDirectory() as tmp:
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         result = replay_to_folder(cfg, Path(tmp) / "run", {})
-        OTHER_THREADS_CPU[0] = (time.process_time() - c0) - (time.thread_time() - m0)
-        return result, time.perf_counter() - t0, time.process_time() - c0
+        cpu_s, own_cpu_s = time.process_time() - c0, time.thread_time() - m0
+        return result, time.perf_counter() - t0, cpu_s, cpu_s - own_cpu_s
 
 
 def main() -> None:
@@ -246,7 +247,7 @@ def main() -> None:
     import tagloc_cli.replay.mcap_out  # noqa: F401
 
     if args.cold_child:  # --cold's fresh process: one replay, no wrappers
-        _result, child_wall, child_cpu = replay_once(args)
+        _result, child_wall, child_cpu, _other = replay_once(args)
         print(json.dumps({"wall_s": child_wall, "cpu_s": child_cpu}))
         return
     # install() imports what it wraps (the log readers and rosbags, the filter, the loop): a
@@ -254,13 +255,13 @@ def main() -> None:
     n_mods, c0 = len(sys.modules), time.process_time()
     install()
     install_cpu_s, n_mods = time.process_time() - c0, len(sys.modules) - n_mods
-    result, wall_s, cpu_s = replay_once(args)
-    other_cpu = OTHER_THREADS_CPU[0]
+    result, wall_s, cpu_s, other_cpu = replay_once(args)
     wall = cpu_s - other_cpu if args.clock == "cpu" else wall_s
     plain = None
     if args.plain:
         uninstall()
-        _result, *plain = replay_once(args)
+        _result, plain_wall, plain_cpu, _other = replay_once(args)
+        plain = (plain_wall, plain_cpu)
     cold = None
     if args.cold:
         argv = [a for a in sys.argv[1:] if a not in ("--plain", "--cold")]

@@ -212,8 +212,9 @@ def _parse_cov(text: str) -> tuple[float, float, float]:
 
 
 # Fusion parameters of the tag detector: the option names detect and tag-survey use (one name on
-# every command); the parameter's own spellings (--tag-detector, --tag_detector) stay as hidden
-# aliases, and params files and manifests keep the tag_* names.
+# every command), except --detect-ahead, replay's only (a replay's worker thread: detect and
+# tag-survey have none); the parameter's own spellings (--tag-detector, --tag_detector) stay as
+# hidden aliases, and params files and manifests keep the tag_* names.
 _DETECTOR_OPTIONS = {
     "tag_detector": "--detector",
     "tag_quad_decimate": "--quad-decimate",
