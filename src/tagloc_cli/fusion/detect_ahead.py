@@ -49,8 +49,6 @@ AHEAD_FRAMES = 32
 #: measured on corridor_low) fewer times.
 MAX_CHUNK = 32
 
-DETECT_AHEAD = ("auto", "on", "off")
-
 _task_cores: int | None = None  # set by one-task-per-core workers (set_task_cores)
 
 
@@ -65,10 +63,9 @@ def task_cores() -> int:
     """The cores a replay of this process may use (:func:`set_task_cores`, else the affinity)."""
     if _task_cores is not None:
         return _task_cores
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    from tagloc_cli.batch.engines.base import default_jobs  # (the affinity, as batch reads it)
+
+    return default_jobs()
 
 
 def spare_core(cores: int) -> bool:
@@ -100,7 +97,7 @@ class DetectAhead:
 
     def __init__(self, work: Callable[[Any], Any], events: Sequence[Any], ahead: int | None = None) -> None:
         self._work = work
-        self._events = list(events)
+        self.events = list(events)  # (read by FrameFixes: the frames of each result taken)
         self._ahead = max(1, int(AHEAD_FRAMES if ahead is None else ahead))
         self._cond = threading.Condition()
         self._done: deque[tuple[bool, Any]] = deque()  # (ok, result or exception), in order
@@ -109,11 +106,8 @@ class DetectAhead:
         self._thread = threading.Thread(target=self._run, name="tagloc-detect-ahead", daemon=True)
         self._thread.start()
 
-    def __len__(self) -> int:
-        return len(self._events)
-
     def _run(self) -> None:
-        for ev in self._events:
+        for ev in self.events:
             with self._cond:
                 while len(self._done) >= self._ahead and not self._stop:
                     self._cond.wait()
@@ -132,14 +126,17 @@ class DetectAhead:
                 return
 
     def take(self, n: int) -> list[Any]:
-        """The results of the next ``n`` events, waiting for the worker as needed."""
-        if self.taken + n > len(self._events):
-            raise ValueError(f"take({n}): {len(self._events) - self.taken} events left")
+        """The results of the next ``n`` events, waiting for the worker as needed; RuntimeError
+        once closed (by :meth:`close`, or by the take that raised the worker's error)."""
+        if self.taken + n > len(self.events):
+            raise ValueError(f"take({n}): {len(self.events) - self.taken} events left")
         out = []
         for _ in range(n):
             with self._cond:
-                while not self._done:
+                while not self._done and not self._stop:
                     self._cond.wait()
+                if not self._done:  # closed: no result will come (close() dropped the queue)
+                    raise RuntimeError("detect-ahead pipe closed")
                 ok, value = self._done.popleft()
                 self._cond.notify_all()
             if not ok:
@@ -155,8 +152,7 @@ class DetectAhead:
             self._stop = True
             self._done.clear()
             self._cond.notify_all()
-        if self._thread is not threading.current_thread():
-            self._thread.join()
+        self._thread.join()
 
     @property
     def alive(self) -> bool:
