@@ -358,8 +358,7 @@ class ParticleFilter:
         trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
         # in place: idx.take(rng.permutation(m)) with the same draws and swaps (tested)
         self.rng.shuffle(idx)
-        sel = idx
-        cand = self.poses.take(sel, axis=0)
+        cand = self.poses.take(idx, axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
         self.last_n_random = 0
@@ -386,7 +385,7 @@ class ParticleFilter:
             self._own_particles(cand[:n_keep], yaw_wrapped=True)
             self._bins = (self.poses, tuple(c[:n_keep] for c in cols))
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
-            at = sel[:n_keep] if trig[2] is None else trig[2].take(sel[:n_keep])
+            at = idx[:n_keep] if trig[2] is None else trig[2].take(idx[:n_keep])
             self._trig = (self.poses, trig[1], at)
         self._converged = None  # tested when read (the converged property)
         self._converged_of = (self.poses, p.converged_dist_m)

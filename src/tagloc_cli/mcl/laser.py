@@ -117,20 +117,17 @@ class LaserModel(Protocol):
 def _beam_indices(count: int, max_beams: int, rule: str) -> NDArray[np.int64]:
     """The kept beams' indices, read-only (PERF: kept per scan size: every scan of a log asks
     for the same ones)."""
-    if count == 0:
-        return _read_only(np.zeros(0, dtype=np.int64))
     # likelihood_field_prob.cpp: step = ceil(range_count / max_beams);
     # likelihood_field_model.cpp / beam_model.cpp: step = (range_count - 1) / (max_beams - 1).
     # DEPARTURE: beam_model.cpp does not clamp the step to >= 1 (a scan with fewer beams than
     # max_beams would loop forever there); we clamp as the likelihood field does.
-    step = (max(1, math.ceil(count / max_beams)) if rule == "ceil"
-            else max(1, (count - 1) // (max_beams - 1)))
-    return _read_only(np.arange(0, count, step, dtype=np.int64))
-
-
-def _read_only(a: NDArray[Any]) -> NDArray[Any]:
-    a.flags.writeable = False
-    return a
+    step = 1  # no beams: an empty index (and no division by max_beams - 1)
+    if count:
+        step = (max(1, math.ceil(count / max_beams)) if rule == "ceil"
+                else max(1, (count - 1) // (max_beams - 1)))
+    idx = np.arange(0, count, step, dtype=np.int64)
+    idx.flags.writeable = False
+    return idx
 
 
 def used_beams(count: int, params: AmclParams, rule: str = "floor") -> NDArray[np.int64]:
