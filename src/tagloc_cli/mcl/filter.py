@@ -131,8 +131,8 @@ class ParticleFilter:
         # because a likelihood_field_prob average can underflow a double.
         self.log_w_slow = -math.inf
         self.log_w_fast = -math.inf
-        self._converged: bool | None = False  # None: _converged_of not tested yet (converged)
-        self._converged_of: tuple[F64, float] | None = None
+        self._converged = False
+        self._converged_of: tuple[F64, float] | None = None  # set: not tested yet (converged)
         self.last_w_diff = 0.0
         self.last_n_random = 0
         # exp(log_weights) and n_eff of the current log_weights object (log_weights is always
@@ -160,13 +160,10 @@ class ParticleFilter:
         """pf.c's flag: every particle within converged_dist_m of the mean in x and y at the last
         resampling (False after an initialisation). PERF: tested when first read (the poses are
         read-only: the same answer): only beam skipping reads it (~15 us an update less)."""
-        c = self._converged
-        if c is None:
-            assert self._converged_of is not None
-            poses, dist_m = self._converged_of
-            c = self._converged = set_converged(poses, dist_m)
+        if self._converged_of is not None:
+            self._converged = set_converged(*self._converged_of)
             self._converged_of = None
-        return c
+        return self._converged
 
     @converged.setter
     def converged(self, value: bool) -> None:
@@ -387,8 +384,7 @@ class ParticleFilter:
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
             at = idx[:n_keep] if trig[2] is None else trig[2].take(idx[:n_keep])
             self._trig = (self.poses, trig[1], at)
-        self._converged = None  # tested when read (the converged property)
-        self._converged_of = (self.poses, p.converged_dist_m)
+        self._converged_of = (self.poses, p.converged_dist_m)  # tested when read (converged)
         return True
 
     def _kld_cut(self, cand: F64) -> tuple[int, tuple[NDArray[np.int64], ...]]:
