@@ -103,8 +103,21 @@ def test_recovery_averages_and_random_injection():
 def test_update_with_no_finite_likelihood_resets_to_uniform():
     f = ParticleFilter(AmclParams(), np.random.default_rng(0))
     f.init_gaussian([0, 0, 0], np.eye(3))
+    first = f.log_weights
+    assert f.update(-(f.poses[:, 0] ** 2)) and f.log_weights is not first
     assert not f.update(np.full(f.n, -np.inf))
     np.testing.assert_allclose(f.weights, 1.0 / f.n)
+    # the shared uniform pair of set_particles (read-only), with the bits np.full gave, and
+    # n_eff's fast path agrees with the general one
+    assert f.log_weights is first and not f.log_weights.flags.writeable
+    assert f.log_weights.tobytes() == np.full(f.n, -math.log(f.n)).tobytes()
+    assert f.n_eff == float(1.0 / np.sum(np.exp(2.0 * f.log_weights.copy())))
+    # another count (explicit weights build no uniform pair): a pair of that count
+    f.set_particles(f.poses[:37], np.zeros(37))
+    assert not f.update(np.full(37, np.nan))
+    assert f.log_weights is f._uniform_lw
+    assert f.log_weights.tobytes() == np.full(37, -math.log(37)).tobytes()
+    assert f._weights().tobytes() == np.exp(np.full(37, -math.log(37))).tobytes()
 
 
 def test_estimate_picks_the_heavier_cluster_and_wraps_yaw():

@@ -139,7 +139,6 @@ class ParticleFilter:
         # replaced, never changed in place): resample and estimate each needed both
         self._w_cache: tuple[F64, F64] | None = None
         self._n_eff_cache: tuple[F64, float] | None = None
-        self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
         self._uniform: tuple[F64, F64] | None = None  # the last uniform (log_weights, weights)
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
@@ -169,6 +168,8 @@ class ParticleFilter:
     def converged(self, value: bool) -> None:
         self._converged = bool(value)
         self._converged_of = None
+
+    _uniform_lw = property(lambda self: self._uniform and self._uniform[0])  # _set_uniform's or None
 
     @property
     def n(self) -> int:
@@ -231,20 +232,24 @@ class ParticleFilter:
         p.setflags(write=False)  # replaced, never changed in place: the caches key on it
         self.poses = self._wrapped = p
         if log_weights is None:
-            n = p.shape[0]
-            u = self._uniform  # PERF: the last count's pair, read-only, shared (two np.full less)
-            if u is None or u[0].shape[0] != n:
-                lw = np.full(n, -math.log(max(n, 1)))
-                # exp of a constant array is exp of its value everywhere (same bits, tested)
-                u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
-                lw.flags.writeable = u[1].flags.writeable = False
-            self.log_weights = self._uniform_lw = u[0]
-            self._w_cache = u
+            self._set_uniform(p.shape[0])
         else:
             lw = np.asarray(log_weights, dtype=np.float64).reshape(-1)
             if lw.size != p.shape[0]:
                 raise ValueError(f"{lw.size} log-weights for {p.shape[0]} particles")
             self.log_weights, _ = _log_normalize(lw.copy())
+
+    def _set_uniform(self, n: int) -> None:
+        """log_weights = n copies of -log n. PERF: the last count's (log_weights, weights) pair,
+        read-only, shared: two np.full less, and n_eff's and estimate's fast paths (tested)."""
+        u = self._uniform
+        if u is None or u[0].shape[0] != n:
+            lw = np.full(n, -math.log(max(n, 1)))
+            # exp of a constant array is exp of its value everywhere (same bits, tested)
+            u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
+            lw.flags.writeable = u[1].flags.writeable = False
+        self.log_weights = u[0]
+        self._w_cache = u
 
     # ------------------------------------------------------------------ initialisation
 
@@ -291,7 +296,7 @@ class ParticleFilter:
             raise ValueError(f"{ll.size} log-likelihoods for {self.n} particles")
         new, log_total = _log_normalize(self.log_weights + ll, in_place=True)
         if not math.isfinite(log_total):
-            self.log_weights = np.full(self.n, -math.log(self.n))
+            self._set_uniform(self.n)
             return False
         self.log_weights = new
         log_w_avg = log_total - math.log(self.n)
