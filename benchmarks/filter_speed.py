@@ -30,6 +30,7 @@ replay, where one update follows another, and the medians are of steady-state up
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import os
 import subprocess
@@ -37,6 +38,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -97,20 +99,30 @@ INIT_STD = (0.3, 0.3, 0.2)
 # --------------------------------------------------------------------------- tagloc side
 
 
-class TaglocRunner:
-    def __init__(self, inputs: dict[str, np.ndarray], model: str, n: int) -> None:
-        from tagloc_cli.maps import OccupancyMap
-        from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
-
-        m = OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
-        params = AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
+def make_amcl(inputs: dict[str, np.ndarray], model: str, n: int,
+              pkg: str = "tagloc_cli") -> tuple[Any, list[Any]]:
+    """``(amcl, scans)``: package ``pkg``'s Amcl for ``model`` on the corridor map with n
+    particles (min_particles = max_particles = n, no update_min_d / update_min_a, seed 1),
+    initialised around the path's first pose, and the scans as its LaserObservations: what
+    this script, update_profile.py and update_ab.py time. ``pkg`` is imported by name when
+    called (update_ab.py's copy of another checkout is ``tagloc_other``)."""
+    maps = importlib.import_module(f"{pkg}.maps")
+    mcl = importlib.import_module(f"{pkg}.mcl")
+    m = maps.OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
+    params = mcl.AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
                                           "max_particles": n, "update_min_d": 0.0,
                                           "update_min_a": 0.0})
-        self.amcl = Amcl(params, m, np.random.default_rng(1))
-        self.amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
+    amcl = mcl.Amcl(params, m, np.random.default_rng(1))
+    amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
+    scans = [mcl.LaserObservation(r, inputs["angles"], range_min_m=0.05, range_max_m=RANGE_MAX)
+             for r in inputs["ranges"]]
+    return amcl, scans
+
+
+class TaglocRunner:
+    def __init__(self, inputs: dict[str, np.ndarray], model: str, n: int) -> None:
+        self.amcl, self.scans = make_amcl(inputs, model, n)
         self.inputs = inputs
-        self.scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05,
-                                       range_max_m=RANGE_MAX) for r in inputs["ranges"]]
 
     def step(self, i: int) -> tuple[float, float]:
         """One update; (wall ms, CPU ms of this thread)."""

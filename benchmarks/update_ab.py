@@ -26,12 +26,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from filter_speed import INIT_STD, RANGE_MAX, RES, make_inputs
+from filter_speed import make_amcl, make_inputs
 
 
 def copy_as(src: Path, dest_root: Path, name: str) -> None:
@@ -40,20 +39,6 @@ def copy_as(src: Path, dest_root: Path, name: str) -> None:
     shutil.copytree(src / "tagloc_cli", dest, ignore=shutil.ignore_patterns("__pycache__"))
     for py in dest.rglob("*.py"):
         py.write_text(re.sub(r"\btagloc_cli\b", name, py.read_text()))
-
-
-def runner(pkg: str, inputs: dict[str, np.ndarray], model: str, n: int) -> tuple[Any, list[Any]]:
-    maps = importlib.import_module(f"{pkg}.maps")
-    mcl = importlib.import_module(f"{pkg}.mcl")
-    m = maps.OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
-    params = mcl.AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
-                                          "max_particles": n, "update_min_d": 0.0,
-                                          "update_min_a": 0.0})
-    amcl = mcl.Amcl(params, m, np.random.default_rng(1))
-    amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
-    scans = [mcl.LaserObservation(r, inputs["angles"], range_min_m=0.05, range_max_m=RANGE_MAX)
-             for r in inputs["ranges"]]
-    return amcl, scans
 
 
 def main() -> None:
@@ -75,7 +60,7 @@ def main() -> None:
         copy_as(args.other_src, Path(tmp), "tagloc_other")
         sys.path.insert(0, tmp)
         for n in args.counts:
-            trees = {t: {m: runner(pkg, inputs, m, n) for m in args.models}
+            trees = {t: {m: make_amcl(inputs, m, n, pkg) for m in args.models}
                      for t, pkg in (("other", "tagloc_other"), ("this", "tagloc_cli"))}
             cpu: dict[tuple[str, str], list[float]] = {(t, m): [] for t in trees for m in args.models}
             for k, lo in enumerate(range(0, args.steps, args.block)):

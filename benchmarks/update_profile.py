@@ -29,34 +29,25 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from filter_speed import INIT_STD, RANGE_MAX, RES, make_inputs
+from filter_speed import make_amcl, make_inputs
 
 STAGES = ("motion", "sensor", "weights", "resample", "estimate")
 
 
 def profile(inputs: dict[str, np.ndarray], model: str, n: int, reps: int,
             warmup: int = 2, idle_ms: float = 0.0) -> dict[str, float]:
-    from tagloc_cli.maps import OccupancyMap
-    from tagloc_cli.mcl import Amcl, AmclParams, LaserObservation
-
-    m = OccupancyMap(grid=inputs["grid"], resolution_m=RES, origin=np.zeros(3))
-    params = AmclParams.from_mapping({"laser_model_type": model, "min_particles": n,
-                                      "max_particles": n, "update_min_d": 0.0,
-                                      "update_min_a": 0.0})
-    amcl = Amcl(params, m, np.random.default_rng(1))
-    amcl.initialize_gaussian(inputs["truth"][0], np.diag(np.square(INIT_STD)))
-    scans = [LaserObservation(r, inputs["angles"], range_min_m=0.05, range_max_m=RANGE_MAX)
-             for r in inputs["ranges"]]
+    amcl, scans = make_amcl(inputs, model, n)
     times: dict[str, list[float]] = {s: [] for s in STAGES}
     sensor = getattr(amcl, "laser_log_likelihood", None)
     if sensor is None:  # an older checkout (PYTHONPATH=<it>/src): correct_laser's sensor half
         from tagloc_cli.mcl.laser import LikelihoodFieldProbModel
 
-        def sensor(scan: LaserObservation) -> np.ndarray | None:
+        def sensor(scan: Any) -> np.ndarray | None:
             if isinstance(amcl.laser, LikelihoodFieldProbModel):
                 return amcl.laser.log_likelihood(amcl.filter.poses, scan,
                                                  converged=amcl.filter.converged)
