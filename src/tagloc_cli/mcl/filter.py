@@ -131,15 +131,14 @@ class ParticleFilter:
         # because a likelihood_field_prob average can underflow a double.
         self.log_w_slow = -math.inf
         self.log_w_fast = -math.inf
-        self._converged: bool | None = False  # None: _converged_of not tested yet (converged)
-        self._converged_of: tuple[F64, float] | None = None
+        self._converged = False
+        self._converged_of: tuple[F64, float] | None = None  # set: not tested yet (converged)
         self.last_w_diff = 0.0
         self.last_n_random = 0
         # exp(log_weights) and n_eff of the current log_weights object (log_weights is always
         # replaced, never changed in place): resample and estimate each needed both
         self._w_cache: tuple[F64, F64] | None = None
         self._n_eff_cache: tuple[F64, float] | None = None
-        self._uniform_lw: F64 | None = None  # the log_weights set uniform by set_particles
         self._uniform: tuple[F64, F64] | None = None  # the last uniform (log_weights, weights)
         self._est_buf = np.empty((4, 0))  # estimate's (x, y, cos, sin) rows, reused
         # PERF: the poses array whose yaw column is known to be wrap_angle's output. wrap_angle
@@ -160,18 +159,17 @@ class ParticleFilter:
         """pf.c's flag: every particle within converged_dist_m of the mean in x and y at the last
         resampling (False after an initialisation). PERF: tested when first read (the poses are
         read-only: the same answer): only beam skipping reads it (~15 us an update less)."""
-        c = self._converged
-        if c is None:
-            assert self._converged_of is not None
-            poses, dist_m = self._converged_of
-            c = self._converged = set_converged(poses, dist_m)
+        if self._converged_of is not None:
+            self._converged = set_converged(*self._converged_of)
             self._converged_of = None
-        return c
+        return self._converged
 
     @converged.setter
     def converged(self, value: bool) -> None:
         self._converged = bool(value)
         self._converged_of = None
+
+    _uniform_lw = property(lambda self: self._uniform and self._uniform[0])  # _set_uniform's or None
 
     @property
     def n(self) -> int:
@@ -234,20 +232,24 @@ class ParticleFilter:
         p.setflags(write=False)  # replaced, never changed in place: the caches key on it
         self.poses = self._wrapped = p
         if log_weights is None:
-            n = p.shape[0]
-            u = self._uniform  # PERF: the last count's pair, read-only, shared (two np.full less)
-            if u is None or u[0].shape[0] != n:
-                lw = np.full(n, -math.log(max(n, 1)))
-                # exp of a constant array is exp of its value everywhere (same bits, tested)
-                u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
-                lw.flags.writeable = u[1].flags.writeable = False
-            self.log_weights = self._uniform_lw = u[0]
-            self._w_cache = u
+            self._set_uniform(p.shape[0])
         else:
             lw = np.asarray(log_weights, dtype=np.float64).reshape(-1)
             if lw.size != p.shape[0]:
                 raise ValueError(f"{lw.size} log-weights for {p.shape[0]} particles")
             self.log_weights, _ = _log_normalize(lw.copy())
+
+    def _set_uniform(self, n: int) -> None:
+        """log_weights = n copies of -log n. PERF: the last count's (log_weights, weights) pair,
+        read-only, shared: two np.full less, and n_eff's and estimate's fast paths (tested)."""
+        u = self._uniform
+        if u is None or u[0].shape[0] != n:
+            lw = np.full(n, -math.log(max(n, 1)))
+            # exp of a constant array is exp of its value everywhere (same bits, tested)
+            u = self._uniform = (lw, np.full(n, float(np.exp(lw[:1])[0]) if n else 0.0))
+            lw.flags.writeable = u[1].flags.writeable = False
+        self.log_weights = u[0]
+        self._w_cache = u
 
     # ------------------------------------------------------------------ initialisation
 
@@ -294,7 +296,7 @@ class ParticleFilter:
             raise ValueError(f"{ll.size} log-likelihoods for {self.n} particles")
         new, log_total = _log_normalize(self.log_weights + ll, in_place=True)
         if not math.isfinite(log_total):
-            self.log_weights = np.full(self.n, -math.log(self.n))
+            self._set_uniform(self.n)
             return False
         self.log_weights = new
         log_w_avg = log_total - math.log(self.n)
@@ -358,8 +360,7 @@ class ParticleFilter:
         trig = self._trig if self._trig is not None and self._trig[0] is self.poses else None
         # in place: idx.take(rng.permutation(m)) with the same draws and swaps (tested)
         self.rng.shuffle(idx)
-        sel = idx
-        cand = self.poses.take(sel, axis=0)
+        cand = self.poses.take(idx, axis=0)
         w_diff = self.w_diff
         self.last_w_diff = w_diff
         self.last_n_random = 0
@@ -386,10 +387,9 @@ class ParticleFilter:
             self._own_particles(cand[:n_keep], yaw_wrapped=True)
             self._bins = (self.poses, tuple(c[:n_keep] for c in cols))
         if trig is not None and wrapped:  # the kept yaws are the parents' bits
-            at = sel[:n_keep] if trig[2] is None else trig[2].take(sel[:n_keep])
+            at = idx[:n_keep] if trig[2] is None else trig[2].take(idx[:n_keep])
             self._trig = (self.poses, trig[1], at)
-        self._converged = None  # tested when read (the converged property)
-        self._converged_of = (self.poses, p.converged_dist_m)
+        self._converged_of = (self.poses, p.converged_dist_m)  # tested when read (converged)
         return True
 
     def _kld_cut(self, cand: F64) -> tuple[int, tuple[NDArray[np.int64], ...]]:
