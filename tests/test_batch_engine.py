@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -253,3 +254,36 @@ def test_batch_records_and_lists_cases_scored_on_few_estimates(tmp_path: Path) -
     assert float(rows["dense"]["matched_fraction"]) == 1.0
     assert res.low_match == ["sparse__base__s0 (30 % matched)"]
     assert json.loads((out / "batch.json").read_text())["low_match_cases"] == res.low_match
+
+
+def test_case_key_leaves_out_speed_only_fusion_parameters() -> None:
+    from types import SimpleNamespace
+
+    from tagloc_cli.batch.cases import case_key
+    from tagloc_cli.batch.manifest import InitialSpec
+
+    class Digests:  # content digests stand-in: the key's other parts are under test elsewhere
+        def tree(self, p: Any) -> str:
+            return f"tree:{p}"
+
+        def map(self, p: Any) -> str:
+            return f"map:{p}"
+
+        def file(self, p: Any) -> str:
+            return f"file:{p}"
+
+    entry = SimpleNamespace(log=Path("/logs/a.bag"), map_path=Path("/maps/m.yaml"),
+                            tags_path=Path("/maps/t.yaml"), ground_truth=None,
+                            ground_truth_file=None, topics={}, base_frame=None)
+    initial = InitialSpec()
+
+    def key(fusion: dict[str, Any], mode: str = "fused") -> str:
+        return case_key(entry, mode, {"alpha1": 0.2}, fusion, 0, initial, {},  # type: ignore[arg-type]
+                        Digests())  # type: ignore[arg-type]
+
+    base = key({"tag_update": "resample"})
+    # detecting ahead on a thread changes no output: results keyed without it stay valid
+    assert key({"tag_update": "resample", "tag_detect_ahead": "on"}) == base
+    assert key({"tag_update": "resample", "tag_detect_ahead": "off"}) == base
+    # a fusion parameter that does change the outputs changes the key
+    assert key({"tag_update": "weight", "tag_detect_ahead": "on"}) != base

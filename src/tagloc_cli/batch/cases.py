@@ -176,6 +176,11 @@ def _gt_key(entry: LogEntry, digests: DigestCache) -> Any:
     return {"log": digests.tree(Path(head)), "topic": topic}
 
 
+# Fusion parameters that change only how fast a case runs, never its outputs: left out of the
+# key, so that results computed before they existed (or with another value) stay valid.
+_SPEED_ONLY = frozenset({"tag_detect_ahead"})
+
+
 def case_key(entry: LogEntry, mode: str, filter_params: dict[str, Any],
              fusion_params: dict[str, Any], seed: int, initial: InitialSpec,
              evaluate: dict[str, Any], digests: DigestCache) -> str:
@@ -187,7 +192,8 @@ def case_key(entry: LogEntry, mode: str, filter_params: dict[str, Any],
         "ground_truth": _gt_key(entry, digests),
         "mode": mode,
         "params": filter_params,
-        "fusion": fusion_params if mode == "fused" else {},
+        "fusion": {k: v for k, v in fusion_params.items() if k not in _SPEED_ONLY}
+        if mode == "fused" else {},
         "seed": seed,
         "initial": initial.to_dict(),
         "topics": dict(sorted(entry.topics.items())),
