@@ -214,3 +214,25 @@ def count_read_ahead_batches(monkeypatch: object) -> list[int]:
 
     monkeypatch.setattr(FrameFixes, "_build", counted)  # type: ignore[attr-defined]
     return built
+
+
+def spoil_images_ahead(monkeypatch: object, forecast: str, corrupt: bool) -> None:
+    """The read-ahead tests' two troubles: ``forecast == "wrong"`` forecasts an update 0.1 s after
+    each (so every foreseen frame is missed), ``corrupt`` makes every image whose stamp in ms is a
+    multiple of 3 fail to decode."""
+    import tagloc_cli.fusion.ahead as ahead_mod
+    from tagloc_cli.errors import LogError
+    from tagloc_cli.logs.events import ImageEvent
+
+    if forecast == "wrong":
+        monkeypatch.setattr(ahead_mod, "update_forecast",  # type: ignore[attr-defined]
+                            lambda *a: lambda stamp, pose, limit: np.array([stamp + 100_000_000]))
+    if corrupt:
+        real_gray = ImageEvent.gray
+
+        def gray(self: ImageEvent) -> np.ndarray:
+            if (self.stamp_ns // 1_000_000) % 3 == 0:
+                raise LogError(f"image at {self.stamp_ns}: corrupt (test)")
+            return real_gray(self)
+
+        monkeypatch.setattr(ImageEvent, "gray", gray)  # type: ignore[attr-defined]

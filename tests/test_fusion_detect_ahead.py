@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from logbuild import sim_corridor_config
+from logbuild import sim_corridor_config, spoil_images_ahead
 from tagloc_cli.cli.app import app
-from tagloc_cli.errors import CameraError, LogError, ParamError
+from tagloc_cli.errors import CameraError, ParamError
 from tagloc_cli.fusion import detect_ahead as da
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.params import FusionParams
@@ -59,23 +59,9 @@ def test_frames_detected_ahead_replay_exactly_as_in_the_replay_thread(img_log, m
     in its own thread and to the frame-by-frame path; the detections ran on the worker, no more
     of them than the replay thread runs, and the worker is gone at the end. A wrong forecast
     (an update 0.1 s after each) stops the worker and starts one again at every miss."""
-    import tagloc_cli.fusion.ahead as ahead_mod
-    from tagloc_cli.logs.events import ImageEvent
-
     monkeypatch.setattr(da, "MAX_CHUNK", chunk)
     monkeypatch.setattr(da, "AHEAD_FRAMES", max(chunk, 3))
-    if forecast == "wrong":
-        monkeypatch.setattr(ahead_mod, "update_forecast",
-                            lambda *a: lambda stamp, pose, limit: np.array([stamp + 100_000_000]))
-    if corrupt:
-        real_gray = ImageEvent.gray
-
-        def gray(self):
-            if (self.stamp_ns // 1_000_000) % 3 == 0:
-                raise LogError(f"image at {self.stamp_ns}: corrupt (test)")
-            return real_gray(self)
-
-        monkeypatch.setattr(ImageEvent, "gray", gray)
+    spoil_images_ahead(monkeypatch, forecast, corrupt)
     names = _detections_by_thread(monkeypatch)
     on = run_replay(_config(img_log, "on"))
     on_names = list(names)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from logbuild import count_read_ahead_batches, sim_corridor_config
+from logbuild import count_read_ahead_batches, sim_corridor_config, spoil_images_ahead
 from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.fixes import FrameFixes
 from tagloc_cli.fusion.source import ImageSource
@@ -51,21 +51,7 @@ def test_images_read_ahead_replay_exactly_as_images_read_at_their_update(img_log
     forecast, one batch of the frames the updates use, each detected once, no more than the
     reference detects. A forecast that is wrong (an update 0.1 s after each) misses every frame:
     each is computed when asked for. Corrupt frames: counted as not read, warned once."""
-    import tagloc_cli.fusion.ahead as ahead_mod
-    from tagloc_cli.logs.events import ImageEvent
-
-    if forecast == "wrong":
-        monkeypatch.setattr(ahead_mod, "update_forecast",
-                            lambda *a: lambda stamp, pose, limit: np.array([stamp + 100_000_000]))
-    if corrupt:
-        real_gray = ImageEvent.gray
-
-        def gray(self):
-            if (self.stamp_ns // 1_000_000) % 3 == 0:
-                raise LogError(f"image at {self.stamp_ns}: corrupt (test)")
-            return real_gray(self)
-
-        monkeypatch.setattr(ImageEvent, "gray", gray)
+    spoil_images_ahead(monkeypatch, forecast, corrupt)
     built = count_read_ahead_batches(monkeypatch)
     detected = _count_detections(monkeypatch)
     ahead = _run(img_log, tag_frames)
