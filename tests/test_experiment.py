@@ -96,3 +96,32 @@ def test_seed_band_over_a_common_grid():
     assert b["median"] == pytest.approx([1.0, 2.0, 3.0])  # of (0.9, 1, 4), (1, 2, 4), (1.1, 3, 4)
     assert b["min"] == pytest.approx([0.9, 1.0, 1.1]) and b["max"] == pytest.approx([4.0] * 3)
     assert (b["q25"][1], b["q75"][1]) == pytest.approx((1.5, 3.0))  # linear between ranks
+
+
+def test_experiment_workers_start_after_the_caller_ran_opencvs_thread_pool() -> None:
+    """The pool forks the caller: a worker set-up that touches OpenCV's thread pool (as
+    cv2.setNumThreads does) hangs for good in a child forked after the caller used that pool.
+    Run in a fresh process group with a timeout, so a hang fails here and leaves nothing behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, cv2\n"
+        "img = np.random.default_rng(0).random((2000, 2000)).astype(np.float32)\n"
+        "cv2.GaussianBlur(img, (31, 31), 5)\n"  # OpenCV's thread pool runs in the caller
+        "from tagloc_cli.experiment import worker_pool\n"
+        "with worker_pool(2) as pool:\n"
+        "    print(sum(pool.map(abs, [-1, -2, -3])))\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError("experiment's workers hung at start-up") from None
+    assert proc.returncode == 0, err
+    assert out.strip() == "6"

@@ -170,6 +170,22 @@ def check_maps_and_params(maps_dir: Path, params: dict[str, Any] | None) -> dict
     return extra
 
 
+def worker_pool(jobs: int) -> ProcessPoolExecutor:
+    """The experiment's ``jobs`` worker processes, each told its share of the cores, as batch
+    workers are: a fused replay detects ahead on a second thread only with two to itself
+    (``tag_detect_ahead`` auto).
+
+    Not batch's ``worker_setup``: this pool forks the caller (Linux), and ``cv2.setNumThreads``
+    in a child forked after the caller ran OpenCV's thread pool waits forever on the pool's
+    copied condition variable. Batch's workers come from a forkserver or spawn, which never ran
+    that pool."""
+    from tagloc_cli.batch.engines.base import task_share
+    from tagloc_cli.fusion.detect_ahead import set_task_cores
+
+    return ProcessPoolExecutor(max_workers=jobs, initializer=set_task_cores,
+                               initargs=(task_share(jobs),))
+
+
 def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: int = 10, jobs: int = 1,
                    params: dict[str, Any] | None = None,
                    progress: Callable[[int, int, CaseResult], None] | None = None) -> ExperimentResult:
@@ -194,12 +210,7 @@ def run_experiment(sample_dir: Path, maps_dir: Path, out_dir: Path, *, seeds: in
                 if progress:
                     progress(i + 1, len(cases), results[-1])
         else:
-            from tagloc_cli.batch.engines.base import task_share, worker_setup
-
-            # each worker's share of the cores, as batch workers are told: a fused replay detects
-            # ahead on a second thread only with two to itself (tag_detect_ahead auto)
-            with ProcessPoolExecutor(max_workers=jobs, initializer=worker_setup,
-                                     initargs=(task_share(jobs),)) as pool:
+            with worker_pool(jobs) as pool:
                 futs = [pool.submit(_run_case, c, str(sample_dir), str(maps_dir), str(runs), extra)
                         for c in cases]
                 for i, fut in enumerate(as_completed(futs)):
