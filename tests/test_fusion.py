@@ -113,6 +113,25 @@ def test_fix_log_likelihood_is_the_gaussian_exponent_with_wrapped_yaw():
     assert mahalanobis2(across[0], fix, np.diag([1.0, 1.0, 0.01])) == pytest.approx(1.0)
 
 
+def test_fix_log_likelihood_has_the_bits_of_the_einsum_form():
+    # the reference it replaced: -0.5 * einsum("ni,ij,nj->n", d, inv(cov), d), bit for bit
+    # (zero residuals, wide and narrow covariances, one that is not positive definite)
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n = int(rng.integers(1, 3000))
+        fix = rng.normal(size=3)
+        poses = fix + rng.normal(size=(n, 3)) * rng.uniform(0.01, 50.0)
+        poses[:, 2] = rng.uniform(-10.0, 10.0, n)
+        if trial % 5 == 0:
+            poses[: n // 2] = fix
+        a = rng.normal(size=(3, 3))
+        cov = a @ a.T * rng.uniform(1e-6, 10.0) + 1e-4 * np.eye(3) if trial % 9 else a
+        d = poses - fix
+        d[:, 2] = geo.wrap_angle(d[:, 2])
+        ref = -0.5 * np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
+        assert fix_log_likelihood(poses, fix, cov).tobytes() == ref.tobytes()
+
+
 def test_sample_around_has_the_fix_moments_and_is_seeded():
     fix = np.array([2.0, 3.0, math.pi - 0.02])
     cov = np.array([[0.04, 0.01, 0.002], [0.01, 0.09, -0.003], [0.002, -0.003, 0.0025]])
