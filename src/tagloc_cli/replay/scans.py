@@ -68,9 +68,19 @@ def longest_reading(scan: Any) -> float:
     """The scan's longest valid reading (finite, short of its range_max): what the laser really
     reaches here, for the run's range label (a scanner rated 250 m may see 20 m indoors)."""
     r = scan.ranges_m
-    # PERF (every scan): no isfinite, as +inf, -inf and NaN fail one comparison or the other
+    # PERF (every scan): the largest reading short of range_max (+inf and NaN fail the test), in
+    # one masked reduction (no mask of both bounds, no copy of the valid readings): above
+    # range_min it is the longest valid reading, else no reading is valid. A zero takes the
+    # two-sided mask, which keeps its sign as before (-0.0 or 0.0, the first of them).
+    # (m stays a numpy scalar for the test against range_min: compared in the readings' dtype, as
+    # the mask compares them)
+    m = np.maximum.reduce(r, where=r < scan.range_max_m, initial=-math.inf)
+    if not m > scan.range_min_m:
+        return -math.inf
+    if m != 0.0:
+        return float(m)
     ok = np.logical_and(r < scan.range_max_m, r > scan.range_min_m)
-    return float(r[ok].max()) if ok.any() else -math.inf
+    return float(r[ok].max())
 
 
 def laser_observation(scan: Any, pose_in_base: np.ndarray, upside_down: bool,
