@@ -29,6 +29,19 @@ def test_wrap_angle_edges():
     np.testing.assert_allclose(g.wrap_angle([0.0, 2 * np.pi, -0.5]), [0.0, 0.0, -0.5], atol=1e-12)
 
 
+def test_wrap_scalar_has_the_bits_of_wrap_angle():
+    # both branches of wrap_angle (|a| < 3 pi and beyond), the edges, the non-finite values
+    rng = np.random.default_rng(3)
+    a = np.r_[rng.uniform(-12, 12, 3000), rng.uniform(-1e6, 1e6, 500), rng.normal(0, 1e-12, 50),
+              [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi, 0.0, -0.0, 1e300, np.nan, np.inf, -np.inf],
+              np.nextafter(np.pi, 0.0), np.nextafter(-np.pi, 0.0), np.nextafter(3 * np.pi, 10.0)]
+    got = np.array([g.wrap_scalar(float(v)) for v in a])
+    with np.errstate(invalid="ignore"):  # (fmod of an infinity)
+        want = np.array([float(g.wrap_angle(v)) for v in a])
+    assert got.tobytes() == want.tobytes()
+    assert type(g.wrap_scalar(1.0)) is float
+
+
 @given(se2)
 def test_se2_compose_inverse_is_identity(a):
     ident = g.se2_compose(a, g.se2_inverse(a))

@@ -63,6 +63,19 @@ def wrap_angle(angle_rad: ArrayLike) -> F64:
     return wrapped
 
 
+def wrap_scalar(a: float) -> float:
+    """:func:`wrap_angle` of one Python float, its bits (Python's % is numpy's mod: fmod, then the
+    divisor's sign; tests compare both).
+
+    PERF: wrap_angle's array path costs ~15 us on a single angle; this, under 1 us."""
+    w = (a + _PI_F) % _TWO_PI_F - _PI_F
+    return w + _TWO_PI_F if w <= -_PI_F else w
+
+
+_PI_F = math.pi
+_TWO_PI_F = 2.0 * math.pi  # Python floats (geometry's _TWO_PI is numpy's: slower in float arithmetic)
+
+
 # --------------------------------------------------------------------------- SE(2)
 
 

@@ -51,7 +51,7 @@ def floor_cov(cov: np.ndarray, min_sigma_xy_m: float, min_sigma_yaw_rad: float) 
 
 def mahalanobis2(a: np.ndarray, b: np.ndarray, cov: np.ndarray) -> float:
     """(a - b)ᵀ cov⁻¹ (a - b) for SE(2) poses, the yaw difference wrapped."""
-    d = np.array([a[0] - b[0], a[1] - b[1], float(geo.wrap_angle(a[2] - b[2]))])
+    d = np.array([a[0] - b[0], a[1] - b[1], geo.wrap_scalar(float(a[2] - b[2]))])
     return float(d @ np.linalg.solve(cov, d))
 
 
@@ -82,12 +82,12 @@ def fuse_yaw_prior(pose: np.ndarray, cov: np.ndarray, yaw_rad: float, yaw_var: f
     s = float(cov[2, 2]) + yaw_var
     if not s > 0.0:
         return pose.copy(), cov.copy(), False
-    nu = float(geo.wrap_angle(yaw_rad - pose[2]))
+    nu = geo.wrap_scalar(float(yaw_rad - pose[2]))
     if nu * nu / s > gate_chi2:
         return pose.copy(), cov.copy(), False
     k = cov[:, 2] / s
     out = pose + k * nu
-    out[2] = float(geo.wrap_angle(out[2]))
+    out[2] = geo.wrap_scalar(float(out[2]))
     c = cov - np.outer(k, cov[2, :])
     return out, 0.5 * (c + c.T), True
 

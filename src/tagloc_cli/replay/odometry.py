@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
+from tagloc_cli.geometry import wrap_scalar  # (here first; importable from here as before)
 from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 #: tf2's default buffer: the longest odometry gap a scan is interpolated across (``--odom-max-gap``).
@@ -93,17 +94,6 @@ def reset_reason(dist_m: float, dyaw_rad: float, dt_ns: int, x: float, y: float,
     if dyaw / dt_s > ODOM_MAX_TURN_RATE_RAD_S:
         return RESET_TURN
     return RESET_NONE
-
-
-def wrap_scalar(a: float) -> float:
-    """:func:`tagloc_cli.geometry.wrap_angle` of one float (Python's % is numpy's mod: fmod, then
-    the divisor's sign; tests compare both)."""
-    w = (a + _PI) % _TWO_PI - _PI
-    return w + _TWO_PI if w <= -_PI else w
-
-
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
 
 
 def odometry_resets(stamps_ns: NDArray[np.int64], poses: NDArray[np.float64],

@@ -178,13 +178,13 @@ def combine_fixes(fixes: Sequence[TagFix]) -> TagFix:
     total = np.zeros((3, 3))
     vec = np.zeros(3)
     for f, L in zip(fixes, infos, strict=True):
-        x = np.array([f.pose[0], f.pose[1], float(geo.wrap_angle(f.pose[2] - ref))])
+        x = np.array([f.pose[0], f.pose[1], geo.wrap_scalar(float(f.pose[2] - ref))])
         total += L
         vec += L @ x
     cov = _information(total)
     cov = 0.5 * (cov + cov.T)
     mean = cov @ vec
-    pose = np.array([mean[0], mean[1], float(geo.wrap_angle(mean[2] + ref))])
+    pose = np.array([mean[0], mean[1], geo.wrap_scalar(float(mean[2] + ref))])
     ids: list[int] = []
     for f in fixes:
         ids.extend(f.tag_ids)
