@@ -70,7 +70,7 @@ def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
                 tx, ty, tz, qx, qy, qz, qw = _POSE.unpack_from(raw, p)
                 cov = np.frombuffer(raw, dtype="<f8", count=36, offset=p + 56).reshape(6, 6).astype(np.float64)
                 p += 56 + 288
-                m = ev.pose_from_tq(tx, ty, tz, qx, qy, qz, qw)[1]
+                m = ev.se3_scalar(tx, ty, tz, qx, qy, qz, qw)  # (the 4x4 only: no planar pose)
                 tags.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1,
                                            sizes[0] if sizes else nan, m, cov,
                                            tuple(ids) if len(ids) != 1 else ()))
