@@ -126,8 +126,11 @@ def test_fix_log_likelihood_has_the_bits_of_the_einsum_form():
             poses[: n // 2] = fix
         a = rng.normal(size=(3, 3))
         cov = a @ a.T * rng.uniform(1e-6, 10.0) + 1e-4 * np.eye(3) if trial % 9 else a
-        d = poses - fix
-        d[:, 2] = geo.wrap_angle(d[:, 2])
+        if trial % 7 == 0:
+            poses = poses.astype(np.float32)  # residuals in the poses' dtype, as before
+        d = np.empty_like(poses)
+        d[:, :2] = poses[:, :2] - fix[:2]
+        d[:, 2] = geo.wrap_angle(poses[:, 2] - fix[2])
         ref = -0.5 * np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
         assert fix_log_likelihood(poses, fix, cov).tobytes() == ref.tobytes()
 

@@ -30,7 +30,7 @@ def fix_log_likelihood(poses: np.ndarray, fix_pose: np.ndarray, fix_cov: np.ndar
     here the nine terms of every particle are rows of a (9, N) array, which ``add.reduce`` over
     axis 0 adds row after row in that order (tests compare both)."""
     n = poses.shape[0]
-    d = np.empty((3, n))  # the residuals, one row per coordinate
+    d = np.empty((3, n), dtype=poses.dtype)  # the residuals, one row per coordinate
     np.subtract(poses[:, 0], fix_pose[0], out=d[0])
     np.subtract(poses[:, 1], fix_pose[1], out=d[1])
     d[2] = geo.wrap_angle(poses[:, 2] - fix_pose[2])
