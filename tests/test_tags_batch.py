@@ -219,7 +219,7 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
     (first event, read-ahead, the loop) gives the events a reader without kept messages gives."""
     import tagloc_cli.logs.reader as reader_mod
     from tagloc_cli.logs import open_log
-    from tagloc_cli.logs.fastdet import detections_parser
+    from tagloc_cli.logs.fastdet import detections_batch_parser, detections_parser
 
     calls = []
 
@@ -232,9 +232,20 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
 
         return counted
 
+    def counting_many(*a):  # a kept ROS1 topic is parsed by the batch parser
+        parse_many = detections_batch_parser(*a)
+        assert parse_many is not None
+
+        def counted(raws):
+            calls.extend([1] * len(raws))
+            return parse_many(raws)
+
+        return counted
+
     with open_log(det_log / "det.bag") as r:
         unkept = list(r.events(roles={"detections"}))
     monkeypatch.setattr(reader_mod, "detections_parser", counting)
+    monkeypatch.setattr(reader_mod, "detections_batch_parser", counting_many)
     with open_log(det_log / "det.bag") as r:
         r.keep_for_events({"scan", "odom", "detections"})
         r.tf_buffer()

@@ -8,11 +8,13 @@ message twice (ahead, for the batched tag fixes, and in the events pass). This p
 fixed layout with ``struct`` into the same :class:`~tagloc_cli.logs.events.DetectionsEvent` as
 ``events.detections_event``; a message that does not fit the layout exactly returns None and goes
 through rosbags (tests check both give the same events). Only logs whose definitions are the
-standard ones use it (``fastmsg.standard_layout``).
+standard ones use it (``fastmsg.standard_layout``). A ROS1 topic the TF pass kept is parsed at once
+(:func:`ros1_detections_batch_parser`: the same fields, its tags' matrices in one numpy call).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from collections.abc import Callable
@@ -41,8 +43,74 @@ _MSGTYPE = ev.ros2_name(ROS1_DETECTIONS_TYPE)
 
 def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
     """A parser of ``topic``'s ROS1 apriltag_ros detection arrays (None: not the standard layout)."""
-    names: dict[bytes, str] = {}
+    walk = _ros1_walker()
     nan = math.nan
+
+    def parse(raw: Any) -> Fields | None:
+        found = walk(raw)
+        if found is None:
+            return None
+        stamp, fid, walked = found
+        tags = tuple(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
+                                    ev.se3_scalar(*pose),  # (the 4x4 only: no planar pose)
+                                    np.frombuffer(raw, dtype="<f8", count=36, offset=at).reshape(6, 6)
+                                    .astype(np.float64), tuple(ids) if len(ids) != 1 else ())
+                     for ids, sizes, pose, at in walked)
+        return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tags)
+
+    return parse
+
+
+def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Fields | None]]:
+    """:func:`ros1_detections_parser` of many messages at once (a topic the TF pass kept): the same
+    fields for each message (None where it gives None).
+
+    PERF: a tag's 4x4 and covariance are most of a message's parse (~10 us a tag: ``se3_scalar``'s
+    Python floats and a ``frombuffer`` each); here every tag's are made in two numpy calls
+    (``events.tf_matrices_of``: se3_scalar's bits, tests compare both; the covariances' bytes
+    gathered from the joined messages), then copied out one array per tag as before."""
+    walk = _ros1_walker()
+    nan = math.nan
+
+    def parse_many(raws: list[Any]) -> list[Fields | None]:
+        walked = [walk(raw) for raw in raws]
+        rows = [pose for w in walked if w is not None for _ids, _sizes, pose, _at in w[2]]
+        if not rows:
+            mats = covs = np.zeros((0, 4, 4))
+        else:
+            mats = ev.tf_matrices_of(np.array(rows, dtype=np.float64))
+            starts = list(itertools.accumulate((len(raw) for raw in raws[:-1]), initial=0))
+            at = np.array([starts[i] + a for i, w in enumerate(walked) if w is not None
+                           for _ids, _sizes, _pose, a in w[2]], dtype=np.int64)
+            joined = np.frombuffer(b"".join(raws), dtype=np.uint8)
+            covs = joined[at[:, None] + np.arange(288)].view("<f8").astype(np.float64).reshape(-1, 6, 6)
+        out: list[Fields | None] = []
+        k = 0
+        for w in walked:
+            if w is None:
+                out.append(None)
+                continue
+            stamp, fid, tags = w
+            made = []
+            for ids, sizes, _pose, _at in tags:
+                made.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
+                                           mats[k].copy(), covs[k].copy(), tuple(ids) if len(ids) != 1 else ()))
+                k += 1
+            out.append((stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(made))))
+        return out
+
+    return parse_many
+
+
+# per tag: (ids, sizes, (tx, ty, tz, qx, qy, qz, qw), the covariance's byte offset)
+_Walked = tuple[int, str, list[tuple[tuple[int, ...], tuple[float, ...], tuple[float, ...], int]]]
+
+
+def _ros1_walker() -> Callable[[Any], _Walked | None]:
+    """The layout walk of a ROS1 apriltag_ros detection array: its stamp, frame and every tag's
+    fields and offsets, read with ``struct`` (None: not the standard layout, or a tag whose
+    orientation se3_scalar refuses: a quaternion of zero length that is not all zero)."""
+    names: dict[bytes, str] = {}
 
     def name(b: bytes) -> str:
         s = names.get(b)
@@ -50,7 +118,7 @@ def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
             s = names[b] = ev.frame(b.decode())
         return s
 
-    def parse(raw: Any) -> Fields | None:
+    def walk(raw: Any) -> _Walked | None:
         try:
             sec, nsec, n = _HEAD.unpack_from(raw, 0)
             p = 16 + n
@@ -67,21 +135,19 @@ def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
                 p += 4 + 8 * n
                 (n,) = _U32.unpack_from(raw, p + 12)  # the pose's own header: seq, stamp, frame_id
                 p += 16 + n
-                tx, ty, tz, qx, qy, qz, qw = _POSE.unpack_from(raw, p)
-                cov = np.frombuffer(raw, dtype="<f8", count=36, offset=p + 56).reshape(6, 6).astype(np.float64)
+                pose = _POSE.unpack_from(raw, p)
+                qx, qy, qz, qw = pose[3:]
+                if (qx or qy or qz or qw) and ((qx * qx + qy * qy) + qz * qz) + qw * qw == 0.0:
+                    return None  # se3_scalar's "zero-length quaternion"
+                tags.append((ids, sizes, pose, p + 56))
                 p += 56 + 288
-                m = ev.se3_scalar(tx, ty, tz, qx, qy, qz, qw)  # (the 4x4 only: no planar pose)
-                tags.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1,
-                                           sizes[0] if sizes else nan, m, cov,
-                                           tuple(ids) if len(ids) != 1 else ()))
         except _ERRORS:
             return None
         if p != len(raw):
             return None
-        stamp = sec * 1_000_000_000 + nsec
-        return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(tags))
+        return sec * 1_000_000_000 + nsec, fid, tags
 
-    return parse
+    return walk
 
 
 def cdr_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
@@ -142,6 +208,15 @@ def detections_parser(topic: str, msgtype: str, encoding: str) -> Callable[[Any]
         return ros1_detections_parser(topic)
     if encoding == "cdr" and msgtype == CDR_DETECTIONS_TYPE:
         return cdr_detections_parser(topic)
+    return None
+
+
+def detections_batch_parser(topic: str, msgtype: str, encoding: str
+                            ) -> Callable[[list[Any]], list[Fields | None]] | None:
+    """The batch parser of a kept detections topic (:func:`ros1_detections_batch_parser`); None:
+    its messages are parsed one by one (CDR: its corners need no 4x4)."""
+    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
+        return ros1_detections_batch_parser(topic)
     return None
 
 

@@ -19,7 +19,7 @@ from typing import Any
 from tagloc_cli.errors import LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs import tf_pass
-from tagloc_cli.logs.fastdet import detections_parser, freeze_fields, layout_names
+from tagloc_cli.logs.fastdet import detections_batch_parser, detections_parser, freeze_fields, layout_names
 from tagloc_cli.logs.fastdet import event_from_fields as det_event_from_fields
 from tagloc_cli.logs.fastmsg import ODOM_NAMES, odom_parser, standard_layout
 from tagloc_cli.logs.fastodom import odom_topic_from_arrays
@@ -334,7 +334,8 @@ class LogReader:
                     bulk = odom_topic_from_arrays(found)
                     fast[topic] = (bulk[0], fast[topic][1], bulk[1])
             for topic in [t for t in fast if by_topic[t] == ["detections"]]:
-                fast[topic] = (kept_parser(self, topic, fast[topic][0], freeze_fields), *fast[topic][1:])
+                many = detections_batch_parser(topic, self.topics[topic].msgtype, self.topics[topic].encoding)
+                fast[topic] = (kept_parser(self, topic, fast[topic][0], freeze_fields, many), *fast[topic][1:])
         else:
             it = self._src.items(list(by_topic), rec_start, rec_stop)
         while True:

@@ -166,15 +166,18 @@ def kept_odom_arrays(reader: Any, topic: str) -> Any:
 
 
 def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any],
-                freeze: Callable[[Any], None]) -> Callable[[Any], Any]:
+                freeze: Callable[[Any], None],
+                parse_many: Callable[[list[Any]], list[Any]] | None = None) -> Callable[[Any], Any]:
     """A parser of ``topic``'s kept messages that gives what ``parse`` gives each, each parsed once
     per reader. It ignores its argument: the events loop calls it once per message of the topic,
     in the kept order. The parsed events are frozen and ``freeze`` makes their arrays read-only,
-    so the passes share them."""
+    so the passes share them. ``parse_many``: ``parse`` of a list of messages at once (the same
+    results), used when given."""
     key = ("parsed", topic)
     got = reader._kept_memo.get(key)
     if got is None:
-        got = reader._kept_memo[key] = [parse(raw) for raw in reader.kept_raw(topic) or []]
+        raws = reader.kept_raw(topic) or []
+        got = reader._kept_memo[key] = parse_many(raws) if parse_many is not None else [parse(raw) for raw in raws]
         for fields in got:
             freeze(fields)
     step = iter(got).__next__
