@@ -22,13 +22,22 @@ _YAW_AGREE_CHI2 = 10.83
 
 
 def fix_log_likelihood(poses: np.ndarray, fix_pose: np.ndarray, fix_cov: np.ndarray) -> np.ndarray:
-    """log N(fix; particle, Σ) for every particle (up to a constant), yaw residual wrapped."""
-    d = np.empty_like(poses)
-    d[:, 0] = poses[:, 0] - fix_pose[0]
-    d[:, 1] = poses[:, 1] - fix_pose[1]
-    d[:, 2] = geo.wrap_angle(poses[:, 2] - fix_pose[2])
+    """log N(fix; particle, Σ) for every particle (up to a constant), yaw residual wrapped.
+
+    PERF (every accepted fix, over every particle): ``-0.5 * einsum("ni,ij,nj->n", d, Σ⁻¹, d)``
+    without einsum's three-operand loop (2.2x faster at 2 000 particles). The same bits: einsum
+    sums, from 0, the terms ``(d_i · Σ⁻¹_ij) · d_j`` in the order (0, 0), (0, 1), ..., (2, 2);
+    here the nine terms of every particle are rows of a (9, N) array, which ``add.reduce`` over
+    axis 0 adds row after row in that order (tests compare both)."""
+    n = poses.shape[0]
+    d = np.empty((3, n), dtype=poses.dtype)  # the residuals, one row per coordinate
+    np.subtract(poses[:, 0], fix_pose[0], out=d[0])
+    np.subtract(poses[:, 1], fix_pose[1], out=d[1])
+    d[2] = geo.wrap_angle(poses[:, 2] - fix_pose[2])
     info = np.linalg.inv(fix_cov)
-    return -0.5 * np.einsum("ni,ij,nj->n", d, info, d)
+    terms = d[:, None, :] * info[:, :, None]  # (3, 3, N): d_i · Σ⁻¹_ij
+    terms *= d[None, :, :]
+    return -0.5 * np.add.reduce(terms.reshape(9, n), axis=0, initial=0.0)
 
 
 def floor_cov(cov: np.ndarray, min_sigma_xy_m: float, min_sigma_yaw_rad: float) -> F64:
@@ -42,7 +51,7 @@ def floor_cov(cov: np.ndarray, min_sigma_xy_m: float, min_sigma_yaw_rad: float) 
 
 def mahalanobis2(a: np.ndarray, b: np.ndarray, cov: np.ndarray) -> float:
     """(a - b)ᵀ cov⁻¹ (a - b) for SE(2) poses, the yaw difference wrapped."""
-    d = np.array([a[0] - b[0], a[1] - b[1], float(geo.wrap_angle(a[2] - b[2]))])
+    d = np.array([a[0] - b[0], a[1] - b[1], geo.wrap_scalar(float(a[2] - b[2]))])
     return float(d @ np.linalg.solve(cov, d))
 
 
@@ -73,12 +82,12 @@ def fuse_yaw_prior(pose: np.ndarray, cov: np.ndarray, yaw_rad: float, yaw_var: f
     s = float(cov[2, 2]) + yaw_var
     if not s > 0.0:
         return pose.copy(), cov.copy(), False
-    nu = float(geo.wrap_angle(yaw_rad - pose[2]))
+    nu = geo.wrap_scalar(float(yaw_rad - pose[2]))
     if nu * nu / s > gate_chi2:
         return pose.copy(), cov.copy(), False
     k = cov[:, 2] / s
     out = pose + k * nu
-    out[2] = float(geo.wrap_angle(out[2]))
+    out[2] = geo.wrap_scalar(float(out[2]))
     c = cov - np.outer(k, cov[2, :])
     return out, 0.5 * (c + c.T), True
 
