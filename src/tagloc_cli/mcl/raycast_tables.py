@@ -68,23 +68,45 @@ def _cone_reference(nonfree: NDArray[np.bool_], run: NDArray[np.int64], q: int) 
 
 def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
     """:func:`_row_run` of ``nonfree_t.T``, transposed (major axis first): per cell, the smallest
-    ``i >= 1`` with ``nonfree_t[x + i, y]`` (capped). The suffix minimum runs down axis 0, over
-    whole contiguous rows; int16 where the indices fit (half the bytes of int32: 1.9 -> 1.35 ms
-    for one of the corridor map's orientations)."""
-    w = nonfree_t.shape[0]
-    big = w + _CAP + 1
-    dt = np.int16 if big < 2**15 else np.int32
+    ``i >= 1`` with ``nonfree_t[x + i, y]`` (capped).
+
+    By doubling on ``r(x) = x + i``: ``r_k(x)``, the first non-free index in ``(x, x + k]`` (else
+    the dtype's maximum), gives ``r_2k(x) = min(r_k(x), r_k(x + k))``; eight steps reach
+    ``k = 256 > _CAP``, and ``min(r(x) - x, _CAP)`` is the capped run (a first non-free cell
+    further than 256 is capped either way). Each step is one minimum over contiguous memory
+    (the rows shifted by k). PERF: a suffix minimum by ``np.minimum.accumulate`` down axis 0
+    took 3 ns a cell, this ~0.15 (the corridor map's four runs 4.8 -> ~1.5 ms); int16 where the
+    indices fit."""
+    nonfree_t = np.ascontiguousarray(nonfree_t)
+    w, h = nonfree_t.shape
+    dt = _index_dtype(w)
+    top = np.iinfo(dt).max
     xs = np.arange(w, dtype=dt)[:, None]
-    idx = np.full(nonfree_t.shape, big, dtype=dt)
-    np.copyto(idx, xs, where=nonfree_t)
-    # nxt[x] = min over x' >= x of idx: the first non-free cell at or after x
-    nxt = np.minimum.accumulate(idx[::-1], axis=0)[::-1]
-    out = np.empty(nonfree_t.shape, dtype=np.int16)
-    out[-1] = _CAP
-    # the first non-free cell strictly after x is nxt[x + 1] (the rows past the grid are free)
-    np.subtract(nxt[1:], xs[:-1], out=idx[:-1])
-    np.minimum(idx[:-1], _CAP, out=out[:-1], casting="unsafe")
+    cur = np.empty((w, h), dtype=dt)
+    nxt = np.empty((w, h), dtype=dt)
+    # r_1(x) = x + 1 where x + 1 is non-free, else top: (x + 1 - top) * nonfree + top
+    np.multiply(nonfree_t[1:], xs[1:] - top, out=cur[:-1])
+    cur[:-1] += top
+    cur[-1] = top  # the rows past the grid are free
+    fc, fn = cur.reshape(-1), nxt.reshape(-1)
+    k = 1
+    while k <= _CAP:  # to r_256
+        m = max(0, w - k) * h  # rows x + k past the grid: r_k(x) stands
+        np.minimum(fc[:m], fc[k * h:k * h + m], out=fn[:m])
+        fn[m:] = fc[m:]
+        fc, fn = fn, fc
+        k += k
+    r = fc.reshape(w, h)
+    r -= xs
+    out = np.empty((w, h), dtype=np.int16)
+    np.minimum(r, _CAP, out=out, casting="unsafe")
     return out
+
+
+def _index_dtype(major: int) -> type[np.signedinteger]:
+    """int16 while indices along a major axis of this length, plus the doubling's reach (256)
+    and a maximum above them, fit it."""
+    return np.int16 if major + 2 * _CAP + 2 < 2**15 else np.int32
 
 
 def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = None,
@@ -99,7 +121,9 @@ def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = N
     box = np.empty_like(run_t) if out is None else out
     np.minimum(run_t[:, :-1], run_t[:, 1:], out=box[:, :-1])
     box[:, -1] = run_t[:, -1]
-    box[nonfree_t] = 0
+    # 0 on non-free cells: times free (PERF: a boolean-mask assignment took 0.8 ms a table here,
+    # the product 0.05)
+    np.multiply(box, np.logical_not(nonfree_t), out=box)
     return box
 
 
@@ -145,7 +169,8 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     mid = box.shape[1:-1]
     flat = _flat_rows(box)
     if flat is not None:
-        box, mid, h = flat, (), flat.shape[1]
+        _cone_flat(flat.reshape(-1), w, flat.shape[1], q, out, scratch)
+        return
     n_s = (w + q) * math.prod(mid) * (h + 1)
     n_tmp = _sweep_elements((w, *mid, h), q) - n_s
     if scratch is None or scratch.shape[0] < n_s + n_tmp:
@@ -174,16 +199,52 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     np.copyto(out, lo[:w].reshape(out.shape), casting="unsafe")
 
 
+def _cone_flat(box: NDArray[np.int16], w: int, h: int, q: int, out: NDArray[np.uint8],
+               scratch: NDArray[np.int16] | None) -> None:
+    """:func:`_cone_major`'s sweep of :func:`_flat_rows` tables (``box``: w rows of h, 1-D), each
+    block one contiguous 1-D span, with no padding column.
+
+    A cell's sub-cones read cells j and j + 1 of the row q ahead; at a row's last cell (a
+    table's last minor column, box 0) j + 1 is the next row's first cell, but the cell's cone
+    is 0 whatever it reads, as with a padding column. PERF: a numpy call on a row-sliced 2-D
+    view runs 3-5x slower than on the same elements as one contiguous span (int16 minimum of
+    8 x 1367: 7.0 against 1.3 us here), and the wide cones' blocks are many rows each.
+    """
+    n = w * h
+    n_s = (w + q) * h + 1  # the far end's q rows and one cell past them: _CAP
+    if scratch is None or scratch.shape[0] < n_s + q * h:
+        scratch = np.empty(n_s + q * h, dtype=np.int16)
+    s = scratch[:n_s]
+    s[n:] = _CAP
+    tmp = scratch[n_s:n_s + q * h]
+    step = np.int16(q)
+    minimum = np.minimum
+    # rows x .. x+q-1 only depend on rows >= x+q: sweep in blocks of q rows
+    qh = q * h
+    # full blocks from the far end (PERF: no per-block max / buffer slicing), then the near rest
+    for a in range(n - qh, -1, -qh):
+        minimum(s[a + qh:a + 2 * qh], s[a + qh + 1:a + 2 * qh + 1], out=tmp)
+        tmp += step
+        minimum(box[a:a + qh], tmp, out=s[a:a + qh])
+    rest = n % qh
+    if rest:
+        t = tmp[:rest]
+        minimum(s[qh:qh + rest], s[qh + 1:qh + rest + 1], out=t)
+        t += step
+        minimum(box[:rest], t, out=s[:rest])
+    np.copyto(out, s[:n].reshape(out.shape), casting="unsafe")
+
+
 def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
     """``box`` (major, [k,] minor) as (major, k * minor) flat rows when every table's last minor
     column is non-free (box 0: the caster's padded grids), else None.
 
     Cell j's sub-cones read j and j + 1 of the row ahead; at a table's last minor column that
     pair straddles two tables, but the cell's box is 0, so its cone is 0 whatever it reads (as
-    with the sweep's own padding column). :func:`_cone_major` then sweeps k tables as one, each
-    block one contiguous 2-D slice. PERF: 2-2.5x faster per sweep than the (major, k, minor + 1)
-    form (the corridor map's four steep orientations, q = 1: 6.8 -> 3.1 ms); the corridor map's
-    whole construction 0.052 -> 0.046 s CPU.
+    with the sweep's own padding column). :func:`_cone_major` then sweeps k tables as one
+    (:func:`_cone_flat`), each block one contiguous 1-D span. PERF: 2-2.5x faster per sweep than
+    the (major, k, minor + 1) form (the corridor map's four steep orientations, q = 1: 6.8 ->
+    3.1 ms); the corridor map's whole construction 0.052 -> 0.046 s CPU.
     """
     h = box.shape[-1]
     if box.flags.c_contiguous and h > 1 and not box[..., h - 1].any():
