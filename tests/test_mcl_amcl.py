@@ -135,3 +135,28 @@ def test_global_initialisation_covers_free_space():
     cells = m.world_to_cell(amcl.filter.poses[:, :2])
     assert np.all(m.grid[cells[:, 1], cells[:, 0]] == 0)
     assert amcl.filter.n == 2000
+
+
+def test_free_space_sampler_finds_the_free_cells_on_its_first_draw_only(monkeypatch):
+    """The sampler's free cells are computed when it first draws (never for a run from a known
+    pose without recovery), once, and its draws are those of the cells computed up front."""
+    from tagloc_cli.mcl.amcl import make_free_space_sampler
+
+    m = world()
+    calls = []
+    eager = m.free_cells_world()
+    monkeypatch.setattr(OccupancyMap, "free_cells_world",
+                        lambda self: calls.append(1) or eager.copy())
+    amcl = Amcl(AmclParams(), m, np.random.default_rng(0))
+    amcl.initialize_gaussian([1.0, 1.0, 0.0])
+    assert calls == []
+    amcl.initialize_global()
+    assert calls == [1]
+    sample = make_free_space_sampler(m)
+    got = [sample(50, np.random.default_rng(3)) for _ in range(2)]
+    assert calls == [1, 1]
+    rng = np.random.default_rng(3)
+    pick = rng.integers(0, eager.shape[0], size=50)
+    yaw = rng.random(50) * (2.0 * math.pi) - math.pi
+    assert np.array_equal(got[0], np.column_stack([eager[pick], yaw]))
+    assert np.array_equal(got[0], got[1])
