@@ -580,3 +580,36 @@ def test_hypot_of_integers_is_numpys_formula_bit_for_bit():
     assert buf[:2].tolist() == [-1.0, -1.0] and buf[-1] == -1.0  # nothing written outside
     assert view[-1] == 5.0 and view[0 + k.size - 5] == 0.0
     assert hypot_of_integers(k[:0], n[:0], np.empty(0)).size == 0
+
+
+def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) -> None:
+    """The setup chunks of ~_SETUP_CHUNK rays are equal, a last one under a quarter full joins
+    the others, and the grouping changes no range: every chunking reduces to the same bits."""
+    from tagloc_cli.maps import OccupancyMap
+    from tagloc_cli.mcl import raycast
+    from tagloc_cli.mcl.raycast import RangeCaster
+
+    rng = np.random.default_rng(21)
+    grid = np.where(rng.random((60, 90)) < 0.06, 100, 0).astype(np.int8)
+    caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
+    bearings = np.linspace(-np.pi, np.pi, 60, endpoint=False)
+    limit = np.full(60, 3.0)
+    free = np.argwhere(grid == 0)
+    for n, want in ((611, [611]), (800, [400, 400]), (2000, [500] * 4), (546, [546]),
+                    (683, [342, 341])):
+        cells = free[rng.integers(0, free.shape[0], n)]  # (row, col): every particle casts
+        xy = (cells[:, ::-1] + rng.uniform(0.0, 1.0, (n, 2))) * 0.1
+        yaw = rng.uniform(-np.pi, np.pi, n)
+        rows: list[int] = []
+
+        def row_sums(r, rows=rows):
+            rows.append(r.shape[0])
+            return r.sum(axis=1)
+
+        got = caster.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit)
+        assert rows == want, (n, rows)
+        assert np.array_equal(got, caster.cast(xy, yaw, bearings, 6.0, limit).sum(axis=1))
+        monkeypatch.setattr(raycast, "_SETUP_CHUNK", 60 * 37)  # chunks of 37 particles
+        small = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
+        assert np.array_equal(small.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit), got)
+        monkeypatch.undo()

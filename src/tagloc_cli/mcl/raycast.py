@@ -20,12 +20,10 @@ so a ray costs a few numpy passes instead of one per cell:
   ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))``, one right-to-left sweep per field
   (:mod:`tagloc_cli.mcl.raycast_tables` builds them).
 * A ray of slope ``m`` uses the narrowest cone with ``m <= 1/q``: per numpy pass it reads one
-  byte and jumps; most rays finish in 2-4 passes. (A row-run skip that follows the ray within its
-  current row was tried: 10 % fewer passes, each 50 % dearer. Cones matched to the ray's slope
-  interval, ``[j/S, (j+1)/S]`` with sub-cones at ``(S, j)`` and ``(S, j+1)``, were tried too:
-  exact, 11 % fewer passes on the aces map and 5 % on the corridor benchmark, no gain in time.
-  The passes left are rays through clutter and rays closing in on a wall at a grazing angle,
-  where any cone that holds every phase of the line touches the wall a cell early.)
+  byte and jumps; most rays finish in 2-4 passes. (Tried: a row-run skip along the ray's row,
+  10 % fewer passes, each 50 % dearer; cones matched to slope intervals ``[j/S, (j+1)/S]``, 5-11 %
+  fewer passes, no gain in time. The passes left are rays through clutter and rays closing in on
+  a wall at a grazing angle, where any cone holding every phase of the line touches it early.)
 * Per pass a ray costs 11 elementwise operations on int32 / float64 buffers that are reused
   between calls. A ray is finished when its step ``k`` stops changing (it sits on a non-free cell,
   or it parked one step past its last step to check). Rays are set up and make their first
@@ -33,9 +31,8 @@ so a ray costs a few numpy passes instead of one per cell:
   together, dropped from the buffers (compaction) as they finish; the last few (``_WALK_RAYS``)
   are walked cell by cell, ``_WALK_STEPS`` cells per pass. Only each ray's final ``k`` is
   kept: the ranges are computed at the end from ``k`` and the ray's slope, chunk by chunk, and
-  :meth:`RangeCaster.cast_reduce` hands each chunk to the beam model while it is in cache.
-  (``benchmarks/filter_speed.py``: the beam update at 2 000 particles took 0.69x of nav2's
-  before this layout of the passes, 0.45x after, with bit-identical ranges.)
+  :meth:`RangeCaster.cast_reduce` hands each chunk to the beam model while it is in cache
+  (filter_speed.py: the beam update at 2 000 particles 0.69x of nav2's -> 0.45x, the same ranges).
 
 DEPARTURE (none in the result): the cell sequence and ranges equal nav2's; only the cell
 convention differs, as everywhere in tagloc: a world point is in cell ``floor((x - origin) / res)``
@@ -55,8 +52,7 @@ from tagloc_cli.errors import ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.mcl.raycast_tables import build_cone_tables
 
-# 32k rays: one chunk for ~500 particles x 60 beams (half the setup's calls), and 4-9 % faster
-# than 16k at 2 000 particles too (raycast_speed's clouds on the aces and corridor maps)
+# 32k rays (see _chunk_rows): 4-9 % faster than 16k at 2 000 particles (raycast_speed's clouds)
 _SETUP_CHUNK = 32768
 _BLOCK_RAYS = 131072
 _COMPACT = 0.5  # compact the active rays once this fraction has finished
@@ -101,6 +97,18 @@ _X_COL = np.array([(c >> 1) & 1 for c in range(8)])
 _Y_COL = np.array([2 + (c & 1) for c in range(8)])
 _MAJOR_COL = np.where(np.arange(8) >= 4, _Y_COL, _X_COL)
 _MINOR_COL = np.where(np.arange(8) >= 4, _X_COL, _Y_COL)
+
+
+def _chunk_rows(ni: int, b: int) -> tuple[int, int]:
+    """(particles per setup chunk, the most a chunk ever takes) for ``ni`` particles of ``b``
+    beams: equal chunks of ~_SETUP_CHUNK rays, a last one under a quarter full merged into the
+    rest (611 x 60 beams: one chunk, not 546 and a tail of 65 paying a chunk's ~100 numpy calls;
+    every ray and particle row is computed alike)."""
+    base = max(1, _SETUP_CHUNK // b)
+    k = -(-ni // base)
+    if k > 1 and 4 * (ni - (k - 1) * base) < base:
+        k -= 1
+    return -(-ni // k), base + base // 4 + 1
 
 
 def tile_rows(row: NDArray[Any], reps: int) -> NDArray[Any]:
@@ -211,7 +219,7 @@ class RangeCaster:
         # elementwise products of equal-shape arrays are faster than broadcasts.
         # PERF: those of the bearings alone are kept for the next call (a replay's scans use the
         # same beams; the key is the bearings' bytes, so any change rebuilds them).
-        per_chunk = max(1, _SETUP_CHUNK // b)  # follows from the bearings' count, in the key
+        per_chunk = _chunk_rows(1, b)[1]  # follows from the bearings' count, in the key
         key = (bearings.tobytes(), reach)
         if self._tiles_key != key:
             self._tiles = {"rcb": tile_rows(reach * np.cos(bearings), per_chunk),
@@ -244,8 +252,8 @@ class RangeCaster:
         free."""
         ni = g.shape[0]
         nb = ni * b
-        per_chunk = max(1, _SETUP_CHUNK // b)
-        ws = self._workspace(nb, per_chunk * b)
+        per_chunk, cap = _chunk_rows(ni, b)
+        ws = self._workspace(nb, cap * b)
         # In ray order: slope, kp (one past the last major step to check), final step k.
         slope_full = ws["slope_full"][:nb]
         kp_full = ws["kp_full"][:nb]
@@ -412,26 +420,17 @@ class RangeCaster:
                 # converts the indices and checks them) and 2x faster than with int32 ones
                 ws["act" + suffix] = np.empty(cap, dtype=np.intp)
                 ws["k" + suffix] = np.empty(cap, dtype=np.int32)
-            ws["slope_full"] = np.empty(cap)
-            ws["kp_full"] = np.empty(cap, dtype=np.int32)
-            ws["kfin"] = np.empty(cap, dtype=np.int32)
-            ws["f"] = np.empty(cap)
-            ws["nn"] = np.empty(cap, dtype=np.int32)
-            ws["idx"] = np.empty(cap, dtype=np.int32)
-            ws["idx64"] = np.empty(cap, dtype=np.intp)
-            ws["skip"] = np.empty(cap, dtype=np.uint8)
-            ws["kn"] = np.empty(cap, dtype=np.int32)
-            ws["done"] = np.empty(cap, dtype=bool)
-            c = chunk  # scratch for one chunk
-            for name in ("c_base", "c_sn", "c_k0", "c_k1"):
-                ws[name] = np.empty(c, dtype=np.int32)
-            for name in ("s_dx", "s_dy", "s_t", "s_c", "s_s"):
-                ws[name] = np.empty(c)
-            ws["s_code"] = np.empty(c, dtype=np.uint8)
-            ws["s_flag"] = np.empty(c, dtype=bool)
-            ws["s_i1"] = np.empty(c, dtype=np.intp)
-            ws["s_i2"] = np.empty(c, dtype=np.intp)
-            ws["s_i32"] = np.empty(c, dtype=np.int32)
+            # per ray (cap), then scratch for one chunk of rays
+            for size, names, dt in (
+                    (cap, ("slope_full", "f"), np.float64),
+                    (cap, ("kp_full", "kfin", "nn", "idx", "kn"), np.int32),
+                    (cap, ("idx64",), np.intp), (cap, ("skip",), np.uint8), (cap, ("done",), bool),
+                    (chunk, ("c_base", "c_sn", "c_k0", "c_k1", "s_i32"), np.int32),
+                    (chunk, ("s_dx", "s_dy", "s_t", "s_c", "s_s"), np.float64),
+                    (chunk, ("s_code",), np.uint8), (chunk, ("s_flag",), bool),
+                    (chunk, ("s_i1", "s_i2"), np.intp)):
+                for name in names:
+                    ws[name] = np.empty(size, dtype=dt)
         return ws
 
     def _setup_rays(self, ws: dict[str, NDArray[Any]], tiles: dict[str, NDArray[Any]], b: int,
