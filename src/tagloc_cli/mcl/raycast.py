@@ -233,7 +233,7 @@ class RangeCaster:
             # a ray may stop once past its limit (in major steps: a step is >= one cell long)
             klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 2.0,
                               2.0**30).astype(np.int32)
-            tiles["kp"] = tile_rows(klim, per_chunk)
+            tiles["kp"] = tile_rows(klim, min(per_chunk, ni))  # (the rows a chunk can take)
         # Blocks of ~128k rays: bounded memory, and the passes' arrays stay in cache.
         block = max(1, _BLOCK_RAYS // b)
         for lo in range(0, ni, block):
