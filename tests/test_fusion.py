@@ -115,10 +115,11 @@ def test_fix_log_likelihood_is_the_gaussian_exponent_with_wrapped_yaw():
 
 def test_fix_log_likelihood_has_the_bits_of_the_einsum_form():
     # the reference it replaced: -0.5 * einsum("ni,ij,nj->n", d, inv(cov), d), bit for bit
-    # (zero residuals, wide and narrow covariances, one that is not positive definite)
+    # (zero residuals, wide and narrow covariances, one that is not positive definite; one and
+    # two particles drawn on purpose: at one, a reduce over nine contiguous terms sums pairwise)
     rng = np.random.default_rng(7)
-    for trial in range(200):
-        n = int(rng.integers(1, 3000))
+    for trial in range(260):
+        n = (1, 2, 3)[trial % 3] if trial < 90 else int(rng.integers(1, 3000))
         fix = rng.normal(size=3)
         poses = fix + rng.normal(size=(n, 3)) * rng.uniform(0.01, 50.0)
         poses[:, 2] = rng.uniform(-10.0, 10.0, n)

@@ -27,8 +27,10 @@ def fix_log_likelihood(poses: np.ndarray, fix_pose: np.ndarray, fix_cov: np.ndar
     PERF (every accepted fix, over every particle): ``-0.5 * einsum("ni,ij,nj->n", d, Σ⁻¹, d)``
     without einsum's three-operand loop (2.2x faster at 2 000 particles). The same bits: einsum
     sums, from 0, the terms ``(d_i · Σ⁻¹_ij) · d_j`` in the order (0, 0), (0, 1), ..., (2, 2);
-    here the nine terms of every particle are rows of a (9, N) array, which ``add.reduce`` over
-    axis 0 adds row after row in that order (tests compare both)."""
+    here the nine terms of every particle are rows of a (9, N) array added row after row in that
+    order, in place (tests compare both, N = 1 and 2 among them). Not ``add.reduce`` over axis 0:
+    at N == 1 its nine values are contiguous and numpy sums them pairwise, not in order (the
+    last bit differs in about half the cases)."""
     n = poses.shape[0]
     d = np.empty((3, n), dtype=poses.dtype)  # the residuals, one row per coordinate
     np.subtract(poses[:, 0], fix_pose[0], out=d[0])
@@ -37,7 +39,11 @@ def fix_log_likelihood(poses: np.ndarray, fix_pose: np.ndarray, fix_cov: np.ndar
     info = np.linalg.inv(fix_cov)
     terms = d[:, None, :] * info[:, :, None]  # (3, 3, N): d_i · Σ⁻¹_ij
     terms *= d[None, :, :]
-    return -0.5 * np.add.reduce(terms.reshape(9, n), axis=0, initial=0.0)
+    rows = terms.reshape(9, n)
+    acc = rows[0] + 0.0  # einsum's start from 0 (a -0.0 term sums to +0.0)
+    for r in rows[1:]:
+        acc += r
+    return -0.5 * acc
 
 
 def floor_cov(cov: np.ndarray, min_sigma_xy_m: float, min_sigma_yaw_rad: float) -> F64:
