@@ -14,7 +14,6 @@ standard ones use it (``fastmsg.standard_layout``). A ROS1 topic the TF pass kep
 
 from __future__ import annotations
 
-import itertools
 import math
 import struct
 from collections.abc import Callable
@@ -68,7 +67,7 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
     PERF: a tag's 4x4 and covariance are most of a message's parse (~10 us a tag: ``se3_scalar``'s
     Python floats and a ``frombuffer`` each); here every tag's are made in two numpy calls
     (``events.tf_matrices_of``: se3_scalar's bits, tests compare both; the covariances' bytes
-    gathered from the joined messages), then copied out one array per tag as before."""
+    joined and read at once), then copied out one array per tag as before."""
     walk = _ros1_walker()
     nan = math.nan
 
@@ -79,11 +78,11 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
             mats = covs = np.zeros((0, 4, 4))
         else:
             mats = ev.tf_matrices_of(np.array(rows, dtype=np.float64))
-            starts = list(itertools.accumulate((len(raw) for raw in raws[:-1]), initial=0))
-            at = np.array([starts[i] + a for i, w in enumerate(walked) if w is not None
-                           for _ids, _sizes, _pose, a in w[2]], dtype=np.int64)
-            joined = np.frombuffer(b"".join(raws), dtype=np.uint8)
-            covs = joined[at[:, None] + np.arange(288)].view("<f8").astype(np.float64).reshape(-1, 6, 6)
+            # every tag's 288 covariance bytes joined, read once (native order: no copy on
+            # little-endian machines; the tags' own copies are made below)
+            covs = np.frombuffer(b"".join([raw[a:a + 288] for raw, w in zip(raws, walked, strict=True)
+                                           if w is not None for _ids, _sizes, _pose, a in w[2]]),
+                                 dtype="<f8").astype(np.float64, copy=False).reshape(-1, 6, 6)
         out: list[Fields | None] = []
         k = 0
         for w in walked:
