@@ -43,17 +43,15 @@ _MSGTYPE = ev.ros2_name(ROS1_DETECTIONS_TYPE)
 def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
     """A parser of ``topic``'s ROS1 apriltag_ros detection arrays (None: not the standard layout)."""
     walk = _ros1_walker()
-    nan = math.nan
 
     def parse(raw: Any) -> Fields | None:
         found = walk(raw)
         if found is None:
             return None
         stamp, fid, walked = found
-        tags = tuple(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
-                                    ev.se3_scalar(*pose),  # (the 4x4 only: no planar pose)
-                                    np.frombuffer(raw, dtype="<f8", count=36, offset=at).reshape(6, 6)
-                                    .astype(np.float64), tuple(ids) if len(ids) != 1 else ())
+        tags = tuple(_ros1_tag(ids, sizes, ev.se3_scalar(*pose),  # (the 4x4 only: no planar pose)
+                               np.frombuffer(raw, dtype="<f8", count=36, offset=at).reshape(6, 6)
+                               .astype(np.float64))
                      for ids, sizes, pose, at in walked)
         return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tags)
 
@@ -69,7 +67,6 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
     (``events.tf_matrices_of``: se3_scalar's bits, tests compare both; the covariances' bytes
     joined and read at once), then copied out one array per tag as before."""
     walk = _ros1_walker()
-    nan = math.nan
 
     def parse_many(raws: list[Any]) -> list[Fields | None]:
         walked = [walk(raw) for raw in raws]
@@ -92,13 +89,21 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
             stamp, fid, tags = w
             made = []
             for ids, sizes, _pose, _at in tags:
-                made.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
-                                           mats[k].copy(), covs[k].copy(), tuple(ids) if len(ids) != 1 else ()))
+                made.append(_ros1_tag(ids, sizes, mats[k].copy(), covs[k].copy()))
                 k += 1
             out.append((stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(made))))
         return out
 
     return parse_many
+
+
+def _ros1_tag(ids: tuple[int, ...], sizes: tuple[float, ...], T_cam_tag: np.ndarray,
+              cov: np.ndarray) -> ev.RecordedTag:
+    """The RecordedTag of one ROS1 apriltag_ros detection (both parsers build theirs here): the
+    first id (-1: none) and size (NaN: none), no corners, family or decision margin; a bundle's
+    ids kept whole (a single tag's: empty, as ``events.detections_event``)."""
+    return ev.RecordedTag(ids[0] if ids else -1, "", None, math.nan, -1, sizes[0] if sizes else math.nan,
+                          T_cam_tag, cov, tuple(ids) if len(ids) != 1 else ())
 
 
 # per tag: (ids, sizes, (tx, ty, tz, qx, qy, qz, qw), the covariance's byte offset)
