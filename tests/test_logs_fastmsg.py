@@ -3,6 +3,7 @@ numpy's geometry give, bit for bit; the replay's scalar odometry rules match the
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,22 @@ def test_se3_scalar_and_tf_matrices_are_numpys_bits() -> None:
     pose, m = ev.pose_from_tq(*t[0], *q[0])
     assert pose[2] == geometry.yaw_from_matrix(ref[0][:3, :3]) and pose[0] == t[0, 0]
     np.testing.assert_array_equal(m, ref[0])
+
+
+def test_tf_matrices_are_silent_on_absurd_quaternions_as_se3_scalar_is() -> None:
+    # a norm that overflows (components >= 1e154), inf components (inf / inf): numpy would warn,
+    # the per-message Python floats do not; the batch path must not print what the other does not
+    quats = [(1e154, 0.0, 0.0, 1.0), (1e200, 1e200, 0.0, 0.0), (-1e300, 0.0, 1e300, 1e300),
+             (np.inf, 0.0, 0.0, 1.0), (0.0, 0.0, np.inf, -np.inf), (np.nan, 0.0, 0.0, 1.0)]
+    rows = [(0, "a", "b", 1.0, -2.0, 3.0, *q) for q in quats]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = ev.tf_matrices(rows)
+        one = np.array([ev.se3_scalar(*r[3:]) for r in rows])
+    assert got.tobytes() == one.tobytes()
+    # zero length and not zero is still refused
+    with pytest.raises(ValueError, match="zero-length"):
+        ev.tf_matrices([(0, "a", "b", 1.0, 2.0, 3.0, 1e-200, 0.0, 0.0, 0.0)])
 
 
 def test_scalar_odometry_rules_match_the_array_forms() -> None:
