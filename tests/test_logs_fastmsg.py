@@ -18,7 +18,6 @@ from tagloc_cli.replay.odometry import (
     OdomHistory,
     reset_reason,
     reset_reasons,
-    wrap_scalar,
 )
 
 FORMATS = [("ros1", "log.bag"), ("mcap", "log.mcap"), ("ros2-sqlite3", "log")]
@@ -137,7 +136,7 @@ def test_scalar_odometry_rules_match_the_array_forms() -> None:
     n = 4000
     a = rng.uniform(-40, 40, n)
     a[:4] = [np.pi, -np.pi, 3 * np.pi, 0.0]
-    np.testing.assert_array_equal([wrap_scalar(float(v)) for v in a], geometry.wrap_angle(a))
+    np.testing.assert_array_equal([geometry.wrap_scalar(float(v)) for v in a], geometry.wrap_angle(a))
     dist = np.abs(rng.standard_normal(n)) * rng.choice([0.01, 1.0, 10.0], n)
     dyaw = rng.uniform(-np.pi, np.pi, n) * rng.choice([0.01, 1.0], n)
     dt = rng.integers(0, 3_000_000_000, n)

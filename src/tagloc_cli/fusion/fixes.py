@@ -28,6 +28,7 @@ from tagloc_cli.errors import LogError
 from tagloc_cli.fusion.gaussian import floor_cov, mahalanobis2
 from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.source import DetectionSource
+from tagloc_cli.geometry import wrap_scalar
 from tagloc_cli.tags.level import TagObservation, level_tag_fixes
 
 F64 = NDArray[np.float64]
@@ -442,7 +443,7 @@ def carry(pose: Any, odom_then: Any, odom_now: Any) -> F64:
     PERF (every fix): the same operations in the same order as geometry's on (3,) arrays (numpy's
     cos and sin of the same doubles; ``wrap_scalar`` gives ``wrap_angle``'s bits), without six
     small arrays per call (tests compare both)."""
-    from tagloc_cli.replay.odometry import pose_floats, wrap_scalar
+    from tagloc_cli.replay.odometry import pose_floats
 
     ax, ay, ayaw = pose_floats(odom_then)
     bx, by, byaw = pose_floats(odom_now)

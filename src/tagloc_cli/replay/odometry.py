@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
-from tagloc_cli.geometry import wrap_scalar  # (here first; importable from here as before)
+from tagloc_cli.geometry import wrap_scalar  # (a plain name in the per-message loops)
 from tagloc_cli.trajectory.interpolation import interpolate_planar
 
 #: tf2's default buffer: the longest odometry gap a scan is interpolated across (``--odom-max-gap``).
