@@ -221,7 +221,7 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
     from tagloc_cli.logs import open_log
     from tagloc_cli.logs.fastdet import detections_batch_parser, detections_parser
 
-    calls = []
+    calls, made = [], []
 
     def counting(*a):
         parse = detections_parser(*a)
@@ -233,6 +233,7 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
         return counted
 
     def counting_many(*a):  # a kept ROS1 topic is parsed by the batch parser
+        made.append(a)
         parse_many = detections_batch_parser(*a)
         assert parse_many is not None
 
@@ -253,6 +254,7 @@ def test_kept_detections_are_parsed_once_for_every_pass(det_log, monkeypatch):
         passes = [list(r.events(roles={"detections"})), [e for e in r.events(roles={"scan", "detections"})
                                                           if type(e).__name__ == "DetectionsEvent"]]
     assert len(calls) == len(unkept) > 20 and any(e.tags for e in unkept)
+    assert len(made) == 1  # the batch parser made once, by the pass that parsed: not by every pass
     assert _same_events(first, unkept[0])
     for got in passes:
         assert len(got) == len(unkept)

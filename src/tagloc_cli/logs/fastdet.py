@@ -206,22 +206,27 @@ def cdr_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
     return parse
 
 
+# (encoding, msgtype) -> (the message parser's maker, the batch parser's maker or None): the one
+# dispatch both makers below read
+_PARSERS: dict[tuple[str, str], tuple[Callable[[str], Callable[[Any], Fields | None]],
+                                      Callable[[str], Callable[[list[Any]], list[Fields | None]]] | None]] = {
+    ("ros1", ROS1_DETECTIONS_TYPE): (ros1_detections_parser, ros1_detections_batch_parser),
+    ("cdr", CDR_DETECTIONS_TYPE): (cdr_detections_parser, None),  # CDR: its corners need no 4x4
+}
+
+
 def detections_parser(topic: str, msgtype: str, encoding: str) -> Callable[[Any], Fields | None] | None:
     """The fast parser of a detections topic's type and encoding; None: rosbags for it."""
-    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
-        return ros1_detections_parser(topic)
-    if encoding == "cdr" and msgtype == CDR_DETECTIONS_TYPE:
-        return cdr_detections_parser(topic)
-    return None
+    makers = _PARSERS.get((encoding, msgtype))
+    return None if makers is None else makers[0](topic)
 
 
 def detections_batch_parser(topic: str, msgtype: str, encoding: str
                             ) -> Callable[[list[Any]], list[Fields | None]] | None:
     """The batch parser of a kept detections topic (:func:`ros1_detections_batch_parser`); None:
-    its messages are parsed one by one (CDR: its corners need no 4x4)."""
-    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
-        return ros1_detections_batch_parser(topic)
-    return None
+    its messages are parsed one by one."""
+    makers = _PARSERS.get((encoding, msgtype))
+    return None if makers is None or makers[1] is None else makers[1](topic)
 
 
 def layout_names(msgtype: str) -> tuple[str, ...]:

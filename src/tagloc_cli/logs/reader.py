@@ -10,6 +10,7 @@ Header fast paths are in :mod:`tagloc_cli.logs.fastscan`.
 
 from __future__ import annotations
 
+import functools
 import heapq
 from collections.abc import Callable, Collection, Iterable, Iterator
 from pathlib import Path
@@ -334,7 +335,8 @@ class LogReader:
                     bulk = odom_topic_from_arrays(found)
                     fast[topic] = (bulk[0], fast[topic][1], bulk[1])
             for topic in [t for t in fast if by_topic[t] == ["detections"]]:
-                many = detections_batch_parser(topic, self.topics[topic].msgtype, self.topics[topic].encoding)
+                info = self.topics[topic]  # (the batch parser made only if the memo misses)
+                many = functools.partial(detections_batch_parser, topic, info.msgtype, info.encoding)
                 fast[topic] = (kept_parser(self, topic, fast[topic][0], freeze_fields, many), *fast[topic][1:])
         else:
             it = self._src.items(list(by_topic), rec_start, rec_stop)

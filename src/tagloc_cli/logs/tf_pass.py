@@ -167,16 +167,19 @@ def kept_odom_arrays(reader: Any, topic: str) -> Any:
 
 def kept_parser(reader: Any, topic: str, parse: Callable[[Any], Any],
                 freeze: Callable[[Any], None],
-                parse_many: Callable[[list[Any]], list[Any]] | None = None) -> Callable[[Any], Any]:
+                make_many: Callable[[], Callable[[list[Any]], list[Any]] | None] | None = None
+                ) -> Callable[[Any], Any]:
     """A parser of ``topic``'s kept messages that gives what ``parse`` gives each, each parsed once
     per reader. It ignores its argument: the events loop calls it once per message of the topic,
     in the kept order. The parsed events are frozen and ``freeze`` makes their arrays read-only,
-    so the passes share them. ``parse_many``: ``parse`` of a list of messages at once (the same
-    results), used when given."""
+    so the passes share them. ``make_many``: the maker of ``parse`` of a list of messages at once
+    (the same results), called only when the memo misses (a reader's later passes build nothing);
+    used when it gives one."""
     key = ("parsed", topic)
     got = reader._kept_memo.get(key)
     if got is None:
         raws = reader.kept_raw(topic) or []
+        parse_many = make_many() if make_many is not None else None
         got = reader._kept_memo[key] = parse_many(raws) if parse_many is not None else [parse(raw) for raw in raws]
         for fields in got:
             freeze(fields)
