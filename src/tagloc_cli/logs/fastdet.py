@@ -72,7 +72,7 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
         walked = [walk(raw) for raw in raws]
         rows = [pose for w in walked if w is not None for _ids, _sizes, pose, _at in w[2]]
         if not rows:
-            mats = covs = np.zeros((0, 4, 4))
+            mats, covs = np.zeros((0, 4, 4)), np.zeros((0, 6, 6))
         else:
             mats = ev.tf_matrices_of(np.array(rows, dtype=np.float64))
             # every tag's 288 covariance bytes joined, read once (native order: no copy on
