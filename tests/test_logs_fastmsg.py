@@ -3,6 +3,7 @@ numpy's geometry give, bit for bit; the replay's scalar odometry rules match the
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,6 @@ from tagloc_cli.replay.odometry import (
     OdomHistory,
     reset_reason,
     reset_reasons,
-    wrap_scalar,
 )
 
 FORMATS = [("ros1", "log.bag"), ("mcap", "log.mcap"), ("ros2-sqlite3", "log")]
@@ -115,12 +115,28 @@ def test_se3_scalar_and_tf_matrices_are_numpys_bits() -> None:
     np.testing.assert_array_equal(m, ref[0])
 
 
+def test_tf_matrices_are_silent_on_absurd_quaternions_as_se3_scalar_is() -> None:
+    # a norm that overflows (components >= 1e154), inf components (inf / inf): numpy would warn,
+    # the per-message Python floats do not; the batch path must not print what the other does not
+    quats = [(1e154, 0.0, 0.0, 1.0), (1e200, 1e200, 0.0, 0.0), (-1e300, 0.0, 1e300, 1e300),
+             (np.inf, 0.0, 0.0, 1.0), (0.0, 0.0, np.inf, -np.inf), (np.nan, 0.0, 0.0, 1.0)]
+    rows = [(0, "a", "b", 1.0, -2.0, 3.0, *q) for q in quats]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = ev.tf_matrices(rows)
+        one = np.array([ev.se3_scalar(*r[3:]) for r in rows])
+    assert got.tobytes() == one.tobytes()
+    # zero length and not zero is still refused
+    with pytest.raises(ValueError, match="zero-length"):
+        ev.tf_matrices([(0, "a", "b", 1.0, 2.0, 3.0, 1e-200, 0.0, 0.0, 0.0)])
+
+
 def test_scalar_odometry_rules_match_the_array_forms() -> None:
     rng = np.random.default_rng(4)
     n = 4000
     a = rng.uniform(-40, 40, n)
     a[:4] = [np.pi, -np.pi, 3 * np.pi, 0.0]
-    np.testing.assert_array_equal([wrap_scalar(float(v)) for v in a], geometry.wrap_angle(a))
+    np.testing.assert_array_equal([geometry.wrap_scalar(float(v)) for v in a], geometry.wrap_angle(a))
     dist = np.abs(rng.standard_normal(n)) * rng.choice([0.01, 1.0, 10.0], n)
     dyaw = rng.uniform(-np.pi, np.pi, n) * rng.choice([0.01, 1.0], n)
     dt = rng.integers(0, 3_000_000_000, n)

@@ -14,7 +14,6 @@ standard ones use it (``fastmsg.standard_layout``). A ROS1 topic the TF pass kep
 
 from __future__ import annotations
 
-import itertools
 import math
 import struct
 from collections.abc import Callable
@@ -44,17 +43,15 @@ _MSGTYPE = ev.ros2_name(ROS1_DETECTIONS_TYPE)
 def ros1_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
     """A parser of ``topic``'s ROS1 apriltag_ros detection arrays (None: not the standard layout)."""
     walk = _ros1_walker()
-    nan = math.nan
 
     def parse(raw: Any) -> Fields | None:
         found = walk(raw)
         if found is None:
             return None
         stamp, fid, walked = found
-        tags = tuple(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
-                                    ev.se3_scalar(*pose),  # (the 4x4 only: no planar pose)
-                                    np.frombuffer(raw, dtype="<f8", count=36, offset=at).reshape(6, 6)
-                                    .astype(np.float64), tuple(ids) if len(ids) != 1 else ())
+        tags = tuple(_ros1_tag(ids, sizes, ev.se3_scalar(*pose),  # (the 4x4 only: no planar pose)
+                               np.frombuffer(raw, dtype="<f8", count=36, offset=at).reshape(6, 6)
+                               .astype(np.float64))
                      for ids, sizes, pose, at in walked)
         return stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tags)
 
@@ -68,22 +65,21 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
     PERF: a tag's 4x4 and covariance are most of a message's parse (~10 us a tag: ``se3_scalar``'s
     Python floats and a ``frombuffer`` each); here every tag's are made in two numpy calls
     (``events.tf_matrices_of``: se3_scalar's bits, tests compare both; the covariances' bytes
-    gathered from the joined messages), then copied out one array per tag as before."""
+    joined and read at once), then copied out one array per tag as before."""
     walk = _ros1_walker()
-    nan = math.nan
 
     def parse_many(raws: list[Any]) -> list[Fields | None]:
         walked = [walk(raw) for raw in raws]
         rows = [pose for w in walked if w is not None for _ids, _sizes, pose, _at in w[2]]
         if not rows:
-            mats = covs = np.zeros((0, 4, 4))
+            mats, covs = np.zeros((0, 4, 4)), np.zeros((0, 6, 6))
         else:
             mats = ev.tf_matrices_of(np.array(rows, dtype=np.float64))
-            starts = list(itertools.accumulate((len(raw) for raw in raws[:-1]), initial=0))
-            at = np.array([starts[i] + a for i, w in enumerate(walked) if w is not None
-                           for _ids, _sizes, _pose, a in w[2]], dtype=np.int64)
-            joined = np.frombuffer(b"".join(raws), dtype=np.uint8)
-            covs = joined[at[:, None] + np.arange(288)].view("<f8").astype(np.float64).reshape(-1, 6, 6)
+            # every tag's 288 covariance bytes joined, read once (native order: no copy on
+            # little-endian machines; the tags' own copies are made below)
+            covs = np.frombuffer(b"".join([raw[a:a + 288] for raw, w in zip(raws, walked, strict=True)
+                                           if w is not None for _ids, _sizes, _pose, a in w[2]]),
+                                 dtype="<f8").astype(np.float64, copy=False).reshape(-1, 6, 6)
         out: list[Fields | None] = []
         k = 0
         for w in walked:
@@ -93,13 +89,21 @@ def ros1_detections_batch_parser(topic: str) -> Callable[[list[Any]], list[Field
             stamp, fid, tags = w
             made = []
             for ids, sizes, _pose, _at in tags:
-                made.append(ev.RecordedTag(ids[0] if ids else -1, "", None, nan, -1, sizes[0] if sizes else nan,
-                                           mats[k].copy(), covs[k].copy(), tuple(ids) if len(ids) != 1 else ()))
+                made.append(_ros1_tag(ids, sizes, mats[k].copy(), covs[k].copy()))
                 k += 1
             out.append((stamp, ev.DetectionsEvent(stamp, topic, fid, _MSGTYPE, tuple(made))))
         return out
 
     return parse_many
+
+
+def _ros1_tag(ids: tuple[int, ...], sizes: tuple[float, ...], T_cam_tag: np.ndarray,
+              cov: np.ndarray) -> ev.RecordedTag:
+    """The RecordedTag of one ROS1 apriltag_ros detection (both parsers build theirs here): the
+    first id (-1: none) and size (NaN: none), no corners, family or decision margin; a bundle's
+    ids kept whole (a single tag's: empty, as ``events.detections_event``)."""
+    return ev.RecordedTag(ids[0] if ids else -1, "", None, math.nan, -1, sizes[0] if sizes else math.nan,
+                          T_cam_tag, cov, tuple(ids) if len(ids) != 1 else ())
 
 
 # per tag: (ids, sizes, (tx, ty, tz, qx, qy, qz, qw), the covariance's byte offset)
@@ -202,22 +206,27 @@ def cdr_detections_parser(topic: str) -> Callable[[Any], Fields | None]:
     return parse
 
 
+# (encoding, msgtype) -> (the message parser's maker, the batch parser's maker or None): the one
+# dispatch both makers below read
+_PARSERS: dict[tuple[str, str], tuple[Callable[[str], Callable[[Any], Fields | None]],
+                                      Callable[[str], Callable[[list[Any]], list[Fields | None]]] | None]] = {
+    ("ros1", ROS1_DETECTIONS_TYPE): (ros1_detections_parser, ros1_detections_batch_parser),
+    ("cdr", CDR_DETECTIONS_TYPE): (cdr_detections_parser, None),  # CDR: its corners need no 4x4
+}
+
+
 def detections_parser(topic: str, msgtype: str, encoding: str) -> Callable[[Any], Fields | None] | None:
     """The fast parser of a detections topic's type and encoding; None: rosbags for it."""
-    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
-        return ros1_detections_parser(topic)
-    if encoding == "cdr" and msgtype == CDR_DETECTIONS_TYPE:
-        return cdr_detections_parser(topic)
-    return None
+    makers = _PARSERS.get((encoding, msgtype))
+    return None if makers is None else makers[0](topic)
 
 
 def detections_batch_parser(topic: str, msgtype: str, encoding: str
                             ) -> Callable[[list[Any]], list[Fields | None]] | None:
     """The batch parser of a kept detections topic (:func:`ros1_detections_batch_parser`); None:
-    its messages are parsed one by one (CDR: its corners need no 4x4)."""
-    if encoding == "ros1" and msgtype == ROS1_DETECTIONS_TYPE:
-        return ros1_detections_batch_parser(topic)
-    return None
+    its messages are parsed one by one."""
+    makers = _PARSERS.get((encoding, msgtype))
+    return None if makers is None or makers[1] is None else makers[1](topic)
 
 
 def layout_names(msgtype: str) -> tuple[str, ...]:
