@@ -137,26 +137,37 @@ def test_global_initialisation_covers_free_space():
     assert amcl.filter.n == 2000
 
 
-def test_free_space_sampler_finds_the_free_cells_on_its_first_draw_only(monkeypatch):
-    """The sampler's free cells are computed when it first draws (never for a run from a known
-    pose without recovery), once, and its draws are those of the cells computed up front."""
+def test_free_space_sampler_finds_the_free_cells_on_its_first_draw_once_per_map(monkeypatch):
+    """The free cells are computed when a sampler first draws (never for a run from a known pose
+    without recovery), once per map object whatever the number of samplers (a map cached by a
+    worker keeps them), read-only, and the draws are those of the cells computed up front."""
     from tagloc_cli.mcl.amcl import make_free_space_sampler
 
     m = world()
+    rows, cols = np.nonzero(m.free)
+    eager = m.cell_to_world(np.stack([cols, rows], axis=-1))
     calls = []
-    eager = m.free_cells_world()
-    monkeypatch.setattr(OccupancyMap, "free_cells_world",
-                        lambda self: calls.append(1) or eager.copy())
+    build = OccupancyMap._free_cells_world
+    monkeypatch.setattr(OccupancyMap, "_free_cells_world",
+                        lambda self: calls.append(id(self)) or build(self))
     amcl = Amcl(AmclParams(), m, np.random.default_rng(0))
     amcl.initialize_gaussian([1.0, 1.0, 0.0])
     assert calls == []
     amcl.initialize_global()
-    assert calls == [1]
+    assert calls == [id(m)]
     sample = make_free_space_sampler(m)
     got = [sample(50, np.random.default_rng(3)) for _ in range(2)]
-    assert calls == [1, 1]
+    Amcl(AmclParams(), m, np.random.default_rng(0)).initialize_global()
+    assert calls == [id(m)]
+    cells = m.free_cells_world()
+    assert not cells.flags.writeable and np.array_equal(cells, eager)
     rng = np.random.default_rng(3)
     pick = rng.integers(0, eager.shape[0], size=50)
     yaw = rng.random(50) * (2.0 * math.pi) - math.pi
     assert np.array_equal(got[0], np.column_stack([eager[pick], yaw]))
     assert np.array_equal(got[0], got[1])
+    got[0][:, :2] = 0.0  # a draw is the caller's own copy
+    assert np.array_equal(m.free_cells_world(), eager)
+    other = world()
+    make_free_space_sampler(other)(1, np.random.default_rng(0))
+    assert calls == [id(m), id(other)]

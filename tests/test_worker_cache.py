@@ -33,6 +33,8 @@ def test_a_map_is_loaded_once_while_its_files_are_unchanged(tmp_path: Path) -> N
         a.grid[0, 0] = 0
     with pytest.raises(ValueError, match="read-only"):
         a.distance_field_m(2.0)[0, 0] = 0.0
+    with pytest.raises(ValueError, match="read-only"):
+        a.free_cells_world()[0, 0] = 0.0
     # a rewritten image (a new mtime) is a new map; so is another pixel rule
     pgm = tmp_path / "room.pgm"
     st = pgm.stat()
@@ -52,6 +54,9 @@ def test_the_budget_bounds_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyP
     worker_cache.cached_map(y2)
     assert worker_cache.cached_map(y1) is not a
     assert worker_cache.map_nbytes(a) == 80 * 80
+    # the free cells a sampler asks for are memoised with the map and counted in its bytes
+    free = a.free_cells_world()
+    assert free.nbytes > 0 and worker_cache.map_nbytes(a) == 80 * 80 + free.nbytes
     monkeypatch.setenv(worker_cache.ENV_BUDGET, "lots")
     with pytest.raises(ParamError, match="TAGLOC_CACHE_MB='lots': expected a number of megabytes"):
         worker_cache.cached_map(y1)

@@ -135,9 +135,16 @@ class OccupancyMap:
         return float(w[:, 0].min()), float(w[:, 0].max()), float(w[:, 1].min()), float(w[:, 1].max())
 
     def free_cells_world(self) -> NDArray[np.float64]:
-        """Centres of all free cells, ``(K, 2)``, for uniform free-space sampling."""
+        """Centres of all free cells, ``(K, 2)``, read-only, for uniform free-space sampling:
+        computed once per map object (1.5-5 ms on the corridor map), so a map cached by a worker
+        keeps them for the next case."""
+        return self.memo(("free_cells_world",), self._free_cells_world)
+
+    def _free_cells_world(self) -> NDArray[np.float64]:
         rows, cols = np.nonzero(self.free)
-        return self.cell_to_world(np.stack([cols, rows], axis=-1))
+        cells = self.cell_to_world(np.stack([cols, rows], axis=-1))
+        cells.setflags(write=False)
+        return cells
 
     # ------------------------------------------------------------------ distance field
 

@@ -52,15 +52,12 @@ class UpdateGate:
 
 def make_free_space_sampler(occ_map: OccupancyMap) -> Callable[[int, np.random.Generator], F64]:
     """Uniform poses over the map's free cells (nav2's NEW_UNIFORM_SAMPLING: a free cell's centre,
-    yaw uniform in [-pi, pi)). PERF: the free cells' centres are computed on the first draw (7 ms
-    on the corridor map, more on a large one), which a run from a known pose without recovery
-    never makes; they are a pure function of the map, so the draws are the same."""
-    free: list[F64] = []
+    yaw uniform in [-pi, pi)). PERF: the free cells' centres are the map's (computed on the first
+    draw from any sampler of that map object, kept with it), which a run from a known pose without
+    recovery never asks for; they are a pure function of the map, so the draws are the same."""
 
     def sample(n: int, rng: np.random.Generator) -> F64:
-        if not free:
-            free.append(occ_map.free_cells_world())
-        cells = free[0]
+        cells = occ_map.free_cells_world()  # read-only; cells[pick] copies
         if cells.shape[0] == 0:
             raise ValueError("the map has no free cell to sample from")
         pick = rng.integers(0, cells.shape[0], size=n)
