@@ -250,13 +250,15 @@ def test_moments_match_a_plain_weighted_reference():
 
 
 def test_cone_skip_tables_equal_the_reference_sweep() -> None:
-    """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values."""
+    """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values
+    on padded grids (the last minor row non-free, as the caster's crop)."""
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run, _run_major
 
     rng = np.random.default_rng(7)
-    for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (1, 5, 0.5), (6, 1, 0.4),
+    for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (2, 5, 0.5), (6, 1, 0.4),
                     (30, 600, 0.002)):
         nonfree = rng.random((h, w)) < p
+        nonfree[-1] = True
         run = _row_run(nonfree)
         run_t = _run_major(np.ascontiguousarray(nonfree.T))
         assert np.array_equal(run_t, run.T), (h, w)
@@ -288,8 +290,11 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major
 
     rng = np.random.default_rng(11)
-    for w, h in ((70, 40), (5, 1), (301, 3)):
-        boxes = [_box_major(rng.random((w, h)) < p) for p in (0.02, 0.1, 0.4)]
+    for w, h in ((70, 40), (5, 2), (301, 3)):
+        grids = [rng.random((w, h)) < p for p in (0.02, 0.1, 0.4)]  # [major][minor]
+        for g in grids:
+            g[:, -1] = True  # padded: the last minor column non-free
+        boxes = [_box_major(g) for g in grids]
         stacked = np.stack(boxes, axis=1)
         for q in (1, 2, 4, 8, 16, 64, 256):
             table = np.zeros((3, w, h), dtype=np.uint8)
@@ -300,21 +305,11 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
                 assert np.array_equal(table[j], one), (w, h, q, j)
 
 
-def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> None:
-    """Tables whose last minor column is non-free (the caster's padded grids) take the flat-row
-    sweep, stacked or alone; each equals the int64 reference."""
-    from tagloc_cli.mcl import raycast_tables
+def test_flat_row_sweep_of_padded_tables_equals_the_reference_and_needs_the_padding() -> None:
+    """Tables whose last minor column is non-free (the caster's padded grids), stacked or alone,
+    each equal the int64 reference; a table without that column is refused, not swept wrong."""
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run
 
-    calls = []
-    flat_rows = raycast_tables._flat_rows
-
-    def counted(box):
-        flat = flat_rows(box)
-        calls.extend([1] if flat is not None else [])
-        return flat
-
-    monkeypatch.setattr(raycast_tables, "_flat_rows", counted)
     rng = np.random.default_rng(13)
     for w, h in ((70, 40), (9, 2), (260, 5)):
         grids = []
@@ -324,7 +319,6 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
             grids.append(nonfree)
         boxes = [_box_major(np.ascontiguousarray(g.T)) for g in grids]
         for q in (1, 2, 4, 8, 16, 64, 256):
-            n_calls = len(calls)
             table = np.zeros((3, w, h), dtype=np.uint8)
             _cone_major(np.stack(boxes, axis=1), q, table.transpose(1, 0, 2))
             for j, g in enumerate(grids):
@@ -333,7 +327,15 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
                 one = np.empty((w, h), dtype=np.uint8)
                 _cone_major(boxes[j], q, one)
                 assert np.array_equal(one, want), (w, h, q, j)
-            assert len(calls) == n_calls + (4 if q <= raycast_tables._CAP else 0)
+        # one free cell in one table's last minor column: the stacked sweep and that table's own
+        g = grids[1].copy()
+        g[-1, w // 2] = False
+        bad = _box_major(np.ascontiguousarray(g.T))
+        for q in (1, 256):
+            with pytest.raises(ValueError, match="last minor column must be non-free"):
+                _cone_major(np.stack([boxes[0], bad], axis=1), q, np.empty((w, 2, h), np.uint8))
+            with pytest.raises(ValueError, match="last minor column must be non-free"):
+                _cone_major(bad, q, np.empty((w, h), np.uint8))
 
 
 def test_raycaster_table_is_each_orientations_cone_sweep() -> None:

@@ -128,10 +128,10 @@ def _box_major(nonfree_t: NDArray[np.bool_], run_t: NDArray[np.int16] | None = N
 
 
 def _sweep_elements(box_shape: tuple[int, ...], q: int) -> int:
-    """The int16 elements :func:`_cone_major` takes of its scratch for a ``box`` of that shape."""
-    w, h = box_shape[0], box_shape[-1]
-    k = math.prod(box_shape[1:-1])
-    return (w + q) * k * (h + 1) + q * k * h
+    """The int16 elements :func:`_cone_major` takes of its scratch for a ``box`` of that shape:
+    :func:`_cone_flat`'s w + q rows and one cell past them, and one block of q rows."""
+    w, kh = box_shape[0], math.prod(box_shape[1:])
+    return (w + q) * kh + 1 + q * kh
 
 
 def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
@@ -139,7 +139,9 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     """Cone skip for slopes in [0, 1/q] (module docstring) in the tables' layout, major axis first:
     ``out[x, y] = _cone_reference(nonfree, run, q)[y, x]`` (``box`` from :func:`_box_major`),
     written as uint8. ``box`` and ``out`` may also be ``(major, k, minor)``: k tables of one shape
-    swept together (``out`` may be a strided view).
+    swept together (``out`` may be a strided view). Every table's last minor column must be
+    non-free (box 0), as in the caster's crop with its ring of non-free cells
+    (:func:`_flat_rows`); a ValueError otherwise.
 
     The recursion ``cone(c) = box(c) | cone(c + (q, 0)) | cone(c + (q, 1))`` swept from the far
     end in blocks of q major steps, which only depend on the steps >= q further: each block is q
@@ -161,48 +163,21 @@ def _cone_major(box: NDArray[np.int16], q: int, out: NDArray[np.uint8],
     caller across cones. PERF: a fresh sweep buffer per cone is a fresh mapping of a few MB, each
     of its pages faulted in on first write (the corridor map's cold build: ~40 -> ~25 ms sweeping).
     """
+    if not _flat_rows(box):
+        raise ValueError(f"cone sweep of a box of shape {box.shape}: its last minor column must be "
+                         "non-free (box 0), as in the caster's padded crop")
     if q > _CAP:
         # every sub-cone starts more than _CAP steps ahead: the capped cone is the box (<= _CAP)
         np.copyto(out, box, casting="unsafe")
         return
-    w, h = box.shape[0], box.shape[-1]
-    mid = box.shape[1:-1]
-    flat = _flat_rows(box)
-    if flat is not None:
-        _cone_flat(flat.reshape(-1), w, flat.shape[1], q, out, scratch)
-        return
-    n_s = (w + q) * math.prod(mid) * (h + 1)
-    n_tmp = _sweep_elements((w, *mid, h), q) - n_s
-    if scratch is None or scratch.shape[0] < n_s + n_tmp:
-        scratch = np.empty(n_s + n_tmp, dtype=np.int16)
-    s_t = scratch[:n_s].reshape(w + q, *mid, h + 1)  # rows < w are written before read
-    s_t[w:] = _CAP
-    s_t[..., h] = _CAP
-    tmp = scratch[n_s:n_s + n_tmp].reshape(q, *mid, h)
-    step = np.int16(q)
-    # PERF: the sub-cones' two views made once, a block is then three slices along the major
-    # axis (small q: a few thousand blocks; the corridor map's sweeps 16.4 -> 14.6 ms)
-    lo, hi = s_t[..., :h], s_t[..., 1:h + 1]
-    minimum = np.minimum
-    # columns x .. x+q-1 only depend on columns >= x+q: sweep in blocks of q columns
-    x_end = w
-    while x_end > 0:
-        x0 = x_end - q
-        t = tmp
-        if x0 < 0:  # the last block, at the grid's near end
-            x0 = 0
-            t = tmp[:x_end]
-        minimum(lo[x0 + q:x_end + q], hi[x0 + q:x_end + q], out=t)
-        t += step
-        minimum(box[x0:x_end], t, out=lo[x0:x_end])
-        x_end = x0
-    np.copyto(out, lo[:w].reshape(out.shape), casting="unsafe")
+    # k tables as one of k * minor columns (a copy only if box is not contiguous: never in the caster)
+    _cone_flat(box.reshape(-1), box.shape[0], math.prod(box.shape[1:]), q, out, scratch)
 
 
 def _cone_flat(box: NDArray[np.int16], w: int, h: int, q: int, out: NDArray[np.uint8],
                scratch: NDArray[np.int16] | None) -> None:
-    """:func:`_cone_major`'s sweep of :func:`_flat_rows` tables (``box``: w rows of h, 1-D), each
-    block one contiguous 1-D span, with no padding column.
+    """:func:`_cone_major`'s sweep of :func:`_flat_rows` tables (``box``: w rows of h, 1-D; h is
+    k tables' minor length), each block one contiguous 1-D span, with no padding column.
 
     A cell's sub-cones read cells j and j + 1 of the row q ahead; at a row's last cell (a
     table's last minor column, box 0) j + 1 is the next row's first cell, but the cell's cone
@@ -235,21 +210,18 @@ def _cone_flat(box: NDArray[np.int16], w: int, h: int, q: int, out: NDArray[np.u
     np.copyto(out, s[:n].reshape(out.shape), casting="unsafe")
 
 
-def _flat_rows(box: NDArray[np.int16]) -> NDArray[np.int16] | None:
-    """``box`` (major, [k,] minor) as (major, k * minor) flat rows when every table's last minor
-    column is non-free (box 0: the caster's padded grids), else None.
+def _flat_rows(box: NDArray[np.int16]) -> bool:
+    """Whether every table of ``box`` (major, [k,] minor) has its last minor column non-free
+    (box 0: the caster's padded crop), so that :func:`_cone_flat` may sweep its rows flat.
 
     Cell j's sub-cones read j and j + 1 of the row ahead; at a table's last minor column that
-    pair straddles two tables, but the cell's box is 0, so its cone is 0 whatever it reads (as
-    with the sweep's own padding column). :func:`_cone_major` then sweeps k tables as one
-    (:func:`_cone_flat`), each block one contiguous 1-D span. PERF: 2-2.5x faster per sweep than
-    the (major, k, minor + 1) form (the corridor map's four steep orientations, q = 1: 6.8 ->
-    3.1 ms); the corridor map's whole construction 0.052 -> 0.046 s CPU.
+    pair straddles two tables (or two rows), but the cell's box is 0, so its cone is 0 whatever it
+    reads. :func:`_cone_major` then sweeps k tables as one (major, k * minor) table, each block
+    one contiguous 1-D span. PERF: 2-2.5x faster per sweep than the (major, k, minor + 1) form
+    with a padding column, which this replaced (the corridor map's four steep orientations,
+    q = 1: 6.8 -> 3.1 ms); the corridor map's whole construction 0.052 -> 0.046 s CPU.
     """
-    h = box.shape[-1]
-    if box.flags.c_contiguous and h > 1 and not box[..., h - 1].any():
-        return box.reshape(box.shape[0], -1)
-    return None
+    return box.ndim >= 2 and not box[..., -1].any()
 
 
 @dataclass(frozen=True)
@@ -321,7 +293,7 @@ def build_cone_tables(occ_map: OccupancyMap) -> ConeTables:
     # buffer of a few MB is a fresh mapping, its pages faulted in on first write (about 2 ms per
     # 2 MB here)
     need = max([_sweep_elements((a, 4, b), q) for a, b in ((wp, hp), (hp, wp)) for q in qs if q <= _CAP],
-               default=0)
+               default=0)  # the larger group's flat sweep
     scratch = np.empty(need, dtype=np.int16)  # the cone sweeps' buffer, shared by every cone
     boxes = np.empty(4 * hp * wp, dtype=np.int16)  # both groups' stacked boxes, in turn
     for steep in (0, 1):
