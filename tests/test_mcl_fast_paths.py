@@ -269,19 +269,32 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
             assert np.array_equal(out, _cone_reference(nonfree, run, q).T), (h, w, q)
 
 
-def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference() -> None:
-    """A major axis whose indices (plus the cap) do not fit int16 takes int32 indices: the runs
-    still equal the reference's, the last cells capped and the far end free."""
-    from tagloc_cli.mcl.raycast_tables import _CAP, _row_run, _run_major
+def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference(monkeypatch) -> None:
+    """A major axis of 32256 cells or more takes int32 indices, one cell shorter int16: the runs
+    equal the reference's on either side, the last cells capped and the far end free. The bound
+    the docstring gives for int16 (major - 1 + _CAP <= 32767) is exact: forced int16, the runs
+    are right at that length and wrong one cell longer."""
+    from tagloc_cli.mcl import raycast_tables
+    from tagloc_cli.mcl.raycast_tables import _CAP, _index_dtype, _row_run, _run_major
 
     rng = np.random.default_rng(17)
-    for w in (2**15 - _CAP - 2, 2**15 - _CAP - 1, 33000):
+
+    def grid(w):
         nonfree = rng.random((2, w)) < 0.004
         nonfree[0, w - 3] = True
+        return nonfree
+
+    for w in (2**15 - 2 * _CAP - 3, 2**15 - 2 * _CAP - 2, 33000):
+        assert _index_dtype(w) == (np.int16 if w < 2**15 - 2 * _CAP - 2 else np.int32), w
+        nonfree = grid(w)
         run_t = _run_major(np.ascontiguousarray(nonfree.T))
         assert run_t.dtype == np.int16
         assert np.array_equal(run_t, _row_run(nonfree).T), w
         assert run_t[w - 4, 0] == 1 and run_t[-1, 0] == _CAP
+    monkeypatch.setattr(raycast_tables, "_index_dtype", lambda major: np.int16)
+    for w, right in ((2**15 - _CAP, True), (2**15 - _CAP + 1, False)):
+        nonfree = grid(w)
+        assert np.array_equal(_run_major(np.ascontiguousarray(nonfree.T)), _row_run(nonfree).T) is right, w
 
 
 def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:

@@ -104,8 +104,10 @@ def _run_major(nonfree_t: NDArray[np.bool_]) -> NDArray[np.int16]:
 
 
 def _index_dtype(major: int) -> type[np.signedinteger]:
-    """int16 while indices along a major axis of this length, plus the doubling's reach (256)
-    and a maximum above them, fit it."""
+    """int16 while :func:`_run_major`'s values fit it: the indices x < major, and ``top - x``
+    (``top`` the dtype's maximum: no non-free cell within reach) must stay >= _CAP to be capped
+    right, i.e. ``major - 1 + _CAP <= 32767``. The rule keeps a margin below that (int16 only
+    while major < 2**15 - 2 * _CAP - 2 = 32256)."""
     return np.int16 if major + 2 * _CAP + 2 < 2**15 else np.int32
 
 
