@@ -622,7 +622,8 @@ def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) ->
             return r.sum(axis=1)
 
         got = caster.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit)
-        assert rows == want, (n, rows)
+        assert rows == want and max(rows) <= raycast._chunk_cap(60) == 546 + 136 + 1, (n, rows)
+        assert raycast._chunk_rows(n, 60) == rows[0]
         assert np.array_equal(got, caster.cast(xy, yaw, bearings, 6.0, limit).sum(axis=1))
         monkeypatch.setattr(raycast, "_SETUP_CHUNK", 60 * 37)  # chunks of 37 particles
         small = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))

@@ -99,16 +99,22 @@ _MAJOR_COL = np.where(np.arange(8) >= 4, _Y_COL, _X_COL)
 _MINOR_COL = np.where(np.arange(8) >= 4, _X_COL, _Y_COL)
 
 
-def _chunk_rows(ni: int, b: int) -> tuple[int, int]:
-    """(particles per setup chunk, the most a chunk ever takes) for ``ni`` particles of ``b``
-    beams: equal chunks of ~_SETUP_CHUNK rays, a last one under a quarter full merged into the
-    rest (611 x 60 beams: one chunk, not 546 and a tail of 65 paying a chunk's ~100 numpy calls;
-    every ray and particle row is computed alike)."""
+def _chunk_rows(ni: int, b: int) -> int:
+    """Particles per setup chunk for ``ni`` particles of ``b`` beams: equal chunks of
+    ~_SETUP_CHUNK rays, a last one under a quarter full merged into the rest (611 x 60 beams: one
+    chunk, not 546 and a tail of 65 paying a chunk's ~100 numpy calls; every ray and particle row
+    is computed alike). At most :func:`_chunk_cap`."""
     base = max(1, _SETUP_CHUNK // b)
     k = -(-ni // base)
     if k > 1 and 4 * (ni - (k - 1) * base) < base:
         k -= 1
-    return -(-ni // k), base + base // 4 + 1
+    return -(-ni // k)
+
+
+def _chunk_cap(b: int) -> int:
+    """The most particles a setup chunk of ``b`` beams takes (a merged tail included): the tiles' rows."""
+    base = max(1, _SETUP_CHUNK // b)
+    return base + base // 4 + 1
 
 
 def tile_rows(row: NDArray[Any], reps: int) -> NDArray[Any]:
@@ -180,8 +186,7 @@ class RangeCaster:
              ) -> NDArray[np.float64]:
         origins_xy = np.asarray(origins_xy, dtype=np.float64)
         bearings = np.asarray(bearings, dtype=np.float64)
-        n = origins_xy.shape[0]
-        b = bearings.shape[0]
+        n, b = origins_xy.shape[0], bearings.shape[0]
         if reduce is not None and b == 0:
             return reduce(np.zeros((n, 0)))
         out = np.full((n, b), float(max_range_m)) if reduce is None else np.empty(n)
@@ -189,8 +194,7 @@ class RangeCaster:
             return out
         res = self.resolution_m
         g = self.to_cells(origins_xy)
-        x0 = np.floor(g[:, 0])
-        y0 = np.floor(g[:, 1])
+        x0, y0 = np.floor(g[:, 0]), np.floor(g[:, 1])
         inside = (x0 >= 0) & (x0 < self._wp) & (y0 >= 0) & (y0 < self._hp)
         cell0 = np.where(inside, y0 * self._wp + x0, 0).astype(np.int64)
         inside &= ~self._nonfree_flat.take(cell0)
@@ -219,12 +223,12 @@ class RangeCaster:
         # elementwise products of equal-shape arrays are faster than broadcasts.
         # PERF: those of the bearings alone are kept for the next call (a replay's scans use the
         # same beams; the key is the bearings' bytes, so any change rebuilds them).
-        per_chunk = _chunk_rows(1, b)[1]  # follows from the bearings' count, in the key
+        cap = _chunk_cap(b)  # follows from the bearings' count, in the key
         key = (bearings.tobytes(), reach)
         if self._tiles_key != key:
-            self._tiles = {"rcb": tile_rows(reach * np.cos(bearings), per_chunk),
-                           "rsb": tile_rows(reach * np.sin(bearings), per_chunk),
-                           "p8": np.repeat(np.arange(per_chunk, dtype=np.intp) * 8, b)}
+            self._tiles = {"rcb": tile_rows(reach * np.cos(bearings), cap),
+                           "rsb": tile_rows(reach * np.sin(bearings), cap),
+                           "p8": np.repeat(np.arange(cap, dtype=np.intp) * 8, b)}
             for a in self._tiles.values():
                 a.setflags(write=False)  # kept: read only
             self._tiles_key = key
@@ -233,7 +237,7 @@ class RangeCaster:
             # a ray may stop once past its limit (in major steps: a step is >= one cell long)
             klim = np.minimum(np.floor(np.asarray(limit_m, dtype=np.float64) / res) + 2.0,
                               2.0**30).astype(np.int32)
-            tiles["kp"] = tile_rows(klim, min(per_chunk, ni))  # (the rows a chunk can take)
+            tiles["kp"] = tile_rows(klim, min(cap, ni))  # (the rows a chunk can take)
         # Blocks of ~128k rays: bounded memory, and the passes' arrays stay in cache.
         block = max(1, _BLOCK_RAYS // b)
         for lo in range(0, ni, block):
@@ -252,7 +256,7 @@ class RangeCaster:
         free."""
         ni = g.shape[0]
         nb = ni * b
-        per_chunk, cap = _chunk_rows(ni, b)
+        per_chunk, cap = _chunk_rows(ni, b), _chunk_cap(b)
         ws = self._workspace(nb, cap * b)
         # In ray order: slope, kp (one past the last major step to check), final step k.
         slope_full = ws["slope_full"][:nb]
@@ -265,8 +269,7 @@ class RangeCaster:
         # flat start index of each particle in each of the 8 orientations: its (major, minor)
         # cell there is a column of [x, flipped x, y, flipped y] (PERF: one pass over (ni, 8)
         # arrays, not 8 over (ni,) ones)
-        x0i = x0.astype(np.int64)
-        y0i = y0.astype(np.int64)
+        x0i, y0i = x0.astype(np.int64), y0.astype(np.int64)
         cols = np.stack([x0i, self._wp - 1 - x0i, y0i, self._hp - 1 - y0i], axis=1)
         starts = np.empty((ni, 8), dtype=np.int32)
         u = cols[:, _MAJOR_COL]
@@ -409,8 +412,7 @@ class RangeCaster:
         if ws.get("cap", 0) < nb or ws.get("chunk", 0) < chunk:
             cap = max(int(nb * 1.25) + 16, chunk)
             ws.clear()
-            ws["cap"] = cap
-            ws["chunk"] = chunk
+            ws["cap"], ws["chunk"] = cap, chunk
             for suffix in ("0", "1"):
                 ws["base" + suffix] = np.empty(cap, dtype=np.int32)
                 ws["sn" + suffix] = np.empty(cap, dtype=np.int32)
@@ -467,8 +469,7 @@ class RangeCaster:
         np.add(u8, u8, out=code)  # 2 * flag: uint8 adds are faster than left_shift
         np.less_equal(dy, 0.0, out=flag)
         code |= u8
-        adx = np.abs(dx, out=dx)
-        ady = np.abs(dy, out=dy)
+        adx, ady = np.abs(dx, out=dx), np.abs(dy, out=dy)
         np.greater(ady, adx, out=flag)
         # flat step of one major unit: the minor extent of the orientation's table
         np.multiply(u8, self._major_stride[4] - self._major_stride[0], out=sn)
@@ -476,8 +477,7 @@ class RangeCaster:
         u8 += u8
         u8 += u8
         code |= u8
-        dmaj = np.maximum(adx, ady, out=t)
-        dmin = np.minimum(adx, ady, out=adx)
+        dmaj, dmin = np.maximum(adx, ady, out=t), np.minimum(adx, ady, out=adx)  # in this order
         # nav2 checks major steps 0 .. dmaj + 1; kp is one past the last step to check
         np.add(dmaj, 2.0, out=kp, casting="unsafe")
         if "kp" in tiles:
