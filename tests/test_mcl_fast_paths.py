@@ -599,9 +599,13 @@ def test_hypot_of_integers_is_numpys_formula_bit_for_bit():
 
 def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) -> None:
     """The setup chunks of ~_SETUP_CHUNK rays are equal, a last one under a quarter full joins
-    the others, and the grouping changes no range: every chunking reduces to the same bits."""
+    the others, and the grouping changes no bit of any reducer's result: a plain sum, the beam
+    model's pz^3 sums and beam_tempered's log sums (a fresh reducer per call, so no buffer of
+    an earlier call is reused) equal the reducer on the whole cast and on 37-particle chunks."""
     from tagloc_cli.maps import OccupancyMap
-    from tagloc_cli.mcl import raycast
+    from tagloc_cli.mcl import AmclParams, raycast
+    from tagloc_cli.mcl.laser_beam import BeamModel
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
     from tagloc_cli.mcl.raycast import RangeCaster
 
     rng = np.random.default_rng(21)
@@ -609,23 +613,34 @@ def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) ->
     caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
     bearings = np.linspace(-np.pi, np.pi, 60, endpoint=False)
     limit = np.full(60, 3.0)
+    obs = rng.uniform(0.2, 6.0, 60)
+    obs[:4] = 6.0  # max-range readings
+    beam = BeamModel(AmclParams(laser_model_type="beam"), caster._map, caster)
+    tempered = BeamTemperedModel(AmclParams(laser_model_type="beam_tempered"), caster._map, caster)
+    reducers = {"sum": lambda: lambda r: r.sum(axis=1),
+                "beam": lambda: beam._pz_cubed_sums(obs, 6.0),
+                "beam_tempered": lambda: tempered._log_pz_sums(obs, 6.0)}
     free = np.argwhere(grid == 0)
     for n, want in ((611, [611]), (800, [400, 400]), (2000, [500] * 4), (546, [546]),
                     (683, [342, 341])):
         cells = free[rng.integers(0, free.shape[0], n)]  # (row, col): every particle casts
         xy = (cells[:, ::-1] + rng.uniform(0.0, 1.0, (n, 2))) * 0.1
         yaw = rng.uniform(-np.pi, np.pi, n)
-        rows: list[int] = []
+        whole = caster.cast(xy, yaw, bearings, 6.0, limit)
+        assert raycast._chunk_rows(n, 60) == want[0]
+        got = {}
+        for name, make in reducers.items():
+            rows: list[int] = []
 
-        def row_sums(r, rows=rows):
-            rows.append(r.shape[0])
-            return r.sum(axis=1)
+            def counted(r, rows=rows, reduce=make()):
+                rows.append(r.shape[0])
+                return reduce(r)
 
-        got = caster.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit)
-        assert rows == want and max(rows) <= raycast._chunk_cap(60) == 546 + 136 + 1, (n, rows)
-        assert raycast._chunk_rows(n, 60) == rows[0]
-        assert np.array_equal(got, caster.cast(xy, yaw, bearings, 6.0, limit).sum(axis=1))
+            got[name] = caster.cast_reduce(xy, yaw, bearings, 6.0, counted, limit)
+            assert rows == want and max(rows) <= raycast._chunk_cap(60) == 546 + 136 + 1, (n, rows)
+            assert np.array_equal(got[name], make()(whole)), (n, name)
         monkeypatch.setattr(raycast, "_SETUP_CHUNK", 60 * 37)  # chunks of 37 particles
         small = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
-        assert np.array_equal(small.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit), got)
+        for name, make in reducers.items():
+            assert np.array_equal(small.cast_reduce(xy, yaw, bearings, 6.0, make(), limit), got[name]), (n, name)
         monkeypatch.undo()
