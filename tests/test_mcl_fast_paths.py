@@ -250,13 +250,15 @@ def test_moments_match_a_plain_weighted_reference():
 
 
 def test_cone_skip_tables_equal_the_reference_sweep() -> None:
-    """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values."""
+    """The ray caster's cone tables (major-first int16 sweep) hold exactly the reference's values
+    on padded grids (the last minor row non-free, as the caster's crop)."""
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run, _run_major
 
     rng = np.random.default_rng(7)
-    for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (1, 5, 0.5), (6, 1, 0.4),
+    for h, w, p in ((40, 70, 0.1), (97, 31, 0.03), (3, 300, 0.3), (2, 5, 0.5), (6, 1, 0.4),
                     (30, 600, 0.002)):
         nonfree = rng.random((h, w)) < p
+        nonfree[-1] = True
         run = _row_run(nonfree)
         run_t = _run_major(np.ascontiguousarray(nonfree.T))
         assert np.array_equal(run_t, run.T), (h, w)
@@ -267,19 +269,32 @@ def test_cone_skip_tables_equal_the_reference_sweep() -> None:
             assert np.array_equal(out, _cone_reference(nonfree, run, q).T), (h, w, q)
 
 
-def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference() -> None:
-    """A major axis whose indices (plus the cap) do not fit int16 takes int32 indices: the runs
-    still equal the reference's, the last cells capped and the far end free."""
-    from tagloc_cli.mcl.raycast_tables import _CAP, _row_run, _run_major
+def test_major_run_of_a_grid_too_long_for_int16_indices_equals_the_reference(monkeypatch) -> None:
+    """A major axis of 32256 cells or more takes int32 indices, one cell shorter int16: the runs
+    equal the reference's on either side, the last cells capped and the far end free. The bound
+    the docstring gives for int16 (major - 1 + _CAP <= 32767) is exact: forced int16, the runs
+    are right at that length and wrong one cell longer."""
+    from tagloc_cli.mcl import raycast_tables
+    from tagloc_cli.mcl.raycast_tables import _CAP, _index_dtype, _row_run, _run_major
 
     rng = np.random.default_rng(17)
-    for w in (2**15 - _CAP - 2, 2**15 - _CAP - 1, 33000):
+
+    def grid(w):
         nonfree = rng.random((2, w)) < 0.004
         nonfree[0, w - 3] = True
+        return nonfree
+
+    for w in (2**15 - 2 * _CAP - 3, 2**15 - 2 * _CAP - 2, 33000):
+        assert _index_dtype(w) == (np.int16 if w < 2**15 - 2 * _CAP - 2 else np.int32), w
+        nonfree = grid(w)
         run_t = _run_major(np.ascontiguousarray(nonfree.T))
         assert run_t.dtype == np.int16
         assert np.array_equal(run_t, _row_run(nonfree).T), w
         assert run_t[w - 4, 0] == 1 and run_t[-1, 0] == _CAP
+    monkeypatch.setattr(raycast_tables, "_index_dtype", lambda major: np.int16)
+    for w, right in ((2**15 - _CAP, True), (2**15 - _CAP + 1, False)):
+        nonfree = grid(w)
+        assert np.array_equal(_run_major(np.ascontiguousarray(nonfree.T)), _row_run(nonfree).T) is right, w
 
 
 def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
@@ -288,8 +303,11 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major
 
     rng = np.random.default_rng(11)
-    for w, h in ((70, 40), (5, 1), (301, 3)):
-        boxes = [_box_major(rng.random((w, h)) < p) for p in (0.02, 0.1, 0.4)]
+    for w, h in ((70, 40), (5, 2), (301, 3)):
+        grids = [rng.random((w, h)) < p for p in (0.02, 0.1, 0.4)]  # [major][minor]
+        for g in grids:
+            g[:, -1] = True  # padded: the last minor column non-free
+        boxes = [_box_major(g) for g in grids]
         stacked = np.stack(boxes, axis=1)
         for q in (1, 2, 4, 8, 16, 64, 256):
             table = np.zeros((3, w, h), dtype=np.uint8)
@@ -300,21 +318,11 @@ def test_cone_sweep_of_stacked_tables_equals_one_table_at_a_time() -> None:
                 assert np.array_equal(table[j], one), (w, h, q, j)
 
 
-def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> None:
-    """Tables whose last minor column is non-free (the caster's padded grids) take the flat-row
-    sweep, stacked or alone; each equals the int64 reference."""
-    from tagloc_cli.mcl import raycast_tables
+def test_flat_row_sweep_of_padded_tables_equals_the_reference_and_needs_the_padding() -> None:
+    """Tables whose last minor column is non-free (the caster's padded grids), stacked or alone,
+    each equal the int64 reference; a table without that column is refused, not swept wrong."""
     from tagloc_cli.mcl.raycast_tables import _box_major, _cone_major, _cone_reference, _row_run
 
-    calls = []
-    flat_rows = raycast_tables._flat_rows
-
-    def counted(box):
-        flat = flat_rows(box)
-        calls.extend([1] if flat is not None else [])
-        return flat
-
-    monkeypatch.setattr(raycast_tables, "_flat_rows", counted)
     rng = np.random.default_rng(13)
     for w, h in ((70, 40), (9, 2), (260, 5)):
         grids = []
@@ -324,7 +332,6 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
             grids.append(nonfree)
         boxes = [_box_major(np.ascontiguousarray(g.T)) for g in grids]
         for q in (1, 2, 4, 8, 16, 64, 256):
-            n_calls = len(calls)
             table = np.zeros((3, w, h), dtype=np.uint8)
             _cone_major(np.stack(boxes, axis=1), q, table.transpose(1, 0, 2))
             for j, g in enumerate(grids):
@@ -333,7 +340,15 @@ def test_flat_row_sweep_of_padded_tables_equals_the_reference(monkeypatch) -> No
                 one = np.empty((w, h), dtype=np.uint8)
                 _cone_major(boxes[j], q, one)
                 assert np.array_equal(one, want), (w, h, q, j)
-            assert len(calls) == n_calls + (4 if q <= raycast_tables._CAP else 0)
+        # one free cell in one table's last minor column: the stacked sweep and that table's own
+        g = grids[1].copy()
+        g[-1, w // 2] = False
+        bad = _box_major(np.ascontiguousarray(g.T))
+        for q in (1, 256):
+            with pytest.raises(ValueError, match="last minor column must be non-free"):
+                _cone_major(np.stack([boxes[0], bad], axis=1), q, np.empty((w, 2, h), np.uint8))
+            with pytest.raises(ValueError, match="last minor column must be non-free"):
+                _cone_major(bad, q, np.empty((w, h), np.uint8))
 
 
 def test_raycaster_table_is_each_orientations_cone_sweep() -> None:
@@ -584,9 +599,13 @@ def test_hypot_of_integers_is_numpys_formula_bit_for_bit():
 
 def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) -> None:
     """The setup chunks of ~_SETUP_CHUNK rays are equal, a last one under a quarter full joins
-    the others, and the grouping changes no range: every chunking reduces to the same bits."""
+    the others, and the grouping changes no bit of any reducer's result: a plain sum, the beam
+    model's pz^3 sums and beam_tempered's log sums (a fresh reducer per call, so no buffer of
+    an earlier call is reused) equal the reducer on the whole cast and on 37-particle chunks."""
     from tagloc_cli.maps import OccupancyMap
-    from tagloc_cli.mcl import raycast
+    from tagloc_cli.mcl import AmclParams, raycast
+    from tagloc_cli.mcl.laser_beam import BeamModel
+    from tagloc_cli.mcl.laser_tempered import BeamTemperedModel
     from tagloc_cli.mcl.raycast import RangeCaster
 
     rng = np.random.default_rng(21)
@@ -594,22 +613,34 @@ def test_cast_reduce_chunks_are_equal_and_a_small_tail_is_merged(monkeypatch) ->
     caster = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
     bearings = np.linspace(-np.pi, np.pi, 60, endpoint=False)
     limit = np.full(60, 3.0)
+    obs = rng.uniform(0.2, 6.0, 60)
+    obs[:4] = 6.0  # max-range readings
+    beam = BeamModel(AmclParams(laser_model_type="beam"), caster._map, caster)
+    tempered = BeamTemperedModel(AmclParams(laser_model_type="beam_tempered"), caster._map, caster)
+    reducers = {"sum": lambda: lambda r: r.sum(axis=1),
+                "beam": lambda: beam._pz_cubed_sums(obs, 6.0),
+                "beam_tempered": lambda: tempered._log_pz_sums(obs, 6.0)}
     free = np.argwhere(grid == 0)
     for n, want in ((611, [611]), (800, [400, 400]), (2000, [500] * 4), (546, [546]),
                     (683, [342, 341])):
         cells = free[rng.integers(0, free.shape[0], n)]  # (row, col): every particle casts
         xy = (cells[:, ::-1] + rng.uniform(0.0, 1.0, (n, 2))) * 0.1
         yaw = rng.uniform(-np.pi, np.pi, n)
-        rows: list[int] = []
+        whole = caster.cast(xy, yaw, bearings, 6.0, limit)
+        assert raycast._chunk_rows(n, 60) == want[0]
+        got = {}
+        for name, make in reducers.items():
+            rows: list[int] = []
 
-        def row_sums(r, rows=rows):
-            rows.append(r.shape[0])
-            return r.sum(axis=1)
+            def counted(r, rows=rows, reduce=make()):
+                rows.append(r.shape[0])
+                return reduce(r)
 
-        got = caster.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit)
-        assert rows == want, (n, rows)
-        assert np.array_equal(got, caster.cast(xy, yaw, bearings, 6.0, limit).sum(axis=1))
+            got[name] = caster.cast_reduce(xy, yaw, bearings, 6.0, counted, limit)
+            assert rows == want and max(rows) <= raycast._chunk_cap(60) == 546 + 136 + 1, (n, rows)
+            assert np.array_equal(got[name], make()(whole)), (n, name)
         monkeypatch.setattr(raycast, "_SETUP_CHUNK", 60 * 37)  # chunks of 37 particles
         small = RangeCaster(OccupancyMap(grid=grid, resolution_m=0.1, origin=(0.0, 0.0, 0.0)))
-        assert np.array_equal(small.cast_reduce(xy, yaw, bearings, 6.0, row_sums, limit), got)
+        for name, make in reducers.items():
+            assert np.array_equal(small.cast_reduce(xy, yaw, bearings, 6.0, make(), limit), got[name]), (n, name)
         monkeypatch.undo()
