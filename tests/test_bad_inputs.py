@@ -100,6 +100,8 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
+    w("params_latin1.yaml", "# r\xe9glages\nalpha1: 0.2\n".encode("latin-1"))  # not UTF-8
+    w("tags_binary.yaml", b"\xff\xfe\x00family: tag36h11\n")
     # images, camera calibration
     w("corrupt.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
     w("fake.jpg", "not a jpeg\n")
@@ -216,6 +218,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "tags_zero_q.yaml", None),
     ("replay-tags-duplicate-id", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_dup.yaml"],
      "tags_dup.yaml", None),
+    ("replay-tags-not-utf8", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_binary.yaml"],
+     "tags_binary.yaml' is not UTF-8 text", None),
     ("replay-tags-negative-size", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_neg_size.yaml"],
      "tags_neg_size.yaml", None),
     # replay: parameters
@@ -227,6 +231,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
     ("replay-params-list", [*REPLAY, "--params", "{D}/params_list.yaml"], "params_list.yaml", None),
+    ("replay-params-not-utf8", [*REPLAY, "--params", "{D}/params_latin1.yaml"],
+     "params_latin1.yaml' is not UTF-8 text", None),
     # replay: option values
     ("replay-seed-negative", [*REPLAY, "--seed", "-1"], "--seed", None),
     ("replay-seed-text", [*REPLAY, "--seed", "x"], "--seed", None),
@@ -312,6 +318,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("calibrate-odom-topic", ["calibrate-odometry", L, "--odom-topic", "/nope", "-q"], "/nope", None),
     ("calibrate-params-bad", ["calibrate-odometry", L, "--params", "{D}/params_not_yaml.yaml", "-q"],
      "params_not_yaml.yaml", None),
+    ("calibrate-params-not-utf8", ["calibrate-odometry", L, "--params", "{D}/params_latin1.yaml",
+                                   "-q"], "params_latin1.yaml", None),
     ("calibrate-out-is-folder", ["calibrate-odometry", L, "--out", "{T}", "-q"], "is a folder", None),
     ("calibrate-out-parent-is-file", ["calibrate-odometry", L, "--out", "{T}/file/a.yaml", "-q"],
      "is a file, not a folder", "file"),

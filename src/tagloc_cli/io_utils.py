@@ -11,6 +11,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from tagloc_cli.errors import OutputError, TaglocError
 
@@ -90,6 +91,34 @@ def check_input_file(path: Path | str, what: str, error: type[TaglocError] = Tag
         raise error(f"{what} {str(path)!r} is a folder; expected a file")
     if not path.is_file():
         raise error(f"{what} {str(path)!r} does not exist")
+
+
+def read_text(path: Path | str, what: str, error: type[TaglocError] = TaglocError) -> str:
+    """A text input file's contents as UTF-8: a file of other bytes (a binary file, a Latin-1
+    export) or one that cannot be read is a one-line ``error`` naming it."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start} is "
+                    f"0x{exc.object[exc.start]:02x}); expected a YAML text file") from None
+    except OSError as exc:
+        raise error(f"cannot read {what} {str(path)!r}: {exc.strerror or exc}") from None
+
+
+def read_yaml(path: Path | str, what: str, error: type[TaglocError] = TaglocError) -> Any:
+    """A YAML input file parsed (safe types only), every failure a one-line ``error`` naming
+    the file: not UTF-8, unreadable, not YAML (with its line)."""
+    import yaml
+
+    text = read_text(path, what, error)
+    try:
+        # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise error(f"{what} {str(path)!r} is not valid YAML{at}") from None
 
 
 def write_text_atomic(target: Path | str, text: str) -> None:

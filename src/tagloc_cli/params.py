@@ -13,10 +13,8 @@ import typing
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import yaml
-
 from tagloc_cli.errors import ParamError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 
 if TYPE_CHECKING:
     from tagloc_cli.mcl import AmclParams
@@ -25,12 +23,7 @@ if TYPE_CHECKING:
 def load_params_file(path: Path | str) -> dict[str, Any]:
     path = Path(path)
     check_input_file(path, "parameters file", ParamError)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ParamError(f"parameters file {str(path)!r} is not valid YAML{at}") from None
+    data = read_yaml(path, "parameters file", ParamError)
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -29,7 +29,7 @@ import yaml
 
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import TagMapError
-from tagloc_cli.io_utils import check_input_file, write_text_atomic
+from tagloc_cli.io_utils import check_input_file, read_yaml, write_text_atomic
 from tagloc_cli.tags.families import FAMILIES
 
 F64 = np.ndarray
@@ -156,13 +156,7 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
 def load_tagmap(path: Path | str) -> TagMap:
     path = Path(path)
     check_input_file(path, "tag map", TagMapError)
-    try:
-        # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster on a tag map)
-        data = yaml.load(path.read_text(encoding="utf-8"), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        at = f" at line {line + 1}" if line is not None else ""
-        raise TagMapError(f"tag map {str(path)!r} is not valid YAML{at}") from None
+    data = read_yaml(path, "tag map", TagMapError)
     return tagmap_from_dict(data, str(path))
 
 

@@ -19,10 +19,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from tagloc_cli.errors import ParamError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 
 MOTION_MODELS = {
     "nav2_amcl::DifferentialMotionModel": "differential",
@@ -318,10 +316,7 @@ def load_amcl_params(path: Path | str, overrides: dict[str, Any] | None = None) 
     """Read AMCL parameters from a YAML file (plain mapping or nav2 file), then apply overrides."""
     path = Path(path)
     check_input_file(path, "parameter file", ParamError)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError):
-        raise ParamError(f"parameter file {str(path)!r} is not valid YAML") from None
+    doc = read_yaml(path, "parameter file", ParamError)
     mapping = dict(extract_amcl_mapping(doc, source=f"parameter file {str(path)!r}"))
     if overrides:
         mapping.update(overrides)
