@@ -102,6 +102,16 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_list.yaml", "- alpha1\n")
     w("params_latin1.yaml", "# r\xe9glages\nalpha1: 0.2\n".encode("latin-1"))  # not UTF-8
     w("tags_binary.yaml", b"\xff\xfe\x00family: tag36h11\n")
+    # a key given twice: YAML parsers keep the last one without a word
+    w("params_dup.yaml", "alpha1: 0.2\nz_hit: 0.5\nalpha1: 0.5\n")
+    w("map_dup.yaml", good + "resolution: 0.1\n")
+    w("tags_dup_key.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n  - id: 3\n    id: 4\n"
+      "    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
+    w("manifest_dup.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
+      "params:\n  a: {mode: amcl}\n  a: {mode: amcl, max_particles: 900}\nseeds: [0]\n")
+    w("space_dup.yaml", "alpha1: {low: 0.05, high: 0.5}\nalpha1: {low: 0.1, high: 0.2}\n")
+    w("sim_dup.yaml", "laser:\n  rate_hz: 5\n  rate_hz: 10\n")
+    w("camera_dup.yaml", "image_width: 64\nimage_width: 128\n")
     # images, camera calibration
     w("corrupt.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
     w("fake.jpg", "not a jpeg\n")
@@ -201,6 +211,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "is a folder", None),
     ("replay-map-image-corrupt",
      ["replay", L, "--map", "{D}/map_corrupt_image.yaml", "--out", "{T}/out"], "corrupt.pgm", None),
+    ("replay-map-duplicate-key", ["replay", L, "--map", "{D}/map_dup.yaml", "--out", "{T}/out"],
+     "map_dup.yaml' line 7: key 'resolution' given twice", None),
     ("replay-map-not-yaml", ["replay", L, "--map", "{D}/map_not_yaml.yaml", "--out", "{T}/out"],
      "map_not_yaml.yaml", None),
     ("replay-map-list", ["replay", L, "--map", "{D}/map_list.yaml", "--out", "{T}/out"],
@@ -220,6 +232,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "tags_dup.yaml", None),
     ("replay-tags-not-utf8", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_binary.yaml"],
      "tags_binary.yaml' is not UTF-8 text", None),
+    ("replay-tags-duplicate-key", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_dup_key.yaml"],
+     "tags_dup_key.yaml' line 5: key 'id' given twice", None),
     ("replay-tags-negative-size", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_neg_size.yaml"],
      "tags_neg_size.yaml", None),
     # replay: parameters
@@ -227,6 +241,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-folder", [*REPLAY, "--params", "{D}/nometa"], "is a folder", None),
     ("replay-params-not-yaml", [*REPLAY, "--params", "{D}/params_not_yaml.yaml"], "not valid YAML",
      None),
+    ("replay-params-duplicate-key", [*REPLAY, "--params", "{D}/params_dup.yaml"],
+     "line 3: key 'alpha1' given twice (also on line 1)", None),
     ("replay-params-negative", [*REPLAY, "--params", "{D}/params_neg.yaml"], "max_particles", None),
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
@@ -292,6 +308,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "camera_bad.yaml", None),
     ("detect-camera-info-not-yaml", ["detect", L, "--camera-info", "{D}/camera_not_yaml.yaml"],
      "camera_not_yaml.yaml", None),
+    ("detect-camera-info-duplicate-key", ["detect", L, "--camera-info", "{D}/camera_dup.yaml"],
+     "key 'image_width' given twice", None),
     ("detect-annotate-is-file", ["detect", L, "--annotate", "{T}/file"], "--annotate", "file"),
     # tag-survey
     ("survey-missing-log", ["tag-survey", "{D}/nope.bag", "--out", "{T}/tags.yaml"], "nope.bag",
@@ -341,6 +359,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                   "{D}/sim_not_yaml.yaml"], "sim_not_yaml.yaml", None),
     ("simulate-config-bad-key", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                  "{D}/sim_bad_key.yaml"], "range_maxx_m", None),
+    ("simulate-config-duplicate-key", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
+                                       "{D}/sim_dup.yaml"], "key 'rate_hz' given twice", None),
     ("simulate-set", ["simulate", "corridor", "--out", "{T}/x.bag", "--set", "laser.nope=1"],
      "laser.nope", None),
     ("simulate-write-maps-is-file", ["simulate", "corridor", "--write-maps", "{T}/file"],
@@ -357,6 +377,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "logs", None),
     ("batch-manifest-missing-log", ["batch", "{D}/manifest_missing_log.yaml", "--out", "{T}/out"],
      "nope.bag", None),
+    ("batch-manifest-duplicate-key", ["batch", "{D}/manifest_dup.yaml", "--out", "{T}/out"],
+     "manifest_dup.yaml' line 6: key 'a' given twice", None),
     ("batch-manifest-seeds", ["batch", "{D}/manifest_bad_seeds.yaml", "--out", "{T}/out"], "seeds",
      None),
     ("batch-manifest-param", ["batch", "{D}/manifest_bad_param.yaml", "--out", "{T}/out"],
@@ -378,6 +400,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "is a folder", None),
     ("tune-space-unknown-parameter", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_bad.yaml",
                                       "--out", "{T}/out"], "max_particle", None),
+    ("tune-space-duplicate-key", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_dup.yaml",
+                                  "--out", "{T}/out"], "key 'alpha1' given twice", None),
     ("tune-space-order", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_order.yaml",
                           "--out", "{T}/out"], "alpha1", None),
     ("tune-seed", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out", "{T}/out",
@@ -432,6 +456,16 @@ def test_bad_input(D: Path, tmp_path: Path, args: list[str], fragment: str,
 
 
 # ----------------------------------------------------------------------------- beyond one line
+
+
+def test_yaml_merge_keys_may_still_be_overridden(tmp_path: Path) -> None:
+    """A key given twice is refused, but a merge key's value overridden is YAML, not a slip."""
+    from tagloc_cli.params import load_params_file
+
+    p = tmp_path / "p.yaml"
+    p.write_text("base: &b {alpha1: 0.1, alpha2: 0.2}\namcl:\n  ros__parameters:\n"
+                 "    <<: *b\n    alpha1: 0.3\n")
+    assert load_params_file(p) == {"alpha1": 0.3, "alpha2": 0.2}
 
 
 def test_missing_output_folders_are_created(D: Path, tmp_path: Path) -> None:

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from tagloc_cli.errors import ParamError, TaglocError
 from tagloc_cli.experiment import LOGS, MODES, Case, CaseResult, check_logs, check_maps_and_params
@@ -114,13 +113,10 @@ def parse_sweep(text: str) -> Sweep:
 
 def load_sweep_file(path: Path) -> list[Sweep]:
     """A YAML mapping ``name: [values]`` (or ``sweeps: {name: [values]}``)."""
-    from tagloc_cli.io_utils import check_input_file
+    from tagloc_cli.io_utils import check_input_file, read_yaml
 
-    check_input_file(path, "sweep file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ParamError(f"sweep file {str(path)!r}: not YAML ({str(exc).splitlines()[0]})") from None
+    check_input_file(path, "sweep file", ParamError)
+    data = read_yaml(path, "sweep file", ParamError)
     if isinstance(data, dict) and set(data) == {"sweeps"}:
         data = data["sweeps"]
     if not isinstance(data, dict) or not data:

@@ -106,15 +106,60 @@ def read_text(path: Path | str, what: str, error: type[TaglocError] = TaglocErro
         raise error(f"cannot read {what} {str(path)!r}: {exc.strerror or exc}") from None
 
 
+class _DuplicateKeyError(Exception):
+    def __init__(self, key: Any, line: int, first_line: int) -> None:
+        super().__init__(key, line, first_line)
+        self.key, self.line, self.first_line = key, line, first_line
+
+
+_loader: Any = None
+
+
+def _unique_key_loader() -> Any:
+    """PyYAML's safe loader refusing a key given twice in one mapping.
+
+    DEPARTURE: PyYAML keeps the last of two equal keys without a word (YAML says keys are
+    unique); a parameters file with ``alpha1`` twice, a manifest with two parameter sets of one
+    name, would silently lose one. Merge keys (``<<``) may still be overridden, as YAML says.
+    """
+    global _loader
+    if _loader is None:
+        import yaml
+
+        # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster)
+        base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+        class UniqueKeyLoader(base):  # type: ignore[misc, valid-type]
+            def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+                seen: dict[Any, int] = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":
+                        continue
+                    key = self.construct_object(key_node, deep=True)
+                    line = key_node.start_mark.line + 1
+                    try:
+                        if key in seen:
+                            raise _DuplicateKeyError(key, line, seen[key])
+                        seen[key] = line
+                    except TypeError:  # an unhashable key: the base class says so
+                        pass
+                return super().construct_mapping(node, deep)
+
+        _loader = UniqueKeyLoader
+    return _loader
+
+
 def read_yaml(path: Path | str, what: str, error: type[TaglocError] = TaglocError) -> Any:
     """A YAML input file parsed (safe types only), every failure a one-line ``error`` naming
-    the file: not UTF-8, unreadable, not YAML (with its line)."""
+    the file: not UTF-8, unreadable, not YAML (with its line), a key given twice."""
     import yaml
 
     text = read_text(path, what, error)
     try:
-        # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster)
-        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        return yaml.load(text, Loader=_unique_key_loader())
+    except _DuplicateKeyError as dup:
+        raise error(f"{what} {str(path)!r} line {dup.line}: key {dup.key!r} given twice (also "
+                    f"on line {dup.first_line}); expected each key once") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

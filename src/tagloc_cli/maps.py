@@ -29,7 +29,7 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import MapError
-from tagloc_cli.io_utils import atomic_path, check_input_file, write_text_atomic
+from tagloc_cli.io_utils import atomic_path, check_input_file, read_yaml, write_text_atomic
 
 T = TypeVar("T")
 
@@ -379,10 +379,7 @@ def load_map(path: Path | str, pixel_rule: str | None = None) -> OccupancyMap:
     """
     path = Path(path)
     check_input_file(path, "map YAML", MapError)
-    try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError):
-        raise MapError(f"map {str(path)!r} is not a valid YAML file") from None
+    meta = read_yaml(path, "map", MapError)
     if not isinstance(meta, dict):
         raise MapError(f"map {str(path)!r}: expected a mapping with keys {list(_REQUIRED)}")
     missing = [k for k in _REQUIRED if k not in meta]

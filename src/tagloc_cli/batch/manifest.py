@@ -42,10 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from tagloc_cli.errors import BatchError, TaglocError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 from tagloc_cli.log_files import LOG_SUFFIXES
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
@@ -278,12 +276,7 @@ def load_manifest(path: Path | str) -> Manifest:
 
     path = Path(path)
     check_input_file(path, "manifest", BatchError)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise BatchError(f"manifest {str(path)!r} is not valid YAML{at}") from None
+    doc = read_yaml(path, "manifest", BatchError)
     if not isinstance(doc, dict):
         raise BatchError(f"manifest {str(path)!r}: expected a mapping with logs, params and seeds")
     base = path.parent

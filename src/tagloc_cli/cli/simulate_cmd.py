@@ -10,7 +10,7 @@ from typer.core import TyperCommand
 
 from tagloc_cli.cli.common import check_output_path, err, user_errors
 from tagloc_cli.errors import ParamError, SimError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 
 if TYPE_CHECKING:  # the simulator (numpy, OpenCV, the log writer) is imported when it runs
     from tagloc_cli.sim.config import SimConfig
@@ -167,7 +167,6 @@ def register(app: typer.Typer) -> None:
         force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
     ) -> None:
         """Simulate a robot run (laser, odometry, camera with AprilTags, ground truth) to a log."""
-        import yaml
 
         from tagloc_cli.sim.config import SimConfig, apply_overrides, config_from_dict
         from tagloc_cli.sim.run import infer_format, write_world_maps
@@ -219,10 +218,7 @@ def register(app: typer.Typer) -> None:
                 cfg = base
                 if config_file is not None:
                     check_input_file(config_file, "--config file", ParamError)
-                    try:
-                        data = yaml.safe_load(config_file.read_text(encoding="utf-8"))
-                    except (yaml.YAMLError, UnicodeDecodeError):
-                        raise ParamError(f"--config {str(config_file)!r} is not valid YAML") from None
+                    data = read_yaml(config_file, "--config", ParamError)
                     cfg = config_from_dict(data or {}, str(config_file), base=cfg)
                 direct = {
                     "seed": seed, "duration_s": duration, "speed_mps": speed, "kidnap_s": kidnap,

@@ -202,14 +202,10 @@ def load_camera_yaml(path: Path | str) -> CameraModel:
         raise CameraError(f"{where} is a folder; expected a file")
     if not p.is_file():
         raise CameraError(f"{where} does not exist")
-    import yaml  # PERF: here, not at import: `detect` on images needs no YAML (24 ms of start-up)
+    from tagloc_cli.io_utils import read_yaml  # imports YAML on first use (PERF: `detect` on
+    # images needs none: 24 ms of start-up)
 
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        at = f" at line {line + 1}" if line is not None else ""
-        raise CameraError(f"{where} is not valid YAML{at}") from None
+    data = read_yaml(p, "camera calibration", CameraError)
     if not isinstance(data, dict):
         raise CameraError(f"{where}: expected a mapping with image_width, image_height, "
                           f"camera_matrix, distortion_coefficients; got {type(data).__name__}")

@@ -12,11 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from tagloc_cli.batch.manifest import resolve_params
 from tagloc_cli.errors import BatchError, ParamError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 
 SPACE_KEYS = ("low", "high", "log", "int", "step", "choices")
 
@@ -151,10 +149,7 @@ def load_space(path: Path | str, base: dict[str, Any] | None = None, mode: str =
     """Read and check a search space; every problem is listed in one :class:`BatchError`."""
     path = Path(path)
     check_input_file(path, "search space", BatchError)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError):
-        raise BatchError(f"search space {str(path)!r} is not valid YAML") from None
+    doc = read_yaml(path, "search space", BatchError)
     if not isinstance(doc, dict) or not doc:
         raise BatchError(f"search space {str(path)!r}: expected a mapping of parameter names to "
                          "{low, high} or {choices}")
