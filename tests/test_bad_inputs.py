@@ -97,6 +97,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # parameters files
     w("params_not_yaml.yaml", "alpha1: [0.2\n")
     w("params_neg.yaml", "max_particles: -5\n")
+    w("params_huge.yaml", "max_particles: 100000000000\n")  # a few digits too many: 2 TiB
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
@@ -244,6 +245,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-duplicate-key", [*REPLAY, "--params", "{D}/params_dup.yaml"],
      "line 3: key 'alpha1' given twice (also on line 1)", None),
     ("replay-params-negative", [*REPLAY, "--params", "{D}/params_neg.yaml"], "max_particles", None),
+    ("replay-params-huge", [*REPLAY, "--params", "{D}/params_huge.yaml"],
+     "'max_particles' = 100000000000; expected an integer <= 10000000", None),
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
     ("replay-params-list", [*REPLAY, "--params", "{D}/params_list.yaml"], "params_list.yaml", None),
@@ -254,6 +257,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-seed-text", [*REPLAY, "--seed", "x"], "--seed", None),
     ("replay-max-particles-text", [*REPLAY, "--max-particles", "abc"], "--max-particles", None),
     ("replay-max-particles-zero", [*REPLAY, "--max-particles", "0"], "max_particles", None),
+    ("replay-max-particles-huge", [*REPLAY, "--min-particles", "1000000000000", "--max-particles",
+                                   "1000000000000"], "expected an integer <= 10000000", None),
     ("replay-z-hit-text", [*REPLAY, "--z-hit", "lots"], "--z-hit", None),
     ("replay-mode", [*REPLAY, "--mode", "magic"], "--mode", None),
     ("replay-initial-pose-outside", [*REPLAY, "--initial-pose", "500,500,0"], "outside the map",

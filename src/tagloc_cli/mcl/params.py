@@ -40,6 +40,9 @@ LASER_MODELS = (*NAV2_LASER_MODELS, "likelihood_field_tempered", "beam_tempered"
 # What a scan's header stamp means for de-skew (the keys of mcl/deskew.py's stamp fractions).
 SCAN_STAMPS = ("first_beam", "mid_sweep", "last_beam")
 SCAN_DESKEW = ("auto", "true", "false")
+#: The most particles tagloc accepts (max_particles): ten million, 5000x nav2's default 2000;
+#: its poses and log-weights alone are 320 MB (4 float64 per particle).
+MAX_PARTICLES_LIMIT = 10_000_000
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
@@ -173,6 +176,11 @@ class AmclParams:
         need(self.min_particles >= 1, "min_particles", "an integer >= 1")
         need(self.max_particles >= self.min_particles, "max_particles",
              f"an integer >= min_particles ({self.min_particles})")
+        # DEPARTURE: nav2 has no upper bound; the filter starts with max_particles particles
+        # (as nav2's pf_init does), so a slip of a few digits would end in a MemoryError.
+        need(self.max_particles <= MAX_PARTICLES_LIMIT, "max_particles",
+             f"an integer <= {MAX_PARTICLES_LIMIT} (the filter allocates max_particles "
+             "particles at the start)")
         need(0.0 < self.pf_err < 1.0, "pf_err", "a number in (0, 1)")
         need(self.pf_z > 0.0, "pf_z", "a number > 0")
         need(0.0 <= self.recovery_alpha_slow <= 1.0, "recovery_alpha_slow", "a number in [0, 1]")
