@@ -92,6 +92,10 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0, 0, 0, 0]\n")
     w("tags_dup.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n"
       + "  - id: 3\n    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n" * 2)
+    for name, tid in (("float", "1.5"), ("negative", "-3"), ("bool", "true"), ("beyond", "587"),
+                      ("inf", ".inf")):
+        w(f"tags_id_{name}.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n"
+          f"  - id: {tid}\n    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
     w("tags_neg_size.yaml", "family: tag36h11\ndefault_size_m: -0.16\ntags:\n  - id: 0\n"
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
     # parameters files
@@ -235,6 +239,18 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "tags_binary.yaml' is not UTF-8 text", None),
     ("replay-tags-duplicate-key", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_dup_key.yaml"],
      "tags_dup_key.yaml' line 5: key 'id' given twice", None),
+    ("replay-tags-id-float", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_float.yaml"],
+     "tags[0].id: expected an integer, got 1.5", None),
+    ("replay-tags-id-bool", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_bool.yaml"],
+     "tags[0].id: expected an integer, got True", None),
+    ("replay-tags-id-inf", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_inf.yaml"],
+     "tags[0].id: expected an integer, got inf", None),
+    ("replay-tags-id-negative", [*REPLAY, "--mode", "fused", "--tags",
+                                 "{D}/tags_id_negative.yaml"],
+     "tags[0].id: -3 is not a tag36h11 id; expected 0 .. 586", None),
+    ("replay-tags-id-beyond-family", [*REPLAY, "--mode", "fused", "--tags",
+                                      "{D}/tags_id_beyond.yaml"],
+     "tags[0].id: 587 is not a tag36h11 id; expected 0 .. 586", None),
     ("replay-tags-negative-size", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_neg_size.yaml"],
      "tags_neg_size.yaml", None),
     # replay: parameters

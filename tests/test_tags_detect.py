@@ -165,3 +165,12 @@ def test_official_options_reach_the_library_and_bad_values_are_named():
                            ({"corner_refinement": "none"}, "corner_refinement")):
         with pytest.raises(ParamError, match=needle):
             make_detector(**kwargs)
+
+
+def test_family_sizes_are_the_dictionaries_sizes() -> None:
+    """The tag map's id range per family is the number of codes the detector knows."""
+    from tagloc_cli.tags.families import FAMILIES, FAMILY_SIZES, dictionary
+
+    assert set(FAMILY_SIZES) == set(FAMILIES)
+    for family, n in FAMILY_SIZES.items():
+        assert dictionary(family).bytesList.shape[0] == n, family

@@ -30,7 +30,7 @@ import yaml
 from tagloc_cli import geometry as geo
 from tagloc_cli.errors import TagMapError
 from tagloc_cli.io_utils import check_input_file, read_yaml, write_text_atomic
-from tagloc_cli.tags.families import FAMILIES
+from tagloc_cli.tags.families import FAMILIES, FAMILY_SIZES
 
 F64 = np.ndarray
 
@@ -134,10 +134,19 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
         for key in ("id", "position", "orientation"):
             if key not in entry:
                 raise TagMapError(f"{where}: missing key {key!r}")
+        raw_id = entry["id"]
+        # int() alone would take 1.5 as tag 1 and True as tag 1: a slip seen as another tag
+        if isinstance(raw_id, bool) or not isinstance(raw_id, (int, float, str)):
+            raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}")
         try:
-            tid = int(entry["id"])
-        except (TypeError, ValueError):
-            raise TagMapError(f"{where}.id: expected an integer, got {entry['id']!r}") from None
+            tid = int(raw_id)
+        except (TypeError, ValueError, OverflowError):
+            raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}") from None
+        if isinstance(raw_id, float) and raw_id != tid:
+            raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}")
+        if not 0 <= tid < FAMILY_SIZES[family]:
+            raise TagMapError(f"{where}.id: {tid} is not a {family} id; expected 0 .. "
+                              f"{FAMILY_SIZES[family] - 1}")
         if tid in tags:
             raise TagMapError(f"{where}: tag id {tid} listed twice")
         pos = _number_list(entry["position"], 3, f"{where}.position")

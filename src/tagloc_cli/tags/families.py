@@ -26,6 +26,9 @@ FAMILIES: dict[str, int] = {
     "tag16h5": cv2.aruco.DICT_APRILTAG_16h5,
 }
 
+# How many codes (ids 0 .. n-1) each family has: the official library's and OpenCV's lists.
+FAMILY_SIZES: dict[str, int] = {"tag36h11": 587, "tag25h9": 35, "tag36h10": 2320, "tag16h5": 30}
+
 # Bits across the black border (data bits + 2 border cells) per family.
 BORDER_CELLS: dict[str, int] = {"tag36h11": 8, "tag25h9": 7, "tag36h10": 8, "tag16h5": 6}
 
