@@ -78,6 +78,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("map_big_thresh.yaml", good.replace("occupied_thresh: 0.65", "occupied_thresh: 1.5"))
     w("map_thresh_order.yaml", good.replace("free_thresh: 0.196", "free_thresh: 0.9"))
     w("map_mode.yaml", good + "mode: fancy\n")
+    w("map_tiny_res.yaml", good.replace("resolution: 0.05", "resolution: 1e-300"))
     w("map_negate.yaml", good.replace("negate: 0", "negate: 2"))
     w("map_no_image.yaml", good.replace("corridor.pgm", "nothere.pgm"))
     w("map_image_dir.yaml", good.replace("corridor.pgm", "nometa"))
@@ -144,6 +145,9 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("run_empty/run.json", "{}\n")
     w("run_badtum/trajectory.tum", "1.0 0 0 0 0 0 0 1\nnot a number row\n")
     w("gt_bad.tum", "0.0 1 2\n")
+    # routes from the corridor's free start to far off it (a unit slip: mm for m, a 1e308)
+    w("route_far.csv", "x,y,yaw\n6,0,0\n1e9,0,0\n")
+    w("route_huge.csv", "x,y,yaw\n6,0,0\n1e308,0,0\n-1e308,0,0\n")
     w("gt.tum", (d / "run" / "trajectory.tum").read_text())
     return d
 
@@ -218,6 +222,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      ["replay", L, "--map", "{D}/map_corrupt_image.yaml", "--out", "{T}/out"], "corrupt.pgm", None),
     ("replay-map-duplicate-key", ["replay", L, "--map", "{D}/map_dup.yaml", "--out", "{T}/out"],
      "map_dup.yaml' line 7: key 'resolution' given twice", None),
+    ("replay-map-tiny-resolution",
+     ["replay", L, "--map", "{D}/map_tiny_res.yaml", "--out", "{T}/out"], "outside the map", None),
     ("replay-map-not-yaml", ["replay", L, "--map", "{D}/map_not_yaml.yaml", "--out", "{T}/out"],
      "map_not_yaml.yaml", None),
     ("replay-map-list", ["replay", L, "--map", "{D}/map_list.yaml", "--out", "{T}/out"],
@@ -433,6 +439,13 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                          "{T}/out"], "exists; pass --force", "exists"),
     ("tune-out-parent-is-file", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
                                  "{T}/file/t"], "is a file, not a folder", "file"),
+    # plan-tags, simulate --route: routes far off the map
+    ("plan-tags-route-far", ["plan-tags", M, "--route", "{D}/route_far.csv", "--out",
+                             "{T}/tags.yaml"], "route_far.csv': crosses a wall", None),
+    ("plan-tags-route-huge", ["plan-tags", M, "--route", "{D}/route_huge.csv", "--out",
+                              "{T}/tags.yaml"], "route_huge.csv': crosses a wall", None),
+    ("simulate-route-huge", ["simulate", "--map", M, "--route", "{D}/route_huge.csv", "--out",
+                             "{T}/x.bag"], "route_huge.csv': crosses a wall", None),
     # usage
     ("unknown-command", ["localize"], "localize", None),
 ]

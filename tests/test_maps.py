@@ -329,3 +329,22 @@ def test_unrotated_to_grid_gives_world_to_grids_cells():
     assert not turned.unrotated
     with pytest.raises(ValueError, match="rotated"):
         turned.unrotated_to_grid(xy)
+
+
+@pytest.mark.parametrize("resolution", [0.05, 1e-300])
+def test_far_or_non_finite_points_are_off_the_grid_silently(resolution):
+    """A route at 1e308 m, a start on a map of 1e-300 m cells: cells outside the grid, and no
+    numpy warning printed beside the caller's one-line error."""
+    import warnings
+
+    m = OccupancyMap(np.zeros((4, 6), np.int8), resolution, np.array([-1.0, 2.0, 0.3]))
+    far = np.array([[1e308, 0.0], [-1e308, 5.0], [np.inf, 0.0], [0.0, -np.inf], [np.nan, 0.0],
+                    [0.0, 2.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cells = m.world_to_cell(far)
+    assert cells.dtype == np.int64
+    inside = m.in_bounds(cells)
+    assert not inside[:5].any()
+    if resolution == 0.05:  # an ordinary point keeps its ordinary cell
+        assert cells[5].tolist() == np.floor(m.world_to_grid(far[5])).astype(int).tolist()

@@ -112,8 +112,16 @@ class OccupancyMap:
         return g
 
     def world_to_cell(self, xy: ArrayLike) -> NDArray[np.int64]:
-        """World points ``[..., 2]`` to integer cells ``[..., 2]`` = (col, row) (floor)."""
-        return np.floor(self.world_to_grid(xy)).astype(np.int64)
+        """World points ``[..., 2]`` to integer cells ``[..., 2]`` = (col, row) (floor).
+
+        Points too far off (1e300 m, or any on a map of 1e-300 m cells) or not finite get a cell
+        far outside every grid, silently: an int64 cannot hold their grid coordinates, and numpy
+        would print its own warnings beside the caller's one-line error.
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            g = np.floor(self.world_to_grid(xy))
+        g = np.nan_to_num(g, copy=False, nan=-1.0)
+        return np.clip(g, -2.0**62, 2.0**62, out=g).astype(np.int64)
 
     def cell_to_world(self, cells: ArrayLike) -> NDArray[np.float64]:
         """Cells ``[..., 2]`` = (col, row) to the world position of their centres."""

@@ -145,7 +145,7 @@ def moving_poses(poses: F64, min_step_m: float = 1e-3) -> F64:
     keep = [0]
     last = poses[0, :2]
     for i in range(1, len(poses)):
-        if np.hypot(*(poses[i, :2] - last)) >= min_step_m:
+        if np.hypot(*(poses[i, :2] / 2 - last / 2)) >= min_step_m / 2:  # halves: no overflow
             keep.append(i)
             last = poses[i, :2]
     return poses[keep]
@@ -185,10 +185,23 @@ def check_route(poses: F64, occ: OccupancyMap, route_name: str, map_name: str) -
         raise PlanError(f"map {map_name!r} has no free cell; a route needs free space to drive in")
     moved = moving_poses(poses)
     pts = [moved[:1, :2]]
+    step = occ.resolution_m / 4
+    x0, x1, y0, y1 = occ.world_extent()
+    reach = float(np.hypot(x1 - x0, y1 - y0)) + occ.resolution_m  # more than any in-map segment
     for a, b in zip(moved[:-1, :2], moved[1:, :2], strict=True):
-        k = max(int(np.ceil(np.hypot(*(b - a)) / (occ.resolution_m / 4))), 1)
-        t = (np.arange(1, k + 1) / k)[:, None]
-        pts.append(a + t * (b - a))
+        half = b / 2 - a / 2  # halves: no overflow for any finite ends (a route at 1e308 m)
+        length = 2 * float(np.hypot(*half))
+        if length <= reach:
+            k = max(int(np.ceil(length / step)), 1)
+            t = (np.arange(1, k + 1) / k)[:, None]
+            pts.append(a + t * (b - a))
+        else:
+            # Longer than the map's diagonal: its far part is off the map, so samples over the
+            # first `reach` metres (where the first problem is) and the end point are enough;
+            # sampling all of it would take memory without bound.
+            u = half / np.hypot(*half)
+            d = np.arange(1, int(np.ceil(reach / step)) + 1)[:, None] * step
+            pts.append(np.concatenate([a + d * u, b[None]]))
     xy = np.concatenate(pts)
     cells = occ.world_to_cell(xy)
     inside = occ.in_bounds(cells)
