@@ -294,6 +294,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-missing-log-argument", ["replay"], "log", None),
     # replay: the output
     ("replay-out-exists", REPLAY, "exists; pass --force", "exists"),
+    ("replay-out-is-file-force", [*REPLAY[:4], "--out", "{T}/file", "--force"],
+     "file' is a file, not a folder; expected a folder name", "file"),
     ("replay-out-parent-is-file", ["replay", L, "--map", M, "--out", "{T}/file/run"],
      "is a file, not a folder", "file"),
     # evaluate
@@ -313,6 +315,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                    L + ":/nope"], "/nope", None),
     ("evaluate-delta-text", ["evaluate", R, "--out", "{T}/out", "--delta", "far"], "--delta", None),
     ("evaluate-out-exists", ["evaluate", R, "--out", "{T}/out"], "exists; pass --force", "exists"),
+    ("evaluate-out-is-file-force", ["evaluate", R, "--out", "{T}/file", "--force"],
+     "is a file, not a folder", "file"),
     ("evaluate-out-parent-is-file", ["evaluate", R, "--out", "{T}/file/rep"],
      "is a file, not a folder", "file"),
     # experiment
@@ -322,6 +326,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("experiment-params-bad", ["experiment", "--out", "{T}/out", "--params",
                                "{D}/params_not_yaml.yaml"], "params_not_yaml.yaml", None),
     ("experiment-out-exists", ["experiment", "--out", "{T}/out"], "exists; pass --force", "exists"),
+    ("experiment-out-is-file-force", ["experiment", "--out", "{T}/file", "--force"],
+     "experiment folder", "file"),
     ("experiment-out-parent-is-file", ["experiment", "--out", "{T}/file/exp"],
      "is a file, not a folder", "file"),
     # detect
@@ -437,6 +443,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                           "{T}/out", "--trials", "many"], "--trials", None),
     ("tune-out-exists", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
                          "{T}/out"], "exists; pass --force", "exists"),
+    ("tune-out-is-file-force", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
+                                "{T}/file", "--force"], "is a file, not a folder", "file"),
     ("tune-out-parent-is-file", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
                                  "{T}/file/t"], "is a file, not a folder", "file"),
     # plan-tags, simulate --route: routes far off the map

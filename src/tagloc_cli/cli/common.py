@@ -57,11 +57,18 @@ def user_errors() -> Iterator[None]:
         raise typer.Exit(code=2) from None
 
 
-def check_output_path(path: Path, force: bool, what: str = "output") -> None:
+def check_output_path(path: Path, force: bool, what: str = "output", *, folder: bool = False) -> None:
     """Refuse to overwrite an existing output unless ``--force``; refuse an unwritable one
-    before any work (missing parent folders are created when the output is written)."""
+    before any work (missing parent folders are created when the output is written).
+
+    ``folder``: the output is a folder, and ``--force`` replaces a folder, never a file (with
+    ``--out`` slipped onto the input log, ``replay LOG --out LOG --force`` would delete it).
+    """
     from tagloc_cli.io_utils import check_writable
 
+    if folder and (path.is_file() or (path.exists() and not path.is_dir())):
+        raise OutputError(f"{what} {str(path)!r} is a file, not a folder; expected a folder name "
+                          "(--force replaces a folder, never a file)")
     if path.exists() and not force:
         raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
     check_writable(path)

@@ -172,7 +172,7 @@ def evaluate(
 ) -> None:
     with user_errors():
         # Refuse before the work, not after it.
-        check_output_path(out_dir, force, "report folder")
+        check_output_path(out_dir, force, "report folder", folder=True)
         from tagloc_cli.evaluation.api import evaluate_runs
         from tagloc_cli.evaluation.report import comparison_table, write_report
 

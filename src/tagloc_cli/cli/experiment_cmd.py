@@ -55,7 +55,7 @@ def experiment(
                     quiet, force, max_cases)
         return
     with user_errors():
-        check_output_path(out_dir, force, "experiment folder")
+        check_output_path(out_dir, force, "experiment folder", folder=True)
         params = load_params_file(params_file) if params_file else {}
         if quiet:
             res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params)
@@ -98,7 +98,7 @@ def _run_sweeps(texts: list[str], sweep_file: Path | None, out_dir: Path, seeds:
         sweeps = [parse_sweep(t) for t in texts]
         if sweep_file is not None:
             sweeps += load_sweep_file(sweep_file)
-        check_output_path(out_dir, force, "experiment folder")
+        check_output_path(out_dir, force, "experiment folder", folder=True)
         params = load_params_file(params_file) if params_file else {}
 
         def line(done: int, total: int, key: str) -> None:
