@@ -738,3 +738,21 @@ def test_an_unwritable_output_is_refused_before_any_work(shared_ro: Path, comman
     assert res.returncode == 2, (res.returncode, res.stderr)
     assert res.stderr == f"tagloc: error: cannot write {out!r}: permission denied\n"
     assert sorted(p.name for p in (shared_ro / "RO").iterdir()) == []
+
+
+def test_ctrl_c_is_one_line_and_exit_130_leaving_nothing(D: Path, tmp_path: Path,
+                                                          monkeypatch) -> None:
+    """Ctrl-C mid-replay: 'tagloc: interrupted' (typer alone exits 130 silently), no run folder."""
+    from tagloc_cli.cli import replay_cmd
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(replay_cmd, "_run_replay", interrupted)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["replay", str(D / "log.bag"), "--map", str(D / "corridor.yaml"),
+                                   "--out", str(out), "--quiet"])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert [ln for ln in res.stderr.splitlines() if ln.strip()] == ["tagloc: interrupted"]
+    assert list(tmp_path.iterdir()) == []
+

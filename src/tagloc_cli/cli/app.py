@@ -110,6 +110,16 @@ class _OneLineUsageErrors(TyperGroup):
             self.commands.update({n: c for n in COMMANDS if (c := _command(n, True))})
         return cmd
 
+    def invoke(self, ctx: Any) -> Any:
+        # Ctrl-C: typer turns a KeyboardInterrupt into a silent exit 130 before main() sees it;
+        # the user gets one line saying so (outputs are atomic: nothing half-written is left).
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            sys.stderr.write("tagloc: interrupted\n")
+            sys.stderr.flush()
+            raise typer.Exit(code=130) from None
+
     def format_help(self, ctx: Any, formatter: Any) -> None:
         self._help_lines_only = True
         try:
