@@ -756,3 +756,35 @@ def test_ctrl_c_is_one_line_and_exit_130_leaving_nothing(D: Path, tmp_path: Path
     assert [ln for ln in res.stderr.splitlines() if ln.strip()] == ["tagloc: interrupted"]
     assert list(tmp_path.iterdir()) == []
 
+
+def test_ctrl_c_mid_detect_removes_the_annotations_it_wrote(D: Path, tmp_path: Path,
+                                                            monkeypatch) -> None:
+    """detect --annotate writes an image per frame as it goes; interrupted after two frames,
+    those two are removed (and the folder it made), images already there are kept."""
+    from tagloc_cli.tags import recorded
+
+    original = recorded.frames_of_inputs
+
+    def two_then_ctrl_c(*args, **kwargs):
+        for i, fr in enumerate(original(*args, **kwargs)):
+            if i == 2:
+                raise KeyboardInterrupt
+            yield fr
+
+    monkeypatch.setattr(recorded, "frames_of_inputs", two_then_ctrl_c)
+    made = tmp_path / "new" / "ann"
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(made)])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert res.stderr.strip().splitlines()[-1] == "tagloc: interrupted"
+    assert not made.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "mine.png").write_bytes(b"keep me")
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(kept)])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert [p.name for p in kept.iterdir()] == ["mine.png"]
+    # and uninterrupted, the frames are written (the test interrupts real work)
+    monkeypatch.setattr(recorded, "frames_of_inputs", original)
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(made)])
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert len(list(made.glob("*.png"))) >= 3

@@ -235,30 +235,43 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
     used: set[str] = set()
     failed = 0
     no_pose_said = False
-    for fr in frames:
-        if fr.error is not None:
-            failed += 1
-            print_warning(fr.error + ("; skipped" if len(inputs) > 1 else ""))
+    # Ctrl-C or an error half-way: the images this run wrote are removed (and the folder, when
+    # this run made it), so an interrupted --annotate leaves no partial set behind.
+    written: list[Path] = []
+    made_folder = annotate is not None and not annotate.exists()
+    try:
+        for fr in frames:
+            if fr.error is not None:
+                failed += 1
+                print_warning(fr.error + ("; skipped" if len(inputs) > 1 else ""))
+                if as_json:
+                    records.append(frame_to_json(fr))
+                continue
+            if tag_size_m is not None and fr.camera is None and not no_pose_said:
+                no_pose_said = True
+                where = ("no --camera-info" if fr.image_path is not None else
+                         f"no --camera-info and no CameraInfo in {fr.log_path} for {fr.topic}")
+                print_warning(f"--tag-size given but {where}: no pose can be computed "
+                              f"(first: {fr.source})")
+            if annotate is not None and fr.gray is not None:  # recorded detections: no image
+                annotate.mkdir(parents=True, exist_ok=True)
+                ok, buf = cv2.imencode(".png", _annotated(fr))
+                if not ok:
+                    raise CameraError(f"{fr.source}: the annotated image cannot be encoded")
+                target = annotate / _annotation_name(fr, used)
+                write_bytes_atomic(target, buf.tobytes())
+                written.append(target)
             if as_json:
                 records.append(frame_to_json(fr))
-            continue
-        if tag_size_m is not None and fr.camera is None and not no_pose_said:
-            no_pose_said = True
-            where = ("no --camera-info" if fr.image_path is not None else
-                     f"no --camera-info and no CameraInfo in {fr.log_path} for {fr.topic}")
-            print_warning(f"--tag-size given but {where}: no pose can be computed "
-                          f"(first: {fr.source})")
-        if annotate is not None and fr.gray is not None:  # recorded detections: no image
-            annotate.mkdir(parents=True, exist_ok=True)
-            ok, buf = cv2.imencode(".png", _annotated(fr))
-            if not ok:
-                raise CameraError(f"{fr.source}: the annotated image cannot be encoded")
-            write_bytes_atomic(annotate / _annotation_name(fr, used), buf.tobytes())
-        if as_json:
-            records.append(frame_to_json(fr))
-        else:
-            for line in frame_to_text(fr):
-                out.print(line, markup=False, highlight=False, soft_wrap=True)
+            else:
+                for line in frame_to_text(fr):
+                    out.print(line, markup=False, highlight=False, soft_wrap=True)
+    except BaseException:
+        for path in written:
+            path.unlink(missing_ok=True)
+        if made_folder and annotate is not None and annotate.is_dir() and not any(annotate.iterdir()):
+            annotate.rmdir()
+        raise
     for note in notes:
         print_warning(note)
     if as_json:
