@@ -103,6 +103,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_not_yaml.yaml", "alpha1: [0.2\n")
     w("params_neg.yaml", "max_particles: -5\n")
     w("params_huge.yaml", "max_particles: 100000000000\n")  # a few digits too many: 2 TiB
+    w("params_cov_huge.yaml", "initial_cov_xx: 1.0e+300\n")
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
@@ -288,6 +289,10 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-initial-pose-two", [*REPLAY, "--initial-pose", "1,2"], "--initial-pose", None),
     ("replay-initial-pose-nan", [*REPLAY, "--initial-pose", "nan,0,0"], "--initial-pose", None),
     ("replay-initial-cov", [*REPLAY, "--initial-cov", "1,-1,0"], "--initial-cov", None),
+    ("replay-initial-cov-huge", [*REPLAY, "--initial-cov", "1e300,1e300,1e300"],
+     "--initial-cov: expected 'var_x,var_y,var_yaw' (each in [0, 1e+12])", None),
+    ("replay-params-initial-cov-huge", [*REPLAY, "--params", "{D}/params_cov_huge.yaml"],
+     "'initial_cov_xx' = 1e+300; expected a number in [0, 1e+12]", None),
     ("replay-odom-max-gap", [*REPLAY, "--odom-max-gap", "0"], "--odom-max-gap", None),
     ("replay-unknown-option", [*REPLAY, "--partciles", "5"], "--partciles", None),
     ("replay-missing-map-option", ["replay", L, "--out", "{T}/out"], "--map", None),

@@ -12,7 +12,6 @@ and appended to :func:`replay`'s own options in :func:`register`.
 from __future__ import annotations
 
 import inspect
-import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -206,8 +205,11 @@ def _parse_cov(text: str) -> tuple[float, float, float]:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != 3 or not all(math.isfinite(v) and v >= 0 for v in vals):
-        raise ParamError(f"--initial-cov: expected 'var_x,var_y,var_yaw' (non-negative), got {text!r}")
+    from tagloc_cli.mcl.params import MAX_INITIAL_VAR
+
+    if len(vals) != 3 or not all(0 <= v <= MAX_INITIAL_VAR for v in vals):  # NaN fails too
+        raise ParamError(f"--initial-cov: expected 'var_x,var_y,var_yaw' (each in [0, "
+                         f"{MAX_INITIAL_VAR:g}]), got {text!r}")
     return (vals[0], vals[1], vals[2])
 
 

@@ -43,6 +43,9 @@ SCAN_DESKEW = ("auto", "true", "false")
 #: The most particles tagloc accepts (max_particles): ten million, 5000x nav2's default 2000;
 #: its poses and log-weights alone are 320 MB (4 float64 per particle).
 MAX_PARTICLES_LIMIT = 10_000_000
+#: The largest initial variance (m^2, rad^2) accepted: a 1000 km standard deviation. Beyond it the
+#: particles' KLD bins overflow int64 (a variance of 1e300 ended in an OverflowError).
+MAX_INITIAL_VAR = 1e12
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
@@ -192,7 +195,8 @@ class AmclParams:
         need(0.0 < self.kld_bin_yaw_rad <= 2.0 * math.pi, "kld_bin_yaw_rad", "a number in (0, 2 pi]")
         need(self.converged_dist_m > 0.0, "converged_dist_m", "a number > 0")
         for name in ("initial_cov_xx", "initial_cov_yy", "initial_cov_aa"):
-            need(getattr(self, name) >= 0.0, name, "a number >= 0")
+            need(0.0 <= getattr(self, name) <= MAX_INITIAL_VAR, name,
+                 f"a number in [0, {MAX_INITIAL_VAR:g}]")
         need(self.tempered_effective_beams > 0.0, "tempered_effective_beams", "a number > 0")
         need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
