@@ -293,6 +293,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "--initial-cov: expected 'var_x,var_y,var_yaw' (each in [0, 1e+12])", None),
     ("replay-params-initial-cov-huge", [*REPLAY, "--params", "{D}/params_cov_huge.yaml"],
      "'initial_cov_xx' = 1e+300; expected a number in [0, 1e+12]", None),
+    ("replay-odom-max-gap-huge", [*REPLAY, "--odom-max-gap", "1e308"],
+     "--odom-max-gap: expected a number of seconds in (0, 1e9]", None),
     ("replay-odom-max-gap", [*REPLAY, "--odom-max-gap", "0"], "--odom-max-gap", None),
     ("replay-unknown-option", [*REPLAY, "--partciles", "5"], "--partciles", None),
     ("replay-missing-map-option", ["replay", L, "--out", "{T}/out"], "--map", None),

@@ -168,8 +168,10 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     t_wall0 = time.perf_counter()
     if config.mode not in ("amcl", "fused"):
         raise ParamError(f"--mode: expected 'amcl' or 'fused', got {config.mode!r}")
-    if not (math.isfinite(config.odom_max_gap_s) and config.odom_max_gap_s > 0):
-        raise ParamError(f"--odom-max-gap: expected a number of seconds > 0, got {config.odom_max_gap_s!r}")
+    # at most 1e9 s (31 years, longer than any log): its nanoseconds must fit an int64
+    if not (math.isfinite(config.odom_max_gap_s) and 0 < config.odom_max_gap_s <= 1e9):
+        raise ParamError(f"--odom-max-gap: expected a number of seconds in (0, 1e9], got "
+                         f"{config.odom_max_gap_s!r}")
     params = AmclParams.from_mapping(config.params)
     # the map and its tables from this process's cache (a batch worker's next case reuses them)
     occ_map: OccupancyMap = cached_map(config.map_path)
