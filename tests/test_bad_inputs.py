@@ -390,6 +390,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                    "ros2-sqlite3"], "--format ros2-sqlite3", None),
     ("simulate-duration", ["simulate", "corridor", "--out", "{T}/x.bag", "--duration", "-1"],
      "--duration", None),
+    ("simulate-laser-step-tiny", ["simulate", "corridor", "--out", "{T}/x.bag", "--laser-step",
+                                  "1e-9"], "gives 2.7e+11 beams over 270 deg; expected at most", None),
     ("simulate-seed", ["simulate", "corridor", "--out", "{T}/x.bag", "--seed", "-1"], "--seed", None),
     ("simulate-config-missing", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                  "{D}/nope_sim.yaml"], "nope_sim.yaml", None),

@@ -21,6 +21,11 @@ NO_RETURN_ENCODINGS = ("inf", "max")
 IMAGE_FORMATS = ("jpeg", "png", "raw")
 
 
+#: The most beams a simulated scan may have (fov / step): 10x a 0.1-degree 360-degree laser; a
+#: step of 1e-9 deg (a slip) would ask for 2.7e11 rays per scan.
+MAX_SIM_BEAMS = 36_000
+
+
 @dataclass
 class LaserConfig:
     rate_hz: float = 10.0
@@ -196,6 +201,9 @@ class SimConfig:
         positive("laser.step_deg", la.step_deg)
         if la.step_deg > la.fov_deg:
             raise ParamError(f"laser.step_deg ({la.step_deg}) must not exceed laser.fov_deg")
+        if la.fov_deg / la.step_deg > MAX_SIM_BEAMS:  # every beam is cast: memory and time
+            raise ParamError(f"laser.step_deg {la.step_deg:g} gives {la.fov_deg / la.step_deg:.3g} "
+                             f"beams over {la.fov_deg:g} deg; expected at most {MAX_SIM_BEAMS}")
         nonneg("laser.noise_std_m", la.noise_std_m)
         if not 0 <= la.dropout_prob < 1:
             raise ParamError(f"laser.dropout_prob must be in [0, 1), got {la.dropout_prob!r}")
