@@ -375,3 +375,17 @@ def test_cli_reads_the_filters_noise_from_a_parameters_file(tmp_path: Path) -> N
     line = one_error_line(*run(mp, "--route", route, "--out", tmp_path / "x.yaml", "--params",
                                bad)[::2])
     assert "unknown parameter 'alpah3'; did you mean 'alpha3'?" in line
+
+
+def test_planned_ids_stay_within_the_tag_family() -> None:
+    """tag36h11 has ids 0..586: a --first-id past it, or one leaving too few ids for the tags
+    chosen, is refused (the map would name tags nobody can print, and replay refuses it)."""
+    from tagloc_cli.errors import PlanError
+
+    occ = corridor_map(30.0)
+    route = line_route(2.0, 28.0)
+    with pytest.raises(PlanError, match=r"--first-id 587 is not a tag36h11 id; expected 0 \.\. 586"):
+        PlanOptions(max_drift_m=0.4, first_id=587).check()
+    with pytest.raises(PlanError, match=r"need ids up to .*; tag36h11 has 0 \.\. 586"):
+        plan_tags(occ, route, SHORT_LASER, CameraGeometry(), TagSpec(), DriftModel(),
+                  PlanOptions(max_drift_m=0.4, first_id=586))

@@ -28,9 +28,14 @@ from tagloc_cli.planning.information import (
 from tagloc_cli.planning.sensors import CameraGeometry, LaserGeometry, TagSpec
 from tagloc_cli.sim.raycast import GridRaycaster
 from tagloc_cli.tagmap import TagMap, TagPose, wall_tag_orientation
+from tagloc_cli.tags.families import FAMILY_SIZES
 
 F64 = NDArray[np.float64]
 Progress = Callable[[str], None]
+
+
+#: The family of the planned tags (the tag map's), whose ids the plan numbers.
+PLAN_FAMILY = "tag36h11"
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,9 @@ class PlanOptions:
             raise PlanError(f"--camera-rate-hz must be >= 0, got {self.camera_rate_hz:g}")
         if self.max_tags < 0 or self.first_id < 0:
             raise PlanError("--max-tags and --first-id must be >= 0")
+        if self.first_id >= FAMILY_SIZES[PLAN_FAMILY]:
+            raise PlanError(f"--first-id {self.first_id} is not a {PLAN_FAMILY} id; expected 0 .. "
+                            f"{FAMILY_SIZES[PLAN_FAMILY] - 1}")
 
 
 @dataclass(frozen=True)
@@ -144,13 +152,18 @@ def plan_tags(occ: OccupancyMap, route_poses: F64, laser: LaserGeometry, camera:
     # Ids in route order (the first pose that sees each tag), as whoever hangs them walks it.
     chosen = sorted(cover.chosen, key=lambda c: (int(np.argmax(vis[:, c])), c))
     ids = {c: options.first_id + k for k, c in enumerate(chosen)}
+    n_ids = FAMILY_SIZES[PLAN_FAMILY]
+    if options.first_id + len(chosen) > n_ids:  # no such tags to print; replay refuses the map
+        raise PlanError(f"{len(chosen)} tags from --first-id {options.first_id} need ids up to "
+                        f"{options.first_id + len(chosen) - 1}; {PLAN_FAMILY} has 0 .. {n_ids - 1}: "
+                        f"expected --first-id <= {n_ids - len(chosen)}")
     tags = {
         ids[c]: TagPose(id=ids[c], size_m=tag.size_m,
                         position_m=np.array([cands.xy[c, 0], cands.xy[c, 1], tag.height_m]),
                         orientation_xyzw=wall_tag_orientation(float(cands.normal_yaw_rad[c])))
         for c in chosen
     }
-    tagmap = TagMap(family="tag36h11", default_size_m=tag.size_m, frame_id="map", tags=tags)
+    tagmap = TagMap(family=PLAN_FAMILY, default_size_m=tag.size_m, frame_id="map", tags=tags)
     rows = []
     for i0, i1 in blind_before:
         seen = sorted({ids[c] for c in chosen if vis[i0:i1 + 1, c].any()})
