@@ -104,6 +104,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_neg.yaml", "max_particles: -5\n")
     w("params_huge.yaml", "max_particles: 100000000000\n")  # a few digits too many: 2 TiB
     w("params_cov_huge.yaml", "initial_cov_xx: 1.0e+300\n")
+    w("params_nan.yaml", "alpha1: .nan\n")
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
@@ -270,6 +271,10 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-negative", [*REPLAY, "--params", "{D}/params_neg.yaml"], "max_particles", None),
     ("replay-params-huge", [*REPLAY, "--params", "{D}/params_huge.yaml"],
      "'max_particles' = 100000000000; expected an integer <= 10000000", None),
+    ("replay-params-nan-names-the-file", [*REPLAY, "--params", "{D}/params_nan.yaml"],
+     "params_nan.yaml': parameter 'alpha1' = nan; expected a finite number", None),
+    ("replay-option-names-the-option", [*REPLAY, "--params", "{D}/params_nan.yaml", "--alpha1", "-1"],
+     "--alpha1: parameter 'alpha1' = -1.0; expected a number >= 0", None),
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
     ("replay-params-list", [*REPLAY, "--params", "{D}/params_list.yaml"], "params_list.yaml", None),

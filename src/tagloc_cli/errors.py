@@ -26,6 +26,10 @@ class TagMapError(TaglocError):
 class ParamError(TaglocError):
     """A parameter with a bad name or value."""
 
+    #: The parameter's name, when one parameter is to blame (so a caller merging a file and
+    #: options can say which of them gave it).
+    param: str | None = None
+
 
 class EvaluationError(TaglocError):
     """Trajectories or ground truth that cannot be evaluated."""

@@ -128,7 +128,10 @@ def replay(
             odom_max_gap_s=odom_max_gap_s, degradation=_degradation(degrade or [], mode))
         from tagloc_cli.mcl import AmclParams
 
-        used = AmclParams.from_mapping(filter_params).to_dict()
+        # an error names where the value came from: the file or the option
+        sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
+        sources.update({k: f"--{k.replace('_', '-')}" for k in overrides})
+        used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
         result = _run_replay(config, quiet, out_dir, used)
         for w in result.counters.warnings:
             print_warning(w)

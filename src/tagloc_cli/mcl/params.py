@@ -157,7 +157,9 @@ class AmclParams:
         """Check ranges; raise :class:`ParamError` naming the parameter, value and expectation."""
         def need(ok: bool, name: str, expected: str) -> None:
             if not ok:
-                raise ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}")
+                exc = ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}")
+                exc.param = name
+                raise exc
 
         for name in ("alpha1", "alpha2", "alpha3", "alpha4", "alpha5"):
             need(getattr(self, name) >= 0.0, name, "a number >= 0")
@@ -215,8 +217,13 @@ class AmclParams:
     # ------------------------------------------------------------------ mapping I/O
 
     @classmethod
-    def from_mapping(cls, mapping: dict[str, Any], *, source: str = "parameters") -> AmclParams:
-        """Build from a mapping of nav2 names; unknown names and bad values raise ParamError."""
+    def from_mapping(cls, mapping: dict[str, Any], *, source: str = "parameters",
+                     sources: dict[str, str] | None = None) -> AmclParams:
+        """Build from a mapping of nav2 names; unknown names and bad values raise ParamError.
+
+        ``sources``: where each name's value came from (a file, an option), named in the error
+        instead of ``source`` when that value is the one to blame."""
+        where = sources or {}
         if not isinstance(mapping, dict):
             raise ParamError(f"{source}: expected a mapping of AMCL parameters, got "
                              f"{type(mapping).__name__}")
@@ -236,7 +243,7 @@ class AmclParams:
                 close = difflib.get_close_matches(name, list(valid) + sorted(IGNORED_NAV2_KEYS), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 raise ParamError(f"{source}: unknown AMCL parameter {name!r}{hint}")
-            kwargs[name] = _coerce(name, value, valid[name].type, source)
+            kwargs[name] = _coerce(name, value, valid[name].type, where.get(name, source))
         parts = kwargs.pop("_initial_pose_parts", None)
         if parts is not None and "initial_pose" not in kwargs:
             kwargs["initial_pose"] = _coerce("initial_pose", parts, "tuple", source)
@@ -247,7 +254,8 @@ class AmclParams:
         try:
             return params.validate()
         except ParamError as exc:
-            raise ParamError(f"{source}: {exc}") from None
+            blamed = where.get(exc.param, source) if exc.param is not None else source
+            raise ParamError(f"{blamed}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain mapping (YAML/JSON friendly) that :meth:`from_mapping` reads back."""
