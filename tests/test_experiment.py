@@ -125,3 +125,18 @@ def test_experiment_workers_start_after_the_caller_ran_opencvs_thread_pool() -> 
         raise AssertionError("experiment's workers hung at start-up") from None
     assert proc.returncode == 0, err
     assert out.strip() == "6"
+
+
+def test_bad_parameter_values_fail_before_any_case_runs(tmp_path) -> None:
+    """A --params value the replay would refuse (alpha1: nan, a negative tag gate) is refused by
+    the up-front check, naming --params, not by the first case inside a worker."""
+    from tagloc_cli.errors import ParamError
+    from tagloc_cli.experiment import check_maps_and_params
+
+    for name in ("corridor.yaml", "corridor_tags.yaml"):
+        (tmp_path / name).write_text("placeholder\n")  # only their existence is checked here
+    assert check_maps_and_params(tmp_path, {"alpha1": 0.1}) == {"alpha1": 0.1}
+    with pytest.raises(ParamError, match=r"^--params: parameter 'alpha1' = nan; expected a finite"):
+        check_maps_and_params(tmp_path, {"alpha1": float("nan")})
+    with pytest.raises(ParamError, match=r"^--params: tag_gate_chi2: expected a positive number"):
+        check_maps_and_params(tmp_path, {"tag_gate_chi2": -1.0})

@@ -158,15 +158,24 @@ def check_logs(sample_dir: Path) -> None:
 
 
 def check_maps_and_params(maps_dir: Path, params: dict[str, Any] | None) -> dict[str, Any]:
-    """The corridor map and tag map exist, and the extra parameters' names are known (so that a
-    bad name fails before any worker starts); the parameters, copied."""
+    """The corridor map and tag map exist, and the extra parameters' names and values are good
+    (so that a bad one fails before any worker starts); the parameters, copied."""
     from tagloc_cli.params import split_overrides
 
     for name in ("corridor.yaml", "corridor_tags.yaml"):
         if not (maps_dir / name).exists():
             raise ParamError(f"map {str(maps_dir / name)!r} does not exist")
     extra = dict(params or {})
-    split_overrides(extra)
+    filt, fus = split_overrides(extra)
+    # the values too, before any worker starts (a case would fail with the same error, later)
+    from tagloc_cli.fusion import FusionParams
+    from tagloc_cli.mcl import AmclParams
+
+    AmclParams.from_mapping(filt, source="--params")
+    try:
+        FusionParams.from_mapping(fus)
+    except ParamError as exc:
+        raise ParamError(f"--params: {exc}") from None
     return extra
 
 
