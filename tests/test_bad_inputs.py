@@ -308,6 +308,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-out-exists", REPLAY, "exists; pass --force", "exists"),
     ("replay-out-is-file-force", [*REPLAY[:4], "--out", "{T}/file", "--force"],
      "file' is a file, not a folder; expected a folder name", "file"),
+    ("replay-out-holds-the-log-force", ["replay", L, "--map", M, "--out", "{D}", "--force"],
+     "holds the input", None),
     ("replay-out-parent-is-file", ["replay", L, "--map", M, "--out", "{T}/file/run"],
      "is a file, not a folder", "file"),
     # evaluate
@@ -329,6 +331,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("evaluate-out-exists", ["evaluate", R, "--out", "{T}/out"], "exists; pass --force", "exists"),
     ("evaluate-out-is-file-force", ["evaluate", R, "--out", "{T}/file", "--force"],
      "is a file, not a folder", "file"),
+    ("evaluate-out-is-the-run-force", ["evaluate", R, "--out", R, "--force"],
+     "run' is the input", None),
     ("evaluate-out-parent-is-file", ["evaluate", R, "--out", "{T}/file/rep"],
      "is a file, not a folder", "file"),
     # experiment
@@ -370,6 +374,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("survey-bad-map", ["tag-survey", L, "--out", "{T}/tags.yaml", "--map",
                         "{D}/map_nan_origin.yaml", "--snap-to-map"], "origin", None),
     ("survey-out-is-folder", ["tag-survey", L, "--out", "{T}"], "is a folder", None),
+    ("survey-out-is-the-log-force", ["tag-survey", L, "--out", L, "--force"],
+     "log.bag' is the input", None),
     ("survey-out-parent-is-file", ["tag-survey", L, "--out", "{T}/file/tags.yaml"],
      "is a file, not a folder", "file"),
     # calibrate-odometry
@@ -384,6 +390,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("calibrate-params-not-utf8", ["calibrate-odometry", L, "--params", "{D}/params_latin1.yaml",
                                    "-q"], "params_latin1.yaml", None),
     ("calibrate-out-is-folder", ["calibrate-odometry", L, "--out", "{T}", "-q"], "is a folder", None),
+    ("calibrate-out-is-the-log-force", ["calibrate-odometry", L, "--out", L, "--force", "-q"],
+     "log.bag' is the input", None),
     ("calibrate-out-parent-is-file", ["calibrate-odometry", L, "--out", "{T}/file/a.yaml", "-q"],
      "is a file, not a folder", "file"),
     # simulate

@@ -161,7 +161,7 @@ def calibrate(
         if out_path is not None:
             if out_path.is_dir():
                 raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
-            check_output_path(out_path, force, "output parameters file")
+            check_output_path(out_path, force, "output parameters file", inputs=(log,))
         factor: float | str = "auto"
         if inflate != "auto":
             try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,15 +57,32 @@ def user_errors() -> Iterator[None]:
         raise typer.Exit(code=2) from None
 
 
-def check_output_path(path: Path, force: bool, what: str = "output", *, folder: bool = False) -> None:
+def _holds(out: Path, inp: Path) -> str | None:
+    """'is' when ``inp`` is ``out``, 'holds' when it is inside it, else None."""
+    try:
+        o, i = out.resolve(), inp.resolve()
+    except (OSError, RuntimeError):  # a symlink loop: the writer will say what is wrong
+        return None
+    return "is" if i == o else "holds" if o in i.parents else None
+
+
+def check_output_path(path: Path, force: bool, what: str = "output", *, folder: bool = False,
+                      inputs: Sequence[Path | str | None] = ()) -> None:
     """Refuse to overwrite an existing output unless ``--force``; refuse an unwritable one
     before any work (missing parent folders are created when the output is written).
 
     ``folder``: the output is a folder, and ``--force`` replaces a folder, never a file (with
     ``--out`` slipped onto the input log, ``replay LOG --out LOG --force`` would delete it).
+    ``inputs``: the command's input paths, none of which the output may be or hold.
     """
     from tagloc_cli.io_utils import check_writable
 
+    # An output that is (or holds) one of the command's inputs: writing it, --force or not, would
+    # delete the input (evaluate RUN --out RUN --force replaced the run with its report).
+    for inp in inputs:
+        if inp is not None and str(inp) and (rel := _holds(path, Path(inp))) is not None:
+            raise OutputError(f"{what} {str(path)!r} {rel} the input {str(inp)!r}; expected an "
+                              "output apart from the inputs")
     if folder and (path.is_file() or (path.exists() and not path.is_dir())):
         raise OutputError(f"{what} {str(path)!r} is a file, not a folder; expected a folder name "
                           "(--force replaces a folder, never a file)")

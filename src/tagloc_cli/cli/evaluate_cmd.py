@@ -172,7 +172,9 @@ def evaluate(
 ) -> None:
     with user_errors():
         # Refuse before the work, not after it.
-        check_output_path(out_dir, force, "report folder", folder=True)
+        gt_file = ground_truth if ground_truth and Path(ground_truth).exists() else None
+        check_output_path(out_dir, force, "report folder", folder=True,
+                          inputs=(*run_dirs, gt_file, map_path))
         from tagloc_cli.evaluation.api import evaluate_runs
         from tagloc_cli.evaluation.report import comparison_table, write_report
 

@@ -55,7 +55,8 @@ def experiment(
                     quiet, force, max_cases)
         return
     with user_errors():
-        check_output_path(out_dir, force, "experiment folder", folder=True)
+        check_output_path(out_dir, force, "experiment folder", folder=True,
+                          inputs=(sample_dir, maps_dir, params_file))
         params = load_params_file(params_file) if params_file else {}
         if quiet:
             res = run_experiment(sample_dir, maps_dir, out_dir, seeds=seeds, jobs=jobs, params=params)
@@ -98,7 +99,8 @@ def _run_sweeps(texts: list[str], sweep_file: Path | None, out_dir: Path, seeds:
         sweeps = [parse_sweep(t) for t in texts]
         if sweep_file is not None:
             sweeps += load_sweep_file(sweep_file)
-        check_output_path(out_dir, force, "experiment folder", folder=True)
+        check_output_path(out_dir, force, "experiment folder", folder=True,
+                          inputs=(sample_dir, maps_dir, params_file))
         params = load_params_file(params_file) if params_file else {}
 
         def line(done: int, total: int, key: str) -> None:

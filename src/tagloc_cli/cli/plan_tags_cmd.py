@@ -149,7 +149,7 @@ def plan_tags_cmd(
         cam_vals = _numbers("--camera-mount", camera_mount, 5)
         side = side_paths(out)
         for p in [out, side["poses"], side["stretches"]] + ([side["figure"]] if figure else []):
-            check_output_path(p, force)
+            check_output_path(p, force, inputs=(map_path, route, params))
         occ = load_map(map_path)
         rt = read_route(route, route_source)
         check_route(rt.poses, occ, f"{str(route)!r}", str(map_path))

@@ -110,7 +110,8 @@ def replay(
     with user_errors():
         if not log.exists():
             raise_missing("log", log)
-        check_output_path(out_dir, force, "run folder", folder=True)
+        check_output_path(out_dir, force, "run folder", folder=True,
+                          inputs=(log, map_path, tags, params_file, camera_info))
         file_params: dict[str, Any] = load_params_file(params_file) if params_file else {}
         filter_params, fusion_params = split_overrides({**file_params, **overrides})
         if mode == "fused" and tags is None:

@@ -187,7 +187,8 @@ def tag_survey(
         sizes = parse_tag_sizes(tag_sizes)
         if out_path.is_dir():
             raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
-        check_output_path(out_path, force, "output tag map")
+        check_output_path(out_path, force, "output tag map",
+                          inputs=(log, poses if poses != GROUND_TRUTH else None, map_path, camera_info))
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

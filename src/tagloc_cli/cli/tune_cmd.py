@@ -42,7 +42,8 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
         spec.check()
         if options["seeds"] is not None and options["seeds"] < 1:
             raise BatchError(f"--seeds {options['seeds']}: expected an integer >= 1 (runs per log in each trial)")
-        check_output_path(out_dir, force, "tune folder", folder=True)
+        check_output_path(out_dir, force, "tune folder", folder=True,
+                          inputs=(manifest_path, space_path))
         manifest = load_manifest(manifest_path)
         name = options["set_name"] or next(iter(manifest.sets))
         if name not in manifest.sets:
