@@ -132,6 +132,8 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
       "params:\n  a: {mode: amcl}\nseeds: [0]\n")
     w("manifest_bad_seeds.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
       "params:\n  a: {mode: amcl}\nseeds: -2\n")
+    w("manifest_seeds_huge.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
+      "params:\n  a: {mode: amcl}\nseeds: 100000000000\n")
     w("manifest_bad_param.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
       "params:\n  a: {mode: amcl, max_particle: 10}\nseeds: [0]\n")
     w("manifest_bad_map.yaml", "logs:\n  - log: log.bag\n    map: map_nan_origin.yaml\n"
@@ -436,6 +438,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "manifest_dup.yaml' line 6: key 'a' given twice", None),
     ("batch-manifest-seeds", ["batch", "{D}/manifest_bad_seeds.yaml", "--out", "{T}/out"], "seeds",
      None),
+    ("batch-manifest-seeds-huge", ["batch", "{D}/manifest_seeds_huge.yaml", "--out", "{T}/out"],
+     "seeds: 100000000000; expected a count of at most 100000", None),
     ("batch-manifest-param", ["batch", "{D}/manifest_bad_param.yaml", "--out", "{T}/out"],
      "max_particle", None),
     ("batch-manifest-bad-map", ["batch", "{D}/manifest_bad_map.yaml", "--out", "{T}/out"],

@@ -47,6 +47,8 @@ from tagloc_cli.io_utils import check_input_file, read_yaml
 from tagloc_cli.log_files import LOG_SUFFIXES
 
 TOP_KEYS = ("logs", "params", "defaults", "seeds", "evaluate")
+#: The largest seed count ``seeds: N`` may give (N replays of every log x parameter set).
+MAX_SEED_COUNT = 100_000
 LOG_KEYS = ("log", "map", "tags", "ground_truth", "initial_pose", "initial", "initial_cov",
             "topics", "name", "reference_error_m", "base_frame")
 SET_KEYS = ("mode", "params", "overrides", "initial")
@@ -291,7 +293,9 @@ def load_manifest(path: Path | str) -> Manifest:
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
         if seeds_raw < 1:
             problems.add(f"seeds: {seeds_raw!r}; expected a count >= 1 or a list of seeds")
-        seeds = list(range(max(seeds_raw, 0)))
+        elif seeds_raw > MAX_SEED_COUNT:  # the list itself would fill the memory (1e11: exit 1)
+            problems.add(f"seeds: {seeds_raw!r}; expected a count of at most {MAX_SEED_COUNT}")
+        seeds = list(range(min(max(seeds_raw, 0), MAX_SEED_COUNT)))
     elif isinstance(seeds_raw, list) and seeds_raw and all(
             isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds_raw):
         seeds = list(dict.fromkeys(seeds_raw))
