@@ -78,6 +78,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("map_big_thresh.yaml", good.replace("occupied_thresh: 0.65", "occupied_thresh: 1.5"))
     w("map_thresh_order.yaml", good.replace("free_thresh: 0.196", "free_thresh: 0.9"))
     w("map_mode.yaml", good + "mode: fancy\n")
+    w("map_tiny_res.yaml", good.replace("resolution: 0.05", "resolution: 1e-300"))
     w("map_negate.yaml", good.replace("negate: 0", "negate: 2"))
     w("map_no_image.yaml", good.replace("corridor.pgm", "nothere.pgm"))
     w("map_image_dir.yaml", good.replace("corridor.pgm", "nometa"))
@@ -92,14 +93,33 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0, 0, 0, 0]\n")
     w("tags_dup.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n"
       + "  - id: 3\n    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n" * 2)
+    for name, tid in (("float", "1.5"), ("negative", "-3"), ("bool", "true"), ("beyond", "587"),
+                      ("inf", ".inf")):
+        w(f"tags_id_{name}.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n"
+          f"  - id: {tid}\n    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
     w("tags_neg_size.yaml", "family: tag36h11\ndefault_size_m: -0.16\ntags:\n  - id: 0\n"
       "    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
     # parameters files
     w("params_not_yaml.yaml", "alpha1: [0.2\n")
     w("params_neg.yaml", "max_particles: -5\n")
+    w("params_huge.yaml", "max_particles: 100000000000\n")  # a few digits too many: 2 TiB
+    w("params_cov_huge.yaml", "initial_cov_xx: 1.0e+300\n")
+    w("params_nan.yaml", "alpha1: .nan\n")
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
+    w("params_latin1.yaml", "# r\xe9glages\nalpha1: 0.2\n".encode("latin-1"))  # not UTF-8
+    w("tags_binary.yaml", b"\xff\xfe\x00family: tag36h11\n")
+    # a key given twice: YAML parsers keep the last one without a word
+    w("params_dup.yaml", "alpha1: 0.2\nz_hit: 0.5\nalpha1: 0.5\n")
+    w("map_dup.yaml", good + "resolution: 0.1\n")
+    w("tags_dup_key.yaml", "family: tag36h11\ndefault_size_m: 0.16\ntags:\n  - id: 3\n    id: 4\n"
+      "    position: [1.0, 0.0, 0.5]\n    orientation: [0.5, -0.5, -0.5, 0.5]\n")
+    w("manifest_dup.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
+      "params:\n  a: {mode: amcl}\n  a: {mode: amcl, max_particles: 900}\nseeds: [0]\n")
+    w("space_dup.yaml", "alpha1: {low: 0.05, high: 0.5}\nalpha1: {low: 0.1, high: 0.2}\n")
+    w("sim_dup.yaml", "laser:\n  rate_hz: 5\n  rate_hz: 10\n")
+    w("camera_dup.yaml", "image_width: 64\nimage_width: 128\n")
     # images, camera calibration
     w("corrupt.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
     w("fake.jpg", "not a jpeg\n")
@@ -112,6 +132,8 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
       "params:\n  a: {mode: amcl}\nseeds: [0]\n")
     w("manifest_bad_seeds.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
       "params:\n  a: {mode: amcl}\nseeds: -2\n")
+    w("manifest_seeds_huge.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
+      "params:\n  a: {mode: amcl}\nseeds: 100000000000\n")
     w("manifest_bad_param.yaml", "logs:\n  - log: log.bag\n    map: corridor.yaml\n"
       "params:\n  a: {mode: amcl, max_particle: 10}\nseeds: [0]\n")
     w("manifest_bad_map.yaml", "logs:\n  - log: log.bag\n    map: map_nan_origin.yaml\n"
@@ -127,6 +149,9 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("run_empty/run.json", "{}\n")
     w("run_badtum/trajectory.tum", "1.0 0 0 0 0 0 0 1\nnot a number row\n")
     w("gt_bad.tum", "0.0 1 2\n")
+    # routes from the corridor's free start to far off it (a unit slip: mm for m, a 1e308)
+    w("route_far.csv", "x,y,yaw\n6,0,0\n1e9,0,0\n")
+    w("route_huge.csv", "x,y,yaw\n6,0,0\n1e308,0,0\n-1e308,0,0\n")
     w("gt.tum", (d / "run" / "trajectory.tum").read_text())
     return d
 
@@ -199,6 +224,10 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "is a folder", None),
     ("replay-map-image-corrupt",
      ["replay", L, "--map", "{D}/map_corrupt_image.yaml", "--out", "{T}/out"], "corrupt.pgm", None),
+    ("replay-map-duplicate-key", ["replay", L, "--map", "{D}/map_dup.yaml", "--out", "{T}/out"],
+     "map_dup.yaml' line 7: key 'resolution' given twice", None),
+    ("replay-map-tiny-resolution",
+     ["replay", L, "--map", "{D}/map_tiny_res.yaml", "--out", "{T}/out"], "outside the map", None),
     ("replay-map-not-yaml", ["replay", L, "--map", "{D}/map_not_yaml.yaml", "--out", "{T}/out"],
      "map_not_yaml.yaml", None),
     ("replay-map-list", ["replay", L, "--map", "{D}/map_list.yaml", "--out", "{T}/out"],
@@ -216,6 +245,22 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "tags_zero_q.yaml", None),
     ("replay-tags-duplicate-id", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_dup.yaml"],
      "tags_dup.yaml", None),
+    ("replay-tags-not-utf8", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_binary.yaml"],
+     "tags_binary.yaml' is not UTF-8 text", None),
+    ("replay-tags-duplicate-key", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_dup_key.yaml"],
+     "tags_dup_key.yaml' line 5: key 'id' given twice", None),
+    ("replay-tags-id-float", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_float.yaml"],
+     "tags[0].id: expected an integer, got 1.5", None),
+    ("replay-tags-id-bool", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_bool.yaml"],
+     "tags[0].id: expected an integer, got True", None),
+    ("replay-tags-id-inf", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_id_inf.yaml"],
+     "tags[0].id: expected an integer, got inf", None),
+    ("replay-tags-id-negative", [*REPLAY, "--mode", "fused", "--tags",
+                                 "{D}/tags_id_negative.yaml"],
+     "tags[0].id: -3 is not a tag36h11 id; expected 0 .. 586", None),
+    ("replay-tags-id-beyond-family", [*REPLAY, "--mode", "fused", "--tags",
+                                      "{D}/tags_id_beyond.yaml"],
+     "tags[0].id: 587 is not a tag36h11 id; expected 0 .. 586", None),
     ("replay-tags-negative-size", [*REPLAY, "--mode", "fused", "--tags", "{D}/tags_neg_size.yaml"],
      "tags_neg_size.yaml", None),
     # replay: parameters
@@ -223,15 +268,27 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-folder", [*REPLAY, "--params", "{D}/nometa"], "is a folder", None),
     ("replay-params-not-yaml", [*REPLAY, "--params", "{D}/params_not_yaml.yaml"], "not valid YAML",
      None),
+    ("replay-params-duplicate-key", [*REPLAY, "--params", "{D}/params_dup.yaml"],
+     "line 3: key 'alpha1' given twice (also on line 1)", None),
     ("replay-params-negative", [*REPLAY, "--params", "{D}/params_neg.yaml"], "max_particles", None),
+    ("replay-params-huge", [*REPLAY, "--params", "{D}/params_huge.yaml"],
+     "'max_particles' = 100000000000; expected an integer <= 10000000", None),
+    ("replay-params-nan-names-the-file", [*REPLAY, "--params", "{D}/params_nan.yaml"],
+     "params_nan.yaml': parameter 'alpha1' = nan; expected a finite number", None),
+    ("replay-option-names-the-option", [*REPLAY, "--params", "{D}/params_nan.yaml", "--alpha1", "-1"],
+     "--alpha1: parameter 'alpha1' = -1.0; expected a number >= 0", None),
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
     ("replay-params-list", [*REPLAY, "--params", "{D}/params_list.yaml"], "params_list.yaml", None),
+    ("replay-params-not-utf8", [*REPLAY, "--params", "{D}/params_latin1.yaml"],
+     "params_latin1.yaml' is not UTF-8 text", None),
     # replay: option values
     ("replay-seed-negative", [*REPLAY, "--seed", "-1"], "--seed", None),
     ("replay-seed-text", [*REPLAY, "--seed", "x"], "--seed", None),
     ("replay-max-particles-text", [*REPLAY, "--max-particles", "abc"], "--max-particles", None),
     ("replay-max-particles-zero", [*REPLAY, "--max-particles", "0"], "max_particles", None),
+    ("replay-max-particles-huge", [*REPLAY, "--min-particles", "1000000000000", "--max-particles",
+                                   "1000000000000"], "expected an integer <= 10000000", None),
     ("replay-z-hit-text", [*REPLAY, "--z-hit", "lots"], "--z-hit", None),
     ("replay-mode", [*REPLAY, "--mode", "magic"], "--mode", None),
     ("replay-initial-pose-outside", [*REPLAY, "--initial-pose", "500,500,0"], "outside the map",
@@ -239,12 +296,22 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-initial-pose-two", [*REPLAY, "--initial-pose", "1,2"], "--initial-pose", None),
     ("replay-initial-pose-nan", [*REPLAY, "--initial-pose", "nan,0,0"], "--initial-pose", None),
     ("replay-initial-cov", [*REPLAY, "--initial-cov", "1,-1,0"], "--initial-cov", None),
+    ("replay-initial-cov-huge", [*REPLAY, "--initial-cov", "1e300,1e300,1e300"],
+     "--initial-cov: expected 'var_x,var_y,var_yaw' (each in [0, 1e+12])", None),
+    ("replay-params-initial-cov-huge", [*REPLAY, "--params", "{D}/params_cov_huge.yaml"],
+     "'initial_cov_xx' = 1e+300; expected a number in [0, 1e+12]", None),
+    ("replay-odom-max-gap-huge", [*REPLAY, "--odom-max-gap", "1e308"],
+     "--odom-max-gap: expected a number of seconds in (0, 1e9]", None),
     ("replay-odom-max-gap", [*REPLAY, "--odom-max-gap", "0"], "--odom-max-gap", None),
     ("replay-unknown-option", [*REPLAY, "--partciles", "5"], "--partciles", None),
     ("replay-missing-map-option", ["replay", L, "--out", "{T}/out"], "--map", None),
     ("replay-missing-log-argument", ["replay"], "log", None),
     # replay: the output
     ("replay-out-exists", REPLAY, "exists; pass --force", "exists"),
+    ("replay-out-is-file-force", [*REPLAY[:4], "--out", "{T}/file", "--force"],
+     "file' is a file, not a folder; expected a folder name", "file"),
+    ("replay-out-holds-the-log-force", ["replay", L, "--map", M, "--out", "{D}", "--force"],
+     "holds the input", None),
     ("replay-out-parent-is-file", ["replay", L, "--map", M, "--out", "{T}/file/run"],
      "is a file, not a folder", "file"),
     # evaluate
@@ -264,6 +331,10 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                    L + ":/nope"], "/nope", None),
     ("evaluate-delta-text", ["evaluate", R, "--out", "{T}/out", "--delta", "far"], "--delta", None),
     ("evaluate-out-exists", ["evaluate", R, "--out", "{T}/out"], "exists; pass --force", "exists"),
+    ("evaluate-out-is-file-force", ["evaluate", R, "--out", "{T}/file", "--force"],
+     "is a file, not a folder", "file"),
+    ("evaluate-out-is-the-run-force", ["evaluate", R, "--out", R, "--force"],
+     "run' is the input", None),
     ("evaluate-out-parent-is-file", ["evaluate", R, "--out", "{T}/file/rep"],
      "is a file, not a folder", "file"),
     # experiment
@@ -273,6 +344,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("experiment-params-bad", ["experiment", "--out", "{T}/out", "--params",
                                "{D}/params_not_yaml.yaml"], "params_not_yaml.yaml", None),
     ("experiment-out-exists", ["experiment", "--out", "{T}/out"], "exists; pass --force", "exists"),
+    ("experiment-out-is-file-force", ["experiment", "--out", "{T}/file", "--force"],
+     "experiment folder", "file"),
     ("experiment-out-parent-is-file", ["experiment", "--out", "{T}/file/exp"],
      "is a file, not a folder", "file"),
     # detect
@@ -286,6 +359,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "camera_bad.yaml", None),
     ("detect-camera-info-not-yaml", ["detect", L, "--camera-info", "{D}/camera_not_yaml.yaml"],
      "camera_not_yaml.yaml", None),
+    ("detect-camera-info-duplicate-key", ["detect", L, "--camera-info", "{D}/camera_dup.yaml"],
+     "key 'image_width' given twice", None),
     ("detect-annotate-is-file", ["detect", L, "--annotate", "{T}/file"], "--annotate", "file"),
     # tag-survey
     ("survey-missing-log", ["tag-survey", "{D}/nope.bag", "--out", "{T}/tags.yaml"], "nope.bag",
@@ -301,6 +376,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("survey-bad-map", ["tag-survey", L, "--out", "{T}/tags.yaml", "--map",
                         "{D}/map_nan_origin.yaml", "--snap-to-map"], "origin", None),
     ("survey-out-is-folder", ["tag-survey", L, "--out", "{T}"], "is a folder", None),
+    ("survey-out-is-the-log-force", ["tag-survey", L, "--out", L, "--force"],
+     "log.bag' is the input", None),
     ("survey-out-parent-is-file", ["tag-survey", L, "--out", "{T}/file/tags.yaml"],
      "is a file, not a folder", "file"),
     # calibrate-odometry
@@ -312,7 +389,11 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("calibrate-odom-topic", ["calibrate-odometry", L, "--odom-topic", "/nope", "-q"], "/nope", None),
     ("calibrate-params-bad", ["calibrate-odometry", L, "--params", "{D}/params_not_yaml.yaml", "-q"],
      "params_not_yaml.yaml", None),
+    ("calibrate-params-not-utf8", ["calibrate-odometry", L, "--params", "{D}/params_latin1.yaml",
+                                   "-q"], "params_latin1.yaml", None),
     ("calibrate-out-is-folder", ["calibrate-odometry", L, "--out", "{T}", "-q"], "is a folder", None),
+    ("calibrate-out-is-the-log-force", ["calibrate-odometry", L, "--out", L, "--force", "-q"],
+     "log.bag' is the input", None),
     ("calibrate-out-parent-is-file", ["calibrate-odometry", L, "--out", "{T}/file/a.yaml", "-q"],
      "is a file, not a folder", "file"),
     # simulate
@@ -324,6 +405,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                    "ros2-sqlite3"], "--format ros2-sqlite3", None),
     ("simulate-duration", ["simulate", "corridor", "--out", "{T}/x.bag", "--duration", "-1"],
      "--duration", None),
+    ("simulate-laser-step-tiny", ["simulate", "corridor", "--out", "{T}/x.bag", "--laser-step",
+                                  "1e-9"], "gives 2.7e+11 beams over 270 deg; expected at most", None),
     ("simulate-seed", ["simulate", "corridor", "--out", "{T}/x.bag", "--seed", "-1"], "--seed", None),
     ("simulate-config-missing", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                  "{D}/nope_sim.yaml"], "nope_sim.yaml", None),
@@ -333,6 +416,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                                   "{D}/sim_not_yaml.yaml"], "sim_not_yaml.yaml", None),
     ("simulate-config-bad-key", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
                                  "{D}/sim_bad_key.yaml"], "range_maxx_m", None),
+    ("simulate-config-duplicate-key", ["simulate", "corridor", "--out", "{T}/x.bag", "--config",
+                                       "{D}/sim_dup.yaml"], "key 'rate_hz' given twice", None),
     ("simulate-set", ["simulate", "corridor", "--out", "{T}/x.bag", "--set", "laser.nope=1"],
      "laser.nope", None),
     ("simulate-write-maps-is-file", ["simulate", "corridor", "--write-maps", "{T}/file"],
@@ -349,8 +434,12 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "logs", None),
     ("batch-manifest-missing-log", ["batch", "{D}/manifest_missing_log.yaml", "--out", "{T}/out"],
      "nope.bag", None),
+    ("batch-manifest-duplicate-key", ["batch", "{D}/manifest_dup.yaml", "--out", "{T}/out"],
+     "manifest_dup.yaml' line 6: key 'a' given twice", None),
     ("batch-manifest-seeds", ["batch", "{D}/manifest_bad_seeds.yaml", "--out", "{T}/out"], "seeds",
      None),
+    ("batch-manifest-seeds-huge", ["batch", "{D}/manifest_seeds_huge.yaml", "--out", "{T}/out"],
+     "seeds: 100000000000; expected a count of at most 100000", None),
     ("batch-manifest-param", ["batch", "{D}/manifest_bad_param.yaml", "--out", "{T}/out"],
      "max_particle", None),
     ("batch-manifest-bad-map", ["batch", "{D}/manifest_bad_map.yaml", "--out", "{T}/out"],
@@ -370,6 +459,8 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "is a folder", None),
     ("tune-space-unknown-parameter", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_bad.yaml",
                                       "--out", "{T}/out"], "max_particle", None),
+    ("tune-space-duplicate-key", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_dup.yaml",
+                                  "--out", "{T}/out"], "key 'alpha1' given twice", None),
     ("tune-space-order", ["tune", "{D}/manifest.yaml", "--space", "{D}/space_order.yaml",
                           "--out", "{T}/out"], "alpha1", None),
     ("tune-seed", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out", "{T}/out",
@@ -378,8 +469,17 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
                           "{T}/out", "--trials", "many"], "--trials", None),
     ("tune-out-exists", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
                          "{T}/out"], "exists; pass --force", "exists"),
+    ("tune-out-is-file-force", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
+                                "{T}/file", "--force"], "is a file, not a folder", "file"),
     ("tune-out-parent-is-file", ["tune", "{D}/manifest.yaml", "--space", "{D}/space.yaml", "--out",
                                  "{T}/file/t"], "is a file, not a folder", "file"),
+    # plan-tags, simulate --route: routes far off the map
+    ("plan-tags-route-far", ["plan-tags", M, "--route", "{D}/route_far.csv", "--out",
+                             "{T}/tags.yaml"], "route_far.csv': crosses a wall", None),
+    ("plan-tags-route-huge", ["plan-tags", M, "--route", "{D}/route_huge.csv", "--out",
+                              "{T}/tags.yaml"], "route_huge.csv': crosses a wall", None),
+    ("simulate-route-huge", ["simulate", "--map", M, "--route", "{D}/route_huge.csv", "--out",
+                             "{T}/x.bag"], "route_huge.csv': crosses a wall", None),
     # usage
     ("unknown-command", ["localize"], "localize", None),
 ]
@@ -424,6 +524,16 @@ def test_bad_input(D: Path, tmp_path: Path, args: list[str], fragment: str,
 
 
 # ----------------------------------------------------------------------------- beyond one line
+
+
+def test_yaml_merge_keys_may_still_be_overridden(tmp_path: Path) -> None:
+    """A key given twice is refused, but a merge key's value overridden is YAML, not a slip."""
+    from tagloc_cli.params import load_params_file
+
+    p = tmp_path / "p.yaml"
+    p.write_text("base: &b {alpha1: 0.1, alpha2: 0.2}\namcl:\n  ros__parameters:\n"
+                 "    <<: *b\n    alpha1: 0.3\n")
+    assert load_params_file(p) == {"alpha1": 0.3, "alpha2": 0.2}
 
 
 def test_missing_output_folders_are_created(D: Path, tmp_path: Path) -> None:
@@ -654,3 +764,53 @@ def test_an_unwritable_output_is_refused_before_any_work(shared_ro: Path, comman
     assert res.returncode == 2, (res.returncode, res.stderr)
     assert res.stderr == f"tagloc: error: cannot write {out!r}: permission denied\n"
     assert sorted(p.name for p in (shared_ro / "RO").iterdir()) == []
+
+
+def test_ctrl_c_is_one_line_and_exit_130_leaving_nothing(D: Path, tmp_path: Path,
+                                                          monkeypatch) -> None:
+    """Ctrl-C mid-replay: 'tagloc: interrupted' (typer alone exits 130 silently), no run folder."""
+    from tagloc_cli.cli import replay_cmd
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(replay_cmd, "_run_replay", interrupted)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["replay", str(D / "log.bag"), "--map", str(D / "corridor.yaml"),
+                                   "--out", str(out), "--quiet"])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert [ln for ln in res.stderr.splitlines() if ln.strip()] == ["tagloc: interrupted"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_mid_detect_removes_the_annotations_it_wrote(D: Path, tmp_path: Path,
+                                                            monkeypatch) -> None:
+    """detect --annotate writes an image per frame as it goes; interrupted after two frames,
+    those two are removed (and the folder it made), images already there are kept."""
+    from tagloc_cli.tags import recorded
+
+    original = recorded.frames_of_inputs
+
+    def two_then_ctrl_c(*args, **kwargs):
+        for i, fr in enumerate(original(*args, **kwargs)):
+            if i == 2:
+                raise KeyboardInterrupt
+            yield fr
+
+    monkeypatch.setattr(recorded, "frames_of_inputs", two_then_ctrl_c)
+    made = tmp_path / "new" / "ann"
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(made)])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert res.stderr.strip().splitlines()[-1] == "tagloc: interrupted"
+    assert not made.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "mine.png").write_bytes(b"keep me")
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(kept)])
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert [p.name for p in kept.iterdir()] == ["mine.png"]
+    # and uninterrupted, the frames are written (the test interrupts real work)
+    monkeypatch.setattr(recorded, "frames_of_inputs", original)
+    res = CliRunner().invoke(app, ["detect", str(D / "log.bag"), "--annotate", str(made)])
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert len(list(made.glob("*.png"))) >= 3

@@ -29,7 +29,7 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from tagloc_cli.errors import MapError
-from tagloc_cli.io_utils import atomic_path, check_input_file, write_text_atomic
+from tagloc_cli.io_utils import atomic_path, check_input_file, read_yaml, write_text_atomic
 
 T = TypeVar("T")
 
@@ -112,8 +112,16 @@ class OccupancyMap:
         return g
 
     def world_to_cell(self, xy: ArrayLike) -> NDArray[np.int64]:
-        """World points ``[..., 2]`` to integer cells ``[..., 2]`` = (col, row) (floor)."""
-        return np.floor(self.world_to_grid(xy)).astype(np.int64)
+        """World points ``[..., 2]`` to integer cells ``[..., 2]`` = (col, row) (floor).
+
+        Points too far off (1e300 m, or any on a map of 1e-300 m cells) or not finite get a cell
+        far outside every grid, silently: an int64 cannot hold their grid coordinates, and numpy
+        would print its own warnings beside the caller's one-line error.
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            g = np.floor(self.world_to_grid(xy))
+        g = np.nan_to_num(g, copy=False, nan=-1.0)
+        return np.clip(g, -2.0**62, 2.0**62, out=g).astype(np.int64)
 
     def cell_to_world(self, cells: ArrayLike) -> NDArray[np.float64]:
         """Cells ``[..., 2]`` = (col, row) to the world position of their centres."""
@@ -386,10 +394,7 @@ def load_map(path: Path | str, pixel_rule: str | None = None) -> OccupancyMap:
     """
     path = Path(path)
     check_input_file(path, "map YAML", MapError)
-    try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError):
-        raise MapError(f"map {str(path)!r} is not a valid YAML file") from None
+    meta = read_yaml(path, "map", MapError)
     if not isinstance(meta, dict):
         raise MapError(f"map {str(path)!r}: expected a mapping with keys {list(_REQUIRED)}")
     missing = [k for k in _REQUIRED if k not in meta]

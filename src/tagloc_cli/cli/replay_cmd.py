@@ -12,7 +12,6 @@ and appended to :func:`replay`'s own options in :func:`register`.
 from __future__ import annotations
 
 import inspect
-import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -111,7 +110,8 @@ def replay(
     with user_errors():
         if not log.exists():
             raise_missing("log", log)
-        check_output_path(out_dir, force, "run folder")
+        check_output_path(out_dir, force, "run folder", folder=True,
+                          inputs=(log, map_path, tags, params_file, camera_info))
         file_params: dict[str, Any] = load_params_file(params_file) if params_file else {}
         filter_params, fusion_params = split_overrides({**file_params, **overrides})
         if mode == "fused" and tags is None:
@@ -129,7 +129,10 @@ def replay(
             odom_max_gap_s=odom_max_gap_s, degradation=_degradation(degrade or [], mode))
         from tagloc_cli.mcl import AmclParams
 
-        used = AmclParams.from_mapping(filter_params).to_dict()
+        # an error names where the value came from: the file or the option
+        sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
+        sources.update({k: f"--{k.replace('_', '-')}" for k in overrides})
+        used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
         result = _run_replay(config, quiet, out_dir, used)
         for w in result.counters.warnings:
             print_warning(w)
@@ -206,8 +209,11 @@ def _parse_cov(text: str) -> tuple[float, float, float]:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != 3 or not all(math.isfinite(v) and v >= 0 for v in vals):
-        raise ParamError(f"--initial-cov: expected 'var_x,var_y,var_yaw' (non-negative), got {text!r}")
+    from tagloc_cli.mcl.params import MAX_INITIAL_VAR
+
+    if len(vals) != 3 or not all(0 <= v <= MAX_INITIAL_VAR for v in vals):  # NaN fails too
+        raise ParamError(f"--initial-cov: expected 'var_x,var_y,var_yaw' (each in [0, "
+                         f"{MAX_INITIAL_VAR:g}]), got {text!r}")
     return (vals[0], vals[1], vals[2])
 
 

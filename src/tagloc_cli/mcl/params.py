@@ -19,10 +19,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from tagloc_cli.errors import ParamError
-from tagloc_cli.io_utils import check_input_file
+from tagloc_cli.io_utils import check_input_file, read_yaml
 
 MOTION_MODELS = {
     "nav2_amcl::DifferentialMotionModel": "differential",
@@ -42,6 +40,12 @@ LASER_MODELS = (*NAV2_LASER_MODELS, "likelihood_field_tempered", "beam_tempered"
 # What a scan's header stamp means for de-skew (the keys of mcl/deskew.py's stamp fractions).
 SCAN_STAMPS = ("first_beam", "mid_sweep", "last_beam")
 SCAN_DESKEW = ("auto", "true", "false")
+#: The most particles tagloc accepts (max_particles): ten million, 5000x nav2's default 2000;
+#: its poses and log-weights alone are 320 MB (4 float64 per particle).
+MAX_PARTICLES_LIMIT = 10_000_000
+#: The largest initial variance (m^2, rad^2) accepted: a 1000 km standard deviation. Beyond it the
+#: particles' KLD bins overflow int64 (a variance of 1e300 ended in an OverflowError).
+MAX_INITIAL_VAR = 1e12
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
 # ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
@@ -153,7 +157,9 @@ class AmclParams:
         """Check ranges; raise :class:`ParamError` naming the parameter, value and expectation."""
         def need(ok: bool, name: str, expected: str) -> None:
             if not ok:
-                raise ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}")
+                exc = ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}")
+                exc.param = name
+                raise exc
 
         for name in ("alpha1", "alpha2", "alpha3", "alpha4", "alpha5"):
             need(getattr(self, name) >= 0.0, name, "a number >= 0")
@@ -175,6 +181,11 @@ class AmclParams:
         need(self.min_particles >= 1, "min_particles", "an integer >= 1")
         need(self.max_particles >= self.min_particles, "max_particles",
              f"an integer >= min_particles ({self.min_particles})")
+        # DEPARTURE: nav2 has no upper bound; the filter starts with max_particles particles
+        # (as nav2's pf_init does), so a slip of a few digits would end in a MemoryError.
+        need(self.max_particles <= MAX_PARTICLES_LIMIT, "max_particles",
+             f"an integer <= {MAX_PARTICLES_LIMIT} (the filter allocates max_particles "
+             "particles at the start)")
         need(0.0 < self.pf_err < 1.0, "pf_err", "a number in (0, 1)")
         need(self.pf_z > 0.0, "pf_z", "a number > 0")
         need(0.0 <= self.recovery_alpha_slow <= 1.0, "recovery_alpha_slow", "a number in [0, 1]")
@@ -186,7 +197,8 @@ class AmclParams:
         need(0.0 < self.kld_bin_yaw_rad <= 2.0 * math.pi, "kld_bin_yaw_rad", "a number in (0, 2 pi]")
         need(self.converged_dist_m > 0.0, "converged_dist_m", "a number > 0")
         for name in ("initial_cov_xx", "initial_cov_yy", "initial_cov_aa"):
-            need(getattr(self, name) >= 0.0, name, "a number >= 0")
+            need(0.0 <= getattr(self, name) <= MAX_INITIAL_VAR, name,
+                 f"a number in [0, {MAX_INITIAL_VAR:g}]")
         need(self.tempered_effective_beams > 0.0, "tempered_effective_beams", "a number > 0")
         need(0.0 <= self.tempered_min_ess < 1.0, "tempered_min_ess", "a number in [0, 1)")
         need(self.beam_cutoff_sigmas >= 3.0, "beam_cutoff_sigmas", "a number >= 3")
@@ -205,8 +217,13 @@ class AmclParams:
     # ------------------------------------------------------------------ mapping I/O
 
     @classmethod
-    def from_mapping(cls, mapping: dict[str, Any], *, source: str = "parameters") -> AmclParams:
-        """Build from a mapping of nav2 names; unknown names and bad values raise ParamError."""
+    def from_mapping(cls, mapping: dict[str, Any], *, source: str = "parameters",
+                     sources: dict[str, str] | None = None) -> AmclParams:
+        """Build from a mapping of nav2 names; unknown names and bad values raise ParamError.
+
+        ``sources``: where each name's value came from (a file, an option), named in the error
+        instead of ``source`` when that value is the one to blame."""
+        where = sources or {}
         if not isinstance(mapping, dict):
             raise ParamError(f"{source}: expected a mapping of AMCL parameters, got "
                              f"{type(mapping).__name__}")
@@ -226,7 +243,7 @@ class AmclParams:
                 close = difflib.get_close_matches(name, list(valid) + sorted(IGNORED_NAV2_KEYS), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 raise ParamError(f"{source}: unknown AMCL parameter {name!r}{hint}")
-            kwargs[name] = _coerce(name, value, valid[name].type, source)
+            kwargs[name] = _coerce(name, value, valid[name].type, where.get(name, source))
         parts = kwargs.pop("_initial_pose_parts", None)
         if parts is not None and "initial_pose" not in kwargs:
             kwargs["initial_pose"] = _coerce("initial_pose", parts, "tuple", source)
@@ -237,7 +254,8 @@ class AmclParams:
         try:
             return params.validate()
         except ParamError as exc:
-            raise ParamError(f"{source}: {exc}") from None
+            blamed = where.get(exc.param, source) if exc.param is not None else source
+            raise ParamError(f"{blamed}: {exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain mapping (YAML/JSON friendly) that :meth:`from_mapping` reads back."""
@@ -318,10 +336,7 @@ def load_amcl_params(path: Path | str, overrides: dict[str, Any] | None = None) 
     """Read AMCL parameters from a YAML file (plain mapping or nav2 file), then apply overrides."""
     path = Path(path)
     check_input_file(path, "parameter file", ParamError)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError):
-        raise ParamError(f"parameter file {str(path)!r} is not valid YAML") from None
+    doc = read_yaml(path, "parameter file", ParamError)
     mapping = dict(extract_amcl_mapping(doc, source=f"parameter file {str(path)!r}"))
     if overrides:
         mapping.update(overrides)
