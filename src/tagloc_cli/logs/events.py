@@ -321,11 +321,9 @@ def tf_matrices(rows: list[TfRow]) -> F64:
 
 
 def tf_matrices_of(v: F64) -> F64:
-    """:func:`tf_matrices` of ``(N, 7)`` rows ``[tx, ty, tz, qx, qy, qz, qw]`` (changed in place).
-
-    Silent on absurd quaternions (a component >= 1e154 or inf: the norm overflows, inf / inf),
-    as :func:`se3_scalar`'s Python floats are: the fields are the same bits either way, and what
-    a log prints on stderr must not depend on whether its topic took the batch path."""
+    """:func:`tf_matrices` of ``(N, 7)`` rows ``[tx, ty, tz, qx, qy, qz, qw]`` (changed in place);
+    silent on absurd quaternions (>= 1e154, inf) as :func:`se3_scalar` is: same bits, and stderr
+    must not depend on whether a topic took the batch path."""
     q = v[:, 3:]
     q[~np.any(q, axis=1)] = (0.0, 0.0, 0.0, 1.0)  # unset orientation: identity
     with np.errstate(over="ignore", invalid="ignore"):
