@@ -105,6 +105,8 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_huge.yaml", "max_particles: 100000000000\n")  # a few digits too many: 2 TiB
     w("params_cov_huge.yaml", "initial_cov_xx: 1.0e+300\n")
     w("params_nan.yaml", "alpha1: .nan\n")
+    w("params_gate_neg.yaml", "tag_gate_chi2: -1.0\n")
+    w("params_gate_type.yaml", "tag_max_age_s: soon\n")
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
     w("params_list.yaml", "- alpha1\n")
@@ -277,6 +279,15 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
      "params_nan.yaml': parameter 'alpha1' = nan; expected a finite number", None),
     ("replay-option-names-the-option", [*REPLAY, "--params", "{D}/params_nan.yaml", "--alpha1", "-1"],
      "--alpha1: parameter 'alpha1' = -1.0; expected a number >= 0", None),
+    ("replay-fusion-param-names-the-file", [*REPLAY, "--mode", "fused", "--tags", "{D}/corridor_tags.yaml",
+      "--params", "{D}/params_gate_neg.yaml"],
+     "params_gate_neg.yaml': tag_gate_chi2: expected a positive number, got -1.0", None),
+    ("replay-fusion-type-names-the-file", [*REPLAY, "--mode", "fused", "--tags", "{D}/corridor_tags.yaml",
+      "--params", "{D}/params_gate_type.yaml"],
+     "params_gate_type.yaml': tag-fusion parameter tag_max_age_s: expected float", None),
+    ("replay-fusion-option-names-the-option", [*REPLAY, "--mode", "fused", "--tags",
+      "{D}/corridor_tags.yaml", "--params", "{D}/params_gate_neg.yaml", "--tag-gate-chi2", "0"],
+     "--tag-gate-chi2: tag_gate_chi2: expected a positive number, got 0.0", None),
     ("replay-params-order", [*REPLAY, "--params", "{D}/params_order.yaml"], "particles", None),
     ("replay-params-type", [*REPLAY, "--params", "{D}/params_type.yaml"], "alpha1", None),
     ("replay-params-list", [*REPLAY, "--params", "{D}/params_list.yaml"], "params_list.yaml", None),

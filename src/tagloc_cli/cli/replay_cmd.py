@@ -133,6 +133,10 @@ def replay(
         sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
         sources.update({k: f"--{k.replace('_', '-')}" for k in overrides})
         used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
+        if mode == "fused":  # the fusion's values too, before the log is read
+            from tagloc_cli.fusion import FusionParams
+
+            FusionParams.from_mapping(fusion_params, sources=sources)
         result = _run_replay(config, quiet, out_dir, used)
         for w in result.counters.warnings:
             print_warning(w)

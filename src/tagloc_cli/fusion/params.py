@@ -61,7 +61,22 @@ class FusionParams:
     tag_source: str = "auto"  # images | detections (a recorded topic) | auto (images when both)
 
     @classmethod
-    def from_mapping(cls, data: dict[str, Any]) -> FusionParams:
+    def from_mapping(cls, data: dict[str, Any], *,
+                     sources: dict[str, str] | None = None) -> FusionParams:
+        """Build from a mapping of tagloc names; unknown names and bad values raise ParamError.
+
+        ``sources``: where each name's value came from (a file, an option), named first in the
+        error when that value is the one to blame (as :meth:`AmclParams.from_mapping`)."""
+        try:
+            return cls._from_mapping(data)
+        except ParamError as exc:
+            where = (sources or {}).get(exc.param or "")
+            if where is None:
+                raise
+            raise ParamError(f"{where}: {exc}") from None
+
+    @classmethod
+    def _from_mapping(cls, data: dict[str, Any]) -> FusionParams:
         names = {f.name: f for f in fields(cls)}
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
@@ -86,50 +101,50 @@ class FusionParams:
                 else:
                     kwargs[key] = str(value)
             except (TypeError, ValueError):
-                raise ParamError(f"tag-fusion parameter {key}: expected {type(default).__name__}, "
-                                 f"got {value!r}") from None
+                raise _bad(key, f"expected {type(default).__name__}, got {value!r}",
+                           "tag-fusion parameter ") from None
         p = cls(**kwargs)
         p.validate()
         return p
 
     def validate(self) -> None:
         if self.tag_update not in TAG_UPDATES:
-            raise ParamError(f"tag_update: expected one of {list(TAG_UPDATES)}, got {self.tag_update!r}")
+            raise _bad("tag_update", f"expected one of {list(TAG_UPDATES)}, got {self.tag_update!r}")
         if self.tag_source not in TAG_SOURCES:
-            raise ParamError(f"tag_source: expected one of {list(TAG_SOURCES)}, got {self.tag_source!r}")
+            raise _bad("tag_source", f"expected one of {list(TAG_SOURCES)}, got {self.tag_source!r}")
         if self.tag_frames not in TAG_FRAMES:
-            raise ParamError(f"tag_frames: expected one of {list(TAG_FRAMES)}, got {self.tag_frames!r}")
+            raise _bad("tag_frames", f"expected one of {list(TAG_FRAMES)}, got {self.tag_frames!r}")
         if self.tag_detector not in TAG_DETECTORS:
-            raise ParamError(f"tag_detector: expected one of {list(TAG_DETECTORS)}, got "
-                             f"{self.tag_detector!r}")
+            raise _bad("tag_detector", f"expected one of {list(TAG_DETECTORS)}, got "
+                       f"{self.tag_detector!r}")
         if not (self.tag_quad_decimate >= 1.0 and math.isfinite(self.tag_quad_decimate)):
-            raise ParamError(f"tag_quad_decimate: expected a number >= 1, got {self.tag_quad_decimate}")
+            raise _bad("tag_quad_decimate", f"expected a number >= 1, got {self.tag_quad_decimate}")
         if not 0.0 <= self.tag_decode_sharpening <= 10.0:
-            raise ParamError(f"tag_decode_sharpening: expected a number in [0, 10], got "
-                             f"{self.tag_decode_sharpening}")
+            raise _bad("tag_decode_sharpening", f"expected a number in [0, 10], got "
+                       f"{self.tag_decode_sharpening}")
         if self.tag_detect_ahead not in TAG_DETECT_AHEAD:
-            raise ParamError(f"tag_detect_ahead: expected one of {list(TAG_DETECT_AHEAD)}, got "
-                             f"{self.tag_detect_ahead!r}")
+            raise _bad("tag_detect_ahead", f"expected one of {list(TAG_DETECT_AHEAD)}, got "
+                       f"{self.tag_detect_ahead!r}")
         if self.tag_nthreads < 1:
-            raise ParamError(f"tag_nthreads: expected at least 1, got {self.tag_nthreads}")
+            raise _bad("tag_nthreads", f"expected at least 1, got {self.tag_nthreads}")
         if not 0.0 < self.tag_resample_fraction <= 1.0:
-            raise ParamError(f"tag_resample_fraction: expected a number in (0, 1], got "
-                             f"{self.tag_resample_fraction}")
+            raise _bad("tag_resample_fraction", f"expected a number in (0, 1], got "
+                       f"{self.tag_resample_fraction}")
         for name in ("tag_single_inflation", "tag_max_distance_m", "tag_max_age_s", "tag_sigma_px",
                      "tag_gate_chi2", "tag_max_reprojection_px"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
-                raise ParamError(f"{name}: expected a positive number, got {v}")
+                raise _bad(name, f"expected a positive number, got {v}")
         for name in ("tag_min_sigma_xy_m", "tag_min_sigma_yaw_rad", "tag_lost_s", "tag_lost_ratio",
                      "tag_level_sigma_rad", "tag_ambiguity_chi2", "tag_confirm_s",
                      "tag_min_decision_margin"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
-                raise ParamError(f"{name}: expected a non-negative number, got {v}")
+                raise _bad(name, f"expected a non-negative number, got {v}")
         if self.tag_lost_ratio > 1.0:
-            raise ParamError(f"tag_lost_ratio: expected a number in [0, 1], got {self.tag_lost_ratio}")
+            raise _bad("tag_lost_ratio", f"expected a number in [0, 1], got {self.tag_lost_ratio}")
         if self.tag_lost_fixes < 1:
-            raise ParamError(f"tag_lost_fixes: expected at least 1, got {self.tag_lost_fixes}")
+            raise _bad("tag_lost_fixes", f"expected at least 1, got {self.tag_lost_fixes}")
 
     def to_dict(self, tag_family: str | None = None) -> dict[str, Any]:
         """Every parameter by name; ``tag_family`` (the tag map's, when this one's is empty) gives
@@ -145,6 +160,14 @@ class FusionParams:
             return {}
         return {"quad_decimate": self.tag_quad_decimate, "refine_edges": self.tag_refine_edges,
                 "decode_sharpening": self.tag_decode_sharpening, "nthreads": self.tag_nthreads}
+
+
+def _bad(name: str, expected: str, prefix: str = "") -> ParamError:
+    """'NAME: expected ...' for one parameter's value, which ``ParamError.param`` names for the
+    caller (:meth:`FusionParams.from_mapping` adds where the value came from)."""
+    exc = ParamError(f"{prefix}{name}: {expected}")
+    exc.param = name
+    return exc
 
 
 def _as_bool(value: Any) -> bool:
