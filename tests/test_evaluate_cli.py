@@ -1,7 +1,9 @@
 from __future__ import annotations
 
 import json
+import re
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -176,3 +178,29 @@ def test_table_to_a_pipe_is_never_cut(tmp_path):
     line = next(ln for ln in res.stdout.splitlines() if name in ln)
     assert "Fused (hybrid)" in line and f"{row['position_mean_m']:.3f}" in line
     assert f"{row['yaw_max_rad']:.3f}" in line
+
+
+def test_a_ground_truth_far_from_the_estimates_is_warned_of(tmp_path):
+    """A ground truth in another frame (1000 m off): the errors are that offset, and one stderr
+    line says the two do not overlap, naming both files; the metrics are the same as without it."""
+    from tagloc_cli.trajectory.tum import read_tum, write_tum
+
+    gt = make_ground_truth(tmp_path / "gt.tum")
+    g = read_tum(gt)
+    far = tmp_path / "gt_far.tum"
+    write_tum(far, g.stamps_ns, g.poses + np.array([1000.0, 0.0, 0.0]))
+    run = make_run(tmp_path / "run", offset_m=0.05, noise_m=0.001)
+    docs, warned = {}, {}
+    for name, truth, args in (("near", gt, []), ("far", far, []), ("far_se2", far, ["--align", "se2"])):
+        res = run_cli(run, "-g", truth, "-o", tmp_path / name, "-q", *args)
+        assert res.exit_code == 0, res.stderr
+        assert res.stdout.strip() == str(tmp_path / name)  # data on stdout, unchanged
+        docs[name] = json.loads((tmp_path / name / "metrics.json").read_text())["runs"][0]["metrics"]
+        warned[name] = [ln for ln in res.stderr.splitlines() if "do not overlap" in ln]
+    assert warned["near"] == [] and warned["far_se2"] == []  # aligned: the metrics overlap
+    assert len(warned["far"]) == 1, warned
+    line = warned["far"][0]
+    assert line.startswith("tagloc: warning: ") and "gt_far.tum" in line and "trajectory.tum" in line
+    gap_m = float(re.search(r"overlap: (\S+) m apart, more than either spans", line).group(1))
+    assert 900.0 < gap_m < 1000.0  # 1000 m less the trajectory's own width
+    assert docs["far"]["position_m"]["mean"] == pytest.approx(1000.0, abs=1.0)  # still measured

@@ -71,6 +71,26 @@ def apply_transform(transform: ArrayLike, poses: ArrayLike) -> F64:
     return geometry.se2_compose(np.asarray(transform, np.float64)[None, :], poses)
 
 
+#: Below this gap two trajectories' extents are never called apart (a robot standing still spans
+#: ~0 m: a filter 0.3 m off it is an error to measure, not another frame).
+MIN_APART_M = 1.0
+
+
+def extents_apart(a_xy: ArrayLike, b_xy: ArrayLike) -> tuple[float, float, float] | None:
+    """(gap, diameter of a, diameter of b) when the bounding boxes of the positions ``a_xy`` and
+    ``b_xy`` are farther apart than either box's diagonal (and than :data:`MIN_APART_M`): two
+    trajectories that share no ground at all, as one in another frame (odom for map, a datum
+    1000 m off) does; None when they overlap or are near, or either is empty."""
+    a = np.asarray(a_xy, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(b_xy, dtype=np.float64).reshape(-1, 2)
+    if not (len(a) and len(b)):
+        return None
+    a_lo, a_hi, b_lo, b_hi = a.min(axis=0), a.max(axis=0), b.min(axis=0), b.max(axis=0)
+    gap = float(np.hypot(*np.maximum(0.0, np.maximum(b_lo - a_hi, a_lo - b_hi))))
+    da, db = float(np.hypot(*(a_hi - a_lo))), float(np.hypot(*(b_hi - b_lo)))
+    return (gap, da, db) if gap > max(da, db, MIN_APART_M) else None
+
+
 def alignment_transform(mode: str, est_poses: ArrayLike, gt_poses: ArrayLike) -> F64:
     """The transform for ``mode`` (``none`` gives the identity)."""
     if mode == "none":

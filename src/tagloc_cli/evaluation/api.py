@@ -38,7 +38,12 @@ import numpy as np
 
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError
-from tagloc_cli.evaluation.alignment import ALIGN_MODES, alignment_transform, apply_transform
+from tagloc_cli.evaluation.alignment import (
+    ALIGN_MODES,
+    alignment_transform,
+    apply_transform,
+    extents_apart,
+)
 from tagloc_cli.evaluation.association import associate, auto_max_gap_s, interpolate_poses
 from tagloc_cli.evaluation.ground_truth import (
     GroundTruthSource,
@@ -417,6 +422,15 @@ def _run_evaluation(
         warnings.append(
             f"no RPE pairs over {m.rpe.delta_m:g} m ({m.rpe.pairs} pairs; the matched estimate "
             f"travels {path_m:.3g} m); a smaller --delta gives some"
+        )
+    # (the matched, aligned estimates: what the metrics compare; the metrics are unchanged)
+    apart = extents_apart(ev.matched_est[:, :2], a.gt_poses[:, :2])
+    if apart is not None:
+        warnings.append(
+            f"ground truth {gt_desc!r} and estimates {run.estimate.source or str(run.path)!r} do "
+            f"not overlap: {apart[0]:.3g} m apart, more than either spans ({apart[2]:.3g} m, "
+            f"{apart[1]:.3g} m); a ground truth in another frame (odom for map?) or of another "
+            f"run? the errors measure that offset"
         )
     # The ground truth drawn in the figures: the part the estimate spans.
     t0, t1 = int(run.estimate.stamps_ns[0]), int(run.estimate.stamps_ns[-1])
