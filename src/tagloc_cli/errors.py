@@ -26,9 +26,11 @@ class TagMapError(TaglocError):
 class ParamError(TaglocError):
     """A parameter with a bad name or value."""
 
-    #: The parameter's name, when one parameter is to blame (so a caller merging a file and
-    #: options can say which of them gave it).
-    param: str | None = None
+    def __init__(self, message: str, *, param: str | None = None) -> None:
+        super().__init__(message)
+        #: The parameter's name, when one parameter is to blame (so a caller merging a file and
+        #: options can say which of them gave it).
+        self.param = param
 
 
 class EvaluationError(TaglocError):

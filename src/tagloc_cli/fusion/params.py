@@ -165,9 +165,7 @@ class FusionParams:
 def _bad(name: str, expected: str, prefix: str = "") -> ParamError:
     """'NAME: expected ...' for one parameter's value, which ``ParamError.param`` names for the
     caller (:meth:`FusionParams.from_mapping` adds where the value came from)."""
-    exc = ParamError(f"{prefix}{name}: {expected}")
-    exc.param = name
-    return exc
+    return ParamError(f"{prefix}{name}: {expected}", param=name)
 
 
 def _as_bool(value: Any) -> bool:

@@ -157,9 +157,8 @@ class AmclParams:
         """Check ranges; raise :class:`ParamError` naming the parameter, value and expectation."""
         def need(ok: bool, name: str, expected: str) -> None:
             if not ok:
-                exc = ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}")
-                exc.param = name
-                raise exc
+                raise ParamError(f"parameter {name!r} = {getattr(self, name)!r}; expected {expected}",
+                                 param=name)
 
         for name in ("alpha1", "alpha2", "alpha3", "alpha4", "alpha5"):
             need(getattr(self, name) >= 0.0, name, "a number >= 0")
