@@ -6,6 +6,7 @@ A crash or a user error half-way never leaves a half-written output under the fi
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import shutil
 import tempfile
@@ -112,9 +113,7 @@ class _DuplicateKeyError(Exception):
         self.key, self.line, self.first_line = key, line, first_line
 
 
-_loader: Any = None
-
-
+@functools.cache
 def _unique_key_loader() -> Any:
     """PyYAML's safe loader refusing a key given twice in one mapping.
 
@@ -122,31 +121,28 @@ def _unique_key_loader() -> Any:
     unique); a parameters file with ``alpha1`` twice, a manifest with two parameter sets of one
     name, would silently lose one. Merge keys (``<<``) may still be overridden, as YAML says.
     """
-    global _loader
-    if _loader is None:
-        import yaml
+    import yaml
 
-        # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster)
-        base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    # PERF: libyaml's parser where PyYAML has it (the same objects; 10x faster)
+    base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
-        class UniqueKeyLoader(base):  # type: ignore[misc, valid-type]
-            def construct_mapping(self, node: Any, deep: bool = False) -> Any:
-                seen: dict[Any, int] = {}
-                for key_node, _ in node.value:
-                    if key_node.tag == "tag:yaml.org,2002:merge":
-                        continue
-                    key = self.construct_object(key_node, deep=True)
-                    line = key_node.start_mark.line + 1
-                    try:
-                        if key in seen:
-                            raise _DuplicateKeyError(key, line, seen[key])
-                        seen[key] = line
-                    except TypeError:  # an unhashable key: the base class says so
-                        pass
-                return super().construct_mapping(node, deep)
+    class UniqueKeyLoader(base):  # type: ignore[misc, valid-type]
+        def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                line = key_node.start_mark.line + 1
+                try:
+                    if key in seen:
+                        raise _DuplicateKeyError(key, line, seen[key])
+                    seen[key] = line
+                except TypeError:  # an unhashable key: the base class says so
+                    pass
+            return super().construct_mapping(node, deep)
 
-        _loader = UniqueKeyLoader
-    return _loader
+    return UniqueKeyLoader
 
 
 def read_yaml(path: Path | str, what: str, error: type[TaglocError] = TaglocError) -> Any:
