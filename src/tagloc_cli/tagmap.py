@@ -135,14 +135,8 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
             if key not in entry:
                 raise TagMapError(f"{where}: missing key {key!r}")
         raw_id = entry["id"]
-        # int() alone would take 1.5 as tag 1 and True as tag 1: a slip seen as another tag
-        if isinstance(raw_id, bool) or not isinstance(raw_id, (int, float, str)):
-            raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}")
-        try:
-            tid = int(raw_id)
-        except (TypeError, ValueError, OverflowError):
-            raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}") from None
-        if isinstance(raw_id, float) and raw_id != tid:
+        tid = _exact_int(raw_id)
+        if tid is None:
             raise TagMapError(f"{where}.id: expected an integer, got {raw_id!r}")
         if not 0 <= tid < FAMILY_SIZES[family]:
             raise TagMapError(f"{where}.id: {tid} is not a {family} id; expected 0 .. "
@@ -160,6 +154,18 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
                  if k not in ("id", "size_m", "position", "orientation")}
         tags[tid] = TagPose(tid, size, pos, q / norm, extra)
     return TagMap(family=family, default_size_m=default_size, frame_id=frame_id, tags=tags)
+
+
+def _exact_int(value: Any) -> int | None:
+    """``value`` as an int when it is one exactly (an int, an integral float, a numeral string),
+    else None: int() alone would take 1.5 and True as tag 1, a slip read as another tag."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        return None
+    try:
+        n = int(value)
+    except (ValueError, OverflowError):
+        return None
+    return None if isinstance(value, float) and value != n else n
 
 
 def load_tagmap(path: Path | str) -> TagMap:
