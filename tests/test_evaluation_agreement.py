@@ -355,6 +355,33 @@ def test_tags_and_scans_share_one_reader_and_one_tf_pass(world, tmp_path, monkey
     assert j.summary() is j.summary()  # computed once, however many parts of the report ask
 
 
+def test_a_tag_map_in_another_frame_is_warned_of_once_and_checked_as_map_poses(world, tmp_path):
+    """evaluate --tags takes the tag map's poses as the run's map poses whatever frame it names
+    (no transform between frames): one warning naming the file and both frames, not a refusal;
+    none for 'map' (or ROS 1's '/map')."""
+    from logbuild import N_SCANS, odom_pose, write_log
+    from tagloc_cli.evaluation.judge import judge_run
+    from tagloc_cli.evaluation.run_folder import load_run
+
+    _, room, _ = world
+    log = write_log(tmp_path / "camera.bag", "ros1")
+    run = load_run(_run(tmp_path / "run", log, room, np.array([odom_pose(i) for i in range(N_SCANS)])))
+    body = ("family: tag36h11\ndefault_size_m: 0.2\ntags:\n- id: 0\n  position: [9.0, 0.0, 0.5]\n"
+            "  orientation: [0.0, 0.0, 0.0, 1.0]\n")
+    judged = {}
+    for name, file in (("map", "tags_map.yaml"), ("/map", "tags_slash.yaml"), ("world", "tags_world.yaml")):
+        tags = tmp_path / file
+        tags.write_text(f"frame_id: {name}\n" + body)
+        judged[name] = (tags, judge_run(run, log, room, tags_path=tags))
+    for name in ("map", "/map"):
+        assert not [w for w in judged[name][1].warnings if "frame_id" in w], name
+    tags, j = judged["world"]
+    assert [w for w in j.warnings if "frame_id" in w] == [
+        f"tag map {tags}: frame_id 'world' is not the run's map frame 'map'; its poses are used "
+        "as 'map' poses"]
+    assert j.tag_check is not None
+
+
 def test_a_run_without_ground_truth_or_map_says_what_to_pass(world, tmp_path):
     from tagloc_cli.errors import EvaluationError
 

@@ -2,7 +2,7 @@
 
 Format (YAML)::
 
-    frame_id: map              # the frame the poses are in
+    frame_id: map              # the frame the poses are in (another is warned of, used as map)
     family: tag36h11           # AprilTag family (official name)
     default_size_m: 0.2        # black-border edge length for tags without their own size
     tags:
@@ -55,6 +55,8 @@ class TagMap:
     default_size_m: float = 0.2
     frame_id: str = "map"
     tags: dict[int, TagPose] = field(default_factory=dict)
+    # False when the file names no frame_id (the map's, then): read by frame_id_warning
+    frame_id_given: bool = field(default=True, compare=False)
 
     def size_of(self, tag_id: int) -> float:
         t = self.tags.get(tag_id)
@@ -105,6 +107,9 @@ def _positive(value: Any, where: str) -> float:
     return v
 
 
+#: nav2's default global_frame_id: the frame the filter localizes in (the map's).
+MAP_FRAME = "map"
+
 #: The tag map's top-level keys (per-tag entries may carry extra keys: the survey's statistics).
 TOP_KEYS = ("frame_id", "family", "default_size_m", "tags")
 
@@ -122,7 +127,8 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
     if family not in FAMILIES:
         raise TagMapError(f"{source}: family {family!r} unknown; known: {sorted(FAMILIES)}")
     default_size = _positive(data.get("default_size_m", 0.2), f"{source}: default_size_m")
-    frame_id = str(data.get("frame_id", "map"))
+    raw_frame = data.get("frame_id")
+    frame_id = MAP_FRAME if raw_frame is None else str(raw_frame)  # 'frame_id:' (null) is missing
     raw_tags = data.get("tags")
     if not isinstance(raw_tags, list):
         raise TagMapError(f"{source}: expected key 'tags' with a list of tags, got {raw_tags!r}")
@@ -153,7 +159,8 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
         extra = {k: v for k, v in entry.items()
                  if k not in ("id", "size_m", "position", "orientation")}
         tags[tid] = TagPose(tid, size, pos, q / norm, extra)
-    return TagMap(family=family, default_size_m=default_size, frame_id=frame_id, tags=tags)
+    return TagMap(family=family, default_size_m=default_size, frame_id=frame_id, tags=tags,
+                  frame_id_given=raw_frame is not None)
 
 
 def _exact_int(value: Any) -> int | None:
@@ -173,6 +180,23 @@ def load_tagmap(path: Path | str) -> TagMap:
     check_input_file(path, "tag map", TagMapError)
     data = read_yaml(path, "tag map", TagMapError)
     return tagmap_from_dict(data, str(path))
+
+
+def frame_id_warning(tagmap: TagMap, source: str, global_frame: str = MAP_FRAME, *,
+                     frame_of: str = "the replay's global frame",
+                     named_by: str | None = "global_frame_id") -> str | None:
+    """The one warning line for a tag map whose frame_id is not ``global_frame`` (None when it is,
+    or when the file names no frame_id). Pure: the caller says it through its run's warnings.
+
+    A warning, not a refusal: tagloc has no transform between frames, so the poses are used as
+    they are, and a tag map from another tool that calls the map frame 'world' is right so used.
+    ROS 1's leading '/' names the same frame (tf2 strips it)."""
+    frame = global_frame.lstrip("/") or MAP_FRAME
+    if not tagmap.frame_id_given or tagmap.frame_id.lstrip("/") == frame:
+        return None
+    named = f" ({named_by})" if named_by else ""
+    return (f"tag map {source}: frame_id {tagmap.frame_id!r} is not {frame_of} {frame!r}{named}; "
+            f"its poses are used as {frame!r} poses")
 
 
 def save_tagmap(tagmap: TagMap, path: Path | str) -> None:

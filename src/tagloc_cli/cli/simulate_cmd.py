@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 from typer.core import TyperCommand
 
-from tagloc_cli.cli.common import check_output_path, err, user_errors
+from tagloc_cli.cli.common import check_output_path, err, print_warning, user_errors
 from tagloc_cli.errors import ParamError, SimError
 from tagloc_cli.io_utils import check_input_file, read_yaml
 
@@ -91,10 +91,15 @@ def _world_from_files(map_path: Path, tags_path: Path | None, route: Path,
     from tagloc_cli.maps import load_map
     from tagloc_cli.planning.route import check_route, read_route
     from tagloc_cli.sim.map_world import world_from_files
-    from tagloc_cli.tagmap import load_tagmap
+    from tagloc_cli.tagmap import frame_id_warning, load_tagmap
 
     occ = load_map(map_path)
     tagmap = load_tagmap(tags_path) if tags_path is not None else None
+    # the tags are placed in --map's frame whatever frame the file names: said once, not refused
+    note = None if tagmap is None else frame_id_warning(
+        tagmap, str(tags_path), frame_of="the simulated map's frame", named_by=None)
+    if note is not None:
+        print_warning(note)
     rt = read_route(route, route_source)
     check_route(rt.poses, occ, f"{str(route)!r}", str(map_path))
     return world_from_files(occ, tagmap, rt.poses, map_path.stem)

@@ -183,6 +183,7 @@ def judge_run(run: RunData, log_path: str | Path, map_path: str | Path, *,
         if tags_path is not None:
             check = check_tags(log_path, tags_path, stamps, t.poses, t.cov, topics=topics,
                                base_frame=scans.base_frame, reader=reader)
+            warnings += check.warnings
             if len(check.stamps_ns) == 0:
                 warnings.append(f"--tags: no tag of {str(tags_path)!r} was seen in {str(log_path)!r}")
     k = stamps.size

@@ -17,7 +17,7 @@ not only the time after the first contradiction).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
@@ -51,6 +51,7 @@ class TagCheck:
     offset_yaw_rad: F64
     disagree: NDArray[np.bool_]
     tags_path: str
+    warnings: list[str] = field(default_factory=list)  # the tag map's frame_id, if not the map's
 
     def held(self, stamps_ns: I64) -> NDArray[np.bool_]:
         """Per update: suspect by the tags, i.e. the last fix at or before it disagreed, or the
@@ -87,10 +88,12 @@ def check_tags(log_path: str | Path, tags_path: str | Path, stamps_ns: I64, pose
     from tagloc_cli.fusion.fixes import FrameFixes
     from tagloc_cli.fusion.gaussian import mahalanobis2
     from tagloc_cli.fusion.source import ImageSource, image_camera
-    from tagloc_cli.tagmap import load_tagmap
+    from tagloc_cli.tagmap import frame_id_warning, load_tagmap
 
     st = np.asarray(stamps_ns, dtype=np.int64)
     tagmap = load_tagmap(tags_path)
+    # the fixes take its poses as the run's map poses, whatever frame it names: said, not refused
+    note = frame_id_warning(tagmap, str(tags_path), frame_of="the run's map frame", named_by=None)
     fp = FusionParams.from_mapping({})
     counters = Counters()
     out_t: list[int] = []
@@ -135,4 +138,4 @@ def check_tags(log_path: str | Path, tags_path: str | Path, stamps_ns: I64, pose
             off_a.append(da)
             dis.append(d2 > fp.tag_gate_chi2 and (dm > MIN_OFF_M or da > MIN_OFF_RAD))
     return TagCheck(np.array(out_t, dtype=np.int64), np.array(off_m), np.array(off_a),
-                    np.array(dis, dtype=bool), str(tags_path))
+                    np.array(dis, dtype=bool), str(tags_path), [] if note is None else [note])

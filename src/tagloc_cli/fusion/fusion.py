@@ -46,12 +46,17 @@ class TagFusion:
     def from_config(cls, config: Any, reader: Any, tf: Any, occ_map: Any, counters: Counters,
                     gate: UpdateGate | None = None) -> TagFusion:
         """``gate``: the filter's update gate, to foresee which recorded frames its updates use."""
-        from tagloc_cli.tagmap import load_tagmap
+        from tagloc_cli.mcl.params import global_frame_id
+        from tagloc_cli.tagmap import frame_id_warning, load_tagmap
 
         params = FusionParams.from_mapping(config.fusion)
         if config.tags_path is None:
             raise ParamError("--mode fused needs --tags TAGMAP.yaml")
         tagmap = load_tagmap(config.tags_path)
+        # Used as map poses whatever frame it names (no transform between frames): said once.
+        note = frame_id_warning(tagmap, str(config.tags_path), global_frame_id(config.params))
+        if note is not None:
+            counters.warn_once("tag_map_frame", note)
         log = str(config.log_path)
         initial = getattr(config, "initial", None)
         global_start = getattr(initial, "kind", "") == "global"
