@@ -160,3 +160,44 @@ def test_a_batch_case_carries_the_warning_in_its_warnings(D, tmp_path):
     assert found["world"] == [
         f"tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's global frame 'map' "
         "(global_frame_id); its poses are used as 'map' poses"]
+
+
+def test_batch_says_it_once_for_all_its_cases(D, tmp_path):
+    """The batch's console: one line for the manifest's tag map, however many cases replay it."""
+    from tagloc_cli.batch.cases import tag_map_warnings
+    from tagloc_cli.batch.manifest import load_manifest
+
+    m = tmp_path / "m.yaml"
+    text = (f"logs:\n  - log: {D / 'log.bag'}\n    map: {D / 'corridor.yaml'}\n    tags: "
+            f"{D / 'tags_world.yaml'}\nparams:\n  a: {{mode: amcl}}\n  f: {{mode: fused}}\n"
+            "  g: {mode: fused, alpha1: 0.3}\ndefaults: {max_particles: 300, min_particles: 100}\n"
+            "seeds: 2\n")
+    m.write_text(text)
+    man = load_manifest(m)
+    assert tag_map_warnings(man.logs, [man.sets["a"]]) == []  # amcl mode uses no tag map
+    m.write_text(text.replace("tags_world", "tags_map"))
+    assert tag_map_warnings(load_manifest(m).logs, list(load_manifest(m).sets.values())) == []
+    m.write_text(text.replace("  f: {mode: fused}\n  g: {mode: fused, alpha1: 0.3}\n", "  f: {mode: fused}\n"))
+    res = CliRunner().invoke(app, ["batch", str(m), "--out", str(tmp_path / "out"), "--jobs", "1",
+                                   "--quiet"])
+    assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
+    assert _frame_lines(res.stderr) == [
+        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's "
+        "global frame 'map' (global_frame_id); its poses are used as 'map' poses"]
+    assert tag_map_warnings(man.logs, list(man.sets.values())) == [_frame_lines(res.stderr)[0][17:]]
+
+
+def test_tune_says_it_once_before_its_trials(D, tmp_path):
+    pytest.importorskip("optuna")
+    m = tmp_path / "m.yaml"
+    m.write_text(f"logs:\n  - log: {D / 'log.bag'}\n    map: {D / 'corridor.yaml'}\n    tags: "
+                 f"{D / 'tags_world.yaml'}\nparams:\n  f: {{mode: fused, min_particles: 100, "
+                 "max_particles: 300}\nseeds: [0]\n")
+    space = tmp_path / "space.yaml"
+    space.write_text("alpha1: {low: 0.01, high: 1.0, log: true}\n")
+    res = CliRunner().invoke(app, ["tune", str(m), "--space", str(space), "--trials", "2",
+                                   "--out", str(tmp_path / "tuned"), "--jobs", "1"])
+    assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
+    assert _frame_lines(res.stderr) == [
+        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's "
+        "global frame 'map' (global_frame_id); its poses are used as 'map' poses"]

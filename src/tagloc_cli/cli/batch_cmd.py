@@ -118,6 +118,10 @@ def _run(manifest_path: Path, out_dir: Path, spec_options: tuple[int | None, str
         spec.check()
         manifest = load_manifest(manifest_path)
         check_out_dir(out_dir)  # before the progress display starts
+        from tagloc_cli.batch.cases import tag_map_warnings
+
+        for w in tag_map_warnings(manifest.logs, list(manifest.sets.values())):
+            print_warning(w)
         if quiet:
             result = run_batch(manifest, out_dir, spec, force=force)
         elif progress_lines():

@@ -60,6 +60,12 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
             kwargs["reference"] = load_reference_errors(options["reference_errors"])
         for w in space_warnings(space, base.filter_params, base.fusion_params):
             print_warning(w)
+        from tagloc_cli.batch.cases import tag_map_warnings
+
+        # the tuning and held-out logs' tag maps, with the set tuned (as its trials replay them)
+        held = kwargs.get("holdout_manifest")
+        for w in tag_map_warnings(manifest.logs + ([] if held is None else held.logs), [base]):
+            print_warning(w)
         try:
             result = _run(manifest, space, out_dir, kwargs, quiet, trials)
         except KeyboardInterrupt:
