@@ -63,7 +63,6 @@ def low_match_warning(cases: list[str], what: str = "") -> str:
             "ground truth: set evaluate: {max_gap_s: ...} in the manifest)")
 
 
-
 def tag_map_warnings(logs: list[LogEntry], sets: list[ParamSet]) -> list[str]:
     """One line per tag map of ``logs`` whose frame_id is not the global frame of a fused set of
     ``sets`` (tagmap.frame_id_warning): each case's replay says it into the case's warnings; the
@@ -85,6 +84,7 @@ def tag_map_warnings(logs: list[LogEntry], sets: list[ParamSet]) -> list[str]:
             if note is not None:
                 out.append(note)
     return out
+
 
 class DigestCache:
     """SHA-256 of files and folders, remembered by (absolute path, size, mtime_ns)."""
