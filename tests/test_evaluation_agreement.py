@@ -254,6 +254,33 @@ def test_moved_log_says_where_it_was_and_log_points_at_it(world, tmp_path):
     assert evaluate_runs([run], log_path=log).runs[0].judgement.log_path == str(log)
 
 
+def test_another_log_than_the_runs_is_warned_of_naming_both(world, tmp_path):
+    # D7: --log (or --ground-truth) of another recording scored the run against it in silence.
+    from tagloc_cli.evaluation.ground_truth import GroundTruthSource, other_logs
+    from tagloc_cli.evaluation.run_folder import load_run
+
+    _, room, log = world
+    run = _run(tmp_path / "run", log, room, _truth(np.arange(N)))
+    rj = json.loads((run / "run.json").read_text())
+    rj["log"]["size_bytes"] = log.stat().st_size  # as replay records it
+    (run / "run.json").write_text(json.dumps(rj))
+    other = _log(tmp_path / "other.bag", localizer_dx_m=0.5)  # another recording, same clock
+    res = _evaluate(str(run), "--log", str(other), "--out", str(tmp_path / "r"))
+    assert res.exit_code == 0, res.output
+    [w] = [ln for ln in res.stderr.splitlines() if "warning" in ln]
+    assert "--log" in w and str(other) in w and str(log.resolve()) in w
+    assert f"({other.stat().st_size} bytes)" in w and f"({log.stat().st_size} bytes" in w
+    # The same recording under another name (moved, copied) is no other log.
+    copy = tmp_path / "copy.bag"
+    shutil.copy(log, copy)
+    assert evaluate_runs([run], log_path=copy).warnings == []
+    # A ground-truth log that is not the run's is said too, once even when also given as --log.
+    data = load_run(run)
+    [w] = other_logs(data, GroundTruthSource("log", path=str(other)), other, reads_log=True)
+    assert w.startswith(f"--ground-truth log {str(other)!r}")
+    assert other_logs(data, GroundTruthSource("log", path=str(log)), None, reads_log=True) == []
+
+
 def test_another_map_is_warned_about_with_both_checksums(world, tmp_path):
     _, room, log = world
     run = _run(tmp_path / "run", log, room, _truth(np.arange(N)))

@@ -48,6 +48,7 @@ from tagloc_cli.evaluation.association import associate, auto_max_gap_s, interpo
 from tagloc_cli.evaluation.ground_truth import (
     GroundTruthSource,
     log_has_ground_truth,
+    other_logs,
     parse_ground_truth,
     read_log_ground_truth,
     run_log_path,
@@ -264,6 +265,8 @@ def evaluate_runs(
             progress("evaluate", k, total)
         run = load_run(rd)
         loaded.append(run)
+        run.warnings.extend(other_logs(run, source, log_path,
+                                        map_path is not None or refs is not None))
         if source.kind == "run_log" and run.run_json is not None:
             path, topic = run_log_source(run, log_path)
             if (path, topic) not in has_gt:

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -138,3 +139,63 @@ def log_has_ground_truth(path: str | Path, topic: str | None) -> bool:
         return True  # named: reading it says what is wrong if it is not there
     with open_log(path) as reader:
         return "ground_truth" in reader.roles
+
+
+def log_size_bytes(path: str | Path) -> int:
+    """A log's size as replay records it in run.json (a rosbag2 folder: its files summed)."""
+    p = Path(path)
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+
+
+def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:
+    """A warning when ``used`` (the log given as ``how``: ``--log``, ``--ground-truth``, or the
+    path run.json names) differs in size from the log the run was replayed from (run.json's
+    ``log.size_bytes``); None when it matches or run.json records no size.
+
+    A warning, not an error: a log re-compressed, re-indexed or converted (ROS1 -> rosbag2) holds
+    the same recording in other bytes, and the user may know that. Different sizes under another
+    name is how evaluating against another recording looks (a 16 m "error" otherwise silent)."""
+    log = (run.run_json or {}).get("log")
+    if not isinstance(log, dict):
+        return None
+    want = log.get("size_bytes")
+    if not isinstance(want, int) or isinstance(want, bool) or want <= 0:
+        return None
+    try:
+        got = log_size_bytes(used)
+    except OSError:
+        return None  # reading it says what is wrong
+    if got == want:
+        return None
+    named = log.get("abspath") or log.get("path")
+    return (f"{how} {str(used)!r} ({got} bytes) is not the log this run was replayed from, "
+            f"{named!r} ({want} bytes, run.json): the results compare the run with another "
+            "recording unless it is the same one re-compressed or converted")
+
+
+def other_logs(run: RunData, source: GroundTruthSource, log_path: str | Path | None,
+               reads_log: bool) -> list[str]:
+    """Warnings for the logs this evaluation reads for ``run`` that are not the one it was
+    replayed from (:func:`log_mismatch`), each log once.
+    ``reads_log``: map agreement or an onboard reference reads the run's log."""
+    if run.run_json is None:
+        return []
+    used: list[tuple[str, str]] = []
+    if source.kind == "log" and source.path is not None:
+        used.append((source.path, "--ground-truth log"))
+    if log_path is not None:
+        used.append((str(log_path), "--log"))
+    elif source.kind == "run_log" or reads_log:
+        with contextlib.suppress(EvaluationError):  # said where the log is read
+            used.append((run_log_path(run), "log"))
+    out: list[str] = []
+    seen: set[Path] = set()
+    for path, how in used:
+        key = Path(path).resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        w = log_mismatch(run, path, how)
+        if w is not None:
+            out.append(w)
+    return out
