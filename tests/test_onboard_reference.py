@@ -16,10 +16,12 @@ from tagloc_cli.cli.app import app
 from tagloc_cli.errors import EvaluationError, LogError
 from tagloc_cli.evaluation import onboard
 from tagloc_cli.evaluation.api import evaluate_runs
+from tagloc_cli.evaluation.run_folder import RunData
 from tagloc_cli.logs import LogWriter, build, open_log, typestore_for
 from tagloc_cli.logs.inspect import inspect_log
 from tagloc_cli.logs.localizer import choose_reference, find_localizers, read_reference
 from tagloc_cli.trajectory.tum import write_tum
+from tagloc_cli.trajectory.types import Trajectory
 
 T0 = 1_700_000_000_000_000_000
 DT = 100_000_000  # odometry, ground truth and the run at 10 Hz
@@ -183,6 +185,37 @@ def test_tf_reference_without_any_odometry_says_what_to_pass(tmp_path: Path) -> 
         (cand,) = find_localizers(r)
         with pytest.raises(LogError, match=r"dynamic children of 'odom': \['a', 'b'\].*--base-frame"):
             read_reference(r, cand)
+
+
+def test_reference_log_takes_the_base_the_runs_odometry_came_from(tmp_path: Path) -> None:
+    # D6: a log without an odometry topic whose odom has two moving children (a real robot's
+    # base_footprint and a docking frame): replay was told the base once, and run.json records it.
+    s = typestore_for("ros1")
+    log = tmp_path / "two.bag"
+    st = T0 + DT * np.arange(N, dtype=np.int64)
+    with LogWriter(log, "ros1") as w:
+        w.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i, t in enumerate(st.tolist()):
+            w.write("/tf", t, build.tf_message(s, [(t, "map", "odom", (1.0, 0, 0), (0, 0, 0, 1)),
+                                                   (t, "odom", "a", (0.1 * i, 0, 0), (0, 0, 0, 1)),
+                                                   (t, "odom", "b", (0.0, 0.1 * i, 0), (0, 0, 0, 1))]))
+    run = tmp_path / "run"
+    run.mkdir()
+    write_tum(run / "trajectory.tum", st, np.column_stack([1.0 + 0.0 * st, 0.1 * np.arange(N), 0.0 * st]))
+    (run / "run.json").write_text(json.dumps({"mode": "amcl", "log": {"path": str(log)},
+                                              "topics": {"odom": "/tf", "odom_from_tf": "TF odom -> b"}}))
+    gt = tmp_path / "gt.tum"
+    write_tum(gt, st, np.column_stack([1.0 + 0.0 * st, 0.1 * np.arange(N), 0.0 * st]))
+    ob = evaluate_runs([run], ground_truth=gt, reference="log").runs[0].onboard
+    assert "TF odom -> b" in ob.source
+    assert ob.evaluation.metrics.position_m.max == pytest.approx(0.0, abs=1e-9)
+    # --base-frame still wins over run.json's
+    ob = evaluate_runs([run], ground_truth=gt, reference="log", base_frame="a").runs[0].onboard
+    assert "TF odom -> a" in ob.source and ob.evaluation.metrics.position_m.max > 1.0
+    # a base below the edge's child, as replay describes it
+    rj = {"topics": {"odom_from_tf": "TF odom -> base_footprint (+ static base_footprint -> base_link)"}}
+    one = RunData(run, "r", Trajectory(st[:1], np.zeros((1, 3))), None, rj, None)
+    assert onboard.run_base_frame(one) == "base_link"
 
 
 @pytest.mark.parametrize(("fmt", "name"), FORMATS)

@@ -141,8 +141,9 @@ def evaluate(
     base_frame: Annotated[
         str | None,
         typer.Option("--base-frame", help="The robot's base frame in the log's TF, composed with a "
-                                          "map -> odom reference (default: the only dynamic child "
-                                          "of odom, else the odometry topic)."),
+                                          "map -> odom reference (default: the base the run's "
+                                          "odometry came from, in run.json; else the only "
+                                          "dynamic child of odom, else the odometry topic)."),
     ] = None,
     map_path: Annotated[
         str | None,

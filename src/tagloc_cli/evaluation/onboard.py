@@ -18,6 +18,7 @@ beside the accuracy against ground truth when the log has both.
 from __future__ import annotations
 
 import html
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,10 +97,11 @@ class OnboardReferences:
         self.base_frame = base_frame
         self.map_frame = map_frame
         self.odom_frame = odom_frame
-        self._cache: dict[str, tuple[Any, str, list[str]]] = {}
+        self._cache: dict[tuple[str, str | None], tuple[Any, str, list[str]]] = {}
 
-    def _reference(self, log: str) -> tuple[Any, str, list[str]]:
-        if log not in self._cache:
+    def _reference(self, log: str, base_frame: str | None) -> tuple[Any, str, list[str]]:
+        key = (log, base_frame)
+        if key not in self._cache:
             from tagloc_cli.logs import open_log
             from tagloc_cli.logs.localizer import choose_reference, find_localizers, read_reference
 
@@ -108,23 +110,26 @@ class OnboardReferences:
                 pick = choose_reference(cands, self.topic, log, map_frame=self.map_frame,
                                         odom_frame=self.odom_frame,
                                         topics={t: i.msgtype for t, i in reader.topics.items()})
-                ref = read_reference(reader, pick, base_frame=self.base_frame)
+                ref = read_reference(reader, pick, base_frame=base_frame)
             listed = [c.describe() for c in cands]
             chosen = (f"--reference-topic {self.topic}" if self.topic is not None else
                       f"the best of {len(cands)} candidate(s) (TF map -> odom first, then "
                       "amcl_pose, then by type and message count)")
-            self._cache[log] = (ref, chosen, listed)
-        return self._cache[log]
+            self._cache[key] = (ref, chosen, listed)
+        return self._cache[key]
 
     def agreement(self, run: RunData, log: str, *, align: str = "none", delta_m: float = 1.0,
                   rpe_pairs: str = "consecutive") -> OnboardAgreement:
         """``run`` against the onboard localizer of ``log`` (see the module docstring), aligned
         as the ground truth is (``align``: a localizer whose map frame is not the run's map's
-        needs ``se2``; see :data:`FRAME_HINT_M`)."""
+        needs ``se2``; see :data:`FRAME_HINT_M`). The base frame a map -> odom reference is
+        composed with: ``--base-frame``, else the one the run's odometry came from
+        (:func:`run_base_frame`), else the log's only one."""
         from tagloc_cli.evaluation.api import evaluate_trajectory
 
+        base = self.base_frame if self.base_frame is not None else run_base_frame(run)
         try:
-            ref, chosen, listed = self._reference(log)
+            ref, chosen, listed = self._reference(log, base)
         except TaglocError as exc:
             raise EvaluationError(str(exc)) from None
         traj: Trajectory = ref.at(run.estimate.stamps_ns)
@@ -150,6 +155,24 @@ class OnboardReferences:
                 "fit")
         return OnboardAgreement(ref.output.to_dict(), ref.source, chosen, listed, ev, within,
                                 warnings)
+
+
+#: run.json's topics.odom_from_tf, as replay writes it (TfOdometry.describe): "TF odom -> child",
+#: with " (+ static child -> base)" when the base hangs below the TF edge's child.
+_ODOM_FROM_TF = re.compile(r"^TF \S+ -> (\S+)(?: \(\+ static \S+ -> (\S+)\))?$")
+
+
+def run_base_frame(run: RunData) -> str | None:
+    """The base frame the run's replay took its odometry from TF with (run.json
+    ``topics.odom_from_tf``), or None (odometry from a topic, or not recorded): the same robot
+    base the onboard localizer's map -> odom is composed with, so ``--base-frame`` need not be
+    given twice."""
+    topics = (run.run_json or {}).get("topics")
+    desc = topics.get("odom_from_tf") if isinstance(topics, dict) else None
+    m = _ODOM_FROM_TF.match(desc) if isinstance(desc, str) else None
+    if m is None:
+        return None
+    return m.group(2) or m.group(1)
 
 
 # --------------------------------------------------------------------------- report pieces
