@@ -87,7 +87,9 @@ def test_no_overlap_in_time(setup):
                     + tum_line(BASE_NS + 101 * 10**9, 1, 0, 0) + "\n")
     res = run_cli(a, "-g", late, "-o", root / "rep")
     assert_user_error(res, "1700000000.000..1700000020.000 s",
-                      "1700000100.000..1700000101.000 s", "--max-gap")
+                      "1700000100.000..1700000101.000 s", "do not overlap at all",
+                      "starts 80.000 s after the estimate ends", "--time-offset")
+    assert "--max-gap" not in res.stderr
 
 
 def test_nan_in_poses(setup):

@@ -88,15 +88,32 @@ def test_matches_a_per_sample_reference():
     assert 0 < a.n_matched < 400
 
 
-def test_no_overlap_names_both_ranges_and_option():
+def test_disjoint_time_ranges_are_said_to_be_disjoint_not_a_gap_setting():
+    # D8: no --max-gap can match a ground truth that starts after the estimate ends.
     gt = traj([100.0, 100.05, 100.1], np.zeros((3, 3)), "gt.tum")
     est = traj([1.0, 2.0], np.zeros((2, 3)), "est.tum")
+    for a, b, how in ((gt, est, "starts 98.000 s after the estimate ends"),
+                      (traj([-5.0, -4.5], np.zeros((2, 3)), "gt.tum"), est,
+                       "ends 5.500 s before the estimate starts")):
+        with pytest.raises(EvaluationError) as e:
+            associate(a, b, max_gap_ns=S // 10)
+        msg = str(e.value)
+        assert "do not overlap at all" in msg and how in msg, msg
+        assert "1.000..2.000 s" in msg and "est.tum" in msg and "gt.tum" in msg
+        assert "--max-gap" not in msg and "\n" not in msg
+    with pytest.raises(EvaluationError, match=r"ground truth covers 100\.000\.\.100\.100 s"):
+        associate(gt, est, max_gap_ns=S)
+
+
+def test_no_match_inside_the_range_names_both_ranges_and_option():
+    gt = traj([0.0, 5.0, 10.0], np.zeros((3, 3)), "gt.tum")
+    est = traj([1.0, 2.0], np.zeros((2, 3)), "est.tum")  # inside, but between samples 5 s apart
     with pytest.raises(EvaluationError) as e:
         associate(gt, est, max_gap_ns=S // 10)
     msg = str(e.value)
-    assert "1.000..2.000 s" in msg and "100.000..100.100 s" in msg
+    assert "1.000..2.000 s" in msg and "0.000..10.000 s" in msg and "largest gap 5.000 s" in msg
     assert "--max-gap 0.1 s" in msg and "est.tum" in msg and "gt.tum" in msg
-    assert "\n" not in msg
+    assert "do not overlap" not in msg and "\n" not in msg
 
 
 def test_auto_gap_follows_the_ground_truths_rate():

@@ -108,6 +108,19 @@ def associate(
     idx = np.flatnonzero(b.valid).astype(np.int64)
 
     if idx.size == 0 and require_match:
+        apart_ns = max(int(g[0]) - int(t[-1]), int(t[0]) - int(g[-1])) if n_est else 0
+        if apart_ns > 0:
+            # No --max-gap can match these: say the ranges are disjoint, and by how much.
+            where = "starts" if g[0] > t[-1] else "ends"
+            rel = "after the estimate ends" if g[0] > t[-1] else "before the estimate starts"
+            raise EvaluationError(
+                f"no estimate of {estimate.source!r} could be matched to ground truth "
+                f"{ground_truth.source!r}: their time ranges do not overlap at all (estimate "
+                f"covers {_fmt_range(estimate)}, {n_est} poses; ground truth covers "
+                f"{_fmt_range(ground_truth)}, {g.shape[0]} samples, and {where} "
+                f"{apart_ns / NS_PER_S:.3f} s {rel}); a ground truth of another recording, or "
+                "on another clock (--time-offset shifts its stamps)?"
+            )
         gaps = np.diff(g)
         largest = float(gaps.max()) / NS_PER_S if gaps.size else 0.0
         raise EvaluationError(
