@@ -313,6 +313,12 @@ def test_cli_evaluate_reference_bad_input(tmp_path: Path) -> None:
                                  tmp_path / "r5")[::2])
     assert "'/initialpose' (geometry_msgs/msg/PoseWithCovarianceStamped)" in line
     assert "is not a localizer output" in line and "['/tf', '/amcl_pose']" in line
+    # D19: the ground truth is a pose topic in frame map, left out on purpose: say that
+    line = _one_error_line(*_cli("evaluate", run, "--reference-topic", "/ground_truth", "--out",
+                                 tmp_path / "r6")[::2])
+    assert "'/ground_truth'" in line and "is the log's ground-truth topic" in line
+    assert f"--ground-truth {log}:/ground_truth" in line and "['/tf', '/amcl_pose']" in line
+    assert "not a localizer output" not in line
     line = _one_error_line(*_cli("evaluate", run, "--reference", "gps", "--out", tmp_path / "r3")[::2])
     assert "'gps'" in line and "['log']" in line
     bare = onboard_log(tmp_path / "bare.bag", "ros1", tf="none", amcl=False)

@@ -107,6 +107,7 @@ class OnboardReferences:
 
             with open_log(log) as reader:
                 cands = find_localizers(reader, map_frame=self.map_frame, odom_frame=self.odom_frame)
+                _refuse_ground_truth(reader, self.topic, cands, log)
                 pick = choose_reference(cands, self.topic, log, map_frame=self.map_frame,
                                         odom_frame=self.odom_frame,
                                         topics={t: i.msgtype for t, i in reader.topics.items()})
@@ -155,6 +156,26 @@ class OnboardReferences:
                 "fit")
         return OnboardAgreement(ref.output.to_dict(), ref.source, chosen, listed, ev, within,
                                 warnings)
+
+
+def _refuse_ground_truth(reader: Any, topic: str | None, cands: list[Any], log: str) -> None:
+    """``--reference-topic`` naming the log's ground truth: the candidates leave it out on
+    purpose (agreement with it would be accuracy under another name); say that, rather than
+    that it is no pose topic in the map frame."""
+    from tagloc_cli.logs.roles import is_ground_truth_name
+
+    if topic is None or topic not in reader.topics or any(c.topic == topic for c in cands):
+        return
+    if topic == reader.roles.get("ground_truth"):
+        what = "the log's ground-truth topic"
+    elif is_ground_truth_name(topic):
+        what = "named as ground truth"
+    else:
+        return
+    raise EvaluationError(
+        f"--reference-topic {topic!r} in {log!r} is {what}, never an onboard localizer: evaluate "
+        f"measures accuracy against it (its default, or --ground-truth {log}:{topic}); "
+        f"candidates for --reference: {[c.topic for c in cands] or 'none'}")
 
 
 #: run.json's topics.odom_from_tf, as replay writes it (TfOdometry.describe): "TF odom -> child",
