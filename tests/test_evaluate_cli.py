@@ -135,6 +135,22 @@ def test_bad_align_and_no_ground_truth_for_bare_tum(setup):
                       "--ground-truth")
 
 
+def test_map_agreement_of_a_run_without_its_log_asks_for_log_only(setup):
+    # D25: -g was given; what map agreement lacks is the log its scans come from.
+    from test_evaluation_support import make_map
+
+    root, gt, a, _ = setup
+    m = make_map(root)
+    res = run_cli(a / "trajectory.tum", "--map", m, "-g", gt, "-o", root / "rep")
+    assert_user_error(res, "trajectory.tum", "no run.json naming its log",
+                      "map agreement (the run's scans) reads it: pass --log LOG")
+    assert "--ground-truth" not in res.stderr
+    # a run folder whose log has moved: --log says where it is now (-g would not help)
+    res = run_cli(a, "--map", m, "-g", gt, "-o", root / "rep")
+    assert_user_error(res, "run.bag", "does not exist", "pass --log to say where it is now")
+    assert "--ground-truth" not in res.stderr
+
+
 def test_time_offset_shifts_the_ground_truth(tmp_path):
     """A ground truth on a clock 0.5 s ahead: the moving robot's error is large until the offset
     is given back, then it is the run's own (offset 0.05 m in y, small noise)."""

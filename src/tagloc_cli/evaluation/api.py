@@ -324,7 +324,7 @@ def _run_log(run: RunData, log_path: str | Path | None = None) -> str:
     if run.run_json is None:
         raise EvaluationError(f"estimate {str(run.path)!r} is a bare TUM file: it names no log for "
                               "--reference log")
-    return run_log_path(run, log_path)
+    return run_log_path(run, log_path, purpose="--reference log")
 
 
 def _unique(name: str, names: set[str]) -> str:
@@ -354,7 +354,7 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
         map_file = str(found)
     else:
         map_file = str(map_spec)
-    log = run_log_path(run, log_path)
+    log = run_log_path(run, log_path, purpose="map agreement (the run's scans)")
     maps = {} if maps is None else maps
     try:
         if map_file not in maps:

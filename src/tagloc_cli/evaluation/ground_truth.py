@@ -92,32 +92,32 @@ def read_log_ground_truth(path: str | Path, topic: str | None = None) -> Traject
     return Trajectory(st, poses, positions=positions, quats=quats, source=name)
 
 
-def run_log_path(run: RunData, override: str | Path | None = None) -> str:
+def run_log_path(run: RunData, override: str | Path | None = None, purpose: str | None = None) -> str:
     """The run's log: ``override`` (``--log``, for a log that has moved), else the one its
-    run.json names (found as :func:`resolve_near` finds it)."""
+    run.json names (found as :func:`resolve_near` finds it). ``purpose``: what reads the log
+    other than the ground truth (map agreement's scans): then only --log can stand in for it,
+    and the error says so."""
     if override is not None:
         if not Path(override).exists():
             raise EvaluationError(f"--log {str(override)!r} does not exist")
         return str(override)
+    instead = ("pass --ground-truth (a TUM file or LOG:/topic) or --log" if purpose is None else
+               f"{purpose} reads it: pass --log LOG")
     rj = run.run_json
     if rj is None:
-        raise EvaluationError(
-            f"run {str(run.path)!r} has no run.json naming its log; pass --ground-truth "
-            "(a TUM file or LOG:/topic) or --log"
-        )
+        raise EvaluationError(f"run {str(run.path)!r} has no run.json naming its log; {instead}")
     log = rj.get("log") or {}
     if isinstance(log, str):
         log = {"path": log}
     if not isinstance(log, dict) or not log.get("path"):
-        raise EvaluationError(
-            f"{str(run.path / 'run.json')!r}: no log.path; pass --ground-truth or --log"
-        )
+        raise EvaluationError(f"{str(run.path / 'run.json')!r}: no log.path; {instead}")
     found = resolve_near(run.path, log.get("path"), log.get("abspath"))
     if found is None:
         raise EvaluationError(
             f"log {log.get('path')!r} named in {str(run.path / 'run.json')!r} does not exist (it "
             f"was at {log.get('abspath') or log.get('path')!r} when the run was replayed); pass "
-            "--log to say where it is now, or --ground-truth (a TUM file or LOG:/topic)"
+            "--log to say where it is now"
+            + (", or --ground-truth (a TUM file or LOG:/topic)" if purpose is None else "")
         )
     return str(found)
 
