@@ -87,7 +87,7 @@ def test_inspect_verdict_lists_what_is_missing(tmp_path: Path) -> None:
     path = tmp_path / "poor.bag"
     _poor_log(path)
     res = inspect_log(path)
-    assert not res.replay_ok and not res.fusion_ok and not res.evaluation_ok
+    assert not res.replay_ok and not res.fusion_ok
     assert ("no odometry (nav_msgs/Odometry, nor a dynamic TF from 'odom' to one base frame): replay impossible"
             in res.replay_problems)
     assert "no camera_info: tag fusion unavailable" in res.fusion_problems
@@ -95,10 +95,15 @@ def test_inspect_verdict_lists_what_is_missing(tmp_path: Path) -> None:
         "ambiguous between ['/front/image_raw', '/rear/image_raw']" in p and "--image-topic" in p
         for p in res.fusion_problems
     )
-    assert res.evaluation_problems == ["no ground truth: evaluation needs a TUM file or topic"]
+    # D5: without ground truth evaluate still judges a run by map agreement: ok, and what it lacks
+    assert res.evaluation_ok and res.evaluation_problems == []
+    (note,) = res.evaluation_notes
+    assert note.startswith("no ground truth: evaluate judges a run by map agreement only")
+    assert "--ground-truth" in note
     code, out, _err = _run(path, "--image-topic", "/rear/image_raw")
     assert code == 0
     assert "replay: NOT possible" in out and "no odometry" in out
+    assert "evaluation: ok\n  note: no ground truth: evaluate judges a run by map agreement" in out
     assert "camera /rear/image_raw (cam): 4x4, mono8" in out
     d = inspect_log(path, {"image": "/front/image_raw"}).to_dict()
     assert d["roles"]["image"] == "/front/image_raw" and d["scan"]["beams"] == 10
@@ -116,6 +121,29 @@ def test_inspect_warns_on_stderr(tmp_path: Path) -> None:
     assert code == 0
     json.loads(out)  # stdout stays pure JSON
     assert "tagloc: warning: topic '/scan': 3 message(s) whose header stamps differ" in err
+
+
+def test_latched_static_tf_recorded_late_is_no_stamp_warning(tmp_path: Path) -> None:
+    # D17: /tf_static stamped at start-up, recorded 5 s later (the recorder subscribed then):
+    # normal for a latched topic; the same lag on /scan is still warned of.
+    s = typestore_for("ros1")
+    path = tmp_path / "late_static.bag"
+    with LogWriter(path, "ros1") as w:
+        w.add_topic("/scan", "sensor_msgs/msg/LaserScan")
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", T0 + 5_000_000_000,
+                build.tf_message(s, [(T0, "base_link", "laser", (0.1, 0, 0.2), (0, 0, 0, 1))]))
+        for i in range(3):
+            t = T0 + 5_000_000_000 + i * 100_000_000
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (0.01 * i, 0.0, 0.0)))
+            stamp = t - 2_000_000_000 if i == 2 else t
+            w.write("/scan", t, build.laser_scan(s, stamp, "laser", 0.0, 0.1, np.ones(10), 0.1, 5.0))
+    res = inspect_log(path)
+    assert res.roles["tf_static"] == "/tf_static"
+    assert not [w for w in res.warnings if "/tf_static" in w], res.warnings
+    (line,) = [w for w in res.warnings if "record time" in w]
+    assert "'/scan': 1 message(s)" in line
 
 
 def _not_a_log(tmp_path: Path) -> Path:
@@ -234,6 +262,15 @@ def test_inspect_several_odom_children_names_them_and_the_base(tmp_path: Path) -
     assert ok.odometry_from_tf == "TF odom -> base_footprint"
     code, out, _err = _run(path, "--base-frame", "base_footprint")
     assert code == 0 and "replay: ok" in out and "another localizer's output" in out
+    # D22: with replay NOT possible, the localizer's edge is a note apart from the blockers
+    code, out, _err = _run(path)
+    assert code == 0
+    block = out[out.index("replay: NOT possible"):out.index("tag fusion:")].splitlines()
+    problems = [ln for ln in block if ln.startswith("  - ")]
+    notes = [ln for ln in block if ln.startswith("  note: ")]
+    assert len(problems) == 1 and "--base-frame base_footprint" in problems[0]
+    assert notes == ["  note: TF map -> odom (4 samples): another localizer's output (what the robot "
+                     "believed); replay ignores it and estimates map -> odom itself"]
     wrong = inspect_log(path, base_frame="base_link")
     assert any("--base-frame 'base_link'" in p for p in wrong.replay_problems)
 

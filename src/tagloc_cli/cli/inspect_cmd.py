@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated
 
@@ -147,21 +148,22 @@ def inspect(
             highlight=False,
         )
 
-    def verdict(name: str, ok: bool, problems: list[str]) -> None:
+    def verdict(name: str, ok: bool, problems: list[str], notes: Sequence[str] = ()) -> None:
         con.print(f"{name}: {'ok' if ok else 'NOT possible'}", highlight=False)
         for p in problems:
             con.print(f"  - {p}", highlight=False, markup=False)
+        # What replay or evaluation does with the log, apart from what stops them.
+        for n in notes:
+            con.print(f"  note: {n}", highlight=False, markup=False)
 
-    verdict("replay", res.replay_ok, res.replay_problems)
-    if res.odometry_from_tf:
-        con.print(f"  - no odom topic: odometry from {res.odometry_from_tf}", highlight=False, markup=False)
+    replay_notes = [f"no odom topic: odometry from {res.odometry_from_tf}"] if res.odometry_from_tf else []
     for edge in res.localizer_tf:
         what = ("a placeholder, not a localizer" if "placeholder" in edge else
                 "another localizer's output (what the robot believed)")
-        con.print(f"  - {edge}: {what}; replay ignores it and estimates map -> odom itself",
-                  highlight=False, markup=False)
+        replay_notes.append(f"{edge}: {what}; replay ignores it and estimates map -> odom itself")
+    verdict("replay", res.replay_ok, res.replay_problems, replay_notes)
     verdict("tag fusion", res.fusion_ok, res.fusion_problems)
-    verdict("evaluation", res.evaluation_ok, res.evaluation_problems)
+    verdict("evaluation", res.evaluation_ok, res.evaluation_problems, res.evaluation_notes)
     if res.localizers:
         con.print("onboard localizer output (evaluate --reference log compares a run with the "
                   "first; --reference-topic chooses):", highlight=False)

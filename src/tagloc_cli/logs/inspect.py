@@ -55,6 +55,9 @@ class InspectResult:
     replay_problems: list[str] = field(default_factory=list)
     fusion_problems: list[str] = field(default_factory=list)
     evaluation_problems: list[str] = field(default_factory=list)
+    # What evaluation can do short of its best (no ground truth: map agreement only): said, not
+    # a problem (evaluate judges such a run by its scans against the map).
+    evaluation_notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     odometry_from_tf: str = ""  # set when there is no odom topic and replay would read TF instead
     # Another localizer's output recorded in the log (a TF edge between the map and odom frames):
@@ -241,6 +244,9 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
                                                            odom_frame=odom_frame, edges=mo_edges)]
     res.warnings = list(reader.stats.warnings)
+    # A latched static TF is published once at start-up and recorded whenever the recorder
+    # subscribed: its stamps lag the record time by design, not a clock problem.
+    static_tf = roles.get("tf_static")
     for kind, what in (
         (
             reader.stats.stamp_mismatch,
@@ -249,6 +255,8 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         (reader.stats.backwards, "header stamps go backwards"),
     ):
         for topic, n in sorted(kind.items()):
+            if topic == static_tf and kind is reader.stats.stamp_mismatch:
+                continue
             res.warnings.append(f"topic {topic!r}: {n} message(s) whose {what}")
     for name, info in sorted(reader.topics.items()):
         if not info.has_definition:
@@ -331,7 +339,14 @@ def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
                     f"images are {size[0]}x{size[1]}"
                 )
     if "ground_truth" not in roles and "ground_truth" not in res.ambiguous:
-        res.evaluation_problems.append("no ground truth: evaluation needs a TUM file or topic")
+        if "scan" in roles or "scan" in res.ambiguous:
+            res.evaluation_notes.append(
+                "no ground truth: evaluate judges a run by map agreement only (its scans at its "
+                "poses against the map, suspect segments), not accuracy; accuracy needs "
+                "--ground-truth (a TUM file or LOG:/topic)")
+        else:
+            res.evaluation_problems.append("no ground truth (and no laser scan for map "
+                                           "agreement): evaluation needs a TUM file or topic")
 
 
 def _no_tf_odometry(tf: Any, odom_frame: str, base_frame: str | None, laser_frame: str | None) -> str:
