@@ -243,7 +243,12 @@ def test_cli_lines_per_trial_low_match_warning_and_the_exact_space(tmp_path: Pat
                                  "--jobs", "2"])
     assert r.exit_code == 0, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("tune: trial")]
-    assert [ln.split()[2] for ln in lines] == ["1/3", "2/3", "3/3"]
+    # D18: the number trials.csv and the table give each trial (0: the defaults), and the count
+    assert [" ".join(ln.split()[2:6]) for ln in lines] == ["0 (1 of 3)", "1 (2 of 3)", "2 (3 of 3)"]
+    assert "(the defaults" in lines[0]
+    with (out / "trials.csv").open() as f:
+        numbers = [row["number"] for row in csv.DictReader(f)]
+    assert numbers == ["0", "1", "2"]
     assert all("best" in ln and "defaults" in ln for ln in lines)
     assert "the baseline is outside the search space: alpha1 is 0.2" in r.stderr
     assert ("defaults: 1 case(s) matched fewer than 90 % of their estimates to the ground truth, so their "

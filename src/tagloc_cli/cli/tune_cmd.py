@@ -90,7 +90,8 @@ def trial_line(r: Any, p: Any) -> str:
     if r.role:
         what += f" (the {r.role})"
     m, sec = divmod(int(p.elapsed_s), 60)
-    return (f"tune: trial {r.number + 1}/{p.trials_total} {what}; best {_v(p.best_value)} "
+    # The trial's own number (0 = the defaults), as the table, trials.csv and best_params say.
+    return (f"tune: trial {r.number} ({r.number + 1} of {p.trials_total}) {what}; best {_v(p.best_value)} "
             f"(defaults {_v(p.baseline_value)}); {m}m{sec:02d}s")
 
 
