@@ -198,6 +198,20 @@ def test_table_to_a_pipe_is_never_cut(tmp_path):
     assert f"{row['yaw_max_rad']:.3f}" in line
 
 
+def test_table_shows_the_matched_count_when_ground_truth_covers_part_of_a_run(tmp_path):
+    # D23: a sparse or short ground truth: the errors describe the matched estimates only.
+    short = make_ground_truth(tmp_path / "short.tum", duration_s=10.0)
+    full = make_ground_truth(tmp_path / "gt.tum")
+    run = make_run(tmp_path / "amcl", mode="amcl")  # 201 estimates over 20 s
+    res = run_cli(run, "-g", short, "-o", tmp_path / "rep")
+    assert res.exit_code == 0, res.stderr
+    assert "matched" in res.stdout
+    line = next(ln for ln in res.stdout.splitlines() if ln.split()[:1] == ["amcl"])
+    assert "101/201" in line.split()
+    res = run_cli(run, "-g", full, "-o", tmp_path / "rep2")
+    assert res.exit_code == 0 and "matched" not in res.stdout and "/201" not in res.stdout
+
+
 def test_a_ground_truth_far_from_the_estimates_is_warned_of(tmp_path):
     """A ground truth in another frame (1000 m off): the errors are that offset, and one stderr
     line says the two do not overlap, naming both files; the metrics are the same as without it."""

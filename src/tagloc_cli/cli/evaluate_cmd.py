@@ -210,17 +210,33 @@ def evaluate(
         table.add_column("run", overflow="fold", min_width=min(longest, 18))
         table.add_column("technique", no_wrap=True)
         table.add_column("laser", no_wrap=True)
+        # A sparse ground truth leaves estimates unmatched: the errors describe only the matched
+        # ones, so their count is a column (only when some run has any unmatched).
+        matched = [_matched(r) for r in result.runs]
+        partial = any(m is not None and m[0] < m[1] for m in matched)
+        if partial:
+            table.add_column("matched", justify="right", no_wrap=True)
         heads = ["pos\nmean", "yaw\nmean", "pos\nRMSE", "pos\nmax", "yaw\nRMSE", "yaw\nmax"]
         if any(r.judgement is not None for r in result.runs):
             heads += ["agree\nmean", "agree\np10", "susp.\nshare", "rank\nerr", "rank\nagree"]
         for h in heads:
             table.add_column(h, justify="right", no_wrap=True)
-        for r in rows:
-            r = [*r[:2], r[2].replace("(", "").replace(")", ""), *r[3:]]
+        for r, m in zip(rows, matched, strict=True):
+            count = ["-" if m is None else f"{m[0]}/{m[1]}"] if partial else []
+            r = [*r[:2], r[2].replace("(", "").replace(")", ""), *count, *r[3:]]
             table.add_row(*(Text(c) for c in r))
         print_table(table)
         _print_onboard(result)
         err.print(f"report written to {out_dir}", markup=False, highlight=False)
+
+
+def _matched(run: object) -> tuple[int, int] | None:
+    """(matched, estimates) of a run evaluated against ground truth; None for one judged alone."""
+    ev = getattr(run, "evaluation", None)
+    if ev is None:
+        return None
+    a = ev.association
+    return a.n_matched, a.n_estimates
 
 
 def _print_onboard(result: object) -> None:
