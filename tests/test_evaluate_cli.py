@@ -87,7 +87,9 @@ def test_no_overlap_in_time(setup):
                     + tum_line(BASE_NS + 101 * 10**9, 1, 0, 0) + "\n")
     res = run_cli(a, "-g", late, "-o", root / "rep")
     assert_user_error(res, "1700000000.000..1700000020.000 s",
-                      "1700000100.000..1700000101.000 s", "--max-gap")
+                      "1700000100.000..1700000101.000 s", "do not overlap at all",
+                      "starts 80.000 s after the estimate ends", "--time-offset")
+    assert "--max-gap" not in res.stderr
 
 
 def test_nan_in_poses(setup):
@@ -131,6 +133,22 @@ def test_bad_align_and_no_ground_truth_for_bare_tum(setup):
     # run.json names a log that is not there: say so, and how to give ground truth instead.
     assert_user_error(run_cli(a, "-o", root / "rep"), "run.bag", "does not exist",
                       "--ground-truth")
+
+
+def test_map_agreement_of_a_run_without_its_log_asks_for_log_only(setup):
+    # D25: -g was given; what map agreement lacks is the log its scans come from.
+    from test_evaluation_support import make_map
+
+    root, gt, a, _ = setup
+    m = make_map(root)
+    res = run_cli(a / "trajectory.tum", "--map", m, "-g", gt, "-o", root / "rep")
+    assert_user_error(res, "trajectory.tum", "no run.json naming its log",
+                      "map agreement (the run's scans) reads it: pass --log LOG")
+    assert "--ground-truth" not in res.stderr
+    # a run folder whose log has moved: --log says where it is now (-g would not help)
+    res = run_cli(a, "--map", m, "-g", gt, "-o", root / "rep")
+    assert_user_error(res, "run.bag", "does not exist", "pass --log to say where it is now")
+    assert "--ground-truth" not in res.stderr
 
 
 def test_time_offset_shifts_the_ground_truth(tmp_path):
@@ -178,6 +196,20 @@ def test_table_to_a_pipe_is_never_cut(tmp_path):
     line = next(ln for ln in res.stdout.splitlines() if name in ln)
     assert "Fused (hybrid)" in line and f"{row['position_mean_m']:.3f}" in line
     assert f"{row['yaw_max_rad']:.3f}" in line
+
+
+def test_table_shows_the_matched_count_when_ground_truth_covers_part_of_a_run(tmp_path):
+    # D23: a sparse or short ground truth: the errors describe the matched estimates only.
+    short = make_ground_truth(tmp_path / "short.tum", duration_s=10.0)
+    full = make_ground_truth(tmp_path / "gt.tum")
+    run = make_run(tmp_path / "amcl", mode="amcl")  # 201 estimates over 20 s
+    res = run_cli(run, "-g", short, "-o", tmp_path / "rep")
+    assert res.exit_code == 0, res.stderr
+    assert "matched" in res.stdout
+    line = next(ln for ln in res.stdout.splitlines() if ln.split()[:1] == ["amcl"])
+    assert "101/201" in line.split()
+    res = run_cli(run, "-g", full, "-o", tmp_path / "rep2")
+    assert res.exit_code == 0 and "matched" not in res.stdout and "/201" not in res.stdout
 
 
 def test_a_ground_truth_far_from_the_estimates_is_warned_of(tmp_path):

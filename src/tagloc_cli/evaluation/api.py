@@ -48,6 +48,7 @@ from tagloc_cli.evaluation.association import associate, auto_max_gap_s, interpo
 from tagloc_cli.evaluation.ground_truth import (
     GroundTruthSource,
     log_has_ground_truth,
+    other_logs,
     parse_ground_truth,
     read_log_ground_truth,
     run_log_path,
@@ -264,6 +265,8 @@ def evaluate_runs(
             progress("evaluate", k, total)
         run = load_run(rd)
         loaded.append(run)
+        run.warnings.extend(other_logs(run, source, log_path,
+                                        map_path is not None or refs is not None))
         if source.kind == "run_log" and run.run_json is not None:
             path, topic = run_log_source(run, log_path)
             if (path, topic) not in has_gt:
@@ -321,7 +324,7 @@ def _run_log(run: RunData, log_path: str | Path | None = None) -> str:
     if run.run_json is None:
         raise EvaluationError(f"estimate {str(run.path)!r} is a bare TUM file: it names no log for "
                               "--reference log")
-    return run_log_path(run, log_path)
+    return run_log_path(run, log_path, purpose="--reference log")
 
 
 def _unique(name: str, names: set[str]) -> str:
@@ -351,7 +354,7 @@ def _judge(one: RunEvaluation, run: RunData, map_spec: str | Path | None,
         map_file = str(found)
     else:
         map_file = str(map_spec)
-    log = run_log_path(run, log_path)
+    log = run_log_path(run, log_path, purpose="map agreement (the run's scans)")
     maps = {} if maps is None else maps
     try:
         if map_file not in maps:

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -91,32 +92,32 @@ def read_log_ground_truth(path: str | Path, topic: str | None = None) -> Traject
     return Trajectory(st, poses, positions=positions, quats=quats, source=name)
 
 
-def run_log_path(run: RunData, override: str | Path | None = None) -> str:
+def run_log_path(run: RunData, override: str | Path | None = None, purpose: str | None = None) -> str:
     """The run's log: ``override`` (``--log``, for a log that has moved), else the one its
-    run.json names (found as :func:`resolve_near` finds it)."""
+    run.json names (found as :func:`resolve_near` finds it). ``purpose``: what reads the log
+    other than the ground truth (map agreement's scans): then only --log can stand in for it,
+    and the error says so."""
     if override is not None:
         if not Path(override).exists():
             raise EvaluationError(f"--log {str(override)!r} does not exist")
         return str(override)
+    instead = ("pass --ground-truth (a TUM file or LOG:/topic) or --log" if purpose is None else
+               f"{purpose} reads it: pass --log LOG")
     rj = run.run_json
     if rj is None:
-        raise EvaluationError(
-            f"run {str(run.path)!r} has no run.json naming its log; pass --ground-truth "
-            "(a TUM file or LOG:/topic) or --log"
-        )
+        raise EvaluationError(f"run {str(run.path)!r} has no run.json naming its log; {instead}")
     log = rj.get("log") or {}
     if isinstance(log, str):
         log = {"path": log}
     if not isinstance(log, dict) or not log.get("path"):
-        raise EvaluationError(
-            f"{str(run.path / 'run.json')!r}: no log.path; pass --ground-truth or --log"
-        )
+        raise EvaluationError(f"{str(run.path / 'run.json')!r}: no log.path; {instead}")
     found = resolve_near(run.path, log.get("path"), log.get("abspath"))
     if found is None:
         raise EvaluationError(
             f"log {log.get('path')!r} named in {str(run.path / 'run.json')!r} does not exist (it "
             f"was at {log.get('abspath') or log.get('path')!r} when the run was replayed); pass "
-            "--log to say where it is now, or --ground-truth (a TUM file or LOG:/topic)"
+            "--log to say where it is now"
+            + (", or --ground-truth (a TUM file or LOG:/topic)" if purpose is None else "")
         )
     return str(found)
 
@@ -138,3 +139,63 @@ def log_has_ground_truth(path: str | Path, topic: str | None) -> bool:
         return True  # named: reading it says what is wrong if it is not there
     with open_log(path) as reader:
         return "ground_truth" in reader.roles
+
+
+def log_size_bytes(path: str | Path) -> int:
+    """A log's size as replay records it in run.json (a rosbag2 folder: its files summed)."""
+    p = Path(path)
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+
+
+def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:
+    """A warning when ``used`` (the log given as ``how``: ``--log``, ``--ground-truth``, or the
+    path run.json names) differs in size from the log the run was replayed from (run.json's
+    ``log.size_bytes``); None when it matches or run.json records no size.
+
+    A warning, not an error: a log re-compressed, re-indexed or converted (ROS1 -> rosbag2) holds
+    the same recording in other bytes, and the user may know that. Different sizes under another
+    name is how evaluating against another recording looks (a 16 m "error" otherwise silent)."""
+    log = (run.run_json or {}).get("log")
+    if not isinstance(log, dict):
+        return None
+    want = log.get("size_bytes")
+    if not isinstance(want, int) or isinstance(want, bool) or want <= 0:
+        return None
+    try:
+        got = log_size_bytes(used)
+    except OSError:
+        return None  # reading it says what is wrong
+    if got == want:
+        return None
+    named = log.get("abspath") or log.get("path")
+    return (f"{how} {str(used)!r} ({got} bytes) is not the log this run was replayed from, "
+            f"{named!r} ({want} bytes, run.json): the results compare the run with another "
+            "recording unless it is the same one re-compressed or converted")
+
+
+def other_logs(run: RunData, source: GroundTruthSource, log_path: str | Path | None,
+               reads_log: bool) -> list[str]:
+    """Warnings for the logs this evaluation reads for ``run`` that are not the one it was
+    replayed from (:func:`log_mismatch`), each log once.
+    ``reads_log``: map agreement or an onboard reference reads the run's log."""
+    if run.run_json is None:
+        return []
+    used: list[tuple[str, str]] = []
+    if source.kind == "log" and source.path is not None:
+        used.append((source.path, "--ground-truth log"))
+    if log_path is not None:
+        used.append((str(log_path), "--log"))
+    elif source.kind == "run_log" or reads_log:
+        with contextlib.suppress(EvaluationError):  # said where the log is read
+            used.append((run_log_path(run), "log"))
+    out: list[str] = []
+    seen: set[Path] = set()
+    for path, how in used:
+        key = Path(path).resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        w = log_mismatch(run, path, how)
+        if w is not None:
+            out.append(w)
+    return out
