@@ -38,6 +38,7 @@ from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, R
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
+    check_start_fit,
     has_usable_readings,
     laser_observation,
     laser_pose,
@@ -220,6 +221,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         if first_scan_ns is None:
             raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
         amcl = Amcl(params, occ_map, rng)
+        # the start pose the first weighed scan is checked at (a global start has none)
+        start_check: list[np.ndarray] = []
         if config.initial.kind == "global":
             amcl.initialize_global()
             initial_used = config.initial.used(None, None, "uniform over the map's free space")
@@ -230,6 +233,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             cov_diag = config.initial.cov_diag or (params.initial_cov_xx, params.initial_cov_yy,
                                                    params.initial_cov_aa)
             amcl.initialize_gaussian(mean, np.diag(cov_diag))
+            start_check.append(np.asarray(mean, dtype=np.float64))
             initial_used = config.initial.used(mean, cov_diag, (
                 f"ground truth {roles['ground_truth']!r} at the first scan's stamp {first_scan_ns}"
                 if config.initial.kind == "gt" else "the pose given"))
@@ -251,7 +255,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
 
         def release(scan: Any, history: Any) -> None:
             rec = _process_scan(scan, amcl, odom, history, tf, base_frame, laser_pose_cache,
-                                counters, fusion, config)
+                                counters, fusion, config, start_check)
             if rec is not None:
                 records.append(rec)
                 if sink is not None:
@@ -385,9 +389,10 @@ def _duration_hint(reader: Any) -> float:
 
 def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
-                  config: ReplayConfig) -> UpdateRecord | None:
+                  config: ReplayConfig, start_check: list[np.ndarray]) -> UpdateRecord | None:
     """One scan through the filter, its odometry from ``history`` (the feed's, or the one a
-    reset closed)."""
+    reset closed). ``start_check``: the start pose the first scan weighed is checked at, taken
+    out once checked."""
     odom_pose = odom.at_scan(int(scan.stamp_ns), history)
     if odom_pose is None:
         return None
@@ -404,6 +409,9 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, b
     motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters, amcl.laser.rule)
     obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
+    if start_check:
+        # the filter has not moved yet: its first update weighs this scan around the start pose
+        check_start_fit(obs, start_check.pop(), amcl.filter.poses, amcl.map, amcl.params, counters)
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
     if fusion is not None:

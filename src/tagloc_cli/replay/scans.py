@@ -3,7 +3,8 @@ scan's stamp), whether its readings are usable, the base's motion during its swe
 :mod:`tagloc_cli.mcl.deskew`) and the LaserObservation the filter weighs.
 
 Each check counts and warns once through :class:`tagloc_cli.diagnostics.Counters`; a scan that
-fails one is skipped by the loop.
+fails one is skipped by the loop. The first scan the filter weighs is also checked against the map
+at the start pose (:func:`start_fit`, :func:`check_start_fit`): a start in another frame.
 """
 
 from __future__ import annotations
@@ -18,6 +19,22 @@ from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.mcl.deskew import beam_offsets_ns, sweep_problem
 from tagloc_cli.mcl.laser import LaserObservation, range_limits, used_beams
+
+#: An end point within this distance (m) of an occupied cell centre is on a wall, for the start
+#: check: the map agreement's measure (evaluation.agreement) with a looser distance, as a start
+#: pose is only known to nav2's initial covariance (0.5 m, 15 deg one sigma) while the walls of a
+#: right start are seen through a mapping and registration error of a few centimetres.
+START_FIT_DIST_M = 0.2
+#: Below this share of the first scan's end points within START_FIT_DIST_M of a wall, at the start
+#: pose and at every pose of the initial cloud tried, the start is said to fit the map badly (one
+#: warning). Measured by benchmarks/start_fit.py on the sample logs, intel, aces and both jarvis
+#: logs: 0.86-1.00 at the true starts; the cloud's best 0.36-1.00 for starts in the right frame up
+#: to 1 m and 0.5 rad off (0.64-1.00 up to 0.5 m and 0.25 rad); in another frame (jarvis' own
+#: /pose_ground_truth) 0.03-0.04 at the pose and 0.06-0.13 over the cloud. 0.3 lies a factor 2 or
+#: more from both sides.
+START_FIT_MIN_SHARE = 0.3
+#: Every this many particles of the initial cloud are tried (PERF: 400 poses of nav2's 2000).
+_CLOUD_STRIDE = 5
 
 
 def laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
@@ -146,3 +163,47 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
     motion = np.full((n, 3), np.nan)
     motion[kept] = geo.se2_between(ref, history.poses_at(times[kept], max_gap_ns))
     return motion
+
+
+def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: Any
+              ) -> tuple[np.ndarray, int]:
+    """For each of ``poses`` (K, 3), the share of the scan's usable end points (finite, above
+    range_min and short of range_max with the filter's range rules) within
+    :data:`START_FIT_DIST_M` of an obstacle when the robot stands there, and their count (0:
+    shares NaN). Every beam counts (not the laser model's subsample)."""
+    from tagloc_cli.evaluation.agreement import ScanBatch, scan_agreement
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    k = poses.shape[0]
+    range_min_m, range_max_m = range_limits(obs.range_min_m, obs.range_max_m, params)
+    r = np.asarray(obs.ranges_m, dtype=np.float64)
+    batch = ScanBatch(np.broadcast_to(r, (k, r.size)),
+                      np.broadcast_to(np.asarray(obs.angles_rad, dtype=np.float64), (k, r.size)),
+                      np.broadcast_to(np.asarray(obs.laser_pose_in_base, dtype=np.float64), (k, 3)),
+                      np.full(k, range_min_m), np.full(k, range_max_m))
+    # the field's cap: the likelihood field's (its table is then already built for the filter)
+    cap_m = max(START_FIT_DIST_M, float(params.laser_likelihood_max_dist))
+    fit = scan_agreement(occ_map, poses, batch, agreement_dist_m=START_FIT_DIST_M, cap_m=cap_m)
+    return fit.agreement, int(fit.n_valid[0]) if k else 0
+
+
+def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, occ_map: Any,
+                    params: Any, counters: Counters) -> None:
+    """One warning when the first scan the filter weighs fits the map badly at the start pose
+    and at every pose of the initial cloud (``cloud``: its particles; a start a few decimetres
+    off is a start, not a wrong frame): a start in another frame than the map's (a ground-truth
+    topic of another frame, a pose copied from another map). The run goes on: the user may know
+    better (a map missing most of what the laser sees)."""
+    at_pose, n = start_fit(obs, pose, occ_map, params)
+    if n == 0 or not at_pose[0] < START_FIT_MIN_SHARE:
+        return
+    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params)[0], initial=0.0))
+    if best >= START_FIT_MIN_SHARE:
+        return
+    x, y, yaw = (float(v) for v in pose)
+    counters.warn_once("start_fits_badly", f"the first scan fits the map badly at the initial pose "
+                       f"({x:.3f}, {y:.3f}, {yaw:.3f}): {100 * at_pose[0]:.0f} % of its {n} end "
+                       f"points within {START_FIT_DIST_M:g} m of an obstacle (at most "
+                       f"{100 * best:.0f} % at the poses of the initial cloud; "
+                       f"{100 * START_FIT_MIN_SHARE:.0f} % expected); a start pose in another "
+                       "frame? (--initial-pose)")

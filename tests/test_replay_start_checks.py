@@ -1,0 +1,118 @@
+"""replay's checks of what it is asked to start from: the start pose against the first scan, the
+scan topic, the frames, the options that do not go together, and the scans' range limits."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from tagloc_cli.cli.app import app
+from tagloc_cli.logs import LogWriter, build
+from tagloc_cli.maps import OccupancyMap, save_map
+
+runner = CliRunner()
+T0 = 1_700_000_000_000_000_000
+START = (1.0, 2.0, 0.0)  # the robot's true start in the room (map frame)
+
+
+def _room(tmp_path):
+    """A 4 m x 4 m room (walls on its edge cells) in the corner of a 15 m x 15 m free map: a
+    start far from the room sees no wall anywhere near its scan's end points."""
+    g = np.zeros((300, 300), np.int8)
+    g[0, :80] = g[79, :80] = g[:80, 0] = g[:80, 79] = 100
+    save_map(OccupancyMap(g, 0.05, np.array([0.0, 0.0, 0.0])), tmp_path / "room.yaml")
+    return tmp_path / "room.yaml"
+
+
+def _ranges(x: float, y: float, angles: np.ndarray) -> np.ndarray:
+    """Ranges to the room's walls (cell centres at 0.025 and 3.975 m) from (x, y), yaw 0."""
+    c, s = np.cos(angles), np.sin(angles)
+    lo, hi = 0.025, 3.975
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (hi - x) / c, np.where(c < 0, (lo - x) / c, np.inf))
+        ty = np.where(s > 0, (hi - y) / s, np.where(s < 0, (lo - y) / s, np.inf))
+    return np.minimum(tx, ty)
+
+
+def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40):
+    """The robot drives 0.4 m along +x from START; scans at 10 Hz (180 beams, 360 deg) on /scan
+    (/front/scan and /rear/scan with ``second_scan``: no /scan to prefer), /odom, static TF base_link -> laser, and with
+    ``gt_offset`` a /ground_truth (PoseStamped, frame 'map') that far off in x."""
+    angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
+    scan_topics = ["/front/scan", "/rear/scan"] if second_scan else ["/scan"]
+    with LogWriter(path, "ros1") as w:
+        s = w.store
+        for topic in scan_topics:
+            w.add_topic(topic, "sensor_msgs/msg/LaserScan")
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_link", "laser", (0, 0, 0), (0, 0, 0, 1))]))
+        if gt_offset is not None:
+            w.add_topic("/ground_truth", "geometry_msgs/msg/PoseStamped")
+        for i in range(n):
+            t = T0 + i * 100_000_000
+            x = START[0] + 0.01 * i
+            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x - START[0], 0.0, 0.0)))
+            if gt_offset is not None:
+                w.write("/ground_truth", t, build.pose_stamped(s, t, "map", (x + gt_offset, START[1], 0.0)))
+            if i >= 1:
+                r = _ranges(x, START[1], angles)
+                for topic in scan_topics:
+                    w.write(topic, t, build.laser_scan(s, t, "laser", -np.pi, 2 * np.pi / 180, r, 0.05,
+                                                       range_max_m))
+        w.write("/odom", T0 + n * 100_000_000, build.odometry(s, T0 + n * 100_000_000, "odom", "base_link",
+                                                              (0.01 * n, 0.0, 0.0)))
+    return path
+
+
+def _replay(tmp_path, log, *args, name="run"):
+    out = tmp_path / name
+    res = runner.invoke(app, ["replay", str(log), "--map", str(_room(tmp_path)), "--out", str(out),
+                              "--update-min-d", "0.05", *args])
+    info = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
+    return res, info
+
+
+def _one_line_error(res, *needles):
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in res.output, res.output
+    for needle in needles:
+        assert needle in err[0], err[0]
+
+
+def _start_warnings(info):
+    return [w for w in info["warnings"] if "fits the map badly" in w]
+
+
+def test_a_start_pose_in_another_frame_is_warned_about_once(tmp_path):
+    """D2: the first scan's end points at the start pose against the map: a right start (or one
+    a few decimetres off) is silent; a start far off, given or from a ground-truth topic of
+    another frame, gets one warning naming the pose, the share and --initial-pose."""
+    log = _log(tmp_path / "log.bag")
+    res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", name="right")
+    assert res.exit_code == 0, res.output
+    assert _start_warnings(info) == [] and "start_fits_badly" not in info["counts"]
+    res, info = _replay(tmp_path, log, "--initial-pose", "1.3,1.8,0.2", name="near")
+    assert res.exit_code == 0, res.output
+    assert _start_warnings(info) == []
+    res, info = _replay(tmp_path, log, "--initial-pose", "9,9,0", name="far")
+    assert res.exit_code == 0, res.output
+    (msg,) = _start_warnings(info)
+    assert "(9.000, 9.000, 0.000)" in msg and "0 % of its" in msg and "--initial-pose" in msg
+    assert info["counts"]["start_fits_badly"] == 1
+    assert "fits the map badly" in res.stderr  # through the CLI's warning channel
+    # the ground truth topic of another frame (jarvis' /pose_ground_truth), taken by default
+    gt_log = _log(tmp_path / "gt.bag", gt_offset=8.0)
+    res, info = _replay(tmp_path, gt_log, name="gt")
+    assert res.exit_code == 0, res.output
+    assert info["initial_pose"]["kind"] == "gt"
+    (msg,) = _start_warnings(info)
+    assert "(9.010, 2.000, 0.000)" in msg
+    # a global start has no start pose to check
+    res, info = _replay(tmp_path, gt_log, "--initial-pose", "global", name="global")
+    assert res.exit_code == 0, res.output
+    assert _start_warnings(info) == []
+
