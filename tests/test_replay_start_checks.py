@@ -116,3 +116,14 @@ def test_a_start_pose_in_another_frame_is_warned_about_once(tmp_path):
     assert res.exit_code == 0, res.output
     assert _start_warnings(info) == []
 
+
+def test_two_scan_topics_without_scan_topic_are_called_ambiguous(tmp_path):
+    """D1: a log with two LaserScan topics and no --scan-topic: not 'has no scan topic' but
+    which topics are the candidates and the option to choose one."""
+    log = _log(tmp_path / "two.bag", second_scan=True)
+    res, _ = _replay(tmp_path, log, "--initial-pose", "1,2,0")
+    _one_line_error(res, "more than one scan topic", "'/front/scan'", "'/rear/scan'", "--scan-topic")
+    assert "no scan topic" not in res.stderr
+    res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--scan-topic", "/rear/scan", name="chosen")
+    assert res.exit_code == 0, res.output
+    assert info["topics"]["scan"] == "/rear/scan"
