@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from tagloc_cli.cli.app import app
@@ -127,3 +128,18 @@ def test_two_scan_topics_without_scan_topic_are_called_ambiguous(tmp_path):
     res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--scan-topic", "/rear/scan", name="chosen")
     assert res.exit_code == 0, res.output
     assert info["topics"]["scan"] == "/rear/scan"
+
+
+@pytest.mark.parametrize("frame", ["map", "/map", "odom"])
+def test_the_map_or_odometry_frame_as_base_is_refused_and_inspect_agrees(tmp_path, frame):
+    """D4: --base-frame map (jarvis' inverted localizer edge odom -> map made it 'odometry') ran
+    to a 1-update run; now one line, exit 2, and inspect lists it as a replay problem."""
+    from tagloc_cli.logs.inspect import inspect_log
+
+    log = _log(tmp_path / "log.bag")
+    res, _ = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--base-frame", frame)
+    _one_line_error(res, f"--base-frame {frame!r}", "cannot be the robot's base")
+    assert not (tmp_path / "run").exists()
+    problems = inspect_log(log, base_frame=frame).replay_problems
+    assert any("cannot be the robot's base" in p for p in problems), problems
+    assert not any("robot's base" in p for p in inspect_log(log, base_frame="base_link").replay_problems)

@@ -234,7 +234,7 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         camera=camera,
         camera_info=cinfo,
     )
-    _verdict(res, reader, odom_frame, base_frame)
+    _verdict(res, reader, odom_frame, base_frame, map_frame)
     # Each dynamic edge's samples tested against the identity once, for both lists.
     mo_edges = map_odom_edges(tf, map_frame, odom_frame)
     res.localizer_tf = _localizer_edges(tf, mo_edges, odom_frame)
@@ -272,8 +272,13 @@ def _localizer_edges(tf: TfBuffer, edges: list[tuple[str, str, bool, bool]],
 
 
 def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
-             base_frame: str | None = None) -> None:
+             base_frame: str | None = None, map_frame: str = "map") -> None:
+    from tagloc_cli.replay.config import base_frame_problem
+
     roles = res.roles
+    frame_problem = base_frame_problem(base_frame, odom_frame, map_frame)
+    if frame_problem is not None:  # replay refuses it
+        res.replay_problems.append(frame_problem)
     for role, cands in sorted(res.ambiguous.items()):
         option = ROLE_OPTIONS.get(role, "an explicit topic choice")
         line = f"role {role} is ambiguous between {cands}: choose one with {option}"

@@ -34,7 +34,14 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, ReplaySink, check_start_pose
+from tagloc_cli.replay.config import (
+    ProgressFn,
+    ReplayConfig,
+    ReplayProgress,
+    ReplaySink,
+    base_frame_problem,
+    check_start_pose,
+)
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
@@ -174,6 +181,11 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         raise ParamError(f"--odom-max-gap: expected a number of seconds in (0, 1e9], got "
                          f"{config.odom_max_gap_s!r}")
     params = AmclParams.from_mapping(config.params)
+    from tagloc_cli.mcl.params import global_frame_id
+
+    frame_problem = base_frame_problem(config.base_frame, config.odom_frame, global_frame_id(config.params))
+    if frame_problem is not None:
+        raise ParamError(frame_problem)
     # the map and its tables from this process's cache (a batch worker's next case reuses them)
     occ_map: OccupancyMap = cached_map(config.map_path)
     rng = np.random.default_rng(config.seed)
