@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from tagloc_cli.cli.app import app
@@ -37,17 +38,20 @@ def _ranges(x: float, y: float, angles: np.ndarray) -> np.ndarray:
     return np.minimum(tx, ty)
 
 
-def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40):
+def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40, odom_tf=None):
     """The robot drives 0.4 m along +x from START; scans at 10 Hz (180 beams, 360 deg) on /scan
     (/front/scan and /rear/scan with ``second_scan``: no /scan to prefer), /odom, static TF base_link -> laser, and with
-    ``gt_offset`` a /ground_truth (PoseStamped, frame 'map') that far off in x."""
+    ``gt_offset`` a /ground_truth (PoseStamped, frame 'map') that far off in x. With ``odom_tf``
+    no odometry topic: the TF ``odom_tf -> base_link`` and a second dynamic child ``odom_tf ->
+    cart`` (the base must be named)."""
     angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
     scan_topics = ["/front/scan", "/rear/scan"] if second_scan else ["/scan"]
     with LogWriter(path, "ros1") as w:
         s = w.store
         for topic in scan_topics:
             w.add_topic(topic, "sensor_msgs/msg/LaserScan")
-        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        w.add_topic("/odom" if odom_tf is None else "/tf",
+                    "nav_msgs/msg/Odometry" if odom_tf is None else "tf2_msgs/msg/TFMessage")
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
         w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_link", "laser", (0, 0, 0), (0, 0, 0, 1))]))
         if gt_offset is not None:
@@ -55,7 +59,7 @@ def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40):
         for i in range(n):
             t = T0 + i * 100_000_000
             x = START[0] + 0.01 * i
-            w.write("/odom", t, build.odometry(s, t, "odom", "base_link", (x - START[0], 0.0, 0.0)))
+            _odom(w, t, x - START[0], odom_tf)
             if gt_offset is not None:
                 w.write("/ground_truth", t, build.pose_stamped(s, t, "map", (x + gt_offset, START[1], 0.0)))
             if i >= 1:
@@ -63,9 +67,16 @@ def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40):
                 for topic in scan_topics:
                     w.write(topic, t, build.laser_scan(s, t, "laser", -np.pi, 2 * np.pi / 180, r, 0.05,
                                                        range_max_m))
-        w.write("/odom", T0 + n * 100_000_000, build.odometry(s, T0 + n * 100_000_000, "odom", "base_link",
-                                                              (0.01 * n, 0.0, 0.0)))
+        _odom(w, T0 + n * 100_000_000, 0.01 * n, odom_tf)
     return path
+
+
+def _odom(w, t, x, odom_tf):
+    if odom_tf is None:
+        w.write("/odom", t, build.odometry(w.store, t, "odom", "base_link", (x, 0.0, 0.0)))
+    else:
+        w.write("/tf", t, build.tf_message(w.store, [(t, odom_tf, "base_link", (x, 0, 0), (0, 0, 0, 1)),
+                                                     (t, odom_tf, "cart", (x + 1, 0, 0), (0, 0, 0, 1))]))
 
 
 def _replay(tmp_path, log, *args, name="run"):
@@ -143,3 +154,50 @@ def test_the_map_or_odometry_frame_as_base_is_refused_and_inspect_agrees(tmp_pat
     problems = inspect_log(log, base_frame=frame).replay_problems
     assert any("cannot be the robot's base" in p for p in problems), problems
     assert not any("robot's base" in p for p in inspect_log(log, base_frame="base_link").replay_problems)
+
+
+def _params(tmp_path, **keys):
+    p = tmp_path / "nav2.yaml"
+    p.write_text(yaml.safe_dump({"amcl": {"ros__parameters": {"update_min_d": 0.05, **keys}}}))
+    return str(p)
+
+
+def test_nav2_params_frames_and_scan_topic_are_the_defaults_the_options_override(tmp_path):
+    """D11: a nav2 file's base_frame_id / odom_frame_id / scan_topic were ignored; now they are
+    used when the option is not given (the option wins), and one the log does not have is warned
+    about and left to detection (nav2's stock file names base_footprint and scan)."""
+    tf_log = _log(tmp_path / "tf.bag", odom_tf="odom_combined")
+    start = ["--initial-pose", "1,2,0"]
+    # odometry from TF: two dynamic children of odom_combined, the file names the base and the frame
+    res, _ = _replay(tmp_path, tf_log, *start, name="none")
+    _one_line_error(res, "'odom'")
+    res, info = _replay(tmp_path, tf_log, *start, "--params", _params(
+        tmp_path, base_frame_id="base_link", odom_frame_id="odom_combined"), name="file")
+    assert res.exit_code == 0, res.output
+    assert info["topics"]["odom_from_tf"].startswith("TF odom_combined -> base_link")
+    assert not [w for w in info["warnings"] if "parameters'" in w]
+    # the option wins over the file
+    res, info = _replay(tmp_path, tf_log, *start, "--base-frame", "cart", "--params", _params(
+        tmp_path, base_frame_id="base_link", odom_frame_id="odom_combined"), name="option")
+    assert res.exit_code == 0, res.output
+    assert info["topics"]["odom_from_tf"].startswith("TF odom_combined -> cart")
+    # a file's base frame that cannot be a base is refused as --base-frame is
+    res, _ = _replay(tmp_path, tf_log, *start, "--params", _params(
+        tmp_path, base_frame_id="map", odom_frame_id="odom_combined"), name="map")
+    _one_line_error(res, "the parameters' base_frame_id 'map'", "cannot be the robot's base")
+    # scan_topic picks one of two laser topics; one the log lacks is warned about, then detected
+    two = _log(tmp_path / "two.bag", second_scan=True)
+    res, info = _replay(tmp_path, two, *start, "--params", _params(tmp_path, scan_topic="rear/scan"),
+                        name="scan")
+    assert res.exit_code == 0, res.output
+    assert info["topics"]["scan"] == "/rear/scan"
+    one = _log(tmp_path / "one.bag")
+    res, info = _replay(tmp_path, one, *start, "--params", _params(
+        tmp_path, scan_topic="scan_filtered", base_frame_id="base_footprint", odom_frame_id="odom"),
+        name="stock")
+    assert res.exit_code == 0, res.output
+    assert info["topics"]["scan"] == "/scan"
+    warned = [w for w in info["warnings"] if "parameters'" in w]
+    assert len(warned) == 2, warned
+    assert any("scan_topic 'scan_filtered'" in w and "--scan-topic" in w for w in warned)
+    assert any("base_frame_id 'base_footprint'" in w and "--base-frame" in w for w in warned)

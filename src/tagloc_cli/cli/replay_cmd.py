@@ -66,7 +66,8 @@ def replay(
     initial_cov: Annotated[str | None, typer.Option(
         "--initial-cov", help="Initial covariance diagonal 'xx,yy,yawyaw' (nav2: 0.25,0.25,0.0685).")] = None,
     scan_topic: Annotated[str | None, typer.Option(
-        "--scan-topic", help="LaserScan topic (default: detected).")] = None,
+        "--scan-topic", help="LaserScan topic (default: the --params file's scan_topic when the log "
+                             "has it, else detected).")] = None,
     odom_topic: Annotated[str | None, typer.Option(
         "--odom-topic", help="Odometry topic (default: detected).")] = None,
     image_topic: Annotated[str | None, typer.Option(
@@ -81,10 +82,12 @@ def replay(
         "--camera-frame", help="Camera optical frame id, instead of the images' frame_id.")] = None,
     odom_frame: Annotated[str, typer.Option(
         "--odom-frame", help="Without an odom topic, odometry is the TF from this frame to the base "
-                             "(nav2's odom_frame_id).")] = "odom",
+                             "(nav2's odom_frame_id; left at 'odom', the --params file's "
+                             "odom_frame_id when the log's TF has it).")] = "odom",
     base_frame: Annotated[str | None, typer.Option(
-        "--base-frame", help="Robot base frame (nav2's base_frame_id; default: the odometry's child "
-                             "frame).")] = None,
+        "--base-frame", help="Robot base frame (nav2's base_frame_id; default: the --params file's "
+                             "base_frame_id when the log's TF has it, else the odometry's child "
+                             "frame). Not the map or odometry frame.")] = None,
     odom_max_gap_s: Annotated[float, typer.Option(
         "--odom-max-gap", help="Longest odometry gap (s) a scan is interpolated across (tf2's buffer "
                                "length, as nav2 reads odometry); scans in longer gaps are skipped.")] = 10.0,

@@ -273,7 +273,7 @@ def _localizer_edges(tf: TfBuffer, edges: list[tuple[str, str, bool, bool]],
 
 def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
              base_frame: str | None = None, map_frame: str = "map") -> None:
-    from tagloc_cli.replay.config import base_frame_problem
+    from tagloc_cli.replay.frames import base_frame_problem
 
     roles = res.roles
     frame_problem = base_frame_problem(base_frame, odom_frame, map_frame)

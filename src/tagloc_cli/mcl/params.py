@@ -8,7 +8,8 @@ calls in ``AmclNode::AmclNode``) unless the comment names another file, except
 :func:`AmclParams.from_mapping` accepts a plain mapping of these names; :func:`load_amcl_params`
 reads a YAML file that is either that mapping or a nav2 parameters file
 (``amcl: {ros__parameters: {...}}``) unchanged. nav2 keys that mean nothing offline (frames,
-topics, TF broadcasting...) are accepted and ignored (:data:`IGNORED_NAV2_KEYS`).
+topics, TF broadcasting...) are accepted and ignored by the filter (:data:`IGNORED_NAV2_KEYS`;
+replay reads the frames and the scan topic: :mod:`tagloc_cli.replay.frames`).
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ MAX_PARTICLES_LIMIT = 10_000_000
 MAX_INITIAL_VAR = 1e12
 
 # nav2 amcl keys that only matter to a live ROS node. Accepted (a nav2 file loads unchanged) and
-# ignored. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
+# ignored by the filter. `initial_pose` / `set_initial_pose` are NOT here: they are parsed.
+# base_frame_id / odom_frame_id / scan_topic are read by replay (replay/frames.py: the defaults of
+# --base-frame / --odom-frame / --scan-topic), global_frame_id names the map frame.
 IGNORED_NAV2_KEYS = frozenset({
     "base_frame_id", "global_frame_id", "odom_frame_id", "scan_topic", "map_topic",
     "tf_broadcast", "transform_tolerance", "always_reset_initial_pose", "first_map_only",

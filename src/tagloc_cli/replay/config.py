@@ -40,22 +40,6 @@ def check_start_pose(pose: np.ndarray, occ_map: OccupancyMap, kind: str, counter
                            "the map; check the map, its origin and the pose's frame")
 
 
-def base_frame_problem(base_frame: str | None, odom_frame: str, map_frame: str = "map") -> str | None:
-    """Why ``base_frame`` (replay's --base-frame) cannot be the robot's base, or None: the map
-    frame is what the filter localizes the base in (a log's map -> odom or inverted odom -> map
-    edge is a localizer's output, and odometry 'to' it is that localizer's estimate, not wheel
-    motion), and the odometry frame is the base's reference (odometry to itself never moves)."""
-    if base_frame is None:
-        return None
-    name = base_frame.lstrip("/")
-    for frame, what in ((map_frame.lstrip("/"), "the map frame (the filter localizes the base in it)"),
-                        (odom_frame.lstrip("/"), "the odometry frame (--odom-frame)")):
-        if name == frame:
-            return (f"--base-frame {base_frame!r} is {what}; it cannot be the robot's base: expected "
-                    "the odometry's child frame (e.g. 'base_link' or 'base_footprint')")
-    return None
-
-
 @dataclass
 class InitialPose:
     """How the filter starts: a pose with covariance, the first ground-truth pose, or global."""

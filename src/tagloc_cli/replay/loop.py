@@ -20,6 +20,7 @@ Nothing here prints: progress goes through ``progress(ReplayProgress)``. The run
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import math
 import threading
@@ -39,9 +40,9 @@ from tagloc_cli.replay.config import (
     ReplayConfig,
     ReplayProgress,
     ReplaySink,
-    base_frame_problem,
     check_start_pose,
 )
+from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, scan_topic_choice
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
@@ -194,6 +195,12 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     reader = open_log(config.log_path, topics=config.topics or None)
     fusion = None
     try:
+        # a nav2 parameters file's scan_topic, when --scan-topic was not given and the log has it
+        file_scan = scan_topic_choice(config, reader, counters)
+        if file_scan is not None:
+            reader.close()
+            config = dataclasses.replace(config, topics={**config.topics, "scan": file_scan})
+            reader = open_log(config.log_path, topics=config.topics)
         roles = dict(reader.roles)
         if "scan" not in roles and reader.ambiguous.get("scan"):
             raise LogError(f"log {str(config.log_path)!r} has more than one scan topic "
@@ -217,6 +224,9 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             keep = keep | {"detections" if recorded else "image"}
         reader.keep_for_events(keep)
         tf = reader.tf_buffer()
+        base_frame, odom_frame = frames_from_params(config, tf, counters, "odom" not in roles)
+        if (base_frame, odom_frame) != (config.base_frame, config.odom_frame):
+            config = dataclasses.replace(config, base_frame=base_frame, odom_frame=odom_frame)
         # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
         tf_odom = resolve_odometry(reader, config.odom_frame, config.base_frame)
         if tf_odom is not None:
