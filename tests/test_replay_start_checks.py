@@ -201,3 +201,18 @@ def test_nav2_params_frames_and_scan_topic_are_the_defaults_the_options_override
     assert len(warned) == 2, warned
     assert any("scan_topic 'scan_filtered'" in w and "--scan-topic" in w for w in warned)
     assert any("base_frame_id 'base_footprint'" in w and "--base-frame" in w for w in warned)
+
+
+@pytest.mark.parametrize("extra", [["--initial-pose", "1,2,3"], ["--initial-pose", "gt"],
+                                   ["--initial-cov", "0.1,0.1,0.1"]])
+def test_global_with_a_start_pose_or_covariance_is_refused(tmp_path, extra):
+    """D12: --initial-pose 1,2,3 --global ran global and dropped the pose silently."""
+    log = _log(tmp_path / "log.bag")
+    res, _ = _replay(tmp_path, log, "--global", *extra)
+    _one_line_error(res, "--global", extra[0])
+    assert not (tmp_path / "run").exists()
+    res, _ = _replay(tmp_path, log, "--initial-pose", "global", "--initial-cov", "1,1,1", name="cov")
+    _one_line_error(res, "--global", "--initial-cov")
+    res, info = _replay(tmp_path, log, "--global", "--initial-pose", "global", name="same")
+    assert res.exit_code == 0, res.output
+    assert info["initial_pose"]["kind"] == "global"

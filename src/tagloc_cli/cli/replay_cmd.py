@@ -59,8 +59,9 @@ def replay(
     seed: Annotated[int, typer.Option(
         "--seed", min=0, help="Seed of the run's random generator (same seed, same trajectory).")] = 0,
     initial_pose: Annotated[str | None, typer.Option(
-        "--initial-pose", help="'x,y,yaw' in the map frame, or 'gt' (first ground-truth pose). "
-        "Default: the params file's initial_pose when set_initial_pose is true, else gt.")] = None,
+        "--initial-pose", help="'x,y,yaw' in the map frame, 'gt' (first ground-truth pose) or "
+        "'global' (as --global). Default: the params file's initial_pose when set_initial_pose is "
+        "true, else gt.")] = None,
     global_init: Annotated[bool, typer.Option(
         "--global", help="Start uniformly over free space (global localization).")] = False,
     initial_cov: Annotated[str | None, typer.Option(
@@ -159,12 +160,20 @@ def replay(
 def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str | None,
                   filter_params: dict[str, Any]) -> InitialPose:
     """--global, else --initial-pose, else the params file's initial_pose (when set_initial_pose),
-    else the first ground-truth pose; --initial-cov for any of them."""
+    else the first ground-truth pose; --initial-cov for any of them but --global (a pose or a
+    covariance with --global is refused: it would be dropped)."""
     from tagloc_cli.replay import InitialPose
 
     cov = None
     if initial_cov:
         cov = _parse_cov(initial_cov)
+    pose_given = initial_pose not in (None, "global")
+    if (global_init and pose_given) or ((global_init or initial_pose == "global") and initial_cov):
+        from tagloc_cli.errors import ParamError
+
+        given = f"--initial-pose {initial_pose!r}" if pose_given else f"--initial-cov {initial_cov!r}"
+        raise ParamError(f"a global start (--global) and {given}: a global start is uniform over "
+                         "the map's free space and takes no pose or covariance; give one or the other")
     if global_init:
         init, init.source = InitialPose.parse("global", cov), "--global"
     elif initial_pose is not None:
