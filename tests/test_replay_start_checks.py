@@ -216,3 +216,39 @@ def test_global_with_a_start_pose_or_covariance_is_refused(tmp_path, extra):
     res, info = _replay(tmp_path, log, "--global", "--initial-pose", "global", name="same")
     assert res.exit_code == 0, res.output
     assert info["initial_pose"]["kind"] == "global"
+
+
+def test_range_limits_that_leave_no_reading_are_said_as_what_they_are(tmp_path):
+    """D24: --laser-min-range above every reading ran silently (every beam a max-range one);
+    --laser-max-range below every reading said 'all invalid (NaN)' for readings that were not."""
+    log = _log(tmp_path / "log.bag")
+    start = ["--initial-pose", "1,2,0"]
+    res, info = _replay(tmp_path, log, *start, name="right")
+    assert not [w for w in info["warnings"] if "laser_min_range" in w or "usable" in w]
+    res, info = _replay(tmp_path, log, *start, "--laser-min-range", "100", name="min")
+    assert res.exit_code == 0, res.output
+    (msg,) = [w for w in info["warnings"] if "laser_min_range" in w]
+    assert "'/scan'" in msg and "at or below laser_min_range 100 m" in msg and "max-range" in msg
+    assert info["counts"]["scan_below_min_range"] == info["counts"]["scans"]
+    # a minimum below some readings is fine
+    res, info = _replay(tmp_path, log, *start, "--laser-min-range", "2.5", name="some")
+    assert "scan_below_min_range" not in info["counts"]
+    # readings none of which is usable: the warning says what they were, not 'NaN'
+    from types import SimpleNamespace
+
+    from tagloc_cli.diagnostics import Counters
+    from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.replay.scans import has_usable_readings
+
+    r = np.full(180, 3.0)
+    r[:10] = np.nan
+    scan = SimpleNamespace(topic="/scan", ranges_m=r, range_min_m=0.05, range_max_m=8.0)
+    counters = Counters()
+    assert not has_usable_readings(scan, AmclParams(laser_max_range=0.01), counters)
+    (msg,) = counters.warnings
+    assert "'/scan' with no usable reading" in msg and "(NaN)" not in msg
+    assert "180 readings: 10 NaN, 170 at or beyond the maximum range 0.01 m, laser_max_range" in msg
+    counters = Counters()
+    assert not has_usable_readings(SimpleNamespace(topic="/scan", ranges_m=np.full(4, np.nan), range_min_m=0.05,
+                                                   range_max_m=8.0), AmclParams(), counters)
+    assert "4 readings: 4 NaN, 0 at or beyond the maximum range 8 m, the scan's range_max" in counters.warnings[0]

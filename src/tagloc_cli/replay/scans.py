@@ -69,16 +69,37 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
                            f"{scan.range_max_m!r} m, not above range_min {scan.range_min_m!r} m: "
                            f"the readings were kept and laser_max_range "
                            f"({params.laser_max_range:g} m) taken as the maximum")
-    _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
+    range_min_m, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
     r = scan.ranges_m
     # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not.
     # PERF (every scan): r > -inf & r < max is isfinite(r) & r < max (+inf and NaN fail r < max),
     # and the +inf test only runs when no return is short of the maximum
     if not (np.logical_and(r > -np.inf, r < range_max_m).any() or np.isposinf(r).any()):
-        counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
-                           "skipped")
+        counters.warn_once("scan_all_invalid", f"scans on {scan.topic!r} with no usable reading "
+                           f"were skipped (the first: {_unusable(r, range_max_m, scan, params)})")
         return False
+    # laser_min_range above the scan's own range_min: nav2 takes every reading at or below it as
+    # a max-range one, so a minimum above all of them leaves the laser nothing to weigh (checked
+    # only then: the scan's own range_min is the driver's, its readings below it are its invalid)
+    if range_min_m > scan.range_min_m and not np.logical_and(r > range_min_m, r < range_max_m).any():
+        longest = float(np.max(r, where=np.isfinite(r) & (r < range_max_m), initial=-np.inf))
+        counters.warn_once("scan_below_min_range", f"scans on {scan.topic!r} whose every reading is "
+                           f"at or below laser_min_range {params.laser_min_range:g} m (their longest "
+                           f"return: {longest:.3g} m): nav2's rule weighs them all as max-range "
+                           "readings, so the laser tells the filter nothing; lower laser_min_range")
     return True
+
+
+def _unusable(r: np.ndarray, range_max_m: float, scan: Any, params: Any) -> str:
+    """What a scan's readings were, none usable (NaN, -inf, at or beyond the maximum range)."""
+    nan = int(np.isnan(r).sum())
+    neg_inf = int(np.isneginf(r).sum())
+    beyond = int(r.size - nan - neg_inf)
+    where = ("laser_max_range" if params.laser_max_range > 0.0
+             and range_max_m == float(params.laser_max_range) else "the scan's range_max")
+    parts = [f"{nan} NaN"] + ([f"{neg_inf} -inf"] if neg_inf else []) + [
+        f"{beyond} at or beyond the maximum range {range_max_m:g} m, {where}"]
+    return f"{r.size} readings: " + ", ".join(parts)
 
 
 def longest_reading(scan: Any) -> float:
