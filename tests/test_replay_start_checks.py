@@ -38,12 +38,13 @@ def _ranges(x: float, y: float, angles: np.ndarray) -> np.ndarray:
     return np.minimum(tx, ty)
 
 
-def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40, odom_tf=None):
+def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40, odom_tf=None,
+         scan_lag_ns=0):
     """The robot drives 0.4 m along +x from START; scans at 10 Hz (180 beams, 360 deg) on /scan
     (/front/scan and /rear/scan with ``second_scan``: no /scan to prefer), /odom, static TF base_link -> laser, and with
     ``gt_offset`` a /ground_truth (PoseStamped, frame 'map') that far off in x. With ``odom_tf``
     no odometry topic: the TF ``odom_tf -> base_link`` and a second dynamic child ``odom_tf ->
-    cart`` (the base must be named)."""
+    cart`` (the base must be named). ``scan_lag_ns``: scans that long after each odometry pose."""
     angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
     scan_topics = ["/front/scan", "/rear/scan"] if second_scan else ["/scan"]
     with LogWriter(path, "ros1") as w:
@@ -64,9 +65,9 @@ def _log(path, *, gt_offset=None, second_scan=False, range_max_m=8.0, n=40, odom
                 w.write("/ground_truth", t, build.pose_stamped(s, t, "map", (x + gt_offset, START[1], 0.0)))
             if i >= 1:
                 r = _ranges(x, START[1], angles)
+                ts = t + scan_lag_ns
                 for topic in scan_topics:
-                    w.write(topic, t, build.laser_scan(s, t, "laser", -np.pi, 2 * np.pi / 180, r, 0.05,
-                                                       range_max_m))
+                    w.write(topic, ts, build.laser_scan(s, ts, "laser", -np.pi, 2 * np.pi / 180, r, 0.05, range_max_m))
         _odom(w, T0 + n * 100_000_000, 0.01 * n, odom_tf)
     return path
 
@@ -252,3 +253,15 @@ def test_range_limits_that_leave_no_reading_are_said_as_what_they_are(tmp_path):
     assert not has_usable_readings(SimpleNamespace(topic="/scan", ranges_m=np.full(4, np.nan), range_min_m=0.05,
                                                    range_max_m=8.0), AmclParams(), counters)
     assert "4 readings: 4 NaN, 0 at or beyond the maximum range 8 m, the scan's range_max" in counters.warnings[0]
+
+
+def test_no_scan_used_names_the_option_that_skipped_them(tmp_path):
+    """D26: '--odom-max-gap 0.01' skipped every scan; the error said 'scan_odom_gap 204' and to
+    check the odometry topic and TF, not the option. Now each cause names what governs it."""
+    log = _log(tmp_path / "log.bag", scan_lag_ns=50_000_000)  # odometry 10 Hz, scans between
+    start = ["--initial-pose", "1,2,0"]
+    res, _ = _replay(tmp_path, log, *start, "--odom-max-gap", "0.01", name="gap")
+    _one_line_error(res, "could be used", "in odometry gaps longer than --odom-max-gap 0.01 s", "raise it")
+    res, _ = _replay(tmp_path, log, *start, "--laser-max-range", "0.01", name="max")
+    _one_line_error(res, "39 with no usable reading", "laser_max_range 0.01 m")
+    assert "--odom-max-gap" not in res.stderr
