@@ -265,3 +265,16 @@ def test_no_scan_used_names_the_option_that_skipped_them(tmp_path):
     res, _ = _replay(tmp_path, log, *start, "--laser-max-range", "0.01", name="max")
     _one_line_error(res, "39 with no usable reading", "laser_max_range 0.01 m")
     assert "--odom-max-gap" not in res.stderr
+
+
+def test_ground_truth_topic_equal_to_the_odometry_topic_is_warned_about(tmp_path):
+    """D14: --ground-truth-topic /odom (the odometry topic) was taken silently; the start and any
+    later evaluation then compare the filter with its own odometry."""
+    log = _log(tmp_path / "log.bag")
+    res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", name="ok")
+    assert not [w for w in info["warnings"] if "ground-truth" in w]
+    res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--ground-truth-topic", "/odom", name="same")
+    assert res.exit_code == 0, res.output
+    (msg,) = [w for w in info["warnings"] if "ground-truth" in w]
+    assert "'/odom'" in msg and "odometry" in msg and "--ground-truth-topic" in msg
+    assert info["counts"]["ground_truth_is_odom"] == 1

@@ -52,6 +52,7 @@ from tagloc_cli.replay.scans import (
     laser_pose,
     longest_reading,
     sweep_end_ns,
+    why_no_scan_used,
 )
 from tagloc_cli.worker_cache import cached_map
 
@@ -209,6 +210,11 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
+        if roles.get("ground_truth") is not None and roles.get("ground_truth") == roles.get("odom"):
+            counters.warn_once("ground_truth_is_odom", f"the ground-truth topic {roles['odom']!r} is "
+                               "the odometry topic: a start from it (--initial-pose gt) and an "
+                               "evaluation against it measure the filter against its own "
+                               "odometry; check --ground-truth-topic")
         # One read of the log for TF and the messages the loop reads next, images too (within
         # the pass's budget, else the events pass reads the log again): the kept scans and
         # odometry also let a fused replay foresee its updates (fusion.ahead).
@@ -359,7 +365,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
         if not records:
             raise LogError(f"no scan of {roles['scan']!r} in {str(config.log_path)!r} could be used "
-                           f"({_why_unused(counters.counts, config, params, base_frame)}; counts: "
+                           f"({why_no_scan_used(counters.counts, config, params, base_frame)}; counts: "
                            f"{counters.counts})")
         if progress is not None:
             progress(ReplayProgress(duration_hint_s, duration_hint_s, len(records),
@@ -379,27 +385,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         if fusion is not None:
             fusion.close()  # its detect-ahead thread joined before the reader's buffers go
         reader.close()
-
-
-def _why_unused(counts: dict[str, int], config: ReplayConfig, params: Any, base_frame: str | None) -> str:
-    """Why no scan was used, from the loop's skip counts: each cause found with the option or
-    input that governs it (the run's warnings are not shown with an error)."""
-    why = []
-    if counts.get("scan_odom_gap"):
-        why.append(f"{counts['scan_odom_gap']} in odometry gaps longer than --odom-max-gap "
-                   f"{config.odom_max_gap_s:g} s: raise it if the odometry really pauses that long")
-    if counts.get("scan_all_invalid"):
-        why.append(f"{counts['scan_all_invalid']} with no usable reading (NaN, or at or beyond the "
-                   f"maximum range; laser_max_range {params.laser_max_range:g} m)")
-    if counts.get("scan_no_tf"):
-        why.append(f"{counts['scan_no_tf']} without TF from the base frame {base_frame!r} to the "
-                   "laser frame: check --base-frame and the log's TF")
-    outside = counts.get("scans_before_odom", 0) + counts.get("scan_outside_odom", 0)
-    if outside or counts.get("scans_after_last_odom"):
-        why.append(f"{outside + counts.get('scans_after_last_odom', 0)} outside the odometry's time "
-                   "span: check the odometry topic")
-    return "; ".join(why) or (f"check the odometry topic and the TF from the base frame "
-                              f"{base_frame!r} to the laser frame")
 
 
 def _reader_disorder(reader: Any, roles: dict[str, str], before: dict[str, dict[str, int]],

@@ -228,3 +228,24 @@ def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, 
                        f"{100 * best:.0f} % at the poses of the initial cloud; "
                        f"{100 * START_FIT_MIN_SHARE:.0f} % expected); a start pose in another "
                        "frame? (--initial-pose)")
+
+
+def why_no_scan_used(counts: dict[str, int], config: Any, params: Any, base_frame: str | None) -> str:
+    """Why no scan was used, from the loop's skip counts: each cause found with the option or
+    input that governs it (the run's warnings are not shown with an error)."""
+    why = []
+    if counts.get("scan_odom_gap"):
+        why.append(f"{counts['scan_odom_gap']} in odometry gaps longer than --odom-max-gap "
+                   f"{config.odom_max_gap_s:g} s: raise it if the odometry really pauses that long")
+    if counts.get("scan_all_invalid"):
+        why.append(f"{counts['scan_all_invalid']} with no usable reading (NaN, or at or beyond the "
+                   f"maximum range; laser_max_range {params.laser_max_range:g} m)")
+    if counts.get("scan_no_tf"):
+        why.append(f"{counts['scan_no_tf']} without TF from the base frame {base_frame!r} to the "
+                   "laser frame: check --base-frame and the log's TF")
+    outside = counts.get("scans_before_odom", 0) + counts.get("scan_outside_odom", 0)
+    if outside or counts.get("scans_after_last_odom"):
+        why.append(f"{outside + counts.get('scans_after_last_odom', 0)} outside the odometry's time "
+                   "span: check the odometry topic")
+    return "; ".join(why) or (f"check the odometry topic and the TF from the base frame "
+                              f"{base_frame!r} to the laser frame")
