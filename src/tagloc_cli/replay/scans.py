@@ -28,13 +28,17 @@ START_FIT_DIST_M = 0.2
 #: Below this share of the first scan's end points within START_FIT_DIST_M of a wall, at the start
 #: pose and at every pose of the initial cloud tried, the start is said to fit the map badly (one
 #: warning). Measured by benchmarks/start_fit.py on the sample logs, intel, aces and both jarvis
-#: logs: 0.86-1.00 at the true starts; the cloud's best 0.36-1.00 for starts in the right frame up
+#: logs: 0.86-1.00 at the true starts; the cloud's best 0.39-1.00 for starts in the right frame up
 #: to 1 m and 0.5 rad off (0.64-1.00 up to 0.5 m and 0.25 rad); in another frame (jarvis' own
-#: /pose_ground_truth) 0.03-0.04 at the pose and 0.06-0.13 over the cloud. 0.3 lies a factor 2 or
+#: /pose_ground_truth) 0.04-0.05 at the pose and 0.07-0.13 over the cloud. 0.3 lies a factor 2 or
 #: more from both sides.
 START_FIT_MIN_SHARE = 0.3
-#: Every this many particles of the initial cloud are tried (PERF: 400 poses of nav2's 2000).
+#: The start check's distance field is on cells at least this large (PERF: _near_field).
+START_FIT_CELL_M = 0.05
+#: Every this many particles of the initial cloud are tried (PERF: 400 poses of nav2's 2000), each
+#: with at most this many of the scan's beams (evenly spaced; 1440 beams: 180).
 _CLOUD_STRIDE = 5
+_CLOUD_BEAMS = 180
 
 
 def laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
@@ -186,26 +190,63 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
     return motion
 
 
-def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: Any
-              ) -> tuple[np.ndarray, int]:
+def _near_field(occ_map: Any) -> tuple[np.ndarray, int, float]:
+    """The distance (m) from each cell of a grid of cells of at least START_FIT_CELL_M to the
+    nearest occupied one (a coarse cell is occupied when any of its map cells is), the factor
+    from map cells to coarse cells, and the coarse cell size; built once per map (memo).
+
+    PERF: the exact field of a 1 cm map (jarvis' 2051 x 765 cells) costs 55-140 ms, for one scan;
+    on 5 cm cells 2-5 ms. A coarse distance is off the map-cell one by at most a coarse cell's
+    half diagonal (0.035 m): small against START_FIT_DIST_M and the threshold's margins. Maps of
+    START_FIT_CELL_M cells or coarser are used as they are (the map agreement's exact field)."""
+    import cv2
+
+    def build() -> tuple[np.ndarray, int, float]:
+        f = max(1, int(START_FIT_CELL_M / occ_map.resolution_m + 1e-9))
+        occ = occ_map.occupied
+        rows, cols = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
+        pad = np.zeros((rows * f, cols * f), dtype=bool)
+        pad[: occ.shape[0], : occ.shape[1]] = occ
+        coarse = pad.reshape(rows, f, cols, f).any(axis=(1, 3))
+        size = f * float(occ_map.resolution_m)
+        if not coarse.any():
+            d = np.full(coarse.shape, np.inf, dtype=np.float32)
+        else:
+            src = np.where(coarse, 0, 255).astype(np.uint8)
+            d = np.asarray(cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)) * np.float32(size)
+        d.setflags(write=False)
+        return d, f, size
+
+    return occ_map.memo(("start_fit_near_field", START_FIT_CELL_M), build)
+
+
+def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: Any,
+              beam_step: int = 1) -> tuple[np.ndarray, int]:
     """For each of ``poses`` (K, 3), the share of the scan's usable end points (finite, above
     range_min and short of range_max with the filter's range rules) within
-    :data:`START_FIT_DIST_M` of an obstacle when the robot stands there, and their count (0:
-    shares NaN). Every beam counts (not the laser model's subsample)."""
-    from tagloc_cli.evaluation.agreement import ScanBatch, scan_agreement
-
+    :data:`START_FIT_DIST_M` of an obstacle (on cells of at least START_FIT_CELL_M:
+    :func:`_near_field`; a point off the map is far) when the robot stands there, and their
+    count (0: shares NaN). Every ``beam_step``-th beam counts (1: all, not the laser model's
+    subsample)."""
+    # the map agreement's end points (evaluation.agreement.end_points; not imported: PERF, the
+    # evaluation package costs 80 ms to import in a replay)
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     k = poses.shape[0]
     range_min_m, range_max_m = range_limits(obs.range_min_m, obs.range_max_m, params)
-    r = np.asarray(obs.ranges_m, dtype=np.float64)
-    batch = ScanBatch(np.broadcast_to(r, (k, r.size)),
-                      np.broadcast_to(np.asarray(obs.angles_rad, dtype=np.float64), (k, r.size)),
-                      np.broadcast_to(np.asarray(obs.laser_pose_in_base, dtype=np.float64), (k, 3)),
-                      np.full(k, range_min_m), np.full(k, range_max_m))
-    # the field's cap: the likelihood field's (its table is then already built for the filter)
-    cap_m = max(START_FIT_DIST_M, float(params.laser_likelihood_max_dist))
-    fit = scan_agreement(occ_map, poses, batch, agreement_dist_m=START_FIT_DIST_M, cap_m=cap_m)
-    return fit.agreement, int(fit.n_valid[0]) if k else 0
+    r = np.asarray(obs.ranges_m, dtype=np.float64)[::beam_step]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(r) & (r > range_min_m) & (r < range_max_m)
+    laser = geo.se2_compose(poses, np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3))
+    a = laser[:, 2:3] + np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step][ok]
+    pts = np.stack([laser[:, 0:1] + r[ok] * np.cos(a), laser[:, 1:2] + r[ok] * np.sin(a)], axis=-1)
+    field_m, f, _ = _near_field(occ_map)
+    cells = occ_map.world_to_cell(pts)
+    inside = occ_map.in_bounds(cells)
+    near = np.zeros(inside.shape, dtype=bool)
+    near[inside] = field_m[cells[..., 1][inside] // f, cells[..., 0][inside] // f] <= START_FIT_DIST_M
+    n = int(ok.sum())
+    share = near.sum(axis=1) / n if n else np.full(k, np.nan)
+    return share, n
 
 
 def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, occ_map: Any,
@@ -218,7 +259,8 @@ def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, 
     at_pose, n = start_fit(obs, pose, occ_map, params)
     if n == 0 or not at_pose[0] < START_FIT_MIN_SHARE:
         return
-    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params)[0], initial=0.0))
+    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
+    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
     if best >= START_FIT_MIN_SHARE:
         return
     x, y, yaw = (float(v) for v in pose)
