@@ -269,7 +269,8 @@ def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, 
                        f"points within {START_FIT_DIST_M:g} m of an obstacle (at most "
                        f"{100 * best:.0f} % at the poses of the initial cloud; "
                        f"{100 * START_FIT_MIN_SHARE:.0f} % expected); a start pose in another "
-                       "frame? (--initial-pose)")
+                       "frame? (--initial-pose; else a map or laser that do not match: --map, "
+                       "--scan-topic)")
 
 
 def why_no_scan_used(counts: dict[str, int], config: Any, params: Any, base_frame: str | None) -> str:
