@@ -20,6 +20,7 @@ Nothing here prints: progress goes through ``progress(ReplayProgress)``. The run
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import math
 import threading
@@ -34,15 +35,24 @@ from tagloc_cli import geometry as geo
 from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap
-from tagloc_cli.replay.config import ProgressFn, ReplayConfig, ReplayProgress, ReplaySink, check_start_pose
+from tagloc_cli.replay.config import (
+    ProgressFn,
+    ReplayConfig,
+    ReplayProgress,
+    ReplaySink,
+    check_start_pose,
+)
+from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, scan_topic_choice
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
+    check_start_fit,
     has_usable_readings,
     laser_observation,
     laser_pose,
     longest_reading,
     sweep_end_ns,
+    why_no_scan_used,
 )
 from tagloc_cli.worker_cache import cached_map
 
@@ -173,6 +183,11 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         raise ParamError(f"--odom-max-gap: expected a number of seconds in (0, 1e9], got "
                          f"{config.odom_max_gap_s!r}")
     params = AmclParams.from_mapping(config.params)
+    from tagloc_cli.mcl.params import global_frame_id
+
+    frame_problem = base_frame_problem(config.base_frame, config.odom_frame, global_frame_id(config.params))
+    if frame_problem is not None:
+        raise ParamError(frame_problem)
     # the map and its tables from this process's cache (a batch worker's next case reuses them)
     occ_map: OccupancyMap = cached_map(config.map_path)
     rng = np.random.default_rng(config.seed)
@@ -181,10 +196,25 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     reader = open_log(config.log_path, topics=config.topics or None)
     fusion = None
     try:
+        # a nav2 parameters file's scan_topic, when --scan-topic was not given and the log has it
+        file_scan = scan_topic_choice(config, reader, counters)
+        if file_scan is not None:
+            reader.close()
+            config = dataclasses.replace(config, topics={**config.topics, "scan": file_scan})
+            reader = open_log(config.log_path, topics=config.topics)
         roles = dict(reader.roles)
+        if "scan" not in roles and reader.ambiguous.get("scan"):
+            raise LogError(f"log {str(config.log_path)!r} has more than one scan topic "
+                           f"(sensor_msgs/LaserScan): {sorted(reader.ambiguous['scan'])}; choose "
+                           "one with --scan-topic")
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
+        if roles.get("ground_truth") is not None and roles.get("ground_truth") == roles.get("odom"):
+            counters.warn_once("ground_truth_is_odom", f"the ground-truth topic {roles['odom']!r} is "
+                               "the odometry topic: a start from it (--initial-pose gt) and an "
+                               "evaluation against it measure the filter against its own "
+                               "odometry; check --ground-truth-topic")
         # One read of the log for TF and the messages the loop reads next, images too (within
         # the pass's budget, else the events pass reads the log again): the kept scans and
         # odometry also let a fused replay foresee its updates (fusion.ahead).
@@ -200,6 +230,9 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             keep = keep | {"detections" if recorded else "image"}
         reader.keep_for_events(keep)
         tf = reader.tf_buffer()
+        base_frame, odom_frame = frames_from_params(config, tf, counters, "odom" not in roles)
+        if (base_frame, odom_frame) != (config.base_frame, config.odom_frame):
+            config = dataclasses.replace(config, base_frame=base_frame, odom_frame=odom_frame)
         # As nav2's AMCL does when there is no odom topic: odometry from TF odom_frame -> base.
         tf_odom = resolve_odometry(reader, config.odom_frame, config.base_frame)
         if tf_odom is not None:
@@ -220,6 +253,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         if first_scan_ns is None:
             raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
         amcl = Amcl(params, occ_map, rng)
+        # the start pose the first weighed scan is checked at (a global start has none)
+        start_check: list[np.ndarray] = []
         if config.initial.kind == "global":
             amcl.initialize_global()
             initial_used = config.initial.used(None, None, "uniform over the map's free space")
@@ -230,6 +265,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             cov_diag = config.initial.cov_diag or (params.initial_cov_xx, params.initial_cov_yy,
                                                    params.initial_cov_aa)
             amcl.initialize_gaussian(mean, np.diag(cov_diag))
+            start_check.append(np.asarray(mean, dtype=np.float64))
             initial_used = config.initial.used(mean, cov_diag, (
                 f"ground truth {roles['ground_truth']!r} at the first scan's stamp {first_scan_ns}"
                 if config.initial.kind == "gt" else "the pose given"))
@@ -251,7 +287,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
 
         def release(scan: Any, history: Any) -> None:
             rec = _process_scan(scan, amcl, odom, history, tf, base_frame, laser_pose_cache,
-                                counters, fusion, config)
+                                counters, fusion, config, start_check)
             if rec is not None:
                 records.append(rec)
                 if sink is not None:
@@ -329,8 +365,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             raise LogError(f"scan topic {roles['scan']!r} in {str(config.log_path)!r} has no messages")
         if not records:
             raise LogError(f"no scan of {roles['scan']!r} in {str(config.log_path)!r} could be used "
-                           f"(counts: {counters.counts}); check the odometry topic and the TF from "
-                           f"the base frame {base_frame!r} to the laser frame")
+                           f"({why_no_scan_used(counters.counts, config, params, base_frame)}; counts: "
+                           f"{counters.counts})")
         if progress is not None:
             progress(ReplayProgress(duration_hint_s, duration_hint_s, len(records),
                                     time.perf_counter() - t_wall0))
@@ -385,9 +421,10 @@ def _duration_hint(reader: Any) -> float:
 
 def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, base_frame: str | None,
                   laser_cache: dict[str, tuple[np.ndarray, bool]], counters: Counters, fusion: Any,
-                  config: ReplayConfig) -> UpdateRecord | None:
+                  config: ReplayConfig, start_check: list[np.ndarray]) -> UpdateRecord | None:
     """One scan through the filter, its odometry from ``history`` (the feed's, or the one a
-    reset closed)."""
+    reset closed). ``start_check``: the start pose the first scan weighed is checked at, taken
+    out once checked."""
     odom_pose = odom.at_scan(int(scan.stamp_ns), history)
     if odom_pose is None:
         return None
@@ -404,6 +441,9 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, b
     motion = beam_motion(scan, history, odom_pose, odom.max_gap_ns, amcl.params, counters, amcl.laser.rule)
     obs = laser_observation(scan, pose_in_base, upside_down, motion)
     reason = "init" if amcl.odom_at_update is None else "gate"
+    if start_check:
+        # the filter has not moved yet: its first update weighs this scan around the start pose
+        check_start_fit(obs, start_check.pop(), amcl.filter.poses, amcl.map, amcl.params, counters)
     amcl.predict(odom_pose)
     tag_ids: list[int] = []
     if fusion is not None:

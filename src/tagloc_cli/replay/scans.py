@@ -3,7 +3,8 @@ scan's stamp), whether its readings are usable, the base's motion during its swe
 :mod:`tagloc_cli.mcl.deskew`) and the LaserObservation the filter weighs.
 
 Each check counts and warns once through :class:`tagloc_cli.diagnostics.Counters`; a scan that
-fails one is skipped by the loop.
+fails one is skipped by the loop. The first scan the filter weighs is also checked against the map
+at the start pose (:func:`start_fit`, :func:`check_start_fit`): a start in another frame.
 """
 
 from __future__ import annotations
@@ -18,6 +19,26 @@ from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError
 from tagloc_cli.mcl.deskew import beam_offsets_ns, sweep_problem
 from tagloc_cli.mcl.laser import LaserObservation, range_limits, used_beams
+
+#: An end point within this distance (m) of an occupied cell centre is on a wall, for the start
+#: check: the map agreement's measure (evaluation.agreement) with a looser distance, as a start
+#: pose is only known to nav2's initial covariance (0.5 m, 15 deg one sigma) while the walls of a
+#: right start are seen through a mapping and registration error of a few centimetres.
+START_FIT_DIST_M = 0.2
+#: Below this share of the first scan's end points within START_FIT_DIST_M of a wall, at the start
+#: pose and at every pose of the initial cloud tried, the start is said to fit the map badly (one
+#: warning). Measured by benchmarks/start_fit.py on the sample logs, intel, aces and both jarvis
+#: logs: 0.86-1.00 at the true starts; the cloud's best 0.39-1.00 for starts in the right frame up
+#: to 1 m and 0.5 rad off (0.64-1.00 up to 0.5 m and 0.25 rad); in another frame (jarvis' own
+#: /pose_ground_truth) 0.04-0.05 at the pose and 0.07-0.13 over the cloud. 0.3 lies a factor 2 or
+#: more from both sides.
+START_FIT_MIN_SHARE = 0.3
+#: The start check's distance field is on cells at least this large (PERF: _near_field).
+START_FIT_CELL_M = 0.05
+#: Every this many particles of the initial cloud are tried (PERF: 400 poses of nav2's 2000), each
+#: with at most this many of the scan's beams (evenly spaced; 1440 beams: 180).
+_CLOUD_STRIDE = 5
+_CLOUD_BEAMS = 180
 
 
 def laser_pose(scan: Any, tf: Any, base_frame: str, cache: dict[str, tuple[np.ndarray, bool]],
@@ -52,16 +73,37 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
                            f"{scan.range_max_m!r} m, not above range_min {scan.range_min_m!r} m: "
                            f"the readings were kept and laser_max_range "
                            f"({params.laser_max_range:g} m) taken as the maximum")
-    _, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
+    range_min_m, range_max_m = range_limits(scan.range_min_m, scan.range_max_m, params)
     r = scan.ranges_m
     # usable: a return short of range_max, or a no-return (+inf); NaN and exact range_max are not.
     # PERF (every scan): r > -inf & r < max is isfinite(r) & r < max (+inf and NaN fail r < max),
     # and the +inf test only runs when no return is short of the maximum
     if not (np.logical_and(r > -np.inf, r < range_max_m).any() or np.isposinf(r).any()):
-        counters.warn_once("scan_all_invalid", "scans whose ranges were all invalid (NaN) were "
-                           "skipped")
+        counters.warn_once("scan_all_invalid", f"scans on {scan.topic!r} with no usable reading "
+                           f"were skipped (the first: {_unusable(r, range_max_m, scan, params)})")
         return False
+    # laser_min_range above the scan's own range_min: nav2 takes every reading at or below it as
+    # a max-range one, so a minimum above all of them leaves the laser nothing to weigh (checked
+    # only then: the scan's own range_min is the driver's, its readings below it are its invalid)
+    if range_min_m > scan.range_min_m and not np.logical_and(r > range_min_m, r < range_max_m).any():
+        longest = float(np.max(r, where=np.isfinite(r) & (r < range_max_m), initial=-np.inf))
+        counters.warn_once("scan_below_min_range", f"scans on {scan.topic!r} whose every reading is "
+                           f"at or below laser_min_range {params.laser_min_range:g} m (their longest "
+                           f"return: {longest:.3g} m): nav2's rule weighs them all as max-range "
+                           "readings, so the laser tells the filter nothing; lower laser_min_range")
     return True
+
+
+def _unusable(r: np.ndarray, range_max_m: float, scan: Any, params: Any) -> str:
+    """What a scan's readings were, none usable (NaN, -inf, at or beyond the maximum range)."""
+    nan = int(np.isnan(r).sum())
+    neg_inf = int(np.isneginf(r).sum())
+    beyond = int(r.size - nan - neg_inf)
+    where = ("laser_max_range" if params.laser_max_range > 0.0
+             and range_max_m == float(params.laser_max_range) else "the scan's range_max")
+    parts = [f"{nan} NaN"] + ([f"{neg_inf} -inf"] if neg_inf else []) + [
+        f"{beyond} at or beyond the maximum range {range_max_m:g} m, {where}"]
+    return f"{r.size} readings: " + ", ".join(parts)
 
 
 def longest_reading(scan: Any) -> float:
@@ -146,3 +188,107 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
     motion = np.full((n, 3), np.nan)
     motion[kept] = geo.se2_between(ref, history.poses_at(times[kept], max_gap_ns))
     return motion
+
+
+def _near_field(occ_map: Any) -> tuple[np.ndarray, int, float]:
+    """The distance (m) from each cell of a grid of cells of at least START_FIT_CELL_M to the
+    nearest occupied one (a coarse cell is occupied when any of its map cells is), the factor
+    from map cells to coarse cells, and the coarse cell size; built once per map (memo).
+
+    PERF: the exact field of a 1 cm map (jarvis' 2051 x 765 cells) costs 55-140 ms, for one scan;
+    on 5 cm cells 2-5 ms. A coarse distance is off the map-cell one by at most a coarse cell's
+    half diagonal (0.035 m): small against START_FIT_DIST_M and the threshold's margins. Maps of
+    START_FIT_CELL_M cells or coarser are used as they are (the map agreement's exact field)."""
+    import cv2
+
+    def build() -> tuple[np.ndarray, int, float]:
+        f = max(1, int(START_FIT_CELL_M / occ_map.resolution_m + 1e-9))
+        occ = occ_map.occupied
+        rows, cols = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
+        pad = np.zeros((rows * f, cols * f), dtype=bool)
+        pad[: occ.shape[0], : occ.shape[1]] = occ
+        coarse = pad.reshape(rows, f, cols, f).any(axis=(1, 3))
+        size = f * float(occ_map.resolution_m)
+        if not coarse.any():
+            d = np.full(coarse.shape, np.inf, dtype=np.float32)
+        else:
+            src = np.where(coarse, 0, 255).astype(np.uint8)
+            d = np.asarray(cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)) * np.float32(size)
+        d.setflags(write=False)
+        return d, f, size
+
+    return occ_map.memo(("start_fit_near_field", START_FIT_CELL_M), build)
+
+
+def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: Any,
+              beam_step: int = 1) -> tuple[np.ndarray, int]:
+    """For each of ``poses`` (K, 3), the share of the scan's usable end points (finite, above
+    range_min and short of range_max with the filter's range rules) within
+    :data:`START_FIT_DIST_M` of an obstacle (on cells of at least START_FIT_CELL_M:
+    :func:`_near_field`; a point off the map is far) when the robot stands there, and their
+    count (0: shares NaN). Every ``beam_step``-th beam counts (1: all, not the laser model's
+    subsample)."""
+    # the map agreement's end points (evaluation.agreement.end_points; not imported: PERF, the
+    # evaluation package costs 80 ms to import in a replay)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    k = poses.shape[0]
+    range_min_m, range_max_m = range_limits(obs.range_min_m, obs.range_max_m, params)
+    r = np.asarray(obs.ranges_m, dtype=np.float64)[::beam_step]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(r) & (r > range_min_m) & (r < range_max_m)
+    laser = geo.se2_compose(poses, np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3))
+    a = laser[:, 2:3] + np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step][ok]
+    pts = np.stack([laser[:, 0:1] + r[ok] * np.cos(a), laser[:, 1:2] + r[ok] * np.sin(a)], axis=-1)
+    field_m, f, _ = _near_field(occ_map)
+    cells = occ_map.world_to_cell(pts)
+    inside = occ_map.in_bounds(cells)
+    near = np.zeros(inside.shape, dtype=bool)
+    near[inside] = field_m[cells[..., 1][inside] // f, cells[..., 0][inside] // f] <= START_FIT_DIST_M
+    n = int(ok.sum())
+    share = near.sum(axis=1) / n if n else np.full(k, np.nan)
+    return share, n
+
+
+def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, occ_map: Any,
+                    params: Any, counters: Counters) -> None:
+    """One warning when the first scan the filter weighs fits the map badly at the start pose
+    and at every pose of the initial cloud (``cloud``: its particles; a start a few decimetres
+    off is a start, not a wrong frame): a start in another frame than the map's (a ground-truth
+    topic of another frame, a pose copied from another map). The run goes on: the user may know
+    better (a map missing most of what the laser sees)."""
+    at_pose, n = start_fit(obs, pose, occ_map, params)
+    if n == 0 or not at_pose[0] < START_FIT_MIN_SHARE:
+        return
+    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
+    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
+    if best >= START_FIT_MIN_SHARE:
+        return
+    x, y, yaw = (float(v) for v in pose)
+    counters.warn_once("start_fits_badly", f"the first scan fits the map badly at the initial pose "
+                       f"({x:.3f}, {y:.3f}, {yaw:.3f}): {100 * at_pose[0]:.0f} % of its {n} end "
+                       f"points within {START_FIT_DIST_M:g} m of an obstacle (at most "
+                       f"{100 * best:.0f} % at the poses of the initial cloud; "
+                       f"{100 * START_FIT_MIN_SHARE:.0f} % expected); a start pose in another "
+                       "frame? (--initial-pose; else a map or laser that do not match: --map, "
+                       "--scan-topic)")
+
+
+def why_no_scan_used(counts: dict[str, int], config: Any, params: Any, base_frame: str | None) -> str:
+    """Why no scan was used, from the loop's skip counts: each cause found with the option or
+    input that governs it (the run's warnings are not shown with an error)."""
+    why = []
+    if counts.get("scan_odom_gap"):
+        why.append(f"{counts['scan_odom_gap']} in odometry gaps longer than --odom-max-gap "
+                   f"{config.odom_max_gap_s:g} s: raise it if the odometry really pauses that long")
+    if counts.get("scan_all_invalid"):
+        why.append(f"{counts['scan_all_invalid']} with no usable reading (NaN, or at or beyond the "
+                   f"maximum range; laser_max_range {params.laser_max_range:g} m)")
+    if counts.get("scan_no_tf"):
+        why.append(f"{counts['scan_no_tf']} without TF from the base frame {base_frame!r} to the "
+                   "laser frame: check --base-frame and the log's TF")
+    outside = counts.get("scans_before_odom", 0) + counts.get("scan_outside_odom", 0)
+    if outside or counts.get("scans_after_last_odom"):
+        why.append(f"{outside + counts.get('scans_after_last_odom', 0)} outside the odometry's time "
+                   "span: check the odometry topic")
+    return "; ".join(why) or (f"check the odometry topic and the TF from the base frame "
+                              f"{base_frame!r} to the laser frame")
