@@ -145,6 +145,11 @@ def replay(
                       f"{result.log_duration_s:.1f} s of log in {result.wall_s:.1f} s "
                       f"(x{result.realtime_factor:.0f} real time){_mcap_note(result)}", highlight=False,
                       soft_wrap=True)
+            if result.fusion_stats:  # what the tags did (a run of none is warned of above)
+                fs = result.fusion_stats
+                err.print(f"tag fixes: {fs['fixes_accepted']} accepted of {fs['fixes']} "
+                          f"({result.counters.counts.get('detections', 0)} detections in "
+                          f"{fs['frames_detected']} frames)", highlight=False, soft_wrap=True)
             if result.mcap is not None:
                 from tagloc_cli.replay.mcap_out import layout_path
 

@@ -39,6 +39,8 @@ class TagFusion:
         self.source = source or ImageSource(params, tagmap, camera, counters, image_topic)
         self.fixes = FrameFixes(params, tagmap, camera, tf, camera_frame, counters, self.source)
         self.policy = UpdatePolicy(params, counters, global_start)
+        self.tagmap = tagmap
+        self.tags_path = "the tag map"  # its file, set by from_config (for the run's warnings)
 
     # ------------------------------------------------------------------ construction
 
@@ -57,6 +59,11 @@ class TagFusion:
         note = frame_id_warning(tagmap, str(config.tags_path), global_frame_id(config.params))
         if note is not None:
             counters.warn_once("tag_map_frame", note)
+        from tagloc_cli.fusion.usage import empty_tagmap_warning
+
+        empty = empty_tagmap_warning(len(tagmap.tags), str(config.tags_path))
+        if empty is not None:
+            counters.warn_once("tag_map_empty", empty)
         log = str(config.log_path)
         initial = getattr(config, "initial", None)
         global_start = getattr(initial, "kind", "") == "global"
@@ -90,6 +97,7 @@ class TagFusion:
             source = DegradedSource(source, degradation, tagmap, camera, params, counters, det_rng)
         fusion = cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
                      global_start=global_start, source=source)
+        fusion.tags_path = str(config.tags_path)
         if recorded and det_rng is None:
             ahead = read_ahead(reader)
             if ahead is not None:
@@ -147,6 +155,18 @@ class TagFusion:
 
     def segment(self, stamp_ns: int) -> str:
         return self.policy.segment(stamp_ns)
+
+    def finish(self) -> dict[str, Any]:
+        """:meth:`stats` at the end of the run, after saying once (the run's warnings) when the
+        tags were in effect unused (:func:`tagloc_cli.fusion.usage.laser_only_warning`)."""
+        from tagloc_cli.fusion.usage import laser_only_warning
+
+        stats = self.stats()
+        note = laser_only_warning(stats, self.counters.counts, self.tags_path, self.source.family,
+                                  len(self.tagmap.tags))
+        if note is not None:
+            self.counters.warn_once("fusion_laser_only", note)
+        return stats
 
     def stats(self) -> dict[str, Any]:
         return {

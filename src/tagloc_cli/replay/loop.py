@@ -335,6 +335,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             progress(ReplayProgress(duration_hint_s, duration_hint_s, len(records),
                                     time.perf_counter() - t_wall0))
         counters.counts["updates"] = len(records)
+        # (before the warnings are counted: it may add one, a fused run that used no tags)
+        fusion_stats = fusion.finish() if fusion is not None else {}
         counters.counts.setdefault("warnings", 0)
         counters.counts["warnings"] = len(counters.warnings)
         return ReplayResult(
@@ -342,7 +344,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             wall_s=time.perf_counter() - t_wall0, log_start_ns=log_start_ns or 0,
             log_end_ns=log_end_ns, laser_range_m=laser_range_m,
             laser_max_reading_m=max_reading_m if math.isfinite(max_reading_m) else None,
-            fusion_stats=fusion.stats() if fusion is not None else {},
+            fusion_stats=fusion_stats,
             initial_used=initial_used,
         )
     finally:
