@@ -118,3 +118,39 @@ def test_the_rule():
                                         "effect); no frame of '/img' reached an update")
     stats = {"fixes": 0, "fixes_accepted": 0, "frames_detected": 5, "unknown_tag_ids": {"1": 5}}
     assert laser_only_warning(stats, {"detections": 5}, "t.yaml", "tag36h11", 0) is None
+
+
+# --------------------------------------------------------------------------- fusion inputs, amcl mode
+
+
+def _amcl(D: Path, out: Path, *extra: str):
+    return CliRunner().invoke(app, [
+        "replay", str(D / "dets.bag"), "--map", str(D / "corridor.yaml"), "--out", str(out),
+        "--quiet", "--max-particles", "300", "--min-particles", "100", *extra])
+
+
+@pytest.mark.parametrize(("option", "value", "named"), [
+    ("--tag-update", "bogus", "--tag-update: tag_update: expected one of"),
+    ("--detector", "foo", "--detector: tag_detector: expected one of"),
+    ("--tags", "missing.yaml", "tag map 'missing.yaml' does not exist")])
+def test_invalid_fusion_values_are_refused_in_amcl_mode_too(D, tmp_path, option, value, named):
+    res = _amcl(D, tmp_path / "run", option, value)
+    assert res.exit_code == 2, (res.stdout, res.stderr)
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith(f"tagloc: error: {named}")
+    assert not (tmp_path / "run").exists()
+
+
+def test_fusion_inputs_in_amcl_mode_get_one_warning_and_the_same_run(D, tmp_path):
+    ref = _amcl(D, tmp_path / "ref")
+    assert ref.exit_code == 0 and _warnings(ref.stderr) == []
+    res = _amcl(D, tmp_path / "run", "--tags", str(D / "corridor_tags.yaml"), "--tag-update",
+                "weight", "--detector", "opencv")
+    assert res.exit_code == 0, (res.stdout, res.stderr)
+    assert _warnings(res.stderr) == ["tagloc: warning: --tags, --tag-update, --detector are used "
+                                     "only with --mode fused; this run is laser-only"]
+    assert ((tmp_path / "run" / "trajectory.tum").read_bytes()
+            == (tmp_path / "ref" / "trajectory.tum").read_bytes())
+    # a parameters file's tag_* keys serve the robot's fused runs: not warned of
+    (tmp_path / "p.yaml").write_text("tag_update: weight\nmax_particles: 300\n")
+    quiet = _amcl(D, tmp_path / "file", "--params", str(tmp_path / "p.yaml"))
+    assert quiet.exit_code == 0 and _warnings(quiet.stderr) == []

@@ -131,12 +131,14 @@ def replay(
 
         # an error names where the value came from: the file or the option
         sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
-        sources.update({k: f"--{k.replace('_', '-')}" for k in overrides})
+        sources.update({k: _option_name(k) for k in overrides})
         used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
-        if mode == "fused":  # the fusion's values too, before the log is read
-            from tagloc_cli.fusion import FusionParams
+        # the fusion's values too, before the log is read, in every mode (a typo is one in amcl too)
+        from tagloc_cli.fusion import FusionParams
 
-            FusionParams.from_mapping(fusion_params, sources=sources)
+        FusionParams.from_mapping(fusion_params, sources=sources)
+        if mode != "fused":
+            _warn_unused_fusion_inputs(tags, camera_info, camera_frame, fusion_params, overrides)
         result = _run_replay(config, quiet, out_dir, used)
         for w in result.counters.warnings:
             print_warning(w)
@@ -156,6 +158,30 @@ def replay(
                 err.print(f"open {str(out_dir / 'run.mcap')!r} in Foxglove (Open local file), then "
                           f"Layouts > Import from file: {str(layout_path())!r}", highlight=False, soft_wrap=True)
         out.print(str(out_dir), highlight=False, soft_wrap=True)
+
+
+def _warn_unused_fusion_inputs(tags: Path | None, camera_info: Path | None,
+                               camera_frame: str | None, fusion_params: dict[str, Any],
+                               overrides: dict[str, Any]) -> None:
+    """One warning for the tag-fusion inputs given on the command line of a laser-only run (a
+    forgotten --mode fused, else a silently laser-only run); the tag map is still read, so that a
+    bad one is refused as in fused mode. A parameters file's tag_* keys are not warned of: one
+    file serves a robot's amcl and fused runs."""
+    given = [name for name, value in (("--tags", tags), ("--camera-info", camera_info),
+                                      ("--camera-frame", camera_frame)) if value is not None]
+    given += [_option_name(k) for k in fusion_params if k in overrides]
+    if tags is not None:
+        from tagloc_cli.tagmap import load_tagmap
+
+        load_tagmap(tags)
+    if given:
+        verb = "is" if len(given) == 1 else "are"
+        print_warning(f"{', '.join(given)} {verb} used only with --mode fused; this run is laser-only")
+
+
+def _option_name(name: str) -> str:
+    """The command-line option of parameter ``name`` (--detector for tag_detector, --z-hit)."""
+    return _DETECTOR_OPTIONS.get(name, f"--{name.replace('_', '-')}").split("/")[0]
 
 
 def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str | None,
