@@ -224,14 +224,34 @@ def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
     camera = None
     if config.camera_info_path is not None:
         camera = load_camera_yaml(config.camera_info_path)
+        source = f"camera calibration {str(config.camera_info_path)!r}"
     else:
         camera = log_camera(reader)
+        source = f"the CameraInfo on {reader.roles.get('camera_info')!r} in {log!r}"
     if camera is None:
         raise LogError(f"--mode fused: log {log!r} has no CameraInfo for the images on "
                        f"{reader.roles['image']!r}; give --camera-info FILE (a ROS camera "
                        "calibration YAML)")
+    _check_image_size(camera, source, reader)
     _check_camera_tf(config, reader, tf, log)
     return camera
+
+
+def _check_image_size(camera: Any, source: str, reader: Any) -> None:
+    """Refuse a calibration of another size than the log's first image (one decode for a
+    compressed image, whose size is in its data only); a first image that does not decode is
+    left to the replay (counted and warned as corrupt)."""
+    from tagloc_cli.tags.camera import check_image_size
+
+    for ev in reader.events(roles={"image"}):
+        width, height = ev.width, ev.height
+        if ev.compressed or not (width and height):
+            try:
+                height, width = ev.gray().shape[:2]
+            except TaglocError:
+                return
+        check_image_size(camera, width, height, source, repr(reader.roles["image"]))
+        return
 
 
 def camera_and_base_frames(config: Any, reader: Any, role: str, what: str, log: str) -> tuple[str, str]:
