@@ -711,14 +711,20 @@ def test_opencv_says_nothing_of_its_own(D: Path, tmp_path: Path, args: list[str]
     (["{D}/nope.png"], "nope.png"), (["{D}/corrupt.png"], "corrupt.png"),
     (["{D}/fake.jpg"], "fake.jpg"), (["{D}/log.bag", "--image-topic", "/nope"], "/nope"),
 ])
-def test_detect_input_that_fails_is_one_warning_and_exit_1(D: Path, args: list[str],
-                                                           name: str) -> None:
-    """Issue 15: an input detect cannot read is reported (OpenCV says nothing of its own) and
-    the command exits 1 after the other inputs (here none)."""
+def test_detect_input_that_fails_is_one_error_line_and_exit_2(D: Path, args: list[str],
+                                                               name: str) -> None:
+    """Issue 15: an input detect cannot read is reported (OpenCV says nothing of its own); alone
+    (nothing produced) it is a user error: one error line, exit 2. After another input that was
+    read, it is a warning and the command exits 1."""
     res = _tagloc(["detect", *(a.replace("{D}", str(D)) for a in args)])
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert res.returncode == 1 and len(lines) == 1, res.stderr
-    assert lines[0].startswith("tagloc: warning: ") and name in lines[0]
+    assert res.returncode == 2 and len(lines) == 1 and res.stdout == "", res.stderr
+    assert lines[0].startswith("tagloc: error: ") and name in lines[0]
+    res = _tagloc(["detect", str(D / "corrupt.png"), *(a.replace("{D}", str(D)) for a in args),
+                   str(D / "corridor.pgm")])  # the map image: read, no tag
+    assert res.returncode == 1 and res.stdout.endswith(" 0 tag(s)\n"), res.stderr
+    warned = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert all(ln.startswith("tagloc: warning: ") for ln in warned) and name in res.stderr
 
 
 def test_usage_errors_are_one_line_in_a_real_shell(D: Path) -> None:

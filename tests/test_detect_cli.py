@@ -215,6 +215,24 @@ def test_log_input_uses_its_camera_info(tmp_path, scene):
     data = json.loads(out)
     assert [r["stamp_ns"] for r in data] == [1_000_000_001, 1_100_000_001]
     assert all("pose" in d for r in data for d in r["detections"])
-    code, _, err = _run([log, "--image-topic", "/nope"])
-    # a log without images on the topic asked is one input that failed: a warning, exit 1
-    assert code == 1 and "/nope" in err and err.startswith("tagloc: warning:")
+    code, out, err = _run([log, "--image-topic", "/nope"])
+    # a log without images on the topic asked, alone: nothing produced, one error line, exit 2
+    assert code == 2 and "/nope" in err and err.startswith("tagloc: error:") and out == ""
+    assert err.count("\n") == 1
+    code, out, err = _run([log, log, "--image-topic", "/nope"])  # every input: the same
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert err.endswith("(and 1 more could not be read); nothing detected\n")
+
+
+@pytest.mark.parametrize("as_json", [True, False])
+def test_inputs_none_of_which_can_be_read_are_one_error_line_exit_2(tmp_path, as_json):
+    """Nothing was produced: a user error (exit 2, one line, nothing on stdout), not the exit 1
+    of a run that processed its other inputs."""
+    (tmp_path / "map.yaml").write_text("image: map.pgm\nresolution: 0.05\n")
+    for args, why in (([tmp_path / "missing.png"], "image '{}' does not exist".format(
+                          tmp_path / "missing.png")),
+                      ([tmp_path / "map.yaml"], "is not a ROS log")):
+        code, out, err = _run([*args, "--json"] if as_json else args)
+        assert code == 2 and out == "", (code, out, err)
+        assert err.startswith("tagloc: error:") and why in err and err.count("\n") == 1, err
+        assert err.endswith("; nothing detected\n")

@@ -198,8 +198,8 @@ def detect(
         failed = _detect(inputs, image_topic, camera_info, tag_size_m, family, backend,
                          det_options, as_json, annotate, sigma_px, tag_source)
     if failed:
-        # Exit 1, not 2: the other inputs were processed and their results printed; 2 says
-        # the command was asked something wrong and produced nothing.
+        # Exit 1, not 2: the other inputs were processed and their results printed (an input
+        # none of which could be read is a user error, exit 2: _detect raises it).
         raise typer.Exit(code=1)
 
 
@@ -234,6 +234,10 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
     records: list[dict[str, Any]] = []
     used: set[str] = set()
     failed = 0
+    read = 0
+    # an unreadable input's message, said as a warning once another input was read; if none is,
+    # the first is the command's one error line (nothing was produced: exit 2, not 1)
+    unread: list[str] = []
     no_pose_said = False
     # Ctrl-C or an error half-way: the images this run wrote are removed (and the folder, when
     # this run made it), so an interrupted --annotate leaves no partial set behind.
@@ -243,10 +247,15 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
         for fr in frames:
             if fr.error is not None:
                 failed += 1
-                print_warning(fr.error + ("; skipped" if len(inputs) > 1 else ""))
+                unread.append(fr.error + ("; skipped" if len(inputs) > 1 else ""))
+                if read:
+                    print_warning(unread.pop())
                 if as_json:
                     records.append(frame_to_json(fr))
                 continue
+            read += 1
+            while unread:
+                print_warning(unread.pop(0))
             if tag_size_m is not None and fr.camera is None and not no_pose_said:
                 no_pose_said = True
                 where = ("no --camera-info" if fr.image_path is not None else
@@ -272,6 +281,12 @@ def _detect(inputs: list[Path], image_topic: str | None, camera_info: Path | Non
         if made_folder and annotate is not None and annotate.is_dir() and not any(annotate.iterdir()):
             annotate.rmdir()
         raise
+    if not read and unread:
+        from tagloc_cli.errors import LogError
+
+        first = unread[0].removesuffix("; skipped")
+        more = f" (and {len(unread) - 1} more could not be read)" if len(unread) > 1 else ""
+        raise LogError(f"{first}{more}; nothing detected")
     for note in notes:
         print_warning(note)
     if as_json:
