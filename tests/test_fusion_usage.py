@@ -41,6 +41,8 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "other.yaml").write_text(other)
     (d / "family.yaml").write_text(text.replace("family: tag36h11", "family: tag25h9"))
     (d / "empty.yaml").write_text("frame_id: map\nfamily: tag36h11\ntags: []\n")
+    first = text.index("  position: [") + len("  position: [")
+    (d / "far.yaml").write_text(text[:first] + "100.0, 200.0, 0.8]" + text[text.index("\n", first):])
     return d
 
 
@@ -154,3 +156,38 @@ def test_fusion_inputs_in_amcl_mode_get_one_warning_and_the_same_run(D, tmp_path
     (tmp_path / "p.yaml").write_text("tag_update: weight\nmax_particles: 300\n")
     quiet = _amcl(D, tmp_path / "file", "--params", str(tmp_path / "p.yaml"))
     assert quiet.exit_code == 0 and _warnings(quiet.stderr) == []
+
+
+# --------------------------------------------------------------------------- a tag outside the map
+
+
+def test_a_tag_far_outside_the_map_is_named_with_the_map(D, tmp_path):
+    from tagloc_cli.tagmap import load_tagmap
+
+    far = load_tagmap(D / "far.yaml")
+    moved = [t.id for t in far.tags.values() if t.position_m[0] == 100.0]
+    assert len(moved) == 1
+    res, rj = _replay(D, tmp_path / "far", "dets", "far.yaml")
+    line = (f"tag map {D / 'far.yaml'}: tag {moved[0]} at (100.00, 200.00) is outside map "
+            f"{str(D / 'corridor.yaml')!r} (x ")
+    said = [w for w in rj["warnings"] if w.startswith(line)]
+    assert len(said) == 1 and said[0].endswith(" m) by more than 1 m; a tag map of another map?")
+    assert sum(w.startswith(f"tagloc: warning: {line}") for w in _warnings(res.stderr)) == 1
+    # (the 4 s log sees only that tag: its fixes, all rejected, are the run's other warning)
+    assert [w.startswith("fused run: 0 of ") for w in rj["warnings"] if w not in said] == [True]
+
+
+def test_outside_the_map_by_the_margin():
+    from tagloc_cli.tagmap import outside_map_warning, tagmap_from_dict
+
+    def tm(*xy: tuple[float, float]):
+        return tagmap_from_dict({"tags": [{"id": i, "position": [x, y, 0.5],
+                                           "orientation": [0, 0, 0, 1]} for i, (x, y) in enumerate(xy)]})
+
+    extent = (0.0, 10.0, 0.0, 5.0)
+    assert outside_map_warning(tm((0.0, 0.0), (10.9, -0.9), (5, 5)), "t", extent, "m") is None
+    assert outside_map_warning(tm((1, 1), (11.5, 2), (3, -7)), "t", extent, "'m.yaml'") == (
+        "tag map t: tags 1 at (11.50, 2.00), 2 at (3.00, -7.00) are outside map 'm.yaml' "
+        "(x 0.00..10.00, y 0.00..5.00 m) by more than 1 m; a tag map of another map?")
+    many = outside_map_warning(tm(*[(50.0 + i, 0.0) for i in range(6)]), "t", extent, "m")
+    assert many is not None and "3 at (53.00, 0.00) and 2 more are outside" in many

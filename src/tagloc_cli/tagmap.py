@@ -199,6 +199,31 @@ def frame_id_warning(tagmap: TagMap, source: str, global_frame: str = MAP_FRAME,
             f"its poses are used as {frame!r} poses")
 
 
+#: How far outside the map's grid a tag may hang before it is warned of (a tag on the outer
+#: wall of a map cropped at that wall is just outside it).
+OUTSIDE_MARGIN_M = 1.0
+
+
+def outside_map_warning(tagmap: TagMap, source: str, extent: tuple[float, float, float, float],
+                        map_source: str) -> str | None:
+    """The one warning line for tags farther than :data:`OUTSIDE_MARGIN_M` outside the map's
+    ``extent`` (xmin, xmax, ymin, ymax; ``OccupancyMap.world_extent``), None when every tag is
+    within. Pure: the caller says it through its run's warnings. A warning, not a refusal: such
+    a tag is never seen from inside the map, so it costs nothing but is a likely wrong map (or
+    a tag map of another map, or of another frame)."""
+    xmin, xmax, ymin, ymax = extent
+    m = OUTSIDE_MARGIN_M
+    out = [t for t in (tagmap.tags[i] for i in tagmap.ids())
+           if not (xmin - m <= t.position_m[0] <= xmax + m and ymin - m <= t.position_m[1] <= ymax + m)]
+    if not out:
+        return None
+    listed = ", ".join(f"{t.id} at ({t.position_m[0]:.2f}, {t.position_m[1]:.2f})" for t in out[:4])
+    more = f" and {len(out) - 4} more" if len(out) > 4 else ""
+    return (f"tag map {source}: tag{'s' if len(out) > 1 else ''} {listed}{more} "
+            f"{'are' if len(out) > 1 else 'is'} outside map {map_source} (x {xmin:.2f}..{xmax:.2f}, "
+            f"y {ymin:.2f}..{ymax:.2f} m) by more than {m:g} m; a tag map of another map?")
+
+
 def save_tagmap(tagmap: TagMap, path: Path | str) -> None:
     text = "# tagloc tag map: official AprilTag frames (x right, y down, z into the tag)\n"
     text += yaml.safe_dump(tagmap.to_dict(), sort_keys=False, default_flow_style=None)

@@ -49,7 +49,7 @@ class TagFusion:
                     gate: UpdateGate | None = None) -> TagFusion:
         """``gate``: the filter's update gate, to foresee which recorded frames its updates use."""
         from tagloc_cli.mcl.params import global_frame_id
-        from tagloc_cli.tagmap import frame_id_warning, load_tagmap
+        from tagloc_cli.tagmap import frame_id_warning, load_tagmap, outside_map_warning
 
         params = FusionParams.from_mapping(config.fusion)
         if config.tags_path is None:
@@ -59,6 +59,10 @@ class TagFusion:
         note = frame_id_warning(tagmap, str(config.tags_path), global_frame_id(config.params))
         if note is not None:
             counters.warn_once("tag_map_frame", note)
+        outside = outside_map_warning(tagmap, str(config.tags_path), occ_map.world_extent(),
+                                      repr(str(config.map_path)))
+        if outside is not None:
+            counters.warn_once("tag_map_outside", outside)
         from tagloc_cli.fusion.usage import empty_tagmap_warning
 
         empty = empty_tagmap_warning(len(tagmap.tags), str(config.tags_path))
