@@ -26,13 +26,14 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     d = tmp_path_factory.mktemp("usage")
     write_world_maps("corridor", d)
-    for name, images in (("dets", False), ("images", True)):
-        cfg = SimConfig(world="corridor", seed=3, format="ros1", duration_s=4.0)
+    for name, kind in (("dets", "apriltag_ros"), ("images", "none"), ("msgs", "apriltag_msgs")):
+        cfg = SimConfig(world="corridor", seed=3, format="ros1" if kind != "apriltag_msgs"
+                        else "mcap", duration_s=4.0 if kind != "apriltag_msgs" else 2.0)
         cfg.camera.rate_hz = 4.0
-        if not images:
-            cfg.camera.detections = "apriltag_ros"
+        if kind != "none":
+            cfg.camera.detections = kind
             cfg.camera.images = False
-        simulate(cfg, d / f"{name}.bag")
+        simulate(cfg, d / _log_name(name))
     text = (d / "corridor_tags.yaml").read_text()
     assert "family: tag36h11\n" in text and "- id: 0\n" in text
     other = text
@@ -46,11 +47,15 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
+def _log_name(name: str) -> str:
+    return f"{name}.mcap" if name == "msgs" else f"{name}.bag"
+
+
 def _replay(D: Path, out: Path, log: str, tags: str, *extra: str):
     res = CliRunner().invoke(app, [
-        "replay", str(D / f"{log}.bag"), "--map", str(D / "corridor.yaml"), "--out", str(out),
+        "replay", str(D / _log_name(log)), "--map", str(D / "corridor.yaml"), "--out", str(out),
         "--mode", "fused", "--tags", str(D / tags), "--max-particles", "300",
-        "--min-particles", "100", "--tag-source", "detections" if log == "dets" else "images",
+        "--min-particles", "100", "--tag-source", "images" if log == "images" else "detections",
         *extra])
     assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
     return res, json.loads((out / "run.json").read_text())
@@ -97,6 +102,19 @@ def test_a_tag_map_of_another_family_is_said(D, tmp_path):
         f"fused run: 0 of 0 tag fixes accepted (laser-only in effect); no tag25h9 tag (the tag "
         f"map's family) was detected in {frames} frames of '/camera/image_raw/compressed'; are "
         "the printed tags of another family?"]
+
+
+def test_recorded_detections_of_another_family_are_skipped_and_said(D, tmp_path):
+    """apriltag_msgs name each tag's family: another family's id 3 is not the map's tag 3."""
+    _res, rj = _replay(D, tmp_path / "own", "msgs", "corridor_tags.yaml")
+    assert rj["fusion_stats"]["fixes"] > 0 and rj["warnings"] == []
+    assert "detections_other_family" not in rj["counts"]
+    _, rj = _replay(D, tmp_path / "fam", "msgs", "family.yaml")
+    dets = rj["counts"]["detections"]
+    assert rj["counts"]["detections_other_family"] == dets > 0 and rj["fusion_stats"]["fixes"] == 0
+    assert rj["warnings"] == [f"fused run: 0 of 0 tag fixes accepted (laser-only in effect); "
+                              f"{dets} of {dets} detections were of another family than the tag "
+                              "map's 'tag25h9'; a tag map of the printed tags' family?"]
 
 
 def test_the_rule():

@@ -116,6 +116,10 @@ class RecordedSource:
                 ops.append(("warn", "detections_bundle", f"detections on {self.topic!r}: tag "
                             f"bundles (ids {list(tag.ids)}) are not single tags; skipped"))
                 continue
+            if tag.family and _family(tag.family) != self.family:
+                # another family's id names another tag (said by fusion.usage when it matters)
+                ops.append(("add", "detections_other_family", 1))
+                continue
             if tag.id not in self.known_ids:
                 ops += [("unknown", tag.id), ("add", "detections_unknown_id", 1)]
                 continue
@@ -224,6 +228,11 @@ class RecordedSource:
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
         apply_ops(self, ops)
+
+
+def _family(name: str) -> str:
+    """A message's family as tagloc names it (apriltag_msgs says '36h11' or 'tag36h11')."""
+    return name if name.startswith("tag") else f"tag{name}"
 
 
 # ---------------------------------------------------------------------- checks before a fused replay

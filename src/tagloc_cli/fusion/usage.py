@@ -36,13 +36,18 @@ def laser_only_warning(stats: dict[str, Any], counts: dict[str, int], tags_path:
     unknown = sum(unknown_ids.values())
     few = n_fix == 0 or acc < MIN_ACCEPTED_SHARE * n_fix
     mostly_unknown = unknown * 2 > dets > 0
-    if not few and not mostly_unknown:
+    foreign = int(counts.get("detections_other_family", 0))  # recorded detections name theirs
+    if not few and not mostly_unknown and not foreign * 2 > dets:
         return None
     topic = stats.get("tag_topic", "")
     why: list[str] = []
     hint = ""
     if frames == 0:
         why.append(f"no frame of {topic!r} reached an update")
+    elif foreign * 2 > dets:
+        why.append(f"{foreign} of {dets} detections were of another family than the tag map's "
+                   f"{family!r}")
+        hint = "a tag map of the printed tags' family?"
     elif dets == 0:
         why.append(f"no {family} tag (the tag map's family) was detected in {frames} frames of "
                    f"{topic!r}")
