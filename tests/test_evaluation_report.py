@@ -144,7 +144,7 @@ def test_alignment_modes_through_evaluate_runs(tmp_path):
 def test_report_dir_refused_then_forced(two_runs):
     root, gt, runs = two_runs
     res = evaluate_runs(runs[:1], ground_truth=gt)
-    (root / "report").mkdir()
+    write_report(res, root / "report")  # an earlier report, with a file of its reader's
     (root / "report" / "old.txt").write_text("old")
     with pytest.raises(OutputError, match="exists; pass --force"):
         write_report(res, root / "report")
@@ -152,6 +152,17 @@ def test_report_dir_refused_then_forced(two_runs):
     write_report(res, root / "report", force=True)
     assert not (root / "report" / "old.txt").exists()
     assert (root / "report" / "metrics.json").exists()
+
+
+def test_force_never_replaces_a_folder_that_is_not_a_report(two_runs):
+    # before: write_report(force=True) deleted any folder at the target (a user's project)
+    root, gt, runs = two_runs
+    res = evaluate_runs(runs[:1], ground_truth=gt)
+    (root / "proj" / "src").mkdir(parents=True)
+    (root / "proj" / "src" / "code.py").write_text("keep")
+    with pytest.raises(OutputError, match=r"'src/code.py'.*choose another --out"):
+        write_report(res, root / "proj", force=True)
+    assert (root / "proj" / "src" / "code.py").read_text() == "keep"
 
 
 def test_missing_map_is_a_warning_not_a_failure(tmp_path):

@@ -26,6 +26,14 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
     replaced. On failure the temporary file or folder is removed and the error re-raised.
     """
     target = Path(target)
+    if target.is_dir() and not target.is_symlink():
+        # the last guard (the CLI refuses before any work): a folder is replaced only when it
+        # is a tagloc output of the same kind, never a user's folder (a file output never
+        # replaces a folder at all)
+        if not directory:
+            raise OutputError(f"{str(target)!r} is a folder; expected a file name (an output "
+                              "file never replaces a folder)")
+        check_replaceable(target)
     parent = target.parent if str(target.parent) else Path(".")
     make_parents(target)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
@@ -39,6 +47,93 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
         os.replace(tmp, target)
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+# The files at a folder's top that mark it as a tagloc command's output, each set with what the
+# folder is (a rosbag2 folder is recognised apart: by its metadata.yaml and its files).
+OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
+    (frozenset({"run.json"}), "a run folder"),
+    (frozenset({"metrics.json", "report.md"}), "an evaluate report"),
+    (frozenset({"experiment.json"}), "an experiment folder"),
+    (frozenset({"sweep.json"}), "an experiment sweep folder"),
+    (frozenset({"summary.json", "trials.csv", "best_params.yaml"}), "a tune folder"),
+    (frozenset({"batch.json"}), "a batch folder"),
+    (frozenset({"metrics.json"}), "a batch case folder"),
+)
+
+
+def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:
+    """The files of the rosbag2 bag ``folder`` holds (metadata.yaml and the storage files it
+    names) and its ros_distro, or None when its metadata.yaml is no rosbag2 bag's."""
+    import yaml
+
+    try:
+        meta = yaml.safe_load((folder / "metadata.yaml").read_text(encoding="utf-8"))
+        info = meta["rosbag2_bagfile_information"]
+        paths = info["relative_file_paths"]
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+        return None
+    if not isinstance(paths, list):
+        return None
+    return {"metadata.yaml", *(str(p) for p in paths)}, str(info.get("ros_distro"))
+
+
+_MAX_LISTED = 10_000  # files counted before saying "more than" (--out ~ must not walk a disk)
+
+
+def _some_files(folder: Path) -> list[str]:
+    """Up to ``_MAX_LISTED + 1`` files under ``folder`` (relative names), the shallowest first."""
+    found: list[str] = []
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames.sort()
+        rel = Path(dirpath).relative_to(folder)
+        for f in sorted(filenames):
+            found.append(str(rel / f) if str(rel) != "." else f)
+            if len(found) > _MAX_LISTED:
+                return found
+    return found
+
+
+def foreign_content(folder: Path) -> str | None:
+    """Why ``folder`` is not a tagloc output that ``--force`` may replace, or None when it may
+    be replaced: empty, a run / report / experiment / sweep / tune / batch (case) folder (its
+    marker file at the top), or a rosbag2 folder tagloc wrote (ros_distro 'rosbags') holding only
+    its bag's files (a simulated log)."""
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    if not names:
+        return None
+    if any(marker <= names for marker, _ in OUTPUT_MARKERS):
+        return None
+    files = _some_files(folder)
+    if "metadata.yaml" in names and (bag := _rosbag2_files(folder)) is not None:
+        bag_files, distro = bag
+        # tagloc's writer (rosbags') records ros_distro 'rosbags'; a robot's recording names its
+        # ROS distribution, and a recording cannot be made again
+        if distro != "rosbags":
+            return (f"is a rosbag2 recording (ros_distro {distro!r}), not a log tagloc "
+                    "simulated")
+        others = [f for f in files if f not in bag_files]
+        if not others:
+            return None
+        return (f"is a rosbag2 folder that also holds {len(others)} other file(s), e.g. "
+                f"{others[0]!r}")
+    if not files:
+        return "holds folders but no tagloc output"
+    count = f"more than {_MAX_LISTED}" if len(files) > _MAX_LISTED else str(len(files))
+    return f"holds {count} file(s) that are not a tagloc output's, e.g. {files[0]!r}"
+
+
+def check_replaceable(folder: Path | str, what: str = "output") -> None:
+    """Refuse to replace an existing folder that is not recognisably a tagloc output: ``--force``
+    replaces a run, a report, a simulated log..., never a user's project folder."""
+    folder = Path(folder)
+    why = foreign_content(folder)
+    if why is not None:
+        raise OutputError(f"{what} {str(folder)!r} {why}; --force replaces only a tagloc output "
+                          "folder (or an empty one): choose another --out")
 
 
 def _nearest_existing(path: Path) -> Path:

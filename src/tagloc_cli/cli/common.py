@@ -74,8 +74,11 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
     ``folder``: the output is a folder, and ``--force`` replaces a folder, never a file (with
     ``--out`` slipped onto the input log, ``replay LOG --out LOG --force`` would delete it).
     ``inputs``: the command's input paths, none of which the output may be or hold.
+    ``--force`` replaces an existing folder only when it is a tagloc output (a run, a report, a
+    rosbag2 folder of only its bag's files, an empty one...; io_utils.check_replaceable), and
+    an output file never replaces a folder: ``--out myproject --force`` deleted the project.
     """
-    from tagloc_cli.io_utils import check_writable
+    from tagloc_cli.io_utils import check_replaceable, check_writable
 
     # An output that is (or holds) one of the command's inputs: writing it, --force or not, would
     # delete the input (evaluate RUN --out RUN --force replaced the run with its report).
@@ -88,4 +91,9 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
                           "(--force replaces a folder, never a file)")
     if path.exists() and not force:
         raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
+    if path.is_dir() and not path.is_symlink():
+        if not folder:
+            raise OutputError(f"{what} {str(path)!r} is a folder; expected a file name "
+                              "(--force replaces a file, never a folder)")
+        check_replaceable(path, what)
     check_writable(path)

@@ -265,7 +265,8 @@ def register(app: typer.Typer) -> None:
                     jobs.append((cfg, out_path))
             for cfg, target in jobs:
                 cfg.validate()
-                check_output_path(target, force)
+                # a rosbag2 log is a folder: --force replaces one of only its bag's files
+                check_output_path(target, force, folder=cfg.format.startswith("ros2-"))
             map_worlds = sorted({c.world for c, _ in jobs} if jobs else {world or ""})
             if write_maps is not None and map_path is not None:
                 raise ParamError("--write-maps writes a built-in world's maps; with --map the "
