@@ -1,8 +1,8 @@
-"""--force replaces only a tagloc output.
+"""--force replaces only a tagloc output, and never the current folder.
 
 Before: ``--force`` replaced whatever folder --out named (the README's ``tagloc simulate --sample
 office --out sample_logs --force`` deleted every other sample; ``replay ... --out myproject
---force`` deleted the project).
+--force`` deleted the project), and ``--out . --force`` was an internal error (exit 1).
 """
 
 from __future__ import annotations
@@ -84,6 +84,22 @@ def test_force_never_replaces_a_users_folder(D: Path, tmp_path: Path, name: str)
     else:
         assert "is a folder; expected a" in line and "file name" in line
     assert (out / "src" / "code.py").read_text() == "print('keep me')\n"
+
+
+@pytest.mark.parametrize("out", [".", ".."])
+@pytest.mark.parametrize("command", ["replay", "evaluate", "simulate-rosbag2", "tune"])
+def test_the_current_folder_or_above_is_refused(D: Path, tmp_path: Path, out: str, command: str,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    # before: "internal error: FileExistsError ... '..cq3146ea.tmp'", exit 1
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    args, _ = COMMANDS[command]
+    code, _, err = invoke([a.replace("{D}", str(D)).replace("{OUT}", out) for a in args]
+                          + ["--force"])
+    rel = "is the current folder" if out == "." else "holds the current folder"
+    assert f"'{out}' {rel}; expected a new folder's name" in one_line(code, err)
+    assert work.is_dir()
 
 
 def test_force_replaces_a_run_and_a_report(D: Path, tmp_path: Path) -> None:

@@ -26,6 +26,7 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
     replaced. On failure the temporary file or folder is removed and the error re-raised.
     """
     target = Path(target)
+    check_not_cwd(target)
     if target.is_dir() and not target.is_symlink():
         # the last guard (the CLI refuses before any work): a folder is replaced only when it
         # is a tagloc output of the same kind, never a user's folder (a file output never
@@ -60,6 +61,20 @@ OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
     (frozenset({"batch.json"}), "a batch folder"),
     (frozenset({"metrics.json"}), "a batch case folder"),
 )
+
+
+def check_not_cwd(target: Path | str, what: str = "output") -> None:
+    """Refuse an output that is the current folder or one above it (``--out .``, ``--out ..``):
+    replacing it would pull the folder from under the shell that runs the command."""
+    target = Path(target)
+    try:
+        t, cwd = target.resolve(), Path.cwd().resolve()
+    except (OSError, RuntimeError):  # a symlink loop, a deleted cwd: the writer says what is wrong
+        return
+    if t == cwd or t in cwd.parents:
+        rel = "is the current folder" if t == cwd else "holds the current folder"
+        raise OutputError(f"{what} {str(target)!r} {rel}; expected a new folder's name "
+                          "(e.g. --out run1)")
 
 
 def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:

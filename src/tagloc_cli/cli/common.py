@@ -78,7 +78,7 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
     rosbag2 folder of only its bag's files, an empty one...; io_utils.check_replaceable), and
     an output file never replaces a folder: ``--out myproject --force`` deleted the project.
     """
-    from tagloc_cli.io_utils import check_replaceable, check_writable
+    from tagloc_cli.io_utils import check_not_cwd, check_replaceable, check_writable
 
     # An output that is (or holds) one of the command's inputs: writing it, --force or not, would
     # delete the input (evaluate RUN --out RUN --force replaced the run with its report).
@@ -89,6 +89,7 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
     if folder and (path.is_file() or (path.exists() and not path.is_dir())):
         raise OutputError(f"{what} {str(path)!r} is a file, not a folder; expected a folder name "
                           "(--force replaces a folder, never a file)")
+    check_not_cwd(path, what)
     if path.exists() and not force:
         raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
     if path.is_dir() and not path.is_symlink():
