@@ -134,6 +134,37 @@ def test_simulate_force_replaces_its_own_rosbag2_folder_only(tmp_path: Path) -> 
     assert (out / "notes.txt").read_text() == "mine"
 
 
+def test_the_readme_sample_pattern_keeps_the_other_samples(tmp_path: Path) -> None:
+    # README: tagloc simulate --sample corridor_low --out sample_logs --force   # one file
+    # before: with office, sample_logs/ was replaced by office's rosbag2 folder (the other samples
+    # deleted); with corridor_low: "--format ros1 writes a .bag file" though no --format was given
+    logs = tmp_path / "sample_logs"
+    (logs / "office").mkdir(parents=True)
+    (logs / "corridor_high.bag").write_bytes(b"other sample")
+    quick = ["--duration", "1", "--camera-rate", "0", "--force"]
+    for sample, name in (("office", "office"), ("corridor_low", "corridor_low.bag")):
+        code, stdout, err = invoke(["simulate", "--sample", sample, "--out", logs, *quick])
+        assert code == 0, err
+        assert stdout.startswith(f"{logs / name}: ")
+    assert (logs / "corridor_high.bag").read_bytes() == b"other sample"
+    assert (logs / "corridor_low.bag").read_bytes().startswith(b"#ROSBAG V2.0")
+    assert (logs / "office" / "metadata.yaml").is_file()
+    # the log itself: its own name, a log suffix, or a path with --format
+    code, _, err = invoke(["simulate", "--sample", "corridor_low", "--out", tmp_path / "c.bag",
+                           *quick])
+    assert code == 0 and (tmp_path / "c.bag").is_file(), err
+    code, _, err = invoke(["simulate", "--sample", "corridor_low", "--out", tmp_path / "c2",
+                           "--format", "ros2-sqlite3", *quick])
+    assert code == 0 and (tmp_path / "c2" / "metadata.yaml").is_file(), err
+
+
+def test_a_sample_of_another_kind_names_no_option_not_given(tmp_path: Path) -> None:
+    code, _, err = invoke(["simulate", "--sample", "corridor_low", "--out", tmp_path / "c.mcap"])
+    line = one_line(code, err)
+    assert "--format" not in line
+    assert "sample corridor_low is a .bag file ('corridor_low.bag', ros1)" in line
+
+
 def _touch(folder: Path, *names: str) -> Path:
     for n in names:
         (folder / n).parent.mkdir(parents=True, exist_ok=True)

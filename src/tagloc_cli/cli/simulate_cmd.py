@@ -86,6 +86,39 @@ def _run(cfg: SimConfig, path: Path, force: bool, world: World | None = None) ->
         return simulate(cfg, path, report, force=force, world=world)
 
 
+def _sample_target(out_path: Path, file_name: str, fmt: str | None) -> Path:
+    """``--out`` of one sample: the log itself when it names one (the sample's own file name, a
+    log suffix, an existing rosbag2 folder, or a path with --format); else, as with
+    ``--sample all``, the folder the sample's file is written into (created if missing)."""
+    from tagloc_cli.log_files import LOG_SUFFIXES
+
+    if (fmt is not None or out_path.name == file_name or out_path.suffix.lower() in LOG_SUFFIXES
+            or (out_path / "metadata.yaml").is_file()):
+        return out_path
+    if out_path.exists() and not out_path.is_dir():
+        raise ParamError(f"--sample: --out {str(out_path)!r} is a file; expected a folder to "
+                         f"write {file_name!r} into, or a log name")
+    return out_path / file_name
+
+
+def _sample_format(target: Path, name: str, file_name: str, sample_format: str,
+                   fmt: str | None) -> str:
+    """The format sample ``name`` is written in at ``target``: --format's when given, else the
+    sample's own, whose file kind ``target`` must fit (said without naming an option not given)."""
+    from tagloc_cli.sim.run import infer_format
+
+    if fmt is not None:
+        return infer_format(target, fmt)
+    try:
+        return infer_format(target, sample_format)
+    except SimError:
+        kind = "a rosbag2 folder" if sample_format.startswith("ros2-") else \
+            f"a {Path(file_name).suffix} file"
+        raise SimError(f"output {str(target)!r}: sample {name} is {kind} ({file_name!r}, "
+                       f"{sample_format}); give --out a folder to write it into, or a name of "
+                       "that kind") from None
+
+
 def _world_from_files(map_path: Path, tags_path: Path | None, route: Path,
                       route_source: str) -> World:
     from tagloc_cli.maps import load_map
@@ -112,7 +145,8 @@ def register(app: typer.Typer) -> None:
             help=f"World to simulate: {_WORLDS}.", show_default=False)] = None,
         out_path: Annotated[Path | None, typer.Option(
             "--out", "-o", help="Output log: .bag (ROS1), .mcap (standalone MCAP) or a folder "
-            "(rosbag2). With --sample all: the folder for all sample files.")] = None,
+            "(rosbag2). With --sample: the folder the sample's file is written into (created if "
+            "missing), unless it names the log itself (a .bag/.mcap name, or with --format).")] = None,
         fmt: Annotated[str | None, typer.Option(
             "--format", help="ros1, ros2-mcap, ros2-sqlite3, mcap or mcap-ros1 (default: from "
             "the --out suffix).")] = None,
@@ -252,10 +286,10 @@ def register(app: typer.Typer) -> None:
                                          "expected a folder (created if missing)")
                     targets = [out_path / SAMPLES[n].file_name for n in names]
                 else:
-                    targets = [out_path]
+                    targets = [_sample_target(out_path, SAMPLES[names[0]].file_name, fmt)]
                 for n, target in zip(names, targets, strict=True):
                     cfg = configure(SAMPLES[n].config())
-                    cfg.format = infer_format(target, fmt if fmt is not None else cfg.format)
+                    cfg.format = _sample_format(target, n, SAMPLES[n].file_name, cfg.format, fmt)
                     jobs.append((cfg, target))
             else:
                 assert world is not None
