@@ -134,9 +134,12 @@ def evaluate(
     ] = None,
     reference_align: Annotated[
         str | None,
+        # never switched to se2 on its own: a fit would hide a run that truly disagrees
         typer.Option("--reference-align", help="Alignment before comparing with the onboard "
-                                               "localizer: none, origin or se2 (default: --align's; "
-                                               "se2 when its map frame is not the run's map's)."),
+                                               "localizer: none, origin or se2 (default: --align's). "
+                                               "A localizer more than 2 m off (median) is warned "
+                                               "about as likely in another map frame; pass se2 "
+                                               "to fit the frames."),
     ] = None,
     base_frame: Annotated[
         str | None,
