@@ -54,7 +54,10 @@ def split(name: str, data: Path, out: Path) -> None:
         for f in ("map.yaml", "map.pgm"):
             link = d / f
             if not link.exists():
-                os.symlink(src / f, link)
+                # absolute: a relative --data (the README's ../shared/real_logs) is relative to
+                # the current folder, not to the link's own folder
+                link.unlink(missing_ok=True)  # a dangling link of an earlier run
+                os.symlink((src / f).resolve(), link)
         p = lines[0].split()
         start = (float(p[1]), float(p[2]), _yaw(float(p[6]), float(p[7]), float(p[4]), float(p[5])))
         (d / "start.txt").write_text(",".join(f"{v:.6f}" for v in start) + "\n")
