@@ -174,12 +174,20 @@ def _touch(folder: Path, *names: str) -> Path:
 
 @pytest.mark.parametrize("names", [
     (), ("run.json", "trajectory.tum", "notes.txt"), ("metrics.json", "report.md"),
-    ("experiment.json", "runs/a/run.json"), ("sweep.json",),
+    ("experiment.json", "table1.md", "runs/a/run.json"), ("sweep.json", "sweep.md"),
     ("summary.json", "trials.csv", "best_params.yaml"), ("batch.json", "results.csv"),
-    ("metrics.json", "run/run.json"),
 ])
 def test_tagloc_outputs_are_recognised(tmp_path: Path, names: tuple[str, ...]) -> None:
     assert foreign_content(_touch(tmp_path / "o", *names) if names else _mk(tmp_path / "o")) is None
+
+
+def test_one_generic_name_alone_is_no_tagloc_output(tmp_path: Path) -> None:
+    for name in ("run.json", "metrics.json", "summary.json", "experiment.json"):
+        assert foreign_content(_touch(tmp_path / name.split(".")[0], name)) == (
+            f"holds 1 file(s) that are not a tagloc output's, e.g. {name!r}")
+    case = _mk(tmp_path / "case")  # a failed batch case: its record alone
+    (case / "metrics.json").write_text('{"tagloc_version": "1", "case": "a", "key": "k"}')
+    assert foreign_content(case) is None
 
 
 def _mk(p: Path) -> Path:

@@ -51,16 +51,27 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
 
 
 # The files at a folder's top that mark it as a tagloc command's output, each set with what the
-# folder is (a rosbag2 folder is recognised apart: by its metadata.yaml and its files).
+# folder is: pairs, as one generic name alone (a user's run.json, metrics.json) proves nothing.
+# A rosbag2 folder is recognised apart: by its metadata.yaml and its files.
 OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
-    (frozenset({"run.json"}), "a run folder"),
+    (frozenset({"run.json", "trajectory.tum"}), "a run folder"),
     (frozenset({"metrics.json", "report.md"}), "an evaluate report"),
-    (frozenset({"experiment.json"}), "an experiment folder"),
-    (frozenset({"sweep.json"}), "an experiment sweep folder"),
+    (frozenset({"experiment.json", "table1.md"}), "an experiment folder"),
+    (frozenset({"sweep.json", "sweep.md"}), "an experiment sweep folder"),
     (frozenset({"summary.json", "trials.csv", "best_params.yaml"}), "a tune folder"),
-    (frozenset({"batch.json"}), "a batch folder"),
-    (frozenset({"metrics.json"}), "a batch case folder"),
+    (frozenset({"batch.json", "results.csv"}), "a batch folder"),
 )
+
+
+def _is_batch_case(folder: Path) -> bool:
+    """A batch case folder: its metrics.json (the only file a failed case has) is a case record."""
+    import json
+
+    try:
+        doc = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(doc, dict) and "tagloc_version" in doc and "case" in doc and "key" in doc
 
 
 def check_not_cwd(target: Path | str, what: str = "output") -> None:
@@ -121,6 +132,8 @@ def foreign_content(folder: Path) -> str | None:
     if not names:
         return None
     if any(marker <= names for marker, _ in OUTPUT_MARKERS):
+        return None
+    if "metrics.json" in names and _is_batch_case(folder):
         return None
     files = _some_files(folder)
     if "metadata.yaml" in names and (bag := _rosbag2_files(folder)) is not None:
