@@ -169,5 +169,5 @@ def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
         assert case.base_frame == frame
         keys[frame] = case.key
     assert keys["base_link"] != keys["nope"]
-    with pytest.raises(TaglocError, match=r"the TF from the base frame 'nope' to the laser frame"):
+    with pytest.raises(TaglocError, match=r"without TF from the base frame 'nope' to the laser frame"):
         run_case(case)
