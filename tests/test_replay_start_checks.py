@@ -255,6 +255,31 @@ def test_range_limits_that_leave_no_reading_are_said_as_what_they_are(tmp_path):
     assert "4 readings: 4 NaN, 0 at or beyond the maximum range 8 m, the scan's range_max" in counters.warnings[0]
 
 
+def test_a_scan_of_no_returns_is_not_said_to_be_below_laser_min_range():
+    """A scan whose readings are all +inf (nothing in reach) warned 'every reading is at or below
+    laser_min_range ... (their longest return: -inf m)' when laser_min_range was above the scan's
+    range_min: it has no return for the minimum to be above."""
+    from types import SimpleNamespace
+
+    from tagloc_cli.diagnostics import Counters
+    from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.replay.scans import has_usable_readings
+
+    params = AmclParams(laser_min_range=1.0)
+    for r in (np.full(8, np.inf), np.array([np.inf, 0.0, 0.01, np.nan])):  # (0.0: the driver's invalid)
+        counters = Counters()
+        scan = SimpleNamespace(topic="/scan", ranges_m=r, range_min_m=0.05, range_max_m=8.0)
+        assert has_usable_readings(scan, params, counters)
+        assert counters.warnings == [] and "scan_below_min_range" not in counters.counts
+    # a real return below the minimum still warns, naming it
+    counters = Counters()
+    scan = SimpleNamespace(topic="/scan", ranges_m=np.array([np.inf, 0.5, 0.7]), range_min_m=0.05,
+                           range_max_m=8.0)
+    assert has_usable_readings(scan, params, counters)
+    (msg,) = counters.warnings
+    assert "longest return: 0.7 m" in msg
+
+
 def test_no_scan_used_names_the_option_that_skipped_them(tmp_path):
     """D26: '--odom-max-gap 0.01' skipped every scan; the error said 'scan_odom_gap 204' and to
     check the odometry topic and TF, not the option. Now each cause names what governs it."""

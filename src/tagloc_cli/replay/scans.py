@@ -84,9 +84,12 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
         return False
     # laser_min_range above the scan's own range_min: nav2 takes every reading at or below it as
     # a max-range one, so a minimum above all of them leaves the laser nothing to weigh (checked
-    # only then: the scan's own range_min is the driver's, its readings below it are its invalid)
+    # only then: the scan's own range_min is the driver's, its readings below it are its invalid;
+    # a scan of no return at all, every reading +inf or invalid, has none for the minimum to hide)
     if range_min_m > scan.range_min_m and not np.logical_and(r > range_min_m, r < range_max_m).any():
-        longest = float(np.max(r, where=np.isfinite(r) & (r < range_max_m), initial=-np.inf))
+        longest = float(np.max(r, where=r < range_max_m, initial=-np.inf))  # (+inf, NaN fail)
+        if not longest > scan.range_min_m:
+            return True
         counters.warn_once("scan_below_min_range", f"scans on {scan.topic!r} whose every reading is "
                            f"at or below laser_min_range {params.laser_min_range:g} m (their longest "
                            f"return: {longest:.3g} m): nav2's rule weighs them all as max-range "
