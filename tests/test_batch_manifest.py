@@ -84,6 +84,28 @@ def test_parameter_precedence(tmp_path: Path) -> None:
     assert tuned.fusion_params["tag_max_distance_m"] == 4.0
     assert plain.fusion_params["tag_update"] == "hybrid"  # the fusion default
     assert laser.filter_params["max_particles"] == 900 and laser.fusion_params == {}
+    # the nav2 keys replay reads (D11) reach the case; a set not naming them has none
+    assert tuned.filter_params["base_frame_id"] == "base"
+    assert "base_frame_id" not in plain.filter_params
+
+
+def test_nav2_frame_keys_of_a_set_reach_the_replay(tmp_path: Path) -> None:
+    """A set's base_frame_id / scan_topic were dropped by the manifest (replay --params read
+    them): batch and tune ran with the detected ones silently."""
+    from logbuild import write_log
+    from tagloc_cli.batch.cases import run_case
+    from tagloc_cli.errors import ParamError
+
+    _tree(tmp_path)
+    write_log(tmp_path / "logs" / "real.bag", "ros1")
+    m = tmp_path / "m.yaml"
+    m.write_text("logs:\n  - log: logs/real.bag\n    map: room.yaml\n"
+                 "params:\n  odom: {base_frame_id: /odom, scan_topic: scan}\n")
+    (case,) = expand_cases(load_manifest(m), DigestCache(None))
+    assert case.filter_params["base_frame_id"] == "/odom"
+    assert case.filter_params["scan_topic"] == "scan"
+    with pytest.raises(ParamError, match=r"the parameters' base_frame_id 'odom' is the odometry frame"):
+        run_case(case)
 
 
 def test_every_problem_is_listed_at_once(tmp_path: Path) -> None:

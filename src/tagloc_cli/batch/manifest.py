@@ -125,11 +125,14 @@ def resolve_params(mapping: dict[str, Any], mode: str, source: str) -> tuple[dic
     from tagloc_cli.errors import ParamError
     from tagloc_cli.fusion import FusionParams
     from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.mcl.params import REPLAY_NAV2_KEYS
     from tagloc_cli.params import split_overrides
 
     try:
         filt, fus = split_overrides(dict(mapping))
         fp = AmclParams.from_mapping(filt, source=source).to_dict()
+        # (only when given: the digests of the sets not naming them stay as they were)
+        fp.update({k: filt[k] for k in REPLAY_NAV2_KEYS if k in filt})
         tp = dataclasses.asdict(FusionParams.from_mapping(fus)) if mode == "fused" else {}
     except ParamError as exc:
         msg = str(exc)

@@ -62,6 +62,11 @@ IGNORED_NAV2_KEYS = frozenset({
 })
 
 
+#: The nav2 keys replay reads (above): a resolved parameter set keeps them when given (batch and
+#: tune cases replay with them as replay --params does), though AmclParams has no field for them.
+REPLAY_NAV2_KEYS = ("base_frame_id", "odom_frame_id", "scan_topic", "global_frame_id")
+
+
 def global_frame_id(mapping: dict[str, Any]) -> str:
     """nav2's ``global_frame_id`` in a filter mapping (default 'map'; ROS 1's '/map' is 'map').
 
