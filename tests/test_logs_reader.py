@@ -221,6 +221,14 @@ def test_roles_ambiguous_absent_and_chosen(tmp_path: Path) -> None:
         assert r.roles["scan"] == "/rear/scan"
         (e,) = list(r.events({"scan"}))
         assert e.topic == "/rear/scan"
+    with open_log(path) as r:  # chosen after opening: the same roles, the same checks
+        r.choose("scan", "/front/scan")
+        assert r.roles["scan"] == "/front/scan" and "scan" not in r.ambiguous
+        assert r.chosen == {"scan": "/front/scan"}
+        (e,) = list(r.events({"scan"}))
+        assert e.topic == "/front/scan"
+        with pytest.raises(LogError, match="is 'std_msgs/msg/String'; role 'scan' needs"):
+            r.choose("scan", "/chatter")
     with pytest.raises(LogError, match=r"topic '/side/scan' \(scan\) not in .*available: \['/chatter'"):
         open_log(path, topics={"scan": "/side/scan"})
     with pytest.raises(LogError, match="is 'std_msgs/msg/String'; role 'scan' needs"):

@@ -103,11 +103,22 @@ class LogReader:
         self._kept_memo: dict[tuple[str, str], Any] = {}
         for role, topic in chosen.items():
             self._check_choice(role, topic)
-        known = {t: i.msgtype for t, i in self.topics.items() if i.has_definition}
-        self.roles, self.ambiguous = detect_roles(known, chosen)
         self.chosen = dict(chosen)
+        self._detect()
 
     # ------------------------------------------------------------------ topics and roles
+
+    def _detect(self) -> None:
+        known = {t: i.msgtype for t, i in self.topics.items() if i.has_definition}
+        self.roles, self.ambiguous = detect_roles(known, self.chosen)
+
+    def choose(self, role: str, topic: str) -> None:
+        """Choose ``topic`` for ``role`` as ``open_log(topics=...)`` does (checked the same way;
+        the other roles detected again), before any pass over the messages (a replay's
+        parameters file naming the scan topic: no second open of the log)."""
+        self._check_choice(role, topic)
+        self.chosen[role] = topic
+        self._detect()
 
     def _check_choice(self, role: str, topic: str) -> None:
         if role not in ROLES:

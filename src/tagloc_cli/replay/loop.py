@@ -199,9 +199,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         # a nav2 parameters file's scan_topic, when --scan-topic was not given and the log has it
         file_scan = scan_topic_choice(config, reader, counters)
         if file_scan is not None:
-            reader.close()
+            reader.choose("scan", file_scan)
             config = dataclasses.replace(config, topics={**config.topics, "scan": file_scan})
-            reader = open_log(config.log_path, topics=config.topics)
         roles = dict(reader.roles)
         if "scan" not in roles and reader.ambiguous.get("scan"):
             raise LogError(f"log {str(config.log_path)!r} has more than one scan topic "
