@@ -135,7 +135,7 @@ def test_two_scan_topics_without_scan_topic_are_called_ambiguous(tmp_path):
     which topics are the candidates and the option to choose one."""
     log = _log(tmp_path / "two.bag", second_scan=True)
     res, _ = _replay(tmp_path, log, "--initial-pose", "1,2,0")
-    _one_line_error(res, "more than one scan topic", "'/front/scan'", "'/rear/scan'", "--scan-topic")
+    _one_line_error(res, "role 'scan' is ambiguous", "'/front/scan'", "'/rear/scan'", "--scan-topic")
     assert "no scan topic" not in res.stderr
     res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--scan-topic", "/rear/scan", name="chosen")
     assert res.exit_code == 0, res.output

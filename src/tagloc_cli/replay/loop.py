@@ -203,9 +203,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             config = dataclasses.replace(config, topics={**config.topics, "scan": file_scan})
         roles = dict(reader.roles)
         if "scan" not in roles and reader.ambiguous.get("scan"):
-            raise LogError(f"log {str(config.log_path)!r} has more than one scan topic "
-                           f"(sensor_msgs/LaserScan): {sorted(reader.ambiguous['scan'])}; choose "
-                           "one with --scan-topic")
+            reader.topic_for("scan")  # raises: the candidates and --scan-topic
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
