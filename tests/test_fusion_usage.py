@@ -170,6 +170,11 @@ def test_fusion_inputs_in_amcl_mode_get_one_warning_and_the_same_run(D, tmp_path
                                      "only with --mode fused; this run is laser-only"]
     assert ((tmp_path / "run" / "trajectory.tum").read_bytes()
             == (tmp_path / "ref" / "trajectory.tum").read_bytes())
+    # a flag pair is named as it was given
+    for flag in ("--no-refine-edges", "--refine-edges"):
+        res = _amcl(D, tmp_path / flag, flag)
+        assert _warnings(res.stderr) == [f"tagloc: warning: {flag} is used only with --mode fused; "
+                                         "this run is laser-only"]
     # a parameters file's tag_* keys serve the robot's fused runs: not warned of
     (tmp_path / "p.yaml").write_text("tag_update: weight\nmax_particles: 300\n")
     quiet = _amcl(D, tmp_path / "file", "--params", str(tmp_path / "p.yaml"))

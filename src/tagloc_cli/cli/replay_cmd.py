@@ -135,7 +135,7 @@ def replay(
 
         # an error names where the value came from: the file or the option
         sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
-        sources.update({k: _option_name(k) for k in overrides})
+        sources.update({k: _option_name(k, v) for k, v in overrides.items()})
         used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
         # the fusion's values too, before the log is read, in every mode (a typo is one in amcl too)
         from tagloc_cli.fusion import FusionParams
@@ -173,7 +173,7 @@ def _warn_unused_fusion_inputs(tags: Path | None, camera_info: Path | None,
     file serves a robot's amcl and fused runs."""
     given = [name for name, value in (("--tags", tags), ("--camera-info", camera_info),
                                       ("--camera-frame", camera_frame)) if value is not None]
-    given += [_option_name(k) for k in fusion_params if k in overrides]
+    given += [_option_name(k, overrides[k]) for k in fusion_params if k in overrides]
     if tags is not None:
         from tagloc_cli.tagmap import load_tagmap
 
@@ -183,9 +183,11 @@ def _warn_unused_fusion_inputs(tags: Path | None, camera_info: Path | None,
         print_warning(f"{', '.join(given)} {verb} used only with --mode fused; this run is laser-only")
 
 
-def _option_name(name: str) -> str:
-    """The command-line option of parameter ``name`` (--detector for tag_detector, --z-hit)."""
-    return _DETECTOR_OPTIONS.get(name, f"--{name.replace('_', '-')}").split("/")[0]
+def _option_name(name: str, value: Any = None) -> str:
+    """The command-line option of parameter ``name`` (--detector for tag_detector, --z-hit), the
+    spelling that gives ``value`` for a flag pair (--no-refine-edges for False)."""
+    on, _, off = _DETECTOR_OPTIONS.get(name, f"--{name.replace('_', '-')}").partition("/")
+    return off if off and value is False else on
 
 
 def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str | None,
