@@ -33,14 +33,16 @@ class TagFusion:
 
     def __init__(self, params: FusionParams, tagmap: Any, camera: Any | None, tf: Any,
                  camera_frame: str | None, counters: Counters, image_topic: str,
-                 global_start: bool = False, source: DetectionSource | None = None) -> None:
+                 global_start: bool = False, source: DetectionSource | None = None,
+                 tags_path: str = "the tag map") -> None:
         self.p = params
         self.counters = counters
         self.source = source or ImageSource(params, tagmap, camera, counters, image_topic)
         self.fixes = FrameFixes(params, tagmap, camera, tf, camera_frame, counters, self.source)
         self.policy = UpdatePolicy(params, counters, global_start)
-        self.tagmap = tagmap
-        self.tags_path = "the tag map"  # its file, set by from_config (for the run's warnings)
+        # for the run's laser-only warning: the tag map's file and how many tags it has
+        self.tags_path = tags_path
+        self.tag_count = len(tagmap.tags)
 
     # ------------------------------------------------------------------ construction
 
@@ -100,8 +102,7 @@ class TagFusion:
 
             source = DegradedSource(source, degradation, tagmap, camera, params, counters, det_rng)
         fusion = cls(params, tagmap, camera, tf, config.camera_frame, counters, topic,
-                     global_start=global_start, source=source)
-        fusion.tags_path = str(config.tags_path)
+                     global_start=global_start, source=source, tags_path=str(config.tags_path))
         if recorded and det_rng is None:
             ahead = read_ahead(reader)
             if ahead is not None:
@@ -167,7 +168,7 @@ class TagFusion:
 
         stats = self.stats()
         note = laser_only_warning(stats, self.counters.counts, self.tags_path, self.source.family,
-                                  len(self.tagmap.tags))
+                                  self.tag_count)
         if note is not None:
             self.counters.warn_once("fusion_laser_only", note)
         return stats
