@@ -89,6 +89,27 @@ def test_parameter_precedence(tmp_path: Path) -> None:
     assert "base_frame_id" not in plain.filter_params
 
 
+def test_a_global_start_with_a_covariance_is_refused(tmp_path: Path) -> None:
+    """D12 in a manifest: initial_pose global with an initial_cov ran global, the covariance dropped."""
+    _tree(tmp_path)
+    m = tmp_path / "m.yaml"
+    m.write_text("logs:\n  - log: logs/c.mcap\n    map: room.yaml\n    initial_pose: global\n"
+                 "    initial_cov: [1, 1, 1]\n")
+    with pytest.raises(BatchError, match=r"logs\[0\]: initial_pose global takes no initial_cov"):
+        load_manifest(m)
+    # and a replay given one anyway (a case built by other code) refuses it, naming both
+    import numpy as np
+
+    from tagloc_cli.errors import ParamError
+    from tagloc_cli.replay import InitialPose
+
+    init = InitialPose("global", np.zeros(3), (1.0, 1.0, 1.0), source="manifest initial_pose",
+                       cov_source="manifest initial_cov")
+    with pytest.raises(ParamError, match=r"a global start \(manifest initial_pose\) takes no "
+                                         r"covariance, but manifest initial_cov gave 1,1,1"):
+        init.check()
+
+
 def test_nav2_frame_keys_of_a_set_reach_the_replay(tmp_path: Path) -> None:
     """A set's base_frame_id / scan_topic were dropped by the manifest (replay --params read
     them): batch and tune ran with the detected ones silently."""

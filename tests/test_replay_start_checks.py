@@ -212,8 +212,10 @@ def test_global_with_a_start_pose_or_covariance_is_refused(tmp_path, extra):
     res, _ = _replay(tmp_path, log, "--global", *extra)
     _one_line_error(res, "--global", extra[0])
     assert not (tmp_path / "run").exists()
+    # the option given is named (not --global when --initial-pose global was given)
     res, _ = _replay(tmp_path, log, "--initial-pose", "global", "--initial-cov", "1,1,1", name="cov")
-    _one_line_error(res, "--global", "--initial-cov")
+    _one_line_error(res, "a global start (--initial-pose) takes no covariance", "--initial-cov gave 1,1,1")
+    assert "--global" not in res.stderr
     res, info = _replay(tmp_path, log, "--global", "--initial-pose", "global", name="same")
     assert res.exit_code == 0, res.output
     assert info["initial_pose"]["kind"] == "global"

@@ -151,6 +151,9 @@ def parse_initial(value: Any, cov: Any, where: str) -> InitialSpec:
     if value is None or value == "gt":
         return InitialSpec("gt", cov_diag=cov_diag)
     if value == "global":
+        if cov_diag is not None:  # (what InitialPose.check refuses at each case: said at once)
+            raise BatchError(f"{where}: initial_pose global takes no initial_cov (a global start is "
+                             f"uniform over the map's free space), got {cov!r}")
         return InitialSpec("global", cov_diag=cov_diag)
     vals = _floats(value.split(",") if isinstance(value, str) else value, 3)
     if vals is None:

@@ -193,20 +193,20 @@ def _option_name(name: str, value: Any = None) -> str:
 def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str | None,
                   filter_params: dict[str, Any]) -> InitialPose:
     """--global, else --initial-pose, else the params file's initial_pose (when set_initial_pose),
-    else the first ground-truth pose; --initial-cov for any of them but --global (a pose or a
-    covariance with --global is refused: it would be dropped)."""
+    else the first ground-truth pose; --initial-cov for any of them but a global start (a pose
+    with --global is refused here; a covariance for a global start by InitialPose.check, which
+    every replay passes: both would be dropped)."""
     from tagloc_cli.replay import InitialPose
 
     cov = None
     if initial_cov:
         cov = _parse_cov(initial_cov)
-    pose_given = initial_pose not in (None, "global")
-    if (global_init and pose_given) or ((global_init or initial_pose == "global") and initial_cov):
+    if global_init and initial_pose not in (None, "global"):
         from tagloc_cli.errors import ParamError
 
-        given = f"--initial-pose {initial_pose!r}" if pose_given else f"--initial-cov {initial_cov!r}"
-        raise ParamError(f"a global start (--global) and {given}: a global start is uniform over "
-                         "the map's free space and takes no pose or covariance; give one or the other")
+        raise ParamError(f"a global start (--global) and --initial-pose {initial_pose!r}: a global "
+                         "start is uniform over the map's free space and takes no pose; give one or "
+                         "the other")
     if global_init:
         init, init.source = InitialPose.parse("global", cov), "--global"
     elif initial_pose is not None:
@@ -217,6 +217,7 @@ def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str 
     else:
         init, init.source = InitialPose.parse("gt", cov), "default (the first ground-truth pose)"
     init.cov_source = "--initial-cov"
+    init.check()
     return init
 
 

@@ -63,6 +63,14 @@ class InitialPose:
                          else "filter parameters initial_cov_xx, initial_cov_yy, initial_cov_aa"),
         }
 
+    def check(self) -> None:
+        """ParamError for a global start given a covariance (it would be dropped: a global start
+        is uniform over the map's free space), naming who gave each; every replay passes here."""
+        if self.kind == "global" and self.cov_diag is not None:
+            raise ParamError(f"a global start ({self.source}) takes no covariance, but "
+                             f"{self.cov_source} gave {','.join(f'{v:g}' for v in self.cov_diag)}: a "
+                             "global start is uniform over the map's free space; give one or the other")
+
     @classmethod
     def from_nav2(cls, value: Any, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
         """nav2's ``initial_pose: {x, y, z, yaw}`` (or a 3-list) from a parameters file."""

@@ -182,6 +182,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     if not (math.isfinite(config.odom_max_gap_s) and 0 < config.odom_max_gap_s <= 1e9):
         raise ParamError(f"--odom-max-gap: expected a number of seconds in (0, 1e9], got "
                          f"{config.odom_max_gap_s!r}")
+    config.initial.check()
     params = AmclParams.from_mapping(config.params)
     from tagloc_cli.mcl.params import global_frame_id
 
