@@ -32,19 +32,15 @@ def test_the_warning_names_the_file_both_frames_and_what_is_done(tmp_path):
     tm = load_tagmap(path)  # the loader stays pure: read, not refused, nothing said
     assert tm.frame_id == "world" and tm.ids() == [0]
     assert frame_id_warning(tm, str(path)) == (
-        f"tag map {path}: frame_id 'world' is not the replay's global frame 'map' "
-        "(global_frame_id); its poses are used as 'map' poses")
+        f"tag map {path}: frame_id 'world' is not the run's map frame 'map'; its poses are used "
+        "as 'map' poses")
     # ROS 1's '/map' is the map frame (tf2 strips the slash); no frame_id (or a null one) is the map's
     for head in ("frame_id: map\n", "frame_id: /map\n", "", "frame_id:\n"):
         tm = load_tagmap(_tagmap(tmp_path, head))
         assert tm.frame_id.lstrip("/") == "map"
         assert frame_id_warning(tm, "tags.yaml") is None, head
-    # a tag map in the frame the parameters name as nav2's global_frame_id is in it
-    world = load_tagmap(_tagmap(tmp_path, "frame_id: /world\n"))
-    assert frame_id_warning(world, "t.yaml", "world") is None
-    assert "frame_id 'map' is not the replay's global frame 'world'" in str(frame_id_warning(
-        load_tagmap(_tagmap(tmp_path, "frame_id: map\n")), "t.yaml", "/world"))
-    assert frame_id_warning(load_tagmap(_tagmap(tmp_path, "")), "t.yaml", "world") is None
+    # a missing frame_id is the map's: the loaded map says 'map', as one written so
+    assert load_tagmap(_tagmap(tmp_path, "")).to_dict() == load_tagmap(_tagmap(tmp_path, "frame_id: map\n")).to_dict()
 
 
 def test_global_frame_id_is_read_from_the_filter_parameters():
@@ -103,8 +99,8 @@ def test_replay_warns_once_and_replays_bit_for_bit(D, tmp_path, update):
     assert rj["fusion_stats"]["fixes_accepted"] > 0  # the tag map's poses were used
     res = _replay(D, tmp_path / "world", "world", "--tag-update", update)
     assert _frame_lines(res.stderr) == [
-        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's "
-        "global frame 'map' (global_frame_id); its poses are used as 'map' poses"]
+        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the run's map "
+        "frame 'map'; its poses are used as 'map' poses"]
     for f in ("trajectory.tum", "trajectory.csv", "odometry.tum"):
         assert (tmp_path / "world" / f).read_bytes() == (tmp_path / "map" / f).read_bytes(), f
 
@@ -115,12 +111,13 @@ def test_replay_says_nothing_for_ros1s_map_frame_or_no_frame_id(D, tmp_path):
     assert len(_frame_lines(_replay(D, tmp_path / "world", "world").stderr)) == 1
 
 
-def test_replay_compares_with_the_parameters_global_frame_id(D, tmp_path):
-    """nav2's global_frame_id names the frame the filter localizes in: a 'world' tag map is in it."""
+def test_replay_compares_with_map_whatever_global_frame_id_says(D, tmp_path):
+    """A nav2 file's global_frame_id does not rename the run's map frame (run.json, the
+    trajectories and evaluate --tags call it 'map'): replay judges the tag map as evaluate does."""
     params = ("--params", str(D / "amcl.yaml"))
-    assert _frame_lines(_replay(D, tmp_path / "w", "world", *params).stderr) == []
-    lines = _frame_lines(_replay(D, tmp_path / "m", "map", *params).stderr)
-    assert len(lines) == 1 and "frame_id 'map' is not the replay's global frame 'world'" in lines[0]
+    lines = _frame_lines(_replay(D, tmp_path / "w", "world", *params).stderr)
+    assert len(lines) == 1 and "frame_id 'world' is not the run's map frame 'map'" in lines[0]
+    assert _frame_lines(_replay(D, tmp_path / "m", "map", *params).stderr) == []
 
 
 def test_simulate_warns_once_and_writes_the_same_log(D, tmp_path):
@@ -158,8 +155,8 @@ def test_a_batch_case_carries_the_warning_in_its_warnings(D, tmp_path):
         found[tags] = [w for w in run_case(case)["warnings"] if "frame_id" in w]
     assert found["map"] == []
     assert found["world"] == [
-        f"tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's global frame 'map' "
-        "(global_frame_id); its poses are used as 'map' poses"]
+        f"tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the run's map frame 'map'; its "
+        "poses are used as 'map' poses"]
 
 
 def test_batch_says_it_once_for_all_its_cases(D, tmp_path):
@@ -182,8 +179,8 @@ def test_batch_says_it_once_for_all_its_cases(D, tmp_path):
                                    "--quiet"])
     assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
     assert _frame_lines(res.stderr) == [
-        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's "
-        "global frame 'map' (global_frame_id); its poses are used as 'map' poses"]
+        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the run's map "
+        "frame 'map'; its poses are used as 'map' poses"]
     assert tag_map_warnings(man.logs, list(man.sets.values())) == [_frame_lines(res.stderr)[0][17:]]
 
 
@@ -199,5 +196,5 @@ def test_tune_says_it_once_before_its_trials(D, tmp_path):
                                    "--out", str(tmp_path / "tuned"), "--jobs", "1"])
     assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
     assert _frame_lines(res.stderr) == [
-        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the replay's "
-        "global frame 'map' (global_frame_id); its poses are used as 'map' poses"]
+        f"tagloc: warning: tag map {D / 'tags_world.yaml'}: frame_id 'world' is not the run's map "
+        "frame 'map'; its poses are used as 'map' poses"]

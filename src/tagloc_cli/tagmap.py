@@ -55,8 +55,6 @@ class TagMap:
     default_size_m: float = 0.2
     frame_id: str = "map"
     tags: dict[int, TagPose] = field(default_factory=dict)
-    # False when the file names no frame_id (the map's, then): read by frame_id_warning
-    frame_id_given: bool = field(default=True, compare=False)
 
     def size_of(self, tag_id: int) -> float:
         t = self.tags.get(tag_id)
@@ -107,7 +105,7 @@ def _positive(value: Any, where: str) -> float:
     return v
 
 
-#: nav2's default global_frame_id: the frame the filter localizes in (the map's).
+#: The frame the filter localizes in, as tagloc's outputs name it (nav2's default global_frame_id).
 MAP_FRAME = "map"
 
 #: The tag map's top-level keys (per-tag entries may carry extra keys: the survey's statistics).
@@ -159,8 +157,7 @@ def tagmap_from_dict(data: Any, source: str = "<tag map>") -> TagMap:
         extra = {k: v for k, v in entry.items()
                  if k not in ("id", "size_m", "position", "orientation")}
         tags[tid] = TagPose(tid, size, pos, q / norm, extra)
-    return TagMap(family=family, default_size_m=default_size, frame_id=frame_id, tags=tags,
-                  frame_id_given=raw_frame is not None)
+    return TagMap(family=family, default_size_m=default_size, frame_id=frame_id, tags=tags)
 
 
 def _exact_int(value: Any) -> int | None:
@@ -182,21 +179,21 @@ def load_tagmap(path: Path | str) -> TagMap:
     return tagmap_from_dict(data, str(path))
 
 
-def frame_id_warning(tagmap: TagMap, source: str, global_frame: str = MAP_FRAME, *,
-                     frame_of: str = "the replay's global frame",
-                     named_by: str | None = "global_frame_id") -> str | None:
-    """The one warning line for a tag map whose frame_id is not ``global_frame`` (None when it is,
-    or when the file names no frame_id). Pure: the caller says it through its run's warnings.
+def frame_id_warning(tagmap: TagMap, source: str, *, frame_of: str = "the run's map frame",
+                     named_by: None = None) -> str | None:
+    """The one warning line for a tag map whose frame_id is not 'map' (None when it is; a file
+    naming no frame_id is in it). Pure: the caller says it through its run's warnings.
 
-    A warning, not a refusal: tagloc has no transform between frames, so the poses are used as
-    they are, and a tag map from another tool that calls the map frame 'world' is right so used.
-    ROS 1's leading '/' names the same frame (tf2 strips it)."""
-    frame = global_frame.lstrip("/") or MAP_FRAME
-    if not tagmap.frame_id_given or tagmap.frame_id.lstrip("/") == frame:
+    'map' whatever a nav2 file's global_frame_id says: the filter localizes in the map's frame,
+    and tagloc's outputs (run.json, trajectories, evaluate) call it 'map'; replay, batch, tune and
+    evaluate --tags judge a tag map alike. A warning, not a refusal: tagloc has no transform
+    between frames, so the poses are used as they are, and a tag map from another tool that calls
+    the map frame 'world' is right so used. ROS 1's leading '/' names the same frame (tf2 strips
+    it). (``named_by``: no longer read; cli/simulate_cmd still passes None.)"""
+    if tagmap.frame_id.lstrip("/") == MAP_FRAME:
         return None
-    named = f" ({named_by})" if named_by else ""
-    return (f"tag map {source}: frame_id {tagmap.frame_id!r} is not {frame_of} {frame!r}{named}; "
-            f"its poses are used as {frame!r} poses")
+    return (f"tag map {source}: frame_id {tagmap.frame_id!r} is not {frame_of} {MAP_FRAME!r}; "
+            f"its poses are used as {MAP_FRAME!r} poses")
 
 
 #: How far outside the map's grid a tag may hang before it is warned of (a tag on the outer

@@ -64,26 +64,14 @@ def low_match_warning(cases: list[str], what: str = "") -> str:
 
 
 def tag_map_warnings(logs: list[LogEntry], sets: list[ParamSet]) -> list[str]:
-    """One line per tag map of ``logs`` whose frame_id is not the global frame of a fused set of
-    ``sets`` (tagmap.frame_id_warning): each case's replay says it into the case's warnings; the
-    batch's (and tune's) console says it once, before the cases run."""
-    from tagloc_cli.mcl.params import global_frame_id
-    from tagloc_cli.tagmap import frame_id_warning, load_tagmap
-
-    out: list[str] = []
-    seen: set[tuple[Path, str]] = set()
-    for pset in sets:
-        if pset.mode != "fused":
-            continue
-        frame = global_frame_id(pset.filter_params)  # the cases' replays read the same
-        for entry in logs:
-            if entry.tags_path is None or (entry.tags_path, frame) in seen:
-                continue
-            seen.add((entry.tags_path, frame))
-            note = frame_id_warning(load_tagmap(entry.tags_path), str(entry.tags_path), frame)
-            if note is not None:
-                out.append(note)
-    return out
+    """One line per distinct tag map of ``logs`` whose frame_id is not 'map'
+    (tagmap.frame_id_warning, found by the manifest's check of the map: LogEntry.tags_note) when
+    a set of ``sets`` is fused: each case's replay says it into the case's warnings; the batch's
+    (and tune's) console says it once, before the cases run."""
+    if not any(pset.mode == "fused" for pset in sets):
+        return []
+    notes = {entry.tags_path: entry.tags_note for entry in logs if entry.tags_note is not None}
+    return list(notes.values())
 
 
 class DigestCache:

@@ -86,6 +86,9 @@ class LogEntry:
     given: str  # the log as written in the manifest (glob or path)
     reference_error_m: float | None = None  # a reference's error on this log (e.g. nav2's)
     base_frame: str | None = None  # the robot's base frame (replay --base-frame); None: odometry's
+    # the tag map's frame_id warning (tagmap.frame_id_warning), found where the map is checked:
+    # a fused case's replay says it in its warnings, batch and tune once on the console
+    tags_note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -332,7 +335,7 @@ def load_manifest(path: Path | str) -> Manifest:
         problems.add("logs: expected a non-empty list of {log, map, ...} entries")
         logs_raw = []
     checked_maps: dict[Path, bool] = {}
-    checked_tags: dict[Path, bool] = {}
+    checked_tags: dict[Path, str | None] = {}  # each tag map's frame_id warning
     labels: dict[str, int] = {}
     for i, entry in enumerate(logs_raw):
         where = f"logs[{i}]"
@@ -407,7 +410,8 @@ def load_manifest(path: Path | str) -> Manifest:
                 label = f"{label}-{labels[label]}"
             labels.setdefault(label, 1)
             logs.append(LogEntry(i, log, label, map_path, tags_path, gt, gt_file, init, topics,
-                                 given, None if ref is None else float(ref), base_frame))
+                                 given, None if ref is None else float(ref), base_frame,
+                                 None if tags_path is None else checked_tags[tags_path]))
 
     # ---- parameter sets
     sets_raw = doc.get("params")
@@ -480,18 +484,18 @@ def _check_map(path: Path, where: str, given: str, problems: _Problems) -> bool:
     return True
 
 
-def _check_tags(path: Path, where: str, given: Any, problems: _Problems) -> bool:
+def _check_tags(path: Path, where: str, given: Any, problems: _Problems) -> str | None:
+    """Load the tag map (a problem if it cannot be); its frame_id warning line, or None."""
     if not path.is_file():
         problems.add(f"{where}: tag map {given!r} does not exist ({path})")
-        return False
-    from tagloc_cli.tagmap import load_tagmap
+        return None
+    from tagloc_cli.tagmap import frame_id_warning, load_tagmap
 
     try:
-        load_tagmap(path)
+        return frame_id_warning(load_tagmap(path), str(path))
     except TaglocError as exc:
         problems.add(f"{where}: {exc}")
-        return False
-    return True
+        return None
 
 
 __all__ = ["InitialSpec", "LogEntry", "Manifest", "ParamSet", "load_manifest", "parse_initial",

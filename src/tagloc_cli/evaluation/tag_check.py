@@ -93,7 +93,7 @@ def check_tags(log_path: str | Path, tags_path: str | Path, stamps_ns: I64, pose
     st = np.asarray(stamps_ns, dtype=np.int64)
     tagmap = load_tagmap(tags_path)
     # the fixes take its poses as the run's map poses, whatever frame it names: said, not refused
-    note = frame_id_warning(tagmap, str(tags_path), frame_of="the run's map frame", named_by=None)
+    note = frame_id_warning(tagmap, str(tags_path))
     fp = FusionParams.from_mapping({})
     counters = Counters()
     out_t: list[int] = []

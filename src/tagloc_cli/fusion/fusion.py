@@ -50,7 +50,6 @@ class TagFusion:
     def from_config(cls, config: Any, reader: Any, tf: Any, occ_map: Any, counters: Counters,
                     gate: UpdateGate | None = None) -> TagFusion:
         """``gate``: the filter's update gate, to foresee which recorded frames its updates use."""
-        from tagloc_cli.mcl.params import global_frame_id
         from tagloc_cli.tagmap import frame_id_warning, load_tagmap, outside_map_warning
 
         params = FusionParams.from_mapping(config.fusion)
@@ -58,7 +57,7 @@ class TagFusion:
             raise ParamError("--mode fused needs --tags TAGMAP.yaml")
         tagmap = load_tagmap(config.tags_path)
         # Used as map poses whatever frame it names (no transform between frames): said once.
-        note = frame_id_warning(tagmap, str(config.tags_path), global_frame_id(config.params))
+        note = frame_id_warning(tagmap, str(config.tags_path))
         if note is not None:
             counters.warn_once("tag_map_frame", note)
         outside = outside_map_warning(tagmap, str(config.tags_path), occ_map.world_extent(),
