@@ -44,7 +44,7 @@ def test_the_warning_names_the_file_both_frames_and_what_is_done(tmp_path):
 
 
 def test_global_frame_id_is_read_from_the_filter_parameters():
-    from tagloc_cli.mcl.params import global_frame_id
+    from tagloc_cli.replay.frames import global_frame_id
 
     assert global_frame_id({}) == "map"
     assert global_frame_id({"global_frame_id": "/world"}) == "world"

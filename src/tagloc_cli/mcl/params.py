@@ -67,15 +67,6 @@ IGNORED_NAV2_KEYS = frozenset({
 REPLAY_NAV2_KEYS = ("base_frame_id", "odom_frame_id", "scan_topic", "global_frame_id")
 
 
-def global_frame_id(mapping: dict[str, Any]) -> str:
-    """nav2's ``global_frame_id`` in a filter mapping (default 'map'; ROS 1's '/map' is 'map').
-
-    The filter ignores it (it localizes in the map's frame, whatever its name, and the run's files
-    call it 'map'); it only names that frame, for a tag map's frame_id to be checked against."""
-    value = mapping.get("global_frame_id")
-    return "map" if value is None else str(value).lstrip("/") or "map"
-
-
 @dataclass
 class AmclParams:
     """nav2_amcl's parameters (same names, same defaults) plus a few documented extras."""

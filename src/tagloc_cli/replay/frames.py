@@ -36,11 +36,19 @@ def base_frame_problem(base_frame: str | None, odom_frame: str, map_frame: str =
 
 
 def _param(params: dict[str, Any], key: str) -> str | None:
+    """A frame or topic name of the parameters, without ROS 1's leading '/'; None when absent."""
     value = params.get(key)
     if value is None:
         return None
     text = str(value).strip().lstrip("/")
     return text or None
+
+
+def global_frame_id(params: dict[str, Any]) -> str:
+    """nav2's ``global_frame_id`` in the filter parameters (default 'map'; ROS 1's '/map' is
+    'map'). The filter localizes in the map's frame whatever its name (the run's files call it
+    'map'); this name is only the frame a base frame cannot be."""
+    return _param(params, "global_frame_id") or "map"
 
 
 def file_base_frame(config: Any) -> str | None:
@@ -81,7 +89,6 @@ def frames_from_params(config: Any, tf: Any, counters: Counters, odom_from_tf: b
     detection: the odometry's child, 'odom'). The odom frame only matters, and is only looked at,
     for odometry from TF (``odom_from_tf``: the log has no odometry topic)."""
     from tagloc_cli.errors import ParamError
-    from tagloc_cli.mcl.params import global_frame_id
 
     frames = set(tf.frames())
     base = config.base_frame

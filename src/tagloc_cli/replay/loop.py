@@ -42,7 +42,7 @@ from tagloc_cli.replay.config import (
     ReplaySink,
     check_start_pose,
 )
-from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, scan_topic_choice
+from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, global_frame_id, scan_topic_choice
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
@@ -184,8 +184,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
                          f"{config.odom_max_gap_s!r}")
     config.initial.check()
     params = AmclParams.from_mapping(config.params)
-    from tagloc_cli.mcl.params import global_frame_id
-
     frame_problem = base_frame_problem(config.base_frame, config.odom_frame, global_frame_id(config.params))
     if frame_problem is not None:
         raise ParamError(frame_problem)
