@@ -186,6 +186,11 @@ def test_nav2_params_frames_and_scan_topic_are_the_defaults_the_options_override
     res, _ = _replay(tmp_path, tf_log, *start, "--params", _params(
         tmp_path, base_frame_id="map", odom_frame_id="odom_combined"), name="map")
     _one_line_error(res, "the parameters' base_frame_id 'map'", "cannot be the robot's base")
+    # --base-frame is checked against the odom frame the file's odom_frame_id makes it (it was
+    # checked against --odom-frame's default 'odom' before the file replaced it)
+    res, _ = _replay(tmp_path, tf_log, *start, "--base-frame", "odom_combined", "--params", _params(
+        tmp_path, odom_frame_id="odom_combined"), name="odom_base")
+    _one_line_error(res, "--base-frame 'odom_combined' is the odometry frame", "cannot be the robot's base")
     # scan_topic picks one of two laser topics; one the log lacks is warned about, then detected
     two = _log(tmp_path / "two.bag", second_scan=True)
     res, info = _replay(tmp_path, two, *start, "--params", _params(tmp_path, scan_topic="rear/scan"),

@@ -103,11 +103,14 @@ def frames_from_params(config: Any, tf: Any, counters: Counters, odom_from_tf: b
                                f"{file_odom!r} is not a frame of the log's TF; "
                                f"{DEFAULT_ODOM_FRAME!r} was used (or give --odom-frame)")
     file_base = file_base_frame(config)
+    # the base asked for (the option's, else the file's) against the odom frame resolved above
+    # (a file's odom_frame_id may have replaced --odom-frame's default): checked once, here
+    asked, what = ((base, "--base-frame") if base is not None else
+                   (file_base, "the parameters' base_frame_id"))
+    problem = base_frame_problem(asked, odom, global_frame_id(config.params), what)
+    if problem is not None:
+        raise ParamError(problem)
     if file_base is not None:
-        problem = base_frame_problem(file_base, odom, global_frame_id(config.params),
-                                     "the parameters' base_frame_id")
-        if problem is not None:
-            raise ParamError(problem)
         if file_base in frames:
             base = file_base
         else:

@@ -42,7 +42,7 @@ from tagloc_cli.replay.config import (
     ReplaySink,
     check_start_pose,
 )
-from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, global_frame_id, scan_topic_choice
+from tagloc_cli.replay.frames import frames_from_params, scan_topic_choice
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
@@ -184,9 +184,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
                          f"{config.odom_max_gap_s!r}")
     config.initial.check()
     params = AmclParams.from_mapping(config.params)
-    frame_problem = base_frame_problem(config.base_frame, config.odom_frame, global_frame_id(config.params))
-    if frame_problem is not None:
-        raise ParamError(frame_problem)
     # the map and its tables from this process's cache (a batch worker's next case reuses them)
     occ_map: OccupancyMap = cached_map(config.map_path)
     rng = np.random.default_rng(config.seed)
