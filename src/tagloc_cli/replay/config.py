@@ -16,6 +16,11 @@ import numpy as np
 
 from tagloc_cli.errors import ParamError
 
+#: nav2's default odom_frame_id, and ReplayConfig's (and replay --odom-frame's): an option left
+#: at it does not override a parameters file's odom_frame_id (it cannot be told apart from one
+#: not given; replay/frames).
+DEFAULT_ODOM_FRAME = "odom"
+
 if TYPE_CHECKING:
     from tagloc_cli.diagnostics import Counters
     from tagloc_cli.maps import OccupancyMap
@@ -122,7 +127,7 @@ class ReplayConfig:
     camera_info_path: Path | None = None
     camera_frame: str | None = None
     base_frame: str | None = None  # default: the odometry's child frame
-    odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
+    odom_frame: str = DEFAULT_ODOM_FRAME  # odometry from TF odom_frame -> base when the log has no odom topic
     # Longest odometry gap a scan is interpolated across (tf2's buffer length, as nav2 reads odometry).
     odom_max_gap_s: float = 10.0
     mcap_out: bool = False

@@ -12,10 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from tagloc_cli.diagnostics import Counters
-
-#: nav2's default odom_frame_id, and replay's --odom-frame default: an option left at it does not
-#: override a parameters file's odom_frame_id (it cannot be told apart from one not given).
-DEFAULT_ODOM_FRAME = "odom"
+from tagloc_cli.replay.config import DEFAULT_ODOM_FRAME
 
 
 def base_frame_problem(base_frame: str | None, odom_frame: str, map_frame: str = "map",
