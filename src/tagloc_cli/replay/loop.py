@@ -267,7 +267,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         odom = OdomFeed(counters, config.odom_max_gap_s)
         # (scan, the stamp odometry must pass before it is used: its sweep's end, found once)
         pending_scans: list[tuple[Any, int]] = []
-        base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_scan_ns = -1
         laser_range_m: float | None = None
