@@ -205,6 +205,10 @@ def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
     m.write_text("logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: /base\n")
     with pytest.raises(BatchError, match=r"base_frame: expected a TF frame name .* got '/base'"):
         load_manifest(m)
+    for frame, what in (("map", "the map frame"), ("odom", "the odometry frame")):
+        m.write_text(f"logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: {frame}\n")
+        with pytest.raises(BatchError, match=rf"logs\[0\].base_frame '{frame}' is {what}.*cannot be the robot's base"):
+            load_manifest(m)
     keys = {}
     for frame in ("base_link", "nope"):
         m.write_text(f"logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: {frame}\n")

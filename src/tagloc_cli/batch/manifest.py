@@ -398,6 +398,15 @@ def load_manifest(path: Path | str) -> Manifest:
             problems.add(f"{where}.base_frame: expected a TF frame name such as base_footprint, "
                          f"got {base_frame!r}")
             base_frame = None
+        elif base_frame is not None:
+            from tagloc_cli.replay.config import DEFAULT_ODOM_FRAME
+            from tagloc_cli.replay.frames import base_frame_problem
+
+            # (the map frame and the default odom frame: a set's odom_frame_id is the replay's)
+            problem = base_frame_problem(base_frame, DEFAULT_ODOM_FRAME, what=f"{where}.base_frame")
+            if problem is not None:
+                problems.add(problem)
+                base_frame = None
         if map_path is None:
             continue
         for log in found:
