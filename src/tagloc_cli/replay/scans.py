@@ -231,23 +231,25 @@ def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: An
     :func:`_near_field`; a point off the map is far) when the robot stands there, and their
     count (0: shares NaN). Every ``beam_step``-th beam counts (1: all, not the laser model's
     subsample)."""
-    # the map agreement's end points (evaluation.agreement.end_points; not imported: PERF, the
-    # evaluation package costs 80 ms to import in a replay)
+    # the map agreement's end points, the one scan placed at every pose (the evaluation package
+    # loads its names lazily: this import costs the agreement module alone)
+    from tagloc_cli.evaluation.agreement import ScanBatch, end_points
+
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     k = poses.shape[0]
     range_min_m, range_max_m = range_limits(obs.range_min_m, obs.range_max_m, params)
     r = np.asarray(obs.ranges_m, dtype=np.float64)[::beam_step]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r > range_min_m) & (r < range_max_m)
-    laser = geo.se2_compose(poses, np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3))
-    a = laser[:, 2:3] + np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step][ok]
-    pts = np.stack([laser[:, 0:1] + r[ok] * np.cos(a), laser[:, 1:2] + r[ok] * np.sin(a)], axis=-1)
+    batch = ScanBatch(np.broadcast_to(r, (k, r.size)),
+                      np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step],
+                      np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3),
+                      np.full(k, range_min_m), np.full(k, range_max_m))
+    pts, valid = end_points(poses, batch)
     field_m, f, _ = _near_field(occ_map)
     cells = occ_map.world_to_cell(pts)
-    inside = occ_map.in_bounds(cells)
+    inside = occ_map.in_bounds(cells) & valid
     near = np.zeros(inside.shape, dtype=bool)
     near[inside] = field_m[cells[..., 1][inside] // f, cells[..., 0][inside] // f] <= START_FIT_DIST_M
-    n = int(ok.sum())
+    n = int(valid[0].sum()) if k else 0  # (the same beams at every pose)
     share = near.sum(axis=1) / n if n else np.full(k, np.nan)
     return share, n
 
