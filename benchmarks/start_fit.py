@@ -48,8 +48,7 @@ def measure(config: ReplayConfig) -> tuple[float, float, int, list[float]]:
     def record(obs: Any, pose: np.ndarray, cloud: np.ndarray, occ_map: Any, params: Any,
                counters: Any) -> None:
         at_pose, n = scans.start_fit(obs, pose, occ_map, params)
-        step = max(1, -(-obs.ranges_m.size // scans._CLOUD_BEAMS))
-        best = float(np.nanmax(scans.start_fit(obs, cloud[::scans._CLOUD_STRIDE], occ_map, params, step)[0]))
+        best = scans.cloud_fit(obs, cloud, occ_map, params)
         seen.append((float(at_pose[0]), best, n, [float(v) for v in pose]))
         raise _StopError
 

@@ -254,6 +254,14 @@ def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: An
     return share, n
 
 
+def cloud_fit(obs: LaserObservation, cloud: np.ndarray, occ_map: Any, params: Any) -> float:
+    """The best :func:`start_fit` share over the initial cloud (``cloud``: its particles; every
+    _CLOUD_STRIDE-th of them, each with at most _CLOUD_BEAMS of the scan's beams); 0 when no end
+    point is usable."""
+    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
+    return float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
+
+
 def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, occ_map: Any,
                     params: Any, counters: Counters) -> None:
     """One warning when the first scan the filter weighs fits the map badly at the start pose
@@ -264,8 +272,7 @@ def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, 
     at_pose, n = start_fit(obs, pose, occ_map, params)
     if n == 0 or not at_pose[0] < START_FIT_MIN_SHARE:
         return
-    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
-    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
+    best = cloud_fit(obs, cloud, occ_map, params)
     if best >= START_FIT_MIN_SHARE:
         return
     x, y, yaw = (float(v) for v in pose)
