@@ -84,6 +84,49 @@ def test_parameter_precedence(tmp_path: Path) -> None:
     assert tuned.fusion_params["tag_max_distance_m"] == 4.0
     assert plain.fusion_params["tag_update"] == "hybrid"  # the fusion default
     assert laser.filter_params["max_particles"] == 900 and laser.fusion_params == {}
+    # the nav2 keys replay reads (D11) reach the case; a set not naming them has none
+    assert tuned.filter_params["base_frame_id"] == "base"
+    assert "base_frame_id" not in plain.filter_params
+
+
+def test_a_global_start_with_a_covariance_is_refused(tmp_path: Path) -> None:
+    """D12 in a manifest: initial_pose global with an initial_cov ran global, the covariance dropped."""
+    _tree(tmp_path)
+    m = tmp_path / "m.yaml"
+    m.write_text("logs:\n  - log: logs/c.mcap\n    map: room.yaml\n    initial_pose: global\n"
+                 "    initial_cov: [1, 1, 1]\n")
+    with pytest.raises(BatchError, match=r"logs\[0\]: initial_pose global takes no initial_cov"):
+        load_manifest(m)
+    # and a replay given one anyway (a case built by other code) refuses it, naming both
+    import numpy as np
+
+    from tagloc_cli.errors import ParamError
+    from tagloc_cli.replay import InitialPose
+
+    init = InitialPose("global", np.zeros(3), (1.0, 1.0, 1.0), source="manifest initial_pose",
+                       cov_source="manifest initial_cov")
+    with pytest.raises(ParamError, match=r"a global start \(manifest initial_pose\) takes no "
+                                         r"covariance, but manifest initial_cov gave 1,1,1"):
+        init.check()
+
+
+def test_nav2_frame_keys_of_a_set_reach_the_replay(tmp_path: Path) -> None:
+    """A set's base_frame_id / scan_topic were dropped by the manifest (replay --params read
+    them): batch and tune ran with the detected ones silently."""
+    from logbuild import write_log
+    from tagloc_cli.batch.cases import run_case
+    from tagloc_cli.errors import ParamError
+
+    _tree(tmp_path)
+    write_log(tmp_path / "logs" / "real.bag", "ros1")
+    m = tmp_path / "m.yaml"
+    m.write_text("logs:\n  - log: logs/real.bag\n    map: room.yaml\n"
+                 "params:\n  odom: {base_frame_id: /odom, scan_topic: scan}\n")
+    (case,) = expand_cases(load_manifest(m), DigestCache(None))
+    assert case.filter_params["base_frame_id"] == "/odom"
+    assert case.filter_params["scan_topic"] == "scan"
+    with pytest.raises(ParamError, match=r"the parameters' base_frame_id 'odom' is the odometry frame"):
+        run_case(case)
 
 
 def test_every_problem_is_listed_at_once(tmp_path: Path) -> None:
@@ -162,6 +205,10 @@ def test_base_frame_key_reaches_the_replay(tmp_path: Path) -> None:
     m.write_text("logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: /base\n")
     with pytest.raises(BatchError, match=r"base_frame: expected a TF frame name .* got '/base'"):
         load_manifest(m)
+    for frame, what in (("map", "the map frame"), ("odom", "the odometry frame")):
+        m.write_text(f"logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: {frame}\n")
+        with pytest.raises(BatchError, match=rf"logs\[0\].base_frame '{frame}' is {what}.*cannot be the robot's base"):
+            load_manifest(m)
     keys = {}
     for frame in ("base_link", "nope"):
         m.write_text(f"logs:\n  - log: logs/real.bag\n    map: room.yaml\n    base_frame: {frame}\n")

@@ -135,7 +135,7 @@ def test_two_scan_topics_without_scan_topic_are_called_ambiguous(tmp_path):
     which topics are the candidates and the option to choose one."""
     log = _log(tmp_path / "two.bag", second_scan=True)
     res, _ = _replay(tmp_path, log, "--initial-pose", "1,2,0")
-    _one_line_error(res, "more than one scan topic", "'/front/scan'", "'/rear/scan'", "--scan-topic")
+    _one_line_error(res, "role 'scan' is ambiguous", "'/front/scan'", "'/rear/scan'", "--scan-topic")
     assert "no scan topic" not in res.stderr
     res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--scan-topic", "/rear/scan", name="chosen")
     assert res.exit_code == 0, res.output
@@ -186,6 +186,11 @@ def test_nav2_params_frames_and_scan_topic_are_the_defaults_the_options_override
     res, _ = _replay(tmp_path, tf_log, *start, "--params", _params(
         tmp_path, base_frame_id="map", odom_frame_id="odom_combined"), name="map")
     _one_line_error(res, "the parameters' base_frame_id 'map'", "cannot be the robot's base")
+    # --base-frame is checked against the odom frame the file's odom_frame_id makes it (it was
+    # checked against --odom-frame's default 'odom' before the file replaced it)
+    res, _ = _replay(tmp_path, tf_log, *start, "--base-frame", "odom_combined", "--params", _params(
+        tmp_path, odom_frame_id="odom_combined"), name="odom_base")
+    _one_line_error(res, "--base-frame 'odom_combined' is the odometry frame", "cannot be the robot's base")
     # scan_topic picks one of two laser topics; one the log lacks is warned about, then detected
     two = _log(tmp_path / "two.bag", second_scan=True)
     res, info = _replay(tmp_path, two, *start, "--params", _params(tmp_path, scan_topic="rear/scan"),
@@ -212,8 +217,10 @@ def test_global_with_a_start_pose_or_covariance_is_refused(tmp_path, extra):
     res, _ = _replay(tmp_path, log, "--global", *extra)
     _one_line_error(res, "--global", extra[0])
     assert not (tmp_path / "run").exists()
+    # the option given is named (not --global when --initial-pose global was given)
     res, _ = _replay(tmp_path, log, "--initial-pose", "global", "--initial-cov", "1,1,1", name="cov")
-    _one_line_error(res, "--global", "--initial-cov")
+    _one_line_error(res, "a global start (--initial-pose) takes no covariance", "--initial-cov gave 1,1,1")
+    assert "--global" not in res.stderr
     res, info = _replay(tmp_path, log, "--global", "--initial-pose", "global", name="same")
     assert res.exit_code == 0, res.output
     assert info["initial_pose"]["kind"] == "global"
@@ -253,6 +260,31 @@ def test_range_limits_that_leave_no_reading_are_said_as_what_they_are(tmp_path):
     assert not has_usable_readings(SimpleNamespace(topic="/scan", ranges_m=np.full(4, np.nan), range_min_m=0.05,
                                                    range_max_m=8.0), AmclParams(), counters)
     assert "4 readings: 4 NaN, 0 at or beyond the maximum range 8 m, the scan's range_max" in counters.warnings[0]
+
+
+def test_a_scan_of_no_returns_is_not_said_to_be_below_laser_min_range():
+    """A scan whose readings are all +inf (nothing in reach) warned 'every reading is at or below
+    laser_min_range ... (their longest return: -inf m)' when laser_min_range was above the scan's
+    range_min: it has no return for the minimum to be above."""
+    from types import SimpleNamespace
+
+    from tagloc_cli.diagnostics import Counters
+    from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.replay.scans import has_usable_readings
+
+    params = AmclParams(laser_min_range=1.0)
+    for r in (np.full(8, np.inf), np.array([np.inf, 0.0, 0.01, np.nan])):  # (0.0: the driver's invalid)
+        counters = Counters()
+        scan = SimpleNamespace(topic="/scan", ranges_m=r, range_min_m=0.05, range_max_m=8.0)
+        assert has_usable_readings(scan, params, counters)
+        assert counters.warnings == [] and "scan_below_min_range" not in counters.counts
+    # a real return below the minimum still warns, naming it
+    counters = Counters()
+    scan = SimpleNamespace(topic="/scan", ranges_m=np.array([np.inf, 0.5, 0.7]), range_min_m=0.05,
+                           range_max_m=8.0)
+    assert has_usable_readings(scan, params, counters)
+    (msg,) = counters.warnings
+    assert "longest return: 0.7 m" in msg
 
 
 def test_no_scan_used_names_the_option_that_skipped_them(tmp_path):

@@ -86,6 +86,9 @@ class LogEntry:
     given: str  # the log as written in the manifest (glob or path)
     reference_error_m: float | None = None  # a reference's error on this log (e.g. nav2's)
     base_frame: str | None = None  # the robot's base frame (replay --base-frame); None: odometry's
+    # the tag map's frame_id warning (tagmap.frame_id_warning), found where the map is checked:
+    # a fused case's replay says it in its warnings, batch and tune once on the console
+    tags_note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -125,11 +128,14 @@ def resolve_params(mapping: dict[str, Any], mode: str, source: str) -> tuple[dic
     from tagloc_cli.errors import ParamError
     from tagloc_cli.fusion import FusionParams
     from tagloc_cli.mcl import AmclParams
+    from tagloc_cli.mcl.params import REPLAY_NAV2_KEYS
     from tagloc_cli.params import split_overrides
 
     try:
         filt, fus = split_overrides(dict(mapping))
         fp = AmclParams.from_mapping(filt, source=source).to_dict()
+        # (only when given: the digests of the sets not naming them stay as they were)
+        fp.update({k: filt[k] for k in REPLAY_NAV2_KEYS if k in filt})
         tp = dataclasses.asdict(FusionParams.from_mapping(fus)) if mode == "fused" else {}
     except ParamError as exc:
         msg = str(exc)
@@ -148,6 +154,9 @@ def parse_initial(value: Any, cov: Any, where: str) -> InitialSpec:
     if value is None or value == "gt":
         return InitialSpec("gt", cov_diag=cov_diag)
     if value == "global":
+        if cov_diag is not None:  # (what InitialPose.check refuses at each case: said at once)
+            raise BatchError(f"{where}: initial_pose global takes no initial_cov (a global start is "
+                             f"uniform over the map's free space), got {cov!r}")
         return InitialSpec("global", cov_diag=cov_diag)
     vals = _floats(value.split(",") if isinstance(value, str) else value, 3)
     if vals is None:
@@ -326,7 +335,7 @@ def load_manifest(path: Path | str) -> Manifest:
         problems.add("logs: expected a non-empty list of {log, map, ...} entries")
         logs_raw = []
     checked_maps: dict[Path, bool] = {}
-    checked_tags: dict[Path, bool] = {}
+    checked_tags: dict[Path, str | None] = {}  # each tag map's frame_id warning
     labels: dict[str, int] = {}
     for i, entry in enumerate(logs_raw):
         where = f"logs[{i}]"
@@ -389,6 +398,15 @@ def load_manifest(path: Path | str) -> Manifest:
             problems.add(f"{where}.base_frame: expected a TF frame name such as base_footprint, "
                          f"got {base_frame!r}")
             base_frame = None
+        elif base_frame is not None:
+            from tagloc_cli.replay.config import DEFAULT_ODOM_FRAME
+            from tagloc_cli.replay.frames import base_frame_problem
+
+            # (the map frame and the default odom frame: a set's odom_frame_id is the replay's)
+            problem = base_frame_problem(base_frame, DEFAULT_ODOM_FRAME, what=f"{where}.base_frame")
+            if problem is not None:
+                problems.add(problem)
+                base_frame = None
         if map_path is None:
             continue
         for log in found:
@@ -401,7 +419,8 @@ def load_manifest(path: Path | str) -> Manifest:
                 label = f"{label}-{labels[label]}"
             labels.setdefault(label, 1)
             logs.append(LogEntry(i, log, label, map_path, tags_path, gt, gt_file, init, topics,
-                                 given, None if ref is None else float(ref), base_frame))
+                                 given, None if ref is None else float(ref), base_frame,
+                                 None if tags_path is None else checked_tags[tags_path]))
 
     # ---- parameter sets
     sets_raw = doc.get("params")
@@ -474,18 +493,18 @@ def _check_map(path: Path, where: str, given: str, problems: _Problems) -> bool:
     return True
 
 
-def _check_tags(path: Path, where: str, given: Any, problems: _Problems) -> bool:
+def _check_tags(path: Path, where: str, given: Any, problems: _Problems) -> str | None:
+    """Load the tag map (a problem if it cannot be); its frame_id warning line, or None."""
     if not path.is_file():
         problems.add(f"{where}: tag map {given!r} does not exist ({path})")
-        return False
-    from tagloc_cli.tagmap import load_tagmap
+        return None
+    from tagloc_cli.tagmap import frame_id_warning, load_tagmap
 
     try:
-        load_tagmap(path)
+        return frame_id_warning(load_tagmap(path), str(path))
     except TaglocError as exc:
         problems.add(f"{where}: {exc}")
-        return False
-    return True
+        return None
 
 
 __all__ = ["InitialSpec", "LogEntry", "Manifest", "ParamSet", "load_manifest", "parse_initial",

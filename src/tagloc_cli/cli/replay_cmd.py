@@ -135,7 +135,7 @@ def replay(
 
         # an error names where the value came from: the file or the option
         sources = {k: f"parameters file {str(params_file)!r}" for k in file_params}
-        sources.update({k: _option_name(k) for k in overrides})
+        sources.update({k: _option_name(k, v) for k, v in overrides.items()})
         used = AmclParams.from_mapping(filter_params, sources=sources).to_dict()
         # the fusion's values too, before the log is read, in every mode (a typo is one in amcl too)
         from tagloc_cli.fusion import FusionParams
@@ -173,7 +173,7 @@ def _warn_unused_fusion_inputs(tags: Path | None, camera_info: Path | None,
     file serves a robot's amcl and fused runs."""
     given = [name for name, value in (("--tags", tags), ("--camera-info", camera_info),
                                       ("--camera-frame", camera_frame)) if value is not None]
-    given += [_option_name(k) for k in fusion_params if k in overrides]
+    given += [_option_name(k, overrides[k]) for k in fusion_params if k in overrides]
     if tags is not None:
         from tagloc_cli.tagmap import load_tagmap
 
@@ -183,28 +183,30 @@ def _warn_unused_fusion_inputs(tags: Path | None, camera_info: Path | None,
         print_warning(f"{', '.join(given)} {verb} used only with --mode fused; this run is laser-only")
 
 
-def _option_name(name: str) -> str:
-    """The command-line option of parameter ``name`` (--detector for tag_detector, --z-hit)."""
-    return _DETECTOR_OPTIONS.get(name, f"--{name.replace('_', '-')}").split("/")[0]
+def _option_name(name: str, value: Any = None) -> str:
+    """The command-line option of parameter ``name`` (--detector for tag_detector, --z-hit), the
+    spelling that gives ``value`` for a flag pair (--no-refine-edges for False)."""
+    on, _, off = _DETECTOR_OPTIONS.get(name, f"--{name.replace('_', '-')}").partition("/")
+    return off if off and value is False else on
 
 
 def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str | None,
                   filter_params: dict[str, Any]) -> InitialPose:
     """--global, else --initial-pose, else the params file's initial_pose (when set_initial_pose),
-    else the first ground-truth pose; --initial-cov for any of them but --global (a pose or a
-    covariance with --global is refused: it would be dropped)."""
+    else the first ground-truth pose; --initial-cov for any of them but a global start (a pose
+    with --global is refused here; a covariance for a global start by InitialPose.check, which
+    every replay passes: both would be dropped)."""
     from tagloc_cli.replay import InitialPose
 
     cov = None
     if initial_cov:
         cov = _parse_cov(initial_cov)
-    pose_given = initial_pose not in (None, "global")
-    if (global_init and pose_given) or ((global_init or initial_pose == "global") and initial_cov):
+    if global_init and initial_pose not in (None, "global"):
         from tagloc_cli.errors import ParamError
 
-        given = f"--initial-pose {initial_pose!r}" if pose_given else f"--initial-cov {initial_cov!r}"
-        raise ParamError(f"a global start (--global) and {given}: a global start is uniform over "
-                         "the map's free space and takes no pose or covariance; give one or the other")
+        raise ParamError(f"a global start (--global) and --initial-pose {initial_pose!r}: a global "
+                         "start is uniform over the map's free space and takes no pose; give one or "
+                         "the other")
     if global_init:
         init, init.source = InitialPose.parse("global", cov), "--global"
     elif initial_pose is not None:
@@ -215,6 +217,7 @@ def _initial_pose(initial_pose: str | None, global_init: bool, initial_cov: str 
     else:
         init, init.source = InitialPose.parse("gt", cov), "default (the first ground-truth pose)"
     init.cov_source = "--initial-cov"
+    init.check()
     return init
 
 

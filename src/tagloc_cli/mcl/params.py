@@ -62,13 +62,9 @@ IGNORED_NAV2_KEYS = frozenset({
 })
 
 
-def global_frame_id(mapping: dict[str, Any]) -> str:
-    """nav2's ``global_frame_id`` in a filter mapping (default 'map'; ROS 1's '/map' is 'map').
-
-    The filter ignores it (it localizes in the map's frame, whatever its name, and the run's files
-    call it 'map'); it only names that frame, for a tag map's frame_id to be checked against."""
-    value = mapping.get("global_frame_id")
-    return "map" if value is None else str(value).lstrip("/") or "map"
+#: The nav2 keys replay reads (above): a resolved parameter set keeps them when given (batch and
+#: tune cases replay with them as replay --params does), though AmclParams has no field for them.
+REPLAY_NAV2_KEYS = ("base_frame_id", "odom_frame_id", "scan_topic", "global_frame_id")
 
 
 @dataclass

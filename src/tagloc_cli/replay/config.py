@@ -16,6 +16,11 @@ import numpy as np
 
 from tagloc_cli.errors import ParamError
 
+#: nav2's default odom_frame_id, and ReplayConfig's (and replay --odom-frame's): an option left
+#: at it does not override a parameters file's odom_frame_id (it cannot be told apart from one
+#: not given; replay/frames).
+DEFAULT_ODOM_FRAME = "odom"
+
 if TYPE_CHECKING:
     from tagloc_cli.diagnostics import Counters
     from tagloc_cli.maps import OccupancyMap
@@ -62,6 +67,14 @@ class InitialPose:
             "cov_from": (None if cov_diag is None else self.cov_source if self.cov_diag is not None
                          else "filter parameters initial_cov_xx, initial_cov_yy, initial_cov_aa"),
         }
+
+    def check(self) -> None:
+        """ParamError for a global start given a covariance (it would be dropped: a global start
+        is uniform over the map's free space), naming who gave each; every replay passes here."""
+        if self.kind == "global" and self.cov_diag is not None:
+            raise ParamError(f"a global start ({self.source}) takes no covariance, but "
+                             f"{self.cov_source} gave {','.join(f'{v:g}' for v in self.cov_diag)}: a "
+                             "global start is uniform over the map's free space; give one or the other")
 
     @classmethod
     def from_nav2(cls, value: Any, cov_diag: tuple[float, float, float] | None = None) -> InitialPose:
@@ -114,7 +127,7 @@ class ReplayConfig:
     camera_info_path: Path | None = None
     camera_frame: str | None = None
     base_frame: str | None = None  # default: the odometry's child frame
-    odom_frame: str = "odom"  # odometry from TF odom_frame -> base when the log has no odom topic
+    odom_frame: str = DEFAULT_ODOM_FRAME  # odometry from TF odom_frame -> base when the log has no odom topic
     # Longest odometry gap a scan is interpolated across (tf2's buffer length, as nav2 reads odometry).
     odom_max_gap_s: float = 10.0
     mcap_out: bool = False

@@ -12,10 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from tagloc_cli.diagnostics import Counters
-
-#: nav2's default odom_frame_id, and replay's --odom-frame default: an option left at it does not
-#: override a parameters file's odom_frame_id (it cannot be told apart from one not given).
-DEFAULT_ODOM_FRAME = "odom"
+from tagloc_cli.replay.config import DEFAULT_ODOM_FRAME
 
 
 def base_frame_problem(base_frame: str | None, odom_frame: str, map_frame: str = "map",
@@ -36,11 +33,19 @@ def base_frame_problem(base_frame: str | None, odom_frame: str, map_frame: str =
 
 
 def _param(params: dict[str, Any], key: str) -> str | None:
+    """A frame or topic name of the parameters, without ROS 1's leading '/'; None when absent."""
     value = params.get(key)
     if value is None:
         return None
     text = str(value).strip().lstrip("/")
     return text or None
+
+
+def global_frame_id(params: dict[str, Any]) -> str:
+    """nav2's ``global_frame_id`` in the filter parameters (default 'map'; ROS 1's '/map' is
+    'map'). The filter localizes in the map's frame whatever its name (the run's files call it
+    'map'); this name is only the frame a base frame cannot be."""
+    return _param(params, "global_frame_id") or "map"
 
 
 def file_base_frame(config: Any) -> str | None:
@@ -81,7 +86,6 @@ def frames_from_params(config: Any, tf: Any, counters: Counters, odom_from_tf: b
     detection: the odometry's child, 'odom'). The odom frame only matters, and is only looked at,
     for odometry from TF (``odom_from_tf``: the log has no odometry topic)."""
     from tagloc_cli.errors import ParamError
-    from tagloc_cli.mcl.params import global_frame_id
 
     frames = set(tf.frames())
     base = config.base_frame
@@ -96,11 +100,14 @@ def frames_from_params(config: Any, tf: Any, counters: Counters, odom_from_tf: b
                                f"{file_odom!r} is not a frame of the log's TF; "
                                f"{DEFAULT_ODOM_FRAME!r} was used (or give --odom-frame)")
     file_base = file_base_frame(config)
+    # the base asked for (the option's, else the file's) against the odom frame resolved above
+    # (a file's odom_frame_id may have replaced --odom-frame's default): checked once, here
+    asked, what = ((base, "--base-frame") if base is not None else
+                   (file_base, "the parameters' base_frame_id"))
+    problem = base_frame_problem(asked, odom, global_frame_id(config.params), what)
+    if problem is not None:
+        raise ParamError(problem)
     if file_base is not None:
-        problem = base_frame_problem(file_base, odom, global_frame_id(config.params),
-                                     "the parameters' base_frame_id")
-        if problem is not None:
-            raise ParamError(problem)
         if file_base in frames:
             base = file_base
         else:

@@ -42,7 +42,7 @@ from tagloc_cli.replay.config import (
     ReplaySink,
     check_start_pose,
 )
-from tagloc_cli.replay.frames import base_frame_problem, frames_from_params, scan_topic_choice
+from tagloc_cli.replay.frames import frames_from_params, scan_topic_choice
 from tagloc_cli.replay.odometry import OdomFeed
 from tagloc_cli.replay.scans import (
     beam_motion,
@@ -182,12 +182,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
     if not (math.isfinite(config.odom_max_gap_s) and 0 < config.odom_max_gap_s <= 1e9):
         raise ParamError(f"--odom-max-gap: expected a number of seconds in (0, 1e9], got "
                          f"{config.odom_max_gap_s!r}")
+    config.initial.check()
     params = AmclParams.from_mapping(config.params)
-    from tagloc_cli.mcl.params import global_frame_id
-
-    frame_problem = base_frame_problem(config.base_frame, config.odom_frame, global_frame_id(config.params))
-    if frame_problem is not None:
-        raise ParamError(frame_problem)
     # the map and its tables from this process's cache (a batch worker's next case reuses them)
     occ_map: OccupancyMap = cached_map(config.map_path)
     rng = np.random.default_rng(config.seed)
@@ -199,14 +195,11 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         # a nav2 parameters file's scan_topic, when --scan-topic was not given and the log has it
         file_scan = scan_topic_choice(config, reader, counters)
         if file_scan is not None:
-            reader.close()
+            reader.choose("scan", file_scan)
             config = dataclasses.replace(config, topics={**config.topics, "scan": file_scan})
-            reader = open_log(config.log_path, topics=config.topics)
         roles = dict(reader.roles)
         if "scan" not in roles and reader.ambiguous.get("scan"):
-            raise LogError(f"log {str(config.log_path)!r} has more than one scan topic "
-                           f"(sensor_msgs/LaserScan): {sorted(reader.ambiguous['scan'])}; choose "
-                           "one with --scan-topic")
+            reader.topic_for("scan")  # raises: the candidates and --scan-topic
         if "scan" not in roles:
             raise LogError(f"log {str(config.log_path)!r} has no scan topic (sensor_msgs/LaserScan); "
                            f"topics: {sorted(reader.topics)}; choose one with --scan-topic")
@@ -274,7 +267,6 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         odom = OdomFeed(counters, config.odom_max_gap_s)
         # (scan, the stamp odometry must pass before it is used: its sweep's end, found once)
         pending_scans: list[tuple[Any, int]] = []
-        base_frame = config.base_frame
         laser_pose_cache: dict[str, tuple[np.ndarray, bool]] = {}
         last_scan_ns = -1
         laser_range_m: float | None = None

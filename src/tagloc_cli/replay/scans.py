@@ -84,9 +84,12 @@ def has_usable_readings(scan: Any, params: Any, counters: Counters) -> bool:
         return False
     # laser_min_range above the scan's own range_min: nav2 takes every reading at or below it as
     # a max-range one, so a minimum above all of them leaves the laser nothing to weigh (checked
-    # only then: the scan's own range_min is the driver's, its readings below it are its invalid)
+    # only then: the scan's own range_min is the driver's, its readings below it are its invalid;
+    # a scan of no return at all, every reading +inf or invalid, has none for the minimum to hide)
     if range_min_m > scan.range_min_m and not np.logical_and(r > range_min_m, r < range_max_m).any():
-        longest = float(np.max(r, where=np.isfinite(r) & (r < range_max_m), initial=-np.inf))
+        longest = float(np.max(r, where=r < range_max_m, initial=-np.inf))  # (+inf, NaN fail)
+        if not longest > scan.range_min_m:
+            return True
         counters.warn_once("scan_below_min_range", f"scans on {scan.topic!r} whose every reading is "
                            f"at or below laser_min_range {params.laser_min_range:g} m (their longest "
                            f"return: {longest:.3g} m): nav2's rule weighs them all as max-range "
@@ -228,25 +231,35 @@ def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: An
     :func:`_near_field`; a point off the map is far) when the robot stands there, and their
     count (0: shares NaN). Every ``beam_step``-th beam counts (1: all, not the laser model's
     subsample)."""
-    # the map agreement's end points (evaluation.agreement.end_points; not imported: PERF, the
-    # evaluation package costs 80 ms to import in a replay)
+    # the map agreement's end points, the one scan placed at every pose (the evaluation package
+    # loads its names lazily: this import costs the agreement module alone)
+    from tagloc_cli.evaluation.agreement import ScanBatch, end_points
+
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     k = poses.shape[0]
     range_min_m, range_max_m = range_limits(obs.range_min_m, obs.range_max_m, params)
     r = np.asarray(obs.ranges_m, dtype=np.float64)[::beam_step]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r > range_min_m) & (r < range_max_m)
-    laser = geo.se2_compose(poses, np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3))
-    a = laser[:, 2:3] + np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step][ok]
-    pts = np.stack([laser[:, 0:1] + r[ok] * np.cos(a), laser[:, 1:2] + r[ok] * np.sin(a)], axis=-1)
+    batch = ScanBatch(np.broadcast_to(r, (k, r.size)),
+                      np.asarray(obs.angles_rad, dtype=np.float64)[::beam_step],
+                      np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3),
+                      np.full(k, range_min_m), np.full(k, range_max_m))
+    pts, valid = end_points(poses, batch)
     field_m, f, _ = _near_field(occ_map)
     cells = occ_map.world_to_cell(pts)
-    inside = occ_map.in_bounds(cells)
+    inside = occ_map.in_bounds(cells) & valid
     near = np.zeros(inside.shape, dtype=bool)
     near[inside] = field_m[cells[..., 1][inside] // f, cells[..., 0][inside] // f] <= START_FIT_DIST_M
-    n = int(ok.sum())
+    n = int(valid[0].sum()) if k else 0  # (the same beams at every pose)
     share = near.sum(axis=1) / n if n else np.full(k, np.nan)
     return share, n
+
+
+def cloud_fit(obs: LaserObservation, cloud: np.ndarray, occ_map: Any, params: Any) -> float:
+    """The best :func:`start_fit` share over the initial cloud (``cloud``: its particles; every
+    _CLOUD_STRIDE-th of them, each with at most _CLOUD_BEAMS of the scan's beams); 0 when no end
+    point is usable."""
+    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
+    return float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
 
 
 def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, occ_map: Any,
@@ -259,8 +272,7 @@ def check_start_fit(obs: LaserObservation, pose: np.ndarray, cloud: np.ndarray, 
     at_pose, n = start_fit(obs, pose, occ_map, params)
     if n == 0 or not at_pose[0] < START_FIT_MIN_SHARE:
         return
-    step = max(1, -(-obs.ranges_m.size // _CLOUD_BEAMS))
-    best = float(np.nanmax(start_fit(obs, cloud[::_CLOUD_STRIDE], occ_map, params, step)[0], initial=0.0))
+    best = cloud_fit(obs, cloud, occ_map, params)
     if best >= START_FIT_MIN_SHARE:
         return
     x, y, yaw = (float(v) for v in pose)
