@@ -234,3 +234,20 @@ def test_simulate_library_force_keeps_a_users_folder(tmp_path: Path) -> None:
     with pytest.raises(OutputError, match=r"'src/code\.py'"):
         simulate(SimConfig(world="corridor", format="ros2-mcap", duration_s=1.0), proj, force=True)
     assert (proj / "src" / "code.py").is_file()
+
+
+@pytest.mark.parametrize(("name", "text"), [
+    ("metadata.yaml", "rosbag2_bagfile_information:\n  starting_time: 2024-13-01\n"
+                      "  relative_file_paths: [a.mcap]\n"),  # PyYAML: ValueError, no YAMLError
+    ("metadata.yaml", "[" * 5000 + "]" * 5000),  # nesting deeper than the recursion limit
+    ("metrics.json", "[" * 200_000 + "]" * 200_000),  # json: RecursionError, no ValueError
+])
+def test_a_marker_file_that_does_not_parse_is_no_tagloc_output(tmp_path: Path, name: str,
+                                                               text: str) -> None:
+    # before: "internal error: ValueError: month must be in 1..12", exit 1
+    out = _mk(tmp_path / "o")
+    (out / name).write_text(text)
+    code, _, err = invoke(["simulate", "corridor", "--out", out, "--duration", "1", "--force"])
+    assert (f"'{out}' holds 1 file(s) that are not a tagloc output's, e.g. {name!r}"
+            in one_line(code, err))
+    assert (out / name).read_text() == text

@@ -63,13 +63,19 @@ OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
 )
 
 
+# What reading and parsing a marker file tagloc may not have written can raise: besides the
+# parsers' own errors, PyYAML's ValueError on a date that does not exist (2024-13-01) and either
+# parser's RecursionError on deep nesting. Any of them says only: not a tagloc output.
+_UNPARSED = (OSError, ValueError, RecursionError)  # ValueError: UnicodeDecodeError, JSONDecodeError
+
+
 def _is_batch_case(folder: Path) -> bool:
     """A batch case folder: its metrics.json (the only file a failed case has) is a case record."""
     import json
 
     try:
         doc = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
+    except _UNPARSED:
         return False
     return isinstance(doc, dict) and "tagloc_version" in doc and "case" in doc and "key" in doc
 
@@ -97,7 +103,7 @@ def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:
         meta = yaml.safe_load((folder / "metadata.yaml").read_text(encoding="utf-8"))
         info = meta["rosbag2_bagfile_information"]
         paths = info["relative_file_paths"]
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+    except (*_UNPARSED, yaml.YAMLError, KeyError, TypeError):
         return None
     if not isinstance(paths, list):
         return None
