@@ -251,3 +251,33 @@ def test_a_marker_file_that_does_not_parse_is_no_tagloc_output(tmp_path: Path, n
     assert (f"'{out}' holds 1 file(s) that are not a tagloc output's, e.g. {name!r}"
             in one_line(code, err))
     assert (out / name).read_text() == text
+
+
+FILE_OUTPUTS = ["simulate-file", "tag-survey", "calibrate", "plan-tags"]
+
+
+@pytest.mark.parametrize("name", FILE_OUTPUTS)
+def test_a_file_output_over_a_folder_is_refused_as_a_folder_first(
+        D: Path, tmp_path: Path, name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # before: without --force "exists; pass --force to overwrite it", then with --force "is a
+    # folder; expected a file name"; --out . "expected a new folder's name"; a symlink to a
+    # folder was replaced by the file (simulate, plan-tags)
+    args, _ = COMMANDS[name]
+    real = project(tmp_path, "myproject.bag" if name == "simulate-file" else "myproject")
+    link = tmp_path / ("link.bag" if name == "simulate-file" else "link")
+    link.symlink_to(real, target_is_directory=True)
+    work = tmp_path / "work.bag"  # for simulate: a name of a file log, the current folder
+    work.mkdir()
+    monkeypatch.chdir(work)
+    outs = [(real, []), (link, ["--force"])]
+    # simulate --out . names a rosbag2 folder (no suffix); plan-tags derives its side files'
+    # names from --out before any check (its own refusal of '.', elsewhere)
+    if name not in ("simulate-file", "plan-tags"):
+        outs.append((Path("."), ["--force"]))
+    for out, extra in outs:
+        line = one_line(*invoke([a.replace("{D}", str(D)).replace("{OUT}", str(out))
+                                 for a in args] + ["--duration", "1"] * (name == "simulate-file")
+                                + extra)[::2])
+        assert f"'{out}' is a folder; expected a file name" in line, (out, line)
+    assert link.is_symlink() and (real / "src" / "code.py").is_file()
+    assert list(work.iterdir()) == []

@@ -12,7 +12,7 @@ from rich import box
 from rich.table import Table
 
 from tagloc_cli.cli.common import check_output_path, err, print_warning, user_errors
-from tagloc_cli.errors import OutputError, ParamError
+from tagloc_cli.errors import ParamError
 from tagloc_cli.io_utils import atomic_path
 
 if TYPE_CHECKING:  # the calibration (numpy, the log reader) is imported when the command runs
@@ -159,8 +159,6 @@ def calibrate(
         d = update_min_d if update_min_d is not None else float(base.get("update_min_d", 0.25))
         a = update_min_a if update_min_a is not None else float(base.get("update_min_a", 0.2))
         if out_path is not None:
-            if out_path.is_dir():
-                raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
             check_output_path(out_path, force, "output parameters file", inputs=(log,))
         factor: float | str = "auto"
         if inflate != "auto":

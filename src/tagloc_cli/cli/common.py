@@ -86,15 +86,18 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
         if inp is not None and str(inp) and (rel := _holds(path, Path(inp))) is not None:
             raise OutputError(f"{what} {str(path)!r} {rel} the input {str(inp)!r}; expected an "
                               "output apart from the inputs")
+    # The wrong kind first, whatever --force says (a symlink counts as what it points to):
+    # "exists; pass --force" would only lead to this refusal, and --out . of a file output is a
+    # folder, not "the current folder" to keep.
     if folder and (path.is_file() or (path.exists() and not path.is_dir())):
         raise OutputError(f"{what} {str(path)!r} is a file, not a folder; expected a folder name "
                           "(--force replaces a folder, never a file)")
+    if not folder and path.is_dir():
+        raise OutputError(f"{what} {str(path)!r} is a folder; expected a file name "
+                          "(--force replaces a file, never a folder)")
     check_not_cwd(path, what)
     if path.exists() and not force:
         raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
-    if path.is_dir() and not path.is_symlink():
-        if not folder:
-            raise OutputError(f"{what} {str(path)!r} is a folder; expected a file name "
-                              "(--force replaces a file, never a folder)")
+    if folder and path.is_dir() and not path.is_symlink():
         check_replaceable(path, what)
     check_writable(path)

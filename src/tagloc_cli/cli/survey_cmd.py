@@ -23,7 +23,7 @@ from tagloc_cli.cli.detector_options import (
     build_detector,
     detector_settings,
 )
-from tagloc_cli.errors import OutputError, ParamError
+from tagloc_cli.errors import ParamError
 
 if TYPE_CHECKING:  # the survey (numpy, OpenCV, the log reader) is imported when the command runs
     from tagloc_cli.tags.survey.result import SurveyResult
@@ -185,8 +185,6 @@ def tag_survey(
         if not (max_spread_deg > 0):
             raise ParamError(f"--max-spread-deg {max_spread_deg!r}: expected > 0")
         sizes = parse_tag_sizes(tag_sizes)
-        if out_path.is_dir():
-            raise OutputError(f"--out {str(out_path)!r} is a folder; expected a YAML file name")
         check_output_path(out_path, force, "output tag map",
                           inputs=(log, poses if poses != GROUND_TRUTH else None, map_path, camera_info))
         camera = load_camera_yaml(camera_info) if camera_info is not None else None
