@@ -80,18 +80,22 @@ def _is_batch_case(folder: Path) -> bool:
     return isinstance(doc, dict) and "tagloc_version" in doc and "case" in doc and "key" in doc
 
 
+def holds(out: Path | str, inp: Path | str) -> str | None:
+    """'is' when ``inp`` is ``out``, 'holds' when it is inside it, else None (symlinks
+    resolved)."""
+    try:
+        o, i = Path(out).resolve(), Path(inp).resolve()
+    except (OSError, RuntimeError):  # a symlink loop, a deleted cwd: the writer says what is wrong
+        return None
+    return "is" if i == o else "holds" if o in i.parents else None
+
+
 def check_not_cwd(target: Path | str, what: str = "output") -> None:
     """Refuse an output that is the current folder or one above it (``--out .``, ``--out ..``):
     replacing it would pull the folder from under the shell that runs the command."""
-    target = Path(target)
-    try:
-        t, cwd = target.resolve(), Path.cwd().resolve()
-    except (OSError, RuntimeError):  # a symlink loop, a deleted cwd: the writer says what is wrong
-        return
-    if t == cwd or t in cwd.parents:
-        rel = "is the current folder" if t == cwd else "holds the current folder"
-        raise OutputError(f"{what} {str(target)!r} {rel}; expected a new folder's name "
-                          "(e.g. --out run1)")
+    if (rel := holds(target, ".")) is not None:
+        raise OutputError(f"{what} {str(target)!r} {rel} the current folder; expected a new "
+                          "folder's name (e.g. --out run1)")
 
 
 def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:

@@ -57,15 +57,6 @@ def user_errors() -> Iterator[None]:
         raise typer.Exit(code=2) from None
 
 
-def _holds(out: Path, inp: Path) -> str | None:
-    """'is' when ``inp`` is ``out``, 'holds' when it is inside it, else None."""
-    try:
-        o, i = out.resolve(), inp.resolve()
-    except (OSError, RuntimeError):  # a symlink loop: the writer will say what is wrong
-        return None
-    return "is" if i == o else "holds" if o in i.parents else None
-
-
 def check_output_path(path: Path, force: bool, what: str = "output", *, folder: bool = False,
                       inputs: Sequence[Path | str | None] = ()) -> None:
     """Refuse to overwrite an existing output unless ``--force``; refuse an unwritable one
@@ -78,12 +69,12 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
     rosbag2 folder of only its bag's files, an empty one...; io_utils.check_replaceable), and
     an output file never replaces a folder: ``--out myproject --force`` deleted the project.
     """
-    from tagloc_cli.io_utils import check_not_cwd, check_replaceable, check_writable
+    from tagloc_cli.io_utils import check_not_cwd, check_replaceable, check_writable, holds
 
     # An output that is (or holds) one of the command's inputs: writing it, --force or not, would
     # delete the input (evaluate RUN --out RUN --force replaced the run with its report).
     for inp in inputs:
-        if inp is not None and str(inp) and (rel := _holds(path, Path(inp))) is not None:
+        if inp is not None and str(inp) and (rel := holds(path, inp)) is not None:
             raise OutputError(f"{what} {str(path)!r} {rel} the input {str(inp)!r}; expected an "
                               "output apart from the inputs")
     # The wrong kind first, whatever --force says (a symlink counts as what it points to):
