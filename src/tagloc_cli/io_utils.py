@@ -26,15 +26,7 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
     replaced. On failure the temporary file or folder is removed and the error re-raised.
     """
     target = Path(target)
-    check_not_cwd(target)
-    if target.is_dir() and not target.is_symlink():
-        # the last guard (the CLI refuses before any work): a folder is replaced only when it
-        # is a tagloc output of the same kind, never a user's folder (a file output never
-        # replaces a folder at all)
-        if not directory:
-            raise OutputError(f"{str(target)!r} is a folder; expected a file name (an output "
-                              "file never replaces a folder)")
-        check_replaceable(target)
+    check_replace(target, directory=directory)  # the last guard: the CLI checks before any work
     parent = target.parent if str(target.parent) else Path(".")
     make_parents(target)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
@@ -172,6 +164,29 @@ def check_replaceable(folder: Path | str, what: str = "output") -> None:
     if why is not None:
         raise OutputError(f"{what} {str(folder)!r} {why}; --force replaces only a tagloc output "
                           "folder (or an empty one): choose another --out")
+
+
+def check_replace(target: Path | str, *, directory: bool, what: str = "output",
+                  force: bool = True) -> None:
+    """Refuse to write an output over what it may not replace: a folder over a file or a file
+    over a folder (a symlink counts as what it points to), the current folder or one above it,
+    an existing path without ``force``, a folder that is no tagloc output (check_replaceable).
+
+    The CLI checks before any work (cli/common.check_output_path); atomic_path again, with
+    ``force``, as the last guard before it renames.
+    """
+    target = Path(target)
+    if directory and target.exists() and not target.is_dir():
+        raise OutputError(f"{what} {str(target)!r} is a file, not a folder; expected a folder "
+                          "name (an output folder never replaces a file)")
+    if not directory and target.is_dir():
+        raise OutputError(f"{what} {str(target)!r} is a folder; expected a file name (an output "
+                          "file never replaces a folder)")
+    check_not_cwd(target, what)
+    if target.exists() and not force:
+        raise OutputError(f"{what} {str(target)!r} exists; pass --force to overwrite it")
+    if directory and target.is_dir() and not target.is_symlink():
+        check_replaceable(target, what)
 
 
 def _nearest_existing(path: Path) -> Path:

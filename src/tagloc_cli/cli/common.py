@@ -69,7 +69,7 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
     rosbag2 folder of only its bag's files, an empty one...; io_utils.check_replaceable), and
     an output file never replaces a folder: ``--out myproject --force`` deleted the project.
     """
-    from tagloc_cli.io_utils import check_not_cwd, check_replaceable, check_writable, holds
+    from tagloc_cli.io_utils import check_replace, check_writable, holds
 
     # An output that is (or holds) one of the command's inputs: writing it, --force or not, would
     # delete the input (evaluate RUN --out RUN --force replaced the run with its report).
@@ -77,18 +77,8 @@ def check_output_path(path: Path, force: bool, what: str = "output", *, folder: 
         if inp is not None and str(inp) and (rel := holds(path, inp)) is not None:
             raise OutputError(f"{what} {str(path)!r} {rel} the input {str(inp)!r}; expected an "
                               "output apart from the inputs")
-    # The wrong kind first, whatever --force says (a symlink counts as what it points to):
-    # "exists; pass --force" would only lead to this refusal, and --out . of a file output is a
-    # folder, not "the current folder" to keep.
-    if folder and (path.is_file() or (path.exists() and not path.is_dir())):
-        raise OutputError(f"{what} {str(path)!r} is a file, not a folder; expected a folder name "
-                          "(--force replaces a folder, never a file)")
-    if not folder and path.is_dir():
-        raise OutputError(f"{what} {str(path)!r} is a folder; expected a file name "
-                          "(--force replaces a file, never a folder)")
-    check_not_cwd(path, what)
-    if path.exists() and not force:
-        raise OutputError(f"{what} {str(path)!r} exists; pass --force to overwrite it")
-    if folder and path.is_dir() and not path.is_symlink():
-        check_replaceable(path, what)
+    # --force or not, no output replaces a folder by a file or a file by a folder, nor a folder
+    # that is no tagloc output; the wrong kind is said first ("exists; pass --force" would only
+    # lead to that refusal)
+    check_replace(path, directory=folder, what=what, force=force)
     check_writable(path)
