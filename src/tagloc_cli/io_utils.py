@@ -42,16 +42,16 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
-# The files at a folder's top that mark it as a tagloc command's output, each set with what the
-# folder is: pairs, as one generic name alone (a user's run.json, metrics.json) proves nothing.
-# A rosbag2 folder is recognised apart: by its metadata.yaml and its files.
-OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
-    (frozenset({"run.json", "trajectory.tum"}), "a run folder"),
-    (frozenset({"metrics.json", "report.md"}), "an evaluate report"),
-    (frozenset({"experiment.json", "table1.md"}), "an experiment folder"),
-    (frozenset({"sweep.json", "sweep.md"}), "an experiment sweep folder"),
-    (frozenset({"summary.json", "trials.csv", "best_params.yaml"}), "a tune folder"),
-    (frozenset({"batch.json", "results.csv"}), "a batch folder"),
+# The files at a folder's top that mark it as a tagloc command's output: sets, as one generic
+# name alone (a user's run.json, metrics.json) proves nothing. A rosbag2 folder is recognised
+# apart: by its metadata.yaml and its files.
+OUTPUT_MARKERS: tuple[frozenset[str], ...] = (
+    frozenset({"run.json", "trajectory.tum"}),  # a run folder
+    frozenset({"metrics.json", "report.md"}),  # an evaluate report
+    frozenset({"experiment.json", "table1.md"}),  # an experiment folder
+    frozenset({"sweep.json", "sweep.md"}),  # an experiment sweep folder
+    frozenset({"summary.json", "trials.csv", "best_params.yaml"}),  # a tune folder
+    frozenset({"batch.json", "results.csv"}),  # a batch folder
 )
 
 
@@ -133,7 +133,7 @@ def foreign_content(folder: Path) -> str | None:
         return f"cannot be read ({exc.strerror or exc})"
     if not names:
         return None
-    if any(marker <= names for marker, _ in OUTPUT_MARKERS):
+    if any(marker <= names for marker in OUTPUT_MARKERS):
         return None
     if "metrics.json" in names and _is_batch_case(folder):
         return None
