@@ -137,7 +137,6 @@ def foreign_content(folder: Path) -> str | None:
         return None
     if "metrics.json" in names and _is_batch_case(folder):
         return None
-    files = _some_files(folder)
     if "metadata.yaml" in names and (bag := _rosbag2_files(folder)) is not None:
         bag_files, distro = bag
         # tagloc's writer (rosbags') records ros_distro 'rosbags'; a robot's recording names its
@@ -145,11 +144,12 @@ def foreign_content(folder: Path) -> str | None:
         if distro != "rosbags":
             return (f"is a rosbag2 recording (ros_distro {distro!r}), not a log tagloc "
                     "simulated")
-        others = [f for f in files if f not in bag_files]
+        others = [f for f in _some_files(folder) if f not in bag_files]
         if not others:
             return None
         return (f"is a rosbag2 folder that also holds {len(others)} other file(s), e.g. "
                 f"{others[0]!r}")
+    files = _some_files(folder)
     if not files:
         return "holds folders but no tagloc output"
     count = f"more than {_MAX_LISTED}" if len(files) > _MAX_LISTED else str(len(files))
