@@ -281,3 +281,16 @@ def test_a_file_output_over_a_folder_is_refused_as_a_folder_first(
         assert f"'{out}' is a folder; expected a file name" in line, (out, line)
     assert link.is_symlink() and (real / "src" / "code.py").is_file()
     assert list(work.iterdir()) == []
+
+
+def test_sample_out_a_file_that_names_no_log_is_refused(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for sample, expected in (
+            ("all", f"--sample all: --out '{notes}' is a file; expected a folder (created if "
+                    "missing)"),
+            ("corridor_low", f"--sample: --out '{notes}' is a file; expected a folder to write "
+                             "'corridor_low.bag' into, or a log name")):
+        assert one_line(*invoke(["simulate", "--sample", sample, "--out", notes,
+                                 "--force"])[::2]) == f"tagloc: error: {expected}"
+    assert notes.read_text() == "mine"

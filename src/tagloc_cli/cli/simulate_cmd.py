@@ -86,19 +86,14 @@ def _run(cfg: SimConfig, path: Path, force: bool, world: World | None = None) ->
         return simulate(cfg, path, report, force=force, world=world)
 
 
-def _sample_target(out_path: Path, file_name: str, fmt: str | None) -> Path:
-    """``--out`` of one sample: the log itself when it names one (the sample's own file name, a
-    log suffix, an existing rosbag2 folder, or a path with --format); else, as with
-    ``--sample all``, the folder the sample's file is written into (created if missing)."""
+def _names_the_log(out_path: Path, file_name: str, fmt: str | None) -> bool:
+    """Whether ``--out`` of one sample names the log itself (the sample's own file name, a log
+    suffix, an existing rosbag2 folder, or a path with --format), not, as with ``--sample
+    all``, the folder the sample's file is written into (created if missing)."""
     from tagloc_cli.log_files import LOG_SUFFIXES
 
-    if (fmt is not None or out_path.name == file_name or out_path.suffix.lower() in LOG_SUFFIXES
-            or (out_path / "metadata.yaml").is_file()):
-        return out_path
-    if out_path.exists() and not out_path.is_dir():
-        raise ParamError(f"--sample: --out {str(out_path)!r} is a file; expected a folder to "
-                         f"write {file_name!r} into, or a log name")
-    return out_path / file_name
+    return (fmt is not None or out_path.name == file_name
+            or out_path.suffix.lower() in LOG_SUFFIXES or (out_path / "metadata.yaml").is_file())
 
 
 def _sample_format(target: Path, name: str, file_name: str, sample_format: str,
@@ -280,13 +275,17 @@ def register(app: typer.Typer) -> None:
             if names:
                 if out_path is None:
                     raise ParamError("--sample needs --out (a folder with --sample all)")
-                if sample == "all":
-                    if out_path.exists() and not out_path.is_dir():
-                        raise ParamError(f"--sample all: --out {str(out_path)!r} is a file; "
-                                         "expected a folder (created if missing)")
-                    targets = [out_path / SAMPLES[n].file_name for n in names]
+                one = SAMPLES[names[0]].file_name if sample != "all" else None
+                if one is not None and _names_the_log(out_path, one, fmt):
+                    targets = [out_path]
                 else:
-                    targets = [_sample_target(out_path, SAMPLES[names[0]].file_name, fmt)]
+                    if out_path.exists() and not out_path.is_dir():
+                        o = repr(str(out_path))
+                        raise ParamError(
+                            f"--sample all: --out {o} is a file; expected a folder (created if "
+                            "missing)" if one is None else f"--sample: --out {o} is a file; "
+                            f"expected a folder to write {one!r} into, or a log name")
+                    targets = [out_path / SAMPLES[n].file_name for n in names]
                 for n, target in zip(names, targets, strict=True):
                     cfg = configure(SAMPLES[n].config())
                     cfg.format = _sample_format(target, n, SAMPLES[n].file_name, cfg.format, fmt)
