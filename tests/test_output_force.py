@@ -234,3 +234,63 @@ def test_simulate_library_force_keeps_a_users_folder(tmp_path: Path) -> None:
     with pytest.raises(OutputError, match=r"'src/code\.py'"):
         simulate(SimConfig(world="corridor", format="ros2-mcap", duration_s=1.0), proj, force=True)
     assert (proj / "src" / "code.py").is_file()
+
+
+@pytest.mark.parametrize(("name", "text"), [
+    ("metadata.yaml", "rosbag2_bagfile_information:\n  starting_time: 2024-13-01\n"
+                      "  relative_file_paths: [a.mcap]\n"),  # PyYAML: ValueError, no YAMLError
+    ("metadata.yaml", "[" * 5000 + "]" * 5000),  # nesting deeper than the recursion limit
+    ("metrics.json", "[" * 200_000 + "]" * 200_000),  # json: RecursionError, no ValueError
+])
+def test_a_marker_file_that_does_not_parse_is_no_tagloc_output(tmp_path: Path, name: str,
+                                                               text: str) -> None:
+    # before: "internal error: ValueError: month must be in 1..12", exit 1
+    out = _mk(tmp_path / "o")
+    (out / name).write_text(text)
+    code, _, err = invoke(["simulate", "corridor", "--out", out, "--duration", "1", "--force"])
+    assert (f"'{out}' holds 1 file(s) that are not a tagloc output's, e.g. {name!r}"
+            in one_line(code, err))
+    assert (out / name).read_text() == text
+
+
+FILE_OUTPUTS = ["simulate-file", "tag-survey", "calibrate", "plan-tags"]
+
+
+@pytest.mark.parametrize("name", FILE_OUTPUTS)
+def test_a_file_output_over_a_folder_is_refused_as_a_folder_first(
+        D: Path, tmp_path: Path, name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # before: without --force "exists; pass --force to overwrite it", then with --force "is a
+    # folder; expected a file name"; --out . "expected a new folder's name"; a symlink to a
+    # folder was replaced by the file (simulate, plan-tags)
+    args, _ = COMMANDS[name]
+    real = project(tmp_path, "myproject.bag" if name == "simulate-file" else "myproject")
+    link = tmp_path / ("link.bag" if name == "simulate-file" else "link")
+    link.symlink_to(real, target_is_directory=True)
+    work = tmp_path / "work.bag"  # for simulate: a name of a file log, the current folder
+    work.mkdir()
+    monkeypatch.chdir(work)
+    outs = [(real, []), (link, ["--force"])]
+    # simulate --out . names a rosbag2 folder (no suffix); plan-tags derives its side files'
+    # names from --out before any check (its own refusal of '.', elsewhere)
+    if name not in ("simulate-file", "plan-tags"):
+        outs.append((Path("."), ["--force"]))
+    for out, extra in outs:
+        line = one_line(*invoke([a.replace("{D}", str(D)).replace("{OUT}", str(out))
+                                 for a in args] + ["--duration", "1"] * (name == "simulate-file")
+                                + extra)[::2])
+        assert f"'{out}' is a folder; expected a file name" in line, (out, line)
+    assert link.is_symlink() and (real / "src" / "code.py").is_file()
+    assert list(work.iterdir()) == []
+
+
+def test_sample_out_a_file_that_names_no_log_is_refused(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for sample, expected in (
+            ("all", f"--sample all: --out '{notes}' is a file; expected a folder (created if "
+                    "missing)"),
+            ("corridor_low", f"--sample: --out '{notes}' is a file; expected a folder to write "
+                             "'corridor_low.bag' into, or a log name")):
+        assert one_line(*invoke(["simulate", "--sample", sample, "--out", notes,
+                                 "--force"])[::2]) == f"tagloc: error: {expected}"
+    assert notes.read_text() == "mine"

@@ -26,15 +26,7 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
     replaced. On failure the temporary file or folder is removed and the error re-raised.
     """
     target = Path(target)
-    check_not_cwd(target)
-    if target.is_dir() and not target.is_symlink():
-        # the last guard (the CLI refuses before any work): a folder is replaced only when it
-        # is a tagloc output of the same kind, never a user's folder (a file output never
-        # replaces a folder at all)
-        if not directory:
-            raise OutputError(f"{str(target)!r} is a folder; expected a file name (an output "
-                              "file never replaces a folder)")
-        check_replaceable(target)
+    check_replace(target, directory=directory)  # the last guard: the CLI checks before any work
     parent = target.parent if str(target.parent) else Path(".")
     make_parents(target)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
@@ -50,17 +42,23 @@ def atomic_path(target: Path | str, *, directory: bool = False) -> Iterator[Path
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
-# The files at a folder's top that mark it as a tagloc command's output, each set with what the
-# folder is: pairs, as one generic name alone (a user's run.json, metrics.json) proves nothing.
-# A rosbag2 folder is recognised apart: by its metadata.yaml and its files.
-OUTPUT_MARKERS: tuple[tuple[frozenset[str], str], ...] = (
-    (frozenset({"run.json", "trajectory.tum"}), "a run folder"),
-    (frozenset({"metrics.json", "report.md"}), "an evaluate report"),
-    (frozenset({"experiment.json", "table1.md"}), "an experiment folder"),
-    (frozenset({"sweep.json", "sweep.md"}), "an experiment sweep folder"),
-    (frozenset({"summary.json", "trials.csv", "best_params.yaml"}), "a tune folder"),
-    (frozenset({"batch.json", "results.csv"}), "a batch folder"),
+# The files at a folder's top that mark it as a tagloc command's output: sets, as one generic
+# name alone (a user's run.json, metrics.json) proves nothing. A rosbag2 folder is recognised
+# apart: by its metadata.yaml and its files.
+OUTPUT_MARKERS: tuple[frozenset[str], ...] = (
+    frozenset({"run.json", "trajectory.tum"}),  # a run folder
+    frozenset({"metrics.json", "report.md"}),  # an evaluate report
+    frozenset({"experiment.json", "table1.md"}),  # an experiment folder
+    frozenset({"sweep.json", "sweep.md"}),  # an experiment sweep folder
+    frozenset({"summary.json", "trials.csv", "best_params.yaml"}),  # a tune folder
+    frozenset({"batch.json", "results.csv"}),  # a batch folder
 )
+
+
+# What reading and parsing a marker file tagloc may not have written can raise: besides the
+# parsers' own errors, PyYAML's ValueError on a date that does not exist (2024-13-01) and either
+# parser's RecursionError on deep nesting. Any of them says only: not a tagloc output.
+_UNPARSED = (OSError, ValueError, RecursionError)  # ValueError: UnicodeDecodeError, JSONDecodeError
 
 
 def _is_batch_case(folder: Path) -> bool:
@@ -69,23 +67,27 @@ def _is_batch_case(folder: Path) -> bool:
 
     try:
         doc = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
+    except _UNPARSED:
         return False
     return isinstance(doc, dict) and "tagloc_version" in doc and "case" in doc and "key" in doc
+
+
+def holds(out: Path | str, inp: Path | str) -> str | None:
+    """'is' when ``inp`` is ``out``, 'holds' when it is inside it, else None (symlinks
+    resolved)."""
+    try:
+        o, i = Path(out).resolve(), Path(inp).resolve()
+    except (OSError, RuntimeError):  # a symlink loop, a deleted cwd: the writer says what is wrong
+        return None
+    return "is" if i == o else "holds" if o in i.parents else None
 
 
 def check_not_cwd(target: Path | str, what: str = "output") -> None:
     """Refuse an output that is the current folder or one above it (``--out .``, ``--out ..``):
     replacing it would pull the folder from under the shell that runs the command."""
-    target = Path(target)
-    try:
-        t, cwd = target.resolve(), Path.cwd().resolve()
-    except (OSError, RuntimeError):  # a symlink loop, a deleted cwd: the writer says what is wrong
-        return
-    if t == cwd or t in cwd.parents:
-        rel = "is the current folder" if t == cwd else "holds the current folder"
-        raise OutputError(f"{what} {str(target)!r} {rel}; expected a new folder's name "
-                          "(e.g. --out run1)")
+    if (rel := holds(target, ".")) is not None:
+        raise OutputError(f"{what} {str(target)!r} {rel} the current folder; expected a new "
+                          "folder's name (e.g. --out run1)")
 
 
 def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:
@@ -97,7 +99,7 @@ def _rosbag2_files(folder: Path) -> tuple[set[str], str] | None:
         meta = yaml.safe_load((folder / "metadata.yaml").read_text(encoding="utf-8"))
         info = meta["rosbag2_bagfile_information"]
         paths = info["relative_file_paths"]
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+    except (*_UNPARSED, yaml.YAMLError, KeyError, TypeError):
         return None
     if not isinstance(paths, list):
         return None
@@ -131,11 +133,10 @@ def foreign_content(folder: Path) -> str | None:
         return f"cannot be read ({exc.strerror or exc})"
     if not names:
         return None
-    if any(marker <= names for marker, _ in OUTPUT_MARKERS):
+    if any(marker <= names for marker in OUTPUT_MARKERS):
         return None
     if "metrics.json" in names and _is_batch_case(folder):
         return None
-    files = _some_files(folder)
     if "metadata.yaml" in names and (bag := _rosbag2_files(folder)) is not None:
         bag_files, distro = bag
         # tagloc's writer (rosbags') records ros_distro 'rosbags'; a robot's recording names its
@@ -143,11 +144,12 @@ def foreign_content(folder: Path) -> str | None:
         if distro != "rosbags":
             return (f"is a rosbag2 recording (ros_distro {distro!r}), not a log tagloc "
                     "simulated")
-        others = [f for f in files if f not in bag_files]
+        others = [f for f in _some_files(folder) if f not in bag_files]
         if not others:
             return None
         return (f"is a rosbag2 folder that also holds {len(others)} other file(s), e.g. "
                 f"{others[0]!r}")
+    files = _some_files(folder)
     if not files:
         return "holds folders but no tagloc output"
     count = f"more than {_MAX_LISTED}" if len(files) > _MAX_LISTED else str(len(files))
@@ -162,6 +164,29 @@ def check_replaceable(folder: Path | str, what: str = "output") -> None:
     if why is not None:
         raise OutputError(f"{what} {str(folder)!r} {why}; --force replaces only a tagloc output "
                           "folder (or an empty one): choose another --out")
+
+
+def check_replace(target: Path | str, *, directory: bool, what: str = "output",
+                  force: bool = True) -> None:
+    """Refuse to write an output over what it may not replace: a folder over a file or a file
+    over a folder (a symlink counts as what it points to), the current folder or one above it,
+    an existing path without ``force``, a folder that is no tagloc output (check_replaceable).
+
+    The CLI checks before any work (cli/common.check_output_path); atomic_path again, with
+    ``force``, as the last guard before it renames.
+    """
+    target = Path(target)
+    if directory and target.exists() and not target.is_dir():
+        raise OutputError(f"{what} {str(target)!r} is a file, not a folder; expected a folder "
+                          "name (an output folder never replaces a file)")
+    if not directory and target.is_dir():
+        raise OutputError(f"{what} {str(target)!r} is a folder; expected a file name (an output "
+                          "file never replaces a folder)")
+    check_not_cwd(target, what)
+    if target.exists() and not force:
+        raise OutputError(f"{what} {str(target)!r} exists; pass --force to overwrite it")
+    if directory and target.is_dir() and not target.is_symlink():
+        check_replaceable(target, what)
 
 
 def _nearest_existing(path: Path) -> Path:
