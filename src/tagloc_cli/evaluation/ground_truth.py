@@ -14,7 +14,7 @@ import numpy as np
 from tagloc_cli import geometry
 from tagloc_cli.errors import EvaluationError, TaglocError
 from tagloc_cli.evaluation.run_folder import RunData, resolve_near
-from tagloc_cli.log_files import LOG_SUFFIXES
+from tagloc_cli.log_files import LOG_SUFFIXES, log_size_bytes
 from tagloc_cli.trajectory.interpolation import sort_by_stamp
 from tagloc_cli.trajectory.types import Trajectory
 
@@ -139,12 +139,6 @@ def log_has_ground_truth(path: str | Path, topic: str | None) -> bool:
         return True  # named: reading it says what is wrong if it is not there
     with open_log(path) as reader:
         return "ground_truth" in reader.roles
-
-
-def log_size_bytes(path: str | Path) -> int:
-    """A log's size as replay records it in run.json (a rosbag2 folder: its files summed)."""
-    p = Path(path)
-    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
 
 
 def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:

@@ -19,6 +19,7 @@ import numpy as np
 from tagloc_cli import __version__
 from tagloc_cli.errors import OutputError
 from tagloc_cli.io_utils import atomic_path
+from tagloc_cli.log_files import log_size_bytes
 from tagloc_cli.replay.config import ProgressFn, ReplayConfig
 from tagloc_cli.replay.loop import ReplayResult, run_replay
 from tagloc_cli.trajectory import format_tum
@@ -27,13 +28,12 @@ from tagloc_cli.trajectory import format_tum
 def run_json(result: ReplayResult, params_used: dict[str, Any]) -> dict[str, Any]:
     cfg = result.config
     log_path = Path(cfg.log_path)
-    size = (sum(f.stat().st_size for f in log_path.rglob("*") if f.is_file())
-            if log_path.is_dir() else log_path.stat().st_size)
     return {
         "tagloc_version": __version__,
         "command": "replay",
         "mode": cfg.mode,
-        "log": {"path": str(cfg.log_path), "abspath": str(log_path.resolve()), "size_bytes": size},
+        "log": {"path": str(cfg.log_path), "abspath": str(log_path.resolve()),
+                "size_bytes": log_size_bytes(log_path)},
         "map": str(Path(cfg.map_path).resolve()),
         "tags": str(Path(cfg.tags_path).resolve()) if cfg.tags_path else None,
         "topics": result.topics,
