@@ -156,7 +156,7 @@ def test_unreadable_inputs_are_reported_and_the_others_processed(tmp_path, files
     assert code == 1
     lines = err.splitlines()
     assert len(lines) == 4 and all(ln.startswith("tagloc: warning:") for ln in lines)
-    for path, why in zip(bad, ["does not exist", "cannot be decoded", "calibration is for 640x480",
+    for path, why in zip(bad, ["does not exist", "cannot be decoded", "calibration is of 640x480 images",
                                "notalog.bag"], strict=True):
         assert any(str(path) in ln and why in ln for ln in lines), (path, lines)
     if not as_json:

@@ -250,7 +250,8 @@ def _check_image_size(camera: Any, source: str, reader: Any) -> None:
                 height, width = ev.gray().shape[:2]
             except TaglocError:
                 return
-        check_image_size(camera, width, height, source, repr(reader.roles["image"]))
+        check_image_size((camera.width, camera.height), (width, height), source,
+                         repr(reader.roles["image"]))
         return
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from tagloc_cli.errors import LogError
+from tagloc_cli.errors import CameraError, LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.localizer import find_localizers, map_odom_edges
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
@@ -337,12 +337,15 @@ def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
                 f"no TF between {odom_child!r} and the camera frame {cam_frame!r}: camera mount unknown"
             )
         if res.camera_info is not None and res.camera.get("decodes"):
-            size = (res.camera["width"], res.camera["height"])
-            if size != (res.camera_info["width"], res.camera_info["height"]):
-                res.fusion_problems.append(
-                    f"camera_info is {res.camera_info['width']}x{res.camera_info['height']} but "
-                    f"images are {size[0]}x{size[1]}"
-                )
+            from tagloc_cli.tags.camera import check_image_size
+
+            info = res.camera_info
+            try:
+                check_image_size((info["width"], info["height"]),
+                                 (res.camera["width"], res.camera["height"]),
+                                 f"the CameraInfo on {info['topic']!r}", repr(res.camera["topic"]))
+            except CameraError as e:
+                res.fusion_problems.append(str(e))
     if "ground_truth" not in roles and "ground_truth" not in res.ambiguous:
         if "scan" in roles or "scan" in res.ambiguous:
             res.evaluation_notes.append(

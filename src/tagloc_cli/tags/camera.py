@@ -194,20 +194,22 @@ def log_camera(reader: Any) -> CameraModel | None:
     return None
 
 
-def check_image_size(camera: CameraModel, width: int, height: int, camera_source: str,
+def check_image_size(calibration_wh: tuple[int, int], image_wh: tuple[int, int], camera_source: str,
                      images: str) -> None:
     """Refuse a calibration of another size than the images it is used with (CameraError naming
-    both sizes and the calibration's source).
+    both sizes and the calibration's source): replay's fused start-up, detect, and inspect (which
+    reports the error as a problem). ``images``: where the images are (a topic, a file).
 
     Intrinsics scale with the resolution: a 320x240 calibration used on 640x480 images puts
     every tag at twice its distance. ROS's image_geometry likewise takes a CameraInfo to be of
     its image (a resized image gets a CameraInfo of its own, or binning); tagloc uses K as given,
     so it refuses rather than rescale a calibration silently."""
-    if (int(width), int(height)) == (int(camera.width), int(camera.height)):
+    (cal_w, cal_h), (width, height) = (int(v) for v in calibration_wh), (int(v) for v in image_wh)
+    if (width, height) == (cal_w, cal_h):
         return
-    raise CameraError(f"{camera_source} is of {camera.width}x{camera.height} images, but the "
-                      f"images on {images} are {int(width)}x{int(height)}; expected the images' "
-                      "calibration (intrinsics scale with the resolution)")
+    raise CameraError(f"{camera_source} is of {cal_w}x{cal_h} images, but the images on {images} "
+                      f"are {width}x{height}; expected the images' calibration (intrinsics scale "
+                      "with the resolution)")
 
 
 def load_camera_yaml(path: Path | str) -> CameraModel:

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from tagloc_cli.errors import CameraError, LogError, ParamError
 from tagloc_cli.io_utils import check_input_file
-from tagloc_cli.tags.camera import CameraModel
+from tagloc_cli.tags.camera import CameraModel, check_image_size
 from tagloc_cli.tags.detection import Detection, quad_center  # also imported from here by callers
 from tagloc_cli.tags.families import FAMILIES, dictionary
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
@@ -249,12 +249,6 @@ def read_gray_image(path: Path | str) -> NDArray[np.uint8]:
     return np.ascontiguousarray(img)
 
 
-def _check_camera_size(camera: CameraModel, width: int, height: int, source: str) -> None:
-    if (camera.width, camera.height) != (width, height):
-        raise CameraError(f"{source}: image is {width}x{height} but the camera calibration is "
-                          f"for {camera.width}x{camera.height}")
-
-
 def _poses(dets: list[Detection], camera: CameraModel | None, tag_size_m: TagSize,
            sigma_px: float) -> list[TagPoseEstimate | None]:
     out: list[TagPoseEstimate | None] = []
@@ -385,7 +379,8 @@ def _detect_one(
         gray = read_gray_image(path)
         h, w = gray.shape
         if camera is not None:
-            _check_camera_size(camera, w, h, f"image {str(path)!r}")
+            check_image_size((camera.width, camera.height), (w, h), "the camera calibration",
+                             repr(str(path)))
         dets = detector.detect(gray)
         yield FrameDetections(
             source=str(path), detections=dets,
@@ -438,15 +433,17 @@ def _detect_log(
                 progress(source)
             gray = as_gray(ev.gray(), source)
             h, w = gray.shape
-            cam = camera
+            cam, cam_source = camera, "the camera calibration"
             if cam is None:
                 # The log's CameraInfo in the image's namespace, else the only one there is.
                 # One that arrives after its image (same stamp, any order) serves the next.
-                cam = infos.get(camera_info_topic_for(topic))
-                if cam is None and len(infos) == 1:
-                    cam = next(iter(infos.values()))
+                info_topic = camera_info_topic_for(topic)
+                if info_topic not in infos and len(infos) == 1:
+                    info_topic = next(iter(infos))
+                cam, cam_source = infos.get(info_topic), f"the CameraInfo on {info_topic!r}"
             if cam is not None:
-                _check_camera_size(cam, w, h, source)
+                check_image_size((cam.width, cam.height), (w, h), cam_source,
+                                 f"{topic!r} in {str(path)!r} (at {stamp_ns})")
             dets = detector.detect(gray)
             yield FrameDetections(
                 source=source, detections=dets, poses=_poses(dets, cam, tag_size_m, sigma_px),
