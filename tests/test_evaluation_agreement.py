@@ -325,11 +325,11 @@ def test_replay_records_the_ratio_and_evaluate_uses_the_runs_map(world, tmp_path
 
 
 def test_tf_odometry_base_frame_is_read_from_run_json():
-    from tagloc_cli.evaluation.scan_source import _tf_odometry_base
+    from tagloc_cli.evaluation.scan_source import tf_odometry_base
 
-    assert _tf_odometry_base("TF odom -> base_footprint") == "base_footprint"
-    assert _tf_odometry_base("TF odom -> a (+ static a -> base_link)") == "base_link"
-    assert _tf_odometry_base(None) is None and _tf_odometry_base("/odom") is None
+    assert tf_odometry_base("TF odom -> base_footprint") == "base_footprint"
+    assert tf_odometry_base("TF odom -> a (+ static a -> base_link)") == "base_link"
+    assert tf_odometry_base(None) is None and tf_odometry_base("/odom") is None
 
 
 def test_what_the_tags_last_said_holds_and_becomes_a_suspect_signal():

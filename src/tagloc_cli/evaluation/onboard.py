@@ -18,7 +18,6 @@ beside the accuracy against ground truth when the log has both.
 from __future__ import annotations
 
 import html
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -178,22 +177,15 @@ def _refuse_ground_truth(reader: Any, topic: str | None, cands: list[Any], log: 
         f"candidates for --reference: {[c.topic for c in cands] or 'none'}")
 
 
-#: run.json's topics.odom_from_tf, as replay writes it (TfOdometry.describe): "TF odom -> child",
-#: with " (+ static child -> base)" when the base hangs below the TF edge's child.
-_ODOM_FROM_TF = re.compile(r"^TF \S+ -> (\S+)(?: \(\+ static \S+ -> (\S+)\))?$")
-
-
 def run_base_frame(run: RunData) -> str | None:
     """The base frame the run's replay took its odometry from TF with (run.json
-    ``topics.odom_from_tf``), or None (odometry from a topic, or not recorded): the same robot
-    base the onboard localizer's map -> odom is composed with, so ``--base-frame`` need not be
-    given twice."""
+    ``topics.odom_from_tf``, read as map agreement reads it), or None (odometry from a topic, or
+    not recorded): the same robot base the onboard localizer's map -> odom is composed with, so
+    ``--base-frame`` need not be given twice."""
+    from tagloc_cli.evaluation.scan_source import tf_odometry_base
+
     topics = (run.run_json or {}).get("topics")
-    desc = topics.get("odom_from_tf") if isinstance(topics, dict) else None
-    m = _ODOM_FROM_TF.match(desc) if isinstance(desc, str) else None
-    if m is None:
-        return None
-    return m.group(2) or m.group(1)
+    return tf_odometry_base(topics.get("odom_from_tf") if isinstance(topics, dict) else None)
 
 
 # --------------------------------------------------------------------------- report pieces

@@ -97,7 +97,7 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
                                   f"{chosen.get('scan', '(sensor_msgs/LaserScan)')!r} for map agreement")
         topic = reader.roles["scan"]
         tf = reader.tf_buffer()
-        base_frame = base_frame or _tf_odometry_base((topics or {}).get("odom_from_tf"))
+        base_frame = base_frame or tf_odometry_base((topics or {}).get("odom_from_tf"))
         if base_frame is None and "odom" not in reader.roles:
             base_frame = resolve_odometry(reader, "odom", None).base_frame  # type: ignore[union-attr]
         elif base_frame is None:
@@ -147,9 +147,10 @@ def read_run_scans(log_path: str | Path, stamps_ns: I64, *, topics: dict[str, An
     return RunScans(groups, n_found, int(stamps.size) - n_found, topic, list(counters.warnings), base_frame)
 
 
-def _tf_odometry_base(described: Any) -> str | None:
-    """The base frame in run.json's ``topics.odom_from_tf`` ("TF odom -> base_footprint", or
-    "TF odom -> a (+ static a -> base_link)"): the frame after the last arrow."""
+def tf_odometry_base(described: Any) -> str | None:
+    """The base frame in run.json's ``topics.odom_from_tf`` (replay's TfOdometry.describe: "TF
+    odom -> base_footprint", or "TF odom -> a (+ static a -> base_link)"): the frame after the
+    last arrow; None for anything else. Map agreement and the onboard reference both read it."""
     if not isinstance(described, str) or "->" not in described:
         return None
     return described.rsplit("->", 1)[1].strip().rstrip(")").strip() or None
