@@ -232,37 +232,40 @@ def image_camera(config: Any, reader: Any, tf: Any, log: str) -> Any:
         raise LogError(f"--mode fused: log {log!r} has no CameraInfo for the images on "
                        f"{reader.roles['image']!r}; give --camera-info FILE (a ROS camera "
                        "calibration YAML)")
-    _check_image_size(camera, source, reader)
-    _check_camera_tf(config, reader, tf, log)
+    # the first image read once, for its size and its frame
+    first = next(iter(reader.events(roles={"image"})), None)
+    _check_image_size(camera, source, first, reader.roles["image"])
+    _check_camera_tf(config, reader, tf, log, first)
     return camera
 
 
-def _check_image_size(camera: Any, source: str, reader: Any) -> None:
-    """Refuse a calibration of another size than the log's first image (one decode for a
-    compressed image, whose size is in its data only); a first image that does not decode is
-    left to the replay (counted and warned as corrupt)."""
+def _check_image_size(camera: Any, source: str, first: Any, topic: str) -> None:
+    """Refuse a calibration of another size than the log's first image ``first`` (one decode
+    for a compressed image, whose size is in its data only); a first image that does not decode
+    is left to the replay (counted and warned as corrupt)."""
     from tagloc_cli.tags.camera import check_image_size
 
-    for ev in reader.events(roles={"image"}):
-        width, height = ev.width, ev.height
-        if ev.compressed or not (width and height):
-            try:
-                height, width = ev.gray().shape[:2]
-            except TaglocError:
-                return
-        check_image_size((camera.width, camera.height), (width, height), source,
-                         repr(reader.roles["image"]))
+    if first is None:
         return
+    width, height = first.width, first.height
+    if first.compressed or not (width and height):
+        try:
+            height, width = first.gray().shape[:2]
+        except TaglocError:
+            return
+    check_image_size((camera.width, camera.height), (width, height), source, repr(topic))
 
 
-def camera_and_base_frames(config: Any, reader: Any, role: str, what: str, log: str) -> tuple[str, str]:
-    """The camera frame (``--camera-frame``, else the first ``role`` event's frame_id) and the
-    robot's base frame (``--base-frame``, else the odometry's child frame) a fix is placed with."""
+def camera_and_base_frames(config: Any, reader: Any, role: str, what: str, log: str,
+                           first: Any = None) -> tuple[str, str]:
+    """The camera frame (``--camera-frame``, else the first ``role`` event's frame_id: ``first``
+    when the caller has read it already) and the robot's base frame (``--base-frame``, else the
+    odometry's child frame) a fix is placed with."""
     cam_frame = config.camera_frame
     if cam_frame is None:
-        for ev in reader.events(roles={role}):
-            cam_frame = ev.frame_id
-            break
+        if first is None:
+            first = next(iter(reader.events(roles={role})), None)
+        cam_frame = first.frame_id if first is not None else None
     if not cam_frame:
         raise LogError(f"--mode fused: the {what} on {reader.roles[role]!r} in {log!r} have no "
                        "frame_id; give --camera-frame (the camera's optical frame in TF)")
@@ -274,9 +277,10 @@ def camera_and_base_frames(config: Any, reader: Any, role: str, what: str, log: 
     return cam_frame, base or "base_link"
 
 
-def _check_camera_tf(config: Any, reader: Any, tf: Any, log: str) -> None:
-    """Refuse fused mode up front when the camera frame cannot be placed on the robot."""
-    cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log)
+def _check_camera_tf(config: Any, reader: Any, tf: Any, log: str, first: Any) -> None:
+    """Refuse fused mode up front when the camera frame cannot be placed on the robot (``first``:
+    the log's first image, or None)."""
+    cam_frame, base = camera_and_base_frames(config, reader, "image", "images", log, first)
     if not tf.can_transform(base, cam_frame):
         frames = tf.frames()
         raise LogError(f"--mode fused: no TF from {base!r} to the camera frame {cam_frame!r} in "
