@@ -26,7 +26,8 @@ def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, T
 
     Only the header of each message is parsed (no full deserialization), except for TF
     messages, whose frames are their transforms' parents and children. Also counts the
-    stamp/record mismatches and backward stamps into ``stats``.
+    stamp/record mismatches (not on the tf_static role's topic) and backward stamps into
+    ``stats``.
     """
     names = [t for t, i in reader.topics.items() if i.has_definition] if topics is None else list(topics)
     store = reader._src.store
@@ -43,6 +44,9 @@ def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, T
     rec_first: dict[str, int] = {}
     rec_last: dict[str, int] = {}
     stats = reader.stats
+    # A latched static TF is published once at start-up and recorded whenever the recorder
+    # subscribed: its stamps lag the record time by design, not a clock problem (D17).
+    static_tf = reader.roles.get("tf_static")
     for topic, t_rec, raw in reader._raw(names, None, None):
         info = reader.topics[topic]
         counts[topic] += 1
@@ -67,7 +71,7 @@ def scan_topics(reader: Any, topics: Iterable[str] | None = None) -> dict[str, T
             if edge_backwards(prev_edge, topic, tfs) is not None:
                 stats.count(stats.backwards, topic)
         if headered[topic] or info.msgtype in tf_types:
-            if abs(stamp - t_rec) > reader.mismatch_threshold_ns:
+            if abs(stamp - t_rec) > reader.mismatch_threshold_ns and topic != static_tf:
                 stats.count(stats.stamp_mismatch, topic)
             if headered[topic] and topic in prev and stamp < prev[topic]:
                 stats.count(stats.backwards, topic)

@@ -244,9 +244,6 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
                                                            odom_frame=odom_frame, edges=mo_edges)]
     res.warnings = list(reader.stats.warnings)
-    # A latched static TF is published once at start-up and recorded whenever the recorder
-    # subscribed: its stamps lag the record time by design, not a clock problem.
-    static_tf = roles.get("tf_static")
     for kind, what in (
         (
             reader.stats.stamp_mismatch,
@@ -255,8 +252,6 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         (reader.stats.backwards, "header stamps go backwards"),
     ):
         for topic, n in sorted(kind.items()):
-            if topic == static_tf and kind is reader.stats.stamp_mismatch:
-                continue
             res.warnings.append(f"topic {topic!r}: {n} message(s) whose {what}")
     for name, info in sorted(reader.topics.items()):
         if not info.has_definition:
