@@ -41,6 +41,7 @@ from tagloc_cli.fusion.params import FusionParams
 from tagloc_cli.fusion.source import Sighting, apply_ops, camera_and_base_frames
 from tagloc_cli.logs.typestores import DETECTION_ARRAY_TYPES
 from tagloc_cli.tags.detection import Detection, quad_center
+from tagloc_cli.tags.families import tagloc_family
 from tagloc_cli.tags.recorded import pose_only_estimate, reference_camera
 
 __all__ = ["PoseOnlyDetection", "RecordedSource", "detections_camera"]
@@ -116,7 +117,7 @@ class RecordedSource:
                 ops.append(("warn", "detections_bundle", f"detections on {self.topic!r}: tag "
                             f"bundles (ids {list(tag.ids)}) are not single tags; skipped"))
                 continue
-            if tag.family and _family(tag.family) != self.family:
+            if tag.family and tagloc_family(tag.family) != self.family:
                 # another family's id names another tag (said by fusion.usage when it matters)
                 ops.append(("add", "detections_other_family", 1))
                 continue
@@ -228,11 +229,6 @@ class RecordedSource:
     def replay_ops(self, ops: list[tuple[Any, ...]]) -> None:
         """Apply counter operations :meth:`frames_batch` returned."""
         apply_ops(self, ops)
-
-
-def _family(name: str) -> str:
-    """A message's family as tagloc names it (apriltag_msgs says '36h11' or 'tag36h11')."""
-    return name if name.startswith("tag") else f"tag{name}"
 
 
 # ---------------------------------------------------------------------- checks before a fused replay

@@ -33,6 +33,12 @@ FAMILY_SIZES: dict[str, int] = {"tag36h11": 587, "tag25h9": 35, "tag36h10": 2320
 BORDER_CELLS: dict[str, int] = {"tag36h11": 8, "tag25h9": 7, "tag36h10": 8, "tag16h5": 6}
 
 
+def tagloc_family(name: str) -> str:
+    """A recorded detection's family as tagloc names it (apriltag_msgs says '36h11' or
+    'tag36h11'): recorded detections and the fused replay's detection source compare by it."""
+    return name if name.startswith("tag") else f"tag{name}"
+
+
 def dictionary(family: str) -> cv2.aruco.Dictionary:
     if family not in FAMILIES:
         raise ParamError(f"unknown tag family {family!r}; known: {sorted(FAMILIES)}")

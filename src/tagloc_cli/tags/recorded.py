@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from tagloc_cli.errors import CameraError, LogError
 from tagloc_cli.tags.camera import OFFICIAL_TO_CAMERA_PX, CameraModel
 from tagloc_cli.tags.detection import Detection, quad_center, quad_centers
+from tagloc_cli.tags.families import tagloc_family
 from tagloc_cli.tags.pose import DegenerateTagError, TagPoseEstimate, estimate_tag_pose
 
 if TYPE_CHECKING:  # PERF: tags.detect (the detectors) is imported where frames are made, not by
@@ -195,7 +196,7 @@ def recorded_frames(path: Path, reader: Any, *, camera: CameraModel | None, tag_
             size = _size_for(tag_size_m, t.id)
             if t.corners_px is not None:
                 d = Detection(t.id, t.corners_px, quad_center(t.corners_px), t.decision_margin,
-                              t.hamming, t.family if t.family.startswith("tag") else f"tag{t.family}")
+                              t.hamming, tagloc_family(t.family))
                 pose = None
                 if cam is not None and size is not None:
                     try:
