@@ -34,7 +34,7 @@ def test_a_rosbag2_log_is_its_metadata_and_storage_files(tmp_path):
     assert log_size_bytes(lone) == 100
 
 
-def test_the_same_rosbag2_log_named_two_ways_or_added_to_is_no_other_log(tmp_path):
+def test_the_same_rosbag2_log_named_two_ways_or_added_to_is_no_other_log(tmp_path, monkeypatch):
     cfg = SimConfig(world="corridor", seed=3, format="ros2-mcap", duration_s=4.0)
     bag = tmp_path / "bag"
     simulate(cfg, bag)
@@ -51,6 +51,13 @@ def test_the_same_rosbag2_log_named_two_ways_or_added_to_is_no_other_log(tmp_pat
     assert _other_log(evaluate_runs([run]).warnings) == []
     assert _other_log(evaluate_runs([run], log_path=storage[0]).warnings) == []
     assert _other_log(evaluate_runs([run], log_path=bag).warnings) == []
+    # Several runs of one log: its size is measured once.
+    from tagloc_cli.evaluation import ground_truth
+
+    calls: list[str] = []
+    monkeypatch.setattr(ground_truth, "log_size_bytes", lambda p: calls.append(str(p)) or log_size_bytes(p))
+    assert _other_log(evaluate_runs([run, run], log_path=storage[0]).warnings) == []
+    assert calls == [str(storage[0])]
     # A different recording is still said.
     other = tmp_path / "other"
     simulate(SimConfig(world="corridor", seed=4, format="ros2-mcap", duration_s=3.0), other)

@@ -232,6 +232,7 @@ def evaluate_runs(
     cache: dict[tuple[str, str | None], Trajectory] = {}
     has_gt: dict[tuple[str, str | None], bool] = {}  # several runs of one log: opened once to ask
     maps: dict[str, Any] = {}  # map file -> OccupancyMap: its distance field computed once
+    sizes: dict[Path, int] = {}  # log -> its size for the other-log check: measured once
 
     def gt_for(run: RunData) -> tuple[Trajectory, str]:
         if source.kind == "trajectory":
@@ -266,7 +267,7 @@ def evaluate_runs(
         run = load_run(rd)
         loaded.append(run)
         run.warnings.extend(other_logs(run, source, log_path,
-                                        map_path is not None or refs is not None))
+                                        map_path is not None or refs is not None, sizes))
         if source.kind == "run_log" and run.run_json is not None:
             path, topic = run_log_source(run, log_path)
             if (path, topic) not in has_gt:

@@ -141,14 +141,16 @@ def log_has_ground_truth(path: str | Path, topic: str | None) -> bool:
         return "ground_truth" in reader.roles
 
 
-def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:
+def log_mismatch(run: RunData, used: str | Path, how: str,
+                 sizes: dict[Path, int] | None = None) -> str | None:
     """A warning when ``used`` (the log given as ``how``: ``--log``, ``--ground-truth``, or the
     path run.json names) differs in size from the log the run was replayed from (run.json's
     ``log.size_bytes``); None when it matches or run.json records no size.
 
     A warning, not an error: a log re-compressed, re-indexed or converted (ROS1 -> rosbag2) holds
     the same recording in other bytes, and the user may know that. Different sizes under another
-    name is how evaluating against another recording looks (a 16 m "error" otherwise silent)."""
+    name is how evaluating against another recording looks (a 16 m "error" otherwise silent).
+    ``sizes``: the sizes measured so far, per resolved path (several runs of one log: one walk)."""
     log = (run.run_json or {}).get("log")
     if not isinstance(log, dict):
         return None
@@ -156,7 +158,13 @@ def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:
     if not isinstance(want, int) or isinstance(want, bool) or want <= 0:
         return None
     try:
-        got = log_size_bytes(used)
+        if sizes is None:
+            got = log_size_bytes(used)
+        else:
+            key = Path(used).resolve()
+            if key not in sizes:
+                sizes[key] = log_size_bytes(used)
+            got = sizes[key]
     except OSError:
         return None  # reading it says what is wrong
     if got == want:
@@ -168,10 +176,11 @@ def log_mismatch(run: RunData, used: str | Path, how: str) -> str | None:
 
 
 def other_logs(run: RunData, source: GroundTruthSource, log_path: str | Path | None,
-               reads_log: bool) -> list[str]:
+               reads_log: bool, sizes: dict[Path, int] | None = None) -> list[str]:
     """Warnings for the logs this evaluation reads for ``run`` that are not the one it was
     replayed from (:func:`log_mismatch`), each log once.
-    ``reads_log``: map agreement or an onboard reference reads the run's log."""
+    ``reads_log``: map agreement or an onboard reference reads the run's log. ``sizes``: the
+    logs' sizes measured so far (:func:`log_mismatch`), kept across runs by the caller."""
     if run.run_json is None:
         return []
     used: list[tuple[str, str]] = []
@@ -189,7 +198,7 @@ def other_logs(run: RunData, source: GroundTruthSource, log_path: str | Path | N
         if key in seen:
             continue
         seen.add(key)
-        w = log_mismatch(run, path, how)
+        w = log_mismatch(run, path, how, sizes)
         if w is not None:
             out.append(w)
     return out
