@@ -37,14 +37,15 @@ def laser_only_warning(stats: dict[str, Any], counts: dict[str, int], tags_path:
     few = n_fix == 0 or acc < MIN_ACCEPTED_SHARE * n_fix
     mostly_unknown = unknown * 2 > dets > 0
     foreign = int(counts.get("detections_other_family", 0))  # recorded detections name theirs
-    if not few and not mostly_unknown and not foreign * 2 > dets:
+    mostly_foreign = foreign * 2 > dets
+    if not few and not mostly_unknown and not mostly_foreign:
         return None
     topic = stats.get("tag_topic", "")
     why: list[str] = []
     hint = ""
     if frames == 0:
         why.append(f"no frame of {topic!r} reached an update")
-    elif foreign * 2 > dets:
+    elif mostly_foreign:
         why.append(f"{foreign} of {dets} detections were of another family than the tag map's "
                    f"{family!r}")
         hint = "a tag map of the printed tags' family?"
