@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from tagloc_cli.errors import LogError
+from tagloc_cli.errors import CameraError, LogError
 from tagloc_cli.logs import events as ev
 from tagloc_cli.logs.localizer import find_localizers, map_odom_edges
 from tagloc_cli.logs.reader import LogReader, TopicInfo, open_log
@@ -244,9 +244,6 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
                                                            odom_frame=odom_frame, edges=mo_edges)]
     res.warnings = list(reader.stats.warnings)
-    # A latched static TF is published once at start-up and recorded whenever the recorder
-    # subscribed: its stamps lag the record time by design, not a clock problem.
-    static_tf = roles.get("tf_static")
     for kind, what in (
         (
             reader.stats.stamp_mismatch,
@@ -255,8 +252,6 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
         (reader.stats.backwards, "header stamps go backwards"),
     ):
         for topic, n in sorted(kind.items()):
-            if topic == static_tf and kind is reader.stats.stamp_mismatch:
-                continue
             res.warnings.append(f"topic {topic!r}: {n} message(s) whose {what}")
     for name, info in sorted(reader.topics.items()):
         if not info.has_definition:
@@ -337,12 +332,15 @@ def _verdict(res: InspectResult, reader: LogReader, odom_frame: str = "odom",
                 f"no TF between {odom_child!r} and the camera frame {cam_frame!r}: camera mount unknown"
             )
         if res.camera_info is not None and res.camera.get("decodes"):
-            size = (res.camera["width"], res.camera["height"])
-            if size != (res.camera_info["width"], res.camera_info["height"]):
-                res.fusion_problems.append(
-                    f"camera_info is {res.camera_info['width']}x{res.camera_info['height']} but "
-                    f"images are {size[0]}x{size[1]}"
-                )
+            from tagloc_cli.tags.camera import check_image_size
+
+            info = res.camera_info
+            try:
+                check_image_size((info["width"], info["height"]),
+                                 (res.camera["width"], res.camera["height"]),
+                                 f"the CameraInfo on {info['topic']!r}", repr(res.camera["topic"]))
+            except CameraError as e:
+                res.fusion_problems.append(str(e))
     if "ground_truth" not in roles and "ground_truth" not in res.ambiguous:
         if "scan" in roles or "scan" in res.ambiguous:
             res.evaluation_notes.append(
