@@ -341,3 +341,18 @@ def test_bad_ground_truth_frame_and_window_options(tmp_path):
         calibrate_odometry(log, ground_truth=tum, ground_truth_topic="/ground_truth")
     with pytest.raises(ParamError, match="--time-offset"):
         calibrate_odometry(log, time_offset_s=float("inf"))
+
+
+@pytest.mark.parametrize("alias, plugin", [
+    ("omni", "nav2_amcl::OmniMotionModel"), ("omnidirectional", "nav2_amcl::OmniMotionModel"),
+    ("diff", "nav2_amcl::DifferentialMotionModel"), ("differential", "nav2_amcl::DifferentialMotionModel")])
+def test_an_alias_of_the_motion_model_is_written_as_the_nav2_plugin_name(tmp_path, alias, plugin):
+    # nav2 Humble+ loads robot_model_type as a plugin: 'omni' in the file breaks nav2
+    odom, truth = _drive(300, np.random.default_rng(2))
+    log = _write(tmp_path / "drive.bag", odom, truth)
+    assert calibrate_odometry(log, robot_model_type=alias).params()["robot_model_type"] == plugin
+    out = tmp_path / "alphas.yaml"
+    res = runner.invoke(app, ["calibrate-odometry", str(log), "--robot-model-type", alias, "--out", str(out),
+                              "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert yaml.safe_load(out.read_text())["amcl"]["ros__parameters"]["robot_model_type"] == plugin

@@ -57,6 +57,9 @@ I64 = NDArray[np.int64]
 
 # Fewer increments than this cannot pin down four variances.
 MIN_INCREMENTS = 10
+# nav2 Humble+'s plugin name of each model, what the written file says whatever alias was given.
+NAV2_PLUGIN = {"differential": "nav2_amcl::DifferentialMotionModel", "omnidirectional": "nav2_amcl::OmniMotionModel"}
+
 # The drift check's window: consecutive increments (2.5 m at nav2's gate), about the stretch a
 # laser may see nothing new along a corridor.
 DRIFT_WINDOW = 10
@@ -233,6 +236,9 @@ def calibrate_odometry(
             raise ParamError(f"{name} = {value!r}; expected a number > 0"
                              + (" and >= 3" if name == "outlier_sigmas" else ""))
     model = MOTION_MODELS[robot_model_type]
+    # The file is for nav2 too, whose Humble+ loads the model as a plugin: an alias ('omni',
+    # 'diff', ...) is written as the plugin's name.
+    plugin = NAV2_PLUGIN[model]
     path = Path(log)
     warnings: list[str] = []
     o_st, o_ps, g_st, g_ps, o_name, g_name = _read(path, odom_topic, ground_truth_topic, ground_truth,
@@ -305,7 +311,7 @@ def calibrate_odometry(
                         "kidnap?); they were left out")
     return OdometryCalibration(
         log=str(path), odom_topic=o_name, ground_truth_topic=g_name, model=model,
-        robot_model_type=robot_model_type, update_min_d=float(update_min_d),
+        robot_model_type=plugin, update_min_d=float(update_min_d),
         update_min_a=float(update_min_a), inflate=factor, fit=fit,
         n_odometry=int(o_st.size), n_ground_truth=int(g_st.size), n_left_out_gaps=n_gaps,
         n_left_out_jumps=n_jumps,
