@@ -109,6 +109,7 @@ def D(tmp_path_factory: pytest.TempPathFactory) -> Path:
     w("params_gate_type.yaml", "tag_max_age_s: soon\n")
     w("params_order.yaml", "min_particles: 900\nmax_particles: 100\n")
     w("params_type.yaml", "alpha1: lots\n")
+    w("params_unknown.yaml", "alpha_1: 0.2\n")
     w("params_list.yaml", "- alpha1\n")
     w("params_latin1.yaml", "# r\xe9glages\nalpha1: 0.2\n".encode("latin-1"))  # not UTF-8
     w("tags_binary.yaml", b"\xff\xfe\x00family: tag36h11\n")
@@ -275,6 +276,15 @@ CASES: list[tuple[str, list[str], str, str | None]] = [
     ("replay-params-negative", [*REPLAY, "--params", "{D}/params_neg.yaml"], "max_particles", None),
     ("replay-params-huge", [*REPLAY, "--params", "{D}/params_huge.yaml"],
      "'max_particles' = 100000000000; expected an integer <= 10000000", None),
+    # a tag map or a map_server yaml given as --params: the file named, and what it looks like
+    ("replay-params-is-a-tag-map", [*REPLAY, "--params", "{D}/tags_dup.yaml"],
+     "tags_dup.yaml' looks like a tag map", None),
+    ("replay-params-is-a-map-yaml", [*REPLAY, "--params", "{D}/corridor.yaml"],
+     "corridor.yaml' looks like a map_server map", None),
+    ("replay-params-unknown-names-the-file", [*REPLAY, "--params", "{D}/params_unknown.yaml"],
+     "params_unknown.yaml': unknown parameter 'alpha_1'; did you mean 'alpha1'?", None),
+    ("calibrate-params-is-a-tag-map", ["calibrate-odometry", L, "--params", "{D}/tags_dup.yaml", "-q"],
+     "tags_dup.yaml' looks like a tag map", None),
     ("replay-params-nan-names-the-file", [*REPLAY, "--params", "{D}/params_nan.yaml"],
      "params_nan.yaml': parameter 'alpha1' = nan; expected a finite number", None),
     ("replay-option-names-the-option", [*REPLAY, "--params", "{D}/params_nan.yaml", "--alpha1", "-1"],

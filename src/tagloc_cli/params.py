@@ -40,8 +40,25 @@ def load_params_file(path: Path | str) -> dict[str, Any]:
                                  "mapping")
             out.update(inner)
     if not nav2:
+        _refuse_other_yaml(path, data)
         out = dict(data)
+    source = f"parameters file {str(path)!r}"
+    split_overrides(out, source=source)  # an unknown name is reported with the file's name
     return out
+
+
+# The keys that tell a tag map and a map_server map yaml (both YAML, both easy to give --params by
+# mistake) from a parameters file; no filter or fusion parameter has these names.
+_OTHER_YAML = (("tag map", {"tags"}, "--tags"), ("map_server map", {"image", "resolution"}, "--map"))
+
+
+def _refuse_other_yaml(path: Path, data: dict[str, Any]) -> None:
+    for what, keys, option in _OTHER_YAML:
+        if keys <= set(data):
+            raise ParamError(
+                f"parameters file {str(path)!r} looks like a {what} (keys {', '.join(sorted(keys))}); "
+                f"expected AMCL / fusion parameters (e.g. alpha1: 0.2, or amcl: ros__parameters: ...); "
+                f"a {what} goes to {option}")
 
 
 def load_filter_params(path: Path | str) -> tuple[AmclParams, dict[str, Any]]:
@@ -60,8 +77,10 @@ def _fusion_names() -> set[str]:
     return {f.name for f in dataclasses.fields(FusionParams)}
 
 
-def split_overrides(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Split one mapping into (filter parameters, fusion parameters); unknown names are errors."""
+def split_overrides(values: dict[str, Any], *, source: str | None = None,
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split one mapping into (filter parameters, fusion parameters); unknown names are errors
+    (naming ``source``, e.g. the file, when given)."""
     from tagloc_cli.mcl import AmclParams
     from tagloc_cli.mcl.params import IGNORED_NAV2_KEYS
 
@@ -78,7 +97,8 @@ def split_overrides(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, A
         else:
             close = difflib.get_close_matches(key, sorted(filter_names | fusion_names), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ParamError(f"unknown parameter {key!r}{hint}")
+            where = f"{source}: " if source else ""
+            raise ParamError(f"{where}unknown parameter {key!r}{hint}")
     return f_out, t_out
 
 
