@@ -387,3 +387,16 @@ def test_cli_no_detections_and_no_coverage(tmp_path: Path, survey_log: Path) -> 
     assert r.exit_code == 2
     assert "none of the" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "b.yaml").exists()
+
+
+def test_a_log_without_camera_or_ground_truth_reports_the_camera_first(tmp_path: Path) -> None:
+    # --poses RUN_DIR would not help: the missing camera is the blocker, said first
+    log = tmp_path / "laser_only.mcap"
+    with LogWriter(log, "mcap") as w:
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        for i in range(5):
+            t = T0 + i * 100_000_000
+            w.write("/odom", t, build.odometry(w.store, t, "odom", "base_link", (0.1 * i, 0.0, 0.0)))
+    with pytest.raises(LogError, match="image") as info:
+        survey_tags(log, GROUND_TRUTH)
+    assert "--poses" not in str(info.value)

@@ -112,7 +112,15 @@ def survey_tags(
         occ = load_map(map_path)
     max_gap_ns = round(max_gap_s * NS_PER_S)
     if str(poses) == GROUND_TRUTH:
-        robot = ground_truth_poses(log, ground_truth_topic, max_gap_ns)
+        try:
+            robot = ground_truth_poses(log, ground_truth_topic, max_gap_ns)
+        except LogError:
+            # No ground truth: but when there is no camera either, --poses RUN_DIR (the first
+            # error's advice) would not help; say what blocks the survey first.
+            from tagloc_cli.tags.survey.sightings import check_tag_source
+
+            check_tag_source(log, image_topic, tag_source)
+            raise
     else:
         robot = run_poses(poses, log, max_gap_ns=max_gap_ns)
     det = detector if detector is not None else make_detector(family, backend)

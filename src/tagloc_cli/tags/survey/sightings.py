@@ -101,6 +101,27 @@ class LogSightings:
     warnings: list[str] = field(default_factory=list)
 
 
+def _tag_topic(reader: Any, log: Path, tag_source: str) -> tuple[str, bool]:
+    """(the topic the tags come from, whether it is recorded detections); a LogError naming
+    what is missing when the log has neither."""
+    recorded = tag_source == "detections" or (
+        tag_source == "auto" and "image" not in reader.roles and "detections" in reader.roles)
+    if recorded and "detections" not in reader.roles:
+        from tagloc_cli.fusion.source_detections import detections_topic
+
+        detections_topic(reader, str(log))  # raises, naming the supported types
+    return (reader.roles["detections"] if recorded else reader.topic_for("image")), recorded
+
+
+def check_tag_source(log: Path | str, image_topic: str | None, tag_source: str = "auto") -> None:
+    """Raise what :func:`gather_sightings` would when ``log`` has no images (or detections) to
+    survey from, without reading them."""
+    from tagloc_cli.logs import open_log
+
+    with open_log(Path(log), topics={"image": image_topic} if image_topic else None) as reader:
+        _tag_topic(reader, Path(log), tag_source)
+
+
 def gather_sightings(
     log: Path,
     robot: RobotPoses,
@@ -131,13 +152,7 @@ def gather_sightings(
 
     warnings: list[str] = []
     with open_log(log, topics={"image": image_topic} if image_topic else None) as reader:
-        recorded = tag_source == "detections" or (
-            tag_source == "auto" and "image" not in reader.roles and "detections" in reader.roles)
-        if recorded and "detections" not in reader.roles:
-            from tagloc_cli.fusion.source_detections import detections_topic
-
-            detections_topic(reader, str(log))  # raises, naming the supported types
-        topic = reader.roles["detections"] if recorded else reader.topic_for("image")
+        topic, recorded = _tag_topic(reader, log, tag_source)
         total = reader.topics[topic].count
         tf = reader.tf_buffer()
         frames: list[_Frame] = []
