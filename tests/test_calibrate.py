@@ -356,3 +356,17 @@ def test_an_alias_of_the_motion_model_is_written_as_the_nav2_plugin_name(tmp_pat
                               "--quiet"])
     assert res.exit_code == 0, res.output
     assert yaml.safe_load(out.read_text())["amcl"]["ros__parameters"]["robot_model_type"] == plugin
+
+
+def test_increments_in_ground_truth_gaps_are_told_apart_from_those_outside_it(tmp_path):
+    # ground truth half a period after the odometry: with --max-gap below its period, every
+    # increment falls in a gap of the ground truth, none outside its time range but the last
+    odom, truth = _drive(100, np.random.default_rng(3))
+    log = _write(tmp_path / "drive.bag", odom, truth)
+    with pytest.raises(LogError) as info:
+        calibrate_odometry(log, time_offset_s=0.05, max_gap_s=0.01)
+    msg = str(info.value)
+    assert "in gaps of the ground truth longer than --max-gap 0.01 s" in msg, msg
+    n_in_gaps = int(msg.split(" in gaps of the ground truth")[0].rsplit(" ", 1)[1])
+    n_outside = int(msg.split(" outside the ground truth's time range")[0].rsplit(" ", 1)[1])
+    assert n_in_gaps > 10 and n_outside == 1, msg

@@ -287,12 +287,19 @@ def calibrate_odometry(
     ok1, g1 = interpolate_planar(g_st, g_ps, o_st[e_idx], max_gap_ns)
     covered = ok0 & ok1
     n_gaps = int((~covered).sum())
+    # Of those, the ones with an end before or after the ground truth; the others fall in one of
+    # its gaps longer than max_gap_s (a user's --max-gap below the ground truth's period, or a
+    # dropout): told apart, as the fix for each differs.
+    out_of_range = ((o_st[s_idx] < g_st[0]) | (o_st[s_idx] > g_st[-1]) | (o_st[e_idx] < g_st[0])
+                    | (o_st[e_idx] > g_st[-1]))
+    n_outside = int((~covered & out_of_range).sum())
     s_idx, e_idx, g0, g1 = s_idx[covered], e_idx[covered], g0[covered], g1[covered]
     if s_idx.size < MIN_INCREMENTS:
         raise LogError(
             f"{str(path)!r}: {s_idx.size} odometry increments{window} with ground truth at both ends "
-            f"(gate {update_min_d:g} m / {update_min_a:g} rad; {n_gaps} outside the ground truth of "
-            f"{g_name!r}, {n_jumps} odometry jumps); expected at least {MIN_INCREMENTS}: a longer "
+            f"(gate {update_min_d:g} m / {update_min_a:g} rad; {n_outside} outside the ground truth's time range "
+            f"and {n_gaps - n_outside} in gaps of the ground truth longer than --max-gap {max_gap_s:g} s, of "
+            f"{g_name!r}; {n_jumps} odometry jumps); expected at least {MIN_INCREMENTS}: a longer "
             f"{'window' if window else 'log'}, or one where the robot moves")
     inc = increment_errors(model, o_ps[s_idx], o_ps[e_idx], g0, g1)
     fit = fit_alphas(inc, outlier_sigmas=outlier_sigmas)

@@ -79,7 +79,8 @@ def _error_lines(cal: OdometryCalibration) -> list[str]:
     window = "" if cal.start_s is None and cal.end_s is None else f" in {cal.window_text()}"
     lines = [
         f"{f.n_increments} increments{window} ({cal.distance_m:.1f} m, {math.degrees(cal.rotation_rad):.0f} deg of "
-        f"odometry); left out: {f.n_outliers} outliers, {cal.n_left_out_gaps} outside the ground truth, "
+        f"odometry); left out: {f.n_outliers} outliers, {cal.n_left_out_gaps} outside the ground truth "
+        "or in its gaps over --max-gap, "
         f"{cal.n_left_out_jumps} odometry jumps",
         "increment errors (truth - odometry): " + "; ".join(parts),
         f"errors within 2 sigma of the fit: {within} (95.4 % for Gaussian errors)",
