@@ -16,6 +16,8 @@ class Counters:
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     _warned: set[str] = field(default_factory=set)
+    _counted_at: dict[str, int] = field(default_factory=dict)  # warn_counted's: index in warnings
+    _counted_text: dict[str, str] = field(default_factory=dict)
 
     def add(self, key: str, n: int = 1) -> None:
         self.counts[key] = self.counts.get(key, 0) + n
@@ -25,3 +27,14 @@ class Counters:
         if key not in self._warned:
             self._warned.add(key)
             self.warnings.append(message)
+
+    def warn_counted(self, key: str, message: str) -> None:
+        """As :meth:`warn_once`, the one warning saying how many so far: ``{n}`` in ``message``
+        is replaced by the count (kept up to date in place, so the count is the run's at its end)."""
+        self.add(key)
+        if key not in self._warned:
+            self._warned.add(key)
+            self._counted_at[key] = len(self.warnings)
+            self.warnings.append(message)
+            self._counted_text[key] = message
+        self.warnings[self._counted_at[key]] = self._counted_text[key].replace("{n}", str(self.counts[key]))

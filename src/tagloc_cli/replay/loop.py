@@ -328,8 +328,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
-                    counters.warn_once("scan_backwards", f"scans on {ev.topic!r} with non-increasing "
-                                       "stamps (bursts or time going back) were skipped")
+                    counters.warn_counted("scan_backwards", f"{{n}} scans on {ev.topic!r} with non-increasing "
+                                          "stamps (bursts or time going back) were skipped")
                     continue
                 last_scan_ns = stamp
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
