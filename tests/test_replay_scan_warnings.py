@@ -64,3 +64,21 @@ def test_scans_with_stamps_going_back_are_counted_in_the_warning(tmp_path):
     assert n == len(range(3, N, 3))
     said = [w for w in res.counters.warnings if "non-increasing" in w]
     assert len(said) == 1 and said[0].startswith(f"{n} scans on '/scan' with non-increasing"), said
+
+
+def test_a_laser_blackout_is_one_warning_with_its_count_and_length(tmp_path):
+    res = _run(tmp_path, _log(tmp_path / "dark.bag", blackout=range(20, 40)))
+    n = res.counters.counts["scans_unweighted"]
+    assert n >= 15
+    said = [w for w in res.counters.warnings if "no return" in w]
+    assert len(said) == 1, res.counters.warnings
+    assert said[0].startswith(f"{n} scans on '/scan' had no return within range"), said
+    assert "longest stretch" in said[0] and "1.9 s" in said[0], said
+    # one scan without a return: counted, said, but no stretch
+    res = _run(tmp_path, _log(tmp_path / "one.bag", blackout=[30]))
+    said = [w for w in res.counters.warnings if "no return" in w]
+    assert len(said) == 1 and "longest stretch" not in said[0], said
+    # none: no warning
+    res = _run(tmp_path, _log(tmp_path / "ok.bag"))
+    assert "scans_unweighted" not in res.counters.counts
+    assert res.counters.warnings == []

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.diagnostics import Counters
+from tagloc_cli.diagnostics import Counters, warn_unweighted_scans
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.replay.config import (
@@ -373,6 +373,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         counters.counts["updates"] = len(records)
         # (before the warnings are counted: it may add one, a fused run that used no tags)
         fusion_stats = fusion.finish() if fusion is not None else {}
+        warn_unweighted_scans(counters, roles["scan"], log_start_ns or 0)
         counters.counts.setdefault("warnings", 0)
         counters.counts["warnings"] = len(counters.warnings)
         return ReplayResult(
@@ -456,6 +457,7 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, b
     weighted = amcl.correct_laser(obs)
     if not weighted:
         counters.add("scans_unweighted")
+    counters.streak("scans_unweighted", int(scan.stamp_ns), not weighted)
     weighted = weighted or bool(tag_ids)
     amcl.finish_update(odom_pose, weighted)
     est = amcl.estimate()
