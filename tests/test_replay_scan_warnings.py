@@ -19,9 +19,10 @@ def _room(tmp_path):
     return tmp_path / "room.yaml"
 
 
-def _log(path, *, repeat_every=0, blackout=(), inc_scale=1.0):
+def _log(path, *, repeat_every=0, blackout=(), inc_scale=1.0, angle_max_beams=179):
     """Scans of the room; every ``repeat_every``-th scan repeats the previous stamp; scans in
-    ``blackout`` see nothing (+inf); ``inc_scale`` scales angle_increment, not angle_max."""
+    ``blackout`` see nothing (+inf); ``inc_scale`` scales angle_increment, not angle_max, which is
+    ``angle_max_beams`` increments after angle_min."""
     angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
     inc = 2 * np.pi / 180
     with LogWriter(path, "ros1") as w:
@@ -46,6 +47,7 @@ def _log(path, *, repeat_every=0, blackout=(), inc_scale=1.0):
             msg = build.laser_scan(s, stamp, "laser", -np.pi, inc, r, 0.05, 8.0)
             if inc_scale != 1.0:
                 msg.angle_increment = float(inc * inc_scale)  # angle_max kept: they disagree
+            msg.angle_max = float(-np.pi + angle_max_beams * inc)
             w.write("/scan", t, msg)
             prev = stamp
     return path
@@ -82,3 +84,27 @@ def test_a_laser_blackout_is_one_warning_with_its_count_and_length(tmp_path):
     res = _run(tmp_path, _log(tmp_path / "ok.bag"))
     assert "scans_unweighted" not in res.counters.counts
     assert res.counters.warnings == []
+
+
+def test_an_angle_max_that_disagrees_with_the_increment_is_one_warning(tmp_path):
+    res = _run(tmp_path, _log(tmp_path / "odd_inc.bag", inc_scale=1.1))
+    said = [w for w in res.counters.warnings if "angle_max" in w]
+    assert len(said) == 1, res.counters.warnings
+    inc = 2 * np.pi / 180
+    for value in (-180.0, 179 * inc * 1.1 * 180 / np.pi - 180.0, 178.0):  # angle_min, min + (n-1) inc, angle_max
+        assert f"{value:.1f} deg" in said[0], (value, said[0])
+    assert "'/scan'" in said[0]
+    # off by one increment (angle_max = angle_min + n * increment, as some drivers write): silent
+    res = _run(tmp_path, _log(tmp_path / "off1.bag", angle_max_beams=180))
+    assert not [w for w in res.counters.warnings if "angle_max" in w], res.counters.warnings
+    # inspect says it too (a warning: replay still works)
+    from typer.testing import CliRunner
+
+    from tagloc_cli.cli.app import app
+
+    res = CliRunner().invoke(app, ["inspect", str(tmp_path / "odd_inc.bag"), "--json"])
+    assert res.exit_code == 0, res.output
+    assert "angle_max says 178.0 deg" in res.stderr
+    assert "angle_max_problem" not in res.stdout
+    res = CliRunner().invoke(app, ["inspect", str(tmp_path / "off1.bag"), "--json"])
+    assert "angle_max" not in res.stderr

@@ -62,6 +62,25 @@ class ScanEvent:
     # header stamp being the first beam's) and between two scans; 0 when the driver does not say.
     time_increment_s: float = 0.0
     scan_time_s: float = 0.0
+    # as the message says (the last beam's angle); NaN when not read. Only checked (replay warns
+    # when it disagrees with angle_min + (n-1) * increment), never used for the beams' angles.
+    angle_max_rad: float = math.nan
+
+
+def angle_max_problem(scan: ScanEvent) -> str | None:
+    """Why ``scan``'s angle_max disagrees with angle_min + (n-1) * angle_increment (ROS: the
+    last beam's angle) by more than one increment, or None. One increment off is not said:
+    some drivers write angle_min + n * increment, harmless as tagloc never uses angle_max."""
+    n = len(scan.ranges_m)
+    inc = scan.angle_increment_rad
+    last = scan.angle_min_rad + (n - 1) * inc
+    # (float32 fields: a relative slack on the one-increment tolerance)
+    if not math.isfinite(scan.angle_max_rad) or n < 2 or abs(last - scan.angle_max_rad) <= 1.001 * abs(inc) + 1e-6:
+        return None
+    return (f"scans on {scan.topic!r}: angle_min {math.degrees(scan.angle_min_rad):.1f} deg + ({n} - 1) x "
+            f"angle_increment {math.degrees(inc):.4g} deg = {math.degrees(last):.1f} deg, but angle_max says "
+            f"{math.degrees(scan.angle_max_rad):.1f} deg; the beams were placed from angle_min and "
+            "angle_increment (a wrong increment misplaces them all: check the driver)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,6 +259,7 @@ def scan_event(msg: Any, topic: str, stamp_ns: int, angles: AngleCache) -> ScanE
         angles,
         float(msg.time_increment),
         float(msg.scan_time),
+        float(msg.angle_max),
     )
 
 
@@ -255,6 +275,7 @@ def scan_event_from_fields(
     angles: AngleCache,
     time_increment: float = 0.0,
     scan_time: float = 0.0,
+    angle_max: float = math.nan,
 ) -> ScanEvent:
     r = ranges.astype(_F64)
     # REP-117. NaN < x is False, so NaN stays NaN without its own test.
@@ -276,6 +297,7 @@ def scan_event_from_fields(
     _s_inc(o, increment)
     _s_tinc(o, time_increment)
     _s_stime(o, scan_time)
+    _s_amax(o, angle_max)
     return o
 
 
@@ -289,7 +311,7 @@ _object_new = object.__new__
 # 1 us for ScanEvent, an eighth of a scan's whole read cost). Setting the slot descriptors
 # directly builds the same object (equal, still frozen) in half the time.
 (_s_stamp, _s_topic, _s_frame, _s_angles, _s_ranges, _s_rmin, _s_rmax, _s_amin, _s_inc, _s_tinc,
- _s_stime) = (
+ _s_stime, _s_amax) = (
     getattr(ScanEvent, name).__set__ for name in ScanEvent.__dataclass_fields__
 )
 

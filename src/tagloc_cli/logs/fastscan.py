@@ -42,8 +42,8 @@ _CDR_STAMP = {"<": struct.Struct("<iII"), ">": struct.Struct(">iII")}
 _CDR_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 
 # (stamp_ns, frame_id, angle_min, angle_increment, range_min, range_max, ranges, time_increment,
-#  scan_time)
-ScanFields = tuple[int, str, float, float, float, float, Any, float, float]
+#  scan_time, angle_max)
+ScanFields = tuple[int, str, float, float, float, float, Any, float, float, float]
 
 
 #: The types whose standard field layout :func:`scan_parser` assumes
@@ -57,7 +57,7 @@ def _parse_scan_ros1(raw: bytes | memoryview) -> ScanFields | None:
         sec, nsec, n = _ROS1_STAMP.unpack_from(raw, 4)
         p = 16 + n
         fid = bytes(raw[16:p]).decode()
-        amin, _amax, inc, ti, st, rmin, rmax, count = _SCAN_FLOATS["<"].unpack_from(raw, p)
+        amin, amax, inc, ti, st, rmin, rmax, count = _SCAN_FLOATS["<"].unpack_from(raw, p)
         ranges = np.frombuffer(raw, "<f4", count, p + 32)
         p += 32 + 4 * count
         (icount,) = _U32.unpack_from(raw, p)
@@ -65,7 +65,7 @@ def _parse_scan_ros1(raw: bytes | memoryview) -> ScanFields | None:
         return None
     if p + 4 + 4 * icount != len(raw):
         return None
-    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges, ti, st
+    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges, ti, st, amax
 
 
 def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
@@ -75,7 +75,7 @@ def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
         sec, nsec, n = _CDR_STAMP[e].unpack_from(raw, 4)
         fid = bytes(raw[16 : 16 + n - 1]).decode() if n else ""
         p = 4 + ((12 + n + 3) & ~3)  # CDR aligns the floats to 4 bytes from the payload start
-        amin, _amax, inc, ti, st, rmin, rmax, count = _SCAN_FLOATS[e].unpack_from(raw, p)
+        amin, amax, inc, ti, st, rmin, rmax, count = _SCAN_FLOATS[e].unpack_from(raw, p)
         ranges = np.frombuffer(raw, e + "f4", count, p + 32)
         p += 32 + 4 * count
         (icount,) = _CDR_U32[e].unpack_from(raw, p)
@@ -84,7 +84,7 @@ def _parse_scan_cdr(raw: bytes | memoryview) -> ScanFields | None:
     end = p + 4 + 4 * icount
     if not end <= len(raw) <= end + 3:
         return None
-    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges, ti, st
+    return sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, ranges, ti, st, amax
 
 
 ScanParser = Callable[[bytes | memoryview], ScanFields | None]
@@ -134,7 +134,7 @@ def scan_parser(encoding: str) -> ScanParser:
             return learn(raw)
         n, st, off, dt, _e = lay
         try:
-            sec, nsec, nn, fidb, amin, _amax, inc, ti, sc, rmin, rmax, count = st.unpack_from(raw, 0)
+            sec, nsec, nn, fidb, amin, amax, inc, ti, sc, rmin, rmax, count = st.unpack_from(raw, 0)
         except struct.error:
             return general(raw)
         if nn != n:
@@ -152,7 +152,7 @@ def scan_parser(encoding: str) -> ScanParser:
         if end + 4 + 4 * icount != size:
             return None
         return (sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off),
-                ti, sc)
+                ti, sc, amax)
 
     def parse_cdr(raw: bytes | memoryview) -> ScanFields | None:
         lay = last[0]
@@ -162,7 +162,7 @@ def scan_parser(encoding: str) -> ScanParser:
         if (raw[1] == 1) != (e == "<"):
             return learn(raw)
         try:
-            sec, nsec, nn, fidb, amin, _amax, inc, ti, sc, rmin, rmax, count = st.unpack_from(raw, 0)
+            sec, nsec, nn, fidb, amin, amax, inc, ti, sc, rmin, rmax, count = st.unpack_from(raw, 0)
         except struct.error:
             return general(raw)
         if nn != n:
@@ -181,6 +181,6 @@ def scan_parser(encoding: str) -> ScanParser:
         if not end <= size <= end + 3:
             return None
         return (sec * 1_000_000_000 + nsec, fid, amin, inc, rmin, rmax, frombuffer(raw, dt, count, off),
-                ti, sc)
+                ti, sc, amax)
 
     return parse_ros1 if encoding == "ros1" else parse_cdr

@@ -134,6 +134,7 @@ def _scan_summary(reader: LogReader, topic: str) -> dict[str, Any] | None:
         "range_min_m": e.range_min_m,
         "range_max_m": e.range_max_m,
         "valid_beams_first_scan": int(finite.sum()),
+        "angle_max_problem": ev.angle_max_problem(e),
     }
 
 
@@ -244,6 +245,9 @@ def _inspect(reader: LogReader, odom_frame: str = "odom", base_frame: str | None
     res.localizers = [c.to_dict() for c in find_localizers(reader, map_frame=map_frame,
                                                            odom_frame=odom_frame, edges=mo_edges)]
     res.warnings = list(reader.stats.warnings)
+    odd_fov = scan.pop("angle_max_problem", None) if scan is not None else None
+    if odd_fov:
+        res.warnings.append(odd_fov)  # replay warns the same, on its first scan
     # A latched static TF is published once at start-up and recorded whenever the recorder
     # subscribed: its stamps lag the record time by design, not a clock problem.
     static_tf = roles.get("tf_static")

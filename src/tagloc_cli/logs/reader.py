@@ -286,7 +286,7 @@ class LogReader:
         scan_from_fields = ev.scan_event_from_fields
 
         def scan_event(topic: str, stamp: int, f: Any) -> ev.Event:
-            return scan_from_fields(topic, stamp, f[1], f[2], f[3], f[4], f[5], f[6], angles, f[7], f[8])
+            return scan_from_fields(topic, stamp, f[1], f[2], f[3], f[4], f[5], f[6], angles, f[7], f[8], f[9])
 
         fast: dict[str, tuple[Callable[[Any], Any], int, Callable[[str, int, Any], ev.Event]]] = {}
         for topic, rs in by_topic.items():

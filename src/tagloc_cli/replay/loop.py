@@ -172,6 +172,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplaySink | None
                 ) -> ReplayResult:
     from tagloc_cli.logs import GroundTruthEvent, OdomEvent, ScanEvent, open_log
+    from tagloc_cli.logs.events import angle_max_problem
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.mcl import Amcl, AmclParams
 
@@ -332,6 +333,8 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
                                           "stamps (bursts or time going back) were skipped")
                     continue
                 last_scan_ns = stamp
+                if counters.counts["scans"] == 1 and (odd := angle_max_problem(ev)) is not None:
+                    counters.warn_once("scan_angle_max", odd)
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
                 max_reading_m = max(max_reading_m, longest_reading(ev))
