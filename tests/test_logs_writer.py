@@ -158,3 +158,30 @@ def test_build_hides_ros_differences() -> None:
     assert int(img.data[2]) * 256 + int(img.data[3]) == 300  # big-endian second pixel
     ps = build.pose_with_covariance_stamped(s1, 0, "map", ((1.0, 2.0, 0.5), (0, 0, 0, 1)), np.eye(6))
     assert ps.pose.pose.position.z == 0.5 and ps.pose.covariance[7] == 1.0
+
+
+@pytest.mark.parametrize("fmt, kw", [("ros2-mcap", {}), ("ros2-sqlite3", {}),
+                                     ("ros2-mcap", {"max_messages_per_file": 2})])
+def test_rosbag2_latched_topics_offer_transient_local(tmp_path: Path, fmt: str, kw: dict) -> None:
+    # tf2's static listener subscribes transient_local: 'ros2 bag play' republishes a topic with
+    # the QoS recorded in metadata.yaml, so a /tf_static without it never reaches the listener
+    import yaml
+
+    T0 = 1_700_000_000_000_000_000
+
+    s = typestore_for(fmt)
+    path = tmp_path / "log"
+    with LogWriter(path, fmt, **kw) as w:
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latching=True)
+        w.add_topic("/odom", "nav_msgs/msg/Odometry")
+        w.write("/tf_static", T0, build.tf_message(s, [(T0, "base_link", "laser", (0.1, 0, 0.2), (0, 0, 0, 1))]))
+        for i in range(3):
+            w.write("/odom", T0 + i, build.odometry(s, T0 + i, "odom", "base_link", (0.1 * i, 0.0, 0.0)))
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+           for t in meta["topics_with_message_count"]}
+    assert [(q["durability"], q["reliability"], q["history"], q["depth"]) for q in qos["/tf_static"]] == [
+        ("transient_local", "reliable", "keep_last", 1)]
+    assert qos["/odom"] == []  # volatile topics as before: rosbag2's default
+    with AnyReader([path]) as r:  # rosbags reads it back
+        assert {c.topic for c in r.connections} == {"/tf_static", "/odom"}

@@ -33,7 +33,7 @@ from typing import Any, Literal
 import yaml
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
-from rosbags.interfaces import Connection
+from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag1 import Writer as Bag1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
@@ -52,6 +52,10 @@ from tagloc_cli.logs.typestores import (
 __all__ = ["WRITE_FORMATS", "LogWriter", "typestore_for"]
 
 _ROS2_VERSION: Literal[9] = 9
+# tf2_ros' StaticBroadcasterQoS: reliable, transient_local, keep last 1; times 0 (rmw's default:
+# no deadline / lifespan / lease).
+_LATCHED_QOS = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+                   QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
 _LIBRARY = "tagloc"
 
 
@@ -113,7 +117,7 @@ class _Ros2Backend(_Backend):
         self.store = store
         self.plugin = plugin
         self.split = max_messages_per_file
-        self.topics: list[tuple[str, str]] = []
+        self.topics: list[tuple[str, str, bool]] = []
         self.part_paths: list[Path] = []
         self.in_part = 0
         self.writer = self._open_part()
@@ -128,16 +132,22 @@ class _Ros2Backend(_Backend):
         writer = Bag2Writer(part, version=_ROS2_VERSION, storage_plugin=self.plugin)
         writer.open()
         self.conns = {}
-        for topic, msgtype in self.topics:
-            self.conns[topic] = writer.add_connection(topic, msgtype, typestore=self.store)
+        for topic, msgtype, latching in self.topics:
+            self.conns[topic] = self._connect(writer, topic, msgtype, latching)
         self.in_part = 0
         return writer
 
     def add_topic(self, topic: str, msgtype: str, latching: bool) -> None:
-        # DEPARTURE: latching is a ROS1 notion; rosbag2 would need a transient_local QoS
-        # profile, which tagloc never reads, so it is not recorded.
-        self.topics.append((topic, msgtype))
-        self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=self.store)
+        self.topics.append((topic, msgtype, latching))
+        self.conns[topic] = self._connect(self.writer, topic, msgtype, latching)
+
+    def _connect(self, writer: Bag2Writer, topic: str, msgtype: str, latching: bool) -> Connection:
+        # A latched topic (ROS1's notion) is offered transient_local, as tf2's static broadcaster
+        # does: 'ros2 bag play' republishes with the recorded QoS, and tf2's static listener
+        # (transient_local) never receives a volatile /tf_static. Others record no profile
+        # (rosbag2 then plays its default, as before).
+        qos = (_LATCHED_QOS,) if latching else ()
+        return writer.add_connection(topic, msgtype, typestore=self.store, offered_qos_profiles=qos)
 
     def write(self, topic: str, stamp_ns: int, data: bytes | memoryview) -> None:
         if self.split is not None and self.in_part >= self.split:
