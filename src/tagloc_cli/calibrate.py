@@ -57,6 +57,9 @@ I64 = NDArray[np.int64]
 
 # Fewer increments than this cannot pin down four variances.
 MIN_INCREMENTS = 10
+# nav2 Humble+'s plugin name of each model, what the written file says whatever alias was given.
+NAV2_PLUGIN = {"differential": "nav2_amcl::DifferentialMotionModel", "omnidirectional": "nav2_amcl::OmniMotionModel"}
+
 # The drift check's window: consecutive increments (2.5 m at nav2's gate), about the stretch a
 # laser may see nothing new along a corridor.
 DRIFT_WINDOW = 10
@@ -233,6 +236,9 @@ def calibrate_odometry(
             raise ParamError(f"{name} = {value!r}; expected a number > 0"
                              + (" and >= 3" if name == "outlier_sigmas" else ""))
     model = MOTION_MODELS[robot_model_type]
+    # The file is for nav2 too, whose Humble+ loads the model as a plugin: an alias ('omni',
+    # 'diff', ...) is written as the plugin's name.
+    plugin = NAV2_PLUGIN[model]
     path = Path(log)
     warnings: list[str] = []
     o_st, o_ps, g_st, g_ps, o_name, g_name = _read(path, odom_topic, ground_truth_topic, ground_truth,
@@ -281,12 +287,19 @@ def calibrate_odometry(
     ok1, g1 = interpolate_planar(g_st, g_ps, o_st[e_idx], max_gap_ns)
     covered = ok0 & ok1
     n_gaps = int((~covered).sum())
+    # Of those, the ones with an end before or after the ground truth; the others fall in one of
+    # its gaps longer than max_gap_s (a user's --max-gap below the ground truth's period, or a
+    # dropout): told apart, as the fix for each differs.
+    out_of_range = ((o_st[s_idx] < g_st[0]) | (o_st[s_idx] > g_st[-1]) | (o_st[e_idx] < g_st[0])
+                    | (o_st[e_idx] > g_st[-1]))
+    n_outside = int((~covered & out_of_range).sum())
     s_idx, e_idx, g0, g1 = s_idx[covered], e_idx[covered], g0[covered], g1[covered]
     if s_idx.size < MIN_INCREMENTS:
         raise LogError(
             f"{str(path)!r}: {s_idx.size} odometry increments{window} with ground truth at both ends "
-            f"(gate {update_min_d:g} m / {update_min_a:g} rad; {n_gaps} outside the ground truth of "
-            f"{g_name!r}, {n_jumps} odometry jumps); expected at least {MIN_INCREMENTS}: a longer "
+            f"(gate {update_min_d:g} m / {update_min_a:g} rad; {n_outside} outside the ground truth's time range "
+            f"and {n_gaps - n_outside} in gaps of the ground truth longer than --max-gap {max_gap_s:g} s, of "
+            f"{g_name!r}; {n_jumps} odometry jumps); expected at least {MIN_INCREMENTS}: a longer "
             f"{'window' if window else 'log'}, or one where the robot moves")
     inc = increment_errors(model, o_ps[s_idx], o_ps[e_idx], g0, g1)
     fit = fit_alphas(inc, outlier_sigmas=outlier_sigmas)
@@ -305,7 +318,7 @@ def calibrate_odometry(
                         "kidnap?); they were left out")
     return OdometryCalibration(
         log=str(path), odom_topic=o_name, ground_truth_topic=g_name, model=model,
-        robot_model_type=robot_model_type, update_min_d=float(update_min_d),
+        robot_model_type=plugin, update_min_d=float(update_min_d),
         update_min_a=float(update_min_a), inflate=factor, fit=fit,
         n_odometry=int(o_st.size), n_ground_truth=int(g_st.size), n_left_out_gaps=n_gaps,
         n_left_out_jumps=n_jumps,

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.diagnostics import Counters
+from tagloc_cli.diagnostics import Counters, warn_unweighted_scans
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.replay.config import (
@@ -172,6 +172,7 @@ def run_replay(config: ReplayConfig, progress: ProgressFn | None = None,
 def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplaySink | None
                 ) -> ReplayResult:
     from tagloc_cli.logs import GroundTruthEvent, OdomEvent, ScanEvent, open_log
+    from tagloc_cli.logs.events import angle_max_problem
     from tagloc_cli.logs.tf_odometry import odometry_events, resolve_odometry
     from tagloc_cli.mcl import Amcl, AmclParams
 
@@ -320,10 +321,12 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             elif isinstance(ev, ScanEvent):
                 counters.add("scans")
                 if stamp <= last_scan_ns:
-                    counters.warn_once("scan_backwards", f"scans on {ev.topic!r} with non-increasing "
-                                       "stamps (bursts or time going back) were skipped")
+                    counters.warn_counted("scan_backwards", f"{{n}} scans on {ev.topic!r} with non-increasing "
+                                          "stamps (bursts or time going back) were skipped")
                     continue
                 last_scan_ns = stamp
+                if counters.counts["scans"] == 1 and (odd := angle_max_problem(ev)) is not None:
+                    counters.warn_once("scan_angle_max", odd)
                 if laser_range_m is None and math.isfinite(ev.range_max_m):
                     laser_range_m = float(ev.range_max_m)
                 max_reading_m = max(max_reading_m, longest_reading(ev))
@@ -365,6 +368,7 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
         counters.counts["updates"] = len(records)
         # (before the warnings are counted: it may add one, a fused run that used no tags)
         fusion_stats = fusion.finish() if fusion is not None else {}
+        warn_unweighted_scans(counters, roles["scan"], log_start_ns or 0)
         counters.counts.setdefault("warnings", 0)
         counters.counts["warnings"] = len(counters.warnings)
         return ReplayResult(
@@ -448,6 +452,7 @@ def _process_scan(scan: Any, amcl: Any, odom: OdomFeed, history: Any, tf: Any, b
     weighted = amcl.correct_laser(obs)
     if not weighted:
         counters.add("scans_unweighted")
+    counters.streak("scans_unweighted", int(scan.stamp_ns), not weighted)
     weighted = weighted or bool(tag_ids)
     amcl.finish_update(odom_pose, weighted)
     est = amcl.estimate()
