@@ -179,8 +179,8 @@ def load_tagmap(path: Path | str) -> TagMap:
     return tagmap_from_dict(data, str(path))
 
 
-def frame_id_warning(tagmap: TagMap, source: str, *, frame_of: str = "the run's map frame",
-                     named_by: None = None) -> str | None:
+def frame_id_warning(tagmap: TagMap, source: str, *, frame_of: str = "the run's map frame"
+                     ) -> str | None:
     """The one warning line for a tag map whose frame_id is not 'map' (None when it is; a file
     naming no frame_id is in it). Pure: the caller says it through its run's warnings.
 
@@ -189,7 +189,7 @@ def frame_id_warning(tagmap: TagMap, source: str, *, frame_of: str = "the run's 
     evaluate --tags judge a tag map alike. A warning, not a refusal: tagloc has no transform
     between frames, so the poses are used as they are, and a tag map from another tool that calls
     the map frame 'world' is right so used. ROS 1's leading '/' names the same frame (tf2 strips
-    it). (``named_by``: no longer read; cli/simulate_cmd still passes None.)"""
+    it)."""
     if tagmap.frame_id.lstrip("/") == MAP_FRAME:
         return None
     return (f"tag map {source}: frame_id {tagmap.frame_id!r} is not {frame_of} {MAP_FRAME!r}; "

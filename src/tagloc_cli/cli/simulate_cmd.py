@@ -125,7 +125,7 @@ def _world_from_files(map_path: Path, tags_path: Path | None, route: Path,
     tagmap = load_tagmap(tags_path) if tags_path is not None else None
     # the tags are placed in --map's frame whatever frame the file names: said once, not refused
     note = None if tagmap is None else frame_id_warning(
-        tagmap, str(tags_path), frame_of="the simulated map's frame", named_by=None)
+        tagmap, str(tags_path), frame_of="the simulated map's frame")
     if note is not None:
         print_warning(note)
     rt = read_route(route, route_source)
