@@ -270,9 +270,9 @@ def test_a_file_output_over_a_folder_is_refused_as_a_folder_first(
     work.mkdir()
     monkeypatch.chdir(work)
     outs = [(real, []), (link, ["--force"])]
-    # simulate --out . names a rosbag2 folder (no suffix); plan-tags derives its side files'
-    # names from --out before any check (its own refusal of '.', elsewhere)
-    if name not in ("simulate-file", "plan-tags"):
+    # simulate --out . names a rosbag2 folder (no suffix); plan-tags derived its side files'
+    # names from --out before any check (--out . was an internal error, exit 1)
+    if name != "simulate-file":
         outs.append((Path("."), ["--force"]))
     for out, extra in outs:
         line = one_line(*invoke([a.replace("{D}", str(D)).replace("{OUT}", str(out))

@@ -147,8 +147,10 @@ def plan_tags_cmd(
                 raise ParamError(f"--camera-size must be WIDTHxHEIGHT, got {camera_size!r}") from None
             size = (width, height)
         cam_vals = _numbers("--camera-mount", camera_mount, 5)
+        # OUT itself first: its side files' names are derived from it ('--out .' has none)
+        check_output_path(out, force, inputs=(map_path, route, params))
         side = side_paths(out)
-        for p in [out, side["poses"], side["stretches"]] + ([side["figure"]] if figure else []):
+        for p in [side["poses"], side["stretches"]] + ([side["figure"]] if figure else []):
             check_output_path(p, force, inputs=(map_path, route, params))
         occ = load_map(map_path)
         rt = read_route(route, route_source)
