@@ -310,3 +310,20 @@ def test_ground_truth_topic_equal_to_the_odometry_topic_is_warned_about(tmp_path
     (msg,) = [w for w in info["warnings"] if "ground-truth" in w]
     assert "'/odom'" in msg and "odometry" in msg and "--ground-truth-topic" in msg
     assert info["counts"]["ground_truth_is_odom"] == 1
+
+
+def test_a_base_frame_other_than_the_odometry_topics_child_is_warned_about(tmp_path):
+    """D21: /odom moves base_link; --base-frame laser (a frame of the TF tree, so the run goes)
+    localizes the laser moved as base_link moves: one warning naming both frames. No warning
+    with the odometry's own child, given or detected."""
+    log = _log(tmp_path / "log.bag")
+    res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", "--base-frame", "laser",
+                        name="laser")
+    assert res.exit_code == 0, res.output
+    (msg,) = [w for w in info["warnings"] if "gives the motion of" in w]
+    assert "'/odom'" in msg and "'base_link', not of the base frame 'laser'" in msg
+    assert "--base-frame 'base_link'" in msg and info["counts"]["odom_child_not_base"] == 41  # every /odom message
+    for name, extra in (("given", ["--base-frame", "base_link"]), ("detected", [])):
+        res, info = _replay(tmp_path, log, "--initial-pose", "1,2,0", *extra, name=name)
+        assert res.exit_code == 0, res.output
+        assert not [w for w in info["warnings"] if "gives the motion of" in w], name

@@ -302,6 +302,14 @@ def _run_replay(config: ReplayConfig, progress: ProgressFn | None, sink: ReplayS
             if isinstance(ev, OdomEvent):
                 if base_frame is None:
                     base_frame = ev.child_frame_id or "base_link"
+                elif ev.child_frame_id and ev.child_frame_id.lstrip("/") != base_frame.lstrip("/"):
+                    # the topic's poses move its child frame: taken as the base's motion, they
+                    # localize another frame than the one asked for (--base-frame laser: 17 cm)
+                    counters.warn_once("odom_child_not_base", f"odometry topic {ev.topic!r} gives "
+                                       f"the motion of {ev.child_frame_id!r}, not of the base frame "
+                                       f"{base_frame!r}: it is used as the motion of {base_frame!r} "
+                                       f"(expected --base-frame {ev.child_frame_id.lstrip('/')!r}, "
+                                       "or none)")
                 verdict = odom.push(stamp, ev.pose, ev.topic)
                 if verdict == "skip":
                     continue
