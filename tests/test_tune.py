@@ -168,13 +168,16 @@ def test_tune_cli_on_a_real_replay(tmp_path: Path) -> None:
     m = tmp_path / "m.yaml"
     m.write_text("logs:\n  - log: corridor.bag\n    map: maps/corridor.yaml\n"
                  "params:\n  nav2: {mode: amcl, min_particles: 100, max_particles: 300}\n"
-                 "seeds: [0]\n")
+                 "  other: {mode: amcl}\nseeds: [0]\n")
     space = _space(tmp_path, "alpha1: {low: 0.01, high: 1.0, log: true}\n"
                    "z_hit: {low: 0.3, high: 0.9}\n")
     out = tmp_path / "tuned"
     r = CliRunner().invoke(app, ["tune", str(m), "--space", str(space), "--trials", "3",
                                  "--out", str(out), "--jobs", "2", "--seed", "1"])
     assert r.exit_code == 0, r.stderr
+    # two sets and no --set: which one is tuned is said (E11)
+    assert ("tagloc: warning: tuning from parameter set 'nav2', the first of the manifest's "
+            "['nav2', 'other']; choose another with --set") in r.stderr
     assert "defaults" in r.stdout and str(out / "best_params.yaml") in r.stdout.replace("\n", "")
     with open(out / "trials.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))

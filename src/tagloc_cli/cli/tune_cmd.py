@@ -58,6 +58,10 @@ def tune_command(manifest_path: Path, space_path: Path, trials: int, out_dir: Pa
             kwargs["holdout_manifest"] = load_manifest(options["holdout_manifest"])
         if options["reference_errors"] is not None:
             kwargs["reference"] = load_reference_errors(options["reference_errors"])
+        if options["set_name"] is None and len(manifest.sets) > 1:
+            # the help says "default: the first"; with several sets, which one is said (E11)
+            print_warning(f"tuning from parameter set {name!r}, the first of the manifest's "
+                          f"{list(manifest.sets)}; choose another with --set")
         for w in space_warnings(space, base.filter_params, base.fusion_params):
             print_warning(w)
         from tagloc_cli.batch.cases import tag_map_warnings
