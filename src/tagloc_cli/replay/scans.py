@@ -33,7 +33,7 @@ START_FIT_DIST_M = 0.2
 #: /pose_ground_truth) 0.04-0.05 at the pose and 0.07-0.13 over the cloud. 0.3 lies a factor 2 or
 #: more from both sides.
 START_FIT_MIN_SHARE = 0.3
-#: The start check's distance field is on cells at least this large (PERF: _near_field).
+#: The start check's distance field is on cells at least this large (PERF: _near_map).
 START_FIT_CELL_M = 0.05
 #: Every this many particles of the initial cloud are tried (PERF: 400 poses of nav2's 2000), each
 #: with at most this many of the scan's beams (evenly spaced; 1440 beams: 180).
@@ -193,34 +193,32 @@ def beam_motion(scan: Any, history: Any, odom_pose: np.ndarray, max_gap_ns: int,
     return motion
 
 
-def _near_field(occ_map: Any) -> tuple[np.ndarray, int, float]:
-    """The distance (m) from each cell of a grid of cells of at least START_FIT_CELL_M to the
-    nearest occupied one (a coarse cell is occupied when any of its map cells is), the factor
-    from map cells to coarse cells, and the coarse cell size; built once per map (memo).
+def _near_map(occ_map: Any) -> tuple[Any, int]:
+    """The map the start check measures distances on, and the factor from ``occ_map``'s cells to
+    its cells: ``occ_map`` itself when its cells are at least START_FIT_CELL_M, else a coarse copy
+    on cells of at least START_FIT_CELL_M (a coarse cell is occupied when any of its map cells
+    is; same origin), built once per map (memo). Either map's own distance field
+    (OccupancyMap.distance_field_m) then gives the distances.
 
     PERF: the exact field of a 1 cm map (jarvis' 2051 x 765 cells) costs 55-140 ms, for one scan;
     on 5 cm cells 2-5 ms. A coarse distance is off the map-cell one by at most a coarse cell's
-    half diagonal (0.035 m): small against START_FIT_DIST_M and the threshold's margins. Maps of
-    START_FIT_CELL_M cells or coarser are used as they are (the map agreement's exact field)."""
-    import cv2
+    half diagonal (0.035 m): small against START_FIT_DIST_M and the threshold's margins."""
+    from tagloc_cli.maps import FREE, OCCUPIED, OccupancyMap
 
-    def build() -> tuple[np.ndarray, int, float]:
-        f = max(1, int(START_FIT_CELL_M / occ_map.resolution_m + 1e-9))
+    f = max(1, int(START_FIT_CELL_M / occ_map.resolution_m + 1e-9))
+    if f == 1:
+        return occ_map, 1
+
+    def build() -> OccupancyMap:
         occ = occ_map.occupied
         rows, cols = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
         pad = np.zeros((rows * f, cols * f), dtype=bool)
         pad[: occ.shape[0], : occ.shape[1]] = occ
         coarse = pad.reshape(rows, f, cols, f).any(axis=(1, 3))
-        size = f * float(occ_map.resolution_m)
-        if not coarse.any():
-            d = np.full(coarse.shape, np.inf, dtype=np.float32)
-        else:
-            src = np.where(coarse, 0, 255).astype(np.uint8)
-            d = np.asarray(cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)) * np.float32(size)
-        d.setflags(write=False)
-        return d, f, size
+        return OccupancyMap(np.where(coarse, OCCUPIED, FREE).astype(np.int8),
+                            f * float(occ_map.resolution_m), occ_map.origin)
 
-    return occ_map.memo(("start_fit_near_field", START_FIT_CELL_M), build)
+    return occ_map.memo(("start_fit_near_map", START_FIT_CELL_M), build), f
 
 
 def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: Any,
@@ -228,7 +226,7 @@ def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: An
     """For each of ``poses`` (K, 3), the share of the scan's usable end points (finite, above
     range_min and short of range_max with the filter's range rules) within
     :data:`START_FIT_DIST_M` of an obstacle (on cells of at least START_FIT_CELL_M:
-    :func:`_near_field`; a point off the map is far) when the robot stands there, and their
+    :func:`_near_map`; a point off the map is far) when the robot stands there, and their
     count (0: shares NaN). Every ``beam_step``-th beam counts (1: all, not the laser model's
     subsample)."""
     # the map agreement's end points, the one scan placed at every pose (the evaluation package
@@ -244,7 +242,10 @@ def start_fit(obs: LaserObservation, poses: np.ndarray, occ_map: Any, params: An
                       np.asarray(obs.laser_pose_in_base, dtype=np.float64).reshape(1, 3),
                       np.full(k, range_min_m), np.full(k, range_max_m))
     pts, valid = end_points(poses, batch)
-    field_m, f, _ = _near_field(occ_map)
+    near_map, f = _near_map(occ_map)
+    # capped beyond START_FIT_DIST_M (a capped cell must not read as near), at the likelihood
+    # field's cap when that is larger: on a map used as it is, the filter's own field
+    field_m = near_map.distance_field_m(max(2.0 * START_FIT_DIST_M, float(params.laser_likelihood_max_dist)))
     cells = occ_map.world_to_cell(pts)
     inside = occ_map.in_bounds(cells) & valid
     near = np.zeros(inside.shape, dtype=bool)
