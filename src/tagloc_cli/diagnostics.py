@@ -16,8 +16,7 @@ class Counters:
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     _warned: set[str] = field(default_factory=set)
-    _counted_at: dict[str, int] = field(default_factory=dict)  # warn_counted's: index in warnings
-    _counted_text: dict[str, str] = field(default_factory=dict)
+    _counted: dict[str, tuple[int, str]] = field(default_factory=dict)  # warn_counted's: index, text
     _streak_now: dict[str, int] = field(default_factory=dict)  # streak: the current run's start
     _streak_best: dict[str, tuple[int, int]] = field(default_factory=dict)
 
@@ -36,10 +35,10 @@ class Counters:
         self.add(key)
         if key not in self._warned:
             self._warned.add(key)
-            self._counted_at[key] = len(self.warnings)
+            self._counted[key] = (len(self.warnings), message)
             self.warnings.append(message)
-            self._counted_text[key] = message
-        self.warnings[self._counted_at[key]] = self._counted_text[key].replace("{n}", str(self.counts[key]))
+        at, text = self._counted[key]
+        self.warnings[at] = text.replace("{n}", str(self.counts[key]))
 
     def streak(self, key: str, stamp_ns: int, hit: bool) -> None:
         """Track the longest run of consecutive hits (its first and last stamp) of ``key``."""
@@ -55,22 +54,3 @@ class Counters:
         """(first, last) stamp of the longest run of hits of ``key``; None without any."""
         return self._streak_best.get(key)
 
-
-# A laser blackout this long (first to last unweighted update) is worth its own words: nav2's
-# filter runs on odometry alone meanwhile (about 0.4 m of travel at a walking pace).
-LONG_BLACKOUT_NS = 1_000_000_000
-
-
-def warn_unweighted_scans(counters: Counters, topic: str, log_start_ns: int) -> None:
-    """One warning for the updates whose scan gave the laser model nothing to weigh (no return
-    within range: a blackout, an open space beyond range_max), with the longest stretch when long."""
-    n = counters.counts.get("scans_unweighted", 0)
-    if n == 0:
-        return
-    msg = (f"{n} scans on {topic!r} had no return within range: the laser weighed nothing at "
-           "those updates (the filter moved on odometry alone)")
-    best = counters.longest_streak("scans_unweighted")
-    if best is not None and best[1] - best[0] > LONG_BLACKOUT_NS:
-        msg += (f"; the longest stretch {(best[1] - best[0]) / 1e9:.1f} s, from "
-                f"{(best[0] - log_start_ns) / 1e9:.1f} s into the log")
-    counters.warnings.append(msg)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tagloc_cli import geometry as geo
-from tagloc_cli.diagnostics import Counters, warn_unweighted_scans
+from tagloc_cli.diagnostics import Counters
 from tagloc_cli.errors import LogError, ParamError
 from tagloc_cli.maps import OccupancyMap
 from tagloc_cli.replay.config import (
@@ -52,6 +52,7 @@ from tagloc_cli.replay.scans import (
     laser_pose,
     longest_reading,
     sweep_end_ns,
+    warn_unweighted_scans,
     why_no_scan_used,
 )
 from tagloc_cli.worker_cache import cached_map

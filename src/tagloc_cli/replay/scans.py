@@ -305,3 +305,23 @@ def why_no_scan_used(counts: dict[str, int], config: Any, params: Any, base_fram
                    "span: check the odometry topic")
     return "; ".join(why) or (f"check the odometry topic and the TF from the base frame "
                               f"{base_frame!r} to the laser frame")
+
+
+# A laser blackout this long (first to last unweighted update) is worth its own words: nav2's
+# filter runs on odometry alone meanwhile (about 0.4 m of travel at a walking pace).
+LONG_BLACKOUT_NS = 1_000_000_000
+
+
+def warn_unweighted_scans(counters: Counters, topic: str, log_start_ns: int) -> None:
+    """One warning for the updates whose scan gave the laser model nothing to weigh (no return
+    within range: a blackout, an open space beyond range_max), with the longest stretch when long."""
+    n = counters.counts.get("scans_unweighted", 0)
+    if n == 0:
+        return
+    msg = (f"{n} scans on {topic!r} had no return within range: the laser weighed nothing at "
+           "those updates (the filter moved on odometry alone)")
+    best = counters.longest_streak("scans_unweighted")
+    if best is not None and best[1] - best[0] > LONG_BLACKOUT_NS:
+        msg += (f"; the longest stretch {(best[1] - best[0]) / 1e9:.1f} s, from "
+                f"{(best[0] - log_start_ns) / 1e9:.1f} s into the log")
+    counters.warnings.append(msg)
